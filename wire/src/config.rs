@@ -1,0 +1,661 @@
+//! The pipeline file: its Rust types are its manual.
+//!
+//! Every field has a default, so a pipeline file holds only what it changes.
+//! Unknown keys are refused. [`Pipeline::validate`] checks every range and
+//! cross-field rule before anything starts; the supervisor adds the file name
+//! and line to what it reports. The supervisor writes the resolved pipeline
+//! (every default filled in, every override applied) to the run folder, and
+//! each stage reads that file, so all processes of a run see the same values.
+
+use serde::{Deserialize, Serialize};
+
+/// A whole pipeline: what to simulate, how to process it, which processes run.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Pipeline {
+    pub run: Run,
+    pub probe: Probe,
+    pub sequence: Sequence,
+    pub scanner: Scanner,
+    pub phantom: Phantom,
+    pub motion: Motion,
+    pub beamform: Beamform,
+    pub register: Register,
+    pub tracking: Tracking,
+    pub robot: Robot,
+    pub safety: Safety,
+    pub stages: Stages,
+}
+
+/// `[run]`: how long, where to, which random draw.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Run {
+    /// Acquisition length in seconds; the run acquires exactly
+    /// `duration_s * sequence.volume_rate_hz` frames. Default 20, example 70.
+    pub duration_s: f64,
+    /// Folder in which each run makes its own folder `<name>-<date>-<time>`
+    /// (`supervisor start --out DIR` names the run folder itself).
+    /// Default "runs".
+    pub out_dir: String,
+    /// Name of the run, used in its folder name. Default "run".
+    pub name: String,
+    /// Seed of every random draw of the simulation (scatterers, noise).
+    /// Default 1.
+    pub seed: u64,
+    /// Seconds a stage may take to report ready. Default 30.
+    pub startup_timeout_s: f64,
+    /// Seconds between SIGTERM and SIGKILL when stopping a stage. Default 3.
+    pub stop_timeout_s: f64,
+    /// iceoryx2 file prefix of the run. Empty (the default): the supervisor
+    /// makes one unique to the run and writes it into the resolved pipeline.
+    pub iox_prefix: String,
+    /// iceoryx2 root folder of the run. Empty (the default): set by the
+    /// supervisor, under the system's temporary folder.
+    pub iox_root: String,
+}
+
+impl Default for Run {
+    fn default() -> Self {
+        Run {
+            duration_s: 20.0,
+            out_dir: "runs".into(),
+            name: "run".into(),
+            seed: 1,
+            startup_timeout_s: 30.0,
+            stop_timeout_s: 3.0,
+            iox_prefix: String::new(),
+            iox_root: String::new(),
+        }
+    }
+}
+
+/// `[probe]`: the matrix array.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Probe {
+    /// Layout: "matrix" is a full `columns x rows` grid at `pitch_mm`.
+    /// Default "matrix".
+    pub preset: String,
+    /// Elements along x (lateral). Default 32.
+    pub columns: u32,
+    /// Elements along y (elevational). Default 32.
+    pub rows: u32,
+    /// Element pitch, mm. Default 0.3.
+    pub pitch_mm: f64,
+    /// Element width as a share of the pitch (kerf = the rest). Default 0.9.
+    pub fill_factor: f64,
+    /// Transmit centre frequency, MHz. Default 7.8.
+    pub centre_frequency_mhz: f64,
+    /// -6 dB fractional bandwidth of the two-way pulse. Default 0.7.
+    pub fractional_bandwidth: f64,
+}
+
+impl Default for Probe {
+    fn default() -> Self {
+        Probe {
+            preset: "matrix".into(),
+            columns: 32,
+            rows: 32,
+            pitch_mm: 0.3,
+            fill_factor: 0.9,
+            centre_frequency_mhz: 7.8,
+            fractional_bandwidth: 0.7,
+        }
+    }
+}
+
+/// `[sequence]`: what is fired and how it is sampled.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Sequence {
+    /// Volumes per second, held from absolute deadlines. Default 85.
+    pub volume_rate_hz: f64,
+    /// Imaging depth, mm: sets how many samples each channel records.
+    /// Default 45.
+    pub depth_mm: f64,
+    /// Sampling frequency as a multiple of the centre frequency. Default 4.
+    pub sampling_factor: f64,
+    /// Speed of sound, m/s. Default 1540.
+    pub speed_of_sound_m_s: f64,
+}
+
+impl Default for Sequence {
+    fn default() -> Self {
+        Sequence { volume_rate_hz: 85.0, depth_mm: 45.0, sampling_factor: 4.0, speed_of_sound_m_s: 1540.0 }
+    }
+}
+
+/// `[scanner]`: the receive chain.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Scanner {
+    /// Thermal noise on every channel sample, RMS, in dB relative to the
+    /// strongest landmark echo of the first frame. Default -30.
+    pub channel_noise_db: f64,
+    /// The strongest landmark echo of the first frame is scaled to this
+    /// share of the i16 full scale (the receive gain, then held). Default 0.25.
+    pub peak_fraction_of_full_scale: f64,
+}
+
+impl Default for Scanner {
+    fn default() -> Self {
+        Scanner { channel_noise_db: -30.0, peak_fraction_of_full_scale: 0.25 }
+    }
+}
+
+/// `[phantom]`: point scatterers in the phantom's own frame, which the stage
+/// moves. At the start the phantom frame coincides with the probe frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Phantom {
+    /// Diameter of the hyperechoic landmark ball, mm. Default 1.0.
+    pub landmark_diameter_mm: f64,
+    /// Landmark centre at the start, probe frame, mm. Default [0, 0, 25].
+    pub landmark_position_mm: [f64; 3],
+    /// Scatterers inside the ball. Default 120.
+    pub landmark_scatterers: u32,
+    /// Background (speckle) scatterers per mm^3. Default 0.25.
+    pub speckle_per_mm3: f64,
+    /// Reflectivity of a background scatterer relative to a ball scatterer.
+    /// Default 0.05 (weak speckle).
+    pub speckle_amplitude: f64,
+    /// Attenuation, dB/(MHz cm). Default 0.17 (5% acrylamide hydrogel).
+    pub attenuation_db_mhz_cm: f64,
+}
+
+impl Default for Phantom {
+    fn default() -> Self {
+        Phantom {
+            landmark_diameter_mm: 1.0,
+            landmark_position_mm: [0.0, 0.0, 25.0],
+            landmark_scatterers: 120,
+            speckle_per_mm3: 0.25,
+            speckle_amplitude: 0.05,
+            attenuation_db_mhz_cm: 0.17,
+        }
+    }
+}
+
+/// A direction of stage motion: a name or a vector (normalised on use).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum Direction {
+    /// "lateral" (+x), "elevational" (+y), "axial" (+z) or "arbitrary"
+    /// (the diagonal of the lateral-elevational plane).
+    Named(String),
+    /// Any world-frame vector, e.g. `[1.0, 0.5, 0.2]`.
+    Vector([f64; 3]),
+}
+
+impl Direction {
+    /// The unit vector, or `None` for an unknown name or a zero vector.
+    pub fn unit(&self) -> Option<[f64; 3]> {
+        let v = match self {
+            Direction::Named(n) => match n.as_str() {
+                "lateral" => [1.0, 0.0, 0.0],
+                "elevational" => [0.0, 1.0, 0.0],
+                "axial" => [0.0, 0.0, 1.0],
+                "arbitrary" => [1.0, 1.0, 0.0],
+                _ => return None,
+            },
+            Direction::Vector(v) => *v,
+        };
+        let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+        (n.is_finite() && n > 1e-9).then(|| [v[0] / n, v[1] / n, v[2] / n])
+    }
+}
+
+/// `[motion]`: how the translation stage moves the phantom.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Motion {
+    /// "constant" (round trips at `speed_mm_s`), "steps" (the paper's five
+    /// round trips at 1, 2, 3, 4, 5 mm/s) or "none". Default "constant".
+    pub profile: String,
+    /// Direction of travel. Default "lateral".
+    pub direction: Direction,
+    /// Cruise speed of "constant", mm/s. Default 5.
+    pub speed_mm_s: f64,
+    /// Travel of one leg of a round trip, mm. Default 20.
+    pub range_mm: f64,
+    /// Acceleration and deceleration of every ramp, mm/s^2. Default 3.
+    pub accel_mm_s2: f64,
+    /// Rest before the stage starts, s. Default 1.
+    pub start_delay_s: f64,
+    /// Round trips of "constant". Default 1.
+    pub round_trips: u32,
+    /// Speed limit of the stage, mm/s: a profile above it is refused. Default 30.
+    pub max_speed_mm_s: f64,
+    /// Acceleration limit of the stage, mm/s^2. Default 100.
+    pub max_accel_mm_s2: f64,
+}
+
+impl Default for Motion {
+    fn default() -> Self {
+        Motion {
+            profile: "constant".into(),
+            direction: Direction::Named("lateral".into()),
+            speed_mm_s: 5.0,
+            range_mm: 20.0,
+            accel_mm_s2: 3.0,
+            start_delay_s: 1.0,
+            round_trips: 1,
+            max_speed_mm_s: 30.0,
+            max_accel_mm_s2: 100.0,
+        }
+    }
+}
+
+/// `[beamform]`: the tracking volume and how it is formed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Beamform {
+    /// Voxel size of the tracking volume, mm. Default 0.4 (two wavelengths).
+    pub voxel_mm: f64,
+    /// Edge of the tracking cube, mm, centred on the landmark. Default 12.4
+    /// (31 voxels of 0.4 mm, about 3e4 voxels).
+    pub tracking_size_mm: f64,
+    /// Extent of the first, larger volume in which the landmark is found:
+    /// lateral, elevational, depth, mm. Default [20, 20, 45].
+    pub locate_size_mm: [f64; 3],
+    /// Shallowest depth of the locating volume, mm. Default 3.
+    pub locate_min_depth_mm: f64,
+    /// Receive f-number along x (lateral). Default 1.0.
+    pub f_number_lateral: f64,
+    /// Receive f-number along y (elevational). Default 1.0.
+    pub f_number_elevational: f64,
+    /// Worker threads; 0 uses every core. Default 2.
+    pub threads: u32,
+    /// "auto" (fastest the CPU supports), "avx2" or "portable". Default "auto".
+    pub kernel: String,
+    /// Name this beamformer signs its volumes with. Default "das".
+    pub name: String,
+}
+
+impl Default for Beamform {
+    fn default() -> Self {
+        Beamform {
+            voxel_mm: 0.4,
+            tracking_size_mm: 12.4,
+            locate_size_mm: [20.0, 20.0, 45.0],
+            locate_min_depth_mm: 3.0,
+            f_number_lateral: 1.0,
+            f_number_elevational: 1.0,
+            threads: 2,
+            kernel: "auto".into(),
+            name: "das".into(),
+        }
+    }
+}
+
+/// `[register]`: the 3-DoF translation estimate.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Register {
+    /// Estimates below this confidence (normalised cross-correlation of the
+    /// aligned volumes) are published as low-confidence. Default 0.5.
+    pub min_confidence: f64,
+    /// Gauss-Newton iterations at most. Default 30.
+    pub max_iterations: u32,
+    /// Convergence: stop when an update is below this, in voxels. Default 0.002.
+    pub tolerance_voxels: f64,
+}
+
+impl Default for Register {
+    fn default() -> Self {
+        Register { min_confidence: 0.5, max_iterations: 30, tolerance_voxels: 0.002 }
+    }
+}
+
+/// `[tracking]`: whether and how the arm follows the target.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Tracking {
+    /// Move the arm. With `false` everything runs and is recorded, but the
+    /// arm holds. Default true.
+    pub enabled: bool,
+    /// Share of the measured displacement commanded each round. Default 1.0.
+    pub gain: f64,
+    /// The robot stage acts only on estimates at or above this confidence.
+    /// Default 0.5.
+    pub min_confidence: f64,
+    /// Largest change of target between two commands, mm: larger jumps are
+    /// physically impossible here and are rejected. Default 5.
+    pub max_jump_mm: f64,
+}
+
+impl Default for Tracking {
+    fn default() -> Self {
+        Tracking { enabled: true, gain: 1.0, min_confidence: 0.5, max_jump_mm: 5.0 }
+    }
+}
+
+/// `[robot]`: the arm and its controller.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Robot {
+    /// Controller address. Port 0 (the default "127.0.0.1:0"): the simulated
+    /// controller picks a free loopback port and writes it to
+    /// `robot-sim.addr` in the run folder.
+    pub address: String,
+    /// Probe position at the start, world frame, mm. Default [0, 0, 0].
+    pub start_position_mm: [f64; 3],
+    /// Tool rotation held during the run, degrees. Default [180, 0, 0].
+    pub start_rotation_deg: [f64; 3],
+    /// Cartesian speed limit of the controller, mm/s. Default 50.
+    pub max_speed_mm_s: f64,
+    /// Cartesian acceleration limit of the controller, mm/s^2. Default 250.
+    pub max_accel_mm_s2: f64,
+    /// Internal servo tick of the simulated controller, Hz. Default 1000.
+    pub servo_rate_hz: f64,
+    /// Seconds the robot stage waits for the controller. Default 10.
+    pub connect_timeout_s: f64,
+}
+
+impl Default for Robot {
+    fn default() -> Self {
+        Robot {
+            address: "127.0.0.1:0".into(),
+            start_position_mm: [0.0, 0.0, 0.0],
+            start_rotation_deg: [180.0, 0.0, 0.0],
+            max_speed_mm_s: 50.0,
+            max_accel_mm_s2: 250.0,
+            servo_rate_hz: 1000.0,
+            connect_timeout_s: 10.0,
+        }
+    }
+}
+
+/// `[safety]`: level 1, command bounds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Safety {
+    /// Half-extent of the safe workspace around the arm's pose at the start
+    /// of the acquisition: lateral, elevational, depth, mm. A command outside
+    /// is never sent. Default [50, 50, 5].
+    pub workspace_half_mm: [f64; 3],
+}
+
+impl Default for Safety {
+    fn default() -> Self {
+        Safety { workspace_half_mm: [50.0, 50.0, 5.0] }
+    }
+}
+
+/// One stage process.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StageSpec {
+    /// Executable: a bare name is looked up beside the supervisor's own
+    /// executable, then on PATH; a path is used as given.
+    pub exec: String,
+    /// Extra arguments, after the ones the supervisor passes
+    /// (`--run-dir DIR`). Default none.
+    #[serde(default)]
+    pub args: Vec<String>,
+}
+
+impl StageSpec {
+    fn named(exec: &str) -> StageSpec {
+        StageSpec { exec: exec.into(), args: Vec::new() }
+    }
+}
+
+/// `[stages.<id>]`: the processes of the pipeline. The ids are fixed; an
+/// unknown id is refused.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Stages {
+    pub acquire: StageSpec,
+    pub beamform: StageSpec,
+    pub register: StageSpec,
+    pub robot: StageSpec,
+    #[serde(rename = "robot-sim")]
+    pub robot_sim: StageSpec,
+}
+
+impl Default for Stages {
+    fn default() -> Self {
+        Stages {
+            acquire: StageSpec::named("acquire"),
+            beamform: StageSpec::named("beamform"),
+            register: StageSpec::named("register"),
+            robot: StageSpec::named("robot"),
+            robot_sim: StageSpec::named("robot-sim"),
+        }
+    }
+}
+
+/// The stage ids, in start order (the controller first, the scanner last).
+pub const STAGE_IDS: [&str; 5] = ["robot-sim", "robot", "register", "beamform", "acquire"];
+
+impl Stages {
+    pub fn get(&self, id: &str) -> Option<&StageSpec> {
+        match id {
+            "acquire" => Some(&self.acquire),
+            "beamform" => Some(&self.beamform),
+            "register" => Some(&self.register),
+            "robot" => Some(&self.robot),
+            "robot-sim" => Some(&self.robot_sim),
+            _ => None,
+        }
+    }
+}
+
+/// One value that breaks a rule.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Invalid {
+    /// Dotted key, e.g. `motion.speed_mm_s`.
+    pub key: String,
+    /// What is expected, e.g. `a speed in (0, 30] mm/s`.
+    pub expected: String,
+    /// What was found.
+    pub found: String,
+}
+
+impl std::fmt::Display for Invalid {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} = {}: expected {}", self.key, self.found, self.expected)
+    }
+}
+
+struct Checker(Vec<Invalid>);
+
+impl Checker {
+    fn range(&mut self, key: &str, v: f64, lo: f64, hi: f64, lo_open: bool, what: &str) {
+        let ok = v.is_finite() && (if lo_open { v > lo } else { v >= lo }) && v <= hi;
+        if !ok {
+            let open = if lo_open { "(" } else { "[" };
+            self.0.push(Invalid { key: key.into(), expected: format!("{what} in {open}{lo}, {hi}]"), found: v.to_string() });
+        }
+    }
+
+    fn fail(&mut self, key: &str, expected: impl Into<String>, found: impl std::fmt::Display) {
+        self.0.push(Invalid { key: key.into(), expected: expected.into(), found: found.to_string() });
+    }
+}
+
+impl Pipeline {
+    /// Reads a resolved pipeline file (as the supervisor wrote it).
+    pub fn from_toml(text: &str) -> Result<Pipeline, toml::de::Error> {
+        toml::from_str(text)
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("pipeline serialises")
+    }
+
+    /// Frames the run acquires.
+    pub fn frames(&self) -> u64 {
+        (self.run.duration_s * self.sequence.volume_rate_hz).round() as u64
+    }
+
+    /// Checks every value against its rule; returns every broken rule.
+    pub fn validate(&self) -> Result<(), Vec<Invalid>> {
+        let mut c = Checker(Vec::new());
+        let r = &self.run;
+        c.range("run.duration_s", r.duration_s, 0.0, 3600.0, true, "seconds");
+        c.range("run.startup_timeout_s", r.startup_timeout_s, 0.0, 600.0, true, "seconds");
+        c.range("run.stop_timeout_s", r.stop_timeout_s, 0.0, 60.0, true, "seconds");
+        if r.out_dir.trim().is_empty() {
+            c.fail("run.out_dir", "a folder name", "\"\"");
+        }
+        if r.name.is_empty() || !r.name.chars().all(|ch| ch.is_ascii_alphanumeric() || "-_.".contains(ch)) {
+            c.fail("run.name", "letters, digits, '-', '_' or '.'", format!("{:?}", r.name));
+        }
+        if !r.iox_prefix.chars().all(|ch| ch.is_ascii_alphanumeric() || "-_.".contains(ch)) {
+            c.fail("run.iox_prefix", "letters, digits, '-', '_' or '.' (or empty)", format!("{:?}", r.iox_prefix));
+        }
+
+        let p = &self.probe;
+        if p.preset != "matrix" {
+            c.fail("probe.preset", "\"matrix\"", format!("{:?}", p.preset));
+        }
+        c.range("probe.columns", p.columns as f64, 1.0, 256.0, false, "a count");
+        c.range("probe.rows", p.rows as f64, 1.0, 256.0, false, "a count");
+        c.range("probe.pitch_mm", p.pitch_mm, 0.0, 5.0, true, "a pitch in mm");
+        c.range("probe.fill_factor", p.fill_factor, 0.0, 1.0, true, "a share");
+        c.range("probe.centre_frequency_mhz", p.centre_frequency_mhz, 0.5, 50.0, false, "a frequency in MHz");
+        c.range("probe.fractional_bandwidth", p.fractional_bandwidth, 0.1, 1.5, false, "a fractional bandwidth");
+
+        let s = &self.sequence;
+        c.range("sequence.volume_rate_hz", s.volume_rate_hz, 0.0, 2000.0, true, "a rate in Hz");
+        c.range("sequence.depth_mm", s.depth_mm, 5.0, 200.0, false, "a depth in mm");
+        c.range("sequence.sampling_factor", s.sampling_factor, 2.5, 16.0, false, "a multiple of the centre frequency");
+        c.range("sequence.speed_of_sound_m_s", s.speed_of_sound_m_s, 1000.0, 2000.0, false, "a speed in m/s");
+        if s.volume_rate_hz.is_finite() && s.volume_rate_hz > 0.0 {
+            // One volume's echoes must come back before the next volume fires.
+            let round_trip_s = 2.0 * s.depth_mm * 1e-3 / s.speed_of_sound_m_s;
+            if round_trip_s * s.volume_rate_hz > 1.0 {
+                c.fail("sequence.volume_rate_hz", format!("at most {:.0} Hz for {} mm", 1.0 / round_trip_s, s.depth_mm), s.volume_rate_hz);
+            }
+        }
+
+        let sc = &self.scanner;
+        c.range("scanner.channel_noise_db", sc.channel_noise_db, -120.0, 20.0, false, "a level in dB");
+        c.range("scanner.peak_fraction_of_full_scale", sc.peak_fraction_of_full_scale, 0.0, 1.0, true, "a share");
+
+        let ph = &self.phantom;
+        c.range("phantom.landmark_diameter_mm", ph.landmark_diameter_mm, 0.05, 10.0, false, "a diameter in mm");
+        c.range("phantom.landmark_scatterers", ph.landmark_scatterers as f64, 1.0, 20000.0, false, "a count");
+        c.range("phantom.speckle_per_mm3", ph.speckle_per_mm3, 0.0, 50.0, false, "a density per mm^3");
+        c.range("phantom.speckle_amplitude", ph.speckle_amplitude, 0.0, 10.0, false, "a relative amplitude");
+        c.range("phantom.attenuation_db_mhz_cm", ph.attenuation_db_mhz_cm, 0.0, 10.0, false, "dB/(MHz cm)");
+        let [lx, ly, lz] = ph.landmark_position_mm;
+        if !(lx.is_finite() && ly.is_finite() && lz > 2.0 && lz < s.depth_mm - 2.0) {
+            c.fail("phantom.landmark_position_mm", format!("a point with depth between 2 mm and {} mm", s.depth_mm - 2.0), format!("{:?}", ph.landmark_position_mm));
+        }
+
+        let m = &self.motion;
+        if !["constant", "steps", "none"].contains(&m.profile.as_str()) {
+            c.fail("motion.profile", "\"constant\", \"steps\" or \"none\"", format!("{:?}", m.profile));
+        }
+        if m.direction.unit().is_none() {
+            c.fail("motion.direction", "\"lateral\", \"elevational\", \"axial\", \"arbitrary\" or a non-zero vector [x, y, z]", format!("{:?}", m.direction));
+        }
+        c.range("motion.max_speed_mm_s", m.max_speed_mm_s, 0.0, 500.0, true, "a speed in mm/s");
+        c.range("motion.max_accel_mm_s2", m.max_accel_mm_s2, 0.0, 5000.0, true, "an acceleration in mm/s^2");
+        c.range("motion.speed_mm_s", m.speed_mm_s, 0.0, m.max_speed_mm_s, true, "a speed (the stage's limit is motion.max_speed_mm_s) in mm/s");
+        c.range("motion.accel_mm_s2", m.accel_mm_s2, 0.0, m.max_accel_mm_s2, true, "an acceleration (limit motion.max_accel_mm_s2) in mm/s^2");
+        c.range("motion.range_mm", m.range_mm, 0.0, 200.0, true, "a travel in mm");
+        c.range("motion.start_delay_s", m.start_delay_s, 0.0, 3600.0, false, "seconds");
+        c.range("motion.round_trips", m.round_trips as f64, 1.0, 1000.0, false, "a count");
+        if m.profile == "steps" && m.max_speed_mm_s < 5.0 {
+            c.fail("motion.max_speed_mm_s", "at least 5 mm/s for the \"steps\" profile", m.max_speed_mm_s);
+        }
+
+        let b = &self.beamform;
+        c.range("beamform.voxel_mm", b.voxel_mm, 0.02, 2.0, false, "a voxel size in mm");
+        c.range("beamform.tracking_size_mm", b.tracking_size_mm, 2.0, 40.0, false, "an edge in mm");
+        for (i, v) in b.locate_size_mm.iter().enumerate() {
+            c.range(&format!("beamform.locate_size_mm[{i}]"), *v, 1.0, 200.0, false, "an extent in mm");
+        }
+        c.range("beamform.locate_min_depth_mm", b.locate_min_depth_mm, 0.0, s.depth_mm, false, "a depth in mm");
+        c.range("beamform.f_number_lateral", b.f_number_lateral, 0.1, 10.0, false, "an f-number");
+        c.range("beamform.f_number_elevational", b.f_number_elevational, 0.1, 10.0, false, "an f-number");
+        c.range("beamform.threads", b.threads as f64, 0.0, 256.0, false, "a thread count");
+        if !["auto", "avx2", "portable"].contains(&b.kernel.as_str()) {
+            c.fail("beamform.kernel", "\"auto\", \"avx2\" or \"portable\"", format!("{:?}", b.kernel));
+        }
+        if b.name.is_empty() || b.name.len() > 32 {
+            c.fail("beamform.name", "a name of 1 to 32 bytes", format!("{:?}", b.name));
+        }
+
+        let g = &self.register;
+        c.range("register.min_confidence", g.min_confidence, -1.0, 1.0, false, "a correlation");
+        c.range("register.max_iterations", g.max_iterations as f64, 1.0, 1000.0, false, "a count");
+        c.range("register.tolerance_voxels", g.tolerance_voxels, 0.0, 1.0, true, "a step in voxels");
+
+        let t = &self.tracking;
+        c.range("tracking.gain", t.gain, 0.0, 1.5, true, "a gain");
+        c.range("tracking.min_confidence", t.min_confidence, -1.0, 1.0, false, "a correlation");
+        c.range("tracking.max_jump_mm", t.max_jump_mm, 0.0, 100.0, true, "a distance in mm");
+
+        let rb = &self.robot;
+        if rb.address.parse::<std::net::SocketAddr>().is_err() {
+            c.fail("robot.address", "an address like \"127.0.0.1:10003\" (port 0: let the simulator pick)", format!("{:?}", rb.address));
+        }
+        c.range("robot.max_speed_mm_s", rb.max_speed_mm_s, 0.0, 1000.0, true, "a speed in mm/s");
+        c.range("robot.max_accel_mm_s2", rb.max_accel_mm_s2, 0.0, 10000.0, true, "an acceleration in mm/s^2");
+        c.range("robot.servo_rate_hz", rb.servo_rate_hz, 100.0, 10000.0, false, "a rate in Hz");
+        c.range("robot.connect_timeout_s", rb.connect_timeout_s, 0.0, 120.0, true, "seconds");
+        if !rb.start_position_mm.iter().chain(&rb.start_rotation_deg).all(|v| v.is_finite()) {
+            c.fail("robot.start_position_mm", "finite numbers", format!("{:?}", rb.start_position_mm));
+        }
+
+        for (i, v) in self.safety.workspace_half_mm.iter().enumerate() {
+            c.range(&format!("safety.workspace_half_mm[{i}]"), *v, 0.0, 1000.0, true, "a half-extent in mm");
+        }
+
+        for id in STAGE_IDS {
+            if self.stages.get(id).is_some_and(|s| s.exec.trim().is_empty()) {
+                c.fail(&format!("stages.{id}.exec"), "an executable name or path", "\"\"");
+            }
+        }
+
+        if c.0.is_empty() { Ok(()) } else { Err(c.0) }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid_and_round_trip() {
+        let p = Pipeline::default();
+        p.validate().unwrap();
+        let back = Pipeline::from_toml(&p.to_toml()).unwrap();
+        assert_eq!(back, p);
+        assert_eq!(p.frames(), 1700);
+    }
+
+    #[test]
+    fn unknown_keys_are_refused_with_their_name() {
+        let e = Pipeline::from_toml("[motion]\nspeeed_mm_s = 3\n").unwrap_err();
+        assert!(e.to_string().contains("speeed_mm_s"), "{e}");
+        let e = Pipeline::from_toml("[stages.beamformer]\nexec = \"x\"\n").unwrap_err();
+        assert!(e.to_string().contains("beamformer"), "{e}");
+    }
+
+    #[test]
+    fn out_of_range_values_name_key_and_rule() {
+        let mut p = Pipeline::default();
+        p.motion.speed_mm_s = 40.0;
+        p.motion.direction = Direction::Named("sideways".into());
+        let errs = p.validate().unwrap_err();
+        let keys: Vec<_> = errs.iter().map(|e| e.key.as_str()).collect();
+        assert_eq!(keys, ["motion.direction", "motion.speed_mm_s"]);
+        assert!(errs[1].expected.contains("30"), "{}", errs[1]);
+    }
+
+    #[test]
+    fn directions_normalise() {
+        let d = Direction::Vector([3.0, 4.0, 0.0]).unit().unwrap();
+        assert!((d[0] - 0.6).abs() < 1e-12 && (d[1] - 0.8).abs() < 1e-12);
+        assert!(Direction::Vector([0.0; 3]).unit().is_none());
+        let a = Direction::Named("arbitrary".into()).unit().unwrap();
+        assert!((a[0] - a[1]).abs() < 1e-12 && a[2] == 0.0);
+    }
+}

@@ -1,0 +1,27 @@
+//! The contract between tandem's processes.
+//!
+//! Everything that crosses a process boundary is defined here and nowhere
+//! else: the `#[repr(C)]` headers and fixed messages of every iceoryx2
+//! service, the service names, the one clock all processes share, the
+//! sequence descriptor that tells a beamformer how to read channel data, and
+//! the pipeline configuration every stage reads from its run folder.
+//!
+//! Coordinates are millimetres. Two frames exist and the types say which:
+//! [`WorldMm`] is the lab frame (the arm's base), [`ProbeMm`] the probe frame
+//! (x lateral, y elevational, z depth). The probe is mounted with its axes
+//! parallel to the base axes, so a pose is a translation plus the arm's
+//! reported rotation, which the 3-DoF loop keeps constant.
+
+pub mod clock;
+pub mod config;
+pub mod geometry;
+pub mod iox;
+pub mod messages;
+pub mod sequence;
+pub mod services;
+
+pub use geometry::{Grid, Pose, ProbeMm, WorldMm};
+pub use messages::{
+    ControllerState, MotionEstimate, MotionStatus, RfHeader, RobotCommand, RobotTelemetry,
+    SimTruth, VolumeHeader, VolumeKind,
+};
