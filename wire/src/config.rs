@@ -155,7 +155,7 @@ pub struct Phantom {
     pub landmark_position_mm: [f64; 3],
     /// Scatterers inside the ball. Default 120.
     pub landmark_scatterers: u32,
-    /// Background (speckle) scatterers per mm^3. Default 0.25.
+    /// Background (speckle) scatterers per mm^3. Default 0.1.
     pub speckle_per_mm3: f64,
     /// Reflectivity of a background scatterer relative to a ball scatterer.
     /// Default 0.05 (weak speckle).
@@ -170,7 +170,7 @@ impl Default for Phantom {
             landmark_diameter_mm: 1.0,
             landmark_position_mm: [0.0, 0.0, 25.0],
             landmark_scatterers: 120,
-            speckle_per_mm3: 0.25,
+            speckle_per_mm3: 0.1,
             speckle_amplitude: 0.05,
             attenuation_db_mhz_cm: 0.17,
         }
