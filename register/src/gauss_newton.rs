@@ -105,7 +105,11 @@ impl GaussNewton {
     /// The Hessian `sum grad grad^T` over the whole template (xx, xy, xz, yy, yz, zz).
     pub fn full_hessian(&self) -> [f64; 6] {
         let mut h = [0.0f64; 6];
-        for ((gx, gy), gz) in self.gradient[0].iter().zip(&self.gradient[1]).zip(&self.gradient[2]) {
+        for ((gx, gy), gz) in self.gradient[0]
+            .iter()
+            .zip(&self.gradient[1])
+            .zip(&self.gradient[2])
+        {
             let (gx, gy, gz) = (*gx as f64, *gy as f64, *gz as f64);
             h[0] += gx * gx;
             h[1] += gx * gy;
@@ -126,7 +130,9 @@ impl GaussNewton {
         tolerance_voxels: f64,
         min_overlap_fraction: f64,
     ) -> Refined {
-        let min_count = (min_overlap_fraction * self.domain_count as f64).ceil().max(1.0) as usize;
+        let min_count = (min_overlap_fraction * self.domain_count as f64)
+            .ceil()
+            .max(1.0) as usize;
         let mut p = p0_voxels;
         let mut best_p = p;
         let mut best_mean_ssd = f64::INFINITY;
@@ -136,15 +142,18 @@ impl GaussNewton {
         let mut converged = false;
 
         while iterations < max_iterations {
-            let Some(stencil) = self.stencil(p) else { break };
+            let Some(stencil) = self.stencil(p) else {
+                break;
+            };
             let count = stencil.count();
             if count < min_count {
                 break;
             }
             let sums = self.step_sums(moving, &stencil);
             let mean_ssd = sums.ssd / count as f64;
-            if std::env::var("GN_TRACE").is_ok() { eprintln!("it {iterations} p {p:?} mean_ssd {mean_ssd:.6e} count {count} b {:?}", sums.b); }
-            let Some(mut dp) = solve_sym3(sums.h, sums.b) else { break };
+            let Some(mut dp) = solve_sym3(sums.h, sums.b) else {
+                break;
+            };
             let largest = dp.iter().fold(0.0f64, |m, d| m.max(d.abs()));
             if largest > MAX_STEP_VOXELS {
                 dp.iter_mut().for_each(|d| *d *= MAX_STEP_VOXELS / largest);
@@ -179,15 +188,28 @@ impl GaussNewton {
             p = best_p;
         }
         let (confidence, overlap_fraction) = self.similarity(moving, p, min_overlap_fraction);
-        Refined { p_voxels: p, confidence, overlap_fraction, iterations, converged }
+        Refined {
+            p_voxels: p,
+            confidence,
+            overlap_fraction,
+            iterations,
+            converged,
+        }
     }
 
     /// Pearson correlation between the reference and `moving` resampled at
     /// `p_voxels` over the valid overlap, and the overlap fraction of the
     /// template. The correlation is 0 when the overlap is below
     /// `min_overlap_fraction` or either side is flat there.
-    pub fn similarity(&mut self, moving: &[f32], p_voxels: [f64; 3], min_overlap_fraction: f64) -> (f64, f64) {
-        let Some(stencil) = self.stencil(p_voxels) else { return (0.0, 0.0) };
+    pub fn similarity(
+        &mut self,
+        moving: &[f32],
+        p_voxels: [f64; 3],
+        min_overlap_fraction: f64,
+    ) -> (f64, f64) {
+        let Some(stencil) = self.stencil(p_voxels) else {
+            return (0.0, 0.0);
+        };
         let count = stencil.count();
         let overlap = count as f64 / self.domain_count as f64;
         if overlap < min_overlap_fraction {
@@ -215,47 +237,45 @@ impl GaussNewton {
         let len = s.row_len();
         let mut out = StepSums::default();
         for ix in s.lo[0]..s.hi[0] {
-            let mut b = [[0.0f32; LANES]; 3];
-            let mut h = [[0.0f32; LANES]; 6];
-            let mut ssd = [0.0f32; LANES];
+            let mut acc = StepLanes::default();
             for iy in s.lo[1]..s.hi[1] {
                 s.sample_row(moving, dims, ix, iy, &mut self.row);
-                // Pad the row to whole lanes with zero residual and gradient.
                 let start = index(dims, ix, iy, s.lo[2]);
-                let chunks = len.div_ceil(LANES);
-                for c in 0..chunks {
-                    let k0 = c * LANES;
-                    let valid = (len - k0).min(LANES);
+                let v = &self.row[..len];
+                let t = &self.reference[start..start + len];
+                let gx = &self.gradient[0][start..start + len];
+                let gy = &self.gradient[1][start..start + len];
+                let gz = &self.gradient[2][start..start + len];
+                let full = len - len % LANES;
+                for c in (0..full).step_by(LANES) {
+                    let lanes = |x: &[f32]| -> [f32; LANES] { x[c..c + LANES].try_into().unwrap() };
+                    let (v, t) = (lanes(v), lanes(t));
                     let mut r = [0.0f32; LANES];
-                    let mut g = [[0.0f32; LANES]; 3];
-                    for l in 0..valid {
-                        r[l] = self.row[k0 + l] - self.reference[start + k0 + l];
-                        for a in 0..3 {
-                            g[a][l] = self.gradient[a][start + k0 + l];
-                        }
-                    }
                     for l in 0..LANES {
-                        let (gx, gy, gz, rl) = (g[0][l], g[1][l], g[2][l], r[l]);
-                        b[0][l] += gx * rl;
-                        b[1][l] += gy * rl;
-                        b[2][l] += gz * rl;
-                        h[0][l] += gx * gx;
-                        h[1][l] += gx * gy;
-                        h[2][l] += gx * gz;
-                        h[3][l] += gy * gy;
-                        h[4][l] += gy * gz;
-                        h[5][l] += gz * gz;
-                        ssd[l] += rl * rl;
+                        r[l] = v[l] - t[l];
                     }
+                    acc.add(&lanes(gx), &lanes(gy), &lanes(gz), &r);
                 }
+                // The row's tail, zero-padded to a whole lane.
+                let (mut r, mut x, mut y, mut z) = (
+                    [0.0f32; LANES],
+                    [0.0f32; LANES],
+                    [0.0f32; LANES],
+                    [0.0f32; LANES],
+                );
+                for (l, k) in (full..len).enumerate() {
+                    r[l] = v[k] - t[k];
+                    (x[l], y[l], z[l]) = (gx[k], gy[k], gz[k]);
+                }
+                acc.add(&x, &y, &z, &r);
             }
             for a in 0..3 {
-                out.b[a] += fold(&b[a]);
+                out.b[a] += fold(&acc.b[a]);
             }
             for k in 0..6 {
-                out.h[k] += fold(&h[k]);
+                out.h[k] += fold(&acc.h[k]);
             }
-            out.ssd += fold(&ssd);
+            out.ssd += fold(&acc.ssd);
         }
         out
     }
@@ -266,25 +286,31 @@ impl GaussNewton {
         let mut out = MatchSums::default();
         for ix in s.lo[0]..s.hi[0] {
             let mut acc = [[0.0f32; LANES]; 5];
+            let mut add = |t: &[f32; LANES], m: &[f32; LANES]| {
+                for l in 0..LANES {
+                    acc[0][l] += t[l];
+                    acc[1][l] += t[l] * t[l];
+                    acc[2][l] += m[l];
+                    acc[3][l] += m[l] * m[l];
+                    acc[4][l] += t[l] * m[l];
+                }
+            };
             for iy in s.lo[1]..s.hi[1] {
                 s.sample_row(moving, dims, ix, iy, &mut self.row);
                 let start = index(dims, ix, iy, s.lo[2]);
-                let chunks = len.div_ceil(LANES);
-                for c in 0..chunks {
-                    let k0 = c * LANES;
-                    let valid = (len - k0).min(LANES);
-                    let mut t = [0.0f32; LANES];
-                    let mut m = [0.0f32; LANES];
-                    t[..valid].copy_from_slice(&self.reference[start + k0..start + k0 + valid]);
-                    m[..valid].copy_from_slice(&self.row[k0..k0 + valid]);
-                    for l in 0..LANES {
-                        acc[0][l] += t[l];
-                        acc[1][l] += t[l] * t[l];
-                        acc[2][l] += m[l];
-                        acc[3][l] += m[l] * m[l];
-                        acc[4][l] += t[l] * m[l];
-                    }
+                let m = &self.row[..len];
+                let t = &self.reference[start..start + len];
+                let full = len - len % LANES;
+                for c in (0..full).step_by(LANES) {
+                    add(
+                        t[c..c + LANES].try_into().unwrap(),
+                        m[c..c + LANES].try_into().unwrap(),
+                    );
                 }
+                let (mut tt, mut mm) = ([0.0f32; LANES], [0.0f32; LANES]);
+                tt[..len - full].copy_from_slice(&t[full..]);
+                mm[..len - full].copy_from_slice(&m[full..]);
+                add(&tt, &mm);
             }
             out.t += fold(&acc[0]);
             out.tt += fold(&acc[1]);
@@ -293,6 +319,33 @@ impl GaussNewton {
             out.tm += fold(&acc[4]);
         }
         out
+    }
+}
+
+/// Per-lane partial sums of one iteration (f32, one x plane at a time).
+#[derive(Default)]
+struct StepLanes {
+    b: [[f32; LANES]; 3],
+    h: [[f32; LANES]; 6],
+    ssd: [f32; LANES],
+}
+
+impl StepLanes {
+    #[inline(always)]
+    fn add(&mut self, gx: &[f32; LANES], gy: &[f32; LANES], gz: &[f32; LANES], r: &[f32; LANES]) {
+        for l in 0..LANES {
+            let (x, y, z, rl) = (gx[l], gy[l], gz[l], r[l]);
+            self.b[0][l] += x * rl;
+            self.b[1][l] += y * rl;
+            self.b[2][l] += z * rl;
+            self.h[0][l] += x * x;
+            self.h[1][l] += x * y;
+            self.h[2][l] += x * z;
+            self.h[3][l] += y * y;
+            self.h[4][l] += y * z;
+            self.h[5][l] += z * z;
+            self.ssd[l] += rl * rl;
+        }
     }
 }
 
@@ -314,7 +367,8 @@ pub(crate) fn solve_sym3(h: [f64; 6], b: [f64; 3]) -> Option<[f64; 3]> {
     let c22 = a * bb - d * d;
     let det = a * c00 + d * c01 + e * c02;
     let scale = (a.abs() + bb.abs() + c.abs()) / 3.0;
-    if !(det.abs() > 1e-12 * scale * scale * scale) {
+    let invertible = det.abs() > 1e-12 * scale * scale * scale; // false for NaN too
+    if !invertible {
         return None;
     }
     Some([
@@ -336,7 +390,7 @@ fn solve_sym3_condition(h: [f64; 6]) -> f64 {
     let [a, d, e, bb, f, c] = h;
     let det = a * (bb * c - f * f) - d * (d * c - f * e) + e * (d * f - bb * e);
     let m = (a + bb + c) / 3.0;
-    if !(m > 0.0) || !m.is_finite() {
+    if !m.is_finite() || m <= 0.0 {
         return 0.0;
     }
     det / (m * m * m)

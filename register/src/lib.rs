@@ -6,9 +6,9 @@
 //! precision, on one CPU core, and says when the answer cannot be trusted.
 //!
 //! Two stages:
-//! 1. **Capture** ([`phase`]): FFT phase correlation finds shifts of up to
+//! 1. **Capture** (`src/phase.rs`): FFT phase correlation finds shifts of up to
 //!    ~40% of the volume in either direction, to within a fraction of a voxel.
-//! 2. **Refinement** ([`gauss_newton`]): inverse-compositional Gauss-Newton
+//! 2. **Refinement** (`src/gauss_newton.rs`): inverse-compositional Gauss-Newton
 //!    on the sum of squared differences, for pure translation, from a warm
 //!    start (the previous frame's answer) or from the capture result.
 //!
@@ -40,6 +40,17 @@
 //! when a warm start is given); [`GlobalSearch::Never`] never runs it (a cold
 //! call then refines from zero displacement).
 //!
+//! # Accuracy and cost (31^3 voxels at 0.4 mm, one core)
+//! - Sub-voxel error 0.02-0.04 voxel on envelope speckle (PSF sigma
+//!   0.5/0.5/0.35 mm), under 0.01 voxel on smooth content, whole-voxel shifts
+//!   exact. The residual is trilinear-interpolation bias: systematic in the
+//!   fractional part of the shift, not noise.
+//! - Phase correlation alone: within about 0.2 voxel, shifts up to 12 voxels.
+//! - Confidence above 0.95 for true matches on the synthetic data, below 0.15
+//!   for decorrelated volumes (independent speckle, target moved out).
+//! - About 0.35 ms for a warm-started frame, 0.9 ms with the global search
+//!   (`cargo bench -p register`).
+//!
 //! # Example
 //! ```
 //! use register::{Params, TranslationTracker, synth};
@@ -53,8 +64,8 @@
 //! assert!(est.confidence > 0.8);
 //! ```
 
-pub mod gauss_newton;
-pub mod phase;
+mod gauss_newton;
+mod phase;
 pub mod reference;
 mod shift;
 pub mod synth;
@@ -142,10 +153,17 @@ pub struct Estimate {
 pub enum RegisterError {
     /// A volume's length is not `nx * ny * nz`.
     #[error("volume has {actual_voxels} voxels but dims {dims:?} need {expected_voxels}")]
-    DimsMismatch { dims: [usize; 3], expected_voxels: usize, actual_voxels: usize },
+    DimsMismatch {
+        dims: [usize; 3],
+        expected_voxels: usize,
+        actual_voxels: usize,
+    },
     /// Some axis has fewer than [`MIN_DIM`] voxels.
     #[error("volume dims {dims:?} too small: each axis needs at least {min_per_axis} voxels")]
-    TooSmall { dims: [usize; 3], min_per_axis: usize },
+    TooSmall {
+        dims: [usize; 3],
+        min_per_axis: usize,
+    },
     /// The reference has no texture (constant, or constant along some axis):
     /// nothing to register against.
     #[error("reference volume has no texture to register against")]
@@ -167,7 +185,10 @@ pub enum RegisterError {
 /// The length and size checks every entry point shares.
 pub(crate) fn check_volume(volume: &[f32], dims: [usize; 3]) -> Result<(), RegisterError> {
     if dims.iter().any(|&n| n < MIN_DIM) {
-        return Err(RegisterError::TooSmall { dims, min_per_axis: MIN_DIM });
+        return Err(RegisterError::TooSmall {
+            dims,
+            min_per_axis: MIN_DIM,
+        });
     }
     let expected_voxels = dims.iter().try_fold(1usize, |acc, &n| acc.checked_mul(n));
     if expected_voxels != Some(volume.len()) {
@@ -236,14 +257,22 @@ impl TranslationTracker {
         check_spacing(spacing_mm)?;
         check_params(&params)?;
         if reference.iter().any(|v| !v.is_finite()) {
-            return Err(RegisterError::NonFinite { what: "reference volume" });
+            return Err(RegisterError::NonFinite {
+                what: "reference volume",
+            });
         }
         let refine = GaussNewton::new(reference, dims);
         if !gauss_newton::hessian_is_usable(refine.full_hessian()) {
             return Err(RegisterError::FlatReference);
         }
         let capture = PhaseCorrelator::new(reference, dims);
-        Ok(TranslationTracker { dims, spacing_mm, params, refine, capture })
+        Ok(TranslationTracker {
+            dims,
+            spacing_mm,
+            params,
+            refine,
+            capture,
+        })
     }
 
     /// The volume size this plan was built for.
@@ -270,10 +299,16 @@ impl TranslationTracker {
     /// # Errors
     /// [`RegisterError::DimsMismatch`] for a wrongly sized `moving`;
     /// [`RegisterError::NonFinite`] for NaN/infinite voxels or warm start.
-    pub fn estimate(&mut self, moving: &[f32], initial_mm: Option<[f64; 3]>) -> Result<Estimate, RegisterError> {
+    pub fn estimate(
+        &mut self,
+        moving: &[f32],
+        initial_mm: Option<[f64; 3]>,
+    ) -> Result<Estimate, RegisterError> {
         check_volume(moving, self.dims)?;
         if moving.iter().any(|v| !v.is_finite()) {
-            return Err(RegisterError::NonFinite { what: "moving volume" });
+            return Err(RegisterError::NonFinite {
+                what: "moving volume",
+            });
         }
         let warm_voxels = match initial_mm {
             Some(mm) if mm.iter().any(|v| !v.is_finite()) => {
@@ -305,7 +340,11 @@ impl TranslationTracker {
         });
         let kept = match (warm, global) {
             (Some(w), Some(g)) => {
-                if (g.confidence, g.converged) > (w.confidence, w.converged) { g } else { w }
+                if (g.confidence, g.converged) > (w.confidence, w.converged) {
+                    g
+                } else {
+                    w
+                }
             }
             (Some(w), None) => w,
             (None, Some(g)) => g,
@@ -329,7 +368,9 @@ impl TranslationTracker {
     pub fn global_estimate(&mut self, moving: &[f32]) -> Result<[f64; 3], RegisterError> {
         check_volume(moving, self.dims)?;
         if moving.iter().any(|v| !v.is_finite()) {
-            return Err(RegisterError::NonFinite { what: "moving volume" });
+            return Err(RegisterError::NonFinite {
+                what: "moving volume",
+            });
         }
         let p = self.capture.estimate(moving);
         Ok(self.to_mm(p))
@@ -340,23 +381,53 @@ impl TranslationTracker {
     ///
     /// # Errors
     /// As [`TranslationTracker::estimate`].
-    pub fn confidence_at(&mut self, moving: &[f32], displacement_mm: [f64; 3]) -> Result<(f64, f64), RegisterError> {
+    pub fn confidence_at(
+        &mut self,
+        moving: &[f32],
+        displacement_mm: [f64; 3],
+    ) -> Result<(f64, f64), RegisterError> {
         check_volume(moving, self.dims)?;
+        if moving.iter().any(|v| !v.is_finite()) {
+            return Err(RegisterError::NonFinite {
+                what: "moving volume",
+            });
+        }
+        if displacement_mm.iter().any(|v| !v.is_finite()) {
+            return Err(RegisterError::NonFinite {
+                what: "displacement_mm",
+            });
+        }
         let p = self.to_voxels(displacement_mm);
-        Ok(self.refine.similarity(moving, p, self.params.min_overlap_fraction))
+        Ok(self
+            .refine
+            .similarity(moving, p, self.params.min_overlap_fraction))
     }
 
     fn refine_from(&mut self, moving: &[f32], p0_voxels: [f64; 3]) -> Refined {
         let p = &self.params;
-        self.refine.run(moving, p0_voxels, p.max_iterations, p.tolerance_voxels, p.min_overlap_fraction)
+        self.refine.run(
+            moving,
+            p0_voxels,
+            p.max_iterations,
+            p.tolerance_voxels,
+            p.min_overlap_fraction,
+        )
     }
 
     fn to_voxels(&self, mm: [f64; 3]) -> [f64; 3] {
-        [mm[0] / self.spacing_mm[0], mm[1] / self.spacing_mm[1], mm[2] / self.spacing_mm[2]]
+        [
+            mm[0] / self.spacing_mm[0],
+            mm[1] / self.spacing_mm[1],
+            mm[2] / self.spacing_mm[2],
+        ]
     }
 
     fn to_mm(&self, v: [f64; 3]) -> [f64; 3] {
-        [v[0] * self.spacing_mm[0], v[1] * self.spacing_mm[1], v[2] * self.spacing_mm[2]]
+        [
+            v[0] * self.spacing_mm[0],
+            v[1] * self.spacing_mm[1],
+            v[2] * self.spacing_mm[2],
+        ]
     }
 }
 
@@ -382,8 +453,8 @@ mod tests {
         // A warm start 8 voxels off: refinement fails, the global search saves it.
         let rescued = t.estimate(&m, Some([0.0; 3])).unwrap();
         assert!(rescued.used_global_search, "{rescued:?}");
-        for a in 0..3 {
-            assert!((rescued.displacement_mm[a] - truth[a]).abs() < 0.04, "{rescued:?}");
+        for (got, want) in rescued.displacement_mm.iter().zip(truth) {
+            assert!((got - want).abs() < 0.04, "{rescued:?}");
         }
     }
 
@@ -392,11 +463,23 @@ mod tests {
         let scene = synth::ball_in_speckle(22, DIMS, SPACING, 2.0);
         let r = scene.render(DIMS, SPACING, [0.0; 3]);
         let m = scene.render(DIMS, SPACING, [0.1, -0.1, 0.2]);
-        let never = Params { global_search: GlobalSearch::Never, ..Params::default() };
-        let always = Params { global_search: GlobalSearch::Always, ..Params::default() };
-        let e = TranslationTracker::new(&r, DIMS, SPACING, never).unwrap().estimate(&m, None).unwrap();
+        let never = Params {
+            global_search: GlobalSearch::Never,
+            ..Params::default()
+        };
+        let always = Params {
+            global_search: GlobalSearch::Always,
+            ..Params::default()
+        };
+        let e = TranslationTracker::new(&r, DIMS, SPACING, never)
+            .unwrap()
+            .estimate(&m, None)
+            .unwrap();
         assert!(!e.used_global_search && e.converged && (e.displacement_mm[2] - 0.2).abs() < 0.02);
-        let e = TranslationTracker::new(&r, DIMS, SPACING, always).unwrap().estimate(&m, Some([0.1, -0.1, 0.2])).unwrap();
+        let e = TranslationTracker::new(&r, DIMS, SPACING, always)
+            .unwrap()
+            .estimate(&m, Some([0.1, -0.1, 0.2]))
+            .unwrap();
         assert!(e.used_global_search && e.converged && (e.displacement_mm[0] - 0.1).abs() < 0.02);
     }
 
@@ -405,15 +488,28 @@ mod tests {
         let scene = synth::ball_in_speckle(23, [8, 8, 8], SPACING, 0.0);
         let r = scene.render([8, 8, 8], SPACING, [0.0; 3]);
         for bad in [
-            Params { max_iterations: 0, ..Params::default() },
-            Params { tolerance_voxels: 0.0, ..Params::default() },
-            Params { min_overlap_fraction: 1.5, ..Params::default() },
-            Params { global_search_below_confidence: f64::NAN, ..Params::default() },
+            Params {
+                max_iterations: 0,
+                ..Params::default()
+            },
+            Params {
+                tolerance_voxels: 0.0,
+                ..Params::default()
+            },
+            Params {
+                min_overlap_fraction: 1.5,
+                ..Params::default()
+            },
+            Params {
+                global_search_below_confidence: f64::NAN,
+                ..Params::default()
+            },
         ] {
             let e = TranslationTracker::new(&r, [8, 8, 8], SPACING, bad).unwrap_err();
             assert!(matches!(e, RegisterError::InvalidParams { .. }), "{e:?}");
         }
-        let e = TranslationTracker::new(&r, [8, 8, 8], [0.4, 0.0, 0.4], Params::default()).unwrap_err();
+        let e =
+            TranslationTracker::new(&r, [8, 8, 8], [0.4, 0.0, 0.4], Params::default()).unwrap_err();
         assert!(matches!(e, RegisterError::InvalidSpacing { .. }));
     }
 }

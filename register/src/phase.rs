@@ -57,7 +57,7 @@ pub(crate) fn good_fft_size(n: usize) -> usize {
     loop {
         let mut r = m;
         for f in [2, 3, 5] {
-            while r % f == 0 {
+            while r.is_multiple_of(f) {
                 r /= f;
             }
         }
@@ -145,7 +145,11 @@ impl PhaseCorrelator {
 
     /// Window-weighted mean removal, window, zero-pad into `buffer`.
     fn load_windowed(&mut self, volume: &[f32]) {
-        let weighted: f64 = volume.iter().zip(&self.window).map(|(&v, &w)| (v * w) as f64).sum();
+        let weighted: f64 = volume
+            .iter()
+            .zip(&self.window)
+            .map(|(&v, &w)| (v * w) as f64)
+            .sum();
         let mean = (weighted / self.window_sum) as f32;
         self.buffer.fill(Complex32::default());
         let [_, ny, nz] = self.dims;
@@ -167,7 +171,11 @@ impl PhaseCorrelator {
 
     /// In-place 3-D FFT of `buffer` (z-fastest layout in and out).
     fn transform(&mut self, forward: bool) {
-        let plans = if forward { &self.forward } else { &self.inverse };
+        let plans = if forward {
+            &self.forward
+        } else {
+            &self.inverse
+        };
         let [px, py, pz] = self.padded;
         // [x][y][z] -> FFT z -> [y][z][x] -> FFT x -> [z][x][y] -> FFT y -> [x][y][z]
         plans[2].process_with_scratch(&mut self.buffer, &mut self.scratch);
@@ -200,8 +208,16 @@ impl PhaseCorrelator {
             hi[a] = (at[a] + 1) % n;
             let (vm, v0, vp) = (value(lo), value(at), value(hi));
             let curvature = vm - 2.0 * v0 + vp;
-            let delta = if curvature < 0.0 { (0.5 * (vm - vp) / curvature).clamp(-0.5, 0.5) } else { 0.0 };
-            let signed = if at[a] > n / 2 { at[a] as f64 - n as f64 } else { at[a] as f64 };
+            let delta = if curvature < 0.0 {
+                (0.5 * (vm - vp) / curvature).clamp(-0.5, 0.5)
+            } else {
+                0.0
+            };
+            let signed = if at[a] > n / 2 {
+                at[a] as f64 - n as f64
+            } else {
+                at[a] as f64
+            };
             shift[a] = signed + delta;
         }
         shift
@@ -281,7 +297,10 @@ mod tests {
             let m = scene.render(dims, sp, [shift[0] * 0.4, shift[1] * 0.4, shift[2] * 0.4]);
             let d = pc.estimate(&m);
             for a in 0..3 {
-                assert!((d[a] - shift[a]).abs() < 0.5, "axis {a}: {d:?} vs {shift:?}");
+                assert!(
+                    (d[a] - shift[a]).abs() < 0.5,
+                    "axis {a}: {d:?} vs {shift:?}"
+                );
             }
         }
     }

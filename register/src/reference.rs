@@ -3,7 +3,8 @@
 //! Exhaustive search of the mean squared difference (SSD per valid voxel)
 //! between the reference and the moving volume resampled at `x + p`: first
 //! every whole-voxel shift in a window, then successively finer grids
-//! (5 points per axis, step halving each round) around the best point, with
+//! (3 points per axis, step halving from 0.5 voxel each round) around the
+//! best point, with
 //! the per-voxel trilinear sampler. It uses the same template (the reference
 //! interior) and the same rule for which voxels count (sample point inside
 //! the moving volume) as [`crate::TranslationTracker`], but none of its code
@@ -30,20 +31,33 @@ pub struct SearchWindow {
 
 impl Default for SearchWindow {
     fn default() -> Self {
-        SearchWindow { radius_voxels: 3, final_step_voxels: 0.005, min_overlap_fraction: 0.3 }
+        SearchWindow {
+            radius_voxels: 3,
+            final_step_voxels: 0.005,
+            min_overlap_fraction: 0.3,
+        }
     }
 }
 
 /// Mean squared difference `moving(x + p) - reference(x)` over the template
 /// voxels whose sample point is inside `moving`, and how many there were;
 /// `None` if there were none.
-pub fn mean_ssd(reference: &[f32], moving: &[f32], dims: [usize; 3], p_voxels: [f64; 3]) -> Option<(f64, usize)> {
+pub fn mean_ssd(
+    reference: &[f32],
+    moving: &[f32],
+    dims: [usize; 3],
+    p_voxels: [f64; 3],
+) -> Option<(f64, usize)> {
     let mut sum = 0.0;
     let mut count = 0;
     for ix in 1..dims[0] - 1 {
         for iy in 1..dims[1] - 1 {
             for iz in 1..dims[2] - 1 {
-                let pos = [ix as f64 + p_voxels[0], iy as f64 + p_voxels[1], iz as f64 + p_voxels[2]];
+                let pos = [
+                    ix as f64 + p_voxels[0],
+                    iy as f64 + p_voxels[1],
+                    iz as f64 + p_voxels[2],
+                ];
                 if let Some(v) = sample_trilinear(moving, dims, pos) {
                     let r = v - reference[index(dims, ix, iy, iz)] as f64;
                     sum += r * r;
@@ -73,8 +87,11 @@ pub fn brute_force_ssd(
     crate::check_volume(reference, dims)?;
     crate::check_volume(moving, dims)?;
     crate::check_spacing(spacing_mm)?;
-    if !(window.final_step_voxels > 0.0) {
-        return Err(RegisterError::InvalidParams { reason: "final_step_voxels must be positive" });
+    let positive = window.final_step_voxels > 0.0; // false for NaN too
+    if !positive {
+        return Err(RegisterError::InvalidParams {
+            reason: "final_step_voxels must be positive",
+        });
     }
     let template: usize = dims.iter().map(|n| n - 2).product();
     let min_count = window.min_overlap_fraction * template as f64;
@@ -103,9 +120,9 @@ pub fn brute_force_ssd(
     let mut step = 0.5;
     loop {
         let centre = best.0;
-        for i in -2..=2 {
-            for j in -2..=2 {
-                for k in -2..=2 {
+        for i in -1..=1 {
+            for j in -1..=1 {
+                for k in -1..=1 {
                     let p = [
                         centre[0] + i as f64 * step,
                         centre[1] + j as f64 * step,
@@ -123,7 +140,11 @@ pub fn brute_force_ssd(
         }
         step *= 0.5;
     }
-    Ok([best.0[0] * spacing_mm[0], best.0[1] * spacing_mm[1], best.0[2] * spacing_mm[2]])
+    Ok([
+        best.0[0] * spacing_mm[0],
+        best.0[1] * spacing_mm[1],
+        best.0[2] * spacing_mm[2],
+    ])
 }
 
 #[cfg(test)]
@@ -138,7 +159,11 @@ mod tests {
         let scene = synth::band_limited_speckle(8, dims, sp, 2.0);
         let r = scene.render(dims, sp, [0.0; 3]);
         let m = scene.render(dims, sp, [0.8, -0.5, 0.3]);
-        let window = SearchWindow { radius_voxels: 2, final_step_voxels: 0.1, min_overlap_fraction: 0.3 };
+        let window = SearchWindow {
+            radius_voxels: 2,
+            final_step_voxels: 0.1,
+            min_overlap_fraction: 0.3,
+        };
         let d = brute_force_ssd(&r, &m, dims, sp, window).unwrap();
         let want = [0.8, -0.5, 0.3];
         for a in 0..3 {

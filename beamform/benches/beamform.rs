@@ -1,0 +1,48 @@
+//! Milliseconds per volume for the tracking cube (31^3 at 0.4 mm) and the
+//! full locating view, each kernel, one and two threads, on RF of the
+//! default phantom. One line per case, median of repeated runs.
+
+use acquire::Scanner;
+use beamform::{DasParams, DasPlan, Kernel};
+use std::time::Instant;
+use wire::config::Pipeline;
+use wire::{Grid, Pose, ProbeMm, WorldMm};
+
+fn median_ms(runs: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    let mut t: Vec<f64> = (0..runs)
+        .map(|_| {
+            let s = Instant::now();
+            f();
+            s.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    t.sort_by(f64::total_cmp);
+    t[t.len() / 2]
+}
+
+fn main() {
+    let cfg = Pipeline::default();
+    let mut scanner = Scanner::plan(&cfg).unwrap();
+    let mut rf = vec![0i16; scanner.frame_len()];
+    scanner.acquire(0, 0.0, &Pose::at(WorldMm::ZERO), &mut rf).unwrap();
+    let seq = scanner.sequence.clone();
+    let coarse = Grid::centred(ProbeMm([0.0, 0.0, 25.0]), [0.4; 3], [31, 31, 31]);
+    let full = Grid::spanning(ProbeMm([-10.0, -10.0, 3.0]), ProbeMm([10.0, 10.0, 45.0]), 0.4);
+    let mut kernels = vec![Kernel::Portable];
+    if Kernel::best() != Kernel::Portable {
+        kernels.push(Kernel::best());
+    }
+    for (name, grid, runs) in [("coarse 31^3", coarse, 41), ("full 20x20x42 mm", full, 3)] {
+        for &kernel in &kernels {
+            for threads in [1, 2] {
+                let plan = DasPlan::new(&seq, grid, &DasParams { kernel, threads, ..DasParams::default() }).unwrap();
+                let mut scratch = plan.scratch();
+                let mut vol = vec![0f32; grid.len()];
+                let ms = median_ms(runs, || plan.beamform(&rf, &mut scratch, &mut vol).unwrap());
+                let vc = grid.len() as f64 * seq.n_channels as f64 / (ms * 1e-3);
+                println!("beamform {name}: kernel {:8} threads {threads}: median {ms:8.2} ms, {:.2e} voxel-channels/s", kernel.name(), vc);
+            }
+        }
+    }
+}

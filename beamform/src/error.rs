@@ -1,0 +1,27 @@
+//! What can go wrong planning or running a beamformer.
+
+#[derive(Debug, thiserror::Error)]
+pub enum BeamformError {
+    #[error("the sequence has {1} transmit events; event {0} does not exist")]
+    NoSuchEvent(usize, usize),
+    #[error("the grid has no voxels")]
+    EmptyGrid,
+    #[error("the grid starts at depth {0} mm: every voxel must lie below the probe face (z > 0)")]
+    GridAboveProbe(f64),
+    #[error("{0} = {1} is out of range")]
+    BadParameter(&'static str, f64),
+    #[error("the RF frame holds {got} samples, not a whole number of events of {per_event}")]
+    FrameSize { got: usize, per_event: usize },
+    #[error("the output holds {got} voxels, the grid has {needed}")]
+    OutputSize { got: usize, needed: usize },
+    #[error("the scratch buffers were made for another plan: use plan.scratch()")]
+    ScratchMismatch,
+    #[error("kernel {0:?} is not supported by this CPU: use \"auto\" or \"portable\"")]
+    KernelUnavailable(&'static str),
+    #[error("unknown kernel {0:?}: use \"auto\", \"avx2\" or \"portable\"")]
+    UnknownKernel(String),
+    #[error("cannot start the worker threads: {0}")]
+    Threads(String),
+    #[error("no landmark in the volume: the brightest spot is only {contrast_db:.1} dB above the median (needs {needed_db} dB); is the landmark inside the locating volume?")]
+    NoLandmark { contrast_db: f64, needed_db: f64 },
+}

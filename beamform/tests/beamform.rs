@@ -1,0 +1,132 @@
+//! The beamformer against the simulator's truth and against the slow
+//! reference.
+
+use acquire::phantom::Phantom;
+use acquire::synth::Synthesiser;
+use beamform::{DasParams, DasPlan, Kernel, locate, reference};
+use wire::config::Pipeline;
+use wire::sequence::SequenceDescriptor;
+use wire::{Grid, ProbeMm};
+
+fn sequence() -> SequenceDescriptor {
+    let cfg = Pipeline::default();
+    acquire::sequence::plane_wave(&acquire::probe::matrix(&cfg.probe), &cfg.sequence)
+}
+
+fn points(at: &[[f32; 3]]) -> Phantom {
+    Phantom {
+        landmark_centre_mm: ProbeMm([at[0][0] as f64, at[0][1] as f64, at[0][2] as f64]),
+        landmark_radius_mm: 0.0,
+        positions_mm: at.to_vec(),
+        reflectivity: vec![1.0; at.len()],
+        n_landmark: at.len(),
+    }
+}
+
+fn rf_of(seq: &SequenceDescriptor, phantom: &Phantom, noise_db: f64) -> Vec<i16> {
+    let mut cfg = Pipeline::default();
+    cfg.scanner.channel_noise_db = noise_db;
+    let mut s = Synthesiser::plan(seq, &cfg.scanner, &cfg.phantom, 5);
+    let mut rf = vec![0i16; seq.frame_len()];
+    s.synthesise(phantom, ProbeMm::ZERO, 0, &mut rf);
+    rf
+}
+
+fn kernels() -> Vec<Kernel> {
+    let mut k = vec![Kernel::Portable];
+    if Kernel::best() != Kernel::Portable {
+        k.push(Kernel::best());
+    }
+    k
+}
+
+fn argmax(v: &[f32]) -> usize {
+    v.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).unwrap().0
+}
+
+/// Points on voxel centres: the envelope's axial width (about 0.12 mm at
+/// 70% bandwidth) is far below the 0.4 mm voxel, so a point between voxel
+/// depths would peak wherever the coarse samples best catch the PSF's
+/// curved ridge, not necessarily at the nearest voxel.
+#[test]
+fn a_point_target_beamforms_to_its_voxel() {
+    let seq = sequence();
+    for (i, p) in [[0.0f32, 0.0, 25.0], [1.2, -0.8, 22.6], [-2.0, 2.4, 28.2], [4.0, 3.6, 19.0]].into_iter().enumerate() {
+        let rf = rf_of(&seq, &points(&[p]), -40.0);
+        let grid = Grid::centred(ProbeMm([0.0, 0.0, 25.0]), [0.4; 3], [31, 31, 31]);
+        for kernel in kernels() {
+            let plan = DasPlan::new(&seq, grid, &DasParams { kernel, threads: 2, ..DasParams::default() }).unwrap();
+            let mut scratch = plan.scratch();
+            let mut vol = vec![0f32; grid.len()];
+            plan.beamform(&rf, &mut scratch, &mut vol).unwrap();
+            let best = argmax(&vol);
+            let (ix, iy, iz) = (best / (31 * 31), (best / 31) % 31, best % 31);
+            let at = grid.position(ix, iy, iz).0;
+            for a in 0..3 {
+                assert!((at[a] - p[a] as f64).abs() < 1e-3, "point {i} kernel {kernel:?} axis {a}: voxel at {at:?}, point at {p:?}");
+            }
+            // The peak stands far above the volume's median (a focused image).
+            let mut sorted = vol.clone();
+            sorted.sort_by(f32::total_cmp);
+            assert!(vol[best] > 30.0 * sorted[sorted.len() / 2], "kernel {kernel:?}: weak focus");
+        }
+    }
+}
+
+#[test]
+fn fast_kernels_match_the_reference_on_a_phantom() {
+    let seq = sequence();
+    let cfg = Pipeline::default();
+    let phantom = Phantom::generate(&cfg.phantom, &seq.probe, &cfg.motion, 45.0, 11);
+    let rf = rf_of(&seq, &phantom, -30.0);
+    // A slab through the landmark, small enough for the slow reference.
+    let grid = Grid::centred(ProbeMm([0.2, -0.1, 25.0]), [0.4; 3], [9, 7, 40]);
+    let params = DasParams { threads: 2, ..DasParams::default() };
+    let truth = reference::beamform(&seq, &grid, &params, &rf);
+    let peak = truth.iter().cloned().fold(0f32, f32::max);
+    for kernel in kernels() {
+        let plan = DasPlan::new(&seq, grid, &DasParams { kernel, ..params.clone() }).unwrap();
+        let mut scratch = plan.scratch();
+        let mut vol = vec![0f32; grid.len()];
+        plan.beamform(&rf, &mut scratch, &mut vol).unwrap();
+        let worst = truth.iter().zip(&vol).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        // Fixed-point delays (1/16384 sample) and f32 sums: 0.1 % of the peak.
+        assert!(worst <= 1e-3 * peak, "kernel {kernel:?}: worst {worst}, peak {peak}");
+    }
+}
+
+#[test]
+fn the_landmark_is_located_in_the_full_view() {
+    let seq = sequence();
+    let cfg = Pipeline::default();
+    let mut phantom_cfg = cfg.phantom.clone();
+    phantom_cfg.landmark_position_mm = [1.7, -2.2, 23.0];
+    let phantom = Phantom::generate(&phantom_cfg, &seq.probe, &cfg.motion, 45.0, 2);
+    let rf = rf_of(&seq, &phantom, -30.0);
+    let grid = Grid::spanning(ProbeMm([-10.0, -10.0, 3.0]), ProbeMm([10.0, 10.0, 45.0]), 0.4);
+    let plan = DasPlan::new(&seq, grid, &DasParams { threads: 2, ..DasParams::default() }).unwrap();
+    let mut scratch = plan.scratch();
+    let mut vol = vec![0f32; grid.len()];
+    plan.beamform(&rf, &mut scratch, &mut vol).unwrap();
+    let l = locate::find_landmark(&vol, &grid).unwrap();
+    for a in 0..3 {
+        assert!((l.centre.0[a] - phantom_cfg.landmark_position_mm[a]).abs() < 0.3, "axis {a}: {:?}", l.centre);
+    }
+}
+
+#[test]
+fn bad_input_is_refused_with_what_is_wrong() {
+    let seq = sequence();
+    let grid = Grid::centred(ProbeMm([0.0, 0.0, 25.0]), [0.4; 3], [8, 8, 8]);
+    let plan = DasPlan::new(&seq, grid, &DasParams::default()).unwrap();
+    let mut scratch = plan.scratch();
+    let mut vol = vec![0f32; grid.len()];
+    let e = plan.beamform(&vec![0i16; 100], &mut scratch, &mut vol).unwrap_err();
+    assert!(e.to_string().contains("not a whole number"), "{e}");
+    let e = plan.beamform(&vec![0i16; seq.frame_len()], &mut scratch, &mut vol[..10]).unwrap_err();
+    assert!(e.to_string().contains("grid has 512"), "{e}");
+    let above = Grid::centred(ProbeMm([0.0, 0.0, 1.0]), [0.4; 3], [8, 8, 8]);
+    assert!(DasPlan::new(&seq, above, &DasParams::default()).is_err());
+    assert!(DasParams { event: 3, ..DasParams::default() }.event == 3);
+    assert!(DasPlan::new(&seq, grid, &DasParams { event: 3, ..DasParams::default() }).is_err());
+}

@@ -1,0 +1,405 @@
+//! The control law: from one motion estimate to one arm command, or to none.
+//!
+//! The registration measures where the target moved in the image, and the
+//! image was taken from the probe pose at acquisition, which the arm has
+//! since left. The command is therefore built from the pose at acquisition,
+//! carried in the estimate, never from the pose now:
+//! `target = probe_pose_at_acquisition + gain * displacement` (the
+//! displacement turned into the world frame). Using the pose now would add
+//! the arm's own motion since the frame to the correction, and the loop
+//! would overshoot.
+//!
+//! This is also level 1 of the safety design: a target outside the safe
+//! workspace is refused here and never sent. The law is pure (no I/O, no
+//! clock), so every rule is tested without an arm.
+
+use wire::config::{Safety, Tracking};
+use wire::{MotionEstimate, MotionStatus, Pose, WorldMm};
+
+use crate::protocol::SafeSpace;
+
+/// The safe workspace: a box of half-extents `half_mm` (x lateral, y
+/// elevational, z depth; world axes are parallel to the probe's) around
+/// `centre`, the arm's position when the acquisition started.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SafeWorkspace {
+    pub centre: WorldMm,
+    pub half_mm: [f64; 3],
+}
+
+impl SafeWorkspace {
+    /// The pipeline's `[safety]` box around `centre`.
+    pub fn from_config(safety: &Safety, centre: WorldMm) -> SafeWorkspace {
+        SafeWorkspace {
+            centre,
+            half_mm: safety.workspace_half_mm,
+        }
+    }
+
+    /// Inside or on the faces; a non-finite point never is.
+    pub fn contains(&self, p: WorldMm) -> bool {
+        p.is_finite() && (0..3).all(|a| (p.0[a] - self.centre.0[a]).abs() <= self.half_mm[a])
+    }
+
+    /// The same box as the controller's safe space (level 2 loads it).
+    pub fn to_safe_space(&self) -> SafeSpace {
+        let h = WorldMm(self.half_mm);
+        SafeSpace {
+            min: self.centre - h,
+            max: self.centre + h,
+        }
+    }
+}
+
+/// Why an estimate was not acted on; the arm keeps its last target.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum HoldReason {
+    /// `tracking.enabled` is false: everything runs, the arm holds.
+    TrackingDisabled,
+    /// The estimate is not [`MotionStatus::Tracked`] (its raw status code).
+    NotTracked { status: u32 },
+    /// Confidence below `tracking.min_confidence`.
+    LowConfidence { confidence: f64 },
+    /// A NaN or infinity in the pose, displacement or confidence.
+    NonFinite,
+    /// The target moved farther than `tracking.max_jump_mm` from the last
+    /// target sent: physically impossible here, so a wrong estimate.
+    Jump { jump_mm: f64 },
+}
+
+/// Why a target was refused (level 1): it is never sent.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum RefuseReason {
+    OutsideWorkspace { target: WorldMm },
+}
+
+/// What to do with one estimate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Decision {
+    /// Send this tracking target.
+    Send(Pose),
+    Hold(HoldReason),
+    Refuse(RefuseReason),
+}
+
+impl Decision {
+    /// The `wire::RobotCommand::outcome` code: 1 sent, 2 held, 3 refused.
+    pub fn outcome_code(&self) -> u32 {
+        match self {
+            Decision::Send(_) => 1,
+            Decision::Hold(_) => 2,
+            Decision::Refuse(_) => 3,
+        }
+    }
+}
+
+/// How many estimates ended each way.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct DecisionCounts {
+    pub sent: u64,
+    pub held_disabled: u64,
+    pub held_not_tracked: u64,
+    pub held_low_confidence: u64,
+    pub held_non_finite: u64,
+    pub held_jump: u64,
+    pub refused: u64,
+}
+
+impl DecisionCounts {
+    pub fn held(&self) -> u64 {
+        self.held_disabled
+            + self.held_not_tracked
+            + self.held_low_confidence
+            + self.held_non_finite
+            + self.held_jump
+    }
+}
+
+/// The law, with the one piece of memory it needs: the last target sent.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ControlLaw {
+    enabled: bool,
+    gain: f64,
+    min_confidence: f64,
+    max_jump_mm: f64,
+    workspace: SafeWorkspace,
+    last_sent: Option<WorldMm>,
+    counts: DecisionCounts,
+}
+
+impl ControlLaw {
+    /// From the pipeline's `[tracking]` section and the workspace of this
+    /// acquisition.
+    pub fn new(tracking: &Tracking, workspace: SafeWorkspace) -> ControlLaw {
+        ControlLaw {
+            enabled: tracking.enabled,
+            gain: tracking.gain,
+            min_confidence: tracking.min_confidence,
+            max_jump_mm: tracking.max_jump_mm,
+            workspace,
+            last_sent: None,
+            counts: DecisionCounts::default(),
+        }
+    }
+
+    pub fn workspace(&self) -> SafeWorkspace {
+        self.workspace
+    }
+
+    pub fn counts(&self) -> DecisionCounts {
+        self.counts
+    }
+
+    pub fn last_sent(&self) -> Option<WorldMm> {
+        self.last_sent
+    }
+
+    /// Forgets the last target, so the next jump is measured from the probe
+    /// pose of its frame (after the arm was moved by other means, or tracking
+    /// restarted).
+    pub fn forget_last_target(&mut self) {
+        self.last_sent = None;
+    }
+
+    /// Decides on one estimate, in this order: tracking disabled, non-finite
+    /// values, status not tracked, low confidence, outside the workspace
+    /// (refused), jump too large (held), else send.
+    pub fn decide(&mut self, estimate: &MotionEstimate) -> Decision {
+        let decision = self.rule(estimate);
+        let c = &mut self.counts;
+        match decision {
+            Decision::Send(pose) => {
+                c.sent += 1;
+                self.last_sent = Some(pose.position);
+            }
+            Decision::Hold(HoldReason::TrackingDisabled) => c.held_disabled += 1,
+            Decision::Hold(HoldReason::NotTracked { .. }) => c.held_not_tracked += 1,
+            Decision::Hold(HoldReason::LowConfidence { .. }) => c.held_low_confidence += 1,
+            Decision::Hold(HoldReason::NonFinite) => c.held_non_finite += 1,
+            Decision::Hold(HoldReason::Jump { .. }) => c.held_jump += 1,
+            Decision::Refuse(_) => c.refused += 1,
+        }
+        decision
+    }
+
+    fn rule(&self, e: &MotionEstimate) -> Decision {
+        if !self.enabled {
+            return Decision::Hold(HoldReason::TrackingDisabled);
+        }
+        let pose = e.probe_pose;
+        let finite = pose.position.is_finite()
+            && pose.rotation_deg.iter().all(|v| v.is_finite())
+            && e.displacement.is_finite()
+            && e.confidence.is_finite();
+        if !finite {
+            return Decision::Hold(HoldReason::NonFinite);
+        }
+        if MotionStatus::from_code(e.status) != Some(MotionStatus::Tracked) {
+            return Decision::Hold(HoldReason::NotTracked { status: e.status });
+        }
+        if e.confidence < self.min_confidence {
+            return Decision::Hold(HoldReason::LowConfidence {
+                confidence: e.confidence,
+            });
+        }
+        // The pose the image was taken from, not the pose now.
+        let target = pose.position + pose.displacement_to_world(e.displacement) * self.gain;
+        if !self.workspace.contains(target) {
+            return Decision::Refuse(RefuseReason::OutsideWorkspace { target });
+        }
+        let jump_mm = (target - self.last_sent.unwrap_or(pose.position)).norm();
+        if jump_mm > self.max_jump_mm {
+            return Decision::Hold(HoldReason::Jump { jump_mm });
+        }
+        Decision::Send(Pose {
+            position: target,
+            rotation_deg: pose.rotation_deg,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use wire::ProbeMm;
+
+    fn law() -> ControlLaw {
+        let tracking = Tracking {
+            enabled: true,
+            gain: 1.0,
+            min_confidence: 0.5,
+            max_jump_mm: 5.0,
+        };
+        ControlLaw::new(
+            &tracking,
+            SafeWorkspace::from_config(&Safety::default(), WorldMm([0.0, 0.0, 100.0])),
+        )
+    }
+
+    fn estimate(
+        probe_at_acquisition: [f64; 3],
+        displacement: [f64; 3],
+        confidence: f64,
+    ) -> MotionEstimate {
+        MotionEstimate {
+            probe_pose: Pose {
+                position: WorldMm(probe_at_acquisition),
+                rotation_deg: [180.0, 0.0, 0.0],
+            },
+            displacement: ProbeMm(displacement),
+            confidence,
+            status: MotionStatus::Tracked as u32,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn the_target_is_built_from_the_pose_at_acquisition() {
+        let mut l = law();
+        // The arm is elsewhere by now; only the estimate's pose counts.
+        let d = l.decide(&estimate([2.0, -1.0, 100.0], [1.5, 0.5, -0.25], 0.9));
+        let Decision::Send(p) = d else {
+            panic!("{d:?}")
+        };
+        assert_eq!(p.position, WorldMm([3.5, -0.5, 99.75]));
+        assert_eq!(p.rotation_deg, [180.0, 0.0, 0.0]);
+        // The same displacement seen from another acquisition pose.
+        let Decision::Send(p) = l.decide(&estimate([4.0, -1.0, 100.0], [1.5, 0.5, -0.25], 0.9))
+        else {
+            panic!()
+        };
+        assert_eq!(p.position, WorldMm([5.5, -0.5, 99.75]));
+        assert_eq!(l.last_sent(), Some(WorldMm([5.5, -0.5, 99.75])));
+        assert_eq!(l.counts().sent, 2);
+    }
+
+    #[test]
+    fn the_gain_scales_the_correction() {
+        let tracking = Tracking {
+            gain: 0.5,
+            ..Tracking::default()
+        };
+        let mut l = ControlLaw::new(&tracking, law().workspace());
+        let Decision::Send(p) = l.decide(&estimate([0.0, 0.0, 100.0], [2.0, -4.0, 1.0], 0.9))
+        else {
+            panic!()
+        };
+        assert_eq!(p.position, WorldMm([1.0, -2.0, 100.5]));
+    }
+
+    #[test]
+    fn low_confidence_bad_status_and_non_finite_values_hold() {
+        let mut l = law();
+        assert_eq!(
+            l.decide(&estimate([0.0, 0.0, 100.0], [1.0, 0.0, 0.0], 0.49)),
+            Decision::Hold(HoldReason::LowConfidence { confidence: 0.49 })
+        );
+        assert!(matches!(
+            l.decide(&estimate([0.0, 0.0, 100.0], [1.0, 0.0, 0.0], 0.5)),
+            Decision::Send(_)
+        ));
+        for status in [
+            MotionStatus::LowConfidence as u32,
+            MotionStatus::Failed as u32,
+            MotionStatus::Reference as u32,
+            99,
+        ] {
+            let mut e = estimate([0.0, 0.0, 100.0], [1.0, 0.0, 0.0], 0.9);
+            e.status = status;
+            assert_eq!(
+                l.decide(&e),
+                Decision::Hold(HoldReason::NotTracked { status })
+            );
+        }
+        for e in [
+            estimate([0.0, 0.0, 100.0], [f64::NAN, 0.0, 0.0], 0.9),
+            estimate([0.0, 0.0, 100.0], [0.0, f64::INFINITY, 0.0], 0.9),
+            estimate([0.0, 0.0, 100.0], [0.0, 0.0, 0.0], f64::NAN),
+            estimate([f64::NAN, 0.0, 100.0], [0.0, 0.0, 0.0], 0.9),
+        ] {
+            assert_eq!(l.decide(&e), Decision::Hold(HoldReason::NonFinite));
+        }
+        let c = l.counts();
+        assert_eq!(
+            (
+                c.sent,
+                c.held_low_confidence,
+                c.held_not_tracked,
+                c.held_non_finite
+            ),
+            (1, 1, 4, 4)
+        );
+        assert_eq!(c.held(), 9);
+        assert_eq!(
+            l.last_sent(),
+            Some(WorldMm([1.0, 0.0, 100.0])),
+            "holds do not move the last target"
+        );
+    }
+
+    #[test]
+    fn jumps_from_the_last_sent_target_hold() {
+        let mut l = law();
+        // The first command is measured from its own acquisition pose.
+        assert_eq!(
+            l.decide(&estimate([0.0, 0.0, 100.0], [5.5, 0.0, 0.0], 0.9)),
+            Decision::Hold(HoldReason::Jump { jump_mm: 5.5 })
+        );
+        assert!(matches!(
+            l.decide(&estimate([0.0, 0.0, 100.0], [3.0, 0.0, 0.0], 0.9)),
+            Decision::Send(_)
+        ));
+        // 3 -> 8.5 is 5.5 mm: held, though only 4.5 mm from its own pose.
+        let d = l.decide(&estimate([4.0, 0.0, 100.0], [4.5, 0.0, 0.0], 0.9));
+        assert!(
+            matches!(d, Decision::Hold(HoldReason::Jump { jump_mm }) if (jump_mm - 5.5).abs() < 1e-12),
+            "{d:?}"
+        );
+        assert!(matches!(
+            l.decide(&estimate([4.0, 0.0, 100.0], [3.9, 0.0, 0.0], 0.9)),
+            Decision::Send(_)
+        ));
+        l.forget_last_target();
+        assert_eq!(l.last_sent(), None);
+        assert_eq!(l.counts().held_jump, 2);
+    }
+
+    #[test]
+    fn targets_outside_the_workspace_are_refused() {
+        let mut l = law();
+        let w = l.workspace();
+        assert!(w.contains(WorldMm([50.0, -50.0, 105.0])));
+        assert!(!w.contains(WorldMm([50.001, 0.0, 100.0])));
+        assert!(!w.contains(WorldMm([0.0, 0.0, 94.9])));
+        // Depth is the tight axis: +-5 mm.
+        let d = l.decide(&estimate([0.0, 0.0, 103.0], [0.0, 0.0, 2.5], 0.9));
+        assert_eq!(
+            d,
+            Decision::Refuse(RefuseReason::OutsideWorkspace {
+                target: WorldMm([0.0, 0.0, 105.5])
+            })
+        );
+        assert_eq!(d.outcome_code(), 3);
+        let d = l.decide(&estimate([49.0, 0.0, 100.0], [1.5, 0.0, 0.0], 0.9));
+        assert!(matches!(d, Decision::Refuse(_)));
+        assert_eq!(l.counts().refused, 2);
+        assert_eq!(l.last_sent(), None, "a refused target is never sent");
+        let s = w.to_safe_space();
+        assert_eq!(s.min, WorldMm([-50.0, -50.0, 95.0]));
+        assert_eq!(s.max, WorldMm([50.0, 50.0, 105.0]));
+    }
+
+    #[test]
+    fn tracking_disabled_always_holds() {
+        let tracking = Tracking {
+            enabled: false,
+            ..Tracking::default()
+        };
+        let mut l = ControlLaw::new(&tracking, law().workspace());
+        assert_eq!(
+            l.decide(&estimate([0.0, 0.0, 100.0], [1.0, 0.0, 0.0], 0.9)),
+            Decision::Hold(HoldReason::TrackingDisabled)
+        );
+        assert_eq!(l.counts().held_disabled, 1);
+    }
+}
