@@ -136,11 +136,15 @@ pub struct Scanner {
     /// The strongest landmark echo of the first frame is scaled to this
     /// share of the i16 full scale (the receive gain, then held). Default 0.25.
     pub peak_fraction_of_full_scale: f64,
+    /// Time from a volume's acquisition to its channel data being in host
+    /// memory (the scanner's link), ms: each frame is published this long
+    /// after its acquisition time. Default 1.
+    pub transfer_ms: f64,
 }
 
 impl Default for Scanner {
     fn default() -> Self {
-        Scanner { channel_noise_db: -30.0, peak_fraction_of_full_scale: 0.25 }
+        Scanner { channel_noise_db: -30.0, peak_fraction_of_full_scale: 0.25, transfer_ms: 1.0 }
     }
 }
 
@@ -351,6 +355,10 @@ pub struct Robot {
     pub servo_rate_hz: f64,
     /// Seconds the robot stage waits for the controller. Default 10.
     pub connect_timeout_s: f64,
+    /// Controller watchdog while tracking: no new target for this long and
+    /// the arm makes a controlled stop. The robot stage re-sends its target
+    /// at least every third of it. Default 500.
+    pub watchdog_ms: f64,
 }
 
 impl Default for Robot {
@@ -363,6 +371,7 @@ impl Default for Robot {
             max_accel_mm_s2: 250.0,
             servo_rate_hz: 1000.0,
             connect_timeout_s: 10.0,
+            watchdog_ms: 500.0,
         }
     }
 }
@@ -394,11 +403,21 @@ pub struct StageSpec {
     /// (`--run-dir DIR`). Default none.
     #[serde(default)]
     pub args: Vec<String>,
+    /// Scheduling niceness of the process (-20 to 19). Default: 5 for
+    /// `beamform`, which uses every core it is given, so that the scanner
+    /// and the arm controller always run on time; 0 for the others.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub nice: Option<i32>,
 }
 
 impl StageSpec {
     fn named(exec: &str) -> StageSpec {
-        StageSpec { exec: exec.into(), args: Vec::new() }
+        StageSpec { exec: exec.into(), args: Vec::new(), nice: None }
+    }
+
+    /// The niceness to run stage `id` at.
+    pub fn nice_for(&self, id: &str) -> i32 {
+        self.nice.unwrap_or(if id == "beamform" { 5 } else { 0 })
     }
 }
 
@@ -535,6 +554,7 @@ impl Pipeline {
         let sc = &self.scanner;
         c.range("scanner.channel_noise_db", sc.channel_noise_db, -120.0, 20.0, false, "a level in dB");
         c.range("scanner.peak_fraction_of_full_scale", sc.peak_fraction_of_full_scale, 0.0, 1.0, true, "a share");
+        c.range("scanner.transfer_ms", sc.transfer_ms, 0.0, 100.0, false, "milliseconds");
 
         let ph = &self.phantom;
         c.range("phantom.landmark_diameter_mm", ph.landmark_diameter_mm, 0.05, 10.0, false, "a diameter in mm");
@@ -600,6 +620,7 @@ impl Pipeline {
         c.range("robot.max_accel_mm_s2", rb.max_accel_mm_s2, 0.0, 10000.0, true, "an acceleration in mm/s^2");
         c.range("robot.servo_rate_hz", rb.servo_rate_hz, 100.0, 10000.0, false, "a rate in Hz");
         c.range("robot.connect_timeout_s", rb.connect_timeout_s, 0.0, 120.0, true, "seconds");
+        c.range("robot.watchdog_ms", rb.watchdog_ms, 20.0, 10000.0, false, "milliseconds");
         if !rb.start_position_mm.iter().chain(&rb.start_rotation_deg).all(|v| v.is_finite()) {
             c.fail("robot.start_position_mm", "finite numbers", format!("{:?}", rb.start_position_mm));
         }
@@ -609,8 +630,13 @@ impl Pipeline {
         }
 
         for id in STAGE_IDS {
-            if self.stages.get(id).is_some_and(|s| s.exec.trim().is_empty()) {
-                c.fail(&format!("stages.{id}.exec"), "an executable name or path", "\"\"");
+            if let Some(s) = self.stages.get(id) {
+                if s.exec.trim().is_empty() {
+                    c.fail(&format!("stages.{id}.exec"), "an executable name or path", "\"\"");
+                }
+                if let Some(n) = s.nice {
+                    c.range(&format!("stages.{id}.nice"), n as f64, -20.0, 19.0, false, "a niceness");
+                }
             }
         }
 

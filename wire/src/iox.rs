@@ -93,10 +93,12 @@ impl Transport {
             .unwrap_or_default()
     }
 
-    /// A transport unique to this process and moment, under `base`.
+    /// A transport unique to this process and moment, under `base`. Names
+    /// are kept short: iceoryx2 puts the prefix, the root and a 40-character
+    /// service hash into Unix socket paths, which may not exceed 108 bytes.
     pub fn unique(tag: &str, base: &StdPath) -> Transport {
-        let nonce = crate::clock::now_ns() % 1_000_000_000_000;
-        let prefix = format!("tandem_{tag}_{}_{nonce}_", std::process::id());
+        let nonce = (crate::clock::now_ns() / 1000) & 0xff_ffff;
+        let prefix = format!("{tag}{:x}{nonce:06x}_", std::process::id());
         let root = base.join(&prefix);
         Transport { prefix, root }
     }

@@ -17,6 +17,7 @@ pub mod config;
 pub mod geometry;
 pub mod iox;
 pub mod messages;
+pub mod run;
 pub mod sequence;
 pub mod services;
 

@@ -1,0 +1,196 @@
+//! `acquire`: the simulated scanner as its own process.
+//!
+//! Frames are acquired at absolute deadlines `t0 + k / rate` and never wait
+//! for anyone. Each frame is synthesised for the probe pose at its
+//! acquisition time (the arm's telemetry, extrapolated over the few
+//! milliseconds the synthesis runs ahead) straight into a loaned
+//! shared-memory sample, and published `scanner.transfer_ms` after its
+//! acquisition, as a real scanner's link would deliver it. A deadline the
+//! simulation cannot meet is counted, never silently stretched.
+
+use acquire::Scanner;
+use std::io::{BufWriter, Write};
+use std::time::Duration;
+use wire::clock::{now_ns, sleep_until_ns};
+use wire::run::{RunContext, main_with};
+use wire::{Pose, RfHeader, RobotTelemetry, WorldMm, iox, services};
+
+fn main() {
+    main_with("acquire", run)
+}
+
+/// Latest arm state seen on the telemetry stream.
+struct ArmState {
+    latest: Option<RobotTelemetry>,
+    /// The most recent samples, to judge the extrapolation afterwards.
+    recent: Vec<RobotTelemetry>,
+}
+
+impl ArmState {
+    fn absorb(&mut self, t: RobotTelemetry) {
+        self.latest = Some(t);
+        if self.recent.len() == 64 {
+            self.recent.remove(0);
+        }
+        self.recent.push(t);
+    }
+
+    /// The probe pose at `t_ns`, extrapolated at constant velocity from the
+    /// newest sample.
+    fn pose_at(&self, t_ns: u64) -> Option<Pose> {
+        let s = self.latest?;
+        Some(extrapolate(&s, t_ns))
+    }
+
+    /// The pose at `t_ns` from the sample nearest to it, once it exists.
+    fn measured_at(&self, t_ns: u64) -> Option<Pose> {
+        let s = self.recent.iter().min_by_key(|s| s.t_ns.abs_diff(t_ns))?;
+        (s.t_ns.abs_diff(t_ns) <= 2_000_000).then(|| extrapolate(s, t_ns))
+    }
+}
+
+fn extrapolate(s: &RobotTelemetry, t_ns: u64) -> Pose {
+    let dt = wire::clock::seconds_between(s.t_ns, t_ns);
+    Pose { position: s.actual.position + s.velocity_mm_s * dt, rotation_deg: s.actual.rotation_deg }
+}
+
+fn percentile(v: &mut [f64], p: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    v[((v.len() - 1) as f64 * p).round() as usize]
+}
+
+fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
+    let cfg = &ctx.config;
+    let mut scanner = Scanner::plan(cfg)?;
+    let frame_len = scanner.frame_len();
+    std::fs::write(ctx.path("sequence.json"), serde_json::to_string_pretty(&scanner.sequence)?)?;
+
+    let node = ctx.transport.node("acquire")?;
+    let rf = iox::rf_service(&node)?
+        .publisher_builder()
+        .initial_max_slice_len(frame_len)
+        .allocation_strategy(iceoryx2::prelude::AllocationStrategy::Static)
+        .max_loaned_samples(1)
+        .create()?;
+    let notify = iox::wakeup(&node, services::RF)?.notifier_builder().create()?;
+    let bytes = scanner.sequence.to_bytes();
+    let sequence = iox::sequence_service(&node)?.publisher_builder().initial_max_slice_len(bytes.len()).create()?;
+    sequence.loan_slice_uninit(bytes.len())?.write_from_slice(&bytes).send()?;
+    let telemetry = iox::telemetry_service(&node)?.subscriber_builder().create()?;
+
+    // The probe is wherever the arm is: wait for its first telemetry.
+    let mut arm = ArmState { latest: None, recent: Vec::new() };
+    let give_up = now_ns() + (cfg.run.startup_timeout_s * 1e9) as u64;
+    while arm.latest.is_none() {
+        while let Some(s) = telemetry.receive()? {
+            arm.absorb(*s.payload());
+        }
+        if now_ns() > give_up {
+            return Err("no arm telemetry: is robot-sim running?".into());
+        }
+        node.wait(Duration::from_millis(5))?;
+    }
+    let mut csv = BufWriter::new(std::fs::File::create(ctx.path("acquire-frames.csv"))?);
+    writeln!(csv, "frame,t_acq_ns,t_s,stage_x,stage_y,stage_z,probe_x,probe_y,probe_z,target_x,target_y,target_z,stage_moving,synth_ms,late_ms")?;
+    ctx.ready()?;
+
+    let frames = cfg.frames();
+    let period_ns = 1e9 / cfg.sequence.volume_rate_hz;
+    let transfer_ns = (cfg.scanner.transfer_ms * 1e6) as u64;
+    let t0 = now_ns() + 100_000_000;
+    ctx.log(format!("{frames} frames at {} Hz, {:.1} MB each", cfg.sequence.volume_rate_hz, frame_len as f64 * 2e-6));
+
+    let (mut acquired, mut skipped, mut late) = (0u64, 0u64, 0u64);
+    let mut synth_ms = Vec::with_capacity(frames as usize);
+    let mut extrapolation_mm = Vec::with_capacity(frames as usize);
+    // Synthesis runs ahead of the publish time by about twice its recent cost.
+    let mut synth_ema_ns = 0.3 * period_ns;
+    let mut stopped = false;
+    for k in 0..frames {
+        let t_acq = t0 + (k as f64 * period_ns).round() as u64;
+        let t_publish = t_acq + transfer_ns;
+        let lead_ns = (2.0 * synth_ema_ns + 1e6).clamp(2e6, 0.8 * period_ns) as u64;
+        sleep_until_ns(t_publish.saturating_sub(lead_ns));
+        if node.wait(Duration::ZERO).is_err() {
+            stopped = true;
+            break;
+        }
+        if now_ns() > t_publish + period_ns as u64 {
+            // A whole frame interval behind: this deadline is lost.
+            skipped += 1;
+            continue;
+        }
+        while let Some(s) = telemetry.receive()? {
+            arm.absorb(*s.payload());
+        }
+        let pose = arm.pose_at(t_acq).expect("telemetry arrived before the loop");
+        let start = now_ns();
+        let mut sample = rf.loan_slice_uninit(frame_len)?;
+        // SAFETY: i16 has no invalid bit patterns and synthesis writes every sample.
+        let payload = unsafe { sample.payload_mut().assume_init_mut() };
+        let t_s = (t_acq - t0) as f64 * 1e-9;
+        let truth = scanner.acquire(k, t_s, &pose, payload)?;
+        let synth = now_ns() - start;
+        synth_ema_ns = 0.9 * synth_ema_ns + 0.1 * synth as f64;
+        *sample.user_header_mut() = RfHeader {
+            frame: k,
+            t_acq_ns: t_acq,
+            t_published_ns: 0,
+            sequence_id: scanner.sequence.id,
+            n_events: scanner.sequence.events.len() as u32,
+            n_channels: scanner.sequence.n_channels,
+            n_samples: scanner.sequence.n_samples,
+            skipped_deadlines: skipped as u32,
+            probe_pose: pose,
+            truth,
+        };
+        sleep_until_ns(t_publish);
+        sample.user_header_mut().t_published_ns = now_ns();
+        // SAFETY: every sample was written by the synthesis above.
+        let sample = unsafe { sample.assume_init() };
+        sample.send()?;
+        notify.notify()?;
+        acquired += 1;
+        let late_ns = now_ns().saturating_sub(t_publish);
+        if late_ns as f64 > 0.5 * period_ns {
+            late += 1;
+        }
+        synth_ms.push(synth as f64 * 1e-6);
+
+        // How far the extrapolated pose was from where the arm really was.
+        while let Some(s) = telemetry.receive()? {
+            arm.absorb(*s.payload());
+        }
+        if let Some(m) = arm.measured_at(t_acq) {
+            extrapolation_mm.push((m.position - pose.position).norm());
+        }
+        let (s, p, g) = (truth.stage_mm.0, pose.position.0, truth.target_probe.0);
+        writeln!(
+            csv,
+            "{k},{t_acq},{t_s:.6},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{},{:.3},{:.3}",
+            s[0], s[1], s[2], p[0], p[1], p[2], g[0], g[1], g[2], truth.stage_moving, synth as f64 * 1e-6, late_ns as f64 * 1e-6
+        )?;
+    }
+    csv.flush()?;
+    let planned = frames;
+    let summary = serde_json::json!({
+        "frames_planned": planned,
+        "frames_acquired": acquired,
+        "frames_skipped": skipped,
+        "frames_late": late,
+        "stopped_early": stopped,
+        "t0_ns": t0,
+        "volume_rate_hz": cfg.sequence.volume_rate_hz,
+        "rf_bytes_per_frame": frame_len * 2,
+        "synth_ms": { "p50": percentile(&mut synth_ms, 0.5), "p99": percentile(&mut synth_ms, 0.99), "max": percentile(&mut synth_ms, 1.0) },
+        "pose_extrapolation_mm": { "p50": percentile(&mut extrapolation_mm, 0.5), "max": percentile(&mut extrapolation_mm, 1.0) },
+        "scatterers": scanner.phantom.len(),
+        "probe_start_world_mm": WorldMm(cfg.robot.start_position_mm).0,
+    });
+    std::fs::write(ctx.path("acquire-summary.json"), serde_json::to_string_pretty(&summary)?)?;
+    ctx.log(format!("{acquired} frames acquired, {skipped} deadlines skipped, {late} late"));
+    Ok(())
+}

@@ -1,0 +1,189 @@
+//! `beamform`: the imaging stage. Reads the sequence descriptor, finds the
+//! landmark once in a first, larger volume, then beamforms the tracking cube
+//! around it from the newest RF frame, every time it can, straight from the
+//! RF in shared memory into a loaned volume sample.
+
+use beamform::{DasParams, DasPlan, Kernel, locate};
+use iceoryx2::prelude::*;
+use std::time::Duration;
+use wire::clock::now_ns;
+use wire::messages::ShortName;
+use wire::run::{RunContext, main_with};
+use wire::sequence::SequenceDescriptor;
+use wire::{Grid, ProbeMm, VolumeHeader, VolumeKind, iox, services};
+
+fn main() {
+    main_with("beamform", run)
+}
+
+fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
+    let cfg = &ctx.config.beamform;
+    let kernel = Kernel::from_name(&cfg.kernel)?;
+    let params = DasParams {
+        f_number: [cfg.f_number_lateral, cfg.f_number_elevational],
+        kernel,
+        threads: cfg.threads as usize,
+        ..DasParams::default()
+    };
+    let name = ShortName::new(&cfg.name);
+    let node = ctx.transport.node("beamform")?;
+    let sequences = iox::sequence_service(&node)?.subscriber_builder().create()?;
+    let rf = iox::rf_service(&node)?.subscriber_builder().create()?;
+    let wake = iox::wakeup(&node, services::RF)?.listener_builder().create()?;
+    let volume_service = iox::volume_service(&node)?;
+    let notify = iox::wakeup(&node, services::VOLUME)?.notifier_builder().create()?;
+    let waitset = WaitSetBuilder::new().create::<ipc::Service>()?;
+    let on_rf = waitset.attach_notification(&wake)?;
+    let _heartbeat = waitset.attach_interval(Duration::from_millis(100))?;
+    ctx.ready()?;
+    ctx.log(format!("kernel {}, {} threads", kernel.name(), cfg.threads));
+
+    let mut sequence: Option<SequenceDescriptor> = None;
+    // The tracking plan, its scratch, its publisher, made once the landmark is found.
+    let mut tracking = None;
+    let (mut volumes, mut skipped) = (0u64, 0u64);
+    let mut failure: Option<Box<dyn std::error::Error + Send + Sync>> = None;
+    let result = waitset.wait_and_process(|id| {
+        if !id.has_event_from(&on_rf) {
+            return CallbackProgression::Continue;
+        }
+        let _ = wake.try_wait(|_| {});
+        let mut newest = None;
+        loop {
+            match rf.receive() {
+                Ok(Some(s)) => {
+                    if newest.is_some() {
+                        skipped += 1;
+                    }
+                    newest = Some(s);
+                }
+                Ok(None) => break,
+                Err(e) => {
+                    failure = Some(format!("receiving RF: {e:?}").into());
+                    return CallbackProgression::Stop;
+                }
+            }
+        }
+        let Some(frame) = newest else { return CallbackProgression::Continue };
+        let h = *frame.user_header();
+        if sequence.as_ref().map(|s| s.id) != Some(h.sequence_id) {
+            // A frame of a sequence we do not know yet: its descriptor is in history.
+            while let Ok(Some(s)) = sequences.receive() {
+                match SequenceDescriptor::from_bytes(s.payload()) {
+                    Ok(d) => sequence = Some(d),
+                    Err(e) => ctx.log(format!("unreadable sequence descriptor: {e}")),
+                }
+            }
+            if sequence.as_ref().map(|s| s.id) != Some(h.sequence_id) {
+                ctx.log(format!("frame {}: no descriptor for sequence {:#x} yet", h.frame, h.sequence_id));
+                return CallbackProgression::Continue;
+            }
+            tracking = None;
+        }
+        let seq = sequence.as_ref().expect("checked above");
+        if tracking.is_none() {
+            match plan_tracking(&ctx, seq, &params, frame.payload()) {
+                Ok((plan, grid)) => {
+                    let publisher = match volume_service
+                        .publisher_builder()
+                        .initial_max_slice_len(grid.len())
+                        .allocation_strategy(AllocationStrategy::Static)
+                        .create()
+                    {
+                        Ok(p) => p,
+                        Err(e) => {
+                            failure = Some(format!("creating the volume publisher: {e:?}").into());
+                            return CallbackProgression::Stop;
+                        }
+                    };
+                    let scratch = plan.scratch();
+                    tracking = Some((plan, scratch, publisher, grid));
+                }
+                Err(e) => {
+                    failure = Some(e);
+                    return CallbackProgression::Stop;
+                }
+            }
+        }
+        let (plan, scratch, publisher, grid) = tracking.as_mut().expect("planned above");
+        let mut sample = match publisher.loan_slice_uninit(grid.len()) {
+            Ok(s) => s,
+            Err(e) => {
+                failure = Some(format!("loaning a volume: {e:?}").into());
+                return CallbackProgression::Stop;
+            }
+        };
+        // SAFETY: beamform writes every voxel of the slice before it is sent.
+        let out = unsafe { sample.payload_mut().assume_init_mut() };
+        if let Err(e) = plan.beamform(frame.payload(), scratch, out) {
+            failure = Some(e.into());
+            return CallbackProgression::Stop;
+        }
+        *sample.user_header_mut() = VolumeHeader {
+            frame: h.frame,
+            t_acq_ns: h.t_acq_ns,
+            t_beamformed_ns: now_ns(),
+            probe_pose: h.probe_pose,
+            grid: *grid,
+            kind: VolumeKind::BMode as u32,
+            grid_epoch: 1,
+            beamformer: name,
+            truth: h.truth,
+        };
+        drop(frame);
+        // SAFETY: initialised in full by beamform above.
+        let sample = unsafe { sample.assume_init() };
+        if let Err(e) = sample.send() {
+            failure = Some(format!("publishing a volume: {e:?}").into());
+            return CallbackProgression::Stop;
+        }
+        let _ = notify.notify();
+        volumes += 1;
+        CallbackProgression::Continue
+    });
+    ctx.log(format!("{volumes} volumes, {skipped} RF frames overtaken"));
+    if let Some(f) = failure {
+        return Err(f);
+    }
+    result?;
+    Ok(())
+}
+
+/// Beamforms the first, larger volume, finds the landmark in it and plans
+/// the tracking cube around it (recorded in `tracking-grid.json`).
+fn plan_tracking(
+    ctx: &RunContext,
+    seq: &SequenceDescriptor,
+    params: &DasParams,
+    rf: &[i16],
+) -> Result<(DasPlan, Grid), Box<dyn std::error::Error + Send + Sync>> {
+    let b = &ctx.config.beamform;
+    let t0 = now_ns();
+    let [wx, wy, depth] = b.locate_size_mm;
+    let z_max = depth.min(ctx.config.sequence.depth_mm);
+    let view = Grid::spanning(ProbeMm([-0.5 * wx, -0.5 * wy, b.locate_min_depth_mm]), ProbeMm([0.5 * wx, 0.5 * wy, z_max]), b.voxel_mm);
+    let plan = DasPlan::new(seq, view, params)?;
+    let mut scratch = plan.scratch();
+    let mut volume = vec![0f32; view.len()];
+    plan.beamform(rf, &mut scratch, &mut volume)?;
+    let landmark = locate::find_landmark(&volume, &view)?;
+    let n = ((b.tracking_size_mm / b.voxel_mm).round() as u32).max(4);
+    let grid = Grid::centred(landmark.centre, [b.voxel_mm; 3], [n, n, n]);
+    let plan = DasPlan::new(seq, grid, params)?;
+    let record = serde_json::json!({
+        "landmark_probe_mm": landmark.centre.0,
+        "contrast_db": landmark.contrast_db,
+        "locate_grid": { "origin_mm": view.origin_mm.0, "spacing_mm": view.spacing_mm, "dims": view.dims },
+        "tracking_grid": { "origin_mm": grid.origin_mm.0, "spacing_mm": grid.spacing_mm, "dims": grid.dims },
+        "locate_ms": (now_ns() - t0) as f64 * 1e-6,
+    });
+    std::fs::write(ctx.path("tracking-grid.json"), serde_json::to_string_pretty(&record)?)?;
+    ctx.log(format!(
+        "landmark at {:.2?} mm ({:.1} dB above the median), tracking grid {n}^3 at {} mm, located in {:.0} ms",
+        landmark.centre.0,
+        landmark.contrast_db,
+        b.voxel_mm,
+        (now_ns() - t0) as f64 * 1e-6
+    ));
+    Ok((plan, grid))
+}

@@ -1,0 +1,140 @@
+//! `register`: the motion stage. Takes the first tracking volume as the
+//! reference and estimates the target's 3-DoF translation in every newer
+//! volume it receives, warm-started from the previous answer; publishes each
+//! estimate with its confidence.
+
+use iceoryx2::prelude::*;
+use register::{Params, TranslationTracker};
+use std::io::{BufWriter, Write};
+use std::time::Duration;
+use wire::clock::now_ns;
+use wire::run::{RunContext, main_with};
+use wire::{MotionEstimate, MotionStatus, ProbeMm, VolumeHeader, iox, services};
+
+fn main() {
+    main_with("register", run)
+}
+
+fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
+    let cfg = &ctx.config.register;
+    let params = Params { max_iterations: cfg.max_iterations, tolerance_voxels: cfg.tolerance_voxels, ..Params::default() };
+    let node = ctx.transport.node("register")?;
+    let volumes = iox::volume_service(&node)?.subscriber_builder().create()?;
+    let wake = iox::wakeup(&node, services::VOLUME)?.listener_builder().create()?;
+    let motion = iox::motion_service(&node)?.publisher_builder().create()?;
+    let notify = iox::wakeup(&node, services::MOTION)?.notifier_builder().create()?;
+    let mut csv = BufWriter::new(std::fs::File::create(ctx.path("register-estimates.csv"))?);
+    writeln!(csv, "frame,t_acq_ns,t_beamformed_ns,t_estimated_ns,status,dx_mm,dy_mm,dz_mm,confidence,iterations,global_search,compute_ms")?;
+
+    let waitset = WaitSetBuilder::new().create::<ipc::Service>()?;
+    let on_volume = waitset.attach_notification(&wake)?;
+    let _heartbeat = waitset.attach_interval(Duration::from_millis(100))?;
+    ctx.ready()?;
+
+    let mut tracker: Option<(TranslationTracker, VolumeHeader)> = None;
+    let mut warm: Option<[f64; 3]> = None;
+    let (mut estimates, mut skipped) = (0u64, 0u64);
+    let mut failure: Option<String> = None;
+    let result = waitset.wait_and_process(|id| {
+        if !id.has_event_from(&on_volume) {
+            return CallbackProgression::Continue;
+        }
+        let _ = wake.try_wait(|_| {});
+        // Work on the newest volume only; count what it overtook.
+        let mut newest = None;
+        loop {
+            match volumes.receive() {
+                Ok(Some(s)) => {
+                    if newest.is_some() {
+                        skipped += 1;
+                    }
+                    newest = Some(s);
+                }
+                Ok(None) => break,
+                Err(e) => {
+                    failure = Some(format!("receiving volumes: {e:?}"));
+                    return CallbackProgression::Stop;
+                }
+            }
+        }
+        let Some(sample) = newest else { return CallbackProgression::Continue };
+        let h = *sample.user_header();
+        let t_start = now_ns();
+        let dims = h.grid.dims_usize();
+        let (status, d_mm, confidence, iterations, global) = match &mut tracker {
+            Some((t, reference)) if reference.grid_epoch == h.grid_epoch && reference.grid == h.grid => {
+                match t.estimate(sample.payload(), warm) {
+                    Ok(e) if e.displacement_mm.iter().all(|v| v.is_finite()) => {
+                        let status = if e.converged && e.confidence >= cfg.min_confidence { MotionStatus::Tracked } else { MotionStatus::LowConfidence };
+                        if status == MotionStatus::Tracked {
+                            warm = Some(e.displacement_mm);
+                        }
+                        (status, e.displacement_mm, e.confidence, e.iterations, e.used_global_search)
+                    }
+                    Ok(e) => (MotionStatus::Failed, [f64::NAN; 3], e.confidence, e.iterations, e.used_global_search),
+                    Err(err) => {
+                        ctx.log(format!("frame {}: {err}", h.frame));
+                        (MotionStatus::Failed, [f64::NAN; 3], 0.0, 0, false)
+                    }
+                }
+            }
+            _ => match TranslationTracker::new(sample.payload(), dims, h.grid.spacing_mm, params.clone()) {
+                Ok(t) => {
+                    ctx.log(format!("reference: frame {} from {} (grid epoch {})", h.frame, h.beamformer.as_str(), h.grid_epoch));
+                    tracker = Some((t, h));
+                    warm = None;
+                    (MotionStatus::Reference, [0.0; 3], 1.0, 0, false)
+                }
+                Err(err) => {
+                    ctx.log(format!("frame {} cannot be a reference: {err}", h.frame));
+                    (MotionStatus::Failed, [f64::NAN; 3], 0.0, 0, false)
+                }
+            },
+        };
+        let t_estimated_ns = now_ns();
+        let estimate = MotionEstimate {
+            frame: h.frame,
+            t_acq_ns: h.t_acq_ns,
+            t_beamformed_ns: h.t_beamformed_ns,
+            t_estimated_ns,
+            probe_pose: h.probe_pose,
+            displacement: ProbeMm(d_mm),
+            confidence,
+            iterations,
+            status: status as u32,
+            reference_frame: tracker.as_ref().map_or(0, |(_, r)| r.frame),
+            truth: h.truth,
+        };
+        drop(sample);
+        if let Err(e) = motion.send_copy(estimate) {
+            failure = Some(format!("publishing an estimate: {e:?}"));
+            return CallbackProgression::Stop;
+        }
+        let _ = notify.notify();
+        estimates += 1;
+        let _ = writeln!(
+            csv,
+            "{},{},{},{},{},{:.5},{:.5},{:.5},{:.4},{},{},{:.3}",
+            h.frame,
+            h.t_acq_ns,
+            h.t_beamformed_ns,
+            t_estimated_ns,
+            status as u32,
+            d_mm[0],
+            d_mm[1],
+            d_mm[2],
+            confidence,
+            iterations,
+            global as u8,
+            (t_estimated_ns - t_start) as f64 * 1e-6
+        );
+        CallbackProgression::Continue
+    });
+    csv.flush()?;
+    ctx.log(format!("{estimates} estimates, {skipped} volumes overtaken"));
+    if let Some(f) = failure {
+        return Err(f.into());
+    }
+    result?;
+    Ok(())
+}

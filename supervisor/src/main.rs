@@ -1,0 +1,94 @@
+//! `supervisor`: runs a tandem pipeline.
+//!
+//! `supervisor start pipeline.toml [--set section.key=value]... [--out DIR]`
+//! starts every stage, runs the acquisition, stops everything, and writes
+//! the run folder. Exit codes: 0 the run completed; 1 it started but failed
+//! or was interrupted (the run folder says how far it got); 2 nothing was
+//! started (bad pipeline, bad arguments, missing executable).
+
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+use supervisor::pipeline::Override;
+use supervisor::run::{Outcome, StartOptions, start};
+
+#[derive(Parser)]
+#[command(name = "supervisor", version, about = "Runs a tandem pipeline: simulated scanner, beamformer, registration, robot control and arm controller, each its own process.")]
+struct Cli {
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Start a pipeline, run it for run.duration_s, stop it, write the report.
+    Start {
+        /// The pipeline file (TOML), e.g. pipelines/demo.toml.
+        pipeline: PathBuf,
+        /// Override any value of the file: --set motion.speed_mm_s=3 (repeatable).
+        #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
+        set: Vec<String>,
+        /// The run folder (default: a new folder under run.out_dir).
+        #[arg(long, value_name = "DIR")]
+        out: Option<PathBuf>,
+        /// Print only the report path and the outcome.
+        #[arg(long, short)]
+        quiet: bool,
+    },
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let Cmd::Start { pipeline, set, out, quiet } = cli.command;
+    let overrides: Result<Vec<Override>, _> = set.iter().map(|s| Override::parse(s)).collect();
+    let overrides = match overrides {
+        Ok(o) => o,
+        Err(e) => {
+            eprintln!("supervisor: {e}");
+            std::process::exit(2);
+        }
+    };
+    let opts = StartOptions { pipeline, overrides, out, verbose: !quiet };
+    let result = match start(&opts) {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("supervisor: {e}");
+            eprintln!("supervisor: nothing was started");
+            std::process::exit(2);
+        }
+    };
+    if let Some(r) = &result.report {
+        if !quiet {
+            print_summary(r);
+        }
+    }
+    if let Some(e) = &result.report_error {
+        eprintln!("supervisor: no figures: {e}");
+    }
+    if result.leftover_shm > 0 {
+        eprintln!("supervisor: warning: {} shared-memory files of this run could not be removed", result.leftover_shm);
+    }
+    println!("{}", result.run_dir.join("report.json").display());
+    match result.outcome {
+        Outcome::Completed => std::process::exit(0),
+        Outcome::Failed(why) => {
+            eprintln!("supervisor: run failed: {why}");
+            std::process::exit(1)
+        }
+        Outcome::Interrupted => {
+            eprintln!("supervisor: run interrupted; what was recorded is kept");
+            std::process::exit(1)
+        }
+    }
+}
+
+fn print_summary(r: &serde_json::Value) {
+    let f = |v: &serde_json::Value| v.as_f64().map_or("-".to_string(), |x| format!("{x:.3}"));
+    let res = &r["residual_mm"];
+    eprintln!("supervisor: {} frames acquired ({} dropped) at {} Hz; {} processed; tracking {}",
+        r["frames_acquired"], r["frames_dropped"], f(&r["volume_rate_hz"]), r["frames_processed"], r["tracking"]);
+    eprintln!("supervisor: loop latency p50 {} ms, p99 {} ms", f(&r["loop_latency_ms"]["p50"]), f(&r["loop_latency_ms"]["p99"]));
+    eprintln!("supervisor: residual mm (mean +- sd): lateral {} +- {}, elevational {} +- {}, axial {} +- {}, norm max {}",
+        f(&res["lateral"]["mean"]), f(&res["lateral"]["sd"]), f(&res["elevational"]["mean"]), f(&res["elevational"]["sd"]),
+        f(&res["axial"]["mean"]), f(&res["axial"]["sd"]), f(&res["norm"]["max"]));
+    eprintln!("supervisor: landmark in view in {} of frames", f(&r["in_fov_fraction"]));
+}

@@ -1,0 +1,214 @@
+//! Loading a pipeline file: parse, apply `--set` overrides, validate, and
+//! say exactly what is wrong and where before anything starts.
+//!
+//! The file is deserialised on its own first, so a syntax error, an unknown
+//! key or a wrong type is reported with the file's own line and caret. The
+//! overrides are then applied to the complete pipeline (every default filled
+//! in), so `--set` can name any key and an unknown one is refused by name.
+//! Finally every value is checked against its rule; a broken rule names the
+//! key, the line it came from (or the override), and what is expected.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+use wire::config::{Invalid, Pipeline};
+
+/// One `--set section.key=value`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Override {
+    pub key: Vec<String>,
+    pub value: toml::Value,
+    pub text: String,
+}
+
+impl Override {
+    /// `section.key=value`; the value is read as TOML (`5`, `false`,
+    /// `[1, 0, 0]`, `"x"`), or taken as a plain string when it is not TOML
+    /// (`lateral`).
+    pub fn parse(text: &str) -> Result<Override, LoadError> {
+        let (key, value) = text.split_once('=').ok_or_else(|| LoadError::BadOverride {
+            text: text.into(),
+            why: "expected section.key=value".into(),
+        })?;
+        let key: Vec<String> = key.trim().split('.').map(|s| s.trim().to_string()).collect();
+        if key.len() < 2 || key.iter().any(|k| k.is_empty()) {
+            return Err(LoadError::BadOverride { text: text.into(), why: "the key must be section.key, e.g. motion.speed_mm_s".into() });
+        }
+        let value = value.trim();
+        let value = toml::from_str::<toml::Table>(&format!("v = {value}"))
+            .ok()
+            .and_then(|mut t| t.remove("v"))
+            .unwrap_or_else(|| toml::Value::String(value.to_string()));
+        Ok(Override { key, value, text: text.into() })
+    }
+}
+
+/// Why a pipeline could not be loaded.
+#[derive(Debug)]
+pub enum LoadError {
+    Read { path: PathBuf, source: std::io::Error },
+    /// Syntax, unknown key or wrong type in the file (the message carries
+    /// the line and a caret).
+    Parse { path: PathBuf, message: String },
+    BadOverride { text: String, why: String },
+    /// Values that break their rules, each with where it came from.
+    Invalid { path: PathBuf, problems: Vec<(Invalid, Origin)> },
+}
+
+/// Where a value came from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Origin {
+    Line(usize),
+    Override(String),
+    Default,
+}
+
+impl fmt::Display for LoadError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            LoadError::Read { path, source } => write!(f, "cannot read pipeline file {}: {source}", path.display()),
+            LoadError::Parse { path, message } => write!(f, "{}: {}", path.display(), message.trim_end()),
+            LoadError::BadOverride { text, why } => write!(f, "--set {text}: {why}"),
+            LoadError::Invalid { path, problems } => {
+                write!(f, "{}: {} invalid value{}:", path.display(), problems.len(), if problems.len() == 1 { "" } else { "s" })?;
+                for (p, origin) in problems {
+                    let at = match origin {
+                        Origin::Line(l) => format!("line {l}"),
+                        Origin::Override(t) => format!("--set {t}"),
+                        Origin::Default => "default".into(),
+                    };
+                    write!(f, "\n  {at}: {p}")?;
+                }
+                Ok(())
+            }
+        }
+    }
+}
+
+impl std::error::Error for LoadError {}
+
+/// Reads, overrides and validates a pipeline file.
+pub fn load(path: &Path, overrides: &[Override]) -> Result<Pipeline, LoadError> {
+    let text = std::fs::read_to_string(path).map_err(|source| LoadError::Read { path: path.into(), source })?;
+    let file: Pipeline = toml::from_str(&text).map_err(|e| LoadError::Parse { path: path.into(), message: e.to_string() })?;
+    let pipeline = apply_overrides(&file, overrides)?;
+    if let Err(problems) = pipeline.validate() {
+        let problems = problems
+            .into_iter()
+            .map(|p| {
+                let origin = origin_of(&p.key, &text, overrides);
+                (p, origin)
+            })
+            .collect();
+        return Err(LoadError::Invalid { path: path.into(), problems });
+    }
+    Ok(pipeline)
+}
+
+fn apply_overrides(file: &Pipeline, overrides: &[Override]) -> Result<Pipeline, LoadError> {
+    if overrides.is_empty() {
+        return Ok(file.clone());
+    }
+    let mut root = toml::Value::try_from(file).expect("a pipeline serialises");
+    for o in overrides {
+        let mut at = &mut root;
+        for (depth, k) in o.key.iter().enumerate() {
+            let table = at.as_table_mut().ok_or_else(|| LoadError::BadOverride {
+                text: o.text.clone(),
+                why: format!("{} is a value, not a section", o.key[..depth].join(".")),
+            })?;
+            if !table.contains_key(k) {
+                let mut known: Vec<&str> = table.keys().map(|s| s.as_str()).collect();
+                known.sort();
+                let section = if depth == 0 { "the pipeline".to_string() } else { format!("[{}]", o.key[..depth].join(".")) };
+                return Err(LoadError::BadOverride {
+                    text: o.text.clone(),
+                    why: format!("unknown key {:?} in {section}; known keys: {}", k, known.join(", ")),
+                });
+            }
+            at = table.get_mut(k).expect("checked");
+        }
+        *at = o.value.clone();
+    }
+    root.try_into::<Pipeline>().map_err(|e| LoadError::BadOverride {
+        text: overrides.iter().map(|o| o.text.as_str()).collect::<Vec<_>>().join(" "),
+        why: e.to_string().trim_end().to_string(),
+    })
+}
+
+/// The line of `key` (dotted, optionally ending in `[i]`) in the file, the
+/// override that set it, or the default.
+fn origin_of(key: &str, text: &str, overrides: &[Override]) -> Origin {
+    let plain = key.split('[').next().unwrap_or(key);
+    if let Some(o) = overrides.iter().rev().find(|o| o.key.join(".") == plain) {
+        return Origin::Override(o.text.clone());
+    }
+    let Ok(root) = toml::de::DeTable::parse(text) else { return Origin::Default };
+    let mut table = root.get_ref();
+    let parts: Vec<&str> = plain.split('.').collect();
+    for (i, part) in parts.iter().enumerate() {
+        let Some((_, value)) = table.iter().find(|(k, _)| k.get_ref().as_ref() == *part) else {
+            return Origin::Default;
+        };
+        if i + 1 == parts.len() {
+            let line = text[..value.span().start.min(text.len())].matches('\n').count() + 1;
+            return Origin::Line(line);
+        }
+        match value.get_ref().as_table() {
+            Some(t) => table = t,
+            None => return Origin::Default,
+        }
+    }
+    Origin::Default
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn write(name: &str, text: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("tandem-pipeline-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join(name);
+        std::fs::write(&p, text).unwrap();
+        p
+    }
+
+    #[test]
+    fn overrides_parse_toml_values_and_bare_strings() {
+        let o = Override::parse("motion.speed_mm_s=3.5").unwrap();
+        assert_eq!(o.key, ["motion", "speed_mm_s"]);
+        assert_eq!(o.value, toml::Value::Float(3.5));
+        assert_eq!(Override::parse("tracking.enabled=false").unwrap().value, toml::Value::Boolean(false));
+        assert_eq!(Override::parse("motion.direction=lateral").unwrap().value, toml::Value::String("lateral".into()));
+        assert!(Override::parse("speed=3").is_err());
+        assert!(Override::parse("motion.speed").is_err());
+    }
+
+    #[test]
+    fn an_override_replaces_the_file_value_and_unknown_keys_are_named() {
+        let p = write("o.toml", "[motion]\nspeed_mm_s = 2.0\n");
+        let cfg = load(&p, &[Override::parse("motion.speed_mm_s=4").unwrap()]).unwrap();
+        assert_eq!(cfg.motion.speed_mm_s, 4.0);
+        let e = load(&p, &[Override::parse("motion.sped=4").unwrap()]).unwrap_err().to_string();
+        assert!(e.contains("\"sped\"") && e.contains("speed_mm_s"), "{e}");
+        let e = load(&p, &[Override::parse("motion.speed_mm_s=fast").unwrap()]).unwrap_err().to_string();
+        assert!(e.contains("speed_mm_s") || e.contains("float"), "{e}");
+    }
+
+    #[test]
+    fn invalid_values_name_the_line_or_the_override() {
+        let p = write("v.toml", "[run]\nduration_s = 5\n\n[motion]\nspeed_mm_s = 45.0\n");
+        let e = load(&p, &[Override::parse("sequence.volume_rate_hz=-3").unwrap()]).unwrap_err().to_string();
+        assert!(e.contains("line 5: motion.speed_mm_s = 45"), "{e}");
+        assert!(e.contains("--set sequence.volume_rate_hz=-3"), "{e}");
+    }
+
+    #[test]
+    fn syntax_errors_carry_the_file_and_line() {
+        let p = write("s.toml", "[run]\nduration_s = = 5\n");
+        let e = load(&p, &[]).unwrap_err().to_string();
+        assert!(e.contains("s.toml") && e.contains("line 2"), "{e}");
+        let e = load(Path::new("/nonexistent/pipeline.toml"), &[]).unwrap_err().to_string();
+        assert!(e.contains("cannot read pipeline file /nonexistent/pipeline.toml"), "{e}");
+    }
+}

@@ -1,0 +1,145 @@
+//! What every stage process does the same way: find its run folder, read
+//! the resolved pipeline, open the run's transport, say when it is ready,
+//! log, and exit with a code the supervisor understands.
+//!
+//! A stage is started as `<stage> --run-dir DIR [extra args]`; it reads
+//! `DIR/pipeline.toml`, which the supervisor wrote with every default filled
+//! in and the run's iceoryx2 prefix set.
+
+use crate::config::Pipeline;
+use crate::iox::Transport;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// Exit codes of every stage binary.
+pub mod exit {
+    /// Ran to the end or stopped on request.
+    pub const OK: i32 = 0;
+    /// Failed while running (the log says why).
+    pub const FAILED: i32 = 1;
+    /// Could not start: bad arguments or configuration.
+    pub const BAD_START: i32 = 2;
+}
+
+/// The resolved pipeline file inside a run folder.
+pub const PIPELINE_FILE: &str = "pipeline.toml";
+
+/// A stage's view of its run.
+pub struct RunContext {
+    pub stage: &'static str,
+    pub run_dir: PathBuf,
+    pub config: Pipeline,
+    pub transport: Transport,
+    /// Arguments after `--run-dir DIR`, for the stage to interpret.
+    pub extra_args: Vec<String>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    #[error("usage: {0} --run-dir DIR (the supervisor starts stages this way; DIR holds pipeline.toml)")]
+    Usage(&'static str),
+    #[error("cannot read {path}: {source}")]
+    Read { path: PathBuf, source: std::io::Error },
+    #[error("{path} is not a valid pipeline: {source}")]
+    Parse { path: PathBuf, source: toml::de::Error },
+    #[error("{path} has no iceoryx2 prefix (run.iox_prefix): start the stage through the supervisor, or set it")]
+    NoTransport { path: PathBuf },
+}
+
+impl RunContext {
+    /// Reads the arguments and the run's pipeline.
+    pub fn from_args(stage: &'static str) -> Result<RunContext, RunError> {
+        let mut args = std::env::args().skip(1);
+        let mut run_dir = None;
+        let mut extra_args = Vec::new();
+        while let Some(a) = args.next() {
+            if a == "--run-dir" {
+                run_dir = Some(PathBuf::from(args.next().ok_or(RunError::Usage(stage))?));
+            } else if let Some(v) = a.strip_prefix("--run-dir=") {
+                run_dir = Some(PathBuf::from(v));
+            } else {
+                extra_args.push(a);
+            }
+        }
+        let run_dir = run_dir.ok_or(RunError::Usage(stage))?;
+        RunContext::load(stage, &run_dir, extra_args)
+    }
+
+    pub fn load(stage: &'static str, run_dir: &Path, extra_args: Vec<String>) -> Result<RunContext, RunError> {
+        let path = run_dir.join(PIPELINE_FILE);
+        let text = std::fs::read_to_string(&path).map_err(|source| RunError::Read { path: path.clone(), source })?;
+        let config = Pipeline::from_toml(&text).map_err(|source| RunError::Parse { path: path.clone(), source })?;
+        if config.run.iox_prefix.is_empty() || config.run.iox_root.is_empty() {
+            return Err(RunError::NoTransport { path });
+        }
+        let transport = Transport { prefix: config.run.iox_prefix.clone(), root: PathBuf::from(&config.run.iox_root) };
+        Ok(RunContext { stage, run_dir: run_dir.to_path_buf(), config, transport, extra_args })
+    }
+
+    /// A file in the run folder.
+    pub fn path(&self, name: &str) -> PathBuf {
+        self.run_dir.join(name)
+    }
+
+    /// Tells the supervisor this stage has opened its services and can run.
+    pub fn ready(&self) -> std::io::Result<()> {
+        std::fs::write(ready_file(&self.run_dir, self.stage), format!("{}\n", std::process::id()))
+    }
+
+    /// One line on the stage's log (stderr, which the supervisor keeps).
+    pub fn log(&self, message: impl std::fmt::Display) {
+        log(self.stage, message)
+    }
+}
+
+/// The file a stage creates when it is ready.
+pub fn ready_file(run_dir: &Path, stage: &str) -> PathBuf {
+    run_dir.join(format!(".{stage}.ready"))
+}
+
+/// One timestamped line on stderr.
+pub fn log(stage: &str, message: impl std::fmt::Display) {
+    let t = crate::clock::now_ns();
+    let mut e = std::io::stderr().lock();
+    let _ = writeln!(e, "[{:>10.3}] {stage}: {message}", t as f64 * 1e-9);
+}
+
+/// Runs a stage's body, printing the error chain once and mapping the
+/// outcome to the documented exit codes.
+pub fn main_with(stage: &'static str, body: impl FnOnce(RunContext) -> anyhow_like::Result) -> ! {
+    let code = match RunContext::from_args(stage) {
+        Err(e) => {
+            log(stage, format!("cannot start: {e}"));
+            exit::BAD_START
+        }
+        Ok(ctx) => match body(ctx) {
+            Ok(()) => exit::OK,
+            Err(e) => {
+                log(stage, format!("failed: {}", chain(e.as_ref())));
+                exit::FAILED
+            }
+        },
+    };
+    std::process::exit(code)
+}
+
+/// An error and its causes on one line: "outer: inner: root".
+pub fn chain(e: &(dyn std::error::Error + 'static)) -> String {
+    let mut s = e.to_string();
+    let mut cur = e.source();
+    while let Some(c) = cur {
+        let m = c.to_string();
+        if !s.contains(&m) {
+            s.push_str(": ");
+            s.push_str(&m);
+        }
+        cur = c.source();
+    }
+    s
+}
+
+/// The error type stage bodies return: any error with a readable chain.
+pub mod anyhow_like {
+    pub type Error = Box<dyn std::error::Error + Send + Sync + 'static>;
+    pub type Result = std::result::Result<(), Error>;
+}
