@@ -23,6 +23,7 @@
 
 use crate::analytic::HilbertFir;
 use crate::error::BeamformError;
+use crate::lattice::{LatticePlan, LatticeScratch};
 use rayon::prelude::*;
 use wire::Grid;
 use wire::sequence::SequenceDescriptor;
@@ -40,11 +41,17 @@ pub(crate) const ACC_PER_CHUNK: usize = 2 * CHUNK;
 /// Which inner loop runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Kernel {
+    /// The fastest that applies: [`Kernel::Lattice`] for an unsteered plane
+    /// wave on a lattice probe, else the best column kernel for this CPU.
+    Auto,
     /// Plain Rust, any CPU.
     Portable,
-    /// x86-64 AVX2 + FMA: 64-bit gathers of sample pairs and i16
-    /// multiply-adds.
+    /// x86-64 AVX2 + FMA: per-voxel distances, sample pairs loaded and
+    /// interpolated with i16 multiply-adds.
     Avx2,
+    /// Voxels on the element lattice share each offset's delay (see
+    /// [`crate::lattice`]); vectorised for any CPU, AVX2 when present.
+    Lattice,
 }
 
 impl Kernel {
@@ -57,10 +64,12 @@ impl Kernel {
         Kernel::Portable
     }
 
-    /// `"auto"`, `"avx2"` or `"portable"`; `avx2` on a CPU without it is an error.
+    /// `"auto"`, `"lattice"`, `"avx2"` or `"portable"`; `avx2` on a CPU
+    /// without it is an error.
     pub fn from_name(name: &str) -> Result<Kernel, BeamformError> {
         match name {
-            "auto" => Ok(Kernel::best()),
+            "auto" => Ok(Kernel::Auto),
+            "lattice" => Ok(Kernel::Lattice),
             "portable" => Ok(Kernel::Portable),
             "avx2" if Kernel::best() == Kernel::Avx2 => Ok(Kernel::Avx2),
             "avx2" => Err(BeamformError::KernelUnavailable("avx2")),
@@ -70,8 +79,10 @@ impl Kernel {
 
     pub fn name(self) -> &'static str {
         match self {
+            Kernel::Auto => "auto",
             Kernel::Portable => "portable",
             Kernel::Avx2 => "avx2",
+            Kernel::Lattice => "lattice",
         }
     }
 }
@@ -94,7 +105,7 @@ pub struct DasParams {
 
 impl Default for DasParams {
     fn default() -> Self {
-        DasParams { f_number: [1.0, 1.0], taper_fraction: 0.25, kernel: Kernel::best(), threads: 0, event: 0 }
+        DasParams { f_number: [1.0, 1.0], taper_fraction: 0.25, kernel: Kernel::Auto, threads: 0, event: 0 }
     }
 }
 
@@ -124,12 +135,14 @@ pub struct DasPlan {
     event: usize,
     pub(crate) kernel: Kernel,
     pool: rayon::ThreadPool,
+    lattice: Option<LatticePlan>,
 }
 
 /// Caller-owned buffers for [`DasPlan::beamform`], so a frame allocates nothing.
 pub struct Scratch {
     pub(crate) analytic: Vec<i16>,
     pub(crate) acc: Vec<f32>,
+    lattice: Option<LatticeScratch>,
 }
 
 impl DasPlan {
@@ -216,6 +229,41 @@ impl DasPlan {
             kx[lane] = (2.0 * params.f_number[0] / z) as f32;
             ky[lane] = (2.0 * params.f_number[1] / z) as f32;
         }
+        let lattice = match params.kernel {
+            Kernel::Lattice => Some(LatticePlan::new(seq, grid, params.f_number, params.taper_fraction, params.threads, params.event)?),
+            Kernel::Auto => LatticePlan::new(seq, grid, params.f_number, params.taper_fraction, params.threads, params.event).ok(),
+            _ => None,
+        };
+        let kernel = match (params.kernel, &lattice) {
+            (_, Some(_)) => Kernel::Lattice,
+            (Kernel::Auto, None) => Kernel::best(),
+            (k, None) => k,
+        };
+        if lattice.is_some() {
+            // The column tables are not needed: keep the plan small.
+            return Ok(DasPlan {
+                grid,
+                nz,
+                chunks: 0,
+                columns: Vec::new(),
+                column_tx: Vec::new(),
+                elements,
+                z2: Vec::new(),
+                tx: Vec::new(),
+                kx: Vec::new(),
+                ky: Vec::new(),
+                taper: params.taper_fraction as f32,
+                window_lo: 0,
+                window_len: 0,
+                fir: HilbertFir::new(15),
+                n_samples: seq.n_samples as usize,
+                n_channels: seq.n_channels as usize,
+                event: params.event,
+                kernel,
+                pool: rayon::ThreadPoolBuilder::new().num_threads(1).build().map_err(|e| BeamformError::Threads(e.to_string()))?,
+                lattice,
+            });
+        }
         let threads = if params.threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { params.threads };
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
@@ -240,8 +288,9 @@ impl DasPlan {
             n_samples: seq.n_samples as usize,
             n_channels: seq.n_channels as usize,
             event: params.event,
-            kernel: params.kernel,
+            kernel,
             pool,
+            lattice: None,
         })
     }
 
@@ -259,15 +308,23 @@ impl DasPlan {
     }
 
     pub fn scratch(&self) -> Scratch {
+        if let Some(l) = &self.lattice {
+            return Scratch { analytic: Vec::new(), acc: Vec::new(), lattice: Some(l.scratch()) };
+        }
         Scratch {
             analytic: vec![0; self.elements.len() * 2 * self.window_len],
             acc: vec![0.0; self.columns.len() * self.chunks * ACC_PER_CHUNK],
+            lattice: None,
         }
     }
 
     /// Beamforms one frame (`[event][channel][sample]` i16) into `out`, the
     /// envelope in the grid's order.
     pub fn beamform(&self, rf: &[i16], scratch: &mut Scratch, out: &mut [f32]) -> Result<(), BeamformError> {
+        if let Some(l) = &self.lattice {
+            let s = scratch.lattice.as_mut().ok_or(BeamformError::ScratchMismatch)?;
+            return l.beamform(rf, s, out);
+        }
         let per_event = self.n_channels * self.n_samples;
         if rf.len() % per_event != 0 || rf.len() / per_event <= self.event {
             return Err(BeamformError::FrameSize { got: rf.len(), per_event });
@@ -336,7 +393,7 @@ impl DasPlan {
         let lane = iz % CHUNK;
         let base = chunk * ACC_PER_CHUNK;
         match self.kernel {
-            Kernel::Portable => (a[base + 2 * lane], a[base + 2 * lane + 1]),
+            Kernel::Portable | Kernel::Auto | Kernel::Lattice => (a[base + 2 * lane], a[base + 2 * lane + 1]),
             Kernel::Avx2 => {
                 // Per vector of 8 lanes: A holds lanes 0,1,4,5 and B 2,3,6,7,
                 // each as (I, Q) pairs.

@@ -20,6 +20,8 @@ pub enum BeamformError {
     KernelUnavailable(&'static str),
     #[error("unknown kernel {0:?}: use \"auto\", \"avx2\" or \"portable\"")]
     UnknownKernel(String),
+    #[error("the lattice kernel does not apply: {0} (use kernel \"auto\", \"avx2\" or \"portable\")")]
+    NotALattice(&'static str),
     #[error("cannot start the worker threads: {0}")]
     Threads(String),
     #[error("no landmark in the volume: the brightest spot is only {contrast_db:.1} dB above the median (needs {needed_db} dB); is the landmark inside the locating volume?")]

@@ -15,6 +15,7 @@ pub mod error;
 #[cfg(target_arch = "x86_64")]
 mod kernel_avx2;
 mod kernel_portable;
+pub mod lattice;
 pub mod locate;
 pub mod reference;
 

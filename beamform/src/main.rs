@@ -3,7 +3,7 @@
 //! around it from the newest RF frame, every time it can, straight from the
 //! RF in shared memory into a loaned volume sample.
 
-use beamform::{DasParams, DasPlan, Kernel, locate};
+use beamform::{DasParams, DasPlan, Kernel, lattice, locate};
 use iceoryx2::prelude::*;
 use std::time::Duration;
 use wire::clock::now_ns;
@@ -161,14 +161,26 @@ fn plan_tracking(
     let t0 = now_ns();
     let [wx, wy, depth] = b.locate_size_mm;
     let z_max = depth.min(ctx.config.sequence.depth_mm);
-    let view = Grid::spanning(ProbeMm([-0.5 * wx, -0.5 * wy, b.locate_min_depth_mm]), ProbeMm([0.5 * wx, 0.5 * wy, z_max]), b.voxel_mm);
+    let z_min = b.locate_min_depth_mm;
+    // Both volumes on the element lattice when asked and possible (the
+    // lattice kernel is the fast one), else at voxel_mm in every direction.
+    let on_lattice = |centre: ProbeMm, extent: [f64; 3]| {
+        if b.lattice { lattice::lattice_grid(seq, params.event, centre, extent, b.voxel_mm) } else { None }
+    };
+    let view_centre = ProbeMm([0.0, 0.0, 0.5 * (z_min + z_max)]);
+    let view = on_lattice(view_centre, [wx, wy, z_max - z_min])
+        .unwrap_or_else(|| Grid::spanning(ProbeMm([-0.5 * wx, -0.5 * wy, z_min]), ProbeMm([0.5 * wx, 0.5 * wy, z_max]), b.voxel_mm));
     let plan = DasPlan::new(seq, view, params)?;
     let mut scratch = plan.scratch();
     let mut volume = vec![0f32; view.len()];
     plan.beamform(rf, &mut scratch, &mut volume)?;
     let landmark = locate::find_landmark(&volume, &view)?;
-    let n = ((b.tracking_size_mm / b.voxel_mm).round() as u32).max(4);
-    let grid = Grid::centred(landmark.centre, [b.voxel_mm; 3], [n, n, n]);
+    drop((plan, scratch, volume));
+    let edge = b.tracking_size_mm;
+    let grid = on_lattice(landmark.centre, [edge; 3]).unwrap_or_else(|| {
+        let n = ((edge / b.voxel_mm).round() as u32).max(4);
+        Grid::centred(landmark.centre, [b.voxel_mm; 3], [n, n, n])
+    });
     let plan = DasPlan::new(seq, grid, params)?;
     let record = serde_json::json!({
         "landmark_probe_mm": landmark.centre.0,
@@ -179,10 +191,12 @@ fn plan_tracking(
     });
     std::fs::write(ctx.path("tracking-grid.json"), serde_json::to_string_pretty(&record)?)?;
     ctx.log(format!(
-        "landmark at {:.2?} mm ({:.1} dB above the median), tracking grid {n}^3 at {} mm, located in {:.0} ms",
+        "landmark at {:.2?} mm ({:.1} dB above the median), tracking grid {:?} voxels of {:.2?} mm ({} kernel), located in {:.0} ms",
         landmark.centre.0,
         landmark.contrast_db,
-        b.voxel_mm,
+        grid.dims,
+        grid.spacing_mm,
+        plan.kernel().name(),
         (now_ns() - t0) as f64 * 1e-6
     ));
     Ok((plan, grid))

@@ -3,6 +3,7 @@
 
 use acquire::phantom::Phantom;
 use acquire::synth::Synthesiser;
+use beamform::lattice::lattice_grid;
 use beamform::{DasParams, DasPlan, Kernel, locate, reference};
 use wire::config::Pipeline;
 use wire::sequence::SequenceDescriptor;
@@ -32,6 +33,7 @@ fn rf_of(seq: &SequenceDescriptor, phantom: &Phantom, noise_db: f64) -> Vec<i16>
     rf
 }
 
+/// The column kernels, which take any grid.
 fn kernels() -> Vec<Kernel> {
     let mut k = vec![Kernel::Portable];
     if Kernel::best() != Kernel::Portable {
@@ -66,9 +68,30 @@ fn a_point_target_beamforms_to_its_voxel() {
                 assert!((at[a] - p[a] as f64).abs() < 1e-3, "point {i} kernel {kernel:?} axis {a}: voxel at {at:?}, point at {p:?}");
             }
             // The peak stands far above the volume's median (a focused image).
+            assert_eq!(plan.kernel(), kernel);
             let mut sorted = vol.clone();
             sorted.sort_by(f32::total_cmp);
             assert!(vol[best] > 30.0 * sorted[sorted.len() / 2], "kernel {kernel:?}: weak focus");
+        }
+    }
+}
+
+#[test]
+fn a_point_on_a_lattice_voxel_peaks_there_with_the_lattice_kernel() {
+    let seq = sequence();
+    for p in [[0.15f32, -0.15, 25.0], [1.35, 0.75, 21.4], [-2.85, 3.45, 29.0]] {
+        let rf = rf_of(&seq, &points(&[p]), -40.0);
+        let grid = lattice_grid(&seq, 0, ProbeMm([0.0, 0.0, 25.0]), [12.4; 3], 0.4).unwrap();
+        let plan = DasPlan::new(&seq, grid, &DasParams { threads: 2, ..DasParams::default() }).unwrap();
+        assert_eq!(plan.kernel(), Kernel::Lattice);
+        let mut scratch = plan.scratch();
+        let mut vol = vec![0f32; grid.len()];
+        plan.beamform(&rf, &mut scratch, &mut vol).unwrap();
+        let best = argmax(&vol);
+        let [_, ny, nz] = grid.dims_usize();
+        let at = grid.position(best / (ny * nz), (best / nz) % ny, best % nz).0;
+        for a in 0..3 {
+            assert!((at[a] - p[a] as f64).abs() < 1e-3, "axis {a}: voxel at {at:?}, point at {p:?}");
         }
     }
 }
@@ -86,13 +109,52 @@ fn fast_kernels_match_the_reference_on_a_phantom() {
     let peak = truth.iter().cloned().fold(0f32, f32::max);
     for kernel in kernels() {
         let plan = DasPlan::new(&seq, grid, &DasParams { kernel, ..params.clone() }).unwrap();
+        assert_eq!(plan.kernel(), kernel);
         let mut scratch = plan.scratch();
         let mut vol = vec![0f32; grid.len()];
         plan.beamform(&rf, &mut scratch, &mut vol).unwrap();
         let worst = truth.iter().zip(&vol).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
         // Fixed-point delays (1/16384 sample) and f32 sums: 0.1 % of the peak.
         assert!(worst <= 1e-3 * peak, "kernel {kernel:?}: worst {worst}, peak {peak}");
+        assert_eq!(argmax(&vol), argmax(&truth), "kernel {kernel:?}: the brightest voxel moved");
     }
+}
+
+#[test]
+fn the_lattice_kernel_is_exact_on_lattice_voxels() {
+    let seq = sequence();
+    let cfg = Pipeline::default();
+    let phantom = Phantom::generate(&cfg.phantom, &seq.probe, &cfg.motion, 45.0, 12);
+    let rf = rf_of(&seq, &phantom, -30.0);
+    // Voxels on element positions (pitch 0.3 mm, elements at +-0.15 + 0.3 k),
+    // reaching past the aperture on one side.
+    let grid = Grid { origin_mm: ProbeMm([-1.35, 3.75, 22.0]), spacing_mm: [0.3, 0.3, 0.4], dims: [9, 8, 20], _reserved: 0 };
+    let params = DasParams { threads: 2, kernel: Kernel::Lattice, ..DasParams::default() };
+    let truth = reference::beamform(&seq, &grid, &params, &rf);
+    let peak = truth.iter().cloned().fold(0f32, f32::max);
+    let plan = DasPlan::new(&seq, grid, &params).unwrap();
+    let mut scratch = plan.scratch();
+    let mut vol = vec![0f32; grid.len()];
+    plan.beamform(&rf, &mut scratch, &mut vol).unwrap();
+    let worst = truth.iter().zip(&vol).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+    assert!(worst <= 1e-3 * peak, "worst {worst}, peak {peak}");
+}
+
+#[test]
+fn auto_picks_the_lattice_for_a_plane_wave_and_refuses_it_when_steered() {
+    let seq = sequence();
+    let grid = Grid::centred(ProbeMm([0.0, 0.0, 25.0]), [0.4; 3], [8, 8, 8]);
+    assert_ne!(DasPlan::new(&seq, grid, &DasParams::default()).unwrap().kernel(), Kernel::Lattice, "0.4 mm voxels are off the lattice");
+    let e = DasPlan::new(&seq, grid, &DasParams { kernel: Kernel::Lattice, ..DasParams::default() }).err().unwrap();
+    assert!(e.to_string().contains("not on the element lattice"), "{e}");
+    let grid = lattice_grid(&seq, 0, ProbeMm([0.1, 0.0, 25.0]), [3.0, 3.0, 3.2], 0.4).unwrap();
+    assert_eq!(grid.dims, [10, 10, 8]);
+    assert_eq!(DasPlan::new(&seq, grid, &DasParams::default()).unwrap().kernel(), Kernel::Lattice);
+    let mut steered = seq.clone();
+    steered.events[0].plane_wave_angles_rad = [0.1, 0.0];
+    assert_ne!(DasPlan::new(&steered, grid, &DasParams::default()).unwrap().kernel(), Kernel::Lattice);
+    let e = DasPlan::new(&steered, grid, &DasParams { kernel: Kernel::Lattice, ..DasParams::default() }).err().unwrap();
+    assert!(e.to_string().contains("steered"), "{e}");
 }
 
 #[test]

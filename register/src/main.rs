@@ -65,7 +65,9 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
             Some((t, reference)) if reference.grid_epoch == h.grid_epoch && reference.grid == h.grid => {
                 match t.estimate(sample.payload(), warm) {
                     Ok(e) if e.displacement_mm.iter().all(|v| v.is_finite()) => {
-                        let status = if e.converged && e.confidence >= cfg.min_confidence { MotionStatus::Tracked } else { MotionStatus::LowConfidence };
+                        // The confidence decides: a refinement stopped by its divergence guard
+                        // next to the optimum is still a good answer.
+                        let status = if e.confidence >= cfg.min_confidence { MotionStatus::Tracked } else { MotionStatus::LowConfidence };
                         if status == MotionStatus::Tracked {
                             warm = Some(e.displacement_mm);
                         }

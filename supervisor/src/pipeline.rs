@@ -117,17 +117,26 @@ fn apply_overrides(file: &Pipeline, overrides: &[Override]) -> Result<Pipeline, 
                 why: format!("{} is a value, not a section", o.key[..depth].join(".")),
             })?;
             if !table.contains_key(k) {
+                if depth + 1 == o.key.len() {
+                    // An optional key left out of the complete pipeline: set it
+                    // and let the schema accept it or name what it expects.
+                    table.insert(k.clone(), o.value.clone());
+                    break;
+                }
                 let mut known: Vec<&str> = table.keys().map(|s| s.as_str()).collect();
                 known.sort();
                 let section = if depth == 0 { "the pipeline".to_string() } else { format!("[{}]", o.key[..depth].join(".")) };
                 return Err(LoadError::BadOverride {
                     text: o.text.clone(),
-                    why: format!("unknown key {:?} in {section}; known keys: {}", k, known.join(", ")),
+                    why: format!("unknown section {:?} in {section}; known: {}", k, known.join(", ")),
                 });
+            }
+            if depth + 1 == o.key.len() {
+                table.insert(k.clone(), o.value.clone());
+                break;
             }
             at = table.get_mut(k).expect("checked");
         }
-        *at = o.value.clone();
     }
     root.try_into::<Pipeline>().map_err(|e| LoadError::BadOverride {
         text: overrides.iter().map(|o| o.text.as_str()).collect::<Vec<_>>().join(" "),
@@ -190,7 +199,9 @@ mod tests {
         let cfg = load(&p, &[Override::parse("motion.speed_mm_s=4").unwrap()]).unwrap();
         assert_eq!(cfg.motion.speed_mm_s, 4.0);
         let e = load(&p, &[Override::parse("motion.sped=4").unwrap()]).unwrap_err().to_string();
-        assert!(e.contains("\"sped\"") && e.contains("speed_mm_s"), "{e}");
+        assert!(e.contains("`sped`") && e.contains("speed_mm_s"), "{e}");
+        let cfg = load(&p, &[Override::parse("stages.beamform.nice=7").unwrap()]).unwrap();
+        assert_eq!(cfg.stages.beamform.nice, Some(7));
         let e = load(&p, &[Override::parse("motion.speed_mm_s=fast").unwrap()]).unwrap_err().to_string();
         assert!(e.contains("speed_mm_s") || e.contains("float"), "{e}");
     }

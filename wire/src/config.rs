@@ -271,7 +271,15 @@ pub struct Beamform {
     pub f_number_elevational: f64,
     /// Worker threads; 0 uses every core. Default 2.
     pub threads: u32,
-    /// "auto" (fastest the CPU supports), "avx2" or "portable". Default "auto".
+    /// Put the tracking volume's lateral voxels on the element lattice
+    /// (spacing = the element pitch, 0.3 mm, finer than `voxel_mm`), where
+    /// voxel-element pairs share delays and the lattice kernel runs several
+    /// times faster. With `false`, the volume is `voxel_mm` in every
+    /// direction. Depth spacing is `voxel_mm` either way. Default true.
+    pub lattice: bool,
+    /// "auto" (the lattice kernel when the grid is on the lattice, else the
+    /// fastest column kernel the CPU runs), "lattice", "avx2" or "portable".
+    /// Default "auto".
     pub kernel: String,
     /// Name this beamformer signs its volumes with. Default "das".
     pub name: String,
@@ -287,6 +295,7 @@ impl Default for Beamform {
             f_number_lateral: 1.0,
             f_number_elevational: 1.0,
             threads: 2,
+            lattice: true,
             kernel: "auto".into(),
             name: "das".into(),
         }
@@ -403,7 +412,7 @@ pub struct StageSpec {
     /// (`--run-dir DIR`). Default none.
     #[serde(default)]
     pub args: Vec<String>,
-    /// Scheduling niceness of the process (-20 to 19). Default: 5 for
+    /// Scheduling niceness of the process (-20 to 19). Default: 10 for
     /// `beamform`, which uses every core it is given, so that the scanner
     /// and the arm controller always run on time; 0 for the others.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -417,7 +426,7 @@ impl StageSpec {
 
     /// The niceness to run stage `id` at.
     pub fn nice_for(&self, id: &str) -> i32 {
-        self.nice.unwrap_or(if id == "beamform" { 5 } else { 0 })
+        self.nice.unwrap_or(if id == "beamform" { 10 } else { 0 })
     }
 }
 
@@ -595,8 +604,8 @@ impl Pipeline {
         c.range("beamform.f_number_lateral", b.f_number_lateral, 0.1, 10.0, false, "an f-number");
         c.range("beamform.f_number_elevational", b.f_number_elevational, 0.1, 10.0, false, "an f-number");
         c.range("beamform.threads", b.threads as f64, 0.0, 256.0, false, "a thread count");
-        if !["auto", "avx2", "portable"].contains(&b.kernel.as_str()) {
-            c.fail("beamform.kernel", "\"auto\", \"avx2\" or \"portable\"", format!("{:?}", b.kernel));
+        if !["auto", "lattice", "avx2", "portable"].contains(&b.kernel.as_str()) {
+            c.fail("beamform.kernel", "\"auto\", \"lattice\", \"avx2\" or \"portable\"", format!("{:?}", b.kernel));
         }
         if b.name.is_empty() || b.name.len() > 32 {
             c.fail("beamform.name", "a name of 1 to 32 bytes", format!("{:?}", b.name));

@@ -1,0 +1,102 @@
+//! Whole pipelines, as a user runs them: every stage its own process, the
+//! outcome judged from the run folder.
+
+use tests::{ONE_RUN_AT_A_TIME, repo, scratch_dir, start, still_running};
+
+/// A short run: the stage moves 10 mm laterally and back at 5 mm/s
+/// (beyond the tracking cube's half-width of 6.2 mm).
+const SHORT: [&str; 5] = ["run.duration_s=8", "motion.range_mm=10", "motion.speed_mm_s=5", "motion.start_delay_s=0.3", "run.seed=3"];
+
+fn num(v: &serde_json::Value) -> f64 {
+    v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"))
+}
+
+#[test]
+fn tracking_holds_the_target_and_without_it_the_target_is_lost() {
+    let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = scratch_dir("tracking");
+    let demo = repo().join("pipelines/demo.toml");
+
+    let on = start(&demo, &dir.join("on"), &SHORT);
+    assert_eq!(on.code, 0, "tracking run failed:\n{}", on.stderr);
+    let mut off_sets = SHORT.to_vec();
+    off_sets.push("tracking.enabled=false");
+    let off = start(&demo, &dir.join("off"), &off_sets);
+    assert_eq!(off.code, 0, "run without tracking failed:\n{}", off.stderr);
+
+    let (r_on, r_off) = (on.report(), off.report());
+    for r in [&r_on, &r_off] {
+        assert_eq!(r["outcome"], "completed");
+        assert_eq!(num(&r["frames_acquired"]), 8.0 * 85.0, "every planned frame is acquired");
+        assert_eq!(num(&r["frames_dropped"]), 0.0);
+        assert!((num(&r["volume_rate_hz"]) - 85.0).abs() < 0.5);
+        assert!(num(&r["frames_processed"]) > 40.0, "processing keeps up at least now and then: {}", r["frames_processed"]);
+    }
+    let fov_on = num(&r_on["in_fov_fraction"]);
+    let fov_off = num(&r_off["in_fov_fraction"]);
+    assert!(fov_on >= 0.99, "with tracking the landmark stays in view: {fov_on}");
+    assert!(fov_off < 0.8, "without tracking it leaves: {fov_off}");
+    let res_on = num(&r_on["residual_mm"]["norm"]["mean"]);
+    let res_off = num(&r_off["residual_mm"]["norm"]["mean"]);
+    assert!(res_on < 1.0 && res_on < 0.2 * res_off, "residual with tracking {res_on} mm, without {res_off} mm");
+    assert!(num(&r_off["residual_mm"]["lateral"]["mean"]) > 3.0, "the stage moved the target laterally");
+    assert_eq!(num(&r_on["commands"]["refused"]), 0.0);
+
+    // The run folder holds what the README promises.
+    for f in ["report.json", "frames.csv", "pipeline.toml", "acquire-frames.csv", "robot.csv", "logs/acquire.log", "logs/beamform.log", "logs/register.log", "logs/robot.log", "logs/robot-sim.log"] {
+        assert!(on.run_dir.join(f).is_file(), "{f} missing from the run folder");
+    }
+    let frames = std::fs::read_to_string(on.run_dir.join("frames.csv")).unwrap();
+    let mut lines = frames.lines();
+    assert!(lines.next().unwrap().starts_with("frame,t_s,stage_x,stage_y,stage_z,probe_x,probe_y,probe_z,target_x,target_y,target_z,est_x,est_y,est_z"));
+    assert_eq!(lines.count(), 680, "one row per acquired frame");
+    for run in [&on, &off] {
+        assert!(run.shm_leftovers().is_empty(), "shared memory left: {:?}", run.shm_leftovers());
+        assert!(!still_running("target/", &run.run_dir), "a stage outlived its run");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_stage_that_dies_ends_the_run_with_a_clear_error_and_leaves_nothing() {
+    let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = scratch_dir("dies");
+    let demo = repo().join("pipelines/demo.toml");
+    let run = start(&demo, &dir.join("run"), &["run.duration_s=3", "stages.register.exec=/bin/false"]);
+    assert_eq!(run.code, 1, "{}", run.stderr);
+    assert!(run.stderr.contains("register exited with code 1"), "{}", run.stderr);
+    let report = run.report();
+    assert!(report["outcome"].as_str().unwrap().starts_with("failed: register"), "{report}");
+    assert!(run.shm_leftovers().is_empty(), "shared memory left: {:?}", run.shm_leftovers());
+    assert!(!still_running("target/", &run.run_dir), "a stage outlived its run");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn bad_input_is_refused_before_anything_starts() {
+    let dir = scratch_dir("bad");
+    let demo = repo().join("pipelines/demo.toml");
+    let cases: [(&str, Vec<&str>, &str); 4] = [
+        ("missing file", vec![], "cannot read pipeline file"),
+        ("out of range", vec!["motion.speed_mm_s=45"], "motion.speed_mm_s = 45"),
+        ("unknown key", vec!["motion.sped=2"], "unknown field `sped`"),
+        ("missing executable", vec!["stages.beamform.exec=no-such-beamformer"], "stages.beamform.exec = \"no-such-beamformer\": no such executable"),
+    ];
+    for (what, sets, expect) in cases {
+        let pipeline = if what == "missing file" { dir.join("nope.toml") } else { demo.clone() };
+        let run_dir = dir.join(what.replace(' ', "-"));
+        let run = start(&pipeline, &run_dir, &sets);
+        assert_eq!(run.code, 2, "{what}: {}", run.stderr);
+        assert!(run.stderr.contains(expect), "{what}: expected {expect:?} in:\n{}", run.stderr);
+        assert!(run.stderr.contains("nothing was started"), "{what}: {}", run.stderr);
+        assert!(!run_dir.exists(), "{what}: no run folder is made");
+    }
+    // A run folder that holds a run is never reused.
+    std::fs::create_dir_all(dir.join("used")).unwrap();
+    std::fs::write(dir.join("used/report.json"), "{}").unwrap();
+    let run = start(&demo, &dir.join("used"), &[]);
+    assert_eq!(run.code, 2);
+    assert!(run.stderr.contains("already holds a run"), "{}", run.stderr);
+    assert_eq!(std::fs::read_to_string(dir.join("used/report.json")).unwrap(), "{}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
