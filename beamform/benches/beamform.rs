@@ -34,16 +34,19 @@ fn main() {
         kernels.push(Kernel::best());
     }
     // The same cubes on the element lattice (0.3 mm laterally, 0.4 mm in depth).
-    let coarse_lattice = beamform::lattice::lattice_grid(&seq, 0, ProbeMm([0.0, 0.0, 25.0]), [12.4; 3], 0.4).unwrap();
-    let full_lattice = beamform::lattice::lattice_grid(&seq, 0, ProbeMm([0.0, 0.0, 24.0]), [20.0, 20.0, 42.0], 0.4).unwrap();
-    for (name, grid, runs) in [("coarse lattice 41x41x31", coarse_lattice, 41), ("full lattice 20x20x42 mm", full_lattice, 5)] {
+    // The grids the stage uses: on the element lattice (0.3 mm laterally,
+    // 0.4 mm in depth).
+    let b = &cfg.beamform;
+    let coarse_lattice = beamform::grids::tracking_cube(&seq, 0, b, ProbeMm([0.0, 0.0, 25.0]));
+    let full_lattice = beamform::grids::locate_view(&seq, 0, b, cfg.sequence.depth_mm);
+    for (name, grid, runs) in [("tracking cube on the lattice", coarse_lattice, 41), ("locate view on the lattice", full_lattice, 5)] {
         for threads in [1, 2] {
             let plan = DasPlan::new(&seq, grid, &DasParams { kernel: Kernel::Lattice, threads, ..DasParams::default() }).unwrap();
             let mut scratch = plan.scratch();
             let mut vol = vec![0f32; grid.len()];
             let ms = median_ms(runs, || plan.beamform(&rf, &mut scratch, &mut vol).unwrap());
             let vc = grid.len() as f64 * seq.n_channels as f64 / (ms * 1e-3);
-            println!("beamform {name}: kernel lattice  threads {threads}: median {ms:8.2} ms, {:.2e} voxel-channels/s", vc);
+            println!("beamform {name} {:?}: kernel lattice  threads {threads}: median {ms:8.2} ms, {:.2e} voxel-channels/s", grid.dims, vc);
         }
     }
     for (name, grid, runs) in [("coarse 31^3", coarse, 41), ("full 20x20x42 mm", full, 3)] {

@@ -73,8 +73,58 @@ impl HilbertFir {
     }
 }
 
+impl HilbertFir {
+    /// As [`HilbertFir::analytic_window`], in f32 without rounding, real and
+    /// imaginary parts in separate slices of the same length.
+    pub fn analytic_window_f32(&self, x: &[i16], lo: isize, re: &mut [f32], im: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU has the features the function is compiled for.
+            return unsafe { self.analytic_f32_avx2(x, lo, re, im) };
+        }
+        self.analytic_f32_body(x, lo, re, im)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn analytic_f32_avx2(&self, x: &[i16], lo: isize, re: &mut [f32], im: &mut [f32]) {
+        self.analytic_f32_body(x, lo, re, im)
+    }
+
+    #[inline(always)]
+    fn analytic_f32_body(&self, x: &[i16], lo: isize, re: &mut [f32], im: &mut [f32]) {
+        let len = re.len().min(im.len());
+        let n = x.len() as isize;
+        let margin = self.half_len as isize;
+        let fast_lo = (margin - lo).clamp(0, len as isize) as usize;
+        let fast_hi = (n - margin - lo).clamp(fast_lo as isize, len as isize) as usize;
+        for k in (0..fast_lo).chain(fast_hi..len) {
+            let i = lo + k as isize;
+            re[k] = if i >= 0 && i < n { x[i as usize] as f32 } else { 0.0 };
+            im[k] = self.at(x, i) as f32;
+        }
+        let base = (lo + fast_lo as isize) as usize;
+        let m = self.half_len;
+        // The span of x the fast part reads, as f32 once (vectorisable).
+        let span = &x[base - m..base + (fast_hi - fast_lo) + m];
+        let (re_fast, im_fast) = (&mut re[fast_lo..fast_hi], &mut im[fast_lo..fast_hi]);
+        for (k, r) in re_fast.iter_mut().enumerate() {
+            *r = span[k + m] as f32;
+        }
+        im_fast.fill(0.0);
+        // Tap by tap over the whole row, so each pass is a plain vector loop.
+        for &(t, h) in &self.taps {
+            for (k, v) in im_fast.iter_mut().enumerate() {
+                *v += h * (span[k + m - t] as f32 - span[k + m + t] as f32);
+            }
+        }
+    }
+}
+
+/// Rounds half away from zero and saturates to i16, without a libm call.
 fn saturate(v: f64) -> i16 {
-    v.round().clamp(i16::MIN as f64, i16::MAX as f64) as i16
+    let r = if v >= 0.0 { v + 0.5 } else { v - 0.5 };
+    r.clamp(i16::MIN as f64, i16::MAX as f64) as i16
 }
 
 #[cfg(test)]
@@ -95,6 +145,20 @@ mod tests {
                 assert!((out[2 * k + 1] as f64 - expect).abs() < 250.0, "f {f} k {k}: {} vs {expect}", out[2 * k + 1]);
                 assert_eq!(out[2 * k], x[100 + k]);
             }
+        }
+    }
+
+    #[test]
+    fn the_f32_path_matches_the_i16_path() {
+        let fir = HilbertFir::new(15);
+        let x: Vec<i16> = (0..500).map(|i| ((i * 7919) % 4001) as i16 - 2000).collect();
+        let mut pairs = vec![0i16; 2 * 300];
+        let (mut re, mut im) = (vec![0f32; 300], vec![0f32; 300]);
+        fir.analytic_window(&x, -10, &mut pairs);
+        fir.analytic_window_f32(&x, -10, &mut re, &mut im);
+        for k in 0..300 {
+            assert_eq!(re[k], pairs[2 * k] as f32);
+            assert!((im[k] - pairs[2 * k + 1] as f32).abs() <= 0.6, "k {k}: {} vs {}", im[k], pairs[2 * k + 1]);
         }
     }
 

@@ -26,7 +26,7 @@ use wire::Grid;
 use wire::sequence::SequenceDescriptor;
 
 /// Voxels summed together along x: two 8-float vectors of (I, Q) pairs.
-const TILE: usize = 8;
+pub const TILE: usize = 8;
 /// Zero columns either side of each plane row, so a tile may overhang the
 /// aperture.
 const PAD: usize = TILE;
@@ -74,7 +74,8 @@ pub struct LatticePlan {
 
 /// Buffers of a lattice plan.
 pub struct LatticeScratch {
-    analytic: Vec<i16>,
+    /// Per element row: the analytic signal of one channel, re then im.
+    analytic: Vec<f32>,
     planes: Vec<f32>,
     iq: Vec<f32>,
 }
@@ -255,7 +256,7 @@ impl LatticePlan {
 
     pub fn scratch(&self) -> LatticeScratch {
         LatticeScratch {
-            analytic: vec![0; self.n_channels * 2 * self.window_len],
+            analytic: vec![0.0; self.n_el[1] * 2 * self.window_len],
             planes: vec![0.0; self.n_el[1] * self.row_block()],
             iq: vec![0.0; self.nz * self.vox_n[1] * self.tiles() * TILE * 2],
         }
@@ -271,27 +272,22 @@ impl LatticePlan {
             return Err(BeamformError::OutputSize { got: out.len(), needed: self.grid.len() });
         }
         let rf = &rf[self.event * per_event..(self.event + 1) * per_event];
-        let (ns, w2) = (self.n_samples, 2 * self.window_len);
+        let ns = self.n_samples;
         self.pool.install(|| {
-            scratch
-                .analytic
-                .par_chunks_mut(w2)
-                .zip(rf.par_chunks(ns))
-                .for_each(|(a, channel)| self.fir.analytic_window(channel, self.window_lo, a));
             // Per element row, one row of (re, im) per sample: the offsets of
             // one depth then read a few kilobytes of it, which stay in cache.
-            let analytic = &scratch.analytic;
-            let (row_len, block) = (self.row_len(), self.row_block());
-            scratch.planes.par_chunks_mut(block).enumerate().for_each(|(ey, rows)| {
+            let (row_len, block, window) = (self.row_len(), self.row_block(), self.window_len);
+            scratch.planes.par_chunks_mut(block).zip(scratch.analytic.par_chunks_mut(2 * window)).enumerate().for_each(|(ey, (rows, tmp))| {
+                let (re, im) = tmp.split_at_mut(window);
                 for (ch, &cell) in self.channel_cell.iter().enumerate() {
                     if cell / self.n_el[0] != ey {
                         continue;
                     }
+                    self.fir.analytic_window_f32(&rf[ch * ns..(ch + 1) * ns], self.window_lo, re, im);
                     let at = 2 * (PAD + cell % self.n_el[0]);
-                    let a = &analytic[ch * w2..(ch + 1) * w2];
-                    for t in 0..self.window_len {
-                        rows[t * row_len + at] = a[2 * t] as f32;
-                        rows[t * row_len + at + 1] = a[2 * t + 1] as f32;
+                    for t in 0..window {
+                        rows[t * row_len + at] = re[t];
+                        rows[t * row_len + at + 1] = im[t];
                     }
                 }
             });

@@ -12,6 +12,7 @@
 pub mod analytic;
 pub mod das;
 pub mod error;
+pub mod grids;
 #[cfg(target_arch = "x86_64")]
 mod kernel_avx2;
 mod kernel_portable;

@@ -3,14 +3,14 @@
 //! around it from the newest RF frame, every time it can, straight from the
 //! RF in shared memory into a loaned volume sample.
 
-use beamform::{DasParams, DasPlan, Kernel, lattice, locate};
+use beamform::{DasParams, DasPlan, Kernel, grids, locate};
 use iceoryx2::prelude::*;
 use std::time::Duration;
 use wire::clock::now_ns;
 use wire::messages::ShortName;
 use wire::run::{RunContext, main_with};
 use wire::sequence::SequenceDescriptor;
-use wire::{Grid, ProbeMm, VolumeHeader, VolumeKind, iox, services};
+use wire::{Grid, VolumeHeader, VolumeKind, iox, services};
 
 fn main() {
     main_with("beamform", run)
@@ -159,28 +159,14 @@ fn plan_tracking(
 ) -> Result<(DasPlan, Grid), Box<dyn std::error::Error + Send + Sync>> {
     let b = &ctx.config.beamform;
     let t0 = now_ns();
-    let [wx, wy, depth] = b.locate_size_mm;
-    let z_max = depth.min(ctx.config.sequence.depth_mm);
-    let z_min = b.locate_min_depth_mm;
-    // Both volumes on the element lattice when asked and possible (the
-    // lattice kernel is the fast one), else at voxel_mm in every direction.
-    let on_lattice = |centre: ProbeMm, extent: [f64; 3]| {
-        if b.lattice { lattice::lattice_grid(seq, params.event, centre, extent, b.voxel_mm) } else { None }
-    };
-    let view_centre = ProbeMm([0.0, 0.0, 0.5 * (z_min + z_max)]);
-    let view = on_lattice(view_centre, [wx, wy, z_max - z_min])
-        .unwrap_or_else(|| Grid::spanning(ProbeMm([-0.5 * wx, -0.5 * wy, z_min]), ProbeMm([0.5 * wx, 0.5 * wy, z_max]), b.voxel_mm));
+    let view = grids::locate_view(seq, params.event, b, ctx.config.sequence.depth_mm);
     let plan = DasPlan::new(seq, view, params)?;
     let mut scratch = plan.scratch();
     let mut volume = vec![0f32; view.len()];
     plan.beamform(rf, &mut scratch, &mut volume)?;
     let landmark = locate::find_landmark(&volume, &view)?;
     drop((plan, scratch, volume));
-    let edge = b.tracking_size_mm;
-    let grid = on_lattice(landmark.centre, [edge; 3]).unwrap_or_else(|| {
-        let n = ((edge / b.voxel_mm).round() as u32).max(4);
-        Grid::centred(landmark.centre, [b.voxel_mm; 3], [n, n, n])
-    });
+    let grid = grids::tracking_cube(seq, params.event, b, landmark.centre);
     let plan = DasPlan::new(seq, grid, params)?;
     let record = serde_json::json!({
         "landmark_probe_mm": landmark.centre.0,
