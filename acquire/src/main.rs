@@ -9,6 +9,7 @@
 //! simulation cannot meet is counted, never silently stretched.
 
 use acquire::Scanner;
+use iceoryx2::port::update_connections::UpdateConnections;
 use std::io::{BufWriter, Write};
 use std::time::Duration;
 use wire::clock::{now_ns, sleep_until_ns};
@@ -153,6 +154,9 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         let sample = unsafe { sample.assume_init() };
         sample.send()?;
         notify.notify()?;
+        // A stage that starts late (a restarted or swapped beamformer) gets
+        // the descriptor from history once the publisher sees it.
+        sequence.update_connections()?;
         acquired += 1;
         let late_ns = now_ns().saturating_sub(t_publish);
         if late_ns as f64 > 0.5 * period_ns {
