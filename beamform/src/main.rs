@@ -48,22 +48,13 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
             return CallbackProgression::Continue;
         }
         let _ = wake.try_wait(|_| {});
-        let mut newest = None;
-        loop {
-            match rf.receive() {
-                Ok(Some(s)) => {
-                    if newest.is_some() {
-                        skipped += 1;
-                    }
-                    newest = Some(s);
-                }
-                Ok(None) => break,
-                Err(e) => {
-                    failure = Some(format!("receiving RF: {e:?}").into());
-                    return CallbackProgression::Stop;
-                }
+        let newest = match iox::newest(|| rf.receive(), &mut skipped) {
+            Ok(n) => n,
+            Err(e) => {
+                failure = Some(format!("receiving RF: {e:?}").into());
+                return CallbackProgression::Stop;
             }
-        }
+        };
         let Some(frame) = newest else { return CallbackProgression::Continue };
         let h = *frame.user_header();
         if sequence.as_ref().map(|s| s.id) != Some(h.sequence_id) {

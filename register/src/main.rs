@@ -41,22 +41,13 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         }
         let _ = wake.try_wait(|_| {});
         // Work on the newest volume only; count what it overtook.
-        let mut newest = None;
-        loop {
-            match volumes.receive() {
-                Ok(Some(s)) => {
-                    if newest.is_some() {
-                        skipped += 1;
-                    }
-                    newest = Some(s);
-                }
-                Ok(None) => break,
-                Err(e) => {
-                    failure = Some(format!("receiving volumes: {e:?}"));
-                    return CallbackProgression::Stop;
-                }
+        let newest = match iox::newest(|| volumes.receive(), &mut skipped) {
+            Ok(n) => n,
+            Err(e) => {
+                failure = Some(format!("receiving volumes: {e:?}").into());
+                return CallbackProgression::Stop;
             }
-        }
+        };
         let Some(sample) = newest else { return CallbackProgression::Continue };
         let h = *sample.user_header();
         let t_start = now_ns();

@@ -12,7 +12,7 @@ use std::time::Duration;
 use iceoryx2::prelude::*;
 use wire::clock::now_ns;
 use wire::run::{RunContext, main_with};
-use wire::{MotionEstimate, Pose, RobotCommand, iox, services};
+use wire::{Pose, RobotCommand, iox, services};
 
 fn main() {
     main_with("robot", run)
@@ -82,22 +82,13 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         if id.has_event_from(&on_motion) {
             let _ = wake.try_wait(|_| {});
             // Act on the newest estimate; older ones are stale.
-            let mut newest: Option<MotionEstimate> = None;
-            loop {
-                match motion.receive() {
-                    Ok(Some(s)) => {
-                        if newest.is_some() {
-                            skipped += 1;
-                        }
-                        newest = Some(*s.payload());
-                    }
-                    Ok(None) => break,
-                    Err(e) => {
-                        failure = Some(format!("receiving estimates: {e:?}"));
-                        return CallbackProgression::Stop;
-                    }
+            let newest = match iox::newest(|| motion.receive(), &mut skipped) {
+                Ok(n) => n.map(|s| *s.payload()),
+                Err(e) => {
+                    failure = Some(format!("receiving estimates: {e:?}"));
+                    return CallbackProgression::Stop;
                 }
-            }
+            };
             if let Some(e) = newest {
                 let decision = law.decide(&e);
                 let mut target = last_target;

@@ -104,6 +104,20 @@ impl Transport {
     }
 }
 
+/// Drains a subscriber through `receive`, keeping only the newest sample
+/// (consumers act on the latest frame, never on a backlog) and counting the
+/// ones it overtook.
+pub fn newest<S, E>(mut receive: impl FnMut() -> Result<Option<S>, E>, overtaken: &mut u64) -> Result<Option<S>, E> {
+    let mut newest = None;
+    while let Some(s) = receive()? {
+        if newest.is_some() {
+            *overtaken += 1;
+        }
+        newest = Some(s);
+    }
+    Ok(newest)
+}
+
 fn service_name(name: &'static str) -> Result<ServiceName, IoxError> {
     ServiceName::new(name).map_err(|e| IoxError::Service { service: name, detail: format!("{e:?}") })
 }
