@@ -51,8 +51,11 @@ impl Scanner {
         let sequence = sequence::plane_wave(&geometry, &cfg.sequence);
         let phantom = Phantom::generate(&cfg.phantom, &geometry, &cfg.motion, cfg.sequence.depth_mm, cfg.run.seed);
         let stage = StageMotion::from_config(&cfg.motion)?;
-        let synth = Synthesiser::plan(&sequence, &cfg.scanner, &cfg.phantom, cfg.run.seed);
+        let mut synth = Synthesiser::plan(&sequence, &cfg.scanner, &cfg.phantom, cfg.run.seed);
         let probe_start = WorldMm(cfg.robot.start_position_mm);
+        // The receive gain is set at the start: probe at its start pose,
+        // stage at rest (where the first frame is acquired).
+        synth.calibrate(&phantom, ProbeMm::ZERO);
         Ok(Scanner { sequence, phantom, stage, synth, probe_start })
     }
 

@@ -101,7 +101,9 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     let frames = cfg.frames();
     let period_ns = 1e9 / cfg.sequence.volume_rate_hz;
     let transfer_ns = (cfg.scanner.transfer_ms * 1e6) as u64;
-    let t0 = now_ns() + 100_000_000;
+    // A short lead-in: the beamformer plans its first volume from the
+    // descriptor meanwhile.
+    let t0 = now_ns() + 300_000_000;
     ctx.log(format!("{frames} frames at {} Hz, {:.1} MB each", cfg.sequence.volume_rate_hz, frame_len as f64 * 2e-6));
 
     let (mut acquired, mut skipped, mut late) = (0u64, 0u64, 0u64);

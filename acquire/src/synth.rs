@@ -66,7 +66,6 @@ pub struct Synthesiser {
     echoes: Echoes,
     noise: Vec<i16>,
     noise_offsets: Vec<usize>,
-    noise_db: f64,
     peak_fraction: f64,
     gain: Option<f32>,
     seed: u64,
@@ -93,6 +92,15 @@ impl Synthesiser {
         let samples_per_mm = fs / c_mm_s;
         // Deepest scatterer whose pulse still fits in the record.
         let depth_limit_mm = 0.5 * (seq.n_samples as f64 - TAPS as f64) / samples_per_mm;
+        // White Gaussian noise, drawn once; each frame reads it from random places.
+        let rms = scanner.peak_fraction_of_full_scale * i16::MAX as f64 * 10f64.powf(scanner.channel_noise_db / 20.0);
+        let mut rng = SmallRng::seed_from_u64(seed ^ 0x5eed_0f_4015e);
+        let noise = (0..NOISE_LEN)
+            .map(|_| {
+                let g: f64 = StandardNormal.sample(&mut rng);
+                (g * rms).round().clamp(i16::MIN as f64, i16::MAX as f64) as i16
+            })
+            .collect();
         Synthesiser {
             elements_mm: seq.probe.element_positions_mm.clone(),
             n_samples: seq.n_samples as usize,
@@ -105,9 +113,8 @@ impl Synthesiser {
             attenuation_np_mm: phantom.attenuation_db_mhz_cm * fc * 1e-6 / 10.0 / 20.0 * std::f64::consts::LN_10,
             accumulator: vec![0.0; n],
             echoes: Echoes::default(),
-            noise: Vec::new(),
+            noise,
             noise_offsets: Vec::new(),
-            noise_db: scanner.channel_noise_db,
             peak_fraction: scanner.peak_fraction_of_full_scale,
             gain: None,
             seed,
@@ -125,9 +132,9 @@ impl Synthesiser {
         edge(x, hx, 2.0 * hx) * edge(y, hy, 2.0 * hy)
     }
 
-    /// Synthesises one frame into `rf` with the phantom shifted by `offset`
-    /// (phantom frame to probe frame). The first frame sets the receive gain.
-    pub fn synthesise(&mut self, phantom: &Phantom, offset: ProbeMm, frame: u64, rf: &mut [i16]) {
+    /// The echoes of every scatterer the plane wave reaches, summed per
+    /// channel into the accumulator.
+    fn echo_sum(&mut self, phantom: &Phantom, offset: ProbeMm) {
         self.accumulator.fill(0.0);
         let ns = self.n_samples;
         let [ox, oy, oz] = offset.0;
@@ -160,20 +167,23 @@ impl Synthesiser {
             .par_chunks(rows_per_task)
             .zip(self.accumulator.par_chunks_mut(rows_per_task * ns))
             .for_each(|(elements, acc)| add_echoes(elements, echoes, pulse, spm, ns, acc));
-        let gain = *self.gain.get_or_insert_with(|| {
-            let peak = self.accumulator.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-30);
-            (self.peak_fraction * i16::MAX as f64 / peak as f64) as f32
-        });
-        if self.noise.is_empty() {
-            let rms = self.peak_fraction * i16::MAX as f64 * 10f64.powf(self.noise_db / 20.0);
-            let mut rng = SmallRng::seed_from_u64(self.seed ^ 0x5eed_0f_4015e);
-            self.noise = (0..NOISE_LEN)
-                .map(|_| {
-                    let g: f64 = StandardNormal.sample(&mut rng);
-                    (g * rms).round().clamp(i16::MIN as f64, i16::MAX as f64) as i16
-                })
-                .collect();
-        }
+    }
+
+    /// Sets the receive gain from the echoes at `offset` (the start: the
+    /// strongest echo goes to the configured share of full scale) and touches
+    /// every buffer, so that the first real frame costs what any frame costs.
+    /// Without it, the first frame synthesised sets the gain.
+    pub fn calibrate(&mut self, phantom: &Phantom, offset: ProbeMm) {
+        self.echo_sum(phantom, offset);
+        self.gain = Some(peak_gain(&self.accumulator, self.peak_fraction));
+    }
+
+    /// Synthesises one frame into `rf` with the phantom shifted by `offset`
+    /// (phantom frame to probe frame).
+    pub fn synthesise(&mut self, phantom: &Phantom, offset: ProbeMm, frame: u64, rf: &mut [i16]) {
+        self.echo_sum(phantom, offset);
+        let ns = self.n_samples;
+        let gain = *self.gain.get_or_insert_with(|| peak_gain(&self.accumulator, self.peak_fraction));
         // Each channel reads the noise table from a random place each frame,
         // so noise is independent between channels and frames.
         let mut rng = SmallRng::seed_from_u64(self.seed.wrapping_mul(0x2545_f491_4f6c_dd1d) ^ frame);
@@ -197,6 +207,12 @@ impl Synthesiser {
     pub fn samples_per_mm(&self) -> f64 {
         self.samples_per_mm
     }
+}
+
+/// The gain that puts the strongest echo at `peak_fraction` of i16 full scale.
+fn peak_gain(acc: &[f32], peak_fraction: f64) -> f32 {
+    let peak = acc.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-30);
+    (peak_fraction * i16::MAX as f64 / peak as f64) as f32
 }
 
 /// Adds every echo to every channel row. Element outer, scatterer inner:

@@ -39,11 +39,33 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     ctx.log(format!("kernel {}, {} threads", kernel.name(), cfg.threads));
 
     let mut sequence: Option<SequenceDescriptor> = None;
-    // The tracking plan, its scratch, its publisher, made once the landmark is found.
+    // The locating plan, made as soon as the descriptor is known (before the
+    // first frame, so that its cost does not land on the scanner's first
+    // frames); the tracking plan, its scratch and its publisher, made once
+    // the landmark is found.
+    let mut locating: Option<DasPlan> = None;
     let mut tracking = None;
     let (mut volumes, mut skipped) = (0u64, 0u64);
     let mut failure: Option<Box<dyn std::error::Error + Send + Sync>> = None;
     let result = waitset.wait_and_process(|id| {
+        if sequence.is_none() {
+            while let Ok(Some(s)) = sequences.receive() {
+                match SequenceDescriptor::from_bytes(s.payload()) {
+                    Ok(d) => sequence = Some(d),
+                    Err(e) => ctx.log(format!("unreadable sequence descriptor: {e}")),
+                }
+            }
+            if let Some(seq) = &sequence {
+                let view = grids::locate_view(seq, params.event, &ctx.config.beamform, ctx.config.sequence.depth_mm);
+                match DasPlan::new(seq, view, &params) {
+                    Ok(p) => locating = Some(p),
+                    Err(e) => {
+                        failure = Some(e.into());
+                        return CallbackProgression::Stop;
+                    }
+                }
+            }
+        }
         if !id.has_event_from(&on_rf) {
             return CallbackProgression::Continue;
         }
@@ -70,10 +92,11 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
                 return CallbackProgression::Continue;
             }
             tracking = None;
+            locating = None;
         }
         let seq = sequence.as_ref().expect("checked above");
         if tracking.is_none() {
-            match plan_tracking(&ctx, seq, &params, frame.payload()) {
+            match plan_tracking(&ctx, seq, &params, locating.take(), frame.payload()) {
                 Ok((plan, grid)) => {
                     let publisher = match volume_service
                         .publisher_builder()
@@ -146,12 +169,16 @@ fn plan_tracking(
     ctx: &RunContext,
     seq: &SequenceDescriptor,
     params: &DasParams,
+    locating: Option<DasPlan>,
     rf: &[i16],
 ) -> Result<(DasPlan, Grid), Box<dyn std::error::Error + Send + Sync>> {
     let b = &ctx.config.beamform;
     let t0 = now_ns();
-    let view = grids::locate_view(seq, params.event, b, ctx.config.sequence.depth_mm);
-    let plan = DasPlan::new(seq, view, params)?;
+    let plan = match locating {
+        Some(p) => p,
+        None => DasPlan::new(seq, grids::locate_view(seq, params.event, b, ctx.config.sequence.depth_mm), params)?,
+    };
+    let view = *plan.grid();
     let mut scratch = plan.scratch();
     let mut volume = vec![0f32; view.len()];
     plan.beamform(rf, &mut scratch, &mut volume)?;
