@@ -5,8 +5,10 @@
 //! acquisition time (the arm's telemetry, extrapolated over the few
 //! milliseconds the synthesis runs ahead) straight into a loaned
 //! shared-memory sample, and published `scanner.transfer_ms` after its
-//! acquisition, as a real scanner's link would deliver it. A deadline the
-//! simulation cannot meet is counted, never silently stretched.
+//! acquisition, as a real scanner's link would deliver it. A frame the
+//! simulation delivers late keeps its acquisition time and is counted late;
+//! one it could not deliver within the scanner's buffer (`buffer_frames`
+//! intervals) is lost and counted as a skipped deadline.
 
 use acquire::Scanner;
 use iceoryx2::port::update_connections::UpdateConnections;
@@ -101,6 +103,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     let frames = cfg.frames();
     let period_ns = 1e9 / cfg.sequence.volume_rate_hz;
     let transfer_ns = (cfg.scanner.transfer_ms * 1e6) as u64;
+    let buffer_ns = (cfg.scanner.buffer_frames as f64 * period_ns) as u64;
     // A short lead-in: the beamformer plans its first volume from the
     // descriptor meanwhile.
     let t0 = now_ns() + 300_000_000;
@@ -121,8 +124,8 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
             stopped = true;
             break;
         }
-        if now_ns() > t_publish + period_ns as u64 {
-            // A whole frame interval behind: this deadline is lost.
+        if now_ns() > t_publish + buffer_ns {
+            // The scanner's buffer would have overflowed: this frame is lost.
             skipped += 1;
             continue;
         }

@@ -25,10 +25,10 @@ fn tracking_holds_the_target_and_without_it_the_target_is_lost() {
     assert_eq!(off.code, 0, "run without tracking failed:\n{}", off.stderr);
 
     let (r_on, r_off) = (on.report(), off.report());
-    for r in [&r_on, &r_off] {
+    for (name, r) in [("tracking", &r_on), ("no tracking", &r_off)] {
         assert_eq!(r["outcome"], "completed");
-        assert_eq!(num(&r["frames_acquired"]), 8.0 * 85.0, "every planned frame is acquired");
-        assert_eq!(num(&r["frames_dropped"]), 0.0);
+        assert_eq!(num(&r["frames_acquired"]), 8.0 * 85.0, "{name}: every planned frame is acquired: {}", r["acquire"]);
+        assert_eq!(num(&r["frames_dropped"]), 0.0, "{name}: {}", r["acquire"]);
         assert!((num(&r["volume_rate_hz"]) - 85.0).abs() < 0.5);
         assert!(num(&r["frames_processed"]) > 40.0, "processing keeps up at least now and then: {}", r["frames_processed"]);
     }

@@ -140,11 +140,17 @@ pub struct Scanner {
     /// memory (the scanner's link), ms: each frame is published this long
     /// after its acquisition time. Default 1.
     pub transfer_ms: f64,
+    /// Frames the scanner's buffer holds: a frame is lost (a skipped
+    /// deadline) only when it could not be delivered within this many frame
+    /// intervals of its time, as a real scanner drops frames only when its
+    /// ring buffer overflows. Later than half an interval counts as late.
+    /// Default 8.
+    pub buffer_frames: u32,
 }
 
 impl Default for Scanner {
     fn default() -> Self {
-        Scanner { channel_noise_db: -30.0, peak_fraction_of_full_scale: 0.25, transfer_ms: 1.0 }
+        Scanner { channel_noise_db: -30.0, peak_fraction_of_full_scale: 0.25, transfer_ms: 1.0, buffer_frames: 8 }
     }
 }
 
@@ -564,6 +570,7 @@ impl Pipeline {
         c.range("scanner.channel_noise_db", sc.channel_noise_db, -120.0, 20.0, false, "a level in dB");
         c.range("scanner.peak_fraction_of_full_scale", sc.peak_fraction_of_full_scale, 0.0, 1.0, true, "a share");
         c.range("scanner.transfer_ms", sc.transfer_ms, 0.0, 100.0, false, "milliseconds");
+        c.range("scanner.buffer_frames", sc.buffer_frames as f64, 1.0, 1000.0, false, "a count of frames");
 
         let ph = &self.phantom;
         c.range("phantom.landmark_diameter_mm", ph.landmark_diameter_mm, 0.05, 10.0, false, "a diameter in mm");
