@@ -10,7 +10,7 @@ use wire::config::Motion;
 
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum MotionError {
-    #[error("unknown profile {0:?}: use \"constant\", \"steps\" or \"none\"")]
+    #[error("unknown profile {0:?}: use \"constant\", \"steps\", \"sine\" or \"none\"")]
     UnknownProfile(String),
     #[error("direction {0} is not a known name or a non-zero vector")]
     BadDirection(String),
@@ -63,11 +63,31 @@ impl Leg {
     }
 }
 
-/// The stage's motion: legs along one direction from the start position.
+/// Breathing-like motion: `amplitude (1 - cos(w t))` from rest, so it starts
+/// with zero velocity, swings over twice the amplitude and peaks at
+/// `amplitude w` (10 mm over 4 s: 15.7 mm/s).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sine {
+    pub start_s: f64,
+    pub amplitude_mm: f64,
+    pub period_s: f64,
+    /// Whole periods; 0: until the run ends.
+    pub cycles: u32,
+}
+
+impl Sine {
+    fn end_s(&self) -> f64 {
+        if self.cycles == 0 { f64::INFINITY } else { self.start_s + self.cycles as f64 * self.period_s }
+    }
+}
+
+/// The stage's motion: legs (or a sine) along one direction from the start
+/// position.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StageMotion {
     pub direction: [f64; 3],
     pub legs: Vec<Leg>,
+    pub sine: Option<Sine>,
 }
 
 impl StageMotion {
@@ -77,6 +97,15 @@ impl StageMotion {
             if !(value.is_finite() && value > 0.0) {
                 return Err(MotionError::NotPositive { what, value });
             }
+        }
+        if m.profile == "sine" {
+            for (what, value) in [("motion.amplitude_mm", m.amplitude_mm), ("motion.period_s", m.period_s)] {
+                if !(value.is_finite() && value > 0.0) {
+                    return Err(MotionError::NotPositive { what, value });
+                }
+            }
+            let sine = Sine { start_s: m.start_delay_s, amplitude_mm: m.amplitude_mm, period_s: m.period_s, cycles: m.cycles };
+            return Ok(StageMotion { direction, legs: Vec::new(), sine: Some(sine) });
         }
         let speeds: Vec<f64> = match m.profile.as_str() {
             "none" => Vec::new(),
@@ -99,11 +128,17 @@ impl StageMotion {
                 legs.push(leg);
             }
         }
-        Ok(StageMotion { direction, legs })
+        Ok(StageMotion { direction, legs, sine: None })
     }
 
     /// Signed travel along the direction and its rate at `t_s`.
     fn travel(&self, t_s: f64) -> (f64, f64) {
+        if let Some(w) = &self.sine {
+            let tau = (t_s.min(w.end_s()) - w.start_s).max(0.0);
+            let omega = 2.0 * std::f64::consts::PI / w.period_s;
+            let moving = t_s > w.start_s && t_s < w.end_s();
+            return (w.amplitude_mm * (1.0 - (omega * tau).cos()), if moving { w.amplitude_mm * omega * (omega * tau).sin() } else { 0.0 });
+        }
         let mut s = 0.0;
         for leg in &self.legs {
             if t_s < leg.start_s {
@@ -131,11 +166,17 @@ impl StageMotion {
 
     /// Whether the stage is between the start and the end of a leg.
     pub fn is_moving(&self, t_s: f64) -> bool {
+        if let Some(w) = &self.sine {
+            return t_s > w.start_s && t_s < w.end_s();
+        }
         self.legs.iter().any(|l| t_s > l.start_s && t_s < l.start_s + l.duration_s())
     }
 
     /// When the last leg ends (the start delay if there is none).
     pub fn end_s(&self) -> f64 {
+        if let Some(w) = &self.sine {
+            return w.end_s();
+        }
         self.legs.last().map_or(0.0, |l| l.start_s + l.duration_s())
     }
 }
@@ -190,6 +231,19 @@ mod tests {
         assert!((s.legs[0].duration_s() - 2.0 * (1.0f64 / 3.0).sqrt()).abs() < 1e-9);
         let p = s.displacement(1.0 + s.legs[0].duration_s());
         assert!((p.0[1] - 0.6).abs() < 1e-9 && (p.0[2] - 0.8).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_sine_starts_at_rest_and_peaks_at_amplitude_omega() {
+        let m = Motion { profile: "sine".into(), amplitude_mm: 10.0, period_s: 4.0, cycles: 2, ..Motion::default() };
+        let s = StageMotion::from_config(&m).unwrap();
+        assert_eq!(s.displacement(1.0).norm(), 0.0);
+        assert!(s.velocity(1.0 + 1e-6).norm() < 1e-3);
+        // A quarter period in: at the amplitude, at full speed.
+        assert!((s.displacement(2.0).0[0] - 10.0).abs() < 1e-9);
+        assert!((s.velocity(2.0).0[0] - 10.0 * std::f64::consts::PI / 2.0).abs() < 1e-9);
+        assert!((s.displacement(3.0).0[0] - 20.0).abs() < 1e-9);
+        assert!(s.is_moving(8.9) && !s.is_moving(9.1) && s.displacement(9.5).norm() < 1e-9);
     }
 
     #[test]

@@ -45,7 +45,7 @@ impl Phantom {
         // each axis the motion uses (the probe may follow or stay behind).
         let aperture = crate::probe::aperture_mm(probe);
         let dir = motion.direction.unit().unwrap_or([0.0; 3]);
-        let travel = motion.range_mm.max(0.0);
+        let travel = if motion.profile == "sine" { 2.0 * motion.amplitude_mm } else { motion.range_mm }.max(0.0);
         let half = [
             0.5 * aperture[0] + MARGIN_MM + travel * dir[0].abs(),
             0.5 * aperture[1] + MARGIN_MM + travel * dir[1].abs(),

@@ -16,6 +16,7 @@
 use wire::config::{Safety, Tracking};
 use wire::{MotionEstimate, MotionStatus, Pose, WorldMm};
 
+use crate::predict::{Predictor, PredictorKind, PredictorParams};
 use crate::protocol::SafeSpace;
 
 /// The safe workspace: a box of half-extents `half_mm` (x lateral, y
@@ -115,7 +116,8 @@ impl DecisionCounts {
     }
 }
 
-/// The law, with the one piece of memory it needs: the last target sent.
+/// The law, with the memory it needs: the last target sent and the
+/// predictor's state.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ControlLaw {
     enabled: bool,
@@ -125,6 +127,10 @@ pub struct ControlLaw {
     workspace: SafeWorkspace,
     last_sent: Option<WorldMm>,
     counts: DecisionCounts,
+    predictor: Predictor,
+    /// The arm's acceleration limit: how long it takes to catch up with a
+    /// moving target sets how far ahead to aim.
+    arm_accel_mm_s2: f64,
 }
 
 impl ControlLaw {
@@ -139,7 +145,76 @@ impl ControlLaw {
             workspace,
             last_sent: None,
             counts: DecisionCounts::default(),
+            predictor: Predictor::new(PredictorParams { kind: PredictorKind::None, ..PredictorParams::default() }),
+            arm_accel_mm_s2: 250.0,
         }
+    }
+
+    /// The law with a predictor: [`ControlLaw::decide_at`] then aims where
+    /// the target will be when the command takes effect.
+    pub fn with_predictor(mut self, predictor: Predictor, arm_accel_mm_s2: f64) -> ControlLaw {
+        self.predictor = predictor;
+        self.arm_accel_mm_s2 = arm_accel_mm_s2;
+        self
+    }
+
+    pub fn predictor(&self) -> &Predictor {
+        &self.predictor
+    }
+
+    /// Decides on one estimate at time `now_ns`, through the predictor: the
+    /// estimate is a measurement of the target's world position at its
+    /// frame's acquisition time; the target sent is the prediction for the
+    /// moment the arm gets there (now, plus the time a trajectory limited to
+    /// the arm's acceleration takes to match the target's speed). Holds and
+    /// refusals as [`ControlLaw::decide`]; a jump is judged against the
+    /// prediction for the frame's own time.
+    pub fn decide_at(&mut self, estimate: &MotionEstimate, now_ns: u64) -> Decision {
+        let decision = match self.screen(estimate) {
+            Err(d) => d,
+            Ok(measured) => {
+                let expected = self.predictor.predict(estimate.t_acq_ns).or(self.last_sent).unwrap_or(estimate.probe_pose.position);
+                let jump_mm = (measured - expected).norm();
+                if self.predictor.is_started() && jump_mm > self.max_jump_mm {
+                    Decision::Hold(HoldReason::Jump { jump_mm })
+                } else {
+                    self.predictor.update(measured, estimate.t_acq_ns);
+                    let speed = self.predictor.velocity().norm();
+                    let catch_up_ns = (1e9 * (speed / (2.0 * self.arm_accel_mm_s2) + 1e-3)) as u64;
+                    let target = self.predictor.predict(now_ns + catch_up_ns).unwrap_or(measured);
+                    if !target.is_finite() {
+                        Decision::Hold(HoldReason::NonFinite)
+                    } else if !self.workspace.contains(target) {
+                        Decision::Refuse(RefuseReason::OutsideWorkspace { target })
+                    } else {
+                        Decision::Send(Pose { position: target, rotation_deg: estimate.probe_pose.rotation_deg })
+                    }
+                }
+            }
+        };
+        self.count(decision);
+        decision
+    }
+
+    /// The checks every estimate passes before it is a measurement: the
+    /// target's world position it implies, or the decision that ends it.
+    fn screen(&self, e: &MotionEstimate) -> Result<WorldMm, Decision> {
+        if !self.enabled {
+            return Err(Decision::Hold(HoldReason::TrackingDisabled));
+        }
+        let pose = e.probe_pose;
+        let finite = pose.position.is_finite() && pose.rotation_deg.iter().all(|v| v.is_finite()) && e.displacement.is_finite() && e.confidence.is_finite();
+        if !finite {
+            return Err(Decision::Hold(HoldReason::NonFinite));
+        }
+        if MotionStatus::from_code(e.status) != Some(MotionStatus::Tracked) {
+            return Err(Decision::Hold(HoldReason::NotTracked { status: e.status }));
+        }
+        if e.confidence < self.min_confidence {
+            return Err(Decision::Hold(HoldReason::LowConfidence { confidence: e.confidence }));
+        }
+        // The pose the image was taken from, not the pose now.
+        Ok(pose.position + pose.displacement_to_world(e.displacement) * self.gain)
     }
 
     pub fn workspace(&self) -> SafeWorkspace {
@@ -166,6 +241,11 @@ impl ControlLaw {
     /// (refused), jump too large (held), else send.
     pub fn decide(&mut self, estimate: &MotionEstimate) -> Decision {
         let decision = self.rule(estimate);
+        self.count(decision);
+        decision
+    }
+
+    fn count(&mut self, decision: Decision) {
         let c = &mut self.counts;
         match decision {
             Decision::Send(pose) => {
@@ -179,7 +259,6 @@ impl ControlLaw {
             Decision::Hold(HoldReason::Jump { .. }) => c.held_jump += 1,
             Decision::Refuse(_) => c.refused += 1,
         }
-        decision
     }
 
     fn rule(&self, e: &MotionEstimate) -> Decision {
@@ -251,6 +330,47 @@ mod tests {
             status: MotionStatus::Tracked as u32,
             ..Default::default()
         }
+    }
+
+    #[test]
+    fn with_a_predictor_the_target_leads_a_moving_landmark() {
+        use crate::predict::{Predictor, PredictorKind, PredictorParams};
+        // The landmark moves at 5 mm/s along x; each estimate is 30 ms old
+        // when it is decided on, taken with the probe still at x = 0.
+        let mut with = law().with_predictor(Predictor::new(PredictorParams { kind: PredictorKind::Kalman, ..PredictorParams::default() }), 250.0);
+        let mut without = law();
+        let (mut last_with, mut last_without) = (0.0, 0.0);
+        for k in 0..60u64 {
+            let t_acq_ns = k * 23_529_412;
+            let mut e = estimate([0.0, 0.0, 100.0], [5.0 * t_acq_ns as f64 * 1e-9, 0.0, 0.0], 0.9);
+            e.t_acq_ns = t_acq_ns;
+            let now = t_acq_ns + 30_000_000;
+            if let Decision::Send(p) = with.decide_at(&e, now) {
+                last_with = p.position.0[0] - 5.0 * now as f64 * 1e-9;
+            }
+            if let Decision::Send(p) = without.decide(&e) {
+                last_without = p.position.0[0] - 5.0 * now as f64 * 1e-9;
+            }
+        }
+        // Without prediction the target lags by v x 30 ms = 0.15 mm; with it,
+        // it leads by the arm's catch-up, v / 2a + 1 ms: 0.055 mm.
+        assert!((last_without + 0.15).abs() < 1e-6, "{last_without}");
+        assert!((last_with - 0.055).abs() < 0.01, "{last_with}");
+        assert_eq!(with.counts().sent, 60);
+    }
+
+    #[test]
+    fn with_a_predictor_an_impossible_jump_is_held() {
+        use crate::predict::{Predictor, PredictorParams};
+        let mut l = law().with_predictor(Predictor::new(PredictorParams::default()), 250.0);
+        for k in 0..10u64 {
+            let mut e = estimate([0.0, 0.0, 100.0], [0.0; 3], 0.9);
+            e.t_acq_ns = k * 20_000_000;
+            assert!(matches!(l.decide_at(&e, e.t_acq_ns + 10_000_000), Decision::Send(_)));
+        }
+        let mut e = estimate([0.0, 0.0, 100.0], [9.0, 0.0, 0.0], 0.9);
+        e.t_acq_ns = 10 * 20_000_000;
+        assert!(matches!(l.decide_at(&e, e.t_acq_ns + 10_000_000), Decision::Hold(HoldReason::Jump { .. })));
     }
 
     #[test]

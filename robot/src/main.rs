@@ -5,6 +5,7 @@
 
 use robot::control::{ControlLaw, Decision, SafeWorkspace};
 use robot::driver::ArmClient;
+use robot::predict::{Predictor, PredictorKind, PredictorParams};
 use robot::trajectory::MotionLimits;
 use std::io::{BufWriter, Write};
 use std::net::SocketAddr;
@@ -56,7 +57,14 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     if cfg.tracking.enabled {
         arm.start_tracking(watchdog_s)?;
     }
-    let mut law = ControlLaw::new(&cfg.tracking, workspace);
+    let kind = PredictorKind::from_name(&cfg.robot.predictor).ok_or_else(|| format!("robot.predictor = {:?}: use \"kalman\", \"alpha-beta\" or \"none\"", cfg.robot.predictor))?;
+    let predictor = Predictor::new(PredictorParams {
+        kind,
+        accel_noise_mm_s2: cfg.robot.predictor_accel_noise_mm_s2,
+        measurement_noise_mm: cfg.robot.predictor_measurement_noise_mm,
+        ..PredictorParams::default()
+    });
+    let mut law = ControlLaw::new(&cfg.tracking, workspace).with_predictor(predictor, cfg.robot.max_accel_mm_s2);
 
     let node = ctx.transport.node("robot")?;
     let motion = iox::motion_service(&node)?.subscriber_builder().create()?;
@@ -72,7 +80,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     let keep_alive = Duration::from_secs_f64(watchdog_s / 3.0);
     let tick = waitset.attach_interval(keep_alive)?;
     ctx.ready()?;
-    ctx.log(format!("connected to {addr}; workspace centred on {:?}; tracking {}", start.position.0, cfg.tracking.enabled));
+    ctx.log(format!("connected to {addr}; workspace centred on {:?}; tracking {}, predictor {}", start.position.0, cfg.tracking.enabled, cfg.robot.predictor));
 
     let mut last_target: Pose = start;
     let mut last_sent_ns = now_ns();
@@ -90,7 +98,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
                 }
             };
             if let Some(e) = newest {
-                let decision = law.decide(&e);
+                let decision = law.decide_at(&e, now_ns());
                 let mut target = last_target;
                 if let Decision::Send(pose) = decision {
                     if let Err(err) = arm.update_target(pose) {

@@ -58,6 +58,25 @@ fn tracking_holds_the_target_and_without_it_the_target_is_lost() {
 }
 
 #[test]
+fn prediction_beats_the_papers_law_at_5_mm_s() {
+    let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = scratch_dir("predict");
+    let demo = repo().join("pipelines/demo.toml");
+    let mut kalman = SHORT.to_vec();
+    kalman.push("robot.predictor=kalman");
+    let mut none = SHORT.to_vec();
+    none.push("robot.predictor=none");
+    let (a, b) = (start(&demo, &dir.join("kalman"), &kalman), start(&demo, &dir.join("none"), &none));
+    assert_eq!(a.code, 0, "{}", a.stderr);
+    assert_eq!(b.code, 0, "{}", b.stderr);
+    let lateral = |r: &tests::Run| num(&r.report()["residual_mm"]["lateral"]["mean"]);
+    let (with, without) = (lateral(&a), lateral(&b));
+    // The paper's law lags by about v x latency; the predictor removes most of it.
+    assert!(with < 0.7 * without, "lateral residual with prediction {with} mm, without {without} mm");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
 fn a_stage_that_dies_ends_the_run_with_a_clear_error_and_leaves_nothing() {
     let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let dir = scratch_dir("dies");

@@ -221,7 +221,8 @@ impl Direction {
 #[serde(deny_unknown_fields, default)]
 pub struct Motion {
     /// "constant" (round trips at `speed_mm_s`), "steps" (the paper's five
-    /// round trips at 1, 2, 3, 4, 5 mm/s) or "none". Default "constant".
+    /// round trips at 1, 2, 3, 4, 5 mm/s), "sine" (breathing-like, see
+    /// `amplitude_mm`, `period_s`) or "none". Default "constant".
     pub profile: String,
     /// Direction of travel. Default "lateral".
     pub direction: Direction,
@@ -235,6 +236,13 @@ pub struct Motion {
     pub start_delay_s: f64,
     /// Round trips of "constant". Default 1.
     pub round_trips: u32,
+    /// Amplitude of "sine", mm: the stage moves `A (1 - cos(2 pi t / T))`,
+    /// from rest over twice the amplitude. Default 10.
+    pub amplitude_mm: f64,
+    /// Period of "sine", s. Default 4 (breathing).
+    pub period_s: f64,
+    /// Periods of "sine"; 0 runs until the acquisition ends. Default 0.
+    pub cycles: u32,
     /// Speed limit of the stage, mm/s: a profile above it is refused. Default 30.
     pub max_speed_mm_s: f64,
     /// Acceleration limit of the stage, mm/s^2. Default 100.
@@ -251,6 +259,9 @@ impl Default for Motion {
             accel_mm_s2: 3.0,
             start_delay_s: 1.0,
             round_trips: 1,
+            amplitude_mm: 10.0,
+            period_s: 4.0,
+            cycles: 0,
             max_speed_mm_s: 30.0,
             max_accel_mm_s2: 100.0,
         }
@@ -374,6 +385,17 @@ pub struct Robot {
     /// the arm makes a controlled stop. The robot stage re-sends its target
     /// at least every third of it. Default 500.
     pub watchdog_ms: f64,
+    /// Where the arm is sent: "kalman" (a constant-velocity Kalman filter on
+    /// the target's measured world position, extrapolated to when the
+    /// command takes effect), "alpha-beta" (the same with fixed gains), or
+    /// "none" (where the target was when its frame was acquired: the
+    /// paper's law). Default "kalman".
+    pub predictor: String,
+    /// Kalman: RMS acceleration of the target, mm/s^2: breathing-class
+    /// motion (10 mm over 4 s peaks at 25 mm/s^2). Default 20.
+    pub predictor_accel_noise_mm_s2: f64,
+    /// Kalman: RMS error of one measured position, mm. Default 0.05.
+    pub predictor_measurement_noise_mm: f64,
 }
 
 impl Default for Robot {
@@ -387,6 +409,9 @@ impl Default for Robot {
             servo_rate_hz: 1000.0,
             connect_timeout_s: 10.0,
             watchdog_ms: 500.0,
+            predictor: "kalman".into(),
+            predictor_accel_noise_mm_s2: 20.0,
+            predictor_measurement_noise_mm: 0.05,
         }
     }
 }
@@ -584,8 +609,19 @@ impl Pipeline {
         }
 
         let m = &self.motion;
-        if !["constant", "steps", "none"].contains(&m.profile.as_str()) {
-            c.fail("motion.profile", "\"constant\", \"steps\" or \"none\"", format!("{:?}", m.profile));
+        if !["constant", "steps", "sine", "none"].contains(&m.profile.as_str()) {
+            c.fail("motion.profile", "\"constant\", \"steps\", \"sine\" or \"none\"", format!("{:?}", m.profile));
+        }
+        if m.profile == "sine" {
+            c.range("motion.amplitude_mm", m.amplitude_mm, 0.0, 100.0, true, "an amplitude in mm");
+            c.range("motion.period_s", m.period_s, 0.1, 600.0, false, "a period in s");
+            let omega = 2.0 * std::f64::consts::PI / m.period_s;
+            if m.amplitude_mm * omega > m.max_speed_mm_s {
+                c.fail("motion.amplitude_mm", format!("a sine whose peak speed (amplitude x 2 pi / period = {:.1} mm/s) is within motion.max_speed_mm_s = {}", m.amplitude_mm * omega, m.max_speed_mm_s), m.amplitude_mm);
+            }
+            if m.amplitude_mm * omega * omega > m.max_accel_mm_s2 {
+                c.fail("motion.period_s", format!("a sine whose peak acceleration ({:.1} mm/s^2) is within motion.max_accel_mm_s2 = {}", m.amplitude_mm * omega * omega, m.max_accel_mm_s2), m.period_s);
+            }
         }
         if m.direction.unit().is_none() {
             c.fail("motion.direction", "\"lateral\", \"elevational\", \"axial\", \"arbitrary\" or a non-zero vector [x, y, z]", format!("{:?}", m.direction));
@@ -637,6 +673,11 @@ impl Pipeline {
         c.range("robot.servo_rate_hz", rb.servo_rate_hz, 100.0, 10000.0, false, "a rate in Hz");
         c.range("robot.connect_timeout_s", rb.connect_timeout_s, 0.0, 120.0, true, "seconds");
         c.range("robot.watchdog_ms", rb.watchdog_ms, 20.0, 10000.0, false, "milliseconds");
+        if !["kalman", "alpha-beta", "none"].contains(&rb.predictor.as_str()) {
+            c.fail("robot.predictor", "\"kalman\", \"alpha-beta\" or \"none\"", format!("{:?}", rb.predictor));
+        }
+        c.range("robot.predictor_accel_noise_mm_s2", rb.predictor_accel_noise_mm_s2, 0.0, 10000.0, true, "an acceleration in mm/s^2");
+        c.range("robot.predictor_measurement_noise_mm", rb.predictor_measurement_noise_mm, 0.0, 10.0, true, "a distance in mm");
         if !rb.start_position_mm.iter().chain(&rb.start_rotation_deg).all(|v| v.is_finite()) {
             c.fail("robot.start_position_mm", "finite numbers", format!("{:?}", rb.start_position_mm));
         }
