@@ -97,7 +97,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         node.wait(Duration::from_millis(5))?;
     }
     let mut csv = BufWriter::new(std::fs::File::create(ctx.path("acquire-frames.csv"))?);
-    writeln!(csv, "frame,t_acq_ns,t_s,stage_x,stage_y,stage_z,probe_x,probe_y,probe_z,target_x,target_y,target_z,stage_moving,synth_ms,late_ms")?;
+    writeln!(csv, "frame,t_acq_ns,t_s,stage_x,stage_y,stage_z,probe_x,probe_y,probe_z,target_x,target_y,target_z,stage_moving,stage_cruise_mm_s,synth_ms,late_ms")?;
     ctx.ready()?;
 
     let frames = cfg.frames();
@@ -179,8 +179,8 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         let (s, p, g) = (truth.stage_mm.0, pose.position.0, truth.target_probe.0);
         writeln!(
             csv,
-            "{k},{t_acq},{t_s:.6},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{},{:.3},{:.3}",
-            s[0], s[1], s[2], p[0], p[1], p[2], g[0], g[1], g[2], truth.stage_moving, synth as f64 * 1e-6, late_ns as f64 * 1e-6
+            "{k},{t_acq},{t_s:.6},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{},{},{:.3},{:.3}",
+            s[0], s[1], s[2], p[0], p[1], p[2], g[0], g[1], g[2], truth.stage_moving, scanner.stage.cruise_mm_s(t_s).unwrap_or(0.0), synth as f64 * 1e-6, late_ns as f64 * 1e-6
         )?;
     }
     csv.flush()?;

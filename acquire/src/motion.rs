@@ -10,7 +10,7 @@ use wire::config::Motion;
 
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum MotionError {
-    #[error("unknown profile {0:?}: use \"constant\", \"steps\", \"sine\" or \"none\"")]
+    #[error("unknown profile {0:?}: use \"constant\", \"steps\", \"mix\", \"sine\" or \"none\"")]
     UnknownProfile(String),
     #[error("direction {0} is not a known name or a non-zero vector")]
     BadDirection(String),
@@ -117,6 +117,8 @@ impl StageMotion {
             }
             // The paper's protocol: five round trips, one at each speed.
             "steps" => vec![1.0, 2.0, 3.0, 4.0, 5.0],
+            // Round trips whose speed varies between 4 and 2 mm/s.
+            "mix" => (0..m.round_trips.max(1)).map(|k| if k % 2 == 0 { 4.0 } else { 2.0 }).collect(),
             other => return Err(MotionError::UnknownProfile(other.into())),
         };
         let mut legs = Vec::new();
@@ -162,6 +164,12 @@ impl StageMotion {
     /// Stage velocity, world frame, mm/s.
     pub fn velocity(&self, t_s: f64) -> WorldMm {
         WorldMm(self.direction) * self.travel(t_s).1
+    }
+
+    /// The cruise speed of the leg under way at `t_s` (the speed level the
+    /// paper reports residuals by), or `None` at rest. A sine has none.
+    pub fn cruise_mm_s(&self, t_s: f64) -> Option<f64> {
+        self.legs.iter().find(|l| t_s > l.start_s && t_s < l.start_s + l.duration_s()).map(|l| l.cruise_mm_s)
     }
 
     /// Whether the stage is between the start and the end of a leg.
@@ -244,6 +252,15 @@ mod tests {
         assert!((s.velocity(2.0).0[0] - 10.0 * std::f64::consts::PI / 2.0).abs() < 1e-9);
         assert!((s.displacement(3.0).0[0] - 20.0).abs() < 1e-9);
         assert!(s.is_moving(8.9) && !s.is_moving(9.1) && s.displacement(9.5).norm() < 1e-9);
+    }
+
+    #[test]
+    fn mix_alternates_4_and_2_mm_s_and_legs_report_their_speed() {
+        let s = StageMotion::from_config(&Motion { profile: "mix".into(), round_trips: 3, ..Motion::default() }).unwrap();
+        let speeds: Vec<f64> = s.legs.iter().map(|l| l.cruise_mm_s).collect();
+        assert_eq!(speeds, [4.0, 4.0, 2.0, 2.0, 4.0, 4.0]);
+        assert_eq!(s.cruise_mm_s(0.5), None);
+        assert_eq!(s.cruise_mm_s(s.legs[2].start_s + 1.0), Some(2.0));
     }
 
     #[test]

@@ -57,7 +57,7 @@ pub struct PredictorParams {
 
 impl Default for PredictorParams {
     fn default() -> Self {
-        PredictorParams { kind: PredictorKind::Kalman, accel_noise_mm_s2: 20.0, measurement_noise_mm: 0.05, alpha: 0.5, beta: 0.15, restart_after_s: 0.5 }
+        PredictorParams { kind: PredictorKind::Kalman, accel_noise_mm_s2: 5.0, measurement_noise_mm: 0.05, alpha: 0.5, beta: 0.15, restart_after_s: 0.5 }
     }
 }
 
@@ -177,7 +177,11 @@ mod tests {
     /// `noise_mm`), predicting `horizon_s` ahead each time; returns the
     /// worst and RMS prediction error after `settle_s`.
     fn run(kind: PredictorKind, truth: impl Fn(f64) -> f64, dt_s: f64, horizon_s: f64, noise_mm: f64, settle_s: f64) -> (f64, f64) {
-        let mut pr = Predictor::new(PredictorParams { kind, ..PredictorParams::default() });
+        run_with(PredictorParams { kind, ..PredictorParams::default() }, truth, dt_s, horizon_s, noise_mm, settle_s)
+    }
+
+    fn run_with(params: PredictorParams, truth: impl Fn(f64) -> f64, dt_s: f64, horizon_s: f64, noise_mm: f64, settle_s: f64) -> (f64, f64) {
+        let mut pr = Predictor::new(params);
         let mut seed = 0x2545_f491_4f6c_dd1du64;
         let mut noise = || {
             // Sum of uniforms: zero mean, unit variance, bounded.
@@ -235,9 +239,16 @@ mod tests {
         // A constant-velocity predictor errs by at most the acceleration over
         // the horizon plus the filter's lag: half of A w^2 (h + dt)^2, times
         // a margin of 3 for the lag of the velocity estimate.
+        // Tuned for this motion (acceleration noise of the order of its peak
+        // acceleration, 25 mm/s^2, doubled).
         let bound = 3.0 * 0.5 * a * w * w * (h + dt).powi(2);
-        let (kalman, _) = run(PredictorKind::Kalman, sine, dt, h, 0.0, 2.0);
+        let tuned = PredictorParams { kind: PredictorKind::Kalman, accel_noise_mm_s2: 50.0, ..PredictorParams::default() };
+        let (kalman, _) = run_with(tuned, sine, dt, h, 0.0, 2.0);
         assert!(kalman < bound && kalman < 0.25 * none, "kalman {kalman}, bound {bound}, none {none}");
+        // The default tuning filters harder (for the loop's stability) and
+        // lags more, but still beats no prediction.
+        let (default, _) = run(PredictorKind::Kalman, sine, dt, h, 0.0, 2.0);
+        assert!(default < 0.7 * none, "default {default}, none {none}");
     }
 
     #[test]

@@ -8,5 +8,6 @@
 
 pub mod csv;
 pub mod pipeline;
+pub mod plot;
 pub mod report;
 pub mod run;

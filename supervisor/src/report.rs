@@ -83,6 +83,8 @@ pub fn write(run_dir: &Path, cfg: &Pipeline, extra: Value) -> Result<Value, Repo
     let c_probe = [col("probe_x")?, col("probe_y")?, col("probe_z")?];
     let c_target = [col("target_x")?, col("target_y")?, col("target_z")?];
     let c_moving = col("stage_moving")?;
+    // Older recordings have no cruise-speed column.
+    let c_cruise = frames.column("stage_cruise_mm_s", &frames_path).ok();
 
     // Estimates by frame (absent file: the stage never ran; treat as none).
     let est_path = run_dir.join("register-estimates.csv");
@@ -122,6 +124,9 @@ pub fn write(run_dir: &Path, cfg: &Pipeline, extra: Value) -> Result<Value, Repo
     let mut first_target: Option<[f64; 3]> = None;
     let (mut residual, mut residual_norm) = ([Vec::new(), Vec::new(), Vec::new()], Vec::new());
     let mut estimate_error = Vec::new();
+    // Residual (relative target position) per frame, and per cruise speed.
+    let mut over_time: Vec<(f64, [f64; 3])> = Vec::with_capacity(frames.rows.len());
+    let mut by_speed: std::collections::BTreeMap<u64, Vec<[f64; 3]>> = Default::default();
     let (mut in_fov, mut t_first, mut t_last) = (0usize, f64::NAN, f64::NAN);
     for r in &frames.rows {
         let frame = num(r, c_frame) as u64;
@@ -134,6 +139,10 @@ pub fn write(run_dir: &Path, cfg: &Pipeline, extra: Value) -> Result<Value, Repo
         let first = *first_target.get_or_insert(target);
         let rel = [target[0] - first[0], target[1] - first[1], target[2] - first[2]];
         let moving = r[c_moving] == "1";
+        over_time.push((t_s, rel));
+        if let Some(speed) = c_cruise.map(|c| num(r, c)).filter(|s| *s > 0.0 && moving) {
+            by_speed.entry((speed * 1000.0).round() as u64).or_default().push(rel);
+        }
         if moving {
             for a in 0..3 {
                 residual[a].push(rel[a].abs());
@@ -170,6 +179,19 @@ pub fn write(run_dir: &Path, cfg: &Pipeline, extra: Value) -> Result<Value, Repo
         let s = stats(&residual[a]);
         json!({"mean": s["mean"], "sd": s["sd"]})
     };
+    let speeds: Vec<Value> = by_speed
+        .iter()
+        .map(|(&k, rels)| {
+            let axis = |a: usize| {
+                let s = stats(&rels.iter().map(|r| r[a].abs()).collect::<Vec<_>>());
+                json!({"mean": s["mean"], "sd": s["sd"]})
+            };
+            let norm = stats(&rels.iter().map(|r| (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt()).collect::<Vec<_>>());
+            json!({"speed_mm_s": k as f64 / 1000.0, "lateral": axis(0), "elevational": axis(1), "axial": axis(2), "norm": norm})
+        })
+        .collect();
+    let arm = arm_limits(run_dir, cfg);
+    let plot_error = residual_plot(run_dir, &over_time, cfg).err().map(|e| e.to_string());
     let mut report = json!({
         "frames_acquired": n,
         "frames_dropped": skipped,
@@ -188,12 +210,17 @@ pub fn write(run_dir: &Path, cfg: &Pipeline, extra: Value) -> Result<Value, Repo
             "norm": stats(&residual_norm),
             "frames_moving": residual_norm.len(),
         },
+        "residual_by_speed": speeds,
+        "arm": arm,
         "in_fov_fraction": if grid.is_some() && n > 0 { json!(in_fov as f64 / n as f64) } else { Value::Null },
         "estimate_error_mm": percentiles(&estimate_error),
         "commands": {"sent": sent, "held": held, "refused": refused},
         "motion": {"profile": cfg.motion.profile, "direction": cfg.motion.direction, "speed_mm_s": cfg.motion.speed_mm_s, "range_mm": cfg.motion.range_mm},
         "acquire": summary,
     });
+    if let Some(e) = plot_error {
+        report["plot_error"] = json!(e);
+    }
     if let (Some(r), Some(e)) = (report.as_object_mut(), extra.as_object()) {
         for (k, v) in e {
             r.insert(k.clone(), v.clone());
@@ -201,4 +228,59 @@ pub fn write(run_dir: &Path, cfg: &Pipeline, extra: Value) -> Result<Value, Repo
     }
     std::fs::write(run_dir.join("report.json"), serde_json::to_string_pretty(&report).expect("json") + "\n")?;
     Ok(report)
+}
+
+/// The arm's path against its limits, from `robot.csv` (the controller's
+/// telemetry at its servo rate): the fastest speed and the largest
+/// acceleration it reached, and whether both stayed within the configured
+/// limits (a hair of tolerance for the discrete servo).
+fn arm_limits(run_dir: &Path, cfg: &Pipeline) -> Value {
+    let path = run_dir.join("robot.csv");
+    let Ok(t) = Table::read(&path) else { return Value::Null };
+    let (Ok(ct), Ok(vx), Ok(vy), Ok(vz)) = (t.column("t_ns", &path), t.column("vel_x", &path), t.column("vel_y", &path), t.column("vel_z", &path)) else {
+        return Value::Null;
+    };
+    let (mut speed, mut accel) = (0.0f64, 0.0f64);
+    let mut last: Option<(f64, [f64; 3])> = None;
+    for r in &t.rows {
+        let time = num(r, ct) * 1e-9;
+        let v = [num(r, vx), num(r, vy), num(r, vz)];
+        speed = speed.max((v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt());
+        if let Some((t0, v0)) = last {
+            let dt = time - t0;
+            if dt > 1e-6 {
+                let dv = ((v[0] - v0[0]).powi(2) + (v[1] - v0[1]).powi(2) + (v[2] - v0[2]).powi(2)).sqrt();
+                accel = accel.max(dv / dt);
+            }
+        }
+        last = Some((time, v));
+    }
+    let (vmax, amax) = (cfg.robot.max_speed_mm_s, cfg.robot.max_accel_mm_s2);
+    json!({
+        "max_speed_mm_s": speed,
+        "max_accel_mm_s2": accel,
+        "speed_limit_mm_s": vmax,
+        "accel_limit_mm_s2": amax,
+        "within_limits": speed <= vmax * 1.001 && accel <= amax * 1.01,
+        "samples": t.rows.len(),
+    })
+}
+
+/// `residual.png`: the target's position in the probe frame relative to the
+/// first frame, per axis, over the run (the paper's residual-motion figure).
+fn residual_plot(run_dir: &Path, over_time: &[(f64, [f64; 3])], cfg: &Pipeline) -> Result<(), crate::plot::PlotError> {
+    use crate::plot::{COLOURS, Series, line_plot};
+    let axis = |a: usize, name: &str| Series { name: name.into(), points: over_time.iter().map(|(t, r)| (*t, r[a])).collect(), colour: COLOURS[a], markers: false };
+    let title = format!(
+        "Residual motion: {} {} at {} mm/s, tracking {}, predictor {}",
+        cfg.motion.profile,
+        match &cfg.motion.direction {
+            wire::config::Direction::Named(n) => n.clone(),
+            wire::config::Direction::Vector(v) => format!("{v:?}"),
+        },
+        cfg.motion.speed_mm_s,
+        if cfg.tracking.enabled { "on" } else { "off" },
+        cfg.robot.predictor
+    );
+    line_plot(&run_dir.join("residual.png"), &title, "time (s)", "target in the probe frame, from frame 0 (mm)", &[axis(0, "lateral"), axis(1, "elevational"), axis(2, "axial")])
 }

@@ -221,8 +221,9 @@ impl Direction {
 #[serde(deny_unknown_fields, default)]
 pub struct Motion {
     /// "constant" (round trips at `speed_mm_s`), "steps" (the paper's five
-    /// round trips at 1, 2, 3, 4, 5 mm/s), "sine" (breathing-like, see
-    /// `amplitude_mm`, `period_s`) or "none". Default "constant".
+    /// round trips at 1, 2, 3, 4, 5 mm/s), "mix" (`round_trips` round trips
+    /// alternating 4 and 2 mm/s), "sine" (breathing-like, see `amplitude_mm`,
+    /// `period_s`) or "none". Default "constant".
     pub profile: String,
     /// Direction of travel. Default "lateral".
     pub direction: Direction,
@@ -234,7 +235,7 @@ pub struct Motion {
     pub accel_mm_s2: f64,
     /// Rest before the stage starts, s. Default 1.
     pub start_delay_s: f64,
-    /// Round trips of "constant". Default 1.
+    /// Round trips of "constant" and "mix". Default 1.
     pub round_trips: u32,
     /// Amplitude of "sine", mm: the stage moves `A (1 - cos(2 pi t / T))`,
     /// from rest over twice the amplitude. Default 10.
@@ -392,7 +393,9 @@ pub struct Robot {
     /// paper's law). Default "kalman".
     pub predictor: String,
     /// Kalman: RMS acceleration of the target, mm/s^2: breathing-class
-    /// motion (10 mm over 4 s peaks at 25 mm/s^2). Default 20.
+    /// motion (10 mm over 4 s peaks at 25 mm/s^2). Lower filters the
+    /// estimate's noise harder; much higher lets registration noise and bias
+    /// drive the arm into a small oscillation. Default 5.
     pub predictor_accel_noise_mm_s2: f64,
     /// Kalman: RMS error of one measured position, mm. Default 0.05.
     pub predictor_measurement_noise_mm: f64,
@@ -410,7 +413,7 @@ impl Default for Robot {
             connect_timeout_s: 10.0,
             watchdog_ms: 500.0,
             predictor: "kalman".into(),
-            predictor_accel_noise_mm_s2: 20.0,
+            predictor_accel_noise_mm_s2: 5.0,
             predictor_measurement_noise_mm: 0.05,
         }
     }
@@ -609,8 +612,8 @@ impl Pipeline {
         }
 
         let m = &self.motion;
-        if !["constant", "steps", "sine", "none"].contains(&m.profile.as_str()) {
-            c.fail("motion.profile", "\"constant\", \"steps\", \"sine\" or \"none\"", format!("{:?}", m.profile));
+        if !["constant", "steps", "mix", "sine", "none"].contains(&m.profile.as_str()) {
+            c.fail("motion.profile", "\"constant\", \"steps\", \"mix\", \"sine\" or \"none\"", format!("{:?}", m.profile));
         }
         if m.profile == "sine" {
             c.range("motion.amplitude_mm", m.amplitude_mm, 0.0, 100.0, true, "an amplitude in mm");
