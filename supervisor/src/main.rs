@@ -2,9 +2,11 @@
 //!
 //! `supervisor start pipeline.toml [--set section.key=value]... [--out DIR]`
 //! starts every stage, runs the acquisition, stops everything, and writes
-//! the run folder. Exit codes: 0 the run completed; 1 it started but failed
-//! or was interrupted (the run folder says how far it got); 2 nothing was
-//! started (bad pipeline, bad arguments, missing executable).
+//! the run folder. `supervisor sweep sweep.toml [--out DIR]` runs a list of
+//! runs and writes their results table and plots. Exit codes: 0 the run (or
+//! every run) completed; 1 it started but failed or was interrupted (the run
+//! folder says how far it got); 2 nothing was started (bad pipeline, sweep,
+//! arguments, missing executable).
 
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
@@ -34,11 +36,33 @@ enum Cmd {
         #[arg(long, short)]
         quiet: bool,
     },
+    /// Run a list of runs (a sweep file: pipelines/paper-protocol.toml) and
+    /// write their results table (results.md, results.csv) and plots.
+    Sweep {
+        /// The sweep file (TOML).
+        sweep: PathBuf,
+        /// The sweep folder (default: a new folder under sweep.out_dir).
+        #[arg(long, value_name = "DIR")]
+        out: Option<PathBuf>,
+    },
 }
 
 fn main() {
     let cli = Cli::parse();
-    let Cmd::Start { pipeline, set, out, quiet } = cli.command;
+    let (pipeline, set, out, quiet) = match cli.command {
+        Cmd::Start { pipeline, set, out, quiet } => (pipeline, set, out, quiet),
+        Cmd::Sweep { sweep, out } => match supervisor::sweep::sweep(&sweep, out.as_deref(), true) {
+            Ok((folder, done, all)) => {
+                println!("{}", folder.join("results.md").display());
+                eprintln!("supervisor: {done} of {all} runs completed");
+                std::process::exit(if done == all { 0 } else { 1 });
+            }
+            Err(e) => {
+                eprintln!("supervisor: {e}");
+                std::process::exit(2);
+            }
+        },
+    };
     let overrides: Result<Vec<Override>, _> = set.iter().map(|s| Override::parse(s)).collect();
     let overrides = match overrides {
         Ok(o) => o,

@@ -200,6 +200,7 @@ pub fn write(run_dir: &Path, cfg: &Pipeline, extra: Value) -> Result<Value, Repo
         "frames_planned": planned,
         "volume_rate_hz": rate,
         "tracking": cfg.tracking.enabled,
+        "predictor": cfg.robot.predictor,
         "frames_processed": processed,
         "processed_fraction": if n > 0 { processed as f64 / n as f64 } else { 0.0 },
         "loop_latency_ms": percentiles(&latency_ms),

@@ -103,7 +103,7 @@ pub fn find_executable(exec: &str) -> Result<PathBuf, String> {
     Err(searched.join(", "))
 }
 
-fn timestamp() -> String {
+pub fn timestamp() -> String {
     // UTC, from the civil-from-days algorithm (no time zone database needed).
     let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs()) as i64;
     let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));

@@ -92,6 +92,38 @@ fn a_stage_that_dies_ends_the_run_with_a_clear_error_and_leaves_nothing() {
 }
 
 #[test]
+fn a_sweep_runs_its_runs_and_writes_the_table_and_plots() {
+    let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = scratch_dir("sweep");
+    let demo = repo().join("pipelines/demo.toml");
+    let sweep = dir.join("sweep.toml");
+    std::fs::write(
+        &sweep,
+        format!(
+            "[sweep]\nname = \"smoke\"\npipeline = \"{}\"\n\n[[runs]]\nname = \"mix-on\"\nset = [\"motion.profile=mix\", \"motion.round_trips=2\", \"motion.range_mm=3\", \"motion.start_delay_s=0.3\", \"run.duration_s=5\"]\n\n[[runs]]\nname = \"mix-off\"\nset = [\"motion.profile=mix\", \"motion.round_trips=2\", \"motion.range_mm=3\", \"motion.start_delay_s=0.3\", \"run.duration_s=5\", \"tracking.enabled=false\"]\n",
+            demo.display()
+        ),
+    )
+    .unwrap();
+    let out = std::process::Command::new(tests::bin_dir().join("supervisor")).arg("sweep").arg(&sweep).arg("--out").arg(dir.join("out")).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "{stderr}");
+    let md = std::fs::read_to_string(dir.join("out/results.md")).unwrap();
+    // A row per speed level (4 and 2 mm/s) and one for the whole run, per run.
+    for row in ["| mix-on | mix | lateral | true | kalman | 4.000 |", "| mix-on | mix | lateral | true | kalman | 2.000 |", "| mix-on | mix | lateral | true | kalman | all |", "| mix-off | mix | lateral | false |"] {
+        assert!(md.contains(row), "{row:?} missing from:\n{md}");
+    }
+    assert!(md.contains("Residual against speed"), "{md}");
+    let csv = std::fs::read_to_string(dir.join("out/results.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 1 + 2 * 3, "{csv}");
+    for f in ["out/residual-vs-speed.png", "out/mix-on/residual.png", "out/mix-off/report.json"] {
+        let bytes = std::fs::read(dir.join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
+        assert!(bytes.len() > 1000, "{f} is too small");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
 fn bad_input_is_refused_before_anything_starts() {
     let dir = scratch_dir("bad");
     let demo = repo().join("pipelines/demo.toml");

@@ -1,0 +1,285 @@
+//! A list of runs and the table they make: the paper's experiments as one
+//! command (`supervisor sweep <sweep.toml>`).
+//!
+//! The sweep file names a default pipeline and a list of runs, each with
+//! overrides. Every run's pipeline is loaded and validated before the first
+//! one starts; then they run one after another, each into its own folder
+//! under the sweep's folder, and the sweep writes `results.csv`,
+//! `results.md` (each figure beside the paper's) and `residual-vs-speed.png`.
+//! Each run folder keeps its own `report.json` and `residual.png`.
+
+use crate::pipeline::{self, LoadError, Override};
+use crate::plot::{COLOURS, Series, line_plot};
+use crate::run::{self, Outcome, StartOptions};
+use serde::Deserialize;
+use serde_json::Value;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+/// `[sweep]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SweepHeader {
+    /// Name of the sweep, used in its folder name.
+    pub name: String,
+    /// Folder in which the sweep makes its own folder. Default "runs".
+    #[serde(default = "default_out_dir")]
+    pub out_dir: String,
+    /// Pipeline file of every run that names none, relative to the sweep file.
+    pub pipeline: Option<String>,
+}
+
+fn default_out_dir() -> String {
+    "runs".into()
+}
+
+/// One `[[runs]]` entry.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SweepRun {
+    /// Folder name of the run (letters, digits, '-', '_').
+    pub name: String,
+    /// Pipeline file, relative to the sweep file (default: the sweep's).
+    pub pipeline: Option<String>,
+    /// Overrides, as on the command line: `["motion.speed_mm_s=3"]`.
+    #[serde(default)]
+    pub set: Vec<String>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SweepFile {
+    pub sweep: SweepHeader,
+    pub runs: Vec<SweepRun>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum SweepError {
+    #[error("cannot read sweep file {0}: {1}")]
+    Read(PathBuf, std::io::Error),
+    #[error("{0}: {1}")]
+    Parse(PathBuf, String),
+    #[error("{file}: run {run:?}: {why}")]
+    Run { file: PathBuf, run: String, why: String },
+    #[error("{0}: run {1:?}: {2}")]
+    Pipeline(PathBuf, String, LoadError),
+    #[error(transparent)]
+    Start(#[from] run::StartError),
+    #[error("writing the results: {0}")]
+    Write(#[from] std::io::Error),
+}
+
+/// A validated run, ready to start.
+struct Planned {
+    name: String,
+    options: StartOptions,
+}
+
+/// The paper's figures at 5 mm/s with the steps profile, per direction
+/// (two trials each).
+fn paper_at_5(direction: &str) -> Option<&'static str> {
+    match direction {
+        "lateral" => Some("1.12 +- 0.65, 1.10 +- 0.65"),
+        "arbitrary" => Some("1.12 +- 0.67, 1.02 +- 0.58"),
+        "elevational" => Some("0.90 +- 0.59, 0.93 +- 0.56"),
+        _ => None,
+    }
+}
+
+/// Loads a sweep file and validates every run's pipeline.
+fn plan(path: &Path, out: Option<&Path>) -> Result<(SweepFile, PathBuf, Vec<Planned>), SweepError> {
+    let text = std::fs::read_to_string(path).map_err(|e| SweepError::Read(path.into(), e))?;
+    let file: SweepFile = toml::from_str(&text).map_err(|e| SweepError::Parse(path.into(), e.to_string().trim_end().to_string()))?;
+    if file.runs.is_empty() {
+        return Err(SweepError::Parse(path.into(), "no [[runs]]: nothing to do".into()));
+    }
+    let base = path.parent().unwrap_or(Path::new("."));
+    let folder = match out {
+        Some(o) => o.to_path_buf(),
+        None => PathBuf::from(&file.sweep.out_dir).join(format!("{}-{}", file.sweep.name, run::timestamp())),
+    };
+    let mut planned = Vec::new();
+    let mut names = std::collections::HashSet::new();
+    for r in &file.runs {
+        let bad = |why: String| SweepError::Run { file: path.into(), run: r.name.clone(), why };
+        if r.name.is_empty() || !r.name.chars().all(|c| c.is_ascii_alphanumeric() || "-_".contains(c)) {
+            return Err(bad("a run name is letters, digits, '-' and '_'".into()));
+        }
+        if !names.insert(r.name.clone()) {
+            return Err(bad("two runs have this name".into()));
+        }
+        let pipeline = r.pipeline.as_ref().or(file.sweep.pipeline.as_ref()).ok_or_else(|| bad("no pipeline: give runs.pipeline or sweep.pipeline".into()))?;
+        let pipeline = base.join(pipeline);
+        let overrides = r.set.iter().map(|s| Override::parse(s)).collect::<Result<Vec<_>, _>>().map_err(|e| SweepError::Pipeline(path.into(), r.name.clone(), e))?;
+        pipeline::load(&pipeline, &overrides).map_err(|e| SweepError::Pipeline(path.into(), r.name.clone(), e))?;
+        planned.push(Planned { name: r.name.clone(), options: StartOptions { pipeline, overrides, out: Some(folder.join(&r.name)), verbose: false } });
+    }
+    Ok((file, folder, planned))
+}
+
+/// Runs a sweep; returns its folder and how many runs completed.
+pub fn sweep(path: &Path, out: Option<&Path>, verbose: bool) -> Result<(PathBuf, usize, usize), SweepError> {
+    let (file, folder, planned) = plan(path, out)?;
+    if folder.exists() && std::fs::read_dir(&folder).map_or(true, |mut d| d.next().is_some()) {
+        return Err(run::StartError::RunFolderInUse(folder).into());
+    }
+    std::fs::create_dir_all(&folder)?;
+    std::fs::write(folder.join("sweep.toml"), std::fs::read_to_string(path).map_err(|e| SweepError::Read(path.into(), e))?)?;
+    let mut reports = Vec::new();
+    let mut completed = 0;
+    for (i, p) in planned.iter().enumerate() {
+        if verbose {
+            eprintln!("supervisor: sweep {}: run {} of {}: {}", file.sweep.name, i + 1, planned.len(), p.name);
+        }
+        let result = run::start(&p.options)?;
+        if result.outcome == Outcome::Completed {
+            completed += 1;
+        } else if verbose {
+            eprintln!("supervisor: run {} did not complete: {:?}", p.name, result.outcome);
+        }
+        let report = result.report.unwrap_or(Value::Null);
+        reports.push((p.name.clone(), report));
+        // Results so far, so that an interrupted sweep keeps them.
+        write_results(&folder, &file.sweep.name, &reports)?;
+    }
+    Ok((folder, completed, planned.len()))
+}
+
+fn f(v: &Value) -> String {
+    v.as_f64().map_or("-".into(), |x| format!("{x:.3}"))
+}
+
+fn ms(v: &Value) -> String {
+    format!("{} +- {}", f(&v["mean"]), f(&v["sd"]))
+}
+
+/// Least-squares line through (speed, residual): slope, intercept.
+fn fit(points: &[(f64, f64)]) -> Option<(f64, f64)> {
+    let n = points.len() as f64;
+    if points.len() < 2 {
+        return None;
+    }
+    let (sx, sy) = points.iter().fold((0.0, 0.0), |a, p| (a.0 + p.0, a.1 + p.1));
+    let (mx, my) = (sx / n, sy / n);
+    let sxx: f64 = points.iter().map(|p| (p.0 - mx).powi(2)).sum();
+    if sxx <= 0.0 {
+        return None;
+    }
+    let sxy: f64 = points.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
+    let slope = sxy / sxx;
+    Some((slope, my - slope * mx))
+}
+
+fn direction_of(r: &Value) -> String {
+    match &r["motion"]["direction"] {
+        Value::String(s) => s.clone(),
+        other => other.to_string(),
+    }
+}
+
+fn write_results(folder: &Path, name: &str, reports: &[(String, Value)]) -> Result<(), SweepError> {
+    let mut csv = String::from("run,profile,direction,tracking,predictor,speed_mm_s,lateral_mean_mm,lateral_sd_mm,elevational_mean_mm,elevational_sd_mm,axial_mean_mm,axial_sd_mm,norm_mean_mm,norm_sd_mm,in_fov_fraction,latency_p50_ms,processed_fraction,frames_dropped,outcome\n");
+    let mut md = format!("# Sweep {name}\n\nResidual motion: the target's true position in the probe frame minus its position at the first frame, over the frames during which the stage moves; mean +- SD of the absolute value, mm. Per cruise speed of the stage, then over the whole run (speed \"all\").\n\n");
+    md.push_str("| run | profile | direction | tracking | predictor | speed (mm/s) | lateral | elevational | axial | norm | the paper (5 mm/s, steps) | in view | latency p50 (ms) | processed | dropped |\n");
+    md.push_str("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n");
+    let mut fits = String::new();
+    let mut series = Vec::new();
+    for (k, (run, r)) in reports.iter().enumerate() {
+        if r.is_null() {
+            let _ = writeln!(md, "| {run} | | | | | | | | | | | | | | no report |");
+            continue;
+        }
+        let profile = r["motion"]["profile"].as_str().unwrap_or("?").to_string();
+        let direction = direction_of(r);
+        let tracking = r["tracking"].as_bool().unwrap_or(false);
+        let predictor = r["predictor"].as_str().unwrap_or("?").to_string();
+        let mut rows: Vec<(String, &Value)> = r["residual_by_speed"].as_array().map(|a| a.iter().map(|s| (f(&s["speed_mm_s"]), s)).collect()).unwrap_or_default();
+        let whole = &r["residual_mm"];
+        rows.push(("all".into(), whole));
+        let mut points = Vec::new();
+        for (speed, s) in &rows {
+            let paper = if speed == "5.000" && profile == "steps" { paper_at_5(&direction).unwrap_or("") } else { "" };
+            let _ = writeln!(
+                md,
+                "| {run} | {profile} | {direction} | {tracking} | {predictor} | {speed} | {} | {} | {} | {} | {paper} | {} | {} | {} | {} |",
+                ms(&s["lateral"]),
+                ms(&s["elevational"]),
+                ms(&s["axial"]),
+                ms(&s["norm"]),
+                f(&r["in_fov_fraction"]),
+                f(&r["loop_latency_ms"]["p50"]),
+                f(&r["processed_fraction"]),
+                r["frames_dropped"]
+            );
+            let _ = writeln!(
+                csv,
+                "{run},{profile},{direction},{tracking},{predictor},{speed},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+                f(&s["lateral"]["mean"]),
+                f(&s["lateral"]["sd"]),
+                f(&s["elevational"]["mean"]),
+                f(&s["elevational"]["sd"]),
+                f(&s["axial"]["mean"]),
+                f(&s["axial"]["sd"]),
+                f(&s["norm"]["mean"]),
+                f(&s["norm"]["sd"]),
+                f(&r["in_fov_fraction"]),
+                f(&r["loop_latency_ms"]["p50"]),
+                f(&r["processed_fraction"]),
+                r["frames_dropped"],
+                r["outcome"].as_str().unwrap_or("?")
+            );
+            if let (Ok(v), Some(m)) = (speed.parse::<f64>(), s["norm"]["mean"].as_f64()) {
+                points.push((v, m));
+            }
+        }
+        if let Some((slope, intercept)) = fit(&points) {
+            let _ = writeln!(fits, "| {run} | {direction} | {slope:.4} | {intercept:.3} | {:.2} |", 0.224 / slope.abs().max(1e-9));
+        }
+        if !points.is_empty() {
+            series.push(Series { name: run.clone(), points, colour: COLOURS[k % COLOURS.len()], markers: true });
+        }
+    }
+    if !fits.is_empty() {
+        md.push_str("\n## Residual against speed\n\nLeast-squares line of the mean residual (norm) against the stage's cruise speed. The paper's residual grows linearly with speed, about 1.12 mm at 5 mm/s: through the origin, 0.224 mm per mm/s.\n\n| run | direction | slope (mm per mm/s) | intercept (mm) | the paper's slope / this slope |\n| --- | --- | --- | --- | --- |\n");
+        md.push_str(&fits);
+    }
+    md.push_str("\nPlots: `residual-vs-speed.png` here; `<run>/residual.png` for each run's residual over time.\n");
+    std::fs::write(folder.join("results.md"), md)?;
+    std::fs::write(folder.join("results.csv"), csv)?;
+    if !series.is_empty() {
+        series.push(Series { name: "the paper, 0.224 mm per mm/s".into(), points: (0..=10).map(|i| (i as f64 * 0.5, 0.224 * i as f64 * 0.5)).collect(), colour: COLOURS[5], markers: false });
+        line_plot(&folder.join("residual-vs-speed.png"), "Residual motion against stage speed", "stage cruise speed (mm/s)", "mean residual, norm (mm)", &series).map_err(|e| std::io::Error::other(e.to_string()))?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_line_is_fitted_and_bad_sweeps_are_refused_before_running() {
+        let (s, i) = fit(&[(1.0, 0.3), (2.0, 0.5), (3.0, 0.7)]).unwrap();
+        assert!((s - 0.2).abs() < 1e-12 && (i - 0.1).abs() < 1e-12);
+        assert!(fit(&[(1.0, 0.3)]).is_none());
+
+        let dir = std::env::temp_dir().join(format!("tandem-sweep-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("p.toml"), "[run]\nduration_s = 2.0\n").unwrap();
+        let write = |text: &str| {
+            let p = dir.join("s.toml");
+            std::fs::write(&p, text).unwrap();
+            plan(&p, Some(&dir.join("out"))).err().map(|e| e.to_string()).unwrap_or_default()
+        };
+        let e = write("[sweep]\nname = \"x\"\npipeline = \"missing.toml\"\n[[runs]]\nname = \"a\"\n");
+        assert!(e.contains("run \"a\"") && e.contains("cannot read pipeline file"), "{e}");
+        let e = write("[sweep]\nname = \"x\"\npipeline = \"p.toml\"\n[[runs]]\nname = \"a\"\nset = [\"motion.sped=3\"]\n");
+        assert!(e.contains("run \"a\"") && e.contains("sped"), "{e}");
+        let e = write("[sweep]\nname = \"x\"\npipeline = \"p.toml\"\n[[runs]]\nname = \"a\"\n[[runs]]\nname = \"a\"\n");
+        assert!(e.contains("two runs have this name"), "{e}");
+        let e = write("[sweep]\nname = \"x\"\nfolder = \"y\"\n[[runs]]\nname = \"a\"\n");
+        assert!(e.contains("folder"), "{e}");
+        assert_eq!(write("[sweep]\nname = \"x\"\npipeline = \"p.toml\"\n[[runs]]\nname = \"a\"\nset = [\"motion.speed_mm_s=3\"]\n"), "");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
