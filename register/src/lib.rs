@@ -290,6 +290,12 @@ impl TranslationTracker {
         &self.params
     }
 
+    /// When to run the global search from now on (e.g. `Always` for one
+    /// frame whose refinement may have slipped into a wrong basin).
+    pub fn set_global_search(&mut self, global_search: GlobalSearch) {
+        self.params.global_search = global_search;
+    }
+
     /// Estimate the displacement of `moving` relative to the reference.
     ///
     /// `initial_mm`: a warm start (the previous frame's answer, possibly plus

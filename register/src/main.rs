@@ -4,7 +4,11 @@
 //! estimate with its confidence.
 
 use iceoryx2::prelude::*;
-use register::{Params, TranslationTracker};
+use register::{GlobalSearch, Params, TranslationTracker};
+
+/// How far below its recent typical value a confidence may fall before the
+/// estimate is searched for again globally.
+const CONFIDENCE_DROP: f64 = 0.04;
 use std::io::{BufWriter, Write};
 use std::time::Duration;
 use wire::clock::now_ns;
@@ -33,6 +37,8 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
 
     let mut tracker: Option<(TranslationTracker, VolumeHeader)> = None;
     let mut warm: Option<[f64; 3]> = None;
+    let mut typical_confidence: Option<f64> = None;
+    let mut rechecks = 0u64;
     let (mut estimates, mut skipped) = (0u64, 0u64);
     let mut failure: Option<String> = None;
     let result = waitset.wait_and_process(|id| {
@@ -54,13 +60,32 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         let dims = h.grid.dims_usize();
         let (status, d_mm, confidence, iterations, global) = match &mut tracker {
             Some((t, reference)) if reference.grid_epoch == h.grid_epoch && reference.grid == h.grid => {
-                match t.estimate(sample.payload(), warm) {
+                // A confidence well below the recent ones means the
+                // warm-started refinement may have slipped into a wrong
+                // basin nearby (it stays there, since each frame starts from
+                // the last): search globally again and keep the better.
+                let mut first = t.estimate(sample.payload(), warm);
+                if let Ok(e) = &first {
+                    if typical_confidence.is_some_and(|c| e.confidence < c - CONFIDENCE_DROP) {
+                        t.set_global_search(GlobalSearch::Always);
+                        let again = t.estimate(sample.payload(), warm);
+                        t.set_global_search(GlobalSearch::Auto);
+                        rechecks += 1;
+                        if let Ok(g) = again {
+                            if g.confidence > e.confidence {
+                                first = Ok(g);
+                            }
+                        }
+                    }
+                }
+                match first {
                     Ok(e) if e.displacement_mm.iter().all(|v| v.is_finite()) => {
                         // The confidence decides: a refinement stopped by its divergence guard
                         // next to the optimum is still a good answer.
                         let status = if e.confidence >= cfg.min_confidence { MotionStatus::Tracked } else { MotionStatus::LowConfidence };
                         if status == MotionStatus::Tracked {
                             warm = Some(e.displacement_mm);
+                            typical_confidence = Some(typical_confidence.map_or(e.confidence, |c| 0.98 * c + 0.02 * e.confidence));
                         }
                         (status, e.displacement_mm, e.confidence, e.iterations, e.used_global_search)
                     }
@@ -76,6 +101,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
                     ctx.log(format!("reference: frame {} from {} (grid epoch {})", h.frame, h.beamformer.as_str(), h.grid_epoch));
                     tracker = Some((t, h));
                     warm = None;
+                    typical_confidence = None;
                     (MotionStatus::Reference, [0.0; 3], 1.0, 0, false)
                 }
                 Err(err) => {
@@ -124,7 +150,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         CallbackProgression::Continue
     });
     csv.flush()?;
-    ctx.log(format!("{estimates} estimates, {skipped} volumes overtaken"));
+    ctx.log(format!("{estimates} estimates, {skipped} volumes overtaken, {rechecks} global re-checks after a drop in confidence"));
     if let Some(f) = failure {
         return Err(f.into());
     }

@@ -71,7 +71,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     let wake = iox::wakeup(&node, services::MOTION)?.listener_builder().create()?;
     let commands = iox::robot_command_service(&node)?.publisher_builder().create()?;
     let mut csv = BufWriter::new(std::fs::File::create(ctx.path("robot-commands.csv"))?);
-    writeln!(csv, "frame,t_acq_ns,t_estimated_ns,t_command_ns,outcome,reason,target_x,target_y,target_z,confidence")?;
+    writeln!(csv, "frame,t_acq_ns,t_estimated_ns,t_command_ns,t_acked_ns,outcome,reason,target_x,target_y,target_z,confidence")?;
 
     let waitset = WaitSetBuilder::new().create::<ipc::Service>()?;
     let on_motion = waitset.attach_notification(&wake)?;
@@ -99,6 +99,9 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
             };
             if let Some(e) = newest {
                 let decision = law.decide_at(&e, now_ns());
+                // The loop latency ends here, when the command is computed;
+                // the controller's answer comes after its own latency.
+                let t_command_ns = now_ns();
                 let mut target = last_target;
                 if let Decision::Send(pose) = decision {
                     if let Err(err) = arm.update_target(pose) {
@@ -109,7 +112,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
                     last_sent_ns = now_ns();
                     target = pose;
                 }
-                let t_command_ns = now_ns();
+                let t_acked_ns = now_ns();
                 let reason = match decision {
                     Decision::Send(_) => "sent".to_string(),
                     Decision::Hold(r) => format!("{r:?}"),
@@ -118,8 +121,8 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
                 let p = target.position.0;
                 let _ = writeln!(
                     csv,
-                    "{},{},{},{},{},\"{}\",{:.5},{:.5},{:.5},{:.4}",
-                    e.frame, e.t_acq_ns, e.t_estimated_ns, t_command_ns, decision.outcome_code(), reason, p[0], p[1], p[2], e.confidence
+                    "{},{},{},{},{},{},\"{}\",{:.5},{:.5},{:.5},{:.4}",
+                    e.frame, e.t_acq_ns, e.t_estimated_ns, t_command_ns, t_acked_ns, decision.outcome_code(), reason, p[0], p[1], p[2], e.confidence
                 );
                 let _ = commands.send_copy(RobotCommand {
                     frame: e.frame,

@@ -62,6 +62,10 @@ struct Shared {
     controller: Mutex<ArmController>,
     stop: AtomicBool,
     connections: AtomicU64,
+    /// How long a motion command takes to reach the controller, and the
+    /// spread of that time (uniform in `[latency, latency + jitter]`), ns.
+    command_latency_ns: u64,
+    command_jitter_ns: u64,
 }
 
 impl Shared {
@@ -113,6 +117,8 @@ impl SimServer {
                 controller: Mutex::new(controller),
                 stop: AtomicBool::new(false),
                 connections: AtomicU64::new(0),
+                command_latency_ns: (config.command_latency_ms.max(0.0) * 1e6) as u64,
+                command_jitter_ns: (config.command_jitter_ms.max(0.0) * 1e6) as u64,
             }),
         })
     }
@@ -238,10 +244,24 @@ fn serve(stream: TcpStream, shared: &Shared) -> io::Result<()> {
     stream.set_write_timeout(Some(Duration::from_secs(1)))?;
     let mut writer = stream.try_clone()?;
     let mut reader = MessageReader::new(BufReader::new(stream));
+    // Seeded per connection: the jitter is reproducible within a run.
+    let mut jitter_state = 0x9e37_79b9_7f4a_7c15u64 ^ now_ns();
     while !shared.stop.load(Ordering::SeqCst) {
         let reply = match reader.read_message() {
             Ok(Some(text)) => match Request::parse(&text) {
-                Ok(request) => shared.controller().handle(request),
+                Ok(request) => {
+                    // A motion command takes effect after the controller's
+                    // command latency (reads and the stand-in hardware inputs
+                    // are immediate): the reply, as on a real arm, comes then.
+                    if !request.is_read() && !request.is_stand_in() && shared.command_latency_ns + shared.command_jitter_ns > 0 {
+                        jitter_state ^= jitter_state << 13;
+                        jitter_state ^= jitter_state >> 7;
+                        jitter_state ^= jitter_state << 17;
+                        let jitter = if shared.command_jitter_ns > 0 { jitter_state % shared.command_jitter_ns } else { 0 };
+                        sleep_until_ns(now_ns() + shared.command_latency_ns + jitter);
+                    }
+                    shared.controller().handle(request)
+                }
                 Err(e) => Reply::to_bad_request(&text, &e),
             },
             Ok(None) => return Ok(()),

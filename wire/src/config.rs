@@ -399,6 +399,12 @@ pub struct Robot {
     pub predictor_accel_noise_mm_s2: f64,
     /// Kalman: RMS error of one measured position, mm. Default 0.05.
     pub predictor_measurement_noise_mm: f64,
+    /// Simulated controller: time for a motion command to take effect (and
+    /// be answered), ms. Default 2.
+    pub command_latency_ms: f64,
+    /// Simulated controller: extra, uniformly random, on top of the
+    /// latency, ms. Default 1.
+    pub command_jitter_ms: f64,
 }
 
 impl Default for Robot {
@@ -415,6 +421,8 @@ impl Default for Robot {
             predictor: "kalman".into(),
             predictor_accel_noise_mm_s2: 5.0,
             predictor_measurement_noise_mm: 0.05,
+            command_latency_ms: 2.0,
+            command_jitter_ms: 1.0,
         }
     }
 }
@@ -681,6 +689,25 @@ impl Pipeline {
         }
         c.range("robot.predictor_accel_noise_mm_s2", rb.predictor_accel_noise_mm_s2, 0.0, 10000.0, true, "an acceleration in mm/s^2");
         c.range("robot.predictor_measurement_noise_mm", rb.predictor_measurement_noise_mm, 0.0, 10.0, true, "a distance in mm");
+        c.range("robot.command_latency_ms", rb.command_latency_ms, 0.0, 1000.0, false, "milliseconds");
+        c.range("robot.command_jitter_ms", rb.command_jitter_ms, 0.0, 1000.0, false, "milliseconds");
+        // A motion the arm cannot follow is refused before anything moves.
+        let (peak_speed, peak_accel) = match m.profile.as_str() {
+            "constant" => (m.speed_mm_s, m.accel_mm_s2),
+            "steps" => (5.0, m.accel_mm_s2),
+            "mix" => (4.0, m.accel_mm_s2),
+            "sine" => {
+                let w = 2.0 * std::f64::consts::PI / m.period_s;
+                (m.amplitude_mm * w, m.amplitude_mm * w * w)
+            }
+            _ => (0.0, 0.0),
+        };
+        if peak_speed >= rb.max_speed_mm_s {
+            c.fail("robot.max_speed_mm_s", format!("more than the motion's peak speed, {peak_speed:.1} mm/s: the arm could not follow it"), rb.max_speed_mm_s);
+        }
+        if peak_accel >= rb.max_accel_mm_s2 {
+            c.fail("robot.max_accel_mm_s2", format!("more than the motion's peak acceleration, {peak_accel:.1} mm/s^2: the arm could not follow it"), rb.max_accel_mm_s2);
+        }
         if !rb.start_position_mm.iter().chain(&rb.start_rotation_deg).all(|v| v.is_finite()) {
             c.fail("robot.start_position_mm", "finite numbers", format!("{:?}", rb.start_position_mm));
         }
