@@ -21,7 +21,7 @@
 //! the truth for one channel; summed over a thousand channels with spread
 //! fractional delays the ripple averages out.
 
-use crate::analytic::HilbertFir;
+use crate::analytic::AnalyticFir;
 use crate::error::BeamformError;
 use crate::lattice::{LatticePlan, LatticeScratch};
 use rayon::prelude::*;
@@ -101,11 +101,16 @@ pub struct DasParams {
     pub threads: usize,
     /// Which transmit event of the sequence to beamform.
     pub event: usize,
+    /// Length of the envelope in depth (full width at half maximum), mm:
+    /// the analytic signal is band-limited so that a grid sampling depth at
+    /// about this step samples a smooth image (see [`crate::analytic`]). 0
+    /// keeps the full band (the finest axial resolution, for fine grids).
+    pub envelope_fwhm_mm: f64,
 }
 
 impl Default for DasParams {
     fn default() -> Self {
-        DasParams { f_number: [1.0, 1.0], taper_fraction: 0.25, kernel: Kernel::Auto, threads: 0, event: 0 }
+        DasParams { f_number: [1.0, 1.0], taper_fraction: 0.25, kernel: Kernel::Auto, threads: 0, event: 0, envelope_fwhm_mm: 0.0 }
     }
 }
 
@@ -129,7 +134,7 @@ pub struct DasPlan {
     pub(crate) taper: f32,
     pub(crate) window_lo: isize,
     pub(crate) window_len: usize,
-    fir: HilbertFir,
+    fir: AnalyticFir,
     n_samples: usize,
     n_channels: usize,
     event: usize,
@@ -230,8 +235,8 @@ impl DasPlan {
             ky[lane] = (2.0 * params.f_number[1] / z) as f32;
         }
         let lattice = match params.kernel {
-            Kernel::Lattice => Some(LatticePlan::new(seq, grid, params.f_number, params.taper_fraction, params.threads, params.event)?),
-            Kernel::Auto => LatticePlan::new(seq, grid, params.f_number, params.taper_fraction, params.threads, params.event).ok(),
+            Kernel::Lattice => Some(LatticePlan::new(seq, grid, params)?),
+            Kernel::Auto => LatticePlan::new(seq, grid, params).ok(),
             _ => None,
         };
         let kernel = match (params.kernel, &lattice) {
@@ -255,7 +260,7 @@ impl DasPlan {
                 taper: params.taper_fraction as f32,
                 window_lo: 0,
                 window_len: 0,
-                fir: HilbertFir::new(15),
+                fir: AnalyticFir::for_sequence(seq, params.envelope_fwhm_mm),
                 n_samples: seq.n_samples as usize,
                 n_channels: seq.n_channels as usize,
                 event: params.event,
@@ -284,7 +289,7 @@ impl DasPlan {
             taper: params.taper_fraction as f32,
             window_lo,
             window_len,
-            fir: HilbertFir::new(15),
+            fir: AnalyticFir::for_sequence(seq, params.envelope_fwhm_mm),
             n_samples: seq.n_samples as usize,
             n_channels: seq.n_channels as usize,
             event: params.event,

@@ -18,7 +18,8 @@
 //! lateral field is sampled near its Nyquist limit and bilinear
 //! interpolation of I and Q errs by up to a sixth of the peak.
 
-use crate::analytic::HilbertFir;
+use crate::analytic::AnalyticFir;
+use crate::das::DasParams;
 use crate::das::taper;
 use crate::error::BeamformError;
 use rayon::prelude::*;
@@ -65,7 +66,7 @@ pub struct LatticePlan {
     dx_range: Vec<(u16, u16)>,
     window_lo: isize,
     window_len: usize,
-    fir: HilbertFir,
+    fir: AnalyticFir,
     n_samples: usize,
     n_channels: usize,
     event: usize,
@@ -121,7 +122,8 @@ fn element_lattice(seq: &SequenceDescriptor, event: usize) -> Option<([usize; 2]
 impl LatticePlan {
     /// Plans the grid, or says why the lattice does not apply (steered
     /// transmit, elements off a lattice).
-    pub fn new(seq: &SequenceDescriptor, grid: Grid, f_number: [f64; 2], taper_fraction: f64, threads: usize, event: usize) -> Result<LatticePlan, BeamformError> {
+    pub fn new(seq: &SequenceDescriptor, grid: Grid, params: &DasParams) -> Result<LatticePlan, BeamformError> {
+        let (f_number, taper_fraction, threads, event) = (params.f_number, params.taper_fraction, params.threads, params.event);
         let ev = seq.events.get(event).ok_or(BeamformError::NoSuchEvent(event, seq.events.len()))?;
         if ev.plane_wave_angles_rad != [0.0, 0.0] {
             return Err(BeamformError::NotALattice("the transmit is steered"));
@@ -223,7 +225,7 @@ impl LatticePlan {
             dx_range,
             window_lo,
             window_len,
-            fir: HilbertFir::new(15),
+            fir: AnalyticFir::for_sequence(seq, params.envelope_fwhm_mm),
             n_samples: seq.n_samples as usize,
             n_channels: seq.n_channels as usize,
             event,

@@ -23,6 +23,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         f_number: [cfg.f_number_lateral, cfg.f_number_elevational],
         kernel,
         threads: cfg.threads as usize,
+        envelope_fwhm_mm: cfg.envelope_fwhm_mm,
         ..DasParams::default()
     };
     let name = ShortName::new(&cfg.name);

@@ -4,7 +4,7 @@
 //! round-trip delay, linearly interpolated, apodised by the same f-number
 //! taper. The fast kernels are tested against it.
 
-use crate::analytic::HilbertFir;
+use crate::analytic::AnalyticFir;
 use crate::das::{DasParams, taper};
 use wire::Grid;
 use wire::sequence::SequenceDescriptor;
@@ -16,15 +16,14 @@ pub fn beamform(seq: &SequenceDescriptor, grid: &Grid, params: &DasParams, rf: &
     let ns = seq.n_samples as usize;
     let nc = seq.n_channels as usize;
     let rf = &rf[params.event * nc * ns..(params.event + 1) * nc * ns];
-    let fir = HilbertFir::new(15);
+    let fir = AnalyticFir::for_sequence(seq, params.envelope_fwhm_mm);
     let spm = seq.sampling_frequency_hz / (seq.speed_of_sound_m_s * 1e3);
     let t0 = seq.t0_s * seq.sampling_frequency_hz;
     let [ax, ay] = event.plane_wave_angles_rad;
     let n = [ax.sin(), ay.sin(), (1.0 - ax.sin().powi(2) - ay.sin().powi(2)).max(0.0).sqrt()];
     let analytic = |ch: usize, i: isize| -> (f64, f64) {
-        let x = &rf[ch * ns..(ch + 1) * ns];
-        let re = if i >= 0 && (i as usize) < ns { x[i as usize] as f64 } else { 0.0 };
-        (re, fir.at(x, i).round().clamp(-32768.0, 32767.0))
+        let (re, im) = fir.at(&rf[ch * ns..(ch + 1) * ns], i);
+        (re, im)
     };
     let [nx, ny, nz] = grid.dims_usize();
     let mut out = vec![0f32; grid.len()];

@@ -121,6 +121,48 @@ fn fast_kernels_match_the_reference_on_a_phantom() {
 }
 
 #[test]
+fn band_limited_kernels_match_the_band_limited_reference() {
+    let seq = sequence();
+    let cfg = Pipeline::default();
+    let phantom = Phantom::generate(&cfg.phantom, &seq.probe, &cfg.motion, 45.0, 13);
+    let rf = rf_of(&seq, &phantom, -30.0);
+    let params = DasParams { threads: 2, envelope_fwhm_mm: 0.4, ..DasParams::default() };
+    let lattice = Grid { origin_mm: ProbeMm([-1.35, -0.45, 23.0]), spacing_mm: [0.3, 0.3, 0.4], dims: [8, 6, 12], _reserved: 0 };
+    let columns = Grid::centred(ProbeMm([0.1, 0.2, 25.0]), [0.4; 3], [6, 5, 12]);
+    for (grid, kernels) in [(lattice, vec![Kernel::Lattice]), (columns, kernels())] {
+        let truth = reference::beamform(&seq, &grid, &params, &rf);
+        let peak = truth.iter().cloned().fold(0f32, f32::max);
+        for kernel in kernels {
+            let plan = DasPlan::new(&seq, grid, &DasParams { kernel, ..params.clone() }).unwrap();
+            let mut scratch = plan.scratch();
+            let mut vol = vec![0f32; grid.len()];
+            plan.beamform(&rf, &mut scratch, &mut vol).unwrap();
+            let worst = truth.iter().zip(&vol).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            assert!(worst <= 1e-3 * peak, "kernel {kernel:?}: worst {worst}, peak {peak}");
+        }
+    }
+}
+
+#[test]
+fn band_limiting_lengthens_a_points_envelope_in_depth_to_what_was_asked() {
+    let seq = sequence();
+    let p = [0.15f32, -0.15, 25.0];
+    let rf = rf_of(&seq, &points(&[p]), -60.0);
+    // A column of fine depth steps through the point.
+    let grid = Grid { origin_mm: ProbeMm([0.15, -0.15, 24.0]), spacing_mm: [0.3, 0.3, 0.01], dims: [1, 1, 201], _reserved: 0 };
+    for (fwhm, expect) in [(0.0, 0.12), (0.4, 0.4), (0.8, 0.8)] {
+        let params = DasParams { threads: 1, envelope_fwhm_mm: fwhm, kernel: Kernel::Lattice, ..DasParams::default() };
+        let plan = DasPlan::new(&seq, grid, &params).unwrap();
+        let mut scratch = plan.scratch();
+        let mut vol = vec![0f32; grid.len()];
+        plan.beamform(&rf, &mut scratch, &mut vol).unwrap();
+        let peak = vol.iter().cloned().fold(0f32, f32::max);
+        let width = vol.iter().filter(|&&v| v >= 0.5 * peak).count() as f64 * 0.01;
+        assert!((width - expect).abs() < 0.25 * expect, "asked {fwhm} mm: envelope {width} mm long, expected about {expect}");
+    }
+}
+
+#[test]
 fn the_lattice_kernel_is_exact_on_lattice_voxels() {
     let seq = sequence();
     let cfg = Pipeline::default();

@@ -104,6 +104,8 @@ pub struct DecisionCounts {
     pub held_non_finite: u64,
     pub held_jump: u64,
     pub refused: u64,
+    /// Targets sent between estimates by [`ControlLaw::stream_at`].
+    pub streamed: u64,
 }
 
 impl DecisionCounts {
@@ -131,6 +133,13 @@ pub struct ControlLaw {
     /// The arm's acceleration limit: how long it takes to catch up with a
     /// moving target sets how far ahead to aim.
     arm_accel_mm_s2: f64,
+    /// Acquisition time of the last estimate taken as a measurement.
+    last_measured_ns: Option<u64>,
+    /// The tool rotation to hold (from the last estimate's pose).
+    rotation_deg: [f64; 3],
+    /// Whether the last decision sent a target (streaming continues only
+    /// then; a hold or a refusal stops it).
+    streaming: bool,
 }
 
 impl ControlLaw {
@@ -147,6 +156,9 @@ impl ControlLaw {
             counts: DecisionCounts::default(),
             predictor: Predictor::new(PredictorParams { kind: PredictorKind::None, ..PredictorParams::default() }),
             arm_accel_mm_s2: 250.0,
+            last_measured_ns: None,
+            rotation_deg: [0.0; 3],
+            streaming: false,
         }
     }
 
@@ -179,6 +191,8 @@ impl ControlLaw {
                     Decision::Hold(HoldReason::Jump { jump_mm })
                 } else {
                     self.predictor.update(measured, estimate.t_acq_ns);
+                    self.last_measured_ns = Some(estimate.t_acq_ns);
+                    self.rotation_deg = estimate.probe_pose.rotation_deg;
                     let speed = self.predictor.velocity().norm();
                     let catch_up_ns = (1e9 * (speed / (2.0 * self.arm_accel_mm_s2) + 1e-3)) as u64;
                     let target = self.predictor.predict(now_ns + catch_up_ns).unwrap_or(measured);
@@ -194,6 +208,31 @@ impl ControlLaw {
         };
         self.count(decision);
         decision
+    }
+
+    /// Between estimates: where to aim now, so that the arm follows a target
+    /// that moves continuously instead of jumping to a new point each frame
+    /// and waiting there. `lead_ns` is how long a command takes to act (the
+    /// controller's measured answer time). `None` while holding, with no
+    /// prediction (the paper's law has none), or when the estimate the
+    /// prediction rests on is older than `max_age_ns`; a target outside the
+    /// safe workspace is never returned (level 1).
+    pub fn stream_at(&mut self, now_ns: u64, lead_ns: u64, max_age_ns: u64) -> Option<Pose> {
+        if self.predictor.kind() == PredictorKind::None || !self.streaming {
+            return None;
+        }
+        let last = self.last_measured_ns?;
+        if now_ns.saturating_sub(last) > max_age_ns {
+            return None;
+        }
+        let speed = self.predictor.velocity().norm();
+        let catch_up_ns = (1e9 * (speed / (2.0 * self.arm_accel_mm_s2) + 1e-3)) as u64;
+        let target = self.predictor.predict(now_ns + catch_up_ns + lead_ns)?;
+        (target.is_finite() && self.workspace.contains(target)).then(|| {
+            self.last_sent = Some(target);
+            self.counts.streamed += 1;
+            Pose { position: target, rotation_deg: self.rotation_deg }
+        })
     }
 
     /// The checks every estimate passes before it is a measurement: the
@@ -246,6 +285,7 @@ impl ControlLaw {
     }
 
     fn count(&mut self, decision: Decision) {
+        self.streaming = matches!(decision, Decision::Send(_));
         let c = &mut self.counts;
         match decision {
             Decision::Send(pose) => {
@@ -357,6 +397,30 @@ mod tests {
         assert!((last_without + 0.15).abs() < 1e-6, "{last_without}");
         assert!((last_with - 0.055).abs() < 0.01, "{last_with}");
         assert_eq!(with.counts().sent, 60);
+    }
+
+    #[test]
+    fn streaming_follows_the_prediction_between_frames_and_stops_on_a_hold() {
+        use crate::predict::{Predictor, PredictorParams};
+        let mut l = law().with_predictor(Predictor::new(PredictorParams::default()), 250.0);
+        assert!(l.stream_at(0, 0, 100_000_000).is_none(), "nothing to stream before a measurement");
+        for k in 0..40u64 {
+            let t = k * 25_000_000;
+            let mut e = estimate([0.0, 0.0, 100.0], [4.0 * t as f64 * 1e-9, 0.0, 0.0], 0.9);
+            e.t_acq_ns = t;
+            l.decide_at(&e, t + 20_000_000);
+        }
+        // Between two estimates the target keeps moving at the target's speed.
+        let t = 39 * 25_000_000 + 20_000_000;
+        let a = l.stream_at(t, 3_000_000, 100_000_000).unwrap().position.0[0];
+        let b = l.stream_at(t + 10_000_000, 3_000_000, 100_000_000).unwrap().position.0[0];
+        assert!(((b - a) / 0.01 - 4.0).abs() < 0.2, "{}", (b - a) / 0.01);
+        assert!(l.stream_at(t + 500_000_000, 3_000_000, 100_000_000).is_none(), "a stale estimate is not extrapolated");
+        let mut held = estimate([0.0, 0.0, 100.0], [0.0; 3], 0.1);
+        held.t_acq_ns = t + 5_000_000;
+        assert!(matches!(l.decide_at(&held, t + 6_000_000), Decision::Hold(_)));
+        assert!(l.stream_at(t + 7_000_000, 3_000_000, 100_000_000).is_none(), "a hold stops the stream");
+        assert!(law().stream_at(t, 0, u64::MAX).is_none(), "the paper's law does not stream");
     }
 
     #[test]

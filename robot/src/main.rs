@@ -79,6 +79,11 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     // this stage is alive and holding.
     let keep_alive = Duration::from_secs_f64(watchdog_s / 3.0);
     let tick = waitset.attach_interval(keep_alive)?;
+    let stream_every = (cfg.robot.stream_interval_ms > 0.0).then(|| Duration::from_secs_f64(cfg.robot.stream_interval_ms * 1e-3));
+    let stream = stream_every.map(|d| waitset.attach_interval(d)).transpose()?;
+    // How long the controller takes to answer a motion command: the lead
+    // the streamed targets need.
+    let mut answer_ns = 0.0f64;
     ctx.ready()?;
     ctx.log(format!("connected to {addr}; workspace centred on {:?}; tracking {}, predictor {}", start.position.0, cfg.tracking.enabled, cfg.robot.predictor));
 
@@ -111,6 +116,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
                     last_target = pose;
                     last_sent_ns = now_ns();
                     target = pose;
+                    answer_ns = 0.9 * answer_ns + 0.1 * (last_sent_ns - t_command_ns) as f64;
                 }
                 let t_acked_ns = now_ns();
                 let reason = match decision {
@@ -134,6 +140,18 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
                 });
             }
         }
+        if stream.as_ref().is_some_and(|s| id.has_event_from(s)) {
+            let now = now_ns();
+            if let Some(pose) = law.stream_at(now, answer_ns as u64, 4 * keep_alive.as_nanos() as u64) {
+                if let Err(err) = arm.update_target(pose) {
+                    failure = Some(format!("streaming a target: {err}"));
+                    return CallbackProgression::Stop;
+                }
+                last_target = pose;
+                last_sent_ns = now_ns();
+                answer_ns = 0.9 * answer_ns + 0.1 * (last_sent_ns - now) as f64;
+            }
+        }
         if id.has_event_from(&tick) && cfg.tracking.enabled && now_ns() - last_sent_ns > keep_alive.as_nanos() as u64 {
             if let Err(err) = arm.update_target(last_target) {
                 failure = Some(format!("keeping the watchdog alive: {err}"));
@@ -147,7 +165,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     // Leaving: bring the arm to rest, whatever ended the loop.
     let stopped = arm.stop();
     let c = law.counts();
-    ctx.log(format!("decisions: {} sent, {} held, {} refused; {skipped} stale estimates skipped", c.sent, c.held(), c.refused));
+    ctx.log(format!("decisions: {} sent, {} held, {} refused; {} targets streamed between them; {skipped} stale estimates skipped", c.sent, c.held(), c.refused, c.streamed));
     if let Some(f) = failure {
         return Err(f.into());
     }

@@ -57,7 +57,7 @@ pub struct PredictorParams {
 
 impl Default for PredictorParams {
     fn default() -> Self {
-        PredictorParams { kind: PredictorKind::Kalman, accel_noise_mm_s2: 5.0, measurement_noise_mm: 0.05, alpha: 0.5, beta: 0.15, restart_after_s: 0.5 }
+        PredictorParams { kind: PredictorKind::Kalman, accel_noise_mm_s2: 20.0, measurement_noise_mm: 0.01, alpha: 0.5, beta: 0.15, restart_after_s: 0.5 }
     }
 }
 
@@ -220,9 +220,10 @@ mod tests {
         for kind in [PredictorKind::Kalman, PredictorKind::AlphaBeta] {
             let (worst, _) = run(kind, ramp, 1.0 / 42.5, 0.04, 0.0, 1.0);
             assert!(worst < 0.005, "{kind:?}: {worst}");
-            // With 0.05 mm measurement noise the error stays near the noise,
-            // not amplified by differencing.
-            let (_, rms) = run(kind, ramp, 1.0 / 42.5, 0.04, 0.05, 1.0);
+            // With 0.05 mm measurement noise (and the filter told so) the
+            // error stays near the noise, not amplified by differencing.
+            let told = PredictorParams { kind, measurement_noise_mm: 0.05, ..PredictorParams::default() };
+            let (_, rms) = run_with(told, ramp, 1.0 / 42.5, 0.04, 0.05, 1.0);
             assert!(rms < 0.08, "{kind:?} noisy rms {rms}");
         }
     }

@@ -283,6 +283,13 @@ pub struct Beamform {
     pub locate_size_mm: [f64; 3],
     /// Shallowest depth of the locating volume, mm. Default 3.
     pub locate_min_depth_mm: f64,
+    /// Length in depth (full width at half maximum) of the envelope of one
+    /// scatterer in the tracking volume, mm: the channel data are
+    /// band-limited to it so that the 0.4 mm depth step samples a smooth image
+    /// (the full band's envelope is about 0.12 mm long, and a registration on
+    /// it undersampled finds false optima a fraction of a voxel apart). 0:
+    /// the full band. Default 0.4.
+    pub envelope_fwhm_mm: f64,
     /// Receive f-number along x (lateral). Default 1.0.
     pub f_number_lateral: f64,
     /// Receive f-number along y (elevational). Default 1.0.
@@ -310,6 +317,7 @@ impl Default for Beamform {
             tracking_size_mm: 12.4,
             locate_size_mm: [20.0, 20.0, 45.0],
             locate_min_depth_mm: 3.0,
+            envelope_fwhm_mm: 0.4,
             f_number_lateral: 1.0,
             f_number_elevational: 1.0,
             threads: 2,
@@ -393,12 +401,16 @@ pub struct Robot {
     /// paper's law). Default "kalman".
     pub predictor: String,
     /// Kalman: RMS acceleration of the target, mm/s^2: breathing-class
-    /// motion (10 mm over 4 s peaks at 25 mm/s^2). Lower filters the
-    /// estimate's noise harder; much higher lets registration noise and bias
-    /// drive the arm into a small oscillation. Default 5.
+    /// motion (10 mm over 4 s peaks at 25 mm/s^2). Default 20.
     pub predictor_accel_noise_mm_s2: f64,
-    /// Kalman: RMS error of one measured position, mm. Default 0.05.
+    /// Kalman: RMS error of one measured position, mm (the band-limited
+    /// tracking volume registers to about 0.005 mm). Default 0.01.
     pub predictor_measurement_noise_mm: f64,
+    /// Between estimates, send the predicted target this often, ms, so the
+    /// arm follows a continuously moving target instead of jumping to a new
+    /// point each frame and waiting there (not with predictor "none"). 0:
+    /// only on estimates. Default 5.
+    pub stream_interval_ms: f64,
     /// Simulated controller: time for a motion command to take effect (and
     /// be answered), ms. Default 2.
     pub command_latency_ms: f64,
@@ -419,8 +431,9 @@ impl Default for Robot {
             connect_timeout_s: 10.0,
             watchdog_ms: 500.0,
             predictor: "kalman".into(),
-            predictor_accel_noise_mm_s2: 5.0,
-            predictor_measurement_noise_mm: 0.05,
+            predictor_accel_noise_mm_s2: 20.0,
+            predictor_measurement_noise_mm: 0.01,
+            stream_interval_ms: 5.0,
             command_latency_ms: 2.0,
             command_jitter_ms: 1.0,
         }
@@ -655,6 +668,7 @@ impl Pipeline {
             c.range(&format!("beamform.locate_size_mm[{i}]"), *v, 1.0, 200.0, false, "an extent in mm");
         }
         c.range("beamform.locate_min_depth_mm", b.locate_min_depth_mm, 0.0, s.depth_mm, false, "a depth in mm");
+        c.range("beamform.envelope_fwhm_mm", b.envelope_fwhm_mm, 0.0, 5.0, false, "a length in mm (0: the full band)");
         c.range("beamform.f_number_lateral", b.f_number_lateral, 0.1, 10.0, false, "an f-number");
         c.range("beamform.f_number_elevational", b.f_number_elevational, 0.1, 10.0, false, "an f-number");
         c.range("beamform.threads", b.threads as f64, 0.0, 256.0, false, "a thread count");
@@ -690,6 +704,9 @@ impl Pipeline {
         c.range("robot.predictor_accel_noise_mm_s2", rb.predictor_accel_noise_mm_s2, 0.0, 10000.0, true, "an acceleration in mm/s^2");
         c.range("robot.predictor_measurement_noise_mm", rb.predictor_measurement_noise_mm, 0.0, 10.0, true, "a distance in mm");
         c.range("robot.command_latency_ms", rb.command_latency_ms, 0.0, 1000.0, false, "milliseconds");
+        if rb.stream_interval_ms != 0.0 {
+            c.range("robot.stream_interval_ms", rb.stream_interval_ms, 1.0, 1000.0, false, "milliseconds (or 0: off)");
+        }
         c.range("robot.command_jitter_ms", rb.command_jitter_ms, 0.0, 1000.0, false, "milliseconds");
         // A motion the arm cannot follow is refused before anything moves.
         let (peak_speed, peak_accel) = match m.profile.as_str() {
