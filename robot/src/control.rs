@@ -18,6 +18,7 @@ use wire::{MotionEstimate, MotionStatus, Pose, WorldMm};
 
 use crate::predict::{Predictor, PredictorKind, PredictorParams};
 use crate::protocol::SafeSpace;
+use crate::trajectory::MotionLimits;
 
 /// The safe workspace: a box of half-extents `half_mm` (x lateral, y
 /// elevational, z depth; world axes are parallel to the probe's) around
@@ -66,6 +67,25 @@ pub enum HoldReason {
     /// The target moved farther than `tracking.max_jump_mm` from the last
     /// target sent: physically impossible here, so a wrong estimate.
     Jump { jump_mm: f64 },
+    /// The target moves faster than the arm may (its estimated speed above
+    /// `robot.max_speed_mm_s`): chasing it would leave it behind anyway, so
+    /// the arm holds until the target slows down or is found again.
+    Outrun { speed_mm_s: f64 },
+}
+
+impl HoldReason {
+    /// The name the event log and the records use.
+    pub fn name(&self) -> &'static str {
+        match self {
+            HoldReason::TrackingDisabled => "tracking-disabled",
+            HoldReason::NotTracked { status } if *status == MotionStatus::Reference as u32 => "reference-frame",
+            HoldReason::NotTracked { .. } => "target-lost",
+            HoldReason::LowConfidence { .. } => "low-confidence",
+            HoldReason::NonFinite => "non-finite-estimate",
+            HoldReason::Jump { .. } => "impossible-jump",
+            HoldReason::Outrun { .. } => "target-outran-arm",
+        }
+    }
 }
 
 /// Why a target was refused (level 1): it is never sent.
@@ -103,6 +123,7 @@ pub struct DecisionCounts {
     pub held_low_confidence: u64,
     pub held_non_finite: u64,
     pub held_jump: u64,
+    pub held_outrun: u64,
     pub refused: u64,
     /// Targets sent between estimates by [`ControlLaw::stream_at`].
     pub streamed: u64,
@@ -115,6 +136,56 @@ impl DecisionCounts {
             + self.held_low_confidence
             + self.held_non_finite
             + self.held_jump
+            + self.held_outrun
+    }
+}
+
+/// What the event log is told: the beginning and the end of each run of
+/// holds or refusals (not each frame of it).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Edge {
+    /// A run of `cause` began at `frame`; `detail` is its first reason.
+    Began { cause: &'static str, frame: u64, detail: String },
+    /// It ended at `frame` (the first frame sent again) after `frames`.
+    Ended { cause: &'static str, frame: u64, frames: u64 },
+}
+
+/// Turns the decisions, frame by frame, into [`Edge`]s.
+#[derive(Debug, Clone, Default)]
+pub struct DecisionEdges {
+    open: Option<(&'static str, u64)>,
+}
+
+impl DecisionEdges {
+    /// The edges this decision makes. The reference frame and holds while
+    /// tracking is disabled are expected and make none.
+    pub fn observe(&mut self, decision: &Decision, frame: u64) -> Vec<Edge> {
+        let cause = match decision {
+            Decision::Send(_) => None,
+            Decision::Hold(r) if matches!(r.name(), "reference-frame" | "tracking-disabled") => None,
+            Decision::Hold(r) => Some((r.name(), format!("{r:?}"))),
+            Decision::Refuse(r) => Some(("refused-outside-workspace", format!("{r:?}"))),
+        };
+        let mut edges = Vec::new();
+        if let Some((open, since)) = self.open {
+            if cause.as_ref().map(|c| c.0) != Some(open) {
+                edges.push(Edge::Ended { cause: open, frame, frames: frame.saturating_sub(since) });
+                self.open = None;
+            }
+        }
+        if let Some((name, detail)) = cause {
+            if self.open.is_none() {
+                edges.push(Edge::Began { cause: name, frame, detail });
+                self.open = Some((name, frame));
+            }
+        }
+        edges
+    }
+
+    /// At the end of the run: the run of holds still open (its cause and
+    /// first frame), if any.
+    pub fn close(&mut self) -> Option<(&'static str, u64)> {
+        self.open.take()
     }
 }
 
@@ -133,6 +204,8 @@ pub struct ControlLaw {
     /// The arm's acceleration limit: how long it takes to catch up with a
     /// moving target sets how far ahead to aim.
     arm_accel_mm_s2: f64,
+    /// The arm's speed limit: a target faster than this outruns it.
+    arm_speed_mm_s: f64,
     /// Acquisition time of the last estimate taken as a measurement.
     last_measured_ns: Option<u64>,
     /// The tool rotation to hold (from the last estimate's pose).
@@ -156,6 +229,7 @@ impl ControlLaw {
             counts: DecisionCounts::default(),
             predictor: Predictor::new(PredictorParams { kind: PredictorKind::None, ..PredictorParams::default() }),
             arm_accel_mm_s2: 250.0,
+            arm_speed_mm_s: f64::INFINITY,
             last_measured_ns: None,
             rotation_deg: [0.0; 3],
             streaming: false,
@@ -164,9 +238,10 @@ impl ControlLaw {
 
     /// The law with a predictor: [`ControlLaw::decide_at`] then aims where
     /// the target will be when the command takes effect.
-    pub fn with_predictor(mut self, predictor: Predictor, arm_accel_mm_s2: f64) -> ControlLaw {
+    pub fn with_predictor(mut self, predictor: Predictor, arm: MotionLimits) -> ControlLaw {
         self.predictor = predictor;
-        self.arm_accel_mm_s2 = arm_accel_mm_s2;
+        self.arm_accel_mm_s2 = arm.max_accel_mm_s2;
+        self.arm_speed_mm_s = arm.max_speed_mm_s;
         self
     }
 
@@ -196,7 +271,9 @@ impl ControlLaw {
                     let speed = self.predictor.velocity().norm();
                     let catch_up_ns = (1e9 * (speed / (2.0 * self.arm_accel_mm_s2) + 1e-3)) as u64;
                     let target = self.predictor.predict(now_ns + catch_up_ns).unwrap_or(measured);
-                    if !target.is_finite() {
+                    if speed > self.arm_speed_mm_s {
+                        Decision::Hold(HoldReason::Outrun { speed_mm_s: speed })
+                    } else if !target.is_finite() {
                         Decision::Hold(HoldReason::NonFinite)
                     } else if !self.workspace.contains(target) {
                         Decision::Refuse(RefuseReason::OutsideWorkspace { target })
@@ -297,6 +374,7 @@ impl ControlLaw {
             Decision::Hold(HoldReason::LowConfidence { .. }) => c.held_low_confidence += 1,
             Decision::Hold(HoldReason::NonFinite) => c.held_non_finite += 1,
             Decision::Hold(HoldReason::Jump { .. }) => c.held_jump += 1,
+            Decision::Hold(HoldReason::Outrun { .. }) => c.held_outrun += 1,
             Decision::Refuse(_) => c.refused += 1,
         }
     }
@@ -377,7 +455,7 @@ mod tests {
         use crate::predict::{Predictor, PredictorKind, PredictorParams};
         // The landmark moves at 5 mm/s along x; each estimate is 30 ms old
         // when it is decided on, taken with the probe still at x = 0.
-        let mut with = law().with_predictor(Predictor::new(PredictorParams { kind: PredictorKind::Kalman, ..PredictorParams::default() }), 250.0);
+        let mut with = law().with_predictor(Predictor::new(PredictorParams { kind: PredictorKind::Kalman, ..PredictorParams::default() }), MotionLimits { max_speed_mm_s: 50.0, max_accel_mm_s2: 250.0 });
         let mut without = law();
         let (mut last_with, mut last_without) = (0.0, 0.0);
         for k in 0..60u64 {
@@ -402,7 +480,7 @@ mod tests {
     #[test]
     fn streaming_follows_the_prediction_between_frames_and_stops_on_a_hold() {
         use crate::predict::{Predictor, PredictorParams};
-        let mut l = law().with_predictor(Predictor::new(PredictorParams::default()), 250.0);
+        let mut l = law().with_predictor(Predictor::new(PredictorParams::default()), MotionLimits { max_speed_mm_s: 50.0, max_accel_mm_s2: 250.0 });
         assert!(l.stream_at(0, 0, 100_000_000).is_none(), "nothing to stream before a measurement");
         for k in 0..40u64 {
             let t = k * 25_000_000;
@@ -426,7 +504,7 @@ mod tests {
     #[test]
     fn with_a_predictor_an_impossible_jump_is_held() {
         use crate::predict::{Predictor, PredictorParams};
-        let mut l = law().with_predictor(Predictor::new(PredictorParams::default()), 250.0);
+        let mut l = law().with_predictor(Predictor::new(PredictorParams::default()), MotionLimits { max_speed_mm_s: 50.0, max_accel_mm_s2: 250.0 });
         for k in 0..10u64 {
             let mut e = estimate([0.0, 0.0, 100.0], [0.0; 3], 0.9);
             e.t_acq_ns = k * 20_000_000;
@@ -571,6 +649,58 @@ mod tests {
         let s = w.to_safe_space();
         assert_eq!(s.min, WorldMm([-50.0, -50.0, 95.0]));
         assert_eq!(s.max, WorldMm([50.0, 50.0, 105.0]));
+    }
+
+    #[test]
+    fn a_target_faster_than_the_arm_is_held_and_followed_again_when_it_slows() {
+        let mut l = law().with_predictor(Predictor::new(PredictorParams { kind: PredictorKind::Kalman, ..PredictorParams::default() }), MotionLimits { max_speed_mm_s: 20.0, max_accel_mm_s2: 250.0 });
+        let mut edges = DecisionEdges::default();
+        let mut log = Vec::new();
+        let (mut x, mut t) = (0.0, 0u64);
+        let frame_ns = 11_764_706u64;
+        let mut decisions = Vec::new();
+        // 1 s at 5 mm/s, 0.5 s at 40 mm/s (twice the arm's limit), 1 s at 5 mm/s.
+        for frame in 0..213u64 {
+            let speed = if (85..128).contains(&frame) { 40.0 } else { 5.0 };
+            x += speed * frame_ns as f64 * 1e-9;
+            t += frame_ns;
+            let mut e = estimate([0.0, 0.0, 100.0], [x, 0.0, 0.0], 0.9);
+            e.t_acq_ns = t;
+            let d = l.decide_at(&e, t + 20_000_000);
+            log.extend(edges.observe(&d, frame));
+            decisions.push(d);
+        }
+        let outrun = |d: &Decision| matches!(d, Decision::Hold(HoldReason::Outrun { .. }));
+        assert!(decisions[..85].iter().all(|d| matches!(d, Decision::Send(_))), "5 mm/s is followed");
+        let first = decisions.iter().position(outrun).unwrap();
+        let last = decisions.iter().rposition(outrun).unwrap();
+        assert!(decisions[100..128].iter().all(outrun), "40 mm/s is held once the speed is known");
+        assert!(decisions[150..].iter().all(|d| matches!(d, Decision::Send(_))), "followed again after slowing");
+        assert_eq!(l.counts().held_outrun, decisions.iter().filter(|d| outrun(d)).count() as u64);
+        // One event when it began and one when it ended, not one a frame.
+        assert_eq!(log.len(), 2, "{log:?}");
+        assert!(matches!(log[0], Edge::Began { cause: "target-outran-arm", frame, .. } if frame == first as u64));
+        assert!(matches!(log[1], Edge::Ended { cause: "target-outran-arm", frame, frames } if frame == last as u64 + 1 && frames > 28));
+    }
+
+    #[test]
+    fn edges_mark_each_run_of_holds_and_ignore_the_expected_ones() {
+        let mut edges = DecisionEdges::default();
+        let sent = Decision::Send(Pose::default());
+        let reference = Decision::Hold(HoldReason::NotTracked { status: MotionStatus::Reference as u32 });
+        let lost = Decision::Hold(HoldReason::NotTracked { status: MotionStatus::Failed as u32 });
+        let low = Decision::Hold(HoldReason::LowConfidence { confidence: 0.1 });
+        let refused = Decision::Refuse(RefuseReason::OutsideWorkspace { target: WorldMm([99.0, 0.0, 0.0]) });
+        let seq = [reference, sent, lost, lost, low, low, sent, refused, refused, sent];
+        let all: Vec<Edge> = seq.iter().enumerate().flat_map(|(i, d)| edges.observe(d, i as u64)).collect();
+        let names: Vec<String> = all
+            .iter()
+            .map(|e| match e {
+                Edge::Began { cause, frame, .. } => format!("+{cause}@{frame}"),
+                Edge::Ended { cause, frame, frames } => format!("-{cause}@{frame}/{frames}"),
+            })
+            .collect();
+        assert_eq!(names, ["+target-lost@2", "-target-lost@4/2", "+low-confidence@4", "-low-confidence@6/2", "+refused-outside-workspace@7", "-refused-outside-workspace@9/2"]);
     }
 
     #[test]

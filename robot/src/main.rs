@@ -3,7 +3,7 @@
 //! safe workspace is never sent), loads level 2 into the controller, and
 //! drives the arm through its own protocol.
 
-use robot::control::{ControlLaw, Decision, SafeWorkspace};
+use robot::control::{ControlLaw, Decision, DecisionEdges, Edge, SafeWorkspace};
 use robot::driver::ArmClient;
 use robot::predict::{Predictor, PredictorKind, PredictorParams};
 use robot::trajectory::MotionLimits;
@@ -12,6 +12,7 @@ use std::net::SocketAddr;
 use std::time::Duration;
 use iceoryx2::prelude::*;
 use wire::clock::now_ns;
+use wire::events::{EventLog, Level};
 use wire::run::{RunContext, main_with};
 use wire::{Pose, RobotCommand, iox, services};
 
@@ -64,7 +65,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         measurement_noise_mm: cfg.robot.predictor_measurement_noise_mm,
         ..PredictorParams::default()
     });
-    let mut law = ControlLaw::new(&cfg.tracking, workspace).with_predictor(predictor, cfg.robot.max_accel_mm_s2);
+    let mut law = ControlLaw::new(&cfg.tracking, workspace).with_predictor(predictor, MotionLimits { max_speed_mm_s: cfg.robot.max_speed_mm_s, max_accel_mm_s2: cfg.robot.max_accel_mm_s2 });
 
     let node = ctx.transport.node("robot")?;
     let motion = iox::motion_service(&node)?.subscriber_builder().create()?;
@@ -87,6 +88,8 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     ctx.ready()?;
     ctx.log(format!("connected to {addr}; workspace centred on {:?}; tracking {}, predictor {}", start.position.0, cfg.tracking.enabled, cfg.robot.predictor));
 
+    let mut events = ctx.events()?;
+    let mut edges = DecisionEdges::default();
     let mut last_target: Pose = start;
     let mut last_sent_ns = now_ns();
     let mut skipped = 0u64;
@@ -119,6 +122,12 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
                     answer_ns = 0.9 * answer_ns + 0.1 * (last_sent_ns - t_command_ns) as f64;
                 }
                 let t_acked_ns = now_ns();
+                for edge in edges.observe(&decision, e.frame) {
+                    if let Err(err) = record(&mut events, &edge) {
+                        failure = Some(format!("writing {}: {err}", events.path().display()));
+                        return CallbackProgression::Stop;
+                    }
+                }
                 let reason = match decision {
                     Decision::Send(_) => "sent".to_string(),
                     Decision::Hold(r) => format!("{r:?}"),
@@ -162,6 +171,10 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         CallbackProgression::Continue
     });
     csv.flush()?;
+    if let Some((cause, since)) = edges.close() {
+        let level = if cause.starts_with("refused") { Level::CommandBounds } else { Level::Tracking };
+        events.record(level, cause, "hold", format!("still holding when the run ended (since frame {since})"), None)?;
+    }
     // Leaving: bring the arm to rest, whatever ended the loop.
     let stopped = arm.stop();
     let c = law.counts();
@@ -171,5 +184,21 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     }
     result?;
     stopped?;
+    Ok(())
+}
+
+/// One edge of the decisions on the event log: a refusal is level 1 (the
+/// command bounds acted); holds are the loop's own.
+fn record(events: &mut EventLog, edge: &Edge) -> std::io::Result<()> {
+    let level = |cause: &str| if cause.starts_with("refused") { Level::CommandBounds } else { Level::Tracking };
+    match edge {
+        Edge::Began { cause, frame, detail } => {
+            let action = if cause.starts_with("refused") { "not-sent; arm holds its last target" } else { "hold" };
+            events.record(level(cause), cause, action, format!("began: {detail}"), Some(*frame))?;
+        }
+        Edge::Ended { cause, frame, frames } => {
+            events.record(level(cause), cause, "resume", format!("ended after {frames} frames; tracking again"), Some(*frame))?;
+        }
+    }
     Ok(())
 }

@@ -2,7 +2,7 @@
 //!
 //! `supervisor start pipeline.toml [--set section.key=value]... [--out DIR]`
 //! starts every stage, runs the acquisition, stops everything, and writes
-//! the run folder. `supervisor sweep sweep.toml [--out DIR]` runs a list of
+//! the run folder. `supervisor sweep sweep.toml [--out DIR [--resume]]` runs a list of
 //! runs and writes their results table and plots. Exit codes: 0 the run (or
 //! every run) completed; 1 it started but failed or was interrupted (the run
 //! folder says how far it got); 2 nothing was started (bad pipeline, sweep,
@@ -44,6 +44,10 @@ enum Cmd {
         /// The sweep folder (default: a new folder under sweep.out_dir).
         #[arg(long, value_name = "DIR")]
         out: Option<PathBuf>,
+        /// Continue the sweep in --out: keep the runs that completed there,
+        /// run the rest again.
+        #[arg(long, requires = "out")]
+        resume: bool,
     },
 }
 
@@ -51,7 +55,7 @@ fn main() {
     let cli = Cli::parse();
     let (pipeline, set, out, quiet) = match cli.command {
         Cmd::Start { pipeline, set, out, quiet } => (pipeline, set, out, quiet),
-        Cmd::Sweep { sweep, out } => match supervisor::sweep::sweep(&sweep, out.as_deref(), true) {
+        Cmd::Sweep { sweep, out, resume } => match supervisor::sweep::sweep(&sweep, out.as_deref(), resume, true) {
             Ok((folder, done, all)) => {
                 println!("{}", folder.join("results.md").display());
                 eprintln!("supervisor: {done} of {all} runs completed");

@@ -74,6 +74,22 @@ fn tracking_grid(run_dir: &Path) -> Option<Grid> {
 
 /// Writes `frames.csv` and `report.json` into `run_dir` and returns the report.
 /// `extra` is merged into the report (outcome, stage exits, cleanup).
+/// The run's `events.jsonl` counted by level and by cause ("events began",
+/// so a hold that began and ended counts once).
+pub fn event_counts(run_dir: &Path) -> Value {
+    let events = match wire::events::read(run_dir) {
+        Ok(e) => e,
+        Err(e) => return json!({"error": e.to_string()}),
+    };
+    let mut by_level: std::collections::BTreeMap<String, u64> = Default::default();
+    let mut by_cause: std::collections::BTreeMap<String, u64> = Default::default();
+    for e in events.iter().filter(|e| e.action != "resume") {
+        *by_level.entry(serde_json::to_value(e.level).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default()).or_default() += 1;
+        *by_cause.entry(e.cause.clone()).or_default() += 1;
+    }
+    json!({"total": events.len(), "by_level": by_level, "by_cause": by_cause, "file": wire::events::EVENTS_FILE})
+}
+
 pub fn write(run_dir: &Path, cfg: &Pipeline, extra: Value) -> Result<Value, ReportError> {
     let frames_path = run_dir.join("acquire-frames.csv");
     let frames = Table::read(&frames_path)?;
@@ -191,6 +207,7 @@ pub fn write(run_dir: &Path, cfg: &Pipeline, extra: Value) -> Result<Value, Repo
         })
         .collect();
     let arm = arm_limits(run_dir, cfg);
+    let events = event_counts(run_dir);
     let plot_error = residual_plot(run_dir, &over_time, cfg).err().map(|e| e.to_string());
     let mut report = json!({
         "frames_acquired": n,
@@ -216,6 +233,7 @@ pub fn write(run_dir: &Path, cfg: &Pipeline, extra: Value) -> Result<Value, Repo
         "in_fov_fraction": if grid.is_some() && n > 0 { json!(in_fov as f64 / n as f64) } else { Value::Null },
         "estimate_error_mm": percentiles(&estimate_error),
         "commands": {"sent": sent, "held": held, "refused": refused},
+        "events": events,
         "motion": {"profile": cfg.motion.profile, "direction": cfg.motion.direction, "speed_mm_s": cfg.motion.speed_mm_s, "range_mm": cfg.motion.range_mm},
         "acquire": summary,
     });

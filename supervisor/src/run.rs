@@ -252,6 +252,11 @@ pub fn start(opts: &StartOptions) -> Result<RunResult, StartError> {
         let _ = std::fs::remove_file(ready_file(&run_dir, id));
     }
 
+    if let Outcome::Failed(why) = &outcome {
+        if let Ok(mut events) = wire::events::EventLog::open(&run_dir, "supervisor") {
+            let _ = events.record(wire::events::Level::Stage, "run-failed", "every stage stopped; records kept", why.clone(), None);
+        }
+    }
     let exits: serde_json::Map<String, serde_json::Value> = stages.iter().map(|s| (s.id.to_string(), json!(s.exit))).collect();
     let outcome_text = match &outcome {
         Outcome::Completed => "completed".to_string(),
@@ -267,7 +272,7 @@ pub fn start(opts: &StartOptions) -> Result<RunResult, StartError> {
     let (report, report_error) = match crate::report::write(&run_dir, &cfg, extra) {
         Ok(r) => (Some(r), None),
         Err(e) => {
-            let _ = std::fs::write(run_dir.join("report.json"), serde_json::to_string_pretty(&json!({"outcome": outcome_text, "report_error": e.to_string()})).unwrap_or_default());
+            let _ = std::fs::write(run_dir.join("report.json"), serde_json::to_string_pretty(&json!({"outcome": outcome_text, "report_error": e.to_string(), "events": crate::report::event_counts(&run_dir)})).unwrap_or_default());
             (None, Some(e.to_string()))
         }
     };

@@ -65,6 +65,8 @@ pub enum SweepError {
     Pipeline(PathBuf, String, LoadError),
     #[error(transparent)]
     Start(#[from] run::StartError),
+    #[error("--resume: {0} holds no earlier sweep; leave out --resume to start one")]
+    NothingToResume(PathBuf),
     #[error("writing the results: {0}")]
     Write(#[from] std::io::Error),
 }
@@ -117,17 +119,49 @@ fn plan(path: &Path, out: Option<&Path>) -> Result<(SweepFile, PathBuf, Vec<Plan
     Ok((file, folder, planned))
 }
 
-/// Runs a sweep; returns its folder and how many runs completed.
-pub fn sweep(path: &Path, out: Option<&Path>, verbose: bool) -> Result<(PathBuf, usize, usize), SweepError> {
+/// The report of a run that completed in an earlier, interrupted sweep.
+fn completed_report(run_dir: &Path) -> Option<Value> {
+    let text = std::fs::read_to_string(run_dir.join("report.json")).ok()?;
+    let report: Value = serde_json::from_str(&text).ok()?;
+    (report["outcome"] == "completed").then_some(report)
+}
+
+/// Runs a sweep; returns its folder and how many runs completed. With
+/// `resume`, an existing sweep folder is continued: runs that completed
+/// there are kept as they are, and a run that was cut short is moved aside
+/// (`<run>.interrupted-<time>`, nothing deleted) and run again.
+pub fn sweep(path: &Path, out: Option<&Path>, resume: bool, verbose: bool) -> Result<(PathBuf, usize, usize), SweepError> {
     let (file, folder, planned) = plan(path, out)?;
-    if folder.exists() && std::fs::read_dir(&folder).map_or(true, |mut d| d.next().is_some()) {
+    let in_use = folder.exists() && std::fs::read_dir(&folder).map_or(true, |mut d| d.next().is_some());
+    if in_use && !resume {
         return Err(run::StartError::RunFolderInUse(folder).into());
+    }
+    if resume && !in_use {
+        return Err(SweepError::NothingToResume(folder));
     }
     std::fs::create_dir_all(&folder)?;
     std::fs::write(folder.join("sweep.toml"), std::fs::read_to_string(path).map_err(|e| SweepError::Read(path.into(), e))?)?;
     let mut reports = Vec::new();
     let mut completed = 0;
     for (i, p) in planned.iter().enumerate() {
+        let run_dir = folder.join(&p.name);
+        if resume {
+            if let Some(report) = completed_report(&run_dir) {
+                if verbose {
+                    eprintln!("supervisor: sweep {}: run {} of {}: {} completed before, kept", file.sweep.name, i + 1, planned.len(), p.name);
+                }
+                completed += 1;
+                reports.push((p.name.clone(), report));
+                continue;
+            }
+            if run_dir.exists() {
+                let aside = folder.join(format!("{}.interrupted-{}", p.name, run::timestamp()));
+                std::fs::rename(&run_dir, &aside)?;
+                if verbose {
+                    eprintln!("supervisor: run {} was cut short; its records are kept in {}", p.name, aside.display());
+                }
+            }
+        }
         if verbose {
             eprintln!("supervisor: sweep {}: run {} of {}: {}", file.sweep.name, i + 1, planned.len(), p.name);
         }

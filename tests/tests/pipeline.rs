@@ -86,6 +86,10 @@ fn a_stage_that_dies_ends_the_run_with_a_clear_error_and_leaves_nothing() {
     assert!(run.stderr.contains("register exited with code 1"), "{}", run.stderr);
     let report = run.report();
     assert!(report["outcome"].as_str().unwrap().starts_with("failed: register"), "{report}");
+    // The failure is on the event log, and counted.
+    let events = wire::events::read(&run.run_dir).unwrap();
+    assert!(events.iter().any(|e| e.stage == "supervisor" && e.cause == "run-failed" && e.outcome.contains("register exited with code 1")), "{events:?}");
+    assert_eq!(report["events"]["by_cause"]["run-failed"], 1, "{report}");
     assert!(run.shm_leftovers().is_empty(), "shared memory left: {:?}", run.shm_leftovers());
     assert!(!still_running("target/", &run.run_dir), "a stage outlived its run");
     let _ = std::fs::remove_dir_all(&dir);
@@ -120,6 +124,22 @@ fn a_sweep_runs_its_runs_and_writes_the_table_and_plots() {
         let bytes = std::fs::read(dir.join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
         assert!(bytes.len() > 1000, "{f} is too small");
     }
+    // An interrupted sweep is resumed: the completed run is kept, the one cut
+    // short is moved aside (not deleted) and run again.
+    std::fs::remove_file(dir.join("out/mix-off/report.json")).unwrap();
+    let again = std::process::Command::new(tests::bin_dir().join("supervisor")).arg("sweep").arg(&sweep).arg("--out").arg(dir.join("out")).arg("--resume").output().unwrap();
+    let stderr = String::from_utf8_lossy(&again.stderr);
+    assert_eq!(again.status.code(), Some(0), "{stderr}");
+    assert!(stderr.contains("mix-on completed before, kept"), "{stderr}");
+    let aside: Vec<_> = std::fs::read_dir(dir.join("out")).unwrap().flatten().filter(|e| e.file_name().to_string_lossy().starts_with("mix-off.interrupted-")).collect();
+    assert_eq!(aside.len(), 1, "the cut-short run's records are kept aside");
+    assert!(aside[0].path().join("frames.csv").exists());
+    assert!(dir.join("out/mix-off/report.json").exists(), "the cut-short run is run again");
+    let md = std::fs::read_to_string(dir.join("out/results.md")).unwrap();
+    assert!(md.contains("| mix-on | mix | lateral | true | kalman | all |") && md.contains("| mix-off | mix | lateral | false |"), "{md}");
+    // A sweep folder that holds a sweep is not reused without --resume.
+    let refused = std::process::Command::new(tests::bin_dir().join("supervisor")).arg("sweep").arg(&sweep).arg("--out").arg(dir.join("out")).output().unwrap();
+    assert_eq!(refused.status.code(), Some(2));
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -14,6 +14,7 @@
 
 pub mod clock;
 pub mod config;
+pub mod events;
 pub mod geometry;
 pub mod iox;
 pub mod messages;

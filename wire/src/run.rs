@@ -90,6 +90,11 @@ impl RunContext {
     pub fn log(&self, message: impl std::fmt::Display) {
         log(self.stage, message)
     }
+
+    /// The run's event log, written as this stage.
+    pub fn events(&self) -> std::io::Result<crate::events::EventLog> {
+        crate::events::EventLog::open(&self.run_dir, self.stage)
+    }
 }
 
 /// The file a stage creates when it is ready.
