@@ -39,9 +39,12 @@ fn main() {
     let b = &cfg.beamform;
     let coarse_lattice = beamform::grids::tracking_cube(&seq, 0, b, ProbeMm([0.0, 0.0, 25.0]));
     let full_lattice = beamform::grids::locate_view(&seq, 0, b, cfg.sequence.depth_mm);
-    for (name, grid, runs) in [("tracking cube on the lattice", coarse_lattice, 41), ("locate view on the lattice", full_lattice, 5)] {
+    // As the stage runs it: the band-limited envelope (a longer filter).
+    let envelope = b.envelope_fwhm_mm;
+    let cases = [("tracking cube on the lattice", coarse_lattice, 41, 0.0), ("tracking cube on the lattice, band-limited envelope", coarse_lattice, 41, envelope), ("locate view on the lattice", full_lattice, 5, 0.0)];
+    for (name, grid, runs, envelope_fwhm_mm) in cases {
         for threads in [1, 2] {
-            let plan = DasPlan::new(&seq, grid, &DasParams { kernel: Kernel::Lattice, threads, ..DasParams::default() }).unwrap();
+            let plan = DasPlan::new(&seq, grid, &DasParams { kernel: Kernel::Lattice, threads, envelope_fwhm_mm, ..DasParams::default() }).unwrap();
             let mut scratch = plan.scratch();
             let mut vol = vec![0f32; grid.len()];
             let ms = median_ms(runs, || plan.beamform(&rf, &mut scratch, &mut vol).unwrap());

@@ -99,6 +99,12 @@ pub struct ControllerCounters {
 #[derive(Debug, Clone)]
 pub struct ArmController {
     built_in: MotionLimits,
+    /// Braking on an emergency stop (the hardware's, harder than any
+    /// planned motion).
+    estop_decel_mm_s2: f64,
+    /// The boxes the controller accepts as a safe space lie inside this
+    /// one (the arm's reach around its start pose).
+    reach: SafeSpace,
     trajectory: Trajectory,
     rotation_deg: [f64; 3],
     /// Where the arm is heading: the last accepted target while moving or
@@ -152,8 +158,11 @@ impl ArmController {
         if !start.is_finite() || !config.start_rotation_deg.iter().all(|v| v.is_finite()) {
             return Err(ControllerConfigError::BadStartPose);
         }
+        let reach_half = WorldMm(config.reach_half_mm);
         Ok(ArmController {
             built_in,
+            estop_decel_mm_s2: config.estop_decel_mm_s2.max(built_in.max_accel_mm_s2),
+            reach: SafeSpace { min: start - reach_half, max: start + reach_half },
             trajectory: Trajectory::at_rest(start, built_in),
             rotation_deg: config.start_rotation_deg,
             commanded: start,
@@ -512,6 +521,9 @@ impl ArmController {
                 if !space.is_valid() {
                     return Err(code::BAD_REQUEST);
                 }
+                if !(self.reach.contains(space.min) && self.reach.contains(space.max)) {
+                    return Err(code::MOTION_LIMIT_EXCEEDED);
+                }
                 if self.in_motion() {
                     return Err(REFUSED);
                 }
@@ -588,7 +600,7 @@ impl ArmController {
                 self.counters.emergency_stops += 1;
                 self.estop_latched = true;
                 // Category 1: brake at the hardware's own limit, then motors off.
-                self.stop(self.built_in.max_accel_mm_s2, true);
+                self.stop(self.estop_decel_mm_s2, true);
                 ok
             }
             EStopReset => {
@@ -972,8 +984,8 @@ mod tests {
         assert!((c.velocity_mm_s().norm() - 50.0).abs() < 1e-6);
         ok(&mut c, Request::EStop);
         assert_eq!(c.state(), ControllerState::EmergencyStop);
-        // Braking starts on the next tick, at the built-in 250 mm/s^2 (not
-        // the lowered 100): 50 mm/s stops within 0.2 s.
+        // Braking starts on the next tick, at the e-stop's 2500 mm/s^2 (not
+        // the lowered 100): 50 mm/s stops within 20 ms.
         let mut prev = c.velocity_mm_s().norm();
         let mut ticks = 0;
         while c.velocity_mm_s() != WorldMm::ZERO {
@@ -982,9 +994,9 @@ mod tests {
             assert!(v < prev, "speed did not drop at tick {ticks}");
             prev = v;
             ticks += 1;
-            assert!(ticks <= 202, "still moving after {ticks} ms");
+            assert!(ticks <= 21, "still moving after {ticks} ms");
         }
-        assert!(ticks >= 199);
+        assert!(ticks >= 19);
         assert!(!c.flags().enabled && c.flags().emergency_stop);
         // Latched: nothing from the motion connection undoes it.
         for r in [

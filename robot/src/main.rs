@@ -53,7 +53,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     let start = arm.read_pose()?;
     let workspace = SafeWorkspace::from_config(&cfg.safety, start.position);
     arm.set_safe_space(workspace.to_safe_space())?;
-    arm.set_motion_limits(MotionLimits { max_speed_mm_s: cfg.robot.max_speed_mm_s, max_accel_mm_s2: cfg.robot.max_accel_mm_s2 })?;
+    arm.set_motion_limits(MotionLimits { max_speed_mm_s: cfg.safety.max_speed_mm_s, max_accel_mm_s2: cfg.safety.max_accel_mm_s2 })?;
     let watchdog_s = cfg.robot.watchdog_ms * 1e-3;
     if cfg.tracking.enabled {
         arm.start_tracking(watchdog_s)?;
@@ -65,7 +65,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         measurement_noise_mm: cfg.robot.predictor_measurement_noise_mm,
         ..PredictorParams::default()
     });
-    let mut law = ControlLaw::new(&cfg.tracking, workspace).with_predictor(predictor, MotionLimits { max_speed_mm_s: cfg.robot.max_speed_mm_s, max_accel_mm_s2: cfg.robot.max_accel_mm_s2 });
+    let mut law = ControlLaw::new(&cfg.tracking, workspace).with_predictor(predictor, MotionLimits { max_speed_mm_s: cfg.safety.max_speed_mm_s, max_accel_mm_s2: cfg.safety.max_accel_mm_s2 });
 
     let node = ctx.transport.node("robot")?;
     let motion = iox::motion_service(&node)?.subscriber_builder().create()?;

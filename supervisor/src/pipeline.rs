@@ -50,6 +50,8 @@ pub enum LoadError {
     /// the line and a caret).
     Parse { path: PathBuf, message: String },
     BadOverride { text: String, why: String },
+    /// The file has no `[safety]` section: its limits are never assumed.
+    NoSafety { path: PathBuf },
     /// Values that break their rules, each with where it came from.
     Invalid { path: PathBuf, problems: Vec<(Invalid, Origin)> },
 }
@@ -68,6 +70,11 @@ impl fmt::Display for LoadError {
             LoadError::Read { path, source } => write!(f, "cannot read pipeline file {}: {source}", path.display()),
             LoadError::Parse { path, message } => write!(f, "{}: {}", path.display(), message.trim_end()),
             LoadError::BadOverride { text, why } => write!(f, "--set {text}: {why}"),
+            LoadError::NoSafety { path } => write!(
+                f,
+                "{}: no [safety] section: the arm's workspace and limits are never assumed; copy the [safety] section of pipelines/demo.toml and check its values for this setup",
+                path.display()
+            ),
             LoadError::Invalid { path, problems } => {
                 write!(f, "{}: {} invalid value{}:", path.display(), problems.len(), if problems.len() == 1 { "" } else { "s" })?;
                 for (p, origin) in problems {
@@ -100,6 +107,10 @@ pub fn load(path: &Path, overrides: &[Override]) -> Result<Pipeline, LoadError> 
             })
             .collect();
         return Err(LoadError::Invalid { path: path.into(), problems });
+    }
+    let has_safety = toml::from_str::<toml::Table>(&text).is_ok_and(|t| t.get("safety").is_some_and(|s| s.is_table()));
+    if !has_safety {
+        return Err(LoadError::NoSafety { path: path.into() });
     }
     Ok(pipeline)
 }
@@ -195,7 +206,7 @@ mod tests {
 
     #[test]
     fn an_override_replaces_the_file_value_and_unknown_keys_are_named() {
-        let p = write("o.toml", "[motion]\nspeed_mm_s = 2.0\n");
+        let p = write("o.toml", "[motion]\nspeed_mm_s = 2.0\n\n[safety]\n");
         let cfg = load(&p, &[Override::parse("motion.speed_mm_s=4").unwrap()]).unwrap();
         assert_eq!(cfg.motion.speed_mm_s, 4.0);
         let e = load(&p, &[Override::parse("motion.sped=4").unwrap()]).unwrap_err().to_string();

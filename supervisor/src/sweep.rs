@@ -299,7 +299,7 @@ mod tests {
 
         let dir = std::env::temp_dir().join(format!("tandem-sweep-test-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
-        std::fs::write(dir.join("p.toml"), "[run]\nduration_s = 2.0\n").unwrap();
+        std::fs::write(dir.join("p.toml"), "[run]\nduration_s = 2.0\n\n[safety]\n").unwrap();
         let write = |text: &str| {
             let p = dir.join("s.toml");
             std::fs::write(&p, text).unwrap();

@@ -74,3 +74,12 @@ fn overrides_are_checked_like_the_file() {
     let ok = load(&p, &[Override::parse("tracking.enabled=false").unwrap(), Override::parse("motion.direction=[0, 1, 0]").unwrap()]).unwrap();
     assert!(!ok.tracking.enabled);
 }
+
+#[test]
+fn a_missing_or_inconsistent_safety_section_is_refused() {
+    let e = refused("invalid-no-safety.toml");
+    assert!(e.contains("no [safety] section") && e.contains("pipelines/demo.toml"), "{e}");
+    let e = refused("invalid-safety-beyond-the-arm.toml");
+    assert!(e.contains("line 3: safety.workspace_half_mm[1] = 300") && e.contains("reach"), "{e}");
+    assert!(e.contains("line 4: safety.max_speed_mm_s = 80") && e.contains("robot.max_speed_mm_s"), "{e}");
+}

@@ -417,6 +417,13 @@ pub struct Robot {
     /// Simulated controller: extra, uniformly random, on top of the
     /// latency, ms. Default 1.
     pub command_jitter_ms: f64,
+    /// The arm's braking on an emergency stop (category 1: brakes and
+    /// motors at their hardware limit, far harder than any planned motion),
+    /// mm/s^2. From 50 mm/s, 2500 stops in 20 ms. Default 2500.
+    pub estop_decel_mm_s2: f64,
+    /// The arm's reach: the box around its start pose that the controller
+    /// accepts as a safe space, half-extents in mm. Default [200, 200, 100].
+    pub reach_half_mm: [f64; 3],
 }
 
 impl Default for Robot {
@@ -436,24 +443,89 @@ impl Default for Robot {
             stream_interval_ms: 5.0,
             command_latency_ms: 2.0,
             command_jitter_ms: 1.0,
+            estop_decel_mm_s2: 2500.0,
+            reach_half_mm: [200.0, 200.0, 100.0],
         }
     }
 }
 
-/// `[safety]`: level 1, command bounds.
+/// `[safety]`: the four levels, owned by the supervisor. A pipeline file
+/// must have this section (the supervisor refuses one without it).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Safety {
-    /// Half-extent of the safe workspace around the arm's pose at the start
-    /// of the acquisition: lateral, elevational, depth, mm. A command outside
-    /// is never sent. Default [50, 50, 5].
+    /// Level 1 (and 2): half-extent of the safe workspace around the arm's
+    /// pose at the start of the acquisition: lateral, elevational, depth, mm.
+    /// A command outside is never sent, and the controller refuses it too.
+    /// Must lie within `robot.reach_half_mm`. Default [50, 50, 5].
     pub workspace_half_mm: [f64; 3],
+    /// Level 2: the speed limit loaded into the controller at start, mm/s;
+    /// at most the arm's own `robot.max_speed_mm_s`. Default 50.
+    pub max_speed_mm_s: f64,
+    /// Level 2: the acceleration limit loaded into the controller, mm/s^2;
+    /// at most `robot.max_accel_mm_s2`. Default 250.
+    pub max_accel_mm_s2: f64,
+    /// The supervisor watches the arm's telemetry and the stages and triggers
+    /// levels 3 and 4. Switching this off needs `allow_unmonitored = true`
+    /// as well, and is logged as an event. Default true.
+    pub monitor: bool,
+    /// The explicit override that `monitor = false` needs. Default false.
+    pub allow_unmonitored: bool,
+    /// Level 3 to 4: after an e-stop, the arm must be at rest within this,
+    /// ms; else its power is cut. Default 60 (a stop from full speed takes
+    /// 20 ms at `robot.estop_decel_mm_s2`).
+    pub estop_rest_within_ms: f64,
+    /// Telemetry older than this while the arm is powered is a dead link to
+    /// the controller: e-stop (its own channel), then power cut. Default 50.
+    pub telemetry_timeout_ms: f64,
+    /// This many level-1 refusals in a row and the robot stage is killed
+    /// (it keeps asking for targets outside the workspace). Default 10.
+    pub max_refusals_in_a_row: u32,
+    /// Slack on the telemetry checks (workspace faces, speed limit) for the
+    /// servo's one-tick steps, mm and mm/s. Default 0.05.
+    pub telemetry_slack: f64,
 }
 
 impl Default for Safety {
     fn default() -> Self {
-        Safety { workspace_half_mm: [50.0, 50.0, 5.0] }
+        Safety {
+            workspace_half_mm: [50.0, 50.0, 5.0],
+            max_speed_mm_s: 50.0,
+            max_accel_mm_s2: 250.0,
+            monitor: true,
+            allow_unmonitored: false,
+            estop_rest_within_ms: 60.0,
+            telemetry_timeout_ms: 50.0,
+            max_refusals_in_a_row: 10,
+            telemetry_slack: 0.05,
+        }
     }
+}
+
+/// What the supervisor does when a stage ends by itself (dora-rs's words).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Restart {
+    /// The run ends (every stage stopped, records kept).
+    Never,
+    /// Restarted when it fails (a non-zero exit or a signal); a clean exit
+    /// ends it for the run.
+    OnFailure,
+    /// Restarted whenever it ends.
+    Always,
+}
+
+/// What the arm does while a stage is missing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum WhileMissing {
+    /// Keep the last target: the robot stage holds (for beamform and
+    /// register); for the robot stage itself the controller's watchdog
+    /// brings the arm to a controlled stop.
+    Hold,
+    /// A controlled stop, through the supervisor's own channel to the
+    /// controller; tracking resumes when the stage is back.
+    Stop,
 }
 
 /// One stage process.
@@ -472,11 +544,60 @@ pub struct StageSpec {
     /// and the arm controller always run on time; 0 for the others.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub nice: Option<i32>,
+    /// "never", "on-failure" or "always". Default "on-failure" for
+    /// beamform, register and robot; "never" for acquire (a new scanner
+    /// process would restart the sequence) and robot-sim (the arm's
+    /// controller: its loss is a power cut, and a person brings it back).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub restart: Option<Restart>,
+    /// At most this many restarts within `restart_window_s`; one more and
+    /// the stage stays down (for beamform, register, robot the acquisition
+    /// goes on; for the others the run ends). Default 5.
+    #[serde(default = "default_max_restarts")]
+    pub max_restarts: u32,
+    /// Default 60.
+    #[serde(default = "default_restart_window_s")]
+    pub restart_window_s: f64,
+    /// Wait before a restart, doubled for each restart in the window, ms.
+    /// Default 100.
+    #[serde(default = "default_restart_backoff_ms")]
+    pub restart_backoff_ms: f64,
+    /// What the arm does while this stage is missing: "hold" or "stop".
+    /// Default "hold".
+    #[serde(default = "default_while_missing")]
+    pub while_missing: WhileMissing,
+}
+
+fn default_max_restarts() -> u32 {
+    5
+}
+fn default_restart_window_s() -> f64 {
+    60.0
+}
+fn default_restart_backoff_ms() -> f64 {
+    100.0
+}
+fn default_while_missing() -> WhileMissing {
+    WhileMissing::Hold
 }
 
 impl StageSpec {
     fn named(exec: &str) -> StageSpec {
-        StageSpec { exec: exec.into(), args: Vec::new(), nice: None }
+        StageSpec {
+            exec: exec.into(),
+            args: Vec::new(),
+            nice: None,
+            restart: None,
+            max_restarts: default_max_restarts(),
+            restart_window_s: default_restart_window_s(),
+            restart_backoff_ms: default_restart_backoff_ms(),
+            while_missing: default_while_missing(),
+        }
+    }
+
+    /// The restart policy of stage `id`.
+    pub fn restart_for(&self, id: &str) -> Restart {
+        self.restart.unwrap_or(if matches!(id, "acquire" | "robot-sim") { Restart::Never } else { Restart::OnFailure })
     }
 
     /// The niceness to run stage `id` at.
@@ -729,9 +850,26 @@ impl Pipeline {
             c.fail("robot.start_position_mm", "finite numbers", format!("{:?}", rb.start_position_mm));
         }
 
-        for (i, v) in self.safety.workspace_half_mm.iter().enumerate() {
-            c.range(&format!("safety.workspace_half_mm[{i}]"), *v, 0.0, 1000.0, true, "a half-extent in mm");
+        let sf = &self.safety;
+        for (i, v) in sf.workspace_half_mm.iter().enumerate() {
+            c.range(&format!("safety.workspace_half_mm[{i}]"), *v, 0.0, rb.reach_half_mm[i], true, "a half-extent in mm within the arm's reach (robot.reach_half_mm)");
+            c.range(&format!("robot.reach_half_mm[{i}]"), rb.reach_half_mm[i], 0.0, 2000.0, true, "a half-extent in mm");
         }
+        c.range("safety.max_speed_mm_s", sf.max_speed_mm_s, 0.0, rb.max_speed_mm_s, true, "a speed in mm/s at most the arm's own limit (robot.max_speed_mm_s)");
+        c.range("safety.max_accel_mm_s2", sf.max_accel_mm_s2, 0.0, rb.max_accel_mm_s2, true, "an acceleration in mm/s^2 at most the arm's own limit (robot.max_accel_mm_s2)");
+        c.range("robot.estop_decel_mm_s2", rb.estop_decel_mm_s2, rb.max_accel_mm_s2, 100000.0, false, "a deceleration in mm/s^2, at least robot.max_accel_mm_s2");
+        if !sf.monitor && !sf.allow_unmonitored {
+            c.fail("safety.monitor", "true, or false together with safety.allow_unmonitored = true (the arm then runs without the supervisor's levels 3 and 4)", false);
+        }
+        c.range("safety.estop_rest_within_ms", sf.estop_rest_within_ms, 1.0, 5000.0, false, "milliseconds");
+        // The bound must leave time for the stop itself.
+        let stop_ms = 1e3 * sf.max_speed_mm_s / rb.estop_decel_mm_s2;
+        if sf.estop_rest_within_ms < stop_ms {
+            c.fail("safety.estop_rest_within_ms", format!("at least the {stop_ms:.0} ms an e-stop from safety.max_speed_mm_s takes at robot.estop_decel_mm_s2"), sf.estop_rest_within_ms);
+        }
+        c.range("safety.telemetry_timeout_ms", sf.telemetry_timeout_ms, 5.0, 5000.0, false, "milliseconds");
+        c.range("safety.max_refusals_in_a_row", sf.max_refusals_in_a_row as f64, 1.0, 1e6, false, "a count");
+        c.range("safety.telemetry_slack", sf.telemetry_slack, 0.0, 10.0, false, "mm (and mm/s)");
 
         for id in STAGE_IDS {
             if let Some(s) = self.stages.get(id) {
@@ -740,6 +878,12 @@ impl Pipeline {
                 }
                 if let Some(n) = s.nice {
                     c.range(&format!("stages.{id}.nice"), n as f64, -20.0, 19.0, false, "a niceness");
+                }
+                c.range(&format!("stages.{id}.max_restarts"), s.max_restarts as f64, 0.0, 1000.0, false, "a count");
+                c.range(&format!("stages.{id}.restart_window_s"), s.restart_window_s, 0.0, 86400.0, true, "seconds");
+                c.range(&format!("stages.{id}.restart_backoff_ms"), s.restart_backoff_ms, 0.0, 60000.0, false, "milliseconds");
+                if id == "acquire" && s.restart_for(id) != Restart::Never {
+                    c.fail("stages.acquire.restart", "\"never\": a new scanner process would start the sequence and the recording again", format!("{:?}", s.restart_for(id)));
                 }
             }
         }
@@ -778,6 +922,32 @@ mod tests {
         let keys: Vec<_> = errs.iter().map(|e| e.key.as_str()).collect();
         assert_eq!(keys, ["motion.direction", "motion.speed_mm_s"]);
         assert!(errs[1].expected.contains("30"), "{}", errs[1]);
+    }
+
+    #[test]
+    fn an_inconsistent_or_silently_disabled_safety_section_is_refused() {
+        let keys = |p: &Pipeline| p.validate().unwrap_err().iter().map(|e| e.key.clone()).collect::<Vec<_>>();
+        let mut p = Pipeline::default();
+        p.safety.workspace_half_mm[0] = 250.0;
+        assert_eq!(keys(&p), ["safety.workspace_half_mm[0]"], "larger than the arm's reach");
+        let mut p = Pipeline::default();
+        p.safety.max_speed_mm_s = 80.0;
+        p.safety.max_accel_mm_s2 = 300.0;
+        assert_eq!(keys(&p), ["safety.max_speed_mm_s", "safety.max_accel_mm_s2"], "above the arm's own limits");
+        let mut p = Pipeline::default();
+        p.safety.monitor = false;
+        assert_eq!(keys(&p), ["safety.monitor"], "disabled without the override");
+        p.safety.allow_unmonitored = true;
+        p.validate().unwrap();
+        let mut p = Pipeline::default();
+        p.safety.estop_rest_within_ms = 10.0;
+        let errs = p.validate().unwrap_err();
+        assert!(errs[0].expected.contains("20 ms an e-stop"), "{}", errs[0]);
+        let mut p = Pipeline::default();
+        p.stages.acquire.restart = Some(Restart::Always);
+        assert_eq!(keys(&p), ["stages.acquire.restart"]);
+        assert_eq!(Pipeline::default().stages.beamform.restart_for("beamform"), Restart::OnFailure);
+        assert_eq!(Pipeline::default().stages.robot_sim.restart_for("robot-sim"), Restart::Never);
     }
 
     #[test]
