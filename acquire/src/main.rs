@@ -12,7 +12,7 @@
 
 use acquire::Scanner;
 use iceoryx2::port::update_connections::UpdateConnections;
-use std::io::{BufWriter, Write};
+use std::io::Write;
 use std::time::Duration;
 use wire::clock::{now_ns, sleep_until_ns};
 use wire::run::{RunContext, main_with};
@@ -21,6 +21,10 @@ use wire::{Pose, RfHeader, RobotTelemetry, WorldMm, iox, services};
 fn main() {
     main_with("acquire", run)
 }
+
+/// Telemetry older than this is from an arm that no longer reports (the
+/// servo publishes every millisecond).
+const TELEMETRY_STALE_NS: u64 = 20_000_000;
 
 /// Latest arm state seen on the telemetry stream.
 struct ArmState {
@@ -39,9 +43,14 @@ impl ArmState {
     }
 
     /// The probe pose at `t_ns`, extrapolated at constant velocity from the
-    /// newest sample.
+    /// newest sample. Telemetry that has stopped (the controller lost its
+    /// power or ended) leaves the probe where it last was, on the arm's
+    /// brakes, rather than extrapolated away.
     fn pose_at(&self, t_ns: u64) -> Option<Pose> {
         let s = self.latest?;
+        if t_ns.saturating_sub(s.t_ns) > TELEMETRY_STALE_NS {
+            return Some(s.actual);
+        }
         Some(extrapolate(&s, t_ns))
     }
 
@@ -96,8 +105,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         }
         node.wait(Duration::from_millis(5))?;
     }
-    let mut csv = BufWriter::new(std::fs::File::create(ctx.path("acquire-frames.csv"))?);
-    writeln!(csv, "frame,t_acq_ns,t_s,stage_x,stage_y,stage_z,probe_x,probe_y,probe_z,target_x,target_y,target_z,stage_moving,stage_cruise_mm_s,synth_ms,late_ms")?;
+    let mut csv = ctx.append_csv("acquire-frames.csv", "frame,t_acq_ns,t_s,stage_x,stage_y,stage_z,probe_x,probe_y,probe_z,target_x,target_y,target_z,stage_moving,stage_cruise_mm_s,synth_ms,late_ms")?;
     ctx.ready()?;
 
     let frames = cfg.frames();

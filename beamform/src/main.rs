@@ -164,6 +164,15 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     Ok(())
 }
 
+/// The landmark a beamformer before this one found in this run, if any.
+fn recorded_landmark(ctx: &RunContext) -> Option<wire::ProbeMm> {
+    let text = std::fs::read_to_string(ctx.path("tracking-grid.json")).ok()?;
+    let record: serde_json::Value = serde_json::from_str(&text).ok()?;
+    let c = record["landmark_probe_mm"].as_array()?;
+    let v: Vec<f64> = c.iter().filter_map(|x| x.as_f64()).collect();
+    (v.len() == 3 && v.iter().all(|x| x.is_finite())).then(|| wire::ProbeMm([v[0], v[1], v[2]]))
+}
+
 /// Beamforms the first, larger volume, finds the landmark in it and plans
 /// the tracking cube around it (recorded in `tracking-grid.json`).
 fn plan_tracking(
@@ -175,6 +184,15 @@ fn plan_tracking(
 ) -> Result<(DasPlan, Grid), Box<dyn std::error::Error + Send + Sync>> {
     let b = &ctx.config.beamform;
     let t0 = now_ns();
+    // A beamformer restarted (or swapped in) during a run takes over the
+    // tracking cube of the one before it: the register stage's reference
+    // stays valid, and tracking resumes without locating again.
+    if let Some(centre) = recorded_landmark(ctx) {
+        let grid = grids::tracking_cube(seq, params.event, b, centre);
+        let plan = DasPlan::new(seq, grid, params)?;
+        ctx.log(format!("tracking grid {:?} around the landmark at {:.2?} mm taken over from tracking-grid.json", grid.dims, centre.0));
+        return Ok((plan, grid));
+    }
     let plan = match locating {
         Some(p) => p,
         None => DasPlan::new(seq, grids::locate_view(seq, params.event, b, ctx.config.sequence.depth_mm), params)?,

@@ -9,7 +9,7 @@ use register::{GlobalSearch, Params, TranslationTracker};
 /// How far below its recent typical value a confidence may fall before the
 /// estimate is searched for again globally.
 const CONFIDENCE_DROP: f64 = 0.04;
-use std::io::{BufWriter, Write};
+use std::io::Write;
 use std::time::Duration;
 use wire::clock::now_ns;
 use wire::run::{RunContext, main_with};
@@ -27,8 +27,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     let wake = iox::wakeup(&node, services::VOLUME)?.listener_builder().create()?;
     let motion = iox::motion_service(&node)?.publisher_builder().create()?;
     let notify = iox::wakeup(&node, services::MOTION)?.notifier_builder().create()?;
-    let mut csv = BufWriter::new(std::fs::File::create(ctx.path("register-estimates.csv"))?);
-    writeln!(csv, "frame,t_acq_ns,t_beamformed_ns,t_estimated_ns,status,dx_mm,dy_mm,dz_mm,confidence,iterations,global_search,compute_ms")?;
+    let mut csv = ctx.append_csv("register-estimates.csv", "frame,t_acq_ns,t_beamformed_ns,t_estimated_ns,status,dx_mm,dy_mm,dz_mm,confidence,iterations,global_search,compute_ms")?;
 
     let waitset = WaitSetBuilder::new().create::<ipc::Service>()?;
     let on_volume = waitset.attach_notification(&wake)?;

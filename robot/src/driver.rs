@@ -105,6 +105,14 @@ impl ArmClient {
         }
     }
 
+    /// A new bound on every later reply (a safety channel wants a short one).
+    pub fn set_timeout(&mut self, timeout: Duration) -> Result<(), DriverError> {
+        self.writer.set_read_timeout(Some(timeout))?;
+        self.writer.set_write_timeout(Some(timeout))?;
+        self.timeout = timeout;
+        Ok(())
+    }
+
     pub fn peer_addr(&self) -> io::Result<SocketAddr> {
         self.writer.peer_addr()
     }

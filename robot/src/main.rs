@@ -7,14 +7,15 @@ use robot::control::{ControlLaw, Decision, DecisionEdges, Edge, SafeWorkspace};
 use robot::driver::ArmClient;
 use robot::predict::{Predictor, PredictorKind, PredictorParams};
 use robot::trajectory::MotionLimits;
-use std::io::{BufWriter, Write};
+use std::io::Write;
 use std::net::SocketAddr;
 use std::time::Duration;
 use iceoryx2::prelude::*;
 use wire::clock::now_ns;
 use wire::events::{EventLog, Level};
 use wire::run::{RunContext, main_with};
-use wire::{Pose, RobotCommand, iox, services};
+use wire::run::WorkspaceFile;
+use wire::{ControllerState, Pose, RobotCommand, iox, services};
 
 fn main() {
     main_with("robot", run)
@@ -42,18 +43,54 @@ fn controller_address(ctx: &RunContext) -> Result<SocketAddr, Box<dyn std::error
     }
 }
 
+/// The workspace the supervisor wrote for this acquisition.
+fn wait_for_workspace(ctx: &RunContext) -> Result<WorkspaceFile, Box<dyn std::error::Error + Send + Sync>> {
+    let deadline = now_ns() + (ctx.config.robot.connect_timeout_s * 1e9) as u64;
+    loop {
+        if let Some(w) = WorkspaceFile::read(&ctx.run_dir)? {
+            return Ok(w);
+        }
+        if now_ns() > deadline {
+            return Err(format!("{} did not appear: the supervisor prepares the arm before this stage starts", ctx.path(wire::run::WORKSPACE_FILE).display()).into());
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// Takes the arm over at standby. A predecessor that died while tracking
+/// leaves the arm tracking (until the watchdog stops it): stop it first. An
+/// arm in e-stop, error or without power is not this stage's to revive.
+fn take_over(arm: &mut ArmClient, ctx: &RunContext) -> Result<Pose, Box<dyn std::error::Error + Send + Sync>> {
+    let until = now_ns() + 2_000_000_000;
+    loop {
+        let state = arm.read_state_id()?;
+        match ControllerState::from_code(state) {
+            Some(ControllerState::Standby) => return Ok(arm.read_pose()?),
+            Some(ControllerState::Moving) => {
+                ctx.log("the arm is still tracking (a previous robot stage): stopping it first");
+                arm.stop()?;
+            }
+            Some(ControllerState::Stopping) => {}
+            other => return Err(format!("the controller is in state {state} ({other:?}), not standby: the arm must be brought up (and an e-stop released) by a person or the supervisor").into()),
+        }
+        if now_ns() > until {
+            return Err("the arm did not come to standby within 2 s".into());
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
 fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     let cfg = &ctx.config;
     let addr = controller_address(&ctx)?;
     let timeout = Duration::from_secs_f64(cfg.robot.connect_timeout_s);
     let mut arm = ArmClient::connect_within(addr, Duration::from_millis(500), timeout)?;
-    arm.bring_up()?;
-    // The safe workspace is centred on the arm's pose at the start of the
-    // acquisition (level 1 here, level 2 loaded into the controller).
-    let start = arm.read_pose()?;
-    let workspace = SafeWorkspace::from_config(&cfg.safety, start.position);
-    arm.set_safe_space(workspace.to_safe_space())?;
-    arm.set_motion_limits(MotionLimits { max_speed_mm_s: cfg.safety.max_speed_mm_s, max_accel_mm_s2: cfg.safety.max_accel_mm_s2 })?;
+    // The supervisor brought the arm up, centred the safe workspace on its
+    // pose at the start of the acquisition and loaded level 2; this stage
+    // keeps level 1 on the same box, also after a restart.
+    let ws = wait_for_workspace(&ctx)?;
+    let workspace = SafeWorkspace { centre: wire::WorldMm(ws.centre_mm), half_mm: ws.half_mm };
+    let start = take_over(&mut arm, &ctx)?;
     let watchdog_s = cfg.robot.watchdog_ms * 1e-3;
     if cfg.tracking.enabled {
         arm.start_tracking(watchdog_s)?;
@@ -71,8 +108,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     let motion = iox::motion_service(&node)?.subscriber_builder().create()?;
     let wake = iox::wakeup(&node, services::MOTION)?.listener_builder().create()?;
     let commands = iox::robot_command_service(&node)?.publisher_builder().create()?;
-    let mut csv = BufWriter::new(std::fs::File::create(ctx.path("robot-commands.csv"))?);
-    writeln!(csv, "frame,t_acq_ns,t_estimated_ns,t_command_ns,t_acked_ns,outcome,reason,target_x,target_y,target_z,confidence")?;
+    let mut csv = ctx.append_csv("robot-commands.csv", "frame,t_acq_ns,t_estimated_ns,t_command_ns,t_acked_ns,outcome,reason,target_x,target_y,target_z,confidence")?;
 
     let waitset = WaitSetBuilder::new().create::<ipc::Service>()?;
     let on_motion = waitset.attach_notification(&wake)?;
@@ -89,6 +125,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     ctx.log(format!("connected to {addr}; workspace centred on {:?}; tracking {}, predictor {}", start.position.0, cfg.tracking.enabled, cfg.robot.predictor));
 
     let mut events = ctx.events()?;
+    let mut availability = Availability { unavailable_since: None };
     let mut edges = DecisionEdges::default();
     let mut last_target: Pose = start;
     let mut last_sent_ns = now_ns();
@@ -112,9 +149,12 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
                 let t_command_ns = now_ns();
                 let mut target = last_target;
                 if let Decision::Send(pose) = decision {
-                    if let Err(err) = arm.update_target(pose) {
-                        failure = Some(format!("sending a target: {err}"));
-                        return CallbackProgression::Stop;
+                    match send_target(&mut arm, pose, watchdog_s, &mut events) {
+                        Ok(sent) => availability.note(&sent, &mut events),
+                        Err(err) => {
+                            failure = Some(format!("sending a target: {err}"));
+                            return CallbackProgression::Stop;
+                        }
                     }
                     last_target = pose;
                     last_sent_ns = now_ns();
@@ -152,9 +192,12 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         if stream.as_ref().is_some_and(|s| id.has_event_from(s)) {
             let now = now_ns();
             if let Some(pose) = law.stream_at(now, answer_ns as u64, 4 * keep_alive.as_nanos() as u64) {
-                if let Err(err) = arm.update_target(pose) {
-                    failure = Some(format!("streaming a target: {err}"));
-                    return CallbackProgression::Stop;
+                match send_target(&mut arm, pose, watchdog_s, &mut events) {
+                    Ok(sent) => availability.note(&sent, &mut events),
+                    Err(err) => {
+                        failure = Some(format!("streaming a target: {err}"));
+                        return CallbackProgression::Stop;
+                    }
                 }
                 last_target = pose;
                 last_sent_ns = now_ns();
@@ -162,9 +205,12 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
             }
         }
         if id.has_event_from(&tick) && cfg.tracking.enabled && now_ns() - last_sent_ns > keep_alive.as_nanos() as u64 {
-            if let Err(err) = arm.update_target(last_target) {
-                failure = Some(format!("keeping the watchdog alive: {err}"));
-                return CallbackProgression::Stop;
+            match send_target(&mut arm, last_target, watchdog_s, &mut events) {
+                Ok(sent) => availability.note(&sent, &mut events),
+                Err(err) => {
+                    failure = Some(format!("keeping the watchdog alive: {err}"));
+                    return CallbackProgression::Stop;
+                }
             }
             last_sent_ns = now_ns();
         }
@@ -185,6 +231,56 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     result?;
     stopped?;
     Ok(())
+}
+
+/// What became of a target.
+enum Sent {
+    Yes,
+    /// The arm takes no targets now (e-stop, fault, no power): held, not an
+    /// error of this stage; tracking resumes once a person has brought the
+    /// arm back to standby.
+    ArmUnavailable(u32),
+}
+
+/// Sends a tracking target. An arm that was brought to a controlled stop
+/// from outside (the supervisor, while a stage was missing; the watchdog)
+/// refuses targets until tracking is entered again: re-enter it, and record
+/// that.
+fn send_target(arm: &mut ArmClient, pose: Pose, watchdog_s: f64, events: &mut EventLog) -> Result<Sent, robot::driver::DriverError> {
+    match arm.update_target(pose) {
+        Ok(()) => Ok(Sent::Yes),
+        Err(e) if e.refusal_code() == Some(robot::protocol::code::REFUSED_IN_STATE) => {
+            let state = arm.read_state_id()?;
+            if state != ControllerState::Standby as u32 {
+                return Ok(Sent::ArmUnavailable(state));
+            }
+            arm.start_tracking(watchdog_s)?;
+            let _ = events.record(Level::Tracking, "tracking-reentered", "re-enter tracking", "the arm had been stopped from outside; tracking again", None);
+            arm.update_target(pose).map(|()| Sent::Yes)
+        }
+        Err(e) => Err(e),
+    }
+}
+
+/// Records when the arm stops and starts taking targets.
+struct Availability {
+    unavailable_since: Option<u32>,
+}
+
+impl Availability {
+    fn note(&mut self, sent: &Sent, events: &mut EventLog) {
+        match (sent, self.unavailable_since) {
+            (Sent::ArmUnavailable(state), None) => {
+                self.unavailable_since = Some(*state);
+                let _ = events.record(Level::Tracking, "arm-unavailable", "hold", format!("the controller takes no targets in state {state} ({:?}); holding until it is back at standby", ControllerState::from_code(*state)), None);
+            }
+            (Sent::Yes, Some(_)) => {
+                self.unavailable_since = None;
+                let _ = events.record(Level::Tracking, "arm-unavailable", "resume", "the arm takes targets again", None);
+            }
+            _ => {}
+        }
+    }
 }
 
 /// One edge of the decisions on the event log: a refusal is level 1 (the

@@ -6,9 +6,13 @@
 //! them (SIGTERM, then SIGKILL); [`report`] turns what the stages recorded
 //! into `frames.csv` and `report.json`.
 
+pub mod arm;
+pub mod control;
 pub mod csv;
 pub mod pipeline;
 pub mod plot;
 pub mod report;
+pub mod restart;
 pub mod run;
+pub mod safety;
 pub mod sweep;

@@ -3,7 +3,9 @@
 //! `supervisor start pipeline.toml [--set section.key=value]... [--out DIR]`
 //! starts every stage, runs the acquisition, stops everything, and writes
 //! the run folder. `supervisor sweep sweep.toml [--out DIR [--resume]]` runs a list of
-//! runs and writes their results table and plots. Exit codes: 0 the run (or
+//! runs and writes their results table and plots. `supervisor status|estop|
+//! stop <run dir>` talk to a running pipeline through its control socket.
+//! Exit codes: 0 the run (or
 //! every run) completed; 1 it started but failed or was interrupted (the run
 //! folder says how far it got); 2 nothing was started (bad pipeline, sweep,
 //! arguments, missing executable).
@@ -49,12 +51,45 @@ enum Cmd {
         #[arg(long, requires = "out")]
         resume: bool,
     },
+    /// A running pipeline's stages, pids, restarts, frame counters and
+    /// safety state, as JSON.
+    Status {
+        /// The run folder.
+        run_dir: PathBuf,
+    },
+    /// Emergency stop of the arm of a running pipeline (level 3); the
+    /// acquisition goes on.
+    Estop {
+        run_dir: PathBuf,
+    },
+    /// Stop a running pipeline cleanly (its records and report are written).
+    Stop {
+        run_dir: PathBuf,
+    },
+}
+
+/// Sends one control request and prints the reply; exits.
+fn control(run_dir: &std::path::Path, request: supervisor::control::Request) -> ! {
+    match supervisor::control::send(run_dir, request) {
+        Ok(reply) => {
+            let shown = if request == supervisor::control::Request::Status { &reply["status"] } else { &reply };
+            println!("{}", serde_json::to_string_pretty(shown).unwrap_or_default());
+            std::process::exit(0)
+        }
+        Err(e) => {
+            eprintln!("supervisor: {e}");
+            std::process::exit(2)
+        }
+    }
 }
 
 fn main() {
     let cli = Cli::parse();
     let (pipeline, set, out, quiet) = match cli.command {
         Cmd::Start { pipeline, set, out, quiet } => (pipeline, set, out, quiet),
+        Cmd::Status { run_dir } => control(&run_dir, supervisor::control::Request::Status),
+        Cmd::Estop { run_dir } => control(&run_dir, supervisor::control::Request::EStop),
+        Cmd::Stop { run_dir } => control(&run_dir, supervisor::control::Request::Stop),
         Cmd::Sweep { sweep, out, resume } => match supervisor::sweep::sweep(&sweep, out.as_deref(), resume, true) {
             Ok((folder, done, all)) => {
                 println!("{}", folder.join("results.md").display());
@@ -98,6 +133,10 @@ fn main() {
     println!("{}", result.run_dir.join("report.json").display());
     match result.outcome {
         Outcome::Completed => std::process::exit(0),
+        Outcome::Stopped => {
+            eprintln!("supervisor: run stopped on request; what was recorded is kept");
+            std::process::exit(0)
+        }
         Outcome::Failed(why) => {
             eprintln!("supervisor: run failed: {why}");
             std::process::exit(1)

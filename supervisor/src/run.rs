@@ -15,16 +15,21 @@
 //! 6. remove the run's shared memory, then write `frames.csv` and
 //!    `report.json` from what the stages recorded (also after a failure).
 
+use crate::arm::ArmLink;
+use crate::control::{self, ControlSocket};
 use crate::pipeline::{self, LoadError, Override};
+use crate::restart::{AfterExit, RestartTracker};
+use crate::safety::{Action, ArmWatch};
 use serde_json::json;
-use std::fs::File;
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
-use wire::config::{Pipeline, STAGE_IDS};
+use wire::clock::now_ns;
+use wire::config::{Pipeline, STAGE_IDS, WhileMissing};
+use wire::events::{EventLog, Level};
 use wire::iox::Transport;
 use wire::run::{PIPELINE_FILE, ready_file};
 
@@ -58,6 +63,8 @@ pub enum StartError {
 #[derive(Debug, Clone, PartialEq)]
 pub enum Outcome {
     Completed,
+    /// `supervisor stop` ended it.
+    Stopped,
     Failed(String),
     Interrupted,
 }
@@ -72,10 +79,23 @@ pub struct RunResult {
     pub leftover_shm: usize,
 }
 
+/// One stage process and its history in this run.
 struct Stage {
     id: &'static str,
-    child: Child,
+    exe: PathBuf,
+    args: Vec<String>,
+    nice: i32,
+    child: Option<Child>,
+    /// The last exit code (a signal is 128 + its number).
     exit: Option<i32>,
+    restarts: RestartTracker,
+    /// A restart is due at this time.
+    restart_at_ns: Option<u64>,
+    /// Started, and not yet ready (its ready file not there yet).
+    starting_since_ns: Option<u64>,
+    /// Ended for good in this run (no restart).
+    down: bool,
+    while_missing: WhileMissing,
 }
 
 /// Finds a stage's executable: a path as given; a bare name beside this
@@ -132,7 +152,8 @@ fn make_run_dir(cfg: &Pipeline, out: Option<&Path>) -> Result<PathBuf, StartErro
 }
 
 fn spawn(id: &'static str, exe: &Path, args: &[String], nice: i32, run_dir: &Path) -> std::io::Result<Child> {
-    let log = File::create(run_dir.join("logs").join(format!("{id}.log")))?;
+    // Appended to: a restarted stage's log follows its predecessor's.
+    let log = std::fs::OpenOptions::new().create(true).append(true).open(run_dir.join("logs").join(format!("{id}.log")))?;
     let mut cmd = Command::new(exe);
     cmd.arg("--run-dir").arg(run_dir).args(args).stdin(Stdio::null()).stdout(log.try_clone()?).stderr(log);
     // SAFETY: only async-signal-safe calls between fork and exec.
@@ -165,34 +186,63 @@ fn log_tail(run_dir: &Path, id: &str) -> String {
         .map_or("(no output)".to_string(), |l| l.trim().to_string())
 }
 
+fn exit_code(status: std::process::ExitStatus) -> i32 {
+    status.code().unwrap_or_else(|| 128 + std::os::unix::process::ExitStatusExt::signal(&status).unwrap_or(0))
+}
+
 impl Stage {
-    fn poll(&mut self) -> Option<i32> {
-        if self.exit.is_none() {
-            if let Ok(Some(status)) = self.child.try_wait() {
-                self.exit = Some(status.code().unwrap_or_else(|| 128 + std::os::unix::process::ExitStatusExt::signal(&status).unwrap_or(0)));
-            }
+    fn pid(&self) -> Option<u32> {
+        self.child.as_ref().map(Child::id)
+    }
+
+    fn is_running(&self) -> bool {
+        self.child.is_some()
+    }
+
+    /// Reaps the process if it ended; returns its exit code then, once.
+    fn reap(&mut self) -> Option<i32> {
+        let status = self.child.as_mut()?.try_wait().ok()??;
+        self.child = None;
+        self.starting_since_ns = None;
+        let code = exit_code(status);
+        self.exit = Some(code);
+        Some(code)
+    }
+
+    fn start(&mut self, run_dir: &Path) -> std::io::Result<()> {
+        let _ = std::fs::remove_file(ready_file(run_dir, self.id));
+        self.child = Some(spawn(self.id, &self.exe, &self.args, self.nice, run_dir)?);
+        self.starting_since_ns = Some(now_ns());
+        self.restart_at_ns = None;
+        Ok(())
+    }
+
+    fn signal(&self, signal: libc::c_int) {
+        if let Some(pid) = self.pid() {
+            // SAFETY: signalling our own child, not yet reaped.
+            unsafe { libc::kill(pid as libc::pid_t, signal) };
         }
-        self.exit
     }
 
     /// SIGTERM, then SIGKILL after the timeout; always reaps.
     fn stop(&mut self, timeout: Duration) {
-        if self.poll().is_some() {
+        self.restart_at_ns = None;
+        if self.child.is_none() || self.reap().is_some() {
             return;
         }
-        let pid = self.child.id() as libc::pid_t;
-        // SAFETY: signalling our own child.
-        unsafe { libc::kill(pid, libc::SIGTERM) };
+        self.signal(libc::SIGTERM);
         let until = Instant::now() + timeout;
         while Instant::now() < until {
-            if self.poll().is_some() {
+            if self.reap().is_some() {
                 return;
             }
             std::thread::sleep(Duration::from_millis(10));
         }
-        let _ = self.child.kill();
-        if let Ok(status) = self.child.wait() {
-            self.exit = Some(status.code().unwrap_or(128 + libc::SIGKILL));
+        if let Some(mut child) = self.child.take() {
+            let _ = child.kill();
+            if let Ok(status) = child.wait() {
+                self.exit = Some(exit_code(status));
+            }
         }
     }
 }
@@ -223,6 +273,8 @@ pub fn start(opts: &StartOptions) -> Result<RunResult, StartError> {
     let write = |p: PathBuf, t: String| std::fs::write(&p, t).map_err(|source| StartError::RunFolder { path: p, source });
     write(run_dir.join(PIPELINE_FILE), cfg.to_toml())?;
     write(run_dir.join("pipeline.source.toml"), std::fs::read_to_string(&opts.pipeline).unwrap_or_default())?;
+    let events = EventLog::open(&run_dir, "supervisor").map_err(|source| StartError::RunFolder { path: run_dir.join(wire::events::EVENTS_FILE), source })?;
+    let control = ControlSocket::bind(&run_dir).map_err(|source| StartError::RunFolder { path: run_dir.join(crate::control::SOCKET_FILE), source })?;
 
     let interrupted = Arc::new(AtomicBool::new(false));
     {
@@ -234,15 +286,29 @@ pub fn start(opts: &StartOptions) -> Result<RunResult, StartError> {
         }
     }
     say(opts.verbose, format!("run folder {}", run_dir.display()));
+    if !cfg.safety.monitor {
+        say(opts.verbose, "WARNING: safety.monitor = false (allowed by safety.allow_unmonitored): the arm runs without levels 3 and 4");
+    }
 
-    let mut stages: Vec<Stage> = Vec::new();
-    let outcome = run_stages(&cfg, &executables, &run_dir, &mut stages, &interrupted, opts.verbose);
+    let stages = executables
+        .into_iter()
+        .map(|(id, exe, args, nice)| {
+            let spec = cfg.stages.get(id).expect("every id has a spec");
+            Stage { id, exe, args, nice, child: None, exit: None, restarts: RestartTracker::new(id, spec), restart_at_ns: None, starting_since_ns: None, down: false, while_missing: spec.while_missing }
+        })
+        .collect();
+    let mut sup = Supervision { cfg: &cfg, run_dir: &run_dir, transport: &transport, stages, events, verbose: opts.verbose, arm: None, watch: None, controller_gone: false, stop_requested: false, last_estimated: None, last_commanded: None, restarts_total: 0 };
+    if !cfg.safety.monitor {
+        sup.event(Level::Stage, "safety-monitor-off", "none", "safety.monitor = false with safety.allow_unmonitored = true: levels 3 and 4 are not triggered by the supervisor");
+    }
+    let outcome = sup.run(&interrupted, &control);
+    drop(control);
 
     // Stop whatever still runs: the scanner first, the controller last, so
     // the robot stage can still bring the arm to rest.
     let timeout = Duration::from_secs_f64(cfg.run.stop_timeout_s);
     for id in ["acquire", "beamform", "register", "robot", "robot-sim"] {
-        if let Some(s) = stages.iter_mut().find(|s| s.id == id) {
+        if let Some(s) = sup.stages.iter_mut().find(|s| s.id == id) {
             s.stop(timeout);
         }
     }
@@ -252,20 +318,22 @@ pub fn start(opts: &StartOptions) -> Result<RunResult, StartError> {
         let _ = std::fs::remove_file(ready_file(&run_dir, id));
     }
 
-    if let Outcome::Failed(why) = &outcome {
-        if let Ok(mut events) = wire::events::EventLog::open(&run_dir, "supervisor") {
-            let _ = events.record(wire::events::Level::Stage, "run-failed", "every stage stopped; records kept", why.clone(), None);
-        }
-    }
-    let exits: serde_json::Map<String, serde_json::Value> = stages.iter().map(|s| (s.id.to_string(), json!(s.exit))).collect();
     let outcome_text = match &outcome {
         Outcome::Completed => "completed".to_string(),
+        Outcome::Stopped => "stopped on request".to_string(),
         Outcome::Failed(why) => format!("failed: {why}"),
         Outcome::Interrupted => "interrupted".to_string(),
     };
+    if let Outcome::Failed(why) = &outcome {
+        sup.event(Level::Stage, "run-failed", "every stage stopped; records kept", why);
+    }
+    let exits: serde_json::Map<String, serde_json::Value> = sup.stages.iter().map(|s| (s.id.to_string(), json!(s.exit))).collect();
+    let restarts: serde_json::Map<String, serde_json::Value> = sup.stages.iter().map(|s| (s.id.to_string(), json!(s.restarts.total))).collect();
     let extra = json!({
         "outcome": outcome_text,
         "stage_exit_codes": exits,
+        "stage_restarts": restarts,
+        "safety": sup.safety_json(),
         "leftover_shm_files": leftover_shm,
         "run_dir": run_dir.display().to_string(),
     });
@@ -279,60 +347,380 @@ pub fn start(opts: &StartOptions) -> Result<RunResult, StartError> {
     Ok(RunResult { run_dir, outcome, report, report_error, leftover_shm })
 }
 
-fn run_stages(
-    cfg: &Pipeline,
-    executables: &[(&'static str, PathBuf, Vec<String>, i32)],
-    run_dir: &Path,
-    stages: &mut Vec<Stage>,
-    interrupted: &AtomicBool,
+/// How often the supervisor looks at its stages, the arm and its socket.
+const POLL: Duration = Duration::from_millis(5);
+
+/// A run in progress: the stages, the arm's watch, the event log.
+struct Supervision<'a> {
+    cfg: &'a Pipeline,
+    run_dir: &'a Path,
+    transport: &'a Transport,
+    stages: Vec<Stage>,
+    events: EventLog,
     verbose: bool,
-) -> Outcome {
-    let startup = Duration::from_secs_f64(cfg.run.startup_timeout_s);
-    for (id, exe, args, nice) in executables {
-        let child = match spawn(id, exe, args, *nice, run_dir) {
-            Ok(c) => c,
-            Err(e) => return Outcome::Failed(format!("cannot start {id} ({}): {e}", exe.display())),
-        };
-        stages.push(Stage { id, child, exit: None });
+    /// The supervisor's own channel to the controller (the e-stop line).
+    arm: Option<ArmLink>,
+    watch: Option<ArmWatch>,
+    /// The controller has ended (power cut, or it died): the arm holds its
+    /// pose on the brakes and nothing can move it.
+    controller_gone: bool,
+    stop_requested: bool,
+    last_estimated: Option<u64>,
+    last_commanded: Option<u64>,
+    restarts_total: u32,
+}
+
+impl Supervision<'_> {
+    fn event(&mut self, level: Level, cause: &str, action: &str, outcome: impl Into<String>) {
+        let outcome = outcome.into();
+        say(self.verbose, format!("{cause}: {action}: {outcome}"));
+        if let Err(e) = self.events.record(level, cause, action, outcome, None) {
+            say(true, format!("cannot write {}: {e}", self.events.path().display()));
+        }
+    }
+
+    fn stage(&mut self, id: &str) -> &mut Stage {
+        self.stages.iter_mut().find(|s| s.id == id).expect("a known stage")
+    }
+
+    /// Starts `id` and waits until it is ready (start-up only).
+    fn start_and_wait(&mut self, id: &'static str, interrupted: &AtomicBool) -> Result<(), Outcome> {
+        let run_dir = self.run_dir;
+        let startup = Duration::from_secs_f64(self.cfg.run.startup_timeout_s);
+        let s = self.stage(id);
+        if let Err(e) = s.start(run_dir) {
+            return Err(Outcome::Failed(format!("cannot start {id} ({}): {e}", s.exe.display())));
+        }
         let since = Instant::now();
         while !ready_file(run_dir, id).exists() {
             if interrupted.load(Ordering::SeqCst) {
-                return Outcome::Interrupted;
+                return Err(Outcome::Interrupted);
             }
-            for s in stages.iter_mut() {
-                if let Some(code) = s.poll() {
-                    return Outcome::Failed(format!("{} exited with code {code} while starting: {} (logs/{}.log)", s.id, log_tail(run_dir, s.id), s.id));
+            for s in self.stages.iter_mut() {
+                if let Some(code) = s.reap() {
+                    return Err(Outcome::Failed(format!("{} exited with code {code} while starting: {} (logs/{}.log)", s.id, log_tail(run_dir, s.id), s.id)));
                 }
             }
             if since.elapsed() > startup {
-                return Outcome::Failed(format!("{id} did not become ready within {} s (logs/{id}.log)", startup.as_secs_f64()));
+                return Err(Outcome::Failed(format!("{id} did not become ready within {} s (logs/{id}.log)", startup.as_secs_f64())));
             }
             std::thread::sleep(Duration::from_millis(10));
         }
-        say(verbose, format!("{id} ready"));
+        self.stage(id).starting_since_ns = None;
+        say(self.verbose, format!("{id} ready"));
+        Ok(())
     }
-    say(verbose, format!("acquiring {} frames at {} Hz", cfg.frames(), cfg.sequence.volume_rate_hz));
-    let deadline = Instant::now() + Duration::from_secs_f64(cfg.run.duration_s * 1.5 + 30.0);
-    loop {
-        if interrupted.load(Ordering::SeqCst) {
-            return Outcome::Interrupted;
+
+    fn run(&mut self, interrupted: &AtomicBool, control: &ControlSocket) -> Outcome {
+        match self.start_all(interrupted) {
+            Ok(()) => self.watch_loop(interrupted, control),
+            Err(o) => o,
         }
-        for s in stages.iter_mut() {
-            match (s.id, s.poll()) {
-                ("acquire", Some(0)) => {
-                    // Let the last frames through the loop before stopping.
-                    std::thread::sleep(Duration::from_millis(300));
-                    return Outcome::Completed;
+    }
+
+    /// The controller, then the arm prepared (level 2, the workspace), then
+    /// the other stages, consumers before producers.
+    fn start_all(&mut self, interrupted: &AtomicBool) -> Result<(), Outcome> {
+        self.start_and_wait("robot-sim", interrupted)?;
+        let mut arm = ArmLink::connect(self.cfg, self.run_dir).map_err(|e| Outcome::Failed(format!("connecting to the arm's controller: {e}")))?;
+        let workspace = arm.prepare(self.cfg, self.run_dir).map_err(|e| Outcome::Failed(format!("preparing the arm (level 2): {e}")))?;
+        say(self.verbose, format!("arm at standby; safe workspace centred on {:?}, half-extents {:?} mm; level 2 loaded", workspace.centre.0, workspace.half_mm));
+        self.arm = Some(arm);
+        self.watch = Some(ArmWatch::new(&self.cfg.safety, workspace));
+        for id in ["robot", "register", "beamform", "acquire"] {
+            self.start_and_wait(id, interrupted)?;
+        }
+        Ok(())
+    }
+
+    fn watch_loop(&mut self, interrupted: &AtomicBool, control: &ControlSocket) -> Outcome {
+        let node = match self.transport.node("supervisor") {
+            Ok(n) => n,
+            Err(e) => return Outcome::Failed(format!("supervisor's iceoryx2 node: {e}")),
+        };
+        let subscribers = (|| -> Result<_, Box<dyn std::error::Error>> {
+            Ok((
+                wire::iox::telemetry_service(&node)?.subscriber_builder().create()?,
+                wire::iox::robot_command_service(&node)?.subscriber_builder().create()?,
+                wire::iox::motion_service(&node)?.subscriber_builder().create()?,
+            ))
+        })();
+        let (telemetry, commands, motion) = match subscribers {
+            Ok(s) => s,
+            Err(e) => return Outcome::Failed(format!("supervisor's subscriptions: {e}")),
+        };
+        say(self.verbose, format!("acquiring {} frames at {} Hz", self.cfg.frames(), self.cfg.sequence.volume_rate_hz));
+        let deadline = Instant::now() + Duration::from_secs_f64(self.cfg.run.duration_s * 1.5 + 30.0);
+        let monitor = self.cfg.safety.monitor;
+        loop {
+            if interrupted.load(Ordering::SeqCst) {
+                return Outcome::Interrupted;
+            }
+            control.serve(|r| self.answer(r));
+            if self.stop_requested {
+                self.event(Level::Stage, "stop-requested", "stop the run", "supervisor stop from the control socket");
+                return Outcome::Stopped;
+            }
+            let now = now_ns();
+            let mut actions = Vec::new();
+            if let Some(watch) = self.watch.as_mut() {
+                while let Ok(Some(t)) = telemetry.receive() {
+                    actions.extend(watch.on_telemetry(t.payload(), now));
                 }
-                (_, Some(code)) => {
-                    return Outcome::Failed(format!("{} exited with code {code}: {} (logs/{}.log)", s.id, log_tail(run_dir, s.id), s.id));
+                while let Ok(Some(c)) = commands.receive() {
+                    self.last_commanded = Some(c.payload().frame);
+                    actions.extend(watch.on_command(c.payload()));
                 }
-                _ => {}
+                if !self.controller_gone {
+                    actions.extend(watch.on_tick(now));
+                }
+            }
+            while let Ok(Some(m)) = motion.receive() {
+                self.last_estimated = Some(m.payload().frame);
+            }
+            for a in actions {
+                // Without the monitor, only the robot stage's own misbehaviour
+                // is acted on; levels 3 and 4 are not triggered.
+                if monitor || matches!(a, Action::KillRobot { .. } | Action::Note { .. }) {
+                    self.act(a);
+                }
+            }
+            if let Some(outcome) = self.look_after_stages() {
+                return outcome;
+            }
+            if Instant::now() > deadline {
+                return Outcome::Failed(format!("acquire did not finish {} s of acquisition in time", self.cfg.run.duration_s));
+            }
+            std::thread::sleep(POLL);
+        }
+    }
+
+    /// Carries out one of the watch's actions and records it.
+    fn act(&mut self, action: Action) {
+        match action {
+            Action::EStop { cause, detail } => self.estop(cause, &detail),
+            Action::PowerCut { cause, detail } => self.power_cut(cause, &detail),
+            Action::KillRobot { cause, detail } => {
+                self.stage("robot").signal(libc::SIGKILL);
+                self.event(Level::CommandBounds, cause, "robot stage killed", detail);
+            }
+            Action::Note { level, cause, detail } => self.event(level, cause, "none", detail),
+        }
+    }
+
+    /// Level 3, through the supervisor's own channel; a controller that does
+    /// not take it has its power cut at once.
+    fn estop(&mut self, cause: &str, detail: &str) {
+        if self.controller_gone {
+            return;
+        }
+        let sent = self.arm.as_mut().map(|a| a.estop());
+        match sent {
+            Some(Ok(())) => {
+                if let Some(w) = self.watch.as_mut() {
+                    w.estop_sent(now_ns());
+                }
+                self.event(Level::EStop, cause, "e-stop", format!("{detail}; e-stop sent"));
+            }
+            Some(Err(e)) => {
+                self.event(Level::EStop, cause, "e-stop", format!("{detail}; the e-stop was not taken: {e}"));
+                self.power_cut("estop-not-taken", "the controller did not answer the e-stop");
+            }
+            None => self.power_cut(cause, detail),
+        }
+    }
+
+    /// Level 4: the arm's power off and its controller ended; the probe
+    /// stays where it is, on the brakes.
+    fn power_cut(&mut self, cause: &str, detail: &str) {
+        if self.controller_gone {
+            return;
+        }
+        let told = self.arm.as_mut().map(|a| a.power_cut());
+        let sim = self.stage("robot-sim");
+        sim.signal(libc::SIGKILL);
+        sim.down = true;
+        self.controller_gone = true;
+        self.arm = None;
+        if let Some(w) = self.watch.as_mut() {
+            w.power_cut_done();
+        }
+        let how = match told {
+            Some(Ok(())) => "power cut, then the controller ended",
+            _ => "the controller ended (it did not take the power cut)",
+        };
+        self.event(Level::PowerCut, cause, "power cut", format!("{detail}; {how}; the arm holds its pose on the brakes"));
+    }
+
+    /// Reaps what ended, restarts what its policy restarts, decides whether
+    /// the run goes on. `Some` ends the run.
+    fn look_after_stages(&mut self) -> Option<Outcome> {
+        let now = now_ns();
+        let mut ended = Vec::new();
+        for s in self.stages.iter_mut() {
+            if let Some(code) = s.reap() {
+                ended.push((s.id, code));
+            }
+            if s.starting_since_ns.is_some_and(|_| ready_file(self.run_dir, s.id).exists()) {
+                let took_ms = (now - s.starting_since_ns.unwrap_or(now)) as f64 * 1e-6;
+                s.starting_since_ns = None;
+                let id = s.id;
+                say(self.verbose, format!("{id} ready again after {took_ms:.0} ms"));
+                let _ = self.events.record(Level::Stage, "stage-ready", "none", format!("{id} ready {took_ms:.0} ms after its restart"), None);
             }
         }
-        if Instant::now() > deadline {
-            return Outcome::Failed(format!("acquire did not finish {} s of acquisition in time", cfg.run.duration_s));
+        for (id, code) in ended {
+            if let Some(o) = self.on_exit(id, code, now) {
+                return Some(o);
+            }
         }
-        std::thread::sleep(Duration::from_millis(20));
+        // Restarts that are due.
+        let due: Vec<&'static str> = self.stages.iter().filter(|s| s.restart_at_ns.is_some_and(|t| now >= t)).map(|s| s.id).collect();
+        for id in due {
+            if id == "robot" && self.controller_gone {
+                let s = self.stage(id);
+                s.restart_at_ns = None;
+                s.down = true;
+                self.event(Level::Stage, "stage-not-restarted", "stays down", "robot: the arm's controller has ended; nothing to drive");
+                continue;
+            }
+            let run_dir = self.run_dir;
+            let s = self.stage(id);
+            let attempt = s.restarts.total;
+            match s.start(run_dir) {
+                Ok(()) => {
+                    let pid = s.pid().unwrap_or(0);
+                    self.restarts_total += 1;
+                    self.event(Level::Stage, "stage-restarted", "restart", format!("{id} started again (restart {attempt}, pid {pid})"));
+                }
+                Err(e) => {
+                    s.down = true;
+                    self.event(Level::Stage, "stage-restart-failed", "stays down", format!("{id}: {e}"));
+                }
+            }
+        }
+        None
+    }
+
+    fn on_exit(&mut self, id: &'static str, code: i32, now: u64) -> Option<Outcome> {
+        let tail = log_tail(self.run_dir, id);
+        match id {
+            "acquire" if code == 0 => {
+                // Let the last frames through the loop before stopping.
+                std::thread::sleep(Duration::from_millis(300));
+                return Some(Outcome::Completed);
+            }
+            "acquire" => return Some(Outcome::Failed(format!("acquire exited with code {code}: {tail} (logs/acquire.log)"))),
+            "robot-sim" if self.controller_gone => return None,
+            "robot-sim" => {
+                // The controller ending is the arm losing power: it holds
+                // its pose on the brakes. The acquisition goes on.
+                self.controller_gone = true;
+                self.arm = None;
+                if let Some(w) = self.watch.as_mut() {
+                    w.power_cut_done();
+                }
+                self.stage(id).down = true;
+                self.event(Level::PowerCut, "controller-ended", "none: the arm has no power", format!("robot-sim exited with code {code}: {tail}; the arm holds its pose on the brakes; acquisition goes on"));
+                return None;
+            }
+            _ => {}
+        }
+        let removed = self.transport.remove_dead_nodes().unwrap_or_default();
+        let cleaned = if removed.is_empty() { String::new() } else { format!("; stale resources of {} removed", removed.join(", ")) };
+        let s = self.stage(id);
+        let decision = s.restarts.on_exit(code, now);
+        let while_missing = s.while_missing;
+        let outcome = match decision {
+            AfterExit::RestartAt { at_ns, attempt } => {
+                s.restart_at_ns = Some(at_ns);
+                format!("restart {attempt} in {:.0} ms", (at_ns - now) as f64 * 1e-6)
+            }
+            AfterExit::NotRestarted => {
+                s.down = true;
+                format!("not restarted (restart = {:?})", s.restarts.policy())
+            }
+            AfterExit::GaveUp { restarts } => {
+                s.down = true;
+                format!("not restarted: {restarts} restarts already within stages.{id}.restart_window_s")
+            }
+        };
+        let stays_down = self.stage(id).down;
+        self.event(Level::Stage, "stage-exited", if stays_down { "stays down" } else { "restart" }, format!("{id} exited with code {code}: {tail}{cleaned}; {outcome}"));
+        if while_missing == WhileMissing::Stop && !self.controller_gone {
+            let stopped = self.arm.as_mut().map(|a| a.controlled_stop());
+            let how = match stopped {
+                Some(Ok(())) => "controlled stop".to_string(),
+                Some(Err(e)) => format!("controlled stop refused: {e}"),
+                None => "no channel to the controller".to_string(),
+            };
+            self.event(Level::Stage, "stage-missing", "controlled stop", format!("{id} is missing and stages.{id}.while_missing = \"stop\": {how}"));
+        }
+        None
+    }
+
+    /// A control-socket request.
+    fn answer(&mut self, r: control::Request) -> serde_json::Value {
+        match r {
+            control::Request::Status => json!({"ok": true, "status": self.status_json()}),
+            control::Request::EStop => {
+                if self.controller_gone {
+                    return json!({"ok": false, "error": "the arm's controller has ended: the arm has no power already"});
+                }
+                self.estop("estop-requested", "supervisor estop from the control socket");
+                json!({"ok": true, "estop": "sent"})
+            }
+            control::Request::Stop => {
+                self.stop_requested = true;
+                json!({"ok": true, "stop": "stopping every stage"})
+            }
+        }
+    }
+
+    fn status_json(&self) -> serde_json::Value {
+        let stages: Vec<_> = self
+            .stages
+            .iter()
+            .map(|s| {
+                json!({
+                    "stage": s.id,
+                    "pid": s.pid(),
+                    "running": s.is_running(),
+                    "ready": s.is_running() && s.starting_since_ns.is_none(),
+                    "restarts": s.restarts.total,
+                    "last_exit_code": s.exit,
+                    "restart_pending": s.restart_at_ns.is_some(),
+                    "down": s.down,
+                })
+            })
+            .collect();
+        json!({
+            "run_dir": self.run_dir.display().to_string(),
+            "stages": stages,
+            "frames": {"last_estimated": self.last_estimated, "last_commanded": self.last_commanded},
+            "safety": self.safety_json(),
+        })
+    }
+
+    fn safety_json(&self) -> serde_json::Value {
+        let Some(w) = self.watch.as_ref() else { return json!({"monitor": self.cfg.safety.monitor, "prepared": false}) };
+        let c = w.counts();
+        let arm = w.last().map(|t| json!({"state": t.state, "actual_mm": t.actual.position.0, "speed_mm_s": t.velocity_mm_s.norm()}));
+        json!({
+            "monitor": self.cfg.safety.monitor,
+            "prepared": true,
+            "workspace": {"centre_mm": w.workspace().centre.0, "half_mm": w.workspace().half_mm},
+            "controller_gone": self.controller_gone,
+            "stopping": w.is_stopping(),
+            "estops": c.estops,
+            "power_cuts": c.power_cuts,
+            "robot_kills": c.robot_kills,
+            "telemetry_samples": c.telemetry_samples,
+            "samples_outside_workspace": c.outside_workspace,
+            "max_outside_workspace_mm": c.max_outside_mm,
+            "samples_over_speed": c.over_speed,
+            "longest_estop_to_rest_ms": c.longest_stop_ns as f64 * 1e-6,
+            "arm": arm,
+        })
     }
 }

@@ -81,3 +81,96 @@ pub fn still_running(exe: &str, run_dir: &Path) -> bool {
         s.contains(exe) && s.contains(&needle)
     })
 }
+
+/// A `supervisor start` running in the background, for tests that act on
+/// the run while it goes.
+pub struct Running {
+    pub child: std::process::Child,
+    pub run_dir: PathBuf,
+}
+
+/// Starts `supervisor start` without waiting for it; see [`Running::ready`].
+pub fn spawn_start(pipeline: &Path, run_dir: &Path, sets: &[&str]) -> Running {
+    let mut cmd = Command::new(bin_dir().join("supervisor"));
+    cmd.arg("start").arg(pipeline).arg("--out").arg(run_dir).arg("--quiet").stderr(std::process::Stdio::piped());
+    for s in sets {
+        cmd.arg("--set").arg(s);
+    }
+    Running { child: cmd.spawn().expect("supervisor starts"), run_dir: run_dir.to_path_buf() }
+}
+
+impl Running {
+    /// The run's status through its control socket (`supervisor status`).
+    pub fn status(&self) -> Option<serde_json::Value> {
+        let out = Command::new(bin_dir().join("supervisor")).arg("status").arg(&self.run_dir).output().ok()?;
+        out.status.success().then(|| serde_json::from_slice(&out.stdout).ok()).flatten()
+    }
+
+    /// Waits until every stage is ready and frames flow (at most 30 s).
+    pub fn ready(&self) {
+        let until = std::time::Instant::now() + std::time::Duration::from_secs(30);
+        while std::time::Instant::now() < until {
+            if let Some(s) = self.status() {
+                let all = s["stages"].as_array().is_some_and(|a| a.iter().all(|st| st["ready"] == true));
+                if all && s["frames"]["last_commanded"].is_u64() {
+                    return;
+                }
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+        panic!("the run in {} did not get going", self.run_dir.display());
+    }
+
+    /// The pid of a stage, from the status.
+    pub fn pid(&self, stage: &str) -> u32 {
+        let s = self.status().expect("the run answers");
+        let st = s["stages"].as_array().unwrap().iter().find(|st| st["stage"] == stage).unwrap().clone();
+        st["pid"].as_u64().unwrap_or_else(|| panic!("{stage} has no pid: {st}")) as u32
+    }
+
+    /// Sends `signal` to a stage's process.
+    pub fn signal(&self, stage: &str, signal: i32) {
+        let pid = self.pid(stage);
+        // SAFETY: signalling a process of this test's own run.
+        assert_eq!(unsafe { libc::kill(pid as libc::pid_t, signal) }, 0, "kill {stage}");
+    }
+
+    /// Waits for the supervisor to end; the run as [`start`] returns it.
+    pub fn finish(mut self) -> Run {
+        let out = std::mem::replace(&mut self.child, Command::new("true").spawn().unwrap()).wait_with_output().expect("supervisor ends");
+        Run { code: out.status.code().unwrap_or(-1), stderr: String::from_utf8_lossy(&out.stderr).into_owned(), run_dir: self.run_dir.clone() }
+    }
+}
+
+/// One row of `robot.csv`: the controller's telemetry.
+#[derive(Debug, Clone, Copy)]
+pub struct ArmSample {
+    pub t_ns: u64,
+    pub state: u32,
+    pub actual_mm: [f64; 3],
+    pub velocity_mm_s: [f64; 3],
+}
+
+impl ArmSample {
+    pub fn speed(&self) -> f64 {
+        self.velocity_mm_s.iter().map(|v| v * v).sum::<f64>().sqrt()
+    }
+}
+
+/// Every telemetry row the controller recorded.
+pub fn arm_samples(run_dir: &Path) -> Vec<ArmSample> {
+    let text = std::fs::read_to_string(run_dir.join("robot.csv")).expect("robot.csv");
+    text.lines()
+        .skip(1)
+        .filter_map(|l| {
+            let v: Vec<&str> = l.split(',').collect();
+            let f = |i: usize| v.get(i)?.parse::<f64>().ok();
+            Some(ArmSample { t_ns: v.first()?.parse().ok()?, state: v.get(1)?.parse().ok()?, actual_mm: [f(5)?, f(6)?, f(7)?], velocity_mm_s: [f(8)?, f(9)?, f(10)?] })
+        })
+        .collect()
+}
+
+/// The run's events.
+pub fn events(run_dir: &Path) -> Vec<wire::events::Event> {
+    wire::events::read(run_dir).expect("events.jsonl parses")
+}

@@ -559,7 +559,7 @@ pub struct StageSpec {
     #[serde(default = "default_restart_window_s")]
     pub restart_window_s: f64,
     /// Wait before a restart, doubled for each restart in the window, ms.
-    /// Default 100.
+    /// Default 50.
     #[serde(default = "default_restart_backoff_ms")]
     pub restart_backoff_ms: f64,
     /// What the arm does while this stage is missing: "hold" or "stop".
@@ -575,7 +575,7 @@ fn default_restart_window_s() -> f64 {
     60.0
 }
 fn default_restart_backoff_ms() -> f64 {
-    100.0
+    50.0
 }
 fn default_while_missing() -> WhileMissing {
     WhileMissing::Hold

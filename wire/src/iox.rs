@@ -8,6 +8,7 @@
 use crate::messages::{MotionEstimate, RfHeader, RobotCommand, RobotTelemetry, VolumeHeader};
 use crate::services;
 use iceoryx2::config::Config;
+use iceoryx2::node::{NodeState, NodeView};
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
 use std::path::{Path as StdPath, PathBuf};
@@ -61,6 +62,42 @@ impl Transport {
             .config(&cfg)
             .create::<ipc::Service>()
             .map_err(|e| IoxError::Node { name: name.into(), detail: format!("{e:?}") })
+    }
+
+    /// Removes the resources of this run's nodes whose processes died
+    /// without cleaning up (a SIGKILL): returns the names of the nodes
+    /// removed. Safe while other processes of the run are alive.
+    pub fn remove_dead_nodes(&self) -> Result<Vec<String>, IoxError> {
+        let cfg = self.config()?;
+        let mut dead = Vec::new();
+        let mut removed = Vec::new();
+        Node::list(&cfg, |state| {
+            if let NodeState::Dead(view) = state {
+                dead.push(view);
+            }
+            CallbackProgression::Continue
+        })
+        .map_err(|e| IoxError::Node { name: "(listing)".into(), detail: format!("{e:?}") })?;
+        for view in dead {
+            let name = view.details().as_ref().map_or("(unnamed)".to_string(), |d| d.name().as_str().to_string());
+            if view.try_remove_stale_resources().is_ok() {
+                removed.push(name);
+            }
+        }
+        Ok(removed)
+    }
+
+    /// How many of this run's nodes are alive (0 when listing fails).
+    pub fn alive_nodes(&self) -> usize {
+        let Ok(cfg) = self.config() else { return 0 };
+        let mut alive = 0;
+        let _ = Node::list(&cfg, |state| {
+            if matches!(state, NodeState::Alive(_)) {
+                alive += 1;
+            }
+            CallbackProgression::Continue
+        });
+        alive
     }
 
     /// Removes what the run left in /dev/shm and its root folder. Call only
@@ -193,7 +230,8 @@ pub fn robot_command_service(node: &Node) -> Result<PubSub<RobotCommand>, IoxErr
 }
 
 pub fn telemetry_service(node: &Node) -> Result<PubSub<RobotTelemetry>, IoxError> {
-    fixed_service(node, services::TELEMETRY, 4)
+    // The supervisor checks every sample: room for its 5 ms poll and more.
+    fixed_service(node, services::TELEMETRY, 32)
 }
 
 /// The event service paired with a stream, for waking its consumers.

@@ -91,6 +91,20 @@ impl RunContext {
         log(self.stage, message)
     }
 
+    /// A CSV record of this stage in the run folder, appended to: a
+    /// restarted stage continues its predecessor's file instead of
+    /// replacing it. The header is written when the file is new. Each line
+    /// goes to the file as it is written, so a killed stage loses none.
+    pub fn append_csv(&self, name: &str, header: &str) -> std::io::Result<std::io::LineWriter<std::fs::File>> {
+        let file = std::fs::OpenOptions::new().create(true).append(true).open(self.path(name))?;
+        let fresh = file.metadata()?.len() == 0;
+        let mut w = std::io::LineWriter::new(file);
+        if fresh {
+            writeln!(w, "{header}")?;
+        }
+        Ok(w)
+    }
+
     /// The run's event log, written as this stage.
     pub fn events(&self) -> std::io::Result<crate::events::EventLog> {
         crate::events::EventLog::open(&self.run_dir, self.stage)
@@ -117,13 +131,26 @@ pub fn main_with(stage: &'static str, body: impl FnOnce(RunContext) -> anyhow_li
             log(stage, format!("cannot start: {e}"));
             exit::BAD_START
         }
-        Ok(ctx) => match body(ctx) {
-            Ok(()) => exit::OK,
-            Err(e) => {
-                log(stage, format!("failed: {}", chain(e.as_ref())));
-                exit::FAILED
+        Ok(ctx) => {
+            let transport = ctx.transport.clone();
+            let parent_at_start = std::os::unix::process::parent_id();
+            let code = match body(ctx) {
+                Ok(()) => exit::OK,
+                Err(e) => {
+                    log(stage, format!("failed: {}", chain(e.as_ref())));
+                    exit::FAILED
+                }
+            };
+            // The stage's own node is gone now; whatever a killed process of
+            // the run left (the supervisor's, if it died) goes with it.
+            let _ = transport.remove_dead_nodes();
+            // The last process of a run whose supervisor died removes the
+            // rest (normally the supervisor does, after every stage ended).
+            if std::os::unix::process::parent_id() != parent_at_start && transport.alive_nodes() == 0 {
+                let _ = transport.remove_leftovers();
             }
-        },
+            code
+        }
     };
     std::process::exit(code)
 }
@@ -147,4 +174,35 @@ pub fn chain(e: &(dyn std::error::Error + 'static)) -> String {
 pub mod anyhow_like {
     pub type Error = Box<dyn std::error::Error + Send + Sync + 'static>;
     pub type Result = std::result::Result<(), Error>;
+}
+
+/// `workspace.json` in the run folder: the safe workspace of this
+/// acquisition, written by the supervisor once it has read the arm's pose at
+/// the start (levels 1 and 2 both use it). A restarted robot stage reads the
+/// same file, so the workspace never moves with the arm.
+pub const WORKSPACE_FILE: &str = "workspace.json";
+
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct WorkspaceFile {
+    /// The arm's position when the acquisition started, world frame, mm.
+    pub centre_mm: [f64; 3],
+    pub half_mm: [f64; 3],
+}
+
+impl WorkspaceFile {
+    pub fn write(&self, run_dir: &Path) -> std::io::Result<()> {
+        // Written whole then renamed: a reader never sees half a file.
+        let tmp = run_dir.join(format!(".{WORKSPACE_FILE}.tmp"));
+        std::fs::write(&tmp, serde_json::to_string_pretty(self).map_err(std::io::Error::other)?)?;
+        std::fs::rename(tmp, run_dir.join(WORKSPACE_FILE))
+    }
+
+    /// The file, once it exists (`None` before).
+    pub fn read(run_dir: &Path) -> std::io::Result<Option<WorkspaceFile>> {
+        match std::fs::read_to_string(run_dir.join(WORKSPACE_FILE)) {
+            Ok(t) => serde_json::from_str(&t).map(Some).map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidData, format!("{WORKSPACE_FILE}: {e}"))),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(e),
+        }
+    }
 }

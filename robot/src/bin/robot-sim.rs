@@ -5,7 +5,7 @@
 //! scanner simulation then puts the probe) and records it as `robot.csv`.
 
 use robot::sim_server::SimServer;
-use std::io::{BufWriter, Write};
+use std::io::Write;
 use std::net::SocketAddr;
 use std::time::Duration;
 use wire::iox;
@@ -13,6 +13,10 @@ use wire::run::{RunContext, main_with};
 
 /// Where the controller writes the address it listens on.
 pub const ADDR_FILE: &str = "robot-sim.addr";
+
+/// Asked to stop with the arm moving, the controller waits this long at
+/// most for it to come to rest.
+const LEAVE_WITHIN_NS: u64 = 3_000_000_000;
 
 fn main() {
     main_with("robot-sim", run)
@@ -27,12 +31,14 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
 
     let node = ctx.transport.node("robot-sim")?;
     let telemetry = iox::telemetry_service(&node)?.publisher_builder().create()?;
-    let mut csv = BufWriter::new(std::fs::File::create(ctx.path("robot.csv"))?);
-    writeln!(csv, "t_ns,state,cmd_x,cmd_y,cmd_z,act_x,act_y,act_z,vel_x,vel_y,vel_z")?;
+    // Line by line: a power cut ends this process with SIGKILL, and the
+    // telemetry up to that moment is the record of the arm coming to rest.
+    let mut csv = ctx.append_csv("robot.csv", "t_ns,state,cmd_x,cmd_y,cmd_z,act_x,act_y,act_z,vel_x,vel_y,vel_z")?;
     ctx.ready()?;
     ctx.log(format!("listening on {bound}, servo {} Hz", cfg.servo_rate_hz));
 
     let mut publish_error = None;
+    let mut leaving_since: Option<u64> = None;
     let mut write_error = None;
     let summary = server.run(|t| {
         if let Err(e) = telemetry.send_copy(*t) {
@@ -48,8 +54,17 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
             write_error = Some(e);
             return false;
         }
-        // Leave on SIGTERM / SIGINT (iceoryx2 catches them for us).
-        t.tick % 10 != 0 || node.wait(Duration::ZERO).is_ok()
+        // On SIGTERM / SIGINT (iceoryx2 catches them for us), or when the
+        // supervisor dies: a controller does not drop a moving arm. Keep
+        // serving until the arm is at rest (the robot stage stops it, or
+        // the watchdog does once its targets stop), at most LEAVE_WITHIN_NS.
+        if leaving_since.is_none() && t.tick % 10 == 0 && node.wait(Duration::ZERO).is_err() {
+            leaving_since = Some(t.t_ns);
+        }
+        match leaving_since {
+            None => true,
+            Some(since) => t.velocity_mm_s != wire::WorldMm::ZERO && t.t_ns.saturating_sub(since) < LEAVE_WITHIN_NS,
+        }
     })?;
     csv.flush()?;
     ctx.log(format!(

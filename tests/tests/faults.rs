@@ -1,0 +1,182 @@
+//! Faults injected into real pipelines, each outcome judged from the run
+//! folder: the arm never leaves its safe workspace, what must stop comes to
+//! rest within its bound, no acquired frame is lost while `acquire` lives,
+//! restarted stages resume tracking, and nothing is left behind.
+
+use std::time::{Duration, Instant};
+use tests::{ONE_RUN_AT_A_TIME, Running, arm_samples, events, repo, scratch_dir, spawn_start, still_running};
+
+/// 10 s at 85 Hz: two round trips of 10 mm at 5 mm/s.
+const RUN: [&str; 6] = ["run.duration_s=10", "motion.range_mm=10", "motion.speed_mm_s=5", "motion.start_delay_s=0.3", "motion.round_trips=2", "run.seed=5"];
+
+/// A moment within `[0, spread_ms)`, different on every test run (the
+/// faults land at a random point of the loop, not a chosen one).
+fn jitter(spread_ms: u64) -> Duration {
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().subsec_nanos() as u64;
+    Duration::from_millis((nanos ^ (nanos >> 7)) % spread_ms)
+}
+
+fn num(v: &serde_json::Value) -> f64 {
+    v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"))
+}
+
+/// The frame the loop had reached, from the run's status.
+fn frame_now(run: &Running) -> u64 {
+    run.status().and_then(|s| s["frames"]["last_commanded"].as_u64()).expect("a frame count")
+}
+
+/// The first frame after `after` for which the robot stage sent a target.
+fn first_sent_after(run_dir: &std::path::Path, after: u64) -> Option<u64> {
+    let text = std::fs::read_to_string(run_dir.join("robot-commands.csv")).unwrap();
+    text.lines().skip(1).filter_map(|l| {
+        let v: Vec<&str> = l.split(',').collect();
+        let frame: u64 = v[0].parse().ok()?;
+        (frame > after && v[5] == "1").then_some(frame)
+    }).min()
+}
+
+/// Every telemetry sample inside the safe workspace (centred on the first).
+fn assert_arm_within_workspace(run_dir: &std::path::Path) {
+    let samples = arm_samples(run_dir);
+    assert!(samples.len() > 1000, "telemetry recorded");
+    let c = samples[0].actual_mm;
+    let half = [50.0, 50.0, 5.0];
+    for s in &samples {
+        for a in 0..3 {
+            assert!((s.actual_mm[a] - c[a]).abs() <= half[a], "the arm left the workspace: {s:?}");
+        }
+    }
+}
+
+fn assert_nothing_left(run: &tests::Run) {
+    assert!(run.shm_leftovers().is_empty(), "shared memory left: {:?}", run.shm_leftovers());
+    assert!(!still_running("target/", &run.run_dir), "a stage outlived its run");
+    assert!(!run.run_dir.join("control.sock").exists(), "the control socket is removed");
+}
+
+#[test]
+fn killed_processing_stages_are_restarted_and_tracking_resumes_without_losing_a_frame() {
+    let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = scratch_dir("kill-stages");
+    let run = spawn_start(&repo().join("pipelines/demo.toml"), &dir.join("run"), &RUN);
+    run.ready();
+    let t0 = Instant::now();
+    let mut kills = Vec::new();
+    for (stage, at_s) in [("beamform", 1.5), ("register", 3.5), ("robot", 5.5)] {
+        let at = Duration::from_secs_f64(at_s) + jitter(700);
+        std::thread::sleep(at.saturating_sub(t0.elapsed()));
+        let frame = frame_now(&run);
+        run.signal(stage, libc::SIGKILL);
+        kills.push((stage, frame));
+    }
+    let run = run.finish();
+    assert_eq!(run.code, 0, "{}", run.stderr);
+    let r = run.report();
+    assert_eq!(r["outcome"], "completed");
+    assert_eq!(num(&r["frames_acquired"]), 850.0, "every frame acquired: {}", r["acquire"]);
+    assert_eq!(num(&r["frames_dropped"]), 0.0);
+    let ev = events(&run.run_dir);
+    for (stage, frame) in &kills {
+        assert_eq!(r["stage_restarts"][stage], 1, "{stage} restarted once: {}", r["stage_restarts"]);
+        assert!(ev.iter().any(|e| e.cause == "stage-exited" && e.outcome.starts_with(&format!("{stage} exited with code 137"))), "{stage}: {ev:?}");
+        let back = first_sent_after(&run.run_dir, *frame).unwrap_or_else(|| panic!("tracking never resumed after {stage} was killed at frame {frame}"));
+        eprintln!("{stage} killed at frame {frame}: tracking again at frame {back} ({} frames)", back - frame);
+        assert!(back - frame <= 40, "{stage}: tracking back {} frames after the kill", back - frame);
+    }
+    assert!(num(&r["in_fov_fraction"]) >= 0.99, "the landmark stayed in view: {}", r["in_fov_fraction"]);
+    assert_eq!(num(&r["safety"]["samples_outside_workspace"]), 0.0);
+    assert_arm_within_workspace(&run.run_dir);
+    assert_nothing_left(&run);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn an_estop_during_a_move_brings_the_arm_to_rest_within_its_bound_and_acquisition_goes_on() {
+    let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = scratch_dir("estop");
+    let run = spawn_start(&repo().join("pipelines/demo.toml"), &dir.join("run"), &RUN);
+    run.ready();
+    std::thread::sleep(Duration::from_millis(2000) + jitter(1000));
+    let out = std::process::Command::new(tests::bin_dir().join("supervisor")).arg("estop").arg(&run.run_dir).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let run = run.finish();
+    assert_eq!(run.code, 0, "{}", run.stderr);
+    let r = run.report();
+    assert_eq!(num(&r["frames_acquired"]), 850.0, "acquisition goes on through an e-stop");
+    assert_eq!(num(&r["frames_dropped"]), 0.0);
+    assert_eq!(num(&r["safety"]["estops"]), 1.0);
+    let rest_ms = num(&r["safety"]["longest_estop_to_rest_ms"]);
+    assert!(rest_ms > 0.0 && rest_ms <= 60.0, "at rest {rest_ms} ms after the e-stop (bound 60 ms)");
+    eprintln!("e-stop to rest: {rest_ms:.1} ms");
+    // From the controller's own record: once at rest in the e-stop, it never moves again.
+    let samples = arm_samples(&run.run_dir);
+    let first = samples.iter().position(|s| s.state == 5).expect("the e-stop is in the telemetry");
+    let rest = samples[first..].iter().position(|s| s.speed() == 0.0).expect("comes to rest") + first;
+    let still = samples[rest].actual_mm;
+    assert!(samples[rest..].iter().all(|s| s.actual_mm == still && s.state == 5), "the arm stays put, latched");
+    let ev = events(&run.run_dir);
+    assert!(ev.iter().any(|e| e.safety_level == 3 && e.cause == "estop-requested"), "{ev:?}");
+    assert!(ev.iter().any(|e| e.cause == "arm-unavailable" && e.stage == "robot"), "the robot stage holds, it does not die: {ev:?}");
+    assert_eq!(r["stage_restarts"]["robot"], 0, "{}", r["stage_restarts"]);
+    assert_arm_within_workspace(&run.run_dir);
+    assert_nothing_left(&run);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_killed_controller_leaves_the_probe_where_it_was_and_acquisition_goes_on() {
+    let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = scratch_dir("kill-controller");
+    let run = spawn_start(&repo().join("pipelines/demo.toml"), &dir.join("run"), &RUN);
+    run.ready();
+    std::thread::sleep(Duration::from_millis(2000) + jitter(1000));
+    run.signal("robot-sim", libc::SIGKILL);
+    let run = run.finish();
+    assert_eq!(run.code, 0, "{}", run.stderr);
+    let r = run.report();
+    assert_eq!(num(&r["frames_acquired"]), 850.0, "{}", r["acquire"]);
+    assert_eq!(num(&r["frames_dropped"]), 0.0);
+    let ev = events(&run.run_dir);
+    assert!(ev.iter().any(|e| e.safety_level == 4 && e.cause == "controller-ended"), "{ev:?}");
+    // The probe stays where the arm was: the scanner's pose freezes.
+    let text = std::fs::read_to_string(run.run_dir.join("acquire-frames.csv")).unwrap();
+    let probe: Vec<[f64; 3]> = text.lines().skip(1).map(|l| {
+        let v: Vec<f64> = l.split(',').skip(6).take(3).map(|x| x.parse().unwrap()).collect();
+        [v[0], v[1], v[2]]
+    }).collect();
+    let last = *probe.last().unwrap();
+    let frozen = probe.iter().rev().take_while(|p| **p == last).count();
+    assert!(frozen > 300, "the probe stays put after the controller ended ({frozen} frames)");
+    assert_arm_within_workspace(&run.run_dir);
+    assert_nothing_left(&run);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn when_the_supervisor_dies_the_arm_is_brought_to_rest_and_nothing_is_left() {
+    let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = scratch_dir("kill-supervisor");
+    let run = spawn_start(&repo().join("pipelines/demo.toml"), &dir.join("run"), &RUN);
+    run.ready();
+    std::thread::sleep(Duration::from_millis(2000) + jitter(1000));
+    let run_dir = run.run_dir.clone();
+    let mut child = run.child;
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let until = Instant::now() + Duration::from_secs(8);
+    while still_running("target/", &run_dir) && Instant::now() < until {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert!(!still_running("target/", &run_dir), "the stages end with their supervisor");
+    let samples = arm_samples(&run_dir);
+    let last = samples.last().unwrap();
+    assert_eq!(last.speed(), 0.0, "the controller ended only with the arm at rest: {last:?}");
+    assert_arm_within_workspace(&run_dir);
+    // The scanner's record is whole up to its end (one line per frame).
+    let frames = std::fs::read_to_string(run_dir.join("acquire-frames.csv")).unwrap();
+    assert!(frames.lines().count() > 170, "frames recorded until the end");
+    // The stages clean up after the dead supervisor as they end.
+    let leftovers = tests::Run { code: 0, stderr: String::new(), run_dir: run_dir.clone() }.shm_leftovers();
+    assert!(leftovers.is_empty(), "shared memory left: {leftovers:?}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
