@@ -297,7 +297,7 @@ pub fn start(opts: &StartOptions) -> Result<RunResult, StartError> {
             Stage { id, exe, args, nice, child: None, exit: None, restarts: RestartTracker::new(id, spec), restart_at_ns: None, starting_since_ns: None, down: false, while_missing: spec.while_missing }
         })
         .collect();
-    let mut sup = Supervision { cfg: &cfg, run_dir: &run_dir, transport: &transport, stages, events, verbose: opts.verbose, arm: None, watch: None, controller_gone: false, stop_requested: false, last_estimated: None, last_commanded: None, restarts_total: 0 };
+    let mut sup = Supervision { cfg: &cfg, run_dir: &run_dir, transport: &transport, stages, events, verbose: opts.verbose, arm: None, watch: None, controller_gone: false, stop_requested: false, last_estimated: None, last_commanded: None, restarts_total: 0, beats: Default::default(), longest_beat_gap_ns: Default::default(), hangs: 0 };
     if !cfg.safety.monitor {
         sup.event(Level::Stage, "safety-monitor-off", "none", "safety.monitor = false with safety.allow_unmonitored = true: levels 3 and 4 are not triggered by the supervisor");
     }
@@ -333,6 +333,8 @@ pub fn start(opts: &StartOptions) -> Result<RunResult, StartError> {
         "outcome": outcome_text,
         "stage_exit_codes": exits,
         "stage_restarts": restarts,
+        "stage_hangs": sup.hangs,
+        "longest_heartbeat_gap_ms": sup.longest_beat_gap_ns.iter().map(|(k, v)| (k.to_string(), json!(*v as f64 * 1e-6))).collect::<serde_json::Map<_, _>>(),
         "safety": sup.safety_json(),
         "leftover_shm_files": leftover_shm,
         "run_dir": run_dir.display().to_string(),
@@ -368,6 +370,11 @@ struct Supervision<'a> {
     last_estimated: Option<u64>,
     last_commanded: Option<u64>,
     restarts_total: u32,
+    /// The newest heartbeat of each process, by pid (the supervisor's clock).
+    beats: std::collections::HashMap<u32, u64>,
+    /// The longest gap between two heartbeats of each stage, ns.
+    longest_beat_gap_ns: std::collections::BTreeMap<&'static str, u64>,
+    hangs: u32,
 }
 
 impl Supervision<'_> {
@@ -443,9 +450,10 @@ impl Supervision<'_> {
                 wire::iox::telemetry_service(&node)?.subscriber_builder().create()?,
                 wire::iox::robot_command_service(&node)?.subscriber_builder().create()?,
                 wire::iox::motion_service(&node)?.subscriber_builder().create()?,
+                wire::iox::health_service(&node)?.subscriber_builder().create()?,
             ))
         })();
-        let (telemetry, commands, motion) = match subscribers {
+        let (telemetry, commands, motion, health) = match subscribers {
             Ok(s) => s,
             Err(e) => return Outcome::Failed(format!("supervisor's subscriptions: {e}")),
         };
@@ -478,6 +486,10 @@ impl Supervision<'_> {
             while let Ok(Some(m)) = motion.receive() {
                 self.last_estimated = Some(m.payload().frame);
             }
+            while let Ok(Some(b)) = health.receive() {
+                self.on_heartbeat(b.payload().pid, now);
+            }
+            self.find_hangs(now);
             for a in actions {
                 // Without the monitor, only the robot stage's own misbehaviour
                 // is acted on; levels 3 and 4 are not triggered.
@@ -492,6 +504,38 @@ impl Supervision<'_> {
                 return Outcome::Failed(format!("acquire did not finish {} s of acquisition in time", self.cfg.run.duration_s));
             }
             std::thread::sleep(POLL);
+        }
+    }
+
+    fn on_heartbeat(&mut self, pid: u32, now: u64) {
+        let Some(id) = self.stages.iter().find(|s| s.pid() == Some(pid)).map(|s| s.id) else { return };
+        if let Some(prev) = self.beats.insert(pid, now) {
+            let gap = self.longest_beat_gap_ns.entry(id).or_default();
+            *gap = (*gap).max(now.saturating_sub(prev));
+        }
+    }
+
+    /// A running, ready stage whose heartbeats stopped is hung (SIGSTOP, a
+    /// frozen machine, a deadlock that took the whole process): kill it, and
+    /// let its restart policy act. The controller is watched through its
+    /// telemetry instead (levels 3 and 4).
+    fn find_hangs(&mut self, now: u64) {
+        let timeout = (self.cfg.run.hang_timeout_ms * 1e6) as u64;
+        let hung: Vec<(&'static str, u32, u64)> = self
+            .stages
+            .iter()
+            .filter(|s| s.id != "robot-sim" && s.starting_since_ns.is_none())
+            .filter_map(|s| {
+                let pid = s.pid()?;
+                let last = *self.beats.get(&pid)?;
+                (now.saturating_sub(last) > timeout).then_some((s.id, pid, now - last))
+            })
+            .collect();
+        for (id, pid, silent) in hung {
+            self.beats.remove(&pid);
+            self.hangs += 1;
+            self.stage(id).signal(libc::SIGKILL);
+            self.event(Level::Stage, "stage-hung", "killed", format!("{id} (pid {pid}) sent no heartbeat for {:.0} ms; killed, its restart policy applies", silent as f64 * 1e-6));
         }
     }
 

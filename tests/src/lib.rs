@@ -92,7 +92,7 @@ pub struct Running {
 /// Starts `supervisor start` without waiting for it; see [`Running::ready`].
 pub fn spawn_start(pipeline: &Path, run_dir: &Path, sets: &[&str]) -> Running {
     let mut cmd = Command::new(bin_dir().join("supervisor"));
-    cmd.arg("start").arg(pipeline).arg("--out").arg(run_dir).arg("--quiet").stderr(std::process::Stdio::piped());
+    cmd.arg("start").arg(pipeline).arg("--out").arg(run_dir).arg("--quiet").stdout(std::process::Stdio::null()).stderr(std::process::Stdio::piped());
     for s in sets {
         cmd.arg("--set").arg(s);
     }

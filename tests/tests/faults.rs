@@ -16,6 +16,17 @@ fn jitter(spread_ms: u64) -> Duration {
     Duration::from_millis((nanos ^ (nanos >> 7)) % spread_ms)
 }
 
+fn unix_ms() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_millis() as u64
+}
+
+/// Milliseconds from `since_unix_ms` to the first event of `cause` whose
+/// outcome starts with `outcome`: how long the supervisor took to notice.
+fn detected_after(ev: &[wire::events::Event], cause: &str, outcome: &str, since_unix_ms: u64) -> u64 {
+    let e = ev.iter().find(|e| e.cause == cause && e.outcome.starts_with(outcome) && e.unix_ms + 1 >= since_unix_ms).unwrap_or_else(|| panic!("no {cause} event: {ev:?}"));
+    e.unix_ms.saturating_sub(since_unix_ms)
+}
+
 fn num(v: &serde_json::Value) -> f64 {
     v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"))
 }
@@ -66,8 +77,9 @@ fn killed_processing_stages_are_restarted_and_tracking_resumes_without_losing_a_
         let at = Duration::from_secs_f64(at_s) + jitter(700);
         std::thread::sleep(at.saturating_sub(t0.elapsed()));
         let frame = frame_now(&run);
+        let at_ms = unix_ms();
         run.signal(stage, libc::SIGKILL);
-        kills.push((stage, frame));
+        kills.push((stage, frame, at_ms));
     }
     let run = run.finish();
     assert_eq!(run.code, 0, "{}", run.stderr);
@@ -76,15 +88,53 @@ fn killed_processing_stages_are_restarted_and_tracking_resumes_without_losing_a_
     assert_eq!(num(&r["frames_acquired"]), 850.0, "every frame acquired: {}", r["acquire"]);
     assert_eq!(num(&r["frames_dropped"]), 0.0);
     let ev = events(&run.run_dir);
-    for (stage, frame) in &kills {
+    for (stage, frame, at_ms) in &kills {
         assert_eq!(r["stage_restarts"][stage], 1, "{stage} restarted once: {}", r["stage_restarts"]);
-        assert!(ev.iter().any(|e| e.cause == "stage-exited" && e.outcome.starts_with(&format!("{stage} exited with code 137"))), "{stage}: {ev:?}");
+        let detect_ms = detected_after(&ev, "stage-exited", &format!("{stage} exited with code 137"), *at_ms);
+        assert!(detect_ms < 250, "{stage}'s death noticed after {detect_ms} ms");
         let back = first_sent_after(&run.run_dir, *frame).unwrap_or_else(|| panic!("tracking never resumed after {stage} was killed at frame {frame}"));
-        eprintln!("{stage} killed at frame {frame}: tracking again at frame {back} ({} frames)", back - frame);
+        eprintln!("fault: SIGKILL {stage} at frame {frame}: detected after {detect_ms} ms; tracking again at frame {back} ({} frames)", back - frame);
         assert!(back - frame <= 40, "{stage}: tracking back {} frames after the kill", back - frame);
     }
     assert!(num(&r["in_fov_fraction"]) >= 0.99, "the landmark stayed in view: {}", r["in_fov_fraction"]);
     assert_eq!(num(&r["safety"]["samples_outside_workspace"]), 0.0);
+    assert_arm_within_workspace(&run.run_dir);
+    assert_nothing_left(&run);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn hung_processing_stages_are_found_killed_and_restarted() {
+    let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = scratch_dir("hang-stages");
+    let run = spawn_start(&repo().join("pipelines/demo.toml"), &dir.join("run"), &RUN);
+    run.ready();
+    let t0 = Instant::now();
+    let mut hangs = Vec::new();
+    for (stage, at_s) in [("beamform", 1.5), ("register", 4.5)] {
+        let at = Duration::from_secs_f64(at_s) + jitter(700);
+        std::thread::sleep(at.saturating_sub(t0.elapsed()));
+        let frame = frame_now(&run);
+        let at_ms = unix_ms();
+        run.signal(stage, libc::SIGSTOP);
+        hangs.push((stage, frame, at_ms));
+    }
+    let run = run.finish();
+    assert_eq!(run.code, 0, "{}", run.stderr);
+    let r = run.report();
+    assert_eq!(num(&r["frames_acquired"]), 850.0, "{}", r["acquire"]);
+    assert_eq!(num(&r["frames_dropped"]), 0.0);
+    assert_eq!(r["stage_hangs"], 2, "{r}");
+    let ev = events(&run.run_dir);
+    for (stage, frame, at_ms) in &hangs {
+        assert_eq!(r["stage_restarts"][stage], 1, "{stage}: {}", r["stage_restarts"]);
+        let detect_ms = detected_after(&ev, "stage-hung", stage, *at_ms);
+        assert!(detect_ms < 400, "{stage}'s hang noticed after {detect_ms} ms");
+        let back = first_sent_after(&run.run_dir, *frame).unwrap_or_else(|| panic!("tracking never resumed after {stage} hung at frame {frame}"));
+        eprintln!("fault: SIGSTOP {stage} at frame {frame}: detected after {detect_ms} ms; tracking again at frame {back} ({} frames)", back - frame);
+        assert!(back - frame <= 40, "{stage}: tracking back {} frames after the hang", back - frame);
+    }
+    assert!(num(&r["in_fov_fraction"]) >= 0.99, "{}", r["in_fov_fraction"]);
     assert_arm_within_workspace(&run.run_dir);
     assert_nothing_left(&run);
     let _ = std::fs::remove_dir_all(&dir);
@@ -97,6 +147,7 @@ fn an_estop_during_a_move_brings_the_arm_to_rest_within_its_bound_and_acquisitio
     let run = spawn_start(&repo().join("pipelines/demo.toml"), &dir.join("run"), &RUN);
     run.ready();
     std::thread::sleep(Duration::from_millis(2000) + jitter(1000));
+    let at_ms = unix_ms();
     let out = std::process::Command::new(tests::bin_dir().join("supervisor")).arg("estop").arg(&run.run_dir).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let run = run.finish();
@@ -107,14 +158,15 @@ fn an_estop_during_a_move_brings_the_arm_to_rest_within_its_bound_and_acquisitio
     assert_eq!(num(&r["safety"]["estops"]), 1.0);
     let rest_ms = num(&r["safety"]["longest_estop_to_rest_ms"]);
     assert!(rest_ms > 0.0 && rest_ms <= 60.0, "at rest {rest_ms} ms after the e-stop (bound 60 ms)");
-    eprintln!("e-stop to rest: {rest_ms:.1} ms");
+    let ev = events(&run.run_dir);
+    let detect_ms = detected_after(&ev, "estop-requested", "", at_ms);
+    eprintln!("fault: supervisor estop during the move: e-stop sent {detect_ms} ms after the request; at rest {rest_ms:.1} ms after it");
     // From the controller's own record: once at rest in the e-stop, it never moves again.
     let samples = arm_samples(&run.run_dir);
     let first = samples.iter().position(|s| s.state == 5).expect("the e-stop is in the telemetry");
     let rest = samples[first..].iter().position(|s| s.speed() == 0.0).expect("comes to rest") + first;
     let still = samples[rest].actual_mm;
     assert!(samples[rest..].iter().all(|s| s.actual_mm == still && s.state == 5), "the arm stays put, latched");
-    let ev = events(&run.run_dir);
     assert!(ev.iter().any(|e| e.safety_level == 3 && e.cause == "estop-requested"), "{ev:?}");
     assert!(ev.iter().any(|e| e.cause == "arm-unavailable" && e.stage == "robot"), "the robot stage holds, it does not die: {ev:?}");
     assert_eq!(r["stage_restarts"]["robot"], 0, "{}", r["stage_restarts"]);
@@ -130,6 +182,7 @@ fn a_killed_controller_leaves_the_probe_where_it_was_and_acquisition_goes_on() {
     let run = spawn_start(&repo().join("pipelines/demo.toml"), &dir.join("run"), &RUN);
     run.ready();
     std::thread::sleep(Duration::from_millis(2000) + jitter(1000));
+    let at_ms = unix_ms();
     run.signal("robot-sim", libc::SIGKILL);
     let run = run.finish();
     assert_eq!(run.code, 0, "{}", run.stderr);
@@ -138,6 +191,9 @@ fn a_killed_controller_leaves_the_probe_where_it_was_and_acquisition_goes_on() {
     assert_eq!(num(&r["frames_dropped"]), 0.0);
     let ev = events(&run.run_dir);
     assert!(ev.iter().any(|e| e.safety_level == 4 && e.cause == "controller-ended"), "{ev:?}");
+    let detect_ms = detected_after(&ev, "controller-ended", "", at_ms);
+    assert!(detect_ms < 250, "the controller's end noticed after {detect_ms} ms");
+    eprintln!("fault: SIGKILL robot-sim: detected after {detect_ms} ms; the arm stopped at once (no power)");
     // The probe stays where the arm was: the scanner's pose freezes.
     let text = std::fs::read_to_string(run.run_dir.join("acquire-frames.csv")).unwrap();
     let probe: Vec<[f64; 3]> = text.lines().skip(1).map(|l| {

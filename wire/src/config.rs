@@ -53,6 +53,12 @@ pub struct Run {
     /// iceoryx2 root folder of the run. Empty (the default): set by the
     /// supervisor, under the system's temporary folder.
     pub iox_root: String,
+    /// Every stage sends a heartbeat this often, ms. Default 10.
+    pub heartbeat_ms: f64,
+    /// A running stage without a heartbeat for this long is hung (stopped,
+    /// frozen): the supervisor kills it and its restart policy applies, ms.
+    /// Default 100.
+    pub hang_timeout_ms: f64,
 }
 
 impl Default for Run {
@@ -66,6 +72,8 @@ impl Default for Run {
             stop_timeout_s: 3.0,
             iox_prefix: String::new(),
             iox_root: String::new(),
+            heartbeat_ms: 10.0,
+            hang_timeout_ms: 100.0,
         }
     }
 }
@@ -702,6 +710,10 @@ impl Pipeline {
         c.range("run.duration_s", r.duration_s, 0.0, 3600.0, true, "seconds");
         c.range("run.startup_timeout_s", r.startup_timeout_s, 0.0, 600.0, true, "seconds");
         c.range("run.stop_timeout_s", r.stop_timeout_s, 0.0, 60.0, true, "seconds");
+        c.range("run.heartbeat_ms", r.heartbeat_ms, 1.0, 1000.0, false, "milliseconds");
+        if r.hang_timeout_ms < 3.0 * r.heartbeat_ms {
+            c.fail("run.hang_timeout_ms", format!("at least three heartbeats, {} ms", 3.0 * r.heartbeat_ms), r.hang_timeout_ms);
+        }
         if r.out_dir.trim().is_empty() {
             c.fail("run.out_dir", "a folder name", "\"\"");
         }

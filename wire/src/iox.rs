@@ -5,7 +5,7 @@
 //! Every run has its own prefix and root folder: runs and parallel tests never
 //! see each other, and the supervisor can remove exactly what a run left.
 
-use crate::messages::{MotionEstimate, RfHeader, RobotCommand, RobotTelemetry, VolumeHeader};
+use crate::messages::{Heartbeat, MotionEstimate, RfHeader, RobotCommand, RobotTelemetry, VolumeHeader};
 use crate::services;
 use iceoryx2::config::Config;
 use iceoryx2::node::{NodeState, NodeView};
@@ -219,6 +219,18 @@ where
         .enable_safe_overflow(true)
         .open_or_create()
         .map_err(|e| fail(name)(format!("{e:?}")))
+}
+
+pub fn health_service(node: &Node) -> Result<PubSub<Heartbeat>, IoxError> {
+    node.service_builder(&service_name(services::HEALTH)?)
+        .publish_subscribe::<Heartbeat>()
+        .max_publishers(services::MAX_HEARTBEATS)
+        .max_subscribers(2)
+        .subscriber_max_buffer_size(64)
+        .history_size(0)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(|e| fail(services::HEALTH)(format!("{e:?}")))
 }
 
 pub fn motion_service(node: &Node) -> Result<PubSub<MotionEstimate>, IoxError> {

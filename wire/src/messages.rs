@@ -220,6 +220,18 @@ pub struct RobotTelemetry {
     pub _reserved: u32,
 }
 
+/// A stage's sign of life, sent by a thread of its own every
+/// `run.heartbeat_ms`: a stopped or frozen process stops sending.
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+pub struct Heartbeat {
+    pub t_ns: u64,
+    pub seq: u64,
+    pub pid: u32,
+    pub _reserved: u32,
+    pub stage: ShortName,
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

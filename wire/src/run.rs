@@ -111,6 +111,53 @@ impl RunContext {
     }
 }
 
+/// The heartbeat thread of a stage: its own iceoryx2 node, so the beat goes
+/// on while the stage's loop is busy; it stops only with the process (or
+/// when dropped).
+pub struct Heartbeat {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Heartbeat {
+    pub fn start(transport: &Transport, stage: &'static str, every_ms: f64) -> Heartbeat {
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let flag = stop.clone();
+        let transport = transport.clone();
+        let thread = std::thread::Builder::new()
+            .name("heartbeat".into())
+            .spawn(move || {
+                let beat = || -> Result<(), Box<dyn std::error::Error>> {
+                    let node = transport.node(&format!("{stage}.health"))?;
+                    let publisher = crate::iox::health_service(&node)?.publisher_builder().create()?;
+                    let every = std::time::Duration::from_secs_f64(every_ms * 1e-3);
+                    let pid = std::process::id();
+                    let mut seq = 0;
+                    while !flag.load(std::sync::atomic::Ordering::Relaxed) {
+                        seq += 1;
+                        publisher.send_copy(crate::Heartbeat { t_ns: crate::clock::now_ns(), seq, pid, _reserved: 0, stage: crate::messages::ShortName::new(stage) })?;
+                        std::thread::sleep(every);
+                    }
+                    Ok(())
+                };
+                if let Err(e) = beat() {
+                    log(stage, format!("heartbeat stopped: {e}"));
+                }
+            })
+            .ok();
+        Heartbeat { stop, thread }
+    }
+}
+
+impl Drop for Heartbeat {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
 /// The file a stage creates when it is ready.
 pub fn ready_file(run_dir: &Path, stage: &str) -> PathBuf {
     run_dir.join(format!(".{stage}.ready"))
@@ -134,6 +181,7 @@ pub fn main_with(stage: &'static str, body: impl FnOnce(RunContext) -> anyhow_li
         Ok(ctx) => {
             let transport = ctx.transport.clone();
             let parent_at_start = std::os::unix::process::parent_id();
+            let heartbeat = Heartbeat::start(&transport, stage, ctx.config.run.heartbeat_ms);
             let code = match body(ctx) {
                 Ok(()) => exit::OK,
                 Err(e) => {
@@ -141,6 +189,7 @@ pub fn main_with(stage: &'static str, body: impl FnOnce(RunContext) -> anyhow_li
                     exit::FAILED
                 }
             };
+            drop(heartbeat);
             // The stage's own node is gone now; whatever a killed process of
             // the run left (the supervisor's, if it died) goes with it.
             let _ = transport.remove_dead_nodes();

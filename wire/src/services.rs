@@ -17,6 +17,11 @@ pub const ROBOT_COMMAND: &str = "tandem/robot/command";
 /// Arm telemetry at the servo rate: [`crate::RobotTelemetry`].
 pub const TELEMETRY: &str = "tandem/robot-sim/telemetry";
 
+/// Stage heartbeats: [`crate::Heartbeat`], one publisher per process.
+pub const HEALTH: &str = "tandem/health";
+/// Processes that may beat at once (stages, restarts, swaps).
+pub const MAX_HEARTBEATS: usize = 16;
+
 /// Publishers allowed per stream: two, so that a replacement stage can start
 /// publishing before the one it replaces stops.
 pub const MAX_PUBLISHERS: usize = 2;
