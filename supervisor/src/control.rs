@@ -3,8 +3,9 @@
 //! JSON reply.
 //!
 //! Requests: `{"command": "status"}`, `{"command": "estop"}`,
-//! `{"command": "stop"}`. `supervisor status|estop|stop <run dir>` are the
-//! clients. The server answers only its own user: the socket's mode is 0600
+//! `{"command": "stop"}`, `{"command": "swap", "stage": "beamform", "exec":
+//! null, "args": null}`. `supervisor status|estop|stop|swap <run dir>` are
+//! the clients. The server answers only its own user: the socket's mode is 0600
 //! and each peer's uid is checked as well (`SO_PEERCRED`).
 
 use serde_json::{Value, json};
@@ -17,19 +18,30 @@ use std::time::Duration;
 pub const SOCKET_FILE: &str = "control.sock";
 
 /// What a client asked for.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Request {
     Status,
     EStop,
     Stop,
+    /// Start a replacement of `stage` (its executable, or `exec` with
+    /// `args`), hand over, stop the old one.
+    Swap { stage: String, exec: Option<String>, args: Option<Vec<String>> },
 }
 
 impl Request {
-    pub fn name(self) -> &'static str {
+    pub fn name(&self) -> &'static str {
         match self {
             Request::Status => "status",
             Request::EStop => "estop",
             Request::Stop => "stop",
+            Request::Swap { .. } => "swap",
+        }
+    }
+
+    fn to_json(&self) -> Value {
+        match self {
+            Request::Swap { stage, exec, args } => json!({"command": "swap", "stage": stage, "exec": exec, "args": args}),
+            other => json!({"command": other.name()}),
         }
     }
 
@@ -39,7 +51,17 @@ impl Request {
             Some("status") => Ok(Request::Status),
             Some("estop") => Ok(Request::EStop),
             Some("stop") => Ok(Request::Stop),
-            Some(other) => Err(format!("unknown command {other:?}: use status, estop or stop")),
+            Some("swap") => {
+                let stage = v.get("stage").and_then(Value::as_str).ok_or("swap: no \"stage\"")?.to_string();
+                let exec = v.get("exec").and_then(Value::as_str).map(String::from);
+                let args = match v.get("args") {
+                    None | Some(Value::Null) => None,
+                    Some(Value::Array(a)) => Some(a.iter().map(|x| x.as_str().map(String::from).ok_or("swap: \"args\" holds strings")).collect::<Result<Vec<_>, _>>()?),
+                    Some(_) => return Err("swap: \"args\" is a list of strings".into()),
+                };
+                Ok(Request::Swap { stage, exec, args })
+            }
+            Some(other) => Err(format!("unknown command {other:?}: use status, estop, stop or swap")),
             None => Err("no \"command\"".into()),
         }
     }
@@ -131,7 +153,7 @@ pub enum ClientError {
 }
 
 /// Sends one request to the run in `run_dir`; returns its reply.
-pub fn send(run_dir: &Path, request: Request) -> Result<Value, ClientError> {
+pub fn send(run_dir: &Path, request: &Request) -> Result<Value, ClientError> {
     if !run_dir.is_dir() {
         return Err(ClientError::NoRun(run_dir.into()));
     }
@@ -145,7 +167,7 @@ pub fn send(run_dir: &Path, request: Request) -> Result<Value, ClientError> {
     let io = |e| ClientError::Io(run_dir.into(), e);
     stream.set_read_timeout(Some(Duration::from_secs(5))).map_err(io)?;
     let mut s = &stream;
-    writeln!(s, "{}", json!({"command": request.name()})).map_err(io)?;
+    writeln!(s, "{}", request.to_json()).map_err(io)?;
     let mut line = String::new();
     BufReader::new(&stream).read_line(&mut line).map_err(io)?;
     let reply: Value = serde_json::from_str(line.trim()).map_err(|e| ClientError::Io(run_dir.into(), std::io::Error::other(e)))?;
@@ -168,14 +190,15 @@ mod tests {
         assert_eq!(mode, 0o600);
         let client = {
             let dir = dir.clone();
-            std::thread::spawn(move || (send(&dir, Request::Status), send(&dir, Request::EStop)))
+            std::thread::spawn(move || (send(&dir, &Request::Status), send(&dir, &Request::EStop)))
         };
         let mut seen = Vec::new();
         let until = std::time::Instant::now() + Duration::from_secs(5);
         while seen.len() < 2 && std::time::Instant::now() < until {
             server.serve(|r| {
+                let reply = json!({"ok": true, "command": r.name()});
                 seen.push(r);
-                json!({"ok": true, "command": r.name()})
+                reply
             });
             std::thread::sleep(Duration::from_millis(5));
         }
@@ -184,8 +207,10 @@ mod tests {
         assert_eq!(estop.unwrap()["command"], "estop");
         assert_eq!(seen, [Request::Status, Request::EStop]);
         drop(server);
-        assert!(matches!(send(&dir, Request::Status), Err(ClientError::NotRunning(_))));
-        assert!(matches!(send(&dir.join("nope"), Request::Status), Err(ClientError::NoRun(_))));
+        assert!(matches!(send(&dir, &Request::Status), Err(ClientError::NotRunning(_))));
+        assert!(matches!(send(&dir.join("nope"), &Request::Status), Err(ClientError::NoRun(_))));
+        let swap = Request::Swap { stage: "beamform".into(), exec: Some("/x/das".into()), args: Some(vec!["--fast".into()]) };
+        assert_eq!(Request::parse(&swap.to_json().to_string()).unwrap(), swap);
         assert!(Request::parse("{\"command\": \"dance\"}").unwrap_err().contains("unknown command"));
         std::fs::remove_dir_all(&dir).unwrap();
     }

@@ -66,11 +66,25 @@ enum Cmd {
     Stop {
         run_dir: PathBuf,
     },
+    /// Replace a stage of a running pipeline (beamform or register): the new
+    /// process starts beside the old one, takes over once ready, and the old
+    /// one stops. The acquisition drops nothing.
+    Swap {
+        run_dir: PathBuf,
+        /// beamform or register.
+        stage: String,
+        /// The replacement's executable (default: the stage's own).
+        #[arg(long, value_name = "PATH")]
+        exec: Option<String>,
+        /// The replacement's arguments (default: the stage's own).
+        #[arg(last = true)]
+        args: Vec<String>,
+    },
 }
 
 /// Sends one control request and prints the reply; exits.
 fn control(run_dir: &std::path::Path, request: supervisor::control::Request) -> ! {
-    match supervisor::control::send(run_dir, request) {
+    match supervisor::control::send(run_dir, &request) {
         Ok(reply) => {
             let shown = if request == supervisor::control::Request::Status { &reply["status"] } else { &reply };
             println!("{}", serde_json::to_string_pretty(shown).unwrap_or_default());
@@ -90,6 +104,7 @@ fn main() {
         Cmd::Status { run_dir } => control(&run_dir, supervisor::control::Request::Status),
         Cmd::Estop { run_dir } => control(&run_dir, supervisor::control::Request::EStop),
         Cmd::Stop { run_dir } => control(&run_dir, supervisor::control::Request::Stop),
+        Cmd::Swap { run_dir, stage, exec, args } => swap(&run_dir, stage, exec, args),
         Cmd::Sweep { sweep, out, resume } => match supervisor::sweep::sweep(&sweep, out.as_deref(), resume, true) {
             Ok((folder, done, all)) => {
                 println!("{}", folder.join("results.md").display());
@@ -146,6 +161,32 @@ fn main() {
             std::process::exit(1)
         }
     }
+}
+
+/// Asks for a swap and waits until it is done or failed.
+fn swap(run_dir: &std::path::Path, stage: String, exec: Option<String>, args: Vec<String>) -> ! {
+    use supervisor::control::{Request, send};
+    let args = (!args.is_empty()).then_some(args);
+    let started = match send(run_dir, &Request::Swap { stage: stage.clone(), exec, args }) {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("supervisor: {e}");
+            std::process::exit(2)
+        }
+    };
+    eprintln!("supervisor: {stage}: replacement started, pid {}", started["pid"]);
+    let until = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    while std::time::Instant::now() < until {
+        std::thread::sleep(std::time::Duration::from_millis(50));
+        let Ok(status) = send(run_dir, &Request::Status) else { break };
+        let last = &status["status"]["last_swap"];
+        if last["pid"] == started["pid"] && last["outcome"] != "pending" {
+            println!("{}", serde_json::to_string_pretty(last).unwrap_or_default());
+            std::process::exit(if last["outcome"] == "done" { 0 } else { 1 });
+        }
+    }
+    eprintln!("supervisor: the swap did not finish (the run ended, or it took over 60 s)");
+    std::process::exit(1)
 }
 
 fn print_summary(r: &serde_json::Value) {

@@ -297,12 +297,20 @@ pub fn start(opts: &StartOptions) -> Result<RunResult, StartError> {
             Stage { id, exe, args, nice, child: None, exit: None, restarts: RestartTracker::new(id, spec), restart_at_ns: None, starting_since_ns: None, down: false, while_missing: spec.while_missing }
         })
         .collect();
-    let mut sup = Supervision { cfg: &cfg, run_dir: &run_dir, transport: &transport, stages, events, verbose: opts.verbose, arm: None, watch: None, controller_gone: false, stop_requested: false, last_estimated: None, last_commanded: None, restarts_total: 0, beats: Default::default(), longest_beat_gap_ns: Default::default(), hangs: 0 };
+    let mut sup = Supervision { cfg: &cfg, run_dir: &run_dir, transport: &transport, stages, events, verbose: opts.verbose, arm: None, watch: None, controller_gone: false, stop_requested: false, last_estimated: None, last_commanded: None, restarts_total: 0, beats: Default::default(), longest_beat_gap_ns: Default::default(), hangs: 0, swap: None, retiring: Vec::new(), last_swap: None };
     if !cfg.safety.monitor {
         sup.event(Level::Stage, "safety-monitor-off", "none", "safety.monitor = false with safety.allow_unmonitored = true: levels 3 and 4 are not triggered by the supervisor");
     }
     let outcome = sup.run(&interrupted, &control);
     drop(control);
+    if let Some(mut swap) = sup.swap.take() {
+        let _ = swap.child.kill();
+        let _ = swap.child.wait();
+    }
+    for (_, mut child, _) in sup.retiring.drain(..) {
+        let _ = child.kill();
+        let _ = child.wait();
+    }
 
     // Stop whatever still runs: the scanner first, the controller last, so
     // the robot stage can still bring the arm to rest.
@@ -375,6 +383,21 @@ struct Supervision<'a> {
     /// The longest gap between two heartbeats of each stage, ns.
     longest_beat_gap_ns: std::collections::BTreeMap<&'static str, u64>,
     hangs: u32,
+    /// A replacement starting beside the stage it replaces.
+    swap: Option<Swap>,
+    /// Replaced processes on their way out.
+    retiring: Vec<(&'static str, Child, Instant)>,
+    /// How the last swap went, for `supervisor status`.
+    last_swap: Option<serde_json::Value>,
+}
+
+/// A swap in progress: the new process, until it is ready.
+struct Swap {
+    stage: &'static str,
+    child: Child,
+    exe: PathBuf,
+    args: Vec<String>,
+    since_ns: u64,
 }
 
 impl Supervision<'_> {
@@ -500,6 +523,7 @@ impl Supervision<'_> {
             if let Some(outcome) = self.look_after_stages() {
                 return outcome;
             }
+            self.look_after_swap();
             if Instant::now() > deadline {
                 return Outcome::Failed(format!("acquire did not finish {} s of acquisition in time", self.cfg.run.duration_s));
             }
@@ -718,7 +742,92 @@ impl Supervision<'_> {
                 self.stop_requested = true;
                 json!({"ok": true, "stop": "stopping every stage"})
             }
+            control::Request::Swap { stage, exec, args } => match self.start_swap(&stage, exec, args) {
+                Ok(pid) => json!({"ok": true, "swap": "started", "stage": stage, "pid": pid}),
+                Err(e) => json!({"ok": false, "error": e}),
+            },
         }
+    }
+
+    /// Starts the replacement of `id` beside it; it takes over once ready.
+    fn start_swap(&mut self, id: &str, exec: Option<String>, args: Option<Vec<String>>) -> Result<u32, String> {
+        let stage: &'static str = match id {
+            "beamform" => "beamform",
+            "register" => "register",
+            "acquire" => return Err("acquire cannot be swapped: a new scanner process would start the sequence and the recording again".into()),
+            "robot" => return Err("robot cannot be swapped: two control stages would drive one arm; stop the run, or kill it and let its restart policy start the new one".into()),
+            "robot-sim" => return Err("robot-sim is the arm's controller: it cannot be swapped while the arm is powered".into()),
+            other => return Err(format!("no stage {other:?}: swap beamform or register")),
+        };
+        if self.swap.is_some() {
+            return Err("a swap is already in progress".into());
+        }
+        let s = self.stages.iter().find(|s| s.id == stage).expect("a known stage");
+        if !s.is_running() || s.starting_since_ns.is_some() {
+            return Err(format!("{stage} is not running and ready now"));
+        }
+        let exe = match exec {
+            Some(e) => find_executable(&e).map_err(|searched| format!("--exec {e:?}: no such executable (looked in {searched})"))?,
+            None => s.exe.clone(),
+        };
+        let args = args.unwrap_or_else(|| s.args.clone());
+        let child = spawn(stage, &exe, &args, s.nice, self.run_dir).map_err(|e| format!("cannot start {} for {stage}: {e}", exe.display()))?;
+        let pid = child.id();
+        self.event(Level::Stage, "swap-started", "start the replacement", format!("{stage}: {} (pid {pid}) starting beside pid {}", exe.display(), s.pid().unwrap_or(0)));
+        self.last_swap = Some(json!({"stage": stage, "pid": pid, "outcome": "pending"}));
+        self.swap = Some(Swap { stage, child, exe, args, since_ns: now_ns() });
+        Ok(pid)
+    }
+
+    /// Hands over once the replacement is ready (its pid in the ready file);
+    /// a replacement that ends first leaves the old stage as it was.
+    fn look_after_swap(&mut self) {
+        let timeout = Duration::from_secs_f64(self.cfg.run.stop_timeout_s);
+        self.retiring.retain_mut(|(_, child, since)| {
+            if matches!(child.try_wait(), Ok(Some(_))) {
+                return false;
+            }
+            if since.elapsed() > timeout {
+                let _ = child.kill();
+                let _ = child.wait();
+                return false;
+            }
+            true
+        });
+        let Some(mut swap) = self.swap.take() else { return };
+        let stage = swap.stage;
+        if let Ok(Some(status)) = swap.child.try_wait() {
+            self.last_swap = Some(json!({"stage": stage, "pid": swap.child.id(), "outcome": format!("failed: exited with code {}", exit_code(status))}));
+            self.event(Level::Stage, "swap-failed", "keep the old one", format!("{stage}: the replacement exited with code {} before it was ready (logs/{stage}.log)", exit_code(status)));
+            return;
+        }
+        let pid = swap.child.id();
+        let ready = std::fs::read_to_string(ready_file(self.run_dir, stage)).ok().and_then(|t| t.trim().parse::<u32>().ok()) == Some(pid);
+        if !ready {
+            if now_ns().saturating_sub(swap.since_ns) > (self.cfg.run.startup_timeout_s * 1e9) as u64 {
+                let _ = swap.child.kill();
+                let _ = swap.child.wait();
+                self.last_swap = Some(json!({"stage": stage, "pid": pid, "outcome": "failed: not ready in time"}));
+                self.event(Level::Stage, "swap-failed", "keep the old one", format!("{stage}: the replacement was not ready within run.startup_timeout_s"));
+            } else {
+                self.swap = Some(swap);
+            }
+            return;
+        }
+        let took_ms = now_ns().saturating_sub(swap.since_ns) as f64 * 1e-6;
+        let s = self.stage(stage);
+        let old = s.child.replace(swap.child);
+        s.exe = swap.exe;
+        s.args = swap.args;
+        s.starting_since_ns = None;
+        let old_pid = old.as_ref().map_or(0, Child::id);
+        if let Some(old) = old {
+            // SAFETY: signalling our own child, not yet reaped.
+            unsafe { libc::kill(old.id() as libc::pid_t, libc::SIGTERM) };
+            self.retiring.push((stage, old, Instant::now()));
+        }
+        self.last_swap = Some(json!({"stage": stage, "pid": pid, "outcome": "done", "ready_after_ms": took_ms}));
+        self.event(Level::Stage, "stage-swapped", "stop the old one", format!("{stage}: pid {pid} ready after {took_ms:.0} ms and took over; pid {old_pid} stopping"));
     }
 
     fn status_json(&self) -> serde_json::Value {
@@ -742,6 +851,8 @@ impl Supervision<'_> {
             "run_dir": self.run_dir.display().to_string(),
             "stages": stages,
             "frames": {"last_estimated": self.last_estimated, "last_commanded": self.last_commanded},
+            "swap_pending": self.swap.is_some(),
+            "last_swap": self.last_swap,
             "safety": self.safety_json(),
         })
     }

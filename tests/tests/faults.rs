@@ -141,6 +141,56 @@ fn hung_processing_stages_are_found_killed_and_restarted() {
 }
 
 #[test]
+fn a_beamformer_swapped_during_tracking_takes_over_without_a_gap() {
+    let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = scratch_dir("swap");
+    let run = spawn_start(&repo().join("pipelines/demo.toml"), &dir.join("run"), &RUN);
+    run.ready();
+    std::thread::sleep(Duration::from_millis(2000) + jitter(1000));
+    let old_pid = run.pid("beamform");
+    let frame = frame_now(&run);
+    let supervisor = |args: &[&str]| std::process::Command::new(tests::bin_dir().join("supervisor")).args(args).arg(&run.run_dir).output().unwrap();
+    let swap = |extra: &[&str]| {
+        let mut c = std::process::Command::new(tests::bin_dir().join("supervisor"));
+        c.arg("swap").arg(&run.run_dir).args(extra);
+        c.output().unwrap()
+    };
+    let out = swap(&["beamform"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let reply: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(reply["outcome"], "done", "{reply}");
+    let new_pid = run.pid("beamform");
+    assert_ne!(new_pid, old_pid);
+    // What cannot be swapped is refused, and says why.
+    let refused = swap(&["robot"]);
+    assert_eq!(refused.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("two control stages would drive one arm"));
+    let missing = swap(&["register", "--exec", "no-such-registration"]);
+    assert_eq!(missing.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&missing.stderr).contains("no such executable"));
+    assert!(supervisor(&["status"]).status.success());
+    let run = run.finish();
+    assert_eq!(run.code, 0, "{}", run.stderr);
+    let r = run.report();
+    assert_eq!(num(&r["frames_acquired"]), 850.0);
+    assert_eq!(num(&r["frames_dropped"]), 0.0, "the acquisition drops no frame");
+    assert!(num(&r["in_fov_fraction"]) >= 0.99);
+    // Tracking goes on through the handover: no long gap between targets sent.
+    let text = std::fs::read_to_string(run.run_dir.join("robot-commands.csv")).unwrap();
+    let sent: Vec<u64> = text.lines().skip(1).filter_map(|l| {
+        let v: Vec<&str> = l.split(',').collect();
+        (v[5] == "1").then(|| v[0].parse().unwrap())
+    }).collect();
+    let around: Vec<u64> = sent.windows(2).filter(|w| w[1] > frame && w[0] < frame + 85).map(|w| w[1] - w[0]).collect();
+    let gap = around.iter().max().copied().unwrap_or(0);
+    eprintln!("fault: beamformer swap at frame {frame}: longest gap between targets in the second after it, {gap} frames");
+    assert!(gap <= 10, "tracking paused {gap} frames during the swap");
+    assert!(events(&run.run_dir).iter().any(|e| e.cause == "stage-swapped"));
+    assert_nothing_left(&run);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
 fn an_estop_during_a_move_brings_the_arm_to_rest_within_its_bound_and_acquisition_goes_on() {
     let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let dir = scratch_dir("estop");
