@@ -105,6 +105,11 @@ impl ArmClient {
         }
     }
 
+    /// Closes the connection (both directions) as a cut cable would.
+    pub fn shutdown(&mut self) -> io::Result<()> {
+        self.writer.shutdown(std::net::Shutdown::Both)
+    }
+
     /// A new bound on every later reply (a safety channel wants a short one).
     pub fn set_timeout(&mut self, timeout: Duration) -> Result<(), DriverError> {
         self.writer.set_read_timeout(Some(timeout))?;

@@ -124,6 +124,11 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     ctx.ready()?;
     ctx.log(format!("connected to {addr}; workspace centred on {:?}; tracking {}, predictor {}", start.position.0, cfg.tracking.enabled, cfg.robot.predictor));
 
+    let mut injection = Injection::from_args(&ctx.extra_args)?.filter(|_| wire::run::first_start());
+    if let Some(i) = &injection {
+        ctx.log(format!("FAULT INJECTION: {:?} after {} s (a test of the safety levels)", i.kind, i.after_ns as f64 * 1e-9));
+    }
+    let started_ns = now_ns();
     let mut events = ctx.events()?;
     let mut availability = Availability { unavailable_since: None };
     let mut edges = DecisionEdges::default();
@@ -143,7 +148,22 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
                 }
             };
             if let Some(e) = newest {
-                let decision = law.decide_at(&e, now_ns());
+                let fault = injection.as_ref().filter(|i| now_ns() > started_ns + i.after_ns).map(|i| i.kind);
+                if let Some(kind @ (FaultKind::OutOfBounds | FaultKind::Nan | FaultKind::DropConnection)) = fault {
+                    injection = None;
+                    if let Err(err) = inject_raw(&mut arm, kind, last_target, &ctx) {
+                        failure = Some(format!("after the injected fault {kind:?}: {err}"));
+                        return CallbackProgression::Stop;
+                    }
+                }
+                let mut decision = law.decide_at(&e, now_ns());
+                if let (Some(FaultKind::RefusedTargets), Decision::Send(pose)) = (fault, decision) {
+                    // A computation gone wrong after the law: level 1, the
+                    // last check before sending, must refuse its targets.
+                    let mut bad = pose;
+                    bad.position.0[0] += 80.0;
+                    decision = if workspace.contains(bad.position) { Decision::Send(bad) } else { Decision::Refuse(robot::control::RefuseReason::OutsideWorkspace { target: bad.position }) };
+                }
                 // The loop latency ends here, when the command is computed;
                 // the controller's answer comes after its own latency.
                 let t_command_ns = now_ns();
@@ -231,6 +251,69 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     result?;
     stopped?;
     Ok(())
+}
+
+/// Faults this stage can be told to commit (`--inject-fault KIND@SECONDS`
+/// in `stages.robot.args`), to test the levels behind it. Only at the
+/// stage's first start: a restarted stage behaves.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum FaultKind {
+    /// Targets shifted 80 mm after the law: level 1 refuses each.
+    RefusedTargets,
+    /// One target 80 mm outside the workspace sent past level 1: the
+    /// controller (level 2) refuses it and stops the arm.
+    OutOfBounds,
+    /// One target with a NaN coordinate sent past level 1.
+    Nan,
+    /// The motion connection cut.
+    DropConnection,
+}
+
+#[derive(Debug)]
+struct Injection {
+    kind: FaultKind,
+    after_ns: u64,
+}
+
+impl Injection {
+    fn from_args(args: &[String]) -> Result<Option<Injection>, String> {
+        let Some(i) = args.iter().position(|a| a == "--inject-fault") else {
+            return match args.first() {
+                Some(a) => Err(format!("unknown argument {a:?}: the robot stage takes only --inject-fault KIND@SECONDS")),
+                None => Ok(None),
+            };
+        };
+        let spec = args.get(i + 1).ok_or("--inject-fault needs KIND@SECONDS")?;
+        let (kind, at) = spec.split_once('@').ok_or_else(|| format!("--inject-fault {spec:?}: expected KIND@SECONDS"))?;
+        let kind = match kind {
+            "refused-targets" => FaultKind::RefusedTargets,
+            "out-of-bounds" => FaultKind::OutOfBounds,
+            "nan" => FaultKind::Nan,
+            "drop-connection" => FaultKind::DropConnection,
+            other => return Err(format!("--inject-fault: unknown fault {other:?}: refused-targets, out-of-bounds, nan or drop-connection")),
+        };
+        let s: f64 = at.parse().map_err(|_| format!("--inject-fault {spec:?}: {at:?} is not a number of seconds"))?;
+        Ok(Some(Injection { kind, after_ns: (s.max(0.0) * 1e9) as u64 }))
+    }
+}
+
+/// Commits an injected fault on the motion connection, past level 1.
+fn inject_raw(arm: &mut ArmClient, kind: FaultKind, last: Pose, ctx: &RunContext) -> Result<(), robot::driver::DriverError> {
+    ctx.log(format!("FAULT INJECTION: committing {kind:?}"));
+    match kind {
+        FaultKind::OutOfBounds => {
+            let mut p = last;
+            p.position.0[0] += 80.0;
+            arm.update_target(p)
+        }
+        FaultKind::Nan => {
+            let mut p = last;
+            p.position.0[1] = f64::NAN;
+            arm.update_target(p)
+        }
+        FaultKind::DropConnection => arm.shutdown().map_err(Into::into),
+        FaultKind::RefusedTargets => Ok(()),
+    }
 }
 
 /// What became of a target.

@@ -151,11 +151,13 @@ fn make_run_dir(cfg: &Pipeline, out: Option<&Path>) -> Result<PathBuf, StartErro
     Ok(dir)
 }
 
-fn spawn(id: &'static str, exe: &Path, args: &[String], nice: i32, run_dir: &Path) -> std::io::Result<Child> {
+/// `start` is what the process is told of its place (`TANDEM_START`): "0"
+/// for the first start, the restart count after, "swap" for a replacement.
+fn spawn(id: &'static str, exe: &Path, args: &[String], nice: i32, run_dir: &Path, start: &str) -> std::io::Result<Child> {
     // Appended to: a restarted stage's log follows its predecessor's.
     let log = std::fs::OpenOptions::new().create(true).append(true).open(run_dir.join("logs").join(format!("{id}.log")))?;
     let mut cmd = Command::new(exe);
-    cmd.arg("--run-dir").arg(run_dir).args(args).stdin(Stdio::null()).stdout(log.try_clone()?).stderr(log);
+    cmd.arg("--run-dir").arg(run_dir).args(args).env(wire::run::START_ENV, start).stdin(Stdio::null()).stdout(log.try_clone()?).stderr(log);
     // SAFETY: only async-signal-safe calls between fork and exec.
     unsafe {
         cmd.pre_exec(move || {
@@ -211,7 +213,7 @@ impl Stage {
 
     fn start(&mut self, run_dir: &Path) -> std::io::Result<()> {
         let _ = std::fs::remove_file(ready_file(run_dir, self.id));
-        self.child = Some(spawn(self.id, &self.exe, &self.args, self.nice, run_dir)?);
+        self.child = Some(spawn(self.id, &self.exe, &self.args, self.nice, run_dir, &self.restarts.total.to_string())?);
         self.starting_since_ns = Some(now_ns());
         self.restart_at_ns = None;
         Ok(())
@@ -771,7 +773,7 @@ impl Supervision<'_> {
             None => s.exe.clone(),
         };
         let args = args.unwrap_or_else(|| s.args.clone());
-        let child = spawn(stage, &exe, &args, s.nice, self.run_dir).map_err(|e| format!("cannot start {} for {stage}: {e}", exe.display()))?;
+        let child = spawn(stage, &exe, &args, s.nice, self.run_dir, "swap").map_err(|e| format!("cannot start {} for {stage}: {e}", exe.display()))?;
         let pid = child.id();
         self.event(Level::Stage, "swap-started", "start the replacement", format!("{stage}: {} (pid {pid}) starting beside pid {}", exe.display(), s.pid().unwrap_or(0)));
         self.last_swap = Some(json!({"stage": stage, "pid": pid, "outcome": "pending"}));

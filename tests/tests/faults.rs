@@ -190,6 +190,73 @@ fn a_beamformer_swapped_during_tracking_takes_over_without_a_gap() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// A run whose robot stage commits `fault` 2 s after it starts.
+fn run_with_robot_fault(name: &str, fault: &str) -> tests::Run {
+    let dir = scratch_dir(name);
+    let args = format!("stages.robot.args=[\"--inject-fault\", \"{fault}@2\"]");
+    let mut sets = RUN.to_vec();
+    sets.push(&args);
+    let run = spawn_start(&repo().join("pipelines/demo.toml"), &dir.join("run"), &sets);
+    let run = run.finish();
+    assert_eq!(run.code, 0, "{}", run.stderr);
+    run
+}
+
+#[test]
+fn a_robot_stage_whose_targets_level_1_keeps_refusing_is_killed_and_restarted() {
+    let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let run = run_with_robot_fault("refused", "refused-targets");
+    let r = run.report();
+    assert_eq!(num(&r["frames_dropped"]), 0.0);
+    assert_eq!(num(&r["safety"]["robot_kills"]), 1.0, "{}", r["safety"]);
+    assert_eq!(r["stage_restarts"]["robot"], 1);
+    let ev = events(&run.run_dir);
+    assert!(ev.iter().any(|e| e.safety_level == 1 && e.cause == "robot-refused-repeatedly"), "{ev:?}");
+    assert!(num(&r["commands"]["refused"]) >= 10.0);
+    // The restarted stage tracks again, and nothing refused reached the arm.
+    assert!(num(&r["in_fov_fraction"]) >= 0.95, "{}", r["in_fov_fraction"]);
+    assert_arm_within_workspace(&run.run_dir);
+    assert_nothing_left(&run);
+    let _ = std::fs::remove_dir_all(run.run_dir.parent().unwrap());
+}
+
+#[test]
+fn a_target_past_level_1_is_refused_by_the_controller_which_stops_the_arm() {
+    let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let run = run_with_robot_fault("out-of-bounds", "out-of-bounds");
+    let r = run.report();
+    assert_eq!(num(&r["frames_acquired"]), 850.0, "acquisition goes on");
+    assert_eq!(num(&r["frames_dropped"]), 0.0);
+    // Level 2 refused the target and stopped the arm; it stays stopped
+    // (out of safe space, a person resets it), inside the workspace.
+    let samples = arm_samples(&run.run_dir);
+    let last = samples.last().unwrap();
+    assert_eq!(last.state, 20, "the controller latched its safe-space stop: {last:?}");
+    assert_eq!(last.speed(), 0.0);
+    assert_arm_within_workspace(&run.run_dir);
+    let log = std::fs::read_to_string(run.run_dir.join("logs/robot.log")).unwrap();
+    assert!(log.contains("20020"), "the controller's refusal is in the robot stage's log");
+    assert_nothing_left(&run);
+    let _ = std::fs::remove_dir_all(run.run_dir.parent().unwrap());
+}
+
+#[test]
+fn a_nan_target_and_a_cut_motion_connection_end_in_a_restart_and_tracking() {
+    let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    for fault in ["nan", "drop-connection"] {
+        let run = run_with_robot_fault(fault, fault);
+        let r = run.report();
+        assert_eq!(num(&r["frames_dropped"]), 0.0, "{fault}");
+        assert_eq!(r["stage_restarts"]["robot"], 1, "{fault}: {}", r["stage_restarts"]);
+        assert!(num(&r["in_fov_fraction"]) >= 0.95, "{fault}: {}", r["in_fov_fraction"]);
+        let exited = events(&run.run_dir).into_iter().find(|e| e.cause == "stage-exited").expect("the robot stage ended");
+        eprintln!("fault: {fault}: {}", exited.outcome);
+        assert_arm_within_workspace(&run.run_dir);
+        assert_nothing_left(&run);
+        let _ = std::fs::remove_dir_all(run.run_dir.parent().unwrap());
+    }
+}
+
 #[test]
 fn an_estop_during_a_move_brings_the_arm_to_rest_within_its_bound_and_acquisition_goes_on() {
     let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());

@@ -158,6 +158,16 @@ impl Drop for Heartbeat {
     }
 }
 
+/// The environment variable the supervisor sets on each stage process: "0"
+/// at its first start, the number of restarts before it after, "swap" for
+/// a replacement.
+pub const START_ENV: &str = "TANDEM_START";
+
+/// Whether this process is its stage's first start in the run.
+pub fn first_start() -> bool {
+    std::env::var(START_ENV).map_or(true, |v| v == "0")
+}
+
 /// The file a stage creates when it is ready.
 pub fn ready_file(run_dir: &Path, stage: &str) -> PathBuf {
     run_dir.join(format!(".{stage}.ready"))
