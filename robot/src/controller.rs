@@ -93,6 +93,8 @@ pub struct ControllerCounters {
     pub safe_space_stops: u64,
     pub emergency_stops: u64,
     pub power_cuts: u64,
+    /// Ticks at which the servo held the arm on a face of the safe space.
+    pub safe_space_clamps: u64,
 }
 
 /// The simulated controller.
@@ -353,13 +355,16 @@ impl ArmController {
         if !matches!(self.motion, Motion::Moving { .. } | Motion::Tracking { .. }) {
             self.commanded = self.trajectory.position();
         }
-        // Level 2 on its own: the arm itself leaving the safe space (a curved
-        // tracking path can) stops it like a refused target does.
+        // Level 2 on its own: the arm never passes a face of the safe space
+        // (a curved tracking path, or a stop, would by a hair); reaching past
+        // one while moving stops it like a refused target does.
         if let Some(space) = self.safe_space
-            && matches!(self.motion, Motion::Moving { .. } | Motion::Tracking { .. })
-            && !space.contains(self.trajectory.position())
+            && self.trajectory.clamp_into(space.min, space.max)
         {
-            self.trip_safe_space();
+            self.counters.safe_space_clamps += 1;
+            if matches!(self.motion, Motion::Moving { .. } | Motion::Tracking { .. }) {
+                self.trip_safe_space();
+            }
         }
     }
 

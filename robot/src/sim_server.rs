@@ -35,7 +35,7 @@ const MAX_CATCH_UP_TICKS: u64 = 50;
 /// Why the simulator could not start or had to end.
 #[derive(Debug, thiserror::Error)]
 pub enum SimServerError {
-    #[error("the simulated controller binds to loopback addresses only, not {0}")]
+    #[error("robot.address = {0}: the simulated controller binds to loopback addresses only, unless robot.allow_remote_bind = true")]
     NotLoopback(SocketAddr),
     #[error("binding {addr}: {source}")]
     Bind { addr: SocketAddr, source: io::Error },
@@ -99,7 +99,7 @@ impl SimServer {
     /// controller from the pipeline's `[robot]` section: start pose, built-in
     /// limits, servo rate.
     pub fn bind(addr: SocketAddr, config: &Robot) -> Result<SimServer, SimServerError> {
-        if !addr.ip().is_loopback() {
+        if !addr.ip().is_loopback() && !config.allow_remote_bind {
             return Err(SimServerError::NotLoopback(addr));
         }
         if !(config.servo_rate_hz.is_finite() && config.servo_rate_hz > 0.0) {

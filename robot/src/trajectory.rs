@@ -168,6 +168,23 @@ impl Trajectory {
         self.brake_at(dt_s, self.limits.max_accel_mm_s2)
     }
 
+    /// Holds the position inside the box `[min, max]`: a coordinate past a
+    /// face is put back on it and its outward velocity dropped, as a
+    /// controller's Cartesian limit saturates the servo. Returns whether it
+    /// had to.
+    pub fn clamp_into(&mut self, min: WorldMm, max: WorldMm) -> bool {
+        let mut clamped = false;
+        for a in 0..3 {
+            let p = self.position.0[a];
+            if p < min.0[a] || p > max.0[a] {
+                self.position.0[a] = p.clamp(min.0[a], max.0[a]);
+                self.velocity.0[a] = 0.0;
+                clamped = true;
+            }
+        }
+        clamped
+    }
+
     /// [`Trajectory::brake`] at a given deceleration (an emergency stop uses
     /// the controller's built-in limit, not a lowered one).
     pub fn brake_at(&mut self, dt_s: f64, decel_mm_s2: f64) -> bool {

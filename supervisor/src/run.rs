@@ -270,6 +270,13 @@ pub fn start(opts: &StartOptions) -> Result<RunResult, StartError> {
     } else {
         Transport { prefix: cfg.run.iox_prefix.clone(), root: std::env::temp_dir().join("tandem-iox").join(&cfg.run.iox_prefix) }
     };
+    // The run's iceoryx2 folder is the user's alone (iceoryx2 makes its
+    // shared-memory files 0600 itself).
+    {
+        use std::os::unix::fs::{DirBuilderExt, PermissionsExt};
+        let _ = std::fs::DirBuilder::new().recursive(true).mode(0o700).create(&transport.root);
+        let _ = std::fs::set_permissions(&transport.root, std::fs::Permissions::from_mode(0o700));
+    }
     cfg.run.iox_prefix = transport.prefix.clone();
     cfg.run.iox_root = transport.root.display().to_string();
     let write = |p: PathBuf, t: String| std::fs::write(&p, t).map_err(|source| StartError::RunFolder { path: p, source });
@@ -357,6 +364,23 @@ pub fn start(opts: &StartOptions) -> Result<RunResult, StartError> {
         }
     };
     Ok(RunResult { run_dir, outcome, report, report_error, leftover_shm })
+}
+
+/// iceoryx2 makes its global management segment readable and writable by
+/// everyone; the run's shared memory is the user's alone.
+fn owner_only(transport: &Transport) {
+    use std::os::unix::fs::PermissionsExt;
+    let Ok(dir) = std::fs::read_dir("/dev/shm") else { return };
+    for e in dir.flatten() {
+        if e.file_name().to_string_lossy().starts_with(&transport.prefix) {
+            if let Ok(m) = e.metadata() {
+                let mode = m.permissions().mode();
+                if mode & 0o077 != 0 {
+                    let _ = std::fs::set_permissions(e.path(), std::fs::Permissions::from_mode(mode & 0o700));
+                }
+            }
+        }
+    }
 }
 
 /// How often the supervisor looks at its stages, the arm and its socket.
@@ -462,6 +486,7 @@ impl Supervision<'_> {
         for id in ["robot", "register", "beamform", "acquire"] {
             self.start_and_wait(id, interrupted)?;
         }
+        owner_only(self.transport);
         Ok(())
     }
 

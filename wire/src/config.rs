@@ -429,6 +429,10 @@ pub struct Robot {
     /// motors at their hardware limit, far harder than any planned motion),
     /// mm/s^2. From 50 mm/s, 2500 stops in 20 ms. Default 2500.
     pub estop_decel_mm_s2: f64,
+    /// Let the simulated controller listen on an address other than
+    /// loopback (anyone on that network could then drive the arm). Default
+    /// false.
+    pub allow_remote_bind: bool,
     /// The arm's reach: the box around its start pose that the controller
     /// accepts as a safe space, half-extents in mm. Default [200, 200, 100].
     pub reach_half_mm: [f64; 3],
@@ -452,6 +456,7 @@ impl Default for Robot {
             command_latency_ms: 2.0,
             command_jitter_ms: 1.0,
             estop_decel_mm_s2: 2500.0,
+            allow_remote_bind: false,
             reach_half_mm: [200.0, 200.0, 100.0],
         }
     }

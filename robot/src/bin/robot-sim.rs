@@ -35,7 +35,8 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     // telemetry up to that moment is the record of the arm coming to rest.
     let mut csv = ctx.append_csv("robot.csv", "t_ns,state,cmd_x,cmd_y,cmd_z,act_x,act_y,act_z,vel_x,vel_y,vel_z")?;
     ctx.ready()?;
-    ctx.log(format!("listening on {bound}, servo {} Hz", cfg.servo_rate_hz));
+    let scope = if bound.ip().is_loopback() { "loopback only" } else { "NOT loopback: robot.allow_remote_bind = true, reachable from the network" };
+    ctx.log(format!("listening on {bound} ({scope}), servo {} Hz", cfg.servo_rate_hz));
 
     let mut publish_error = None;
     let mut leaving_since: Option<u64> = None;
