@@ -169,7 +169,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
                 let t_command_ns = now_ns();
                 let mut target = last_target;
                 if let Decision::Send(pose) = decision {
-                    match send_target(&mut arm, pose, watchdog_s, &mut events) {
+                    match send_target(&mut arm, pose, true, watchdog_s, &mut events) {
                         Ok(sent) => availability.note(&sent, &mut events),
                         Err(err) => {
                             failure = Some(format!("sending a target: {err}"));
@@ -212,7 +212,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         if stream.as_ref().is_some_and(|s| id.has_event_from(s)) {
             let now = now_ns();
             if let Some(pose) = law.stream_at(now, answer_ns as u64, 4 * keep_alive.as_nanos() as u64) {
-                match send_target(&mut arm, pose, watchdog_s, &mut events) {
+                match send_target(&mut arm, pose, false, watchdog_s, &mut events) {
                     Ok(sent) => availability.note(&sent, &mut events),
                     Err(err) => {
                         failure = Some(format!("streaming a target: {err}"));
@@ -225,7 +225,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
             }
         }
         if id.has_event_from(&tick) && cfg.tracking.enabled && now_ns() - last_sent_ns > keep_alive.as_nanos() as u64 {
-            match send_target(&mut arm, last_target, watchdog_s, &mut events) {
+            match send_target(&mut arm, last_target, false, watchdog_s, &mut events) {
                 Ok(sent) => availability.note(&sent, &mut events),
                 Err(err) => {
                     failure = Some(format!("keeping the watchdog alive: {err}"));
@@ -329,12 +329,15 @@ enum Sent {
 /// from outside (the supervisor, while a stage was missing; the watchdog)
 /// refuses targets until tracking is entered again: re-enter it, and record
 /// that.
-fn send_target(arm: &mut ArmClient, pose: Pose, watchdog_s: f64, events: &mut EventLog) -> Result<Sent, robot::driver::DriverError> {
+/// Only a target from a new estimate (`fresh`) re-enters tracking: one
+/// streamed or re-sent from the last estimate does not, so an arm stopped
+/// while a stage is missing stays stopped until estimates come again.
+fn send_target(arm: &mut ArmClient, pose: Pose, fresh: bool, watchdog_s: f64, events: &mut EventLog) -> Result<Sent, robot::driver::DriverError> {
     match arm.update_target(pose) {
         Ok(()) => Ok(Sent::Yes),
         Err(e) if e.refusal_code() == Some(robot::protocol::code::REFUSED_IN_STATE) => {
             let state = arm.read_state_id()?;
-            if state != ControllerState::Standby as u32 {
+            if state != ControllerState::Standby as u32 || !fresh {
                 return Ok(Sent::ArmUnavailable(state));
             }
             arm.start_tracking(watchdog_s)?;

@@ -56,6 +56,9 @@ pub struct RunSummary {
     /// Periods folded into longer ticks because the loop fell far behind.
     pub folded_ticks: u64,
     pub connections: u64,
+    /// What the controller did: refusals, watchdog, safe-space and
+    /// emergency stops.
+    pub controller: crate::controller::ControllerCounters,
 }
 
 struct Shared {
@@ -186,6 +189,7 @@ impl SimServer {
         self.shared.stop.store(true, Ordering::SeqCst);
         let accepted = acceptor.join();
         summary.connections = self.shared.connections.load(Ordering::SeqCst);
+        summary.controller = self.shared.controller().counters();
         match accepted {
             Ok(result) => result.map(|_| summary),
             Err(panic) => std::panic::resume_unwind(panic),

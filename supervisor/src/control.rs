@@ -103,14 +103,18 @@ impl ControlSocket {
     }
 
     /// Serves every waiting client: `answer` turns a request into the reply.
-    pub fn serve(&self, mut answer: impl FnMut(Request) -> Value) {
+    pub fn serve(&self, answer: impl FnMut(Request) -> Value) {
+        // SAFETY: geteuid has no preconditions.
+        self.serve_for(unsafe { libc::geteuid() }, answer)
+    }
+
+    /// As [`ControlSocket::serve`], answering only clients of user `owner`.
+    fn serve_for(&self, owner: u32, mut answer: impl FnMut(Request) -> Value) {
         while let Ok((stream, _)) = self.listener.accept() {
             let _ = stream.set_nonblocking(false);
             let _ = stream.set_read_timeout(Some(Duration::from_millis(200)));
             let _ = stream.set_write_timeout(Some(Duration::from_millis(200)));
-            // SAFETY: geteuid has no preconditions.
-            let me = unsafe { libc::geteuid() };
-            let reply = if peer_uid(&stream) != Some(me) {
+            let reply = if peer_uid(&stream) != Some(owner) {
                 json!({"ok": false, "error": "refused: this run belongs to another user"})
             } else {
                 let mut line = String::new();
@@ -206,6 +210,20 @@ mod tests {
         assert_eq!(status.unwrap()["command"], "status");
         assert_eq!(estop.unwrap()["command"], "estop");
         assert_eq!(seen, [Request::Status, Request::EStop]);
+        // A client of another user is refused, whatever it asks.
+        let other = {
+            let dir = dir.clone();
+            std::thread::spawn(move || send(&dir, &Request::EStop))
+        };
+        // SAFETY: geteuid has no preconditions.
+        let someone_else = unsafe { libc::geteuid() } + 1;
+        let until = std::time::Instant::now() + Duration::from_secs(5);
+        while !other.is_finished() && std::time::Instant::now() < until {
+            server.serve_for(someone_else, |_| panic!("a request from another user was acted on"));
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let refused = other.join().unwrap().unwrap_err().to_string();
+        assert!(refused.contains("belongs to another user"), "{refused}");
         drop(server);
         assert!(matches!(send(&dir, &Request::Status), Err(ClientError::NotRunning(_))));
         assert!(matches!(send(&dir.join("nope"), &Request::Status), Err(ClientError::NoRun(_))));

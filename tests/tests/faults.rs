@@ -259,6 +259,63 @@ fn a_nan_target_and_a_cut_motion_connection_end_in_a_restart_and_tracking() {
 }
 
 #[test]
+fn a_killed_scanner_ends_the_run_with_its_records_and_the_arm_at_rest() {
+    let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = scratch_dir("kill-acquire");
+    let run = spawn_start(&repo().join("pipelines/demo.toml"), &dir.join("run"), &RUN);
+    run.ready();
+    std::thread::sleep(Duration::from_millis(2000) + jitter(1000));
+    let frame = frame_now(&run);
+    run.signal("acquire", libc::SIGKILL);
+    let run = run.finish();
+    assert_eq!(run.code, 1, "{}", run.stderr);
+    let r = run.report();
+    assert!(r["outcome"].as_str().unwrap().starts_with("failed: acquire exited with code 137"), "{}", r["outcome"]);
+    // What was acquired up to the kill is recorded, line by line.
+    let frames = std::fs::read_to_string(run.run_dir.join("acquire-frames.csv")).unwrap();
+    let recorded = frames.lines().count() as u64 - 1;
+    assert!(recorded >= frame && recorded < 850, "{recorded} frames recorded, the loop had reached {frame}");
+    assert_eq!(num(&r["frames_acquired"]), recorded as f64);
+    let samples = arm_samples(&run.run_dir);
+    assert_eq!(samples.last().unwrap().speed(), 0.0, "the arm is at rest when the run ends");
+    assert_arm_within_workspace(&run.run_dir);
+    assert_nothing_left(&run);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_missing_stage_whose_policy_is_stop_stops_the_arm_and_tracking_resumes_when_it_is_back() {
+    let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = scratch_dir("while-missing");
+    let mut sets = RUN.to_vec();
+    sets.push("stages.register.while_missing=stop");
+    sets.push("stages.register.restart_backoff_ms=500");
+    let run = spawn_start(&repo().join("pipelines/demo.toml"), &dir.join("run"), &sets);
+    run.ready();
+    std::thread::sleep(Duration::from_millis(2000) + jitter(1000));
+    let frame = frame_now(&run);
+    run.signal("register", libc::SIGKILL);
+    let run = run.finish();
+    assert_eq!(run.code, 0, "{}", run.stderr);
+    let r = run.report();
+    assert_eq!(num(&r["frames_dropped"]), 0.0);
+    let ev = events(&run.run_dir);
+    assert!(ev.iter().any(|e| e.cause == "stage-missing" && e.outcome.contains("controlled stop")), "{ev:?}");
+    assert!(ev.iter().any(|e| e.cause == "tracking-reentered" && e.stage == "robot"), "{ev:?}");
+    // The arm stood still while the stage was missing (half a second of
+    // back-off), then followed again.
+    let samples = arm_samples(&run.run_dir);
+    let still = samples.windows(2).filter(|w| w[0].speed() == 0.0 && w[0].state == 33).count();
+    assert!(still > 200, "the arm rested at standby while register was missing ({still} ms)");
+    let back = first_sent_after(&run.run_dir, frame).expect("tracking resumed");
+    eprintln!("fault: SIGKILL register with while_missing = stop at frame {frame}: tracking again at frame {back}");
+    assert!(num(&r["in_fov_fraction"]) >= 0.95, "{}", r["in_fov_fraction"]);
+    assert_arm_within_workspace(&run.run_dir);
+    assert_nothing_left(&run);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
 fn an_estop_during_a_move_brings_the_arm_to_rest_within_its_bound_and_acquisition_goes_on() {
     let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let dir = scratch_dir("estop");
@@ -340,13 +397,17 @@ fn a_killed_controller_leaves_the_probe_where_it_was_and_acquisition_goes_on() {
 }
 
 #[test]
-fn when_the_supervisor_dies_the_arm_is_brought_to_rest_and_nothing_is_left() {
+fn when_the_supervisor_and_the_robot_stage_die_the_watchdog_stops_the_arm_and_nothing_is_left() {
     let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let dir = scratch_dir("kill-supervisor");
     let run = spawn_start(&repo().join("pipelines/demo.toml"), &dir.join("run"), &RUN);
     run.ready();
     std::thread::sleep(Duration::from_millis(2000) + jitter(1000));
     let run_dir = run.run_dir.clone();
+    // The robot stage dies with it: nothing stops the arm but the
+    // controller's own watchdog.
+    let killed_ns = wire::clock::now_ns();
+    run.signal("robot", libc::SIGKILL);
     let mut child = run.child;
     child.kill().unwrap();
     child.wait().unwrap();
@@ -358,6 +419,10 @@ fn when_the_supervisor_dies_the_arm_is_brought_to_rest_and_nothing_is_left() {
     let samples = arm_samples(&run_dir);
     let last = samples.last().unwrap();
     assert_eq!(last.speed(), 0.0, "the controller ended only with the arm at rest: {last:?}");
+    let log = std::fs::read_to_string(run_dir.join("logs/robot-sim.log")).unwrap();
+    assert!(log.contains(" 1 watchdog stops"), "the watchdog stopped the arm:\n{log}");
+    let moving_until = samples.iter().rev().find(|s| s.speed() > 0.0).map_or(killed_ns, |s| s.t_ns);
+    eprintln!("fault: SIGKILL robot and supervisor: the arm at rest {:.0} ms later (watchdog {} ms)", moving_until.saturating_sub(killed_ns) as f64 * 1e-6, 500);
     assert_arm_within_workspace(&run_dir);
     // The scanner's record is whole up to its end (one line per frame).
     let frames = std::fs::read_to_string(run_dir.join("acquire-frames.csv")).unwrap();

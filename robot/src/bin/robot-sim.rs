@@ -57,20 +57,24 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         }
         // On SIGTERM / SIGINT (iceoryx2 catches them for us), or when the
         // supervisor dies: a controller does not drop a moving arm. Keep
-        // serving until the arm is at rest (the robot stage stops it, or
-        // the watchdog does once its targets stop), at most LEAVE_WITHIN_NS.
+        // serving until the arm is at rest and out of tracking (the robot
+        // stage stops it, or the watchdog does once its targets stop), at
+        // most LEAVE_WITHIN_NS.
         if leaving_since.is_none() && t.tick % 10 == 0 && node.wait(Duration::ZERO).is_err() {
             leaving_since = Some(t.t_ns);
         }
         match leaving_since {
             None => true,
-            Some(since) => t.velocity_mm_s != wire::WorldMm::ZERO && t.t_ns.saturating_sub(since) < LEAVE_WITHIN_NS,
+            // Tracking, even at rest, is a motion a new target could resume:
+            // wait for the robot stage's stop or the watchdog's.
+            Some(since) => (t.velocity_mm_s != wire::WorldMm::ZERO || t.state == wire::ControllerState::Moving as u32) && t.t_ns.saturating_sub(since) < LEAVE_WITHIN_NS,
         }
     })?;
     csv.flush()?;
+    let c = summary.controller;
     ctx.log(format!(
-        "stopped after {} ticks ({} late, {} folded), {} connections",
-        summary.ticks, summary.late_ticks, summary.folded_ticks, summary.connections
+        "stopped after {} ticks ({} late, {} folded), {} connections; {} requests refused, {} watchdog stops, {} safe-space stops, {} safe-space clamps, {} e-stops",
+        summary.ticks, summary.late_ticks, summary.folded_ticks, summary.connections, c.refused, c.watchdog_stops, c.safe_space_stops, c.safe_space_clamps, c.emergency_stops
     ));
     if let Some(e) = publish_error {
         return Err(format!("publishing telemetry: {e}").into());
