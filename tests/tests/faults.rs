@@ -59,27 +59,45 @@ fn assert_arm_within_workspace(run_dir: &std::path::Path) {
     }
 }
 
+/// A fresh run of `RUN` plus `extra`, going (every stage ready).
+fn started(name: &str, extra: &[&str]) -> Running {
+    let dir = scratch_dir(name);
+    let mut sets = RUN.to_vec();
+    sets.extend_from_slice(extra);
+    let run = spawn_start(&repo().join("pipelines/demo.toml"), &dir.join("run"), &sets);
+    run.ready();
+    run
+}
+
+/// What every fault must leave: the arm inside its workspace all along,
+/// nothing running, nothing in /dev/shm; then the test's folder goes.
+fn assert_safe_and_clean(run: &tests::Run) {
+    assert_arm_within_workspace(&run.run_dir);
+    assert_nothing_left(run);
+    let _ = std::fs::remove_dir_all(run.run_dir.parent().unwrap());
+}
+
 fn assert_nothing_left(run: &tests::Run) {
     assert!(run.shm_leftovers().is_empty(), "shared memory left: {:?}", run.shm_leftovers());
     assert!(!still_running("target/", &run.run_dir), "a stage outlived its run");
     assert!(!run.run_dir.join("control.sock").exists(), "the control socket is removed");
 }
 
-#[test]
-fn killed_processing_stages_are_restarted_and_tracking_resumes_without_losing_a_frame() {
-    let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let dir = scratch_dir("kill-stages");
-    let run = spawn_start(&repo().join("pipelines/demo.toml"), &dir.join("run"), &RUN);
-    run.ready();
+/// Signals each stage at its moment (seconds after the run got going, plus
+/// up to 0.7 s at random); then, from the run folder: every frame acquired,
+/// each stage restarted once after the supervisor noticed (`cause`) within
+/// `notice_ms`, tracking back within `back_frames`. Returns the report.
+fn signal_stages(name: &str, signal: i32, plan: &[(&'static str, f64)], cause: &str, notice_ms: u64, back_frames: u64) -> serde_json::Value {
+    let run = started(name, &[]);
     let t0 = Instant::now();
-    let mut kills = Vec::new();
-    for (stage, at_s) in [("beamform", 1.5), ("register", 3.5), ("robot", 5.5)] {
+    let mut faults = Vec::new();
+    for &(stage, at_s) in plan {
         let at = Duration::from_secs_f64(at_s) + jitter(700);
         std::thread::sleep(at.saturating_sub(t0.elapsed()));
         let frame = frame_now(&run);
         let at_ms = unix_ms();
-        run.signal(stage, libc::SIGKILL);
-        kills.push((stage, frame, at_ms));
+        run.signal(stage, signal);
+        faults.push((stage, frame, at_ms));
     }
     let run = run.finish();
     assert_eq!(run.code, 0, "{}", run.stderr);
@@ -88,65 +106,38 @@ fn killed_processing_stages_are_restarted_and_tracking_resumes_without_losing_a_
     assert_eq!(num(&r["frames_acquired"]), 850.0, "every frame acquired: {}", r["acquire"]);
     assert_eq!(num(&r["frames_dropped"]), 0.0);
     let ev = events(&run.run_dir);
-    for (stage, frame, at_ms) in &kills {
+    for (stage, frame, at_ms) in &faults {
         assert_eq!(r["stage_restarts"][stage], 1, "{stage} restarted once: {}", r["stage_restarts"]);
-        let detect_ms = detected_after(&ev, "stage-exited", &format!("{stage} exited with code 137"), *at_ms);
-        assert!(detect_ms < 250, "{stage}'s death noticed after {detect_ms} ms");
-        let back = first_sent_after(&run.run_dir, *frame).unwrap_or_else(|| panic!("tracking never resumed after {stage} was killed at frame {frame}"));
-        eprintln!("fault: SIGKILL {stage} at frame {frame}: detected after {detect_ms} ms; tracking again at frame {back} ({} frames)", back - frame);
-        assert!(back - frame <= 40, "{stage}: tracking back {} frames after the kill", back - frame);
+        let detect_ms = detected_after(&ev, cause, stage, *at_ms);
+        assert!(detect_ms < notice_ms, "{stage}: noticed after {detect_ms} ms");
+        let back = first_sent_after(&run.run_dir, *frame).unwrap_or_else(|| panic!("tracking never resumed after {stage} at frame {frame}"));
+        eprintln!("fault: signal {signal} to {stage} at frame {frame}: detected after {detect_ms} ms; tracking again at frame {back} ({} frames)", back - frame);
+        assert!(back - frame <= back_frames, "{stage}: tracking back {} frames after the fault", back - frame);
     }
     assert!(num(&r["in_fov_fraction"]) >= 0.99, "the landmark stayed in view: {}", r["in_fov_fraction"]);
     assert_eq!(num(&r["safety"]["samples_outside_workspace"]), 0.0);
-    assert_arm_within_workspace(&run.run_dir);
-    assert_nothing_left(&run);
-    let _ = std::fs::remove_dir_all(&dir);
+    assert_safe_and_clean(&run);
+    r
+}
+
+#[test]
+fn killed_processing_stages_are_restarted_and_tracking_resumes_without_losing_a_frame() {
+    let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    signal_stages("kill-stages", libc::SIGKILL, &[("beamform", 1.5), ("register", 3.5), ("robot", 5.5)], "stage-exited", 250, 40);
 }
 
 #[test]
 fn hung_processing_stages_are_found_killed_and_restarted() {
     let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let dir = scratch_dir("hang-stages");
-    let run = spawn_start(&repo().join("pipelines/demo.toml"), &dir.join("run"), &RUN);
-    run.ready();
-    let t0 = Instant::now();
-    let mut hangs = Vec::new();
-    for (stage, at_s) in [("beamform", 1.5), ("register", 4.5)] {
-        let at = Duration::from_secs_f64(at_s) + jitter(700);
-        std::thread::sleep(at.saturating_sub(t0.elapsed()));
-        let frame = frame_now(&run);
-        let at_ms = unix_ms();
-        run.signal(stage, libc::SIGSTOP);
-        hangs.push((stage, frame, at_ms));
-    }
-    let run = run.finish();
-    assert_eq!(run.code, 0, "{}", run.stderr);
-    let r = run.report();
-    assert_eq!(num(&r["frames_acquired"]), 850.0, "{}", r["acquire"]);
-    assert_eq!(num(&r["frames_dropped"]), 0.0);
+    // 100 ms (9 frames) of the time to tracking is the hang timeout itself.
+    let r = signal_stages("hang-stages", libc::SIGSTOP, &[("beamform", 1.5), ("register", 4.5)], "stage-hung", 400, 60);
     assert_eq!(r["stage_hangs"], 2, "{r}");
-    let ev = events(&run.run_dir);
-    for (stage, frame, at_ms) in &hangs {
-        assert_eq!(r["stage_restarts"][stage], 1, "{stage}: {}", r["stage_restarts"]);
-        let detect_ms = detected_after(&ev, "stage-hung", stage, *at_ms);
-        assert!(detect_ms < 400, "{stage}'s hang noticed after {detect_ms} ms");
-        let back = first_sent_after(&run.run_dir, *frame).unwrap_or_else(|| panic!("tracking never resumed after {stage} hung at frame {frame}"));
-        eprintln!("fault: SIGSTOP {stage} at frame {frame}: detected after {detect_ms} ms; tracking again at frame {back} ({} frames)", back - frame);
-        // 100 ms of it (9 frames) is the hang timeout itself.
-        assert!(back - frame <= 60, "{stage}: tracking back {} frames after the hang", back - frame);
-    }
-    assert!(num(&r["in_fov_fraction"]) >= 0.99, "{}", r["in_fov_fraction"]);
-    assert_arm_within_workspace(&run.run_dir);
-    assert_nothing_left(&run);
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
 fn a_beamformer_swapped_during_tracking_takes_over_without_a_gap() {
     let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let dir = scratch_dir("swap");
-    let run = spawn_start(&repo().join("pipelines/demo.toml"), &dir.join("run"), &RUN);
-    run.ready();
+    let run = started("swap", &[]);
     std::thread::sleep(Duration::from_millis(2000) + jitter(1000));
     let old_pid = run.pid("beamform");
     let frame = frame_now(&run);
@@ -187,18 +178,13 @@ fn a_beamformer_swapped_during_tracking_takes_over_without_a_gap() {
     eprintln!("fault: beamformer swap at frame {frame}: longest gap between targets in the second after it, {gap} frames");
     assert!(gap <= 10, "tracking paused {gap} frames during the swap");
     assert!(events(&run.run_dir).iter().any(|e| e.cause == "stage-swapped"));
-    assert_nothing_left(&run);
-    let _ = std::fs::remove_dir_all(&dir);
+    assert_safe_and_clean(&run);
 }
 
 /// A run whose robot stage commits `fault` 2 s after it starts.
 fn run_with_robot_fault(name: &str, fault: &str) -> tests::Run {
-    let dir = scratch_dir(name);
     let args = format!("stages.robot.args=[\"--inject-fault\", \"{fault}@2\"]");
-    let mut sets = RUN.to_vec();
-    sets.push(&args);
-    let run = spawn_start(&repo().join("pipelines/demo.toml"), &dir.join("run"), &sets);
-    let run = run.finish();
+    let run = started(name, &[&args]).finish();
     assert_eq!(run.code, 0, "{}", run.stderr);
     run
 }
@@ -216,9 +202,7 @@ fn a_robot_stage_whose_targets_level_1_keeps_refusing_is_killed_and_restarted() 
     assert!(num(&r["commands"]["refused"]) >= 10.0);
     // The restarted stage tracks again, and nothing refused reached the arm.
     assert!(num(&r["in_fov_fraction"]) >= 0.95, "{}", r["in_fov_fraction"]);
-    assert_arm_within_workspace(&run.run_dir);
-    assert_nothing_left(&run);
-    let _ = std::fs::remove_dir_all(run.run_dir.parent().unwrap());
+    assert_safe_and_clean(&run);
 }
 
 #[test]
@@ -252,18 +236,14 @@ fn a_nan_target_and_a_cut_motion_connection_end_in_a_restart_and_tracking() {
         assert!(num(&r["in_fov_fraction"]) >= 0.95, "{fault}: {}", r["in_fov_fraction"]);
         let exited = events(&run.run_dir).into_iter().find(|e| e.cause == "stage-exited").expect("the robot stage ended");
         eprintln!("fault: {fault}: {}", exited.outcome);
-        assert_arm_within_workspace(&run.run_dir);
-        assert_nothing_left(&run);
-        let _ = std::fs::remove_dir_all(run.run_dir.parent().unwrap());
+        assert_safe_and_clean(&run);
     }
 }
 
 #[test]
 fn a_killed_scanner_ends_the_run_with_its_records_and_the_arm_at_rest() {
     let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let dir = scratch_dir("kill-acquire");
-    let run = spawn_start(&repo().join("pipelines/demo.toml"), &dir.join("run"), &RUN);
-    run.ready();
+    let run = started("kill-acquire", &[]);
     std::thread::sleep(Duration::from_millis(2000) + jitter(1000));
     let frame = frame_now(&run);
     run.signal("acquire", libc::SIGKILL);
@@ -278,20 +258,13 @@ fn a_killed_scanner_ends_the_run_with_its_records_and_the_arm_at_rest() {
     assert_eq!(num(&r["frames_acquired"]), recorded as f64);
     let samples = arm_samples(&run.run_dir);
     assert_eq!(samples.last().unwrap().speed(), 0.0, "the arm is at rest when the run ends");
-    assert_arm_within_workspace(&run.run_dir);
-    assert_nothing_left(&run);
-    let _ = std::fs::remove_dir_all(&dir);
+    assert_safe_and_clean(&run);
 }
 
 #[test]
 fn a_missing_stage_whose_policy_is_stop_stops_the_arm_and_tracking_resumes_when_it_is_back() {
     let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let dir = scratch_dir("while-missing");
-    let mut sets = RUN.to_vec();
-    sets.push("stages.register.while_missing=stop");
-    sets.push("stages.register.restart_backoff_ms=500");
-    let run = spawn_start(&repo().join("pipelines/demo.toml"), &dir.join("run"), &sets);
-    run.ready();
+    let run = started("while-missing", &["stages.register.while_missing=stop", "stages.register.restart_backoff_ms=500"]);
     std::thread::sleep(Duration::from_millis(2000) + jitter(1000));
     let frame = frame_now(&run);
     run.signal("register", libc::SIGKILL);
@@ -310,17 +283,13 @@ fn a_missing_stage_whose_policy_is_stop_stops_the_arm_and_tracking_resumes_when_
     let back = first_sent_after(&run.run_dir, frame).expect("tracking resumed");
     eprintln!("fault: SIGKILL register with while_missing = stop at frame {frame}: tracking again at frame {back}");
     assert!(num(&r["in_fov_fraction"]) >= 0.95, "{}", r["in_fov_fraction"]);
-    assert_arm_within_workspace(&run.run_dir);
-    assert_nothing_left(&run);
-    let _ = std::fs::remove_dir_all(&dir);
+    assert_safe_and_clean(&run);
 }
 
 #[test]
 fn an_estop_during_a_move_brings_the_arm_to_rest_within_its_bound_and_acquisition_goes_on() {
     let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let dir = scratch_dir("estop");
-    let run = spawn_start(&repo().join("pipelines/demo.toml"), &dir.join("run"), &RUN);
-    run.ready();
+    let run = started("estop", &[]);
     // The run's control socket, shared memory and iceoryx2 folder are the user's alone.
     use std::os::unix::fs::PermissionsExt;
     let mode = |p: &std::path::Path| std::fs::metadata(p).map(|m| m.permissions().mode() & 0o777).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
@@ -358,17 +327,13 @@ fn an_estop_during_a_move_brings_the_arm_to_rest_within_its_bound_and_acquisitio
     assert!(ev.iter().any(|e| e.safety_level == 3 && e.cause == "estop-requested"), "{ev:?}");
     assert!(ev.iter().any(|e| e.cause == "arm-unavailable" && e.stage == "robot"), "the robot stage holds, it does not die: {ev:?}");
     assert_eq!(r["stage_restarts"]["robot"], 0, "{}", r["stage_restarts"]);
-    assert_arm_within_workspace(&run.run_dir);
-    assert_nothing_left(&run);
-    let _ = std::fs::remove_dir_all(&dir);
+    assert_safe_and_clean(&run);
 }
 
 #[test]
 fn a_killed_controller_leaves_the_probe_where_it_was_and_acquisition_goes_on() {
     let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let dir = scratch_dir("kill-controller");
-    let run = spawn_start(&repo().join("pipelines/demo.toml"), &dir.join("run"), &RUN);
-    run.ready();
+    let run = started("kill-controller", &[]);
     std::thread::sleep(Duration::from_millis(2000) + jitter(1000));
     let at_ms = unix_ms();
     run.signal("robot-sim", libc::SIGKILL);
@@ -391,17 +356,13 @@ fn a_killed_controller_leaves_the_probe_where_it_was_and_acquisition_goes_on() {
     let last = *probe.last().unwrap();
     let frozen = probe.iter().rev().take_while(|p| **p == last).count();
     assert!(frozen > 300, "the probe stays put after the controller ended ({frozen} frames)");
-    assert_arm_within_workspace(&run.run_dir);
-    assert_nothing_left(&run);
-    let _ = std::fs::remove_dir_all(&dir);
+    assert_safe_and_clean(&run);
 }
 
 #[test]
 fn when_the_supervisor_and_the_robot_stage_die_the_watchdog_stops_the_arm_and_nothing_is_left() {
     let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let dir = scratch_dir("kill-supervisor");
-    let run = spawn_start(&repo().join("pipelines/demo.toml"), &dir.join("run"), &RUN);
-    run.ready();
+    let run = started("kill-supervisor", &[]);
     std::thread::sleep(Duration::from_millis(2000) + jitter(1000));
     let run_dir = run.run_dir.clone();
     // The robot stage dies with it: nothing stops the arm but the
@@ -430,5 +391,5 @@ fn when_the_supervisor_and_the_robot_stage_die_the_watchdog_stops_the_arm_and_no
     // The stages clean up after the dead supervisor as they end.
     let leftovers = tests::Run { code: 0, stderr: String::new(), run_dir: run_dir.clone() }.shm_leftovers();
     assert!(leftovers.is_empty(), "shared memory left: {leftovers:?}");
-    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(run_dir.parent().unwrap());
 }
