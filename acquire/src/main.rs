@@ -190,6 +190,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
             "{k},{t_acq},{t_s:.6},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{},{},{:.3},{:.3}",
             s[0], s[1], s[2], p[0], p[1], p[2], g[0], g[1], g[2], truth.stage_moving, scanner.stage.cruise_mm_s(t_s).unwrap_or(0.0), synth as f64 * 1e-6, late_ns as f64 * 1e-6
         )?;
+        wire::run::progressed();
     }
     csv.flush()?;
     let planned = frames;

@@ -154,6 +154,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         }
         let _ = notify.notify();
         volumes += 1;
+        wire::run::progressed();
         CallbackProgression::Continue
     });
     ctx.log(format!("{volumes} volumes, {skipped} RF frames overtaken"));

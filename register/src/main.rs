@@ -19,6 +19,38 @@ fn main() {
     main_with("register", run)
 }
 
+/// The reference volume, kept in the run folder so that a restarted or
+/// swapped-in register measures against the same one: a new reference
+/// would silently move the point the arm holds the target at.
+const REFERENCE_FILE: &str = "register-reference.f32";
+const REFERENCE_META: &str = "register-reference.json";
+
+#[derive(serde::Serialize, serde::Deserialize)]
+struct ReferenceMeta {
+    frame: u64,
+    grid: wire::Grid,
+    grid_epoch: u32,
+}
+
+fn save_reference(ctx: &RunContext, h: &VolumeHeader, voxels: &[f32]) -> std::io::Result<()> {
+    let bytes: Vec<u8> = voxels.iter().flat_map(|v| v.to_le_bytes()).collect();
+    let tmp = ctx.path(&format!(".{REFERENCE_FILE}.tmp"));
+    std::fs::write(&tmp, bytes)?;
+    std::fs::rename(&tmp, ctx.path(REFERENCE_FILE))?;
+    let meta = ReferenceMeta { frame: h.frame, grid: h.grid, grid_epoch: h.grid_epoch };
+    let tmp = ctx.path(&format!(".{REFERENCE_META}.tmp"));
+    std::fs::write(&tmp, serde_json::to_string_pretty(&meta).map_err(std::io::Error::other)?)?;
+    std::fs::rename(&tmp, ctx.path(REFERENCE_META))
+}
+
+/// A reference an earlier register of this run saved, if any.
+fn saved_reference(ctx: &RunContext) -> Option<(ReferenceMeta, Vec<f32>)> {
+    let meta: ReferenceMeta = serde_json::from_str(&std::fs::read_to_string(ctx.path(REFERENCE_META)).ok()?).ok()?;
+    let bytes = std::fs::read(ctx.path(REFERENCE_FILE)).ok()?;
+    let voxels: Vec<f32> = bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+    (voxels.len() == meta.grid.len()).then_some((meta, voxels))
+}
+
 fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     let cfg = &ctx.config.register;
     let params = Params { max_iterations: cfg.max_iterations, tolerance_voxels: cfg.tolerance_voxels, ..Params::default() };
@@ -35,6 +67,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     ctx.ready()?;
 
     let mut tracker: Option<(TranslationTracker, VolumeHeader)> = None;
+    let mut saved = saved_reference(&ctx);
     let mut warm: Option<[f64; 3]> = None;
     let mut typical_confidence: Option<f64> = None;
     let mut rechecks = 0u64;
@@ -57,6 +90,14 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         let h = *sample.user_header();
         let t_start = now_ns();
         let dims = h.grid.dims_usize();
+        if tracker.is_none() {
+            if let Some((meta, voxels)) = saved.take().filter(|(m, _)| m.grid == h.grid && m.grid_epoch == h.grid_epoch) {
+                if let Ok(t) = TranslationTracker::new(&voxels, dims, h.grid.spacing_mm, params.clone()) {
+                    ctx.log(format!("reference: frame {} taken over from {REFERENCE_FILE} (an earlier register of this run)", meta.frame));
+                    tracker = Some((t, VolumeHeader { frame: meta.frame, ..h }));
+                }
+            }
+        }
         let (status, d_mm, confidence, iterations, global) = match &mut tracker {
             Some((t, reference)) if reference.grid_epoch == h.grid_epoch && reference.grid == h.grid => {
                 // A confidence well below the recent ones means the
@@ -98,6 +139,9 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
             _ => match TranslationTracker::new(sample.payload(), dims, h.grid.spacing_mm, params.clone()) {
                 Ok(t) => {
                     ctx.log(format!("reference: frame {} from {} (grid epoch {})", h.frame, h.beamformer.as_str(), h.grid_epoch));
+                    if let Err(e) = save_reference(&ctx, &h, sample.payload()) {
+                        ctx.log(format!("cannot save the reference ({e}): a restarted register would take a new one"));
+                    }
                     tracker = Some((t, h));
                     warm = None;
                     typical_confidence = None;
@@ -130,6 +174,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         }
         let _ = notify.notify();
         estimates += 1;
+        wire::run::progressed();
         let _ = writeln!(
             csv,
             "{},{},{},{},{},{:.5},{:.5},{:.5},{:.4},{},{},{:.3}",

@@ -193,6 +193,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
                     Decision::Hold(r) => format!("{r:?}"),
                     Decision::Refuse(r) => format!("{r:?}"),
                 };
+                wire::run::progressed();
                 let p = target.position.0;
                 let _ = writeln!(
                     csv,

@@ -95,6 +95,8 @@ struct Stage {
     starting_since_ns: Option<u64>,
     /// Ended for good in this run (no restart).
     down: bool,
+    /// When the running process became ready.
+    ready_at_ns: Option<u64>,
     while_missing: WhileMissing,
 }
 
@@ -205,6 +207,7 @@ impl Stage {
     fn reap(&mut self) -> Option<i32> {
         let status = self.child.as_mut()?.try_wait().ok()??;
         self.child = None;
+        self.ready_at_ns = None;
         self.starting_since_ns = None;
         let code = exit_code(status);
         self.exit = Some(code);
@@ -303,10 +306,10 @@ pub fn start(opts: &StartOptions) -> Result<RunResult, StartError> {
         .into_iter()
         .map(|(id, exe, args, nice)| {
             let spec = cfg.stages.get(id).expect("every id has a spec");
-            Stage { id, exe, args, nice, child: None, exit: None, restarts: RestartTracker::new(id, spec), restart_at_ns: None, starting_since_ns: None, down: false, while_missing: spec.while_missing }
+            Stage { id, exe, args, nice, child: None, exit: None, restarts: RestartTracker::new(id, spec), restart_at_ns: None, starting_since_ns: None, down: false, ready_at_ns: None, while_missing: spec.while_missing }
         })
         .collect();
-    let mut sup = Supervision { cfg: &cfg, run_dir: &run_dir, transport: &transport, stages, events, verbose: opts.verbose, arm: None, watch: None, controller_gone: false, stop_requested: false, last_estimated: None, last_commanded: None, restarts_total: 0, beats: Default::default(), longest_beat_gap_ns: Default::default(), hangs: 0, swap: None, retiring: Vec::new(), last_swap: None };
+    let mut sup = Supervision { cfg: &cfg, run_dir: &run_dir, transport: &transport, stages, events, verbose: opts.verbose, arm: None, watch: None, controller_gone: false, stop_requested: false, last_estimated: None, last_commanded: None, restarts_total: 0, beats: Default::default(), progress: Default::default(), stalls: 0, longest_beat_gap_ns: Default::default(), hangs: 0, swap: None, retiring: Vec::new(), last_swap: None };
     if !cfg.safety.monitor {
         sup.event(Level::Stage, "safety-monitor-off", "none", "safety.monitor = false with safety.allow_unmonitored = true: levels 3 and 4 are not triggered by the supervisor");
     }
@@ -351,6 +354,7 @@ pub fn start(opts: &StartOptions) -> Result<RunResult, StartError> {
         "stage_exit_codes": exits,
         "stage_restarts": restarts,
         "stage_hangs": sup.hangs,
+        "stage_stalls": sup.stalls,
         "longest_heartbeat_gap_ms": sup.longest_beat_gap_ns.iter().map(|(k, v)| (k.to_string(), json!(*v as f64 * 1e-6))).collect::<serde_json::Map<_, _>>(),
         "safety": sup.safety_json(),
         "leftover_shm_files": leftover_shm,
@@ -406,6 +410,9 @@ struct Supervision<'a> {
     restarts_total: u32,
     /// The newest heartbeat of each process, by pid (the supervisor's clock).
     beats: std::collections::HashMap<u32, u64>,
+    /// Each process's progress count and when it last changed, by pid.
+    progress: std::collections::HashMap<u32, (u64, u64)>,
+    stalls: u32,
     /// The longest gap between two heartbeats of each stage, ns.
     longest_beat_gap_ns: std::collections::BTreeMap<&'static str, u64>,
     hangs: u32,
@@ -462,7 +469,9 @@ impl Supervision<'_> {
             }
             std::thread::sleep(Duration::from_millis(10));
         }
-        self.stage(id).starting_since_ns = None;
+        let s = self.stage(id);
+        s.starting_since_ns = None;
+        s.ready_at_ns = Some(now_ns());
         say(self.verbose, format!("{id} ready"));
         Ok(())
     }
@@ -537,9 +546,10 @@ impl Supervision<'_> {
                 self.last_estimated = Some(m.payload().frame);
             }
             while let Ok(Some(b)) = health.receive() {
-                self.on_heartbeat(b.payload().pid, now);
+                self.on_heartbeat(b.payload().pid, b.payload().progress, now);
             }
             self.find_hangs(now);
+            self.find_stalls(now);
             for a in actions {
                 // Without the monitor, only the robot stage's own misbehaviour
                 // is acted on; levels 3 and 4 are not triggered.
@@ -558,8 +568,12 @@ impl Supervision<'_> {
         }
     }
 
-    fn on_heartbeat(&mut self, pid: u32, now: u64) {
+    fn on_heartbeat(&mut self, pid: u32, progress: u64, now: u64) {
         let Some(id) = self.stages.iter().find(|s| s.pid() == Some(pid)).map(|s| s.id) else { return };
+        let p = self.progress.entry(pid).or_insert((progress, now));
+        if p.0 != progress {
+            *p = (progress, now);
+        }
         if let Some(prev) = self.beats.insert(pid, now) {
             let gap = self.longest_beat_gap_ns.entry(id).or_default();
             *gap = (*gap).max(now.saturating_sub(prev));
@@ -587,6 +601,37 @@ impl Supervision<'_> {
             self.hangs += 1;
             self.stage(id).signal(libc::SIGKILL);
             self.event(Level::Stage, "stage-hung", "killed", format!("{id} (pid {pid}) sent no heartbeat for {:.0} ms; killed, its restart policy applies", silent as f64 * 1e-6));
+        }
+    }
+
+    /// A ready stage whose loop stopped handling work while the stage that
+    /// feeds it kept working is stalled (a deadlock the heartbeat thread
+    /// does not see): kill it, and let its restart policy act.
+    fn find_stalls(&mut self, now: u64) {
+        let timeout = (self.cfg.run.stall_timeout_ms * 1e6) as u64;
+        let last_change = |id: &str| -> Option<u64> {
+            let pid = self.stages.iter().find(|s| s.id == id)?.pid()?;
+            self.progress.get(&pid).map(|p| p.1)
+        };
+        // A stage that has been ready for a whole timeout, and working.
+        let settled = |id: &str| self.stages.iter().find(|s| s.id == id).and_then(|s| s.ready_at_ns).is_some_and(|t| now.saturating_sub(t) > timeout);
+        let mut stalled = Vec::new();
+        for (id, upstream) in [("acquire", None), ("beamform", Some("acquire")), ("register", Some("beamform")), ("robot", Some("register"))] {
+            let s = self.stages.iter().find(|s| s.id == id).expect("a known stage");
+            let (Some(pid), None) = (s.pid(), s.starting_since_ns) else { continue };
+            let Some(changed) = last_change(id) else { continue };
+            // Fed: the stage before it has been up all along and kept working
+            // (a downstream stage waiting for a restarted one is not stalled).
+            let fed = upstream.is_none_or(|u| settled(u) && last_change(u).is_some_and(|t| now.saturating_sub(t) < timeout / 2));
+            if settled(id) && now.saturating_sub(changed) > timeout && fed {
+                stalled.push((id, pid, now - changed));
+            }
+        }
+        for (id, pid, idle) in stalled {
+            self.progress.remove(&pid);
+            self.stalls += 1;
+            self.stage(id).signal(libc::SIGKILL);
+            self.event(Level::Stage, "stage-stalled", "killed", format!("{id} (pid {pid}) handled nothing for {:.0} ms while its input kept coming (its heartbeat went on); killed, its restart policy applies", idle as f64 * 1e-6));
         }
     }
 
@@ -659,6 +704,7 @@ impl Supervision<'_> {
             if s.starting_since_ns.is_some_and(|_| ready_file(self.run_dir, s.id).exists()) {
                 let took_ms = (now - s.starting_since_ns.unwrap_or(now)) as f64 * 1e-6;
                 s.starting_since_ns = None;
+                s.ready_at_ns = Some(now);
                 let id = s.id;
                 say(self.verbose, format!("{id} ready again after {took_ms:.0} ms"));
                 let _ = self.events.record(Level::Stage, "stage-ready", "none", format!("{id} ready {took_ms:.0} ms after its restart"), None);
@@ -847,6 +893,7 @@ impl Supervision<'_> {
         s.exe = swap.exe;
         s.args = swap.args;
         s.starting_since_ns = None;
+        s.ready_at_ns = Some(now_ns());
         let old_pid = old.as_ref().map_or(0, Child::id);
         if let Some(old) = old {
             // SAFETY: signalling our own child, not yet reaped.

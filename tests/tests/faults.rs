@@ -135,6 +135,28 @@ fn hung_processing_stages_are_found_killed_and_restarted() {
 }
 
 #[test]
+fn a_stage_whose_loop_deadlocks_while_its_heartbeat_goes_on_is_found_and_restarted() {
+    let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let run = started("stall", &["stages.register.args=[\"--stall-after\", \"2\"]"]).finish();
+    assert_eq!(run.code, 0, "{}", run.stderr);
+    let r = run.report();
+    assert_eq!(num(&r["frames_dropped"]), 0.0);
+    assert_eq!(r["stage_stalls"], 1, "{r}");
+    assert_eq!(r["stage_hangs"], 0, "its heartbeat went on: not a hang");
+    assert_eq!(r["stage_restarts"]["register"], 1);
+    let ev = events(&run.run_dir);
+    let e = ev.iter().find(|e| e.cause == "stage-stalled").unwrap_or_else(|| panic!("{ev:?}"));
+    eprintln!("fault: register loop deadlocked: {}", e.outcome);
+    // The new register measures against the same reference as the old one,
+    // so the arm brings the target back to where it was held before.
+    let log = std::fs::read_to_string(run.run_dir.join("logs/register.log")).unwrap();
+    assert!(log.contains("taken over from register-reference.f32"), "{log}");
+    assert!(num(&r["estimate_error_mm"]["p50"]) < 0.05, "{}", r["estimate_error_mm"]);
+    assert!(num(&r["in_fov_fraction"]) >= 0.9, "{}", r["in_fov_fraction"]);
+    assert_safe_and_clean(&run);
+}
+
+#[test]
 fn a_beamformer_swapped_during_tracking_takes_over_without_a_gap() {
     let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let run = started("swap", &[]);

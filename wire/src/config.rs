@@ -59,6 +59,10 @@ pub struct Run {
     /// frozen): the supervisor kills it and its restart policy applies, ms.
     /// Default 100.
     pub hang_timeout_ms: f64,
+    /// A ready stage whose loop handled nothing for this long while the
+    /// stage before it did (a deadlock: heartbeats go on, work does not) is
+    /// killed, and its restart policy applies, ms. Default 1000.
+    pub stall_timeout_ms: f64,
 }
 
 impl Default for Run {
@@ -74,6 +78,7 @@ impl Default for Run {
             iox_root: String::new(),
             heartbeat_ms: 10.0,
             hang_timeout_ms: 100.0,
+            stall_timeout_ms: 1000.0,
         }
     }
 }
@@ -716,6 +721,7 @@ impl Pipeline {
         c.range("run.startup_timeout_s", r.startup_timeout_s, 0.0, 600.0, true, "seconds");
         c.range("run.stop_timeout_s", r.stop_timeout_s, 0.0, 60.0, true, "seconds");
         c.range("run.heartbeat_ms", r.heartbeat_ms, 1.0, 1000.0, false, "milliseconds");
+        c.range("run.stall_timeout_ms", r.stall_timeout_ms, 100.0, 600000.0, false, "milliseconds");
         if r.hang_timeout_ms < 3.0 * r.heartbeat_ms {
             c.fail("run.hang_timeout_ms", format!("at least three heartbeats, {} ms", 3.0 * r.heartbeat_ms), r.hang_timeout_ms);
         }

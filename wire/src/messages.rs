@@ -227,6 +227,9 @@ pub struct RobotTelemetry {
 pub struct Heartbeat {
     pub t_ns: u64,
     pub seq: u64,
+    /// Items the stage's own loop has handled (frames, volumes, estimates,
+    /// decisions): a loop that stops while the process lives stops this.
+    pub progress: u64,
     pub pid: u32,
     pub _reserved: u32,
     pub stage: ShortName,

@@ -44,6 +44,8 @@ pub enum RunError {
     Parse { path: PathBuf, source: toml::de::Error },
     #[error("{path} has no iceoryx2 prefix (run.iox_prefix): start the stage through the supervisor, or set it")]
     NoTransport { path: PathBuf },
+    #[error("--stall-after needs a number of seconds, 0 or more")]
+    BadStallHook,
 }
 
 impl RunContext {
@@ -62,6 +64,7 @@ impl RunContext {
             }
         }
         let run_dir = run_dir.ok_or(RunError::Usage(stage))?;
+        take_stall_hook(&mut extra_args)?;
         RunContext::load(stage, &run_dir, extra_args)
     }
 
@@ -111,6 +114,35 @@ impl RunContext {
     }
 }
 
+/// Items this process's loop has handled; sent with every heartbeat.
+static PROGRESS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+/// Test hook (`--stall-after SECONDS`): from this time on the loop blocks in
+/// [`progressed`] forever while the heartbeat goes on, as a deadlock would.
+static STALL_AT_NS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(u64::MAX);
+
+/// The stage's loop handled one more item.
+pub fn progressed() {
+    PROGRESS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    if crate::clock::now_ns() > STALL_AT_NS.load(std::sync::atomic::Ordering::Relaxed) {
+        log("stage", "STALL INJECTED (--stall-after): the loop blocks here from now on");
+        loop {
+            std::thread::sleep(std::time::Duration::from_secs(3600));
+        }
+    }
+}
+
+/// Takes `--stall-after SECONDS` out of the stage's arguments (first start
+/// only, like every injected fault).
+fn take_stall_hook(args: &mut Vec<String>) -> Result<(), RunError> {
+    let Some(i) = args.iter().position(|a| a == "--stall-after") else { return Ok(()) };
+    let v = args.get(i + 1).and_then(|v| v.parse::<f64>().ok()).filter(|v| v.is_finite() && *v >= 0.0).ok_or(RunError::BadStallHook)?;
+    args.drain(i..i + 2);
+    if first_start() {
+        STALL_AT_NS.store(crate::clock::now_ns() + (v * 1e9) as u64, std::sync::atomic::Ordering::Relaxed);
+    }
+    Ok(())
+}
+
 /// The heartbeat thread of a stage: its own iceoryx2 node, so the beat goes
 /// on while the stage's loop is busy; it stops only with the process (or
 /// when dropped).
@@ -135,7 +167,8 @@ impl Heartbeat {
                     let mut seq = 0;
                     while !flag.load(std::sync::atomic::Ordering::Relaxed) {
                         seq += 1;
-                        publisher.send_copy(crate::Heartbeat { t_ns: crate::clock::now_ns(), seq, pid, _reserved: 0, stage: crate::messages::ShortName::new(stage) })?;
+                        let progress = PROGRESS.load(std::sync::atomic::Ordering::Relaxed);
+                        publisher.send_copy(crate::Heartbeat { t_ns: crate::clock::now_ns(), seq, progress, pid, _reserved: 0, stage: crate::messages::ShortName::new(stage) })?;
                         std::thread::sleep(every);
                     }
                     Ok(())
