@@ -19,7 +19,63 @@ use wire::run::{RunContext, main_with};
 use wire::{Pose, RfHeader, RobotTelemetry, WorldMm, iox, services};
 
 fn main() {
+    // `acquire frame ...`: one frame to files, no pipeline running.
+    if std::env::args().nth(1).as_deref() == Some("frame") {
+        std::process::exit(match frame_to_files(std::env::args().skip(2).collect()) {
+            Ok(()) => 0,
+            Err(e) => {
+                eprintln!("acquire frame: {e}");
+                2
+            }
+        });
+    }
     main_with("acquire", run)
+}
+
+const FRAME_USAGE: &str = "usage: acquire frame [--pipeline FILE] [--probe-offset-mm X,Y,Z] [--t-s T] --out RF.npy --sequence-out SEQUENCE.json";
+
+/// Synthesises one RF frame of the pipeline's phantom (built-in defaults
+/// without `--pipeline`) and writes it as int16 `.npy`, shape (events,
+/// channels, samples), with its sequence descriptor as JSON: channel data
+/// for `beamform volume`, NumPy or any other beamformer.
+fn frame_to_files(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
+    let (mut pipeline, mut offset, mut t_s, mut out, mut seq_out) = (None, [0.0f64; 3], 0.0f64, None, None);
+    let mut it = args.into_iter();
+    while let Some(a) = it.next() {
+        let mut value = || it.next().ok_or_else(|| format!("{a} needs a value; {FRAME_USAGE}"));
+        match a.as_str() {
+            "--pipeline" => pipeline = Some(value()?),
+            "--probe-offset-mm" => {
+                let v = value()?;
+                let parts: Vec<f64> = v.split(',').map(|x| x.trim().parse::<f64>()).collect::<Result<_, _>>().map_err(|_| format!("--probe-offset-mm {v:?}: three numbers, x,y,z"))?;
+                offset = <[f64; 3]>::try_from(parts).map_err(|_| format!("--probe-offset-mm {v:?}: three numbers, x,y,z"))?;
+            }
+            "--t-s" => t_s = value()?.parse().map_err(|_| "--t-s: a number of seconds")?,
+            "--out" => out = Some(value()?),
+            "--sequence-out" => seq_out = Some(value()?),
+            other => return Err(format!("unknown argument {other:?}; {FRAME_USAGE}").into()),
+        }
+    }
+    let (out, seq_out) = (out.ok_or(FRAME_USAGE)?, seq_out.ok_or(FRAME_USAGE)?);
+    let cfg = match &pipeline {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| format!("{p}: {e}"))?;
+            let cfg = wire::config::Pipeline::from_toml(&text).map_err(|e| format!("{p}: {e}"))?;
+            cfg.validate().map_err(|errs| format!("{p}: {}", errs.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; ")))?;
+            cfg
+        }
+        None => wire::config::Pipeline::default(),
+    };
+    let mut scanner = Scanner::plan(&cfg)?;
+    let mut rf = vec![0i16; scanner.frame_len()];
+    let probe = Pose { position: wire::WorldMm(offset), rotation_deg: cfg.robot.start_rotation_deg };
+    let truth = scanner.acquire(0, t_s, &probe, &mut rf)?;
+    let seq = &scanner.sequence;
+    let shape = [seq.events.len(), seq.n_channels as usize, seq.n_samples as usize];
+    formats::write_npy_i16(std::path::Path::new(&out), &rf, &shape)?;
+    std::fs::write(&seq_out, serde_json::to_string_pretty(seq)?)?;
+    println!("{}", serde_json::json!({"rf": out, "shape": shape, "sequence": seq_out, "landmark_probe_mm": truth.target_probe.0}));
+    Ok(())
 }
 
 /// Telemetry older than this is from an arm that no longer reports (the

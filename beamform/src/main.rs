@@ -13,7 +13,86 @@ use wire::sequence::SequenceDescriptor;
 use wire::{Grid, VolumeHeader, VolumeKind, iox, services};
 
 fn main() {
+    // `beamform volume ...`: one frame from files to NIfTI, no pipeline.
+    if std::env::args().nth(1).as_deref() == Some("volume") {
+        std::process::exit(match volume_from_files(std::env::args().skip(2).collect()) {
+            Ok(()) => 0,
+            Err(e) => {
+                eprintln!("beamform volume: {e}");
+                2
+            }
+        });
+    }
     main_with("beamform", run)
+}
+
+const VOLUME_USAGE: &str = "usage: beamform volume --rf RF.npy --sequence SEQUENCE.json [--grid view | tracking:X,Y,Z | X0:X1,Y0:Y1,Z0:Z1@SPACING] [--kernel auto|portable|avx2|lattice] [--envelope-fwhm-mm F] [--threads N] --out VOLUME.nii[.gz]";
+
+/// The grid a `--grid` spec names (all in mm, probe frame).
+fn grid_from_spec(spec: &str, seq: &SequenceDescriptor, b: &wire::config::Beamform, depth_mm: f64) -> Result<Grid, String> {
+    let nums = |t: &str| -> Result<Vec<f64>, String> { t.split([',', ':']).map(|x| x.trim().parse::<f64>().map_err(|_| format!("--grid {spec:?}: {x:?} is not a number"))).collect() };
+    if spec == "view" {
+        return Ok(grids::locate_view(seq, 0, b, depth_mm));
+    }
+    if let Some(c) = spec.strip_prefix("tracking:") {
+        let c = nums(c)?;
+        let [x, y, z] = <[f64; 3]>::try_from(c).map_err(|_| format!("--grid {spec:?}: tracking:X,Y,Z, the cube's centre"))?;
+        return Ok(grids::tracking_cube(seq, 0, b, wire::ProbeMm([x, y, z])));
+    }
+    let (ranges, spacing) = spec.split_once('@').ok_or_else(|| format!("--grid {spec:?}: expected view, tracking:X,Y,Z or X0:X1,Y0:Y1,Z0:Z1@SPACING"))?;
+    let v = nums(ranges)?;
+    let spacing: f64 = spacing.trim().parse().map_err(|_| format!("--grid {spec:?}: the spacing after @ is not a number"))?;
+    if v.len() != 6 || !(spacing.is_finite() && spacing >= 0.01 && spacing <= 5.0) {
+        return Err(format!("--grid {spec:?}: six bounds and a spacing in [0.01, 5] mm"));
+    }
+    if v[1] <= v[0] || v[3] <= v[2] || v[5] <= v[4] {
+        return Err(format!("--grid {spec:?}: each range must go from low to high"));
+    }
+    let g = Grid::spanning(wire::ProbeMm([v[0], v[2], v[4]]), wire::ProbeMm([v[1], v[3], v[5]]), spacing);
+    if g.len() > 200_000_000 {
+        return Err(format!("--grid {spec:?}: {} voxels is more than 2e8", g.len()));
+    }
+    Ok(g)
+}
+
+fn volume_from_files(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
+    let (mut rf_path, mut seq_path, mut grid_spec, mut out) = (None, None, "view".to_string(), None);
+    let mut b = wire::config::Beamform::default();
+    let mut it = args.into_iter();
+    while let Some(a) = it.next() {
+        let mut value = || it.next().ok_or_else(|| format!("{a} needs a value; {VOLUME_USAGE}"));
+        match a.as_str() {
+            "--rf" => rf_path = Some(value()?),
+            "--sequence" => seq_path = Some(value()?),
+            "--grid" => grid_spec = value()?,
+            "--kernel" => b.kernel = value()?,
+            "--envelope-fwhm-mm" => b.envelope_fwhm_mm = value()?.parse().map_err(|_| "--envelope-fwhm-mm: a number of mm (0: Hilbert envelope)")?,
+            "--threads" => b.threads = value()?.parse().map_err(|_| "--threads: a count (0: every core)")?,
+            "--out" => out = Some(value()?),
+            other => return Err(format!("unknown argument {other:?}; {VOLUME_USAGE}").into()),
+        }
+    }
+    let (rf_path, seq_path, out) = (rf_path.ok_or(VOLUME_USAGE)?, seq_path.ok_or(VOLUME_USAGE)?, out.ok_or(VOLUME_USAGE)?);
+    let seq: SequenceDescriptor = serde_json::from_str(&std::fs::read_to_string(&seq_path).map_err(|e| format!("{seq_path}: {e}"))?).map_err(|e| format!("{seq_path}: not a sequence descriptor: {e}"))?;
+    let (rf, shape) = formats::read_npy_i16(std::path::Path::new(&rf_path))?;
+    let expected = [seq.events.len(), seq.n_channels as usize, seq.n_samples as usize];
+    if shape != expected {
+        return Err(format!("{rf_path}: shape {shape:?}, but the sequence reads {expected:?} (events, channels, samples)").into());
+    }
+    let depth_mm = (seq.t0_s + seq.n_samples as f64 / seq.sampling_frequency_hz) * seq.speed_of_sound_m_s * 1e3 / 2.0;
+    let grid = grid_from_spec(&grid_spec, &seq, &b, depth_mm)?;
+    let params = DasParams { f_number: [b.f_number_lateral, b.f_number_elevational], kernel: Kernel::from_name(&b.kernel)?, threads: b.threads as usize, envelope_fwhm_mm: b.envelope_fwhm_mm, ..DasParams::default() };
+    let plan = DasPlan::new(&seq, grid, &params)?;
+    let mut scratch = plan.scratch();
+    let mut volume = vec![0f32; grid.len()];
+    let t0 = now_ns();
+    plan.beamform(&rf, &mut scratch, &mut volume)?;
+    let ms = (now_ns() - t0) as f64 * 1e-6;
+    let dims = grid.dims_usize();
+    let v = formats::Volume { data: volume, dims, spacing_mm: grid.spacing_mm, origin_mm: grid.origin_mm.0 };
+    formats::write_nifti(std::path::Path::new(&out), &v)?;
+    println!("{}", serde_json::json!({"out": out, "dims": dims, "spacing_mm": grid.spacing_mm, "origin_mm": grid.origin_mm.0, "kernel": plan.kernel().name(), "beamform_ms": ms}));
+    Ok(())
 }
 
 fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {

@@ -16,7 +16,50 @@ use wire::run::{RunContext, main_with};
 use wire::{MotionEstimate, MotionStatus, ProbeMm, VolumeHeader, iox, services};
 
 fn main() {
+    // `register pair ...`: two volumes from files, no pipeline.
+    if std::env::args().nth(1).as_deref() == Some("pair") {
+        std::process::exit(match pair_from_files(std::env::args().skip(2).collect()) {
+            Ok(()) => 0,
+            Err(e) => {
+                eprintln!("register pair: {e}");
+                2
+            }
+        });
+    }
     main_with("register", run)
+}
+
+const PAIR_USAGE: &str = "usage: register pair --fixed A.nii[.gz] --moving B.nii[.gz]";
+
+/// Registers `--moving` to `--fixed` and prints the translation (mm, in the
+/// volumes' axes: how far the content moved from fixed to moving), the
+/// confidence and the time as JSON.
+fn pair_from_files(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
+    let (mut fixed, mut moving) = (None, None);
+    let mut it = args.into_iter();
+    while let Some(a) = it.next() {
+        let mut value = || it.next().ok_or_else(|| format!("{a} needs a value; {PAIR_USAGE}"));
+        match a.as_str() {
+            "--fixed" => fixed = Some(value()?),
+            "--moving" => moving = Some(value()?),
+            other => return Err(format!("unknown argument {other:?}; {PAIR_USAGE}").into()),
+        }
+    }
+    let (fixed, moving) = (fixed.ok_or(PAIR_USAGE)?, moving.ok_or(PAIR_USAGE)?);
+    let a = formats::read_nifti(std::path::Path::new(&fixed))?;
+    let b = formats::read_nifti(std::path::Path::new(&moving))?;
+    if a.dims != b.dims || a.spacing_mm.iter().zip(&b.spacing_mm).any(|(x, y)| (x - y).abs() > 1e-6 * x.abs()) {
+        return Err(format!("the volumes are on different grids: {:?} voxels of {:?} mm against {:?} of {:?} mm; resample one onto the other first", a.dims, a.spacing_mm, b.dims, b.spacing_mm).into());
+    }
+    let t0 = now_ns();
+    let mut tracker = TranslationTracker::new(&a.data, a.dims, a.spacing_mm, Params::default())?;
+    let e = tracker.estimate(&b.data, None)?;
+    let ms = (now_ns() - t0) as f64 * 1e-6;
+    // A shifted origin is a translation too: the content's move in the world.
+    let origin_shift: Vec<f64> = (0..3).map(|i| b.origin_mm[i] - a.origin_mm[i]).collect();
+    let world: Vec<f64> = (0..3).map(|i| e.displacement_mm[i] + origin_shift[i]).collect();
+    println!("{}", serde_json::json!({"displacement_mm": e.displacement_mm, "displacement_world_mm": world, "confidence": e.confidence, "iterations": e.iterations, "global_search": e.used_global_search, "ms": ms}));
+    Ok(())
 }
 
 /// The reference volume, kept in the run folder so that a restarted or
