@@ -13,6 +13,16 @@ use wire::sequence::SequenceDescriptor;
 use wire::{Grid, VolumeHeader, VolumeKind, iox, services};
 
 fn main() {
+    // `beamform bench`: one JSON object of timings on built-in data.
+    if std::env::args().nth(1).as_deref() == Some("bench") {
+        std::process::exit(match bench() {
+            Ok(()) => 0,
+            Err(e) => {
+                eprintln!("beamform bench: {e}");
+                2
+            }
+        });
+    }
     // `beamform volume ...`: one frame from files to NIfTI, no pipeline.
     if std::env::args().nth(1).as_deref() == Some("volume") {
         std::process::exit(match volume_from_files(std::env::args().skip(2).collect()) {
@@ -24,6 +34,54 @@ fn main() {
         });
     }
     main_with("beamform", run)
+}
+
+/// Median milliseconds of `runs` calls (after one to warm up).
+fn median_ms(runs: usize, mut f: impl FnMut() -> Result<(), beamform::BeamformError>) -> Result<f64, beamform::BeamformError> {
+    f()?;
+    let mut t = Vec::with_capacity(runs);
+    for _ in 0..runs {
+        let s = now_ns();
+        f()?;
+        t.push((now_ns() - s) as f64 * 1e-6);
+    }
+    t.sort_by(f64::total_cmp);
+    Ok(t[t.len() / 2])
+}
+
+/// The stage's own volumes and a fine one, on RF of the default phantom
+/// (the paper's probe size, one plane wave), every core, as the stage
+/// runs them (the pipeline's default beamform settings).
+fn bench() -> Result<(), Box<dyn std::error::Error>> {
+    let cfg = wire::config::Pipeline::default();
+    let mut scanner = acquire::Scanner::plan(&cfg)?;
+    let mut rf = vec![0i16; scanner.frame_len()];
+    scanner.acquire(0, 0.0, &wire::Pose::at(wire::WorldMm::ZERO), &mut rf)?;
+    let seq = scanner.sequence.clone();
+    let b = &cfg.beamform;
+    let params = DasParams { f_number: [b.f_number_lateral, b.f_number_elevational], kernel: Kernel::from_name(&b.kernel)?, threads: b.threads as usize, envelope_fwhm_mm: b.envelope_fwhm_mm, ..DasParams::default() };
+    let cases = [
+        ("coarse_tracking_cube", grids::tracking_cube(&seq, 0, b, wire::ProbeMm([0.0, 0.0, 25.0])), 41),
+        ("full_view", grids::locate_view(&seq, 0, b, cfg.sequence.depth_mm), 5),
+        ("fine_0.1mm", Grid::spanning(wire::ProbeMm([-2.5, -2.5, 22.5]), wire::ProbeMm([2.5, 2.5, 27.5]), 0.1), 5),
+    ];
+    let mut out = serde_json::Map::new();
+    for (name, grid, runs) in cases {
+        let plan = DasPlan::new(&seq, grid, &params)?;
+        let mut scratch = plan.scratch();
+        let mut vol = vec![0f32; grid.len()];
+        let ms = median_ms(runs, || plan.beamform(&rf, &mut scratch, &mut vol))?;
+        out.insert(name.into(), serde_json::json!({
+            "dims": grid.dims, "spacing_mm": grid.spacing_mm, "voxels": grid.len(), "kernel": plan.kernel().name(),
+            "median_ms": ms, "voxel_channels_per_s": grid.len() as f64 * seq.n_channels as f64 / (ms * 1e-3), "runs": runs,
+        }));
+    }
+    out.insert("channels".into(), serde_json::json!(seq.n_channels));
+    out.insert("samples".into(), serde_json::json!(seq.n_samples));
+    out.insert("threads".into(), serde_json::json!(rayon::current_num_threads()));
+    out.insert("frame_interval_ms".into(), serde_json::json!(1e3 / cfg.sequence.volume_rate_hz));
+    println!("{}", serde_json::to_string_pretty(&serde_json::Value::Object(out))?);
+    Ok(())
 }
 
 const VOLUME_USAGE: &str = "usage: beamform volume --rf RF.npy --sequence SEQUENCE.json [--grid view | tracking:X,Y,Z | X0:X1,Y0:Y1,Z0:Z1@SPACING] [--kernel auto|portable|avx2|lattice] [--envelope-fwhm-mm F] [--threads N] --out VOLUME.nii[.gz]";

@@ -16,6 +16,16 @@ use wire::run::{RunContext, main_with};
 use wire::{MotionEstimate, MotionStatus, ProbeMm, VolumeHeader, iox, services};
 
 fn main() {
+    // `register bench`: one JSON object of timings, errors, capture range.
+    if std::env::args().nth(1).as_deref() == Some("bench") {
+        std::process::exit(match bench() {
+            Ok(()) => 0,
+            Err(e) => {
+                eprintln!("register bench: {e}");
+                2
+            }
+        });
+    }
     // `register pair ...`: two volumes from files, no pipeline.
     if std::env::args().nth(1).as_deref() == Some("pair") {
         std::process::exit(match pair_from_files(std::env::args().skip(2).collect()) {
@@ -27,6 +37,61 @@ fn main() {
         });
     }
     main_with("register", run)
+}
+
+/// The coarse pair (31^3 at 0.4 mm, a 1 mm ball in speckle, simulated):
+/// time per pair warm and cold, error against known sub-voxel shifts, and
+/// the capture range along each axis.
+fn bench() -> Result<(), Box<dyn std::error::Error>> {
+    use register::synth;
+    const DIMS: [usize; 3] = [31, 31, 31];
+    const SP: [f64; 3] = [0.4, 0.4, 0.4];
+    let scene = synth::ball_in_speckle(42, DIMS, SP, 6.0);
+    let reference = scene.render(DIMS, SP, [0.0; 3]);
+    let mut tracker = TranslationTracker::new(&reference, DIMS, SP, Params::default())?;
+    let median = |t: &mut Vec<f64>| {
+        t.sort_by(f64::total_cmp);
+        t[t.len() / 2]
+    };
+    // Known shifts: a deterministic spread within +-1 mm (2.5 voxels).
+    let shifts: Vec<[f64; 3]> = (0..60).map(|i| {
+        let f = |k: u32| ((i as f64 + 1.0) * (0.6180339887 * k as f64 + 0.1)).fract() * 2.0 - 1.0;
+        [f(1), f(2), f(3)]
+    }).collect();
+    let (mut warm_ms, mut cold_ms, mut err2) = (Vec::new(), Vec::new(), 0.0);
+    for s in &shifts {
+        let moving = scene.render(DIMS, SP, *s);
+        let t0 = now_ns();
+        let cold = tracker.estimate(&moving, None)?;
+        cold_ms.push((now_ns() - t0) as f64 * 1e-6);
+        let near = [s[0] - 0.05, s[1] + 0.04, s[2] - 0.03];
+        let t0 = now_ns();
+        let _ = tracker.estimate(&moving, Some(near))?;
+        warm_ms.push((now_ns() - t0) as f64 * 1e-6);
+        err2 += (0..3).map(|a| ((cold.displacement_mm[a] - s[a]) / SP[a]).powi(2)).sum::<f64>() / 3.0;
+    }
+    // Capture range: the largest whole-voxel shift along each axis up to
+    // which every cold estimate lands within 0.1 voxel.
+    let mut capture = [0usize; 3];
+    for (a, c) in capture.iter_mut().enumerate() {
+        for v in 1..=12 {
+            let mut s = [0.0; 3];
+            s[a] = v as f64 * SP[a];
+            let e = tracker.estimate(&scene.render(DIMS, SP, s), None)?;
+            if (e.displacement_mm[a] - s[a]).abs() > 0.1 * SP[a] {
+                break;
+            }
+            *c = v;
+        }
+    }
+    println!("{}", serde_json::to_string_pretty(&serde_json::json!({
+        "dims": DIMS, "spacing_mm": SP, "pairs": shifts.len(),
+        "warm_median_ms": median(&mut warm_ms), "cold_median_ms": median(&mut cold_ms),
+        "error_rms_voxels": (err2 / shifts.len() as f64).sqrt(),
+        "capture_range_voxels": capture,
+        "threads": 1,
+    }))?);
+    Ok(())
 }
 
 const PAIR_USAGE: &str = "usage: register pair --fixed A.nii[.gz] --moving B.nii[.gz]";

@@ -94,3 +94,19 @@ fn bad_files_and_grids_get_a_clear_error() {
     assert!(err.contains("different grids"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn the_benches_print_their_figures_as_json() {
+    let (code, r, err) = tool("register", &["bench"]);
+    assert_eq!(code, 0, "{err}");
+    assert!(r["error_rms_voxels"].as_f64().unwrap() <= 0.05, "{r}");
+    assert!(r["capture_range_voxels"].as_array().unwrap().iter().all(|c| c.as_u64().unwrap() >= 8), "{r}");
+    assert!(r["cold_median_ms"].as_f64().unwrap() > 0.0);
+    let (code, b, err) = tool("beamform", &["bench"]);
+    assert_eq!(code, 0, "{err}");
+    for case in ["coarse_tracking_cube", "full_view", "fine_0.1mm"] {
+        assert!(b[case]["median_ms"].as_f64().unwrap() > 0.0, "{case}: {b}");
+        assert!(b[case]["voxel_channels_per_s"].as_f64().unwrap() > 1e7, "{case}: {b}");
+    }
+    assert_eq!(b["fine_0.1mm"]["spacing_mm"], serde_json::json!([0.1, 0.1, 0.1]));
+}
