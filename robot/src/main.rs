@@ -168,9 +168,17 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
                 // the controller's answer comes after its own latency.
                 let t_command_ns = now_ns();
                 let mut target = last_target;
+                // The arm's own refusal (e-stopped, stopped, faulted) makes a
+                // sent decision a hold in the records.
+                let mut unavailable: Option<u32> = None;
                 if let Decision::Send(pose) = decision {
                     match send_target(&mut arm, pose, true, watchdog_s, &mut events) {
-                        Ok(sent) => availability.note(&sent, &mut events),
+                        Ok(sent) => {
+                            if let Sent::ArmUnavailable(state) = sent {
+                                unavailable = Some(state);
+                            }
+                            availability.note(&sent, &mut events)
+                        }
                         Err(err) => {
                             failure = Some(format!("sending a target: {err}"));
                             return CallbackProgression::Stop;
@@ -188,24 +196,25 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
                         return CallbackProgression::Stop;
                     }
                 }
-                let reason = match decision {
-                    Decision::Send(_) => "sent".to_string(),
-                    Decision::Hold(r) => format!("{r:?}"),
-                    Decision::Refuse(r) => format!("{r:?}"),
+                let (outcome, reason) = match (decision, unavailable) {
+                    (Decision::Send(_), Some(state)) => (2, format!("ArmUnavailable {{ state: {state} }}")),
+                    (Decision::Send(_), None) => (1, "sent".to_string()),
+                    (Decision::Hold(r), _) => (2, format!("{r:?}")),
+                    (Decision::Refuse(r), _) => (3, format!("{r:?}")),
                 };
                 wire::run::progressed();
                 let p = target.position.0;
                 let _ = writeln!(
                     csv,
                     "{},{},{},{},{},{},\"{}\",{:.5},{:.5},{:.5},{:.4}",
-                    e.frame, e.t_acq_ns, e.t_estimated_ns, t_command_ns, t_acked_ns, decision.outcome_code(), reason, p[0], p[1], p[2], e.confidence
+                    e.frame, e.t_acq_ns, e.t_estimated_ns, t_command_ns, t_acked_ns, outcome, reason, p[0], p[1], p[2], e.confidence
                 );
                 let _ = commands.send_copy(RobotCommand {
                     frame: e.frame,
                     t_acq_ns: e.t_acq_ns,
                     t_command_ns,
                     target: target.position,
-                    outcome: decision.outcome_code(),
+                    outcome,
                     _reserved: 0,
                 });
             }

@@ -348,6 +348,10 @@ fn an_estop_during_a_move_brings_the_arm_to_rest_within_its_bound_and_acquisitio
     assert!(samples[rest..].iter().all(|s| s.actual_mm == still && s.state == 5), "the arm stays put, latched");
     assert!(ev.iter().any(|e| e.safety_level == 3 && e.cause == "estop-requested"), "{ev:?}");
     assert!(ev.iter().any(|e| e.cause == "arm-unavailable" && e.stage == "robot"), "the robot stage holds, it does not die: {ev:?}");
+    // Its records say the targets after the e-stop were held, not sent.
+    let commands = std::fs::read_to_string(run.run_dir.join("robot-commands.csv")).unwrap();
+    let held_by_arm = commands.lines().filter(|l| l.contains("ArmUnavailable")).count();
+    assert!(held_by_arm > 50, "{held_by_arm} decisions recorded as held by the e-stopped arm");
     assert_eq!(r["stage_restarts"]["robot"], 0, "{}", r["stage_restarts"]);
     assert_safe_and_clean(&run);
 }
