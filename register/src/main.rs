@@ -179,6 +179,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     let mut warm: Option<[f64; 3]> = None;
     let mut typical_confidence: Option<f64> = None;
     let mut rechecks = 0u64;
+    let mut bad_volumes = 0u64;
     let (mut estimates, mut skipped) = (0u64, 0u64);
     let mut failure: Option<String> = None;
     let result = waitset.wait_and_process(|id| {
@@ -196,6 +197,16 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         };
         let Some(sample) = newest else { return CallbackProgression::Continue };
         let h = *sample.user_header();
+        // A volume that does not fill its grid, or holds NaN or infinity, is
+        // skipped and counted: never measured, never passed on as a number.
+        if sample.payload().len() != h.grid.len() || !sample.payload().iter().all(|v| v.is_finite()) {
+            bad_volumes += 1;
+            if bad_volumes.is_power_of_two() {
+                ctx.log(format!("frame {}: a volume of {} values for a grid of {} voxels, or not finite: skipped ({bad_volumes} so far)", h.frame, sample.payload().len(), h.grid.len()));
+            }
+            wire::run::progressed();
+            return CallbackProgression::Continue;
+        }
         let t_start = now_ns();
         let dims = h.grid.dims_usize();
         if tracker.is_none() {
@@ -302,7 +313,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         CallbackProgression::Continue
     });
     csv.flush()?;
-    ctx.log(format!("{estimates} estimates, {skipped} volumes overtaken, {rechecks} global re-checks after a drop in confidence"));
+    ctx.log(format!("{estimates} estimates, {skipped} volumes overtaken, {bad_volumes} bad volumes skipped, {rechecks} global re-checks after a drop in confidence"));
     if let Some(f) = failure {
         return Err(f.into());
     }
