@@ -20,15 +20,7 @@ use wire::{Pose, RfHeader, RobotTelemetry, WorldMm, iox, services};
 
 fn main() {
     // `acquire frame ...`: one frame to files, no pipeline running.
-    if std::env::args().nth(1).as_deref() == Some("frame") {
-        std::process::exit(match frame_to_files(std::env::args().skip(2).collect()) {
-            Ok(()) => 0,
-            Err(e) => {
-                eprintln!("acquire frame: {e}");
-                2
-            }
-        });
-    }
+    wire::run::tool_mode("acquire", "frame", frame_to_files);
     main_with("acquire", run)
 }
 

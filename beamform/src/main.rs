@@ -14,25 +14,9 @@ use wire::{Grid, VolumeHeader, VolumeKind, iox, services};
 
 fn main() {
     // `beamform bench`: one JSON object of timings on built-in data.
-    if std::env::args().nth(1).as_deref() == Some("bench") {
-        std::process::exit(match bench() {
-            Ok(()) => 0,
-            Err(e) => {
-                eprintln!("beamform bench: {e}");
-                2
-            }
-        });
-    }
+    wire::run::tool_mode("beamform", "bench", bench);
     // `beamform volume ...`: one frame from files to NIfTI, no pipeline.
-    if std::env::args().nth(1).as_deref() == Some("volume") {
-        std::process::exit(match volume_from_files(std::env::args().skip(2).collect()) {
-            Ok(()) => 0,
-            Err(e) => {
-                eprintln!("beamform volume: {e}");
-                2
-            }
-        });
-    }
+    wire::run::tool_mode("beamform", "volume", volume_from_files);
     main_with("beamform", run)
 }
 
@@ -52,7 +36,10 @@ fn median_ms(runs: usize, mut f: impl FnMut() -> Result<(), beamform::BeamformEr
 /// The stage's own volumes and a fine one, on RF of the default phantom
 /// (the paper's probe size, one plane wave), every core, as the stage
 /// runs them (the pipeline's default beamform settings).
-fn bench() -> Result<(), Box<dyn std::error::Error>> {
+fn bench(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
+    if let Some(a) = args.first() {
+        return Err(format!("unknown argument {a:?}: bench takes none").into());
+    }
     let cfg = wire::config::Pipeline::default();
     let mut scanner = acquire::Scanner::plan(&cfg)?;
     let mut rf = vec![0i16; scanner.frame_len()];

@@ -17,32 +17,19 @@ use wire::{MotionEstimate, MotionStatus, ProbeMm, VolumeHeader, iox, services};
 
 fn main() {
     // `register bench`: one JSON object of timings, errors, capture range.
-    if std::env::args().nth(1).as_deref() == Some("bench") {
-        std::process::exit(match bench() {
-            Ok(()) => 0,
-            Err(e) => {
-                eprintln!("register bench: {e}");
-                2
-            }
-        });
-    }
+    wire::run::tool_mode("register", "bench", bench);
     // `register pair ...`: two volumes from files, no pipeline.
-    if std::env::args().nth(1).as_deref() == Some("pair") {
-        std::process::exit(match pair_from_files(std::env::args().skip(2).collect()) {
-            Ok(()) => 0,
-            Err(e) => {
-                eprintln!("register pair: {e}");
-                2
-            }
-        });
-    }
+    wire::run::tool_mode("register", "pair", pair_from_files);
     main_with("register", run)
 }
 
 /// The coarse pair (31^3 at 0.4 mm, a 1 mm ball in speckle, simulated):
 /// time per pair warm and cold, error against known sub-voxel shifts, and
 /// the capture range along each axis.
-fn bench() -> Result<(), Box<dyn std::error::Error>> {
+fn bench(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
+    if let Some(a) = args.first() {
+        return Err(format!("unknown argument {a:?}: bench takes none").into());
+    }
     use register::synth;
     const DIMS: [usize; 3] = [31, 31, 31];
     const SP: [f64; 3] = [0.4, 0.4, 0.4];

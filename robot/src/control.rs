@@ -380,38 +380,18 @@ impl ControlLaw {
     }
 
     fn rule(&self, e: &MotionEstimate) -> Decision {
-        if !self.enabled {
-            return Decision::Hold(HoldReason::TrackingDisabled);
-        }
-        let pose = e.probe_pose;
-        let finite = pose.position.is_finite()
-            && pose.rotation_deg.iter().all(|v| v.is_finite())
-            && e.displacement.is_finite()
-            && e.confidence.is_finite();
-        if !finite {
-            return Decision::Hold(HoldReason::NonFinite);
-        }
-        if MotionStatus::from_code(e.status) != Some(MotionStatus::Tracked) {
-            return Decision::Hold(HoldReason::NotTracked { status: e.status });
-        }
-        if e.confidence < self.min_confidence {
-            return Decision::Hold(HoldReason::LowConfidence {
-                confidence: e.confidence,
-            });
-        }
-        // The pose the image was taken from, not the pose now.
-        let target = pose.position + pose.displacement_to_world(e.displacement) * self.gain;
+        let target = match self.screen(e) {
+            Ok(t) => t,
+            Err(d) => return d,
+        };
         if !self.workspace.contains(target) {
             return Decision::Refuse(RefuseReason::OutsideWorkspace { target });
         }
-        let jump_mm = (target - self.last_sent.unwrap_or(pose.position)).norm();
+        let jump_mm = (target - self.last_sent.unwrap_or(e.probe_pose.position)).norm();
         if jump_mm > self.max_jump_mm {
             return Decision::Hold(HoldReason::Jump { jump_mm });
         }
-        Decision::Send(Pose {
-            position: target,
-            rotation_deg: pose.rotation_deg,
-        })
+        Decision::Send(Pose { position: target, rotation_deg: e.probe_pose.rotation_deg })
     }
 }
 

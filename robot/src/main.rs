@@ -248,8 +248,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     });
     csv.flush()?;
     if let Some((cause, since)) = edges.close() {
-        let level = if cause.starts_with("refused") { Level::CommandBounds } else { Level::Tracking };
-        events.record(level, cause, "hold", format!("still holding when the run ended (since frame {since})"), None)?;
+        events.record(event_level(cause), cause, "hold", format!("still holding when the run ended (since frame {since})"), None)?;
     }
     // Leaving: bring the arm to rest, whatever ended the loop.
     let stopped = arm.stop();
@@ -381,15 +380,18 @@ impl Availability {
 
 /// One edge of the decisions on the event log: a refusal is level 1 (the
 /// command bounds acted); holds are the loop's own.
+fn event_level(cause: &str) -> Level {
+    if cause.starts_with("refused") { Level::CommandBounds } else { Level::Tracking }
+}
+
 fn record(events: &mut EventLog, edge: &Edge) -> std::io::Result<()> {
-    let level = |cause: &str| if cause.starts_with("refused") { Level::CommandBounds } else { Level::Tracking };
     match edge {
         Edge::Began { cause, frame, detail } => {
             let action = if cause.starts_with("refused") { "not-sent; arm holds its last target" } else { "hold" };
-            events.record(level(cause), cause, action, format!("began: {detail}"), Some(*frame))?;
+            events.record(event_level(cause), cause, action, format!("began: {detail}"), Some(*frame))?;
         }
         Edge::Ended { cause, frame, frames } => {
-            events.record(level(cause), cause, "resume", format!("ended after {frames} frames; tracking again"), Some(*frame))?;
+            events.record(event_level(cause), cause, "resume", format!("ended after {frames} frames; tracking again"), Some(*frame))?;
         }
     }
     Ok(())

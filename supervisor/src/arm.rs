@@ -94,9 +94,4 @@ impl ArmLink {
     pub fn power_cut(&mut self) -> Result<(), DriverError> {
         self.client.request(&Request::PowerCut).map(|_| ())
     }
-
-    /// The controller's state id (`ReadCurFSM`).
-    pub fn state(&mut self) -> Result<u32, DriverError> {
-        self.client.read_state_id()
-    }
 }

@@ -309,7 +309,7 @@ pub fn start(opts: &StartOptions) -> Result<RunResult, StartError> {
             Stage { id, exe, args, nice, child: None, exit: None, restarts: RestartTracker::new(id, spec), restart_at_ns: None, starting_since_ns: None, down: false, ready_at_ns: None, while_missing: spec.while_missing }
         })
         .collect();
-    let mut sup = Supervision { cfg: &cfg, run_dir: &run_dir, transport: &transport, stages, events, verbose: opts.verbose, arm: None, watch: None, controller_gone: false, stop_requested: false, last_estimated: None, last_commanded: None, restarts_total: 0, beats: Default::default(), progress: Default::default(), stalls: 0, longest_beat_gap_ns: Default::default(), hangs: 0, swap: None, retiring: Vec::new(), last_swap: None };
+    let mut sup = Supervision { cfg: &cfg, run_dir: &run_dir, transport: &transport, stages, events, verbose: opts.verbose, arm: None, watch: None, controller_gone: false, stop_requested: false, last_estimated: None, last_commanded: None, liveness: Default::default(), stalls: 0, longest_beat_gap_ns: Default::default(), hangs: 0, swap: None, retiring: Vec::new(), last_swap: None };
     if !cfg.safety.monitor {
         sup.event(Level::Stage, "safety-monitor-off", "none", "safety.monitor = false with safety.allow_unmonitored = true: levels 3 and 4 are not triggered by the supervisor");
     }
@@ -407,11 +407,8 @@ struct Supervision<'a> {
     stop_requested: bool,
     last_estimated: Option<u64>,
     last_commanded: Option<u64>,
-    restarts_total: u32,
-    /// The newest heartbeat of each process, by pid (the supervisor's clock).
-    beats: std::collections::HashMap<u32, u64>,
-    /// Each process's progress count and when it last changed, by pid.
-    progress: std::collections::HashMap<u32, (u64, u64)>,
+    /// What each process's heartbeats said, by pid.
+    liveness: std::collections::HashMap<u32, Liveness>,
     stalls: u32,
     /// The longest gap between two heartbeats of each stage, ns.
     longest_beat_gap_ns: std::collections::BTreeMap<&'static str, u64>,
@@ -422,6 +419,13 @@ struct Supervision<'a> {
     retiring: Vec<(&'static str, Child, Instant)>,
     /// How the last swap went, for `supervisor status`.
     last_swap: Option<serde_json::Value>,
+}
+
+/// One process's heartbeats, on the supervisor's clock.
+struct Liveness {
+    last_beat_ns: u64,
+    progress: u64,
+    progress_changed_ns: u64,
 }
 
 /// A swap in progress: the new process, until it is ready.
@@ -570,20 +574,27 @@ impl Supervision<'_> {
 
     fn on_heartbeat(&mut self, pid: u32, progress: u64, now: u64) {
         let Some(id) = self.stages.iter().find(|s| s.pid() == Some(pid)).map(|s| s.id) else { return };
-        let p = self.progress.entry(pid).or_insert((progress, now));
-        if p.0 != progress {
-            *p = (progress, now);
-        }
-        if let Some(prev) = self.beats.insert(pid, now) {
-            let gap = self.longest_beat_gap_ns.entry(id).or_default();
-            *gap = (*gap).max(now.saturating_sub(prev));
+        let l = self.liveness.entry(pid).or_insert(Liveness { last_beat_ns: now, progress, progress_changed_ns: now });
+        let gap = self.longest_beat_gap_ns.entry(id).or_default();
+        *gap = (*gap).max(now.saturating_sub(l.last_beat_ns));
+        l.last_beat_ns = now;
+        if l.progress != progress {
+            l.progress = progress;
+            l.progress_changed_ns = now;
         }
     }
 
+    /// Kills a stage its heartbeats say is not working; its restart policy
+    /// then applies, as for any stage that ended.
+    fn kill_unresponsive(&mut self, id: &'static str, pid: u32, cause: &str, why: String) {
+        self.liveness.remove(&pid);
+        self.stage(id).signal(libc::SIGKILL);
+        self.event(Level::Stage, cause, "killed", format!("{id} (pid {pid}) {why}; killed, its restart policy applies"));
+    }
+
     /// A running, ready stage whose heartbeats stopped is hung (SIGSTOP, a
-    /// frozen machine, a deadlock that took the whole process): kill it, and
-    /// let its restart policy act. The controller is watched through its
-    /// telemetry instead (levels 3 and 4).
+    /// frozen machine, a deadlock that took the whole process). The
+    /// controller is watched through its telemetry instead (levels 3 and 4).
     fn find_hangs(&mut self, now: u64) {
         let timeout = (self.cfg.run.hang_timeout_ms * 1e6) as u64;
         let hung: Vec<(&'static str, u32, u64)> = self
@@ -592,34 +603,28 @@ impl Supervision<'_> {
             .filter(|s| s.id != "robot-sim" && s.starting_since_ns.is_none())
             .filter_map(|s| {
                 let pid = s.pid()?;
-                let last = *self.beats.get(&pid)?;
-                (now.saturating_sub(last) > timeout).then_some((s.id, pid, now - last))
+                let silent = now.saturating_sub(self.liveness.get(&pid)?.last_beat_ns);
+                (silent > timeout).then_some((s.id, pid, silent))
             })
             .collect();
         for (id, pid, silent) in hung {
-            self.beats.remove(&pid);
             self.hangs += 1;
-            self.stage(id).signal(libc::SIGKILL);
-            self.event(Level::Stage, "stage-hung", "killed", format!("{id} (pid {pid}) sent no heartbeat for {:.0} ms; killed, its restart policy applies", silent as f64 * 1e-6));
+            self.kill_unresponsive(id, pid, "stage-hung", format!("sent no heartbeat for {:.0} ms", silent as f64 * 1e-6));
         }
     }
 
     /// A ready stage whose loop stopped handling work while the stage that
     /// feeds it kept working is stalled (a deadlock the heartbeat thread
-    /// does not see): kill it, and let its restart policy act.
+    /// does not see).
     fn find_stalls(&mut self, now: u64) {
         let timeout = (self.cfg.run.stall_timeout_ms * 1e6) as u64;
-        let last_change = |id: &str| -> Option<u64> {
-            let pid = self.stages.iter().find(|s| s.id == id)?.pid()?;
-            self.progress.get(&pid).map(|p| p.1)
-        };
-        // A stage that has been ready for a whole timeout, and working.
-        let settled = |id: &str| self.stages.iter().find(|s| s.id == id).and_then(|s| s.ready_at_ns).is_some_and(|t| now.saturating_sub(t) > timeout);
+        let stage = |id: &str| self.stages.iter().find(|s| s.id == id).expect("a known stage");
+        let last_change = |id: &str| stage(id).pid().and_then(|pid| self.liveness.get(&pid)).map(|l| l.progress_changed_ns);
+        // Ready for a whole timeout.
+        let settled = |id: &str| stage(id).ready_at_ns.is_some_and(|t| now.saturating_sub(t) > timeout);
         let mut stalled = Vec::new();
         for (id, upstream) in [("acquire", None), ("beamform", Some("acquire")), ("register", Some("beamform")), ("robot", Some("register"))] {
-            let s = self.stages.iter().find(|s| s.id == id).expect("a known stage");
-            let (Some(pid), None) = (s.pid(), s.starting_since_ns) else { continue };
-            let Some(changed) = last_change(id) else { continue };
+            let (Some(pid), Some(changed)) = (stage(id).pid(), last_change(id)) else { continue };
             // Fed: the stage before it has been up all along and kept working
             // (a downstream stage waiting for a restarted one is not stalled).
             let fed = upstream.is_none_or(|u| settled(u) && last_change(u).is_some_and(|t| now.saturating_sub(t) < timeout / 2));
@@ -628,10 +633,8 @@ impl Supervision<'_> {
             }
         }
         for (id, pid, idle) in stalled {
-            self.progress.remove(&pid);
             self.stalls += 1;
-            self.stage(id).signal(libc::SIGKILL);
-            self.event(Level::Stage, "stage-stalled", "killed", format!("{id} (pid {pid}) handled nothing for {:.0} ms while its input kept coming (its heartbeat went on); killed, its restart policy applies", idle as f64 * 1e-6));
+            self.kill_unresponsive(id, pid, "stage-stalled", format!("handled nothing for {:.0} ms while its input kept coming (its heartbeat went on)", idle as f64 * 1e-6));
         }
     }
 
@@ -731,7 +734,6 @@ impl Supervision<'_> {
             match s.start(run_dir) {
                 Ok(()) => {
                     let pid = s.pid().unwrap_or(0);
-                    self.restarts_total += 1;
                     self.event(Level::Stage, "stage-restarted", "restart", format!("{id} started again (restart {attempt}, pid {pid})"));
                 }
                 Err(e) => {

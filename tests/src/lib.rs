@@ -136,9 +136,9 @@ impl Running {
     }
 
     /// Waits for the supervisor to end; the run as [`start`] returns it.
-    pub fn finish(mut self) -> Run {
-        let out = std::mem::replace(&mut self.child, Command::new("true").spawn().unwrap()).wait_with_output().expect("supervisor ends");
-        Run { code: out.status.code().unwrap_or(-1), stderr: String::from_utf8_lossy(&out.stderr).into_owned(), run_dir: self.run_dir.clone() }
+    pub fn finish(self) -> Run {
+        let out = self.child.wait_with_output().expect("supervisor ends");
+        Run { code: out.status.code().unwrap_or(-1), stderr: String::from_utf8_lossy(&out.stderr).into_owned(), run_dir: self.run_dir }
     }
 }
 

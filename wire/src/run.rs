@@ -213,6 +213,24 @@ pub fn log(stage: &str, message: impl std::fmt::Display) {
     let _ = writeln!(e, "[{:>10.3}] {stage}: {message}", t as f64 * 1e-9);
 }
 
+/// A stage binary's tool mode: when the first argument is `name`, runs
+/// `tool` on the arguments after it, prints its error as `<bin> <name>:
+/// ...`, and exits (0, or 2 on an error). Otherwise returns, and the binary
+/// goes on as the stage.
+pub fn tool_mode(bin: &str, name: &str, tool: fn(Vec<String>) -> Result<(), Box<dyn std::error::Error>>) {
+    let mut args = std::env::args().skip(1);
+    if args.next().as_deref() != Some(name) {
+        return;
+    }
+    std::process::exit(match tool(args.collect()) {
+        Ok(()) => 0,
+        Err(e) => {
+            eprintln!("{bin} {name}: {e}");
+            2
+        }
+    });
+}
+
 /// Runs a stage's body, printing the error chain once and mapping the
 /// outcome to the documented exit codes.
 pub fn main_with(stage: &'static str, body: impl FnOnce(RunContext) -> anyhow_like::Result) -> ! {
