@@ -10,9 +10,11 @@
 //! one it could not deliver within the scanner's buffer (`buffer_frames`
 //! intervals) is lost and counted as a skipped deadline.
 
+mod replay;
+
 use acquire::Scanner;
 use iceoryx2::port::update_connections::UpdateConnections;
-use std::io::Write;
+use std::fmt::Write as _;
 use std::time::Duration;
 use wire::clock::{now_ns, sleep_until_ns};
 use wire::run::{RunContext, main_with};
@@ -21,7 +23,70 @@ use wire::{Pose, RfHeader, RobotTelemetry, WorldMm, iox, services};
 fn main() {
     // `acquire frame ...`: one frame to files, no pipeline running.
     wire::run::tool_mode("acquire", "frame", frame_to_files);
+    // `acquire inspect <run dir>`: what a recording holds, as JSON.
+    wire::run::tool_mode("acquire", "inspect", inspect);
+    // `acquire export <run dir> --frames A..B --out DIR`: NumPy channel data.
+    wire::run::tool_mode("acquire", "export", export);
+    // `acquire replay <run dir> [--rate HZ]`: the recorded run again, on its data.
+    wire::run::tool_mode("acquire", "replay", replay_run);
     main_with("acquire", run)
+}
+
+fn inspect(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
+    let [dir] = args.as_slice() else { return Err("usage: acquire inspect <run dir>".into()) };
+    println!("{}", serde_json::to_string_pretty(&acquire::recording::inspect(std::path::Path::new(dir))?)?);
+    Ok(())
+}
+
+const EXPORT_USAGE: &str = "usage: acquire export <run dir> --frames A..B --out DIR";
+
+fn export(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
+    let (mut dir, mut frames, mut out) = (None, None, None);
+    let mut it = args.into_iter();
+    while let Some(a) = it.next() {
+        match a.as_str() {
+            "--frames" => frames = Some(acquire::recording::parse_frame_range(&it.next().ok_or(EXPORT_USAGE)?)?),
+            "--out" => out = Some(it.next().ok_or(EXPORT_USAGE)?),
+            other if dir.is_none() && !other.starts_with("--") => dir = Some(other.to_string()),
+            other => return Err(format!("unknown argument {other:?}; {EXPORT_USAGE}").into()),
+        }
+    }
+    let (dir, out) = (dir.ok_or(EXPORT_USAGE)?, out.ok_or(EXPORT_USAGE)?);
+    let report = acquire::recording::export(std::path::Path::new(&dir), frames.unwrap_or(0..u64::MAX), std::path::Path::new(&out))?;
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}
+
+/// Runs the recorded pipeline again (its own resolved pipeline file) with
+/// the scanner replaced by the recording: `supervisor start` does the rest.
+fn replay_run(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
+    const USAGE: &str = "usage: acquire replay <run dir or export folder> [--rate HZ] [--pipeline FILE] [supervisor start options...]";
+    let mut it = args.into_iter();
+    let dir = it.next().filter(|d| !d.starts_with("--")).ok_or(USAGE)?;
+    let (mut rate, mut pipeline, mut rest) = (None, None, Vec::new());
+    while let Some(a) = it.next() {
+        match a.as_str() {
+            "--rate" => rate = Some(it.next().ok_or(USAGE)?.parse::<f64>().map_err(|_| "--rate: frames per second")?),
+            "--pipeline" => pipeline = Some(it.next().ok_or(USAGE)?),
+            _ => rest.push(a),
+        }
+    }
+    // Readable before anything starts.
+    let recording = acquire::recording::Recording::open(std::path::Path::new(&dir))?;
+    let pipeline = pipeline.unwrap_or_else(|| std::path::Path::new(&dir).join(wire::run::PIPELINE_FILE).display().to_string());
+    if !std::path::Path::new(&pipeline).exists() {
+        return Err(format!("{pipeline} does not exist: name the pipeline to run the recording through with --pipeline FILE").into());
+    }
+    let supervisor = std::env::current_exe()?.with_file_name("supervisor");
+    let mut cmd = std::process::Command::new(if supervisor.exists() { supervisor.into_os_string() } else { "supervisor".into() });
+    cmd.arg("start").arg(&pipeline).arg("--set").arg(format!("replay.from={dir}"));
+    if let Some(r) = rate {
+        cmd.arg("--set").arg(format!("replay.rate_hz={r}"));
+    }
+    cmd.args(["--set", "run.iox_prefix=", "--set", "run.iox_root="]).args(rest);
+    eprintln!("replaying {} frames of {dir} through {pipeline}", recording.len());
+    let status = cmd.status()?;
+    std::process::exit(status.code().unwrap_or(1));
 }
 
 const FRAME_USAGE: &str = "usage: acquire frame [--pipeline FILE] [--probe-offset-mm X,Y,Z] [--t-s T] --out RF.npy --sequence-out SEQUENCE.json";
@@ -61,7 +126,7 @@ fn frame_to_files(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
     let mut scanner = Scanner::plan(&cfg)?;
     let mut rf = vec![0i16; scanner.frame_len()];
     let probe = Pose { position: wire::WorldMm(offset), rotation_deg: cfg.robot.start_rotation_deg };
-    let truth = scanner.acquire(0, t_s, &probe, &mut rf)?;
+    let truth = scanner.acquire(0, t_s, &probe, WorldMm::ZERO, &mut rf)?;
     let seq = &scanner.sequence;
     let shape = [seq.events.len(), seq.n_channels as usize, seq.n_samples as usize];
     formats::write_npy_i16(std::path::Path::new(&out), &rf, &shape)?;
@@ -74,38 +139,53 @@ fn frame_to_files(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
 /// servo publishes every millisecond).
 const TELEMETRY_STALE_NS: u64 = 20_000_000;
 
-/// Latest arm state seen on the telemetry stream.
+/// Arm states seen on the telemetry stream, the last two seconds of them:
+/// a frame the simulation delivers late is still acquired with the pose the
+/// arm really had at its acquisition time.
 struct ArmState {
     latest: Option<RobotTelemetry>,
-    /// The most recent samples, to judge the extrapolation afterwards.
-    recent: Vec<RobotTelemetry>,
+    recent: std::collections::VecDeque<RobotTelemetry>,
 }
+
+/// Telemetry samples kept (the servo publishes every millisecond).
+const HISTORY: usize = 2048;
 
 impl ArmState {
     fn absorb(&mut self, t: RobotTelemetry) {
         self.latest = Some(t);
-        if self.recent.len() == 64 {
-            self.recent.remove(0);
+        if self.recent.len() == HISTORY {
+            self.recent.pop_front();
         }
-        self.recent.push(t);
+        self.recent.push_back(t);
     }
 
-    /// The probe pose at `t_ns`, extrapolated at constant velocity from the
-    /// newest sample. Telemetry that has stopped (the controller lost its
-    /// power or ended) leaves the probe where it last was, on the arm's
-    /// brakes, rather than extrapolated away.
-    fn pose_at(&self, t_ns: u64) -> Option<Pose> {
+    /// The probe pose and velocity at `t_ns`: from the sample nearest to it
+    /// when the history holds one within 2 ms, else extrapolated at constant
+    /// velocity from the newest. Telemetry that has stopped (the controller
+    /// lost its power or ended) leaves the probe where it last was, on the
+    /// arm's brakes, rather than extrapolated away.
+    fn pose_at(&self, t_ns: u64) -> Option<(Pose, WorldMm)> {
+        if let Some(s) = self.nearest(t_ns) {
+            return Some((extrapolate(s, t_ns), s.velocity_mm_s));
+        }
         let s = self.latest?;
         if t_ns.saturating_sub(s.t_ns) > TELEMETRY_STALE_NS {
-            return Some(s.actual);
+            return Some((s.actual, WorldMm::ZERO));
         }
-        Some(extrapolate(&s, t_ns))
+        Some((extrapolate(&s, t_ns), s.velocity_mm_s))
+    }
+
+    fn nearest(&self, t_ns: u64) -> Option<&RobotTelemetry> {
+        // Sorted by time: the first sample at or after t_ns, or the one before it.
+        let i = self.recent.partition_point(|s| s.t_ns < t_ns);
+        let candidates = [i.checked_sub(1), Some(i)];
+        let s = candidates.into_iter().flatten().filter_map(|k| self.recent.get(k)).min_by_key(|s| s.t_ns.abs_diff(t_ns))?;
+        (s.t_ns.abs_diff(t_ns) <= 2_000_000).then_some(s)
     }
 
     /// The pose at `t_ns` from the sample nearest to it, once it exists.
     fn measured_at(&self, t_ns: u64) -> Option<Pose> {
-        let s = self.recent.iter().min_by_key(|s| s.t_ns.abs_diff(t_ns))?;
-        (s.t_ns.abs_diff(t_ns) <= 2_000_000).then(|| extrapolate(s, t_ns))
+        self.nearest(t_ns).map(|s| extrapolate(s, t_ns))
     }
 }
 
@@ -124,9 +204,30 @@ fn percentile(v: &mut [f64], p: f64) -> f64 {
 
 fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     let cfg = &ctx.config;
+    if !cfg.replay.from.is_empty() {
+        return replay::run(&ctx);
+    }
     let mut scanner = Scanner::plan(cfg)?;
     let frame_len = scanner.frame_len();
     std::fs::write(ctx.path("sequence.json"), serde_json::to_string_pretty(&scanner.sequence)?)?;
+    // Every frame goes to disk as it is acquired; a recording is never
+    // overwritten, so a second acquire in the same folder is refused here.
+    let mut recorder = if cfg.record.enabled {
+        let max = (cfg.record.max_gb > 0.0).then(|| (cfg.record.max_gb * 1e9) as u64);
+        // Frames wait for the disk in these buffers, off the acquisition's
+        // deadline (about half a second of frames).
+        let buffers = ((0.5 * cfg.sequence.volume_rate_hz) as usize).clamp(4, 64);
+        let recorder = acquire::recording::Recorder::create(&ctx.run_dir, &scanner.sequence)?.with_max_bytes(max);
+        Some(acquire::recording::Background::start(recorder, buffers))
+    } else {
+        None
+    };
+    let mut bubble_truth = match cfg.record.enabled && scanner.phantom.bubble_count() > 0 {
+        true => Some(ctx.background_csv("truth-bubbles.csv", "frame,bubble,x_probe_mm,y_probe_mm,z_probe_mm,x_phantom_mm,y_phantom_mm,z_phantom_mm")?),
+        false => None,
+    };
+    let mut record_stop: Option<String> = None;
+    let mut record_ms = Vec::new();
 
     let node = ctx.transport.node("acquire")?;
     let rf = iox::rf_service(&node)?
@@ -142,7 +243,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     let telemetry = iox::telemetry_service(&node)?.subscriber_builder().create()?;
 
     // The probe is wherever the arm is: wait for its first telemetry.
-    let mut arm = ArmState { latest: None, recent: Vec::new() };
+    let mut arm = ArmState { latest: None, recent: std::collections::VecDeque::with_capacity(HISTORY) };
     let give_up = now_ns() + (cfg.run.startup_timeout_s * 1e9) as u64;
     while arm.latest.is_none() {
         while let Some(s) = telemetry.receive()? {
@@ -153,7 +254,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         }
         node.wait(Duration::from_millis(5))?;
     }
-    let mut csv = ctx.append_csv("acquire-frames.csv", "frame,t_acq_ns,t_s,stage_x,stage_y,stage_z,probe_x,probe_y,probe_z,target_x,target_y,target_z,stage_moving,stage_cruise_mm_s,synth_ms,late_ms")?;
+    let mut csv = ctx.background_csv("acquire-frames.csv", "frame,t_acq_ns,t_s,stage_x,stage_y,stage_z,probe_x,probe_y,probe_z,target_x,target_y,target_z,stage_moving,stage_cruise_mm_s,synth_ms,late_ms")?;
     ctx.ready()?;
 
     let frames = cfg.frames();
@@ -168,13 +269,15 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     let (mut acquired, mut skipped, mut late) = (0u64, 0u64, 0u64);
     let mut synth_ms = Vec::with_capacity(frames as usize);
     let mut extrapolation_mm = Vec::with_capacity(frames as usize);
-    // Synthesis runs ahead of the publish time by about twice its recent cost.
-    let mut synth_ema_ns = 0.3 * period_ns;
+    // Synthesis (and the copy for the recording) starts ahead of the publish
+    // time by the longest it took over the last 64 frames, plus a
+    // millisecond: the frame then waits, ready, for its time.
+    let mut recent_ns = std::collections::VecDeque::from(vec![0.3 * period_ns; 64]);
     let mut stopped = false;
     for k in 0..frames {
         let t_acq = t0 + (k as f64 * period_ns).round() as u64;
         let t_publish = t_acq + transfer_ns;
-        let lead_ns = (2.0 * synth_ema_ns + 1e6).clamp(2e6, 0.8 * period_ns) as u64;
+        let lead_ns = (recent_ns.iter().cloned().fold(0.0, f64::max) + 1e6).clamp(2e6, 0.8 * period_ns) as u64;
         sleep_until_ns(t_publish.saturating_sub(lead_ns));
         if node.wait(Duration::ZERO).is_err() {
             stopped = true;
@@ -188,15 +291,40 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         while let Some(s) = telemetry.receive()? {
             arm.absorb(*s.payload());
         }
-        let pose = arm.pose_at(t_acq).expect("telemetry arrived before the loop");
+        let (pose, probe_velocity) = arm.pose_at(t_acq).expect("telemetry arrived before the loop");
         let start = now_ns();
         let mut sample = rf.loan_slice_uninit(frame_len)?;
         // SAFETY: i16 has no invalid bit patterns and synthesis writes every sample.
         let payload = unsafe { sample.payload_mut().assume_init_mut() };
         let t_s = (t_acq - t0) as f64 * 1e-9;
-        let truth = scanner.acquire(k, t_s, &pose, payload)?;
+        let truth = scanner.acquire(k, t_s, &pose, probe_velocity, payload)?;
         let synth = now_ns() - start;
-        synth_ema_ns = 0.9 * synth_ema_ns + 0.1 * synth as f64;
+        if let Some(r) = recorder.as_mut() {
+            let t_record = now_ns();
+            let queued = r.submit(k, t_acq, &pose, payload);
+            record_ms.push((now_ns() - t_record) as f64 * 1e-6);
+            if let Err(e) = queued {
+                // The disk is full (or failed): what is recorded stays
+                // intact, and the run ends here rather than lose frames.
+                ctx.log(format!("recording stopped: {e}"));
+                if let Ok(mut ev) = ctx.events() {
+                    let _ = ev.record(wire::events::Level::Stage, "recording", "acquisition ended", e.to_string(), Some(k));
+                }
+                record_stop = Some(e.to_string());
+                stopped = true;
+                break;
+            }
+        }
+        recent_ns.pop_front();
+        recent_ns.push_back((now_ns() - start) as f64);
+        if let Some(w) = bubble_truth.as_mut() {
+            for b in scanner.bubbles() {
+                let q = scanner.phantom_to_probe(b.position_mm, t_s, &pose).0;
+                let p = b.position_mm;
+                let _ = writeln!(w, "{k},{},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5}", b.id, q[0], q[1], q[2], p[0], p[1], p[2]);
+            }
+            w.send();
+        }
         *sample.user_header_mut() = RfHeader {
             frame: k,
             t_acq_ns: t_acq,
@@ -233,14 +361,33 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
             extrapolation_mm.push((m.position - pose.position).norm());
         }
         let (s, p, g) = (truth.stage_mm.0, pose.position.0, truth.target_probe.0);
-        writeln!(
+        let _ = writeln!(
             csv,
             "{k},{t_acq},{t_s:.6},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{},{},{:.3},{:.3}",
             s[0], s[1], s[2], p[0], p[1], p[2], g[0], g[1], g[2], truth.stage_moving, scanner.stage.cruise_mm_s(t_s).unwrap_or(0.0), synth as f64 * 1e-6, late_ns as f64 * 1e-6
-        )?;
+        );
+        csv.send();
         wire::run::progressed();
     }
-    csv.flush()?;
+    // Everything queued is written before the summary says the run is done.
+    drop(csv);
+    drop(bubble_truth.take());
+    let recording = match recorder.take() {
+        Some(r) => {
+            let late_error = r.error();
+            let done = r.finish()?;
+            if record_stop.is_none() {
+                record_stop = late_error;
+            }
+            serde_json::json!({
+                "frames": done.frames,
+                "bytes": done.bytes,
+                "stopped": record_stop,
+                "queue_ms": { "p50": percentile(&mut record_ms, 0.5), "p99": percentile(&mut record_ms, 0.99), "max": percentile(&mut record_ms, 1.0) },
+            })
+        }
+        None => serde_json::Value::Null,
+    };
     let planned = frames;
     let summary = serde_json::json!({
         "frames_planned": planned,
@@ -254,9 +401,14 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         "synth_ms": { "p50": percentile(&mut synth_ms, 0.5), "p99": percentile(&mut synth_ms, 0.99), "max": percentile(&mut synth_ms, 1.0) },
         "pose_extrapolation_mm": { "p50": percentile(&mut extrapolation_mm, 0.5), "max": percentile(&mut extrapolation_mm, 1.0) },
         "scatterers": scanner.phantom.len(),
+        "bubbles": scanner.phantom.bubble_count(),
+        "recording": recording,
         "probe_start_world_mm": WorldMm(cfg.robot.start_position_mm).0,
     });
     std::fs::write(ctx.path("acquire-summary.json"), serde_json::to_string_pretty(&summary)?)?;
     ctx.log(format!("{acquired} frames acquired, {skipped} deadlines skipped, {late} late"));
+    if let Some(why) = record_stop {
+        return Err(format!("the acquisition ended after {acquired} frames: {why}").into());
+    }
     Ok(())
 }

@@ -10,8 +10,12 @@ use wire::config::Motion;
 
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum MotionError {
-    #[error("unknown profile {0:?}: use \"constant\", \"steps\", \"mix\", \"sine\" or \"none\"")]
+    #[error("unknown profile {0:?}: use \"constant\", \"steps\", \"mix\", \"sine\", \"csv\" or \"none\"")]
     UnknownProfile(String),
+    #[error("motion.csv {path}: {why}")]
+    Csv { path: String, why: String },
+    #[error("motion.csv {path}: the trace reaches {found:.1} {unit} at t = {t_s:.3} s, above the stage's {limit} {unit} ({key}): slow the trace or raise the limit")]
+    OverLimit { path: String, found: f64, unit: &'static str, t_s: f64, limit: f64, key: &'static str },
     #[error("direction {0} is not a known name or a non-zero vector")]
     BadDirection(String),
     #[error("{what} must be positive and finite, got {value}")]
@@ -81,13 +85,106 @@ impl Sine {
     }
 }
 
+/// A recorded trace (`t_s, x_mm, y_mm, z_mm`), interpolated by cubic
+/// Hermite segments whose slopes are the neighbours' differences, so the
+/// velocity is continuous; it starts and ends at rest.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Trace {
+    pub start_s: f64,
+    t_s: Vec<f64>,
+    xyz_mm: Vec<[f64; 3]>,
+    slope_mm_s: Vec<[f64; 3]>,
+}
+
+impl Trace {
+    /// Reads a CSV trace; displacement is relative to its first row.
+    pub fn read(path: &str, start_s: f64) -> Result<Trace, MotionError> {
+        let bad = |why: String| MotionError::Csv { path: path.into(), why };
+        let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
+        let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty() && !l.trim_start().starts_with('#'));
+        let header: Vec<String> = lines.next().ok_or_else(|| bad("empty file".into()))?.1.split(',').map(|h| h.trim().to_string()).collect();
+        let column = |name: &str| header.iter().position(|h| h == name).ok_or_else(|| bad(format!("no column {name:?}: the header must name t_s, x_mm, y_mm, z_mm")));
+        let cols = [column("t_s")?, column("x_mm")?, column("y_mm")?, column("z_mm")?];
+        let (mut t_s, mut xyz_mm) = (Vec::new(), Vec::new());
+        for (n, line) in lines {
+            let fields: Vec<&str> = line.split(',').map(str::trim).collect();
+            let value = |c: usize| -> Result<f64, MotionError> {
+                let f = fields.get(c).ok_or_else(|| bad(format!("line {}: {} fields, the header has {}", n + 1, fields.len(), header.len())))?;
+                f.parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| bad(format!("line {}: {f:?} is not a number", n + 1)))
+            };
+            let t = value(cols[0])?;
+            if let Some(&last) = t_s.last() {
+                if t <= last {
+                    return Err(bad(format!("line {}: t_s = {t} does not increase (previous {last})", n + 1)));
+                }
+            }
+            t_s.push(t);
+            xyz_mm.push([value(cols[1])?, value(cols[2])?, value(cols[3])?]);
+        }
+        if t_s.len() < 2 {
+            return Err(bad("at least two rows are needed".into()));
+        }
+        let first = xyz_mm[0];
+        for p in &mut xyz_mm {
+            *p = [0, 1, 2].map(|i| p[i] - first[i]);
+        }
+        let n = t_s.len();
+        let slope_mm_s = (0..n)
+            .map(|k| {
+                if k == 0 || k == n - 1 {
+                    return [0.0; 3];
+                }
+                [0, 1, 2].map(|i| (xyz_mm[k + 1][i] - xyz_mm[k - 1][i]) / (t_s[k + 1] - t_s[k - 1]))
+            })
+            .collect();
+        Ok(Trace { start_s, t_s, xyz_mm, slope_mm_s })
+    }
+
+    fn end_s(&self) -> f64 {
+        self.start_s + self.t_s[self.t_s.len() - 1] - self.t_s[0]
+    }
+
+    /// Displacement and velocity at `t` after the acquisition start.
+    fn state(&self, t: f64) -> ([f64; 3], [f64; 3]) {
+        let tau = t - self.start_s + self.t_s[0];
+        let n = self.t_s.len();
+        if tau <= self.t_s[0] {
+            return ([0.0; 3], [0.0; 3]);
+        }
+        if tau >= self.t_s[n - 1] {
+            return (self.xyz_mm[n - 1], [0.0; 3]);
+        }
+        let k = self.t_s.partition_point(|&x| x <= tau) - 1;
+        let h = self.t_s[k + 1] - self.t_s[k];
+        let u = (tau - self.t_s[k]) / h;
+        let (h00, h10, h01, h11) = (2.0 * u.powi(3) - 3.0 * u * u + 1.0, u.powi(3) - 2.0 * u * u + u, -2.0 * u.powi(3) + 3.0 * u * u, u.powi(3) - u * u);
+        let (d00, d10, d01, d11) = (6.0 * u * u - 6.0 * u, 3.0 * u * u - 4.0 * u + 1.0, -6.0 * u * u + 6.0 * u, 3.0 * u * u - 2.0 * u);
+        let (p0, p1, m0, m1) = (self.xyz_mm[k], self.xyz_mm[k + 1], self.slope_mm_s[k], self.slope_mm_s[k + 1]);
+        let p = [0, 1, 2].map(|i| h00 * p0[i] + h10 * h * m0[i] + h01 * p1[i] + h11 * h * m1[i]);
+        let v = [0, 1, 2].map(|i| (d00 * p0[i] + d10 * h * m0[i] + d01 * p1[i] + d11 * h * m1[i]) / h);
+        (p, v)
+    }
+}
+
 /// The stage's motion: legs (or a sine) along one direction from the start
-/// position.
+/// position, or a recorded trace.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StageMotion {
     pub direction: [f64; 3],
     pub legs: Vec<Leg>,
     pub sine: Option<Sine>,
+    pub trace: Option<Trace>,
+}
+
+/// How far the stage can take the phantom from its start, mm (for the
+/// size of the phantom's box).
+pub fn travel_mm(m: &Motion) -> f64 {
+    match m.profile.as_str() {
+        "sine" => 2.0 * m.amplitude_mm,
+        "csv" => Trace::read(&m.csv, 0.0).map_or(m.range_mm, |t| t.xyz_mm.iter().map(|p| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt()).fold(0.0, f64::max)),
+        _ => m.range_mm,
+    }
+    .max(0.0)
 }
 
 impl StageMotion {
@@ -98,6 +195,12 @@ impl StageMotion {
                 return Err(MotionError::NotPositive { what, value });
             }
         }
+        if m.profile == "csv" {
+            let trace = Trace::read(&m.csv, m.start_delay_s)?;
+            let motion = StageMotion { direction, legs: Vec::new(), sine: None, trace: Some(trace) };
+            motion.check_limits(m)?;
+            return Ok(motion);
+        }
         if m.profile == "sine" {
             for (what, value) in [("motion.amplitude_mm", m.amplitude_mm), ("motion.period_s", m.period_s)] {
                 if !(value.is_finite() && value > 0.0) {
@@ -105,7 +208,7 @@ impl StageMotion {
                 }
             }
             let sine = Sine { start_s: m.start_delay_s, amplitude_mm: m.amplitude_mm, period_s: m.period_s, cycles: m.cycles };
-            return Ok(StageMotion { direction, legs: Vec::new(), sine: Some(sine) });
+            return Ok(StageMotion { direction, legs: Vec::new(), sine: Some(sine), trace: None });
         }
         let speeds: Vec<f64> = match m.profile.as_str() {
             "none" => Vec::new(),
@@ -130,7 +233,44 @@ impl StageMotion {
                 legs.push(leg);
             }
         }
-        Ok(StageMotion { direction, legs, sine: None })
+        Ok(StageMotion { direction, legs, sine: None, trace: None })
+    }
+
+    /// Refuses a trace faster or harder than the stage (sampled every ms).
+    fn check_limits(&self, m: &Motion) -> Result<(), MotionError> {
+        let path = m.csv.clone();
+        let dt = 1e-3;
+        let (mut t, mut last_v) = (0.0, [0.0; 3]);
+        while t <= self.end_s() + dt {
+            let v = self.velocity(t).0;
+            let speed = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+            if speed > m.max_speed_mm_s {
+                return Err(MotionError::OverLimit { path, found: speed, unit: "mm/s", t_s: t, limit: m.max_speed_mm_s, key: "motion.max_speed_mm_s" });
+            }
+            let a = (0..3).map(|i| ((v[i] - last_v[i]) / dt).powi(2)).sum::<f64>().sqrt();
+            if a > m.max_accel_mm_s2 {
+                return Err(MotionError::OverLimit { path, found: a, unit: "mm/s^2", t_s: t, limit: m.max_accel_mm_s2, key: "motion.max_accel_mm_s2" });
+            }
+            last_v = v;
+            t += dt;
+        }
+        Ok(())
+    }
+
+    /// Peak speed (mm/s) and acceleration (mm/s^2) of the profile, sampled
+    /// every ms: what the arm must be able to follow.
+    pub fn peaks(&self) -> (f64, f64) {
+        let dt = 1e-3;
+        let (mut t, mut last_v, mut peak_v, mut peak_a) = (0.0, [0.0; 3], 0.0f64, 0.0f64);
+        let end = if self.end_s().is_finite() { self.end_s() } else { self.sine.map_or(0.0, |s| s.start_s + s.period_s) };
+        while t <= end + dt {
+            let v = self.velocity(t).0;
+            peak_v = peak_v.max((v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt());
+            peak_a = peak_a.max((0..3).map(|i| ((v[i] - last_v[i]) / dt).powi(2)).sum::<f64>().sqrt());
+            last_v = v;
+            t += dt;
+        }
+        (peak_v, peak_a)
     }
 
     /// Signed travel along the direction and its rate at `t_s`.
@@ -158,11 +298,17 @@ impl StageMotion {
 
     /// Stage displacement from its start, world frame.
     pub fn displacement(&self, t_s: f64) -> WorldMm {
+        if let Some(trace) = &self.trace {
+            return WorldMm(trace.state(t_s).0);
+        }
         WorldMm(self.direction) * self.travel(t_s).0
     }
 
     /// Stage velocity, world frame, mm/s.
     pub fn velocity(&self, t_s: f64) -> WorldMm {
+        if let Some(trace) = &self.trace {
+            return WorldMm(trace.state(t_s).1);
+        }
         WorldMm(self.direction) * self.travel(t_s).1
     }
 
@@ -174,6 +320,9 @@ impl StageMotion {
 
     /// Whether the stage is between the start and the end of a leg.
     pub fn is_moving(&self, t_s: f64) -> bool {
+        if let Some(trace) = &self.trace {
+            return t_s > trace.start_s && t_s < trace.end_s();
+        }
         if let Some(w) = &self.sine {
             return t_s > w.start_s && t_s < w.end_s();
         }
@@ -182,6 +331,9 @@ impl StageMotion {
 
     /// When the last leg ends (the start delay if there is none).
     pub fn end_s(&self) -> f64 {
+        if let Some(trace) = &self.trace {
+            return trace.end_s();
+        }
         if let Some(w) = &self.sine {
             return w.end_s();
         }
@@ -261,6 +413,38 @@ mod tests {
         assert_eq!(speeds, [4.0, 4.0, 2.0, 2.0, 4.0, 4.0]);
         assert_eq!(s.cruise_mm_s(0.5), None);
         assert_eq!(s.cruise_mm_s(s.legs[2].start_s + 1.0), Some(2.0));
+    }
+
+    #[test]
+    fn a_csv_trace_is_interpolated_smoothly_and_one_too_fast_is_refused() {
+        let dir = std::env::temp_dir().join(format!("tandem-motion-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("breath.csv");
+        // A breathing-like trace sampled at 10 Hz, starting off zero.
+        let mut text = String::from("t_s,x_mm,y_mm,z_mm\n");
+        for k in 0..=80 {
+            let t = k as f64 * 0.1;
+            text += &format!("{t},{},{},0.5\n", 3.0 + 5.0 * (1.0 - (std::f64::consts::PI * t / 2.0).cos()), 0.0);
+        }
+        std::fs::write(&path, &text).unwrap();
+        let m = Motion { profile: "csv".into(), csv: path.display().to_string(), ..Motion::default() };
+        let s = StageMotion::from_config(&m).unwrap();
+        // Relative to its first row, from the start delay on.
+        assert!(s.displacement(1.0).norm() < 1e-12 && s.displacement(0.5).norm() < 1e-12);
+        assert!((s.displacement(3.0).0[0] - 10.0).abs() < 0.01, "{:?}", s.displacement(3.0));
+        assert!((s.displacement(1.0 + 1.05).0[0] - 5.0 * (1.0 - (std::f64::consts::PI * 1.05 / 2.0).cos())).abs() < 0.01);
+        assert!(s.is_moving(2.0) && !s.is_moving(9.5));
+        let (v, _) = s.peaks();
+        assert!((v - 5.0 * std::f64::consts::PI / 2.0).abs() < 0.1, "{v}");
+        // Speed in the trace, 3x: over the 30 mm/s stage.
+        let fast = dir.join("fast.csv");
+        std::fs::write(&fast, "t_s,x_mm,y_mm,z_mm\n0,0,0,0\n0.5,20,0,0\n1,0,0,0\n").unwrap();
+        let e = StageMotion::from_config(&Motion { csv: fast.display().to_string(), ..m.clone() }).unwrap_err().to_string();
+        assert!(e.contains("motion.max_speed_mm_s") || e.contains("motion.max_accel_mm_s2"), "{e}");
+        std::fs::write(&fast, "t_s,x_mm\n0,1\n").unwrap();
+        let e = StageMotion::from_config(&Motion { csv: fast.display().to_string(), ..m }).unwrap_err().to_string();
+        assert!(e.contains("no column \"y_mm\""), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]

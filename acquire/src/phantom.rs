@@ -1,9 +1,16 @@
-//! The phantom: point scatterers in the phantom's own frame.
+//! The phantom: point scatterers and flowing microbubbles in the phantom's
+//! own frame.
 //!
-//! A hyperechoic ball (the landmark that is tracked) in a box of weak
-//! background scatterers. At the start the phantom frame coincides with the
-//! probe frame; the stage then moves it. The box is large enough that the
-//! probe sees scatterers wherever the motion takes it.
+//! A hyperechoic ball (the landmark that is tracked) on a thin printed
+//! support, in a box of weak background scatterers (hydrogel); for the
+//! "crossed-channels" preset, wall-less channels in which microbubbles flow
+//! with a Poiseuille profile. At the start the phantom frame coincides with
+//! the probe frame; the stage then moves it. The box is large enough that
+//! the probe sees scatterers wherever the motion takes it.
+//!
+//! Bubble positions are a closed-form function of time (each bubble keeps
+//! its radial place and speed and re-enters at the channel's start when it
+//! leaves at its end, under a new id), so the truth at any time is exact.
 
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
@@ -20,10 +27,106 @@ pub struct Phantom {
     pub positions_mm: Vec<[f32; 3]>,
     pub reflectivity: Vec<f32>,
     pub n_landmark: usize,
+    pub channels: Vec<ChannelFlow>,
+    /// Linear echo of one bubble, and its quadratic part at full pressure.
+    pub bubble_amplitude: f64,
+    pub bubble_nonlinearity: f64,
+}
+
+/// The bubbles of one channel.
+#[derive(Debug, Clone)]
+pub struct ChannelFlow {
+    /// Where the channel starts (upstream end), phantom frame, mm.
+    pub start_mm: [f64; 3],
+    /// Unit vector along the flow, and two across it.
+    pub axis: [f64; 3],
+    across: [[f64; 3]; 2],
+    pub length_mm: f64,
+    pub radius_mm: f64,
+    /// Per bubble: distance along the axis at t = 0, radial offset across
+    /// the axis (mm, in the `across` basis) and speed.
+    bubbles: Vec<([f64; 2], f64, f64)>,
+}
+
+/// One bubble at one time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Bubble {
+    /// Unique over the run: channel, bubble and passage through the channel.
+    pub id: u64,
+    pub position_mm: [f64; 3],
+    pub velocity_mm_s: [f64; 3],
+}
+
+/// Why a phantom cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum PhantomError {
+    #[error("phantom file {path}: {why}")]
+    File { path: String, why: String },
 }
 
 /// Margin beyond the aperture in which background scatterers still echo.
 const MARGIN_MM: f64 = 4.0;
+/// The support: a post this wide under the ball, this echoic.
+const SUPPORT_RADIUS_MM: f64 = 0.2;
+const SUPPORT_REFLECTIVITY: f32 = 0.15;
+const SUPPORT_SCATTERERS_PER_MM: f64 = 12.0;
+
+/// The phantom the pipeline names: its file if set (checked like the
+/// section itself), else the section.
+pub fn resolve(cfg: &PhantomConfig) -> Result<PhantomConfig, PhantomError> {
+    if cfg.file.is_empty() {
+        return Ok(cfg.clone());
+    }
+    let path = cfg.file.clone();
+    let bad = |why: String| PhantomError::File { path: path.clone(), why };
+    let text = std::fs::read_to_string(&path).map_err(|e| bad(e.to_string()))?;
+    let mut file: PhantomConfig = if path.ends_with(".json") { serde_json::from_str(&text).map_err(|e| bad(e.to_string()))? } else { toml::from_str(&text).map_err(|e| bad(e.to_string()))? };
+    if !file.file.is_empty() {
+        return Err(bad("a phantom file may not name another phantom file".into()));
+    }
+    let mut problems = Vec::new();
+    file.check_geometry(&mut |key, expected, found| problems.push(format!("{key} = {found}: expected {expected}")));
+    if !problems.is_empty() {
+        return Err(bad(problems.join("; ")));
+    }
+    file.file = path;
+    Ok(file)
+}
+
+fn unit(v: [f64; 3]) -> [f64; 3] {
+    let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+    [v[0] / n, v[1] / n, v[2] / n]
+}
+
+fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+}
+
+impl ChannelFlow {
+    fn plan(ch: &wire::config::FlowChannel, bubbles_per_ml: f64, rng: &mut SmallRng) -> ChannelFlow {
+        let axis = unit(ch.direction);
+        // Any vector not along the axis gives the cross-section's basis.
+        let helper = if axis[2].abs() < 0.9 { [0.0, 0.0, 1.0] } else { [1.0, 0.0, 0.0] };
+        let a = unit(cross(axis, helper));
+        let b = cross(axis, a);
+        let radius = 0.5 * ch.diameter_mm;
+        let area_mm2 = std::f64::consts::PI * radius * radius;
+        let mean_mm_s = ch.flow_ul_min / 60.0 / area_mm2;
+        // mm^3 to mL: 1e-3.
+        let count = (bubbles_per_ml * area_mm2 * ch.length_mm * 1e-3).round() as usize;
+        let bubbles = (0..count)
+            .map(|_| {
+                // Uniform over the cross-section: r = R sqrt(u).
+                let r = radius * rng.random::<f64>().sqrt();
+                let phi = rng.random_range(0.0..std::f64::consts::TAU);
+                let speed = 2.0 * mean_mm_s * (1.0 - (r / radius).powi(2));
+                ([rng.random_range(0.0..ch.length_mm), speed], r * phi.cos(), r * phi.sin())
+            })
+            .collect();
+        let start = [0, 1, 2].map(|i| ch.centre_mm[i] - 0.5 * ch.length_mm * axis[i]);
+        ChannelFlow { start_mm: start, axis, across: [a, b], length_mm: ch.length_mm, radius_mm: radius, bubbles }
+    }
+}
 
 impl Phantom {
     pub fn generate(cfg: &PhantomConfig, probe: &ProbeGeometry, motion: &Motion, depth_mm: f64, seed: u64) -> Phantom {
@@ -40,12 +143,25 @@ impl Phantom {
             }
         }
         let n_landmark = positions.len();
+        // The printed post the ball sits on, below it.
+        let n_support = (cfg.support_height_mm * SUPPORT_SCATTERERS_PER_MM).round() as usize;
+        for _ in 0..n_support {
+            let phi = rng.random_range(0.0..std::f64::consts::TAU);
+            let r = SUPPORT_RADIUS_MM * rng.random::<f64>().sqrt();
+            let z = centre.0[2] + radius + rng.random_range(0.0..cfg.support_height_mm);
+            positions.push([(centre.0[0] + r * phi.cos()) as f32, (centre.0[1] + r * phi.sin()) as f32, z as f32]);
+            reflectivity.push(SUPPORT_REFLECTIVITY);
+        }
+        for p in &cfg.points {
+            positions.push([p[0] as f32, p[1] as f32, p[2] as f32]);
+            reflectivity.push(p[3] as f32);
+        }
 
         // The box covers the aperture plus the full travel either way along
         // each axis the motion uses (the probe may follow or stay behind).
         let aperture = crate::probe::aperture_mm(probe);
         let dir = motion.direction.unit().unwrap_or([0.0; 3]);
-        let travel = if motion.profile == "sine" { 2.0 * motion.amplitude_mm } else { motion.range_mm }.max(0.0);
+        let travel = crate::motion::travel_mm(motion);
         let half = [
             0.5 * aperture[0] + MARGIN_MM + travel * dir[0].abs(),
             0.5 * aperture[1] + MARGIN_MM + travel * dir[1].abs(),
@@ -64,7 +180,55 @@ impl Phantom {
             positions.push([p[0] as f32, p[1] as f32, p[2] as f32]);
             reflectivity.push((cfg.speckle_amplitude * g) as f32);
         }
-        Phantom { landmark_centre_mm: centre, landmark_radius_mm: radius, positions_mm: positions, reflectivity, n_landmark }
+        let channels = if cfg.preset == "landmark" { Vec::new() } else { cfg.channels.iter().map(|ch| ChannelFlow::plan(ch, cfg.bubbles_per_ml, &mut rng)).collect() };
+        Phantom {
+            landmark_centre_mm: centre,
+            landmark_radius_mm: radius,
+            positions_mm: positions,
+            reflectivity,
+            n_landmark,
+            channels,
+            bubble_amplitude: cfg.bubble_amplitude,
+            bubble_nonlinearity: cfg.bubble_nonlinearity,
+        }
+    }
+
+    /// Point scatterers of unit reflectivity and nothing else (no speckle,
+    /// no bubbles): for tests and calibration targets.
+    pub fn points(at: &[[f32; 3]]) -> Phantom {
+        Phantom {
+            landmark_centre_mm: ProbeMm(at.first().map_or([0.0; 3], |p| p.map(|v| v as f64))),
+            landmark_radius_mm: 0.0,
+            positions_mm: at.to_vec(),
+            reflectivity: vec![1.0; at.len()],
+            n_landmark: at.len(),
+            channels: Vec::new(),
+            bubble_amplitude: 0.0,
+            bubble_nonlinearity: 0.0,
+        }
+    }
+
+    /// Every bubble at `t_s` after the start, phantom frame, into `out`.
+    pub fn bubbles_at(&self, t_s: f64, out: &mut Vec<Bubble>) {
+        out.clear();
+        for (c, ch) in self.channels.iter().enumerate() {
+            for (k, &([s0, speed], a, b)) in ch.bubbles.iter().enumerate() {
+                let travelled = s0 + speed * t_s;
+                let passage = (travelled / ch.length_mm).floor();
+                let s = travelled - passage * ch.length_mm;
+                let position_mm = [0, 1, 2].map(|i| ch.start_mm[i] + s * ch.axis[i] + a * ch.across[0][i] + b * ch.across[1][i]);
+                out.push(Bubble {
+                    id: ((c as u64) << 48) | ((k as u64) << 24) | (passage.max(0.0) as u64 & 0xff_ffff),
+                    position_mm,
+                    velocity_mm_s: ch.axis.map(|v| v * speed),
+                });
+            }
+        }
+    }
+
+    /// Bubbles in the phantom (the same at any time).
+    pub fn bubble_count(&self) -> usize {
+        self.channels.iter().map(|c| c.bubbles.len()).sum()
     }
 
     pub fn len(&self) -> usize {
@@ -81,12 +245,15 @@ mod tests {
     use super::*;
     use wire::config::Probe;
 
+    fn probe() -> ProbeGeometry {
+        crate::probe::layout(&Probe::default(), 256).unwrap().geometry
+    }
+
     #[test]
     fn ball_scatterers_lie_in_the_ball_and_the_draw_is_seeded() {
-        let probe = crate::probe::matrix(&Probe::default());
         let cfg = PhantomConfig::default();
-        let a = Phantom::generate(&cfg, &probe, &Motion::default(), 45.0, 7);
-        let b = Phantom::generate(&cfg, &probe, &Motion::default(), 45.0, 7);
+        let a = Phantom::generate(&cfg, &probe(), &Motion::default(), 45.0, 7);
+        let b = Phantom::generate(&cfg, &probe(), &Motion::default(), 45.0, 7);
         assert_eq!(a.positions_mm, b.positions_mm);
         assert_eq!(a.n_landmark, 120);
         for p in &a.positions_mm[..a.n_landmark] {
@@ -97,7 +264,55 @@ mod tests {
         let xs = a.positions_mm[a.n_landmark..].iter().map(|p| p[0].abs()).fold(0.0f32, f32::max);
         let ys = a.positions_mm[a.n_landmark..].iter().map(|p| p[1].abs()).fold(0.0f32, f32::max);
         assert!(xs > 25.0 && ys < 10.0, "{xs} {ys}");
-        let c = Phantom::generate(&cfg, &probe, &Motion::default(), 45.0, 8);
+        let c = Phantom::generate(&cfg, &probe(), &Motion::default(), 45.0, 8);
         assert_ne!(a.positions_mm, c.positions_mm);
+    }
+
+    #[test]
+    fn bubbles_flow_inside_their_channels_with_a_poiseuille_profile() {
+        let cfg = PhantomConfig::default();
+        let p = Phantom::generate(&cfg, &probe(), &Motion::default(), 45.0, 3);
+        // 5e4 per mL in 2 x 30 mm of 180 um channel: about 38 each.
+        assert!((70..=80).contains(&p.bubble_count()), "{}", p.bubble_count());
+        let (mut now, mut later) = (Vec::new(), Vec::new());
+        p.bubbles_at(10.0, &mut now);
+        p.bubbles_at(10.0 + 1.0 / 85.0, &mut later);
+        let mean_mm_s = 1.5 / 60.0 / (std::f64::consts::PI * 0.09f64.powi(2));
+        let mut fastest: f64 = 0.0;
+        for (a, b) in now.iter().zip(&later) {
+            let ch = &p.channels[(a.id >> 48) as usize];
+            // Within the channel's radius of its axis.
+            let rel = [0, 1, 2].map(|i| a.position_mm[i] - ch.start_mm[i]);
+            let along: f64 = (0..3).map(|i| rel[i] * ch.axis[i]).sum();
+            let off = (0..3).map(|i| (rel[i] - along * ch.axis[i]).powi(2)).sum::<f64>().sqrt();
+            assert!(off <= 0.09 + 1e-9 && (0.0..=30.0).contains(&along), "{off} {along}");
+            let speed = (0..3).map(|i| a.velocity_mm_s[i].powi(2)).sum::<f64>().sqrt();
+            assert!(speed <= 2.0 * mean_mm_s + 1e-9);
+            fastest = fastest.max(speed);
+            // Same bubble a frame later: moved by its velocity (or re-entered under a new id).
+            if a.id == b.id {
+                let step: f64 = (0..3).map(|i| (b.position_mm[i] - a.position_mm[i] - a.velocity_mm_s[i] / 85.0).powi(2)).sum::<f64>().sqrt();
+                assert!(step < 1e-9);
+            }
+        }
+        assert!(fastest > mean_mm_s, "the centre of the channel runs at up to twice the mean");
+        let none = Phantom::generate(&PhantomConfig { preset: "landmark".into(), ..cfg }, &probe(), &Motion::default(), 45.0, 3);
+        assert_eq!(none.bubble_count(), 0);
+    }
+
+    #[test]
+    fn a_phantom_file_is_read_and_an_impossible_one_names_its_field() {
+        let dir = std::env::temp_dir().join(format!("tandem-phantom-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let good = dir.join("p.toml");
+        std::fs::write(&good, "landmark_position_mm = [1.0, 0.0, 20.0]\nbubbles_per_ml = 1e5\n").unwrap();
+        let cfg = resolve(&PhantomConfig { file: good.display().to_string(), ..PhantomConfig::default() }).unwrap();
+        assert_eq!(cfg.landmark_position_mm, [1.0, 0.0, 20.0]);
+        assert_eq!(cfg.channels.len(), 2, "unset keys keep their defaults");
+        let bad = dir.join("bad.json");
+        std::fs::write(&bad, r#"{"points": [[0, 0, -1, 1]], "channels": [{"centre_mm": [0, 0, 1], "direction": [0, 0, 1], "length_mm": 10, "diameter_mm": 0.2, "flow_ul_min": 1}]}"#).unwrap();
+        let e = resolve(&PhantomConfig { file: bad.display().to_string(), ..PhantomConfig::default() }).unwrap_err().to_string();
+        assert!(e.contains("bad.json") && e.contains("channels[0]") && e.contains("points[0]"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
     }
 }

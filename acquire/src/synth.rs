@@ -8,15 +8,24 @@
 //! 1/r spreading and attenuation. Pulses are read from a table at 1/256 of a
 //! sample so that no trigonometry runs per echo. Thermal noise is white and
 //! Gaussian, added before quantisation to i16.
+//!
+//! Each event is synthesised at its own firing time: the phantom (and every
+//! bubble in its flow) moves between the pulses, which is what spoils the
+//! cancellation of tissue by amplitude modulation at speed. A half-aperture
+//! transmit reaches each point at half the pressure: a linear scatterer
+//! echoes half as much, a bubble's quadratic part a quarter, so
+//! full - (A + B) keeps half of the bubble's quadratic echo and nothing of
+//! the tissue at rest. The transmits of one receive sub-aperture share
+//! their geometry and are summed in one pass over its elements.
 
-use crate::phantom::Phantom;
+use crate::phantom::{Bubble, Phantom};
 use rand::rngs::SmallRng;
 use rayon::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 use wire::ProbeMm;
 use wire::config::{Phantom as PhantomConfig, Scanner as ScannerConfig};
-use wire::sequence::SequenceDescriptor;
+use wire::sequence::{SequenceDescriptor, TransmitRole};
 
 /// Pulse taps either side of the delay; 16 in all.
 const TAPS: usize = 16;
@@ -24,22 +33,32 @@ const TAPS_BEFORE: i64 = 7;
 /// Fractional-delay resolution of the pulse table.
 const PHASES: usize = 256;
 const NOISE_LEN: usize = 1 << 20;
+/// Transmits of one sub-aperture synthesised together (half A, full, half B).
+const MAX_SLOTS: usize = 3;
 
-/// The scatterers of one frame as every element sees them, before each
-/// element's own path: structure of arrays, for vector loads.
+/// The scatterers of one sub-aperture's transmits as every element sees
+/// them, before each element's own path: structure of arrays, for vector
+/// loads.
 #[derive(Default)]
 struct Echoes {
     x: Vec<f32>,
     y: Vec<f32>,
+    z: Vec<f32>,
     z2: Vec<f32>,
-    /// Reflectivity x transmit field x attenuation x depth (for z / r).
-    weight: Vec<f32>,
+    /// Reflectivity x transmit field x attenuation x depth (for z / r),
+    /// under the full aperture's transmit and under one half's.
+    weight_full: Vec<f32>,
+    weight_half: Vec<f32>,
     tx_samples: Vec<f32>,
+    /// Velocity in the probe frame, mm/s: moves the echo between transmits.
+    vx: Vec<f32>,
+    vy: Vec<f32>,
+    vz: Vec<f32>,
 }
 
 impl Echoes {
     fn clear(&mut self) {
-        for v in [&mut self.x, &mut self.y, &mut self.z2, &mut self.weight, &mut self.tx_samples] {
+        for v in [&mut self.x, &mut self.y, &mut self.z, &mut self.z2, &mut self.weight_full, &mut self.weight_half, &mut self.tx_samples, &mut self.vx, &mut self.vy, &mut self.vz] {
             v.clear();
         }
     }
@@ -49,21 +68,56 @@ impl Echoes {
     }
 }
 
+/// Where the phantom is in the probe frame during one volume.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameMotion {
+    /// Phantom frame to probe frame when the volume's first transmit fires.
+    pub offset: ProbeMm,
+    /// Rate of change of the offset (stage minus probe velocity), mm/s.
+    pub velocity_mm_s: [f64; 3],
+    /// The first transmit's time after the acquisition start, s (the
+    /// bubbles' clock).
+    pub t_s: f64,
+}
+
+impl FrameMotion {
+    pub fn at_rest(offset: ProbeMm) -> FrameMotion {
+        FrameMotion { offset, velocity_mm_s: [0.0; 3], t_s: 0.0 }
+    }
+}
+
+/// The transmits of one receive sub-aperture, synthesised in one pass over
+/// its elements: they differ only by transmit amplitude and by the motion
+/// between pulses.
+struct Group {
+    /// Receive elements, channel order.
+    elements_mm: Vec<[f32; 3]>,
+    /// Time of the group's full transmit after the volume's first, s.
+    t_ref_s: f64,
+    /// Per slot: time after the full transmit (s) and whether it is a half.
+    slots: Vec<(f32, bool)>,
+}
+
 /// The planned synthesiser: tables built once, buffers reused every frame.
 pub struct Synthesiser {
-    elements_mm: Vec<[f32; 3]>,
+    groups: Vec<Group>,
+    n_channels: usize,
+    n_slots: usize,
+    /// Per group and slot: the event it is (its rows in the frame).
+    slot_event: Vec<Vec<usize>>,
     n_samples: usize,
     samples_per_mm: f64,
     t0_samples: f64,
-    depth_limit_mm: f64,
+    depth_range_mm: (f64, f64),
     pulse: Vec<f32>,
     /// Aperture half-extents and the edge width of the transmit field.
     half_aperture_mm: [f64; 2],
     wavelength_mm: f64,
     /// Amplitude attenuation per mm of path, nepers.
     attenuation_np_mm: f64,
-    accumulator: Vec<f32>,
-    echoes: Echoes,
+    /// Per group (sub-aperture): its echoes this frame.
+    echoes: Vec<Echoes>,
+    bubbles: Vec<Bubble>,
     noise: Vec<i16>,
     noise_offsets: Vec<usize>,
     peak_fraction: f64,
@@ -86,12 +140,47 @@ impl Synthesiser {
                 pulse[ph * TAPS + k] = ((-0.5 * (t / sigma_s).powi(2)).exp() * (2.0 * std::f64::consts::PI * fc * t).cos()) as f32;
             }
         }
+        // Group the events by sub-aperture; each group's slots in firing order.
+        let nc = seq.n_channels as usize;
+        let mut group_of = Vec::new();
+        let mut groups: Vec<(u32, Vec<usize>)> = Vec::new();
+        for (e, ev) in seq.events.iter().enumerate() {
+            let g = match groups.iter().position(|(k, _)| *k == ev.sub_aperture) {
+                Some(g) => g,
+                None => {
+                    groups.push((ev.sub_aperture, Vec::new()));
+                    groups.len() - 1
+                }
+            };
+            group_of.push((g, groups[g].1.len()));
+            groups[g].1.push(e);
+        }
+        let n_slots = groups.iter().map(|(_, ev)| ev.len()).max().unwrap_or(1);
+        assert!(n_slots <= MAX_SLOTS, "a sub-aperture fires at most {MAX_SLOTS} transmits per volume");
+        let groups: Vec<Group> = groups
+            .iter()
+            .map(|(_, evs)| {
+                let reference = evs.iter().copied().find(|&e| seq.events[e].role == TransmitRole::Full).unwrap_or(evs[0]);
+                let t_ref = seq.events[reference].tx_time_s;
+                Group {
+                    elements_mm: seq.events[reference].rx_channel_elements.iter().map(|&e| seq.probe.element_positions_mm[e as usize]).collect(),
+                    t_ref_s: t_ref,
+                    slots: evs.iter().map(|&e| ((seq.events[e].tx_time_s - t_ref) as f32, seq.events[e].role != TransmitRole::Full)).collect(),
+                }
+            })
+            .collect();
+        let mut slot_event = vec![Vec::new(); groups.len()];
+        for (e, &(g, _)) in group_of.iter().enumerate() {
+            slot_event[g].push(e);
+        }
         let aperture = crate::probe::aperture_mm(&seq.probe);
-        let n = seq.n_channels as usize * seq.n_samples as usize * seq.events.len();
+        let ns = seq.n_samples as usize;
         let c_mm_s = seq.speed_of_sound_m_s * 1e3;
         let samples_per_mm = fs / c_mm_s;
-        // Deepest scatterer whose pulse still fits in the record.
-        let depth_limit_mm = 0.5 * (seq.n_samples as f64 - TAPS as f64) / samples_per_mm;
+        let t0_samples = seq.t0_s * fs;
+        // Scatterers whose echo can land in the record: from half the
+        // record's start path to its end path.
+        let depth_range_mm = ((t0_samples - TAPS as f64) / samples_per_mm * 0.5 - aperture[0].max(aperture[1]), 0.5 * (t0_samples + ns as f64 - TAPS as f64) / samples_per_mm);
         // White Gaussian noise, drawn once; each frame reads it from random places.
         let rms = scanner.peak_fraction_of_full_scale * i16::MAX as f64 * 10f64.powf(scanner.channel_noise_db / 20.0);
         let mut rng = SmallRng::seed_from_u64(seed ^ 0x5eed_0f_4015e);
@@ -102,17 +191,20 @@ impl Synthesiser {
             })
             .collect();
         Synthesiser {
-            elements_mm: seq.probe.element_positions_mm.clone(),
-            n_samples: seq.n_samples as usize,
+            groups,
+            n_channels: nc,
+            n_slots,
+            slot_event,
+            n_samples: ns,
             samples_per_mm,
-            t0_samples: seq.t0_s * fs,
-            depth_limit_mm,
+            t0_samples,
+            depth_range_mm,
             pulse,
             half_aperture_mm: [0.5 * aperture[0], 0.5 * aperture[1]],
             wavelength_mm: seq.wavelength_mm(),
             attenuation_np_mm: phantom.attenuation_db_mhz_cm * fc * 1e-6 / 10.0 / 20.0 * std::f64::consts::LN_10,
-            accumulator: vec![0.0; n],
-            echoes: Echoes::default(),
+            echoes: Vec::new(),
+            bubbles: Vec::new(),
             noise,
             noise_offsets: Vec::new(),
             peak_fraction: scanner.peak_fraction_of_full_scale,
@@ -132,75 +224,136 @@ impl Synthesiser {
         edge(x, hx, 2.0 * hx) * edge(y, hy, 2.0 * hy)
     }
 
-    /// The echoes of every scatterer the plane wave reaches, summed per
-    /// channel into the accumulator.
-    fn echo_sum(&mut self, phantom: &Phantom, offset: ProbeMm) {
-        self.accumulator.fill(0.0);
-        let ns = self.n_samples;
-        let [ox, oy, oz] = offset.0;
-        // The scatterers the plane wave reaches, with what does not depend on
-        // the element computed once.
-        self.echoes.clear();
-        for (p, &refl) in phantom.positions_mm.iter().zip(&phantom.reflectivity) {
-            let (x, y, z) = (p[0] as f64 + ox, p[1] as f64 + oy, p[2] as f64 + oz);
-            if z < 0.5 || z > self.depth_limit_mm {
-                continue;
-            }
-            let tx = self.transmit_field(x, y, z);
-            if tx < 1e-2 {
-                continue;
-            }
-            // Attenuation over the path down and back (2 z to within the
-            // aperture's size: a fraction of a dB).
-            let a = refl as f64 * tx * (-2.0 * z * self.attenuation_np_mm).exp();
-            let e = &mut self.echoes;
-            e.x.push(x as f32);
-            e.y.push(y as f32);
-            e.z2.push((z * z) as f32);
-            e.weight.push((a * z) as f32);
-            e.tx_samples.push((z * self.samples_per_mm - self.t0_samples) as f32);
+    /// Adds one scatterer to the echo list if the plane wave reaches it and
+    /// its echo lands in the record. `linear` and `quadratic` are its
+    /// responses at full transmit pressure; a half transmit is half the
+    /// pressure (the interleaved halves each make the same plane wave at
+    /// half amplitude).
+    fn push_echo(&mut self, g: usize, p: [f64; 3], v: [f64; 3], linear: f64, quadratic: f64) {
+        let (x, y, z) = (p[0], p[1], p[2]);
+        if z < 0.5 || z < self.depth_range_mm.0 || z > self.depth_range_mm.1 {
+            return;
         }
-        // Rows are independent: split the elements between the workers.
-        let rows_per_task = self.elements_mm.len().div_ceil(rayon::current_num_threads() * 4).max(1);
-        let (echoes, pulse, spm) = (&self.echoes, &self.pulse, self.samples_per_mm as f32);
-        self.elements_mm
-            .par_chunks(rows_per_task)
-            .zip(self.accumulator.par_chunks_mut(rows_per_task * ns))
-            .for_each(|(elements, acc)| add_echoes(elements, echoes, pulse, spm, ns, acc));
+        let tx = self.transmit_field(x, y, z);
+        if tx < 1e-2 {
+            return;
+        }
+        // Attenuation over the path down and back (2 z to within the
+        // aperture's size: a fraction of a dB).
+        let a = tx * (-2.0 * z * self.attenuation_np_mm).exp() * z;
+        let e = &mut self.echoes[g];
+        e.x.push(x as f32);
+        e.y.push(y as f32);
+        e.z.push(z as f32);
+        e.z2.push((z * z) as f32);
+        e.weight_full.push((a * (linear + quadratic)) as f32);
+        e.weight_half.push((a * (0.5 * linear + 0.25 * quadratic)) as f32);
+        e.tx_samples.push((z * self.samples_per_mm - self.t0_samples) as f32);
+        e.vx.push(v[0] as f32);
+        e.vy.push(v[1] as f32);
+        e.vz.push(v[2] as f32);
     }
 
-    /// Sets the receive gain from the echoes at `offset` (the start: the
-    /// strongest echo goes to the configured share of full scale) and touches
-    /// every buffer, so that the first real frame costs what any frame costs.
-    /// Without it, the first frame synthesised sets the gain.
-    pub fn calibrate(&mut self, phantom: &Phantom, offset: ProbeMm) {
-        self.echo_sum(phantom, offset);
-        self.gain = Some(peak_gain(&self.accumulator, self.peak_fraction));
+    /// The echoes of one sub-aperture's transmits, phantom at `motion`.
+    fn gather_echoes(&mut self, phantom: &Phantom, motion: FrameMotion, g: usize) {
+        let v = motion.velocity_mm_s;
+        let t_ref = self.groups[g].t_ref_s;
+        let o = [0, 1, 2].map(|i| motion.offset.0[i] + v[i] * t_ref);
+        self.echoes[g].clear();
+        for i in 0..phantom.positions_mm.len() {
+            let p = phantom.positions_mm[i];
+            self.push_echo(g, [p[0] as f64 + o[0], p[1] as f64 + o[1], p[2] as f64 + o[2]], v, phantom.reflectivity[i] as f64, 0.0);
+        }
+        for b in 0..self.bubbles.len() {
+            let Bubble { position_mm: p, velocity_mm_s: u, .. } = self.bubbles[b];
+            let at = [0, 1, 2].map(|i| p[i] + u[i] * t_ref + o[i]);
+            self.push_echo(g, at, [0, 1, 2].map(|i| v[i] + u[i]), phantom.bubble_amplitude, phantom.bubble_amplitude * phantom.bubble_nonlinearity);
+        }
     }
 
-    /// Synthesises one frame into `rf` with the phantom shifted by `offset`
-    /// (phantom frame to probe frame).
-    pub fn synthesise(&mut self, phantom: &Phantom, offset: ProbeMm, frame: u64, rf: &mut [i16]) {
-        self.echo_sum(phantom, offset);
-        let ns = self.n_samples;
-        let gain = *self.gain.get_or_insert_with(|| peak_gain(&self.accumulator, self.peak_fraction));
+    /// Every transmit's echoes, channel by channel: summed into a few
+    /// channel rows that stay in cache, then (with `rf`) quantised straight
+    /// into the frame; without `rf`, only the peak is measured. Returns the
+    /// largest accumulated magnitude.
+    fn synthesise_into(&mut self, phantom: &Phantom, motion: FrameMotion, frame: u64, mut rf: Option<&mut [i16]>) -> f32 {
+        phantom.bubbles_at(motion.t_s, &mut self.bubbles);
+        let (ns, nc, n_slots) = (self.n_samples, self.n_channels, self.n_slots);
         // Each channel reads the noise table from a random place each frame,
         // so noise is independent between channels and frames.
         let mut rng = SmallRng::seed_from_u64(self.seed.wrapping_mul(0x2545_f491_4f6c_dd1d) ^ frame);
         let mask = NOISE_LEN - 1;
+        let n_rows = self.slot_event.iter().map(Vec::len).sum::<usize>() * nc;
         self.noise_offsets.clear();
-        self.noise_offsets.extend((0..rf.len() / ns).map(|_| rng.random::<u32>() as usize & mask));
-        let rows_per_task = (rf.len() / ns).div_ceil(rayon::current_num_threads() * 4).max(1);
-        let (noise, offsets, acc) = (&self.noise, &self.noise_offsets, &self.accumulator);
-        rf.par_chunks_mut(rows_per_task * ns)
-            .zip(acc.par_chunks(rows_per_task * ns))
-            .zip(offsets.par_chunks(rows_per_task))
-            .for_each(|((rf, acc), offsets)| quantise(acc, noise, offsets, gain, ns, rf));
+        self.noise_offsets.extend((0..n_rows).map(|_| rng.random::<u32>() as usize & mask));
+        let gain = self.gain.unwrap_or(0.0);
+        let out = rf.as_mut().map(|rf| FrameRows(rf.as_mut_ptr(), rf.len()));
+        self.echoes.resize_with(self.groups.len(), Echoes::default);
+        for g in 0..self.groups.len() {
+            self.gather_echoes(phantom, motion, g);
+        }
+        // Every channel of every sub-aperture is independent: one parallel
+        // pass over all of them in small tasks, so that a worker the other
+        // stages hold up is made up for by the rest (no barrier per
+        // sub-aperture).
+        let per_task = nc.div_ceil(rayon::current_num_threads() * 8).max(1);
+        let tasks_per_group = nc.div_ceil(per_task);
+        let (groups, slot_event, echoes, pulse, spm, noise, offsets) = (&self.groups, &self.slot_event, &self.echoes, &self.pulse, self.samples_per_mm as f32, &self.noise, &self.noise_offsets);
+        (0..groups.len() * tasks_per_group)
+            .into_par_iter()
+            .map_init(
+                || vec![0f32; n_slots * ns],
+                |rows, task| {
+                    let (g, t) = (task / tasks_per_group, task % tasks_per_group);
+                    let (group, events, echoes) = (&groups[g], &slot_event[g], &echoes[g]);
+                    let mut peak = 0f32;
+                    for c in t * per_task..((t + 1) * per_task).min(nc) {
+                        rows.fill(0.0);
+                        if let Some(el) = group.elements_mm.get(c) {
+                            add_echoes(std::slice::from_ref(el), echoes, pulse, spm, &group.slots, ns, rows);
+                        }
+                        match &out {
+                            Some(out) => {
+                                for (slot, &e) in events.iter().enumerate() {
+                                    let r = e * nc + c;
+                                    // SAFETY: row r (event e, channel c) is written by this task alone.
+                                    let dest = unsafe { out.row(r, ns) };
+                                    quantise(&rows[slot * ns..(slot + 1) * ns], &[0], noise, &offsets[r..r + 1], gain, ns, dest);
+                                }
+                            }
+                            None => peak = rows.iter().fold(peak, |m, v| m.max(v.abs())),
+                        }
+                    }
+                    peak
+                },
+            )
+            .reduce(|| 0f32, f32::max)
     }
 
-    /// Scatterers the last frame synthesised.
+    /// Sets the receive gain from the echoes of `motion` (the start: the
+    /// strongest echo goes to the configured share of full scale) and
+    /// touches every buffer, so that the first real frame costs what any
+    /// frame costs. Without it, the first frame synthesised sets the gain.
+    pub fn calibrate(&mut self, phantom: &Phantom, motion: FrameMotion) {
+        let peak = self.synthesise_into(phantom, motion, 0, None).max(1e-30);
+        self.gain = Some((self.peak_fraction * i16::MAX as f64 / peak as f64) as f32);
+    }
+
+    /// Synthesises one frame (`[event][channel][sample]`) into `rf`.
+    pub fn synthesise(&mut self, phantom: &Phantom, motion: FrameMotion, frame: u64, rf: &mut [i16]) {
+        if self.gain.is_none() {
+            self.calibrate(phantom, motion);
+        }
+        self.synthesise_into(phantom, motion, frame, Some(rf));
+    }
+
+    /// Scatterers the last sub-aperture of the last frame synthesised.
     pub fn echoes_last_frame(&self) -> usize {
-        self.echoes.len()
+        self.echoes.last().map_or(0, Echoes::len)
+    }
+
+    /// The bubbles of the last frame, phantom frame, at its first transmit.
+    pub fn bubbles_last_frame(&self) -> &[Bubble] {
+        &self.bubbles
     }
 
     /// Samples per mm of path (fs / c).
@@ -209,46 +362,73 @@ impl Synthesiser {
     }
 }
 
-/// The gain that puts the strongest echo at `peak_fraction` of i16 full scale.
-fn peak_gain(acc: &[f32], peak_fraction: f64) -> f32 {
-    let peak = acc.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-30);
-    (peak_fraction * i16::MAX as f64 / peak as f64) as f32
+/// The frame's rows, written by several workers at once, each row by one.
+#[derive(Clone, Copy)]
+struct FrameRows(*mut i16, usize);
+
+// SAFETY: workers write disjoint rows (see `row`).
+unsafe impl Send for FrameRows {}
+unsafe impl Sync for FrameRows {}
+
+impl FrameRows {
+    /// Row `r` of `ns` samples.
+    ///
+    /// # Safety
+    /// No other live reference may touch the same row.
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn row(&self, r: usize, ns: usize) -> &mut [i16] {
+        assert!((r + 1) * ns <= self.1, "row {r} is outside the frame");
+        // SAFETY: in bounds (checked above); exclusive per the caller.
+        unsafe { std::slice::from_raw_parts_mut(self.0.add(r * ns), ns) }
+    }
 }
 
-/// Adds every echo to every channel row. Element outer, scatterer inner:
-/// one channel row stays in L1 while every echo is added to it. Echoes go in
-/// blocks: first the block's delays and weights, eight lanes at a time, then
-/// its 16-tap multiply-adds into the row.
-fn add_echoes(elements: &[[f32; 3]], echoes: &Echoes, pulse: &[f32], spm: f32, ns: usize, acc: &mut [f32]) {
+/// Adds every echo to every channel's slot rows (`[channel][slot][sample]`).
+/// Element outer, scatterer inner: one channel's rows stay in cache while
+/// every echo is added to them. Echoes go in blocks: first the block's
+/// delays and weights, eight lanes at a time, then its 16-tap multiply-adds.
+/// A slot `dt` seconds after the full transmit sees each echo moved by its
+/// velocity: the delay changes by `dt` times its rate (transmit path plus
+/// receive path), to first order, which at these speeds errs by under a
+/// nanometre.
+fn add_echoes(elements: &[[f32; 3]], echoes: &Echoes, pulse: &[f32], spm: f32, slots: &[(f32, bool)], ns: usize, acc: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
         // SAFETY: the CPU has the features the function is compiled for.
-        return unsafe { avx2::add_echoes(elements, echoes, pulse, spm, ns, acc) };
+        return unsafe { avx2::add_echoes(elements, echoes, pulse, spm, slots, ns, acc) };
     }
-    add_echoes_portable(elements, echoes, pulse, spm, ns, acc)
+    add_echoes_portable(elements, echoes, pulse, spm, slots, ns, acc)
 }
 
-/// Where one echo lands on one element: first sample, pulse phase, weight.
-/// Echoes whose pulse would not fit the record get no weight.
+/// Where echo `i` lands on element `el` in a slot `dt` after the full
+/// transmit: first sample, pulse phase, weight. Echoes whose pulse would not
+/// fit the record get no weight.
 #[inline(always)]
-fn landing(x: f32, y: f32, z2: f32, weight: f32, tx: f32, el: &[f32; 3], spm: f32, last_start: f32) -> (usize, usize, f32) {
-    let (dx, dy) = (x - el[0], y - el[1]);
-    let r2 = dx * dx + dy * dy + z2;
-    let first = tx + r2.sqrt() * spm - TAPS_BEFORE as f32;
+fn landing(e: &Echoes, i: usize, el: &[f32; 3], spm: f32, dt: f32, half: bool, last_start: f32) -> (usize, usize, f32) {
+    let (dx, dy) = (e.x[i] - el[0], e.y[i] - el[1]);
+    let r2 = dx * dx + dy * dy + e.z2[i];
+    let r = r2.sqrt();
+    let rate = (e.vz[i] + (dx * e.vx[i] + dy * e.vy[i] + e.z[i] * e.vz[i]) / r) * spm;
+    let first = e.tx_samples[i] + r * spm - TAPS_BEFORE as f32 + dt * rate;
+    let weight = if half { e.weight_half[i] } else { e.weight_full[i] };
     let w = if (0.0..=last_start).contains(&first) { weight / r2 } else { 0.0 };
     let first = first.clamp(0.0, last_start);
     let n0 = first as usize;
     (n0, (((first - n0 as f32) * PHASES as f32) as usize).min(PHASES - 1), w)
 }
 
-fn add_echoes_portable(elements: &[[f32; 3]], e: &Echoes, pulse: &[f32], spm: f32, ns: usize, acc: &mut [f32]) {
+fn add_echoes_portable(elements: &[[f32; 3]], e: &Echoes, pulse: &[f32], spm: f32, slots: &[(f32, bool)], ns: usize, acc: &mut [f32]) {
     let last_start = (ns - TAPS) as f32;
-    for (el, row) in elements.iter().zip(acc.chunks_exact_mut(ns)) {
-        for i in 0..e.len() {
-            let (n0, ph, w) = landing(e.x[i], e.y[i], e.z2[i], e.weight[i], e.tx_samples[i], el, spm, last_start);
-            let taps = &pulse[ph * TAPS..ph * TAPS + TAPS];
-            for (d, t) in row[n0..n0 + TAPS].iter_mut().zip(taps) {
-                *d += w * t;
+    let n_slots = acc.len() / ns / elements.len().max(1);
+    for (el, rows) in elements.iter().zip(acc.chunks_exact_mut(n_slots * ns)) {
+        for (s, &(dt, half)) in slots.iter().enumerate() {
+            let row = &mut rows[s * ns..(s + 1) * ns];
+            for i in 0..e.len() {
+                let (n0, ph, w) = landing(e, i, el, spm, dt, half, last_start);
+                let taps = &pulse[ph * TAPS..ph * TAPS + TAPS];
+                for (d, t) in row[n0..n0 + TAPS].iter_mut().zip(taps) {
+                    *d += w * t;
+                }
             }
         }
     }
@@ -256,19 +436,20 @@ fn add_echoes_portable(elements: &[[f32; 3]], e: &Echoes, pulse: &[f32], spm: f3
 
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
-    use super::{Echoes, PHASES, TAPS, TAPS_BEFORE, landing};
+    use super::{Echoes, MAX_SLOTS, PHASES, TAPS, TAPS_BEFORE, landing};
     use std::arch::x86_64::*;
 
     const BLOCK: usize = 64;
 
     #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn add_echoes(elements: &[[f32; 3]], e: &Echoes, pulse: &[f32], spm: f32, ns: usize, acc: &mut [f32]) {
-        let mut start = [0i32; BLOCK];
-        let mut phase = [0i32; BLOCK];
-        let mut weight = [0f32; BLOCK];
+    pub(super) unsafe fn add_echoes(elements: &[[f32; 3]], e: &Echoes, pulse: &[f32], spm: f32, slots: &[(f32, bool)], ns: usize, acc: &mut [f32]) {
+        let mut start = [[0i32; BLOCK]; MAX_SLOTS];
+        let mut phase = [[0i32; BLOCK]; MAX_SLOTS];
+        let mut weight = [[0f32; BLOCK]; MAX_SLOTS];
         let last_start = (ns - TAPS) as f32;
         let n = e.len();
-        for (el, row) in elements.iter().zip(acc.chunks_exact_mut(ns)) {
+        let n_slots = acc.len() / ns / elements.len().max(1);
+        for (el, rows) in elements.iter().zip(acc.chunks_exact_mut(n_slots * ns)) {
             let mut b0 = 0;
             while b0 < n {
                 let len = BLOCK.min(n - b0);
@@ -276,53 +457,60 @@ mod avx2 {
                 // SAFETY: every load reads [b0 + i, b0 + i + 8) < n of arrays
                 // of length n; stores go to the block arrays at i + 8 <= BLOCK.
                 unsafe {
+                    let load = |v: &Vec<f32>, k: usize| _mm256_loadu_ps(v.as_ptr().add(k));
                     while i + 8 <= len {
                         let k = b0 + i;
-                        let dx = _mm256_sub_ps(_mm256_loadu_ps(e.x.as_ptr().add(k)), _mm256_set1_ps(el[0]));
-                        let dy = _mm256_sub_ps(_mm256_loadu_ps(e.y.as_ptr().add(k)), _mm256_set1_ps(el[1]));
-                        let r2 = _mm256_fmadd_ps(dx, dx, _mm256_fmadd_ps(dy, dy, _mm256_loadu_ps(e.z2.as_ptr().add(k))));
+                        let dx = _mm256_sub_ps(load(&e.x, k), _mm256_set1_ps(el[0]));
+                        let dy = _mm256_sub_ps(load(&e.y, k), _mm256_set1_ps(el[1]));
+                        let r2 = _mm256_fmadd_ps(dx, dx, _mm256_fmadd_ps(dy, dy, load(&e.z2, k)));
                         // 1/r by rsqrt and one Newton step (22 bits: 1/4000
                         // of a sample at 45 mm).
                         let rs0 = _mm256_rsqrt_ps(r2);
                         let t = _mm256_mul_ps(_mm256_mul_ps(r2, rs0), rs0);
                         let rs = _mm256_mul_ps(rs0, _mm256_fnmadd_ps(_mm256_set1_ps(0.5), t, _mm256_set1_ps(1.5)));
-                        let first = _mm256_fmadd_ps(
-                            _mm256_mul_ps(r2, rs),
-                            _mm256_set1_ps(spm),
-                            _mm256_sub_ps(_mm256_loadu_ps(e.tx_samples.as_ptr().add(k)), _mm256_set1_ps(TAPS_BEFORE as f32)),
-                        );
-                        let inside = _mm256_and_ps(
-                            _mm256_cmp_ps::<_CMP_GE_OQ>(first, _mm256_setzero_ps()),
-                            _mm256_cmp_ps::<_CMP_LE_OQ>(first, _mm256_set1_ps(last_start)),
-                        );
-                        let f = _mm256_min_ps(_mm256_max_ps(first, _mm256_setzero_ps()), _mm256_set1_ps(last_start));
-                        let n0 = _mm256_cvttps_epi32(f);
-                        let frac = _mm256_sub_ps(f, _mm256_cvtepi32_ps(n0));
-                        let ph = _mm256_min_epi32(
-                            _mm256_cvttps_epi32(_mm256_mul_ps(frac, _mm256_set1_ps(PHASES as f32))),
-                            _mm256_set1_epi32(PHASES as i32 - 1),
-                        );
-                        let w = _mm256_mul_ps(_mm256_mul_ps(_mm256_loadu_ps(e.weight.as_ptr().add(k)), rs), rs);
-                        _mm256_storeu_si256(start.as_mut_ptr().add(i) as *mut __m256i, n0);
-                        _mm256_storeu_si256(phase.as_mut_ptr().add(i) as *mut __m256i, ph);
-                        _mm256_storeu_ps(weight.as_mut_ptr().add(i), _mm256_and_ps(w, inside));
+                        let spm_v = _mm256_set1_ps(spm);
+                        let first = _mm256_fmadd_ps(_mm256_mul_ps(r2, rs), spm_v, _mm256_sub_ps(load(&e.tx_samples, k), _mm256_set1_ps(TAPS_BEFORE as f32)));
+                        // Rate of the delay: transmit path (vz) plus receive path (r . v / r).
+                        let vz = load(&e.vz, k);
+                        let dot = _mm256_fmadd_ps(dx, load(&e.vx, k), _mm256_fmadd_ps(dy, load(&e.vy, k), _mm256_mul_ps(load(&e.z, k), vz)));
+                        let rate = _mm256_mul_ps(_mm256_fmadd_ps(dot, rs, vz), spm_v);
+                        let spread = _mm256_mul_ps(rs, rs);
+                        for (s, &(dt, half)) in slots.iter().enumerate() {
+                            let first = _mm256_fmadd_ps(rate, _mm256_set1_ps(dt), first);
+                            let inside = _mm256_and_ps(
+                                _mm256_cmp_ps::<_CMP_GE_OQ>(first, _mm256_setzero_ps()),
+                                _mm256_cmp_ps::<_CMP_LE_OQ>(first, _mm256_set1_ps(last_start)),
+                            );
+                            let f = _mm256_min_ps(_mm256_max_ps(first, _mm256_setzero_ps()), _mm256_set1_ps(last_start));
+                            let n0 = _mm256_cvttps_epi32(f);
+                            let frac = _mm256_sub_ps(f, _mm256_cvtepi32_ps(n0));
+                            let ph = _mm256_min_epi32(_mm256_cvttps_epi32(_mm256_mul_ps(frac, _mm256_set1_ps(PHASES as f32))), _mm256_set1_epi32(PHASES as i32 - 1));
+                            let w = _mm256_mul_ps(load(if half { &e.weight_half } else { &e.weight_full }, k), spread);
+                            _mm256_storeu_si256(start[s].as_mut_ptr().add(i) as *mut __m256i, n0);
+                            _mm256_storeu_si256(phase[s].as_mut_ptr().add(i) as *mut __m256i, ph);
+                            _mm256_storeu_ps(weight[s].as_mut_ptr().add(i), _mm256_and_ps(w, inside));
+                        }
                         i += 8;
                     }
                 }
                 for j in i..len {
-                    let k = b0 + j;
-                    let (n0, ph, w) = landing(e.x[k], e.y[k], e.z2[k], e.weight[k], e.tx_samples[k], el, spm, last_start);
-                    (start[j], phase[j], weight[j]) = (n0 as i32, ph as i32, w);
+                    for (s, &(dt, half)) in slots.iter().enumerate() {
+                        let (n0, ph, w) = landing(e, b0 + j, el, spm, dt, half, last_start);
+                        (start[s][j], phase[s][j], weight[s][j]) = (n0 as i32, ph as i32, w);
+                    }
                 }
-                for j in 0..len {
-                    // SAFETY: start is clamped to [0, ns - TAPS] and phase to
-                    // [0, PHASES), so both 16-float windows are in bounds.
-                    unsafe {
-                        let p = row.as_mut_ptr().add(start[j] as usize);
-                        let t = pulse.as_ptr().add(phase[j] as usize * TAPS);
-                        let w = _mm256_set1_ps(weight[j]);
-                        _mm256_storeu_ps(p, _mm256_fmadd_ps(w, _mm256_loadu_ps(t), _mm256_loadu_ps(p)));
-                        _mm256_storeu_ps(p.add(8), _mm256_fmadd_ps(w, _mm256_loadu_ps(t.add(8)), _mm256_loadu_ps(p.add(8))));
+                for s in 0..slots.len() {
+                    let row = &mut rows[s * ns..(s + 1) * ns];
+                    for j in 0..len {
+                        // SAFETY: start is clamped to [0, ns - TAPS] and phase to
+                        // [0, PHASES), so both 16-float windows are in bounds.
+                        unsafe {
+                            let p = row.as_mut_ptr().add(start[s][j] as usize);
+                            let t = pulse.as_ptr().add(phase[s][j] as usize * TAPS);
+                            let w = _mm256_set1_ps(weight[s][j]);
+                            _mm256_storeu_ps(p, _mm256_fmadd_ps(w, _mm256_loadu_ps(t), _mm256_loadu_ps(p)));
+                            _mm256_storeu_ps(p.add(8), _mm256_fmadd_ps(w, _mm256_loadu_ps(t.add(8)), _mm256_loadu_ps(p.add(8))));
+                        }
                     }
                 }
                 b0 += len;
@@ -331,10 +519,11 @@ mod avx2 {
     }
 
     #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn quantise(acc: &[f32], noise: &[i16], offsets: &[usize], gain: f32, ns: usize, rf: &mut [i16]) {
+    pub(super) unsafe fn quantise(acc: &[f32], rows: &[usize], noise: &[i16], offsets: &[usize], gain: f32, ns: usize, rf: &mut [i16]) {
         let mask = noise.len() - 1;
         let g = _mm256_set1_ps(gain);
-        for ((out, acc), &start) in rf.chunks_exact_mut(ns).zip(acc.chunks_exact(ns)).zip(offsets) {
+        for ((out, &row), &start) in rf.chunks_exact_mut(ns).zip(rows).zip(offsets) {
+            let acc = &acc[row * ns..(row + 1) * ns];
             let mut i = 0;
             // Sixteen samples at a time where the noise table does not wrap;
             // cvtps rounds to nearest even and packs saturates to i16.
@@ -361,20 +550,20 @@ mod avx2 {
     }
 }
 
-/// Gain, noise, rounding to i16. Each channel reads the noise table from its
-/// own offset.
-fn quantise(acc: &[f32], noise: &[i16], offsets: &[usize], gain: f32, ns: usize, rf: &mut [i16]) {
+/// Gain, noise, rounding to i16. RF row `k` reads accumulator row `rows[k]`
+/// and the noise table from its own offset.
+fn quantise(acc: &[f32], rows: &[usize], noise: &[i16], offsets: &[usize], gain: f32, ns: usize, rf: &mut [i16]) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU has the features the function is compiled for.
-        return unsafe { avx2::quantise(acc, noise, offsets, gain, ns, rf) };
+        return unsafe { avx2::quantise(acc, rows, noise, offsets, gain, ns, rf) };
     }
-    quantise_portable(acc, noise, offsets, gain, ns, rf)
+    quantise_portable(acc, rows, noise, offsets, gain, ns, rf)
 }
 
-fn quantise_portable(acc: &[f32], noise: &[i16], offsets: &[usize], gain: f32, ns: usize, rf: &mut [i16]) {
-    for ((out, acc), &start) in rf.chunks_exact_mut(ns).zip(acc.chunks_exact(ns)).zip(offsets) {
-        quantise_row(acc, noise, start, gain, out);
+fn quantise_portable(acc: &[f32], rows: &[usize], noise: &[i16], offsets: &[usize], gain: f32, ns: usize, rf: &mut [i16]) {
+    for ((out, &row), &start) in rf.chunks_exact_mut(ns).zip(rows).zip(offsets) {
+        quantise_row(&acc[row * ns..(row + 1) * ns], noise, start, gain, out);
     }
 }
 
@@ -394,53 +583,124 @@ mod tests {
     use wire::config::{Pipeline, Probe, Sequence};
 
     fn one_point(at: [f32; 3]) -> Phantom {
-        Phantom {
-            landmark_centre_mm: ProbeMm([at[0] as f64, at[1] as f64, at[2] as f64]),
-            landmark_radius_mm: 0.0,
-            positions_mm: vec![at],
-            reflectivity: vec![1.0],
-            n_landmark: 1,
-        }
+        Phantom::points(&[at])
+    }
+
+    fn vermon() -> crate::probe::ProbeLayout {
+        crate::probe::layout(&Probe::default(), 256).unwrap()
+    }
+
+    fn sequence(kind: &str) -> SequenceDescriptor {
+        crate::sequence::build(&vermon(), &Sequence { kind: kind.into(), ..Sequence::default() }, 256)
+    }
+
+    fn quiet() -> ScannerConfig {
+        ScannerConfig { channel_noise_db: -120.0, ..ScannerConfig::default() }
     }
 
     #[test]
-    fn a_point_echo_arrives_at_its_time_of_flight_on_every_element() {
+    fn a_point_echo_arrives_at_its_time_of_flight_on_every_channel() {
         let cfg = Pipeline::default();
-        let seq = crate::sequence::plane_wave(&crate::probe::matrix(&Probe::default()), &Sequence::default());
-        let scanner = ScannerConfig { channel_noise_db: -120.0, ..ScannerConfig::default() };
-        let mut s = Synthesiser::plan(&seq, &scanner, &cfg.phantom, 1);
+        let seq = sequence("am");
+        let mut s = Synthesiser::plan(&seq, &quiet(), &cfg.phantom, 1);
         let mut rf = vec![0i16; seq.frame_len()];
         let p = [1.0f32, -0.5, 20.0];
-        s.synthesise(&one_point(p), ProbeMm::ZERO, 0, &mut rf);
-        let ns = seq.n_samples as usize;
-        for e in [0usize, 500, 1023] {
-            let el = seq.probe.element_positions_mm[e];
+        s.synthesise(&one_point(p), FrameMotion::at_rest(ProbeMm::ZERO), 0, &mut rf);
+        let (ns, nc) = (seq.n_samples as usize, seq.n_channels as usize);
+        for (e, c) in [(0usize, 0usize), (4, 100), (10, 255)] {
+            let el = seq.probe.element_positions_mm[seq.events[e].rx_channel_elements[c] as usize];
             let r = (((p[0] - el[0]).powi(2) + (p[1] - el[1]).powi(2) + p[2].powi(2)) as f64).sqrt();
             let expected = (p[2] as f64 + r) * s.samples_per_mm();
-            let row = &rf[e * ns..(e + 1) * ns];
+            let row = &rf[(e * nc + c) * ns..(e * nc + c + 1) * ns];
             let (peak, _) = row.iter().enumerate().max_by_key(|(_, v)| v.unsigned_abs()).unwrap();
-            assert!((peak as f64 - expected).abs() <= 1.0, "element {e}: peak {peak}, expected {expected}");
+            assert!((peak as f64 - expected).abs() <= 1.0, "event {e} channel {c}: peak {peak}, expected {expected}");
         }
         // The receive gain puts the strongest echo at the chosen share of full scale.
         let max = rf.iter().map(|v| v.unsigned_abs()).max().unwrap() as f64;
         assert!((max / 32767.0 - 0.25).abs() < 0.01, "{max}");
+        // A record that starts at 15 mm holds the same echo 15 mm earlier.
+        let window = crate::sequence::build(&vermon(), &Sequence { receive_start_mm: 15.0, ..Sequence::default() }, 256);
+        let mut s = Synthesiser::plan(&window, &quiet(), &cfg.phantom, 1);
+        let mut rf = vec![0i16; window.frame_len()];
+        s.synthesise(&one_point(p), FrameMotion::at_rest(ProbeMm::ZERO), 0, &mut rf);
+        let el = window.probe.element_positions_mm[window.events[4].rx_channel_elements[100] as usize];
+        let r = (((p[0] - el[0]).powi(2) + (p[1] - el[1]).powi(2) + p[2].powi(2)) as f64).sqrt();
+        let expected = (p[2] as f64 + r) * s.samples_per_mm() - window.t0_s * window.sampling_frequency_hz;
+        let ns = window.n_samples as usize;
+        let row = &rf[(4 * 256 + 100) * ns..(4 * 256 + 101) * ns];
+        let (peak, _) = row.iter().enumerate().max_by_key(|(_, v)| v.unsigned_abs()).unwrap();
+        assert!((peak as f64 - expected).abs() <= 1.0, "peak {peak}, expected {expected}");
+    }
+
+    /// Energy of full - (A + B) over the energy of full, on every channel.
+    fn am_residual(seq: &SequenceDescriptor, rf: &[i16]) -> f64 {
+        let (ns, nc) = (seq.n_samples as usize, seq.n_channels as usize);
+        let row = |e: usize, c: usize| &rf[(e * nc + c) * ns..(e * nc + c + 1) * ns];
+        let (mut residual, mut full) = (0.0, 0.0);
+        for k in 0..4 {
+            for c in 0..nc {
+                let (a, f, b) = (row(3 * k, c), row(3 * k + 1, c), row(3 * k + 2, c));
+                for i in 0..ns {
+                    residual += (f[i] as f64 - a[i] as f64 - b[i] as f64).powi(2);
+                    full += (f[i] as f64).powi(2);
+                }
+            }
+        }
+        residual / full
+    }
+
+    #[test]
+    fn amplitude_modulation_cancels_tissue_at_rest_keeps_bubbles_and_motion_spoils_it() {
+        let cfg = Pipeline::default();
+        let seq = sequence("am");
+        let mut s = Synthesiser::plan(&seq, &quiet(), &cfg.phantom, 1);
+        let mut rf = vec![0i16; seq.frame_len()];
+        let tissue = one_point([0.5, 0.3, 22.0]);
+        s.synthesise(&tissue, FrameMotion::at_rest(ProbeMm::ZERO), 0, &mut rf);
+        let at_rest = am_residual(&seq, &rf);
+        // Only the i16 rounding is left: below -40 dB.
+        assert!(at_rest < 1e-4, "tissue at rest leaves {at_rest:e}");
+        // The same point moving axially at 30 mm/s between pulses 234 us
+        // apart: a tenth of a sample each way, clearly visible.
+        let moving = FrameMotion { velocity_mm_s: [0.0, 0.0, 30.0], ..FrameMotion::at_rest(ProbeMm::ZERO) };
+        s.synthesise(&tissue, moving, 0, &mut rf);
+        let fast = am_residual(&seq, &rf);
+        assert!(fast > 100.0 * at_rest && fast > 1e-3, "moving tissue leaves {fast:e}");
+        // A bubble keeps half its quadratic echo: with equal linear and
+        // quadratic parts, (1 + 1 - 2 (0.5 + 0.25))^2 / 2^2 = 1/16.
+        let mut bubble = one_point([0.0, 0.0, 1.0]);
+        bubble.reflectivity = vec![0.0];
+        bubble.channels = Phantom::generate(&PhantomConfig { bubbles_per_ml: 3e4, ..PhantomConfig::default() }, &seq.probe, &Default::default(), 45.0, 5).channels;
+        bubble.bubble_amplitude = 1.0;
+        bubble.bubble_nonlinearity = 1.0;
+        let mut s = Synthesiser::plan(&seq, &quiet(), &cfg.phantom, 1);
+        s.synthesise(&bubble, FrameMotion::at_rest(ProbeMm::ZERO), 0, &mut rf);
+        assert!(!s.bubbles_last_frame().is_empty());
+        let kept = am_residual(&seq, &rf);
+        assert!((kept - 1.0 / 16.0).abs() < 0.01, "bubbles keep {kept}");
     }
 
     #[test]
     fn the_vector_kernel_matches_the_portable_one() {
         let cfg = Pipeline::default();
-        let seq = crate::sequence::plane_wave(&crate::probe::matrix(&Probe::default()), &Sequence::default());
-        let probe = crate::probe::matrix(&Probe::default());
-        let phantom = Phantom::generate(&cfg.phantom, &probe, &cfg.motion, 45.0, 3);
+        let seq = sequence("am");
+        let phantom = Phantom::generate(&cfg.phantom, &seq.probe, &cfg.motion, 45.0, 3);
         let mut s = Synthesiser::plan(&seq, &cfg.scanner, &cfg.phantom, 1);
         let mut rf = vec![0i16; seq.frame_len()];
-        s.synthesise(&phantom, ProbeMm([0.3, -0.2, 0.1]), 0, &mut rf);
+        let motion = FrameMotion { offset: ProbeMm([0.3, -0.2, 0.1]), velocity_mm_s: [5.0, -2.0, 3.0], t_s: 4.0 };
+        s.synthesise(&phantom, motion, 0, &mut rf);
+        // The last sub-aperture's echoes on a few of its channels, by both paths.
         let ns = seq.n_samples as usize;
-        let mut reference = vec![0f32; s.accumulator.len()];
-        add_echoes_portable(&s.elements_mm, &s.echoes, &s.pulse, s.samples_per_mm as f32, ns, &mut reference);
+        let last = s.groups.len() - 1;
+        let (group, echoes) = (&s.groups[last], &s.echoes[last]);
+        let elements = &group.elements_mm[100..116];
+        let mut fast = vec![0f32; elements.len() * s.n_slots * ns];
+        let mut reference = fast.clone();
+        add_echoes(elements, echoes, &s.pulse, s.samples_per_mm as f32, &group.slots, ns, &mut fast);
+        add_echoes_portable(elements, echoes, &s.pulse, s.samples_per_mm as f32, &group.slots, ns, &mut reference);
         let peak = reference.iter().fold(0f32, |m, v| m.max(v.abs()));
-        let worst = reference.iter().zip(&s.accumulator).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
-        assert!(s.echoes.len() > 200, "{}", s.echoes.len());
+        let worst = reference.iter().zip(&fast).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        assert!(echoes.len() > 200, "{}", echoes.len());
         // Within one step of the 1/256-sample pulse table (the rsqrt path can
         // round a delay into the neighbouring step): 0.5% of the peak.
         assert!(worst <= 5e-3 * peak, "worst difference {worst} of peak {peak}");
@@ -452,10 +712,11 @@ mod tests {
         let acc: Vec<f32> = (0..4 * ns).map(|i| ((i as f32) * 0.37).sin() * 40000.0).collect();
         let noise: Vec<i16> = (0..1024).map(|i| ((i * 7919) % 2001) as i16 - 1000).collect();
         let offsets = [0, 1000, 1023, 17];
+        let rows = [2, 0, 3, 1];
         let mut a = vec![0i16; 4 * ns];
         let mut b = vec![0i16; 4 * ns];
-        quantise(&acc, &noise, &offsets, 0.9, ns, &mut a);
-        quantise_portable(&acc, &noise, &offsets, 0.9, ns, &mut b);
+        quantise(&acc, &rows, &noise, &offsets, 0.9, ns, &mut a);
+        quantise_portable(&acc, &rows, &noise, &offsets, 0.9, ns, &mut b);
         assert_eq!(a, b);
         assert!(a.contains(&i16::MAX) && a.contains(&i16::MIN), "saturation is exercised");
     }
@@ -463,11 +724,11 @@ mod tests {
     #[test]
     fn noise_has_the_configured_level() {
         let cfg = Pipeline::default();
-        let seq = crate::sequence::plane_wave(&crate::probe::matrix(&Probe::default()), &Sequence::default());
+        let seq = sequence("bmode");
         let scanner = ScannerConfig { channel_noise_db: -20.0, ..ScannerConfig::default() };
         let mut s = Synthesiser::plan(&seq, &scanner, &cfg.phantom, 1);
         let mut rf = vec![0i16; seq.frame_len()];
-        s.synthesise(&one_point([0.0, 0.0, 20.0]), ProbeMm::ZERO, 0, &mut rf);
+        s.synthesise(&one_point([0.0, 0.0, 20.0]), FrameMotion::at_rest(ProbeMm::ZERO), 0, &mut rf);
         // Samples before the echo hold noise only.
         let ns = seq.n_samples as usize;
         let quiet: Vec<f64> = (0..1024).flat_map(|e| rf[e * ns..e * ns + 300].iter().map(|&v| v as f64)).collect();
@@ -476,7 +737,7 @@ mod tests {
         assert!((rms / expected - 1.0).abs() < 0.05, "rms {rms} expected {expected}");
         // A second frame draws different noise.
         let mut rf2 = vec![0i16; seq.frame_len()];
-        s.synthesise(&one_point([0.0, 0.0, 20.0]), ProbeMm::ZERO, 1, &mut rf2);
+        s.synthesise(&one_point([0.0, 0.0, 20.0]), FrameMotion::at_rest(ProbeMm::ZERO), 1, &mut rf2);
         assert_ne!(rf[..300], rf2[..300]);
     }
 }

@@ -25,7 +25,7 @@ fn main() {
     let cfg = Pipeline::default();
     let mut scanner = Scanner::plan(&cfg).unwrap();
     let mut rf = vec![0i16; scanner.frame_len()];
-    scanner.acquire(0, 0.0, &Pose::at(WorldMm::ZERO), &mut rf).unwrap();
+    scanner.acquire(0, 0.0, &Pose::at(WorldMm::ZERO), WorldMm::ZERO, &mut rf).unwrap();
     let seq = scanner.sequence.clone();
     let coarse = Grid::centred(ProbeMm([0.0, 0.0, 25.0]), [0.4; 3], [31, 31, 31]);
     let full = Grid::spanning(ProbeMm([-10.0, -10.0, 3.0]), ProbeMm([10.0, 10.0, 45.0]), 0.4);
@@ -48,7 +48,7 @@ fn main() {
             let mut scratch = plan.scratch();
             let mut vol = vec![0f32; grid.len()];
             let ms = median_ms(runs, || plan.beamform(&rf, &mut scratch, &mut vol).unwrap());
-            let vc = grid.len() as f64 * seq.n_channels as f64 / (ms * 1e-3);
+            let vc = grid.len() as f64 * seq.probe.element_positions_mm.len() as f64 / (ms * 1e-3);
             println!("beamform {name} {:?}: kernel lattice  threads {threads}: median {ms:8.2} ms, {:.2e} voxel-channels/s", grid.dims, vc);
         }
     }
@@ -59,7 +59,7 @@ fn main() {
                 let mut scratch = plan.scratch();
                 let mut vol = vec![0f32; grid.len()];
                 let ms = median_ms(runs, || plan.beamform(&rf, &mut scratch, &mut vol).unwrap());
-                let vc = grid.len() as f64 * seq.n_channels as f64 / (ms * 1e-3);
+                let vc = grid.len() as f64 * seq.probe.element_positions_mm.len() as f64 / (ms * 1e-3);
                 println!("beamform {name}: kernel {:8} threads {threads}: median {ms:8.2} ms, {:.2e} voxel-channels/s", kernel.name(), vc);
             }
         }

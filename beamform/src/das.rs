@@ -24,6 +24,7 @@
 use crate::analytic::AnalyticFir;
 use crate::error::BeamformError;
 use crate::lattice::{LatticePlan, LatticeScratch};
+use crate::receive::{Contrast, Receive};
 use rayon::prelude::*;
 use wire::Grid;
 use wire::sequence::SequenceDescriptor;
@@ -99,8 +100,17 @@ pub struct DasParams {
     pub kernel: Kernel,
     /// Worker threads (0: every core).
     pub threads: usize,
-    /// Which transmit event of the sequence to beamform.
+    /// Which transmit event of a one-event sequence to beamform. A
+    /// multiplexed or amplitude-modulation sequence is composed into one
+    /// virtual event first (see [`crate::receive`]) and this is ignored.
     pub event: usize,
+    /// B-mode (the full transmits) or amplitude-modulation contrast.
+    pub contrast: Contrast,
+    /// Run the worker threads under SCHED_IDLE: they use only CPU time
+    /// nothing else wants (the stage's own thread and heartbeat stay
+    /// normal), so a beamformer that takes every frame it can never slows
+    /// the scanner on a machine with few cores.
+    pub idle_workers: bool,
     /// Length of the envelope in depth (full width at half maximum), mm:
     /// the analytic signal is band-limited so that a grid sampling depth at
     /// about this step samples a smooth image (see [`crate::analytic`]). 0
@@ -110,7 +120,7 @@ pub struct DasParams {
 
 impl Default for DasParams {
     fn default() -> Self {
-        DasParams { f_number: [1.0, 1.0], taper_fraction: 0.25, kernel: Kernel::Auto, threads: 0, event: 0, envelope_fwhm_mm: 0.0 }
+        DasParams { f_number: [1.0, 1.0], taper_fraction: 0.25, kernel: Kernel::Auto, threads: 0, event: 0, contrast: Contrast::BMode, idle_workers: false, envelope_fwhm_mm: 0.0 }
     }
 }
 
@@ -141,6 +151,9 @@ pub struct DasPlan {
     pub(crate) kernel: Kernel,
     pool: rayon::ThreadPool,
     lattice: Option<LatticePlan>,
+    /// How the frame becomes one all-element event (None: it already is),
+    /// and the samples of it the plan reads.
+    receive: Option<(Receive, std::ops::Range<usize>)>,
 }
 
 /// Caller-owned buffers for [`DasPlan::beamform`], so a frame allocates nothing.
@@ -148,10 +161,28 @@ pub struct Scratch {
     pub(crate) analytic: Vec<i16>,
     pub(crate) acc: Vec<f32>,
     lattice: Option<LatticeScratch>,
+    composed: Vec<i16>,
 }
 
 impl DasPlan {
     pub fn new(seq: &SequenceDescriptor, grid: Grid, params: &DasParams) -> Result<DasPlan, BeamformError> {
+        let receive = Receive::new(seq, params.contrast)?;
+        if receive.is_identity() {
+            return DasPlan::new_one_event(seq, grid, params);
+        }
+        let mut plan = DasPlan::new_one_event(receive.sequence(), grid, &DasParams { event: 0, ..params.clone() })?;
+        // The samples the kernels read: the window and the FIR's reach.
+        let (lo, len) = match &plan.lattice {
+            Some(l) => l.window(),
+            None => (plan.window_lo, plan.window_len),
+        };
+        let reach = plan.fir.half_len() as isize + 2;
+        let range = (lo - reach).max(0) as usize..((lo + len as isize + reach).max(0) as usize).min(plan.n_samples);
+        plan.receive = Some((receive, range));
+        Ok(plan)
+    }
+
+    fn new_one_event(seq: &SequenceDescriptor, grid: Grid, params: &DasParams) -> Result<DasPlan, BeamformError> {
         let event = seq.events.get(params.event).ok_or(BeamformError::NoSuchEvent(params.event, seq.events.len()))?;
         if grid.is_empty() {
             return Err(BeamformError::EmptyGrid);
@@ -267,14 +298,10 @@ impl DasPlan {
                 kernel,
                 pool: rayon::ThreadPoolBuilder::new().num_threads(1).build().map_err(|e| BeamformError::Threads(e.to_string()))?,
                 lattice,
+                receive: None,
             });
         }
-        let threads = if params.threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { params.threads };
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .thread_name(|i| format!("das-{i}"))
-            .build()
-            .map_err(|e| BeamformError::Threads(e.to_string()))?;
+        let pool = worker_pool(params.threads, "das", params.idle_workers)?;
         Ok(DasPlan {
             grid,
             nz,
@@ -296,6 +323,7 @@ impl DasPlan {
             kernel,
             pool,
             lattice: None,
+            receive: None,
         })
     }
 
@@ -313,19 +341,31 @@ impl DasPlan {
     }
 
     pub fn scratch(&self) -> Scratch {
+        let composed = self.receive.as_ref().map_or(Vec::new(), |(r, _)| vec![0; r.composed_len()]);
         if let Some(l) = &self.lattice {
-            return Scratch { analytic: Vec::new(), acc: Vec::new(), lattice: Some(l.scratch()) };
+            return Scratch { analytic: Vec::new(), acc: Vec::new(), lattice: Some(l.scratch()), composed };
         }
         Scratch {
             analytic: vec![0; self.elements.len() * 2 * self.window_len],
             acc: vec![0.0; self.columns.len() * self.chunks * ACC_PER_CHUNK],
             lattice: None,
+            composed,
         }
     }
 
-    /// Beamforms one frame (`[event][channel][sample]` i16) into `out`, the
-    /// envelope in the grid's order.
+    /// Beamforms one frame (`[event][channel][sample]` i16, as its sequence
+    /// lays it out) into `out`, the envelope in the grid's order.
     pub fn beamform(&self, rf: &[i16], scratch: &mut Scratch, out: &mut [f32]) -> Result<(), BeamformError> {
+        if let Some((receive, range)) = &self.receive {
+            let mut composed = std::mem::take(&mut scratch.composed);
+            let result = receive.compose(rf, range.clone(), &mut composed).and_then(|()| self.beamform_one_event(&composed, scratch, out));
+            scratch.composed = composed;
+            return result;
+        }
+        self.beamform_one_event(rf, scratch, out)
+    }
+
+    fn beamform_one_event(&self, rf: &[i16], scratch: &mut Scratch, out: &mut [f32]) -> Result<(), BeamformError> {
         if let Some(l) = &self.lattice {
             let s = scratch.lattice.as_mut().ok_or(BeamformError::ScratchMismatch)?;
             return l.beamform(rf, s, out);
@@ -418,6 +458,24 @@ impl DasPlan {
             }
         }
     }
+}
+
+/// The plan's worker threads (`threads` 0: one per core).
+pub(crate) fn worker_pool(threads: usize, name: &'static str, idle: bool) -> Result<rayon::ThreadPool, BeamformError> {
+    let threads = if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(move |i| format!("{name}-{i}"))
+        .start_handler(move |_| {
+            #[cfg(target_os = "linux")]
+            if idle {
+                let param = libc::sched_param { sched_priority: 0 };
+                // SAFETY: a plain syscall on the calling thread (0: itself).
+                unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) };
+            }
+        })
+        .build()
+        .map_err(|e| BeamformError::Threads(e.to_string()))
 }
 
 /// Smoothstep taper of the receive aperture: 1 inside, falling to 0 at u = 1.

@@ -12,6 +12,8 @@ pub enum BeamformError {
     BadParameter(&'static str, f64),
     #[error("the RF frame holds {got} samples, not a whole number of events of {per_event}")]
     FrameSize { got: usize, per_event: usize },
+    #[error("the RF frame holds {got} samples; its sequence needs {needed} (events x channels x samples)")]
+    FrameLength { got: usize, needed: usize },
     #[error("the output holds {got} voxels, the grid has {needed}")]
     OutputSize { got: usize, needed: usize },
     #[error("the scratch buffers were made for another plan: use plan.scratch()")]
@@ -22,6 +24,12 @@ pub enum BeamformError {
     UnknownKernel(String),
     #[error("the lattice kernel does not apply: {0} (use kernel \"auto\", \"avx2\" or \"portable\")")]
     NotALattice(&'static str),
+    #[error("the sequence has no full-aperture transmit to form a volume from")]
+    NoFullTransmit,
+    #[error("the sequence fires no amplitude-modulation halves: contrast volumes need sequence.kind = \"am\" (B-mode still works)")]
+    NoAmplitudeModulation,
+    #[error("sub-aperture {0} lacks half A or half B of the amplitude-modulation triplet")]
+    IncompleteAmplitudeModulation(u32),
     #[error("cannot start the worker threads: {0}")]
     Threads(String),
     #[error("no landmark in the volume: the brightest spot is only {contrast_db:.1} dB above the median (needs {needed_db} dB); is the landmark inside the locating volume?")]

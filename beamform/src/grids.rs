@@ -19,7 +19,8 @@ use wire::{Grid, ProbeMm};
 pub fn locate_view(seq: &SequenceDescriptor, event: usize, b: &Beamform, depth_mm: f64) -> Grid {
     let [wx, wy, depth] = b.locate_size_mm;
     let z_max = depth.min(depth_mm);
-    let z_min = b.locate_min_depth_mm;
+    // Not shallower than the record starts (a receive window).
+    let z_min = b.locate_min_depth_mm.max(seq.t0_s * seq.speed_of_sound_m_s * 1e3 / 2.0);
     let centre = ProbeMm([0.0, 0.0, 0.5 * (z_min + z_max)]);
     b.lattice
         .then(|| lattice::lattice_grid(seq, event, centre, [wx, wy, z_max - z_min], b.voxel_mm))
@@ -65,8 +66,9 @@ mod tests {
             t0_s: 0.0,
             n_samples: 1920,
             n_channels: 1024,
-            events: vec![wire::sequence::TransmitEvent { plane_wave_angles_rad: [0.0; 2], tx_apodisation: vec![1.0; 1024], rx_channel_elements: (0..1024).collect() }],
+            events: vec![wire::sequence::TransmitEvent { plane_wave_angles_rad: [0.0; 2], tx_apodisation: vec![1.0; 1024], rx_channel_elements: (0..1024).collect(), role: wire::sequence::TransmitRole::Full, sub_aperture: 0, tx_time_s: 0.0 }],
             volume_rate_hz: cfg.sequence.volume_rate_hz,
+            pulse_interval_s: 1e-4,
         }
     }
 

@@ -202,12 +202,7 @@ impl LatticePlan {
             }
         }
 
-        let threads = if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .thread_name(|i| format!("das-lattice-{i}"))
-            .build()
-            .map_err(|e| BeamformError::Threads(e.to_string()))?;
+        let pool = crate::das::worker_pool(threads, "das-lattice", params.idle_workers)?;
         Ok(LatticePlan {
             grid,
             n_el,
@@ -265,6 +260,11 @@ impl LatticePlan {
     }
 
     /// Beamforms one frame into `out` (envelope, grid order).
+    /// First sample and length of the window of samples the plan reads.
+    pub fn window(&self) -> (isize, usize) {
+        (self.window_lo, self.window_len)
+    }
+
     pub fn beamform(&self, rf: &[i16], scratch: &mut LatticeScratch, out: &mut [f32]) -> Result<(), BeamformError> {
         let per_event = self.n_channels * self.n_samples;
         if rf.len() % per_event != 0 || rf.len() / per_event <= self.event {

@@ -18,7 +18,9 @@ mod kernel_avx2;
 mod kernel_portable;
 pub mod lattice;
 pub mod locate;
+pub mod receive;
 pub mod reference;
 
 pub use das::{DasParams, DasPlan, Kernel, Scratch};
 pub use error::BeamformError;
+pub use receive::{Contrast, Receive};

@@ -43,7 +43,7 @@ fn bench(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
     let cfg = wire::config::Pipeline::default();
     let mut scanner = acquire::Scanner::plan(&cfg)?;
     let mut rf = vec![0i16; scanner.frame_len()];
-    scanner.acquire(0, 0.0, &wire::Pose::at(wire::WorldMm::ZERO), &mut rf)?;
+    scanner.acquire(0, 0.0, &wire::Pose::at(wire::WorldMm::ZERO), wire::WorldMm::ZERO, &mut rf)?;
     let seq = scanner.sequence.clone();
     let b = &cfg.beamform;
     let params = DasParams { f_number: [b.f_number_lateral, b.f_number_elevational], kernel: Kernel::from_name(&b.kernel)?, threads: b.threads as usize, envelope_fwhm_mm: b.envelope_fwhm_mm, ..DasParams::default() };
@@ -60,10 +60,12 @@ fn bench(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
         let ms = median_ms(runs, || plan.beamform(&rf, &mut scratch, &mut vol))?;
         out.insert(name.into(), serde_json::json!({
             "dims": grid.dims, "spacing_mm": grid.spacing_mm, "voxels": grid.len(), "kernel": plan.kernel().name(),
-            "median_ms": ms, "voxel_channels_per_s": grid.len() as f64 * seq.n_channels as f64 / (ms * 1e-3), "runs": runs,
+            "median_ms": ms, "voxel_channels_per_s": grid.len() as f64 * seq.probe.element_positions_mm.len() as f64 / (ms * 1e-3), "runs": runs,
         }));
     }
-    out.insert("channels".into(), serde_json::json!(seq.n_channels));
+    out.insert("elements".into(), serde_json::json!(seq.probe.element_positions_mm.len()));
+    out.insert("events".into(), serde_json::json!(seq.events.len()));
+    out.insert("channels_per_event".into(), serde_json::json!(seq.n_channels));
     out.insert("samples".into(), serde_json::json!(seq.n_samples));
     out.insert("threads".into(), serde_json::json!(rayon::current_num_threads()));
     out.insert("frame_interval_ms".into(), serde_json::json!(1e3 / cfg.sequence.volume_rate_hz));
@@ -71,7 +73,7 @@ fn bench(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
     Ok(())
 }
 
-const VOLUME_USAGE: &str = "usage: beamform volume --rf RF.npy --sequence SEQUENCE.json [--grid view | tracking:X,Y,Z | X0:X1,Y0:Y1,Z0:Z1@SPACING] [--kernel auto|portable|avx2|lattice] [--envelope-fwhm-mm F] [--threads N] --out VOLUME.nii[.gz]";
+const VOLUME_USAGE: &str = "usage: beamform volume --rf RF.npy --sequence SEQUENCE.json [--grid view | tracking:X,Y,Z | X0:X1,Y0:Y1,Z0:Z1@SPACING] [--kernel auto|portable|avx2|lattice] [--contrast bmode|am] [--envelope-fwhm-mm F] [--threads N] --out VOLUME.nii[.gz]";
 
 /// The grid a `--grid` spec names (all in mm, probe frame).
 fn grid_from_spec(spec: &str, seq: &SequenceDescriptor, b: &wire::config::Beamform, depth_mm: f64) -> Result<Grid, String> {
@@ -111,6 +113,7 @@ fn volume_from_files(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>
             "--sequence" => seq_path = Some(value()?),
             "--grid" => grid_spec = value()?,
             "--kernel" => b.kernel = value()?,
+            "--contrast" => b.contrast = value()?,
             "--envelope-fwhm-mm" => b.envelope_fwhm_mm = value()?.parse().map_err(|_| "--envelope-fwhm-mm: a number of mm (0: Hilbert envelope)")?,
             "--threads" => b.threads = value()?.parse().map_err(|_| "--threads: a count (0: every core)")?,
             "--out" => out = Some(value()?),
@@ -126,7 +129,12 @@ fn volume_from_files(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>
     }
     let depth_mm = (seq.t0_s + seq.n_samples as f64 / seq.sampling_frequency_hz) * seq.speed_of_sound_m_s * 1e3 / 2.0;
     let grid = grid_from_spec(&grid_spec, &seq, &b, depth_mm)?;
-    let params = DasParams { f_number: [b.f_number_lateral, b.f_number_elevational], kernel: Kernel::from_name(&b.kernel)?, threads: b.threads as usize, envelope_fwhm_mm: b.envelope_fwhm_mm, ..DasParams::default() };
+    let contrast = match b.contrast.as_str() {
+        "bmode" => beamform::Contrast::BMode,
+        "am" => beamform::Contrast::AmplitudeModulation,
+        other => return Err(format!("--contrast {other:?}: \"bmode\" or \"am\"").into()),
+    };
+    let params = DasParams { f_number: [b.f_number_lateral, b.f_number_elevational], kernel: Kernel::from_name(&b.kernel)?, threads: b.threads as usize, envelope_fwhm_mm: b.envelope_fwhm_mm, contrast, ..DasParams::default() };
     let plan = DasPlan::new(&seq, grid, &params)?;
     let mut scratch = plan.scratch();
     let mut volume = vec![0f32; grid.len()];
@@ -143,11 +151,14 @@ fn volume_from_files(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>
 fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     let cfg = &ctx.config.beamform;
     let kernel = Kernel::from_name(&cfg.kernel)?;
+    let (contrast, kind) = if cfg.contrast == "am" { (beamform::Contrast::AmplitudeModulation, VolumeKind::Contrast) } else { (beamform::Contrast::BMode, VolumeKind::BMode) };
     let params = DasParams {
         f_number: [cfg.f_number_lateral, cfg.f_number_elevational],
         kernel,
         threads: cfg.threads as usize,
         envelope_fwhm_mm: cfg.envelope_fwhm_mm,
+        contrast,
+        idle_workers: cfg.idle_workers,
         ..DasParams::default()
     };
     let name = ShortName::new(&cfg.name);
@@ -264,7 +275,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
             t_beamformed_ns: now_ns(),
             probe_pose: h.probe_pose,
             grid: *grid,
-            kind: VolumeKind::BMode as u32,
+            kind: kind as u32,
             grid_epoch: 1,
             beamformer: name,
             truth: h.truth,

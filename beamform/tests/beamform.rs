@@ -9,19 +9,14 @@ use wire::config::Pipeline;
 use wire::sequence::SequenceDescriptor;
 use wire::{Grid, ProbeMm};
 
+/// The paper's: the Vermon 1024 through 256 channels, amplitude modulation.
 fn sequence() -> SequenceDescriptor {
     let cfg = Pipeline::default();
-    acquire::sequence::plane_wave(&acquire::probe::matrix(&cfg.probe), &cfg.sequence)
+    acquire::Plan::new(&cfg).unwrap().sequence
 }
 
 fn points(at: &[[f32; 3]]) -> Phantom {
-    Phantom {
-        landmark_centre_mm: ProbeMm([at[0][0] as f64, at[0][1] as f64, at[0][2] as f64]),
-        landmark_radius_mm: 0.0,
-        positions_mm: at.to_vec(),
-        reflectivity: vec![1.0; at.len()],
-        n_landmark: at.len(),
-    }
+    Phantom::points(at)
 }
 
 fn rf_of(seq: &SequenceDescriptor, phantom: &Phantom, noise_db: f64) -> Vec<i16> {
@@ -29,7 +24,7 @@ fn rf_of(seq: &SequenceDescriptor, phantom: &Phantom, noise_db: f64) -> Vec<i16>
     cfg.scanner.channel_noise_db = noise_db;
     let mut s = Synthesiser::plan(seq, &cfg.scanner, &cfg.phantom, 5);
     let mut rf = vec![0i16; seq.frame_len()];
-    s.synthesise(phantom, ProbeMm::ZERO, 0, &mut rf);
+    s.synthesise(phantom, acquire::synth::FrameMotion::at_rest(ProbeMm::ZERO), 0, &mut rf);
     rf
 }
 
@@ -79,7 +74,7 @@ fn a_point_target_beamforms_to_its_voxel() {
 #[test]
 fn a_point_on_a_lattice_voxel_peaks_there_with_the_lattice_kernel() {
     let seq = sequence();
-    for p in [[0.15f32, -0.15, 25.0], [1.35, 0.75, 21.4], [-2.85, 3.45, 29.0]] {
+    for p in [[0.15f32, -0.3, 25.0], [1.35, 0.9, 21.4], [-2.85, 3.6, 29.0]] {
         let rf = rf_of(&seq, &points(&[p]), -40.0);
         let grid = lattice_grid(&seq, 0, ProbeMm([0.0, 0.0, 25.0]), [12.4; 3], 0.4).unwrap();
         let plan = DasPlan::new(&seq, grid, &DasParams { threads: 2, ..DasParams::default() }).unwrap();
@@ -127,7 +122,7 @@ fn band_limited_kernels_match_the_band_limited_reference() {
     let phantom = Phantom::generate(&cfg.phantom, &seq.probe, &cfg.motion, 45.0, 13);
     let rf = rf_of(&seq, &phantom, -30.0);
     let params = DasParams { threads: 2, envelope_fwhm_mm: 0.4, ..DasParams::default() };
-    let lattice = Grid { origin_mm: ProbeMm([-1.35, -0.45, 23.0]), spacing_mm: [0.3, 0.3, 0.4], dims: [8, 6, 12], _reserved: 0 };
+    let lattice = Grid { origin_mm: ProbeMm([-1.35, -0.6, 23.0]), spacing_mm: [0.3, 0.3, 0.4], dims: [8, 6, 12], _reserved: 0 };
     let columns = Grid::centred(ProbeMm([0.1, 0.2, 25.0]), [0.4; 3], [6, 5, 12]);
     for (grid, kernels) in [(lattice, vec![Kernel::Lattice]), (columns, kernels())] {
         let truth = reference::beamform(&seq, &grid, &params, &rf);
@@ -146,10 +141,10 @@ fn band_limited_kernels_match_the_band_limited_reference() {
 #[test]
 fn band_limiting_lengthens_a_points_envelope_in_depth_to_what_was_asked() {
     let seq = sequence();
-    let p = [0.15f32, -0.15, 25.0];
+    let p = [0.15f32, -0.3, 25.0];
     let rf = rf_of(&seq, &points(&[p]), -60.0);
     // A column of fine depth steps through the point.
-    let grid = Grid { origin_mm: ProbeMm([0.15, -0.15, 24.0]), spacing_mm: [0.3, 0.3, 0.01], dims: [1, 1, 201], _reserved: 0 };
+    let grid = Grid { origin_mm: ProbeMm([0.15, -0.3, 24.0]), spacing_mm: [0.3, 0.3, 0.01], dims: [1, 1, 201], _reserved: 0 };
     for (fwhm, expect) in [(0.0, 0.12), (0.4, 0.4), (0.8, 0.8)] {
         let params = DasParams { threads: 1, envelope_fwhm_mm: fwhm, kernel: Kernel::Lattice, ..DasParams::default() };
         let plan = DasPlan::new(&seq, grid, &params).unwrap();
@@ -168,9 +163,9 @@ fn the_lattice_kernel_is_exact_on_lattice_voxels() {
     let cfg = Pipeline::default();
     let phantom = Phantom::generate(&cfg.phantom, &seq.probe, &cfg.motion, 45.0, 12);
     let rf = rf_of(&seq, &phantom, -30.0);
-    // Voxels on element positions (pitch 0.3 mm, elements at +-0.15 + 0.3 k),
-    // reaching past the aperture on one side.
-    let grid = Grid { origin_mm: ProbeMm([-1.35, 3.75, 22.0]), spacing_mm: [0.3, 0.3, 0.4], dims: [9, 8, 20], _reserved: 0 };
+    // Voxels on element positions (pitch 0.3 mm, elements at x = +-0.15 +
+    // 0.3 k, y = 0.3 k), reaching past the aperture on one side.
+    let grid = Grid { origin_mm: ProbeMm([-1.35, 3.9, 22.0]), spacing_mm: [0.3, 0.3, 0.4], dims: [9, 8, 20], _reserved: 0 };
     let params = DasParams { threads: 2, kernel: Kernel::Lattice, ..DasParams::default() };
     let truth = reference::beamform(&seq, &grid, &params, &rf);
     let peak = truth.iter().cloned().fold(0f32, f32::max);
@@ -193,7 +188,9 @@ fn auto_picks_the_lattice_for_a_plane_wave_and_refuses_it_when_steered() {
     assert_eq!(grid.dims, [10, 10, 8]);
     assert_eq!(DasPlan::new(&seq, grid, &DasParams::default()).unwrap().kernel(), Kernel::Lattice);
     let mut steered = seq.clone();
-    steered.events[0].plane_wave_angles_rad = [0.1, 0.0];
+    for e in &mut steered.events {
+        e.plane_wave_angles_rad = [0.1, 0.0];
+    }
     assert_ne!(DasPlan::new(&steered, grid, &DasParams::default()).unwrap().kernel(), Kernel::Lattice);
     let e = DasPlan::new(&steered, grid, &DasParams { kernel: Kernel::Lattice, ..DasParams::default() }).err().unwrap();
     assert!(e.to_string().contains("steered"), "{e}");
@@ -226,11 +223,20 @@ fn bad_input_is_refused_with_what_is_wrong() {
     let mut scratch = plan.scratch();
     let mut vol = vec![0f32; grid.len()];
     let e = plan.beamform(&vec![0i16; 100], &mut scratch, &mut vol).unwrap_err();
-    assert!(e.to_string().contains("not a whole number"), "{e}");
+    assert!(e.to_string().contains("its sequence needs"), "{e}");
     let e = plan.beamform(&vec![0i16; seq.frame_len()], &mut scratch, &mut vol[..10]).unwrap_err();
     assert!(e.to_string().contains("grid has 512"), "{e}");
     let above = Grid::centred(ProbeMm([0.0, 0.0, 1.0]), [0.4; 3], [8, 8, 8]);
     assert!(DasPlan::new(&seq, above, &DasParams::default()).is_err());
-    assert!(DasParams { event: 3, ..DasParams::default() }.event == 3);
-    assert!(DasPlan::new(&seq, grid, &DasParams { event: 3, ..DasParams::default() }).is_err());
+    // A one-event sequence (1024 channels, no multiplexer) has no event 3.
+    let mut cfg = Pipeline::default();
+    (cfg.scanner.channels, cfg.sequence.kind) = (1024, "bmode".into());
+    let direct = acquire::Plan::new(&cfg).unwrap().sequence;
+    let e = DasPlan::new(&direct, grid, &DasParams { event: 3, ..DasParams::default() }).err().unwrap();
+    assert!(e.to_string().contains("event 3 does not exist"), "{e}");
+    // Contrast needs the amplitude-modulation halves.
+    cfg.scanner.channels = 256;
+    let bmode = acquire::Plan::new(&cfg).unwrap().sequence;
+    let e = DasPlan::new(&bmode, grid, &DasParams { contrast: beamform::Contrast::AmplitudeModulation, ..DasParams::default() }).err().unwrap();
+    assert!(e.to_string().contains("sequence.kind = \"am\""), "{e}");
 }

@@ -54,6 +54,8 @@ pub enum LoadError {
     NoSafety { path: PathBuf },
     /// Values that break their rules, each with where it came from.
     Invalid { path: PathBuf, problems: Vec<(Invalid, Origin)> },
+    /// The probe, phantom or motion files it names cannot be used.
+    Plan { path: PathBuf, message: String },
 }
 
 /// Where a value came from.
@@ -75,6 +77,7 @@ impl fmt::Display for LoadError {
                 "{}: no [safety] section: the arm's workspace and limits are never assumed; copy the [safety] section of pipelines/demo.toml and check its values for this setup",
                 path.display()
             ),
+            LoadError::Plan { path, message } => write!(f, "{}: {message}", path.display()),
             LoadError::Invalid { path, problems } => {
                 write!(f, "{}: {} invalid value{}:", path.display(), problems.len(), if problems.len() == 1 { "" } else { "s" })?;
                 for (p, origin) in problems {
@@ -112,7 +115,32 @@ pub fn load(path: &Path, overrides: &[Override]) -> Result<Pipeline, LoadError> 
     if !has_safety {
         return Err(LoadError::NoSafety { path: path.into() });
     }
+    let mut pipeline = pipeline;
+    resolve_paths(&mut pipeline, path);
+    // The files the pipeline names (probe, phantom, motion trace) are read
+    // and checked now, before anything starts.
+    if pipeline.replay.from.is_empty() {
+        acquire::Plan::new(&pipeline).map_err(|e| LoadError::Plan { path: path.into(), message: e.to_string() })?;
+    } else {
+        acquire::recording::Recording::open(Path::new(&pipeline.replay.from)).map_err(|e| LoadError::Plan { path: path.into(), message: format!("replay.from: {e}") })?;
+    }
     Ok(pipeline)
+}
+
+/// Files named relative: from the current folder if there, else from the
+/// pipeline file's folder; made absolute, so every stage reads the same.
+fn resolve_paths(p: &mut Pipeline, pipeline_file: &Path) {
+    let base = pipeline_file.parent().unwrap_or(Path::new("."));
+    for value in [&mut p.probe.file, &mut p.phantom.file, &mut p.motion.csv, &mut p.replay.from] {
+        if value.is_empty() || Path::new(value.as_str()).is_absolute() {
+            continue;
+        }
+        let here = Path::new(value.as_str());
+        let found = if here.exists() { here.to_path_buf() } else { base.join(here) };
+        if let Ok(abs) = std::path::absolute(&found) {
+            *value = abs.display().to_string();
+        }
+    }
 }
 
 fn apply_overrides(file: &Pipeline, overrides: &[Override]) -> Result<Pipeline, LoadError> {

@@ -84,7 +84,8 @@ struct Stage {
     id: &'static str,
     exe: PathBuf,
     args: Vec<String>,
-    nice: i32,
+    /// Niceness and SCHED_IDLE.
+    nice: (i32, bool),
     child: Option<Child>,
     /// The last exit code (a signal is 128 + its number).
     exit: Option<i32>,
@@ -155,7 +156,7 @@ fn make_run_dir(cfg: &Pipeline, out: Option<&Path>) -> Result<PathBuf, StartErro
 
 /// `start` is what the process is told of its place (`TANDEM_START`): "0"
 /// for the first start, the restart count after, "swap" for a replacement.
-fn spawn(id: &'static str, exe: &Path, args: &[String], nice: i32, run_dir: &Path, start: &str) -> std::io::Result<Child> {
+fn spawn(id: &'static str, exe: &Path, args: &[String], (nice, idle): (i32, bool), run_dir: &Path, start: &str) -> std::io::Result<Child> {
     // Appended to: a restarted stage's log follows its predecessor's.
     let log = std::fs::OpenOptions::new().create(true).append(true).open(run_dir.join("logs").join(format!("{id}.log")))?;
     let mut cmd = Command::new(exe);
@@ -170,6 +171,10 @@ fn spawn(id: &'static str, exe: &Path, args: &[String], nice: i32, run_dir: &Pat
             libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
             if nice != 0 {
                 libc::setpriority(libc::PRIO_PROCESS, 0, nice);
+            }
+            if idle {
+                let param = libc::sched_param { sched_priority: 0 };
+                libc::sched_setscheduler(0, libc::SCHED_IDLE, &param);
             }
             Ok(())
         });
@@ -265,7 +270,7 @@ pub fn start(opts: &StartOptions) -> Result<RunResult, StartError> {
     for id in STAGE_IDS {
         let spec = cfg.stages.get(id).expect("every id has a spec");
         let exe = find_executable(&spec.exec).map_err(|searched| StartError::Executable { stage: id.into(), exec: spec.exec.clone(), searched })?;
-        executables.push((id, exe, spec.args.clone(), spec.nice_for(id)));
+        executables.push((id, exe, spec.args.clone(), (spec.nice_for(id), spec.idle_for())));
     }
     let run_dir = make_run_dir(&cfg, opts.out.as_deref())?;
     let transport = if cfg.run.iox_prefix.is_empty() {

@@ -7,7 +7,9 @@ use std::time::{Duration, Instant};
 use tests::{ONE_RUN_AT_A_TIME, Running, arm_samples, events, repo, scratch_dir, spawn_start, still_running};
 
 /// 10 s at 85 Hz: two round trips of 10 mm at 5 mm/s.
-const RUN: [&str; 6] = ["run.duration_s=10", "motion.range_mm=10", "motion.speed_mm_s=5", "motion.start_delay_s=0.3", "motion.round_trips=2", "run.seed=5"];
+/// The recording has its own tests (tests/recording.rs); these runs keep
+/// the disk out of the timing of the faults.
+const RUN: [&str; 7] = ["run.duration_s=10", "motion.range_mm=10", "motion.speed_mm_s=5", "motion.start_delay_s=0.3", "motion.round_trips=2", "run.seed=5", "record.enabled=false"];
 
 /// A moment within `[0, spread_ms)`, different on every test run (the
 /// faults land at a random point of the loop, not a chosen one).

@@ -23,7 +23,8 @@ fn a_frame_from_numpy_beamforms_to_nifti_and_two_volumes_register_to_their_shift
     let (rf0, rf1, seq) = (dir.join("rf0.npy"), dir.join("rf1.npy"), dir.join("sequence.json"));
     let (code, frame, err) = tool("acquire", &["frame", "--out", s(&rf0), "--sequence-out", s(&seq)]);
     assert_eq!(code, 0, "{err}");
-    assert_eq!(frame["shape"], serde_json::json!([1, 1024, 1856]));
+    // The paper's sequence: 12 receive events of 256 channels.
+    assert_eq!(frame["shape"], serde_json::json!([12, 256, 1856]));
     // The probe 0.4 mm to the side and 0.2 mm deeper: the landmark moves the other way.
     let (code, _, err) = tool("acquire", &["frame", "--out", s(&rf1), "--sequence-out", s(&dir.join("seq1.json")), "--probe-offset-mm", "0.4,0,0.2"]);
     assert_eq!(code, 0, "{err}");
@@ -54,6 +55,23 @@ fn a_frame_from_numpy_beamforms_to_nifti_and_two_volumes_register_to_their_shift
         }
     }
     assert!(n > 0 && sum / n as f64 > 10.0 * median as f64, "the landmark's voxels average {} against a median of {median}", sum / n.max(1) as f64);
+    // Amplitude-modulation contrast of the same frame: the (linear) ball
+    // cancels, the bubbles in the channels below it stay.
+    let am = dir.join("am.nii");
+    let (code, _, err) = tool("beamform", &["volume", "--rf", s(&rf0), "--sequence", s(&seq), "--grid", "tracking:0,0,25", "--contrast", "am", "--out", s(&am)]);
+    assert_eq!(code, 0, "{err}");
+    let am = formats::read_nifti(&am).unwrap();
+    let peak = |v: &formats::Volume, near: [f64; 3], r: f64| {
+        v.data.iter().enumerate().filter(|(i, _)| {
+            let (z, y, x) = (i % 31, i / 31 % 40, i / (31 * 40));
+            let p = [v.origin_mm[0] + x as f64 * v.spacing_mm[0], v.origin_mm[1] + y as f64 * v.spacing_mm[1], v.origin_mm[2] + z as f64 * v.spacing_mm[2]];
+            (0..3).map(|a| (p[a] - near[a]).powi(2)).sum::<f64>() < r * r
+        }).map(|(_, v)| *v).fold(0f32, f32::max)
+    };
+    let (ball_b, ball_am) = (peak(&vol, [0.0, 0.0, 25.0], 0.6), peak(&am, [0.0, 0.0, 25.0], 0.6));
+    assert!(ball_am < 0.1 * ball_b, "the ball is cancelled: {ball_am} in contrast against {ball_b} in B-mode");
+    let bubbles = am.data.iter().cloned().fold(0f32, f32::max);
+    assert!(bubbles > 5.0 * ball_am, "the bubbles stay: brightest contrast voxel {bubbles}, the ball {ball_am}");
 
     let (code, pair, err) = tool("register", &["pair", "--fixed", s(&v0), "--moving", s(&v1)]);
     assert_eq!(code, 0, "{err}");
@@ -74,8 +92,9 @@ fn bad_files_and_grids_get_a_clear_error() {
     std::fs::write(&not_a_sequence, "{\"probe\": 3}").unwrap();
     let short = dir.join("short.npy");
     formats::write_npy_i16(&short, &vec![0i16; 1024 * 100], &[1, 1024, 100]).unwrap();
-    let cases: [(&[&str], &str); 4] = [
-        (&["volume", "--rf", s(&short), "--sequence", s(&seq), "--out", "x.nii"], "but the sequence reads [1, 1024, 1856]"),
+    let cases: [(&[&str], &str); 5] = [
+        (&["volume", "--rf", s(&rf), "--sequence", s(&seq), "--contrast", "doppler", "--out", "x.nii"], "--contrast \"doppler\""),
+        (&["volume", "--rf", s(&short), "--sequence", s(&seq), "--out", "x.nii"], "but the sequence reads [12, 256, 1856]"),
         (&["volume", "--rf", s(&rf), "--sequence", s(&seq), "--grid", "1:0,0:1,0:1@0.4", "--out", "x.nii"], "from low to high"),
         (&["volume", "--rf", s(&rf), "--sequence", s(&seq), "--grid", "0:1,0:1,0:1@0", "--out", "x.nii"], "spacing in [0.01, 5] mm"),
         (&["volume", "--rf", s(&rf), "--sequence", s(&not_a_sequence), "--out", "x.nii"], "not a sequence descriptor"),

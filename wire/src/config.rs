@@ -24,7 +24,40 @@ pub struct Pipeline {
     pub tracking: Tracking,
     pub robot: Robot,
     pub safety: Safety,
+    pub record: Record,
+    pub replay: Replay,
     pub stages: Stages,
+}
+
+/// `[record]`: every acquired frame to disk, during the run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Record {
+    /// Record the channel data (`rf.bin`, `rf-index.csv`) and the bubbles'
+    /// truth (`truth-bubbles.csv`). Default true.
+    pub enabled: bool,
+    /// Stop after this many GB of channel data, as if the disk were full
+    /// (the run ends cleanly, everything recorded intact); 0: no cap.
+    /// Default 0.
+    pub max_gb: f64,
+}
+
+impl Default for Record {
+    fn default() -> Self {
+        Record { enabled: true, max_gb: 0.0 }
+    }
+}
+
+/// `[replay]`: publish a recording instead of simulating, so every later
+/// stage runs on recorded data as on live data.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Replay {
+    /// A run folder (or an `acquire export` folder) to replay; "" (the
+    /// default) simulates.
+    pub from: String,
+    /// Frames per second; 0 (the default): the recorded rate.
+    pub rate_hz: f64,
 }
 
 /// `[run]`: how long, where to, which random draw.
@@ -87,14 +120,21 @@ impl Default for Run {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Probe {
-    /// Layout: "matrix" is a full `columns x rows` grid at `pitch_mm`.
-    /// Default "matrix".
+    /// "vermon-1024": the paper's probe, 32 columns x 35 rows at 0.3 mm of
+    /// which rows 8, 17 and 26 are blank (1024 active elements in four
+    /// blocks of 32 x 8, 9.6 x 10.5 mm). "matrix": a full `columns x rows`
+    /// grid at `pitch_mm`. Default "vermon-1024".
     pub preset: String,
-    /// Elements along x (lateral). Default 32.
+    /// A probe file (TOML or JSON: element positions and size, frequency,
+    /// optionally the multiplexer's sub-apertures and the AM halves; see
+    /// `acquire::probe::ProbeFile`). When set it replaces the preset.
+    /// Default "" (the preset).
+    pub file: String,
+    /// Elements along x (lateral) of "matrix". Default 32.
     pub columns: u32,
-    /// Elements along y (elevational). Default 32.
+    /// Elements along y (elevational) of "matrix". Default 32.
     pub rows: u32,
-    /// Element pitch, mm. Default 0.3.
+    /// Element pitch of "matrix", mm ("vermon-1024" is 0.3). Default 0.3.
     pub pitch_mm: f64,
     /// Element width as a share of the pitch (kerf = the rest). Default 0.9.
     pub fill_factor: f64,
@@ -107,7 +147,8 @@ pub struct Probe {
 impl Default for Probe {
     fn default() -> Self {
         Probe {
-            preset: "matrix".into(),
+            preset: "vermon-1024".into(),
+            file: String::new(),
             columns: 32,
             rows: 32,
             pitch_mm: 0.3,
@@ -122,11 +163,25 @@ impl Default for Probe {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Sequence {
+    /// "am": the paper's amplitude-modulation sequence, for each receive
+    /// sub-aperture one unsteered plane wave from half A, from the full
+    /// aperture, from half B, back to back. "bmode": the full aperture only,
+    /// once per sub-aperture. Default "am".
+    pub kind: String,
     /// Volumes per second, held from absolute deadlines. Default 85.
     pub volume_rate_hz: f64,
-    /// Imaging depth, mm: sets how many samples each channel records.
-    /// Default 45.
+    /// Imaging depth, mm: where each channel's record ends. Default 45.
     pub depth_mm: f64,
+    /// Depth at which each channel's record starts, mm: a receive window
+    /// (`receive_start_mm` to `depth_mm`) that keeps only the echoes of the
+    /// depths of interest cuts the data rate. Default 0 (from the face).
+    pub receive_start_mm: f64,
+    /// Time between transmits as a multiple of the round trip to
+    /// `pulse_interval_depth_mm` (the paper: 4, against reverberation).
+    /// Default 4.
+    pub pulse_interval_round_trips: f64,
+    /// Depth whose round trip sets the pulse interval, mm. Default 45.
+    pub pulse_interval_depth_mm: f64,
     /// Sampling frequency as a multiple of the centre frequency. Default 4.
     pub sampling_factor: f64,
     /// Speed of sound, m/s. Default 1540.
@@ -135,7 +190,28 @@ pub struct Sequence {
 
 impl Default for Sequence {
     fn default() -> Self {
-        Sequence { volume_rate_hz: 85.0, depth_mm: 45.0, sampling_factor: 4.0, speed_of_sound_m_s: 1540.0 }
+        Sequence {
+            kind: "am".into(),
+            volume_rate_hz: 85.0,
+            depth_mm: 45.0,
+            receive_start_mm: 0.0,
+            pulse_interval_round_trips: 4.0,
+            pulse_interval_depth_mm: 45.0,
+            sampling_factor: 4.0,
+            speed_of_sound_m_s: 1540.0,
+        }
+    }
+}
+
+impl Sequence {
+    /// Transmit events per volume for `sub_apertures` receive sub-apertures.
+    pub fn events_per_volume(&self, sub_apertures: u32) -> u32 {
+        sub_apertures * if self.kind == "am" { 3 } else { 1 }
+    }
+
+    /// Time between two transmits, s.
+    pub fn pulse_interval_s(&self) -> f64 {
+        self.pulse_interval_round_trips * 2.0 * self.pulse_interval_depth_mm * 1e-3 / self.speed_of_sound_m_s
     }
 }
 
@@ -143,6 +219,11 @@ impl Default for Sequence {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Scanner {
+    /// Receive channels of the scanner. A probe with more elements is read
+    /// through a multiplexer, one sub-aperture of this many elements per
+    /// transmit (the paper: 256 channels, 4 sub-apertures of 32 x 8).
+    /// Default 256.
+    pub channels: u32,
     /// Thermal noise on every channel sample, RMS, in dB relative to the
     /// strongest landmark echo of the first frame. Default -30.
     pub channel_noise_db: f64,
@@ -163,7 +244,7 @@ pub struct Scanner {
 
 impl Default for Scanner {
     fn default() -> Self {
-        Scanner { channel_noise_db: -30.0, peak_fraction_of_full_scale: 0.25, transfer_ms: 1.0, buffer_frames: 8 }
+        Scanner { channels: 256, channel_noise_db: -30.0, peak_fraction_of_full_scale: 0.25, transfer_ms: 1.0, buffer_frames: 8 }
     }
 }
 
@@ -172,12 +253,23 @@ impl Default for Scanner {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Phantom {
+    /// "crossed-channels": the landmark on its support and the `channels`,
+    /// with microbubbles flowing in them, in weakly scattering hydrogel.
+    /// "landmark": the landmark in hydrogel, no channels. Default
+    /// "crossed-channels".
+    pub preset: String,
+    /// A phantom file (TOML or JSON) with the keys of this section (all
+    /// optional, defaults as here); it replaces the section. Default "".
+    pub file: String,
     /// Diameter of the hyperechoic landmark ball, mm. Default 1.0.
     pub landmark_diameter_mm: f64,
     /// Landmark centre at the start, probe frame, mm. Default [0, 0, 25].
     pub landmark_position_mm: [f64; 3],
     /// Scatterers inside the ball. Default 120.
     pub landmark_scatterers: u32,
+    /// Height of the printed support the ball sits on (a thin post below
+    /// it, weakly echoic), mm; 0: none. Default 3.
+    pub support_height_mm: f64,
     /// Background (speckle) scatterers per mm^3. Default 0.1.
     pub speckle_per_mm3: f64,
     /// Reflectivity of a background scatterer relative to a ball scatterer.
@@ -185,17 +277,100 @@ pub struct Phantom {
     pub speckle_amplitude: f64,
     /// Attenuation, dB/(MHz cm). Default 0.17 (5% acrylamide hydrogel).
     pub attenuation_db_mhz_cm: f64,
+    /// The channels of "crossed-channels". Default: two wall-less 180 um
+    /// channels 30 mm long, crossing 2 mm below the landmark at +-30
+    /// degrees from the lateral axis, 0.25 mm apart in depth where they
+    /// cross, 1.5 uL/min each.
+    pub channels: Vec<FlowChannel>,
+    /// Microbubbles per mL in the channels. Default 5e4 (about 1.3 per mm
+    /// of a 180 um channel: sparse enough to localise one by one; the
+    /// paper's 1e7 per mL is about 250 per mm).
+    pub bubbles_per_ml: f64,
+    /// A bubble's linear echo relative to a ball scatterer. Default 0.3.
+    pub bubble_amplitude: f64,
+    /// A bubble's quadratic response relative to its linear one at full
+    /// transmit pressure: what amplitude modulation keeps (half of it
+    /// survives full - (A + B)). Default 1.0.
+    pub bubble_nonlinearity: f64,
+    /// Extra point scatterers, each `[x, y, z, reflectivity]` in the
+    /// phantom frame, mm. Default none.
+    pub points: Vec<[f64; 4]>,
+}
+
+/// One straight, wall-less channel with Poiseuille flow.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FlowChannel {
+    /// Centre of the channel at the start, phantom frame, mm.
+    pub centre_mm: [f64; 3],
+    /// Direction of flow (normalised on use).
+    pub direction: [f64; 3],
+    pub length_mm: f64,
+    pub diameter_mm: f64,
+    /// Volume flow, uL/min.
+    pub flow_ul_min: f64,
 }
 
 impl Default for Phantom {
     fn default() -> Self {
+        let (c, s) = (30f64.to_radians().cos(), 30f64.to_radians().sin());
+        let channel = |z: f64, dir: [f64; 3]| FlowChannel { centre_mm: [0.0, 0.0, z], direction: dir, length_mm: 30.0, diameter_mm: 0.18, flow_ul_min: 1.5 };
         Phantom {
+            preset: "crossed-channels".into(),
+            file: String::new(),
             landmark_diameter_mm: 1.0,
             landmark_position_mm: [0.0, 0.0, 25.0],
             landmark_scatterers: 120,
+            support_height_mm: 3.0,
             speckle_per_mm3: 0.1,
             speckle_amplitude: 0.05,
             attenuation_db_mhz_cm: 0.17,
+            channels: vec![channel(26.875, [c, s, 0.0]), channel(27.125, [c, -s, 0.0])],
+            bubbles_per_ml: 5e4,
+            bubble_amplitude: 0.3,
+            bubble_nonlinearity: 1.0,
+            points: Vec::new(),
+        }
+    }
+}
+
+impl Phantom {
+    /// The physical checks of a phantom (its own or a file's), each broken
+    /// rule reported as (key, expected, found).
+    pub fn check_geometry(&self, fail: &mut dyn FnMut(&str, String, String)) {
+        let r = 0.5 * self.landmark_diameter_mm;
+        if !(self.landmark_position_mm[2] - r > 0.5) {
+            fail("landmark_position_mm", format!("a ball below the probe face: depth above {:.2} mm (radius + 0.5 mm)", r + 0.5), format!("{:?}", self.landmark_position_mm));
+        }
+        for (i, ch) in self.channels.iter().enumerate() {
+            let n = ch.direction.iter().map(|v| v * v).sum::<f64>().sqrt();
+            if !(n.is_finite() && n > 1e-9) {
+                fail(&format!("channels[{i}].direction"), "a non-zero vector".into(), format!("{:?}", ch.direction));
+                continue;
+            }
+            if !(ch.diameter_mm > 0.0 && ch.diameter_mm <= 10.0 && ch.length_mm > 0.0 && ch.length_mm <= 500.0) {
+                fail(&format!("channels[{i}]"), "a diameter in (0, 10] mm and a length in (0, 500] mm".into(), format!("{} mm, {} mm", ch.diameter_mm, ch.length_mm));
+            }
+            if !(ch.flow_ul_min >= 0.0 && ch.flow_ul_min <= 1e4) {
+                fail(&format!("channels[{i}].flow_ul_min"), "a flow in [0, 1e4] uL/min".into(), ch.flow_ul_min.to_string());
+            }
+            let end_z = [-0.5, 0.5].map(|s| ch.centre_mm[2] + s * ch.length_mm * ch.direction[2] / n);
+            if end_z.iter().any(|z| !(*z - 0.5 * ch.diameter_mm > 0.0)) {
+                fail(&format!("channels[{i}]"), "a channel below the probe face (both ends deeper than its radius)".into(), format!("ends at depths {:.2} and {:.2} mm", end_z[0], end_z[1]));
+            }
+        }
+        if !(self.bubbles_per_ml >= 0.0 && self.bubbles_per_ml <= 1e9) {
+            fail("bubbles_per_ml", "a concentration in [0, 1e9] per mL".into(), self.bubbles_per_ml.to_string());
+        }
+        for (key, v) in [("bubble_amplitude", self.bubble_amplitude), ("bubble_nonlinearity", self.bubble_nonlinearity), ("support_height_mm", self.support_height_mm)] {
+            if !(v.is_finite() && (0.0..=100.0).contains(&v)) {
+                fail(key, "a value in [0, 100]".into(), v.to_string());
+            }
+        }
+        for (i, p) in self.points.iter().enumerate() {
+            if !p.iter().all(|v| v.is_finite()) || p[2] <= 0.0 {
+                fail(&format!("points[{i}]"), "a point below the probe face (z > 0) with a finite reflectivity".into(), format!("{p:?}"));
+            }
         }
     }
 }
@@ -236,7 +411,8 @@ pub struct Motion {
     /// "constant" (round trips at `speed_mm_s`), "steps" (the paper's five
     /// round trips at 1, 2, 3, 4, 5 mm/s), "mix" (`round_trips` round trips
     /// alternating 4 and 2 mm/s), "sine" (breathing-like, see `amplitude_mm`,
-    /// `period_s`) or "none". Default "constant".
+    /// `period_s`), "csv" (a recorded trace, see `csv`) or "none". Default
+    /// "constant".
     pub profile: String,
     /// Direction of travel. Default "lateral".
     pub direction: Direction,
@@ -257,6 +433,11 @@ pub struct Motion {
     pub period_s: f64,
     /// Periods of "sine"; 0 runs until the acquisition ends. Default 0.
     pub cycles: u32,
+    /// The trace of "csv": a file with columns `t_s, x_mm, y_mm, z_mm`
+    /// (world frame; displacement relative to its first row, from
+    /// `start_delay_s` on), interpolated with continuous velocity; a
+    /// recorded breathing trace replays as it was. Default "".
+    pub csv: String,
     /// Speed limit of the stage, mm/s: a profile above it is refused. Default 30.
     pub max_speed_mm_s: f64,
     /// Acceleration limit of the stage, mm/s^2. Default 100.
@@ -276,6 +457,7 @@ impl Default for Motion {
             amplitude_mm: 10.0,
             period_s: 4.0,
             cycles: 0,
+            csv: String::new(),
             max_speed_mm_s: 30.0,
             max_accel_mm_s2: 100.0,
         }
@@ -321,6 +503,15 @@ pub struct Beamform {
     pub kernel: String,
     /// Name this beamformer signs its volumes with. Default "das".
     pub name: String,
+    /// Run the beamforming threads under SCHED_IDLE (see
+    /// `beamform::DasParams::idle_workers`): on a machine with few cores
+    /// the scanner then never waits for them; niceness alone let a
+    /// beamformer double the synthesis time on two cores. Default true.
+    pub idle_workers: bool,
+    /// What the volumes show: "bmode" (the full transmits: what tracking
+    /// registers) or "am" (amplitude-modulation contrast, full - (half A +
+    /// half B): the bubbles; needs sequence.kind = "am"). Default "bmode".
+    pub contrast: String,
 }
 
 impl Default for Beamform {
@@ -337,6 +528,8 @@ impl Default for Beamform {
             lattice: true,
             kernel: "auto".into(),
             name: "das".into(),
+            contrast: "bmode".into(),
+            idle_workers: true,
         }
     }
 }
@@ -562,6 +755,12 @@ pub struct StageSpec {
     /// and the arm controller always run on time; 0 for the others.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub nice: Option<i32>,
+    /// Run the whole process under SCHED_IDLE: only on CPU time no other
+    /// process wants, its heartbeat too (so a busy machine can make it look
+    /// hung). Default false; `beamform.idle_workers` idles only the
+    /// beamformer's compute threads.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub idle: Option<bool>,
     /// "never", "on-failure" or "always". Default "on-failure" for
     /// beamform, register and robot; "never" for acquire (a new scanner
     /// process would restart the sequence) and robot-sim (the arm's
@@ -605,6 +804,7 @@ impl StageSpec {
             exec: exec.into(),
             args: Vec::new(),
             nice: None,
+            idle: None,
             restart: None,
             max_restarts: default_max_restarts(),
             restart_window_s: default_restart_window_s(),
@@ -621,6 +821,11 @@ impl StageSpec {
     /// The niceness to run stage `id` at.
     pub fn nice_for(&self, id: &str) -> i32 {
         self.nice.unwrap_or(if id == "beamform" { 10 } else { 0 })
+    }
+
+    /// Whether the stage runs under SCHED_IDLE.
+    pub fn idle_for(&self) -> bool {
+        self.idle.unwrap_or(false)
     }
 }
 
@@ -736,8 +941,8 @@ impl Pipeline {
         }
 
         let p = &self.probe;
-        if p.preset != "matrix" {
-            c.fail("probe.preset", "\"matrix\"", format!("{:?}", p.preset));
+        if !["vermon-1024", "matrix"].contains(&p.preset.as_str()) {
+            c.fail("probe.preset", "\"vermon-1024\" or \"matrix\" (or a probe.file)", format!("{:?}", p.preset));
         }
         c.range("probe.columns", p.columns as f64, 1.0, 256.0, false, "a count");
         c.range("probe.rows", p.rows as f64, 1.0, 256.0, false, "a count");
@@ -747,19 +952,28 @@ impl Pipeline {
         c.range("probe.fractional_bandwidth", p.fractional_bandwidth, 0.1, 1.5, false, "a fractional bandwidth");
 
         let s = &self.sequence;
+        if !["am", "bmode"].contains(&s.kind.as_str()) {
+            c.fail("sequence.kind", "\"am\" (amplitude modulation) or \"bmode\" (full aperture only)", format!("{:?}", s.kind));
+        }
+        c.range("sequence.receive_start_mm", s.receive_start_mm, 0.0, s.depth_mm - 1.0, false, "a depth in mm, at least 1 mm above sequence.depth_mm");
+        c.range("sequence.pulse_interval_round_trips", s.pulse_interval_round_trips, 1.0, 100.0, false, "a multiple of the round trip");
+        c.range("sequence.pulse_interval_depth_mm", s.pulse_interval_depth_mm, s.depth_mm.min(200.0), 1000.0, false, "a depth in mm, at least sequence.depth_mm (echoes must return before the next pulse)");
         c.range("sequence.volume_rate_hz", s.volume_rate_hz, 0.0, 2000.0, true, "a rate in Hz");
         c.range("sequence.depth_mm", s.depth_mm, 5.0, 200.0, false, "a depth in mm");
         c.range("sequence.sampling_factor", s.sampling_factor, 2.5, 16.0, false, "a multiple of the centre frequency");
         c.range("sequence.speed_of_sound_m_s", s.speed_of_sound_m_s, 1000.0, 2000.0, false, "a speed in m/s");
-        if s.volume_rate_hz.is_finite() && s.volume_rate_hz > 0.0 {
-            // One volume's echoes must come back before the next volume fires.
-            let round_trip_s = 2.0 * s.depth_mm * 1e-3 / s.speed_of_sound_m_s;
-            if round_trip_s * s.volume_rate_hz > 1.0 {
-                c.fail("sequence.volume_rate_hz", format!("at most {:.0} Hz for {} mm", 1.0 / round_trip_s, s.depth_mm), s.volume_rate_hz);
+        let sc = &self.scanner;
+        c.range("scanner.channels", sc.channels as f64, 1.0, 4096.0, false, "a channel count");
+        if s.volume_rate_hz.is_finite() && s.volume_rate_hz > 0.0 && sc.channels > 0 {
+            // Every event of one volume must fire before the next volume
+            // starts (elements / channels sub-apertures; the preset's 1024).
+            let sub_apertures = 1024u32.div_ceil(sc.channels).max(1);
+            let volume_s = s.events_per_volume(sub_apertures) as f64 * s.pulse_interval_s();
+            if volume_s * s.volume_rate_hz > 1.0 {
+                c.fail("sequence.volume_rate_hz", format!("at most {:.0} Hz: {} events of {:.0} us each take {:.2} ms", 1.0 / volume_s, s.events_per_volume(sub_apertures), s.pulse_interval_s() * 1e6, volume_s * 1e3), s.volume_rate_hz);
             }
         }
 
-        let sc = &self.scanner;
         c.range("scanner.channel_noise_db", sc.channel_noise_db, -120.0, 20.0, false, "a level in dB");
         c.range("scanner.peak_fraction_of_full_scale", sc.peak_fraction_of_full_scale, 0.0, 1.0, true, "a share");
         c.range("scanner.transfer_ms", sc.transfer_ms, 0.0, 100.0, false, "milliseconds");
@@ -771,14 +985,23 @@ impl Pipeline {
         c.range("phantom.speckle_per_mm3", ph.speckle_per_mm3, 0.0, 50.0, false, "a density per mm^3");
         c.range("phantom.speckle_amplitude", ph.speckle_amplitude, 0.0, 10.0, false, "a relative amplitude");
         c.range("phantom.attenuation_db_mhz_cm", ph.attenuation_db_mhz_cm, 0.0, 10.0, false, "dB/(MHz cm)");
+        if !["crossed-channels", "landmark"].contains(&ph.preset.as_str()) {
+            c.fail("phantom.preset", "\"crossed-channels\" or \"landmark\" (or a phantom.file)", format!("{:?}", ph.preset));
+        }
+        if ph.file.is_empty() {
+            ph.check_geometry(&mut |key, expected, found| c.fail(&format!("phantom.{key}"), expected, found));
+        }
         let [lx, ly, lz] = ph.landmark_position_mm;
         if !(lx.is_finite() && ly.is_finite() && lz > 2.0 && lz < s.depth_mm - 2.0) {
             c.fail("phantom.landmark_position_mm", format!("a point with depth between 2 mm and {} mm", s.depth_mm - 2.0), format!("{:?}", ph.landmark_position_mm));
         }
 
         let m = &self.motion;
-        if !["constant", "steps", "mix", "sine", "none"].contains(&m.profile.as_str()) {
-            c.fail("motion.profile", "\"constant\", \"steps\", \"mix\", \"sine\" or \"none\"", format!("{:?}", m.profile));
+        if !["constant", "steps", "mix", "sine", "csv", "none"].contains(&m.profile.as_str()) {
+            c.fail("motion.profile", "\"constant\", \"steps\", \"mix\", \"sine\", \"csv\" or \"none\"", format!("{:?}", m.profile));
+        }
+        if m.profile == "csv" && m.csv.is_empty() {
+            c.fail("motion.csv", "a trace file (columns t_s, x_mm, y_mm, z_mm) for the \"csv\" profile", "\"\"");
         }
         if m.profile == "sine" {
             c.range("motion.amplitude_mm", m.amplitude_mm, 0.0, 100.0, true, "an amplitude in mm");
@@ -818,6 +1041,11 @@ impl Pipeline {
         c.range("beamform.threads", b.threads as f64, 0.0, 256.0, false, "a thread count");
         if !["auto", "lattice", "avx2", "portable"].contains(&b.kernel.as_str()) {
             c.fail("beamform.kernel", "\"auto\", \"lattice\", \"avx2\" or \"portable\"", format!("{:?}", b.kernel));
+        }
+        if !["bmode", "am"].contains(&b.contrast.as_str()) {
+            c.fail("beamform.contrast", "\"bmode\" or \"am\"", format!("{:?}", b.contrast));
+        } else if b.contrast == "am" && s.kind != "am" {
+            c.fail("beamform.contrast", "\"bmode\": contrast volumes need sequence.kind = \"am\"", format!("{:?}", b.contrast));
         }
         if b.name.is_empty() || b.name.len() > 32 {
             c.fail("beamform.name", "a name of 1 to 32 bytes", format!("{:?}", b.name));
@@ -872,6 +1100,9 @@ impl Pipeline {
         if !rb.start_position_mm.iter().chain(&rb.start_rotation_deg).all(|v| v.is_finite()) {
             c.fail("robot.start_position_mm", "finite numbers", format!("{:?}", rb.start_position_mm));
         }
+
+        c.range("record.max_gb", self.record.max_gb, 0.0, 1e6, false, "GB (0: no cap)");
+        c.range("replay.rate_hz", self.replay.rate_hz, 0.0, 2000.0, false, "a rate in Hz (0: the recorded rate)");
 
         let sf = &self.safety;
         for (i, v) in sf.workspace_half_mm.iter().enumerate() {

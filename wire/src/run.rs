@@ -108,9 +108,62 @@ impl RunContext {
         Ok(w)
     }
 
+    /// Like [`RunContext::append_csv`], written by a thread of its own: a
+    /// loop on a deadline never waits for the disk (appends block behind
+    /// writeback for tens of milliseconds when the disk is busy). Lines are
+    /// written in order; dropping the writer writes what is queued.
+    pub fn background_csv(&self, name: &str, header: &str) -> std::io::Result<BackgroundLines> {
+        let mut file = self.append_csv(name, header)?;
+        let (tx, rx) = std::sync::mpsc::channel::<String>();
+        let handle = std::thread::Builder::new().name(format!("csv-{name}")).spawn(move || {
+            for text in rx {
+                let _ = file.write_all(text.as_bytes());
+            }
+            let _ = file.flush();
+        })?;
+        Ok(BackgroundLines { tx: Some(tx), handle: Some(handle), pending: String::new() })
+    }
+
     /// The run's event log, written as this stage.
     pub fn events(&self) -> std::io::Result<crate::events::EventLog> {
         crate::events::EventLog::open(&self.run_dir, self.stage)
+    }
+}
+
+/// A CSV file written by its own thread (see [`RunContext::background_csv`]).
+/// `write!` into it, then [`BackgroundLines::send`] once per record.
+pub struct BackgroundLines {
+    tx: Option<std::sync::mpsc::Sender<String>>,
+    handle: Option<std::thread::JoinHandle<()>>,
+    pending: String,
+}
+
+impl BackgroundLines {
+    /// Hands what was written since the last call to the writer thread.
+    pub fn send(&mut self) {
+        if !self.pending.is_empty() {
+            let text = std::mem::take(&mut self.pending);
+            if let Some(tx) = &self.tx {
+                let _ = tx.send(text);
+            }
+        }
+    }
+}
+
+impl std::fmt::Write for BackgroundLines {
+    fn write_str(&mut self, s: &str) -> std::fmt::Result {
+        self.pending.push_str(s);
+        Ok(())
+    }
+}
+
+impl Drop for BackgroundLines {
+    fn drop(&mut self) {
+        self.send();
+        drop(self.tx.take());
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
     }
 }
 

@@ -20,6 +20,17 @@ pub struct ProbeGeometry {
     pub fractional_bandwidth: f64,
 }
 
+/// What an event transmits: the full aperture, or one of the interleaved
+/// halves of the amplitude-modulation sequence (half A + half B = full, so
+/// full - (A + B) cancels every linear echo and keeps the bubbles').
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TransmitRole {
+    Full,
+    HalfA,
+    HalfB,
+}
+
 /// One transmit-receive event of the sequence.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TransmitEvent {
@@ -28,11 +39,19 @@ pub struct TransmitEvent {
     pub plane_wave_angles_rad: [f64; 2],
     /// Transmit apodisation per element (0 = silent).
     pub tx_apodisation: Vec<f32>,
-    /// The element each receive channel reads, in channel order.
+    /// The element each receive channel reads, in channel order (the
+    /// multiplexer's setting for this event).
     pub rx_channel_elements: Vec<u32>,
+    pub role: TransmitRole,
+    /// Which receive sub-aperture (multiplexer setting) the event reads.
+    pub sub_aperture: u32,
+    /// When the event fires after the volume's acquisition time, s.
+    pub tx_time_s: f64,
 }
 
-/// Everything needed to read one RF frame.
+/// Everything needed to read one RF frame. The frame is
+/// `[event][channel][sample]` int16: event `e`'s channel `c` is the echo on
+/// element `events[e].rx_channel_elements[c]` of the transmit `events[e]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SequenceDescriptor {
     /// Content hash, set by [`SequenceDescriptor::sealed`].
@@ -46,6 +65,8 @@ pub struct SequenceDescriptor {
     pub n_channels: u32,
     pub events: Vec<TransmitEvent>,
     pub volume_rate_hz: f64,
+    /// Time between two transmits, s.
+    pub pulse_interval_s: f64,
 }
 
 impl SequenceDescriptor {
@@ -68,6 +89,16 @@ impl SequenceDescriptor {
 
     pub fn wavelength_mm(&self) -> f64 {
         self.speed_of_sound_m_s / self.probe.centre_frequency_hz * 1e3
+    }
+
+    /// The events that transmit `role`, in order.
+    pub fn events_with(&self, role: TransmitRole) -> Vec<usize> {
+        (0..self.events.len()).filter(|&e| self.events[e].role == role).collect()
+    }
+
+    /// Whether the sequence fires the amplitude-modulation triplet.
+    pub fn has_amplitude_modulation(&self) -> bool {
+        !self.events_with(TransmitRole::HalfA).is_empty() && !self.events_with(TransmitRole::HalfB).is_empty()
     }
 
     /// Number of i16 values in one RF frame.
@@ -108,8 +139,12 @@ mod tests {
                 plane_wave_angles_rad: [0.0, 0.0],
                 tx_apodisation: vec![1.0, 1.0],
                 rx_channel_elements: vec![0, 1],
+                role: TransmitRole::Full,
+                sub_aperture: 0,
+                tx_time_s: 0.0,
             }],
             volume_rate_hz: 85.0,
+            pulse_interval_s: 1e-4,
         }
         .sealed()
     }

@@ -88,6 +88,7 @@ fn headers_and_payloads_round_trip_through_shared_memory() {
             n_channels: 3,
             events: vec![],
             volume_rate_hz: 85.0,
+            pulse_interval_s: 1e-4,
         }
         .sealed();
         let bytes = seq.to_bytes();

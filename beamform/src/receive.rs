@@ -1,0 +1,164 @@
+//! From a multiplexed, multi-transmit frame to the channel data one volume
+//! is formed from.
+//!
+//! A scanner with fewer channels than elements reads one sub-aperture per
+//! transmit, so a volume's receive aperture is spread over several events:
+//! for B-mode, the full-aperture transmit of every sub-aperture; for
+//! amplitude-modulation contrast, `full - (half A + half B)` of every
+//! sub-aperture, combined on channel data before beamforming (delay-and-sum
+//! is linear, so this is beamforming once instead of three times). Either
+//! way the result is one virtual event in which every element has its own
+//! channel, and the delay-and-sum plans never see the multiplexer.
+//! Only the samples a plan reads are composed.
+
+use crate::error::BeamformError;
+use wire::sequence::{SequenceDescriptor, TransmitEvent, TransmitRole};
+
+/// What a volume shows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Contrast {
+    /// Echo amplitude of the full-aperture transmits.
+    BMode,
+    /// What amplitude modulation keeps: the nonlinear echoes (bubbles).
+    AmplitudeModulation,
+}
+
+/// Rows of the real frame that make one virtual channel.
+#[derive(Debug, Clone, Copy)]
+struct Source {
+    full: usize,
+    halves: Option<[usize; 2]>,
+}
+
+/// How one virtual, all-element event is composed from a frame.
+#[derive(Debug, Clone)]
+pub struct Receive {
+    virtual_sequence: SequenceDescriptor,
+    sources: Vec<Source>,
+    /// The frame already is the virtual event (one full transmit read on
+    /// every element): nothing to compose.
+    identity: bool,
+    frame_len: usize,
+    n_samples: usize,
+}
+
+impl Receive {
+    pub fn new(seq: &SequenceDescriptor, contrast: Contrast) -> Result<Receive, BeamformError> {
+        let full = seq.events_with(TransmitRole::Full);
+        if full.is_empty() {
+            return Err(BeamformError::NoFullTransmit);
+        }
+        if contrast == Contrast::AmplitudeModulation && !seq.has_amplitude_modulation() {
+            return Err(BeamformError::NoAmplitudeModulation);
+        }
+        let nc = seq.n_channels as usize;
+        let mut sources = Vec::new();
+        let mut elements = Vec::new();
+        for &f in &full {
+            let ev = &seq.events[f];
+            let half = |role| (0..seq.events.len()).find(|&e| seq.events[e].role == role && seq.events[e].sub_aperture == ev.sub_aperture && seq.events[e].rx_channel_elements == ev.rx_channel_elements);
+            let halves = match contrast {
+                Contrast::BMode => None,
+                Contrast::AmplitudeModulation => match (half(TransmitRole::HalfA), half(TransmitRole::HalfB)) {
+                    (Some(a), Some(b)) => Some([a, b]),
+                    _ => return Err(BeamformError::IncompleteAmplitudeModulation(ev.sub_aperture)),
+                },
+            };
+            for (c, &e) in ev.rx_channel_elements.iter().enumerate() {
+                sources.push(Source { full: f * nc + c, halves: halves.map(|[a, b]| [a * nc + c, b * nc + c]) });
+                elements.push(e);
+            }
+        }
+        let identity = contrast == Contrast::BMode && seq.events.len() == 1 && elements.len() == nc;
+        let mut virtual_sequence = seq.clone();
+        virtual_sequence.n_channels = elements.len() as u32;
+        virtual_sequence.events = vec![TransmitEvent {
+            plane_wave_angles_rad: seq.events[full[0]].plane_wave_angles_rad,
+            tx_apodisation: seq.events[full[0]].tx_apodisation.clone(),
+            rx_channel_elements: elements,
+            role: TransmitRole::Full,
+            sub_aperture: 0,
+            tx_time_s: 0.0,
+        }];
+        Ok(Receive { virtual_sequence: virtual_sequence.sealed(), sources, identity, frame_len: seq.frame_len(), n_samples: seq.n_samples as usize })
+    }
+
+    /// The one-event sequence the composed channel data follow.
+    pub fn sequence(&self) -> &SequenceDescriptor {
+        &self.virtual_sequence
+    }
+
+    pub fn is_identity(&self) -> bool {
+        self.identity
+    }
+
+    /// Samples of the composed frame.
+    pub fn composed_len(&self) -> usize {
+        self.sources.len() * self.n_samples
+    }
+
+    /// Composes samples `range` of every virtual channel into `out`
+    /// (`composed_len()` long; samples outside `range` are left as they are).
+    pub fn compose(&self, rf: &[i16], range: std::ops::Range<usize>, out: &mut [i16]) -> Result<(), BeamformError> {
+        if rf.len() != self.frame_len {
+            return Err(BeamformError::FrameLength { got: rf.len(), needed: self.frame_len });
+        }
+        if out.len() != self.composed_len() {
+            return Err(BeamformError::ScratchMismatch);
+        }
+        let ns = self.n_samples;
+        let (lo, hi) = (range.start.min(ns), range.end.min(ns));
+        for (src, dest) in self.sources.iter().zip(out.chunks_exact_mut(ns)) {
+            let full = &rf[src.full * ns + lo..src.full * ns + hi];
+            match src.halves {
+                None => dest[lo..hi].copy_from_slice(full),
+                Some([a, b]) => {
+                    let (a, b) = (&rf[a * ns + lo..a * ns + hi], &rf[b * ns + lo..b * ns + hi]);
+                    for (((d, &f), &a), &b) in dest[lo..hi].iter_mut().zip(full).zip(a).zip(b) {
+                        *d = (f as i32 - a as i32 - b as i32).clamp(i16::MIN as i32, i16::MAX as i32) as i16;
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use wire::config::{Probe, Sequence};
+
+    #[test]
+    fn every_element_gets_one_channel_and_contrast_subtracts_the_halves() {
+        let layout = acquire::probe::layout(&Probe::default(), 256).unwrap();
+        let seq = acquire::sequence::build(&layout, &Sequence::default(), 256);
+        let b = Receive::new(&seq, Contrast::BMode).unwrap();
+        assert!(!b.is_identity());
+        let v = b.sequence();
+        assert_eq!((v.events.len(), v.n_channels), (1, 1024));
+        let mut all = v.events[0].rx_channel_elements.clone();
+        all.sort();
+        assert_eq!(all, (0..1024).collect::<Vec<_>>());
+        // A frame whose every sample names its event: B-mode reads the full
+        // transmits, contrast full - A - B.
+        let ns = seq.n_samples as usize;
+        let rf: Vec<i16> = (0..seq.frame_len()).map(|i| (i / (256 * ns)) as i16 * 10).collect();
+        let mut out = vec![0i16; b.composed_len()];
+        b.compose(&rf, 0..ns, &mut out).unwrap();
+        assert_eq!(out[0], 10, "sub-aperture 0's full transmit is event 1");
+        assert_eq!(out[300 * ns], 40, "channel 300 is sub-aperture 1's, event 4");
+        let am = Receive::new(&seq, Contrast::AmplitudeModulation).unwrap();
+        am.compose(&rf, 10..20, &mut out).unwrap();
+        assert_eq!(out[300 * ns + 15], 40 - 30 - 50);
+        assert_eq!(out[300 * ns + 25], 40, "outside the range: untouched");
+        // A B-mode-only sequence has no contrast.
+        let bmode = acquire::sequence::build(&layout, &Sequence { kind: "bmode".into(), ..Sequence::default() }, 256);
+        let e = Receive::new(&bmode, Contrast::AmplitudeModulation).unwrap_err().to_string();
+        assert!(e.contains("sequence.kind = \"am\""), "{e}");
+        assert!(b.compose(&rf[1..], 0..ns, &mut out).is_err());
+        // One event on every element needs no composing.
+        let direct = acquire::sequence::build(&acquire::probe::layout(&Probe::default(), 1024).unwrap(), &Sequence { kind: "bmode".into(), ..Sequence::default() }, 1024);
+        assert!(Receive::new(&direct, Contrast::BMode).unwrap().is_identity());
+    }
+}

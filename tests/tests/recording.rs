@@ -1,0 +1,92 @@
+//! The recording of a whole run: every frame on disk with a good checksum,
+//! readable after the scanner is killed, ended cleanly by a full disk, and
+//! replayed through the pipeline as if it were live.
+
+use std::process::Command;
+use tests::*;
+
+const RUN: [&str; 5] = ["run.duration_s=4", "motion.range_mm=5", "motion.speed_mm_s=5", "motion.start_delay_s=0.3", "run.seed=7"];
+
+fn inspect(dir: &std::path::Path) -> serde_json::Value {
+    let out = Command::new(bin_dir().join("acquire")).arg("inspect").arg(dir).output().unwrap();
+    assert!(out.status.success(), "inspect failed: {}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+fn summary(dir: &std::path::Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("acquire-summary.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn every_frame_is_recorded_with_the_truth_and_replays_through_the_pipeline() {
+    let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = scratch_dir("recording");
+    // The paper's AM sequence (12 events a volume), in a narrow receive window.
+    let am = ["sequence.kind=am", "sequence.receive_start_mm=19", "sequence.depth_mm=31", "scanner.buffer_frames=32"];
+    let run = start(&repo().join("pipelines/demo.toml"), &dir.join("live"), &[&RUN[..], &am].concat());
+    assert_eq!(run.code, 0, "{}", run.stderr);
+    let s = summary(&run.run_dir);
+    let acquired = s["frames_acquired"].as_u64().unwrap();
+    let skipped = s["frames_skipped"].as_u64().unwrap();
+    assert_eq!(acquired + skipped, 340, "{s}");
+    assert!(acquired >= 320, "two cores keep up with AM in this window: {s}");
+    // Every frame acquired is recorded; the only gaps are the counted skips.
+    let i = inspect(&run.run_dir);
+    assert_eq!(i["frames"].as_u64(), Some(acquired), "{i}");
+    assert_eq!(i["checksums_ok"], true, "{i}");
+    assert_eq!(i["frames_missing"].as_u64(), Some(skipped), "{i}");
+    assert_eq!(i["sequence"]["events"].as_u64(), Some(12), "{i}");
+    // Every bubble's truth, every frame.
+    let truth = std::fs::read_to_string(run.run_dir.join("truth-bubbles.csv")).unwrap();
+    let bubbles = s["bubbles"].as_u64().unwrap();
+    assert!(bubbles > 20);
+    assert_eq!(truth.lines().count() as u64 - 1, bubbles * acquired);
+
+    // Exported to NumPy, then replayed through the same pipeline: the
+    // later stages see the recorded frames and the truth they carry.
+    let export = dir.join("export");
+    let out = Command::new(bin_dir().join("acquire")).args(["export"]).arg(&run.run_dir).args(["--frames", "10..20", "--out"]).arg(&export).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let (_, shape) = formats::read_npy_i16(&export.join("rf.npy")).unwrap();
+    assert_eq!(shape.len(), 4);
+    assert_eq!(shape[1..], [12, i["sequence"]["channels"].as_u64().unwrap() as usize, i["sequence"]["samples"].as_u64().unwrap() as usize]);
+    assert!(shape[0] <= 10 && shape[0] >= 8, "frames 10..20 that were acquired: {shape:?}");
+    let replay = start(&repo().join("pipelines/demo.toml"), &dir.join("replay"), &["run.duration_s=4", &format!("replay.from={}", run.run_dir.display())]);
+    assert_eq!(replay.code, 0, "{}", replay.stderr);
+    let r = summary(&replay.run_dir);
+    assert_eq!(r["frames_acquired"].as_u64(), Some(acquired), "{r}");
+    assert_eq!(r["frames_skipped"].as_u64(), Some(0));
+    assert_eq!(r["truth"], true);
+    let report = replay.report();
+    assert!(report["frames_processed"].as_u64().unwrap() > 20, "the later stages ran on the recording: {report}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_killed_scanner_leaves_a_readable_recording_and_a_full_disk_ends_the_run_cleanly() {
+    let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = scratch_dir("recording-faults");
+    // kill -9 in the middle of the acquisition.
+    let run = spawn_start(&repo().join("pipelines/demo.toml"), &dir.join("killed"), &RUN);
+    run.ready();
+    std::thread::sleep(std::time::Duration::from_millis(1200));
+    run.signal("acquire", libc::SIGKILL);
+    let killed = run.finish();
+    assert_ne!(killed.code, 0, "a run whose scanner died fails");
+    let i = inspect(&killed.run_dir);
+    let frames = i["frames"].as_u64().unwrap();
+    assert!(frames > 40 && frames < 340, "{i}");
+    assert_eq!(i["checksums_ok"], true, "every indexed frame is whole: {i}");
+
+    // A cap of 0.2 GB stands for a disk that fills.
+    let full = start(&repo().join("pipelines/demo.toml"), &dir.join("full"), &[&RUN[..], &["record.max_gb=0.2"]].concat());
+    assert_ne!(full.code, 0);
+    assert!(full.stderr.contains("full after") && full.stderr.contains("intact"), "says why it ended: {}", full.stderr);
+    let i = inspect(&full.run_dir);
+    let bytes = i["bytes"].as_u64().unwrap();
+    assert!(bytes <= 200_000_000 && bytes > 150_000_000, "{i}");
+    assert_eq!(i["checksums_ok"], true, "{i}");
+    let s = summary(&full.run_dir);
+    assert_eq!(s["recording"]["frames"].as_u64(), i["frames"].as_u64(), "{s}");
+    std::fs::remove_dir_all(&dir).ok();
+}
