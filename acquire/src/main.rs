@@ -258,13 +258,16 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     ctx.ready()?;
 
     let frames = cfg.frames();
-    let period_ns = 1e9 / cfg.sequence.volume_rate_hz;
+    // With run.time_scale k the world runs k times slower than the wall
+    // clock: frames leave k intervals apart, each simulated at its world time.
+    let scale = cfg.run.time_scale;
+    let period_ns = 1e9 * scale / cfg.sequence.volume_rate_hz;
     let transfer_ns = (cfg.scanner.transfer_ms * 1e6) as u64;
     let buffer_ns = (cfg.scanner.buffer_frames as f64 * period_ns) as u64;
     // A short lead-in: the beamformer plans its first volume from the
     // descriptor meanwhile.
     let t0 = now_ns() + 300_000_000;
-    ctx.log(format!("{frames} frames at {} Hz, {:.1} MB each", cfg.sequence.volume_rate_hz, frame_len as f64 * 2e-6));
+    ctx.log(format!("{frames} frames at {} Hz, {:.1} MB each{}", cfg.sequence.volume_rate_hz, frame_len as f64 * 2e-6, if scale != 1.0 { format!(", the world {scale} times slower than the wall clock") } else { String::new() }));
 
     let (mut acquired, mut skipped, mut late) = (0u64, 0u64, 0u64);
     let mut synth_ms = Vec::with_capacity(frames as usize);
@@ -296,8 +299,9 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         let mut sample = rf.loan_slice_uninit(frame_len)?;
         // SAFETY: i16 has no invalid bit patterns and synthesis writes every sample.
         let payload = unsafe { sample.payload_mut().assume_init_mut() };
-        let t_s = (t_acq - t0) as f64 * 1e-9;
-        let truth = scanner.acquire(k, t_s, &pose, probe_velocity, payload)?;
+        let t_s = k as f64 / cfg.sequence.volume_rate_hz;
+        // The arm moves in wall time: per world second, k times as far.
+        let truth = scanner.acquire(k, t_s, &pose, probe_velocity * scale, payload)?;
         let synth = now_ns() - start;
         if let Some(r) = recorder.as_mut() {
             let t_record = now_ns();

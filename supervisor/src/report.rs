@@ -216,6 +216,7 @@ pub fn write(run_dir: &Path, cfg: &Pipeline, extra: Value) -> Result<Value, Repo
         "frames_late": summary.get("frames_late").cloned().unwrap_or(Value::Null),
         "frames_planned": planned,
         "volume_rate_hz": rate,
+        "time_scale": cfg.run.time_scale,
         "tracking": cfg.tracking.enabled,
         "predictor": cfg.robot.predictor,
         "frames_processed": processed,

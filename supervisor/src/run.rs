@@ -526,7 +526,7 @@ impl Supervision<'_> {
             Err(e) => return Outcome::Failed(format!("supervisor's subscriptions: {e}")),
         };
         say(self.verbose, format!("acquiring {} frames at {} Hz", self.cfg.frames(), self.cfg.sequence.volume_rate_hz));
-        let deadline = Instant::now() + Duration::from_secs_f64(self.cfg.run.duration_s * 1.5 + 30.0);
+        let deadline = Instant::now() + Duration::from_secs_f64(self.cfg.wall_duration_s() * 1.5 + 30.0);
         let monitor = self.cfg.safety.monitor;
         loop {
             if interrupted.load(Ordering::SeqCst) {

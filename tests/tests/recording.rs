@@ -21,8 +21,9 @@ fn summary(dir: &std::path::Path) -> serde_json::Value {
 fn every_frame_is_recorded_with_the_truth_and_replays_through_the_pipeline() {
     let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let dir = scratch_dir("recording");
-    // The paper's AM sequence (12 events a volume), in a narrow receive window.
-    let am = ["sequence.kind=am", "sequence.receive_start_mm=19", "sequence.depth_mm=31", "scanner.buffer_frames=32"];
+    // The paper's AM sequence (12 events a volume), in a narrow receive
+    // window, the world 1.5 times slower than the wall clock.
+    let am = ["sequence.kind=am", "sequence.receive_start_mm=19", "sequence.depth_mm=31", "scanner.buffer_frames=32", "run.time_scale=1.5"];
     let run = start(&repo().join("pipelines/demo.toml"), &dir.join("live"), &[&RUN[..], &am].concat());
     assert_eq!(run.code, 0, "{}", run.stderr);
     let s = summary(&run.run_dir);
@@ -36,6 +37,13 @@ fn every_frame_is_recorded_with_the_truth_and_replays_through_the_pipeline() {
     assert_eq!(i["checksums_ok"], true, "{i}");
     assert_eq!(i["frames_missing"].as_u64(), Some(skipped), "{i}");
     assert_eq!(i["sequence"]["events"].as_u64(), Some(12), "{i}");
+    // World time at 85 Hz, wall time 1.5 times slower.
+    let frames = std::fs::read_to_string(run.run_dir.join("acquire-frames.csv")).unwrap();
+    let rows: Vec<Vec<f64>> = frames.lines().skip(1).map(|l| l.split(',').take(3).map(|v| v.parse().unwrap()).collect()).collect();
+    let (a, b) = (&rows[0], &rows[rows.len() - 1]);
+    let world_hz = (b[0] - a[0]) / (b[2] - a[2]);
+    let wall_hz = (b[0] - a[0]) / ((b[1] - a[1]) * 1e-9);
+    assert!((world_hz - 85.0).abs() < 0.01 && (wall_hz - 85.0 / 1.5).abs() < 0.5, "world {world_hz} Hz, wall {wall_hz} Hz");
     // Every bubble's truth, every frame.
     let truth = std::fs::read_to_string(run.run_dir.join("truth-bubbles.csv")).unwrap();
     let bubbles = s["bubbles"].as_u64().unwrap();

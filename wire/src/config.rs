@@ -76,6 +76,15 @@ pub struct Run {
     /// Seed of every random draw of the simulation (scatterers, noise).
     /// Default 1.
     pub seed: u64,
+    /// The simulated world runs this many times slower than the wall clock:
+    /// the scanner acquires `sequence.volume_rate_hz / time_scale` frames
+    /// per wall second, each simulated (stage, bubbles, pulses) and stamped
+    /// (`t_s`) at its world time, so a recording holds the full volume rate
+    /// of the world. The arm and the processing run in wall time and see the
+    /// world move that much slower: tracking figures of such a run flatter
+    /// the loop. What a machine too small for the data rate records every
+    /// frame with. Default 1 (real time).
+    pub time_scale: f64,
     /// Seconds a stage may take to report ready. Default 30.
     pub startup_timeout_s: f64,
     /// Seconds between SIGTERM and SIGKILL when stopping a stage. Default 3.
@@ -105,6 +114,7 @@ impl Default for Run {
             out_dir: "runs".into(),
             name: "run".into(),
             seed: 1,
+            time_scale: 1.0,
             startup_timeout_s: 30.0,
             stop_timeout_s: 3.0,
             iox_prefix: String::new(),
@@ -913,6 +923,11 @@ impl Pipeline {
         toml::to_string(self).expect("pipeline serialises")
     }
 
+    /// Wall-clock seconds the acquisition takes.
+    pub fn wall_duration_s(&self) -> f64 {
+        self.run.duration_s * self.run.time_scale
+    }
+
     /// Frames the run acquires.
     pub fn frames(&self) -> u64 {
         (self.run.duration_s * self.sequence.volume_rate_hz).round() as u64
@@ -923,6 +938,7 @@ impl Pipeline {
         let mut c = Checker(Vec::new());
         let r = &self.run;
         c.range("run.duration_s", r.duration_s, 0.0, 3600.0, true, "seconds");
+        c.range("run.time_scale", r.time_scale, 1.0, 100.0, false, "a slow-down of the world, 1 for real time");
         c.range("run.startup_timeout_s", r.startup_timeout_s, 0.0, 600.0, true, "seconds");
         c.range("run.stop_timeout_s", r.stop_timeout_s, 0.0, 60.0, true, "seconds");
         c.range("run.heartbeat_ms", r.heartbeat_ms, 1.0, 1000.0, false, "milliseconds");
