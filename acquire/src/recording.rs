@@ -16,7 +16,7 @@
 //! sparse `set_len`: writing a sparse shared map on a full disk kills the
 //! process with SIGBUS, where a failed reservation is an error we can report.
 //!
-//! Space is reserved and mapped a chunk at a time (up to 256 MB). A helper
+//! Space is reserved and mapped a chunk at a time (up to 32 MB). A helper
 //! thread prepares the next chunk while one fills: it reserves it, starts
 //! writing back the chunk just filled, and drops the one before from the
 //! page cache, so a 70 GB recording does not fill the cache and the
@@ -49,9 +49,12 @@ pub const INDEX_HEADER: &str = "frame,t_acq_ns,offset_bytes,length_bytes,crc32,p
 pub const EXPORT_HEADER: &str = "frame,t_acq_ns,length_bytes,crc32,probe_x_mm,probe_y_mm,probe_z_mm,probe_rx_deg,probe_ry_deg,probe_rz_deg";
 
 /// Space is reserved and mapped this many frames at a time, or fewer so a
-/// chunk stays under [`CHUNK_MAX_BYTES`] (at least one frame).
+/// chunk stays under [`CHUNK_MAX_BYTES`] (at least one frame). Small
+/// chunks write back in small steps: with 256 MB chunks the bursts of
+/// writeback delayed the scanner's synthesis on two cores (publish jitter
+/// p99 10-12 ms in the demo; 1.4-3.4 ms with 32 MB).
 const CHUNK_FRAMES: u64 = 64;
-const CHUNK_MAX_BYTES: u64 = 256 << 20;
+const CHUNK_MAX_BYTES: u64 = 32 << 20;
 
 /// Why a recording could not be written or read.
 #[derive(Debug, thiserror::Error)]
