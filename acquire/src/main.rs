@@ -135,6 +135,33 @@ fn frame_to_files(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
     Ok(())
 }
 
+/// `acquire-frames.csv`: per frame, its times and the simulator's truth.
+pub const FRAMES_HEADER: &str = "frame,t_acq_ns,t_s,stage_x,stage_y,stage_z,probe_x,probe_y,probe_z,target_x,target_y,target_z,stage_moving,stage_cruise_mm_s,synth_ms,late_ms";
+
+/// What the scanner publishes on: the RF frames, their wake-up event, and
+/// the sequence descriptor (sent once, kept in history for late stages).
+pub struct ScannerPorts {
+    pub rf: iceoryx2::port::publisher::Publisher<iceoryx2::prelude::ipc::Service, [i16], wire::RfHeader>,
+    pub notify: iceoryx2::port::notifier::Notifier<iceoryx2::prelude::ipc::Service>,
+    pub sequence: iceoryx2::port::publisher::Publisher<iceoryx2::prelude::ipc::Service, [u8], ()>,
+}
+
+impl ScannerPorts {
+    pub fn open(node: &iox::Node, seq: &wire::sequence::SequenceDescriptor) -> Result<ScannerPorts, Box<dyn std::error::Error + Send + Sync>> {
+        let rf = iox::rf_service(node)?
+            .publisher_builder()
+            .initial_max_slice_len(seq.frame_len())
+            .allocation_strategy(iceoryx2::prelude::AllocationStrategy::Static)
+            .max_loaned_samples(1)
+            .create()?;
+        let notify = iox::wakeup(node, services::RF)?.notifier_builder().create()?;
+        let bytes = seq.to_bytes();
+        let sequence = iox::sequence_service(node)?.publisher_builder().initial_max_slice_len(bytes.len()).create()?;
+        sequence.loan_slice_uninit(bytes.len())?.write_from_slice(&bytes).send()?;
+        Ok(ScannerPorts { rf, notify, sequence })
+    }
+}
+
 /// Telemetry older than this is from an arm that no longer reports (the
 /// servo publishes every millisecond).
 const TELEMETRY_STALE_NS: u64 = 20_000_000;
@@ -230,16 +257,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     let mut record_ms = Vec::new();
 
     let node = ctx.transport.node("acquire")?;
-    let rf = iox::rf_service(&node)?
-        .publisher_builder()
-        .initial_max_slice_len(frame_len)
-        .allocation_strategy(iceoryx2::prelude::AllocationStrategy::Static)
-        .max_loaned_samples(1)
-        .create()?;
-    let notify = iox::wakeup(&node, services::RF)?.notifier_builder().create()?;
-    let bytes = scanner.sequence.to_bytes();
-    let sequence = iox::sequence_service(&node)?.publisher_builder().initial_max_slice_len(bytes.len()).create()?;
-    sequence.loan_slice_uninit(bytes.len())?.write_from_slice(&bytes).send()?;
+    let ScannerPorts { rf, notify, sequence } = ScannerPorts::open(&node, &scanner.sequence)?;
     let telemetry = iox::telemetry_service(&node)?.subscriber_builder().create()?;
 
     // The probe is wherever the arm is: wait for its first telemetry.
@@ -254,7 +272,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         }
         node.wait(Duration::from_millis(5))?;
     }
-    let mut csv = ctx.background_csv("acquire-frames.csv", "frame,t_acq_ns,t_s,stage_x,stage_y,stage_z,probe_x,probe_y,probe_z,target_x,target_y,target_z,stage_moving,stage_cruise_mm_s,synth_ms,late_ms")?;
+    let mut csv = ctx.background_csv("acquire-frames.csv", FRAMES_HEADER)?;
     ctx.ready()?;
 
     let frames = cfg.frames();

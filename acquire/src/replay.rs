@@ -7,13 +7,14 @@
 //! them exactly as on live data.
 
 use acquire::recording::Recording;
+use iceoryx2::port::update_connections::UpdateConnections;
 use std::collections::HashMap;
 use std::io::Write;
 use std::path::Path;
 use std::time::Duration;
 use wire::clock::{now_ns, sleep_until_ns};
 use wire::run::RunContext;
-use wire::{ProbeMm, RfHeader, SimTruth, WorldMm, iox, services};
+use wire::{ProbeMm, RfHeader, SimTruth, WorldMm};
 
 /// The truth columns of a source's `acquire-frames.csv`, by frame.
 fn recorded_truth(dir: &Path) -> HashMap<u64, SimTruth> {
@@ -46,17 +47,8 @@ pub fn run(ctx: &RunContext) -> wire::run::anyhow_like::Result {
     std::fs::write(ctx.path("sequence.json"), serde_json::to_string_pretty(&seq)?)?;
 
     let node = ctx.transport.node("acquire")?;
-    let rf = iox::rf_service(&node)?
-        .publisher_builder()
-        .initial_max_slice_len(frame_len)
-        .allocation_strategy(iceoryx2::prelude::AllocationStrategy::Static)
-        .max_loaned_samples(1)
-        .create()?;
-    let notify = iox::wakeup(&node, services::RF)?.notifier_builder().create()?;
-    let bytes = seq.to_bytes();
-    let sequence = iox::sequence_service(&node)?.publisher_builder().initial_max_slice_len(bytes.len()).create()?;
-    sequence.loan_slice_uninit(bytes.len())?.write_from_slice(&bytes).send()?;
-    let mut csv = ctx.append_csv("acquire-frames.csv", "frame,t_acq_ns,t_s,stage_x,stage_y,stage_z,probe_x,probe_y,probe_z,target_x,target_y,target_z,stage_moving,stage_cruise_mm_s,synth_ms,late_ms")?;
+    let crate::ScannerPorts { rf, notify, sequence } = crate::ScannerPorts::open(&node, &seq)?;
+    let mut csv = ctx.append_csv("acquire-frames.csv", crate::FRAMES_HEADER)?;
     ctx.ready()?;
 
     // The recorded spacing, or the asked rate.
@@ -97,6 +89,8 @@ pub fn run(ctx: &RunContext) -> wire::run::anyhow_like::Result {
         let sample = sample.write_from_slice(data);
         sample.send()?;
         notify.notify()?;
+        // A stage that starts late gets the descriptor from history.
+        sequence.update_connections()?;
         published += 1;
         let (s, p, g) = (truth.stage_mm.0, entry.probe_pose.position.0, truth.target_probe.0);
         let late_ms = now_ns().saturating_sub(t_acq) as f64 * 1e-6;

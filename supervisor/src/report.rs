@@ -241,6 +241,14 @@ pub fn write(run_dir: &Path, cfg: &Pipeline, extra: Value) -> Result<Value, Repo
     if let Some(e) = plot_error {
         report["plot_error"] = json!(e);
     }
+    // A replayed recording without the simulator's truth (an export, a real
+    // scanner's data): the figures measured against the truth mean nothing.
+    if summary.get("truth").and_then(Value::as_bool) == Some(false) {
+        for key in ["residual_mm", "residual_by_speed", "in_fov_fraction", "estimate_error_mm"] {
+            report[key] = Value::Null;
+        }
+        report["truth_note"] = json!("no ground truth in the replayed recording: residual, field-of-view and estimate-error figures are left out");
+    }
     if let (Some(r), Some(e)) = (report.as_object_mut(), extra.as_object()) {
         for (k, v) in e {
             r.insert(k.clone(), v.clone());

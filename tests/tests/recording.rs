@@ -23,7 +23,7 @@ fn every_frame_is_recorded_with_the_truth_and_replays_through_the_pipeline() {
     let dir = scratch_dir("recording");
     // The paper's AM sequence (12 events a volume), in a narrow receive
     // window, the world 1.5 times slower than the wall clock.
-    let am = ["sequence.kind=am", "sequence.receive_start_mm=19", "sequence.depth_mm=31", "scanner.buffer_frames=32", "run.time_scale=1.5"];
+    let am = ["sequence.kind=am", "sequence.receive_start_mm=19", "sequence.depth_mm=31", "run.time_scale=1.5"];
     let run = start(&repo().join("pipelines/demo.toml"), &dir.join("live"), &[&RUN[..], &am].concat());
     assert_eq!(run.code, 0, "{}", run.stderr);
     let s = summary(&run.run_dir);

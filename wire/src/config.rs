@@ -248,13 +248,16 @@ pub struct Scanner {
     /// deadline) only when it could not be delivered within this many frame
     /// intervals of its time, as a real scanner drops frames only when its
     /// ring buffer overflows. Later than half an interval counts as late.
-    /// Default 8.
+    /// Default 32 (0.38 s at 85 Hz; the paper's scanner held the whole
+    /// acquisition): with every frame recorded, the disk's writeback on two
+    /// cores now and then holds the simulation up for more than the 8
+    /// intervals (94 ms) this was before.
     pub buffer_frames: u32,
 }
 
 impl Default for Scanner {
     fn default() -> Self {
-        Scanner { channels: 256, channel_noise_db: -30.0, peak_fraction_of_full_scale: 0.25, transfer_ms: 1.0, buffer_frames: 8 }
+        Scanner { channels: 256, channel_noise_db: -30.0, peak_fraction_of_full_scale: 0.25, transfer_ms: 1.0, buffer_frames: 32 }
     }
 }
 
