@@ -397,7 +397,21 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     let recording = match recorder.take() {
         Some(r) => {
             let late_error = r.error();
-            let done = r.finish()?;
+            // The writer still has up to half a second of frames to put on
+            // the disk, longer when it is busy: that is work going on, not a
+            // stalled loop, and the supervisor is told so.
+            let writing = std::sync::atomic::AtomicBool::new(true);
+            let done = std::thread::scope(|scope| {
+                scope.spawn(|| {
+                    while writing.load(std::sync::atomic::Ordering::Relaxed) {
+                        wire::run::progressed();
+                        std::thread::sleep(Duration::from_millis(50));
+                    }
+                });
+                let done = r.finish();
+                writing.store(false, std::sync::atomic::Ordering::Relaxed);
+                done
+            })?;
             if record_stop.is_none() {
                 record_stop = late_error;
             }

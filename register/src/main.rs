@@ -71,29 +71,49 @@ fn bench(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
             *c = v;
         }
     }
+    // The paper's method on the same pairs (a third of them: it is slow).
+    let (mut rsgd_ms, mut rsgd_err2, mut rsgd_iterations) = (Vec::new(), 0.0, Vec::new());
+    let every = 3;
+    for s in shifts.iter().step_by(every) {
+        let moving = scene.render(DIMS, SP, *s);
+        let t0 = now_ns();
+        let r = register::rsgd::register(&reference, &moving, DIMS, SP, [0.0; 3], &register::rsgd::RsgdParams::default())?;
+        rsgd_ms.push((now_ns() - t0) as f64 * 1e-6);
+        rsgd_iterations.push(r.iterations as f64);
+        rsgd_err2 += (0..3).map(|a| ((r.displacement_mm[a] - s[a]) / SP[a]).powi(2)).sum::<f64>() / 3.0;
+    }
+    let n_rsgd = rsgd_ms.len();
     println!("{}", serde_json::to_string_pretty(&serde_json::json!({
         "dims": DIMS, "spacing_mm": SP, "pairs": shifts.len(),
         "warm_median_ms": median(&mut warm_ms), "cold_median_ms": median(&mut cold_ms),
         "error_rms_voxels": (err2 / shifts.len() as f64).sqrt(),
         "capture_range_voxels": capture,
+        "rsgd": {
+            "method": "regular-step gradient descent, mean squares, 3 pyramid levels (the paper's)",
+            "pairs": n_rsgd,
+            "median_ms": median(&mut rsgd_ms),
+            "median_iterations": median(&mut rsgd_iterations),
+            "error_rms_voxels": (rsgd_err2 / n_rsgd as f64).sqrt(),
+        },
         "threads": 1,
     }))?);
     Ok(())
 }
 
-const PAIR_USAGE: &str = "usage: register pair --fixed A.nii[.gz] --moving B.nii[.gz]";
+const PAIR_USAGE: &str = "usage: register pair --fixed A.nii[.gz] --moving B.nii[.gz] [--method tracker|rsgd]";
 
 /// Registers `--moving` to `--fixed` and prints the translation (mm, in the
 /// volumes' axes: how far the content moved from fixed to moving), the
 /// confidence and the time as JSON.
 fn pair_from_files(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
-    let (mut fixed, mut moving) = (None, None);
+    let (mut fixed, mut moving, mut method) = (None, None, "tracker".to_string());
     let mut it = args.into_iter();
     while let Some(a) = it.next() {
         let mut value = || it.next().ok_or_else(|| format!("{a} needs a value; {PAIR_USAGE}"));
         match a.as_str() {
             "--fixed" => fixed = Some(value()?),
             "--moving" => moving = Some(value()?),
+            "--method" => method = value()?,
             other => return Err(format!("unknown argument {other:?}; {PAIR_USAGE}").into()),
         }
     }
@@ -103,14 +123,23 @@ fn pair_from_files(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> 
     if a.dims != b.dims || a.spacing_mm.iter().zip(&b.spacing_mm).any(|(x, y)| (x - y).abs() > 1e-6 * x.abs()) {
         return Err(format!("the volumes are on different grids: {:?} voxels of {:?} mm against {:?} of {:?} mm; resample one onto the other first", a.dims, a.spacing_mm, b.dims, b.spacing_mm).into());
     }
-    let t0 = now_ns();
-    let mut tracker = TranslationTracker::new(&a.data, a.dims, a.spacing_mm, Params::default())?;
-    let e = tracker.estimate(&b.data, None)?;
-    let ms = (now_ns() - t0) as f64 * 1e-6;
     // A shifted origin is a translation too: the content's move in the world.
-    let origin_shift: Vec<f64> = (0..3).map(|i| b.origin_mm[i] - a.origin_mm[i]).collect();
-    let world: Vec<f64> = (0..3).map(|i| e.displacement_mm[i] + origin_shift[i]).collect();
-    println!("{}", serde_json::json!({"displacement_mm": e.displacement_mm, "displacement_world_mm": world, "confidence": e.confidence, "iterations": e.iterations, "global_search": e.used_global_search, "ms": ms}));
+    let world = |d: [f64; 3]| -> Vec<f64> { (0..3).map(|i| d[i] + b.origin_mm[i] - a.origin_mm[i]).collect() };
+    let t0 = now_ns();
+    match method.as_str() {
+        "tracker" => {
+            let mut tracker = TranslationTracker::new(&a.data, a.dims, a.spacing_mm, Params::default())?;
+            let e = tracker.estimate(&b.data, None)?;
+            let ms = (now_ns() - t0) as f64 * 1e-6;
+            println!("{}", serde_json::json!({"method": "tracker", "displacement_mm": e.displacement_mm, "displacement_world_mm": world(e.displacement_mm), "confidence": e.confidence, "iterations": e.iterations, "global_search": e.used_global_search, "ms": ms}));
+        }
+        "rsgd" => {
+            let r = register::rsgd::register(&a.data, &b.data, a.dims, a.spacing_mm, [0.0; 3], &register::rsgd::RsgdParams::default())?;
+            let ms = (now_ns() - t0) as f64 * 1e-6;
+            println!("{}", serde_json::json!({"method": "rsgd", "displacement_mm": r.displacement_mm, "displacement_world_mm": world(r.displacement_mm), "mean_squares": r.metric, "iterations": r.iterations, "ms": ms}));
+        }
+        other => return Err(format!("--method {other:?}: \"tracker\" (phase correlation + Gauss-Newton) or \"rsgd\" (the paper's regular-step gradient descent)").into()),
+    }
     Ok(())
 }
 
