@@ -64,9 +64,15 @@ def pymust_volume(rf_path, seq_path):
     import pymust
 
     seq = json.load(open(seq_path))
-    rf = np.load(rf_path)[0].astype(np.float64).T  # (samples, channels)
-    ev = seq["events"][0]
-    pos = np.asarray(seq["probe"]["element_positions_mm"], dtype=np.float64)[ev["rx_channel_elements"]] * 1e-3
+    frame = np.load(rf_path)
+    # The multiplexed frame as one full-aperture receive: the channels of
+    # every full-aperture transmit, one per element (what our beamformer
+    # composes for B-mode).
+    full = [e for e, ev in enumerate(seq["events"]) if ev["role"] == "full"]
+    rows = [frame[e, : len(seq["events"][e]["rx_channel_elements"])] for e in full]
+    rf = np.concatenate(rows, axis=0).astype(np.float64).T  # (samples, channels)
+    elements = [el for e in full for el in seq["events"][e]["rx_channel_elements"]]
+    pos = np.asarray(seq["probe"]["element_positions_mm"], dtype=np.float64)[elements] * 1e-3
     param = pymust.utils.Param()
     param.fs = seq["sampling_frequency_hz"]
     param.fc = seq["probe"]["centre_frequency_hz"]
