@@ -67,6 +67,7 @@
 mod gauss_newton;
 mod phase;
 pub mod reference;
+pub mod lm;
 pub mod rsgd;
 mod shift;
 pub mod synth;

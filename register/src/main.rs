@@ -83,6 +83,18 @@ fn bench(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
         rsgd_err2 += (0..3).map(|a| ((r.displacement_mm[a] - s[a]) / SP[a]).powi(2)).sum::<f64>() / 3.0;
     }
     let n_rsgd = rsgd_ms.len();
+    // Levenberg-Marquardt (offline motion correction, each frame started from
+    // the one before) on the same pairs, started 0.05 mm from the answer.
+    let (mut lm_ms, mut lm_err2, mut lm_iterations) = (Vec::new(), 0.0, Vec::new());
+    for s in shifts.iter().step_by(every) {
+        let moving = scene.render(DIMS, SP, *s);
+        let t0 = now_ns();
+        let near = [s[0] - 0.05, s[1] + 0.04, s[2] - 0.03];
+        let r = register::lm::register(&reference, &moving, DIMS, SP, near, &register::lm::LmParams::default())?;
+        lm_ms.push((now_ns() - t0) as f64 * 1e-6);
+        lm_iterations.push(r.iterations as f64);
+        lm_err2 += (0..3).map(|a| ((r.displacement_mm[a] - s[a]) / SP[a]).powi(2)).sum::<f64>() / 3.0;
+    }
     println!("{}", serde_json::to_string_pretty(&serde_json::json!({
         "dims": DIMS, "spacing_mm": SP, "pairs": shifts.len(),
         "warm_median_ms": median(&mut warm_ms), "cold_median_ms": median(&mut cold_ms),
@@ -95,12 +107,19 @@ fn bench(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
             "median_iterations": median(&mut rsgd_iterations),
             "error_rms_voxels": (rsgd_err2 / n_rsgd as f64).sqrt(),
         },
+        "levenberg_marquardt": {
+            "method": "Levenberg-Marquardt on SSD, trilinear, warm-started 0.07 mm from the answer",
+            "pairs": lm_ms.len(),
+            "median_ms": median(&mut lm_ms),
+            "median_iterations": median(&mut lm_iterations),
+            "error_rms_voxels": (lm_err2 / n_rsgd as f64).sqrt(),
+        },
         "threads": 1,
     }))?);
     Ok(())
 }
 
-const PAIR_USAGE: &str = "usage: register pair --fixed A.nii[.gz] --moving B.nii[.gz] [--method tracker|rsgd]";
+const PAIR_USAGE: &str = "usage: register pair --fixed A.nii[.gz] --moving B.nii[.gz] [--method tracker|rsgd|lm]";
 
 /// Registers `--moving` to `--fixed` and prints the translation (mm, in the
 /// volumes' axes: how far the content moved from fixed to moving), the
@@ -138,7 +157,12 @@ fn pair_from_files(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> 
             let ms = (now_ns() - t0) as f64 * 1e-6;
             println!("{}", serde_json::json!({"method": "rsgd", "displacement_mm": r.displacement_mm, "displacement_world_mm": world(r.displacement_mm), "mean_squares": r.metric, "iterations": r.iterations, "ms": ms}));
         }
-        other => return Err(format!("--method {other:?}: \"tracker\" (phase correlation + Gauss-Newton) or \"rsgd\" (the paper's regular-step gradient descent)").into()),
+        "lm" => {
+            let r = register::lm::register(&a.data, &b.data, a.dims, a.spacing_mm, [0.0; 3], &register::lm::LmParams::default())?;
+            let ms = (now_ns() - t0) as f64 * 1e-6;
+            println!("{}", serde_json::json!({"method": "lm", "displacement_mm": r.displacement_mm, "displacement_world_mm": world(r.displacement_mm), "mean_squares": r.metric, "iterations": r.iterations, "converged": r.converged, "ms": ms}));
+        }
+        other => return Err(format!("--method {other:?}: \"tracker\" (phase correlation + Gauss-Newton), \"rsgd\" (the paper's regular-step gradient descent) or \"lm\" (Levenberg-Marquardt)").into()),
     }
     Ok(())
 }

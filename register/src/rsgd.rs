@@ -18,6 +18,7 @@
 //! that the tracker ([`crate::TranslationTracker`]) can be compared with
 //! what the paper used, on the same volumes.
 
+use crate::shift::{index, trilinear_with_gradient};
 use crate::{RegisterError, check_volume};
 
 /// The optimiser's settings. Lengths are in voxels of the full-resolution
@@ -54,15 +55,11 @@ pub struct RsgdResult {
 }
 
 /// One level of the pyramid.
-struct Level {
-    reference: Vec<f32>,
-    moving: Vec<f32>,
-    dims: [usize; 3],
-    spacing_mm: [f64; 3],
-}
-
-fn index(dims: [usize; 3], x: usize, y: usize, z: usize) -> usize {
-    (x * dims[1] + y) * dims[2] + z
+pub(crate) struct Level {
+    pub(crate) reference: Vec<f32>,
+    pub(crate) moving: Vec<f32>,
+    pub(crate) dims: [usize; 3],
+    pub(crate) spacing_mm: [f64; 3],
 }
 
 /// Halves every axis by averaging 2 x 2 x 2 blocks.
@@ -97,21 +94,7 @@ fn metric_and_gradient(l: &Level, d_mm: [f64; 3]) -> Option<(f64, [f64; 3])> {
         for y in 0..ny {
             for z in 0..nz {
                 let p = [x as f64 + shift[0], y as f64 + shift[1], z as f64 + shift[2]];
-                if !(0..3).all(|a| p[a] >= 0.0 && p[a] < l.dims[a] as f64 - 1.0) {
-                    continue;
-                }
-                let i0 = p.map(|v| v.floor() as usize);
-                let f = [0, 1, 2].map(|a| p[a] - i0[a] as f64);
-                let c = |dx: usize, dy: usize, dz: usize| l.moving[index(l.dims, i0[0] + dx, i0[1] + dy, i0[2] + dz)] as f64;
-                let (c000, c001, c010, c011, c100, c101, c110, c111) = (c(0, 0, 0), c(0, 0, 1), c(0, 1, 0), c(0, 1, 1), c(1, 0, 0), c(1, 0, 1), c(1, 1, 0), c(1, 1, 1));
-                // The trilinear interpolant and its partial derivatives.
-                let lerp = |a: f64, b: f64, t: f64| a + t * (b - a);
-                let (c00, c01, c10, c11) = (lerp(c000, c100, f[0]), lerp(c001, c101, f[0]), lerp(c010, c110, f[0]), lerp(c011, c111, f[0]));
-                let (c0, c1) = (lerp(c00, c10, f[1]), lerp(c01, c11, f[1]));
-                let value = lerp(c0, c1, f[2]);
-                let gz = c1 - c0;
-                let gy = lerp(c10 - c00, c11 - c01, f[2]);
-                let gx = lerp(lerp(c100 - c000, c110 - c010, f[1]), lerp(c101 - c001, c111 - c011, f[1]), f[2]);
+                let Some((value, [gx, gy, gz])) = trilinear_with_gradient(&l.moving, l.dims, p) else { continue };
                 let r = value - l.reference[index(l.dims, x, y, z)] as f64;
                 sum += r * r;
                 for (a, g) in [gx, gy, gz].into_iter().enumerate() {

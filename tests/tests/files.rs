@@ -80,12 +80,15 @@ fn a_frame_from_numpy_beamforms_to_nifti_and_two_volumes_register_to_their_shift
         assert!((got - want).abs() < 0.03, "displacement {d:?} mm, expected [-0.4, 0, -0.2]");
     }
     assert!(pair["confidence"].as_f64().unwrap() > 0.9, "{pair}");
-    // The paper's regular-step gradient descent on the same pair agrees.
-    let (code, rsgd, err) = tool("register", &["pair", "--fixed", s(&v0), "--moving", s(&v1), "--method", "rsgd"]);
-    assert_eq!(code, 0, "{err}");
-    let r: Vec<f64> = rsgd["displacement_mm"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
-    for (got, want) in r.iter().zip(&d) {
-        assert!((got - want).abs() < 0.05, "rsgd {r:?} mm against the tracker's {d:?}");
+    // The paper's regular-step gradient descent and Levenberg-Marquardt on
+    // the same pair agree.
+    for method in ["rsgd", "lm"] {
+        let (code, other, err) = tool("register", &["pair", "--fixed", s(&v0), "--moving", s(&v1), "--method", method]);
+        assert_eq!(code, 0, "{err}");
+        let r: Vec<f64> = other["displacement_mm"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+        for (got, want) in r.iter().zip(&d) {
+            assert!((got - want).abs() < 0.05, "{method} {r:?} mm against the tracker's {d:?}");
+        }
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
