@@ -49,11 +49,15 @@ pub const INDEX_HEADER: &str = "frame,t_acq_ns,offset_bytes,length_bytes,crc32,p
 pub const EXPORT_HEADER: &str = "frame,t_acq_ns,length_bytes,crc32,probe_x_mm,probe_y_mm,probe_z_mm,probe_rx_deg,probe_ry_deg,probe_rz_deg";
 
 /// Space is reserved and mapped this many frames at a time, or fewer so a
-/// chunk stays under [`CHUNK_MAX_BYTES`] (at least one frame). Small
+/// chunk stays under [`CHUNK_MAX_BYTES`] (at least [`CHUNK_MIN_FRAMES`]). Small
 /// chunks write back in small steps: with 256 MB chunks the bursts of
 /// writeback delayed the scanner's synthesis on two cores (publish jitter
 /// p99 10-12 ms in the demo; 1.4-3.4 ms with 32 MB).
 const CHUNK_FRAMES: u64 = 64;
+/// At least this many frames a chunk, however large the frames: mapping and
+/// reserving a chunk every frame or two costs more than the copy (full-size
+/// 11.8 MB frames: 6.8 ms a frame in 32 MB chunks).
+const CHUNK_MIN_FRAMES: u64 = 4;
 const CHUNK_MAX_BYTES: u64 = 32 << 20;
 
 /// Why a recording could not be written or read.
@@ -206,7 +210,7 @@ impl Recorder {
         let mut index = create(&index_path)?;
         let header = format!("{INDEX_HEADER}\n");
         index.write_all(header.as_bytes()).map_err(io(&index_path))?;
-        let chunk_frames = (CHUNK_MAX_BYTES / frame_bytes).clamp(1, CHUNK_FRAMES);
+        let chunk_frames = (CHUNK_MAX_BYTES / frame_bytes).clamp(CHUNK_MIN_FRAMES, CHUNK_FRAMES);
         Ok(Recorder {
             dir: dir.into(),
             rf_path,
