@@ -26,6 +26,13 @@ use wire::config::Pipeline;
 use wire::sequence::SequenceDescriptor;
 use wire::{Pose, ProbeMm, SimTruth, WorldMm};
 
+/// A data file (a probe, a phantom) as TOML, or JSON by its extension; the
+/// error says what is wrong without the path, which the caller adds.
+pub(crate) fn read_toml_or_json<T: serde::de::DeserializeOwned>(path: &str) -> Result<T, String> {
+    let text = std::fs::read_to_string(path).map_err(|e| e.to_string())?;
+    if path.ends_with(".json") { serde_json::from_str(&text).map_err(|e| e.to_string()) } else { toml::from_str(&text).map_err(|e| e.to_string()) }
+}
+
 /// Why a scanner could not be planned.
 #[derive(Debug, thiserror::Error)]
 pub enum PlanError {
@@ -66,7 +73,7 @@ impl Plan {
                 return Err(PlanError::ArmTooSlow { found: accel, unit: "mm/s^2", key: "robot.max_accel_mm_s2", limit: cfg.robot.max_accel_mm_s2 });
             }
         }
-        let phantom = Phantom::generate(&phantom_cfg, &sequence.probe, &cfg.motion, cfg.sequence.depth_mm, cfg.run.seed);
+        let phantom = Phantom::generate(&phantom_cfg, &sequence.probe, stage.reach_mm(), cfg.sequence.depth_mm, cfg.run.seed);
         Ok(Plan { sequence, phantom, stage })
     }
 }

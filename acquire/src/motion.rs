@@ -176,17 +176,6 @@ pub struct StageMotion {
     pub trace: Option<Trace>,
 }
 
-/// How far the stage can take the phantom from its start, mm (for the
-/// size of the phantom's box).
-pub fn travel_mm(m: &Motion) -> f64 {
-    match m.profile.as_str() {
-        "sine" => 2.0 * m.amplitude_mm,
-        "csv" => Trace::read(&m.csv, 0.0).map_or(m.range_mm, |t| t.xyz_mm.iter().map(|p| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt()).fold(0.0, f64::max)),
-        _ => m.range_mm,
-    }
-    .max(0.0)
-}
-
 impl StageMotion {
     pub fn from_config(m: &Motion) -> Result<StageMotion, MotionError> {
         let direction = m.direction.unit().ok_or_else(|| MotionError::BadDirection(format!("{:?}", m.direction)))?;
@@ -255,6 +244,22 @@ impl StageMotion {
             t += dt;
         }
         Ok(())
+    }
+
+    /// How far the stage takes the phantom from its start along each world
+    /// axis, mm (sampled every 10 ms; a sine that runs until the end of the
+    /// acquisition, over one period).
+    pub fn reach_mm(&self) -> [f64; 3] {
+        let end = if self.end_s().is_finite() { self.end_s() } else { self.sine.map_or(0.0, |s| s.start_s + s.period_s) };
+        let (mut t, mut reach) = (0.0, [0.0f64; 3]);
+        while t <= end + 0.01 {
+            let d = self.displacement(t).0;
+            for a in 0..3 {
+                reach[a] = reach[a].max(d[a].abs());
+            }
+            t += 0.01;
+        }
+        reach
     }
 
     /// Peak speed (mm/s) and acceleration (mm/s^2) of the profile, sampled

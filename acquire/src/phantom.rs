@@ -16,7 +16,7 @@ use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 use wire::ProbeMm;
-use wire::config::{Motion, Phantom as PhantomConfig};
+use wire::config::Phantom as PhantomConfig;
 use wire::sequence::ProbeGeometry;
 
 /// Point scatterers; the first `n_landmark` form the ball.
@@ -79,8 +79,7 @@ pub fn resolve(cfg: &PhantomConfig) -> Result<PhantomConfig, PhantomError> {
     }
     let path = cfg.file.clone();
     let bad = |why: String| PhantomError::File { path: path.clone(), why };
-    let text = std::fs::read_to_string(&path).map_err(|e| bad(e.to_string()))?;
-    let mut file: PhantomConfig = if path.ends_with(".json") { serde_json::from_str(&text).map_err(|e| bad(e.to_string()))? } else { toml::from_str(&text).map_err(|e| bad(e.to_string()))? };
+    let mut file: PhantomConfig = crate::read_toml_or_json(&path).map_err(bad)?;
     if !file.file.is_empty() {
         return Err(bad("a phantom file may not name another phantom file".into()));
     }
@@ -129,7 +128,9 @@ impl ChannelFlow {
 }
 
 impl Phantom {
-    pub fn generate(cfg: &PhantomConfig, probe: &ProbeGeometry, motion: &Motion, depth_mm: f64, seed: u64) -> Phantom {
+    /// `reach_mm`: how far the stage takes the phantom along each axis
+    /// ([`crate::motion::StageMotion::reach_mm`]).
+    pub fn generate(cfg: &PhantomConfig, probe: &ProbeGeometry, reach_mm: [f64; 3], depth_mm: f64, seed: u64) -> Phantom {
         let mut rng = SmallRng::seed_from_u64(seed ^ 0x9e37_79b9_7f4a_7c15);
         let centre = ProbeMm(cfg.landmark_position_mm);
         let radius = 0.5 * cfg.landmark_diameter_mm;
@@ -160,14 +161,9 @@ impl Phantom {
         // The box covers the aperture plus the full travel either way along
         // each axis the motion uses (the probe may follow or stay behind).
         let aperture = crate::probe::aperture_mm(probe);
-        let dir = motion.direction.unit().unwrap_or([0.0; 3]);
-        let travel = crate::motion::travel_mm(motion);
-        let half = [
-            0.5 * aperture[0] + MARGIN_MM + travel * dir[0].abs(),
-            0.5 * aperture[1] + MARGIN_MM + travel * dir[1].abs(),
-        ];
+        let half = [0.5 * aperture[0] + MARGIN_MM + reach_mm[0], 0.5 * aperture[1] + MARGIN_MM + reach_mm[1]];
         let z_lo = 1.0;
-        let z_hi = depth_mm + travel * dir[2].abs();
+        let z_hi = depth_mm + reach_mm[2];
         let volume = 4.0 * half[0] * half[1] * (z_hi - z_lo);
         let n_speckle = (volume * cfg.speckle_per_mm3).round() as usize;
         for _ in 0..n_speckle {
@@ -245,6 +241,9 @@ mod tests {
     use super::*;
     use wire::config::Probe;
 
+    /// The default motion's: 20 mm lateral.
+    const DEMO_REACH_MM: [f64; 3] = [20.0, 0.0, 0.0];
+
     fn probe() -> ProbeGeometry {
         crate::probe::layout(&Probe::default(), 256).unwrap().geometry
     }
@@ -252,8 +251,8 @@ mod tests {
     #[test]
     fn ball_scatterers_lie_in_the_ball_and_the_draw_is_seeded() {
         let cfg = PhantomConfig::default();
-        let a = Phantom::generate(&cfg, &probe(), &Motion::default(), 45.0, 7);
-        let b = Phantom::generate(&cfg, &probe(), &Motion::default(), 45.0, 7);
+        let a = Phantom::generate(&cfg, &probe(), DEMO_REACH_MM, 45.0, 7);
+        let b = Phantom::generate(&cfg, &probe(), DEMO_REACH_MM, 45.0, 7);
         assert_eq!(a.positions_mm, b.positions_mm);
         assert_eq!(a.n_landmark, 120);
         for p in &a.positions_mm[..a.n_landmark] {
@@ -264,14 +263,14 @@ mod tests {
         let xs = a.positions_mm[a.n_landmark..].iter().map(|p| p[0].abs()).fold(0.0f32, f32::max);
         let ys = a.positions_mm[a.n_landmark..].iter().map(|p| p[1].abs()).fold(0.0f32, f32::max);
         assert!(xs > 25.0 && ys < 10.0, "{xs} {ys}");
-        let c = Phantom::generate(&cfg, &probe(), &Motion::default(), 45.0, 8);
+        let c = Phantom::generate(&cfg, &probe(), DEMO_REACH_MM, 45.0, 8);
         assert_ne!(a.positions_mm, c.positions_mm);
     }
 
     #[test]
     fn bubbles_flow_inside_their_channels_with_a_poiseuille_profile() {
         let cfg = PhantomConfig::default();
-        let p = Phantom::generate(&cfg, &probe(), &Motion::default(), 45.0, 3);
+        let p = Phantom::generate(&cfg, &probe(), DEMO_REACH_MM, 45.0, 3);
         // 5e4 per mL in 2 x 30 mm of 180 um channel: about 38 each.
         assert!((70..=80).contains(&p.bubble_count()), "{}", p.bubble_count());
         let (mut now, mut later) = (Vec::new(), Vec::new());
@@ -296,7 +295,7 @@ mod tests {
             }
         }
         assert!(fastest > mean_mm_s, "the centre of the channel runs at up to twice the mean");
-        let none = Phantom::generate(&PhantomConfig { preset: "landmark".into(), ..cfg }, &probe(), &Motion::default(), 45.0, 3);
+        let none = Phantom::generate(&PhantomConfig { preset: "landmark".into(), ..cfg }, &probe(), DEMO_REACH_MM, 45.0, 3);
         assert_eq!(none.bubble_count(), 0);
     }
 

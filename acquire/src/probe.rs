@@ -75,13 +75,7 @@ pub fn layout(cfg: &ProbeConfig, channels: u32) -> Result<ProbeLayout, ProbeErro
 
 /// Reads a probe file, TOML or JSON by its extension.
 pub fn read_file(path: &str) -> Result<ProbeFile, ProbeError> {
-    let bad = |why: String| ProbeError::File { path: path.into(), why };
-    let text = std::fs::read_to_string(path).map_err(|e| bad(format!("{e}")))?;
-    if path.ends_with(".json") {
-        serde_json::from_str(&text).map_err(|e| bad(e.to_string()))
-    } else {
-        toml::from_str(&text).map_err(|e| bad(e.to_string()))
-    }
+    crate::read_toml_or_json(path).map_err(|why| ProbeError::File { path: path.into(), why })
 }
 
 /// A `columns x rows` lattice centred on the probe axis with some rows

@@ -670,7 +670,7 @@ mod tests {
         // quadratic parts, (1 + 1 - 2 (0.5 + 0.25))^2 / 2^2 = 1/16.
         let mut bubble = one_point([0.0, 0.0, 1.0]);
         bubble.reflectivity = vec![0.0];
-        bubble.channels = Phantom::generate(&PhantomConfig { bubbles_per_ml: 3e4, ..PhantomConfig::default() }, &seq.probe, &Default::default(), 45.0, 5).channels;
+        bubble.channels = Phantom::generate(&PhantomConfig { bubbles_per_ml: 3e4, ..PhantomConfig::default() }, &seq.probe, [20.0, 0.0, 0.0], 45.0, 5).channels;
         bubble.bubble_amplitude = 1.0;
         bubble.bubble_nonlinearity = 1.0;
         let mut s = Synthesiser::plan(&seq, &quiet(), &cfg.phantom, 1);
@@ -684,7 +684,7 @@ mod tests {
     fn the_vector_kernel_matches_the_portable_one() {
         let cfg = Pipeline::default();
         let seq = sequence("am");
-        let phantom = Phantom::generate(&cfg.phantom, &seq.probe, &cfg.motion, 45.0, 3);
+        let phantom = Phantom::generate(&cfg.phantom, &seq.probe, [20.0, 0.0, 0.0], 45.0, 3);
         let mut s = Synthesiser::plan(&seq, &cfg.scanner, &cfg.phantom, 1);
         let mut rf = vec![0i16; seq.frame_len()];
         let motion = FrameMotion { offset: ProbeMm([0.3, -0.2, 0.1]), velocity_mm_s: [5.0, -2.0, 3.0], t_s: 4.0 };

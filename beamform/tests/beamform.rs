@@ -95,7 +95,7 @@ fn a_point_on_a_lattice_voxel_peaks_there_with_the_lattice_kernel() {
 fn fast_kernels_match_the_reference_on_a_phantom() {
     let seq = sequence();
     let cfg = Pipeline::default();
-    let phantom = Phantom::generate(&cfg.phantom, &seq.probe, &cfg.motion, 45.0, 11);
+    let phantom = Phantom::generate(&cfg.phantom, &seq.probe, [20.0, 0.0, 0.0], 45.0, 11);
     let rf = rf_of(&seq, &phantom, -30.0);
     // A slab through the landmark, small enough for the slow reference.
     let grid = Grid::centred(ProbeMm([0.2, -0.1, 25.0]), [0.4; 3], [9, 7, 40]);
@@ -119,7 +119,7 @@ fn fast_kernels_match_the_reference_on_a_phantom() {
 fn band_limited_kernels_match_the_band_limited_reference() {
     let seq = sequence();
     let cfg = Pipeline::default();
-    let phantom = Phantom::generate(&cfg.phantom, &seq.probe, &cfg.motion, 45.0, 13);
+    let phantom = Phantom::generate(&cfg.phantom, &seq.probe, [20.0, 0.0, 0.0], 45.0, 13);
     let rf = rf_of(&seq, &phantom, -30.0);
     let params = DasParams { threads: 2, envelope_fwhm_mm: 0.4, ..DasParams::default() };
     let lattice = Grid { origin_mm: ProbeMm([-1.35, -0.6, 23.0]), spacing_mm: [0.3, 0.3, 0.4], dims: [8, 6, 12], _reserved: 0 };
@@ -161,7 +161,7 @@ fn band_limiting_lengthens_a_points_envelope_in_depth_to_what_was_asked() {
 fn the_lattice_kernel_is_exact_on_lattice_voxels() {
     let seq = sequence();
     let cfg = Pipeline::default();
-    let phantom = Phantom::generate(&cfg.phantom, &seq.probe, &cfg.motion, 45.0, 12);
+    let phantom = Phantom::generate(&cfg.phantom, &seq.probe, [20.0, 0.0, 0.0], 45.0, 12);
     let rf = rf_of(&seq, &phantom, -30.0);
     // Voxels on element positions (pitch 0.3 mm, elements at x = +-0.15 +
     // 0.3 k, y = 0.3 k), reaching past the aperture on one side.
@@ -202,7 +202,7 @@ fn the_landmark_is_located_in_the_full_view() {
     let cfg = Pipeline::default();
     let mut phantom_cfg = cfg.phantom.clone();
     phantom_cfg.landmark_position_mm = [1.7, -2.2, 23.0];
-    let phantom = Phantom::generate(&phantom_cfg, &seq.probe, &cfg.motion, 45.0, 2);
+    let phantom = Phantom::generate(&phantom_cfg, &seq.probe, [20.0, 0.0, 0.0], 45.0, 2);
     let rf = rf_of(&seq, &phantom, -30.0);
     let grid = Grid::spanning(ProbeMm([-10.0, -10.0, 3.0]), ProbeMm([10.0, 10.0, 45.0]), 0.4);
     let plan = DasPlan::new(&seq, grid, &DasParams { threads: 2, ..DasParams::default() }).unwrap();

@@ -185,6 +185,19 @@ pub enum RegisterError {
 }
 
 /// The length and size checks every entry point shares.
+/// The checks every pairwise method makes of its inputs.
+pub(crate) fn check_pair(reference: &[f32], moving: &[f32], dims: [usize; 3], spacing_mm: [f64; 3], initial_mm: [f64; 3]) -> Result<(), RegisterError> {
+    check_volume(reference, dims)?;
+    check_volume(moving, dims)?;
+    if !spacing_mm.iter().all(|s| s.is_finite() && *s > 0.0) {
+        return Err(RegisterError::InvalidSpacing { spacing_mm });
+    }
+    if !initial_mm.iter().all(|v| v.is_finite()) {
+        return Err(RegisterError::NonFinite { what: "initial displacement" });
+    }
+    Ok(())
+}
+
 pub(crate) fn check_volume(volume: &[f32], dims: [usize; 3]) -> Result<(), RegisterError> {
     if dims.iter().any(|&n| n < MIN_DIM) {
         return Err(RegisterError::TooSmall {

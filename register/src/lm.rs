@@ -18,7 +18,7 @@
 
 use crate::rsgd::Level;
 use crate::shift::trilinear_with_gradient;
-use crate::{RegisterError, check_volume};
+use crate::{RegisterError, check_pair};
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LmParams {
@@ -89,18 +89,11 @@ fn solve3(a: [[f64; 3]; 3], b: [f64; 3]) -> Option<[f64; 3]> {
 /// Registers `moving` to `reference` (same grid) from `initial_mm`: the
 /// displacement `d` with `moving(x) = reference(x - d)`.
 pub fn register(reference: &[f32], moving: &[f32], dims: [usize; 3], spacing_mm: [f64; 3], initial_mm: [f64; 3], params: &LmParams) -> Result<LmResult, RegisterError> {
-    check_volume(reference, dims)?;
-    check_volume(moving, dims)?;
-    if !spacing_mm.iter().all(|s| s.is_finite() && *s > 0.0) {
-        return Err(RegisterError::InvalidSpacing { spacing_mm });
-    }
-    if !initial_mm.iter().all(|v| v.is_finite()) {
-        return Err(RegisterError::NonFinite { what: "initial displacement" });
-    }
+    check_pair(reference, moving, dims, spacing_mm, initial_mm)?;
     if params.max_iterations == 0 || !(params.tolerance_voxels > 0.0 && params.initial_lambda > 0.0) {
         return Err(RegisterError::InvalidParams { reason: "Levenberg-Marquardt needs iterations, a positive tolerance and a positive lambda" });
     }
-    let level = Level { reference: reference.to_vec(), moving: moving.to_vec(), dims, spacing_mm };
+    let level = Level { reference: reference.into(), moving: moving.into(), dims, spacing_mm };
     let voxel_mm = spacing_mm.iter().cloned().fold(f64::MAX, f64::min);
     let (mut d, mut lambda, mut iterations, mut converged) = (initial_mm, params.initial_lambda, 0, false);
     let Some((mut metric, mut jtj, mut jtr)) = normal_equations(&level, d) else {

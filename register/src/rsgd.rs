@@ -19,7 +19,7 @@
 //! what the paper used, on the same volumes.
 
 use crate::shift::{index, trilinear_with_gradient};
-use crate::{RegisterError, check_volume};
+use crate::{RegisterError, check_pair};
 
 /// The optimiser's settings. Lengths are in voxels of the full-resolution
 /// volume (a coarser level's voxel is 2^level of them).
@@ -55,9 +55,9 @@ pub struct RsgdResult {
 }
 
 /// One level of the pyramid.
-pub(crate) struct Level {
-    pub(crate) reference: Vec<f32>,
-    pub(crate) moving: Vec<f32>,
+pub(crate) struct Level<'a> {
+    pub(crate) reference: std::borrow::Cow<'a, [f32]>,
+    pub(crate) moving: std::borrow::Cow<'a, [f32]>,
     pub(crate) dims: [usize; 3],
     pub(crate) spacing_mm: [f64; 3],
 }
@@ -110,24 +110,18 @@ fn metric_and_gradient(l: &Level, d_mm: [f64; 3]) -> Option<(f64, [f64; 3])> {
 /// Registers `moving` to `reference` (same grid): the displacement `d`, mm,
 /// with `moving(x) = reference(x - d)`, from `initial_mm`.
 pub fn register(reference: &[f32], moving: &[f32], dims: [usize; 3], spacing_mm: [f64; 3], initial_mm: [f64; 3], params: &RsgdParams) -> Result<RsgdResult, RegisterError> {
-    check_volume(reference, dims)?;
-    check_volume(moving, dims)?;
-    if !spacing_mm.iter().all(|s| s.is_finite() && *s > 0.0) {
-        return Err(RegisterError::InvalidSpacing { spacing_mm });
-    }
-    if !initial_mm.iter().all(|v| v.is_finite()) {
-        return Err(RegisterError::NonFinite { what: "initial displacement" });
-    }
+    check_pair(reference, moving, dims, spacing_mm, initial_mm)?;
     if params.levels == 0 || !(params.relaxation > 0.0 && params.relaxation < 1.0) || !(params.initial_step_voxels > 0.0 && params.min_step_voxels > 0.0) {
         return Err(RegisterError::InvalidParams { reason: "RSGD needs at least one level, a relaxation in (0, 1) and positive steps" });
     }
-    let mut pyramid = vec![Level { reference: reference.to_vec(), moving: moving.to_vec(), dims, spacing_mm }];
+    // The finest level borrows the volumes; the coarser ones own theirs.
+    let mut pyramid = vec![Level { reference: reference.into(), moving: moving.into(), dims, spacing_mm }];
     while pyramid.len() < params.levels && pyramid.last().is_some_and(|l| l.dims.iter().all(|&n| n >= 8)) {
         let l = pyramid.last().expect("one level at least");
         let (r, d) = halve(&l.reference, l.dims);
         let (m, _) = halve(&l.moving, l.dims);
         let s = l.spacing_mm.map(|v| 2.0 * v);
-        pyramid.push(Level { reference: r, moving: m, dims: d, spacing_mm: s });
+        pyramid.push(Level { reference: r.into(), moving: m.into(), dims: d, spacing_mm: s });
     }
     // The step is a length in mm: one voxel of the full volume is its
     // smallest spacing.
