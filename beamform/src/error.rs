@@ -22,6 +22,12 @@ pub enum BeamformError {
     KernelUnavailable(&'static str),
     #[error("unknown kernel {0:?}: use \"auto\", \"avx2\" or \"portable\"")]
     UnknownKernel(String),
+    #[error("unknown {0} {1:?}: use {2}")]
+    UnknownName(&'static str, String, &'static str),
+    #[error("the plan was made for {planned} channel data, and was given {given}: make the plan with DasParams::input matching the data")]
+    InputMismatch { planned: &'static str, given: &'static str },
+    #[error("the IQ channel data hold a {0} value at sample {1}: check the file (NaN or infinite values cannot be beamformed)")]
+    NotFinite(&'static str, usize),
     #[error("the lattice kernel does not apply: {0} (use kernel \"auto\", \"avx2\" or \"portable\")")]
     NotALattice(&'static str),
     #[error("the sequence has no full-aperture transmit to form a volume from")]

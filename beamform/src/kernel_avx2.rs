@@ -80,7 +80,7 @@ fn prepare(plan: &DasPlan, lane0: usize, z2: &[__m256; VECTORS], tx: &[__m256; V
 /// multiply-add, and adds them (apodised) to the sums.
 #[inline]
 #[target_feature(enable = "avx2,fma")]
-fn consume(analytic: &[i16], p: &Prepared, sum_a: &mut [__m256; VECTORS], sum_b: &mut [__m256; VECTORS]) {
+fn consume<const COV: bool>(analytic: &[i16], p: &Prepared, sum_a: &mut [__m256; VECTORS], sum_b: &mut [__m256; VECTORS], pow_a: &mut [__m256; VECTORS], pow_b: &mut [__m256; VECTORS]) {
     let shuffle = _mm256_setr_epi8(0, 1, 4, 5, 2, 3, 6, 7, 8, 9, 12, 13, 10, 11, 14, 15, 0, 1, 4, 5, 2, 3, 6, 7, 8, 9, 12, 13, 10, 11, 14, 15);
     // SAFETY: the plan's window guarantees index + 1 < window_len for every
     // lane, and the row starts at a multiple of 2 * window_len inside analytic.
@@ -93,7 +93,17 @@ fn consume(analytic: &[i16], p: &Prepared, sum_a: &mut [__m256; VECTORS], sum_b:
         let g_b = _mm256_set_epi64x(at(7), at(6), at(3), at(2));
         let iq_a = _mm256_cvtepi32_ps(_mm256_madd_epi16(_mm256_shuffle_epi8(g_a, shuffle), _mm256_unpacklo_epi32(p.pair[v], p.pair[v])));
         let iq_b = _mm256_cvtepi32_ps(_mm256_madd_epi16(_mm256_shuffle_epi8(g_b, shuffle), _mm256_unpackhi_epi32(p.pair[v], p.pair[v])));
-        if p.tapered {
+        if COV {
+            let (iq_a, iq_b) = if p.tapered {
+                (_mm256_mul_ps(iq_a, _mm256_unpacklo_ps(p.gain[v], p.gain[v])), _mm256_mul_ps(iq_b, _mm256_unpackhi_ps(p.gain[v], p.gain[v])))
+            } else {
+                (iq_a, iq_b)
+            };
+            sum_a[v] = _mm256_add_ps(sum_a[v], iq_a);
+            sum_b[v] = _mm256_add_ps(sum_b[v], iq_b);
+            pow_a[v] = _mm256_fmadd_ps(iq_a, iq_a, pow_a[v]);
+            pow_b[v] = _mm256_fmadd_ps(iq_b, iq_b, pow_b[v]);
+        } else if p.tapered {
             sum_a[v] = _mm256_fmadd_ps(iq_a, _mm256_unpacklo_ps(p.gain[v], p.gain[v]), sum_a[v]);
             sum_b[v] = _mm256_fmadd_ps(iq_b, _mm256_unpackhi_ps(p.gain[v], p.gain[v]), sum_b[v]);
         } else {
@@ -103,15 +113,29 @@ fn consume(analytic: &[i16], p: &Prepared, sum_a: &mut [__m256; VECTORS], sum_b:
     }
 }
 
+/// Adds every element's apodised samples to the columns' sums `acc` and,
+/// for the CoV beamformer, their squared magnitudes to `power` (same layout).
+///
 /// # Safety
-/// The CPU must support AVX2 and FMA; `acc` must hold the columns' chunks.
+/// The CPU must support AVX2 and FMA; `acc` (and `power`) must hold the
+/// columns' chunks.
 #[target_feature(enable = "avx2,fma")]
-pub(crate) unsafe fn accumulate(plan: &DasPlan, analytic: &[i16], cols: Range<usize>, acc: &mut [f32]) {
+pub(crate) unsafe fn accumulate(plan: &DasPlan, analytic: &[i16], cols: Range<usize>, acc: &mut [f32], power: Option<&mut [f32]>) {
+    match power {
+        // SAFETY: the caller's guarantees, passed on.
+        Some(p) => unsafe { accumulate_sums::<true>(plan, analytic, cols, acc, p) },
+        None => unsafe { accumulate_sums::<false>(plan, analytic, cols, acc, &mut []) },
+    }
+}
+
+#[target_feature(enable = "avx2,fma")]
+unsafe fn accumulate_sums<const COV: bool>(plan: &DasPlan, analytic: &[i16], cols: Range<usize>, acc: &mut [f32], power: &mut [f32]) {
     let w2 = 2 * plan.window_len;
     let acc_per_col = plan.chunks * ACC_PER_CHUNK;
     let n_el = plan.elements.len();
     let inv_width = _mm256_set1_ps(if plan.taper > 0.0 { 1.0 / plan.taper } else { 1e9 });
     assert!(acc.len() >= cols.len() * acc_per_col);
+    assert!(!COV || power.len() >= cols.len() * acc_per_col);
     assert!(analytic.len() >= n_el * w2);
 
     for block in (0..n_el).step_by(ELEMENT_BLOCK) {
@@ -127,13 +151,20 @@ pub(crate) unsafe fn accumulate(plan: &DasPlan, analytic: &[i16], cols: Range<us
                 // by construction of the plan, and each row holds w2 i16.
                 unsafe {
                     let a = acc.as_mut_ptr().add(k * acc_per_col + chunk * ACC_PER_CHUNK);
+                    let pw = if COV { power.as_mut_ptr().add(k * acc_per_col + chunk * ACC_PER_CHUNK) } else { std::ptr::null_mut() };
                     let mut sum_a = [_mm256_setzero_ps(); VECTORS];
                     let mut sum_b = [_mm256_setzero_ps(); VECTORS];
+                    let mut pow_a = [_mm256_setzero_ps(); VECTORS];
+                    let mut pow_b = [_mm256_setzero_ps(); VECTORS];
                     let mut z2 = [_mm256_setzero_ps(); VECTORS];
                     let mut tx = [_mm256_setzero_ps(); VECTORS];
                     for v in 0..VECTORS {
                         sum_a[v] = _mm256_loadu_ps(a.add(16 * v));
                         sum_b[v] = _mm256_loadu_ps(a.add(16 * v + 8));
+                        if COV {
+                            pow_a[v] = _mm256_loadu_ps(pw.add(16 * v));
+                            pow_b[v] = _mm256_loadu_ps(pw.add(16 * v + 8));
+                        }
                         z2[v] = _mm256_loadu_ps(plan.z2.as_ptr().add(lane0 + 8 * v));
                         tx[v] = _mm256_add_ps(_mm256_loadu_ps(plan.tx.as_ptr().add(lane0 + 8 * v)), column_tx);
                     }
@@ -153,17 +184,21 @@ pub(crate) unsafe fn accumulate(plan: &DasPlan, analytic: &[i16], cols: Range<us
                         }
                         prepare(plan, lane0, &z2, &tx, dx, dy, class, e * w2, inv_width, &mut next);
                         if have {
-                            consume(analytic, &cur, &mut sum_a, &mut sum_b);
+                            consume::<COV>(analytic, &cur, &mut sum_a, &mut sum_b, &mut pow_a, &mut pow_b);
                         }
                         std::mem::swap(&mut cur, &mut next);
                         have = true;
                     }
                     if have {
-                        consume(analytic, &cur, &mut sum_a, &mut sum_b);
+                        consume::<COV>(analytic, &cur, &mut sum_a, &mut sum_b, &mut pow_a, &mut pow_b);
                     }
                     for v in 0..VECTORS {
                         _mm256_storeu_ps(a.add(16 * v), sum_a[v]);
                         _mm256_storeu_ps(a.add(16 * v + 8), sum_b[v]);
+                        if COV {
+                            _mm256_storeu_ps(pw.add(16 * v), pow_a[v]);
+                            _mm256_storeu_ps(pw.add(16 * v + 8), pow_b[v]);
+                        }
                     }
                 }
             }

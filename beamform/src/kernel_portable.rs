@@ -31,7 +31,9 @@ pub(crate) fn aperture(plan: &DasPlan, chunk: usize, dx: f32, dy: f32) -> Apertu
     }
 }
 
-pub(crate) fn accumulate(plan: &DasPlan, analytic: &[i16], cols: Range<usize>, acc: &mut [f32]) {
+/// Adds every element's apodised samples to the columns' sums `acc` and,
+/// for the CoV beamformer, their squared magnitudes to `power` (same layout).
+pub(crate) fn accumulate(plan: &DasPlan, analytic: &[i16], cols: Range<usize>, acc: &mut [f32], mut power: Option<&mut [f32]>) {
     let w2 = 2 * plan.window_len;
     let acc_per_col = plan.chunks * ACC_PER_CHUNK;
     let n_el = plan.elements.len();
@@ -41,7 +43,9 @@ pub(crate) fn accumulate(plan: &DasPlan, analytic: &[i16], cols: Range<usize>, a
             let [cx, cy] = plan.columns[c];
             let column_tx = plan.column_tx[c];
             for chunk in 0..plan.chunks {
-                let a = &mut acc[k * acc_per_col + chunk * ACC_PER_CHUNK..][..ACC_PER_CHUNK];
+                let at = k * acc_per_col + chunk * ACC_PER_CHUNK;
+                let a = &mut acc[at..][..ACC_PER_CHUNK];
+                let mut p = power.as_deref_mut().map(|p| &mut p[at..][..ACC_PER_CHUNK]);
                 for e in elements.clone() {
                     let [ex, ey] = plan.elements[e];
                     let (dx, dy) = ((cx - ex).abs(), (cy - ey).abs());
@@ -64,8 +68,13 @@ pub(crate) fn accumulate(plan: &DasPlan, analytic: &[i16], cols: Range<usize>, a
                             Aperture::Inside => 1.0,
                             _ => taper(dx * plan.kx[lane], plan.taper) * taper(dy * plan.ky[lane], plan.taper),
                         };
-                        a[2 * l] += i as f32 * g;
-                        a[2 * l + 1] += q as f32 * g;
+                        let (i, q) = (i as f32 * g, q as f32 * g);
+                        a[2 * l] += i;
+                        a[2 * l + 1] += q;
+                        if let Some(p) = p.as_deref_mut() {
+                            p[2 * l] += i * i;
+                            p[2 * l + 1] += q * q;
+                        }
                     }
                 }
             }

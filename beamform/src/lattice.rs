@@ -18,9 +18,7 @@
 //! lateral field is sampled near its Nyquist limit and bilinear
 //! interpolation of I and Q errs by up to a sixth of the peak.
 
-use crate::analytic::AnalyticFir;
-use crate::das::DasParams;
-use crate::das::taper;
+use crate::das::{Channels, Cov, DasParams, Rate, Signal, taper};
 use crate::error::BeamformError;
 use rayon::prelude::*;
 use wire::Grid;
@@ -43,6 +41,23 @@ struct Tap {
     w1: f32,
 }
 
+/// The same for delay-and-sum in fixed point: the weights of the sample
+/// pair as two i16 (`w0 | w1 << 16`, in 1/`WEIGHT_ONE`), so that one i16
+/// multiply-add interpolates eight voxels' samples at once.
+#[derive(Debug, Clone, Copy, Default)]
+struct PairTap {
+    /// `sample * pair_row_len + 2 * (PAD - dx + dx_lo)` i16.
+    offset: i32,
+    weights: i32,
+}
+
+/// Fixed-point weight scale of [`PairTap`]: 12 bits (a weight pair sums to
+/// at most 4097 after rounding).
+const WEIGHT_ONE: f32 = 4096.0;
+/// Taps summed in i32 before the sums move to f32: 15 x 32767 x 4097 <
+/// 2^31, so full-scale samples cannot overflow.
+const PAIR_RUN: usize = 15;
+
 /// The lattice plan: built once per grid.
 pub struct LatticePlan {
     grid: Grid,
@@ -58,6 +73,7 @@ pub struct LatticePlan {
     nz: usize,
     /// Taps per (depth, dy, dx); offsets run dy in [dy_lo, dy_lo + n_dy).
     taps: Vec<Tap>,
+    pair_taps: Vec<PairTap>,
     dx_lo: i64,
     n_dx: usize,
     dy_lo: i64,
@@ -66,10 +82,7 @@ pub struct LatticePlan {
     dx_range: Vec<(u16, u16)>,
     window_lo: isize,
     window_len: usize,
-    fir: AnalyticFir,
     n_samples: usize,
-    n_channels: usize,
-    event: usize,
     pool: rayon::ThreadPool,
 }
 
@@ -77,8 +90,14 @@ pub struct LatticePlan {
 pub struct LatticeScratch {
     /// Per element row: the analytic signal of one channel, re then im.
     analytic: Vec<f32>,
+    /// CoV: per element row and sample, `(re, im)` of every padded column.
     planes: Vec<f32>,
+    /// Delay-and-sum: per element row and sample, the i16 pairs (this
+    /// sample, the next) of re for every padded column, then of im.
+    pair_planes: Vec<i16>,
     iq: Vec<f32>,
+    /// CoV only: the sums of squares, laid out as `iq`.
+    power: Vec<f32>,
 }
 
 /// The element lattice of an event, if its elements form one.
@@ -124,6 +143,7 @@ impl LatticePlan {
     /// transmit, elements off a lattice).
     pub fn new(seq: &SequenceDescriptor, grid: Grid, params: &DasParams) -> Result<LatticePlan, BeamformError> {
         let (f_number, taper_fraction, threads, event) = (params.f_number, params.taper_fraction, params.threads, params.event);
+        let rate = Rate::of(seq, params);
         let ev = seq.events.get(event).ok_or(BeamformError::NoSuchEvent(event, seq.events.len()))?;
         if ev.plane_wave_angles_rad != [0.0, 0.0] {
             return Err(BeamformError::NotALattice("the transmit is steered"));
@@ -152,8 +172,8 @@ impl LatticePlan {
         let dy_lo = vox_lo[1] - (n_el[1] as i64 - 1);
         let n_dy = vox_n[1] + n_el[1] - 1;
 
-        let spm = seq.sampling_frequency_hz / (seq.speed_of_sound_m_s * 1e3);
-        let t0 = seq.t0_s * seq.sampling_frequency_hz;
+        let spm = rate.samples_per_mm(seq);
+        let t0 = seq.t0_s * rate.hz;
         let depths: Vec<f64> = (0..nz).map(|k| grid.position(0, 0, k).0[2]).collect();
         let tau = |dx: i64, dy: i64, z: f64| {
             let (x, y) = (dx as f64 * pitch_mm[0], dy as f64 * pitch_mm[1]);
@@ -176,6 +196,7 @@ impl LatticePlan {
         let window_len = (tau_max.ceil() as isize + 3 - window_lo) as usize;
 
         let mut taps = vec![Tap::default(); nz * n_dy * n_dx];
+        let mut pair_taps = vec![PairTap::default(); nz * n_dy * n_dx];
         let mut dx_range = vec![(0u16, 0u16); nz * n_dy];
         for (k, &z) in depths.iter().enumerate() {
             let (kx, ky) = (2.0 * f_number[0] / z, 2.0 * f_number[1] / z);
@@ -195,6 +216,9 @@ impl LatticePlan {
                     let row_len = 2 * (n_el[0] + 2 * PAD) as i64;
                     let offset = s as i64 * row_len + 2 * (PAD as i64 - i as i64);
                     taps[(k * n_dy + j) * n_dx + i] = Tap { offset: offset as i32, w0: g * (1.0 - f), w1: g * f };
+                    let pair_offset = s as i64 * 2 * row_len + 2 * (PAD as i64 - i as i64);
+                    let (w0, w1) = ((g * (1.0 - f) * WEIGHT_ONE).round() as i32, (g * f * WEIGHT_ONE).round() as i32);
+                    pair_taps[(k * n_dy + j) * n_dx + i] = PairTap { offset: pair_offset as i32, weights: (w0 & 0xffff) | (w1 << 16) };
                     first = first.min(i as u16);
                     last = last.max(i as u16 + 1);
                 }
@@ -213,6 +237,7 @@ impl LatticePlan {
             vox_n,
             nz,
             taps,
+            pair_taps,
             dx_lo,
             n_dx,
             dy_lo,
@@ -220,10 +245,7 @@ impl LatticePlan {
             dx_range,
             window_lo,
             window_len,
-            fir: AnalyticFir::for_sequence(seq, params.envelope_fwhm_mm),
             n_samples: seq.n_samples as usize,
-            n_channels: seq.n_channels as usize,
-            event,
             pool,
         })
     }
@@ -251,30 +273,35 @@ impl LatticePlan {
         self.vox_n[0].div_ceil(TILE)
     }
 
-    pub fn scratch(&self) -> LatticeScratch {
+    pub fn scratch(&self, cov: bool) -> LatticeScratch {
+        let iq_len = self.nz * self.vox_n[1] * self.tiles() * TILE * 2;
         LatticeScratch {
             analytic: vec![0.0; self.n_el[1] * 2 * self.window_len],
-            planes: vec![0.0; self.n_el[1] * self.row_block()],
-            iq: vec![0.0; self.nz * self.vox_n[1] * self.tiles() * TILE * 2],
+            planes: if cov { vec![0.0; self.n_el[1] * self.row_block()] } else { Vec::new() },
+            pair_planes: if cov { Vec::new() } else { vec![0; self.n_el[1] * 2 * self.row_block()] },
+            iq: vec![0.0; iq_len],
+            power: if cov { vec![0.0; iq_len] } else { Vec::new() },
         }
     }
 
-    /// Beamforms one frame into `out` (envelope, grid order).
     /// First sample and length of the window of samples the plan reads.
     pub fn window(&self) -> (isize, usize) {
         (self.window_lo, self.window_len)
     }
 
-    pub fn beamform(&self, rf: &[i16], scratch: &mut LatticeScratch, out: &mut [f32]) -> Result<(), BeamformError> {
-        let per_event = self.n_channels * self.n_samples;
-        if rf.len() % per_event != 0 || rf.len() / per_event <= self.event {
-            return Err(BeamformError::FrameSize { got: rf.len(), per_event });
-        }
+    /// Beamforms one event's channel data into `out` (grid order): the
+    /// envelope, or with `cov` the CoV beamformer's value.
+    pub(crate) fn beamform(&self, signal: &Signal, data: Channels, scratch: &mut LatticeScratch, out: &mut [f32], cov: Option<Cov>) -> Result<(), BeamformError> {
         if out.len() != self.grid.len() {
             return Err(BeamformError::OutputSize { got: out.len(), needed: self.grid.len() });
         }
-        let rf = &rf[self.event * per_event..(self.event + 1) * per_event];
+        if cov.is_some() && scratch.power.len() != scratch.iq.len() {
+            return Err(BeamformError::ScratchMismatch);
+        }
         let ns = self.n_samples;
+        if cov.is_none() {
+            return self.beamform_pairs(signal, data, scratch, out);
+        }
         self.pool.install(|| {
             // Per element row, one row of (re, im) per sample: the offsets of
             // one depth then read a few kilobytes of it, which stay in cache.
@@ -285,7 +312,7 @@ impl LatticePlan {
                     if cell / self.n_el[0] != ey {
                         continue;
                     }
-                    self.fir.analytic_window_f32(&rf[ch * ns..(ch + 1) * ns], self.window_lo, re, im);
+                    signal.window_f32(data, ch, ns, self.window_lo, re, im);
                     let at = 2 * (PAD + cell % self.n_el[0]);
                     for t in 0..window {
                         rows[t * row_len + at] = re[t];
@@ -293,45 +320,139 @@ impl LatticePlan {
                     }
                 }
             });
-            let planes = &scratch.planes;
-            let depth_len = self.vox_n[1] * self.tiles() * TILE * 2;
-            scratch.iq.par_chunks_mut(depth_len).enumerate().for_each(|(k, iq)| sum_depth(self, planes, k, iq));
-            let iq = &scratch.iq;
-            let (nz, ny, row_len) = (self.nz, self.vox_n[1], self.tiles() * TILE * 2);
+        });
+        self.sum_planes(scratch, cov.is_some());
+        let (iq, power) = (&scratch.iq, &scratch.power);
+        let (nz, ny, row_len) = (self.nz, self.vox_n[1], self.tiles() * TILE * 2);
+        self.pool.install(|| {
             out.par_chunks_mut(nz).enumerate().for_each(|(column, o)| {
                 let (ix, iy) = (column / ny, column % ny);
                 for (k, v) in o.iter_mut().enumerate() {
                     let i = (k * ny + iy) * row_len + 2 * ix;
-                    *v = (iq[i] * iq[i] + iq[i + 1] * iq[i + 1]).sqrt();
+                    let s2 = iq[i] * iq[i] + iq[i + 1] * iq[i + 1];
+                    *v = match &cov {
+                        Some(cov) => cov.value(s2, power[i] + power[i + 1], column * nz + k),
+                        None => s2.sqrt(),
+                    };
                 }
             });
         });
         Ok(())
     }
+
+    /// Delay-and-sum in fixed point: i16 sample pairs, one multiply-add per
+    /// eight voxel-element pairs and part (half the loads of the f32 path,
+    /// which the lattice kernel is bound by).
+    fn beamform_pairs(&self, signal: &Signal, data: Channels, scratch: &mut LatticeScratch, out: &mut [f32]) -> Result<(), BeamformError> {
+        let ns = self.n_samples;
+        // i16 rows: RF comes as i16 already; IQ of any scale is brought to
+        // a peak of 8000 (headroom for the interpolator's overshoot).
+        let gain = match data {
+            Channels::Rf(_) => 1.0,
+            Channels::Iq(iq) => {
+                let peak = iq.iter().fold(0f32, |m, v| m.max(v.abs()));
+                if peak > 0.0 { 8000.0 / peak } else { 1.0 }
+            }
+        };
+        let (pair_row, block, window, width) = (2 * self.row_len(), 2 * self.row_block(), self.window_len, self.row_width());
+        self.pool.install(|| {
+            scratch.pair_planes.par_chunks_mut(block).zip(scratch.analytic.par_chunks_mut(2 * window)).enumerate().for_each(|(ey, (rows, tmp))| {
+                let (re, im) = tmp.split_at_mut(window);
+                for (ch, &cell) in self.channel_cell.iter().enumerate() {
+                    if cell / self.n_el[0] != ey {
+                        continue;
+                    }
+                    signal.window_f32(data, ch, ns, self.window_lo, re, im);
+                    fill_pairs(re, im, gain, rows, 2 * (PAD + cell % self.n_el[0]), pair_row, width);
+                }
+            });
+            let planes = &scratch.pair_planes;
+            let depth_len = self.vox_n[1] * self.tiles() * TILE * 2;
+            scratch.iq.par_chunks_mut(depth_len).enumerate().for_each(|(k, iq)| sum_depth_pairs(self, planes, k, iq));
+        });
+        let iq = &scratch.iq;
+        let (nz, ny, row_len) = (self.nz, self.vox_n[1], self.tiles() * TILE * 2);
+        let scale = 1.0 / (WEIGHT_ONE * gain);
+        self.pool.install(|| {
+            out.par_chunks_mut(nz).enumerate().for_each(|(column, o)| {
+                let (ix, iy) = (column / ny, column % ny);
+                // Per tile: the eight voxels' I, then their Q.
+                let (tile, n) = (ix / TILE, ix % TILE);
+                for (k, v) in o.iter_mut().enumerate() {
+                    let i = (k * ny + iy) * row_len + tile * 2 * TILE + n;
+                    *v = (iq[i] * iq[i] + iq[i + TILE] * iq[i + TILE]).sqrt() * scale;
+                }
+            });
+        });
+        Ok(())
+    }
+
+    /// Sums every depth of the planes in `scratch` into its `iq` (and, for
+    /// CoV, `power`).
+    fn sum_planes(&self, scratch: &mut LatticeScratch, cov: bool) {
+        let planes = &scratch.planes;
+        let depth_len = self.vox_n[1] * self.tiles() * TILE * 2;
+        self.pool.install(|| {
+            if cov {
+                scratch.iq.par_chunks_mut(depth_len).zip(scratch.power.par_chunks_mut(depth_len)).enumerate().for_each(|(k, (iq, p))| sum_depth::<true>(self, planes, k, iq, p));
+            } else {
+                scratch.iq.par_chunks_mut(depth_len).enumerate().for_each(|(k, iq)| sum_depth::<false>(self, planes, k, iq, &mut []));
+            }
+        });
+    }
+
+    /// Per voxel (grid order), the sum and the sum of squares of the
+    /// apodisation over the elements that reach it: the sums of planes
+    /// that are 1 at every element.
+    pub(crate) fn apodisation_sums(&self) -> Vec<[f32; 2]> {
+        let mut scratch = self.scratch(true);
+        let (row_len, block) = (self.row_len(), self.row_block());
+        for &cell in &self.channel_cell {
+            let (ey, at) = (cell / self.n_el[0], 2 * (PAD + cell % self.n_el[0]));
+            for t in 0..self.window_len {
+                scratch.planes[ey * block + t * row_len + at] = 1.0;
+            }
+        }
+        self.sum_planes(&mut scratch, true);
+        let (nz, ny, row_len) = (self.nz, self.vox_n[1], self.tiles() * TILE * 2);
+        (0..self.grid.len())
+            .map(|voxel| {
+                let (column, k) = (voxel / nz, voxel % nz);
+                let (ix, iy) = (column / ny, column % ny);
+                let i = (k * ny + iy) * row_len + 2 * ix;
+                [scratch.iq[i], scratch.power[i]]
+            })
+            .collect()
+    }
 }
 
 /// Every lattice voxel at depth `k` into `iq` (`[row][tile voxel][I, Q]`).
-fn sum_depth(plan: &LatticePlan, planes: &[f32], k: usize, iq: &mut [f32]) {
+/// With `COV`, also the squared magnitudes of each interpolated, apodised
+/// sample into `power` (same layout).
+fn sum_depth<const COV: bool>(plan: &LatticePlan, planes: &[f32], k: usize, iq: &mut [f32], power: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
         // SAFETY: the CPU has the features the function is compiled for.
-        return unsafe { sum_depth_avx2(plan, planes, k, iq) };
+        return unsafe { sum_depth_avx2::<COV>(plan, planes, k, iq, power) };
     }
-    sum_depth_body(plan, planes, k, iq)
+    sum_depth_body::<COV>(plan, planes, k, iq, power)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn sum_depth_avx2(plan: &LatticePlan, planes: &[f32], k: usize, iq: &mut [f32]) {
-    sum_depth_body(plan, planes, k, iq)
+unsafe fn sum_depth_avx2<const COV: bool>(plan: &LatticePlan, planes: &[f32], k: usize, iq: &mut [f32], power: &mut [f32]) {
+    sum_depth_body::<COV>(plan, planes, k, iq, power)
 }
 
 /// Loop order: element row, then voxel row (so one offset row dy), then
 /// tiles of eight voxels, then the offsets dx; the element row's samples
 /// that one depth reaches stay in L1 throughout.
 #[inline(always)]
-fn sum_depth_body(plan: &LatticePlan, planes: &[f32], k: usize, iq: &mut [f32]) {
+fn sum_depth_body<const COV: bool>(plan: &LatticePlan, planes: &[f32], k: usize, iq: &mut [f32], power: &mut [f32]) {
     iq.fill(0.0);
+    if COV {
+        power.fill(0.0);
+    }
     let row_len = plan.row_len();
     let block = plan.row_block();
     let tiles = plan.tiles();
@@ -360,6 +481,7 @@ fn sum_depth_body(plan: &LatticePlan, planes: &[f32], k: usize, iq: &mut [f32]) 
                 // Four independent sums (sample and next sample, even and odd
                 // offsets) so that the multiply-adds do not wait on each other.
                 let mut acc = [[0f32; 2 * TILE]; 4];
+                let mut pow = [[0f32; 2 * TILE]; 2];
                 // (A macro, not a closure: closures do not inherit the
                 // caller's target features, and would call a library fma.)
                 macro_rules! add {
@@ -370,9 +492,18 @@ fn sum_depth_body(plan: &LatticePlan, planes: &[f32], k: usize, iq: &mut [f32]) 
                         // SAFETY: the plan's window and pad keep both rows inside
                         // this element row's block (see LatticePlan::new).
                         let (a, b) = unsafe { (&*(rows.as_ptr().add(p0) as *const [f32; 2 * TILE]), &*(rows.as_ptr().add(p0 + row_len) as *const [f32; 2 * TILE])) };
-                        for n in 0..2 * TILE {
-                            acc[$set][n] = tap.w0.mul_add(a[n], acc[$set][n]);
-                            acc[$set + 1][n] = tap.w1.mul_add(b[n], acc[$set + 1][n]);
+                        if COV {
+                            // The interpolated sample itself, for its square.
+                            for n in 0..2 * TILE {
+                                let v = tap.w1.mul_add(b[n], tap.w0 * a[n]);
+                                acc[$set][n] += v;
+                                pow[$set / 2][n] = v.mul_add(v, pow[$set / 2][n]);
+                            }
+                        } else {
+                            for n in 0..2 * TILE {
+                                acc[$set][n] = tap.w0.mul_add(a[n], acc[$set][n]);
+                                acc[$set + 1][n] = tap.w1.mul_add(b[n], acc[$set + 1][n]);
+                            }
                         }
                     }};
                 }
@@ -387,6 +518,141 @@ fn sum_depth_body(plan: &LatticePlan, planes: &[f32], k: usize, iq: &mut [f32]) 
                 }
                 for n in 0..2 * TILE {
                     out[n] += (acc[0][n] + acc[1][n]) + (acc[2][n] + acc[3][n]);
+                }
+                if COV {
+                    let p: &mut [f32; 2 * TILE] = (&mut power[v * voxel_row + tile * 2 * TILE..][..2 * TILE]).try_into().unwrap();
+                    for n in 0..2 * TILE {
+                        p[n] += pow[0][n] + pow[1][n];
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// One channel's analytic signal into its column of the pair planes: at
+/// each sample `t`, `(re[t], re[t + 1])` at `at` and the same of im
+/// `2 * width` further, quantised by `gain`.
+fn fill_pairs(re: &mut [f32], im: &mut [f32], gain: f32, rows: &mut [i16], at: usize, pair_row: usize, width: usize) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has the features the function is compiled for.
+        return unsafe { fill_pairs_avx2(re, im, gain, rows, at, pair_row, width) };
+    }
+    fill_pairs_body(re, im, gain, rows, at, pair_row, width)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn fill_pairs_avx2(re: &mut [f32], im: &mut [f32], gain: f32, rows: &mut [i16], at: usize, pair_row: usize, width: usize) {
+    fill_pairs_body(re, im, gain, rows, at, pair_row, width)
+}
+
+#[inline(always)]
+fn fill_pairs_body(re: &mut [f32], im: &mut [f32], gain: f32, rows: &mut [i16], at: usize, pair_row: usize, width: usize) {
+    let window = re.len().min(im.len());
+    // Quantised in place first: plain vector loops (round_ties_even is one
+    // instruction where AVX is enabled).
+    for part in [&mut *re, &mut *im] {
+        for v in part.iter_mut() {
+            *v = (*v * gain).clamp(i16::MIN as f32, i16::MAX as f32).round_ties_even();
+        }
+    }
+    assert!(rows.len() >= window * pair_row && at + 2 * width + 1 < pair_row);
+    for t in 0..window {
+        let (r1, i1) = if t + 1 < window { (re[t + 1], im[t + 1]) } else { (0.0, 0.0) };
+        let pair = |a: f32, b: f32| (a as i16 as u16 as u32 | (b as i16 as u16 as u32) << 16) as i32;
+        // SAFETY: asserted above: row t's pair slots are inside rows; i16
+        // pairs are 4-byte aligned in a 4-byte aligned buffer is not
+        // needed for unaligned writes.
+        unsafe {
+            let row = rows.as_mut_ptr().add(t * pair_row);
+            (row.add(at) as *mut i32).write_unaligned(pair(re[t], r1));
+            (row.add(2 * width + at) as *mut i32).write_unaligned(pair(im[t], i1));
+        }
+    }
+}
+
+/// Every lattice voxel at depth `k` into `iq` (`[row][tile][I x 8, Q x 8]`)
+/// from the i16 pair planes.
+fn sum_depth_pairs(plan: &LatticePlan, planes: &[i16], k: usize, iq: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has the features the function is compiled for.
+        return unsafe { sum_depth_pairs_avx2(plan, planes, k, iq) };
+    }
+    sum_depth_pairs_portable(plan, planes, k, iq)
+}
+
+fn sum_depth_pairs_portable(plan: &LatticePlan, planes: &[i16], k: usize, iq: &mut [f32]) {
+    sum_depth_pairs_body(plan, planes, k, iq, |rows, p0, width, weights, acc_i, acc_q| {
+        let (w0, w1) = ((weights << 16) >> 16, weights >> 16);
+        for n in 0..TILE {
+            acc_i[n] += rows[p0 + 2 * n] as i32 * w0 + rows[p0 + 2 * n + 1] as i32 * w1;
+            acc_q[n] += rows[p0 + 2 * width + 2 * n] as i32 * w0 + rows[p0 + 2 * width + 2 * n + 1] as i32 * w1;
+        }
+    })
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn sum_depth_pairs_avx2(plan: &LatticePlan, planes: &[i16], k: usize, iq: &mut [f32]) {
+    use std::arch::x86_64::*;
+    sum_depth_pairs_body(plan, planes, k, iq, |rows, p0, width, weights, acc_i, acc_q| {
+        // SAFETY: the plan's window and pad keep both pair rows inside this
+        // element row's block (see LatticePlan::new); unaligned loads.
+        unsafe {
+            let w = _mm256_set1_epi32(weights);
+            let a = _mm256_loadu_si256(rows.as_ptr().add(p0) as *const __m256i);
+            let b = _mm256_loadu_si256(rows.as_ptr().add(p0 + 2 * width) as *const __m256i);
+            let ai = _mm256_loadu_si256(acc_i.as_ptr() as *const __m256i);
+            let aq = _mm256_loadu_si256(acc_q.as_ptr() as *const __m256i);
+            _mm256_storeu_si256(acc_i.as_mut_ptr() as *mut __m256i, _mm256_add_epi32(ai, _mm256_madd_epi16(a, w)));
+            _mm256_storeu_si256(acc_q.as_mut_ptr() as *mut __m256i, _mm256_add_epi32(aq, _mm256_madd_epi16(b, w)));
+        }
+    })
+}
+
+/// The loops of [`sum_depth_body`] over i16 pair planes; `add(rows, p0,
+/// width, weights, acc_i, acc_q)` adds one tap to a tile's eight I and Q.
+#[inline(always)]
+fn sum_depth_pairs_body(plan: &LatticePlan, planes: &[i16], k: usize, iq: &mut [f32], add: impl Fn(&[i16], usize, usize, i32, &mut [i32; TILE], &mut [i32; TILE])) {
+    iq.fill(0.0);
+    let block = 2 * plan.row_block();
+    let width = plan.row_width();
+    let tiles = plan.tiles();
+    let voxel_row = tiles * TILE * 2;
+    let nx_e = plan.n_el[0] as i64;
+    for ey in 0..plan.n_el[1] {
+        let rows = &planes[ey * block..(ey + 1) * block];
+        for v in 0..plan.vox_n[1] {
+            let iy = plan.vox_lo[1] + v as i64;
+            let j = (iy - ey as i64 - plan.dy_lo) as usize;
+            let (first, last) = plan.dx_range[k * plan.n_dy + j];
+            if first >= last {
+                continue;
+            }
+            let taps = &plan.pair_taps[(k * plan.n_dy + j) * plan.n_dx..][..plan.n_dx];
+            for tile in 0..tiles {
+                let ix0 = plan.vox_lo[0] + (tile * TILE) as i64;
+                let lo = ((ix0 - nx_e + 1 - plan.dx_lo).max(0) as usize).max(first as usize);
+                let hi = ((ix0 + TILE as i64 - plan.dx_lo) as usize).min(plan.n_dx).min(last as usize);
+                let out: &mut [f32; 2 * TILE] = (&mut iq[v * voxel_row + tile * 2 * TILE..][..2 * TILE]).try_into().unwrap();
+                let base = 2 * (ix0 - plan.dx_lo) as isize;
+                let mut i = lo;
+                while i < hi {
+                    // Runs short enough that the i32 sums cannot overflow.
+                    let (mut acc_i, mut acc_q) = ([0i32; TILE], [0i32; TILE]);
+                    for tap in &taps[i..(i + PAIR_RUN).min(hi)] {
+                        let p0 = (tap.offset as isize + base) as usize;
+                        debug_assert!(p0 + 2 * width + 2 * TILE <= rows.len());
+                        add(rows, p0, width, tap.weights, &mut acc_i, &mut acc_q);
+                    }
+                    for n in 0..TILE {
+                        out[n] += acc_i[n] as f32;
+                        out[TILE + n] += acc_q[n] as f32;
+                    }
+                    i += PAIR_RUN;
                 }
             }
         }
@@ -419,4 +685,33 @@ pub fn lattice_grid(seq: &SequenceDescriptor, event: usize, centre: wire::ProbeM
     grid_origin[2] = centre.0[2] - 0.5 * (nz - 1) as f64 * depth_spacing_mm;
     dims[2] = nz as u32;
     Some(Grid { origin_mm: wire::ProbeMm(grid_origin), spacing_mm: [pitch[0], pitch[1], depth_spacing_mm], dims, _reserved: 0 })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use wire::config::{Probe, Sequence};
+
+    #[test]
+    fn the_portable_pair_sums_equal_the_vector_ones() {
+        let layout = acquire::probe::layout(&Probe::default(), 1024).unwrap();
+        let seq = acquire::sequence::build(&layout, &Sequence { kind: "bmode".into(), ..Sequence::default() }, 1024);
+        let grid = lattice_grid(&seq, 0, wire::ProbeMm([0.4, -0.3, 24.0]), [4.8, 3.0, 2.0], 0.4).unwrap();
+        let plan = LatticePlan::new(&seq, grid, &DasParams::default()).unwrap();
+        let mut scratch = plan.scratch(false);
+        // Full-scale values: the i32 runs must not overflow either.
+        let mut x = 12345u32;
+        for v in scratch.pair_planes.iter_mut() {
+            x = x.wrapping_mul(1664525).wrapping_add(1013904223);
+            *v = if x >> 31 == 1 { i16::MAX } else { (x >> 16) as i16 };
+        }
+        let depth_len = plan.vox_n[1] * plan.tiles() * TILE * 2;
+        for k in 0..plan.nz {
+            let (mut a, mut b) = (vec![0f32; depth_len], vec![0f32; depth_len]);
+            sum_depth_pairs(&plan, &scratch.pair_planes, k, &mut a);
+            sum_depth_pairs_portable(&plan, &scratch.pair_planes, k, &mut b);
+            assert_eq!(a, b, "depth {k}");
+            assert!(a.iter().any(|&v| v.abs() > 1e9), "full-scale sums reach past 1e9");
+        }
+    }
 }

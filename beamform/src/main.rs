@@ -3,7 +3,8 @@
 //! around it from the newest RF frame, every time it can, straight from the
 //! RF in shared memory into a loaned volume sample.
 
-use beamform::{DasParams, DasPlan, Kernel, grids, locate};
+use beamform::das::{Beamformer, Input, Interpolation};
+use beamform::{DasParams, DasPlan, grids, locate};
 use iceoryx2::prelude::*;
 use std::time::Duration;
 use wire::clock::now_ns;
@@ -46,20 +47,34 @@ fn bench(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
     scanner.acquire(0, 0.0, &wire::Pose::at(wire::WorldMm::ZERO), wire::WorldMm::ZERO, &mut rf)?;
     let seq = scanner.sequence.clone();
     let b = &cfg.beamform;
-    let params = DasParams { f_number: [b.f_number_lateral, b.f_number_elevational], kernel: Kernel::from_name(&b.kernel)?, threads: b.threads as usize, envelope_fwhm_mm: b.envelope_fwhm_mm, ..DasParams::default() };
+    let params = DasParams { idle_workers: false, ..DasParams::from_config(b)? };
+    let cube = grids::tracking_cube(&seq, 0, b, wire::ProbeMm([0.0, 0.0, 25.0]));
+    let fine = Grid::spanning(wire::ProbeMm([-2.5, -2.5, 22.5]), wire::ProbeMm([2.5, 2.5, 27.5]), 0.1);
+    let cov = DasParams { beamformer: Beamformer::Cov, ..params.clone() };
+    let sinc = DasParams { interpolation: Interpolation::Sinc, ..params.clone() };
+    // IQ at 2 fc, as a scanner would deliver it (demodulated once here).
+    let fc = seq.probe.centre_frequency_hz;
+    let (iq_seq, iq) = beamform::analytic::demodulate(&seq, &rf, fc, 2);
+    let iq_params = DasParams { input: Input::Iq { demodulation_hz: fc }, ..params.clone() };
     let cases = [
-        ("coarse_tracking_cube", grids::tracking_cube(&seq, 0, b, wire::ProbeMm([0.0, 0.0, 25.0])), 41),
-        ("full_view", grids::locate_view(&seq, 0, b, cfg.sequence.depth_mm), 5),
-        ("fine_0.1mm", Grid::spanning(wire::ProbeMm([-2.5, -2.5, 22.5]), wire::ProbeMm([2.5, 2.5, 27.5]), 0.1), 5),
+        ("coarse_tracking_cube", cube, &params, 41, false),
+        ("full_view", grids::locate_view(&seq, 0, b, cfg.sequence.depth_mm), &params, 5, false),
+        ("fine_0.1mm", fine, &params, 5, false),
+        ("coarse_tracking_cube_cov", cube, &cov, 21, false),
+        ("fine_0.1mm_cov", fine, &cov, 5, false),
+        ("fine_0.1mm_sinc", fine, &sinc, 5, false),
+        ("coarse_tracking_cube_iq", cube, &iq_params, 21, true),
     ];
     let mut out = serde_json::Map::new();
-    for (name, grid, runs) in cases {
-        let plan = DasPlan::new(&seq, grid, &params)?;
+    for (name, grid, params, runs, from_iq) in cases {
+        let plan = DasPlan::new(if from_iq { &iq_seq } else { &seq }, grid, params)?;
         let mut scratch = plan.scratch();
         let mut vol = vec![0f32; grid.len()];
-        let ms = median_ms(runs, || plan.beamform(&rf, &mut scratch, &mut vol))?;
+        let ms = if from_iq { median_ms(runs, || plan.beamform_iq(&iq, &mut scratch, &mut vol))? } else { median_ms(runs, || plan.beamform(&rf, &mut scratch, &mut vol))? };
         out.insert(name.into(), serde_json::json!({
             "dims": grid.dims, "spacing_mm": grid.spacing_mm, "voxels": grid.len(), "kernel": plan.kernel().name(),
+            "beamformer": format!("{:?}", params.beamformer).to_lowercase(), "interpolation": format!("{:?}", params.interpolation).to_lowercase(),
+            "input": if from_iq { "iq at 2 fc" } else { "rf at 4 fc" },
             "median_ms": ms, "voxel_channels_per_s": grid.len() as f64 * seq.probe.element_positions_mm.len() as f64 / (ms * 1e-3), "runs": runs,
         }));
     }
@@ -73,7 +88,7 @@ fn bench(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
     Ok(())
 }
 
-const VOLUME_USAGE: &str = "usage: beamform volume --rf RF.npy --sequence SEQUENCE.json [--grid view | tracking:X,Y,Z | X0:X1,Y0:Y1,Z0:Z1@SPACING] [--kernel auto|portable|avx2|lattice] [--contrast bmode|am] [--envelope-fwhm-mm F] [--threads N] --out VOLUME.nii[.gz]";
+const VOLUME_USAGE: &str = "usage: beamform volume (--rf RF.npy | --iq IQ.npy --demodulation-hz F) --sequence SEQUENCE.json [--grid view | tracking:X,Y,Z | X0:X1,Y0:Y1,Z0:Z1@SPACING] [--kernel auto|portable|avx2|lattice] [--contrast bmode|am] [--beamformer das|cov] [--interpolation linear|sinc] [--envelope-fwhm-mm F] [--threads N] --out VOLUME.nii[.gz]\n  RF.npy: int16 (events, channels, samples); IQ.npy: complex64 (events, channels, samples) or float32 (..., 2), at the sequence's sampling frequency";
 
 /// The grid a `--grid` spec names (all in mm, probe frame).
 fn grid_from_spec(spec: &str, seq: &SequenceDescriptor, b: &wire::config::Beamform, depth_mm: f64) -> Result<Grid, String> {
@@ -103,13 +118,17 @@ fn grid_from_spec(spec: &str, seq: &SequenceDescriptor, b: &wire::config::Beamfo
 }
 
 fn volume_from_files(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
-    let (mut rf_path, mut seq_path, mut grid_spec, mut out) = (None, None, "view".to_string(), None);
+    let (mut rf_path, mut iq_path, mut demodulation_hz, mut seq_path, mut grid_spec, mut out) = (None, None, None, None, "view".to_string(), None);
     let mut b = wire::config::Beamform::default();
     let mut it = args.into_iter();
     while let Some(a) = it.next() {
         let mut value = || it.next().ok_or_else(|| format!("{a} needs a value; {VOLUME_USAGE}"));
         match a.as_str() {
             "--rf" => rf_path = Some(value()?),
+            "--iq" => iq_path = Some(value()?),
+            "--demodulation-hz" => demodulation_hz = Some(value()?.parse::<f64>().map_err(|_| "--demodulation-hz: the IQ's demodulation frequency in Hz")?),
+            "--beamformer" => b.beamformer = value()?,
+            "--interpolation" => b.interpolation = value()?,
             "--sequence" => seq_path = Some(value()?),
             "--grid" => grid_spec = value()?,
             "--kernel" => b.kernel = value()?,
@@ -120,47 +139,61 @@ fn volume_from_files(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>
             other => return Err(format!("unknown argument {other:?}; {VOLUME_USAGE}").into()),
         }
     }
-    let (rf_path, seq_path, out) = (rf_path.ok_or(VOLUME_USAGE)?, seq_path.ok_or(VOLUME_USAGE)?, out.ok_or(VOLUME_USAGE)?);
+    let (seq_path, out) = (seq_path.ok_or(VOLUME_USAGE)?, out.ok_or(VOLUME_USAGE)?);
     let seq: SequenceDescriptor = serde_json::from_str(&std::fs::read_to_string(&seq_path).map_err(|e| format!("{seq_path}: {e}"))?).map_err(|e| format!("{seq_path}: not a sequence descriptor: {e}"))?;
-    let (rf, shape) = formats::read_npy_i16(std::path::Path::new(&rf_path))?;
     let expected = [seq.events.len(), seq.n_channels as usize, seq.n_samples as usize];
-    if shape != expected {
-        return Err(format!("{rf_path}: shape {shape:?}, but the sequence reads {expected:?} (events, channels, samples)").into());
-    }
+    let check = |path: &str, shape: Vec<usize>| -> Result<(), String> {
+        if shape != expected {
+            return Err(format!("{path}: shape {shape:?}, but the sequence reads {expected:?} (events, channels, samples)"));
+        }
+        Ok(())
+    };
+    let mut params = DasParams::from_config(&b)?;
+    let data = match (rf_path, iq_path, demodulation_hz) {
+        (Some(p), None, None) => {
+            let (rf, shape) = formats::read_npy_i16(std::path::Path::new(&p))?;
+            check(&p, shape)?;
+            Frame::Rf(rf)
+        }
+        (None, Some(p), Some(f)) => {
+            let (iq, shape) = formats::read_npy_iq(std::path::Path::new(&p))?;
+            check(&p, shape)?;
+            params.input = Input::Iq { demodulation_hz: f };
+            Frame::Iq(iq)
+        }
+        (None, Some(_), None) => return Err("--iq needs --demodulation-hz (the frequency the IQ was demodulated at)".into()),
+        (None, None, _) => return Err(format!("channel data: --rf or --iq; {VOLUME_USAGE}").into()),
+        _ => return Err("--rf takes RF; --iq with --demodulation-hz takes IQ: give one".into()),
+    };
     let depth_mm = (seq.t0_s + seq.n_samples as f64 / seq.sampling_frequency_hz) * seq.speed_of_sound_m_s * 1e3 / 2.0;
     let grid = grid_from_spec(&grid_spec, &seq, &b, depth_mm)?;
-    let contrast = match b.contrast.as_str() {
-        "bmode" => beamform::Contrast::BMode,
-        "am" => beamform::Contrast::AmplitudeModulation,
-        other => return Err(format!("--contrast {other:?}: \"bmode\" or \"am\"").into()),
-    };
-    let params = DasParams { f_number: [b.f_number_lateral, b.f_number_elevational], kernel: Kernel::from_name(&b.kernel)?, threads: b.threads as usize, envelope_fwhm_mm: b.envelope_fwhm_mm, contrast, ..DasParams::default() };
     let plan = DasPlan::new(&seq, grid, &params)?;
     let mut scratch = plan.scratch();
     let mut volume = vec![0f32; grid.len()];
     let t0 = now_ns();
-    plan.beamform(&rf, &mut scratch, &mut volume)?;
+    match &data {
+        Frame::Rf(rf) => plan.beamform(rf, &mut scratch, &mut volume)?,
+        Frame::Iq(iq) => plan.beamform_iq(iq, &mut scratch, &mut volume)?,
+    }
     let ms = (now_ns() - t0) as f64 * 1e-6;
     let dims = grid.dims_usize();
     let v = formats::Volume { data: volume, dims, spacing_mm: grid.spacing_mm, origin_mm: grid.origin_mm.0 };
     formats::write_nifti(std::path::Path::new(&out), &v)?;
-    println!("{}", serde_json::json!({"out": out, "dims": dims, "spacing_mm": grid.spacing_mm, "origin_mm": grid.origin_mm.0, "kernel": plan.kernel().name(), "beamform_ms": ms}));
+    println!("{}", serde_json::json!({"out": out, "dims": dims, "spacing_mm": grid.spacing_mm, "origin_mm": grid.origin_mm.0, "kernel": plan.kernel().name(), "beamformer": b.beamformer, "interpolation": b.interpolation, "beamform_ms": ms}));
     Ok(())
+}
+
+/// Channel data read from a file.
+enum Frame {
+    Rf(Vec<i16>),
+    Iq(Vec<f32>),
 }
 
 fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     let cfg = &ctx.config.beamform;
-    let kernel = Kernel::from_name(&cfg.kernel)?;
-    let (contrast, kind) = if cfg.contrast == "am" { (beamform::Contrast::AmplitudeModulation, VolumeKind::Contrast) } else { (beamform::Contrast::BMode, VolumeKind::BMode) };
-    let params = DasParams {
-        f_number: [cfg.f_number_lateral, cfg.f_number_elevational],
-        kernel,
-        threads: cfg.threads as usize,
-        envelope_fwhm_mm: cfg.envelope_fwhm_mm,
-        contrast,
-        idle_workers: cfg.idle_workers,
-        ..DasParams::default()
-    };
+    let params = DasParams::from_config(cfg)?;
+    let kernel = params.kernel;
+    let kind = if params.contrast == beamform::Contrast::AmplitudeModulation { VolumeKind::Contrast } else { VolumeKind::BMode };
     let name = ShortName::new(&cfg.name);
     let node = ctx.transport.node("beamform")?;
     let sequences = iox::sequence_service(&node)?.subscriber_builder().create()?;
@@ -172,7 +205,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     let on_rf = waitset.attach_notification(&wake)?;
     let _heartbeat = waitset.attach_interval(Duration::from_millis(100))?;
     ctx.ready()?;
-    ctx.log(format!("kernel {}, {} threads", kernel.name(), cfg.threads));
+    ctx.log(format!("kernel {}, {} threads, beamformer {}, {} interpolation", kernel.name(), cfg.threads, cfg.beamformer, cfg.interpolation));
 
     let mut sequence: Option<SequenceDescriptor> = None;
     // The locating plan, made as soon as the descriptor is known (before the

@@ -23,6 +23,17 @@ pub enum Contrast {
     AmplitudeModulation,
 }
 
+impl Contrast {
+    /// `"bmode"` or `"am"`.
+    pub fn from_name(name: &str) -> Result<Contrast, BeamformError> {
+        match name {
+            "bmode" => Ok(Contrast::BMode),
+            "am" => Ok(Contrast::AmplitudeModulation),
+            other => Err(BeamformError::UnknownName("contrast", other.into(), "\"bmode\" or \"am\"")),
+        }
+    }
+}
+
 /// Rows of the real frame that make one virtual channel.
 #[derive(Debug, Clone, Copy)]
 struct Source {
@@ -97,17 +108,19 @@ impl Receive {
         self.sources.len() * self.n_samples
     }
 
-    /// Composes samples `range` of every virtual channel into `out`
-    /// (`composed_len()` long; samples outside `range` are left as they are).
-    pub fn compose(&self, rf: &[i16], range: std::ops::Range<usize>, out: &mut [i16]) -> Result<(), BeamformError> {
-        if rf.len() != self.frame_len {
-            return Err(BeamformError::FrameLength { got: rf.len(), needed: self.frame_len });
+    /// Composes input samples `range` of every virtual channel into `out`
+    /// (`composed_len() * per_sample` long; samples outside `range` are left
+    /// as they are). `per_sample` values make one sample: 1 for RF, 2 for
+    /// IQ's `(re, im)`.
+    pub fn compose<T: ChannelValue>(&self, rf: &[T], range: std::ops::Range<usize>, per_sample: usize, out: &mut [T]) -> Result<(), BeamformError> {
+        if rf.len() != self.frame_len * per_sample {
+            return Err(BeamformError::FrameLength { got: rf.len() / per_sample, needed: self.frame_len });
         }
-        if out.len() != self.composed_len() {
+        if out.len() != self.composed_len() * per_sample {
             return Err(BeamformError::ScratchMismatch);
         }
-        let ns = self.n_samples;
-        let (lo, hi) = (range.start.min(ns), range.end.min(ns));
+        let ns = self.n_samples * per_sample;
+        let (lo, hi) = (range.start.min(self.n_samples) * per_sample, range.end.min(self.n_samples) * per_sample);
         for (src, dest) in self.sources.iter().zip(out.chunks_exact_mut(ns)) {
             let full = &rf[src.full * ns + lo..src.full * ns + hi];
             match src.halves {
@@ -115,12 +128,30 @@ impl Receive {
                 Some([a, b]) => {
                     let (a, b) = (&rf[a * ns + lo..a * ns + hi], &rf[b * ns + lo..b * ns + hi]);
                     for (((d, &f), &a), &b) in dest[lo..hi].iter_mut().zip(full).zip(a).zip(b) {
-                        *d = (f as i32 - a as i32 - b as i32).clamp(i16::MIN as i32, i16::MAX as i32) as i16;
+                        *d = T::full_minus_halves(f, a, b);
                     }
                 }
             }
         }
         Ok(())
+    }
+}
+
+/// A value of channel data: RF samples (i16) or one part of an IQ sample (f32).
+pub trait ChannelValue: Copy {
+    /// `full - (a + b)`, the amplitude-modulation contrast.
+    fn full_minus_halves(full: Self, a: Self, b: Self) -> Self;
+}
+
+impl ChannelValue for i16 {
+    fn full_minus_halves(full: i16, a: i16, b: i16) -> i16 {
+        (full as i32 - a as i32 - b as i32).clamp(i16::MIN as i32, i16::MAX as i32) as i16
+    }
+}
+
+impl ChannelValue for f32 {
+    fn full_minus_halves(full: f32, a: f32, b: f32) -> f32 {
+        full - (a + b)
     }
 }
 
@@ -145,18 +176,18 @@ mod tests {
         let ns = seq.n_samples as usize;
         let rf: Vec<i16> = (0..seq.frame_len()).map(|i| (i / (256 * ns)) as i16 * 10).collect();
         let mut out = vec![0i16; b.composed_len()];
-        b.compose(&rf, 0..ns, &mut out).unwrap();
+        b.compose(&rf, 0..ns, 1, &mut out).unwrap();
         assert_eq!(out[0], 10, "sub-aperture 0's full transmit is event 1");
         assert_eq!(out[300 * ns], 40, "channel 300 is sub-aperture 1's, event 4");
         let am = Receive::new(&seq, Contrast::AmplitudeModulation).unwrap();
-        am.compose(&rf, 10..20, &mut out).unwrap();
+        am.compose(&rf, 10..20, 1, &mut out).unwrap();
         assert_eq!(out[300 * ns + 15], 40 - 30 - 50);
         assert_eq!(out[300 * ns + 25], 40, "outside the range: untouched");
         // A B-mode-only sequence has no contrast.
         let bmode = acquire::sequence::build(&layout, &Sequence { kind: "bmode".into(), ..Sequence::default() }, 256);
         let e = Receive::new(&bmode, Contrast::AmplitudeModulation).unwrap_err().to_string();
         assert!(e.contains("sequence.kind = \"am\""), "{e}");
-        assert!(b.compose(&rf[1..], 0..ns, &mut out).is_err());
+        assert!(b.compose(&rf[1..], 0..ns, 1, &mut out).is_err());
         // One event on every element needs no composing.
         let direct = acquire::sequence::build(&acquire::probe::layout(&Probe::default(), 1024).unwrap(), &Sequence { kind: "bmode".into(), ..Sequence::default() }, 1024);
         assert!(Receive::new(&direct, Contrast::BMode).unwrap().is_identity());

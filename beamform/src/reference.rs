@@ -1,21 +1,25 @@
-//! The slow, obvious delay-and-sum: every voxel, every channel, in f64.
+//! The slow, obvious beamformer: every voxel, every channel, in f64.
 //!
 //! No fixed point, no tables, no blocking: the analytic signal at the exact
 //! round-trip delay, linearly interpolated, apodised by the same f-number
-//! taper. Every channel of every event the volume uses is summed with its
-//! sign (B-mode: the full transmits; contrast: full - half A - half B), with
-//! no composing of channel data first. The fast kernels are tested against
-//! it.
+//! taper. Each element's channel is the sum, with signs, of every event
+//! that reads it (B-mode: the full transmits; contrast: full - half A -
+//! half B), formed per voxel with no composing of channel data first. The
+//! fast kernels are tested against it, for delay-and-sum and CoV alike.
 
-use crate::analytic::AnalyticFir;
-use crate::das::{DasParams, taper};
+use crate::das::{Beamformer, Channels, DasParams, Rate, Signal, cov_value, taper};
 use crate::receive::Contrast;
 use wire::Grid;
 use wire::sequence::{SequenceDescriptor, TransmitRole};
 
-/// Beamforms `rf` (`[event][channel][sample]`) on `grid`; envelope in the
-/// grid's order.
+/// Beamforms an RF frame (`[event][channel][sample]`) on `grid`; values in
+/// the grid's order.
 pub fn beamform(seq: &SequenceDescriptor, grid: &Grid, params: &DasParams, rf: &[i16]) -> Vec<f32> {
+    beamform_channels(seq, grid, params, Channels::Rf(rf))
+}
+
+/// The same for RF or IQ channel data (as `params.input` says).
+pub fn beamform_channels(seq: &SequenceDescriptor, grid: &Grid, params: &DasParams, data: Channels) -> Vec<f32> {
     let ns = seq.n_samples as usize;
     let nc = seq.n_channels as usize;
     // (event, sign) of every event the volume sums.
@@ -30,16 +34,23 @@ pub fn beamform(seq: &SequenceDescriptor, grid: &Grid, params: &DasParams, rf: &
             })
             .collect()
     };
+    // Per element: the (frame channel, sign) of each event that reads it.
+    let mut sources: Vec<(u32, Vec<(usize, f64)>)> = Vec::new();
+    for &(ev, sign) in &events {
+        for (ch, &e) in seq.events[ev].rx_channel_elements.iter().enumerate() {
+            match sources.iter_mut().find(|(el, _)| *el == e) {
+                Some((_, rows)) => rows.push((ev * nc + ch, sign)),
+                None => sources.push((e, vec![(ev * nc + ch, sign)])),
+            }
+        }
+    }
     let event = &seq.events[events[0].0];
-    let fir = AnalyticFir::for_sequence(seq, params.envelope_fwhm_mm);
-    let spm = seq.sampling_frequency_hz / (seq.speed_of_sound_m_s * 1e3);
-    let t0 = seq.t0_s * seq.sampling_frequency_hz;
+    let rate = Rate::of(seq, params);
+    let signal = Signal::new(seq, params, (0, 0));
+    let spm = rate.samples_per_mm(seq);
+    let t0 = seq.t0_s * rate.hz;
     let [ax, ay] = event.plane_wave_angles_rad;
     let n = [ax.sin(), ay.sin(), (1.0 - ax.sin().powi(2) - ay.sin().powi(2)).max(0.0).sqrt()];
-    let analytic = |e: usize, ch: usize, i: isize| -> (f64, f64) {
-        let row = (e * nc + ch) * ns;
-        fir.at(&rf[row..row + ns], i)
-    };
     let [nx, ny, nz] = grid.dims_usize();
     let mut out = vec![0f32; grid.len()];
     for ix in 0..nx {
@@ -47,26 +58,37 @@ pub fn beamform(seq: &SequenceDescriptor, grid: &Grid, params: &DasParams, rf: &
             for iz in 0..nz {
                 let p = grid.position(ix, iy, iz).0;
                 let tx = (n[0] * p[0] + n[1] * p[1] + n[2] * p[2]) * spm - t0;
-                let (mut si, mut sq) = (0.0, 0.0);
-                for &(ev, sign) in &events {
-                    for (ch, &e) in seq.events[ev].rx_channel_elements.iter().enumerate() {
-                        let el = seq.probe.element_positions_mm[e as usize];
-                        let (dx, dy) = (p[0] - el[0] as f64, p[1] - el[1] as f64);
-                        let g = taper((dx.abs() * 2.0 * params.f_number[0] / p[2]) as f32, params.taper_fraction as f32)
-                            * taper((dy.abs() * 2.0 * params.f_number[1] / p[2]) as f32, params.taper_fraction as f32);
-                        if g == 0.0 {
-                            continue;
-                        }
-                        let tau = tx + (dx * dx + dy * dy + p[2] * p[2]).sqrt() * spm;
-                        let i0 = tau.floor();
-                        let f = tau - i0;
-                        let (a, b) = (analytic(ev, ch, i0 as isize), analytic(ev, ch, i0 as isize + 1));
-                        let g = sign * g as f64;
-                        si += g * (a.0 * (1.0 - f) + b.0 * f);
-                        sq += g * (a.1 * (1.0 - f) + b.1 * f);
+                let (mut si, mut sq, mut power, mut a1, mut a2) = (0.0, 0.0, 0.0, 0.0, 0.0);
+                for (e, rows) in &sources {
+                    let el = seq.probe.element_positions_mm[*e as usize];
+                    let (dx, dy) = (p[0] - el[0] as f64, p[1] - el[1] as f64);
+                    let g = taper((dx.abs() * 2.0 * params.f_number[0] / p[2]) as f32, params.taper_fraction as f32)
+                        * taper((dy.abs() * 2.0 * params.f_number[1] / p[2]) as f32, params.taper_fraction as f32);
+                    if g == 0.0 {
+                        continue;
                     }
+                    let g = g as f64;
+                    let tau = tx + (dx * dx + dy * dy + p[2] * p[2]).sqrt() * spm;
+                    let i0 = tau.floor();
+                    let f = tau - i0;
+                    // This element's channel, apodised.
+                    let (mut ci, mut cq) = (0.0, 0.0);
+                    for &(row, sign) in rows {
+                        let (a, b) = (signal.at(data, row, ns, i0 as isize), signal.at(data, row, ns, i0 as isize + 1));
+                        ci += sign * g * (a.0 * (1.0 - f) + b.0 * f);
+                        cq += sign * g * (a.1 * (1.0 - f) + b.1 * f);
+                    }
+                    si += ci;
+                    sq += cq;
+                    power += ci * ci + cq * cq;
+                    a1 += g;
+                    a2 += g * g;
                 }
-                out[grid.index(ix, iy, iz)] = (si * si + sq * sq).sqrt() as f32;
+                let s2 = si * si + sq * sq;
+                out[grid.index(ix, iy, iz)] = match params.beamformer {
+                    Beamformer::Das => s2.sqrt() as f32,
+                    Beamformer::Cov => cov_value(s2 as f32, power as f32, [a1 as f32, a2 as f32], params.cov_floor as f32),
+                };
             }
         }
     }

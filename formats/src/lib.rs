@@ -154,6 +154,36 @@ pub fn read_npy_i16(path: &Path) -> Result<(Vec<i16>, Vec<usize>), FormatError> 
     Ok((data, shape))
 }
 
+/// Reads complex baseband channel data from `.npy`: `complex64` of shape
+/// `(events, channels, samples)`, or `float32` of shape `(events, channels,
+/// samples, 2)` (real, imaginary last). Returns the interleaved `(re, im)`
+/// values and the shape without the pair axis.
+pub fn read_npy_iq(path: &Path) -> Result<(Vec<f32>, Vec<usize>), FormatError> {
+    let bad = |why: String| FormatError::Npy { path: path.into(), why };
+    let advice = "IQ channel data must be complex64 of shape (events, channels, samples) or float32 of shape (events, channels, samples, 2) (numpy: `iq.astype(np.complex64)`)";
+    if let Ok(array) = ndarray_npy::read_npy::<_, Array<num_complex::Complex32, IxDyn>>(path) {
+        let shape = array.shape().to_vec();
+        let data = array.iter().flat_map(|c| [c.re, c.im]).collect();
+        return Ok((data, shape));
+    }
+    let array: Array<f32, IxDyn> = ndarray_npy::read_npy(path).map_err(|e| bad(format!("{e}: {advice}")))?;
+    let mut shape = array.shape().to_vec();
+    if shape.last() != Some(&2) {
+        return Err(bad(format!("float32 of shape {shape:?}: {advice}")));
+    }
+    shape.pop();
+    Ok((array.iter().copied().collect(), shape))
+}
+
+/// Writes interleaved `(re, im)` values as a `complex64` `.npy` array of
+/// `shape` (without the pair axis).
+pub fn write_npy_iq(path: &Path, data: &[f32], shape: &[usize]) -> Result<(), FormatError> {
+    let bad = |why: String| FormatError::Npy { path: path.into(), why };
+    let values: Vec<num_complex::Complex32> = data.chunks_exact(2).map(|p| num_complex::Complex32::new(p[0], p[1])).collect();
+    let array = Array::from_shape_vec(IxDyn(shape), values).map_err(|e| bad(e.to_string()))?;
+    ndarray_npy::write_npy(path, &array).map_err(|e| bad(e.to_string()))
+}
+
 /// Writes `data` (C order) as an `int16` `.npy` array of `shape`.
 pub fn write_npy_i16(path: &Path, data: &[i16], shape: &[usize]) -> Result<(), FormatError> {
     let bad = |why: String| FormatError::Npy { path: path.into(), why };
@@ -205,5 +235,21 @@ mod tests {
         ndarray_npy::write_npy(&f, &Array::<f32, _>::zeros(IxDyn(&[2, 2]))).unwrap();
         let e = read_npy_i16(&f).unwrap_err().to_string();
         assert!(e.contains("int16"), "{e}");
+    }
+
+    #[test]
+    fn iq_reads_as_complex64_or_float32_pairs() {
+        let data: Vec<f32> = (0..24).map(|i| i as f32 * 0.5 - 3.0).collect();
+        let c = scratch("iq-c64.npy");
+        write_npy_iq(&c, &data, &[1, 3, 4]).unwrap();
+        assert_eq!(read_npy_iq(&c).unwrap(), (data.clone(), vec![1, 3, 4]));
+        let f = scratch("iq-f32.npy");
+        ndarray_npy::write_npy(&f, &Array::from_shape_vec(IxDyn(&[1, 3, 4, 2]), data.clone()).unwrap()).unwrap();
+        assert_eq!(read_npy_iq(&f).unwrap(), (data, vec![1, 3, 4]));
+        let e = read_npy_iq(&scratch("rf-f32.npy").with_file_name("odd.npy")).unwrap_err().to_string();
+        assert!(e.contains("complex64"), "{e}");
+        let odd = scratch("iq-odd.npy");
+        ndarray_npy::write_npy(&odd, &Array::<f32, _>::zeros(IxDyn(&[2, 3]))).unwrap();
+        assert!(read_npy_iq(&odd).unwrap_err().to_string().contains("shape [2, 3]"));
     }
 }

@@ -525,6 +525,16 @@ pub struct Beamform {
     /// registers) or "am" (amplitude-modulation contrast, full - (half A +
     /// half B): the bubbles; needs sequence.kind = "am"). Default "bmode".
     pub contrast: String,
+    /// "das" (delay-and-sum: the envelope) or "cov" (the covariance-to-
+    /// variance coherence beamformer: the envelope weighted by how coherent
+    /// the delayed channels are; narrower points, darker clutter, about
+    /// twice the time). Default "das".
+    pub beamformer: String,
+    /// How the channel data are read between samples: "linear" (at 4
+    /// samples a period) or "sinc" (upsampled 4 times by a windowed sinc
+    /// first: a 16-fold smaller interpolation error, a 4 times longer
+    /// window of samples). Default "linear".
+    pub interpolation: String,
 }
 
 impl Default for Beamform {
@@ -543,6 +553,8 @@ impl Default for Beamform {
             name: "das".into(),
             contrast: "bmode".into(),
             idle_workers: true,
+            beamformer: "das".into(),
+            interpolation: "linear".into(),
         }
     }
 }
@@ -1060,6 +1072,12 @@ impl Pipeline {
         c.range("beamform.threads", b.threads as f64, 0.0, 256.0, false, "a thread count");
         if !["auto", "lattice", "avx2", "portable"].contains(&b.kernel.as_str()) {
             c.fail("beamform.kernel", "\"auto\", \"lattice\", \"avx2\" or \"portable\"", format!("{:?}", b.kernel));
+        }
+        if !["das", "cov"].contains(&b.beamformer.as_str()) {
+            c.fail("beamform.beamformer", "\"das\" or \"cov\"", format!("{:?}", b.beamformer));
+        }
+        if !["linear", "sinc"].contains(&b.interpolation.as_str()) {
+            c.fail("beamform.interpolation", "\"linear\" or \"sinc\"", format!("{:?}", b.interpolation));
         }
         if !["bmode", "am"].contains(&b.contrast.as_str()) {
             c.fail("beamform.contrast", "\"bmode\" or \"am\"", format!("{:?}", b.contrast));

@@ -1,0 +1,198 @@
+//! The CoV beamformer, the band-limited interpolation and IQ input: each
+//! fast kernel against the slow reference, and each against what it is
+//! for (a narrower point, a truer delay, the same image from IQ as from RF).
+
+use acquire::phantom::Phantom;
+use acquire::synth::Synthesiser;
+use beamform::analytic::demodulate;
+use beamform::das::{Beamformer, Channels, Input, Interpolation};
+use beamform::lattice::lattice_grid;
+use beamform::{DasParams, DasPlan, Kernel, reference};
+use wire::config::Pipeline;
+use wire::sequence::SequenceDescriptor;
+use wire::{Grid, ProbeMm};
+
+fn sequence() -> SequenceDescriptor {
+    acquire::Plan::new(&Pipeline::default()).unwrap().sequence
+}
+
+fn rf_of(seq: &SequenceDescriptor, phantom: &Phantom, noise_db: f64, seed: u64) -> Vec<i16> {
+    let mut cfg = Pipeline::default();
+    cfg.scanner.channel_noise_db = noise_db;
+    let mut s = Synthesiser::plan(seq, &cfg.scanner, &cfg.phantom, seed);
+    let mut rf = vec![0i16; seq.frame_len()];
+    s.synthesise(phantom, acquire::synth::FrameMotion::at_rest(ProbeMm::ZERO), 0, &mut rf);
+    rf
+}
+
+fn column_kernels() -> Vec<Kernel> {
+    let mut k = vec![Kernel::Portable];
+    if Kernel::best() != Kernel::Portable {
+        k.push(Kernel::best());
+    }
+    k
+}
+
+fn run(seq: &SequenceDescriptor, grid: Grid, params: &DasParams, rf: &[i16]) -> Vec<f32> {
+    let plan = DasPlan::new(seq, grid, params).unwrap();
+    assert!(params.kernel == Kernel::Auto || plan.kernel() == params.kernel);
+    let mut scratch = plan.scratch();
+    let mut vol = vec![0f32; grid.len()];
+    plan.beamform(rf, &mut scratch, &mut vol).unwrap();
+    vol
+}
+
+fn worst_error(a: &[f32], b: &[f32]) -> (f32, f32) {
+    let peak = a.iter().cloned().fold(0f32, f32::max);
+    (a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max), peak)
+}
+
+fn correlation(a: &[f32], b: &[f32]) -> f64 {
+    let n = a.len() as f64;
+    let (ma, mb) = (a.iter().map(|&v| v as f64).sum::<f64>() / n, b.iter().map(|&v| v as f64).sum::<f64>() / n);
+    let (mut ab, mut aa, mut bb) = (0.0, 0.0, 0.0);
+    for (&x, &y) in a.iter().zip(b) {
+        let (x, y) = (x as f64 - ma, y as f64 - mb);
+        ab += x * y;
+        aa += x * x;
+        bb += y * y;
+    }
+    ab / (aa * bb).sqrt()
+}
+
+#[test]
+fn cov_kernels_match_the_reference_on_a_phantom() {
+    let seq = sequence();
+    let cfg = Pipeline::default();
+    let phantom = Phantom::generate(&cfg.phantom, &seq.probe, [20.0, 0.0, 0.0], 45.0, 21);
+    let rf = rf_of(&seq, &phantom, -30.0, 3);
+    let params = DasParams { threads: 2, beamformer: Beamformer::Cov, ..DasParams::default() };
+    let lattice = Grid { origin_mm: ProbeMm([-1.35, -0.6, 23.0]), spacing_mm: [0.3, 0.3, 0.4], dims: [8, 6, 12], _reserved: 0 };
+    let columns = Grid::centred(ProbeMm([0.1, 0.2, 25.0]), [0.4; 3], [6, 5, 12]);
+    for (grid, kernels) in [(lattice, vec![Kernel::Lattice]), (columns, column_kernels())] {
+        let truth = reference::beamform(&seq, &grid, &params, &rf);
+        let das = reference::beamform(&seq, &grid, &DasParams { beamformer: Beamformer::Das, ..params.clone() }, &rf);
+        assert!(truth.iter().zip(&das).any(|(c, d)| (c - d).abs() > 0.1 * d), "CoV must differ from DAS");
+        for kernel in kernels {
+            let vol = run(&seq, grid, &DasParams { kernel, ..params.clone() }, &rf);
+            let (worst, peak) = worst_error(&truth, &vol);
+            // A ratio of differences of sums: f32 sums and fixed-point delays
+            // give 0.5 % of the peak at worst.
+            assert!(worst <= 5e-3 * peak, "kernel {kernel:?}: worst {worst}, peak {peak}");
+        }
+    }
+}
+
+/// -6 dB width along x of a profile, in voxels, by linear interpolation.
+fn width_at_half(profile: &[f32]) -> f64 {
+    let (peak_at, &peak) = profile.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).unwrap();
+    let half = 0.5 * peak;
+    let edge = |step: isize| {
+        let mut i = peak_at as isize;
+        while i + step >= 0 && ((i + step) as usize) < profile.len() && profile[(i + step) as usize] > half {
+            i += step;
+        }
+        let (a, b) = (profile[i as usize], profile.get((i + step) as usize).copied().unwrap_or(0.0));
+        i as f64 + step as f64 * ((a - half) / (a - b).max(1e-12)) as f64
+    };
+    edge(1) - edge(-1)
+}
+
+#[test]
+fn cov_narrows_a_bubble_and_darkens_what_is_not_one() {
+    // Two bubbles 1.2 mm apart laterally in channel noise, on a fine line.
+    let seq = sequence();
+    let (a, b) = ([-0.6f32, 0.3, 24.0], [0.6f32, 0.3, 24.0]);
+    let rf = rf_of(&seq, &Phantom::points(&[a, b]), -20.0, 8);
+    let line = Grid { origin_mm: ProbeMm([-4.0, 0.3, 24.0]), spacing_mm: [0.02, 0.3, 0.1], dims: [401, 1, 1], _reserved: 0 };
+    let das = run(&seq, line, &DasParams { threads: 2, ..DasParams::default() }, &rf);
+    let cov = run(&seq, line, &DasParams { threads: 2, beamformer: Beamformer::Cov, ..DasParams::default() }, &rf);
+    // Around bubble a: voxels -1.2 .. 0 mm.
+    let (wa_das, wa_cov) = (width_at_half(&das[140..201]) * 0.02, width_at_half(&cov[140..201]) * 0.02);
+    assert!(wa_cov < 0.8 * wa_das, "-6 dB width: CoV {wa_cov:.3} mm, DAS {wa_das:.3} mm");
+    // Far from both (beyond 2 mm): the side lobes and the noise.
+    let off = |v: &[f32]| {
+        let peak = v.iter().cloned().fold(0f32, f32::max);
+        let far: Vec<f32> = v[..50].iter().chain(&v[351..]).map(|x| x / peak).collect();
+        far.iter().sum::<f32>() / far.len() as f32
+    };
+    let (off_das, off_cov) = (off(&das), off(&cov));
+    assert!(off_cov < 0.3 * off_das, "mean level away from the bubbles, of the peak: CoV {off_cov:.4}, DAS {off_das:.4}");
+}
+
+#[test]
+fn sinc_interpolation_matches_its_reference_and_moves_the_image_little() {
+    let seq = sequence();
+    let cfg = Pipeline::default();
+    let phantom = Phantom::generate(&cfg.phantom, &seq.probe, [20.0, 0.0, 0.0], 45.0, 5);
+    let rf = rf_of(&seq, &phantom, -30.0, 4);
+    let params = DasParams { threads: 2, interpolation: Interpolation::Sinc, ..DasParams::default() };
+    let lattice = Grid { origin_mm: ProbeMm([-1.35, -0.6, 23.0]), spacing_mm: [0.3, 0.3, 0.4], dims: [8, 6, 10], _reserved: 0 };
+    let columns = Grid::centred(ProbeMm([0.1, 0.2, 25.0]), [0.4; 3], [6, 5, 10]);
+    for (grid, kernels) in [(lattice, vec![Kernel::Lattice]), (columns, column_kernels())] {
+        let truth = reference::beamform(&seq, &grid, &params, &rf);
+        for kernel in kernels {
+            let vol = run(&seq, grid, &DasParams { kernel, ..params.clone() }, &rf);
+            let (worst, peak) = worst_error(&truth, &vol);
+            assert!(worst <= 1e-3 * peak, "kernel {kernel:?}: worst {worst}, peak {peak}");
+        }
+        // Linear interpolation's error is small after summing a thousand
+        // channels: the two images agree closely.
+        let linear = reference::beamform(&seq, &grid, &DasParams { interpolation: Interpolation::Linear, ..params.clone() }, &rf);
+        assert!(correlation(&truth, &linear) > 0.99);
+    }
+}
+
+#[test]
+fn iq_channel_data_give_the_image_the_rf_gives() {
+    let seq = sequence();
+    let cfg = Pipeline::default();
+    let phantom = Phantom::generate(&cfg.phantom, &seq.probe, [20.0, 0.0, 0.0], 45.0, 9);
+    let rf = rf_of(&seq, &phantom, -30.0, 6);
+    let fc = seq.probe.centre_frequency_hz;
+    let iq_params = DasParams { threads: 2, input: Input::Iq { demodulation_hz: fc }, ..DasParams::default() };
+    let lattice = lattice_grid(&seq, 0, ProbeMm([0.0, 0.0, 25.0]), [2.4, 1.8, 4.0], 0.4).unwrap();
+    let columns = Grid::centred(ProbeMm([0.1, 0.2, 25.0]), [0.4; 3], [6, 5, 10]);
+    // Demodulated at fc and kept at 2 fc (half the RF's samples, the whole
+    // band) and at fc (one sample a period: the low-pass cuts into the
+    // band's edges and the image is a little softer in depth).
+    for (decimation, agreement) in [(2, 0.98), (4, 0.95)] {
+        let (iq_seq, iq) = demodulate(&seq, &rf, fc, decimation);
+        for (grid, kernels) in [(lattice, vec![Kernel::Lattice]), (columns, column_kernels())] {
+            let from_rf = run(&seq, grid, &DasParams { threads: 2, ..DasParams::default() }, &rf);
+            let truth = reference::beamform_channels(&iq_seq, &grid, &iq_params, Channels::Iq(&iq));
+            let r = correlation(&from_rf, &truth);
+            assert!(r > agreement, "IQ at fs / {decimation}: correlation with the RF image {r:.4}");
+            for kernel in kernels {
+                let plan = DasPlan::new(&iq_seq, grid, &DasParams { kernel, ..iq_params.clone() }).unwrap();
+                let mut scratch = plan.scratch();
+                let mut vol = vec![0f32; grid.len()];
+                plan.beamform_iq(&iq, &mut scratch, &mut vol).unwrap();
+                let (worst, peak) = worst_error(&truth, &vol);
+                // The column kernels quantise IQ to i16 (peak 8000).
+                assert!(worst <= 2e-3 * peak, "IQ at fs / {decimation}, kernel {kernel:?}: worst {worst}, peak {peak}");
+                // The wrong form of data is refused, not misread.
+                let e = plan.beamform(&rf, &mut scratch, &mut vol).unwrap_err().to_string();
+                assert!(e.contains("made for IQ"), "{e}");
+            }
+        }
+    }
+    // Contrast from IQ: full - (A + B) composed on the complex samples (a
+    // quadratic echo's residue lies at 0 and 2 fc, mostly outside an IQ
+    // band around fc, so it is checked against the reference, not the RF).
+    let (iq_seq, iq) = demodulate(&seq, &rf, fc, 2);
+    let am = DasParams { contrast: beamform::Contrast::AmplitudeModulation, ..iq_params.clone() };
+    let grid = Grid::centred(ProbeMm([0.1, 0.2, 25.0]), [0.4; 3], [6, 6, 8]);
+    let truth = reference::beamform_channels(&iq_seq, &grid, &am, Channels::Iq(&iq));
+    let plan = DasPlan::new(&iq_seq, grid, &am).unwrap();
+    let mut scratch = plan.scratch();
+    let mut vol = vec![0f32; grid.len()];
+    plan.beamform_iq(&iq, &mut scratch, &mut vol).unwrap();
+    let (worst, peak) = worst_error(&truth, &vol);
+    assert!(worst <= 2e-3 * peak, "AM contrast from IQ: worst {worst}, peak {peak}");
+    // NaN in the data: refused with where.
+    let mut bad = iq.clone();
+    bad[1001] = f32::NAN;
+    let e = plan.beamform_iq(&bad, &mut scratch, &mut vol).unwrap_err().to_string();
+    assert!(e.contains("NaN value at sample 500"), "{e}");
+}
