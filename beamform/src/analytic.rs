@@ -48,6 +48,19 @@ pub fn pulse_sigma_samples(fractional_bandwidth: f64, fc: f64, fs: f64) -> f64 {
     (2.0 * std::f64::consts::LN_2).sqrt() / (std::f64::consts::PI * fractional_bandwidth * fc) * fs
 }
 
+/// The Gaussian (sigma, seconds) that, convolved with the sequence's pulse,
+/// makes one scatterer's envelope `fwhm_mm` long in depth; None for the
+/// full band (0, or a pulse already that long).
+pub fn band_limit_sigma_s(seq: &wire::sequence::SequenceDescriptor, fwhm_mm: f64) -> Option<f64> {
+    if !(fwhm_mm > 0.0) {
+        return None;
+    }
+    // One mm of depth is two mm of path, there and back.
+    let target = fwhm_mm * 2.0 / (seq.speed_of_sound_m_s * 1e3) / (8.0 * std::f64::consts::LN_2).sqrt();
+    let pulse = pulse_sigma_samples(seq.probe.fractional_bandwidth, seq.probe.centre_frequency_hz, 1.0);
+    (target > pulse).then(|| (target * target - pulse * pulse).sqrt())
+}
+
 /// Full-band half-length of the Hilbert filter, input samples.
 const HILBERT_HALF_LEN: usize = 15;
 
@@ -144,12 +157,10 @@ impl AnalyticFir {
     /// sampling rates get the full band.
     pub fn for_sequence(seq: &wire::sequence::SequenceDescriptor, fwhm_mm: f64, upsample: usize) -> AnalyticFir {
         let (fs, fc) = (seq.sampling_frequency_hz, seq.probe.centre_frequency_hz);
-        if !(fwhm_mm > 0.0) || ((fs / fc) - 4.0).abs() > 1e-6 {
-            return AnalyticFir::hilbert_upsampled(HILBERT_HALF_LEN, upsample);
+        match band_limit_sigma_s(seq, fwhm_mm) {
+            Some(sigma_s) if ((fs / fc) - 4.0).abs() < 1e-6 => AnalyticFir::band_limited_upsampled(sigma_s * fs, upsample),
+            _ => AnalyticFir::hilbert_upsampled(HILBERT_HALF_LEN, upsample),
         }
-        // One mm of depth is two mm of path, there and back.
-        let samples_per_depth_mm = 2.0 * fs / (seq.speed_of_sound_m_s * 1e3);
-        AnalyticFir::for_envelope_upsampled(fwhm_mm * samples_per_depth_mm, pulse_sigma_samples(seq.probe.fractional_bandwidth, fc, fs), upsample)
     }
 
     /// Largest tap offset, in input samples.
@@ -289,25 +300,35 @@ const LANCZOS_A: usize = 8;
 impl IqInterpolator {
     /// `demodulation_hz` and `iq_rate_hz` from the data; output at
     /// `upsample` x the IQ rate; `window` (first output sample, length) is
-    /// where the rotation is tabulated.
-    pub fn new(demodulation_hz: f64, iq_rate_hz: f64, upsample: usize, window: (isize, usize)) -> IqInterpolator {
+    /// where the rotation is tabulated. With `band_limit_sigma_s` the
+    /// baseband is smoothed by that Gaussian instead (the same band limit
+    /// the RF path's band-limited filter applies around fc; a Gaussian of a
+    /// sample or more is itself an exact-enough interpolator).
+    pub fn new(demodulation_hz: f64, iq_rate_hz: f64, upsample: usize, window: (isize, usize), band_limit_sigma_s: Option<f64>) -> IqInterpolator {
         let a = LANCZOS_A as f64;
         let sinc = |t: f64| if t == 0.0 { 1.0 } else { (std::f64::consts::PI * t).sin() / (std::f64::consts::PI * t) };
-        let m = LANCZOS_A as isize;
+        let sigma = band_limit_sigma_s.map(|s| (s * iq_rate_hz).max(1.0));
+        let m = match sigma {
+            Some(s) => (3.5 * s).ceil() as isize,
+            None => LANCZOS_A as isize,
+        };
+        let kernel = |t: f64| match sigma {
+            Some(s) => (-0.5 * (t / s).powi(2)).exp(),
+            None if t.abs() < a => sinc(t) * sinc(t / a),
+            None => 0.0,
+        };
         let phases = (0..upsample)
             .map(|p| {
-                (-m..=m)
-                    .filter_map(|k| {
-                        let t = k as f64 + p as f64 / upsample as f64;
-                        let w = if t.abs() < a { sinc(t) * sinc(t / a) } else { 0.0 };
-                        (w.abs() > 1e-7).then_some((k, w as f32))
-                    })
-                    .collect()
+                let taps: Vec<(isize, f64)> = (-m..=m).map(|k| (k, kernel(k as f64 + p as f64 / upsample as f64))).collect();
+                // Unit gain at every phase (exact for the Lanczos kernel up
+                // to rounding; the Gaussian's normalisation).
+                let sum: f64 = taps.iter().map(|t| t.1).sum();
+                taps.into_iter().filter(|t| t.1.abs() > 1e-7 * sum.abs()).map(|(k, w)| (k, (w / sum) as f32)).collect()
             })
             .collect();
         let cycles_per_sample = demodulation_hz / (iq_rate_hz * upsample as f64);
         let rotation = (0..window.1).map(|k| rotation_at(cycles_per_sample, window.0 + k as isize)).collect();
-        IqInterpolator { phases, half_len: LANCZOS_A, upsample, cycles_per_sample, rotation, rotation_lo: window.0 }
+        IqInterpolator { phases, half_len: m as usize, upsample, cycles_per_sample, rotation, rotation_lo: window.0 }
     }
 
     pub fn half_len(&self) -> usize {
@@ -522,7 +543,7 @@ mod tests {
             };
             let (iq_seq, iq) = demodulate(&seq, &x, 1.0, 4);
             assert_eq!((iq_seq.n_samples, iq_seq.sampling_frequency_hz), (300, 1.0));
-            let interp = IqInterpolator::new(1.0, 1.0, 4, (400, 400));
+            let interp = IqInterpolator::new(1.0, 1.0, 4, (400, 400), None);
             let (mut re, mut im) = (vec![0f32; 400], vec![0f32; 400]);
             interp.analytic_window_f32(&iq, 400, &mut re, &mut im);
             for k in 0..400 {

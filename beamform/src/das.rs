@@ -264,7 +264,9 @@ impl Signal {
         let rate = Rate::of(seq, params);
         match params.input {
             Input::Rf => Signal::Rf(AnalyticFir::for_sequence(seq, params.envelope_fwhm_mm, rate.per_input)),
-            Input::Iq { demodulation_hz } => Signal::Iq(IqInterpolator::new(demodulation_hz, seq.sampling_frequency_hz, rate.per_input, window)),
+            Input::Iq { demodulation_hz } => {
+                Signal::Iq(IqInterpolator::new(demodulation_hz, seq.sampling_frequency_hz, rate.per_input, window, crate::analytic::band_limit_sigma_s(seq, params.envelope_fwhm_mm)))
+            }
         }
     }
 

@@ -156,13 +156,16 @@ fn iq_channel_data_give_the_image_the_rf_gives() {
     // Demodulated at fc and kept at 2 fc (half the RF's samples, the whole
     // band) and at fc (one sample a period: the low-pass cuts into the
     // band's edges and the image is a little softer in depth).
-    for (decimation, agreement) in [(2, 0.98), (4, 0.95)] {
+    // Band-limited to a 0.4 mm envelope (as the stage runs) too: a Gaussian
+    // on the baseband instead of the RF's band-pass.
+    for (decimation, agreement, envelope_fwhm_mm) in [(2, 0.98, 0.0), (4, 0.95, 0.0), (2, 0.98, 0.4), (4, 0.98, 0.4)] {
         let (iq_seq, iq) = demodulate(&seq, &rf, fc, decimation);
+        let iq_params = DasParams { envelope_fwhm_mm, ..iq_params.clone() };
         for (grid, kernels) in [(lattice, vec![Kernel::Lattice]), (columns, column_kernels())] {
-            let from_rf = run(&seq, grid, &DasParams { threads: 2, ..DasParams::default() }, &rf);
+            let from_rf = run(&seq, grid, &DasParams { threads: 2, envelope_fwhm_mm, ..DasParams::default() }, &rf);
             let truth = reference::beamform_channels(&iq_seq, &grid, &iq_params, Channels::Iq(&iq));
             let r = correlation(&from_rf, &truth);
-            assert!(r > agreement, "IQ at fs / {decimation}: correlation with the RF image {r:.4}");
+            assert!(r > agreement, "IQ at fs / {decimation}, envelope {envelope_fwhm_mm} mm: correlation with the RF image {r:.4}");
             for kernel in kernels {
                 let plan = DasPlan::new(&iq_seq, grid, &DasParams { kernel, ..iq_params.clone() }).unwrap();
                 let mut scratch = plan.scratch();

@@ -94,6 +94,63 @@ fn a_frame_from_numpy_beamforms_to_nifti_and_two_volumes_register_to_their_shift
 }
 
 #[test]
+fn iq_channel_data_and_the_cov_beamformer_from_files() {
+    let dir = scratch_dir("files-iq");
+    let (rf, seq_path) = (dir.join("rf.npy"), dir.join("sequence.json"));
+    assert_eq!(tool("acquire", &["frame", "--out", s(&rf), "--sequence-out", s(&seq_path)]).0, 0);
+    // IQ as a scanner would give it: demodulated at fc, kept at 2 fc.
+    let seq: wire::sequence::SequenceDescriptor = serde_json::from_str(&std::fs::read_to_string(&seq_path).unwrap()).unwrap();
+    let (data, _) = formats::read_npy_i16(&rf).unwrap();
+    let fc = seq.probe.centre_frequency_hz;
+    let (iq_seq, iq) = beamform::analytic::demodulate(&seq, &data, fc, 2);
+    let (iq_path, iq_seq_path) = (dir.join("iq.npy"), dir.join("iq-sequence.json"));
+    formats::write_npy_iq(&iq_path, &iq, &[iq_seq.events.len(), iq_seq.n_channels as usize, iq_seq.n_samples as usize]).unwrap();
+    std::fs::write(&iq_seq_path, serde_json::to_string(&iq_seq).unwrap()).unwrap();
+    let (from_rf, from_iq, cov) = (dir.join("rf.nii"), dir.join("iq.nii"), dir.join("cov.nii"));
+    let fc_arg = format!("{fc}");
+    for (args, out) in [
+        (vec!["--rf", s(&rf), "--sequence", s(&seq_path)], &from_rf),
+        (vec!["--iq", s(&iq_path), "--demodulation-hz", &fc_arg, "--sequence", s(&iq_seq_path)], &from_iq),
+        (vec!["--rf", s(&rf), "--sequence", s(&seq_path), "--beamformer", "cov"], &cov),
+    ] {
+        let mut all = vec!["volume", "--grid", "tracking:0,0,25", "--out", s(out)];
+        all.extend(args);
+        let (code, json, err) = tool("beamform", &all);
+        assert_eq!(code, 0, "{all:?}: {err}");
+        assert_eq!(json["dims"], serde_json::json!([40, 40, 31]));
+    }
+    let (a, b, c) = (formats::read_nifti(&from_rf).unwrap(), formats::read_nifti(&from_iq).unwrap(), formats::read_nifti(&cov).unwrap());
+    let correlation = |x: &[f32], y: &[f32]| {
+        let n = x.len() as f64;
+        let (mx, my) = (x.iter().map(|&v| v as f64).sum::<f64>() / n, y.iter().map(|&v| v as f64).sum::<f64>() / n);
+        let (mut xy, mut xx, mut yy) = (0.0, 0.0, 0.0);
+        for (&p, &q) in x.iter().zip(y) {
+            let (p, q) = (p as f64 - mx, q as f64 - my);
+            (xy, xx, yy) = (xy + p * q, xx + p * p, yy + q * q);
+        }
+        xy / (xx * yy).sqrt()
+    };
+    assert!(correlation(&a.data, &b.data) > 0.98, "IQ against RF: {}", correlation(&a.data, &b.data));
+    // CoV keeps the landmark where DAS has it and darkens the speckle around it.
+    let argmax = |v: &[f32]| v.iter().enumerate().max_by(|p, q| p.1.total_cmp(q.1)).unwrap().0;
+    assert_eq!(argmax(&a.data), argmax(&c.data));
+    let median_of_peak = |v: &[f32]| {
+        let mut s = v.to_vec();
+        s.sort_by(f32::total_cmp);
+        s[s.len() / 2] / s[s.len() - 1]
+    };
+    assert!(median_of_peak(&c.data) < 0.3 * median_of_peak(&a.data), "median against peak: CoV {}, DAS {}", median_of_peak(&c.data), median_of_peak(&a.data));
+    // IQ without its demodulation frequency, or both forms at once: refused.
+    let (code, _, err) = tool("beamform", &["volume", "--iq", s(&iq_path), "--sequence", s(&iq_seq_path), "--out", "x.nii"]);
+    assert_eq!(code, 2);
+    assert!(err.contains("--demodulation-hz"), "{err}");
+    let (code, _, err) = tool("beamform", &["volume", "--iq", s(&iq_path), "--demodulation-hz", &fc_arg, "--sequence", s(&seq_path), "--out", "x.nii"]);
+    assert_eq!(code, 2);
+    assert!(err.contains("but the sequence reads [12, 256, 1856]"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
 fn bad_files_and_grids_get_a_clear_error() {
     let dir = scratch_dir("files-bad");
     let (rf, seq) = (dir.join("rf.npy"), dir.join("sequence.json"));
@@ -102,8 +159,10 @@ fn bad_files_and_grids_get_a_clear_error() {
     std::fs::write(&not_a_sequence, "{\"probe\": 3}").unwrap();
     let short = dir.join("short.npy");
     formats::write_npy_i16(&short, &vec![0i16; 1024 * 100], &[1, 1024, 100]).unwrap();
-    let cases: [(&[&str], &str); 5] = [
-        (&["volume", "--rf", s(&rf), "--sequence", s(&seq), "--contrast", "doppler", "--out", "x.nii"], "--contrast \"doppler\""),
+    let cases: [(&[&str], &str); 7] = [
+        (&["volume", "--rf", s(&rf), "--sequence", s(&seq), "--contrast", "doppler", "--out", "x.nii"], "contrast \"doppler\""),
+        (&["volume", "--rf", s(&rf), "--sequence", s(&seq), "--beamformer", "mv", "--out", "x.nii"], "beamformer \"mv\": use \"das\" or \"cov\""),
+        (&["volume", "--rf", s(&rf), "--sequence", s(&seq), "--interpolation", "cubic", "--out", "x.nii"], "interpolation \"cubic\""),
         (&["volume", "--rf", s(&short), "--sequence", s(&seq), "--out", "x.nii"], "but the sequence reads [12, 256, 1856]"),
         (&["volume", "--rf", s(&rf), "--sequence", s(&seq), "--grid", "1:0,0:1,0:1@0.4", "--out", "x.nii"], "from low to high"),
         (&["volume", "--rf", s(&rf), "--sequence", s(&seq), "--grid", "0:1,0:1,0:1@0", "--out", "x.nii"], "spacing in [0.01, 5] mm"),
