@@ -10,7 +10,6 @@ pub mod arm;
 pub mod control;
 pub mod csv;
 pub mod pipeline;
-pub mod plot;
 pub mod report;
 pub mod restart;
 pub mod run;

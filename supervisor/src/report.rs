@@ -296,8 +296,8 @@ fn arm_limits(run_dir: &Path, cfg: &Pipeline) -> Value {
 
 /// `residual.png`: the target's position in the probe frame relative to the
 /// first frame, per axis, over the run (the paper's residual-motion figure).
-fn residual_plot(run_dir: &Path, over_time: &[(f64, [f64; 3])], cfg: &Pipeline) -> Result<(), crate::plot::PlotError> {
-    use crate::plot::{COLOURS, Series, line_plot};
+fn residual_plot(run_dir: &Path, over_time: &[(f64, [f64; 3])], cfg: &Pipeline) -> Result<(), plot::PlotError> {
+    use plot::{COLOURS, Series, line_plot};
     let axis = |a: usize, name: &str| Series { name: name.into(), points: over_time.iter().map(|(t, r)| (*t, r[a])).collect(), colour: COLOURS[a], markers: false };
     let title = format!(
         "Residual motion: {} {} at {} mm/s, tracking {}, predictor {}",

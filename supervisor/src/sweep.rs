@@ -9,7 +9,7 @@
 //! Each run folder keeps its own `report.json` and `residual.png`.
 
 use crate::pipeline::{self, LoadError, Override};
-use crate::plot::{COLOURS, Series, line_plot};
+use plot::{COLOURS, Series, line_plot};
 use crate::run::{self, Outcome, StartOptions};
 use serde::Deserialize;
 use serde_json::Value;

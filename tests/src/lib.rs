@@ -17,7 +17,7 @@ pub fn bin_dir() -> PathBuf {
     let exe = std::env::current_exe().expect("test executable path");
     // target/<profile>/deps/<test>-<hash>
     let dir = exe.parent().and_then(Path::parent).expect("target/<profile>").to_path_buf();
-    for bin in ["supervisor", "acquire", "beamform", "register", "robot", "robot-sim"] {
+    for bin in ["supervisor", "acquire", "beamform", "register", "robot", "robot-sim", "ulm"] {
         assert!(dir.join(bin).is_file(), "{} is missing: run the tests with `cargo test --release --workspace`, which builds every stage", dir.join(bin).display());
     }
     dir

@@ -1,4 +1,5 @@
-//! PNG line plots for run and sweep reports.
+//! PNG figures for reports: line plots (runs, sweeps, residual motion) and
+//! grey images (projections of volumes).
 //!
 //! Rendered with plotters into an RGB buffer and encoded with `png`. The font
 //! ships with the crate (DejaVu Sans, `assets/`), so plots render the same on
@@ -24,6 +25,14 @@ pub struct Series {
     pub colour: RGBColor,
     /// Draw markers instead of a line.
     pub markers: bool,
+}
+
+pub use plotters::style::RGBColor;
+
+/// `c` halfway to white: the same series' second line (a truth beside a
+/// measurement).
+pub fn lighter(c: RGBColor) -> RGBColor {
+    RGBColor(((c.0 as u16 + 255) / 2) as u8, ((c.1 as u16 + 255) / 2) as u8, ((c.2 as u16 + 255) / 2) as u8)
 }
 
 pub const COLOURS: [RGBColor; 6] = [RGBColor(31, 119, 180), RGBColor(214, 39, 40), RGBColor(44, 160, 44), RGBColor(255, 127, 14), RGBColor(148, 103, 189), RGBColor(0, 0, 0)];

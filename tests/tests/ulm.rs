@@ -1,0 +1,92 @@
+//! Offline analysis of a recorded run: the residual motion measured in the
+//! images against the simulator's truth, and what happens with damaged
+//! frames or no truth at all.
+
+use std::process::Command;
+use tests::*;
+
+fn residual(dir: &std::path::Path, out: &std::path::Path) -> (i32, serde_json::Value, String) {
+    let o = Command::new(bin_dir().join("ulm")).arg("residual").arg(dir).args(["--every", "2", "--threads", "2", "--out"]).arg(out).output().unwrap();
+    let json = serde_json::from_slice(&o.stdout).unwrap_or(serde_json::Value::Null);
+    (o.status.code().unwrap_or(-1), json, String::from_utf8_lossy(&o.stderr).into_owned())
+}
+
+#[test]
+fn residual_motion_is_measured_in_the_images_and_scored_against_the_truth() {
+    let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = scratch_dir("ulm-residual");
+    // Tracking on, a 5 mm/s ramp along an arbitrary direction.
+    let run = start(&repo().join("pipelines/demo.toml"), &dir.join("run"), &["run.duration_s=4", "motion.profile=constant", "motion.direction=[1.0, 0.6, 0.2]", "motion.range_mm=8", "motion.speed_mm_s=5", "motion.start_delay_s=0.5", "run.seed=3"]);
+    assert_eq!(run.code, 0, "{}", run.stderr);
+    let (code, out, err) = residual(&run.run_dir, &dir.join("ulm"));
+    assert_eq!(code, 0, "{err}");
+    let r = &out["residual"];
+    assert_eq!(r["frames_evaluated"].as_u64(), Some(170), "{r}");
+    assert_eq!(r["frames_out_of_view"].as_u64(), Some(0), "{r}");
+    // While the stage moved, the measurement against the truth.
+    let w = &r["while_stage_moves_mm"];
+    for axis in ["lateral", "elevational", "axial"] {
+        let (m, t) = (w["measured"][axis]["mean"].as_f64().unwrap(), w["truth"][axis]["mean"].as_f64().unwrap());
+        assert!((m - t).abs() < 0.005, "{axis} while the stage moves: measured {m} mm against truth {t} mm");
+    }
+    // The centroid method against the truth, every frame: a few um (the
+    // residual itself is tens of um with tracking on).
+    for axis in ["lateral", "elevational", "axial"] {
+        let e = r["method_error_mm"][axis]["rms"].as_f64().unwrap();
+        assert!(e < 0.008, "{axis}: centroid error {e} mm RMS");
+    }
+    // The files: a table, a per-frame CSV, a plot.
+    let md = std::fs::read_to_string(dir.join("ulm/residual.md")).unwrap();
+    assert!(md.contains("| lateral |") && md.contains("centroid error"), "{md}");
+    let csv = std::fs::read_to_string(dir.join("ulm/residual.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 171);
+    let png = std::fs::read(dir.join("ulm/residual.png")).unwrap();
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+
+    // A damaged frame is skipped and named, never used.
+    let index = std::fs::read_to_string(run.run_dir.join("rf-index.csv")).unwrap();
+    let line: Vec<&str> = index.lines().nth(11).unwrap().split(',').collect();
+    let (frame, offset): (u64, u64) = (line[0].parse().unwrap(), line[2].parse().unwrap());
+    let rf = run.run_dir.join("rf.bin");
+    let mut bytes = std::fs::read(&rf).unwrap();
+    bytes[offset as usize + 1000] ^= 0x55;
+    std::fs::write(&rf, bytes).unwrap();
+    let (code, out, err) = residual(&run.run_dir, &dir.join("ulm-damaged"));
+    assert_eq!(code, 0, "{err}");
+    assert_eq!(out["residual"]["frames_skipped_bad_checksum"], serde_json::json!([frame]), "{}", out["residual"]);
+    assert_eq!(out["residual"]["frames_evaluated"].as_u64(), Some(169));
+
+    // No truth (a real recording): the scores are left out, with a note.
+    std::fs::rename(run.run_dir.join("acquire-frames.csv"), dir.join("frames-aside.csv")).unwrap();
+    let (code, out, err) = residual(&run.run_dir, &dir.join("ulm-no-truth"));
+    assert_eq!(code, 0, "{err}");
+    let r = &out["residual"];
+    assert!(r["truth_note"].as_str().unwrap().contains("no simulator truth"), "{r}");
+    assert!(r["truth_mm"].is_null() && r["method_error_mm"].is_null(), "{r}");
+    assert!(r["measured_mm"]["lateral"]["mean"].is_f64());
+
+    // Tracking off: the landmark drifts millimetres, the grid follows it
+    // until it leaves the aperture, and the frames without it are counted.
+    let off = start(&repo().join("pipelines/demo.toml"), &dir.join("off"), &["run.duration_s=4", "motion.profile=constant", "motion.direction=[1.0, 0.6, 0.2]", "motion.range_mm=8", "motion.speed_mm_s=5", "motion.start_delay_s=0.5", "run.seed=3", "tracking.enabled=false"]);
+    assert_eq!(off.code, 0, "{}", off.stderr);
+    let (code, out, err) = residual(&off.run_dir, &dir.join("ulm-off"));
+    assert_eq!(code, 0, "{err}");
+    let r = &out["residual"];
+    let (lateral, truth) = (r["measured_mm"]["lateral"]["max"].as_f64().unwrap(), r["truth_mm"]["lateral"]["max"].as_f64().unwrap());
+    assert!(lateral > 3.0 && truth > lateral, "followed to {lateral} mm of {truth} mm");
+    assert!(r["frames_out_of_view"].as_u64().unwrap() > 10, "{r}");
+    // The motion starts after the stage's 0.5 s delay and its ramp, not before.
+    let onset = r["onset_frame"].as_u64().expect("an onset");
+    assert!((43..90).contains(&onset), "onset at frame {onset}");
+    for axis in ["lateral", "elevational"] {
+        let e = r["method_error_mm"][axis]["rms"].as_f64().unwrap();
+        assert!(e < 0.1, "{axis}: centroid error {e} mm RMS while the landmark crosses the view");
+    }
+
+    // Not a recording: a clear error.
+    let (code, _, err) = residual(&dir, &dir.join("x"));
+    assert_eq!(code, 2);
+    assert!(err.contains("run folder holds rf.bin"), "{err}");
+    assert!(run.shm_leftovers().is_empty());
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -1,0 +1,29 @@
+//! Offline analysis of a recording (a run folder: `rf.bin`, `rf-index.csv`,
+//! `sequence.json`, and the simulator's truth in `acquire-frames.csv` when
+//! there is one).
+//!
+//! - [`residual`]: the paper's residual-motion evaluation: the landmark's
+//!   weighted centroid in fine B-mode every frame, its displacement from the
+//!   first frame, the motion onset, mean and SD during motion, and beside
+//!   them the truth and the centroid method's own error.
+//!
+//! Algorithms are plain functions over a [`acquire::recording::Recording`];
+//! the `ulm` binary only parses arguments and writes files.
+
+pub mod residual;
+pub mod stats;
+pub mod truth;
+
+#[derive(Debug, thiserror::Error)]
+pub enum UlmError {
+    #[error(transparent)]
+    Recording(#[from] acquire::recording::RecordError),
+    #[error(transparent)]
+    Beamform(#[from] beamform::BeamformError),
+    #[error("{path}: {why}")]
+    Truth { path: String, why: String },
+    #[error("{0}")]
+    Input(String),
+    #[error("writing {path}: {why}")]
+    Write { path: String, why: String },
+}

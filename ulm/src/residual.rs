@@ -1,0 +1,447 @@
+//! The paper's residual-motion evaluation, on a whole recording.
+//!
+//! Every frame is beamformed (B-mode, full band, linear interpolation) on a
+//! fine grid (0.1 mm) around the landmark, and the landmark's position is
+//! the weighted centroid of the voxels above half its peak within 1 mm of
+//! it (weights: value minus half the peak). The grid follows the landmark:
+//! it is centred on the previous frame's centroid, and re-centred when the
+//! centroid comes near its faces; when the landmark is lost (its peak
+//! below a quarter of the first frame's) it is looked for again in the
+//! full view once a second. The displacement is measured from the first
+//! frame; motion starts where it first exceeds 0.1 mm (the paper's onset)
+//! and the statistics cover the frames from there to the end. The channel
+//! data are band-limited to a 0.2 mm envelope first: the full band's is
+//! undersampled by 0.1 mm voxels, and its centroid errs by about 20 um. Against the simulator's truth (the landmark's true position
+//! in the probe frame, `acquire-frames.csv`) the same statistics are given,
+//! and the centroid method's own error (measured minus true displacement).
+
+use crate::UlmError;
+use crate::stats::{ErrorSummary, Summary, errors, summary};
+use crate::truth::Truth;
+use acquire::recording::Recording;
+use beamform::{DasParams, DasPlan, Kernel, grids, locate};
+use serde::Serialize;
+use std::collections::HashMap;
+use std::ops::Range;
+use wire::{Grid, ProbeMm};
+
+/// How the evaluation runs.
+#[derive(Debug, Clone)]
+pub struct Params {
+    /// Voxel of the fine grid, mm. The paper: 0.1.
+    pub voxel_mm: f64,
+    /// Half the edge of the fine cube around the landmark, mm.
+    pub half_size_mm: f64,
+    /// Displacement that marks the motion's onset, mm. The paper: 0.1.
+    pub onset_mm: f64,
+    /// A frame shows the landmark when its peak is at least this share of
+    /// the first frame's.
+    pub in_view_fraction: f64,
+    /// Frame numbers to evaluate (all: None).
+    pub frames: Option<Range<u64>>,
+    /// Evaluate every n-th frame.
+    pub every: usize,
+    /// Beamforming threads (0: every core).
+    pub threads: usize,
+    /// Length of one scatterer's envelope in depth, mm: the channel data
+    /// are band-limited to it (see `beamform::analytic`). The full band's
+    /// envelope (about 0.12 mm) is undersampled by 0.1 mm voxels and its
+    /// centroid errs by about 20 um; at 0.2 mm the error falls to a few um.
+    pub envelope_fwhm_mm: f64,
+}
+
+impl Default for Params {
+    fn default() -> Self {
+        Params { voxel_mm: 0.1, half_size_mm: 1.5, onset_mm: 0.1, in_view_fraction: 0.25, frames: None, every: 1, threads: 0, envelope_fwhm_mm: 0.2 }
+    }
+}
+
+/// Radius around the peak within which the centroid is taken, mm: the
+/// 1 mm ball and its point-spread.
+const CENTROID_RADIUS_MM: f64 = 1.0;
+/// How near the grid's faces the centroid may come before the grid moves, mm.
+const EDGE_MARGIN_MM: f64 = 0.5;
+
+/// One evaluated frame.
+#[derive(Debug, Clone, Serialize)]
+pub struct FrameResult {
+    pub frame: u64,
+    pub t_s: f64,
+    pub in_view: bool,
+    /// The landmark's weighted centroid in the probe frame, mm (NaN when
+    /// not in view).
+    pub centroid_mm: [f64; 3],
+    /// From the first frame's centroid, mm.
+    pub displacement_mm: [f64; 3],
+    /// The truth's displacement over the same frames, mm.
+    pub truth_displacement_mm: Option<[f64; 3]>,
+    pub stage_moving: Option<bool>,
+    /// Peak of the fine volume, relative to the first frame's.
+    pub peak_relative: f64,
+}
+
+/// Mean and SD of the absolute displacement on each axis and of its norm.
+#[derive(Debug, Clone, Serialize)]
+pub struct Axes<T> {
+    pub lateral: Option<T>,
+    pub elevational: Option<T>,
+    pub axial: Option<T>,
+    pub norm: Option<T>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct MeasuredAndTrue {
+    pub measured: Axes<Summary>,
+    pub truth: Axes<Summary>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Residual {
+    pub frames_in_recording: usize,
+    pub frames_evaluated: usize,
+    /// Frames whose checksum failed: skipped, never used.
+    pub frames_skipped_bad_checksum: Vec<u64>,
+    pub frames_out_of_view: usize,
+    /// First frame of the motion (displacement over the onset threshold),
+    /// and the last frame evaluated: the statistics cover these. With no
+    /// onset (the displacement never passed the threshold) they cover every
+    /// frame, and `window_note` says so.
+    pub onset_frame: Option<u64>,
+    pub end_frame: Option<u64>,
+    pub window_note: Option<String>,
+    /// The centroid's displacement during the motion, mm.
+    pub measured_mm: Axes<Summary>,
+    /// The truth's over the same frames, mm.
+    pub truth_mm: Option<Axes<Summary>>,
+    /// Measured minus true displacement, every frame in view, mm.
+    pub method_error_mm: Option<Axes<ErrorSummary>>,
+    /// With the truth: the same statistics over the frames in which the
+    /// stage really moved (the onset rule needs the residual to pass 0.1
+    /// mm, which a good tracker may seldom let it do).
+    pub while_stage_moves_mm: Option<MeasuredAndTrue>,
+    pub truth_note: Option<String>,
+    pub voxel_mm: f64,
+    pub half_size_mm: f64,
+    pub onset_mm: f64,
+    pub seconds: f64,
+    pub frames_per_s: f64,
+    #[serde(skip)]
+    pub per_frame: Vec<FrameResult>,
+}
+
+/// The landmark's weighted centroid and the volume's peak: the voxels above
+/// half the peak within `radius_mm` of the peak voxel, weighted by how far
+/// above half the peak they are. None for an empty or flat volume.
+pub fn weighted_centroid(volume: &[f32], grid: &Grid, radius_mm: f64) -> Option<(ProbeMm, f32)> {
+    let (best, &peak) = volume.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1))?;
+    if !(peak > 0.0) {
+        return None;
+    }
+    let [_, ny, nz] = grid.dims_usize();
+    let at = grid.position(best / (ny * nz), (best / nz) % ny, best % nz).0;
+    let threshold = 0.5 * peak;
+    let (mut w, mut c) = (0.0f64, [0.0f64; 3]);
+    for (i, &v) in volume.iter().enumerate() {
+        if v <= threshold {
+            continue;
+        }
+        let p = grid.position(i / (ny * nz), (i / nz) % ny, i % nz).0;
+        if (0..3).map(|a| (p[a] - at[a]).powi(2)).sum::<f64>() > radius_mm * radius_mm {
+            continue;
+        }
+        let weight = (v - threshold) as f64;
+        w += weight;
+        for a in 0..3 {
+            c[a] += weight * p[a];
+        }
+    }
+    (w > 0.0).then(|| (ProbeMm(c.map(|v| v / w)), peak))
+}
+
+/// Beamforms frames on fine grids, keeping a few plans (the grid moves in
+/// whole voxels, so a landmark that dwells reuses them).
+struct Fine<'a> {
+    seq: &'a wire::sequence::SequenceDescriptor,
+    params: DasParams,
+    voxel_mm: f64,
+    n: u32,
+    plans: HashMap<[i64; 3], (DasPlan, beamform::Scratch)>,
+    volume: Vec<f32>,
+}
+
+impl Fine<'_> {
+    /// The grid centred on the voxel nearest `centre`, and the frame's volume on it.
+    fn beamform(&mut self, rf: &[i16], centre: ProbeMm) -> Result<(Grid, &[f32]), UlmError> {
+        let key = centre.0.map(|c| (c / self.voxel_mm).round() as i64);
+        let snapped = ProbeMm(key.map(|k| k as f64 * self.voxel_mm));
+        let grid = Grid::centred(snapped, [self.voxel_mm; 3], [self.n; 3]);
+        if !self.plans.contains_key(&key) {
+            if self.plans.len() >= 16 {
+                self.plans.clear();
+            }
+            let plan = DasPlan::new(self.seq, grid, &self.params)?;
+            let scratch = plan.scratch();
+            self.plans.insert(key, (plan, scratch));
+        }
+        let (plan, scratch) = self.plans.get_mut(&key).expect("inserted above");
+        self.volume.resize(grid.len(), 0.0);
+        plan.beamform(rf, scratch, &mut self.volume)?;
+        Ok((grid, &self.volume))
+    }
+}
+
+/// Runs the evaluation; `progress(done, total)` after every frame.
+pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &Params, progress: &dyn Fn(usize, usize)) -> Result<Residual, UlmError> {
+    if !(params.voxel_mm >= 0.02 && params.voxel_mm <= 1.0) || !(params.half_size_mm >= 5.0 * params.voxel_mm && params.half_size_mm <= 10.0) || params.every == 0 {
+        return Err(UlmError::Input(format!(
+            "voxel {} mm (0.02 to 1), half size {} mm (5 voxels to 10 mm), every {}: out of range",
+            params.voxel_mm, params.half_size_mm, params.every
+        )));
+    }
+    let started = std::time::Instant::now();
+    let seq = &rec.sequence;
+    let das = DasParams { threads: params.threads, kernel: Kernel::Auto, envelope_fwhm_mm: params.envelope_fwhm_mm, ..DasParams::default() };
+    let selected: Vec<usize> = (0..rec.len()).filter(|&i| params.frames.as_ref().is_none_or(|r| r.contains(&rec.frames[i].frame))).step_by(params.every).collect();
+    if selected.is_empty() {
+        return Err(UlmError::Input(format!("no frames to evaluate: the recording holds {} frames ({:?} asked)", rec.len(), params.frames)));
+    }
+    let good: Vec<usize> = selected.iter().copied().filter(|&i| rec.check(i)).collect();
+    let skipped: Vec<u64> = selected.iter().filter(|i| !good.contains(i)).map(|&i| rec.frames[i].frame).collect();
+    let first = *good.first().ok_or_else(|| UlmError::Input(format!("every selected frame ({}) failed its checksum", selected.len())))?;
+
+    // The landmark in the full view of the first good frame.
+    let beamform_cfg = wire::config::Beamform::default();
+    let depth_mm = (seq.t0_s + seq.n_samples as f64 / seq.sampling_frequency_hz) * seq.speed_of_sound_m_s * 1e3 / 2.0;
+    let view = grids::locate_view(seq, 0, &beamform_cfg, depth_mm);
+    let view_plan = DasPlan::new(seq, view, &DasParams { envelope_fwhm_mm: beamform_cfg.envelope_fwhm_mm, ..das.clone() })?;
+    let mut view_scratch = view_plan.scratch();
+    let mut view_volume = vec![0f32; view.len()];
+    let mut locate_in = |rf: &[i16]| -> Result<Option<ProbeMm>, UlmError> {
+        view_plan.beamform(rf, &mut view_scratch, &mut view_volume)?;
+        Ok(locate::find_landmark(&view_volume, &view).ok().map(|l| l.centre))
+    };
+    let mut centre = locate_in(rec.frame(first)?)?.ok_or_else(|| UlmError::Input("no landmark in the first frame's full view: is there a bright target?".into()))?;
+
+    let n = (2.0 * params.half_size_mm / params.voxel_mm).round() as u32 + 1;
+    let mut fine = Fine { seq, params: das, voxel_mm: params.voxel_mm, n, plans: HashMap::new(), volume: Vec::new() };
+    let (mut reference_peak, mut reference_centroid, mut reference_truth) = (None::<f32>, None::<[f64; 3]>, None::<[f64; 3]>);
+    let mut per_frame = Vec::with_capacity(good.len());
+    let mut lost_since = 0usize;
+    for (k, &i) in good.iter().enumerate() {
+        let entry = &rec.frames[i];
+        let rf = rec.frame(i)?;
+        let mut found = None;
+        for _ in 0..4 {
+            let (grid, volume) = fine.beamform(rf, centre)?;
+            let Some((c, peak)) = weighted_centroid(volume, &grid, CENTROID_RADIUS_MM) else { break };
+            let grid_centre = grid.position(n as usize / 2, n as usize / 2, n as usize / 2).0;
+            let off_centre = (0..3).map(|a| (c.0[a] - grid_centre[a]).abs()).fold(0.0, f64::max);
+            found = Some((c, peak));
+            if off_centre <= params.half_size_mm - EDGE_MARGIN_MM {
+                break;
+            }
+            // Near a face: move the grid onto it and look again.
+            centre = c;
+        }
+        let reference = *reference_peak.get_or_insert(found.map_or(0.0, |f| f.1));
+        let in_view = found.is_some_and(|(_, p)| reference > 0.0 && p as f64 >= params.in_view_fraction * reference as f64);
+        let frame_truth = truth.and_then(|t| t.frames.get(&entry.frame));
+        let (centroid, displacement) = match (in_view, found) {
+            (true, Some((c, _))) => {
+                centre = c;
+                lost_since = 0;
+                let r = *reference_centroid.get_or_insert(c.0);
+                (c.0, [0, 1, 2].map(|a| c.0[a] - r[a]))
+            }
+            _ => {
+                lost_since += 1;
+                // Once a second, look for it in the whole view.
+                if lost_since % 85 == 1
+                    && let Some(c) = locate_in(rf)?
+                {
+                    centre = c;
+                }
+                ([f64::NAN; 3], [f64::NAN; 3])
+            }
+        };
+        let truth_displacement = frame_truth.map(|t| {
+            let r = *reference_truth.get_or_insert(t.target_probe_mm);
+            [0, 1, 2].map(|a| t.target_probe_mm[a] - r[a])
+        });
+        per_frame.push(FrameResult {
+            frame: entry.frame,
+            t_s: frame_truth.map_or(entry.t_acq_ns as f64 * 1e-9, |t| t.t_s),
+            in_view,
+            centroid_mm: centroid,
+            displacement_mm: displacement,
+            truth_displacement_mm: truth_displacement,
+            stage_moving: frame_truth.map(|t| t.stage_moving),
+            peak_relative: found.map_or(0.0, |f| f.1 as f64 / reference.max(1e-30) as f64),
+        });
+        progress(k + 1, good.len());
+    }
+
+    // The motion: from the onset (the first frame past the threshold) to
+    // the end of the recording, as the paper's stages moved until the end.
+    let norm = |d: &[f64; 3]| (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+    let onset = (0..per_frame.len()).find(|&k| per_frame[k].in_view && norm(&per_frame[k].displacement_mm) > params.onset_mm);
+    // Never past it (a tracker that holds the landmark within 0.1 mm): every frame.
+    let window: Vec<&FrameResult> = per_frame[onset.unwrap_or(0)..].iter().filter(|f| f.in_view).collect();
+    let axes_over = |window: &[&FrameResult], values: &dyn Fn(&FrameResult) -> Option<[f64; 3]>| -> Axes<Summary> {
+        let rows: Vec<[f64; 3]> = window.iter().filter_map(|f| values(f)).collect();
+        let axis = |a: usize| summary(&rows.iter().map(|d| d[a].abs()).collect::<Vec<_>>());
+        Axes { lateral: axis(0), elevational: axis(1), axial: axis(2), norm: summary(&rows.iter().map(norm).collect::<Vec<_>>()) }
+    };
+    let measured_mm = axes_over(&window, &|f| Some(f.displacement_mm));
+    let has_truth = per_frame.iter().any(|f| f.truth_displacement_mm.is_some());
+    let truth_mm = has_truth.then(|| axes_over(&window, &|f| f.truth_displacement_mm));
+    let stage_moves: Vec<&FrameResult> = per_frame.iter().filter(|f| f.in_view && f.stage_moving == Some(true)).collect();
+    let while_stage_moves_mm = has_truth.then(|| MeasuredAndTrue { measured: axes_over(&stage_moves, &|f| Some(f.displacement_mm)), truth: axes_over(&stage_moves, &|f| f.truth_displacement_mm) });
+    let method_error_mm = has_truth.then(|| {
+        let e: Vec<[f64; 3]> = per_frame.iter().filter(|f| f.in_view).filter_map(|f| f.truth_displacement_mm.map(|t| [0, 1, 2].map(|a| f.displacement_mm[a] - t[a]))).collect();
+        let axis = |a: usize| errors(&e.iter().map(|d| d[a]).collect::<Vec<_>>());
+        Axes { lateral: axis(0), elevational: axis(1), axial: axis(2), norm: errors(&e.iter().map(norm).collect::<Vec<_>>()) }
+    });
+    let seconds = started.elapsed().as_secs_f64();
+    Ok(Residual {
+        frames_in_recording: rec.len(),
+        frames_evaluated: per_frame.len(),
+        frames_skipped_bad_checksum: skipped,
+        frames_out_of_view: per_frame.iter().filter(|f| !f.in_view).count(),
+        onset_frame: onset.map(|k| per_frame[k].frame),
+        end_frame: per_frame.last().map(|f| f.frame),
+        window_note: onset.is_none().then(|| format!("the displacement never passed {} mm: no onset, the statistics cover every frame in view", params.onset_mm)),
+        measured_mm,
+        truth_mm,
+        method_error_mm,
+        while_stage_moves_mm,
+        truth_note: (!has_truth).then(|| format!("no simulator truth ({} not in the run folder, as for a real recording): truth and method error are left out", crate::truth::FRAMES_CSV)),
+        voxel_mm: params.voxel_mm,
+        half_size_mm: params.half_size_mm,
+        onset_mm: params.onset_mm,
+        seconds,
+        frames_per_s: per_frame.len() as f64 / seconds.max(1e-9),
+        per_frame,
+    })
+}
+
+/// Writes `residual.json`, `residual.md`, `residual.csv` and `residual.png` into `out`.
+pub fn write(res: &Residual, out: &std::path::Path, title: &str) -> Result<(), UlmError> {
+    let fail = |path: &std::path::Path, e: String| UlmError::Write { path: path.display().to_string(), why: e };
+    std::fs::create_dir_all(out).map_err(|e| fail(out, e.to_string()))?;
+    let json = out.join("residual.json");
+    std::fs::write(&json, serde_json::to_string_pretty(res).expect("serialises")).map_err(|e| fail(&json, e.to_string()))?;
+
+    let mut csv = String::from("frame,t_s,in_view,x_mm,y_mm,z_mm,dx_mm,dy_mm,dz_mm,truth_dx_mm,truth_dy_mm,truth_dz_mm,stage_moving,peak_relative\n");
+    for f in &res.per_frame {
+        let t = f.truth_displacement_mm.map_or(",,".to_string(), |t| format!("{:.5},{:.5},{:.5}", t[0], t[1], t[2]));
+        let c = &f.centroid_mm;
+        let d = &f.displacement_mm;
+        csv.push_str(&format!(
+            "{},{:.6},{},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{t},{},{:.4}\n",
+            f.frame,
+            f.t_s,
+            f.in_view,
+            c[0],
+            c[1],
+            c[2],
+            d[0],
+            d[1],
+            d[2],
+            f.stage_moving.map_or(String::new(), |m| m.to_string()),
+            f.peak_relative
+        ));
+    }
+    let csv_path = out.join("residual.csv");
+    std::fs::write(&csv_path, csv).map_err(|e| fail(&csv_path, e.to_string()))?;
+
+    let cell = |s: &Option<Summary>| s.map_or("-".into(), |s| format!("{:.3} +- {:.3}", s.mean, s.sd));
+    let err = |s: Option<&Option<ErrorSummary>>| s.and_then(|s| *s).map_or("-".into(), |s| format!("{:.3} ({:+.3})", s.rms, s.bias));
+    let mut md = format!(
+        "# Residual motion: {title}\n\nLandmark centroid in B-mode at {} mm voxels; displacement from the first frame; motion from frame {} (over {} mm) to frame {}. {} frames evaluated, {} out of view, {} skipped for bad checksums.\n\n| axis | measured, mm (mean +- SD of abs.) | truth, mm | centroid error, mm: RMS (bias) |\n| --- | --- | --- | --- |\n",
+        res.voxel_mm,
+        res.onset_frame.map_or("-".into(), |f| f.to_string()),
+        res.onset_mm,
+        res.end_frame.map_or("-".into(), |f| f.to_string()),
+        res.frames_evaluated,
+        res.frames_out_of_view,
+        res.frames_skipped_bad_checksum.len()
+    );
+    for (name, m, t, e) in [
+        ("lateral", &res.measured_mm.lateral, res.truth_mm.as_ref().map(|t| &t.lateral), res.method_error_mm.as_ref().map(|e| &e.lateral)),
+        ("elevational", &res.measured_mm.elevational, res.truth_mm.as_ref().map(|t| &t.elevational), res.method_error_mm.as_ref().map(|e| &e.elevational)),
+        ("axial", &res.measured_mm.axial, res.truth_mm.as_ref().map(|t| &t.axial), res.method_error_mm.as_ref().map(|e| &e.axial)),
+        ("norm", &res.measured_mm.norm, res.truth_mm.as_ref().map(|t| &t.norm), res.method_error_mm.as_ref().map(|e| &e.norm)),
+    ] {
+        md.push_str(&format!("| {name} | {} | {} | {} |\n", cell(m), t.map_or("-".into(), cell), err(e)));
+    }
+    if let Some(note) = &res.window_note {
+        md.push_str(&format!("\nNote: {note}.\n"));
+    }
+    if let Some(w) = &res.while_stage_moves_mm {
+        md.push_str(&format!(
+            "\nWhile the stage really moved ({} frames in view): lateral {} (truth {}), elevational {} (truth {}), axial {} (truth {}) mm.\n",
+            w.measured.norm.map_or(0, |s| s.n),
+            cell(&w.measured.lateral),
+            cell(&w.truth.lateral),
+            cell(&w.measured.elevational),
+            cell(&w.truth.elevational),
+            cell(&w.measured.axial),
+            cell(&w.truth.axial)
+        ));
+    }
+    if let Some(note) = &res.truth_note {
+        md.push_str(&format!("\n{note}.\n"));
+    }
+    if !res.frames_skipped_bad_checksum.is_empty() {
+        md.push_str(&format!("\nSkipped (checksum failed): {:?}\n", res.frames_skipped_bad_checksum));
+    }
+    let md_path = out.join("residual.md");
+    std::fs::write(&md_path, md).map_err(|e| fail(&md_path, e.to_string()))?;
+
+    let mut series = Vec::new();
+    for (a, name) in ["lateral", "elevational", "axial"].iter().enumerate() {
+        let pts = res.per_frame.iter().filter(|f| f.in_view).map(|f| (f.t_s, f.displacement_mm[a])).collect();
+        series.push(plot::Series { name: format!("{name}, centroid"), points: pts, colour: plot::COLOURS[a], markers: false });
+    }
+    for (a, name) in ["lateral", "elevational", "axial"].iter().enumerate() {
+        let pts: Vec<(f64, f64)> = res.per_frame.iter().filter_map(|f| f.truth_displacement_mm.map(|t| (f.t_s, t[a]))).collect();
+        if !pts.is_empty() {
+            series.push(plot::Series { name: format!("{name}, truth"), points: pts, colour: plot::lighter(plot::COLOURS[a]), markers: false });
+        }
+    }
+    let png = out.join("residual.png");
+    plot::line_plot(&png, &format!("Residual motion: {title}"), "time (s)", "landmark displacement from frame 1 (mm)", &series).map_err(|e| fail(&png, e.to_string()))?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_weighted_centroid_of_a_blob_is_its_centre() {
+        let grid = Grid::centred(ProbeMm([0.3, -0.2, 25.0]), [0.1; 3], [31, 31, 31]);
+        for centre in [[0.31, -0.17, 25.04], [0.0, 0.0, 24.6], [0.77, -0.6, 25.3]] {
+            let [nx, ny, nz] = grid.dims_usize();
+            let mut v = vec![0.02f32; grid.len()];
+            for x in 0..nx {
+                for y in 0..ny {
+                    for z in 0..nz {
+                        let p = grid.position(x, y, z).0;
+                        let r2: f64 = (0..3).map(|a| (p[a] - centre[a]).powi(2)).sum();
+                        v[grid.index(x, y, z)] += (-r2 / (2.0 * 0.25f64.powi(2))).exp() as f32;
+                    }
+                }
+            }
+            // A bright speckle far from it is not the landmark.
+            v[grid.index(1, 1, 1)] = 0.9;
+            let (c, peak) = weighted_centroid(&v, &grid, 1.0).unwrap();
+            for a in 0..3 {
+                assert!((c.0[a] - centre[a]).abs() < 0.005, "axis {a}: {:?} against {centre:?}", c.0);
+            }
+            assert!(peak > 0.95);
+        }
+        assert!(weighted_centroid(&vec![0.0; grid.len()], &grid, 1.0).is_none());
+    }
+}
