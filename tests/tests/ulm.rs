@@ -83,10 +83,60 @@ fn residual_motion_is_measured_in_the_images_and_scored_against_the_truth() {
         assert!(e < 0.1, "{axis}: centroid error {e} mm RMS while the landmark crosses the view");
     }
 
+    // Contrast needs the amplitude-modulation sequence; this run is B-mode.
+    let o = Command::new(bin_dir().join("ulm")).arg("localise").arg(&off.run_dir).args(["--region", "-1:1,-1:1,26:28"]).output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("sequence.kind = \"am\""), "{}", String::from_utf8_lossy(&o.stderr));
+
     // Not a recording: a clear error.
     let (code, _, err) = residual(&dir, &dir.join("x"));
     assert_eq!(code, 2);
     assert!(err.contains("run folder holds rf.bin"), "{err}");
+    assert!(run.shm_leftovers().is_empty());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn localise(dir: &std::path::Path, out: &std::path::Path, extra: &[&str]) -> serde_json::Value {
+    let o = Command::new(bin_dir().join("ulm"))
+        .arg("localise")
+        .arg(dir)
+        .args(["--region", "-4:4,-4:4,26.2:27.8", "--frames", "0..40", "--threads", "2", "--out"])
+        .arg(out)
+        .args(extra)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()["localise"].clone()
+}
+
+#[test]
+fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
+    let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = scratch_dir("ulm-localise");
+    // The paper's AM sequence in a narrow receive window, tracking on,
+    // bubbles sparse enough to be told apart (0.25 per mm of channel).
+    let run = start(
+        &repo().join("pipelines/demo.toml"),
+        &dir.join("run"),
+        &["run.duration_s=1.5", "sequence.kind=am", "sequence.receive_start_mm=19", "sequence.depth_mm=31", "run.time_scale=1.5", "run.seed=5", "phantom.bubbles_per_ml=1e4"],
+    );
+    assert_eq!(run.code, 0, "{}", run.stderr);
+    let l = localise(&run.run_dir, &dir.join("ncc"), &[]);
+    assert_eq!(l["frames_evaluated"].as_u64(), Some(40), "{l}");
+    assert!(l["psf_samples"].as_u64().unwrap() >= 5, "{l}");
+    // PALA's scores against the truth. Measured: RMSE 30 um, Jaccard 0.25
+    // (docs/BENCHMARKS.md; issue 7 aims at 20 um and 0.8): these bounds
+    // catch a regression, they are not the aim.
+    let (rmse, jaccard, precision) = (l["rmse_mm"].as_f64().unwrap(), l["jaccard"].as_f64().unwrap(), l["precision"].as_f64().unwrap());
+    let lambda = l["wavelength_mm"].as_f64().unwrap();
+    assert!(rmse < lambda / 5.0, "RMSE {rmse} mm against lambda/5 = {} mm: {l}", lambda / 5.0);
+    assert!(jaccard > 0.15 && precision > 0.3, "Jaccard {jaccard}, precision {precision}: {l}");
+    let rows = std::fs::read_to_string(dir.join("ncc/localisations.csv")).unwrap();
+    assert_eq!(rows.lines().count() as u64 - 1, l["localisations"].as_u64().unwrap());
+    // The other localiser, on the same volumes.
+    let g = localise(&run.run_dir, &dir.join("gaussian"), &["--localiser", "gaussian"]);
+    assert!(g["rmse_mm"].as_f64().unwrap() < lambda / 5.0, "{g}");
+    assert_eq!(g["localiser"], "gaussian");
     assert!(run.shm_leftovers().is_empty());
     let _ = std::fs::remove_dir_all(&dir);
 }

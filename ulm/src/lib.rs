@@ -6,12 +6,19 @@
 //!   weighted centroid in fine B-mode every frame, its displacement from the
 //!   first frame, the motion onset, mean and SD during motion, and beside
 //!   them the truth and the centroid method's own error.
+//! - [`bubbles`]: contrast volumes (AM, CoV, 0.1 mm), denoised, the PSF
+//!   from isolated bubbles, every bubble localised ([`localise`]) and
+//!   scored against the truth with PALA's definitions ([`score`]).
 //!
 //! Algorithms are plain functions over a [`acquire::recording::Recording`];
 //! the `ulm` binary only parses arguments and writes files.
 
+pub mod bubbles;
+pub mod localise;
 pub mod residual;
+pub mod score;
 pub mod stats;
+pub mod tracks;
 pub mod truth;
 
 #[derive(Debug, thiserror::Error)]

@@ -47,6 +47,50 @@ enum Command {
         #[arg(long, default_value_t = 0.2)]
         envelope_fwhm_mm: f64,
     },
+    /// Contrast volumes (amplitude modulation through the CoV beamformer),
+    /// every bubble localised, scored against the truth: localisations.csv,
+    /// scores.csv and localise.json.
+    Localise {
+        /// A run folder recorded with sequence.kind = "am".
+        run: PathBuf,
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// The volume, X0:X1,Y0:Y1,Z0:Z1 in mm, probe frame (default: the
+        /// probe's aperture over the recorded depths, which is slow).
+        #[arg(long, value_parser = parse_region, allow_hyphen_values = true)]
+        region: Option<[[f64; 2]; 3]>,
+        #[arg(long, value_parser = acquire::recording::parse_frame_range)]
+        frames: Option<std::ops::Range<u64>>,
+        #[arg(long, default_value_t = 1)]
+        every: usize,
+        /// "ncc-cubic" (the paper's) or "gaussian".
+        #[arg(long, default_value = "ncc-cubic")]
+        localiser: String,
+        /// "cov" (the paper's) or "das".
+        #[arg(long, default_value = "cov")]
+        beamformer: String,
+        #[arg(long, default_value_t = 0.1)]
+        voxel_mm: f64,
+        #[arg(long, default_value_t = 0.2)]
+        envelope_fwhm_mm: f64,
+        #[arg(long, default_value_t = 0)]
+        threads: usize,
+    },
+}
+
+/// `X0:X1,Y0:Y1,Z0:Z1` in mm.
+fn parse_region(s: &str) -> Result<[[f64; 2]; 3], String> {
+    let axes: Vec<&str> = s.split(',').collect();
+    let bad = || format!("{s:?}: expected X0:X1,Y0:Y1,Z0:Z1 in mm");
+    if axes.len() != 3 {
+        return Err(bad());
+    }
+    let mut r = [[0.0; 2]; 3];
+    for (a, t) in axes.iter().enumerate() {
+        let (lo, hi) = t.split_once(':').ok_or_else(bad)?;
+        r[a] = [lo.trim().parse().map_err(|_| bad())?, hi.trim().parse().map_err(|_| bad())?];
+    }
+    Ok(r)
 }
 
 fn main() {
@@ -74,6 +118,51 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             let title = run.file_name().map_or("recording".into(), |n| n.to_string_lossy().into_owned());
             ulm::residual::write(&res, &out, &title)?;
             println!("{}", serde_json::json!({"out": out, "residual": res}));
+            Ok(())
+        }
+        Command::Localise { run, out, region, frames, every, localiser, beamformer, voxel_mm, envelope_fwhm_mm, threads } => {
+            use std::io::Write;
+            let rec = acquire::recording::Recording::open(&run)?;
+            let truth = ulm::truth::BubbleTruth::read(&run, frames.as_ref())?;
+            let params = ulm::bubbles::Params {
+                region_mm: region,
+                frames,
+                every,
+                voxel_mm,
+                envelope_fwhm_mm,
+                threads,
+                localiser: ulm::localise::Localiser::from_name(&localiser)?,
+                beamformer: beamform::das::Beamformer::from_name(&beamformer)?,
+                ..Default::default()
+            };
+            let out = out.unwrap_or_else(|| run.join("ulm"));
+            std::fs::create_dir_all(&out).map_err(|e| format!("{}: {e}", out.display()))?;
+            let path = out.join("localisations.csv");
+            let mut csv = std::io::BufWriter::new(std::fs::File::create(&path).map_err(|e| format!("{}: {e}", path.display()))?);
+            writeln!(csv, "frame,x_mm,y_mm,z_mm,ncc,amplitude")?;
+            let bar = indicatif::ProgressBar::new(0);
+            bar.set_style(indicatif::ProgressStyle::with_template("localise {bar:40} {pos}/{len} frames, {per_sec}, {eta} left").expect("template"));
+            let mut write_frame = |frame: u64, found: &[ulm::localise::Found]| -> Result<(), ulm::UlmError> {
+                for f in found {
+                    writeln!(csv, "{frame},{:.5},{:.5},{:.5},{:.4},{:.5e}", f.probe_mm[0], f.probe_mm[1], f.probe_mm[2], f.ncc, f.amplitude)
+                        .map_err(|e| ulm::UlmError::Write { path: path.display().to_string(), why: e.to_string() })?;
+                }
+                Ok(())
+            };
+            let (summary, per_frame) = ulm::bubbles::run(&rec, truth.as_ref(), &params, &mut write_frame, &|done, total| {
+                bar.set_length(total as u64);
+                bar.set_position(done as u64);
+            })?;
+            bar.finish_and_clear();
+            csv.flush()?;
+            let mut scores = String::from("frame,found,truth,tp,fp,fn\n");
+            for f in &per_frame {
+                let (t, s) = (f.truth.map_or(String::new(), |t| t.to_string()), f.score.map_or(",,".into(), |s| format!("{},{},{}", s.tp, s.fp, s.fn_)));
+                scores.push_str(&format!("{},{},{t},{s}\n", f.frame, f.found));
+            }
+            std::fs::write(out.join("scores.csv"), scores)?;
+            std::fs::write(out.join("localise.json"), serde_json::to_string_pretty(&summary)?)?;
+            println!("{}", serde_json::json!({"out": out, "localise": summary}));
             Ok(())
         }
     }

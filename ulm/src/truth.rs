@@ -52,3 +52,51 @@ impl Truth {
         Ok(Some(Truth { frames }))
     }
 }
+
+/// Name of the bubbles' truth in a run folder.
+pub const BUBBLES_CSV: &str = "truth-bubbles.csv";
+
+/// Every bubble's true position in the probe frame, per frame number.
+#[derive(Debug, Clone, Default)]
+pub struct BubbleTruth {
+    pub frames: HashMap<u64, Vec<TrueBubble>>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrueBubble {
+    pub id: u64,
+    pub probe_mm: [f64; 3],
+}
+
+impl BubbleTruth {
+    /// Reads `dir/truth-bubbles.csv` for the frames in `frames` (all:
+    /// None); `Ok(None)` when the run has none.
+    pub fn read(dir: &Path, frames: Option<&std::ops::Range<u64>>) -> Result<Option<BubbleTruth>, UlmError> {
+        let path = dir.join(BUBBLES_CSV);
+        let text = match std::fs::read_to_string(&path) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => return Err(UlmError::Truth { path: path.display().to_string(), why: e.to_string() }),
+        };
+        let bad = |why: String| UlmError::Truth { path: path.display().to_string(), why };
+        let mut lines = text.lines();
+        if !lines.next().is_some_and(|h| h.starts_with("frame,bubble,x_probe_mm,y_probe_mm,z_probe_mm")) {
+            return Err(bad("the header must start frame,bubble,x_probe_mm,y_probe_mm,z_probe_mm".into()));
+        }
+        let mut out = BubbleTruth::default();
+        for (n, line) in lines.enumerate() {
+            let f: Vec<&str> = line.split(',').collect();
+            if f.len() < 5 {
+                continue; // a torn last line
+            }
+            let frame = f[0].parse::<u64>().map_err(|_| bad(format!("line {}: frame {:?}", n + 2, f[0])))?;
+            if frames.is_some_and(|r| !r.contains(&frame)) {
+                continue;
+            }
+            let num = |i: usize| f[i].parse::<f64>().map_err(|_| bad(format!("line {}: {:?} is not a number", n + 2, f[i])));
+            let id = f[1].parse::<u64>().map_err(|_| bad(format!("line {}: bubble {:?}", n + 2, f[1])))?;
+            out.frames.entry(frame).or_default().push(TrueBubble { id, probe_mm: [num(2)?, num(3)?, num(4)?] });
+        }
+        Ok(Some(out))
+    }
+}

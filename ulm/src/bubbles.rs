@@ -1,0 +1,205 @@
+//! The bubbles of a recording: contrast volumes (amplitude-modulation
+//! channel data through the CoV beamformer at 0.1 mm), denoised, the PSF
+//! estimated from isolated bubbles, every bubble localised, and each frame
+//! scored against the simulator's truth (see [`crate::score`]).
+//!
+//! Frames are taken as acquired, in the probe frame: with tracking on the
+//! residual motion is tens of um (see [`crate::residual`]); motion
+//! correction and Lagrangian volumes are the reconstruction's next step.
+
+use crate::UlmError;
+use crate::localise::{Denoise, Found, Localiser, Psf, denoise, estimate_psf, localise};
+use crate::score::{Score, score};
+use crate::truth::BubbleTruth;
+use acquire::recording::Recording;
+use beamform::das::Beamformer;
+use beamform::{Contrast, DasParams, DasPlan};
+use serde::Serialize;
+use std::ops::Range;
+use wire::{Grid, ProbeMm};
+
+#[derive(Debug, Clone)]
+pub struct Params {
+    /// Bounds of the volume, probe frame, mm: [[x0, x1], [y0, y1], [z0, z1]]
+    /// (None: the probe's aperture over the recorded depths).
+    pub region_mm: Option<[[f64; 2]; 3]>,
+    pub voxel_mm: f64,
+    /// Envelope length in depth, mm (see `beamform::analytic`; 0: full band).
+    pub envelope_fwhm_mm: f64,
+    pub beamformer: Beamformer,
+    pub localiser: Localiser,
+    /// Normalised cross-correlation a peak must reach (the paper: 0.5).
+    pub min_ncc: f32,
+    pub denoise: Denoise,
+    /// Frames whose isolated bubbles make the PSF.
+    pub psf_frames: usize,
+    /// PSF half size, voxels.
+    pub psf_half: usize,
+    pub frames: Option<Range<u64>>,
+    pub every: usize,
+    pub threads: usize,
+}
+
+impl Default for Params {
+    fn default() -> Self {
+        Params {
+            region_mm: None,
+            voxel_mm: 0.1,
+            envelope_fwhm_mm: 0.2,
+            beamformer: Beamformer::Cov,
+            localiser: Localiser::NccCubic,
+            min_ncc: 0.5,
+            denoise: Denoise::default(),
+            psf_frames: 20,
+            psf_half: 4,
+            frames: None,
+            every: 1,
+            threads: 0,
+        }
+    }
+}
+
+/// One frame's outcome.
+#[derive(Debug, Clone, Serialize)]
+pub struct FrameBubbles {
+    pub frame: u64,
+    pub found: usize,
+    pub truth: Option<usize>,
+    pub score: Option<Score>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Summary {
+    pub frames_evaluated: usize,
+    pub frames_skipped_bad_checksum: Vec<u64>,
+    pub localisations: usize,
+    pub grid_dims: [u32; 3],
+    pub grid_origin_mm: [f64; 3],
+    pub voxel_mm: f64,
+    pub beamformer: String,
+    pub localiser: String,
+    pub psf_samples: usize,
+    pub wavelength_mm: f64,
+    /// Over every frame, against the truth (None without truth).
+    pub score: Option<Score>,
+    pub rmse_mm: Option<f64>,
+    pub rmse_axes_mm: Option<[f64; 3]>,
+    pub precision: Option<f64>,
+    pub recall: Option<f64>,
+    pub jaccard: Option<f64>,
+    pub truth_note: Option<String>,
+    pub seconds: f64,
+    pub frames_per_s: f64,
+}
+
+/// The region's grid: `region_mm`, or the probe's aperture over the depths
+/// the record holds.
+pub fn region_grid(rec: &Recording, params: &Params) -> Result<Grid, UlmError> {
+    let seq = &rec.sequence;
+    let b = params.region_mm.unwrap_or_else(|| {
+        let el = &seq.probe.element_positions_mm;
+        let (lo, hi) = el.iter().fold(([f64::MAX; 2], [f64::MIN; 2]), |(lo, hi), p| ([lo[0].min(p[0] as f64), lo[1].min(p[1] as f64)], [hi[0].max(p[0] as f64), hi[1].max(p[1] as f64)]));
+        let mm = seq.speed_of_sound_m_s * 1e3 / 2.0;
+        let (z0, z1) = (seq.t0_s * mm + 1.0, (seq.t0_s + seq.n_samples as f64 / seq.sampling_frequency_hz) * mm - 1.0);
+        [[lo[0], hi[0]], [lo[1], hi[1]], [z0, z1]]
+    });
+    if b.iter().any(|r| !(r[0] < r[1])) || !(b[2][0] > 0.0) || !(params.voxel_mm >= 0.01 && params.voxel_mm <= 1.0) {
+        return Err(UlmError::Input(format!("region {b:?} mm at {} mm voxels: each range from low to high, below the probe, voxels in [0.01, 1] mm", params.voxel_mm)));
+    }
+    let g = Grid::spanning(ProbeMm([b[0][0], b[1][0], b[2][0]]), ProbeMm([b[0][1], b[1][1], b[2][1]]), params.voxel_mm);
+    if g.len() > 50_000_000 {
+        return Err(UlmError::Input(format!("region {b:?} mm is {} voxels at {} mm: more than 5e7; give a smaller --region", g.len(), params.voxel_mm)));
+    }
+    Ok(g)
+}
+
+/// Localises the bubbles of every selected frame. `on_frame(frame, found)`
+/// receives each frame's localisations (to write them out as they come);
+/// `progress(done, total)` after each.
+pub fn run(rec: &Recording, truth: Option<&BubbleTruth>, params: &Params, on_frame: &mut dyn FnMut(u64, &[Found]) -> Result<(), UlmError>, progress: &dyn Fn(usize, usize)) -> Result<(Summary, Vec<FrameBubbles>), UlmError> {
+    let started = std::time::Instant::now();
+    let seq = &rec.sequence;
+    if !seq.has_amplitude_modulation() {
+        return Err(UlmError::Input(
+            "the recording's sequence fires no amplitude-modulation halves: contrast volumes need sequence.kind = \"am\" (B-mode analyses such as `ulm residual` still run)".into(),
+        ));
+    }
+    if params.every == 0 {
+        return Err(UlmError::Input("--every must be at least 1".into()));
+    }
+    let grid = region_grid(rec, params)?;
+    let das = DasParams { contrast: Contrast::AmplitudeModulation, beamformer: params.beamformer, envelope_fwhm_mm: params.envelope_fwhm_mm, threads: params.threads, ..DasParams::default() };
+    let plan = DasPlan::new(seq, grid, &das)?;
+    let mut scratch = plan.scratch();
+    let selected: Vec<usize> = (0..rec.len()).filter(|&i| params.frames.as_ref().is_none_or(|r| r.contains(&rec.frames[i].frame))).step_by(params.every).collect();
+    let good: Vec<usize> = selected.iter().copied().filter(|&i| rec.check(i)).collect();
+    let skipped: Vec<u64> = selected.iter().filter(|i| !good.contains(i)).map(|&i| rec.frames[i].frame).collect();
+    if good.is_empty() {
+        return Err(UlmError::Input(format!("no frames to localise: {} selected, {} with bad checksums", selected.len(), skipped.len())));
+    }
+    let mut volume = |i: usize| -> Result<(Vec<f32>, Vec<f32>), UlmError> {
+        let mut raw = vec![0f32; grid.len()];
+        plan.beamform(rec.frame(i)?, &mut scratch, &mut raw)?;
+        let mut clean = Vec::new();
+        denoise(&raw, &grid, &params.denoise, &mut clean);
+        Ok((raw, clean))
+    };
+    // The PSF from the first frames' isolated bubbles.
+    let psf_set: Vec<(Vec<f32>, Vec<f32>)> = good.iter().take(params.psf_frames.max(1)).map(|&i| volume(i)).collect::<Result<_, _>>()?;
+    let psf: Psf = estimate_psf(&psf_set, &grid, params.psf_half, 1.0, 200)
+        .ok_or_else(|| UlmError::Input(format!("no isolated bubble in the first {} frames to estimate the PSF from: is there contrast in the region?", psf_set.len())))?;
+    drop(psf_set);
+
+    // Truth counts only where a bubble can be localised: inside the region,
+    // clear of the NCC's window at the faces.
+    let margin = (psf.half + 2) as f64 * params.voxel_mm;
+    let (lo, hi) = (grid.origin_mm.0, grid.position(grid.dims[0] as usize - 1, grid.dims[1] as usize - 1, grid.dims[2] as usize - 1).0);
+    let inside = |p: &[f64; 3]| (0..3).all(|a| p[a] >= lo[a] + margin && p[a] <= hi[a] - margin);
+    let wavelength = seq.wavelength_mm();
+    let mut total = Score::default();
+    let mut per_frame = Vec::with_capacity(good.len());
+    let mut localisations = 0;
+    for (k, &i) in good.iter().enumerate() {
+        let frame = rec.frames[i].frame;
+        let (raw, clean) = volume(i)?;
+        let found = localise(&raw, &clean, &grid, &psf, params.localiser, params.min_ncc);
+        localisations += found.len();
+        on_frame(frame, &found)?;
+        let truth_here: Option<Vec<[f64; 3]>> = truth.map(|t| t.frames.get(&frame).map_or(Vec::new(), |b| b.iter().map(|b| b.probe_mm).filter(inside).collect()));
+        let s = truth_here.as_ref().map(|t| {
+            let f: Vec<[f64; 3]> = found.iter().map(|f| f.probe_mm).collect();
+            score(&f, t, wavelength)
+        });
+        if let Some(s) = &s {
+            total.add(s);
+        }
+        per_frame.push(FrameBubbles { frame, found: found.len(), truth: truth_here.map(|t| t.len()), score: s });
+        progress(k + 1, good.len());
+    }
+    let seconds = started.elapsed().as_secs_f64();
+    let scored = truth.is_some();
+    Ok((
+        Summary {
+            frames_evaluated: good.len(),
+            frames_skipped_bad_checksum: skipped,
+            localisations,
+            grid_dims: grid.dims,
+            grid_origin_mm: grid.origin_mm.0,
+            voxel_mm: params.voxel_mm,
+            beamformer: format!("{:?}", params.beamformer).to_lowercase(),
+            localiser: params.localiser.name().into(),
+            psf_samples: psf.samples,
+            wavelength_mm: wavelength,
+            score: scored.then_some(total),
+            rmse_mm: scored.then(|| total.rmse_mm()),
+            rmse_axes_mm: scored.then(|| total.rmse_axes_mm()),
+            precision: scored.then(|| total.precision()),
+            recall: scored.then(|| total.recall()),
+            jaccard: scored.then(|| total.jaccard()),
+            truth_note: (!scored).then(|| format!("no simulator truth ({} not in the run folder, as for a real recording): the scores are left out", crate::truth::BUBBLES_CSV)),
+            seconds,
+            frames_per_s: good.len() as f64 / seconds.max(1e-9),
+        },
+        per_frame,
+    ))
+}

@@ -1,0 +1,111 @@
+//! Localisations against the truth, with PALA's definitions (Heiles et al.
+//! 2022): a localisation and a true bubble pair up when within lambda/2
+//! (each used once, closest pairs first); a pair within lambda/4 is a true
+//! positive; unpaired or farther localisations are false positives, true
+//! bubbles without a true positive are false negatives. Jaccard = TP / (TP
+//! + FP + FN), precision = TP / (TP + FP), recall = TP / (TP + FN); the
+//! RMSE is over the true positives.
+
+use serde::Serialize;
+
+/// Counts and squared errors, summable over frames.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct Score {
+    pub tp: usize,
+    pub fp: usize,
+    #[serde(rename = "fn")]
+    pub fn_: usize,
+    /// Sum over true positives of the squared error, per axis, mm^2.
+    pub squared_error_mm2: [f64; 3],
+}
+
+impl Score {
+    pub fn add(&mut self, o: &Score) {
+        self.tp += o.tp;
+        self.fp += o.fp;
+        self.fn_ += o.fn_;
+        for a in 0..3 {
+            self.squared_error_mm2[a] += o.squared_error_mm2[a];
+        }
+    }
+
+    pub fn jaccard(&self) -> f64 {
+        self.tp as f64 / (self.tp + self.fp + self.fn_).max(1) as f64
+    }
+
+    pub fn precision(&self) -> f64 {
+        self.tp as f64 / (self.tp + self.fp).max(1) as f64
+    }
+
+    pub fn recall(&self) -> f64 {
+        self.tp as f64 / (self.tp + self.fn_).max(1) as f64
+    }
+
+    /// 3-D RMSE over the true positives, mm (NaN without any).
+    pub fn rmse_mm(&self) -> f64 {
+        if self.tp == 0 {
+            return f64::NAN;
+        }
+        (self.squared_error_mm2.iter().sum::<f64>() / self.tp as f64).sqrt()
+    }
+
+    pub fn rmse_axes_mm(&self) -> [f64; 3] {
+        self.squared_error_mm2.map(|s| if self.tp == 0 { f64::NAN } else { (s / self.tp as f64).sqrt() })
+    }
+}
+
+/// Scores one frame's localisations against its true bubbles.
+pub fn score(found: &[[f64; 3]], truth: &[[f64; 3]], lambda_mm: f64) -> Score {
+    let d2 = |a: &[f64; 3], b: &[f64; 3]| (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>();
+    let pair_max = (0.5 * lambda_mm).powi(2);
+    let mut pairs: Vec<(f64, usize, usize)> = Vec::new();
+    for (i, f) in found.iter().enumerate() {
+        for (j, t) in truth.iter().enumerate() {
+            let d = d2(f, t);
+            if d <= pair_max {
+                pairs.push((d, i, j));
+            }
+        }
+    }
+    pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let (mut used_f, mut used_t) = (vec![false; found.len()], vec![false; truth.len()]);
+    let mut s = Score::default();
+    for (d, i, j) in pairs {
+        if used_f[i] || used_t[j] {
+            continue;
+        }
+        used_f[i] = true;
+        used_t[j] = true;
+        if d <= (0.25 * lambda_mm).powi(2) {
+            s.tp += 1;
+            for a in 0..3 {
+                s.squared_error_mm2[a] += (found[i][a] - truth[j][a]).powi(2);
+            }
+        }
+    }
+    s.fp = found.len() - s.tp;
+    s.fn_ = truth.len() - s.tp;
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pairs_within_a_quarter_wavelength_are_true_positives() {
+        let lambda = 0.2;
+        let truth = [[0.0, 0.0, 25.0], [1.0, 0.0, 25.0], [2.0, 0.0, 25.0]];
+        // One close, one between lambda/4 and lambda/2 (paired, not a TP),
+        // one far off, one spurious.
+        let found = [[0.01, 0.0, 25.0], [1.07, 0.0, 25.0], [2.5, 0.0, 25.0], [5.0, 5.0, 25.0]];
+        let s = score(&found, &truth, lambda);
+        assert_eq!((s.tp, s.fp, s.fn_), (1, 3, 2));
+        assert!((s.rmse_mm() - 0.01).abs() < 1e-12);
+        assert!((s.jaccard() - 1.0 / 6.0).abs() < 1e-12);
+        let mut all = s;
+        all.add(&score(&truth, &truth, lambda));
+        assert_eq!((all.tp, all.precision(), all.recall()), (4, 4.0 / 7.0, 4.0 / 6.0));
+        assert!(score(&[], &[], lambda).rmse_mm().is_nan());
+    }
+}

@@ -1,0 +1,170 @@
+//! Bubble tracks: frame-to-frame assignment with a motion model and a
+//! speed gate.
+//!
+//! Each open track predicts where its bubble is now from its last two
+//! points (constant velocity; a new track predicts it has not moved). A
+//! localisation may continue a track if it lies within the gate: the
+//! distance the fastest allowed bubble covers since the track's last point,
+//! plus the localisation's own uncertainty. Pairs are taken closest first,
+//! each localisation and track once; what is left starts new tracks. A
+//! track not continued for more than `max_gap_frames` frames closes, and
+//! closed tracks shorter than `min_points` are dropped (the paper: 4).
+//! Closed tracks are handed out as they close, so a whole recording is
+//! tracked in memory bounded by the bubbles in view.
+
+#[derive(Debug, Clone, Copy)]
+pub struct TrackParams {
+    /// Fastest bubble followed, mm/s.
+    pub max_speed_mm_s: f64,
+    /// Added to the gate: the localisation's uncertainty, mm.
+    pub gate_floor_mm: f64,
+    pub max_gap_frames: u64,
+    pub min_points: usize,
+}
+
+impl Default for TrackParams {
+    fn default() -> Self {
+        TrackParams { max_speed_mm_s: 20.0, gate_floor_mm: 0.05, max_gap_frames: 1, min_points: 4 }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Point {
+    pub frame: u64,
+    pub t_s: f64,
+    pub mm: [f64; 3],
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Track {
+    pub id: u64,
+    pub points: Vec<Point>,
+}
+
+impl Track {
+    /// Mean speed over the track, mm/s.
+    pub fn speed_mm_s(&self) -> f64 {
+        let (a, b) = (self.points[0], self.points[self.points.len() - 1]);
+        let path: f64 = self.points.windows(2).map(|w| dist(&w[0].mm, &w[1].mm)).sum();
+        if b.t_s > a.t_s { path / (b.t_s - a.t_s) } else { 0.0 }
+    }
+}
+
+fn dist(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+    (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>().sqrt()
+}
+
+pub struct Tracker {
+    params: TrackParams,
+    open: Vec<Track>,
+    closed: Vec<Track>,
+    next_id: u64,
+    /// Tracks dropped for being short.
+    pub dropped: usize,
+}
+
+impl Tracker {
+    pub fn new(params: TrackParams) -> Tracker {
+        Tracker { params, open: Vec::new(), closed: Vec::new(), next_id: 0, dropped: 0 }
+    }
+
+    /// Adds one frame's localisations (frames in increasing order).
+    pub fn push(&mut self, frame: u64, t_s: f64, found: &[[f64; 3]]) {
+        // Close what the gap allows no more.
+        let (keep, close): (Vec<Track>, Vec<Track>) = std::mem::take(&mut self.open).into_iter().partition(|t| frame - t.points.last().unwrap().frame <= self.params.max_gap_frames + 1);
+        self.open = keep;
+        for t in close {
+            self.close(t);
+        }
+        let mut pairs = Vec::new();
+        for (ti, t) in self.open.iter().enumerate() {
+            let last = t.points[t.points.len() - 1];
+            let dt = t_s - last.t_s;
+            let predicted = match t.points.len() {
+                1 => last.mm,
+                n => {
+                    let prev = t.points[n - 2];
+                    let span = last.t_s - prev.t_s;
+                    [0, 1, 2].map(|a| if span > 0.0 { last.mm[a] + (last.mm[a] - prev.mm[a]) / span * dt } else { last.mm[a] })
+                }
+            };
+            let gate = self.params.max_speed_mm_s * dt.max(0.0) + self.params.gate_floor_mm;
+            for (fi, f) in found.iter().enumerate() {
+                // Gated on both the prediction and the last position: the
+                // speed limit holds whatever the model says.
+                let (d, step) = (dist(&predicted, f), dist(&last.mm, f));
+                if d <= gate && step <= gate {
+                    pairs.push((d, ti, fi));
+                }
+            }
+        }
+        pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let (mut used_t, mut used_f) = (vec![false; self.open.len()], vec![false; found.len()]);
+        for (_, ti, fi) in pairs {
+            if used_t[ti] || used_f[fi] {
+                continue;
+            }
+            used_t[ti] = true;
+            used_f[fi] = true;
+            self.open[ti].points.push(Point { frame, t_s, mm: found[fi] });
+        }
+        for (fi, f) in found.iter().enumerate() {
+            if !used_f[fi] {
+                self.open.push(Track { id: self.next_id, points: vec![Point { frame, t_s, mm: *f }] });
+                self.next_id += 1;
+            }
+        }
+    }
+
+    fn close(&mut self, t: Track) {
+        if t.points.len() >= self.params.min_points {
+            self.closed.push(t);
+        } else {
+            self.dropped += 1;
+        }
+    }
+
+    /// The tracks closed so far (each handed out once).
+    pub fn take_closed(&mut self) -> Vec<Track> {
+        std::mem::take(&mut self.closed)
+    }
+
+    /// Closes every open track; the rest of the closed ones.
+    pub fn finish(mut self) -> (Vec<Track>, usize) {
+        for t in std::mem::take(&mut self.open) {
+            self.close(t);
+        }
+        (self.closed, self.dropped)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn two_crossing_bubbles_keep_their_tracks_and_noise_is_dropped() {
+        let mut tr = Tracker::new(TrackParams { max_speed_mm_s: 5.0, ..TrackParams::default() });
+        let dt = 1.0 / 85.0;
+        for k in 0..40u64 {
+            let t = k as f64 * dt;
+            // 3 mm/s along x and along y, crossing at frame 20 0.05 mm apart.
+            let mut f = vec![[-0.06 * 20.0 + 0.06 * k as f64 * 85.0 / 85.0, 0.0, 25.0], [0.0, -1.2 + 0.06 * k as f64, 25.05]];
+            // A lone false detection now and then.
+            if k % 10 == 3 {
+                f.push([3.0, 3.0, 25.0 + k as f64 * 0.01]);
+            }
+            tr.push(k, t, &f);
+        }
+        let (tracks, dropped) = tr.finish();
+        assert_eq!(tracks.len(), 2, "{tracks:?}");
+        assert!(tracks.iter().all(|t| t.points.len() == 40));
+        // Each kept one direction through the crossing.
+        for t in &tracks {
+            let (a, b) = (t.points[0].mm, t.points[39].mm);
+            assert!((b[0] - a[0]).abs() < 1e-9 || (b[1] - a[1]).abs() < 1e-9, "{a:?} -> {b:?}");
+            assert!((t.speed_mm_s() - 0.06 * 85.0).abs() < 1e-6);
+        }
+        assert_eq!(dropped, 4);
+    }
+}

@@ -1,0 +1,26 @@
+//! The `ulm` binary's answers to bad arguments (the analyses themselves are
+//! tested end to end on recorded runs in `tests/tests/ulm.rs`).
+
+use std::process::Command;
+
+fn ulm(args: &[&str]) -> (i32, String) {
+    let o = Command::new(env!("CARGO_BIN_EXE_ulm")).args(args).output().unwrap();
+    (o.status.code().unwrap_or(-1), String::from_utf8_lossy(&o.stderr).into_owned())
+}
+
+#[test]
+fn bad_arguments_get_a_clear_error() {
+    let missing = std::env::temp_dir().join(format!("tandem-ulm-cli-{}", std::process::id()));
+    let m = missing.to_str().unwrap();
+    for (args, expect) in [
+        (vec!["residual", m], "a run folder holds rf.bin"),
+        (vec!["localise", m, "--region", "1:0,0:1"], "expected X0:X1,Y0:Y1,Z0:Z1"),
+        (vec!["localise", m, "--frames", "9..3"], "--frames"),
+        (vec!["localise", m, "--localiser", "brightest"], "a run folder holds rf.bin"),
+        (vec!["reconstruct"], "unrecognized subcommand"),
+    ] {
+        let (code, err) = ulm(&args);
+        assert_eq!(code, 2, "{args:?}: {err}");
+        assert!(err.contains(expect), "{args:?}: expected {expect:?} in {err}");
+    }
+}
