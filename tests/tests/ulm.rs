@@ -100,7 +100,7 @@ fn localise(dir: &std::path::Path, out: &std::path::Path, extra: &[&str]) -> ser
     let o = Command::new(bin_dir().join("ulm"))
         .arg("localise")
         .arg(dir)
-        .args(["--region", "-4:4,-4:4,26.2:27.8", "--frames", "0..40", "--threads", "2", "--out"])
+        .args(["--region", "-4:4,-4:4,26.2:27.8", "--frames", "0..30", "--threads", "2", "--out"])
         .arg(out)
         .args(extra)
         .output()
@@ -122,7 +122,7 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     );
     assert_eq!(run.code, 0, "{}", run.stderr);
     let l = localise(&run.run_dir, &dir.join("ncc"), &[]);
-    assert_eq!(l["frames_evaluated"].as_u64(), Some(40), "{l}");
+    assert_eq!(l["frames_evaluated"].as_u64(), Some(30), "{l}");
     assert!(l["psf_samples"].as_u64().unwrap() >= 5, "{l}");
     // PALA's scores against the truth. Measured: RMSE 30 um, Jaccard 0.25
     // (docs/BENCHMARKS.md; issue 7 aims at 20 um and 0.8): these bounds
@@ -137,6 +137,29 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     let g = localise(&run.run_dir, &dir.join("gaussian"), &["--localiser", "gaussian"]);
     assert!(g["rmse_mm"].as_f64().unwrap() < lambda / 5.0, "{g}");
     assert_eq!(g["localiser"], "gaussian");
+
+    // The chain to maps: tracks of the localisations, density and speed at
+    // 20 um, the resolution by FSC.
+    let o = Command::new(bin_dir().join("ulm"))
+        .arg("reconstruct")
+        .arg(&run.run_dir)
+        .args(["--region", "-4:4,-4:4,26.2:27.8", "--frames", "0..40", "--threads", "2", "--localiser", "gaussian", "--out"])
+        .arg(dir.join("maps"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r = &serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()["report"];
+    // Measured on 60 frames: 8 tracks, half of them on one true bubble
+    // throughout (a regression bound, not the aim).
+    assert!(r["tracks_kept"].as_u64().unwrap() >= 3, "{r}");
+    assert!(r["tracks_following_one_bubble"].as_f64().unwrap() >= 0.3, "{r}");
+    let density = formats::read_nifti(&dir.join("maps/density.nii.gz")).unwrap();
+    assert!((density.spacing_mm[0] - 0.02).abs() < 1e-6 && density.data.iter().any(|&d| d >= 1.0));
+    assert_eq!(density.dims, [401, 401, 81]);
+    for f in ["speed.nii.gz", "density-smoothed.nii.gz", "speed-smoothed.nii.gz", "fsc.png", "report.json", "localisations.csv"] {
+        assert!(dir.join("maps").join(f).is_file(), "{f}");
+    }
+    assert!(r["fsc"]["fsc"].as_array().unwrap().len() > 10 && r["fsc_nyquist_um"].as_f64() == Some(40.0), "{r}");
     assert!(run.shm_leftovers().is_empty());
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -145,10 +145,11 @@ pub fn run(rec: &Recording, truth: Option<&BubbleTruth>, params: &Params, on_fra
         Ok((raw, clean))
     };
     // The PSF from the first frames' isolated bubbles.
-    let psf_set: Vec<(Vec<f32>, Vec<f32>)> = good.iter().take(params.psf_frames.max(1)).map(|&i| volume(i)).collect::<Result<_, _>>()?;
+    // (Their volumes are kept and localised first, not formed twice.)
+    let mut psf_set: Vec<(Vec<f32>, Vec<f32>)> = good.iter().take(params.psf_frames.max(1)).map(|&i| volume(i)).collect::<Result<_, _>>()?;
     let psf: Psf = estimate_psf(&psf_set, &grid, params.psf_half, 1.0, 200)
         .ok_or_else(|| UlmError::Input(format!("no isolated bubble in the first {} frames to estimate the PSF from: is there contrast in the region?", psf_set.len())))?;
-    drop(psf_set);
+    psf_set.reverse();
 
     // Truth counts only where a bubble can be localised: inside the region,
     // clear of the NCC's window at the faces.
@@ -161,7 +162,10 @@ pub fn run(rec: &Recording, truth: Option<&BubbleTruth>, params: &Params, on_fra
     let mut localisations = 0;
     for (k, &i) in good.iter().enumerate() {
         let frame = rec.frames[i].frame;
-        let (raw, clean) = volume(i)?;
+        let (raw, clean) = match psf_set.pop() {
+            Some(v) => v,
+            None => volume(i)?,
+        };
         let found = localise(&raw, &clean, &grid, &psf, params.localiser, params.min_ncc);
         localisations += found.len();
         on_frame(frame, &found)?;

@@ -9,12 +9,18 @@
 //! - [`bubbles`]: contrast volumes (AM, CoV, 0.1 mm), denoised, the PSF
 //!   from isolated bubbles, every bubble localised ([`localise`]) and
 //!   scored against the truth with PALA's definitions ([`score`]).
+//! - [`reconstruct`]: the bubbles linked into tracks ([`tracks`]), drawn
+//!   into density and speed maps at 20 um ([`maps`]), the resolution by
+//!   Fourier shell correlation ([`fsc`]).
 //!
 //! Algorithms are plain functions over a [`acquire::recording::Recording`];
 //! the `ulm` binary only parses arguments and writes files.
 
 pub mod bubbles;
+pub mod fsc;
 pub mod localise;
+pub mod maps;
+pub mod reconstruct;
 pub mod residual;
 pub mod score;
 pub mod stats;

@@ -2,7 +2,9 @@
 //!
 //! `ulm residual <run dir>` measures the residual motion of the landmark
 //! (see `ulm::residual`) and writes `residual.json`, `.md`, `.csv` and
-//! `.png` into `<run dir>/ulm` (or `--out`).
+//! `.png`; `ulm localise` finds the bubbles of an AM recording and scores
+//! them; `ulm reconstruct` goes on to tracks, maps and their resolution.
+//! Outputs go into `<run dir>/ulm` (or `--out`).
 
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
@@ -51,31 +53,99 @@ enum Command {
     /// every bubble localised, scored against the truth: localisations.csv,
     /// scores.csv and localise.json.
     Localise {
-        /// A run folder recorded with sequence.kind = "am".
-        run: PathBuf,
-        #[arg(long)]
-        out: Option<PathBuf>,
-        /// The volume, X0:X1,Y0:Y1,Z0:Z1 in mm, probe frame (default: the
-        /// probe's aperture over the recorded depths, which is slow).
-        #[arg(long, value_parser = parse_region, allow_hyphen_values = true)]
-        region: Option<[[f64; 2]; 3]>,
-        #[arg(long, value_parser = acquire::recording::parse_frame_range)]
-        frames: Option<std::ops::Range<u64>>,
-        #[arg(long, default_value_t = 1)]
-        every: usize,
-        /// "ncc-cubic" (the paper's) or "gaussian".
-        #[arg(long, default_value = "ncc-cubic")]
-        localiser: String,
-        /// "cov" (the paper's) or "das".
-        #[arg(long, default_value = "cov")]
-        beamformer: String,
-        #[arg(long, default_value_t = 0.1)]
-        voxel_mm: f64,
-        #[arg(long, default_value_t = 0.2)]
-        envelope_fwhm_mm: f64,
-        #[arg(long, default_value_t = 0)]
-        threads: usize,
+        #[command(flatten)]
+        args: LocaliseArgs,
     },
+    /// The chain to super-resolution maps: localisation, tracks, density
+    /// and speed maps (NIfTI), the resolution by Fourier shell correlation,
+    /// report.json.
+    Reconstruct {
+        #[command(flatten)]
+        args: LocaliseArgs,
+        /// Voxel of the maps, mm.
+        #[arg(long, default_value_t = 0.02)]
+        map_voxel_mm: f64,
+        /// Fastest bubble a track follows, mm/s.
+        #[arg(long, default_value_t = 20.0)]
+        max_speed_mm_s: f64,
+    },
+}
+
+#[derive(clap::Args)]
+struct LocaliseArgs {
+    /// A run folder recorded with sequence.kind = "am".
+    run: PathBuf,
+    /// Where the outputs go (default: <run>/ulm).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// The volume, X0:X1,Y0:Y1,Z0:Z1 in mm, probe frame (default: the
+    /// probe's aperture over the recorded depths, which is slow).
+    #[arg(long, value_parser = parse_region, allow_hyphen_values = true)]
+    region: Option<[[f64; 2]; 3]>,
+    #[arg(long, value_parser = acquire::recording::parse_frame_range)]
+    frames: Option<std::ops::Range<u64>>,
+    #[arg(long, default_value_t = 1)]
+    every: usize,
+    /// "ncc-cubic" (the paper's) or "gaussian".
+    #[arg(long, default_value = "ncc-cubic")]
+    localiser: String,
+    /// "cov" (the paper's) or "das".
+    #[arg(long, default_value = "cov")]
+    beamformer: String,
+    #[arg(long, default_value_t = 0.1)]
+    voxel_mm: f64,
+    #[arg(long, default_value_t = 0.2)]
+    envelope_fwhm_mm: f64,
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+}
+
+impl LocaliseArgs {
+    fn params(&self) -> Result<ulm::bubbles::Params, Box<dyn std::error::Error>> {
+        Ok(ulm::bubbles::Params {
+            region_mm: self.region,
+            frames: self.frames.clone(),
+            every: self.every,
+            voxel_mm: self.voxel_mm,
+            envelope_fwhm_mm: self.envelope_fwhm_mm,
+            threads: self.threads,
+            localiser: ulm::localise::Localiser::from_name(&self.localiser)?,
+            beamformer: beamform::das::Beamformer::from_name(&self.beamformer)?,
+            ..Default::default()
+        })
+    }
+}
+
+/// Writes localisations as they come, to `localisations.csv`.
+struct LocalisationsCsv {
+    path: PathBuf,
+    file: std::io::BufWriter<std::fs::File>,
+}
+
+impl LocalisationsCsv {
+    fn create(out: &std::path::Path) -> Result<LocalisationsCsv, Box<dyn std::error::Error>> {
+        use std::io::Write;
+        std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
+        let path = out.join("localisations.csv");
+        let mut file = std::io::BufWriter::new(std::fs::File::create(&path).map_err(|e| format!("{}: {e}", path.display()))?);
+        writeln!(file, "frame,x_mm,y_mm,z_mm,ncc,amplitude")?;
+        Ok(LocalisationsCsv { path, file })
+    }
+
+    fn write(&mut self, frame: u64, found: &[ulm::localise::Found]) -> Result<(), ulm::UlmError> {
+        use std::io::Write;
+        for f in found {
+            writeln!(self.file, "{frame},{:.5},{:.5},{:.5},{:.4},{:.5e}", f.probe_mm[0], f.probe_mm[1], f.probe_mm[2], f.ncc, f.amplitude)
+                .map_err(|e| ulm::UlmError::Write { path: self.path.display().to_string(), why: e.to_string() })?;
+        }
+        Ok(())
+    }
+}
+
+fn progress_bar(what: &str) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(0);
+    bar.set_style(indicatif::ProgressStyle::with_template(&format!("{what} {{bar:40}} {{pos}}/{{len}} frames, {{per_sec}}, {{eta}} left")).expect("template"));
+    bar
 }
 
 /// `X0:X1,Y0:Y1,Z0:Z1` in mm.
@@ -120,41 +190,20 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             println!("{}", serde_json::json!({"out": out, "residual": res}));
             Ok(())
         }
-        Command::Localise { run, out, region, frames, every, localiser, beamformer, voxel_mm, envelope_fwhm_mm, threads } => {
+        Command::Localise { args } => {
             use std::io::Write;
-            let rec = acquire::recording::Recording::open(&run)?;
-            let truth = ulm::truth::BubbleTruth::read(&run, frames.as_ref())?;
-            let params = ulm::bubbles::Params {
-                region_mm: region,
-                frames,
-                every,
-                voxel_mm,
-                envelope_fwhm_mm,
-                threads,
-                localiser: ulm::localise::Localiser::from_name(&localiser)?,
-                beamformer: beamform::das::Beamformer::from_name(&beamformer)?,
-                ..Default::default()
-            };
-            let out = out.unwrap_or_else(|| run.join("ulm"));
-            std::fs::create_dir_all(&out).map_err(|e| format!("{}: {e}", out.display()))?;
-            let path = out.join("localisations.csv");
-            let mut csv = std::io::BufWriter::new(std::fs::File::create(&path).map_err(|e| format!("{}: {e}", path.display()))?);
-            writeln!(csv, "frame,x_mm,y_mm,z_mm,ncc,amplitude")?;
-            let bar = indicatif::ProgressBar::new(0);
-            bar.set_style(indicatif::ProgressStyle::with_template("localise {bar:40} {pos}/{len} frames, {per_sec}, {eta} left").expect("template"));
-            let mut write_frame = |frame: u64, found: &[ulm::localise::Found]| -> Result<(), ulm::UlmError> {
-                for f in found {
-                    writeln!(csv, "{frame},{:.5},{:.5},{:.5},{:.4},{:.5e}", f.probe_mm[0], f.probe_mm[1], f.probe_mm[2], f.ncc, f.amplitude)
-                        .map_err(|e| ulm::UlmError::Write { path: path.display().to_string(), why: e.to_string() })?;
-                }
-                Ok(())
-            };
-            let (summary, per_frame) = ulm::bubbles::run(&rec, truth.as_ref(), &params, &mut write_frame, &|done, total| {
+            let rec = acquire::recording::Recording::open(&args.run)?;
+            let truth = ulm::truth::BubbleTruth::read(&args.run, args.frames.as_ref())?;
+            let params = args.params()?;
+            let out = args.out.clone().unwrap_or_else(|| args.run.join("ulm"));
+            let mut csv = LocalisationsCsv::create(&out)?;
+            let bar = progress_bar("localise");
+            let (summary, per_frame) = ulm::bubbles::run(&rec, truth.as_ref(), &params, &mut |frame, found| csv.write(frame, found), &|done, total| {
                 bar.set_length(total as u64);
                 bar.set_position(done as u64);
             })?;
             bar.finish_and_clear();
-            csv.flush()?;
+            csv.file.flush()?;
             let mut scores = String::from("frame,found,truth,tp,fp,fn\n");
             for f in &per_frame {
                 let (t, s) = (f.truth.map_or(String::new(), |t| t.to_string()), f.score.map_or(",,".into(), |s| format!("{},{},{}", s.tp, s.fp, s.fn_)));
@@ -163,6 +212,28 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             std::fs::write(out.join("scores.csv"), scores)?;
             std::fs::write(out.join("localise.json"), serde_json::to_string_pretty(&summary)?)?;
             println!("{}", serde_json::json!({"out": out, "localise": summary}));
+            Ok(())
+        }
+        Command::Reconstruct { args, map_voxel_mm, max_speed_mm_s } => {
+            use std::io::Write;
+            let rec = acquire::recording::Recording::open(&args.run)?;
+            let truth = ulm::truth::BubbleTruth::read(&args.run, args.frames.as_ref())?;
+            let params = ulm::reconstruct::Params {
+                localise: args.params()?,
+                tracks: ulm::tracks::TrackParams { max_speed_mm_s, ..Default::default() },
+                map_voxel_mm,
+            };
+            let out = args.out.clone().unwrap_or_else(|| args.run.join("ulm"));
+            let mut csv = LocalisationsCsv::create(&out)?;
+            let bar = progress_bar("reconstruct");
+            let r = ulm::reconstruct::reconstruct(&rec, truth.as_ref(), &params, &mut |frame, found| csv.write(frame, found), &|done, total| {
+                bar.set_length(total as u64);
+                bar.set_position(done as u64);
+            })?;
+            bar.finish_and_clear();
+            csv.file.flush()?;
+            let report = ulm::reconstruct::write(&r, &out)?;
+            println!("{}", serde_json::json!({"out": out, "report": report}));
             Ok(())
         }
     }

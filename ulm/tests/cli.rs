@@ -17,7 +17,8 @@ fn bad_arguments_get_a_clear_error() {
         (vec!["localise", m, "--region", "1:0,0:1"], "expected X0:X1,Y0:Y1,Z0:Z1"),
         (vec!["localise", m, "--frames", "9..3"], "--frames"),
         (vec!["localise", m, "--localiser", "brightest"], "a run folder holds rf.bin"),
-        (vec!["reconstruct"], "unrecognized subcommand"),
+        (vec!["reconstruct", m, "--map-voxel-mm", "x"], "invalid value"),
+        (vec!["frobnicate"], "unrecognized subcommand"),
     ] {
         let (code, err) = ulm(&args);
         assert_eq!(code, 2, "{args:?}: {err}");

@@ -1,0 +1,180 @@
+//! Fourier shell correlation between two maps (the density of the even and
+//! of the odd tracks), and the resolution where it falls below the
+//! half-bit threshold (van Heel and Schatz 2005).
+//!
+//! `FSC(r) = Re sum F1 F2* / sqrt(sum |F1|^2 sum |F2|^2)` over the Fourier
+//! voxels whose spatial frequency lies in shell r; shells are as wide as
+//! the coarsest frequency step of the grid. The half-bit threshold for a
+//! shell of n voxels is `(0.2071 + 1.9102 / sqrt(n)) / (1.2071 + 0.9102 /
+//! sqrt(n))`. The resolution is 1 / (the frequency of the first crossing),
+//! linearly interpolated between shells; none when the curve stays above
+//! the threshold up to the grid's Nyquist frequency (then the resolution
+//! is at most two voxels). Both maps are tapered to zero at their faces
+//! first (a raised cosine over an eighth of each axis): a structure cut by
+//! the faces would otherwise add broadband content common to both halves
+//! and overstate the resolution.
+
+use rustfft::FftPlanner;
+use rustfft::num_complex::Complex;
+use serde::Serialize;
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Fsc {
+    pub frequency_per_mm: Vec<f64>,
+    pub fsc: Vec<f64>,
+    pub threshold: Vec<f64>,
+    pub voxels: Vec<usize>,
+    /// 1 / the first crossing's frequency, um.
+    pub resolution_um: Option<f64>,
+    /// Two voxels: the finest resolution the grid can show, um.
+    pub nyquist_um: f64,
+}
+
+/// In-place 3-D FFT of a z-fastest volume.
+fn fft3(v: &mut [Complex<f64>], [nx, ny, nz]: [usize; 3]) {
+    let mut planner = FftPlanner::new();
+    let mut line = Vec::new();
+    for (axis, n, stride) in [(2, nz, 1), (1, ny, nz), (0, nx, ny * nz)] {
+        let fft = planner.plan_fft_forward(n);
+        for base in 0..v.len() {
+            let coord = match axis {
+                2 => base % nz,
+                1 => (base / nz) % ny,
+                _ => base / (ny * nz),
+            };
+            if coord != 0 {
+                continue;
+            }
+            line.clear();
+            line.extend((0..n).map(|i| v[base + i * stride]));
+            fft.process(&mut line);
+            for (i, c) in line.iter().enumerate() {
+                v[base + i * stride] = *c;
+            }
+        }
+    }
+}
+
+/// The FSC of two volumes on the same grid of isotropic `spacing_mm`.
+pub fn fsc(a: &[f32], b: &[f32], dims: [usize; 3], spacing_mm: f64) -> Fsc {
+    let taper = |n: usize| -> Vec<f64> {
+        let w = (n / 8).max(2) as f64;
+        (0..n)
+            .map(|i| {
+                let d = (i as f64 + 0.5).min(n as f64 - i as f64 - 0.5);
+                if d >= w { 1.0 } else { 0.5 - 0.5 * (std::f64::consts::PI * d / w).cos() }
+            })
+            .collect()
+    };
+    let (tx, ty, tz) = (taper(dims[0]), taper(dims[1]), taper(dims[2]));
+    let to_complex = |v: &[f32]| {
+        v.iter()
+            .enumerate()
+            .map(|(i, &x)| {
+                let (ix, iy, iz) = (i / (dims[1] * dims[2]), (i / dims[2]) % dims[1], i % dims[2]);
+                Complex::new(x as f64 * tx[ix] * ty[iy] * tz[iz], 0.0)
+            })
+            .collect::<Vec<_>>()
+    };
+    let (mut fa, mut fb) = (to_complex(a), to_complex(b));
+    fft3(&mut fa, dims);
+    fft3(&mut fb, dims);
+    let step = 1.0 / (*dims.iter().min().unwrap() as f64 * spacing_mm);
+    let nyquist = 0.5 / spacing_mm;
+    let shells = (nyquist / step).floor() as usize + 1;
+    let (mut cross, mut pa, mut pb, mut count) = (vec![0f64; shells], vec![0f64; shells], vec![0f64; shells], vec![0usize; shells]);
+    let [nx, ny, nz] = dims;
+    let signed = |k: usize, n: usize| if k <= n / 2 { k as f64 } else { k as f64 - n as f64 };
+    for x in 0..nx {
+        for y in 0..ny {
+            for z in 0..nz {
+                let f = [signed(x, nx) / (nx as f64 * spacing_mm), signed(y, ny) / (ny as f64 * spacing_mm), signed(z, nz) / (nz as f64 * spacing_mm)];
+                let r = (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt();
+                let s = (r / step).round() as usize;
+                if s >= shells {
+                    continue;
+                }
+                let i = (x * ny + y) * nz + z;
+                cross[s] += (fa[i] * fb[i].conj()).re;
+                pa[s] += fa[i].norm_sqr();
+                pb[s] += fb[i].norm_sqr();
+                count[s] += 1;
+            }
+        }
+    }
+    let fsc: Vec<f64> = (0..shells).map(|s| if pa[s] > 0.0 && pb[s] > 0.0 { cross[s] / (pa[s] * pb[s]).sqrt() } else { 0.0 }).collect();
+    let threshold: Vec<f64> = count.iter().map(|&n| {
+        let q = (n.max(1) as f64).sqrt();
+        (0.2071 + 1.9102 / q) / (1.2071 + 0.9102 / q)
+    }).collect();
+    let frequency_per_mm: Vec<f64> = (0..shells).map(|s| s as f64 * step).collect();
+    let mut resolution_um = None;
+    for s in 1..shells {
+        if fsc[s] < threshold[s] {
+            // Between shell s - 1 (above) and s (below).
+            let (d0, d1) = (fsc[s - 1] - threshold[s - 1], fsc[s] - threshold[s]);
+            let t = if d0 - d1 > 0.0 { d0 / (d0 - d1) } else { 0.0 };
+            let f = frequency_per_mm[s - 1] + t * step;
+            resolution_um = Some(1e3 / f);
+            break;
+        }
+    }
+    Fsc { frequency_per_mm, fsc, threshold, voxels: count, resolution_um, nyquist_um: 2e3 * spacing_mm }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Points blurred by a Gaussian of `sigma` voxels, with independent noise.
+    fn blurred_points(dims: [usize; 3], sigma: f64, seed: u32, noise: f32) -> Vec<f32> {
+        let [nx, ny, nz] = dims;
+        let mut v = vec![0f32; nx * ny * nz];
+        let mut x = 99u32;
+        let mut rnd = |s: &mut u32| {
+            *s = s.wrapping_mul(1664525).wrapping_add(1013904223);
+            (*s >> 8) as f64 / (1u32 << 24) as f64
+        };
+        let points: Vec<[f64; 3]> = (0..60).map(|_| [rnd(&mut x) * nx as f64, rnd(&mut x) * ny as f64, rnd(&mut x) * nz as f64]).collect();
+        // Independent noise per seed (splitmix64: nearby seeds of a plain
+        // LCG give correlated sequences, which the FSC would see).
+        let mut state = seed as u64;
+        let mut noise_sample = move || {
+            state = state.wrapping_add(0x9e3779b97f4a7c15);
+            let mut z = state;
+            z = (z ^ (z >> 30)).wrapping_mul(0xbf58476d1ce4e5b9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94d049bb133111eb);
+            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for i in 0..nx {
+            for j in 0..ny {
+                for k in 0..nz {
+                    let mut s = 0.0;
+                    for p in &points {
+                        let d2 = (i as f64 - p[0]).powi(2) + (j as f64 - p[1]).powi(2) + (k as f64 - p[2]).powi(2);
+                        s += (-0.5 * d2 / (sigma * sigma)).exp();
+                    }
+                    v[(i * ny + j) * nz + k] = s as f32 + noise * (noise_sample() as f32 - 0.5);
+                }
+            }
+        }
+        v
+    }
+
+    #[test]
+    fn the_same_structure_correlates_until_its_blur_and_noise_meet() {
+        let dims = [32, 32, 32];
+        // Identical halves: correlated to Nyquist, no crossing.
+        let a = blurred_points(dims, 1.0, 1, 0.0);
+        let same = fsc(&a, &a, dims, 0.02);
+        assert!(same.resolution_um.is_none() && (same.fsc[5] - 1.0).abs() < 1e-9);
+        assert_eq!(same.nyquist_um, 40.0);
+        // Two noisy halves of a structure blurred by 2 voxels: they part
+        // where the blur has taken the signal below the noise, coarser than
+        // a structure blurred by 1 voxel.
+        let sharp = fsc(&blurred_points(dims, 1.0, 2, 0.3), &blurred_points(dims, 1.0, 3, 0.3), dims, 0.02);
+        let soft = fsc(&blurred_points(dims, 2.0, 2, 0.3), &blurred_points(dims, 2.0, 3, 0.3), dims, 0.02);
+        let (r1, r2) = (sharp.resolution_um.unwrap(), soft.resolution_um.unwrap());
+        assert!(r2 > 1.3 * r1 && r1 > 40.0, "blur 1: {r1} um, blur 2: {r2} um");
+    }
+}
