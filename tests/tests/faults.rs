@@ -197,10 +197,13 @@ fn a_beamformer_swapped_during_tracking_takes_over_without_a_gap() {
         let v: Vec<&str> = l.split(',').collect();
         (v[5] == "1").then(|| v[0].parse().unwrap())
     }).collect();
-    let around: Vec<u64> = sent.windows(2).filter(|w| w[1] > frame && w[0] < frame + 85).map(|w| w[1] - w[0]).collect();
-    let gap = around.iter().max().copied().unwrap_or(0);
-    eprintln!("fault: beamformer swap at frame {frame}: longest gap between targets in the second after it, {gap} frames");
-    assert!(gap <= 10, "tracking paused {gap} frames during the swap");
+    let longest = |from: u64, to: u64| sent.windows(2).filter(|w| w[1] > from && w[0] < to).map(|w| w[1] - w[0]).max().unwrap_or(0);
+    let (gap, usual) = (longest(frame, frame + 85), longest(frame.saturating_sub(85), frame));
+    eprintln!("fault: beamformer swap at frame {frame}: longest gap between targets in the second after it, {gap} frames (in the second before, {usual})");
+    // The cadence of targets is the beamformer's (slower on a loaded
+    // machine); the handover may add the new process's take-over of the
+    // grid (under 100 ms), no more.
+    assert!(gap <= usual.max(4) + 8, "tracking paused {gap} frames during the swap, against {usual} before it");
     assert!(events(&run.run_dir).iter().any(|e| e.cause == "stage-swapped"));
     assert_safe_and_clean(&run);
 }

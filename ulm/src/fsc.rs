@@ -131,7 +131,7 @@ mod tests {
         let [nx, ny, nz] = dims;
         let mut v = vec![0f32; nx * ny * nz];
         let mut x = 99u32;
-        let mut rnd = |s: &mut u32| {
+        let rnd = |s: &mut u32| {
             *s = s.wrapping_mul(1664525).wrapping_add(1013904223);
             (*s >> 8) as f64 / (1u32 << 24) as f64
         };

@@ -6,6 +6,16 @@ use crate::UlmError;
 use std::collections::HashMap;
 use std::path::Path;
 
+/// The file's text, or None when there is no such file (a real recording
+/// has no truth).
+fn read_if_there(path: &Path) -> Result<Option<String>, UlmError> {
+    match std::fs::read_to_string(path) {
+        Ok(t) => Ok(Some(t)),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(UlmError::Truth { path: path.display().to_string(), why: e.to_string() }),
+    }
+}
+
 /// Name of the scanner's per-frame table in a run folder.
 pub const FRAMES_CSV: &str = "acquire-frames.csv";
 
@@ -27,11 +37,7 @@ impl Truth {
     /// Reads `dir/acquire-frames.csv`; `Ok(None)` when the run has none.
     pub fn read(dir: &Path) -> Result<Option<Truth>, UlmError> {
         let path = dir.join(FRAMES_CSV);
-        let text = match std::fs::read_to_string(&path) {
-            Ok(t) => t,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-            Err(e) => return Err(UlmError::Truth { path: path.display().to_string(), why: e.to_string() }),
-        };
+        let Some(text) = read_if_there(&path)? else { return Ok(None) };
         let bad = |why: String| UlmError::Truth { path: path.display().to_string(), why };
         let mut lines = text.lines();
         let header: Vec<&str> = lines.next().ok_or_else(|| bad("empty".into()))?.split(',').collect();
@@ -73,11 +79,7 @@ impl BubbleTruth {
     /// None); `Ok(None)` when the run has none.
     pub fn read(dir: &Path, frames: Option<&std::ops::Range<u64>>) -> Result<Option<BubbleTruth>, UlmError> {
         let path = dir.join(BUBBLES_CSV);
-        let text = match std::fs::read_to_string(&path) {
-            Ok(t) => t,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-            Err(e) => return Err(UlmError::Truth { path: path.display().to_string(), why: e.to_string() }),
-        };
+        let Some(text) = read_if_there(&path)? else { return Ok(None) };
         let bad = |why: String| UlmError::Truth { path: path.display().to_string(), why };
         let mut lines = text.lines();
         if !lines.next().is_some_and(|h| h.starts_with("frame,bubble,x_probe_mm,y_probe_mm,z_probe_mm")) {
