@@ -12,7 +12,7 @@ cd "$(dirname "$0")/.."
 out=${1:-${TMPDIR:-/tmp}/tandem-ulm-noise}
 mkdir -p "$out"
 region=-4:4,-4:4,26.2:27.8
-summary='import json,sys; d=json.load(sys.stdin); k=list(d)[1]; v=d[k]; v=v.get("localisation", v); print(json.dumps({"case": sys.argv[1], **{f: v.get(f) for f in ["frames_evaluated","localisations","rmse_mm","rmse_axes_mm","precision","recall","jaccard","frames_per_s"]}, **({"fsc_resolution_um": d[k]["fsc_resolution_um"], "tracks_kept": d[k]["tracks_kept"], "tracks_following_one_bubble": d[k]["tracks_following_one_bubble"]} if k == "report" else {})}))'
+summary='import json,sys; d=json.load(sys.stdin); k=[x for x in d if x != "out"][0]; v=d[k]; v=v.get("localisation", v); print(json.dumps({"case": sys.argv[1], **{f: v.get(f) for f in ["frames_evaluated","localisations","rmse_mm","rmse_axes_mm","precision","recall","jaccard","frames_per_s"]}, **({"fsc_resolution_um": d[k]["fsc_resolution_um"], "tracks_kept": d[k]["tracks_kept"], "tracks_following_one_bubble": d[k]["tracks_following_one_bubble"]} if k == "report" else {})}))'
 for db in -20 -30 -40 -50; do
   run="$out/noise$db"
   rm -rf "$run"

@@ -7,9 +7,9 @@
 //!   (bubbles are a few among thousands), so the median is the noise's
 //!   typical peak whatever the number of bubbles. (A median-and-MAD floor
 //!   fails on CoV volumes, which are zero over most voxels.)
-//! - [`estimate_psf`]: the point-spread function, averaged from isolated
-//!   single-bubble images (a maximum with nothing above a tenth of it within
-//!   1 mm), each normalised to its peak.
+//! - [`estimate_psf`]: the point-spread function, averaged from the
+//!   brightest isolated single-bubble images of each volume (a maximum with
+//!   nothing above a tenth of it within 1 mm), each normalised to its peak.
 //! - [`localise`]: each remaining local maximum is scored by the normalised
 //!   cross-correlation (NCC) of the volume with the PSF around it; those
 //!   over `min_ncc` (the paper: 0.5) are placed by one of two localisers:
@@ -141,8 +141,15 @@ pub fn estimate_psf(volumes: &[(Vec<f32>, Vec<f32>)], grid: &Grid, half: usize, 
     let mut samples = 0;
     let reach = [0, 1, 2].map(|a| (isolation_mm / grid.spacing_mm[a]).ceil() as isize);
     'volumes: for (raw, clean) in volumes {
-        let peaks = maxima(clean, dims, half);
+        // The brightest first: bubbles, not the faint residue of tissue.
+        let mut peaks = maxima(clean, dims, half);
+        peaks.sort_by(|a, b| clean[(b[0] * ny + b[1]) * nz + b[2]].total_cmp(&clean[(a[0] * ny + a[1]) * nz + a[2]]));
+        let per_volume = max_samples.div_ceil(volumes.len()).max(1);
+        let mut taken = 0;
         for p in &peaks {
+            if taken >= per_volume {
+                break;
+            }
             let c = clean[(p[0] * ny + p[1]) * nz + p[2]];
             let isolated = peaks.iter().all(|q| {
                 q == p || (0..3).any(|a| (q[a] as isize - p[a] as isize).abs() > reach[a]) || clean[(q[0] * ny + q[1]) * nz + q[2]] < 0.1 * c
@@ -157,6 +164,7 @@ pub fn estimate_psf(volumes: &[(Vec<f32>, Vec<f32>)], grid: &Grid, half: usize, 
                 *s += (raw[(x * ny + y) * nz + z] / peak) as f64;
             }
             samples += 1;
+            taken += 1;
             if samples >= max_samples {
                 break 'volumes;
             }
