@@ -4,8 +4,9 @@
 use tests::{ONE_RUN_AT_A_TIME, repo, scratch_dir, start, still_running};
 
 /// A short run: the stage moves 10 mm laterally and back at 5 mm/s
-/// (beyond the tracking cube's half-width of 6.2 mm).
-const SHORT: [&str; 5] = ["run.duration_s=8", "motion.range_mm=10", "motion.speed_mm_s=5", "motion.start_delay_s=0.3", "run.seed=3"];
+/// (beyond the tracking cube's half-width of 6.2 mm), without recording
+/// (the recording's writeback competes with processing on two cores).
+const SHORT: [&str; 6] = ["run.duration_s=8", "motion.range_mm=10", "motion.speed_mm_s=5", "motion.start_delay_s=0.3", "run.seed=3", "record.enabled=false"];
 
 fn num(v: &serde_json::Value) -> f64 {
     v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"))
