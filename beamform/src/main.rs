@@ -2,10 +2,14 @@
 //! landmark once in a first, larger volume, then beamforms the tracking cube
 //! around it from the newest RF frame, every time it can, straight from the
 //! RF in shared memory into a loaned volume sample.
+//!
+//! Its tools run the same beamformer without a pipeline: `beamform volume`
+//! (channel data from NumPy to a NIfTI volume) and `beamform bench`.
 
 use beamform::das::{Beamformer, Input, Interpolation};
 use beamform::{DasParams, DasPlan, grids, locate};
 use iceoryx2::prelude::*;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 use wire::clock::now_ns;
 use wire::messages::ShortName;
@@ -13,11 +17,93 @@ use wire::run::{RunContext, main_with};
 use wire::sequence::SequenceDescriptor;
 use wire::{Grid, VolumeHeader, VolumeKind, iox, services};
 
+#[derive(clap::Parser)]
+#[command(
+    name = "beamform",
+    about = "The imaging stage, and the beamformer on files",
+    after_help = "As a pipeline stage, the supervisor starts it as `beamform --run-dir DIR` (DIR holds pipeline.toml)."
+)]
+struct Cli {
+    #[command(subcommand)]
+    tool: Tool,
+}
+
+#[derive(clap::Subcommand)]
+enum Tool {
+    /// Timings on built-in data, as one JSON object.
+    ///
+    /// The stage's volumes and a fine one, on RF of the default phantom,
+    /// every core, the pipeline's beamform settings.
+    Bench,
+    /// One frame of channel data (NumPy) to a NIfTI volume, no pipeline.
+    ///
+    /// Prints the volume's grid, the kernel and the time as JSON.
+    Volume(Box<VolumeArgs>),
+}
+
+/// `beamform volume`: one of `--rf` and `--iq`, the sequence, the output.
+/// Every beamform setting defaults to the pipeline's (`[beamform]`).
+#[derive(clap::Args)]
+#[command(group = clap::ArgGroup::new("channel_data").required(true).args(["rf", "iq"]))]
+struct VolumeArgs {
+    /// RF channel data: int16 NumPy, (events, channels, samples), at the
+    /// sequence's sampling frequency.
+    #[arg(long, value_name = "RF.npy")]
+    rf: Option<PathBuf>,
+    /// IQ channel data: complex64 NumPy (events, channels, samples), or
+    /// float32 with a last axis of 2, at the sequence's sampling frequency
+    /// (the IQ rate); needs --demodulation-hz.
+    #[arg(long, value_name = "IQ.npy", requires = "demodulation_hz")]
+    iq: Option<PathBuf>,
+    /// The frequency the IQ was demodulated at, Hz.
+    #[arg(long, value_name = "HZ", conflicts_with = "rf", allow_hyphen_values = true)]
+    demodulation_hz: Option<f64>,
+    /// The sequence descriptor the channel data were acquired with (JSON).
+    #[arg(long, value_name = "SEQUENCE.json")]
+    sequence: PathBuf,
+    /// The volume, probe frame, mm: "view" (the landmark-finding view),
+    /// "tracking:X,Y,Z" (the stage's cube centred there) or
+    /// "X0:X1,Y0:Y1,Z0:Z1@SPACING" (spacing in [0.01, 5] mm).
+    #[arg(long, value_name = "SPEC", default_value = "view", allow_hyphen_values = true)]
+    grid: String,
+    /// "auto", "portable", "avx2" or "lattice".
+    #[arg(long, default_value_t = wire::config::Beamform::default().kernel)]
+    kernel: String,
+    /// "bmode" or "am" (amplitude-modulation contrast: full - (half A +
+    /// half B), the bubbles; needs an AM sequence).
+    #[arg(long, default_value_t = wire::config::Beamform::default().contrast)]
+    contrast: String,
+    /// "das" (delay-and-sum) or "cov" (coherence-weighted).
+    #[arg(long, default_value_t = wire::config::Beamform::default().beamformer)]
+    beamformer: String,
+    /// "linear" or "sinc" (band-limited, 4x upsampled).
+    #[arg(long, default_value_t = wire::config::Beamform::default().interpolation)]
+    interpolation: String,
+    /// One scatterer's envelope length in depth (FWHM), mm, in [0, 5]; 0:
+    /// the full band (Hilbert envelope).
+    #[arg(long, value_name = "MM", default_value_t = wire::config::Beamform::default().envelope_fwhm_mm, value_parser = envelope_fwhm_mm, allow_hyphen_values = true)]
+    envelope_fwhm_mm: f64,
+    /// Beamforming threads (0: every core).
+    #[arg(long, value_name = "N", default_value_t = wire::config::Beamform::default().threads)]
+    threads: u32,
+    /// The NIfTI volume to write (.nii, or .nii.gz compressed).
+    #[arg(long, value_name = "VOLUME.nii[.gz]")]
+    out: PathBuf,
+}
+
+/// `--envelope-fwhm-mm`: the range the pipeline file allows.
+fn envelope_fwhm_mm(text: &str) -> Result<f64, String> {
+    match text.trim().parse::<f64>() {
+        Ok(mm) if (0.0..=5.0).contains(&mm) => Ok(mm),
+        _ => Err("a length in mm in [0, 5] (0: the full band)".into()),
+    }
+}
+
 fn main() {
-    // `beamform bench`: one JSON object of timings on built-in data.
-    wire::run::tool_mode("beamform", "bench", bench);
-    // `beamform volume ...`: one frame from files to NIfTI, no pipeline.
-    wire::run::tool_mode("beamform", "volume", volume_from_files);
+    wire::run::tools(|cli: Cli| match cli.tool {
+        Tool::Bench => bench(),
+        Tool::Volume(args) => volume_from_files(*args),
+    });
     main_with("beamform", run)
 }
 
@@ -37,10 +123,7 @@ fn median_ms(runs: usize, mut f: impl FnMut() -> Result<(), beamform::BeamformEr
 /// The stage's own volumes and a fine one, on RF of the default phantom
 /// (the paper's probe size, one plane wave), every core, as the stage
 /// runs them (the pipeline's default beamform settings).
-fn bench(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
-    if let Some(a) = args.first() {
-        return Err(format!("unknown argument {a:?}: bench takes none").into());
-    }
+fn bench() -> Result<(), Box<dyn std::error::Error>> {
     let cfg = wire::config::Pipeline::default();
     let mut scanner = acquire::Scanner::plan(&cfg)?;
     let mut rf = vec![0i16; scanner.frame_len()];
@@ -88,8 +171,6 @@ fn bench(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
     Ok(())
 }
 
-const VOLUME_USAGE: &str = "usage: beamform volume (--rf RF.npy | --iq IQ.npy --demodulation-hz F) --sequence SEQUENCE.json [--grid view | tracking:X,Y,Z | X0:X1,Y0:Y1,Z0:Z1@SPACING] [--kernel auto|portable|avx2|lattice] [--contrast bmode|am] [--beamformer das|cov] [--interpolation linear|sinc] [--envelope-fwhm-mm F] [--threads N] --out VOLUME.nii[.gz]\n  RF.npy: int16 (events, channels, samples); IQ.npy: complex64 (events, channels, samples) or float32 (..., 2), at the sequence's sampling frequency";
-
 /// The grid a `--grid` spec names (all in mm, probe frame).
 fn grid_from_spec(spec: &str, seq: &SequenceDescriptor, b: &wire::config::Beamform, depth_mm: f64) -> Result<Grid, String> {
     let nums = |t: &str| -> Result<Vec<f64>, String> { t.split([',', ':']).map(|x| x.trim().parse::<f64>().map_err(|_| format!("--grid {spec:?}: {x:?} is not a number"))).collect() };
@@ -117,56 +198,43 @@ fn grid_from_spec(spec: &str, seq: &SequenceDescriptor, b: &wire::config::Beamfo
     Ok(g)
 }
 
-fn volume_from_files(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
-    let (mut rf_path, mut iq_path, mut demodulation_hz, mut seq_path, mut grid_spec, mut out) = (None, None, None, None, "view".to_string(), None);
-    let mut b = wire::config::Beamform::default();
-    let mut it = args.into_iter();
-    while let Some(a) = it.next() {
-        let mut value = || it.next().ok_or_else(|| format!("{a} needs a value; {VOLUME_USAGE}"));
-        match a.as_str() {
-            "--rf" => rf_path = Some(value()?),
-            "--iq" => iq_path = Some(value()?),
-            "--demodulation-hz" => demodulation_hz = Some(value()?.parse::<f64>().map_err(|_| "--demodulation-hz: the IQ's demodulation frequency in Hz")?),
-            "--beamformer" => b.beamformer = value()?,
-            "--interpolation" => b.interpolation = value()?,
-            "--sequence" => seq_path = Some(value()?),
-            "--grid" => grid_spec = value()?,
-            "--kernel" => b.kernel = value()?,
-            "--contrast" => b.contrast = value()?,
-            "--envelope-fwhm-mm" => b.envelope_fwhm_mm = value()?.parse().map_err(|_| "--envelope-fwhm-mm: a number of mm (0: Hilbert envelope)")?,
-            "--threads" => b.threads = value()?.parse().map_err(|_| "--threads: a count (0: every core)")?,
-            "--out" => out = Some(value()?),
-            other => return Err(format!("unknown argument {other:?}; {VOLUME_USAGE}").into()),
-        }
-    }
-    let (seq_path, out) = (seq_path.ok_or(VOLUME_USAGE)?, out.ok_or(VOLUME_USAGE)?);
-    let seq: SequenceDescriptor = serde_json::from_str(&std::fs::read_to_string(&seq_path).map_err(|e| format!("{seq_path}: {e}"))?).map_err(|e| format!("{seq_path}: not a sequence descriptor: {e}"))?;
+fn volume_from_files(args: VolumeArgs) -> Result<(), Box<dyn std::error::Error>> {
+    let b = wire::config::Beamform {
+        kernel: args.kernel,
+        contrast: args.contrast,
+        beamformer: args.beamformer,
+        interpolation: args.interpolation,
+        envelope_fwhm_mm: args.envelope_fwhm_mm,
+        threads: args.threads,
+        ..Default::default()
+    };
+    let (seq_path, out) = (args.sequence.display(), &args.out);
+    let seq: SequenceDescriptor = serde_json::from_str(&std::fs::read_to_string(&args.sequence).map_err(|e| format!("{seq_path}: {e}"))?).map_err(|e| format!("{seq_path}: not a sequence descriptor: {e}"))?;
     let expected = [seq.events.len(), seq.n_channels as usize, seq.n_samples as usize];
-    let check = |path: &str, shape: Vec<usize>| -> Result<(), String> {
+    let check = |path: &Path, shape: Vec<usize>| -> Result<(), String> {
         if shape != expected {
-            return Err(format!("{path}: shape {shape:?}, but the sequence reads {expected:?} (events, channels, samples)"));
+            return Err(format!("{}: shape {shape:?}, but the sequence reads {expected:?} (events, channels, samples)", path.display()));
         }
         Ok(())
     };
     let mut params = DasParams::from_config(&b)?;
-    let data = match (rf_path, iq_path, demodulation_hz) {
-        (Some(p), None, None) => {
-            let (rf, shape) = formats::read_npy_i16(std::path::Path::new(&p))?;
-            check(&p, shape)?;
+    // clap lets through one of --rf and --iq, --iq with --demodulation-hz.
+    let data = match (&args.rf, args.iq.as_ref().zip(args.demodulation_hz)) {
+        (Some(p), None) => {
+            let (rf, shape) = formats::read_npy_i16(p)?;
+            check(p, shape)?;
             Frame::Rf(rf)
         }
-        (None, Some(p), Some(f)) => {
-            let (iq, shape) = formats::read_npy_iq(std::path::Path::new(&p))?;
-            check(&p, shape)?;
+        (None, Some((p, f))) => {
+            let (iq, shape) = formats::read_npy_iq(p)?;
+            check(p, shape)?;
             params.input = Input::Iq { demodulation_hz: f };
             Frame::Iq(iq)
         }
-        (None, Some(_), None) => return Err("--iq needs --demodulation-hz (the frequency the IQ was demodulated at)".into()),
-        (None, None, _) => return Err(format!("channel data: --rf or --iq; {VOLUME_USAGE}").into()),
-        _ => return Err("--rf takes RF; --iq with --demodulation-hz takes IQ: give one".into()),
+        _ => return Err("--rf RF.npy, or --iq IQ.npy with --demodulation-hz HZ: give one".into()),
     };
     let depth_mm = (seq.t0_s + seq.n_samples as f64 / seq.sampling_frequency_hz) * seq.speed_of_sound_m_s * 1e3 / 2.0;
-    let grid = grid_from_spec(&grid_spec, &seq, &b, depth_mm)?;
+    let grid = grid_from_spec(&args.grid, &seq, &b, depth_mm)?;
     let plan = DasPlan::new(&seq, grid, &params)?;
     let mut scratch = plan.scratch();
     let mut volume = vec![0f32; grid.len()];
@@ -178,7 +246,7 @@ fn volume_from_files(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>
     let ms = (now_ns() - t0) as f64 * 1e-6;
     let dims = grid.dims_usize();
     let v = formats::Volume { data: volume, dims, spacing_mm: grid.spacing_mm, origin_mm: grid.origin_mm.0 };
-    formats::write_nifti(std::path::Path::new(&out), &v)?;
+    formats::write_nifti(out, &v)?;
     println!("{}", serde_json::json!({"out": out, "dims": dims, "spacing_mm": grid.spacing_mm, "origin_mm": grid.origin_mm.0, "kernel": plan.kernel().name(), "beamformer": b.beamformer, "interpolation": b.interpolation, "beamform_ms": ms}));
     Ok(())
 }
@@ -392,4 +460,21 @@ fn plan_tracking(
         (now_ns() - t0) as f64 * 1e-6
     ));
     Ok((plan, grid))
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_tools_command_line_is_well_formed() {
+        <super::Cli as clap::CommandFactory>::command().debug_assert();
+    }
+
+    #[test]
+    fn a_grid_with_negative_bounds_is_a_value_not_an_option() {
+        use clap::Parser;
+        let cli = super::Cli::try_parse_from(["beamform", "volume", "--rf", "rf.npy", "--sequence", "s.json", "--grid", "-6:6,-6:6,19:31@0.4", "--out", "v.nii"]).unwrap();
+        let super::Tool::Volume(args) = cli.tool else { panic!("not volume") };
+        assert_eq!(args.grid, "-6:6,-6:6,19:31@0.4");
+        assert_eq!((args.kernel.as_str(), args.threads, args.envelope_fwhm_mm), ("auto", 2, 0.4));
+    }
 }

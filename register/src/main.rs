@@ -2,6 +2,9 @@
 //! reference and estimates the target's 3-DoF translation in every newer
 //! volume it receives, warm-started from the previous answer; publishes each
 //! estimate with its confidence.
+//!
+//! Its tools run the same registration without a pipeline: `register pair`
+//! (two NIfTI volumes) and `register bench`.
 
 use iceoryx2::prelude::*;
 use register::{GlobalSearch, Params, TranslationTracker};
@@ -10,26 +13,72 @@ use register::{GlobalSearch, Params, TranslationTracker};
 /// estimate is searched for again globally.
 const CONFIDENCE_DROP: f64 = 0.04;
 use std::io::Write;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 use wire::clock::now_ns;
 use wire::run::{RunContext, main_with};
 use wire::{MotionEstimate, MotionStatus, ProbeMm, VolumeHeader, iox, services};
 
+#[derive(clap::Parser)]
+#[command(
+    name = "register",
+    about = "The motion stage, and the registration on files",
+    after_help = "As a pipeline stage, the supervisor starts it as `register --run-dir DIR` (DIR holds pipeline.toml)."
+)]
+struct Cli {
+    #[command(subcommand)]
+    tool: Tool,
+}
+
+#[derive(clap::Subcommand)]
+enum Tool {
+    /// Timings, errors and capture range on built-in pairs, as one JSON object.
+    ///
+    /// The coarse pair (31^3 voxels of 0.4 mm, a 1 mm ball in speckle,
+    /// simulated) at known shifts; the paper's gradient descent and
+    /// Levenberg-Marquardt on the same pairs. One thread.
+    Bench,
+    /// The translation between two NIfTI volumes on the same grid, as JSON.
+    ///
+    /// Registers --moving to --fixed and prints the displacement (mm, in the
+    /// volumes' axes: how far the content moved from fixed to moving; and
+    /// in the world, counting the origins), the confidence and the time.
+    Pair {
+        /// The reference volume (NIfTI).
+        #[arg(long, value_name = "A.nii[.gz]")]
+        fixed: PathBuf,
+        /// The volume whose content moved (NIfTI, the same grid as --fixed).
+        #[arg(long, value_name = "B.nii[.gz]")]
+        moving: PathBuf,
+        /// The registration method.
+        #[arg(long, value_enum, default_value_t = Method::Tracker)]
+        method: Method,
+    },
+}
+
+/// How `register pair` registers.
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum Method {
+    /// Phase correlation, then inverse-compositional Gauss-Newton (the stage's).
+    Tracker,
+    /// The paper's regular-step gradient descent.
+    Rsgd,
+    /// Levenberg-Marquardt.
+    Lm,
+}
+
 fn main() {
-    // `register bench`: one JSON object of timings, errors, capture range.
-    wire::run::tool_mode("register", "bench", bench);
-    // `register pair ...`: two volumes from files, no pipeline.
-    wire::run::tool_mode("register", "pair", pair_from_files);
+    wire::run::tools(|cli: Cli| match cli.tool {
+        Tool::Bench => bench(),
+        Tool::Pair { fixed, moving, method } => pair_from_files(&fixed, &moving, method),
+    });
     main_with("register", run)
 }
 
 /// The coarse pair (31^3 at 0.4 mm, a 1 mm ball in speckle, simulated):
 /// time per pair warm and cold, error against known sub-voxel shifts, and
 /// the capture range along each axis.
-fn bench(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
-    if let Some(a) = args.first() {
-        return Err(format!("unknown argument {a:?}: bench takes none").into());
-    }
+fn bench() -> Result<(), Box<dyn std::error::Error>> {
     use register::synth;
     const DIMS: [usize; 3] = [31, 31, 31];
     const SP: [f64; 3] = [0.4, 0.4, 0.4];
@@ -119,50 +168,35 @@ fn bench(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
     Ok(())
 }
 
-const PAIR_USAGE: &str = "usage: register pair --fixed A.nii[.gz] --moving B.nii[.gz] [--method tracker|rsgd|lm]";
-
 /// Registers `--moving` to `--fixed` and prints the translation (mm, in the
 /// volumes' axes: how far the content moved from fixed to moving), the
 /// confidence and the time as JSON.
-fn pair_from_files(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
-    let (mut fixed, mut moving, mut method) = (None, None, "tracker".to_string());
-    let mut it = args.into_iter();
-    while let Some(a) = it.next() {
-        let mut value = || it.next().ok_or_else(|| format!("{a} needs a value; {PAIR_USAGE}"));
-        match a.as_str() {
-            "--fixed" => fixed = Some(value()?),
-            "--moving" => moving = Some(value()?),
-            "--method" => method = value()?,
-            other => return Err(format!("unknown argument {other:?}; {PAIR_USAGE}").into()),
-        }
-    }
-    let (fixed, moving) = (fixed.ok_or(PAIR_USAGE)?, moving.ok_or(PAIR_USAGE)?);
-    let a = formats::read_nifti(std::path::Path::new(&fixed))?;
-    let b = formats::read_nifti(std::path::Path::new(&moving))?;
+fn pair_from_files(fixed: &Path, moving: &Path, method: Method) -> Result<(), Box<dyn std::error::Error>> {
+    let a = formats::read_nifti(fixed)?;
+    let b = formats::read_nifti(moving)?;
     if a.dims != b.dims || a.spacing_mm.iter().zip(&b.spacing_mm).any(|(x, y)| (x - y).abs() > 1e-6 * x.abs()) {
         return Err(format!("the volumes are on different grids: {:?} voxels of {:?} mm against {:?} of {:?} mm; resample one onto the other first", a.dims, a.spacing_mm, b.dims, b.spacing_mm).into());
     }
     // A shifted origin is a translation too: the content's move in the world.
     let world = |d: [f64; 3]| -> Vec<f64> { (0..3).map(|i| d[i] + b.origin_mm[i] - a.origin_mm[i]).collect() };
     let t0 = now_ns();
-    match method.as_str() {
-        "tracker" => {
+    match method {
+        Method::Tracker => {
             let mut tracker = TranslationTracker::new(&a.data, a.dims, a.spacing_mm, Params::default())?;
             let e = tracker.estimate(&b.data, None)?;
             let ms = (now_ns() - t0) as f64 * 1e-6;
             println!("{}", serde_json::json!({"method": "tracker", "displacement_mm": e.displacement_mm, "displacement_world_mm": world(e.displacement_mm), "confidence": e.confidence, "iterations": e.iterations, "global_search": e.used_global_search, "ms": ms}));
         }
-        "rsgd" => {
+        Method::Rsgd => {
             let r = register::rsgd::register(&a.data, &b.data, a.dims, a.spacing_mm, [0.0; 3], &register::rsgd::RsgdParams::default())?;
             let ms = (now_ns() - t0) as f64 * 1e-6;
             println!("{}", serde_json::json!({"method": "rsgd", "displacement_mm": r.displacement_mm, "displacement_world_mm": world(r.displacement_mm), "mean_squares": r.metric, "iterations": r.iterations, "ms": ms}));
         }
-        "lm" => {
+        Method::Lm => {
             let r = register::lm::register(&a.data, &b.data, a.dims, a.spacing_mm, [0.0; 3], &register::lm::LmParams::default())?;
             let ms = (now_ns() - t0) as f64 * 1e-6;
             println!("{}", serde_json::json!({"method": "lm", "displacement_mm": r.displacement_mm, "displacement_world_mm": world(r.displacement_mm), "mean_squares": r.metric, "iterations": r.iterations, "converged": r.converged, "ms": ms}));
         }
-        other => return Err(format!("--method {other:?}: \"tracker\" (phase correlation + Gauss-Newton), \"rsgd\" (the paper's regular-step gradient descent) or \"lm\" (Levenberg-Marquardt)").into()),
     }
     Ok(())
 }
@@ -359,4 +393,12 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     }
     result?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_tools_command_line_is_well_formed() {
+        <super::Cli as clap::CommandFactory>::command().debug_assert();
+    }
 }

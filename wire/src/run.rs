@@ -275,13 +275,40 @@ pub fn tool_mode(bin: &str, name: &str, tool: fn(Vec<String>) -> Result<(), Box<
     if args.next().as_deref() != Some(name) {
         return;
     }
-    std::process::exit(match tool(args.collect()) {
+    exit_tool(bin, name, tool(args.collect()))
+}
+
+/// A stage binary's tools as the subcommands of a clap parser `C`: when the
+/// first argument names one of them (or asks for help), parses the command
+/// line as `C` (clap prints help, and usage errors with exit code 2), runs
+/// `tool`, prints its error as `<bin> <subcommand>: ...`, and exits (0, or 2
+/// on an error). Otherwise returns, and the binary goes on as the stage
+/// (`<bin> --run-dir DIR`, see [`RunContext::from_args`]).
+pub fn tools<C: clap::Parser>(tool: impl FnOnce(C) -> Result<(), Box<dyn std::error::Error>>) {
+    let Some(first) = std::env::args().nth(1) else { return };
+    let command = C::command();
+    if !names_a_tool(&command, &first) {
+        return;
+    }
+    let cli = C::parse();
+    exit_tool(command.get_name(), &first, tool(cli))
+}
+
+/// Whether a binary's first argument starts one of its tools (or its help)
+/// rather than the stage.
+fn names_a_tool(command: &clap::Command, first: &str) -> bool {
+    command.find_subcommand(first).is_some() || matches!(first, "help" | "--help" | "-h")
+}
+
+/// Exits a tool: 0, or 2 with its error on stderr as `<bin> <name>: ...`.
+fn exit_tool(bin: &str, name: &str, outcome: Result<(), Box<dyn std::error::Error>>) -> ! {
+    std::process::exit(match outcome {
         Ok(()) => 0,
         Err(e) => {
             eprintln!("{bin} {name}: {e}");
             2
         }
-    });
+    })
 }
 
 /// Runs a stage's body, printing the error chain once and mapping the
@@ -366,6 +393,39 @@ impl WorkspaceFile {
             Ok(t) => serde_json::from_str(&t).map(Some).map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidData, format!("{WORKSPACE_FILE}: {e}"))),
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
             Err(e) => Err(e),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+
+    #[derive(clap::Parser)]
+    #[command(name = "stage")]
+    struct Cli {
+        #[command(subcommand)]
+        tool: Tool,
+    }
+
+    #[derive(clap::Subcommand)]
+    enum Tool {
+        Bench,
+        Volume {
+            #[arg(long)]
+            out: String,
+        },
+    }
+
+    #[test]
+    fn tool_names_and_help_start_a_tool_and_stage_arguments_do_not() {
+        let command = Cli::command();
+        for first in ["bench", "volume", "help", "--help", "-h"] {
+            assert!(names_a_tool(&command, first), "{first}");
+        }
+        for first in ["--run-dir", "--run-dir=/tmp/run", "--stall-after", "benchmark", "--out", ""] {
+            assert!(!names_a_tool(&command, first), "{first}");
         }
     }
 }
