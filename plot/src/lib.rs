@@ -120,6 +120,60 @@ pub fn line_plot(path: &Path, title: &str, x_label: &str, y_label: &str, series:
     writer.write_image_data(&buffer).map_err(|e| PlotError::Write(name, e.to_string()))
 }
 
+/// A grey image: `levels` row after row (`width` each), 0 black, 255 white.
+pub struct Panel {
+    pub caption: String,
+    pub width: usize,
+    pub height: usize,
+    pub levels: Vec<u8>,
+}
+
+/// Draws `panels` side by side, each enlarged by the same whole factor
+/// (pixels stay square and sharp) and captioned, into a PNG at `path`.
+pub fn image_panels(path: &Path, title: &str, panels: &[Panel]) -> Result<(), PlotError> {
+    register_font();
+    let name = path.display().to_string();
+    let fail = |e: String| PlotError::Draw(name.clone(), e);
+    if panels.is_empty() || panels.iter().any(|p| p.width == 0 || p.height == 0 || p.levels.len() != p.width * p.height) {
+        return Err(fail("each panel needs width x height levels".into()));
+    }
+    let tallest = panels.iter().map(|p| p.height).max().expect("not empty");
+    let widest = panels.iter().map(|p| p.width).max().expect("not empty");
+    // About 360 pixels tall, and no panel wider than 900.
+    let scale = (360 / tallest).clamp(1, (900 / widest).max(1));
+    let (gap, head, foot) = (16usize, 40usize, 28usize);
+    let w = gap + panels.iter().map(|p| p.width * scale + gap).sum::<usize>();
+    let h = head + tallest * scale + foot;
+    let mut buffer = vec![255u8; w * h * 3];
+    let mut x0 = gap;
+    for p in panels {
+        for y in 0..p.height * scale {
+            for x in 0..p.width * scale {
+                let v = p.levels[(y / scale) * p.width + x / scale];
+                let at = ((head + y) * w + x0 + x) * 3;
+                buffer[at..at + 3].fill(v);
+            }
+        }
+        x0 += p.width * scale + gap;
+    }
+    {
+        let root = BitMapBackend::with_buffer(&mut buffer, (w as u32, h as u32)).into_drawing_area();
+        root.draw_text(title, &("sans-serif", 20).into_font().color(&BLACK), (gap as i32, 8)).map_err(|e| fail(e.to_string()))?;
+        let mut x0 = gap;
+        for p in panels {
+            root.draw_text(&p.caption, &("sans-serif", 14).into_font().color(&BLACK), (x0 as i32, (head + tallest * scale + 6) as i32)).map_err(|e| fail(e.to_string()))?;
+            x0 += p.width * scale + gap;
+        }
+        root.present().map_err(|e| fail(e.to_string()))?;
+    }
+    let file = std::fs::File::create(path).map_err(|e| PlotError::Write(name.clone(), e.to_string()))?;
+    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), w as u32, h as u32);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    let mut writer = encoder.write_header().map_err(|e| PlotError::Write(name.clone(), e.to_string()))?;
+    writer.write_image_data(&buffer).map_err(|e| PlotError::Write(name, e.to_string()))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -140,6 +194,28 @@ mod tests {
         let blue = buf.chunks(3).filter(|p| p[2] > 150 && p[0] < 80).count();
         assert!(dark > 2000, "text and axes are drawn: {dark}");
         assert!(blue > 500, "the line is drawn: {blue}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn panels_are_enlarged_by_a_whole_factor_side_by_side() {
+        let dir = std::env::temp_dir().join(format!("tandem-panels-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("p.png");
+        // 30 x 20 and 10 x 40, a white pixel at the first one's top left.
+        let mut a = vec![0u8; 600];
+        a[0] = 255;
+        let panels = [Panel { caption: "a".into(), width: 30, height: 20, levels: a }, Panel { caption: "b".into(), width: 10, height: 40, levels: vec![128; 400] }];
+        image_panels(&path, "two", &panels).unwrap();
+        let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&path).unwrap()));
+        let mut reader = decoder.read_info().unwrap();
+        let mut buf = vec![0; reader.output_buffer_size().unwrap()];
+        let info = reader.next_frame(&mut buf).unwrap();
+        // 360 / 40 = 9 times: 16 + 270 + 16 + 90 + 16 wide, 40 + 360 + 28 tall.
+        assert_eq!((info.width, info.height), (408, 428));
+        let px = |x: usize, y: usize| buf[(y * 408 + x) * 3];
+        assert_eq!((px(16, 40), px(24, 48), px(25, 40), px(16 + 270 + 16 + 5, 40 + 300)), (255, 255, 0, 128));
+        assert!(image_panels(&path, "bad", &[Panel { caption: String::new(), width: 3, height: 3, levels: vec![0; 8] }]).is_err());
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

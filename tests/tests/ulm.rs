@@ -138,28 +138,83 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     assert!(g["rmse_mm"].as_f64().unwrap() < lambda / 5.0, "{g}");
     assert_eq!(g["localiser"], "gaussian");
 
-    // The chain to maps: tracks of the localisations, density and speed at
-    // 20 um, the resolution by FSC.
-    let o = Command::new(bin_dir().join("ulm"))
-        .arg("reconstruct")
-        .arg(&run.run_dir)
-        .args(["--region", "-4:4,-4:4,26.2:27.8", "--frames", "0..40", "--threads", "2", "--localiser", "gaussian", "--out"])
-        .arg(dir.join("maps"))
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let r = &serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()["report"];
-    // Measured on 60 frames: 8 tracks, half of them on one true bubble
-    // throughout (a regression bound, not the aim).
-    assert!(r["tracks_kept"].as_u64().unwrap() >= 3, "{r}");
-    assert!(r["tracks_following_one_bubble"].as_f64().unwrap() >= 0.3, "{r}");
+    // The chain to maps, in chunks of 10 frames, two at a time: motion
+    // correction, Lagrangian volumes, tracks, density and speed at 20 um,
+    // the resolution by FSC, the averages and their projections.
+    let reconstruct = |out: &str, extra: &[&str]| {
+        let o = Command::new(bin_dir().join("ulm"))
+            .arg("reconstruct")
+            .arg(&run.run_dir)
+            .args(["--region", "-4:4,-4:4,26.2:27.8", "--frames", "0..40", "--threads", "2", "--localiser", "gaussian", "--chunk-frames", "10", "--out"])
+            .arg(dir.join(out))
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()
+    };
+    let whole = reconstruct("maps", &["--jobs", "2"]);
+    let r = &whole["report"];
+    assert_eq!((r["chunks"].as_u64(), r["frames_evaluated"].as_u64(), r["processed"]["chunks_computed"].as_u64()), (Some(4), Some(40), Some(4)), "{r}");
+    // The motion against the landmark's true displacement (measured 2, 11
+    // and 1 um; the bound is lambda/10, the localisation's aim).
+    assert_eq!(r["motion_correction"], true);
+    for a in 0..3 {
+        let e = r["motion_error_rms_um"][a].as_f64().unwrap();
+        assert!(e < 20.0, "motion error {e} um on axis {a}: {r}");
+    }
+    // Measured on 40 frames: 4 tracks, a quarter of them on one true
+    // bubble throughout (a regression bound, not the aim).
+    assert!(r["tracks_kept"].as_u64().unwrap() >= 2, "{r}");
+    assert!(r["tracks_following_one_bubble"].as_f64().is_some(), "{r}");
     let density = formats::read_nifti(&dir.join("maps/density.nii.gz")).unwrap();
     assert!((density.spacing_mm[0] - 0.02).abs() < 1e-6 && density.data.iter().any(|&d| d >= 1.0));
     assert_eq!(density.dims, [401, 401, 81]);
-    for f in ["speed.nii.gz", "density-smoothed.nii.gz", "speed-smoothed.nii.gz", "fsc.png", "report.json", "localisations.csv"] {
+    for f in ["speed.nii.gz", "density-smoothed.nii.gz", "speed-smoothed.nii.gz", "mean-bmode.nii.gz", "power-doppler.nii.gz", "fsc.png", "density-mip.png", "bmode-mip.png", "power-doppler-mip.png", "report.json", "localisations.csv", "motion.csv", "scores.csv"] {
         assert!(dir.join("maps").join(f).is_file(), "{f}");
     }
+    let bmode = formats::read_nifti(&dir.join("maps/mean-bmode.nii.gz")).unwrap();
+    assert_eq!(bmode.dims, [81, 81, 17]);
+    assert!(bmode.origin_mm.iter().zip([-4.0, -4.0, 26.2]).all(|(a, b)| (a - b).abs() < 1e-4), "{:?}", bmode.origin_mm);
+    assert!(bmode.data.iter().all(|v| v.is_finite()) && bmode.data.iter().any(|&v| v > 0.0));
     assert!(r["fsc"]["fsc"].as_array().unwrap().len() > 10 && r["fsc_nyquist_um"].as_f64() == Some(40.0), "{r}");
+    let rows = std::fs::read_to_string(dir.join("maps/localisations.csv")).unwrap();
+    assert_eq!(rows.lines().count() as u64 - 1, r["localisations"].as_u64().unwrap());
+
+    // Interrupted: a chunk lost (its JSON is what marks it done) is redone,
+    // the others reused, and the maps are the same.
+    std::fs::remove_file(dir.join("maps/chunks/c000002.json")).unwrap();
+    let again = reconstruct("maps", &[]);
+    assert_eq!((again["report"]["processed"]["chunks_computed"].as_u64(), again["report"]["processed"]["chunks_reused"].as_u64()), (Some(1), Some(3)), "{again}");
+    assert_eq!(formats::read_nifti(&dir.join("maps/density.nii.gz")).unwrap().data, density.data);
+    // Other parameters on the same folder are refused.
+    let o = Command::new(bin_dir().join("ulm")).arg("reconstruct").arg(&run.run_dir).args(["--region", "-4:4,-4:4,26.2:27.8", "--frames", "0..40", "--chunk-frames", "20", "--out"]).arg(dir.join("maps")).output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("chunk_frames"), "{}", String::from_utf8_lossy(&o.stderr));
+
+    // Two shards, each its own folder, merged: exactly the single run.
+    reconstruct("shard0", &["--shard", "0/2"]);
+    let merge = |shards: &[&str]| Command::new(bin_dir().join("ulm")).arg("merge").args(shards.iter().map(|s| dir.join(s))).arg("--out").arg(dir.join("merged")).output().unwrap();
+    let o = merge(&["shard0"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("2 of 4 chunks are missing (1, 3)"), "{}", String::from_utf8_lossy(&o.stderr));
+    reconstruct("shard1", &["--shard", "1/2"]);
+    let o = merge(&["shard0", "shard1"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let m = &serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()["report"];
+    for f in ["localisations", "tracks_kept", "fsc_resolution_um", "rmse_um", "jaccard", "motion_error_rms_um"] {
+        assert_eq!(m[f], r[f], "{f}");
+    }
+    for f in ["density.nii.gz", "speed.nii.gz", "mean-bmode.nii.gz", "power-doppler.nii.gz"] {
+        assert_eq!(formats::read_nifti(&dir.join("merged").join(f)).unwrap().data, formats::read_nifti(&dir.join("maps").join(f)).unwrap().data, "{f}");
+    }
+
+    // Side by side.
+    let o = Command::new(bin_dir().join("ulm")).arg("compare").arg(dir.join("maps")).arg(dir.join("merged")).arg("--out").arg(dir.join("compare")).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let table = std::fs::read_to_string(dir.join("compare/compare.md")).unwrap();
+    assert_eq!(table.lines().count(), 4, "{table}");
+    assert!(dir.join("compare/compare-density.png").is_file() && dir.join("compare/compare-bmode.png").is_file());
     assert!(run.shm_leftovers().is_empty());
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -3,9 +3,10 @@
 //! estimated from isolated bubbles, every bubble localised, and each frame
 //! scored against the simulator's truth (see [`crate::score`]).
 //!
-//! Frames are taken as acquired, in the probe frame: with tracking on the
-//! residual motion is tens of um (see [`crate::residual`]); motion
-//! correction and Lagrangian volumes are the reconstruction's next step.
+//! Frames are taken as acquired, in the probe frame (with tracking on the
+//! residual motion is tens of um, see [`crate::residual`]); the
+//! reconstruction ([`crate::reconstruct`]) corrects the motion and forms
+//! the volumes in Lagrangian coordinates.
 
 use crate::UlmError;
 use crate::localise::{Denoise, Found, Localiser, Psf, denoise, estimate_psf, localise};
@@ -132,8 +133,8 @@ pub fn run(rec: &Recording, truth: Option<&BubbleTruth>, params: &Params, on_fra
     let plan = DasPlan::new(seq, grid, &das)?;
     let mut scratch = plan.scratch();
     let selected: Vec<usize> = (0..rec.len()).filter(|&i| params.frames.as_ref().is_none_or(|r| r.contains(&rec.frames[i].frame))).step_by(params.every).collect();
-    let good: Vec<usize> = selected.iter().copied().filter(|&i| rec.check(i)).collect();
-    let skipped: Vec<u64> = selected.iter().filter(|i| !good.contains(i)).map(|&i| rec.frames[i].frame).collect();
+    let (good, bad): (Vec<usize>, Vec<usize>) = selected.iter().partition(|&&i| rec.check(i));
+    let skipped: Vec<u64> = bad.iter().map(|&i| rec.frames[i].frame).collect();
     if good.is_empty() {
         return Err(UlmError::Input(format!("no frames to localise: {} selected, {} with bad checksums", selected.len(), skipped.len())));
     }

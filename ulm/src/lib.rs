@@ -9,17 +9,26 @@
 //! - [`bubbles`]: contrast volumes (AM, CoV, 0.1 mm), denoised, the PSF
 //!   from isolated bubbles, every bubble localised ([`localise`]) and
 //!   scored against the truth with PALA's definitions ([`score`]).
-//! - [`reconstruct`]: the bubbles linked into tracks ([`tracks`]), drawn
-//!   into density and speed maps at 20 um ([`maps`]), the resolution by
-//!   Fourier shell correlation ([`fsc`]).
+//! - [`reconstruct`]: the whole chain, in chunks that resume and split
+//!   across machines ([`chunks`]): motion correction ([`motion`]),
+//!   Lagrangian contrast volumes, localisation, tracks ([`tracks`]),
+//!   density and speed maps at 20 um ([`maps`]), the resolution by Fourier
+//!   shell correlation ([`fsc`]), mean B-mode, power Doppler and their
+//!   projections ([`images`]).
+//! - [`compare`]: several runs' projections and figures side by side.
 //!
 //! Algorithms are plain functions over a [`acquire::recording::Recording`];
 //! the `ulm` binary only parses arguments and writes files.
 
 pub mod bubbles;
+pub mod chunks;
+pub mod compare;
 pub mod fsc;
+pub mod images;
 pub mod localise;
 pub mod maps;
+pub mod motion;
+pub mod plans;
 pub mod reconstruct;
 pub mod residual;
 pub mod score;

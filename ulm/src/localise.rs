@@ -85,7 +85,7 @@ fn box_mean(v: &[f32], [nx, ny, nz]: [usize; 3], w: usize) -> Vec<f32> {
 
 /// The point-spread function: a cube of `2 half + 1` voxels a side, zero
 /// mean and unit norm (for NCC), and how many bubble images made it.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Psf {
     pub half: usize,
     pub data: Vec<f32>,

@@ -3,7 +3,9 @@
 //! `ulm residual <run dir>` measures the residual motion of the landmark
 //! (see `ulm::residual`) and writes `residual.json`, `.md`, `.csv` and
 //! `.png`; `ulm localise` finds the bubbles of an AM recording and scores
-//! them; `ulm reconstruct` goes on to tracks, maps and their resolution.
+//! them; `ulm reconstruct` runs the whole chain to maps and their
+//! resolution (resumable, `--shard I/N` for a cluster, `ulm merge` for the
+//! shards' outputs); `ulm compare` puts reconstructions side by side.
 //! Outputs go into `<run dir>/ulm` (or `--out`).
 
 use clap::{Parser, Subcommand};
@@ -56,19 +58,82 @@ enum Command {
         #[command(flatten)]
         args: LocaliseArgs,
     },
-    /// The chain to super-resolution maps: localisation, tracks, density
-    /// and speed maps (NIfTI), the resolution by Fourier shell correlation,
-    /// report.json.
+    /// The chain to super-resolution maps: motion correction, Lagrangian
+    /// contrast volumes, localisation, tracks, density and speed maps,
+    /// resolution by Fourier shell correlation, mean B-mode, power Doppler,
+    /// projections and report.json. Work is kept in <out>/chunks: run it
+    /// again to resume; --shard I/N does one machine's part.
     Reconstruct {
         #[command(flatten)]
         args: LocaliseArgs,
-        /// Voxel of the maps, mm.
-        #[arg(long, default_value_t = 0.02)]
-        map_voxel_mm: f64,
-        /// Fastest bubble a track follows, mm/s.
-        #[arg(long, default_value_t = 20.0)]
-        max_speed_mm_s: f64,
+        /// This machine's part: chunks I, I+N, I+2N, ... (I from 0). Each
+        /// shard writes its own --out; `ulm merge` makes the maps of all.
+        #[arg(long, value_parser = ulm::chunks::Shard::parse)]
+        shard: Option<ulm::chunks::Shard>,
+        /// Chunks processed at once (each with its share of the cores).
+        #[arg(long, default_value_t = 1)]
+        jobs: usize,
+        /// Selected frames per chunk (the unit resumed and shared out).
+        #[arg(long, default_value_t = 64)]
+        chunk_frames: usize,
+        /// Use the frames as acquired, in the probe frame.
+        #[arg(long)]
+        no_motion_correction: bool,
+        /// Where the motion is measured, X0:X1,Y0:Y1,Z0:Z1 in mm (default:
+        /// a 3 mm cube around the landmark of the first frame).
+        #[arg(long, value_parser = parse_region, allow_hyphen_values = true)]
+        motion_region: Option<[[f64; 2]; 3]>,
+        /// The mean B-mode averages every n-th frame.
+        #[arg(long, default_value_t = 8)]
+        bmode_every: usize,
+        #[command(flatten)]
+        maps: MapArgs,
     },
+    /// The maps of several shards' outputs (`ulm reconstruct --shard I/N`),
+    /// exactly as one run would make them.
+    Merge {
+        /// The shards' output folders.
+        #[arg(required = true)]
+        shards: Vec<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+        #[command(flatten)]
+        maps: MapArgs,
+    },
+    /// Several reconstructions side by side: density and B-mode
+    /// projections on one scale, and their figures (compare.md, .json).
+    Compare {
+        /// Reconstruction outputs (folders with report.json, or run folders
+        /// reconstructed in place).
+        #[arg(required = true)]
+        runs: Vec<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+#[derive(clap::Args)]
+struct MapArgs {
+    /// Voxel of the maps, mm.
+    #[arg(long, default_value_t = 0.02)]
+    map_voxel_mm: f64,
+    /// Fastest bubble a track follows, mm/s.
+    #[arg(long, default_value_t = 20.0)]
+    max_speed_mm_s: f64,
+    /// Keep only the frames this residual.csv (from `ulm residual`) marks
+    /// in view: the gating of a recording made without tracking.
+    #[arg(long)]
+    gate: Option<PathBuf>,
+}
+
+impl MapArgs {
+    fn params(&self) -> Result<ulm::reconstruct::FinishParams, Box<dyn std::error::Error>> {
+        Ok(ulm::reconstruct::FinishParams {
+            tracks: ulm::tracks::TrackParams { max_speed_mm_s: self.max_speed_mm_s, ..Default::default() },
+            map_voxel_mm: self.map_voxel_mm,
+            gate: self.gate.as_deref().map(ulm::reconstruct::gate_from_residual).transpose()?,
+        })
+    }
 }
 
 #[derive(clap::Args)]
@@ -214,26 +279,44 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             println!("{}", serde_json::json!({"out": out, "localise": summary}));
             Ok(())
         }
-        Command::Reconstruct { args, map_voxel_mm, max_speed_mm_s } => {
-            use std::io::Write;
+        Command::Reconstruct { args, shard, jobs, chunk_frames, no_motion_correction, motion_region, bmode_every, maps } => {
             let rec = acquire::recording::Recording::open(&args.run)?;
             let truth = ulm::truth::BubbleTruth::read(&args.run, args.frames.as_ref())?;
+            let finish = maps.params()?;
             let params = ulm::reconstruct::Params {
                 localise: args.params()?,
-                tracks: ulm::tracks::TrackParams { max_speed_mm_s, ..Default::default() },
-                map_voxel_mm,
+                motion: ulm::motion::MotionParams { enabled: !no_motion_correction, region_mm: motion_region, ..Default::default() },
+                chunk_frames,
+                jobs,
+                bmode_every,
             };
+            let shard = shard.unwrap_or(ulm::chunks::Shard::WHOLE);
             let out = args.out.clone().unwrap_or_else(|| args.run.join("ulm"));
-            let mut csv = LocalisationsCsv::create(&out)?;
             let bar = progress_bar("reconstruct");
-            let r = ulm::reconstruct::reconstruct(&rec, truth.as_ref(), &params, &mut |frame, found| csv.write(frame, found), &|done, total| {
+            let motion_truth = ulm::truth::Truth::read(&args.run)?;
+            let processed = ulm::reconstruct::process(&rec, truth.as_ref(), motion_truth.as_ref(), &params, &out, shard, &|done, total| {
                 bar.set_length(total as u64);
                 bar.set_position(done as u64);
             })?;
             bar.finish_and_clear();
-            csv.file.flush()?;
-            let report = ulm::reconstruct::write(&r, &out)?;
-            println!("{}", serde_json::json!({"out": out, "report": report}));
+            if shard.count > 1 {
+                println!("{}", serde_json::json!({"out": out, "processed": processed, "next": "when every shard is done: ulm merge <their --out folders> --out <folder>"}));
+                return Ok(());
+            }
+            let report = ulm::reconstruct::finish(std::slice::from_ref(&out), &finish, &out)?;
+            let json = ulm::reconstruct::write_report(&report, Some(&processed), &out)?;
+            println!("{}", serde_json::json!({"out": out, "report": json}));
+            Ok(())
+        }
+        Command::Merge { shards, out, maps } => {
+            let report = ulm::reconstruct::finish(&shards, &maps.params()?, &out)?;
+            let json = ulm::reconstruct::write_report(&report, None, &out)?;
+            println!("{}", serde_json::json!({"out": out, "report": json}));
+            Ok(())
+        }
+        Command::Compare { runs, out } => {
+            let json = ulm::compare::compare(&runs, &out)?;
+            println!("{}", serde_json::json!({"out": out, "compare": json}));
             Ok(())
         }
     }

@@ -190,10 +190,10 @@ mod tests {
         let points = (0..n)
             .map(|k| {
                 let t = k as f64 / (n - 1) as f64;
-                Point { frame: k as u64, t_s: k as f64 * 0.01, mm: [0, 1, 2].map(|a| from[a] + t * (to[a] - from[a])) }
+                Point { frame: k as u64, t_s: k as f64 * 0.01, mm: [0, 1, 2].map(|a| from[a] + t * (to[a] - from[a])), label: None }
             })
             .collect();
-        Track { id, points }
+        Track { id, points, last_push: n as u64 - 1 }
     }
 
     #[test]

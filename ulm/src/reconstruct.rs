@@ -1,143 +1,612 @@
-//! The chain from a recording to super-resolution maps: bubbles localised
-//! in every contrast volume ([`crate::bubbles`]), linked into tracks
-//! ([`crate::tracks`]), drawn into density and speed maps on a fine grid
-//! ([`crate::maps`]), and the resolution measured by the Fourier shell
-//! correlation of the maps of the even and the odd tracks ([`crate::fsc`]).
-//! Tracks are drawn as they close, so memory holds the bubbles in view and
-//! the maps, not the recording.
+//! The chain from a recording to super-resolution maps, in two steps.
 //!
-//! Not yet in the chain: motion correction and Lagrangian contrast volumes
-//! (frames are used as acquired, in the probe frame; with tracking on the
-//! residual motion is tens of um, see [`crate::residual`]).
+//! [`process`]: every selected frame, in chunks ([`crate::chunks`]): the
+//! tissue's motion against the first frame ([`crate::motion`]), the
+//! contrast volume (AM through CoV at 0.1 mm) formed on the region carried
+//! along by that motion (Lagrangian: each voxel is beamformed where its
+//! reference position has moved, to the nearest voxel, and the rest of the
+//! motion is taken off the localisations exactly, so no reconstructed
+//! volume is ever interpolated), denoised, its bubbles localised with the
+//! recording's PSF and scored against the truth. Chunks are independent
+//! (each starts its motion cold), so they run in parallel (`jobs`), resume
+//! after an interruption, and split across machines ([`Shard`]).
+//!
+//! [`finish`]: the chunks of one or more output folders (shards), in frame
+//! order, linked into tracks ([`crate::tracks`]) in the reference frame,
+//! drawn into density and speed maps ([`crate::maps`]), the resolution by
+//! Fourier shell correlation of the even and odd tracks' maps
+//! ([`crate::fsc`]), and the temporal averages (mean B-mode, power
+//! Doppler). Shards merged give exactly what one run gives: the same
+//! chunks, read in the same order. Memory holds one chunk, the tracks in
+//! view and the maps, not the recording.
 
 use crate::UlmError;
-use crate::bubbles::{self, Summary};
+use crate::bubbles;
+use crate::chunks::{Chunk, FrameRecord, GridSpec, Localisation, RunIdentity, Shard, Store};
 use crate::fsc::{Fsc, fsc};
-use crate::localise::Found;
+use crate::localise::{Psf, denoise, estimate_psf, localise};
 use crate::maps::Maps;
+use crate::motion::{FrameMotion, Motion, MotionParams};
+use crate::plans::ShiftedPlans;
+use crate::score::{Score, score};
 use crate::tracks::{Track, TrackParams, Tracker};
-use crate::truth::BubbleTruth;
+use crate::truth::{BubbleTruth, Truth};
 use acquire::recording::Recording;
-use std::collections::HashMap;
+use beamform::{Contrast, DasParams};
+use serde::Serialize;
+use std::collections::HashSet;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use wire::Grid;
 
 #[derive(Debug, Clone)]
 pub struct Params {
     pub localise: bubbles::Params,
-    pub tracks: TrackParams,
-    /// Voxel of the maps, mm (the paper: 0.02).
-    pub map_voxel_mm: f64,
+    pub motion: MotionParams,
+    /// Selected frames per chunk.
+    pub chunk_frames: usize,
+    /// Chunks processed at once (each with its own plans).
+    pub jobs: usize,
+    /// The mean B-mode of the region averages every n-th selected frame.
+    pub bmode_every: usize,
 }
 
 impl Default for Params {
     fn default() -> Self {
-        Params { localise: bubbles::Params::default(), tracks: TrackParams::default(), map_voxel_mm: 0.02 }
+        Params { localise: bubbles::Params::default(), motion: MotionParams::default(), chunk_frames: 64, jobs: 1, bmode_every: 8 }
     }
 }
 
-pub struct Reconstruction {
-    pub localisation: Summary,
-    pub tracks_kept: u64,
-    pub tracks_dropped: usize,
-    /// Share of kept tracks whose every point pairs (within lambda/2) with
-    /// one and the same true bubble; None without truth.
-    pub tracks_following_one_bubble: Option<f64>,
-    pub maps: Maps,
-    pub fsc: Fsc,
+/// What a [`process`] call did.
+#[derive(Debug, Clone, Serialize)]
+pub struct Processed {
+    pub shard: String,
+    pub chunks_total: usize,
+    pub chunks_of_shard: usize,
+    pub chunks_computed: usize,
+    /// Already complete in the output folder (an earlier, interrupted run).
+    pub chunks_reused: usize,
+    pub frames_computed: usize,
+    pub seconds: f64,
+    pub frames_per_s: f64,
 }
 
-/// Runs the chain; `on_frame` sees each frame's localisations as they come.
-pub fn reconstruct(rec: &Recording, truth: Option<&BubbleTruth>, params: &Params, on_frame: &mut dyn FnMut(u64, &[Found]) -> Result<(), UlmError>, progress: &dyn Fn(usize, usize)) -> Result<Reconstruction, UlmError> {
-    let grid = bubbles::region_grid(rec, &params.localise)?;
-    let mut maps = Maps::new(&grid, params.map_voxel_mm)?;
-    let mut tracker = Tracker::new(params.tracks);
-    let times: HashMap<u64, f64> = rec.frames.iter().map(|e| (e.frame, e.t_acq_ns as f64 * 1e-9)).collect();
-    let half_lambda = 0.5 * rec.sequence.wavelength_mm();
-    let (mut pure, mut judged) = (0u64, 0u64);
-    let mut judge = |t: &Track| {
-        let Some(truth) = truth else { return };
-        let ids: Vec<Option<u64>> = t
-            .points
-            .iter()
-            .map(|p| {
-                truth.frames.get(&p.frame).and_then(|bs| {
-                    bs.iter()
-                        .map(|b| (b.id, (0..3).map(|a| (b.probe_mm[a] - p.mm[a]).powi(2)).sum::<f64>().sqrt()))
-                        .filter(|(_, d)| *d <= half_lambda)
-                        .min_by(|a, b| a.1.total_cmp(&b.1))
-                        .map(|(id, _)| id)
-                })
-            })
-            .collect();
-        judged += 1;
-        if ids[0].is_some() && ids.iter().all(|i| *i == ids[0]) {
-            pure += 1;
+/// Everything a chunk's worker needs that does not change.
+struct Setup<'a> {
+    rec: &'a Recording,
+    truth: Option<&'a BubbleTruth>,
+    /// The landmark's true position per frame, and at the reference frame.
+    motion_truth: Option<(&'a Truth, [f64; 3])>,
+    params: &'a Params,
+    das: DasParams,
+    region: Grid,
+    motion_grid: Option<Grid>,
+    psf: Psf,
+    reference_frame: usize,
+    wavelength_mm: f64,
+}
+
+/// The record's identity for `run.json`: what changes a result.
+fn identity(rec: &Recording, params: &Params, region: &Grid, motion: Option<&Grid>, chunks: usize, has_truth: bool) -> RunIdentity {
+    let l = &params.localise;
+    let sequence = serde_json::to_string(&rec.sequence).expect("serialises");
+    RunIdentity {
+        recording: serde_json::json!({
+            "frames": rec.len(),
+            "first_frame": rec.frames.first().map(|e| e.frame),
+            "last_frame": rec.frames.last().map(|e| e.frame),
+            "sequence_crc32": crc32fast::hash(sequence.as_bytes()),
+        }),
+        params: serde_json::json!({
+            "voxel_mm": l.voxel_mm,
+            "envelope_fwhm_mm": l.envelope_fwhm_mm,
+            "beamformer": format!("{:?}", l.beamformer).to_lowercase(),
+            "localiser": l.localiser.name(),
+            "min_ncc": l.min_ncc,
+            "denoise": [l.denoise.noise_peak_factor, l.denoise.local_factor, l.denoise.window as f32],
+            "psf_frames": l.psf_frames,
+            "psf_half": l.psf_half,
+            "frames": l.frames.as_ref().map(|r| [r.start, r.end]),
+            "every": l.every,
+            "motion": params.motion,
+            "bmode_every": params.bmode_every,
+        }),
+        chunks,
+        chunk_frames: params.chunk_frames,
+        region: GridSpec::of(region),
+        motion: motion.map(GridSpec::of),
+        has_truth,
+        wavelength_mm: rec.sequence.wavelength_mm(),
+    }
+}
+
+/// Processes the chunks of `shard` not already complete in `out`;
+/// `progress(done, total)` counts frames.
+pub fn process(rec: &Recording, truth: Option<&BubbleTruth>, motion_truth: Option<&Truth>, params: &Params, out: &Path, shard: Shard, progress: &(dyn Fn(usize, usize) + Sync)) -> Result<Processed, UlmError> {
+    let started = std::time::Instant::now();
+    let l = &params.localise;
+    if !rec.sequence.has_amplitude_modulation() {
+        return Err(UlmError::Input(
+            "the recording's sequence fires no amplitude-modulation halves: contrast volumes need sequence.kind = \"am\" (B-mode analyses such as `ulm residual` still run)".into(),
+        ));
+    }
+    if l.every == 0 || params.chunk_frames == 0 || params.jobs == 0 || params.bmode_every == 0 {
+        return Err(UlmError::Input(format!("--every ({}), --chunk-frames ({}), --jobs ({}) and --bmode-every ({}) must be at least 1", l.every, params.chunk_frames, params.jobs, params.bmode_every)));
+    }
+    let region = bubbles::region_grid(rec, l)?;
+    let selected: Vec<usize> = (0..rec.len()).filter(|&i| l.frames.as_ref().is_none_or(|r| r.contains(&rec.frames[i].frame))).step_by(l.every).collect();
+    let reference_frame = *selected.iter().find(|&&i| rec.check(i)).ok_or_else(|| UlmError::Input(format!("no frames to reconstruct: {} selected, none with a good checksum", selected.len())))?;
+    let chunks: Vec<&[usize]> = selected.chunks(params.chunk_frames).collect();
+    let das0 = DasParams { contrast: Contrast::AmplitudeModulation, beamformer: l.beamformer, envelope_fwhm_mm: l.envelope_fwhm_mm, threads: l.threads, ..DasParams::default() };
+    let motion_grid = if params.motion.enabled { Some(crate::motion::motion_grid(rec, reference_frame, l.voxel_mm, &params.motion, &das0)?) } else { None };
+    let store = Store::at(out);
+    store.claim(&identity(rec, params, &region, motion_grid.as_ref(), chunks.len(), truth.is_some()))?;
+
+    let mine = shard.chunks(chunks.len());
+    let pending: Vec<usize> = mine.iter().copied().filter(|&c| !store.is_done(c)).collect();
+    let threads = if l.threads == 0 && params.jobs > 1 { (std::thread::available_parallelism().map_or(1, |n| n.get()) / params.jobs).max(1) } else { l.threads };
+    let das = DasParams { contrast: Contrast::AmplitudeModulation, beamformer: l.beamformer, envelope_fwhm_mm: l.envelope_fwhm_mm, threads, ..DasParams::default() };
+    let total: usize = pending.iter().map(|&c| chunks[c].len()).sum();
+    if pending.is_empty() {
+        return Ok(Processed { shard: format!("{}/{}", shard.index, shard.count), chunks_total: chunks.len(), chunks_of_shard: mine.len(), chunks_computed: 0, chunks_reused: mine.len(), frames_computed: 0, seconds: 0.0, frames_per_s: 0.0 });
+    }
+
+    // The PSF from the first frames' isolated bubbles, the same for every
+    // chunk and shard (kept, so a resumed run uses the very same one).
+    let psf = match store.psf()? {
+        Some(p) => p,
+        None => {
+            let mut plans = ShiftedPlans::new(&rec.sequence, region, das.clone(), 1);
+            let mut set = Vec::new();
+            for &i in selected.iter().filter(|&&i| rec.check(i)).take(l.psf_frames.max(1)) {
+                let mut raw = Vec::new();
+                plans.beamform(rec.frame(i)?, [0; 3], &mut raw)?;
+                let mut clean = Vec::new();
+                denoise(&raw, &region, &l.denoise, &mut clean);
+                set.push((raw, clean));
+            }
+            let psf = estimate_psf(&set, &region, l.psf_half, 1.0, 200)
+                .ok_or_else(|| UlmError::Input(format!("no isolated bubble in the first {} frames to estimate the PSF from: is there contrast in the region?", set.len())))?;
+            store.put_psf(&psf)?;
+            psf
         }
     };
-    let mut link = |frame: u64, found: &[Found]| -> Result<(), UlmError> {
-        on_frame(frame, found)?;
-        let pts: Vec<[f64; 3]> = found.iter().map(|f| f.probe_mm).collect();
-        tracker.push(frame, times.get(&frame).copied().unwrap_or(0.0), &pts);
-        for t in tracker.take_closed() {
-            judge(&t);
-            maps.add(&t);
+    let motion_truth = motion_truth.and_then(|t| t.frames.get(&rec.frames[reference_frame].frame).map(|r| (t, r.target_probe_mm)));
+    let setup = Setup { rec, truth, motion_truth, params, das, region, motion_grid, psf, reference_frame, wavelength_mm: rec.sequence.wavelength_mm() };
+
+    let (next, done, stop) = (AtomicUsize::new(0), AtomicUsize::new(0), AtomicBool::new(false));
+    let work = || -> Result<(), UlmError> {
+        let mut worker = Worker::new(&setup)?;
+        while !stop.load(Ordering::Relaxed) {
+            let Some(&c) = pending.get(next.fetch_add(1, Ordering::Relaxed)) else { break };
+            let (chunk, volumes) = worker.chunk(c, c * params.chunk_frames, chunks[c], &|| progress(done.fetch_add(1, Ordering::Relaxed) + 1, total))?;
+            store.put(&chunk, &volumes)?;
         }
         Ok(())
     };
-    let (localisation, _) = bubbles::run(rec, truth, &params.localise, &mut link, progress)?;
-    let (rest, dropped) = tracker.finish();
-    for t in &rest {
-        judge(t);
-        maps.add(t);
-    }
-    let fsc = fsc(&maps.halves[0], &maps.halves[1], maps.grid.dims_usize(), params.map_voxel_mm);
-    Ok(Reconstruction {
-        localisation,
-        tracks_kept: maps.tracks,
-        tracks_dropped: dropped,
-        tracks_following_one_bubble: (truth.is_some() && judged > 0).then(|| pure as f64 / judged as f64),
-        maps,
-        fsc,
+    let outcomes: Vec<Result<(), UlmError>> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..params.jobs.min(pending.len()))
+            .map(|_| {
+                s.spawn(|| {
+                    let r = work();
+                    if r.is_err() {
+                        stop.store(true, Ordering::Relaxed);
+                    }
+                    r
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().expect("a chunk worker panicked")).collect()
+    });
+    outcomes.into_iter().collect::<Result<Vec<()>, _>>()?;
+    let seconds = started.elapsed().as_secs_f64();
+    Ok(Processed {
+        shard: format!("{}/{}", shard.index, shard.count),
+        chunks_total: chunks.len(),
+        chunks_of_shard: mine.len(),
+        chunks_computed: pending.len(),
+        chunks_reused: mine.len() - pending.len(),
+        frames_computed: total,
+        seconds,
+        frames_per_s: total as f64 / seconds.max(1e-9),
     })
 }
 
-/// Writes the maps as NIfTI (density, speed, and their display-smoothed
-/// forms), the FSC curve as a PNG, and `report.json`.
-pub fn write(r: &Reconstruction, out: &std::path::Path) -> Result<serde_json::Value, UlmError> {
-    let fail = |p: &std::path::Path, e: String| UlmError::Write { path: p.display().to_string(), why: e };
+impl Setup<'_> {
+    /// The landmark's true displacement from the reference frame.
+    fn true_motion(&self, frame: u64) -> Option<[f64; 3]> {
+        let (t, r) = self.motion_truth?;
+        t.frames.get(&frame).map(|f| [0, 1, 2].map(|a| f.target_probe_mm[a] - r[a]))
+    }
+}
+
+/// One job's plans and buffers.
+struct Worker<'a> {
+    setup: &'a Setup<'a>,
+    motion: Option<Motion<'a>>,
+    contrast: ShiftedPlans<'a>,
+    bmode: ShiftedPlans<'a>,
+    raw: Vec<f32>,
+    clean: Vec<f32>,
+}
+
+impl<'a> Worker<'a> {
+    fn new(setup: &'a Setup<'a>) -> Result<Worker<'a>, UlmError> {
+        let motion = setup.motion_grid.map(|g| Motion::new(setup.rec, g, setup.reference_frame, &setup.das, setup.params.motion)).transpose()?;
+        let contrast = ShiftedPlans::new(&setup.rec.sequence, setup.region, setup.das.clone(), 24);
+        let bmode_das = DasParams { contrast: Contrast::BMode, beamformer: beamform::das::Beamformer::Das, ..setup.das.clone() };
+        let bmode = ShiftedPlans::new(&setup.rec.sequence, setup.region, bmode_das, 8);
+        Ok(Worker { setup, motion, contrast, bmode, raw: Vec::new(), clean: Vec::new() })
+    }
+
+    /// One chunk (`first`: its first frame's place in the selection): its
+    /// frames' records and its sums of the B-mode and the contrast power
+    /// volumes.
+    fn chunk(&mut self, c: usize, first: usize, frames: &[usize], tick: &dyn Fn()) -> Result<(Chunk, Vec<(&'static str, formats::Volume)>), UlmError> {
+        let s = self.setup;
+        let (rec, l) = (s.rec, &s.params.localise);
+        let mut bmode_sum = vec![0f64; s.region.len()];
+        let mut bmode_frames = 0;
+        let mut power_sum = vec![0f64; s.region.len()];
+        let (mut records, mut skipped) = (Vec::new(), Vec::new());
+        let mut previous = None;
+        for (k, &i) in frames.iter().enumerate() {
+            let entry = &rec.frames[i];
+            if !rec.check(i) {
+                skipped.push(entry.frame);
+                tick();
+                continue;
+            }
+            let rf = rec.frame(i)?;
+            let motion = match &mut self.motion {
+                Some(m) => {
+                    let (m, ..) = m.estimate(rf, previous)?;
+                    // A frame not trusted starts the next one cold.
+                    previous = (m.confidence >= s.params.motion.min_confidence).then_some(m.displacement_mm);
+                    m
+                }
+                None => FrameMotion::NONE,
+            };
+            if !(motion.confidence >= s.params.motion.min_confidence) {
+                // Lost (the landmark out of view): no volume can be placed,
+                // and the frame's bubbles count as missed.
+                let inside = inside(&s.region, (s.psf.half + 2) as f64 * l.voxel_mm);
+                let truth: Option<Vec<[f64; 3]>> = s.truth.map(|t| t.frames.get(&entry.frame).map_or(Vec::new(), |b| b.iter().map(|b| b.probe_mm).filter(|p| inside(p)).collect()));
+                let score = truth.as_ref().map(|t| score(&[], t, s.wavelength_mm));
+                records.push(FrameRecord { frame: entry.frame, t_s: entry.t_acq_ns as f64 * 1e-9, motion, true_motion_mm: s.true_motion(entry.frame), found: Vec::new(), truth: truth.map(|t| t.len()), score });
+                tick();
+                continue;
+            }
+            let d = motion.displacement_mm;
+            let shift = self.contrast.nearest_shift(d);
+            // The moved grid is the reference grid to within half a voxel:
+            // summed where the voxels' reference positions lie.
+            if (first + k) % s.params.bmode_every == 0 {
+                self.bmode.beamform(rf, shift, &mut self.raw)?;
+                for (a, &b) in bmode_sum.iter_mut().zip(&self.raw) {
+                    *a += b as f64;
+                }
+                bmode_frames += 1;
+            }
+            let grid = self.contrast.beamform(rf, shift, &mut self.raw)?;
+            denoise(&self.raw, &grid, &l.denoise, &mut self.clean);
+            for (a, &v) in power_sum.iter_mut().zip(&self.raw) {
+                *a += (v as f64) * (v as f64);
+            }
+            let found = localise(&self.raw, &self.clean, &grid, &s.psf, l.localiser, l.min_ncc);
+            let truth_here = s.truth.map(|t| t.frames.get(&entry.frame).map_or(&[][..], |b| &b[..]));
+            let half_lambda = 0.5 * s.wavelength_mm;
+            let found: Vec<Localisation> = found
+                .iter()
+                .map(|f| Localisation {
+                    probe_mm: f.probe_mm,
+                    reference_mm: [0, 1, 2].map(|a| f.probe_mm[a] - d[a]),
+                    ncc: f.ncc,
+                    amplitude: f.amplitude,
+                    truth_id: truth_here.and_then(|bs| {
+                        bs.iter().map(|b| (b.id, distance(&b.probe_mm, &f.probe_mm))).filter(|(_, r)| *r <= half_lambda).min_by(|a, b| a.1.total_cmp(&b.1)).map(|(id, _)| id)
+                    }),
+                })
+                .collect();
+            // Truth counts only where a bubble can be localised: inside the
+            // grid the frame was formed on, clear of the NCC's window.
+            let inside = inside(&grid, (s.psf.half + 2) as f64 * l.voxel_mm);
+            let truth_inside: Option<Vec<[f64; 3]>> = truth_here.map(|bs| bs.iter().map(|b| b.probe_mm).filter(|p| inside(p)).collect());
+            let score = truth_inside.as_ref().map(|t| score(&found.iter().map(|f| f.probe_mm).collect::<Vec<_>>(), t, s.wavelength_mm));
+            records.push(FrameRecord { frame: entry.frame, t_s: entry.t_acq_ns as f64 * 1e-9, motion, true_motion_mm: s.true_motion(entry.frame), found, truth: truth_inside.map(|t| t.len()), score });
+            tick();
+        }
+        let volume = |g: &Grid, sum: Vec<f64>| formats::Volume { data: sum.into_iter().map(|v| v as f32).collect(), dims: g.dims_usize(), spacing_mm: g.spacing_mm, origin_mm: g.origin_mm.0 };
+        Ok((Chunk { chunk: c, frames: records, skipped_bad_checksum: skipped, bmode_frames }, vec![("bmode", volume(&s.region, bmode_sum)), ("power", volume(&s.region, power_sum))]))
+    }
+}
+
+fn distance(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+    (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>().sqrt()
+}
+
+/// Whether a position lies in `grid`, `margin_mm` clear of its faces.
+fn inside(grid: &Grid, margin_mm: f64) -> impl Fn(&[f64; 3]) -> bool {
+    let lo = grid.origin_mm.0;
+    let hi = [0, 1, 2].map(|a| lo[a] + (grid.dims[a] as f64 - 1.0) * grid.spacing_mm[a]);
+    move |p| (0..3).all(|a| p[a] >= lo[a] + margin_mm && p[a] <= hi[a] - margin_mm)
+}
+
+/// How the chunks become maps.
+#[derive(Debug, Clone)]
+pub struct FinishParams {
+    pub tracks: TrackParams,
+    /// Voxel of the maps, mm (the paper: 0.02).
+    pub map_voxel_mm: f64,
+    /// Frames to keep (gating); None: every frame.
+    pub gate: Option<HashSet<u64>>,
+}
+
+impl Default for FinishParams {
+    fn default() -> Self {
+        FinishParams { tracks: TrackParams::default(), map_voxel_mm: 0.02, gate: None }
+    }
+}
+
+/// The finished reconstruction's figures (what `report.json` holds beside
+/// the curve and the files).
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    pub chunks: usize,
+    pub frames_evaluated: usize,
+    pub frames_skipped_bad_checksum: Vec<u64>,
+    /// Left out by the gate.
+    pub frames_gated_out: usize,
+    /// Motion confidence below the threshold: their bubbles are not in the maps.
+    pub frames_untrusted_motion: Vec<u64>,
+    pub localisations: usize,
+    pub psf_samples: usize,
+    pub psf_fwhm_um: [f64; 3],
+    pub localiser: String,
+    pub beamformer: String,
+    pub wavelength_mm: f64,
+    pub motion_correction: bool,
+    pub motion_grid: Option<GridSpec>,
+    /// Largest displacement from the first frame, per axis, mm.
+    pub motion_max_abs_mm: [f64; 3],
+    pub motion_confidence_median: f64,
+    /// Against the landmark's true displacement, over the trusted frames
+    /// (None without truth).
+    pub motion_error_rms_um: Option<[f64; 3]>,
+    /// Over every frame, against the truth (None without truth).
+    pub score: Option<Score>,
+    pub rmse_um: Option<f64>,
+    pub rmse_axes_um: Option<[f64; 3]>,
+    pub precision: Option<f64>,
+    pub recall: Option<f64>,
+    pub jaccard: Option<f64>,
+    pub truth_note: Option<String>,
+    pub tracks_kept: u64,
+    pub tracks_dropped_short: usize,
+    /// Share of kept tracks whose every point pairs (within lambda/2) with
+    /// one and the same true bubble.
+    pub tracks_following_one_bubble: Option<f64>,
+    pub map_dims: [u32; 3],
+    pub map_voxel_mm: f64,
+    pub map_origin_mm: [f64; 3],
+    pub fsc_resolution_um: Option<f64>,
+    pub fsc_nyquist_um: f64,
+    pub fsc: Fsc,
+    pub files: Vec<String>,
+}
+
+/// Where chunk `c` is complete among `stores`.
+fn holder(stores: &[Store], c: usize) -> Option<&Store> {
+    stores.iter().find(|s| s.is_done(c))
+}
+
+/// Reads the chunks of `folders` (one run's output, or the shards' outputs)
+/// and writes the maps, the averages, the projections and `report.json`
+/// into `out`.
+pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<Report, UlmError> {
+    let stores: Vec<Store> = folders.iter().map(|f| Store::at(f)).collect();
+    let id = stores.first().ok_or_else(|| UlmError::Input("no output folders to merge".into()))?.identity()?;
+    for s in &stores[1..] {
+        let other = s.identity()?;
+        if other != id {
+            return Err(UlmError::Input(format!("{} and {} were made from different recordings or parameters: their chunks cannot be merged", stores[0].dir.display(), s.dir.display())));
+        }
+    }
+    let missing: Vec<usize> = (0..id.chunks).filter(|&c| holder(&stores, c).is_none()).collect();
+    if !missing.is_empty() {
+        return Err(UlmError::Input(format!(
+            "{} of {} chunks are missing ({}): run the shards that hold them (or `ulm reconstruct` again with the same --out, which resumes)",
+            missing.len(),
+            id.chunks,
+            list(&missing)
+        )));
+    }
+    let psf: Psf = stores.iter().find_map(|s| s.psf().ok().flatten()).ok_or_else(|| UlmError::Input("no psf.json among the chunks".into()))?;
+    let params_json = &id.params;
+    let fail = |p: &Path, e: String| UlmError::Write { path: p.display().to_string(), why: e };
     std::fs::create_dir_all(out).map_err(|e| fail(out, e.to_string()))?;
-    let g = &r.maps.grid;
-    let nifti = |name: &str, data: Vec<f32>| -> Result<(), UlmError> {
+    let csv = |name: &str, header: &str| -> Result<(PathBuf, std::io::BufWriter<std::fs::File>), UlmError> {
         let path = out.join(name);
-        let v = formats::Volume { data, dims: g.dims_usize(), spacing_mm: g.spacing_mm, origin_mm: g.origin_mm.0 };
-        formats::write_nifti(&path, &v).map_err(|e| fail(&path, e.to_string()))
+        let mut f = std::io::BufWriter::new(std::fs::File::create(&path).map_err(|e| fail(&path, e.to_string()))?);
+        writeln!(f, "{header}").map_err(|e| fail(&path, e.to_string()))?;
+        Ok((path, f))
     };
-    let speed = r.maps.speed();
-    nifti("density.nii.gz", r.maps.density.clone())?;
-    nifti("speed.nii.gz", speed.clone())?;
-    nifti("density-smoothed.nii.gz", crate::maps::gaussian_smooth(&r.maps.density, g, 0.04))?;
-    nifti("speed-smoothed.nii.gz", crate::maps::ball_mean(&speed, &r.maps.density, g, 0.06))?;
-    let curve = plot::Series { name: "FSC, even against odd tracks".into(), points: r.fsc.frequency_per_mm.iter().zip(&r.fsc.fsc).map(|(f, v)| (*f, *v)).collect(), colour: plot::COLOURS[0], markers: false };
-    let threshold = plot::Series { name: "half-bit threshold".into(), points: r.fsc.frequency_per_mm.iter().zip(&r.fsc.threshold).map(|(f, v)| (*f, *v)).collect(), colour: plot::COLOURS[1], markers: false };
-    let title = match r.fsc.resolution_um {
-        Some(res) => format!("Fourier shell correlation: {res:.1} um"),
-        None => format!("Fourier shell correlation: no crossing up to Nyquist ({:.0} um)", r.fsc.nyquist_um),
+    let (loc_path, mut loc_csv) = csv("localisations.csv", "frame,x_mm,y_mm,z_mm,x_ref_mm,y_ref_mm,z_ref_mm,ncc,amplitude,truth_bubble")?;
+    let (score_path, mut score_csv) = csv("scores.csv", "frame,found,truth,tp,fp,fn")?;
+    let (motion_path, mut motion_csv) = csv("motion.csv", "frame,t_s,dx_mm,dy_mm,dz_mm,confidence,iterations,converged,cold_start,truth_dx_mm,truth_dy_mm,truth_dz_mm")?;
+
+    let region = id.region.grid();
+    let mut maps = Maps::new(&region, params.map_voxel_mm)?;
+    let mut tracker = Tracker::new(params.tracks);
+    let (mut pure, mut judged) = (0u64, 0u64);
+    let mut judge = |t: &Track, maps: &mut Maps| {
+        maps.add(t);
+        judged += 1;
+        if t.points[0].label.is_some() && t.points.iter().all(|p| p.label == t.points[0].label) {
+            pure += 1;
+        }
     };
-    let png = out.join("fsc.png");
-    plot::line_plot(&png, &title, "spatial frequency (1/mm)", "correlation", &[curve, threshold]).map_err(|e| fail(&png, e.to_string()))?;
-    let report = serde_json::json!({
-        "localisation": r.localisation,
-        "tracks_kept": r.tracks_kept,
-        "tracks_dropped_short": r.tracks_dropped,
-        "tracks_following_one_bubble": r.tracks_following_one_bubble,
-        "map_dims": g.dims,
-        "map_voxel_mm": g.spacing_mm[0],
-        "map_origin_mm": g.origin_mm.0,
-        "fsc_resolution_um": r.fsc.resolution_um,
-        "fsc_nyquist_um": r.fsc.nyquist_um,
-        "fsc": r.fsc,
-        "motion_correction": "not yet: frames are used as acquired, in the probe frame",
-    });
+    let (mut bmode_sum, mut power_sum, mut bmode_frames) = (vec![0f64; region.len()], vec![0f64; region.len()], 0usize);
+    let mut total = Score::default();
+    let (mut frames, mut localisations, mut gated_out) = (0usize, 0usize, 0usize);
+    let (mut skipped, mut untrusted, mut confidences) = (Vec::new(), Vec::new(), Vec::new());
+    let mut max_abs = [0f64; 3];
+    let mut motion_error = Vec::new();
+    let min_confidence = params_json["motion"]["min_confidence"].as_f64().unwrap_or(0.0);
+    let w = |path: &Path, r: std::io::Result<()>| r.map_err(|e| fail(path, e.to_string()));
+    for c in 0..id.chunks {
+        let store = holder(&stores, c).expect("checked above");
+        let chunk: Chunk = store.get(c)?.expect("checked above");
+        for (sum, what) in [(&mut bmode_sum, "bmode"), (&mut power_sum, "power")] {
+            let v = store.volume(c, what)?;
+            if v.data.len() != sum.len() {
+                return Err(UlmError::Input(format!("{}: {} voxels, the run's grid has {}", store.volume_path(c, what).display(), v.data.len(), sum.len())));
+            }
+            for (a, b) in sum.iter_mut().zip(&v.data) {
+                *a += *b as f64;
+            }
+        }
+        skipped.extend_from_slice(&chunk.skipped_bad_checksum);
+        bmode_frames += chunk.bmode_frames;
+        for f in &chunk.frames {
+            frames += 1;
+            localisations += f.found.len();
+            let m = &f.motion;
+            confidences.push(m.confidence);
+            for a in 0..3 {
+                max_abs[a] = max_abs[a].max(m.displacement_mm[a].abs());
+            }
+            let d = m.displacement_mm;
+            if let Some(t) = f.true_motion_mm
+                && m.confidence >= min_confidence
+            {
+                motion_error.push([0, 1, 2].map(|a| d[a] - t[a]));
+            }
+            let t = f.true_motion_mm.unwrap_or([f64::NAN; 3]);
+            w(&motion_path, writeln!(motion_csv, "{},{:.6},{:.6},{:.6},{:.6},{:.4},{},{},{},{:.6},{:.6},{:.6}", f.frame, f.t_s, d[0], d[1], d[2], m.confidence, m.iterations, m.converged, m.cold_start, t[0], t[1], t[2]))?;
+            for l in &f.found {
+                let (p, r) = (l.probe_mm, l.reference_mm);
+                w(&loc_path, writeln!(loc_csv, "{},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.4},{:.5e},{}", f.frame, p[0], p[1], p[2], r[0], r[1], r[2], l.ncc, l.amplitude, l.truth_id.map_or(String::new(), |i| i.to_string())))?;
+            }
+            let (t, s) = (f.truth.map_or(String::new(), |t| t.to_string()), f.score.map_or(",,".into(), |s| format!("{},{},{}", s.tp, s.fp, s.fn_)));
+            w(&score_path, writeln!(score_csv, "{},{},{t},{s}", f.frame, f.found.len()))?;
+            if let Some(s) = &f.score {
+                total.add(s);
+            }
+            if params.gate.as_ref().is_some_and(|g| !g.contains(&f.frame)) {
+                gated_out += 1;
+                continue;
+            }
+            if m.confidence < min_confidence {
+                untrusted.push(f.frame);
+                continue;
+            }
+            let pts: Vec<[f64; 3]> = f.found.iter().map(|l| l.reference_mm).collect();
+            let labels: Vec<Option<u64>> = f.found.iter().map(|l| l.truth_id).collect();
+            tracker.push(f.frame, f.t_s, &pts, &labels);
+            for t in tracker.take_closed() {
+                judge(&t, &mut maps);
+            }
+        }
+    }
+    for (path, f) in [(&loc_path, &mut loc_csv), (&score_path, &mut score_csv), (&motion_path, &mut motion_csv)] {
+        w(path, f.flush())?;
+    }
+    let (rest, dropped) = tracker.finish();
+    for t in &rest {
+        judge(t, &mut maps);
+    }
+    let fsc = fsc(&maps.halves[0], &maps.halves[1], maps.grid.dims_usize(), params.map_voxel_mm);
+    let n = frames.max(1) as f64;
+    let mean_bmode: Vec<f32> = bmode_sum.iter().map(|v| (v / bmode_frames.max(1) as f64) as f32).collect();
+    let power_doppler: Vec<f32> = power_sum.iter().map(|v| (v / n) as f32).collect();
+    let files = crate::images::write_maps(out, &maps, &mean_bmode, &region, &power_doppler)?;
+    let mut files = files;
+    files.extend(["localisations.csv", "scores.csv", "motion.csv"].map(String::from));
+    files.push(crate::images::write_fsc(out, &fsc)?);
+    confidences.sort_by(f64::total_cmp);
+    let scored = id.has_truth;
+    let um = |v: f64| v * 1e3;
+    Ok(Report {
+        chunks: id.chunks,
+        frames_evaluated: frames,
+        frames_skipped_bad_checksum: skipped,
+        frames_gated_out: gated_out,
+        frames_untrusted_motion: untrusted,
+        localisations,
+        psf_samples: psf.samples,
+        psf_fwhm_um: psf.fwhm_voxels.map(|v| v * region.spacing_mm[0] * 1e3),
+        localiser: params_json["localiser"].as_str().unwrap_or("").into(),
+        beamformer: params_json["beamformer"].as_str().unwrap_or("").into(),
+        wavelength_mm: id.wavelength_mm,
+        motion_correction: id.motion.is_some(),
+        motion_grid: id.motion,
+        motion_max_abs_mm: max_abs,
+        motion_error_rms_um: (!motion_error.is_empty()).then(|| [0, 1, 2].map(|a| 1e3 * (motion_error.iter().map(|e| e[a] * e[a]).sum::<f64>() / motion_error.len() as f64).sqrt())),
+        motion_confidence_median: confidences.get(confidences.len() / 2).copied().unwrap_or(f64::NAN),
+        score: scored.then_some(total),
+        rmse_um: scored.then(|| um(total.rmse_mm())),
+        rmse_axes_um: scored.then(|| total.rmse_axes_mm().map(um)),
+        precision: scored.then(|| total.precision()),
+        recall: scored.then(|| total.recall()),
+        jaccard: scored.then(|| total.jaccard()),
+        truth_note: (!scored).then(|| format!("no simulator truth ({} not in the run folder, as for a real recording): the scores are left out", crate::truth::BUBBLES_CSV)),
+        tracks_kept: maps.tracks,
+        tracks_dropped_short: dropped,
+        tracks_following_one_bubble: (scored && judged > 0).then(|| pure as f64 / judged as f64),
+        map_dims: maps.grid.dims,
+        map_voxel_mm: params.map_voxel_mm,
+        map_origin_mm: maps.grid.origin_mm.0,
+        fsc_resolution_um: fsc.resolution_um,
+        fsc_nyquist_um: fsc.nyquist_um,
+        fsc,
+        files,
+    })
+}
+
+/// `0-3, 7, 9-12`.
+fn list(v: &[usize]) -> String {
+    let mut out: Vec<String> = Vec::new();
+    let mut k = 0;
+    while k < v.len() {
+        let mut e = k;
+        while e + 1 < v.len() && v[e + 1] == v[e] + 1 {
+            e += 1;
+        }
+        out.push(if e > k { format!("{}-{}", v[k], v[e]) } else { v[k].to_string() });
+        k = e + 1;
+    }
+    out.join(", ")
+}
+
+/// Writes `report.json`.
+pub fn write_report(report: &Report, processed: Option<&Processed>, out: &Path) -> Result<serde_json::Value, UlmError> {
+    let mut json = serde_json::to_value(report).expect("serialises");
+    if let Some(p) = processed {
+        json["processed"] = serde_json::to_value(p).expect("serialises");
+    }
     let path = out.join("report.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&report).expect("serialises")).map_err(|e| fail(&path, e.to_string()))?;
-    Ok(report)
+    std::fs::write(&path, serde_json::to_string_pretty(&json).expect("serialises")).map_err(|e| UlmError::Write { path: path.display().to_string(), why: e.to_string() })?;
+    Ok(json)
+}
+
+/// The frames `residual.csv` (from `ulm residual`) marks in view: the gate
+/// of a recording made without tracking.
+pub fn gate_from_residual(path: &Path) -> Result<HashSet<u64>, UlmError> {
+    let bad = |why: String| UlmError::Input(format!("{}: {why}", path.display()));
+    let text = std::fs::read_to_string(path).map_err(|e| bad(format!("{e} (make it with `ulm residual <run>`)")))?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().ok_or_else(|| bad("empty".into()))?.split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).ok_or_else(|| bad(format!("no column {name:?}: is this a residual.csv of `ulm residual`?")));
+    let (frame, in_view) = (col("frame")?, col("in_view")?);
+    let mut keep = HashSet::new();
+    for (n, line) in lines.enumerate() {
+        let f: Vec<&str> = line.split(',').collect();
+        let (Some(fr), Some(v)) = (f.get(frame), f.get(in_view)) else { return Err(bad(format!("line {}: too few fields", n + 2))) };
+        if *v == "true" || *v == "1" {
+            keep.insert(fr.parse::<u64>().map_err(|_| bad(format!("line {}: frame {fr:?}", n + 2)))?);
+        }
+    }
+    Ok(keep)
 }

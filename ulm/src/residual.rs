@@ -16,12 +16,12 @@
 //! and the centroid method's own error (measured minus true displacement).
 
 use crate::UlmError;
+use crate::plans::ShiftedPlans;
 use crate::stats::{ErrorSummary, Summary, errors, summary};
 use crate::truth::Truth;
 use acquire::recording::Recording;
 use beamform::{DasParams, DasPlan, Kernel, grids, locate};
 use serde::Serialize;
-use std::collections::HashMap;
 use std::ops::Range;
 use wire::{Grid, ProbeMm};
 
@@ -158,38 +158,6 @@ pub fn weighted_centroid(volume: &[f32], grid: &Grid, radius_mm: f64) -> Option<
     (w > 0.0).then(|| (ProbeMm(c.map(|v| v / w)), peak))
 }
 
-/// Beamforms frames on fine grids, keeping a few plans (the grid moves in
-/// whole voxels, so a landmark that dwells reuses them).
-struct Fine<'a> {
-    seq: &'a wire::sequence::SequenceDescriptor,
-    params: DasParams,
-    voxel_mm: f64,
-    n: u32,
-    plans: HashMap<[i64; 3], (DasPlan, beamform::Scratch)>,
-    volume: Vec<f32>,
-}
-
-impl Fine<'_> {
-    /// The grid centred on the voxel nearest `centre`, and the frame's volume on it.
-    fn beamform(&mut self, rf: &[i16], centre: ProbeMm) -> Result<(Grid, &[f32]), UlmError> {
-        let key = centre.0.map(|c| (c / self.voxel_mm).round() as i64);
-        let snapped = ProbeMm(key.map(|k| k as f64 * self.voxel_mm));
-        let grid = Grid::centred(snapped, [self.voxel_mm; 3], [self.n; 3]);
-        if !self.plans.contains_key(&key) {
-            if self.plans.len() >= 16 {
-                self.plans.clear();
-            }
-            let plan = DasPlan::new(self.seq, grid, &self.params)?;
-            let scratch = plan.scratch();
-            self.plans.insert(key, (plan, scratch));
-        }
-        let (plan, scratch) = self.plans.get_mut(&key).expect("inserted above");
-        self.volume.resize(grid.len(), 0.0);
-        plan.beamform(rf, scratch, &mut self.volume)?;
-        Ok((grid, &self.volume))
-    }
-}
-
 /// Runs the evaluation; `progress(done, total)` after every frame.
 pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &Params, progress: &dyn Fn(usize, usize)) -> Result<Residual, UlmError> {
     if !(params.voxel_mm >= 0.02 && params.voxel_mm <= 1.0) || !(params.half_size_mm >= 5.0 * params.voxel_mm && params.half_size_mm <= 10.0) || params.every == 0 {
@@ -205,8 +173,8 @@ pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &Params, progres
     if selected.is_empty() {
         return Err(UlmError::Input(format!("no frames to evaluate: the recording holds {} frames ({:?} asked)", rec.len(), params.frames)));
     }
-    let good: Vec<usize> = selected.iter().copied().filter(|&i| rec.check(i)).collect();
-    let skipped: Vec<u64> = selected.iter().filter(|i| !good.contains(i)).map(|&i| rec.frames[i].frame).collect();
+    let (good, bad): (Vec<usize>, Vec<usize>) = selected.iter().partition(|&&i| rec.check(i));
+    let skipped: Vec<u64> = bad.iter().map(|&i| rec.frames[i].frame).collect();
     let first = *good.first().ok_or_else(|| UlmError::Input(format!("every selected frame ({}) failed its checksum", selected.len())))?;
 
     // The landmark in the full view of the first good frame.
@@ -223,7 +191,9 @@ pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &Params, progres
     let mut centre = locate_in(rec.frame(first)?)?.ok_or_else(|| UlmError::Input("no landmark in the first frame's full view: is there a bright target?".into()))?;
 
     let n = (2.0 * params.half_size_mm / params.voxel_mm).round() as u32 + 1;
-    let mut fine = Fine { seq, params: das, voxel_mm: params.voxel_mm, n, plans: HashMap::new(), volume: Vec::new() };
+    // The fine cube, centred on the voxel nearest the landmark.
+    let mut fine = ShiftedPlans::new(seq, Grid::centred(ProbeMm([0.0; 3]), [params.voxel_mm; 3], [n; 3]), das, 16);
+    let mut volume = Vec::new();
     let (mut reference_peak, mut reference_centroid, mut reference_truth) = (None::<f32>, None::<[f64; 3]>, None::<[f64; 3]>);
     let mut per_frame = Vec::with_capacity(good.len());
     let mut lost_since = 0usize;
@@ -232,7 +202,9 @@ pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &Params, progres
         let rf = rec.frame(i)?;
         let mut found = None;
         for _ in 0..4 {
-            let (grid, volume) = fine.beamform(rf, centre)?;
+            let shift = fine.nearest_shift(centre.0);
+            let grid = fine.beamform(rf, shift, &mut volume)?;
+            let volume = &volume[..];
             let Some((c, peak)) = weighted_centroid(volume, &grid, CENTROID_RADIUS_MM) else { break };
             let grid_centre = grid.position(n as usize / 2, n as usize / 2, n as usize / 2).0;
             let off_centre = (0..3).map(|a| (c.0[a] - grid_centre[a]).abs()).fold(0.0, f64::max);

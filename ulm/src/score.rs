@@ -6,10 +6,10 @@
 //! + FP + FN), precision = TP / (TP + FP), recall = TP / (TP + FN); the
 //! RMSE is over the true positives.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// Counts and squared errors, summable over frames.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct Score {
     pub tp: usize,
     pub fp: usize,

@@ -33,12 +33,18 @@ pub struct Point {
     pub frame: u64,
     pub t_s: f64,
     pub mm: [f64; 3],
+    /// What the caller tagged the localisation with (the true bubble it
+    /// pairs with, to judge the track).
+    pub label: Option<u64>,
 }
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct Track {
     pub id: u64,
     pub points: Vec<Point>,
+    /// The push (the tracker's count of frames) of the last point: gaps are
+    /// counted in frames given, so every n-th frame links as every frame.
+    pub last_push: u64,
 }
 
 impl Track {
@@ -59,19 +65,24 @@ pub struct Tracker {
     open: Vec<Track>,
     closed: Vec<Track>,
     next_id: u64,
+    pushes: u64,
     /// Tracks dropped for being short.
     pub dropped: usize,
 }
 
 impl Tracker {
     pub fn new(params: TrackParams) -> Tracker {
-        Tracker { params, open: Vec::new(), closed: Vec::new(), next_id: 0, dropped: 0 }
+        Tracker { params, open: Vec::new(), closed: Vec::new(), next_id: 0, pushes: 0, dropped: 0 }
     }
 
-    /// Adds one frame's localisations (frames in increasing order).
-    pub fn push(&mut self, frame: u64, t_s: f64, found: &[[f64; 3]]) {
+    /// Adds one frame's localisations (frames in increasing order), each
+    /// with a label (`labels` empty: none).
+    pub fn push(&mut self, frame: u64, t_s: f64, found: &[[f64; 3]], labels: &[Option<u64>]) {
+        let push = self.pushes;
+        self.pushes += 1;
+        let label = |i: usize| labels.get(i).copied().flatten();
         // Close what the gap allows no more.
-        let (keep, close): (Vec<Track>, Vec<Track>) = std::mem::take(&mut self.open).into_iter().partition(|t| frame - t.points.last().unwrap().frame <= self.params.max_gap_frames + 1);
+        let (keep, close): (Vec<Track>, Vec<Track>) = std::mem::take(&mut self.open).into_iter().partition(|t| push - t.last_push <= self.params.max_gap_frames + 1);
         self.open = keep;
         for t in close {
             self.close(t);
@@ -106,11 +117,12 @@ impl Tracker {
             }
             used_t[ti] = true;
             used_f[fi] = true;
-            self.open[ti].points.push(Point { frame, t_s, mm: found[fi] });
+            self.open[ti].points.push(Point { frame, t_s, mm: found[fi], label: label(fi) });
+            self.open[ti].last_push = push;
         }
         for (fi, f) in found.iter().enumerate() {
             if !used_f[fi] {
-                self.open.push(Track { id: self.next_id, points: vec![Point { frame, t_s, mm: *f }] });
+                self.open.push(Track { id: self.next_id, points: vec![Point { frame, t_s, mm: *f, label: label(fi) }], last_push: push });
                 self.next_id += 1;
             }
         }
@@ -154,7 +166,7 @@ mod tests {
             if k % 10 == 3 {
                 f.push([3.0, 3.0, 25.0 + k as f64 * 0.01]);
             }
-            tr.push(k, t, &f);
+            tr.push(k, t, &f, &[]);
         }
         let (tracks, dropped) = tr.finish();
         assert_eq!(tracks.len(), 2, "{tracks:?}");

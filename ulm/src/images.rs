@@ -1,0 +1,135 @@
+//! A reconstruction's volumes as files: NIfTI with the true spacing and
+//! origin (for 3D Slicer, nibabel), and maximum-intensity projections as
+//! PNG: X-Z (lateral across, depth down) and Y-Z (elevational across).
+//! B-mode and power Doppler in dB (20 dB shown), density on a square-root
+//! scale (a few tracks stay visible beside many).
+
+use crate::UlmError;
+use crate::fsc::Fsc;
+use crate::maps::{Maps, ball_mean, gaussian_smooth};
+use std::path::Path;
+use wire::Grid;
+
+/// The maximum along `axis` (0: x, 1: y) of a z-fastest volume, as an image
+/// with depth down: (values row after row, width, height).
+pub fn mip(v: &[f32], [nx, ny, nz]: [usize; 3], axis: usize) -> (Vec<f32>, usize, usize) {
+    let across = if axis == 0 { ny } else { nx };
+    let mut img = vec![f32::MIN; across * nz];
+    for x in 0..nx {
+        for y in 0..ny {
+            let col = if axis == 0 { y } else { x };
+            for z in 0..nz {
+                let p = &mut img[z * across + col];
+                *p = p.max(v[(x * ny + y) * nz + z]);
+            }
+        }
+    }
+    (img, across, nz)
+}
+
+/// Grey levels of `v` in dB below its maximum, `range_db` shown.
+pub fn levels_db(v: &[f32], range_db: f64) -> Vec<u8> {
+    let top = v.iter().cloned().fold(0f32, f32::max) as f64;
+    v.iter()
+        .map(|&x| {
+            if !(top > 0.0) || !(x > 0.0) {
+                return 0;
+            }
+            let db = 20.0 * (x as f64 / top).log10();
+            (255.0 * (1.0 + db / range_db).clamp(0.0, 1.0)).round() as u8
+        })
+        .collect()
+}
+
+/// Grey levels of the square root of `v` over that of its maximum.
+pub fn levels_sqrt(v: &[f32]) -> Vec<u8> {
+    let top = v.iter().cloned().fold(0f32, f32::max).max(0.0).sqrt();
+    v.iter().map(|&x| if top > 0.0 { (255.0 * (x.max(0.0).sqrt() / top)).round() as u8 } else { 0 }).collect()
+}
+
+/// The X-Z and Y-Z projections of a volume as two panels.
+pub fn projections(v: &[f32], grid: &Grid, what: &str, levels: &dyn Fn(&[f32]) -> Vec<u8>) -> Vec<plot::Panel> {
+    let dims = grid.dims_usize();
+    [(0, "Y-Z"), (1, "X-Z")]
+        .into_iter()
+        .rev()
+        .map(|(axis, plane)| {
+            let (img, width, height) = mip(v, dims, axis);
+            plot::Panel { caption: format!("{what}, {plane} ({:.1} x {:.1} mm)", width as f64 * grid.spacing_mm[if axis == 0 { 1 } else { 0 }], height as f64 * grid.spacing_mm[2]), width, height, levels: levels(&img) }
+        })
+        .collect()
+}
+
+fn write_fail(p: &Path, e: impl ToString) -> UlmError {
+    UlmError::Write { path: p.display().to_string(), why: e.to_string() }
+}
+
+fn nifti(out: &Path, name: &str, grid: &Grid, data: Vec<f32>) -> Result<String, UlmError> {
+    let path = out.join(name);
+    let v = formats::Volume { data, dims: grid.dims_usize(), spacing_mm: grid.spacing_mm, origin_mm: grid.origin_mm.0 };
+    formats::write_nifti(&path, &v).map_err(|e| write_fail(&path, e))?;
+    Ok(name.into())
+}
+
+fn png(out: &Path, name: &str, title: &str, panels: &[plot::Panel]) -> Result<String, UlmError> {
+    let path = out.join(name);
+    plot::image_panels(&path, title, panels).map_err(|e| write_fail(&path, e))?;
+    Ok(name.into())
+}
+
+/// Writes the maps, the temporal averages and their projections; returns
+/// the files' names.
+pub fn write_maps(out: &Path, maps: &Maps, mean_bmode: &[f32], region: &Grid, power_doppler: &[f32]) -> Result<Vec<String>, UlmError> {
+    let g = &maps.grid;
+    let speed = maps.speed();
+    let smoothed = gaussian_smooth(&maps.density, g, 0.04);
+    let mut files = vec![
+        nifti(out, "density.nii.gz", g, maps.density.clone())?,
+        nifti(out, "speed.nii.gz", g, speed.clone())?,
+        nifti(out, "density-smoothed.nii.gz", g, smoothed.clone())?,
+        nifti(out, "speed-smoothed.nii.gz", g, ball_mean(&speed, &maps.density, g, 0.06))?,
+        nifti(out, "mean-bmode.nii.gz", region, mean_bmode.to_vec())?,
+        nifti(out, "power-doppler.nii.gz", region, power_doppler.to_vec())?,
+    ];
+    files.push(png(out, "density-mip.png", &format!("Track density ({} tracks, 40 um smoothing, square root)", maps.tracks), &projections(&smoothed, g, "density", &levels_sqrt))?);
+    files.push(png(out, "bmode-mip.png", "Mean B-mode, maximum intensity (20 dB)", &projections(mean_bmode, region, "B-mode", &|v| levels_db(v, 20.0)))?);
+    files.push(png(out, "power-doppler-mip.png", "Power Doppler (AM), maximum intensity (20 dB)", &projections(power_doppler, region, "power", &|v| levels_db(v, 20.0)))?);
+    Ok(files)
+}
+
+/// The FSC curve and its threshold as a PNG.
+pub fn write_fsc(out: &Path, f: &Fsc) -> Result<String, UlmError> {
+    let curve = plot::Series { name: "FSC, even against odd tracks".into(), points: f.frequency_per_mm.iter().zip(&f.fsc).map(|(x, v)| (*x, *v)).collect(), colour: plot::COLOURS[0], markers: false };
+    let threshold = plot::Series { name: "half-bit threshold".into(), points: f.frequency_per_mm.iter().zip(&f.threshold).map(|(x, v)| (*x, *v)).collect(), colour: plot::COLOURS[1], markers: false };
+    let title = match f.resolution_um {
+        Some(res) => format!("Fourier shell correlation: {res:.1} um"),
+        None => format!("Fourier shell correlation: no crossing up to Nyquist ({:.0} um)", f.nyquist_um),
+    };
+    let path = out.join("fsc.png");
+    plot::line_plot(&path, &title, "spatial frequency (1/mm)", "correlation", &[curve, threshold]).map_err(|e| write_fail(&path, e))?;
+    Ok("fsc.png".into())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn projections_keep_the_brightest_voxel_of_each_ray_with_depth_down() {
+        let dims = [3, 2, 4];
+        let mut v = vec![0f32; 24];
+        v[(2 * 2 + 1) * 4 + 3] = 5.0; // x 2, y 1, z 3
+        v[(0 * 2) * 4 + 1] = 2.0; // x 0, y 0, z 1
+        let (xz, w, h) = mip(&v, dims, 1);
+        assert_eq!((w, h), (3, 4));
+        assert_eq!(xz[3 * 3 + 2], 5.0);
+        assert_eq!(xz[1 * 3], 2.0);
+        let (yz, w, _) = mip(&v, dims, 0);
+        assert_eq!(w, 2);
+        assert_eq!(yz[3 * 2 + 1], 5.0);
+        let l = levels_db(&[1.0, 0.1, 0.01, 0.0], 20.0);
+        assert_eq!(l, vec![255, 0, 0, 0]);
+        // -10 dB: half way.
+        assert!((127..=128).contains(&levels_db(&[1.0, 0.316_227_77], 20.0)[1]));
+    }
+}
