@@ -31,7 +31,9 @@ fn read_run(p: &Path) -> Result<Run, UlmError> {
     let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("report.json")).map_err(|e| bad("report.json", e.to_string()))?).map_err(|e| bad("report.json", e.to_string()))?;
     let density = formats::read_nifti(&dir.join("density-smoothed.nii.gz")).map_err(|e| bad("density-smoothed.nii.gz", e.to_string()))?;
     let bmode = formats::read_nifti(&dir.join("mean-bmode.nii.gz")).map_err(|e| bad("mean-bmode.nii.gz", e.to_string()))?;
-    let name = p.file_name().map_or_else(|| p.display().to_string(), |n| n.to_string_lossy().into_owned());
+    // The last two parts of the path: run folders' outputs are often all "ulm".
+    let parts: Vec<String> = p.components().rev().take(2).map(|c| c.as_os_str().to_string_lossy().into_owned()).collect();
+    let name = parts.into_iter().rev().collect::<Vec<_>>().join("/");
     Ok(Run { name, report, density, bmode })
 }
 
