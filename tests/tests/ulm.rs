@@ -209,6 +209,19 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
         assert_eq!(formats::read_nifti(&dir.join("merged").join(f)).unwrap().data, formats::read_nifti(&dir.join("maps").join(f)).unwrap().data, "{f}");
     }
 
+    // Gated (the paper's without tracking): only the frames a residual.csv
+    // marks in view make the maps, and the tracks stop at the gap.
+    let mut gate = String::from("frame,t_s,in_view\n");
+    for f in 0..40 {
+        gate.push_str(&format!("{f},0,{}\n", f < 20));
+    }
+    std::fs::write(dir.join("gate.csv"), gate).unwrap();
+    let o = Command::new(bin_dir().join("ulm")).arg("merge").arg(dir.join("maps")).arg("--gate").arg(dir.join("gate.csv")).arg("--out").arg(dir.join("gated")).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let g = &serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()["report"];
+    assert_eq!((g["frames_gated_out"].as_u64(), g["frames_evaluated"].as_u64()), (Some(20), Some(40)), "{g}");
+    assert!(g["tracks_kept"].as_u64() < r["tracks_kept"].as_u64(), "{g}");
+
     // Side by side.
     let o = Command::new(bin_dir().join("ulm")).arg("compare").arg(dir.join("maps")).arg(dir.join("merged")).arg("--out").arg(dir.join("compare")).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));

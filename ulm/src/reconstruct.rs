@@ -494,16 +494,18 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
             if let Some(s) = &f.score {
                 total.add(s);
             }
-            if params.gate.as_ref().is_some_and(|g| !g.contains(&f.frame)) {
+            // A frame left out still counts as a gap for the tracks.
+            let used = if params.gate.as_ref().is_some_and(|g| !g.contains(&f.frame)) {
                 gated_out += 1;
-                continue;
-            }
-            if m.confidence < min_confidence {
+                &[][..]
+            } else if !(m.confidence >= min_confidence) {
                 untrusted.push(f.frame);
-                continue;
-            }
-            let pts: Vec<[f64; 3]> = f.found.iter().map(|l| l.reference_mm).collect();
-            let labels: Vec<Option<u64>> = f.found.iter().map(|l| l.truth_id).collect();
+                &[][..]
+            } else {
+                &f.found[..]
+            };
+            let pts: Vec<[f64; 3]> = used.iter().map(|l| l.reference_mm).collect();
+            let labels: Vec<Option<u64>> = used.iter().map(|l| l.truth_id).collect();
             tracker.push(f.frame, f.t_s, &pts, &labels);
             for t in tracker.take_closed() {
                 judge(&t, &mut maps);
