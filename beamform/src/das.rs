@@ -74,7 +74,7 @@ impl Kernel {
             "portable" => Ok(Kernel::Portable),
             "avx2" if Kernel::best() == Kernel::Avx2 => Ok(Kernel::Avx2),
             "avx2" => Err(BeamformError::KernelUnavailable("avx2")),
-            other => Err(BeamformError::UnknownKernel(other.into())),
+            other => Err(BeamformError::UnknownName("kernel", other.into(), "\"auto\", \"lattice\", \"avx2\" or \"portable\"")),
         }
     }
 
@@ -234,6 +234,19 @@ pub enum Channels<'a> {
 }
 
 impl Channels<'_> {
+    /// The kernels' rows are i16: RF comes as i16 already (gain 1); IQ of
+    /// any scale is brought to a peak of 8000 (headroom for the
+    /// interpolator's overshoot).
+    pub(crate) fn i16_gain(&self) -> f32 {
+        match self {
+            Channels::Rf(_) => 1.0,
+            Channels::Iq(iq) => {
+                let peak = iq.iter().fold(0f32, |m, v| m.max(v.abs()));
+                if peak > 0.0 { 8000.0 / peak } else { 1.0 }
+            }
+        }
+    }
+
     /// Values per sample: 1 for RF, 2 for IQ.
     fn per_sample(&self) -> usize {
         match self {
@@ -663,19 +676,13 @@ impl DasPlan {
         }
         let ns = self.n_samples;
         let w2 = 2 * self.window_len;
-        // i16 rows: RF comes as i16 already; IQ of any scale is brought to
-        // a peak of 8000 (headroom for the interpolator's overshoot).
-        let gain = match data {
-            Channels::Rf(_) => 1.0,
-            Channels::Iq(iq) => {
-                let peak = iq.iter().fold(0f32, |m, v| m.max(v.abs()));
-                if peak > 0.0 { 8000.0 / peak } else { 1.0 }
-            }
-        };
+        let gain = data.i16_gain();
         self.pool.install(|| {
-            scratch.analytic.par_chunks_mut(w2).enumerate().for_each(|(ch, row)| {
-                let (mut re, mut im) = (vec![0f32; self.window_len], vec![0f32; self.window_len]);
-                self.signal.window_f32(data, ch, ns, self.window_lo, &mut re, &mut im);
+            // One pair of row buffers per worker, not per channel.
+            scratch.analytic.par_chunks_mut(w2).enumerate().for_each_init(|| (vec![0f32; self.window_len], vec![0f32; self.window_len]), |(re, im), (ch, row)| {
+                re.fill(0.0);
+                im.fill(0.0);
+                self.signal.window_f32(data, ch, ns, self.window_lo, re, im);
                 for (k, pair) in row.chunks_exact_mut(2).enumerate() {
                     pair[0] = crate::analytic::saturate_f32(re[k] * gain);
                     pair[1] = crate::analytic::saturate_f32(im[k] * gain);

@@ -20,8 +20,6 @@ pub enum BeamformError {
     ScratchMismatch,
     #[error("kernel {0:?} is not supported by this CPU: use \"auto\" or \"portable\"")]
     KernelUnavailable(&'static str),
-    #[error("unknown kernel {0:?}: use \"auto\", \"avx2\" or \"portable\"")]
-    UnknownKernel(String),
     #[error("unknown {0} {1:?}: use {2}")]
     UnknownName(&'static str, String, &'static str),
     #[error("the plan was made for {planned} channel data, and was given {given}: make the plan with DasParams::input matching the data")]

@@ -299,9 +299,8 @@ impl LatticePlan {
             return Err(BeamformError::ScratchMismatch);
         }
         let ns = self.n_samples;
-        if cov.is_none() {
-            return self.beamform_pairs(signal, data, scratch, out);
-        }
+        // Delay-and-sum runs on i16 pairs; the f32 planes are CoV's.
+        let Some(cov) = cov else { return self.beamform_pairs(signal, data, scratch, out) };
         self.pool.install(|| {
             // Per element row, one row of (re, im) per sample: the offsets of
             // one depth then read a few kilobytes of it, which stay in cache.
@@ -321,7 +320,7 @@ impl LatticePlan {
                 }
             });
         });
-        self.sum_planes(scratch, cov.is_some());
+        self.sum_planes(scratch);
         let (iq, power) = (&scratch.iq, &scratch.power);
         let (nz, ny, row_len) = (self.nz, self.vox_n[1], self.tiles() * TILE * 2);
         self.pool.install(|| {
@@ -330,10 +329,7 @@ impl LatticePlan {
                 for (k, v) in o.iter_mut().enumerate() {
                     let i = (k * ny + iy) * row_len + 2 * ix;
                     let s2 = iq[i] * iq[i] + iq[i + 1] * iq[i + 1];
-                    *v = match &cov {
-                        Some(cov) => cov.value(s2, power[i] + power[i + 1], column * nz + k),
-                        None => s2.sqrt(),
-                    };
+                    *v = cov.value(s2, power[i] + power[i + 1], column * nz + k);
                 }
             });
         });
@@ -345,15 +341,7 @@ impl LatticePlan {
     /// which the lattice kernel is bound by).
     fn beamform_pairs(&self, signal: &Signal, data: Channels, scratch: &mut LatticeScratch, out: &mut [f32]) -> Result<(), BeamformError> {
         let ns = self.n_samples;
-        // i16 rows: RF comes as i16 already; IQ of any scale is brought to
-        // a peak of 8000 (headroom for the interpolator's overshoot).
-        let gain = match data {
-            Channels::Rf(_) => 1.0,
-            Channels::Iq(iq) => {
-                let peak = iq.iter().fold(0f32, |m, v| m.max(v.abs()));
-                if peak > 0.0 { 8000.0 / peak } else { 1.0 }
-            }
-        };
+        let gain = data.i16_gain();
         let (pair_row, block, window, width) = (2 * self.row_len(), 2 * self.row_block(), self.window_len, self.row_width());
         self.pool.install(|| {
             scratch.pair_planes.par_chunks_mut(block).zip(scratch.analytic.par_chunks_mut(2 * window)).enumerate().for_each(|(ey, (rows, tmp))| {
@@ -387,17 +375,13 @@ impl LatticePlan {
         Ok(())
     }
 
-    /// Sums every depth of the planes in `scratch` into its `iq` (and, for
-    /// CoV, `power`).
-    fn sum_planes(&self, scratch: &mut LatticeScratch, cov: bool) {
+    /// Sums every depth of the planes in `scratch` into its `iq` and
+    /// `power`.
+    fn sum_planes(&self, scratch: &mut LatticeScratch) {
         let planes = &scratch.planes;
         let depth_len = self.vox_n[1] * self.tiles() * TILE * 2;
         self.pool.install(|| {
-            if cov {
-                scratch.iq.par_chunks_mut(depth_len).zip(scratch.power.par_chunks_mut(depth_len)).enumerate().for_each(|(k, (iq, p))| sum_depth::<true>(self, planes, k, iq, p));
-            } else {
-                scratch.iq.par_chunks_mut(depth_len).enumerate().for_each(|(k, iq)| sum_depth::<false>(self, planes, k, iq, &mut []));
-            }
+            scratch.iq.par_chunks_mut(depth_len).zip(scratch.power.par_chunks_mut(depth_len)).enumerate().for_each(|(k, (iq, p))| sum_depth(self, planes, k, iq, p));
         });
     }
 
@@ -413,7 +397,7 @@ impl LatticePlan {
                 scratch.planes[ey * block + t * row_len + at] = 1.0;
             }
         }
-        self.sum_planes(&mut scratch, true);
+        self.sum_planes(&mut scratch);
         let (nz, ny, row_len) = (self.nz, self.vox_n[1], self.tiles() * TILE * 2);
         (0..self.grid.len())
             .map(|voxel| {
@@ -426,33 +410,32 @@ impl LatticePlan {
     }
 }
 
-/// Every lattice voxel at depth `k` into `iq` (`[row][tile voxel][I, Q]`).
-/// With `COV`, also the squared magnitudes of each interpolated, apodised
-/// sample into `power` (same layout).
-fn sum_depth<const COV: bool>(plan: &LatticePlan, planes: &[f32], k: usize, iq: &mut [f32], power: &mut [f32]) {
+/// Every lattice voxel at depth `k` into `iq` (`[row][tile voxel][I, Q]`),
+/// and the squared magnitudes of each interpolated, apodised sample into
+/// `power` (same layout): CoV's sums (delay-and-sum alone runs on i16
+/// pairs, [`sum_depth_pairs`]).
+fn sum_depth(plan: &LatticePlan, planes: &[f32], k: usize, iq: &mut [f32], power: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
         // SAFETY: the CPU has the features the function is compiled for.
-        return unsafe { sum_depth_avx2::<COV>(plan, planes, k, iq, power) };
+        return unsafe { sum_depth_avx2(plan, planes, k, iq, power) };
     }
-    sum_depth_body::<COV>(plan, planes, k, iq, power)
+    sum_depth_body(plan, planes, k, iq, power)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn sum_depth_avx2<const COV: bool>(plan: &LatticePlan, planes: &[f32], k: usize, iq: &mut [f32], power: &mut [f32]) {
-    sum_depth_body::<COV>(plan, planes, k, iq, power)
+unsafe fn sum_depth_avx2(plan: &LatticePlan, planes: &[f32], k: usize, iq: &mut [f32], power: &mut [f32]) {
+    sum_depth_body(plan, planes, k, iq, power)
 }
 
 /// Loop order: element row, then voxel row (so one offset row dy), then
 /// tiles of eight voxels, then the offsets dx; the element row's samples
 /// that one depth reaches stay in L1 throughout.
 #[inline(always)]
-fn sum_depth_body<const COV: bool>(plan: &LatticePlan, planes: &[f32], k: usize, iq: &mut [f32], power: &mut [f32]) {
+fn sum_depth_body(plan: &LatticePlan, planes: &[f32], k: usize, iq: &mut [f32], power: &mut [f32]) {
     iq.fill(0.0);
-    if COV {
-        power.fill(0.0);
-    }
+    power.fill(0.0);
     let row_len = plan.row_len();
     let block = plan.row_block();
     let tiles = plan.tiles();
@@ -478,9 +461,9 @@ fn sum_depth_body<const COV: bool>(plan: &LatticePlan, planes: &[f32], k: usize,
                 // ix0 - dx (it may overhang into the zero pad): the tap's
                 // offset already holds sample * row_len - 2 dx + 2 PAD.
                 let base = 2 * (ix0 - plan.dx_lo) as isize;
-                // Four independent sums (sample and next sample, even and odd
-                // offsets) so that the multiply-adds do not wait on each other.
-                let mut acc = [[0f32; 2 * TILE]; 4];
+                // Two independent sums (even and odd offsets) so that the
+                // multiply-adds do not wait on each other.
+                let mut acc = [[0f32; 2 * TILE]; 2];
                 let mut pow = [[0f32; 2 * TILE]; 2];
                 // (A macro, not a closure: closures do not inherit the
                 // caller's target features, and would call a library fma.)
@@ -492,38 +475,29 @@ fn sum_depth_body<const COV: bool>(plan: &LatticePlan, planes: &[f32], k: usize,
                         // SAFETY: the plan's window and pad keep both rows inside
                         // this element row's block (see LatticePlan::new).
                         let (a, b) = unsafe { (&*(rows.as_ptr().add(p0) as *const [f32; 2 * TILE]), &*(rows.as_ptr().add(p0 + row_len) as *const [f32; 2 * TILE])) };
-                        if COV {
-                            // The interpolated sample itself, for its square.
-                            for n in 0..2 * TILE {
-                                let v = tap.w1.mul_add(b[n], tap.w0 * a[n]);
-                                acc[$set][n] += v;
-                                pow[$set / 2][n] = v.mul_add(v, pow[$set / 2][n]);
-                            }
-                        } else {
-                            for n in 0..2 * TILE {
-                                acc[$set][n] = tap.w0.mul_add(a[n], acc[$set][n]);
-                                acc[$set + 1][n] = tap.w1.mul_add(b[n], acc[$set + 1][n]);
-                            }
+                        // The interpolated sample itself, for its square.
+                        for n in 0..2 * TILE {
+                            let v = tap.w1.mul_add(b[n], tap.w0 * a[n]);
+                            acc[$set][n] += v;
+                            pow[$set][n] = v.mul_add(v, pow[$set][n]);
                         }
                     }};
                 }
                 let mut i = lo;
                 while i + 1 < hi {
                     add!(i, 0);
-                    add!(i + 1, 2);
+                    add!(i + 1, 1);
                     i += 2;
                 }
                 if i < hi {
                     add!(i, 0);
                 }
                 for n in 0..2 * TILE {
-                    out[n] += (acc[0][n] + acc[1][n]) + (acc[2][n] + acc[3][n]);
+                    out[n] += acc[0][n] + acc[1][n];
                 }
-                if COV {
-                    let p: &mut [f32; 2 * TILE] = (&mut power[v * voxel_row + tile * 2 * TILE..][..2 * TILE]).try_into().unwrap();
-                    for n in 0..2 * TILE {
-                        p[n] += pow[0][n] + pow[1][n];
-                    }
+                let p: &mut [f32; 2 * TILE] = (&mut power[v * voxel_row + tile * 2 * TILE..][..2 * TILE]).try_into().unwrap();
+                for n in 0..2 * TILE {
+                    p[n] += pow[0][n] + pow[1][n];
                 }
             }
         }

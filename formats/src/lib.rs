@@ -246,8 +246,11 @@ mod tests {
         let f = scratch("iq-f32.npy");
         ndarray_npy::write_npy(&f, &Array::from_shape_vec(IxDyn(&[1, 3, 4, 2]), data.clone()).unwrap()).unwrap();
         assert_eq!(read_npy_iq(&f).unwrap(), (data, vec![1, 3, 4]));
-        let e = read_npy_iq(&scratch("rf-f32.npy").with_file_name("odd.npy")).unwrap_err().to_string();
-        assert!(e.contains("complex64"), "{e}");
+        // Int16 is RF, not IQ.
+        let rf = scratch("iq-i16.npy");
+        ndarray_npy::write_npy(&rf, &Array::<i16, _>::zeros(IxDyn(&[1, 3, 4]))).unwrap();
+        let e = read_npy_iq(&rf).unwrap_err().to_string();
+        assert!(e.contains("complex64") && !e.contains("No such file"), "{e}");
         let odd = scratch("iq-odd.npy");
         ndarray_npy::write_npy(&odd, &Array::<f32, _>::zeros(IxDyn(&[2, 3]))).unwrap();
         assert!(read_npy_iq(&odd).unwrap_err().to_string().contains("shape [2, 3]"));
