@@ -12,7 +12,9 @@ cd "$(dirname "$0")/.."
 out=${1:-${TMPDIR:-/tmp}/tandem-ulm-noise}
 mkdir -p "$out"
 region=-4:4,-4:4,26.2:27.8
-summary='import json,sys; d=json.load(sys.stdin); k=[x for x in d if x != "out"][0]; v=d[k]; v=v.get("localisation", v); print(json.dumps({"case": sys.argv[1], **{f: v.get(f) for f in ["frames_evaluated","localisations","rmse_mm","rmse_axes_mm","precision","recall","jaccard","frames_per_s"]}, **({"fsc_resolution_um": d[k]["fsc_resolution_um"], "tracks_kept": d[k]["tracks_kept"], "tracks_following_one_bubble": d[k]["tracks_following_one_bubble"]} if k == "report" else {})}))'
+summary='import json,sys; d=json.load(sys.stdin)
+if "localise" in d: v=d["localise"]; print(json.dumps({"case": sys.argv[1], **{f: v[f] for f in ["frames_evaluated","localisations","rmse_mm","rmse_axes_mm","precision","recall","jaccard","frames_per_s"]}}))
+else: r=d["report"]; print(json.dumps({"case": sys.argv[1], **{f: r[f] for f in ["frames_evaluated","localisations","rmse_um","rmse_axes_um","precision","recall","jaccard","tracks_kept","tracks_following_one_bubble","fsc_resolution_um","motion_error_rms_um"]}, "frames_per_s": r["processed"]["frames_per_s"]}))'
 for db in -20 -30 -40 -50; do
   run="$out/noise$db"
   rm -rf "$run"

@@ -112,12 +112,18 @@ pub fn line_plot(path: &Path, title: &str, x_label: &str, y_label: &str, series:
             .map_err(|e| fail(e.to_string()))?;
         root.present().map_err(|e| fail(e.to_string()))?;
     }
+    write_png(path, w, h, &buffer)
+}
+
+/// Encodes an RGB buffer of `w` x `h` as a PNG at `path`.
+fn write_png(path: &Path, w: u32, h: u32, rgb: &[u8]) -> Result<(), PlotError> {
+    let name = path.display().to_string();
     let file = std::fs::File::create(path).map_err(|e| PlotError::Write(name.clone(), e.to_string()))?;
     let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), w, h);
     encoder.set_color(png::ColorType::Rgb);
     encoder.set_depth(png::BitDepth::Eight);
     let mut writer = encoder.write_header().map_err(|e| PlotError::Write(name.clone(), e.to_string()))?;
-    writer.write_image_data(&buffer).map_err(|e| PlotError::Write(name, e.to_string()))
+    writer.write_image_data(rgb).map_err(|e| PlotError::Write(name, e.to_string()))
 }
 
 /// A grey image: `levels` row after row (`width` each), 0 black, 255 white.
@@ -166,12 +172,7 @@ pub fn image_panels(path: &Path, title: &str, panels: &[Panel]) -> Result<(), Pl
         }
         root.present().map_err(|e| fail(e.to_string()))?;
     }
-    let file = std::fs::File::create(path).map_err(|e| PlotError::Write(name.clone(), e.to_string()))?;
-    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), w as u32, h as u32);
-    encoder.set_color(png::ColorType::Rgb);
-    encoder.set_depth(png::BitDepth::Eight);
-    let mut writer = encoder.write_header().map_err(|e| PlotError::Write(name.clone(), e.to_string()))?;
-    writer.write_image_data(&buffer).map_err(|e| PlotError::Write(name, e.to_string()))
+    write_png(path, w as u32, h as u32, &buffer)
 }
 
 #[cfg(test)]

@@ -122,6 +122,7 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     );
     assert_eq!(run.code, 0, "{}", run.stderr);
     let l = localise(&run.run_dir, &dir.join("ncc"), &[]);
+    eprintln!("localise: RMSE {} mm, Jaccard {}, precision {}", l["rmse_mm"], l["jaccard"], l["precision"]);
     assert_eq!(l["frames_evaluated"].as_u64(), Some(30), "{l}");
     assert!(l["psf_samples"].as_u64().unwrap() >= 5, "{l}");
     // PALA's scores against the truth. Measured: RMSE 30 um, Jaccard 0.25
@@ -155,6 +156,8 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     };
     let whole = reconstruct("maps", &["--jobs", "2"]);
     let r = &whole["report"];
+    // The figures quoted below (`cargo test --release -p tests --test ulm -- --nocapture`).
+    eprintln!("reconstruct: motion error {} um, tracks {}, on one bubble {}, RMSE {} um, Jaccard {}", r["motion_error_rms_um"], r["tracks_kept"], r["tracks_following_one_bubble"], r["rmse_um"], r["jaccard"]);
     assert_eq!((r["chunks"].as_u64(), r["frames_evaluated"].as_u64(), r["processed"]["chunks_computed"].as_u64()), (Some(4), Some(40), Some(4)), "{r}");
     // The motion against the landmark's true displacement (measured 2, 11
     // and 1 um; the bound is lambda/10, the localisation's aim).
@@ -163,10 +166,10 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
         let e = r["motion_error_rms_um"][a].as_f64().unwrap();
         assert!(e < 20.0, "motion error {e} um on axis {a}: {r}");
     }
-    // Measured on 40 frames: 4 tracks, a quarter of them on one true
+    // Measured on these 40 frames: 7 tracks, 43 % of them on one true
     // bubble throughout (a regression bound, not the aim).
-    assert!(r["tracks_kept"].as_u64().unwrap() >= 2, "{r}");
-    assert!(r["tracks_following_one_bubble"].as_f64().is_some(), "{r}");
+    assert!(r["tracks_kept"].as_u64().unwrap() >= 3, "{r}");
+    assert!(r["tracks_following_one_bubble"].as_f64().unwrap() >= 0.3, "{r}");
     let density = formats::read_nifti(&dir.join("maps/density.nii.gz")).unwrap();
     assert!((density.spacing_mm[0] - 0.02).abs() < 1e-6 && density.data.iter().any(|&d| d >= 1.0));
     assert_eq!(density.dims, [401, 401, 81]);
@@ -220,7 +223,7 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let g = &serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()["report"];
     assert_eq!((g["frames_gated_out"].as_u64(), g["frames_evaluated"].as_u64()), (Some(20), Some(40)), "{g}");
-    assert!(g["tracks_kept"].as_u64() < r["tracks_kept"].as_u64(), "{g}");
+    assert!(g["tracks_kept"].as_u64().unwrap() < r["tracks_kept"].as_u64().unwrap(), "{g}");
 
     // Side by side.
     let o = Command::new(bin_dir().join("ulm")).arg("compare").arg(dir.join("maps")).arg(dir.join("merged")).arg("--out").arg(dir.join("compare")).output().unwrap();

@@ -114,17 +114,37 @@ pub fn region_grid(rec: &Recording, params: &Params) -> Result<Grid, UlmError> {
     Ok(g)
 }
 
+/// Contrast volumes need the AM halves in the recording.
+pub fn require_amplitude_modulation(rec: &Recording) -> Result<(), UlmError> {
+    if rec.sequence.has_amplitude_modulation() {
+        return Ok(());
+    }
+    Err(UlmError::Input("the recording's sequence fires no amplitude-modulation halves: contrast volumes need sequence.kind = \"am\" (B-mode analyses such as `ulm residual` still run)".into()))
+}
+
+/// The PSF from the isolated bubbles of `volumes` (raw, denoised).
+pub fn psf_of(volumes: &[(Vec<f32>, Vec<f32>)], grid: &Grid, params: &Params) -> Result<Psf, UlmError> {
+    estimate_psf(volumes, grid, params.psf_half, 1.0, 200).ok_or_else(|| UlmError::Input(format!("no isolated bubble in the first {} frames to estimate the PSF from: is there contrast in the region?", volumes.len())))
+}
+
+/// The true bubbles of `frame` that can be localised on `grid`: inside it,
+/// clear of the NCC's window (a PSF of `psf_half` voxels and two more) at
+/// its faces. Only these count in the scores.
+pub fn truth_in_reach(truth: &BubbleTruth, frame: u64, grid: &Grid, psf_half: usize) -> Vec<[f64; 3]> {
+    let margin = (psf_half + 2) as f64 * grid.spacing_mm[0];
+    let lo = grid.origin_mm.0;
+    let hi = [0, 1, 2].map(|a| lo[a] + (grid.dims[a] as f64 - 1.0) * grid.spacing_mm[a]);
+    let inside = |p: &[f64; 3]| (0..3).all(|a| p[a] >= lo[a] + margin && p[a] <= hi[a] - margin);
+    truth.frames.get(&frame).map_or(Vec::new(), |b| b.iter().map(|b| b.probe_mm).filter(inside).collect())
+}
+
 /// Localises the bubbles of every selected frame. `on_frame(frame, found)`
 /// receives each frame's localisations (to write them out as they come);
 /// `progress(done, total)` after each.
 pub fn run(rec: &Recording, truth: Option<&BubbleTruth>, params: &Params, on_frame: &mut dyn FnMut(u64, &[Found]) -> Result<(), UlmError>, progress: &dyn Fn(usize, usize)) -> Result<(Summary, Vec<FrameBubbles>), UlmError> {
     let started = std::time::Instant::now();
     let seq = &rec.sequence;
-    if !seq.has_amplitude_modulation() {
-        return Err(UlmError::Input(
-            "the recording's sequence fires no amplitude-modulation halves: contrast volumes need sequence.kind = \"am\" (B-mode analyses such as `ulm residual` still run)".into(),
-        ));
-    }
+    require_amplitude_modulation(rec)?;
     if params.every == 0 {
         return Err(UlmError::Input("--every must be at least 1".into()));
     }
@@ -132,7 +152,7 @@ pub fn run(rec: &Recording, truth: Option<&BubbleTruth>, params: &Params, on_fra
     let das = DasParams { contrast: Contrast::AmplitudeModulation, beamformer: params.beamformer, envelope_fwhm_mm: params.envelope_fwhm_mm, threads: params.threads, ..DasParams::default() };
     let plan = DasPlan::new(seq, grid, &das)?;
     let mut scratch = plan.scratch();
-    let selected: Vec<usize> = (0..rec.len()).filter(|&i| params.frames.as_ref().is_none_or(|r| r.contains(&rec.frames[i].frame))).step_by(params.every).collect();
+    let selected = crate::select_frames(rec, params.frames.as_ref(), params.every);
     let (good, bad): (Vec<usize>, Vec<usize>) = selected.iter().partition(|&&i| rec.check(i));
     let skipped: Vec<u64> = bad.iter().map(|&i| rec.frames[i].frame).collect();
     if good.is_empty() {
@@ -148,15 +168,9 @@ pub fn run(rec: &Recording, truth: Option<&BubbleTruth>, params: &Params, on_fra
     // The PSF from the first frames' isolated bubbles.
     // (Their volumes are kept and localised first, not formed twice.)
     let mut psf_set: Vec<(Vec<f32>, Vec<f32>)> = good.iter().take(params.psf_frames.max(1)).map(|&i| volume(i)).collect::<Result<_, _>>()?;
-    let psf: Psf = estimate_psf(&psf_set, &grid, params.psf_half, 1.0, 200)
-        .ok_or_else(|| UlmError::Input(format!("no isolated bubble in the first {} frames to estimate the PSF from: is there contrast in the region?", psf_set.len())))?;
+    let psf = psf_of(&psf_set, &grid, params)?;
     psf_set.reverse();
 
-    // Truth counts only where a bubble can be localised: inside the region,
-    // clear of the NCC's window at the faces.
-    let margin = (psf.half + 2) as f64 * params.voxel_mm;
-    let (lo, hi) = (grid.origin_mm.0, grid.position(grid.dims[0] as usize - 1, grid.dims[1] as usize - 1, grid.dims[2] as usize - 1).0);
-    let inside = |p: &[f64; 3]| (0..3).all(|a| p[a] >= lo[a] + margin && p[a] <= hi[a] - margin);
     let wavelength = seq.wavelength_mm();
     let mut total = Score::default();
     let mut per_frame = Vec::with_capacity(good.len());
@@ -170,7 +184,7 @@ pub fn run(rec: &Recording, truth: Option<&BubbleTruth>, params: &Params, on_fra
         let found = localise(&raw, &clean, &grid, &psf, params.localiser, params.min_ncc);
         localisations += found.len();
         on_frame(frame, &found)?;
-        let truth_here: Option<Vec<[f64; 3]>> = truth.map(|t| t.frames.get(&frame).map_or(Vec::new(), |b| b.iter().map(|b| b.probe_mm).filter(inside).collect()));
+        let truth_here = truth.map(|t| truth_in_reach(t, frame, &grid, psf.half));
         let s = truth_here.as_ref().map(|t| {
             let f: Vec<[f64; 3]> = found.iter().map(|f| f.probe_mm).collect();
             score(&f, t, wavelength)

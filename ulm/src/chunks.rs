@@ -67,27 +67,10 @@ pub struct RunIdentity {
     pub chunk_frames: usize,
     /// The contrast region (also the mean B-mode's) and the grid the
     /// motion is measured on (None: no motion correction).
-    pub region: GridSpec,
-    pub motion: Option<GridSpec>,
+    pub region: wire::Grid,
+    pub motion: Option<wire::Grid>,
     pub has_truth: bool,
     pub wavelength_mm: f64,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct GridSpec {
-    pub dims: [u32; 3],
-    pub origin_mm: [f64; 3],
-    pub spacing_mm: [f64; 3],
-}
-
-impl GridSpec {
-    pub fn of(g: &wire::Grid) -> GridSpec {
-        GridSpec { dims: g.dims, origin_mm: g.origin_mm.0, spacing_mm: g.spacing_mm }
-    }
-
-    pub fn grid(&self) -> wire::Grid {
-        wire::Grid { origin_mm: wire::ProbeMm(self.origin_mm), spacing_mm: self.spacing_mm, dims: self.dims, _reserved: 0 }
-    }
 }
 
 fn fail(path: &Path, why: impl ToString) -> UlmError {

@@ -4,7 +4,7 @@
 //! of their figures.
 
 use crate::UlmError;
-use crate::images::{levels_db, mip};
+use crate::images::{levels_db, levels_sqrt, mip, peak};
 use std::path::{Path, PathBuf};
 
 /// One reconstruction's folder: the folder itself when it holds
@@ -70,22 +70,14 @@ pub fn compare(runs: &[PathBuf], out: &Path) -> Result<serde_json::Value, UlmErr
     // One scale for all: the brightest projection of any run.
     let panels = |volume: &dyn Fn(&Run) -> &formats::Volume, levels: &dyn Fn(&[f32], f32) -> Vec<u8>| -> Vec<plot::Panel> {
         let images: Vec<(Vec<f32>, usize, usize)> = runs.iter().map(|r| mip(&volume(r).data, volume(r).dims, 1)).collect();
-        let top = images.iter().flat_map(|i| i.0.iter().cloned()).fold(0f32, f32::max);
+        let top = images.iter().map(|i| peak(&i.0)).fold(0f32, f32::max);
         runs.iter().zip(images).map(|(r, (img, width, height))| plot::Panel { caption: r.name.clone(), width, height, levels: levels(&img, top) }).collect()
-    };
-    let sqrt_levels = |v: &[f32], top: f32| v.iter().map(|&x| if top > 0.0 { (255.0 * (x.max(0.0) / top).sqrt()).round() as u8 } else { 0 }).collect();
-    let db_levels = |v: &[f32], top: f32| {
-        let mut with_top = v.to_vec();
-        with_top.push(top);
-        let mut l = levels_db(&with_top, 20.0);
-        l.pop();
-        l
     };
     let fail = |p: PathBuf, e: String| UlmError::Write { path: p.display().to_string(), why: e };
     let density_png = out.join("compare-density.png");
-    plot::image_panels(&density_png, "Track density, X-Z projection (one scale, square root)", &panels(&|r| &r.density, &sqrt_levels)).map_err(|e| fail(density_png.clone(), e.to_string()))?;
+    plot::image_panels(&density_png, "Track density, X-Z projection (one scale, square root)", &panels(&|r| &r.density, &levels_sqrt)).map_err(|e| fail(density_png.clone(), e.to_string()))?;
     let bmode_png = out.join("compare-bmode.png");
-    plot::image_panels(&bmode_png, "Mean B-mode, X-Z projection (one scale, 20 dB)", &panels(&|r| &r.bmode, &db_levels)).map_err(|e| fail(bmode_png.clone(), e.to_string()))?;
+    plot::image_panels(&bmode_png, "Mean B-mode, X-Z projection (one scale, 20 dB)", &panels(&|r| &r.bmode, &|v, top| levels_db(v, top, 20.0))).map_err(|e| fail(bmode_png.clone(), e.to_string()))?;
 
     let mut md = format!("| run | {} |\n|---|{}\n", FIGURES.map(|f| f.0).join(" | "), "---|".repeat(FIGURES.len()));
     let mut rows = Vec::new();

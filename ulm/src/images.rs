@@ -27,32 +27,34 @@ pub fn mip(v: &[f32], [nx, ny, nz]: [usize; 3], axis: usize) -> (Vec<f32>, usize
     (img, across, nz)
 }
 
-/// Grey levels of `v` in dB below its maximum, `range_db` shown.
-pub fn levels_db(v: &[f32], range_db: f64) -> Vec<u8> {
-    let top = v.iter().cloned().fold(0f32, f32::max) as f64;
+/// The largest value of `v` (0 when none is above).
+pub fn peak(v: &[f32]) -> f32 {
+    v.iter().cloned().fold(0f32, f32::max)
+}
+
+/// Grey levels of `v` in dB below `top`, `range_db` shown.
+pub fn levels_db(v: &[f32], top: f32, range_db: f64) -> Vec<u8> {
     v.iter()
         .map(|&x| {
             if !(top > 0.0) || !(x > 0.0) {
                 return 0;
             }
-            let db = 20.0 * (x as f64 / top).log10();
+            let db = 20.0 * (x as f64 / top as f64).log10();
             (255.0 * (1.0 + db / range_db).clamp(0.0, 1.0)).round() as u8
         })
         .collect()
 }
 
-/// Grey levels of the square root of `v` over that of its maximum.
-pub fn levels_sqrt(v: &[f32]) -> Vec<u8> {
-    let top = v.iter().cloned().fold(0f32, f32::max).max(0.0).sqrt();
-    v.iter().map(|&x| if top > 0.0 { (255.0 * (x.max(0.0).sqrt() / top)).round() as u8 } else { 0 }).collect()
+/// Grey levels of the square root of `v` over that of `top`.
+pub fn levels_sqrt(v: &[f32], top: f32) -> Vec<u8> {
+    v.iter().map(|&x| if top > 0.0 { (255.0 * (x.max(0.0) / top).sqrt().min(1.0)).round() as u8 } else { 0 }).collect()
 }
 
 /// The X-Z and Y-Z projections of a volume as two panels.
 pub fn projections(v: &[f32], grid: &Grid, what: &str, levels: &dyn Fn(&[f32]) -> Vec<u8>) -> Vec<plot::Panel> {
     let dims = grid.dims_usize();
-    [(0, "Y-Z"), (1, "X-Z")]
+    [(1, "X-Z"), (0, "Y-Z")]
         .into_iter()
-        .rev()
         .map(|(axis, plane)| {
             let (img, width, height) = mip(v, dims, axis);
             plot::Panel { caption: format!("{what}, {plane} ({:.1} x {:.1} mm)", width as f64 * grid.spacing_mm[if axis == 0 { 1 } else { 0 }], height as f64 * grid.spacing_mm[2]), width, height, levels: levels(&img) }
@@ -91,9 +93,9 @@ pub fn write_maps(out: &Path, maps: &Maps, mean_bmode: &[f32], region: &Grid, po
         nifti(out, "mean-bmode.nii.gz", region, mean_bmode.to_vec())?,
         nifti(out, "power-doppler.nii.gz", region, power_doppler.to_vec())?,
     ];
-    files.push(png(out, "density-mip.png", &format!("Track density ({} tracks, 40 um smoothing, square root)", maps.tracks), &projections(&smoothed, g, "density", &levels_sqrt))?);
-    files.push(png(out, "bmode-mip.png", "Mean B-mode, maximum intensity (20 dB)", &projections(mean_bmode, region, "B-mode", &|v| levels_db(v, 20.0)))?);
-    files.push(png(out, "power-doppler-mip.png", "Power Doppler (AM), maximum intensity (20 dB)", &projections(power_doppler, region, "power", &|v| levels_db(v, 20.0)))?);
+    files.push(png(out, "density-mip.png", &format!("Track density ({} tracks, 40 um smoothing, square root)", maps.tracks), &projections(&smoothed, g, "density", &|v| levels_sqrt(v, peak(v))))?);
+    files.push(png(out, "bmode-mip.png", "Mean B-mode, maximum intensity (20 dB)", &projections(mean_bmode, region, "B-mode", &|v| levels_db(v, peak(v), 20.0)))?);
+    files.push(png(out, "power-doppler-mip.png", "Power Doppler (AM), maximum intensity (20 dB)", &projections(power_doppler, region, "power", &|v| levels_db(v, peak(v), 20.0)))?);
     Ok(files)
 }
 
@@ -127,9 +129,11 @@ mod tests {
         let (yz, w, _) = mip(&v, dims, 0);
         assert_eq!(w, 2);
         assert_eq!(yz[3 * 2 + 1], 5.0);
-        let l = levels_db(&[1.0, 0.1, 0.01, 0.0], 20.0);
+        let l = levels_db(&[1.0, 0.1, 0.01, 0.0], 1.0, 20.0);
         assert_eq!(l, vec![255, 0, 0, 0]);
-        // -10 dB: half way.
-        assert!((127..=128).contains(&levels_db(&[1.0, 0.316_227_77], 20.0)[1]));
+        // -10 dB: half way; against a brighter top, darker.
+        assert!((127..=128).contains(&levels_db(&[1.0, 0.316_227_77], 1.0, 20.0)[1]));
+        assert_eq!(levels_db(&[1.0], 10.0, 20.0), vec![0]);
+        assert_eq!(levels_sqrt(&[0.25, 1.0, 4.0], 1.0), vec![128, 255, 255]);
     }
 }

@@ -36,6 +36,12 @@ pub mod stats;
 pub mod tracks;
 pub mod truth;
 
+/// The recording's indices of the frames numbered in `frames` (all: None),
+/// every `every`-th of them (`every` at least 1).
+pub fn select_frames(rec: &acquire::recording::Recording, frames: Option<&std::ops::Range<u64>>, every: usize) -> Vec<usize> {
+    (0..rec.len()).filter(|&i| frames.is_none_or(|r| r.contains(&rec.frames[i].frame))).step_by(every.max(1)).collect()
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum UlmError {
     #[error(transparent)]

@@ -15,7 +15,7 @@
 //!   over `min_ncc` (the paper: 0.5) are placed by one of two localisers:
 //!   the paper's 5x cubic interpolation of the NCC around its peak
 //!   ([`Localiser::NccCubic`]), or a separable Gaussian (log-parabola) fit
-//!   of the volume's three samples either side of the peak on each axis
+//!   of the volume's peak and its neighbour either side on each axis
 //!   ([`Localiser::Gaussian`]).
 
 use wire::Grid;
@@ -309,7 +309,7 @@ fn catmull_rom(t: f64) -> [f64; 4] {
 /// `clean` its denoised copy.
 pub fn localise(raw: &[f32], clean: &[f32], grid: &Grid, psf: &Psf, localiser: Localiser, min_ncc: f32) -> Vec<Found> {
     let dims = grid.dims_usize();
-    let [nx, ny, nz] = dims;
+    let [_, ny, nz] = dims;
     // NCC windows around a peak and its +-2 neighbours must fit.
     let margin = psf.half + 2;
     let mut out = Vec::new();
@@ -368,7 +368,6 @@ pub fn localise(raw: &[f32], clean: &[f32], grid: &Grid, psf: &Psf, localiser: L
             }
         };
         let p = grid.position(c[0], c[1], c[2]).0;
-        let _ = nx;
         out.push(Found { probe_mm: [0, 1, 2].map(|a| p[a] + offset[a] * grid.spacing_mm[a]), ncc: centre, amplitude: raw[(c[0] * ny + c[1]) * nz + c[2]] });
     }
     out

@@ -83,6 +83,13 @@ enum Command {
         /// a 3 mm cube around the landmark of the first frame).
         #[arg(long, value_parser = parse_region, allow_hyphen_values = true)]
         motion_region: Option<[[f64; 2]; 3]>,
+        /// Quantile of the reference's voxels the motion's envelope is
+        /// clipped at (1: none; for a motion region with bubbles flowing).
+        #[arg(long, default_value_t = 1.0)]
+        motion_clip_quantile: f64,
+        /// Smoothing of both volumes before the motion is measured, FWHM mm.
+        #[arg(long, default_value_t = 0.4)]
+        motion_smooth_fwhm_mm: f64,
         /// The mean B-mode averages every n-th frame.
         #[arg(long, default_value_t = 8)]
         bmode_every: usize,
@@ -152,11 +159,11 @@ struct LocaliseArgs {
     #[arg(long, default_value_t = 1)]
     every: usize,
     /// "ncc-cubic" (the paper's) or "gaussian".
-    #[arg(long, default_value = "ncc-cubic")]
-    localiser: String,
+    #[arg(long, default_value = "ncc-cubic", value_parser = ulm::localise::Localiser::from_name)]
+    localiser: ulm::localise::Localiser,
     /// "cov" (the paper's) or "das".
-    #[arg(long, default_value = "cov")]
-    beamformer: String,
+    #[arg(long, default_value = "cov", value_parser = |s: &str| beamform::das::Beamformer::from_name(s).map_err(|e| e.to_string()))]
+    beamformer: beamform::das::Beamformer,
     #[arg(long, default_value_t = 0.1)]
     voxel_mm: f64,
     #[arg(long, default_value_t = 0.2)]
@@ -166,18 +173,18 @@ struct LocaliseArgs {
 }
 
 impl LocaliseArgs {
-    fn params(&self) -> Result<ulm::bubbles::Params, Box<dyn std::error::Error>> {
-        Ok(ulm::bubbles::Params {
+    fn params(&self) -> ulm::bubbles::Params {
+        ulm::bubbles::Params {
             region_mm: self.region,
             frames: self.frames.clone(),
             every: self.every,
             voxel_mm: self.voxel_mm,
             envelope_fwhm_mm: self.envelope_fwhm_mm,
             threads: self.threads,
-            localiser: ulm::localise::Localiser::from_name(&self.localiser)?,
-            beamformer: beamform::das::Beamformer::from_name(&self.beamformer)?,
+            localiser: self.localiser,
+            beamformer: self.beamformer,
             ..Default::default()
-        })
+        }
     }
 }
 
@@ -207,10 +214,26 @@ impl LocalisationsCsv {
     }
 }
 
-fn progress_bar(what: &str) -> indicatif::ProgressBar {
-    let bar = indicatif::ProgressBar::new(0);
-    bar.set_style(indicatif::ProgressStyle::with_template(&format!("{what} {{bar:40}} {{pos}}/{{len}} frames, {{per_sec}}, {{eta}} left")).expect("template"));
-    bar
+/// A progress bar over frames, with the time remaining.
+struct Progress(indicatif::ProgressBar);
+
+impl Progress {
+    fn new(what: &str) -> Progress {
+        let bar = indicatif::ProgressBar::new(0);
+        bar.set_style(indicatif::ProgressStyle::with_template(&format!("{what} {{bar:40}} {{pos}}/{{len}} frames, {{per_sec}}, {{eta}} left")).expect("template"));
+        Progress(bar)
+    }
+
+    fn show(&self, done: usize, total: usize) {
+        self.0.set_length(total as u64);
+        self.0.set_position(done as u64);
+    }
+}
+
+impl Drop for Progress {
+    fn drop(&mut self) {
+        self.0.finish_and_clear();
+    }
 }
 
 /// `X0:X1,Y0:Y1,Z0:Z1` in mm.
@@ -242,13 +265,9 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             let rec = acquire::recording::Recording::open(&run)?;
             let truth = ulm::truth::Truth::read(&run)?;
             let params = ulm::residual::Params { voxel_mm, half_size_mm, onset_mm, frames, every, threads, envelope_fwhm_mm, ..Default::default() };
-            let bar = indicatif::ProgressBar::new(0);
-            bar.set_style(indicatif::ProgressStyle::with_template("residual {bar:40} {pos}/{len} frames, {per_sec}, {eta} left").expect("template"));
-            let res = ulm::residual::evaluate(&rec, truth.as_ref(), &params, &|done, total| {
-                bar.set_length(total as u64);
-                bar.set_position(done as u64);
-            })?;
-            bar.finish_and_clear();
+            let bar = Progress::new("residual");
+            let res = ulm::residual::evaluate(&rec, truth.as_ref(), &params, &|done, total| bar.show(done, total))?;
+            drop(bar);
             let out = out.unwrap_or_else(|| run.join("ulm"));
             let title = run.file_name().map_or("recording".into(), |n| n.to_string_lossy().into_owned());
             ulm::residual::write(&res, &out, &title)?;
@@ -259,15 +278,12 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             use std::io::Write;
             let rec = acquire::recording::Recording::open(&args.run)?;
             let truth = ulm::truth::BubbleTruth::read(&args.run, args.frames.as_ref())?;
-            let params = args.params()?;
+            let params = args.params();
             let out = args.out.clone().unwrap_or_else(|| args.run.join("ulm"));
             let mut csv = LocalisationsCsv::create(&out)?;
-            let bar = progress_bar("localise");
-            let (summary, per_frame) = ulm::bubbles::run(&rec, truth.as_ref(), &params, &mut |frame, found| csv.write(frame, found), &|done, total| {
-                bar.set_length(total as u64);
-                bar.set_position(done as u64);
-            })?;
-            bar.finish_and_clear();
+            let bar = Progress::new("localise");
+            let (summary, per_frame) = ulm::bubbles::run(&rec, truth.as_ref(), &params, &mut |frame, found| csv.write(frame, found), &|done, total| bar.show(done, total))?;
+            drop(bar);
             csv.file.flush()?;
             let mut scores = String::from("frame,found,truth,tp,fp,fn\n");
             for f in &per_frame {
@@ -279,26 +295,23 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             println!("{}", serde_json::json!({"out": out, "localise": summary}));
             Ok(())
         }
-        Command::Reconstruct { args, shard, jobs, chunk_frames, no_motion_correction, motion_region, bmode_every, maps } => {
+        Command::Reconstruct { args, shard, jobs, chunk_frames, no_motion_correction, motion_region, motion_clip_quantile, motion_smooth_fwhm_mm, bmode_every, maps } => {
             let rec = acquire::recording::Recording::open(&args.run)?;
             let truth = ulm::truth::BubbleTruth::read(&args.run, args.frames.as_ref())?;
             let finish = maps.params()?;
             let params = ulm::reconstruct::Params {
-                localise: args.params()?,
-                motion: ulm::motion::MotionParams { enabled: !no_motion_correction, region_mm: motion_region, ..Default::default() },
+                localise: args.params(),
+                motion: ulm::motion::MotionParams { enabled: !no_motion_correction, region_mm: motion_region, clip_quantile: motion_clip_quantile, smooth_fwhm_mm: motion_smooth_fwhm_mm, ..Default::default() },
                 chunk_frames,
                 jobs,
                 bmode_every,
             };
             let shard = shard.unwrap_or(ulm::chunks::Shard::WHOLE);
             let out = args.out.clone().unwrap_or_else(|| args.run.join("ulm"));
-            let bar = progress_bar("reconstruct");
+            let bar = Progress::new("reconstruct");
             let motion_truth = ulm::truth::Truth::read(&args.run)?;
-            let processed = ulm::reconstruct::process(&rec, truth.as_ref(), motion_truth.as_ref(), &params, &out, shard, &|done, total| {
-                bar.set_length(total as u64);
-                bar.set_position(done as u64);
-            })?;
-            bar.finish_and_clear();
+            let processed = ulm::reconstruct::process(&rec, truth.as_ref(), motion_truth.as_ref(), &params, &out, shard, &|done, total| bar.show(done, total))?;
+            drop(bar);
             if shard.count > 1 {
                 println!("{}", serde_json::json!({"out": out, "processed": processed, "next": "when every shard is done: ulm merge <their --out folders> --out <folder>"}));
                 return Ok(());

@@ -6,8 +6,8 @@
 //! number of tracks through a voxel, speed the mean of their mean speeds.
 //! The even and odd tracks (by id) are also counted apart: the two halves
 //! whose Fourier shell correlation measures the resolution (see
-//! [`crate::fsc`]). Every map is a sum or a count, so maps of parts of a
-//! recording (shards) add up to the map of the whole ([`Maps::merge`]).
+//! [`crate::fsc`]). (Shards are merged before the tracks, from their
+//! localisations: a track may cross from one shard's frames to the next.)
 
 use crate::UlmError;
 use crate::tracks::Track;
@@ -82,21 +82,6 @@ impl Maps {
             }
         }
         self.tracks += 1;
-    }
-
-    /// Adds another part's maps (same grid): the maps of the whole.
-    pub fn merge(&mut self, other: &Maps) -> Result<(), UlmError> {
-        if other.grid != self.grid {
-            return Err(UlmError::Input(format!("maps on different grids ({:?} and {:?}) cannot be merged", self.grid.dims, other.grid.dims)));
-        }
-        let [h0, h1] = &mut self.halves;
-        for (a, b) in [(&mut self.density, &other.density), (&mut self.speed_sum, &other.speed_sum), (h0, &other.halves[0]), (h1, &other.halves[1])] {
-            for (x, y) in a.iter_mut().zip(b) {
-                *x += y;
-            }
-        }
-        self.tracks += other.tracks;
-        Ok(())
     }
 
     /// Mean track speed per voxel, mm/s (0 where no track passed).
@@ -197,7 +182,7 @@ mod tests {
     }
 
     #[test]
-    fn tracks_are_counted_once_per_voxel_and_shards_add_up() {
+    fn tracks_are_counted_once_per_voxel() {
         let region = Grid::spanning(ProbeMm([-1.0, -1.0, 26.0]), ProbeMm([1.0, 1.0, 27.0]), 0.1);
         let mut whole = Maps::new(&region, 0.02).unwrap();
         let a = track(0, [-0.5, 0.0, 26.5], [0.5, 0.0, 26.5], 10);
@@ -212,13 +197,6 @@ mod tests {
         let at = whole.voxel(&[0.3, 0.0, 26.5]).unwrap();
         assert!((speed[at] as f64 - a.speed_mm_s()).abs() < 1e-3, "{} against {}", speed[at], a.speed_mm_s());
         assert_eq!(whole.halves[0].iter().sum::<f32>() + whole.halves[1].iter().sum::<f32>(), whole.density.iter().sum::<f32>());
-        // Two shards, merged, are the whole.
-        let (mut one, mut two) = (Maps::new(&region, 0.02).unwrap(), Maps::new(&region, 0.02).unwrap());
-        one.add(&a);
-        two.add(&b);
-        one.merge(&two).unwrap();
-        assert_eq!(one.density, whole.density);
-        assert_eq!(one.speed(), whole.speed());
         // Smoothing keeps the total.
         let s = gaussian_smooth(&whole.density, &whole.grid, 0.04);
         let (t0, t1): (f32, f32) = (whole.density.iter().sum(), s.iter().sum());

@@ -2,21 +2,21 @@
 //! first, by Levenberg-Marquardt on the SSD of full-aperture B-mode at the
 //! contrast grid's voxel (0.1 mm), each frame warm-started from the one
 //! before. The B-mode is formed where there is something rigid to follow:
-//! around the landmark by default, or a region given ([`motion_grid`]).
+//! around the landmark by default, or a region given ([`site`]).
 //!
 //! The moving frame is beamformed on the reference grid carried along by
 //! the previous frame's displacement (to the nearest voxel), so the
 //! registration only ever measures a fraction of a voxel plus one frame's
 //! motion, and the overlap stays whole however far the tissue goes. The
-//! first frame of a chunk has no previous one: phase correlation against
-//! the reference captures it (up to about 40 % of the grid on each axis)
-//! and LM refines. The confidence is the Pearson correlation of the two
+//! first frame of a chunk has no previous one: the landmark is found again
+//! in the full view (on a given motion region, `register`'s phase
+//! correlation captures it instead), and LM refines. The confidence is the Pearson correlation of the two
 //! volumes at the answer (from `register`); below `min_confidence` the
 //! frame is marked untrusted, and its bubbles are left out of the maps.
 
 use crate::UlmError;
 use crate::maps::gaussian_smooth;
-use crate::plans::ShiftedPlans;
+use crate::plans::{FullView, ShiftedPlans};
 use acquire::recording::Recording;
 use beamform::{Contrast, DasParams};
 use register::TranslationTracker;
@@ -29,7 +29,7 @@ pub struct MotionParams {
     /// Off: frames are used as acquired (probe frame).
     pub enabled: bool,
     /// Where the motion is measured, probe frame, mm (None: around the
-    /// landmark, see [`motion_grid`]).
+    /// landmark, see [`site`]).
     pub region_mm: Option<[[f64; 2]; 3]>,
     /// Half the edge of the cube around the landmark, mm.
     pub landmark_half_mm: f64,
@@ -37,15 +37,16 @@ pub struct MotionParams {
     /// The envelope is clipped at this quantile of the reference's voxels
     /// before the log compression (1: not clipped), for a motion region of
     /// tissue with bubbles flowing through: far brighter than the tissue,
-    /// they drag the registration along with them (measured on a still
-    /// phantom's contrast slab: 0.06 mm along the flow within 40 frames
-    /// unclipped, 0.02 mm clipped at 0.6).
+    /// they drag the registration along with them. On this phantom's
+    /// contrast slab it helps only with the smoothing (error 26, 21, 8 um
+    /// against 57, 33, 31 um; clipped alone the match is lost), and the
+    /// landmark is better still: `bench/ulm_motion_still.sh`.
     pub clip_quantile: f64,
     /// Both volumes are smoothed by a Gaussian of this FWHM first: on noisy
     /// speckle the trilinear interpolation lowers the SSD at fractional
     /// shifts (it averages noise), which pulls the answer towards half a
-    /// voxel (measured 0.04 mm on every axis unsmoothed, under 0.01 mm
-    /// at 0.4 mm).
+    /// voxel. Around the landmark of a still phantom: error 2.7, 2.0,
+    /// 1.1 um smoothed, 3.8, 5.5, 5.2 um not (`bench/ulm_motion_still.sh`).
     pub smooth_fwhm_mm: f64,
     #[serde(skip)]
     pub lm: LmParams,
@@ -84,12 +85,10 @@ impl FrameMotion {
 pub struct Motion<'a> {
     plans: ShiftedPlans<'a>,
     reference: Vec<f32>,
-    dims: [usize; 3],
-    spacing_mm: [f64; 3],
     capture: TranslationTracker,
     /// Where the cold starts look for the landmark (None: a motion region
     /// was given; phase correlation captures).
-    view: Option<(View, [f64; 3])>,
+    view: Option<(FullView, [f64; 3])>,
     params: MotionParams,
     volume: Vec<f32>,
     /// The reference's median: the log compression's scale, every frame.
@@ -105,55 +104,40 @@ fn compress(v: &[f32], [scale, clip]: [f32; 2], out: &mut Vec<f32>) {
     out.extend(v.iter().map(|&x| (x.clamp(0.0, clip) / scale).ln_1p()));
 }
 
-/// The grid the motion is measured on: `region_mm` when given; else a cube
-/// of `landmark_half_mm` around the brightest structure of the reference
-/// frame's full view (the landmark): in a weakly scattering phantom the
-/// contrast region holds little tissue and the flowing bubbles dominate
-/// its B-mode, while the landmark moves with the tissue and nothing else.
-pub fn motion_grid(rec: &Recording, reference_frame: usize, voxel_mm: f64, params: &MotionParams, das: &DasParams) -> Result<Grid, UlmError> {
+/// Where the motion is measured: the grid, and the landmark's centre in
+/// the reference frame when the grid is around it (cold starts find it
+/// again in the full view).
+#[derive(Debug, Clone, Copy)]
+pub struct Site {
+    pub grid: Grid,
+    pub landmark_mm: Option<[f64; 3]>,
+}
+
+/// The site: `region_mm` when given; else a cube of `landmark_half_mm`
+/// around the brightest structure of the reference frame's full view (the
+/// landmark): in a weakly scattering phantom the contrast region holds
+/// little tissue and the flowing bubbles dominate its B-mode, while the
+/// landmark moves with the tissue and nothing else.
+pub fn site(rec: &Recording, reference_frame: usize, voxel_mm: f64, params: &MotionParams, das: &DasParams) -> Result<Site, UlmError> {
     if let Some(b) = params.region_mm {
         if b.iter().any(|r| !(r[0] < r[1])) || !(b[2][0] > 0.0) {
             return Err(UlmError::Input(format!("motion region {b:?} mm: each range from low to high, below the probe")));
         }
-        return Ok(Grid::spanning(ProbeMm([b[0][0], b[1][0], b[2][0]]), ProbeMm([b[0][1], b[1][1], b[2][1]]), voxel_mm));
+        return Ok(Site { grid: Grid::spanning(ProbeMm([b[0][0], b[1][0], b[2][0]]), ProbeMm([b[0][1], b[1][1], b[2][1]]), voxel_mm), landmark_mm: None });
     }
-    let centre = View::new(rec, das)?
+    let centre = FullView::new(&rec.sequence, das)?
         .landmark(rec.frame(reference_frame)?)?
         .ok_or_else(|| UlmError::Input("motion correction: no landmark in the first frame's full view; give --motion-region X0:X1,Y0:Y1,Z0:Z1 (tissue to register), or --no-motion-correction".into()))?;
     let snapped = ProbeMm(centre.map(|c| (c / voxel_mm).round() * voxel_mm));
     let n = (2.0 * params.landmark_half_mm / voxel_mm).round() as u32 + 1;
-    Ok(Grid::centred(snapped, [voxel_mm; 3], [n; 3]))
-}
-
-/// The full view at the stage's coarse voxel, to find the landmark in.
-struct View {
-    plan: beamform::DasPlan,
-    scratch: beamform::Scratch,
-    volume: Vec<f32>,
-}
-
-impl View {
-    fn new(rec: &Recording, das: &DasParams) -> Result<View, UlmError> {
-        let seq = &rec.sequence;
-        let cfg = wire::config::Beamform::default();
-        let depth_mm = (seq.t0_s + seq.n_samples as f64 / seq.sampling_frequency_hz) * seq.speed_of_sound_m_s * 1e3 / 2.0;
-        let view = beamform::grids::locate_view(seq, 0, &cfg, depth_mm);
-        let plan = beamform::DasPlan::new(seq, view, &DasParams { contrast: Contrast::BMode, beamformer: beamform::das::Beamformer::Das, envelope_fwhm_mm: cfg.envelope_fwhm_mm, ..das.clone() })?;
-        let scratch = plan.scratch();
-        Ok(View { plan, scratch, volume: vec![0.0; view.len()] })
-    }
-
-    /// The landmark's centre, probe frame, mm (None: not in view).
-    fn landmark(&mut self, rf: &[i16]) -> Result<Option<[f64; 3]>, UlmError> {
-        self.plan.beamform(rf, &mut self.scratch, &mut self.volume)?;
-        Ok(beamform::locate::find_landmark(&self.volume, self.plan.grid()).ok().map(|l| l.centre.0))
-    }
+    Ok(Site { grid: Grid::centred(snapped, [voxel_mm; 3], [n; 3]), landmark_mm: Some(centre) })
 }
 
 impl<'a> Motion<'a> {
     /// Beamforms the reference frame (`reference_frame`, an index into the
-    /// recording) on `grid` (see [`motion_grid`]).
-    pub fn new(rec: &'a Recording, grid: Grid, reference_frame: usize, das: &DasParams, params: MotionParams) -> Result<Motion<'a>, UlmError> {
+    /// recording) on the site's grid (see [`site`]).
+    pub fn new(rec: &'a Recording, site: &Site, reference_frame: usize, das: &DasParams, params: MotionParams) -> Result<Motion<'a>, UlmError> {
+        let grid = site.grid;
         let bmode = DasParams { contrast: Contrast::BMode, beamformer: beamform::das::Beamformer::Das, ..das.clone() };
         let mut plans = ShiftedPlans::new(&rec.sequence, grid, bmode, 24);
         let mut envelope = Vec::new();
@@ -169,38 +153,24 @@ impl<'a> Motion<'a> {
         if params.smooth_fwhm_mm > 0.0 {
             reference = gaussian_smooth(&reference, &grid, params.smooth_fwhm_mm);
         }
-        let dims = grid.dims_usize();
-        let capture = TranslationTracker::new(&reference, dims, grid.spacing_mm, register::Params::default()).map_err(|e| UlmError::Input(format!("motion correction's reference volume: {e}")))?;
-        let view = match params.region_mm {
-            Some(_) => None,
-            None => {
-                let mut v = View::new(rec, das)?;
-                let centre = v.landmark(rec.frame(reference_frame)?)?.ok_or_else(|| UlmError::Input("motion correction: no landmark in the first frame's full view".into()))?;
-                Some((v, centre))
-            }
-        };
-        Ok(Motion { plans, reference, dims, spacing_mm: grid.spacing_mm, capture, view, params, volume: Vec::new(), scale, compressed: Vec::new() })
-    }
-
-    /// The B-mode grid (unshifted).
-    pub fn grid(&self) -> &Grid {
-        self.plans.base()
+        let capture = TranslationTracker::new(&reference, grid.dims_usize(), grid.spacing_mm, register::Params::default()).map_err(|e| UlmError::Input(format!("motion correction's reference volume: {e}")))?;
+        let view = site.landmark_mm.map(|c| FullView::new(&rec.sequence, das).map(|v| (v, c))).transpose()?;
+        Ok(Motion { plans, reference, capture, view, params, volume: Vec::new(), scale, compressed: Vec::new() })
     }
 
     /// The frame's displacement, warm-started from `previous` (None: a cold
     /// start: the landmark found again in the full view, or phase
-    /// correlation on the motion region); also the frame's B-mode volume
-    /// and the grid it lies on. A cold start that finds no landmark gives a
-    /// NaN displacement of confidence 0: the frame is untrusted.
-    pub fn estimate(&mut self, rf: &[i16], previous: Option<[f64; 3]>) -> Result<(FrameMotion, &[f32], Grid), UlmError> {
+    /// correlation on the motion region). A cold start that finds no
+    /// landmark gives a NaN displacement of confidence 0: the frame is
+    /// untrusted.
+    pub fn estimate(&mut self, rf: &[i16], previous: Option<[f64; 3]>) -> Result<FrameMotion, UlmError> {
         let fail = |e: register::RegisterError| UlmError::Input(format!("motion correction: {e}"));
         let (start, cold_start) = match (previous, &mut self.view) {
             (Some(p), _) => (p, false),
             (None, Some((view, reference))) => match view.landmark(rf)? {
                 Some(c) => ([0, 1, 2].map(|a| c[a] - reference[a]), true),
                 None => {
-                    let lost = FrameMotion { displacement_mm: [f64::NAN; 3], confidence: 0.0, iterations: 0, converged: false, cold_start: true };
-                    return Ok((lost, &self.volume, *self.plans.base()));
+                    return Ok(FrameMotion { displacement_mm: [f64::NAN; 3], confidence: 0.0, iterations: 0, converged: false, cold_start: true });
                 }
             },
             (None, None) => {
@@ -211,13 +181,13 @@ impl<'a> Motion<'a> {
         };
         let shift = self.plans.nearest_shift(start);
         let grid = self.plans.beamform(rf, shift, &mut self.volume)?;
-        let offset = [0, 1, 2].map(|a| shift[a] as f64 * self.spacing_mm[a]);
+        let offset = [0, 1, 2].map(|a| shift[a] as f64 * grid.spacing_mm[a]);
         let initial = [0, 1, 2].map(|a| start[a] - offset[a]);
         self.prepare();
-        let r = lm::register(&self.reference, &self.compressed, self.dims, self.spacing_mm, initial, &self.params.lm).map_err(fail)?;
+        let r = lm::register(&self.reference, &self.compressed, grid.dims_usize(), grid.spacing_mm, initial, &self.params.lm).map_err(fail)?;
         let (confidence, _) = self.capture.confidence_at(&self.compressed, r.displacement_mm).map_err(fail)?;
         let displacement_mm = [0, 1, 2].map(|a| offset[a] + r.displacement_mm[a]);
-        Ok((FrameMotion { displacement_mm, confidence, iterations: r.iterations, converged: r.converged, cold_start }, &self.volume, grid))
+        Ok(FrameMotion { displacement_mm, confidence, iterations: r.iterations, converged: r.converged, cold_start })
     }
 
     /// The volume as registered: compressed, smoothed.

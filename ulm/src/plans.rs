@@ -1,11 +1,13 @@
-//! Beamforming on a grid that moves in whole voxels: a landmark followed
-//! through the view, or the contrast region carried along with the tissue's
-//! motion (Lagrangian volumes). A plan is made for each offset and the most
-//! recently used ones kept, so a target that dwells reuses them; a
-//! whole-voxel shift keeps the grid on the lattice the fast kernel needs.
+//! Beamforming on a grid that moves in whole voxels ([`ShiftedPlans`]): a
+//! landmark followed through the view, or the contrast region carried
+//! along with the tissue's motion (Lagrangian volumes). A plan is made for
+//! each offset and the most recently used ones kept, so a target that
+//! dwells reuses them; a whole-voxel shift keeps the grid on the lattice
+//! the fast kernel needs. And the full view, to find the landmark in
+//! ([`FullView`]).
 
 use crate::UlmError;
-use beamform::{DasParams, DasPlan, Scratch};
+use beamform::{Contrast, DasParams, DasPlan, Scratch};
 use std::collections::VecDeque;
 use wire::sequence::SequenceDescriptor;
 use wire::{Grid, ProbeMm};
@@ -61,5 +63,31 @@ impl<'a> ShiftedPlans<'a> {
         out.resize(grid.len(), 0.0);
         plan.beamform(rf, scratch, out)?;
         Ok(grid)
+    }
+}
+
+/// The full view at the stage's coarse voxel, in B-mode, to find the
+/// landmark in.
+pub struct FullView {
+    plan: DasPlan,
+    scratch: Scratch,
+    volume: Vec<f32>,
+}
+
+impl FullView {
+    /// `das`'s kernel and threads; B-mode DAS with the stage's envelope.
+    pub fn new(seq: &SequenceDescriptor, das: &DasParams) -> Result<FullView, UlmError> {
+        let cfg = wire::config::Beamform::default();
+        let depth_mm = (seq.t0_s + seq.n_samples as f64 / seq.sampling_frequency_hz) * seq.speed_of_sound_m_s * 1e3 / 2.0;
+        let view = beamform::grids::locate_view(seq, 0, &cfg, depth_mm);
+        let plan = DasPlan::new(seq, view, &DasParams { contrast: Contrast::BMode, beamformer: beamform::das::Beamformer::Das, envelope_fwhm_mm: cfg.envelope_fwhm_mm, ..das.clone() })?;
+        let scratch = plan.scratch();
+        Ok(FullView { plan, scratch, volume: vec![0.0; view.len()] })
+    }
+
+    /// The landmark's centre in this frame, probe frame, mm (None: not in view).
+    pub fn landmark(&mut self, rf: &[i16]) -> Result<Option<[f64; 3]>, UlmError> {
+        self.plan.beamform(rf, &mut self.scratch, &mut self.volume)?;
+        Ok(beamform::locate::find_landmark(&self.volume, self.plan.grid()).ok().map(|l| l.centre.0))
     }
 }

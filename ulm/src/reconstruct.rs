@@ -22,14 +22,14 @@
 
 use crate::UlmError;
 use crate::bubbles;
-use crate::chunks::{Chunk, FrameRecord, GridSpec, Localisation, RunIdentity, Shard, Store};
+use crate::chunks::{Chunk, FrameRecord, Localisation, RunIdentity, Shard, Store};
 use crate::fsc::{Fsc, fsc};
-use crate::localise::{Psf, denoise, estimate_psf, localise};
+use crate::localise::{Psf, denoise, localise};
 use crate::maps::Maps;
-use crate::motion::{FrameMotion, Motion, MotionParams};
+use crate::motion::{FrameMotion, Motion, MotionParams, Site};
 use crate::plans::ShiftedPlans;
 use crate::score::{Score, score};
-use crate::tracks::{Track, TrackParams, Tracker};
+use crate::tracks::{Track, TrackParams, Tracker, distance};
 use crate::truth::{BubbleTruth, Truth};
 use acquire::recording::Recording;
 use beamform::{Contrast, DasParams};
@@ -81,7 +81,7 @@ struct Setup<'a> {
     params: &'a Params,
     das: DasParams,
     region: Grid,
-    motion_grid: Option<Grid>,
+    motion_site: Option<Site>,
     psf: Psf,
     reference_frame: usize,
     wavelength_mm: f64,
@@ -114,8 +114,8 @@ fn identity(rec: &Recording, params: &Params, region: &Grid, motion: Option<&Gri
         }),
         chunks,
         chunk_frames: params.chunk_frames,
-        region: GridSpec::of(region),
-        motion: motion.map(GridSpec::of),
+        region: *region,
+        motion: motion.copied(),
         has_truth,
         wavelength_mm: rec.sequence.wavelength_mm(),
     }
@@ -126,30 +126,38 @@ fn identity(rec: &Recording, params: &Params, region: &Grid, motion: Option<&Gri
 pub fn process(rec: &Recording, truth: Option<&BubbleTruth>, motion_truth: Option<&Truth>, params: &Params, out: &Path, shard: Shard, progress: &(dyn Fn(usize, usize) + Sync)) -> Result<Processed, UlmError> {
     let started = std::time::Instant::now();
     let l = &params.localise;
-    if !rec.sequence.has_amplitude_modulation() {
-        return Err(UlmError::Input(
-            "the recording's sequence fires no amplitude-modulation halves: contrast volumes need sequence.kind = \"am\" (B-mode analyses such as `ulm residual` still run)".into(),
-        ));
-    }
+    bubbles::require_amplitude_modulation(rec)?;
     if l.every == 0 || params.chunk_frames == 0 || params.jobs == 0 || params.bmode_every == 0 {
         return Err(UlmError::Input(format!("--every ({}), --chunk-frames ({}), --jobs ({}) and --bmode-every ({}) must be at least 1", l.every, params.chunk_frames, params.jobs, params.bmode_every)));
     }
     let region = bubbles::region_grid(rec, l)?;
-    let selected: Vec<usize> = (0..rec.len()).filter(|&i| l.frames.as_ref().is_none_or(|r| r.contains(&rec.frames[i].frame))).step_by(l.every).collect();
+    let selected = crate::select_frames(rec, l.frames.as_ref(), l.every);
     let reference_frame = *selected.iter().find(|&&i| rec.check(i)).ok_or_else(|| UlmError::Input(format!("no frames to reconstruct: {} selected, none with a good checksum", selected.len())))?;
     let chunks: Vec<&[usize]> = selected.chunks(params.chunk_frames).collect();
-    let das0 = DasParams { contrast: Contrast::AmplitudeModulation, beamformer: l.beamformer, envelope_fwhm_mm: l.envelope_fwhm_mm, threads: l.threads, ..DasParams::default() };
-    let motion_grid = if params.motion.enabled { Some(crate::motion::motion_grid(rec, reference_frame, l.voxel_mm, &params.motion, &das0)?) } else { None };
+    let threads = if l.threads == 0 && params.jobs > 1 { (std::thread::available_parallelism().map_or(1, |n| n.get()) / params.jobs).max(1) } else { l.threads };
+    let das = DasParams { contrast: Contrast::AmplitudeModulation, beamformer: l.beamformer, envelope_fwhm_mm: l.envelope_fwhm_mm, threads, ..DasParams::default() };
+    let motion_site = if params.motion.enabled { Some(crate::motion::site(rec, reference_frame, l.voxel_mm, &params.motion, &das)?) } else { None };
     let store = Store::at(out);
-    store.claim(&identity(rec, params, &region, motion_grid.as_ref(), chunks.len(), truth.is_some()))?;
+    store.claim(&identity(rec, params, &region, motion_site.map(|s| s.grid).as_ref(), chunks.len(), truth.is_some()))?;
 
     let mine = shard.chunks(chunks.len());
     let pending: Vec<usize> = mine.iter().copied().filter(|&c| !store.is_done(c)).collect();
-    let threads = if l.threads == 0 && params.jobs > 1 { (std::thread::available_parallelism().map_or(1, |n| n.get()) / params.jobs).max(1) } else { l.threads };
-    let das = DasParams { contrast: Contrast::AmplitudeModulation, beamformer: l.beamformer, envelope_fwhm_mm: l.envelope_fwhm_mm, threads, ..DasParams::default() };
     let total: usize = pending.iter().map(|&c| chunks[c].len()).sum();
+    let processed = |computed: usize, frames: usize| {
+        let seconds = started.elapsed().as_secs_f64();
+        Processed {
+            shard: format!("{}/{}", shard.index, shard.count),
+            chunks_total: chunks.len(),
+            chunks_of_shard: mine.len(),
+            chunks_computed: computed,
+            chunks_reused: mine.len() - computed,
+            frames_computed: frames,
+            seconds,
+            frames_per_s: frames as f64 / seconds.max(1e-9),
+        }
+    };
     if pending.is_empty() {
-        return Ok(Processed { shard: format!("{}/{}", shard.index, shard.count), chunks_total: chunks.len(), chunks_of_shard: mine.len(), chunks_computed: 0, chunks_reused: mine.len(), frames_computed: 0, seconds: 0.0, frames_per_s: 0.0 });
+        return Ok(processed(0, 0));
     }
 
     // The PSF from the first frames' isolated bubbles, the same for every
@@ -166,14 +174,13 @@ pub fn process(rec: &Recording, truth: Option<&BubbleTruth>, motion_truth: Optio
                 denoise(&raw, &region, &l.denoise, &mut clean);
                 set.push((raw, clean));
             }
-            let psf = estimate_psf(&set, &region, l.psf_half, 1.0, 200)
-                .ok_or_else(|| UlmError::Input(format!("no isolated bubble in the first {} frames to estimate the PSF from: is there contrast in the region?", set.len())))?;
+            let psf = bubbles::psf_of(&set, &region, l)?;
             store.put_psf(&psf)?;
             psf
         }
     };
     let motion_truth = motion_truth.and_then(|t| t.frames.get(&rec.frames[reference_frame].frame).map(|r| (t, r.target_probe_mm)));
-    let setup = Setup { rec, truth, motion_truth, params, das, region, motion_grid, psf, reference_frame, wavelength_mm: rec.sequence.wavelength_mm() };
+    let setup = Setup { rec, truth, motion_truth, params, das, region, motion_site, psf, reference_frame, wavelength_mm: rec.sequence.wavelength_mm() };
 
     let (next, done, stop) = (AtomicUsize::new(0), AtomicUsize::new(0), AtomicBool::new(false));
     let work = || -> Result<(), UlmError> {
@@ -200,17 +207,7 @@ pub fn process(rec: &Recording, truth: Option<&BubbleTruth>, motion_truth: Optio
         handles.into_iter().map(|h| h.join().expect("a chunk worker panicked")).collect()
     });
     outcomes.into_iter().collect::<Result<Vec<()>, _>>()?;
-    let seconds = started.elapsed().as_secs_f64();
-    Ok(Processed {
-        shard: format!("{}/{}", shard.index, shard.count),
-        chunks_total: chunks.len(),
-        chunks_of_shard: mine.len(),
-        chunks_computed: pending.len(),
-        chunks_reused: mine.len() - pending.len(),
-        frames_computed: total,
-        seconds,
-        frames_per_s: total as f64 / seconds.max(1e-9),
-    })
+    Ok(processed(pending.len(), total))
 }
 
 impl Setup<'_> {
@@ -219,6 +216,14 @@ impl Setup<'_> {
         let (t, r) = self.motion_truth?;
         t.frames.get(&frame).map(|f| [0, 1, 2].map(|a| f.target_probe_mm[a] - r[a]))
     }
+}
+
+/// A chunk's temporal sums on the region: B-mode (every `bmode_every`-th
+/// frame) and contrast power.
+struct Sums {
+    bmode: Vec<f64>,
+    bmode_frames: usize,
+    power: Vec<f64>,
 }
 
 /// One job's plans and buffers.
@@ -233,7 +238,7 @@ struct Worker<'a> {
 
 impl<'a> Worker<'a> {
     fn new(setup: &'a Setup<'a>) -> Result<Worker<'a>, UlmError> {
-        let motion = setup.motion_grid.map(|g| Motion::new(setup.rec, g, setup.reference_frame, &setup.das, setup.params.motion)).transpose()?;
+        let motion = setup.motion_site.map(|site| Motion::new(setup.rec, &site, setup.reference_frame, &setup.das, setup.params.motion)).transpose()?;
         let contrast = ShiftedPlans::new(&setup.rec.sequence, setup.region, setup.das.clone(), 24);
         let bmode_das = DasParams { contrast: Contrast::BMode, beamformer: beamform::das::Beamformer::Das, ..setup.das.clone() };
         let bmode = ShiftedPlans::new(&setup.rec.sequence, setup.region, bmode_das, 8);
@@ -245,10 +250,8 @@ impl<'a> Worker<'a> {
     /// volumes.
     fn chunk(&mut self, c: usize, first: usize, frames: &[usize], tick: &dyn Fn()) -> Result<(Chunk, Vec<(&'static str, formats::Volume)>), UlmError> {
         let s = self.setup;
-        let (rec, l) = (s.rec, &s.params.localise);
-        let mut bmode_sum = vec![0f64; s.region.len()];
-        let mut bmode_frames = 0;
-        let mut power_sum = vec![0f64; s.region.len()];
+        let rec = s.rec;
+        let mut sums = Sums { bmode: vec![0.0; s.region.len()], bmode_frames: 0, power: vec![0.0; s.region.len()] };
         let (mut records, mut skipped) = (Vec::new(), Vec::new());
         let mut previous = None;
         for (k, &i) in frames.iter().enumerate() {
@@ -261,76 +264,60 @@ impl<'a> Worker<'a> {
             let rf = rec.frame(i)?;
             let motion = match &mut self.motion {
                 Some(m) => {
-                    let (m, ..) = m.estimate(rf, previous)?;
+                    let m = m.estimate(rf, previous)?;
                     // A frame not trusted starts the next one cold.
                     previous = (m.confidence >= s.params.motion.min_confidence).then_some(m.displacement_mm);
                     m
                 }
                 None => FrameMotion::NONE,
             };
-            if !(motion.confidence >= s.params.motion.min_confidence) {
-                // Lost (the landmark out of view): no volume can be placed,
-                // and the frame's bubbles count as missed.
-                let inside = inside(&s.region, (s.psf.half + 2) as f64 * l.voxel_mm);
-                let truth: Option<Vec<[f64; 3]>> = s.truth.map(|t| t.frames.get(&entry.frame).map_or(Vec::new(), |b| b.iter().map(|b| b.probe_mm).filter(|p| inside(p)).collect()));
-                let score = truth.as_ref().map(|t| score(&[], t, s.wavelength_mm));
-                records.push(FrameRecord { frame: entry.frame, t_s: entry.t_acq_ns as f64 * 1e-9, motion, true_motion_mm: s.true_motion(entry.frame), found: Vec::new(), truth: truth.map(|t| t.len()), score });
-                tick();
-                continue;
-            }
-            let d = motion.displacement_mm;
-            let shift = self.contrast.nearest_shift(d);
-            // The moved grid is the reference grid to within half a voxel:
-            // summed where the voxels' reference positions lie.
-            if (first + k) % s.params.bmode_every == 0 {
-                self.bmode.beamform(rf, shift, &mut self.raw)?;
-                for (a, &b) in bmode_sum.iter_mut().zip(&self.raw) {
-                    *a += b as f64;
-                }
-                bmode_frames += 1;
-            }
-            let grid = self.contrast.beamform(rf, shift, &mut self.raw)?;
-            denoise(&self.raw, &grid, &l.denoise, &mut self.clean);
-            for (a, &v) in power_sum.iter_mut().zip(&self.raw) {
-                *a += (v as f64) * (v as f64);
-            }
-            let found = localise(&self.raw, &self.clean, &grid, &s.psf, l.localiser, l.min_ncc);
-            let truth_here = s.truth.map(|t| t.frames.get(&entry.frame).map_or(&[][..], |b| &b[..]));
-            let half_lambda = 0.5 * s.wavelength_mm;
-            let found: Vec<Localisation> = found
-                .iter()
-                .map(|f| Localisation {
-                    probe_mm: f.probe_mm,
-                    reference_mm: [0, 1, 2].map(|a| f.probe_mm[a] - d[a]),
-                    ncc: f.ncc,
-                    amplitude: f.amplitude,
-                    truth_id: truth_here.and_then(|bs| {
-                        bs.iter().map(|b| (b.id, distance(&b.probe_mm, &f.probe_mm))).filter(|(_, r)| *r <= half_lambda).min_by(|a, b| a.1.total_cmp(&b.1)).map(|(id, _)| id)
-                    }),
-                })
-                .collect();
-            // Truth counts only where a bubble can be localised: inside the
-            // grid the frame was formed on, clear of the NCC's window.
-            let inside = inside(&grid, (s.psf.half + 2) as f64 * l.voxel_mm);
-            let truth_inside: Option<Vec<[f64; 3]>> = truth_here.map(|bs| bs.iter().map(|b| b.probe_mm).filter(|p| inside(p)).collect());
-            let score = truth_inside.as_ref().map(|t| score(&found.iter().map(|f| f.probe_mm).collect::<Vec<_>>(), t, s.wavelength_mm));
-            records.push(FrameRecord { frame: entry.frame, t_s: entry.t_acq_ns as f64 * 1e-9, motion, true_motion_mm: s.true_motion(entry.frame), found, truth: truth_inside.map(|t| t.len()), score });
+            // Lost (the landmark out of view): no volume can be placed, and
+            // the frame's bubbles count as missed.
+            let (found, grid) = if motion.confidence >= s.params.motion.min_confidence { self.localise(rf, entry.frame, motion.displacement_mm, (first + k) % s.params.bmode_every == 0, &mut sums)? } else { (Vec::new(), s.region) };
+            let truth = s.truth.map(|t| bubbles::truth_in_reach(t, entry.frame, &grid, s.psf.half));
+            let score = truth.as_ref().map(|t| score(&found.iter().map(|f| f.probe_mm).collect::<Vec<_>>(), t, s.wavelength_mm));
+            records.push(FrameRecord { frame: entry.frame, t_s: entry.t_acq_ns as f64 * 1e-9, motion, true_motion_mm: s.true_motion(entry.frame), found, truth: truth.map(|t| t.len()), score });
             tick();
         }
         let volume = |g: &Grid, sum: Vec<f64>| formats::Volume { data: sum.into_iter().map(|v| v as f32).collect(), dims: g.dims_usize(), spacing_mm: g.spacing_mm, origin_mm: g.origin_mm.0 };
-        Ok((Chunk { chunk: c, frames: records, skipped_bad_checksum: skipped, bmode_frames }, vec![("bmode", volume(&s.region, bmode_sum)), ("power", volume(&s.region, power_sum))]))
+        Ok((Chunk { chunk: c, frames: records, skipped_bad_checksum: skipped, bmode_frames: sums.bmode_frames }, vec![("bmode", volume(&s.region, sums.bmode)), ("power", volume(&s.region, sums.power))]))
     }
-}
 
-fn distance(a: &[f64; 3], b: &[f64; 3]) -> f64 {
-    (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>().sqrt()
-}
-
-/// Whether a position lies in `grid`, `margin_mm` clear of its faces.
-fn inside(grid: &Grid, margin_mm: f64) -> impl Fn(&[f64; 3]) -> bool {
-    let lo = grid.origin_mm.0;
-    let hi = [0, 1, 2].map(|a| lo[a] + (grid.dims[a] as f64 - 1.0) * grid.spacing_mm[a]);
-    move |p| (0..3).all(|a| p[a] >= lo[a] + margin_mm && p[a] <= hi[a] - margin_mm)
+    /// One frame on the region moved by `d_mm` (to the nearest voxel): its
+    /// B-mode added to the mean's sum when `with_bmode`, its contrast power
+    /// to the power Doppler's, its bubbles localised, the rest of the
+    /// motion taken off them; also the grid the frame was formed on.
+    fn localise(&mut self, rf: &[i16], frame: u64, d_mm: [f64; 3], with_bmode: bool, sums: &mut Sums) -> Result<(Vec<Localisation>, Grid), UlmError> {
+        let (s, l) = (self.setup, &self.setup.params.localise);
+        let shift = self.contrast.nearest_shift(d_mm);
+        // The moved grid is the reference grid to within half a voxel:
+        // summed where the voxels' reference positions lie.
+        if with_bmode {
+            self.bmode.beamform(rf, shift, &mut self.raw)?;
+            for (a, &b) in sums.bmode.iter_mut().zip(&self.raw) {
+                *a += b as f64;
+            }
+            sums.bmode_frames += 1;
+        }
+        let grid = self.contrast.beamform(rf, shift, &mut self.raw)?;
+        denoise(&self.raw, &grid, &l.denoise, &mut self.clean);
+        for (a, &v) in sums.power.iter_mut().zip(&self.raw) {
+            *a += (v as f64) * (v as f64);
+        }
+        let truth_here = s.truth.and_then(|t| t.frames.get(&frame));
+        let half_lambda = 0.5 * s.wavelength_mm;
+        let found = localise(&self.raw, &self.clean, &grid, &s.psf, l.localiser, l.min_ncc)
+            .iter()
+            .map(|f| Localisation {
+                probe_mm: f.probe_mm,
+                reference_mm: [0, 1, 2].map(|a| f.probe_mm[a] - d_mm[a]),
+                ncc: f.ncc,
+                amplitude: f.amplitude,
+                truth_id: truth_here.and_then(|bs| bs.iter().map(|b| (b.id, distance(&b.probe_mm, &f.probe_mm))).filter(|(_, r)| *r <= half_lambda).min_by(|a, b| a.1.total_cmp(&b.1)).map(|(id, _)| id)),
+            })
+            .collect();
+        Ok((found, grid))
+    }
 }
 
 /// How the chunks become maps.
@@ -367,7 +354,7 @@ pub struct Report {
     pub beamformer: String,
     pub wavelength_mm: f64,
     pub motion_correction: bool,
-    pub motion_grid: Option<GridSpec>,
+    pub motion_grid: Option<Grid>,
     /// Largest displacement from the first frame, per axis, mm.
     pub motion_max_abs_mm: [f64; 3],
     pub motion_confidence_median: f64,
@@ -436,7 +423,7 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
     let (score_path, mut score_csv) = csv("scores.csv", "frame,found,truth,tp,fp,fn")?;
     let (motion_path, mut motion_csv) = csv("motion.csv", "frame,t_s,dx_mm,dy_mm,dz_mm,confidence,iterations,converged,cold_start,truth_dx_mm,truth_dy_mm,truth_dz_mm")?;
 
-    let region = id.region.grid();
+    let region = id.region;
     let mut maps = Maps::new(&region, params.map_voxel_mm)?;
     let mut tracker = Tracker::new(params.tracks);
     let (mut pure, mut judged) = (0u64, 0u64);

@@ -1,7 +1,7 @@
 //! The paper's residual-motion evaluation, on a whole recording.
 //!
-//! Every frame is beamformed (B-mode, full band, linear interpolation) on a
-//! fine grid (0.1 mm) around the landmark, and the landmark's position is
+//! Every frame is beamformed (B-mode, linear interpolation) on a fine grid
+//! (0.1 mm) around the landmark, and the landmark's position is
 //! the weighted centroid of the voxels above half its peak within 1 mm of
 //! it (weights: value minus half the peak). The grid follows the landmark:
 //! it is centred on the previous frame's centroid, and re-centred when the
@@ -16,11 +16,11 @@
 //! and the centroid method's own error (measured minus true displacement).
 
 use crate::UlmError;
-use crate::plans::ShiftedPlans;
+use crate::plans::{FullView, ShiftedPlans};
 use crate::stats::{ErrorSummary, Summary, errors, summary};
 use crate::truth::Truth;
 use acquire::recording::Recording;
-use beamform::{DasParams, DasPlan, Kernel, grids, locate};
+use beamform::{DasParams, Kernel};
 use serde::Serialize;
 use std::ops::Range;
 use wire::{Grid, ProbeMm};
@@ -169,7 +169,7 @@ pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &Params, progres
     let started = std::time::Instant::now();
     let seq = &rec.sequence;
     let das = DasParams { threads: params.threads, kernel: Kernel::Auto, envelope_fwhm_mm: params.envelope_fwhm_mm, ..DasParams::default() };
-    let selected: Vec<usize> = (0..rec.len()).filter(|&i| params.frames.as_ref().is_none_or(|r| r.contains(&rec.frames[i].frame))).step_by(params.every).collect();
+    let selected = crate::select_frames(rec, params.frames.as_ref(), params.every);
     if selected.is_empty() {
         return Err(UlmError::Input(format!("no frames to evaluate: the recording holds {} frames ({:?} asked)", rec.len(), params.frames)));
     }
@@ -178,17 +178,8 @@ pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &Params, progres
     let first = *good.first().ok_or_else(|| UlmError::Input(format!("every selected frame ({}) failed its checksum", selected.len())))?;
 
     // The landmark in the full view of the first good frame.
-    let beamform_cfg = wire::config::Beamform::default();
-    let depth_mm = (seq.t0_s + seq.n_samples as f64 / seq.sampling_frequency_hz) * seq.speed_of_sound_m_s * 1e3 / 2.0;
-    let view = grids::locate_view(seq, 0, &beamform_cfg, depth_mm);
-    let view_plan = DasPlan::new(seq, view, &DasParams { envelope_fwhm_mm: beamform_cfg.envelope_fwhm_mm, ..das.clone() })?;
-    let mut view_scratch = view_plan.scratch();
-    let mut view_volume = vec![0f32; view.len()];
-    let mut locate_in = |rf: &[i16]| -> Result<Option<ProbeMm>, UlmError> {
-        view_plan.beamform(rf, &mut view_scratch, &mut view_volume)?;
-        Ok(locate::find_landmark(&view_volume, &view).ok().map(|l| l.centre))
-    };
-    let mut centre = locate_in(rec.frame(first)?)?.ok_or_else(|| UlmError::Input("no landmark in the first frame's full view: is there a bright target?".into()))?;
+    let mut view = FullView::new(seq, &das)?;
+    let mut centre = view.landmark(rec.frame(first)?)?.map(ProbeMm).ok_or_else(|| UlmError::Input("no landmark in the first frame's full view: is there a bright target?".into()))?;
 
     let n = (2.0 * params.half_size_mm / params.voxel_mm).round() as u32 + 1;
     // The fine cube, centred on the voxel nearest the landmark.
@@ -196,6 +187,8 @@ pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &Params, progres
     let mut volume = Vec::new();
     let (mut reference_peak, mut reference_centroid, mut reference_truth) = (None::<f32>, None::<[f64; 3]>, None::<[f64; 3]>);
     let mut per_frame = Vec::with_capacity(good.len());
+    // Once a second of recording, in frames evaluated.
+    let search_every = ((seq.volume_rate_hz / params.every as f64).round() as usize).max(1);
     let mut lost_since = 0usize;
     for (k, &i) in good.iter().enumerate() {
         let entry = &rec.frames[i];
@@ -204,8 +197,7 @@ pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &Params, progres
         for _ in 0..4 {
             let shift = fine.nearest_shift(centre.0);
             let grid = fine.beamform(rf, shift, &mut volume)?;
-            let volume = &volume[..];
-            let Some((c, peak)) = weighted_centroid(volume, &grid, CENTROID_RADIUS_MM) else { break };
+            let Some((c, peak)) = weighted_centroid(&volume, &grid, CENTROID_RADIUS_MM) else { break };
             let grid_centre = grid.position(n as usize / 2, n as usize / 2, n as usize / 2).0;
             let off_centre = (0..3).map(|a| (c.0[a] - grid_centre[a]).abs()).fold(0.0, f64::max);
             found = Some((c, peak));
@@ -228,8 +220,8 @@ pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &Params, progres
             _ => {
                 lost_since += 1;
                 // Once a second, look for it in the whole view.
-                if lost_since % 85 == 1
-                    && let Some(c) = locate_in(rf)?
+                if (lost_since - 1) % search_every == 0
+                    && let Some(c) = view.landmark(rf)?.map(ProbeMm)
                 {
                     centre = c;
                 }

@@ -51,12 +51,13 @@ impl Track {
     /// Mean speed over the track, mm/s.
     pub fn speed_mm_s(&self) -> f64 {
         let (a, b) = (self.points[0], self.points[self.points.len() - 1]);
-        let path: f64 = self.points.windows(2).map(|w| dist(&w[0].mm, &w[1].mm)).sum();
+        let path: f64 = self.points.windows(2).map(|w| distance(&w[0].mm, &w[1].mm)).sum();
         if b.t_s > a.t_s { path / (b.t_s - a.t_s) } else { 0.0 }
     }
 }
 
-fn dist(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+/// Euclidean distance, mm.
+pub fn distance(a: &[f64; 3], b: &[f64; 3]) -> f64 {
     (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>().sqrt()
 }
 
@@ -67,7 +68,7 @@ pub struct Tracker {
     next_id: u64,
     pushes: u64,
     /// Tracks dropped for being short.
-    pub dropped: usize,
+    dropped: usize,
 }
 
 impl Tracker {
@@ -103,7 +104,7 @@ impl Tracker {
             for (fi, f) in found.iter().enumerate() {
                 // Gated on both the prediction and the last position: the
                 // speed limit holds whatever the model says.
-                let (d, step) = (dist(&predicted, f), dist(&last.mm, f));
+                let (d, step) = (distance(&predicted, f), distance(&last.mm, f));
                 if d <= gate && step <= gate {
                     pairs.push((d, ti, fi));
                 }
@@ -160,8 +161,8 @@ mod tests {
         let dt = 1.0 / 85.0;
         for k in 0..40u64 {
             let t = k as f64 * dt;
-            // 3 mm/s along x and along y, crossing at frame 20 0.05 mm apart.
-            let mut f = vec![[-0.06 * 20.0 + 0.06 * k as f64 * 85.0 / 85.0, 0.0, 25.0], [0.0, -1.2 + 0.06 * k as f64, 25.05]];
+            // 5.1 mm/s along x and along y, crossing at frame 20 0.05 mm apart.
+            let mut f = vec![[-0.06 * 20.0 + 0.06 * k as f64, 0.0, 25.0], [0.0, -1.2 + 0.06 * k as f64, 25.05]];
             // A lone false detection now and then.
             if k % 10 == 3 {
                 f.push([3.0, 3.0, 25.0 + k as f64 * 0.01]);

@@ -16,7 +16,11 @@ fn bad_arguments_get_a_clear_error() {
         (vec!["residual", m], "a run folder holds rf.bin"),
         (vec!["localise", m, "--region", "1:0,0:1"], "expected X0:X1,Y0:Y1,Z0:Z1"),
         (vec!["localise", m, "--frames", "9..3"], "--frames"),
-        (vec!["localise", m, "--localiser", "brightest"], "a run folder holds rf.bin"),
+        (vec!["localise", m, "--localiser", "brightest"], "unknown localiser \"brightest\""),
+        (vec!["reconstruct", m, "--beamformer", "mv"], "--beamformer"),
+        (vec!["reconstruct", m, "--shard", "2/2"], "expected I/N with 0 <= I < N"),
+        (vec!["merge", m, "--out", m], "not there; is"),
+        (vec!["compare", m, "--out", m], "at least two reconstructions"),
         (vec!["reconstruct", m, "--map-voxel-mm", "x"], "invalid value"),
         (vec!["frobnicate"], "unrecognized subcommand"),
     ] {
