@@ -15,66 +15,141 @@ mod replay;
 use acquire::Scanner;
 use iceoryx2::port::update_connections::UpdateConnections;
 use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 use wire::clock::{now_ns, sleep_until_ns};
 use wire::run::{RunContext, main_with};
 use wire::{Pose, RfHeader, RobotTelemetry, WorldMm, iox, services};
 
+#[derive(clap::Parser)]
+#[command(
+    name = "acquire",
+    about = "The simulated scanner, and its recordings and frames on files",
+    after_help = "As a pipeline stage, the supervisor starts it as `acquire --run-dir DIR` (DIR holds pipeline.toml)."
+)]
+struct Cli {
+    #[command(subcommand)]
+    tool: Tool,
+}
+
+#[derive(clap::Subcommand)]
+enum Tool {
+    /// One simulated RF frame to files, no pipeline running.
+    ///
+    /// Synthesises one frame of the pipeline's phantom (built-in defaults
+    /// without --pipeline) and writes it as int16 NumPy, shape (events,
+    /// channels, samples), with its sequence descriptor as JSON: channel data
+    /// for `beamform volume`, NumPy or any other beamformer. Prints the files,
+    /// the shape and the landmark's position in the probe frame as JSON.
+    Frame(FrameArgs),
+    /// What a recording holds (frames, bytes, checksums, sequence), as JSON.
+    Inspect {
+        /// The run folder.
+        #[arg(value_name = "RUN_DIR")]
+        dir: PathBuf,
+    },
+    /// A recording's frames as NumPy channel data, to a folder.
+    ///
+    /// Writes rf.npy (frames, events, channels, samples), sequence.json and
+    /// frames.csv to --out; prints the export's report as JSON.
+    Export {
+        /// The run folder.
+        #[arg(value_name = "RUN_DIR")]
+        dir: PathBuf,
+        /// The frames: A..B (B exclusive), A..=B, A.., ..B or N; default every frame.
+        #[arg(long, value_name = "A..B", value_parser = acquire::recording::parse_frame_range)]
+        frames: Option<std::ops::Range<u64>>,
+        /// The folder to write.
+        #[arg(long, value_name = "DIR")]
+        out: PathBuf,
+    },
+    /// The recorded run again: its pipeline, the scanner publishing the recording.
+    ///
+    /// Runs `supervisor start` on the recording's own pipeline file (or
+    /// --pipeline) with the scanner replaced by the recording. --rate and
+    /// --pipeline come before any pass-through option: everything from the
+    /// first other argument on goes to `supervisor start` as it is.
+    Replay {
+        /// The run folder or export folder to replay.
+        #[arg(value_name = "RUN_DIR|EXPORT_DIR")]
+        dir: String,
+        /// Frames per second to replay at (default: the recording's rate).
+        #[arg(long, value_name = "HZ", value_parser = frames_per_second, allow_hyphen_values = true)]
+        rate: Option<f64>,
+        /// The pipeline to run the recording through (default: the run folder's pipeline.toml).
+        #[arg(long, value_name = "FILE")]
+        pipeline: Option<String>,
+        /// `supervisor start` options, passed through (after --rate and --pipeline).
+        #[arg(value_name = "SUPERVISOR_START_OPTIONS", trailing_var_arg = true, allow_hyphen_values = true)]
+        rest: Vec<String>,
+    },
+}
+
+/// `acquire frame`: where the probe is, when, and the files to write.
+#[derive(clap::Args)]
+struct FrameArgs {
+    /// The pipeline whose scanner and phantom to simulate (default: the built-in defaults).
+    #[arg(long, value_name = "FILE")]
+    pipeline: Option<String>,
+    /// The probe's position, mm, world frame.
+    #[arg(long, value_name = "X,Y,Z", value_parser = probe_offset_mm, allow_hyphen_values = true, default_value = "0,0,0")]
+    probe_offset_mm: [f64; 3],
+    /// The acquisition time, s (the phantom's motion at that time).
+    #[arg(long, value_name = "T", value_parser = seconds, allow_hyphen_values = true, default_value_t = 0.0)]
+    t_s: f64,
+    /// The RF frame to write (int16 NumPy).
+    #[arg(long, value_name = "RF.npy")]
+    out: PathBuf,
+    /// The sequence descriptor to write (JSON).
+    #[arg(long, value_name = "SEQUENCE.json")]
+    sequence_out: PathBuf,
+}
+
+/// `--probe-offset-mm`: three numbers, x,y,z.
+fn probe_offset_mm(v: &str) -> Result<[f64; 3], String> {
+    let bad = || format!("{v:?}: three numbers, x,y,z");
+    let parts: Vec<f64> = v.split(',').map(|x| x.trim().parse::<f64>()).collect::<Result<_, _>>().map_err(|_| bad())?;
+    <[f64; 3]>::try_from(parts).map_err(|_| bad())
+}
+
+/// `--t-s`: a number of seconds.
+fn seconds(v: &str) -> Result<f64, String> {
+    v.parse().map_err(|_| "a number of seconds".to_string())
+}
+
+/// `--rate`: frames per second.
+fn frames_per_second(v: &str) -> Result<f64, String> {
+    v.parse().map_err(|_| "frames per second".to_string())
+}
+
 fn main() {
-    // `acquire frame ...`: one frame to files, no pipeline running.
-    wire::run::tool_mode("acquire", "frame", frame_to_files);
-    // `acquire inspect <run dir>`: what a recording holds, as JSON.
-    wire::run::tool_mode("acquire", "inspect", inspect);
-    // `acquire export <run dir> --frames A..B --out DIR`: NumPy channel data.
-    wire::run::tool_mode("acquire", "export", export);
-    // `acquire replay <run dir> [--rate HZ]`: the recorded run again, on its data.
-    wire::run::tool_mode("acquire", "replay", replay_run);
+    wire::run::tools(|cli: Cli| match cli.tool {
+        Tool::Frame(args) => frame_to_files(args),
+        Tool::Inspect { dir } => inspect(&dir),
+        Tool::Export { dir, frames, out } => export(&dir, frames.unwrap_or(0..u64::MAX), &out),
+        Tool::Replay { dir, rate, pipeline, rest } => replay_run(dir, rate, pipeline, rest),
+    });
     main_with("acquire", run)
 }
 
-fn inspect(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
-    let [dir] = args.as_slice() else { return Err("usage: acquire inspect <run dir>".into()) };
-    println!("{}", serde_json::to_string_pretty(&acquire::recording::inspect(std::path::Path::new(dir))?)?);
+fn inspect(dir: &Path) -> Result<(), Box<dyn std::error::Error>> {
+    println!("{}", serde_json::to_string_pretty(&acquire::recording::inspect(dir)?)?);
     Ok(())
 }
 
-const EXPORT_USAGE: &str = "usage: acquire export <run dir> --frames A..B --out DIR";
-
-fn export(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
-    let (mut dir, mut frames, mut out) = (None, None, None);
-    let mut it = args.into_iter();
-    while let Some(a) = it.next() {
-        match a.as_str() {
-            "--frames" => frames = Some(acquire::recording::parse_frame_range(&it.next().ok_or(EXPORT_USAGE)?)?),
-            "--out" => out = Some(it.next().ok_or(EXPORT_USAGE)?),
-            other if dir.is_none() && !other.starts_with("--") => dir = Some(other.to_string()),
-            other => return Err(format!("unknown argument {other:?}; {EXPORT_USAGE}").into()),
-        }
-    }
-    let (dir, out) = (dir.ok_or(EXPORT_USAGE)?, out.ok_or(EXPORT_USAGE)?);
-    let report = acquire::recording::export(std::path::Path::new(&dir), frames.unwrap_or(0..u64::MAX), std::path::Path::new(&out))?;
+fn export(dir: &Path, frames: std::ops::Range<u64>, out: &Path) -> Result<(), Box<dyn std::error::Error>> {
+    let report = acquire::recording::export(dir, frames, out)?;
     println!("{}", serde_json::to_string_pretty(&report)?);
     Ok(())
 }
 
 /// Runs the recorded pipeline again (its own resolved pipeline file) with
 /// the scanner replaced by the recording: `supervisor start` does the rest.
-fn replay_run(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
-    const USAGE: &str = "usage: acquire replay <run dir or export folder> [--rate HZ] [--pipeline FILE] [supervisor start options...]";
-    let mut it = args.into_iter();
-    let dir = it.next().filter(|d| !d.starts_with("--")).ok_or(USAGE)?;
-    let (mut rate, mut pipeline, mut rest) = (None, None, Vec::new());
-    while let Some(a) = it.next() {
-        match a.as_str() {
-            "--rate" => rate = Some(it.next().ok_or(USAGE)?.parse::<f64>().map_err(|_| "--rate: frames per second")?),
-            "--pipeline" => pipeline = Some(it.next().ok_or(USAGE)?),
-            _ => rest.push(a),
-        }
-    }
+fn replay_run(dir: String, rate: Option<f64>, pipeline: Option<String>, rest: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
     // Readable before anything starts.
-    let recording = acquire::recording::Recording::open(std::path::Path::new(&dir))?;
-    let pipeline = pipeline.unwrap_or_else(|| std::path::Path::new(&dir).join(wire::run::PIPELINE_FILE).display().to_string());
-    if !std::path::Path::new(&pipeline).exists() {
+    let recording = acquire::recording::Recording::open(Path::new(&dir))?;
+    let pipeline = pipeline.unwrap_or_else(|| Path::new(&dir).join(wire::run::PIPELINE_FILE).display().to_string());
+    if !Path::new(&pipeline).exists() {
         return Err(format!("{pipeline} does not exist: name the pipeline to run the recording through with --pipeline FILE").into());
     }
     let supervisor = std::env::current_exe()?.with_file_name("supervisor");
@@ -89,31 +164,12 @@ fn replay_run(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
     std::process::exit(status.code().unwrap_or(1));
 }
 
-const FRAME_USAGE: &str = "usage: acquire frame [--pipeline FILE] [--probe-offset-mm X,Y,Z] [--t-s T] --out RF.npy --sequence-out SEQUENCE.json";
-
 /// Synthesises one RF frame of the pipeline's phantom (built-in defaults
 /// without `--pipeline`) and writes it as int16 `.npy`, shape (events,
 /// channels, samples), with its sequence descriptor as JSON: channel data
 /// for `beamform volume`, NumPy or any other beamformer.
-fn frame_to_files(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
-    let (mut pipeline, mut offset, mut t_s, mut out, mut seq_out) = (None, [0.0f64; 3], 0.0f64, None, None);
-    let mut it = args.into_iter();
-    while let Some(a) = it.next() {
-        let mut value = || it.next().ok_or_else(|| format!("{a} needs a value; {FRAME_USAGE}"));
-        match a.as_str() {
-            "--pipeline" => pipeline = Some(value()?),
-            "--probe-offset-mm" => {
-                let v = value()?;
-                let parts: Vec<f64> = v.split(',').map(|x| x.trim().parse::<f64>()).collect::<Result<_, _>>().map_err(|_| format!("--probe-offset-mm {v:?}: three numbers, x,y,z"))?;
-                offset = <[f64; 3]>::try_from(parts).map_err(|_| format!("--probe-offset-mm {v:?}: three numbers, x,y,z"))?;
-            }
-            "--t-s" => t_s = value()?.parse().map_err(|_| "--t-s: a number of seconds")?,
-            "--out" => out = Some(value()?),
-            "--sequence-out" => seq_out = Some(value()?),
-            other => return Err(format!("unknown argument {other:?}; {FRAME_USAGE}").into()),
-        }
-    }
-    let (out, seq_out) = (out.ok_or(FRAME_USAGE)?, seq_out.ok_or(FRAME_USAGE)?);
+fn frame_to_files(args: FrameArgs) -> Result<(), Box<dyn std::error::Error>> {
+    let FrameArgs { pipeline, probe_offset_mm: offset, t_s, out, sequence_out: seq_out } = args;
     let cfg = match &pipeline {
         Some(p) => {
             let text = std::fs::read_to_string(p).map_err(|e| format!("{p}: {e}"))?;
@@ -129,9 +185,9 @@ fn frame_to_files(args: Vec<String>) -> Result<(), Box<dyn std::error::Error>> {
     let truth = scanner.acquire(0, t_s, &probe, WorldMm::ZERO, &mut rf)?;
     let seq = &scanner.sequence;
     let shape = [seq.events.len(), seq.n_channels as usize, seq.n_samples as usize];
-    formats::write_npy_i16(std::path::Path::new(&out), &rf, &shape)?;
+    formats::write_npy_i16(&out, &rf, &shape)?;
     std::fs::write(&seq_out, serde_json::to_string_pretty(seq)?)?;
-    println!("{}", serde_json::json!({"rf": out, "shape": shape, "sequence": seq_out, "landmark_probe_mm": truth.target_probe.0}));
+    println!("{}", serde_json::json!({"rf": out.display().to_string(), "shape": shape, "sequence": seq_out.display().to_string(), "landmark_probe_mm": truth.target_probe.0}));
     Ok(())
 }
 
@@ -447,4 +503,43 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         return Err(format!("the acquisition ended after {acquired} frames: {why}").into());
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{Cli, Tool};
+    use clap::Parser;
+
+    #[test]
+    fn the_tools_command_line_is_well_formed() {
+        <Cli as clap::CommandFactory>::command().debug_assert();
+    }
+
+    #[test]
+    fn frame_takes_negative_offsets_and_defaults() {
+        let cli = Cli::try_parse_from(["acquire", "frame", "--probe-offset-mm", "-0.4,0,0.2", "--out", "rf.npy", "--sequence-out", "s.json"]).unwrap();
+        let Tool::Frame(a) = cli.tool else { panic!("not frame") };
+        assert_eq!((a.probe_offset_mm, a.t_s, a.pipeline), ([-0.4, 0.0, 0.2], 0.0, None));
+        let Tool::Frame(a) = Cli::try_parse_from(["acquire", "frame", "--out", "rf.npy", "--sequence-out", "s.json"]).unwrap().tool else { panic!("not frame") };
+        assert_eq!(a.probe_offset_mm, [0.0; 3]);
+        assert!(Cli::try_parse_from(["acquire", "frame", "--probe-offset-mm", "1,2", "--out", "rf.npy", "--sequence-out", "s.json"]).is_err());
+        assert!(Cli::try_parse_from(["acquire", "frame", "--out", "rf.npy"]).is_err());
+    }
+
+    #[test]
+    fn replay_passes_the_rest_through_to_the_supervisor() {
+        let cli = Cli::try_parse_from(["acquire", "replay", "runs/x", "--rate", "20", "--pipeline", "p.toml", "--set", "run.duration_s=4", "--no-summary"]).unwrap();
+        let Tool::Replay { dir, rate, pipeline, rest } = cli.tool else { panic!("not replay") };
+        assert_eq!((dir.as_str(), rate, pipeline.as_deref()), ("runs/x", Some(20.0), Some("p.toml")));
+        assert_eq!(rest, ["--set", "run.duration_s=4", "--no-summary"]);
+        let Tool::Replay { rate, rest, .. } = Cli::try_parse_from(["acquire", "replay", "runs/x"]).unwrap().tool else { panic!("not replay") };
+        assert_eq!((rate, rest.len()), (None, 0));
+    }
+
+    #[test]
+    fn export_frames_parse_as_ranges() {
+        let Tool::Export { frames, .. } = Cli::try_parse_from(["acquire", "export", "runs/x", "--frames", "10..20", "--out", "x"]).unwrap().tool else { panic!("not export") };
+        assert_eq!(frames, Some(10..20));
+        assert!(Cli::try_parse_from(["acquire", "export", "runs/x", "--frames", "a..b", "--out", "x"]).is_err());
+    }
 }

@@ -266,18 +266,6 @@ pub fn log(stage: &str, message: impl std::fmt::Display) {
     let _ = writeln!(e, "[{:>10.3}] {stage}: {message}", t as f64 * 1e-9);
 }
 
-/// A stage binary's tool mode: when the first argument is `name`, runs
-/// `tool` on the arguments after it, prints its error as `<bin> <name>:
-/// ...`, and exits (0, or 2 on an error). Otherwise returns, and the binary
-/// goes on as the stage.
-pub fn tool_mode(bin: &str, name: &str, tool: fn(Vec<String>) -> Result<(), Box<dyn std::error::Error>>) {
-    let mut args = std::env::args().skip(1);
-    if args.next().as_deref() != Some(name) {
-        return;
-    }
-    exit_tool(bin, name, tool(args.collect()))
-}
-
 /// A stage binary's tools as the subcommands of a clap parser `C`: when the
 /// first argument names one of them (or asks for help), parses the command
 /// line as `C` (clap prints help, and usage errors with exit code 2), runs
