@@ -20,7 +20,7 @@ common=(--set run.duration_s=3 --set sequence.kind=am --set sequence.receive_sta
 summary='import csv,json,sys; r=json.load(sys.stdin)["report"]; p=r["processed"]
 rows=[x for x in csv.DictReader(open(sys.argv[3] + "/motion.csv")) if x["truth_dx_mm"] != "NaN"]
 err=lambda x: max(abs(float(x[d + "_mm"]) - float(x["truth_" + d + "_mm"])) for d in ["dx","dy","dz"]) * 1e3
-print(json.dumps({"case": sys.argv[1], **{k: r[k] for k in ["frames_evaluated","motion_max_abs_mm","motion_error_rms_um","motion_confidence_median","frames_untrusted_motion","localisations","rmse_um","jaccard","tracks_kept"]}, "motion_worst_error_um": max(map(err, rows)), "motion_worst_cold_start_error_um": max(err(x) for x in rows if x["cold_start"] == "true"), "jobs": sys.argv[2], "frames_per_s": p["frames_per_s"]}))'
+print(json.dumps({"case": sys.argv[1], **{k: r[k] for k in ["frames_evaluated","motion_max_abs_mm","motion_error_rms_um","motion_confidence_median","frames_untrusted_motion","localisations","rmse_um","jaccard","tracks_kept"]}, "tracked": {k: (r["tracked"] or {}).get(k) for k in ["rmse_um","rmse_axes_um","jaccard"]}, "motion_worst_error_um": max(map(err, rows)), "motion_worst_cold_start_error_um": max(err(x) for x in rows if x["cold_start"] == "true"), "jobs": sys.argv[2], "frames_per_s": p["frames_per_s"]}))'
 rm -rf "$out/off" "$out/on"
 target/release/supervisor start pipelines/demo.toml --out "$out/off" --quiet "${common[@]}" --set tracking.enabled=false \
   --set motion.profile=constant --set "motion.direction=[1.0, 0.3, 0.5]" --set motion.range_mm=8 --set motion.speed_mm_s=3 --set motion.start_delay_s=0.3 > /dev/null

@@ -122,21 +122,21 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     );
     assert_eq!(run.code, 0, "{}", run.stderr);
     let l = localise(&run.run_dir, &dir.join("ncc"), &[]);
-    eprintln!("localise: RMSE {} mm, Jaccard {}, precision {}", l["rmse_mm"], l["jaccard"], l["precision"]);
+    eprintln!("localise: RMSE {} um, Jaccard {}, precision {}", l["rmse_um"], l["jaccard"], l["precision"]);
     assert_eq!(l["frames_evaluated"].as_u64(), Some(30), "{l}");
     assert!(l["psf_samples"].as_u64().unwrap() >= 5, "{l}");
     // PALA's scores against the truth. Measured: RMSE 30 um, Jaccard 0.25
     // (docs/BENCHMARKS.md; issue 7 aims at 20 um and 0.8): these bounds
     // catch a regression, they are not the aim.
-    let (rmse, jaccard, precision) = (l["rmse_mm"].as_f64().unwrap(), l["jaccard"].as_f64().unwrap(), l["precision"].as_f64().unwrap());
-    let lambda = l["wavelength_mm"].as_f64().unwrap();
-    assert!(rmse < lambda / 5.0, "RMSE {rmse} mm against lambda/5 = {} mm: {l}", lambda / 5.0);
+    let (rmse, jaccard, precision) = (l["rmse_um"].as_f64().unwrap(), l["jaccard"].as_f64().unwrap(), l["precision"].as_f64().unwrap());
+    let lambda_um = 1e3 * l["wavelength_mm"].as_f64().unwrap();
+    assert!(rmse < lambda_um / 5.0, "RMSE {rmse} um against lambda/5 = {} um: {l}", lambda_um / 5.0);
     assert!(jaccard > 0.15 && precision > 0.3, "Jaccard {jaccard}, precision {precision}: {l}");
     let rows = std::fs::read_to_string(dir.join("ncc/localisations.csv")).unwrap();
     assert_eq!(rows.lines().count() as u64 - 1, l["localisations"].as_u64().unwrap());
     // The other localiser, on the same volumes.
     let g = localise(&run.run_dir, &dir.join("gaussian"), &["--localiser", "gaussian"]);
-    assert!(g["rmse_mm"].as_f64().unwrap() < lambda / 5.0, "{g}");
+    assert!(g["rmse_um"].as_f64().unwrap() < lambda_um / 5.0, "{g}");
     assert_eq!(g["localiser"], "gaussian");
 
     // The chain to maps, in chunks of 10 frames, two at a time: motion
@@ -157,7 +157,10 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     let whole = reconstruct("maps", &["--jobs", "2"]);
     let r = &whole["report"];
     // The figures quoted below (`cargo test --release -p tests --test ulm -- --nocapture`).
-    eprintln!("reconstruct: motion error {} um, tracks {}, on one bubble {}, RMSE {} um, Jaccard {}", r["motion_error_rms_um"], r["tracks_kept"], r["tracks_following_one_bubble"], r["rmse_um"], r["jaccard"]);
+    eprintln!(
+        "reconstruct: motion error {} um, tracks {}, on one bubble {}, RMSE {} um, Jaccard {}; tracked: RMSE {} um, Jaccard {}",
+        r["motion_error_rms_um"], r["tracks_kept"], r["tracks_following_one_bubble"], r["rmse_um"], r["jaccard"], r["tracked"]["rmse_um"], r["tracked"]["jaccard"]
+    );
     assert_eq!((r["chunks"].as_u64(), r["frames_evaluated"].as_u64(), r["processed"]["chunks_computed"].as_u64()), (Some(4), Some(40), Some(4)), "{r}");
     // The motion against the landmark's true displacement (measured 2, 11
     // and 1 um; the bound is lambda/10, the localisation's aim).
@@ -170,10 +173,17 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     // bubble throughout (a regression bound, not the aim).
     assert!(r["tracks_kept"].as_u64().unwrap() >= 3, "{r}");
     assert!(r["tracks_following_one_bubble"].as_f64().unwrap() >= 0.3, "{r}");
+    // The smoothed tracks (what the maps are made of) against the truth in
+    // the reference frame: nearer than the single frames' localisations
+    // though the motion's error now counts, and fewer false or missed.
+    let tracked = &r["tracked"];
+    assert_eq!(r["tracked_frames_scored"].as_u64(), Some(40), "{r}");
+    assert!(tracked["rmse_um"].as_f64().unwrap() < 0.85 * r["rmse_um"].as_f64().unwrap(), "{tracked} against {}", r["rmse_um"]);
+    assert!(tracked["jaccard"].as_f64().unwrap() > r["jaccard"].as_f64().unwrap(), "{tracked} against {}", r["jaccard"]);
     let density = formats::read_nifti(&dir.join("maps/density.nii.gz")).unwrap();
     assert!((density.spacing_mm[0] - 0.02).abs() < 1e-6 && density.data.iter().any(|&d| d >= 1.0));
     assert_eq!(density.dims, [401, 401, 81]);
-    for f in ["speed.nii.gz", "density-smoothed.nii.gz", "speed-smoothed.nii.gz", "mean-bmode.nii.gz", "power-doppler.nii.gz", "fsc.png", "density-mip.png", "bmode-mip.png", "power-doppler-mip.png", "report.json", "localisations.csv", "motion.csv", "scores.csv"] {
+    for f in ["speed.nii.gz", "density-smoothed.nii.gz", "speed-smoothed.nii.gz", "mean-bmode.nii.gz", "power-doppler.nii.gz", "fsc.png", "density-mip.png", "bmode-mip.png", "power-doppler-mip.png", "report.json", "localisations.csv", "motion.csv", "scores.csv", "tracks.csv"] {
         assert!(dir.join("maps").join(f).is_file(), "{f}");
     }
     let bmode = formats::read_nifti(&dir.join("maps/mean-bmode.nii.gz")).unwrap();
@@ -205,7 +215,7 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     let o = merge(&["shard0", "shard1"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let m = &serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()["report"];
-    for f in ["localisations", "tracks_kept", "fsc_resolution_um", "rmse_um", "jaccard", "motion_error_rms_um"] {
+    for f in ["localisations", "tracks_kept", "fsc_resolution_um", "rmse_um", "jaccard", "tracked", "motion_error_rms_um"] {
         assert_eq!(m[f], r[f], "{f}");
     }
     for f in ["density.nii.gz", "speed.nii.gz", "mean-bmode.nii.gz", "power-doppler.nii.gz"] {

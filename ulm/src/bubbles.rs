@@ -10,7 +10,7 @@
 
 use crate::UlmError;
 use crate::localise::{Denoise, Found, Localiser, Psf, denoise, estimate_psf, localise};
-use crate::score::{Score, score};
+use crate::score::{Figures, Score, Zone, score};
 use crate::truth::BubbleTruth;
 use acquire::recording::Recording;
 use beamform::das::Beamformer;
@@ -65,6 +65,7 @@ impl Default for Params {
 pub struct FrameBubbles {
     pub frame: u64,
     pub found: usize,
+    /// True bubbles in the scored zone (None without truth).
     pub truth: Option<usize>,
     pub score: Option<Score>,
 }
@@ -81,13 +82,9 @@ pub struct Summary {
     pub localiser: String,
     pub psf_samples: usize,
     pub wavelength_mm: f64,
-    /// Over every frame, against the truth (None without truth).
-    pub score: Option<Score>,
-    pub rmse_mm: Option<f64>,
-    pub rmse_axes_mm: Option<[f64; 3]>,
-    pub precision: Option<f64>,
-    pub recall: Option<f64>,
-    pub jaccard: Option<f64>,
+    /// Over every frame, against the truth (left out without truth).
+    #[serde(flatten)]
+    pub scores: Option<Figures>,
     pub truth_note: Option<String>,
     pub seconds: f64,
     pub frames_per_s: f64,
@@ -127,15 +124,21 @@ pub fn psf_of(volumes: &[(Vec<f32>, Vec<f32>)], grid: &Grid, params: &Params) ->
     estimate_psf(volumes, grid, params.psf_half, 1.0, 200).ok_or_else(|| UlmError::Input(format!("no isolated bubble in the first {} frames to estimate the PSF from: is there contrast in the region?", volumes.len())))
 }
 
-/// The true bubbles of `frame` that can be localised on `grid`: inside it,
-/// clear of the NCC's window (a PSF of `psf_half` voxels and two more) at
-/// its faces. Only these count in the scores.
-pub fn truth_in_reach(truth: &BubbleTruth, frame: u64, grid: &Grid, psf_half: usize) -> Vec<[f64; 3]> {
+/// Where bubbles can be localised on `grid`: clear of the NCC's window (a
+/// PSF of `psf_half` voxels and two more) at its faces. Only this is
+/// scored.
+pub fn zone_of(grid: &Grid, psf_half: usize) -> Zone {
     let margin = (psf_half + 2) as f64 * grid.spacing_mm[0];
     let lo = grid.origin_mm.0;
     let hi = [0, 1, 2].map(|a| lo[a] + (grid.dims[a] as f64 - 1.0) * grid.spacing_mm[a]);
-    let inside = |p: &[f64; 3]| (0..3).all(|a| p[a] >= lo[a] + margin && p[a] <= hi[a] - margin);
-    truth.frames.get(&frame).map_or(Vec::new(), |b| b.iter().map(|b| b.probe_mm).filter(inside).collect())
+    Zone { lo_mm: lo.map(|v| v + margin), hi_mm: hi.map(|v| v - margin) }
+}
+
+/// The true bubbles of `frame` within `reach` mm of `zone` (those a
+/// localisation in the zone can pair with), probe frame.
+pub fn truth_near(truth: &BubbleTruth, frame: u64, zone: &Zone, reach: f64) -> Vec<[f64; 3]> {
+    let near = zone.grown(reach);
+    truth.frames.get(&frame).map_or(Vec::new(), |b| b.iter().map(|b| b.probe_mm).filter(|p| near.contains(p)).collect())
 }
 
 /// Localises the bubbles of every selected frame. `on_frame(frame, found)`
@@ -172,6 +175,7 @@ pub fn run(rec: &Recording, truth: Option<&BubbleTruth>, params: &Params, on_fra
     psf_set.reverse();
 
     let wavelength = seq.wavelength_mm();
+    let zone = zone_of(&grid, psf.half);
     let mut total = Score::default();
     let mut per_frame = Vec::with_capacity(good.len());
     let mut localisations = 0;
@@ -184,15 +188,15 @@ pub fn run(rec: &Recording, truth: Option<&BubbleTruth>, params: &Params, on_fra
         let found = localise(&raw, &clean, &grid, &psf, params.localiser, params.min_ncc);
         localisations += found.len();
         on_frame(frame, &found)?;
-        let truth_here = truth.map(|t| truth_in_reach(t, frame, &grid, psf.half));
+        let truth_here = truth.map(|t| truth_near(t, frame, &zone, 0.5 * wavelength));
         let s = truth_here.as_ref().map(|t| {
             let f: Vec<[f64; 3]> = found.iter().map(|f| f.probe_mm).collect();
-            score(&f, t, wavelength)
+            score(&f, t, wavelength, &zone)
         });
         if let Some(s) = &s {
             total.add(s);
         }
-        per_frame.push(FrameBubbles { frame, found: found.len(), truth: truth_here.map(|t| t.len()), score: s });
+        per_frame.push(FrameBubbles { frame, found: found.len(), truth: s.map(|s| s.tp + s.fn_), score: s });
         progress(k + 1, good.len());
     }
     let seconds = started.elapsed().as_secs_f64();
@@ -209,12 +213,7 @@ pub fn run(rec: &Recording, truth: Option<&BubbleTruth>, params: &Params, on_fra
             localiser: params.localiser.name().into(),
             psf_samples: psf.samples,
             wavelength_mm: wavelength,
-            score: scored.then_some(total),
-            rmse_mm: scored.then(|| total.rmse_mm()),
-            rmse_axes_mm: scored.then(|| total.rmse_axes_mm()),
-            precision: scored.then(|| total.precision()),
-            recall: scored.then(|| total.recall()),
-            jaccard: scored.then(|| total.jaccard()),
+            scores: scored.then(|| Figures::of(total)),
             truth_note: (!scored).then(|| format!("no simulator truth ({} not in the run folder, as for a real recording): the scores are left out", crate::truth::BUBBLES_CSV)),
             seconds,
             frames_per_s: good.len() as f64 / seconds.max(1e-9),

@@ -44,8 +44,9 @@ pub struct FrameRecord {
     /// The landmark's true displacement, when the run has truth.
     pub true_motion_mm: Option<[f64; 3]>,
     pub found: Vec<Localisation>,
-    /// True bubbles where one can be localised (None without truth).
-    pub truth: Option<usize>,
+    /// The true bubbles near the scored zone, probe frame (None without
+    /// truth).
+    pub truth_mm: Option<Vec<[f64; 3]>>,
     pub score: Option<Score>,
 }
 

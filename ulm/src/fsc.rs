@@ -108,13 +108,19 @@ pub fn fsc(a: &[f32], b: &[f32], dims: [usize; 3], spacing_mm: f64) -> Fsc {
         (0.2071 + 1.9102 / q) / (1.2071 + 0.9102 / q)
     }).collect();
     let frequency_per_mm: Vec<f64> = (0..shells).map(|s| s as f64 * step).collect();
+    // The zero-frequency shell is one voxel, whose threshold is 1: the
+    // search starts at the first shell. Below the threshold there already,
+    // the halves share nothing finer than the map itself: its size.
     let mut resolution_um = None;
     for s in 1..shells {
         if fsc[s] < threshold[s] {
-            // Between shell s - 1 (above) and s (below).
-            let (d0, d1) = (fsc[s - 1] - threshold[s - 1], fsc[s] - threshold[s]);
-            let t = if d0 - d1 > 0.0 { d0 / (d0 - d1) } else { 0.0 };
-            let f = frequency_per_mm[s - 1] + t * step;
+            let f = if s == 1 {
+                frequency_per_mm[1]
+            } else {
+                // Between shell s - 1 (above) and s (below).
+                let (d0, d1) = (fsc[s - 1] - threshold[s - 1], fsc[s] - threshold[s]);
+                frequency_per_mm[s - 1] + (d0 / (d0 - d1)).clamp(0.0, 1.0) * step
+            };
             resolution_um = Some(1e3 / f);
             break;
         }
@@ -176,5 +182,10 @@ mod tests {
         let soft = fsc(&blurred_points(dims, 2.0, 2, 0.3), &blurred_points(dims, 2.0, 3, 0.3), dims, 0.02);
         let (r1, r2) = (sharp.resolution_um.unwrap(), soft.resolution_um.unwrap());
         assert!(r2 > 1.3 * r1 && r1 > 40.0, "blur 1: {r1} um, blur 2: {r2} um");
+        // Unrelated halves: no finer than the map (32 voxels of 20 um).
+        // (Its mirror image: other points, the same statistics.)
+        let mirrored: Vec<f32> = a.iter().rev().cloned().collect();
+        let apart = fsc(&a, &mirrored, dims, 0.02).resolution_um.unwrap();
+        assert!(apart > 150.0 && apart <= 640.0, "{apart} um");
     }
 }

@@ -14,8 +14,8 @@
 //!   cross-correlation (NCC) of the volume with the PSF around it; those
 //!   over `min_ncc` (the paper: 0.5) are placed by one of two localisers:
 //!   the paper's 5x cubic interpolation of the NCC around its peak
-//!   ([`Localiser::NccCubic`]), or a separable Gaussian (log-parabola) fit
-//!   of the volume's peak and its neighbour either side on each axis
+//!   ([`Localiser::NccCubic`]), or a Gaussian (a quadratic in the log,
+//!   cross terms included) fitted to the 27 voxels around the volume's peak
 //!   ([`Localiser::Gaussian`]).
 
 use wire::Grid;
@@ -132,13 +132,21 @@ fn maxima(v: &[f32], [nx, ny, nz]: [usize; 3], margin: usize) -> Vec<[usize; 3]>
     out
 }
 
-/// Averages isolated bubble images from `volumes` (each: raw, denoised).
+/// A crop must correlate this well with the first average to be kept for
+/// the second: what is left is bubbles, not tissue residue or noise peaks.
+pub const PSF_MIN_LIKENESS: f64 = 0.5;
+
+/// Averages isolated bubble images from `volumes` (each: raw, denoised):
+/// the isolated maxima's crops are summed as they are (so the brightest,
+/// the bubbles, make the shape: a noise-free volume has as many faint
+/// maxima of tissue residue as it has bubbles), then the crops within
+/// [`PSF_MIN_LIKENESS`] of that sum, each normalised to its peak, are
+/// averaged.
 pub fn estimate_psf(volumes: &[(Vec<f32>, Vec<f32>)], grid: &Grid, half: usize, isolation_mm: f64, max_samples: usize) -> Option<Psf> {
     let dims = grid.dims_usize();
     let [_, ny, nz] = dims;
     let side = 2 * half + 1;
-    let mut sum = vec![0f64; side * side * side];
-    let mut samples = 0;
+    let mut crops: Vec<(f64, Vec<f64>)> = Vec::new();
     let reach = [0, 1, 2].map(|a| (isolation_mm / grid.spacing_mm[a]).ceil() as isize);
     'volumes: for (raw, clean) in volumes {
         // The brightest first: bubbles, not the faint residue of tissue.
@@ -158,21 +166,36 @@ pub fn estimate_psf(volumes: &[(Vec<f32>, Vec<f32>)], grid: &Grid, half: usize, 
                 continue;
             }
             let peak = raw[(p[0] * ny + p[1]) * nz + p[2]];
-            for (n, s) in sum.iter_mut().enumerate() {
-                let (i, j, k) = (n / (side * side), (n / side) % side, n % side);
-                let (x, y, z) = (p[0] + i - half, p[1] + j - half, p[2] + k - half);
-                *s += (raw[(x * ny + y) * nz + z] / peak) as f64;
-            }
-            samples += 1;
+            crops.push((
+                peak as f64,
+                (0..side * side * side)
+                    .map(|n| {
+                        let (i, j, k) = (n / (side * side), (n / side) % side, n % side);
+                        (raw[((p[0] + i - half) * ny + p[1] + j - half) * nz + p[2] + k - half] / peak) as f64
+                    })
+                    .collect::<Vec<f64>>(),
+            ));
             taken += 1;
-            if samples >= max_samples {
+            if crops.len() >= max_samples {
                 break 'volumes;
             }
         }
     }
-    if samples == 0 {
+    let sum_of = |crops: &mut dyn Iterator<Item = (f64, &Vec<f64>)>| -> Vec<f64> {
+        let mut sum = vec![0f64; side * side * side];
+        for (weight, c) in crops {
+            for (s, v) in sum.iter_mut().zip(c.iter()) {
+                *s += weight * v;
+            }
+        }
+        sum
+    };
+    let first = sum_of(&mut crops.iter().map(|(peak, c)| (*peak, c)));
+    let alike: Vec<&Vec<f64>> = crops.iter().map(|(_, c)| c).filter(|c| correlation(c, &first) >= PSF_MIN_LIKENESS).collect();
+    if alike.is_empty() {
         return None;
     }
+    let (sum, samples) = (sum_of(&mut alike.iter().map(|c| (1.0, *c))), alike.len());
     let top = sum.iter().cloned().fold(f64::MIN, f64::max);
     let (mut w, mut c) = (0.0, [0.0; 3]);
     for (n, &v) in sum.iter().enumerate() {
@@ -208,13 +231,27 @@ pub fn estimate_psf(volumes: &[(Vec<f32>, Vec<f32>)], grid: &Grid, half: usize, 
     (norm > 0.0 && w > 0.0).then(|| Psf { half, data: centred.iter().map(|v| (v / norm) as f32).collect(), samples, centre_offset_voxels: c.map(|v| v / w), fwhm_voxels })
 }
 
+/// Pearson correlation of two equal-length samples (0 when either is flat).
+fn correlation(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len() as f64;
+    let (ma, mb) = (a.iter().sum::<f64>() / n, b.iter().sum::<f64>() / n);
+    let (mut ab, mut aa, mut bb) = (0.0, 0.0, 0.0);
+    for (x, y) in a.iter().zip(b) {
+        ab += (x - ma) * (y - mb);
+        aa += (x - ma) * (x - ma);
+        bb += (y - mb) * (y - mb);
+    }
+    if aa > 0.0 && bb > 0.0 { ab / (aa * bb).sqrt() } else { 0.0 }
+}
+
 /// Which sub-voxel localiser runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Localiser {
     /// The paper's: the NCC interpolated 5 times (tricubic, Catmull-Rom)
     /// around its peak, the maximum taken.
     NccCubic,
-    /// A Gaussian through the volume's peak and its two neighbours, per axis.
+    /// A Gaussian fitted to the volume's peak and its 26 neighbours (see
+    /// [`gaussian_fit`]).
     Gaussian,
 }
 
@@ -305,6 +342,58 @@ fn catmull_rom(t: f64) -> [f64; 4] {
     [-0.5 * t3 + t2 - 0.5 * t, 1.5 * t3 - 2.5 * t2 + 1.0, -1.5 * t3 + 2.0 * t2 + 0.5 * t, 0.5 * t3 - 0.5 * t2]
 }
 
+/// Where a Gaussian through the 27 voxels around the maximum `c` peaks,
+/// voxels from `c`: a quadratic in every direction, cross terms included,
+/// fitted to the log of the volume by least squares weighted by the
+/// squared value (Guo 2011: the faint voxels' logs are mostly noise). The
+/// cross terms matter: an off-axis PSF is tilted, and a fit along each axis
+/// through the peak voxel then errs by the tilt times the peak voxel's
+/// offset on the other axes. Falls back to the three-point fit on each axis
+/// where the quadratic is not a peak within a voxel.
+fn gaussian_fit(raw: &[f32], [_, ny, nz]: [usize; 3], c: [usize; 3]) -> [f64; 3] {
+    let at = |d: [isize; 3]| raw[((c[0] as isize + d[0]) as usize * ny + (c[1] as isize + d[1]) as usize) * nz + (c[2] as isize + d[2]) as usize] as f64;
+    let peak = at([0; 3]).max(1e-30);
+    let (mut normal, mut rhs) = (nalgebra::SMatrix::<f64, 10, 10>::zeros(), nalgebra::SVector::<f64, 10>::zeros());
+    for n in 0..27 {
+        let d = [n / 9, (n / 3) % 3, n % 3].map(|v| v as isize - 1);
+        let v = at(d);
+        if v <= 0.0 {
+            continue;
+        }
+        let [x, y, z] = d.map(|v| v as f64);
+        let basis = nalgebra::SVector::<f64, 10>::from([1.0, x, y, z, x * x, y * y, z * z, x * y, x * z, y * z]);
+        let w = (v / peak).powi(2);
+        normal += w * basis * basis.transpose();
+        rhs += w * (v / peak).ln() * basis;
+    }
+    let three_point = || {
+        let fit = |m: f64, o: f64, p: f64| {
+            let den = m - 2.0 * o + p;
+            if den < 0.0 { (0.5 * (m - p) / den).clamp(-1.0, 1.0) } else { 0.0 }
+        };
+        let ln = |d: [isize; 3]| at(d).max(1e-30).ln();
+        let o = ln([0; 3]);
+        [0, 1, 2].map(|a| {
+            let mut d = [0isize; 3];
+            d[a] = -1;
+            let m = ln(d);
+            d[a] = 1;
+            fit(m, o, ln(d))
+        })
+    };
+    let Some(beta) = normal.cholesky().map(|ch| ch.solve(&rhs)) else { return three_point() };
+    let g = nalgebra::Vector3::new(beta[1], beta[2], beta[3]);
+    let h = nalgebra::Matrix3::new(2.0 * beta[4], beta[7], beta[8], beta[7], 2.0 * beta[5], beta[9], beta[8], beta[9], 2.0 * beta[6]);
+    // A peak: -H positive definite; the stationary point -H^-1 g.
+    match (-h).cholesky() {
+        Some(ch) => {
+            let offset = ch.solve(&g);
+            if offset.iter().all(|v| v.abs() <= 1.0) { [offset[0], offset[1], offset[2]] } else { three_point() }
+        }
+        None => three_point(),
+    }
+}
+
 /// Finds and places the bubbles of one frame: `raw` the contrast volume,
 /// `clean` its denoised copy.
 pub fn localise(raw: &[f32], clean: &[f32], grid: &Grid, psf: &Psf, localiser: Localiser, min_ncc: f32) -> Vec<Found> {
@@ -356,16 +445,7 @@ pub fn localise(raw: &[f32], clean: &[f32], grid: &Grid, psf: &Psf, localiser: L
                 }
                 [0, 1, 2].map(|a| at[a] + psf.centre_offset_voxels[a])
             }
-            Localiser::Gaussian => {
-                let at = |x: usize, y: usize, z: usize| (raw[(x * ny + y) * nz + z].max(1e-30) as f64).ln();
-                let fit = |m: f64, o: f64, p: f64| {
-                    let den = m - 2.0 * o + p;
-                    if den < 0.0 { (0.5 * (m - p) / den).clamp(-1.0, 1.0) } else { 0.0 }
-                };
-                let (x, y, z) = (c[0], c[1], c[2]);
-                let o = at(x, y, z);
-                [fit(at(x - 1, y, z), o, at(x + 1, y, z)), fit(at(x, y - 1, z), o, at(x, y + 1, z)), fit(at(x, y, z - 1), o, at(x, y, z + 1))]
-            }
+            Localiser::Gaussian => gaussian_fit(raw, dims, c),
         };
         let p = grid.position(c[0], c[1], c[2]).0;
         out.push(Found { probe_mm: [0, 1, 2].map(|a| p[a] + offset[a] * grid.spacing_mm[a]), ncc: centre, amplitude: raw[(c[0] * ny + c[1]) * nz + c[2]] });
@@ -404,7 +484,13 @@ mod tests {
     fn bubbles_are_found_where_they_are_to_a_fraction_of_a_voxel() {
         let grid = Grid::centred(ProbeMm([0.0, 0.0, 27.0]), [0.1; 3], [60, 60, 30]);
         let truth = [[-1.23, 0.77, 26.96], [1.05, -1.41, 27.33], [0.31, 1.52, 26.71], [-1.6, -1.2, 27.11]];
-        let raw = scene(&truth, &grid, 3);
+        let mut raw = scene(&truth, &grid, 3);
+        // Faint one-voxel maxima, as many as the bubbles (tissue residue
+        // in a noise-free volume): not bubbles, so not in the PSF.
+        for p in [[2.2, 2.2, 27.0], [-2.2, 2.2, 26.5], [2.2, 0.3, 27.3], [-0.3, -2.3, 26.6]] {
+            let ijk = [0, 1, 2].map(|a| ((p[a] - grid.origin_mm.0[a]) / 0.1).round() as usize);
+            raw[grid.index(ijk[0], ijk[1], ijk[2])] += 0.3;
+        }
         let mut clean = Vec::new();
         let floor = denoise(&raw, &grid, &Denoise::default(), &mut clean);
         assert!(floor > 0.0 && floor < 0.1, "floor {floor}");

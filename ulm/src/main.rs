@@ -127,6 +127,10 @@ struct MapArgs {
     /// Fastest bubble a track follows, mm/s.
     #[arg(long, default_value_t = 20.0)]
     max_speed_mm_s: f64,
+    /// Points in each straight-line fit that smooths a track (1: the
+    /// tracks as localised).
+    #[arg(long, default_value_t = 7, value_parser = clap::value_parser!(u64).range(1..=1000))]
+    track_smoothing: u64,
     /// Keep only the frames this residual.csv (from `ulm residual`) marks
     /// in view: the gating of a recording made without tracking.
     #[arg(long)]
@@ -136,7 +140,7 @@ struct MapArgs {
 impl MapArgs {
     fn params(&self) -> Result<ulm::reconstruct::FinishParams, Box<dyn std::error::Error>> {
         Ok(ulm::reconstruct::FinishParams {
-            tracks: ulm::tracks::TrackParams { max_speed_mm_s: self.max_speed_mm_s, ..Default::default() },
+            tracks: ulm::tracks::TrackParams { max_speed_mm_s: self.max_speed_mm_s, smooth_points: self.track_smoothing as usize, ..Default::default() },
             map_voxel_mm: self.map_voxel_mm,
             gate: self.gate.as_deref().map(ulm::reconstruct::gate_from_residual).transpose()?,
         })

@@ -175,7 +175,7 @@ mod tests {
         let points = (0..n)
             .map(|k| {
                 let t = k as f64 / (n - 1) as f64;
-                Point { frame: k as u64, t_s: k as f64 * 0.01, mm: [0, 1, 2].map(|a| from[a] + t * (to[a] - from[a])), label: None }
+                Point { frame: k as u64, push: k as u64, t_s: k as f64 * 0.01, mm: [0, 1, 2].map(|a| from[a] + t * (to[a] - from[a])), label: None }
             })
             .collect();
         Track { id, points, last_push: n as u64 - 1 }

@@ -28,13 +28,13 @@ use crate::localise::{Psf, denoise, localise};
 use crate::maps::Maps;
 use crate::motion::{FrameMotion, Motion, MotionParams, Site};
 use crate::plans::ShiftedPlans;
-use crate::score::{Score, score};
+use crate::score::{Figures, Score, Zone, score};
 use crate::tracks::{Track, TrackParams, Tracker, distance};
 use crate::truth::{BubbleTruth, Truth};
 use acquire::recording::Recording;
 use beamform::{Contrast, DasParams};
 use serde::Serialize;
-use std::collections::HashSet;
+use std::collections::{BTreeMap, HashSet};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -99,6 +99,8 @@ fn identity(rec: &Recording, params: &Params, region: &Grid, motion: Option<&Gri
             "sequence_crc32": crc32fast::hash(sequence.as_bytes()),
         }),
         params: serde_json::json!({
+            // What a chunk holds (2: the true bubbles' positions).
+            "chunk_format": 2,
             "voxel_mm": l.voxel_mm,
             "envelope_fwhm_mm": l.envelope_fwhm_mm,
             "beamformer": format!("{:?}", l.beamformer).to_lowercase(),
@@ -274,9 +276,12 @@ impl<'a> Worker<'a> {
             // Lost (the landmark out of view): no volume can be placed, and
             // the frame's bubbles count as missed.
             let (found, grid) = if motion.confidence >= s.params.motion.min_confidence { self.localise(rf, entry.frame, motion.displacement_mm, (first + k) % s.params.bmode_every == 0, &mut sums)? } else { (Vec::new(), s.region) };
-            let truth = s.truth.map(|t| bubbles::truth_in_reach(t, entry.frame, &grid, s.psf.half));
-            let score = truth.as_ref().map(|t| score(&found.iter().map(|f| f.probe_mm).collect::<Vec<_>>(), t, s.wavelength_mm));
-            records.push(FrameRecord { frame: entry.frame, t_s: entry.t_acq_ns as f64 * 1e-9, motion, true_motion_mm: s.true_motion(entry.frame), found, truth: truth.map(|t| t.len()), score });
+            // Near the zone by lambda/2 and the part of a voxel the
+            // motion's remainder moves it in the reference frame.
+            let zone = bubbles::zone_of(&grid, s.psf.half);
+            let truth = s.truth.map(|t| bubbles::truth_near(t, entry.frame, &zone, 0.5 * s.wavelength_mm + grid.spacing_mm[0]));
+            let score = truth.as_ref().map(|t| score(&found.iter().map(|f| f.probe_mm).collect::<Vec<_>>(), t, s.wavelength_mm, &zone));
+            records.push(FrameRecord { frame: entry.frame, t_s: entry.t_acq_ns as f64 * 1e-9, motion, true_motion_mm: s.true_motion(entry.frame), found, truth_mm: truth, score });
             tick();
         }
         let volume = |g: &Grid, sum: Vec<f64>| formats::Volume { data: sum.into_iter().map(|v| v as f32).collect(), dims: g.dims_usize(), spacing_mm: g.spacing_mm, origin_mm: g.origin_mm.0 };
@@ -361,13 +366,16 @@ pub struct Report {
     /// Against the landmark's true displacement, over the trusted frames
     /// (None without truth).
     pub motion_error_rms_um: Option<[f64; 3]>,
-    /// Over every frame, against the truth (None without truth).
-    pub score: Option<Score>,
-    pub rmse_um: Option<f64>,
-    pub rmse_axes_um: Option<[f64; 3]>,
-    pub precision: Option<f64>,
-    pub recall: Option<f64>,
-    pub jaccard: Option<f64>,
+    /// Each frame's localisations against its true bubbles, probe frame
+    /// (left out without truth).
+    #[serde(flatten)]
+    pub scores: Option<Figures>,
+    /// What the maps are made of: the kept tracks' smoothed points (and
+    /// the frames they filled) against the true bubbles moved back to the
+    /// reference frame by their true motion, so the motion correction's
+    /// error counts; over the frames the maps use.
+    pub tracked: Option<Figures>,
+    pub tracked_frames_scored: usize,
     pub truth_note: Option<String>,
     pub tracks_kept: u64,
     pub tracks_dropped_short: usize,
@@ -381,6 +389,54 @@ pub struct Report {
     pub fsc_nyquist_um: f64,
     pub fsc: Fsc,
     pub files: Vec<String>,
+}
+
+/// The frames the maps use, waiting for the tracks that may still place
+/// bubbles in them, then scored (see [`Report::tracked`]); keyed by the
+/// tracker's push. A frame is scored once no open track began before it.
+#[derive(Default)]
+struct TrackedFrames {
+    pending: BTreeMap<u64, PendingFrame>,
+    total: Score,
+    frames_scored: usize,
+}
+
+struct PendingFrame {
+    frame: u64,
+    t_s: f64,
+    /// Reference frame, near the region's zone (None: no truth).
+    truth_mm: Option<Vec<[f64; 3]>>,
+    placed_mm: Vec<[f64; 3]>,
+}
+
+impl TrackedFrames {
+    fn frame(&mut self, push: u64, frame: u64, t_s: f64, truth_mm: Option<Vec<[f64; 3]>>) {
+        self.pending.insert(push, PendingFrame { frame, t_s, truth_mm, placed_mm: Vec::new() });
+    }
+
+    /// A used frame's number and time (None: not used, or scored already).
+    fn time_of(&self, push: u64) -> Option<(u64, f64)> {
+        self.pending.get(&push).map(|p| (p.frame, p.t_s))
+    }
+
+    fn add(&mut self, track: &Track) {
+        for p in &track.points {
+            if let Some(f) = self.pending.get_mut(&p.push) {
+                f.placed_mm.push(p.mm);
+            }
+        }
+    }
+
+    /// Scores (in `zone`) and forgets the frames pushed before `push`.
+    fn settle(&mut self, push: u64, lambda_mm: f64, zone: &Zone) {
+        let later = self.pending.split_off(&push);
+        for f in std::mem::replace(&mut self.pending, later).into_values() {
+            if let Some(t) = &f.truth_mm {
+                self.total.add(&score(&f.placed_mm, t, lambda_mm, zone));
+                self.frames_scored += 1;
+            }
+        }
+    }
 }
 
 /// Where chunk `c` is complete among `stores`.
@@ -421,18 +477,30 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
     };
     let (loc_path, mut loc_csv) = csv("localisations.csv", "frame,x_mm,y_mm,z_mm,x_ref_mm,y_ref_mm,z_ref_mm,ncc,amplitude,truth_bubble")?;
     let (score_path, mut score_csv) = csv("scores.csv", "frame,found,truth,tp,fp,fn")?;
+    let (tracks_path, mut tracks_csv) = csv("tracks.csv", "track,frame,t_s,x_ref_mm,y_ref_mm,z_ref_mm,filled")?;
     let (motion_path, mut motion_csv) = csv("motion.csv", "frame,t_s,dx_mm,dy_mm,dz_mm,confidence,iterations,converged,cold_start,truth_dx_mm,truth_dy_mm,truth_dz_mm")?;
 
     let region = id.region;
     let mut maps = Maps::new(&region, params.map_voxel_mm)?;
     let mut tracker = Tracker::new(params.tracks);
+    let mut tracked = TrackedFrames::default();
+    let zone = bubbles::zone_of(&region, psf.half);
     let (mut pure, mut judged) = (0u64, 0u64);
-    let mut judge = |t: &Track, maps: &mut Maps| {
-        maps.add(t);
+    // Each kept track: judged as localised, drawn and scored smoothed.
+    let mut judge = |t: &Track, maps: &mut Maps, tracked: &mut TrackedFrames| -> Result<(), UlmError> {
         judged += 1;
         if t.points[0].label.is_some() && t.points.iter().all(|p| p.label == t.points[0].label) {
             pure += 1;
         }
+        let smooth = t.smoothed(params.tracks.smooth_points, |push| tracked.time_of(push));
+        let mut raw = t.points.iter().map(|p| p.push).peekable();
+        for p in &smooth.points {
+            let filled = raw.next_if_eq(&p.push).is_none();
+            writeln!(tracks_csv, "{},{},{:.6},{:.5},{:.5},{:.5},{filled}", t.id, p.frame, p.t_s, p.mm[0], p.mm[1], p.mm[2]).map_err(|e| fail(&tracks_path, e.to_string()))?;
+        }
+        maps.add(&smooth);
+        tracked.add(&smooth);
+        Ok(())
     };
     let (mut bmode_sum, mut power_sum, mut bmode_frames) = (vec![0f64; region.len()], vec![0f64; region.len()], 0usize);
     let mut total = Score::default();
@@ -476,27 +544,36 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
                 let (p, r) = (l.probe_mm, l.reference_mm);
                 w(&loc_path, writeln!(loc_csv, "{},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.4},{:.5e},{}", f.frame, p[0], p[1], p[2], r[0], r[1], r[2], l.ncc, l.amplitude, l.truth_id.map_or(String::new(), |i| i.to_string())))?;
             }
-            let (t, s) = (f.truth.map_or(String::new(), |t| t.to_string()), f.score.map_or(",,".into(), |s| format!("{},{},{}", s.tp, s.fp, s.fn_)));
+            let (t, s) = (f.score.map_or(String::new(), |s| (s.tp + s.fn_).to_string()), f.score.map_or(",,".into(), |s| format!("{},{},{}", s.tp, s.fp, s.fn_)));
             w(&score_path, writeln!(score_csv, "{},{},{t},{s}", f.frame, f.found.len()))?;
             if let Some(s) = &f.score {
                 total.add(s);
             }
             // A frame left out still counts as a gap for the tracks.
-            let used = if params.gate.as_ref().is_some_and(|g| !g.contains(&f.frame)) {
+            let in_maps = if params.gate.as_ref().is_some_and(|g| !g.contains(&f.frame)) {
                 gated_out += 1;
-                &[][..]
+                false
             } else if !(m.confidence >= min_confidence) {
                 untrusted.push(f.frame);
-                &[][..]
+                false
             } else {
-                &f.found[..]
+                true
             };
+            let used = if in_maps { &f.found[..] } else { &[][..] };
+            if in_maps {
+                // The truth where the maps are: moved back by the true
+                // motion when the motion is corrected.
+                let back = if id.motion.is_some() { f.true_motion_mm } else { Some([0.0; 3]) };
+                let truth_ref = f.truth_mm.as_ref().zip(back).map(|(t, d)| t.iter().map(|p| [0, 1, 2].map(|a| p[a] - d[a])).collect());
+                tracked.frame(tracker.pushes(), f.frame, f.t_s, truth_ref);
+            }
             let pts: Vec<[f64; 3]> = used.iter().map(|l| l.reference_mm).collect();
             let labels: Vec<Option<u64>> = used.iter().map(|l| l.truth_id).collect();
             tracker.push(f.frame, f.t_s, &pts, &labels);
             for t in tracker.take_closed() {
-                judge(&t, &mut maps);
+                judge(&t, &mut maps, &mut tracked)?;
             }
+            tracked.settle(tracker.oldest_open_push().unwrap_or(tracker.pushes()), id.wavelength_mm, &zone);
         }
     }
     for (path, f) in [(&loc_path, &mut loc_csv), (&score_path, &mut score_csv), (&motion_path, &mut motion_csv)] {
@@ -504,19 +581,21 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
     }
     let (rest, dropped) = tracker.finish();
     for t in &rest {
-        judge(t, &mut maps);
+        judge(t, &mut maps, &mut tracked)?;
     }
+    drop(judge);
+    w(&tracks_path, tracks_csv.flush())?;
+    tracked.settle(u64::MAX, id.wavelength_mm, &zone);
     let fsc = fsc(&maps.halves[0], &maps.halves[1], maps.grid.dims_usize(), params.map_voxel_mm);
     let n = frames.max(1) as f64;
     let mean_bmode: Vec<f32> = bmode_sum.iter().map(|v| (v / bmode_frames.max(1) as f64) as f32).collect();
     let power_doppler: Vec<f32> = power_sum.iter().map(|v| (v / n) as f32).collect();
     let files = crate::images::write_maps(out, &maps, &mean_bmode, &region, &power_doppler)?;
     let mut files = files;
-    files.extend(["localisations.csv", "scores.csv", "motion.csv"].map(String::from));
+    files.extend(["localisations.csv", "scores.csv", "motion.csv", "tracks.csv"].map(String::from));
     files.push(crate::images::write_fsc(out, &fsc)?);
     confidences.sort_by(f64::total_cmp);
     let scored = id.has_truth;
-    let um = |v: f64| v * 1e3;
     Ok(Report {
         chunks: id.chunks,
         frames_evaluated: frames,
@@ -534,12 +613,9 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
         motion_max_abs_mm: max_abs,
         motion_error_rms_um: (!motion_error.is_empty()).then(|| [0, 1, 2].map(|a| 1e3 * (motion_error.iter().map(|e| e[a] * e[a]).sum::<f64>() / motion_error.len() as f64).sqrt())),
         motion_confidence_median: confidences.get(confidences.len() / 2).copied().unwrap_or(f64::NAN),
-        score: scored.then_some(total),
-        rmse_um: scored.then(|| um(total.rmse_mm())),
-        rmse_axes_um: scored.then(|| total.rmse_axes_mm().map(um)),
-        precision: scored.then(|| total.precision()),
-        recall: scored.then(|| total.recall()),
-        jaccard: scored.then(|| total.jaccard()),
+        scores: scored.then(|| Figures::of(total)),
+        tracked: (scored && tracked.frames_scored > 0).then(|| Figures::of(tracked.total)),
+        tracked_frames_scored: tracked.frames_scored,
         truth_note: (!scored).then(|| format!("no simulator truth ({} not in the run folder, as for a real recording): the scores are left out", crate::truth::BUBBLES_CSV)),
         tracks_kept: maps.tracks,
         tracks_dropped_short: dropped,

@@ -5,6 +5,12 @@
 //! bubbles without a true positive are false negatives. Jaccard = TP / (TP
 //! + FP + FN), precision = TP / (TP + FP), recall = TP / (TP + FN); the
 //! RMSE is over the true positives.
+//!
+//! Only a [`Zone`] is scored (where a bubble can be localised: clear of the
+//! volume's faces by the localiser's window), and alike on both sides: a
+//! true bubble outside it is not missed, a localisation outside it is not
+//! false, and a localisation inside it of a true bubble just outside it is
+//! neither (it is paired with all the true bubbles near the zone).
 
 use serde::{Deserialize, Serialize};
 
@@ -54,8 +60,53 @@ impl Score {
     }
 }
 
-/// Scores one frame's localisations against its true bubbles.
-pub fn score(found: &[[f64; 3]], truth: &[[f64; 3]], lambda_mm: f64) -> Score {
+/// A score and its figures, as reports show them.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Figures {
+    pub score: Score,
+    /// 3-D, over the true positives (None without any).
+    pub rmse_um: Option<f64>,
+    pub rmse_axes_um: Option<[f64; 3]>,
+    pub precision: f64,
+    pub recall: f64,
+    pub jaccard: f64,
+}
+
+impl Figures {
+    pub fn of(score: Score) -> Figures {
+        let some = score.tp > 0;
+        Figures {
+            score,
+            rmse_um: some.then(|| 1e3 * score.rmse_mm()),
+            rmse_axes_um: some.then(|| score.rmse_axes_mm().map(|v| 1e3 * v)),
+            precision: score.precision(),
+            recall: score.recall(),
+            jaccard: score.jaccard(),
+        }
+    }
+}
+
+/// The box that is scored, mm.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Zone {
+    pub lo_mm: [f64; 3],
+    pub hi_mm: [f64; 3],
+}
+
+impl Zone {
+    pub fn contains(&self, p: &[f64; 3]) -> bool {
+        (0..3).all(|a| p[a] >= self.lo_mm[a] && p[a] <= self.hi_mm[a])
+    }
+
+    /// Grown by `mm` on every side.
+    pub fn grown(&self, mm: f64) -> Zone {
+        Zone { lo_mm: self.lo_mm.map(|v| v - mm), hi_mm: self.hi_mm.map(|v| v + mm) }
+    }
+}
+
+/// Scores one frame's localisations against its true bubbles (all those
+/// within lambda/2 of the zone), inside `zone`.
+pub fn score(found: &[[f64; 3]], truth: &[[f64; 3]], lambda_mm: f64, zone: &Zone) -> Score {
     let d2 = |a: &[f64; 3], b: &[f64; 3]| (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>();
     let pair_max = (0.5 * lambda_mm).powi(2);
     let mut pairs: Vec<(f64, usize, usize)> = Vec::new();
@@ -68,7 +119,9 @@ pub fn score(found: &[[f64; 3]], truth: &[[f64; 3]], lambda_mm: f64) -> Score {
         }
     }
     pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
+    // A localisation's outcome: false unless it pairs within lambda/4.
     let (mut used_f, mut used_t) = (vec![false; found.len()], vec![false; truth.len()]);
+    let (mut near_f, mut hit_t) = (vec![false; found.len()], vec![false; truth.len()]);
     let mut s = Score::default();
     for (d, i, j) in pairs {
         if used_f[i] || used_t[j] {
@@ -77,14 +130,18 @@ pub fn score(found: &[[f64; 3]], truth: &[[f64; 3]], lambda_mm: f64) -> Score {
         used_f[i] = true;
         used_t[j] = true;
         if d <= (0.25 * lambda_mm).powi(2) {
-            s.tp += 1;
-            for a in 0..3 {
-                s.squared_error_mm2[a] += (found[i][a] - truth[j][a]).powi(2);
+            near_f[i] = true;
+            hit_t[j] = true;
+            if zone.contains(&truth[j]) {
+                s.tp += 1;
+                for a in 0..3 {
+                    s.squared_error_mm2[a] += (found[i][a] - truth[j][a]).powi(2);
+                }
             }
         }
     }
-    s.fp = found.len() - s.tp;
-    s.fn_ = truth.len() - s.tp;
+    s.fp = (0..found.len()).filter(|&i| !near_f[i] && zone.contains(&found[i])).count();
+    s.fn_ = (0..truth.len()).filter(|&j| !hit_t[j] && zone.contains(&truth[j])).count();
     s
 }
 
@@ -99,13 +156,25 @@ mod tests {
         // One close, one between lambda/4 and lambda/2 (paired, not a TP),
         // one far off, one spurious.
         let found = [[0.01, 0.0, 25.0], [1.07, 0.0, 25.0], [2.5, 0.0, 25.0], [5.0, 5.0, 25.0]];
-        let s = score(&found, &truth, lambda);
+        let everywhere = Zone { lo_mm: [-10.0; 3], hi_mm: [10.0, 10.0, 30.0] };
+        let s = score(&found, &truth, lambda, &everywhere);
         assert_eq!((s.tp, s.fp, s.fn_), (1, 3, 2));
         assert!((s.rmse_mm() - 0.01).abs() < 1e-12);
         assert!((s.jaccard() - 1.0 / 6.0).abs() < 1e-12);
         let mut all = s;
-        all.add(&score(&truth, &truth, lambda));
+        all.add(&score(&truth, &truth, lambda, &everywhere));
         assert_eq!((all.tp, all.precision(), all.recall()), (4, 4.0 / 7.0, 4.0 / 6.0));
-        assert!(score(&[], &[], lambda).rmse_mm().is_nan());
+        assert!(score(&[], &[], lambda, &everywhere).rmse_mm().is_nan());
+        // The zone's face at x = 0.99 runs between the second true bubble
+        // (outside) and its localisation (inside): neither found nor
+        // missed; the third true bubble and the spurious localisation are
+        // outside, not counted.
+        let zone = Zone { lo_mm: [-1.0, -1.0, 24.0], hi_mm: [0.99, 1.0, 26.0] };
+        let close = [[0.01, 0.0, 25.0], [0.97, 0.0, 25.0], [2.5, 0.0, 25.0], [5.0, 5.0, 25.0]];
+        let s = score(&close, &truth, lambda, &zone);
+        assert_eq!((s.tp, s.fp, s.fn_), (1, 0, 0));
+        // Both inside: found; a localisation inside far from any: false.
+        let s = score(&[close[0], close[1], [0.5, 0.5, 25.0]], &[[0.0, 0.0, 25.0], [0.95, 0.0, 25.0]], lambda, &zone);
+        assert_eq!((s.tp, s.fp, s.fn_), (2, 1, 0));
     }
 }
