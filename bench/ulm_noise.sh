@@ -3,12 +3,13 @@
 #
 # For each phantom seed (SEEDS, default "11 5": where the bubbles flow
 # differs, and with it how many pass closer than the PSF to another) and
-# channel noise level: a 4 s recording of the paper's AM sequence (narrow
+# channel noise level: a 3 s recording of the paper's AM sequence (narrow
 # receive window, tracking on, 1e4 bubbles per mL), then `ulm localise`
-# with both localisers on every 8th frame (each frame on its own), and `ulm reconstruct` on the first 60 frames, every one (tracks,
-# motion correction; its `tracked` figures score the smoothed tracks the
-# maps are made of). Prints one JSON line per case. Needs the release build
-# (`cargo build --release`) and about 12 minutes on two cores.
+# with both localisers on every 8th frame (each frame on its own), and
+# `ulm reconstruct` on every 2nd frame (tracks, motion correction; its
+# `tracked` figures score the smoothed tracks the maps are made of).
+# Prints one JSON line per case. Needs the release build (`cargo build
+# --release`) and about 15 minutes on two cores.
 # Usage: bench/ulm_noise.sh [scratch dir]
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -24,12 +25,12 @@ for db in -20 -30 -40 -50; do
   run="$out/seed$seed/noise$db"
   rm -rf "$run"
   target/release/supervisor start pipelines/demo.toml --out "$run" --quiet \
-    --set run.duration_s=4 --set sequence.kind=am --set sequence.receive_start_mm=19 --set sequence.depth_mm=31 \
+    --set run.duration_s=3 --set sequence.kind=am --set sequence.receive_start_mm=19 --set sequence.depth_mm=31 \
     --set run.time_scale=1.5 --set run.seed=$seed --set phantom.bubbles_per_ml=1e4 --set scanner.channel_noise_db=$db > /dev/null
   for loc in ncc-cubic gaussian; do
     target/release/ulm localise "$run" --region=$region --every 8 --threads 2 --localiser $loc --out "$run/$loc" | python3 -c "$summary" "seed $seed, noise $db dB, $loc, single frames"
   done
-  target/release/ulm reconstruct "$run" --region=$region --frames 0..60 --threads 2 --localiser gaussian --chunk-frames 30 --out "$run/reconstruct" \
+  target/release/ulm reconstruct "$run" --region=$region --every 2 --threads 2 --localiser gaussian --chunk-frames 32 --out "$run/reconstruct" \
     | python3 -c "$summary" "seed $seed, noise $db dB, gaussian, reconstruct"
   rm -f "$run/rf.bin"
 done

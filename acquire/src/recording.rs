@@ -598,6 +598,25 @@ impl Recording {
         Ok(unsafe { std::slice::from_raw_parts(b.as_ptr().cast::<i16>(), b.len() / 2) })
     }
 
+    /// Lets the system drop frame `i`'s pages from this process's memory
+    /// (they are read from the file again if the frame is read again): a
+    /// pass over a long recording then holds no more of it than the frames
+    /// in hand. Pages shared with the neighbouring frames are kept. (With
+    /// pages larger than 4 KiB the call may find its range unaligned and
+    /// do nothing: harmless.)
+    pub fn release(&self, i: usize) {
+        let Some(e) = self.frames.get(i) else { return };
+        let page = 4096;
+        let (start, end) = ((e.offset_bytes as usize).next_multiple_of(page), (e.offset_bytes + e.length_bytes) as usize / page * page);
+        if end > start {
+            // SAFETY: a read-only map of a file never rewritten in place:
+            // a page dropped is read back unchanged, and the range holds
+            // whole pages of this frame only (`frame(i)` borrows it again
+            // through a fresh slice, never across this call).
+            let _ = unsafe { self.map.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, start, end - start) };
+        }
+    }
+
     /// Whether frame `i`'s checksum holds.
     pub fn check(&self, i: usize) -> bool {
         self.frames.get(i).is_some_and(|e| crc32fast::hash(self.bytes(e)) == e.crc32)

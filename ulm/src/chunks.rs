@@ -213,3 +213,71 @@ impl Shard {
         (self.index..total).step_by(self.count).collect()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use wire::{Grid, ProbeMm};
+
+    fn identity(every: usize) -> RunIdentity {
+        RunIdentity {
+            recording: serde_json::json!({"frames": 100}),
+            params: serde_json::json!({"every": every, "voxel_mm": 0.1}),
+            chunks: 3,
+            chunk_frames: 40,
+            region: Grid::centred(ProbeMm([0.0, 0.0, 27.0]), [0.1; 3], [4, 5, 6]),
+            motion: None,
+            has_truth: true,
+            wavelength_mm: 0.197,
+        }
+    }
+
+    fn chunk(c: usize) -> Chunk {
+        let lost = FrameMotion { displacement_mm: [f64::NAN; 3], confidence: 0.1, iterations: 0, converged: false, cold_start: true };
+        let found = Localisation { probe_mm: [0.1, -0.2, 27.03], reference_mm: [0.1 + 1.0 / 3.0, -0.2, 27.03], ncc: 0.93, amplitude: 5.5e3, truth_id: Some(7) };
+        let frame = |f: u64, motion: FrameMotion| FrameRecord { frame: f, t_s: f as f64 / 85.0, motion, true_motion_mm: Some([1e-3, 0.0, -2e-3]), found: vec![found], truth_mm: Some(vec![[0.1, -0.2, 27.0]]), score: Some(Score { tp: 1, ..Score::default() }) };
+        Chunk { chunk: c, frames: vec![frame(40 * c as u64, FrameMotion::NONE), frame(40 * c as u64 + 1, lost)], skipped_bad_checksum: vec![3], bmode_frames: 1 }
+    }
+
+    #[test]
+    fn chunks_come_back_exactly_a_chunk_is_done_when_its_json_is_there_and_other_parameters_are_refused() {
+        let out = std::env::temp_dir().join(format!("tandem-chunks-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&out);
+        let store = Store::at(&out);
+        store.claim(&identity(1)).unwrap();
+        store.claim(&identity(1)).unwrap();
+        let e = store.claim(&identity(2)).unwrap_err().to_string();
+        assert!(e.contains("params.every: 1 there, 2 now"), "{e}");
+        assert_eq!(store.identity().unwrap(), identity(1));
+
+        assert!(!store.is_done(1) && store.get(1).unwrap().is_none());
+        let volume = formats::Volume { data: (0..120).map(|v| v as f32 * 0.25).collect(), dims: [4, 5, 6], spacing_mm: [0.1; 3], origin_mm: [-0.15, -0.2, 26.75] };
+        store.put(&chunk(1), &[("power", volume.clone())]).unwrap();
+        assert!(store.is_done(1) && !store.is_done(0));
+        // Exactly, NaN (a lost frame) included.
+        let back = store.get(1).unwrap().unwrap();
+        assert!(back.frames[1].motion.displacement_mm.iter().all(|v| v.is_nan()));
+        let (mut a, mut b) = (back, chunk(1));
+        a.frames[1].motion.displacement_mm = [0.0; 3];
+        b.frames[1].motion.displacement_mm = [0.0; 3];
+        assert_eq!(a, b);
+        assert_eq!(store.volume(1, "power").unwrap().data, volume.data);
+        // No temporary file is left; a damaged chunk says how to redo it.
+        assert!(std::fs::read_dir(&store.dir).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().contains("partial")));
+        std::fs::write(store.dir.join("c000002.json"), "{\"chunk\": 2").unwrap();
+        let e = store.get(2).unwrap_err().to_string();
+        assert!(e.contains("c000002.json") && e.contains("delete it to redo it"), "{e}");
+        std::fs::remove_dir_all(&out).unwrap();
+    }
+
+    #[test]
+    fn shards_split_the_chunks_between_them() {
+        assert_eq!(Shard::parse("1/3").unwrap().chunks(8), vec![1, 4, 7]);
+        assert_eq!(Shard::WHOLE.chunks(3), vec![0, 1, 2]);
+        let all: Vec<usize> = (0..3).flat_map(|i| Shard { index: i, count: 3 }.chunks(8)).collect::<std::collections::BTreeSet<_>>().into_iter().collect();
+        assert_eq!(all, (0..8).collect::<Vec<_>>());
+        for bad in ["3/3", "1", "a/2", "0/0", "-1/2"] {
+            assert!(Shard::parse(bad).unwrap_err().contains("expected I/N"), "{bad}");
+        }
+    }
+}

@@ -90,9 +90,9 @@ pub struct Psf {
     pub half: usize,
     pub data: Vec<f32>,
     pub samples: usize,
-    /// Where the averaged bubble's centroid lies from the cube's centre,
-    /// voxels: crops aligned on whole voxels centre it only to within half
-    /// a voxel, and an NCC peak is off by the same amount.
+    /// Where the averaged bubble peaks from the cube's centre, voxels:
+    /// crops aligned on whole voxels centre it only to within half a voxel,
+    /// and an NCC peak is off by the same amount.
     pub centre_offset_voxels: [f64; 3],
     /// Full width at half maximum along each axis, voxels: two maxima
     /// closer than this are one bubble (or two that cannot be told apart).
@@ -196,16 +196,10 @@ pub fn estimate_psf(volumes: &[(Vec<f32>, Vec<f32>)], grid: &Grid, half: usize, 
         return None;
     }
     let (sum, samples) = (sum_of(&mut alike.iter().map(|c| (1.0, *c))), alike.len());
-    let top = sum.iter().cloned().fold(f64::MIN, f64::max);
-    let (mut w, mut c) = (0.0, [0.0; 3]);
-    for (n, &v) in sum.iter().enumerate() {
-        let weight = (v - 0.5 * top).max(0.0);
-        let ijk = [n / (side * side), (n / side) % side, n % side];
-        w += weight;
-        for a in 0..3 {
-            c[a] += weight * (ijk[a] as f64 - half as f64);
-        }
-    }
+    // Where the averaged bubble peaks, found as the Gaussian localiser
+    // finds a bubble's peak: the NCC then places bubbles where that does.
+    let sum_f32: Vec<f32> = sum.iter().map(|&v| v as f32).collect();
+    let centre_offset_voxels = gaussian_fit(&sum_f32, [side; 3], [half; 3]);
     // Widths through the centre, by linear interpolation at half the peak.
     let centre_value = sum[(half * side + half) * side + half];
     let fwhm_voxels = [0, 1, 2].map(|a| {
@@ -228,7 +222,7 @@ pub fn estimate_psf(volumes: &[(Vec<f32>, Vec<f32>)], grid: &Grid, half: usize, 
     let mean = sum.iter().sum::<f64>() / sum.len() as f64;
     let centred: Vec<f64> = sum.iter().map(|s| s - mean).collect();
     let norm = centred.iter().map(|v| v * v).sum::<f64>().sqrt();
-    (norm > 0.0 && w > 0.0).then(|| Psf { half, data: centred.iter().map(|v| (v / norm) as f32).collect(), samples, centre_offset_voxels: c.map(|v| v / w), fwhm_voxels })
+    (norm > 0.0).then(|| Psf { half, data: centred.iter().map(|v| (v / norm) as f32).collect(), samples, centre_offset_voxels, fwhm_voxels })
 }
 
 /// Pearson correlation of two equal-length samples (0 when either is flat).

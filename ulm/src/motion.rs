@@ -133,6 +133,10 @@ pub fn site(rec: &Recording, reference_frame: usize, voxel_mm: f64, params: &Mot
     Ok(Site { grid: Grid::centred(snapped, [voxel_mm; 3], [n; 3]), landmark_mm: Some(centre) })
 }
 
+/// Registrations on a volume formed exactly at the answer so far (see
+/// [`Motion::estimate`]).
+const REFINEMENTS: usize = 1;
+
 impl<'a> Motion<'a> {
     /// Beamforms the reference frame (`reference_frame`, an index into the
     /// recording) on the site's grid (see [`site`]).
@@ -185,9 +189,21 @@ impl<'a> Motion<'a> {
         let initial = [0, 1, 2].map(|a| start[a] - offset[a]);
         self.prepare();
         let r = lm::register(&self.reference, &self.compressed, grid.dims_usize(), grid.spacing_mm, initial, &self.params.lm).map_err(fail)?;
-        let (confidence, _) = self.capture.confidence_at(&self.compressed, r.displacement_mm).map_err(fail)?;
-        let displacement_mm = [0, 1, 2].map(|a| offset[a] + r.displacement_mm[a]);
-        Ok(FrameMotion { displacement_mm, confidence, iterations: r.iterations, converged: r.converged, cold_start })
+        // The moving volume is interpolated, which smooths it most half-way
+        // between voxels, so the answer is pulled towards the whole-voxel
+        // shift it was formed at (towards the frame before: a lag). Once
+        // more on a volume formed exactly at that answer, where what is
+        // left to measure is near zero and so is the pull.
+        let (mut at, mut last, mut iterations) = ([0, 1, 2].map(|a| offset[a] + r.displacement_mm[a]), r, r.iterations);
+        for _ in 0..REFINEMENTS {
+            self.plans.beamform_at(rf, at, &mut self.volume)?;
+            self.prepare();
+            last = lm::register(&self.reference, &self.compressed, grid.dims_usize(), grid.spacing_mm, [0.0; 3], &self.params.lm).map_err(fail)?;
+            iterations += last.iterations;
+            at = [0, 1, 2].map(|a| at[a] + last.displacement_mm[a]);
+        }
+        let (confidence, _) = self.capture.confidence_at(&self.compressed, last.displacement_mm).map_err(fail)?;
+        Ok(FrameMotion { displacement_mm: at, confidence, iterations, converged: last.converged, cold_start })
     }
 
     /// The volume as registered: compressed, smoothed.

@@ -64,6 +64,17 @@ impl<'a> ShiftedPlans<'a> {
         plan.beamform(rf, scratch, out)?;
         Ok(grid)
     }
+
+    /// One volume on the base grid moved by exactly `offset_mm` (a plan of
+    /// its own, not kept): for where a whole-voxel shift will not do.
+    pub fn beamform_at(&self, rf: &[i16], offset_mm: [f64; 3], out: &mut Vec<f32>) -> Result<Grid, UlmError> {
+        let o = self.base.origin_mm.0;
+        let grid = Grid { origin_mm: ProbeMm([0, 1, 2].map(|a| o[a] + offset_mm[a])), ..self.base };
+        let plan = DasPlan::new(self.seq, grid, &self.params)?;
+        out.resize(grid.len(), 0.0);
+        plan.beamform(rf, &mut plan.scratch(), out)?;
+        Ok(grid)
+    }
 }
 
 /// The full view at the stage's coarse voxel, in B-mode, to find the

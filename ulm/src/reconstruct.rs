@@ -282,6 +282,7 @@ impl<'a> Worker<'a> {
             let truth = s.truth.map(|t| bubbles::truth_near(t, entry.frame, &zone, 0.5 * s.wavelength_mm + grid.spacing_mm[0]));
             let score = truth.as_ref().map(|t| score(&found.iter().map(|f| f.probe_mm).collect::<Vec<_>>(), t, s.wavelength_mm, &zone));
             records.push(FrameRecord { frame: entry.frame, t_s: entry.t_acq_ns as f64 * 1e-9, motion, true_motion_mm: s.true_motion(entry.frame), found, truth_mm: truth, score });
+            rec.release(i);
             tick();
         }
         let volume = |g: &Grid, sum: Vec<f64>| formats::Volume { data: sum.into_iter().map(|v| v as f32).collect(), dims: g.dims_usize(), spacing_mm: g.spacing_mm, origin_mm: g.origin_mm.0 };
@@ -364,7 +365,7 @@ pub struct Report {
     pub motion_max_abs_mm: [f64; 3],
     pub motion_confidence_median: f64,
     /// Against the landmark's true displacement, over the trusted frames
-    /// (None without truth).
+    /// after the reference (None without truth).
     pub motion_error_rms_um: Option<[f64; 3]>,
     /// Each frame's localisations against its true bubbles, probe frame
     /// (left out without truth).
@@ -533,8 +534,10 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
                 max_abs[a] = max_abs[a].max(m.displacement_mm[a].abs());
             }
             let d = m.displacement_mm;
+            // The first frame is the reference: no error by construction.
             if let Some(t) = f.true_motion_mm
                 && m.confidence >= min_confidence
+                && frames > 1
             {
                 motion_error.push([0, 1, 2].map(|a| d[a] - t[a]));
             }
