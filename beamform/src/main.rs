@@ -295,7 +295,13 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
             if let Some(seq) = &sequence {
                 let view = grids::locate_view(seq, params.event, &ctx.config.beamform, ctx.config.sequence.depth_mm);
                 match DasPlan::new(seq, view, &params) {
-                    Ok(p) => locating = Some(p),
+                    Ok(p) => {
+                        locating = Some(p);
+                        // Work done: on a loaded machine planning and the
+                        // landmark's search below take long enough that
+                        // the supervisor would take them for a stall.
+                        wire::run::progressed();
+                    }
                     Err(e) => {
                         failure = Some(e.into());
                         return CallbackProgression::Stop;
@@ -349,6 +355,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
                     };
                     let scratch = plan.scratch();
                     tracking = Some((plan, scratch, publisher, grid));
+                    wire::run::progressed();
                 }
                 Err(e) => {
                     failure = Some(e);
