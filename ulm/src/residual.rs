@@ -242,6 +242,7 @@ pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &Params, progres
             stage_moving: frame_truth.map(|t| t.stage_moving),
             peak_relative: found.map_or(0.0, |f| f.1 as f64 / reference.max(1e-30) as f64),
         });
+        rec.release(i);
         progress(k + 1, good.len());
     }
 
