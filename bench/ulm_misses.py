@@ -9,7 +9,12 @@ JSON: the true bubbles in the scored zone that no smoothed track point
 came within lambda/4 of, split by the distance to their nearest other true
 bubble, with the lateral and depth separations of the closest pairs; and
 the correlation of a bubble's single-frame localisation errors between
-consecutive frames (independent errors are what track smoothing takes off).
+consecutive frames (independent errors are what track smoothing takes off);
+and single frames by the distance to the nearest other true bubble: the
+share found (a localisation within lambda/4), the median distance to the
+nearest localisation, and the median shift of that localisation (within
+0.25 mm) along the direction away from the neighbour (positive: pushed
+away; a neighbour's PSF moves a bubble's peak).
 Standard library only.
 """
 import csv, json, math, sys
@@ -77,7 +82,34 @@ def corr(xs, ys):
     return sxy / math.sqrt(sxx * syy) if sxx > 0 and syy > 0 else None
 
 
+bins = [0.0, 0.2, 0.4, 0.6, 0.8, 1.2, math.inf]
+by_neighbour = defaultdict(lambda: {"n": 0, "found": 0, "nearest": [], "away": []})
+found_at = defaultdict(list)
+for r in csv.DictReader(open(f"{out}/localisations.csv")):
+    found_at[int(r["frame"])].append([float(r[k]) for k in ("x_mm", "y_mm", "z_mm")])
+for f in motion:
+    for b, t in truth_probe[f].items():
+        if not inside(t):
+            continue
+        others = [u for c, u in truth_probe[f].items() if c != b]
+        u = min(others, key=lambda u: math.dist(t, u), default=None)
+        d = math.dist(t, u) if u else math.inf
+        k = next(f"{lo_}-{hi_} mm" for lo_, hi_ in zip(bins, bins[1:]) if lo_ <= d < hi_)
+        e = by_neighbour[k]
+        e["n"] += 1
+        near = min(found_at[f], key=lambda p: math.dist(t, p), default=None)
+        if near is None:
+            continue
+        e["found"] += math.dist(t, near) <= lam / 4
+        e["nearest"].append(math.dist(t, near))
+        if u and math.dist(t, near) <= 0.25:
+            away = [(t[a] - u[a]) / d for a in range(3)]
+            e["away"].append(sum((near[a] - t[a]) * away[a] for a in range(3)))
+median = lambda v: sorted(v)[len(v) // 2] if v else None
+um = lambda v: None if v is None else round(1e3 * v)
+
 print(json.dumps({
+    "single_frames_by_nearest_other_bubble": {k: {"true_bubbles": e["n"], "found": round(e["found"] / e["n"], 2), "nearest_localisation_median_um": um(median(e["nearest"])), "shift_away_from_neighbour_median_um": um(median(e["away"]))} for k, e in sorted(by_neighbour.items(), key=lambda kv: float(kv[0].split("-")[0]))},
     "true_bubbles_in_zone": found + missed,
     "found_by_tracks": found,
     "missed": missed,

@@ -138,6 +138,9 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     let g = localise(&run.run_dir, &dir.join("gaussian"), &["--localiser", "gaussian"]);
     assert!(g["rmse_um"].as_f64().unwrap() < lambda_um / 5.0, "{g}");
     assert_eq!(g["localiser"], "gaussian");
+    for k in ["tp", "fp", "fn"] {
+        assert_eq!(g["score"][k].as_u64().unwrap(), g["isolated"]["score"][k].as_u64().unwrap() + g["crowded"]["score"][k].as_u64().unwrap(), "{k}: {g}");
+    }
 
     // The chain to maps, in chunks of 10 frames, two at a time: motion
     // correction, Lagrangian volumes, tracks, density and speed at 20 um,
@@ -180,6 +183,21 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     assert_eq!(r["tracked_frames_scored"].as_u64(), Some(40), "{r}");
     assert!(tracked["rmse_um"].as_f64().unwrap() < 0.85 * r["rmse_um"].as_f64().unwrap(), "{tracked} against {}", r["rmse_um"]);
     assert!(tracked["jaccard"].as_f64().unwrap() > r["jaccard"].as_f64().unwrap(), "{tracked} against {}", r["jaccard"]);
+    // Split by crowding (another true bubble within 1.5 lateral FWHM of
+    // the PSF): the classes add up to the whole, and the isolated bubbles,
+    // whose peaks no neighbour moves, are found at least as well.
+    let fwhm_um = r["psf_fwhm_um"][0].as_f64().unwrap().max(r["psf_fwhm_um"][1].as_f64().unwrap());
+    assert!((r["crowding_mm"].as_f64().unwrap() - 1.5e-3 * fwhm_um).abs() < 1e-9, "{r}");
+    for (whole, isolated, crowded) in [(&r["score"], &r["isolated"], &r["crowded"]), (&tracked["score"], &r["tracked_isolated"], &r["tracked_crowded"])] {
+        for k in ["tp", "fp", "fn"] {
+            assert_eq!(whole[k].as_u64().unwrap(), isolated["score"][k].as_u64().unwrap() + crowded["score"][k].as_u64().unwrap(), "{k}: {whole} against {isolated} and {crowded}");
+        }
+    }
+    assert!(r["tracked_isolated"]["jaccard"].as_f64().unwrap() >= tracked["jaccard"].as_f64().unwrap(), "{r}");
+    let scores = std::fs::read_to_string(dir.join("maps/scores.csv")).unwrap();
+    assert_eq!(scores.lines().next(), Some("frame,found,truth,tp,fp,fn,crowded_tp,crowded_fp,crowded_fn"));
+    let crowded_tp: u64 = scores.lines().skip(1).map(|l| l.split(',').nth(6).unwrap().parse::<u64>().unwrap()).sum();
+    assert_eq!(crowded_tp, r["crowded"]["score"]["tp"].as_u64().unwrap());
     let density = formats::read_nifti(&dir.join("maps/density.nii.gz")).unwrap();
     assert!((density.spacing_mm[0] - 0.02).abs() < 1e-6 && density.data.iter().any(|&d| d >= 1.0));
     assert_eq!(density.dims, [401, 401, 81]);
@@ -215,7 +233,7 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     let o = merge(&["shard0", "shard1"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let m = &serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()["report"];
-    for f in ["localisations", "tracks_kept", "fsc_resolution_um", "rmse_um", "jaccard", "tracked", "motion_error_rms_um"] {
+    for f in ["localisations", "tracks_kept", "fsc_resolution_um", "rmse_um", "jaccard", "tracked", "isolated", "crowded", "tracked_isolated", "tracked_crowded", "motion_error_rms_um"] {
         assert_eq!(m[f], r[f], "{f}");
     }
     for f in ["density.nii.gz", "speed.nii.gz", "mean-bmode.nii.gz", "power-doppler.nii.gz"] {

@@ -10,7 +10,7 @@
 
 use crate::UlmError;
 use crate::localise::{Denoise, Found, Localiser, Psf, denoise, estimate_psf, localise};
-use crate::score::{Figures, Score, Zone, score};
+use crate::score::{Figures, Scores, Zone, score};
 use crate::truth::BubbleTruth;
 use acquire::recording::Recording;
 use beamform::das::Beamformer;
@@ -65,9 +65,7 @@ impl Default for Params {
 pub struct FrameBubbles {
     pub frame: u64,
     pub found: usize,
-    /// True bubbles in the scored zone (None without truth).
-    pub truth: Option<usize>,
-    pub score: Option<Score>,
+    pub score: Option<Scores>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -85,6 +83,11 @@ pub struct Summary {
     /// Over every frame, against the truth (left out without truth).
     #[serde(flatten)]
     pub scores: Option<Figures>,
+    /// The same for the true bubbles with another within `crowding_mm`
+    /// and for the others (see [`crate::score`]).
+    pub crowded: Option<Figures>,
+    pub isolated: Option<Figures>,
+    pub crowding_mm: f64,
     pub truth_note: Option<String>,
     pub seconds: f64,
     pub frames_per_s: f64,
@@ -134,6 +137,17 @@ pub fn zone_of(grid: &Grid, psf_half: usize) -> Zone {
     Zone { lo_mm: lo.map(|v| v + margin), hi_mm: hi.map(|v| v - margin) }
 }
 
+/// Bubbles nearer each other than this many lateral FWHM of the PSF are
+/// crowded: each one's peak in the image moves (`bench/ulm_density.sh`
+/// measures how much it costs).
+pub const CROWDING_FWHM: f64 = 1.5;
+
+/// The crowding distance of `psf` on `grid`, mm: [`CROWDING_FWHM`] times
+/// its wider lateral FWHM.
+pub fn crowding_mm(psf: &Psf, grid: &Grid) -> f64 {
+    CROWDING_FWHM * (psf.fwhm_voxels[0] * grid.spacing_mm[0]).max(psf.fwhm_voxels[1] * grid.spacing_mm[1])
+}
+
 /// The true bubbles of `frame` within `reach` mm of `zone` (those a
 /// localisation in the zone can pair with), probe frame.
 pub fn truth_near(truth: &BubbleTruth, frame: u64, zone: &Zone, reach: f64) -> Vec<[f64; 3]> {
@@ -177,7 +191,8 @@ pub fn run(rec: &Recording, truth: Option<&BubbleTruth>, params: &Params, on_fra
 
     let wavelength = seq.wavelength_mm();
     let zone = zone_of(&grid, psf.half);
-    let mut total = Score::default();
+    let crowding = crowding_mm(&psf, &grid);
+    let mut total = Scores::default();
     let mut per_frame = Vec::with_capacity(good.len());
     let mut localisations = 0;
     for (k, &i) in good.iter().enumerate() {
@@ -189,15 +204,15 @@ pub fn run(rec: &Recording, truth: Option<&BubbleTruth>, params: &Params, on_fra
         let found = localise(&raw, &clean, &grid, &psf, params.localiser, params.min_ncc);
         localisations += found.len();
         on_frame(frame, &found)?;
-        let truth_here = truth.map(|t| truth_near(t, frame, &zone, 0.5 * wavelength));
+        let truth_here = truth.map(|t| truth_near(t, frame, &zone, 0.5 * wavelength + crowding));
         let s = truth_here.as_ref().map(|t| {
             let f: Vec<[f64; 3]> = found.iter().map(|f| f.probe_mm).collect();
-            score(&f, t, wavelength, &zone)
+            score(&f, t, wavelength, &zone, crowding)
         });
         if let Some(s) = &s {
             total.add(s);
         }
-        per_frame.push(FrameBubbles { frame, found: found.len(), truth: s.map(|s| s.tp + s.fn_), score: s });
+        per_frame.push(FrameBubbles { frame, found: found.len(), score: s });
         progress(k + 1, good.len());
     }
     let seconds = started.elapsed().as_secs_f64();
@@ -214,7 +229,10 @@ pub fn run(rec: &Recording, truth: Option<&BubbleTruth>, params: &Params, on_fra
             localiser: params.localiser.name().into(),
             psf_samples: psf.samples,
             wavelength_mm: wavelength,
-            scores: scored.then(|| Figures::of(total)),
+            scores: scored.then(|| Figures::of(total.all())),
+            crowded: scored.then(|| Figures::of(total.crowded)),
+            isolated: scored.then(|| Figures::of(total.isolated)),
+            crowding_mm: crowding,
             truth_note: (!scored).then(|| format!("no simulator truth ({} not in the run folder, as for a real recording): the scores are left out", crate::truth::BUBBLES_CSV)),
             seconds,
             frames_per_s: good.len() as f64 / seconds.max(1e-9),

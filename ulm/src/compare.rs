@@ -38,7 +38,7 @@ fn read_run(p: &Path) -> Result<Run, UlmError> {
 }
 
 /// The figures compared, as (column, JSON pointer into report.json).
-const FIGURES: [(&str, &str); 10] = [
+const FIGURES: [(&str, &str); 12] = [
     ("frames", "/frames_evaluated"),
     ("gated out", "/frames_gated_out"),
     ("localisations", "/localisations"),
@@ -47,6 +47,8 @@ const FIGURES: [(&str, &str); 10] = [
     ("FSC (um)", "/fsc_resolution_um"),
     ("RMSE (um)", "/rmse_um"),
     ("Jaccard", "/jaccard"),
+    ("tracked Jaccard", "/tracked/jaccard"),
+    ("tracked Jaccard, isolated", "/tracked_isolated/jaccard"),
     ("largest motion x (mm)", "/motion_max_abs_mm/0"),
     ("largest motion z (mm)", "/motion_max_abs_mm/2"),
 ];

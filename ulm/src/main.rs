@@ -289,10 +289,9 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             let (summary, per_frame) = ulm::bubbles::run(&rec, truth.as_ref(), &params, &mut |frame, found| csv.write(frame, found), &|done, total| bar.show(done, total))?;
             drop(bar);
             csv.file.flush()?;
-            let mut scores = String::from("frame,found,truth,tp,fp,fn\n");
+            let mut scores = format!("{}\n", ulm::score::CSV_COLUMNS);
             for f in &per_frame {
-                let (t, s) = (f.truth.map_or(String::new(), |t| t.to_string()), f.score.map_or(",,".into(), |s| format!("{},{},{}", s.tp, s.fp, s.fn_)));
-                scores.push_str(&format!("{},{},{t},{s}\n", f.frame, f.found));
+                scores.push_str(&format!("{},{},{}\n", f.frame, f.found, ulm::score::Scores::csv(f.score.as_ref())));
             }
             std::fs::write(out.join("scores.csv"), scores)?;
             std::fs::write(out.join("localise.json"), serde_json::to_string_pretty(&summary)?)?;

@@ -28,7 +28,7 @@ use crate::localise::{Psf, denoise, localise};
 use crate::maps::Maps;
 use crate::motion::{FrameMotion, Motion, MotionParams, Site};
 use crate::plans::ShiftedPlans;
-use crate::score::{Figures, Score, Zone, score};
+use crate::score::{Figures, Scores, Zone, score};
 use crate::tracks::{Track, TrackParams, Tracker, distance};
 use crate::truth::{BubbleTruth, Truth};
 use acquire::recording::Recording;
@@ -100,7 +100,7 @@ fn identity(rec: &Recording, params: &Params, region: &Grid, motion: Option<&Gri
         }),
         params: serde_json::json!({
             // What a chunk holds (2: the true bubbles' positions).
-            "chunk_format": 2,
+            "chunk_format": 3,
             "voxel_mm": l.voxel_mm,
             "envelope_fwhm_mm": l.envelope_fwhm_mm,
             "beamformer": format!("{:?}", l.beamformer).to_lowercase(),
@@ -278,9 +278,11 @@ impl<'a> Worker<'a> {
             let (found, grid) = if motion.confidence >= s.params.motion.min_confidence { self.localise(rf, entry.frame, motion.displacement_mm, (first + k) % s.params.bmode_every == 0, &mut sums)? } else { (Vec::new(), s.region) };
             // Near the zone by lambda/2 and the part of a voxel the
             // motion's remainder moves it in the reference frame.
+            // (And their neighbours within the crowding distance.)
             let zone = bubbles::zone_of(&grid, s.psf.half);
-            let truth = s.truth.map(|t| bubbles::truth_near(t, entry.frame, &zone, 0.5 * s.wavelength_mm + grid.spacing_mm[0]));
-            let score = truth.as_ref().map(|t| score(&found.iter().map(|f| f.probe_mm).collect::<Vec<_>>(), t, s.wavelength_mm, &zone));
+            let crowding = bubbles::crowding_mm(&s.psf, &grid);
+            let truth = s.truth.map(|t| bubbles::truth_near(t, entry.frame, &zone, 0.5 * s.wavelength_mm + grid.spacing_mm[0] + crowding));
+            let score = truth.as_ref().map(|t| score(&found.iter().map(|f| f.probe_mm).collect::<Vec<_>>(), t, s.wavelength_mm, &zone, crowding));
             records.push(FrameRecord { frame: entry.frame, t_s: entry.t_acq_ns as f64 * 1e-9, motion, true_motion_mm: s.true_motion(entry.frame), found, truth_mm: truth, score });
             rec.release(i);
             tick();
@@ -371,11 +373,18 @@ pub struct Report {
     /// (left out without truth).
     #[serde(flatten)]
     pub scores: Option<Figures>,
+    /// Bubbles nearer another than this are crowded (see [`crate::score`]).
+    pub crowding_mm: f64,
+    /// `scores` for the crowded true bubbles and for the others.
+    pub crowded: Option<Figures>,
+    pub isolated: Option<Figures>,
     /// What the maps are made of: the kept tracks' smoothed points (and
     /// the frames they filled) against the true bubbles moved back to the
     /// reference frame by their true motion, so the motion correction's
     /// error counts; over the frames the maps use.
     pub tracked: Option<Figures>,
+    pub tracked_crowded: Option<Figures>,
+    pub tracked_isolated: Option<Figures>,
     pub tracked_frames_scored: usize,
     pub truth_note: Option<String>,
     pub tracks_kept: u64,
@@ -398,7 +407,7 @@ pub struct Report {
 #[derive(Default)]
 struct TrackedFrames {
     pending: BTreeMap<u64, PendingFrame>,
-    total: Score,
+    total: Scores,
     frames_scored: usize,
 }
 
@@ -429,11 +438,11 @@ impl TrackedFrames {
     }
 
     /// Scores (in `zone`) and forgets the frames pushed before `push`.
-    fn settle(&mut self, push: u64, lambda_mm: f64, zone: &Zone) {
+    fn settle(&mut self, push: u64, lambda_mm: f64, zone: &Zone, crowding_mm: f64) {
         let later = self.pending.split_off(&push);
         for f in std::mem::replace(&mut self.pending, later).into_values() {
             if let Some(t) = &f.truth_mm {
-                self.total.add(&score(&f.placed_mm, t, lambda_mm, zone));
+                self.total.add(&score(&f.placed_mm, t, lambda_mm, zone, crowding_mm));
                 self.frames_scored += 1;
             }
         }
@@ -477,7 +486,7 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
         Ok((path, f))
     };
     let (loc_path, mut loc_csv) = csv("localisations.csv", "frame,x_mm,y_mm,z_mm,x_ref_mm,y_ref_mm,z_ref_mm,ncc,amplitude,truth_bubble")?;
-    let (score_path, mut score_csv) = csv("scores.csv", "frame,found,truth,tp,fp,fn")?;
+    let (score_path, mut score_csv) = csv("scores.csv", crate::score::CSV_COLUMNS)?;
     let (tracks_path, mut tracks_csv) = csv("tracks.csv", "track,frame,t_s,x_ref_mm,y_ref_mm,z_ref_mm,filled")?;
     let (motion_path, mut motion_csv) = csv("motion.csv", "frame,t_s,dx_mm,dy_mm,dz_mm,confidence,iterations,converged,cold_start,truth_dx_mm,truth_dy_mm,truth_dz_mm")?;
 
@@ -486,6 +495,7 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
     let mut tracker = Tracker::new(params.tracks);
     let mut tracked = TrackedFrames::default();
     let zone = bubbles::zone_of(&region, psf.half);
+    let crowding = bubbles::crowding_mm(&psf, &region);
     let (mut pure, mut judged) = (0u64, 0u64);
     // Each kept track: judged as localised, drawn and scored smoothed.
     let mut judge = |t: &Track, maps: &mut Maps, tracked: &mut TrackedFrames| -> Result<(), UlmError> {
@@ -504,7 +514,7 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
         Ok(())
     };
     let (mut bmode_sum, mut power_sum, mut bmode_frames) = (vec![0f64; region.len()], vec![0f64; region.len()], 0usize);
-    let mut total = Score::default();
+    let mut total = Scores::default();
     let (mut frames, mut localisations, mut gated_out) = (0usize, 0usize, 0usize);
     let (mut skipped, mut untrusted, mut confidences) = (Vec::new(), Vec::new(), Vec::new());
     let mut max_abs = [0f64; 3];
@@ -547,8 +557,7 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
                 let (p, r) = (l.probe_mm, l.reference_mm);
                 w(&loc_path, writeln!(loc_csv, "{},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.4},{:.5e},{}", f.frame, p[0], p[1], p[2], r[0], r[1], r[2], l.ncc, l.amplitude, l.truth_id.map_or(String::new(), |i| i.to_string())))?;
             }
-            let (t, s) = (f.score.map_or(String::new(), |s| (s.tp + s.fn_).to_string()), f.score.map_or(",,".into(), |s| format!("{},{},{}", s.tp, s.fp, s.fn_)));
-            w(&score_path, writeln!(score_csv, "{},{},{t},{s}", f.frame, f.found.len()))?;
+            w(&score_path, writeln!(score_csv, "{},{},{}", f.frame, f.found.len(), Scores::csv(f.score.as_ref())))?;
             if let Some(s) = &f.score {
                 total.add(s);
             }
@@ -576,7 +585,7 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
             for t in tracker.take_closed() {
                 judge(&t, &mut maps, &mut tracked)?;
             }
-            tracked.settle(tracker.oldest_open_push().unwrap_or(tracker.pushes()), id.wavelength_mm, &zone);
+            tracked.settle(tracker.oldest_open_push().unwrap_or(tracker.pushes()), id.wavelength_mm, &zone, crowding);
         }
     }
     for (path, f) in [(&loc_path, &mut loc_csv), (&score_path, &mut score_csv), (&motion_path, &mut motion_csv)] {
@@ -588,7 +597,7 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
     }
     drop(judge);
     w(&tracks_path, tracks_csv.flush())?;
-    tracked.settle(u64::MAX, id.wavelength_mm, &zone);
+    tracked.settle(u64::MAX, id.wavelength_mm, &zone, crowding);
     let fsc = fsc(&maps.halves[0], &maps.halves[1], maps.grid.dims_usize(), params.map_voxel_mm);
     let n = frames.max(1) as f64;
     let mean_bmode: Vec<f32> = bmode_sum.iter().map(|v| (v / bmode_frames.max(1) as f64) as f32).collect();
@@ -616,8 +625,13 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
         motion_max_abs_mm: max_abs,
         motion_error_rms_um: (!motion_error.is_empty()).then(|| [0, 1, 2].map(|a| 1e3 * (motion_error.iter().map(|e| e[a] * e[a]).sum::<f64>() / motion_error.len() as f64).sqrt())),
         motion_confidence_median: confidences.get(confidences.len() / 2).copied().unwrap_or(f64::NAN),
-        scores: scored.then(|| Figures::of(total)),
-        tracked: (scored && tracked.frames_scored > 0).then(|| Figures::of(tracked.total)),
+        scores: scored.then(|| Figures::of(total.all())),
+        crowding_mm: crowding,
+        crowded: scored.then(|| Figures::of(total.crowded)),
+        isolated: scored.then(|| Figures::of(total.isolated)),
+        tracked: (scored && tracked.frames_scored > 0).then(|| Figures::of(tracked.total.all())),
+        tracked_crowded: (scored && tracked.frames_scored > 0).then(|| Figures::of(tracked.total.crowded)),
+        tracked_isolated: (scored && tracked.frames_scored > 0).then(|| Figures::of(tracked.total.isolated)),
         tracked_frames_scored: tracked.frames_scored,
         truth_note: (!scored).then(|| format!("no simulator truth ({} not in the run folder, as for a real recording): the scores are left out", crate::truth::BUBBLES_CSV)),
         tracks_kept: maps.tracks,

@@ -11,6 +11,14 @@
 //! true bubble outside it is not missed, a localisation outside it is not
 //! false, and a localisation inside it of a true bubble just outside it is
 //! neither (it is paired with all the true bubbles near the zone).
+//!
+//! Scores are split by crowding ([`Scores`]): a true bubble is crowded when
+//! another lies within the crowding distance (see
+//! [`crate::bubbles::crowding_mm`]); a localisation belongs to the class of
+//! its nearest true bubble within that distance (isolated without one). A
+//! neighbour that close moves the bubble's peak in the image (see
+//! `docs/BENCHMARKS.md`), whatever the localiser: the split tells the
+//! localiser's error from the density's.
 
 use serde::{Deserialize, Serialize};
 
@@ -60,6 +68,47 @@ impl Score {
     }
 }
 
+/// `scores.csv`: per frame, the localisations, the true bubbles in the
+/// zone, the scores and the crowded part of them.
+pub const CSV_COLUMNS: &str = "frame,found,truth,tp,fp,fn,crowded_tp,crowded_fp,crowded_fn";
+
+/// One frame's or many frames' scores, split by crowding (see the module).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Scores {
+    pub isolated: Score,
+    pub crowded: Score,
+}
+
+impl Scores {
+    pub fn add(&mut self, o: &Scores) {
+        self.isolated.add(&o.isolated);
+        self.crowded.add(&o.crowded);
+    }
+
+    fn class(&mut self, crowded: bool) -> &mut Score {
+        if crowded { &mut self.crowded } else { &mut self.isolated }
+    }
+
+    /// `scores.csv`'s score fields (see [`CSV_COLUMNS`]); blank without
+    /// truth.
+    pub fn csv(scores: Option<&Scores>) -> String {
+        match scores {
+            Some(s) => {
+                let (a, c) = (s.all(), s.crowded);
+                format!("{},{},{},{},{},{},{}", a.tp + a.fn_, a.tp, a.fp, a.fn_, c.tp, c.fp, c.fn_)
+            }
+            None => ",,,,,,".into(),
+        }
+    }
+
+    /// Both classes together.
+    pub fn all(&self) -> Score {
+        let mut s = self.isolated;
+        s.add(&self.crowded);
+        s
+    }
+}
+
 /// A score and its figures, as reports show them.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Figures {
@@ -104,10 +153,16 @@ impl Zone {
     }
 }
 
-/// Scores one frame's localisations against its true bubbles (all those
-/// within lambda/2 of the zone), inside `zone`.
-pub fn score(found: &[[f64; 3]], truth: &[[f64; 3]], lambda_mm: f64, zone: &Zone) -> Score {
+/// Scores one frame's localisations against its true bubbles, inside
+/// `zone`; `truth` must hold all those within lambda/2 of the zone (to pair
+/// with) and within `crowding_mm` of those (to tell which are crowded).
+pub fn score(found: &[[f64; 3]], truth: &[[f64; 3]], lambda_mm: f64, zone: &Zone, crowding_mm: f64) -> Scores {
     let d2 = |a: &[f64; 3], b: &[f64; 3]| (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>();
+    let crowded: Vec<bool> = truth.iter().enumerate().map(|(j, t)| truth.iter().enumerate().any(|(k, o)| k != j && d2(t, o) <= crowding_mm * crowding_mm)).collect();
+    let crowded_found: Vec<bool> = found
+        .iter()
+        .map(|f| truth.iter().enumerate().map(|(j, t)| (d2(f, t), j)).filter(|(d, _)| *d <= crowding_mm * crowding_mm).min_by(|a, b| a.0.total_cmp(&b.0)).is_some_and(|(_, j)| crowded[j]))
+        .collect();
     let pair_max = (0.5 * lambda_mm).powi(2);
     let mut pairs: Vec<(f64, usize, usize)> = Vec::new();
     for (i, f) in found.iter().enumerate() {
@@ -122,7 +177,7 @@ pub fn score(found: &[[f64; 3]], truth: &[[f64; 3]], lambda_mm: f64, zone: &Zone
     // A localisation's outcome: false unless it pairs within lambda/4.
     let (mut used_f, mut used_t) = (vec![false; found.len()], vec![false; truth.len()]);
     let (mut near_f, mut hit_t) = (vec![false; found.len()], vec![false; truth.len()]);
-    let mut s = Score::default();
+    let mut s = Scores::default();
     for (d, i, j) in pairs {
         if used_f[i] || used_t[j] {
             continue;
@@ -133,15 +188,20 @@ pub fn score(found: &[[f64; 3]], truth: &[[f64; 3]], lambda_mm: f64, zone: &Zone
             near_f[i] = true;
             hit_t[j] = true;
             if zone.contains(&truth[j]) {
-                s.tp += 1;
+                let c = s.class(crowded[j]);
+                c.tp += 1;
                 for a in 0..3 {
-                    s.squared_error_mm2[a] += (found[i][a] - truth[j][a]).powi(2);
+                    c.squared_error_mm2[a] += (found[i][a] - truth[j][a]).powi(2);
                 }
             }
         }
     }
-    s.fp = (0..found.len()).filter(|&i| !near_f[i] && zone.contains(&found[i])).count();
-    s.fn_ = (0..truth.len()).filter(|&j| !hit_t[j] && zone.contains(&truth[j])).count();
+    for i in (0..found.len()).filter(|&i| !near_f[i] && zone.contains(&found[i])) {
+        s.class(crowded_found[i]).fp += 1;
+    }
+    for j in (0..truth.len()).filter(|&j| !hit_t[j] && zone.contains(&truth[j])) {
+        s.class(crowded[j]).fn_ += 1;
+    }
     s
 }
 
@@ -157,24 +217,43 @@ mod tests {
         // one far off, one spurious.
         let found = [[0.01, 0.0, 25.0], [1.07, 0.0, 25.0], [2.5, 0.0, 25.0], [5.0, 5.0, 25.0]];
         let everywhere = Zone { lo_mm: [-10.0; 3], hi_mm: [10.0, 10.0, 30.0] };
-        let s = score(&found, &truth, lambda, &everywhere);
+        let s = score(&found, &truth, lambda, &everywhere, 0.5).all();
         assert_eq!((s.tp, s.fp, s.fn_), (1, 3, 2));
         assert!((s.rmse_mm() - 0.01).abs() < 1e-12);
         assert!((s.jaccard() - 1.0 / 6.0).abs() < 1e-12);
         let mut all = s;
-        all.add(&score(&truth, &truth, lambda, &everywhere));
+        all.add(&score(&truth, &truth, lambda, &everywhere, 0.5).all());
         assert_eq!((all.tp, all.precision(), all.recall()), (4, 4.0 / 7.0, 4.0 / 6.0));
-        assert!(score(&[], &[], lambda, &everywhere).rmse_mm().is_nan());
+        assert!(score(&[], &[], lambda, &everywhere, 0.5).all().rmse_mm().is_nan());
         // The zone's face at x = 0.99 runs between the second true bubble
         // (outside) and its localisation (inside): neither found nor
         // missed; the third true bubble and the spurious localisation are
         // outside, not counted.
         let zone = Zone { lo_mm: [-1.0, -1.0, 24.0], hi_mm: [0.99, 1.0, 26.0] };
         let close = [[0.01, 0.0, 25.0], [0.97, 0.0, 25.0], [2.5, 0.0, 25.0], [5.0, 5.0, 25.0]];
-        let s = score(&close, &truth, lambda, &zone);
+        let s = score(&close, &truth, lambda, &zone, 0.5).all();
         assert_eq!((s.tp, s.fp, s.fn_), (1, 0, 0));
         // Both inside: found; a localisation inside far from any: false.
-        let s = score(&[close[0], close[1], [0.5, 0.5, 25.0]], &[[0.0, 0.0, 25.0], [0.95, 0.0, 25.0]], lambda, &zone);
+        let s = score(&[close[0], close[1], [0.5, 0.5, 25.0]], &[[0.0, 0.0, 25.0], [0.95, 0.0, 25.0]], lambda, &zone, 0.5).all();
         assert_eq!((s.tp, s.fp, s.fn_), (2, 1, 0));
+    }
+
+    #[test]
+    fn bubbles_with_a_neighbour_within_the_crowding_distance_are_scored_apart() {
+        let lambda = 0.2;
+        let everywhere = Zone { lo_mm: [-10.0; 3], hi_mm: [10.0, 10.0, 30.0] };
+        // Two bubbles 0.3 mm apart (crowded at 0.6 mm), one 2 mm away.
+        let truth = [[0.0, 0.0, 25.0], [0.3, 0.0, 25.0], [2.0, 0.0, 25.0]];
+        // One localisation between the pair (near neither), one on the
+        // lone bubble, one spurious far from all.
+        let found = [[0.15, 0.0, 25.0], [2.01, 0.0, 25.0], [5.0, 5.0, 25.0]];
+        let s = score(&found, &truth, lambda, &everywhere, 0.6);
+        assert_eq!((s.crowded.tp, s.crowded.fp, s.crowded.fn_), (0, 1, 2));
+        assert_eq!((s.isolated.tp, s.isolated.fp, s.isolated.fn_), (1, 1, 0));
+        assert_eq!(s.all().jaccard(), 1.0 / 5.0);
+        // Nearer than the crowding distance makes nobody crowded.
+        let s = score(&found, &truth, lambda, &everywhere, 0.25);
+        assert_eq!((s.crowded.tp + s.crowded.fp + s.crowded.fn_), 0);
+        assert_eq!((s.isolated.tp, s.isolated.fp, s.isolated.fn_), (1, 2, 2));
     }
 }
