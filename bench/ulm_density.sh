@@ -2,11 +2,12 @@
 # Localisation scores against the bubbles' concentration, isolated and
 # crowded bubbles apart.
 #
-# A true bubble is crowded when another lies within 1.5 lateral FWHM of
-# the PSF (report.json `crowding_mm`, about 0.6 mm here): its peak in the
-# image moves by up to 0.2 mm (see docs/BENCHMARKS.md). How many are
-# crowded grows with the concentration; how well the isolated ones are
-# found is the localiser's own quality.
+# A true bubble is crowded when another lies within 1.5 FWHM of the PSF
+# along each axis (report.json `crowding_mm`, the ellipsoid's semi-axes:
+# about 0.6 mm laterally, 0.2 mm in depth here): its peak in the image
+# moves by up to 0.2 mm (bench/ulm_misses.py). How many are crowded grows
+# with the concentration; how well the isolated ones are found is most of
+# the localiser's own quality.
 #
 # For each phantom seed (SEEDS, default "11 5") and concentration
 # (DENSITIES, bubbles per mL, default "2e3 1e4 5e4"): a 3 s recording of the
@@ -23,10 +24,13 @@ mkdir -p "$out"
 region=-4:4,-4:4,26.2:27.8
 summary='import json,sys
 fig=lambda v: v and {"truth": v["score"]["tp"] + v["score"]["fn"], **{f: v.get(f) for f in ["rmse_um","precision","recall","jaccard"]}}
-split=lambda v, pre: {"all": fig(v[pre] if pre else v), "isolated": fig(v[pre + "_isolated" if pre else "isolated"]), "crowded": fig(v[pre + "_crowded" if pre else "crowded"])}
+def split(v, pre):
+    s = {c: fig(v[pre + "_" + c if pre else c]) for c in ["isolated", "crowded"]}
+    whole = fig(v[pre] if pre else v)
+    return {"all": whole, **s, "crowded_share": (s["crowded"] or {"truth": 0})["truth"] / max(whole["truth"], 1)}
 d=json.load(sys.stdin)
 if "localise" in d: v=d["localise"]; print(json.dumps({"case": sys.argv[1], "frames": v["frames_evaluated"], "crowding_mm": v["crowding_mm"], **split(v, "")}))
-else: r=d["report"]; print(json.dumps({"case": sys.argv[1], "frames": r["frames_evaluated"], "tracked": split(r, "tracked"), "tracks_following_one_bubble": r["tracks_following_one_bubble"], "frames_per_s": r["processed"]["frames_per_s"]}))'
+else: r=d["report"]; print(json.dumps({"case": sys.argv[1], "frames": r["frames_evaluated"], "crowding_mm": r["crowding_mm"], "tracked": split(r, "tracked"), "tracks_following_one_bubble": r["tracks_following_one_bubble"], "frames_per_s": r["processed"]["frames_per_s"]}))'
 for seed in ${SEEDS:-11 5}; do
 for density in ${DENSITIES:-2e3 1e4 5e4}; do
   run="$out/seed$seed/density$density"

@@ -10,8 +10,9 @@ came within lambda/4 of, split by the distance to their nearest other true
 bubble, with the lateral and depth separations of the closest pairs; and
 the correlation of a bubble's single-frame localisation errors between
 consecutive frames (independent errors are what track smoothing takes off);
-and single frames by the distance to the nearest other true bubble: the
-share found (a localisation within lambda/4), the median distance to the
+and single frames (those with trusted motion) by the distance to the
+nearest other true bubble: the share with a localisation within lambda/4
+(not PALA's one-to-one pairing), the median distance to the
 nearest localisation, and the median shift of that localisation (within
 0.25 mm) along the direction away from the neighbour (positive: pushed
 away; a neighbour's PSF moves a bubble's peak).
@@ -87,9 +88,13 @@ by_neighbour = defaultdict(lambda: {"n": 0, "found": 0, "nearest": [], "away": [
 found_at = defaultdict(list)
 for r in csv.DictReader(open(f"{out}/localisations.csv")):
     found_at[int(r["frame"])].append([float(r[k]) for k in ("x_mm", "y_mm", "z_mm")])
+min_confidence = ident["params"]["motion"]["min_confidence"] if corrected else 0.0
+trusted = {int(r["frame"]) for r in csv.DictReader(open(f"{out}/motion.csv")) if float(r["confidence"]) >= min_confidence}
 for f in motion:
+    if f not in trusted:
+        continue
     for b, t in truth_probe[f].items():
-        if not inside(t):
+        if not inside(truth[f][b]):
             continue
         others = [u for c, u in truth_probe[f].items() if c != b]
         u = min(others, key=lambda u: math.dist(t, u), default=None)
@@ -109,7 +114,7 @@ median = lambda v: sorted(v)[len(v) // 2] if v else None
 um = lambda v: None if v is None else round(1e3 * v)
 
 print(json.dumps({
-    "single_frames_by_nearest_other_bubble": {k: {"true_bubbles": e["n"], "found": round(e["found"] / e["n"], 2), "nearest_localisation_median_um": um(median(e["nearest"])), "shift_away_from_neighbour_median_um": um(median(e["away"]))} for k, e in sorted(by_neighbour.items(), key=lambda kv: float(kv[0].split("-")[0]))},
+    "single_frames_by_nearest_other_bubble": {k: {"true_bubbles": e["n"], "a_localisation_within_lambda_4": round(e["found"] / e["n"], 2), "nearest_localisation_median_um": um(median(e["nearest"])), "shift_away_from_neighbour_median_um": um(median(e["away"]))} for k, e in sorted(by_neighbour.items(), key=lambda kv: float(kv[0].split("-")[0]))},
     "true_bubbles_in_zone": found + missed,
     "found_by_tracks": found,
     "missed": missed,

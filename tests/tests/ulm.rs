@@ -138,8 +138,13 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     let g = localise(&run.run_dir, &dir.join("gaussian"), &["--localiser", "gaussian"]);
     assert!(g["rmse_um"].as_f64().unwrap() < lambda_um / 5.0, "{g}");
     assert_eq!(g["localiser"], "gaussian");
+    // At 1e4 per mL some bubbles travel in pairs: both classes are there,
+    // and add up to the whole.
     for k in ["tp", "fp", "fn"] {
         assert_eq!(g["score"][k].as_u64().unwrap(), g["isolated"]["score"][k].as_u64().unwrap() + g["crowded"]["score"][k].as_u64().unwrap(), "{k}: {g}");
+    }
+    for class in ["isolated", "crowded"] {
+        assert!(g[class]["score"]["tp"].as_u64().unwrap() + g[class]["score"]["fn"].as_u64().unwrap() > 0, "no {class} true bubble: {g}");
     }
 
     // The chain to maps, in chunks of 10 frames, two at a time: motion
@@ -183,11 +188,12 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     assert_eq!(r["tracked_frames_scored"].as_u64(), Some(40), "{r}");
     assert!(tracked["rmse_um"].as_f64().unwrap() < 0.85 * r["rmse_um"].as_f64().unwrap(), "{tracked} against {}", r["rmse_um"]);
     assert!(tracked["jaccard"].as_f64().unwrap() > r["jaccard"].as_f64().unwrap(), "{tracked} against {}", r["jaccard"]);
-    // Split by crowding (another true bubble within 1.5 lateral FWHM of
-    // the PSF): the classes add up to the whole, and the isolated bubbles,
-    // whose peaks no neighbour moves, are found at least as well.
-    let fwhm_um = r["psf_fwhm_um"][0].as_f64().unwrap().max(r["psf_fwhm_um"][1].as_f64().unwrap());
-    assert!((r["crowding_mm"].as_f64().unwrap() - 1.5e-3 * fwhm_um).abs() < 1e-9, "{r}");
+    // Split by crowding (another true bubble within 1.5 FWHM of the PSF
+    // along each axis): the classes add up to the whole, and the isolated
+    // bubbles, whose peaks no neighbour moves, are found at least as well.
+    for a in 0..3 {
+        assert!((r["crowding_mm"][a].as_f64().unwrap() - 1.5e-3 * r["psf_fwhm_um"][a].as_f64().unwrap()).abs() < 1e-9, "{r}");
+    }
     for (whole, isolated, crowded) in [(&r["score"], &r["isolated"], &r["crowded"]), (&tracked["score"], &r["tracked_isolated"], &r["tracked_crowded"])] {
         for k in ["tp", "fp", "fn"] {
             assert_eq!(whole[k].as_u64().unwrap(), isolated["score"][k].as_u64().unwrap() + crowded["score"][k].as_u64().unwrap(), "{k}: {whole} against {isolated} and {crowded}");

@@ -10,7 +10,7 @@
 
 use crate::UlmError;
 use crate::localise::{Denoise, Found, Localiser, Psf, denoise, estimate_psf, localise};
-use crate::score::{Figures, Scores, Zone, score};
+use crate::score::{Figures, Scores, Zone, score, truth_reach_mm};
 use crate::truth::BubbleTruth;
 use acquire::recording::Recording;
 use beamform::das::Beamformer;
@@ -83,11 +83,12 @@ pub struct Summary {
     /// Over every frame, against the truth (left out without truth).
     #[serde(flatten)]
     pub scores: Option<Figures>,
-    /// The same for the true bubbles with another within `crowding_mm`
-    /// and for the others (see [`crate::score`]).
+    /// The same for the true bubbles with another within the crowding
+    /// ellipsoid (semi-axes `crowding_mm`) and for the others (see
+    /// [`crate::score`]; None for a class with nothing in it).
     pub crowded: Option<Figures>,
     pub isolated: Option<Figures>,
-    pub crowding_mm: f64,
+    pub crowding_mm: [f64; 3],
     pub truth_note: Option<String>,
     pub seconds: f64,
     pub frames_per_s: f64,
@@ -137,15 +138,16 @@ pub fn zone_of(grid: &Grid, psf_half: usize) -> Zone {
     Zone { lo_mm: lo.map(|v| v + margin), hi_mm: hi.map(|v| v - margin) }
 }
 
-/// Bubbles nearer each other than this many lateral FWHM of the PSF are
-/// crowded: each one's peak in the image moves (`bench/ulm_density.sh`
-/// measures how much it costs).
+/// Bubbles nearer each other than this many FWHM of the PSF (along each
+/// axis: an ellipsoid) are crowded: each one's peak in the image moves
+/// (`bench/ulm_misses.py` measures how much, `bench/ulm_density.sh` what it
+/// costs the scores).
 pub const CROWDING_FWHM: f64 = 1.5;
 
-/// The crowding distance of `psf` on `grid`, mm: [`CROWDING_FWHM`] times
-/// its wider lateral FWHM.
-pub fn crowding_mm(psf: &Psf, grid: &Grid) -> f64 {
-    CROWDING_FWHM * (psf.fwhm_voxels[0] * grid.spacing_mm[0]).max(psf.fwhm_voxels[1] * grid.spacing_mm[1])
+/// The crowding ellipsoid of `psf` on `grid`: its semi-axes, mm
+/// ([`CROWDING_FWHM`] times the FWHM along each axis).
+pub fn crowding_mm(psf: &Psf, grid: &Grid) -> [f64; 3] {
+    [0, 1, 2].map(|a| CROWDING_FWHM * psf.fwhm_voxels[a] * grid.spacing_mm[a])
 }
 
 /// The true bubbles of `frame` within `reach` mm of `zone` (those a
@@ -204,7 +206,7 @@ pub fn run(rec: &Recording, truth: Option<&BubbleTruth>, params: &Params, on_fra
         let found = localise(&raw, &clean, &grid, &psf, params.localiser, params.min_ncc);
         localisations += found.len();
         on_frame(frame, &found)?;
-        let truth_here = truth.map(|t| truth_near(t, frame, &zone, 0.5 * wavelength + crowding));
+        let truth_here = truth.map(|t| truth_near(t, frame, &zone, truth_reach_mm(wavelength, crowding)));
         let s = truth_here.as_ref().map(|t| {
             let f: Vec<[f64; 3]> = found.iter().map(|f| f.probe_mm).collect();
             score(&f, t, wavelength, &zone, crowding)
@@ -230,8 +232,8 @@ pub fn run(rec: &Recording, truth: Option<&BubbleTruth>, params: &Params, on_fra
             psf_samples: psf.samples,
             wavelength_mm: wavelength,
             scores: scored.then(|| Figures::of(total.all())),
-            crowded: scored.then(|| Figures::of(total.crowded)),
-            isolated: scored.then(|| Figures::of(total.isolated)),
+            crowded: Figures::of_class(total.crowded).filter(|_| scored),
+            isolated: Figures::of_class(total.isolated).filter(|_| scored),
             crowding_mm: crowding,
             truth_note: (!scored).then(|| format!("no simulator truth ({} not in the run folder, as for a real recording): the scores are left out", crate::truth::BUBBLES_CSV)),
             seconds,

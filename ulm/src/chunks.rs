@@ -17,6 +17,10 @@ use crate::UlmError;
 use crate::localise::Psf;
 use crate::motion::FrameMotion;
 use crate::score::Scores;
+
+/// What a chunk holds, in `run.json`'s `params.chunk_format` (2: the true
+/// bubbles' positions; 3: scores split by crowding).
+pub const CHUNK_FORMAT: u64 = 3;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 

@@ -22,13 +22,13 @@
 
 use crate::UlmError;
 use crate::bubbles;
-use crate::chunks::{Chunk, FrameRecord, Localisation, RunIdentity, Shard, Store};
+use crate::chunks::{CHUNK_FORMAT, Chunk, FrameRecord, Localisation, RunIdentity, Shard, Store};
 use crate::fsc::{Fsc, fsc};
 use crate::localise::{Psf, denoise, localise};
 use crate::maps::Maps;
 use crate::motion::{FrameMotion, Motion, MotionParams, Site};
 use crate::plans::ShiftedPlans;
-use crate::score::{Figures, Scores, Zone, score};
+use crate::score::{Figures, Scores, Zone, score, truth_reach_mm};
 use crate::tracks::{Track, TrackParams, Tracker, distance};
 use crate::truth::{BubbleTruth, Truth};
 use acquire::recording::Recording;
@@ -99,8 +99,7 @@ fn identity(rec: &Recording, params: &Params, region: &Grid, motion: Option<&Gri
             "sequence_crc32": crc32fast::hash(sequence.as_bytes()),
         }),
         params: serde_json::json!({
-            // What a chunk holds (2: the true bubbles' positions).
-            "chunk_format": 3,
+            "chunk_format": CHUNK_FORMAT,
             "voxel_mm": l.voxel_mm,
             "envelope_fwhm_mm": l.envelope_fwhm_mm,
             "beamformer": format!("{:?}", l.beamformer).to_lowercase(),
@@ -276,12 +275,12 @@ impl<'a> Worker<'a> {
             // Lost (the landmark out of view): no volume can be placed, and
             // the frame's bubbles count as missed.
             let (found, grid) = if motion.confidence >= s.params.motion.min_confidence { self.localise(rf, entry.frame, motion.displacement_mm, (first + k) % s.params.bmode_every == 0, &mut sums)? } else { (Vec::new(), s.region) };
-            // Near the zone by lambda/2 and the part of a voxel the
-            // motion's remainder moves it in the reference frame.
-            // (And their neighbours within the crowding distance.)
+            // Near the zone as the scores need (see truth_reach_mm), and
+            // by the part of a voxel the motion's remainder moves it in
+            // the reference frame.
             let zone = bubbles::zone_of(&grid, s.psf.half);
             let crowding = bubbles::crowding_mm(&s.psf, &grid);
-            let truth = s.truth.map(|t| bubbles::truth_near(t, entry.frame, &zone, 0.5 * s.wavelength_mm + grid.spacing_mm[0] + crowding));
+            let truth = s.truth.map(|t| bubbles::truth_near(t, entry.frame, &zone, truth_reach_mm(s.wavelength_mm, crowding) + grid.spacing_mm[0]));
             let score = truth.as_ref().map(|t| score(&found.iter().map(|f| f.probe_mm).collect::<Vec<_>>(), t, s.wavelength_mm, &zone, crowding));
             records.push(FrameRecord { frame: entry.frame, t_s: entry.t_acq_ns as f64 * 1e-9, motion, true_motion_mm: s.true_motion(entry.frame), found, truth_mm: truth, score });
             rec.release(i);
@@ -373,9 +372,10 @@ pub struct Report {
     /// (left out without truth).
     #[serde(flatten)]
     pub scores: Option<Figures>,
-    /// Bubbles nearer another than this are crowded (see [`crate::score`]).
-    pub crowding_mm: f64,
-    /// `scores` for the crowded true bubbles and for the others.
+    /// The crowding ellipsoid's semi-axes (see [`crate::score`]).
+    pub crowding_mm: [f64; 3],
+    /// `scores` for the crowded true bubbles and for the others (None for
+    /// a class with nothing in it).
     pub crowded: Option<Figures>,
     pub isolated: Option<Figures>,
     /// What the maps are made of: the kept tracks' smoothed points (and
@@ -438,7 +438,7 @@ impl TrackedFrames {
     }
 
     /// Scores (in `zone`) and forgets the frames pushed before `push`.
-    fn settle(&mut self, push: u64, lambda_mm: f64, zone: &Zone, crowding_mm: f64) {
+    fn settle(&mut self, push: u64, lambda_mm: f64, zone: &Zone, crowding_mm: [f64; 3]) {
         let later = self.pending.split_off(&push);
         for f in std::mem::replace(&mut self.pending, later).into_values() {
             if let Some(t) = &f.truth_mm {
@@ -465,6 +465,13 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
         if other != id {
             return Err(UlmError::Input(format!("{} and {} were made from different recordings or parameters: their chunks cannot be merged", stores[0].dir.display(), s.dir.display())));
         }
+    }
+    if id.params["chunk_format"].as_u64() != Some(CHUNK_FORMAT) {
+        return Err(UlmError::Input(format!(
+            "{}: chunks of format {} (params.chunk_format); this ulm reads format {CHUNK_FORMAT}: run `ulm reconstruct` again into a new --out",
+            stores[0].dir.display(),
+            id.params["chunk_format"]
+        )));
     }
     let missing: Vec<usize> = (0..id.chunks).filter(|&c| holder(&stores, c).is_none()).collect();
     if !missing.is_empty() {
@@ -627,11 +634,11 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
         motion_confidence_median: confidences.get(confidences.len() / 2).copied().unwrap_or(f64::NAN),
         scores: scored.then(|| Figures::of(total.all())),
         crowding_mm: crowding,
-        crowded: scored.then(|| Figures::of(total.crowded)),
-        isolated: scored.then(|| Figures::of(total.isolated)),
+        crowded: Figures::of_class(total.crowded).filter(|_| scored),
+        isolated: Figures::of_class(total.isolated).filter(|_| scored),
         tracked: (scored && tracked.frames_scored > 0).then(|| Figures::of(tracked.total.all())),
-        tracked_crowded: (scored && tracked.frames_scored > 0).then(|| Figures::of(tracked.total.crowded)),
-        tracked_isolated: (scored && tracked.frames_scored > 0).then(|| Figures::of(tracked.total.isolated)),
+        tracked_crowded: Figures::of_class(tracked.total.crowded).filter(|_| scored),
+        tracked_isolated: Figures::of_class(tracked.total.isolated).filter(|_| scored),
         tracked_frames_scored: tracked.frames_scored,
         truth_note: (!scored).then(|| format!("no simulator truth ({} not in the run folder, as for a real recording): the scores are left out", crate::truth::BUBBLES_CSV)),
         tracks_kept: maps.tracks,

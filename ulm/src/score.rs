@@ -12,13 +12,14 @@
 //! false, and a localisation inside it of a true bubble just outside it is
 //! neither (it is paired with all the true bubbles near the zone).
 //!
-//! Scores are split by crowding ([`Scores`]): a true bubble is crowded when
-//! another lies within the crowding distance (see
+//! Scores are also split by crowding ([`Scores`]): a true bubble is
+//! crowded when another lies within the crowding ellipsoid around it (see
 //! [`crate::bubbles::crowding_mm`]); a localisation belongs to the class of
-//! its nearest true bubble within that distance (isolated without one). A
-//! neighbour that close moves the bubble's peak in the image (see
-//! `docs/BENCHMARKS.md`), whatever the localiser: the split tells the
-//! localiser's error from the density's.
+//! its nearest true bubble within that ellipsoid (isolated without one). A
+//! neighbour that close moves the bubble's peak in the image whatever the
+//! localiser (see `docs/BENCHMARKS.md`): the split separates most of what
+//! the concentration costs from what the localiser does. It needs the
+//! truth, so a real recording has no such split.
 
 use serde::{Deserialize, Serialize};
 
@@ -122,6 +123,11 @@ pub struct Figures {
 }
 
 impl Figures {
+    /// None for a class with nothing in it (no figures of nothing).
+    pub fn of_class(score: Score) -> Option<Figures> {
+        (score.tp + score.fp + score.fn_ > 0).then(|| Figures::of(score))
+    }
+
     pub fn of(score: Score) -> Figures {
         let some = score.tp > 0;
         Figures {
@@ -153,16 +159,24 @@ impl Zone {
     }
 }
 
+/// How far the true bubbles given to [`score`] must reach beyond the zone,
+/// mm: to pair with (lambda/2), to give a localisation in the zone its
+/// nearest true bubble within the crowding ellipsoid, and to tell whether
+/// that one is crowded (one ellipsoid more).
+pub fn truth_reach_mm(lambda_mm: f64, crowding_mm: [f64; 3]) -> f64 {
+    let widest = crowding_mm.iter().copied().fold(0.0, f64::max);
+    (0.5 * lambda_mm).max(widest) + widest
+}
+
 /// Scores one frame's localisations against its true bubbles, inside
-/// `zone`; `truth` must hold all those within lambda/2 of the zone (to pair
-/// with) and within `crowding_mm` of those (to tell which are crowded).
-pub fn score(found: &[[f64; 3]], truth: &[[f64; 3]], lambda_mm: f64, zone: &Zone, crowding_mm: f64) -> Scores {
+/// `zone`; `truth` must hold all those within [`truth_reach_mm`] of it.
+/// `crowding_mm`: the crowding ellipsoid's semi-axes.
+pub fn score(found: &[[f64; 3]], truth: &[[f64; 3]], lambda_mm: f64, zone: &Zone, crowding_mm: [f64; 3]) -> Scores {
     let d2 = |a: &[f64; 3], b: &[f64; 3]| (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>();
-    let crowded: Vec<bool> = truth.iter().enumerate().map(|(j, t)| truth.iter().enumerate().any(|(k, o)| k != j && d2(t, o) <= crowding_mm * crowding_mm)).collect();
-    let crowded_found: Vec<bool> = found
-        .iter()
-        .map(|f| truth.iter().enumerate().map(|(j, t)| (d2(f, t), j)).filter(|(d, _)| *d <= crowding_mm * crowding_mm).min_by(|a, b| a.0.total_cmp(&b.0)).is_some_and(|(_, j)| crowded[j]))
-        .collect();
+    // Squared distance in crowding ellipsoids: within one at most 1.
+    let e2 = |a: &[f64; 3], b: &[f64; 3]| (0..3).map(|k| ((a[k] - b[k]) / crowding_mm[k]).powi(2)).sum::<f64>();
+    let crowded: Vec<bool> = truth.iter().enumerate().map(|(j, t)| truth.iter().enumerate().any(|(k, o)| k != j && e2(t, o) <= 1.0)).collect();
+    let crowded_found: Vec<bool> = found.iter().map(|f| truth.iter().enumerate().map(|(j, t)| (e2(f, t), j)).filter(|(d, _)| *d <= 1.0).min_by(|a, b| a.0.total_cmp(&b.0)).is_some_and(|(_, j)| crowded[j])).collect();
     let pair_max = (0.5 * lambda_mm).powi(2);
     let mut pairs: Vec<(f64, usize, usize)> = Vec::new();
     for (i, f) in found.iter().enumerate() {
@@ -217,24 +231,24 @@ mod tests {
         // one far off, one spurious.
         let found = [[0.01, 0.0, 25.0], [1.07, 0.0, 25.0], [2.5, 0.0, 25.0], [5.0, 5.0, 25.0]];
         let everywhere = Zone { lo_mm: [-10.0; 3], hi_mm: [10.0, 10.0, 30.0] };
-        let s = score(&found, &truth, lambda, &everywhere, 0.5).all();
+        let s = score(&found, &truth, lambda, &everywhere, [0.5; 3]).all();
         assert_eq!((s.tp, s.fp, s.fn_), (1, 3, 2));
         assert!((s.rmse_mm() - 0.01).abs() < 1e-12);
         assert!((s.jaccard() - 1.0 / 6.0).abs() < 1e-12);
         let mut all = s;
-        all.add(&score(&truth, &truth, lambda, &everywhere, 0.5).all());
+        all.add(&score(&truth, &truth, lambda, &everywhere, [0.5; 3]).all());
         assert_eq!((all.tp, all.precision(), all.recall()), (4, 4.0 / 7.0, 4.0 / 6.0));
-        assert!(score(&[], &[], lambda, &everywhere, 0.5).all().rmse_mm().is_nan());
+        assert!(score(&[], &[], lambda, &everywhere, [0.5; 3]).all().rmse_mm().is_nan());
         // The zone's face at x = 0.99 runs between the second true bubble
         // (outside) and its localisation (inside): neither found nor
         // missed; the third true bubble and the spurious localisation are
         // outside, not counted.
         let zone = Zone { lo_mm: [-1.0, -1.0, 24.0], hi_mm: [0.99, 1.0, 26.0] };
         let close = [[0.01, 0.0, 25.0], [0.97, 0.0, 25.0], [2.5, 0.0, 25.0], [5.0, 5.0, 25.0]];
-        let s = score(&close, &truth, lambda, &zone, 0.5).all();
+        let s = score(&close, &truth, lambda, &zone, [0.5; 3]).all();
         assert_eq!((s.tp, s.fp, s.fn_), (1, 0, 0));
         // Both inside: found; a localisation inside far from any: false.
-        let s = score(&[close[0], close[1], [0.5, 0.5, 25.0]], &[[0.0, 0.0, 25.0], [0.95, 0.0, 25.0]], lambda, &zone, 0.5).all();
+        let s = score(&[close[0], close[1], [0.5, 0.5, 25.0]], &[[0.0, 0.0, 25.0], [0.95, 0.0, 25.0]], lambda, &zone, [0.5; 3]).all();
         assert_eq!((s.tp, s.fp, s.fn_), (2, 1, 0));
     }
 
@@ -242,18 +256,34 @@ mod tests {
     fn bubbles_with_a_neighbour_within_the_crowding_distance_are_scored_apart() {
         let lambda = 0.2;
         let everywhere = Zone { lo_mm: [-10.0; 3], hi_mm: [10.0, 10.0, 30.0] };
-        // Two bubbles 0.3 mm apart (crowded at 0.6 mm), one 2 mm away.
+        // Two bubbles 0.3 mm apart (crowded within 0.6 mm laterally), one
+        // 2 mm away.
         let truth = [[0.0, 0.0, 25.0], [0.3, 0.0, 25.0], [2.0, 0.0, 25.0]];
         // One localisation between the pair (near neither), one on the
         // lone bubble, one spurious far from all.
         let found = [[0.15, 0.0, 25.0], [2.01, 0.0, 25.0], [5.0, 5.0, 25.0]];
-        let s = score(&found, &truth, lambda, &everywhere, 0.6);
+        let s = score(&found, &truth, lambda, &everywhere, [0.6, 0.6, 0.2]);
         assert_eq!((s.crowded.tp, s.crowded.fp, s.crowded.fn_), (0, 1, 2));
         assert_eq!((s.isolated.tp, s.isolated.fp, s.isolated.fn_), (1, 1, 0));
         assert_eq!(s.all().jaccard(), 1.0 / 5.0);
-        // Nearer than the crowding distance makes nobody crowded.
-        let s = score(&found, &truth, lambda, &everywhere, 0.25);
+        // A crowding ellipsoid shorter than the pair's 0.3 mm makes nobody
+        // crowded.
+        let s = score(&found, &truth, lambda, &everywhere, [0.25, 0.25, 0.2]);
         assert_eq!((s.crowded.tp + s.crowded.fp + s.crowded.fn_), 0);
         assert_eq!((s.isolated.tp, s.isolated.fp, s.isolated.fn_), (1, 2, 2));
+        assert!(Figures::of_class(s.crowded).is_none() && Figures::of_class(s.isolated).is_some());
+        // The same pair 0.3 mm apart in depth, where the ellipsoid is
+        // 0.2 mm: resolved, not crowded.
+        let stacked = [[0.0, 0.0, 25.0], [0.0, 0.0, 25.3]];
+        let s = score(&stacked, &stacked, lambda, &everywhere, [0.6, 0.6, 0.2]);
+        assert_eq!((s.isolated.tp, s.crowded.tp), (2, 0));
+        // At the zone's face: a false localisation just inside takes the
+        // class of its nearest true bubble just outside, crowded by a
+        // second one farther out; both must be among those given.
+        let zone = Zone { lo_mm: [-1.0, -1.0, 24.0], hi_mm: [1.0, 1.0, 26.0] };
+        let outside = [[1.3, 0.0, 25.0], [1.8, 0.0, 25.0]];
+        assert!(truth_reach_mm(lambda, [0.6, 0.6, 0.2]) >= 0.8 + 0.5 * lambda);
+        let s = score(&[[0.95, 0.0, 25.0]], &outside, lambda, &zone, [0.6, 0.6, 0.2]);
+        assert_eq!((s.crowded.fp, s.isolated.fp, s.all().fn_), (1, 0, 0));
     }
 }
