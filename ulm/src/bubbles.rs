@@ -219,6 +219,7 @@ pub fn run(rec: &Recording, truth: Option<&BubbleTruth>, params: &Params, on_fra
     }
     let seconds = started.elapsed().as_secs_f64();
     let scored = truth.is_some();
+    let (all, crowded, isolated) = total.figures();
     Ok((
         Summary {
             frames_evaluated: good.len(),
@@ -231,9 +232,9 @@ pub fn run(rec: &Recording, truth: Option<&BubbleTruth>, params: &Params, on_fra
             localiser: params.localiser.name().into(),
             psf_samples: psf.samples,
             wavelength_mm: wavelength,
-            scores: scored.then(|| Figures::of(total.all())),
-            crowded: Figures::of_class(total.crowded).filter(|_| scored),
-            isolated: Figures::of_class(total.isolated).filter(|_| scored),
+            scores: scored.then_some(all),
+            crowded: crowded.filter(|_| scored),
+            isolated: isolated.filter(|_| scored),
             crowding_mm: crowding,
             truth_note: (!scored).then(|| format!("no simulator truth ({} not in the run folder, as for a real recording): the scores are left out", crate::truth::BUBBLES_CSV)),
             seconds,

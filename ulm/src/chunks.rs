@@ -17,12 +17,12 @@ use crate::UlmError;
 use crate::localise::Psf;
 use crate::motion::FrameMotion;
 use crate::score::Scores;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
 
 /// What a chunk holds, in `run.json`'s `params.chunk_format` (2: the true
 /// bubbles' positions; 3: scores split by crowding).
 pub const CHUNK_FORMAT: u64 = 3;
-use serde::{Deserialize, Serialize};
-use std::path::{Path, PathBuf};
 
 pub const DIR: &str = "chunks";
 pub const RUN_JSON: &str = "run.json";

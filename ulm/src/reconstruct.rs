@@ -615,6 +615,7 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
     files.push(crate::images::write_fsc(out, &fsc)?);
     confidences.sort_by(f64::total_cmp);
     let scored = id.has_truth;
+    let ((all, crowded, isolated), (tracked_all, tracked_crowded, tracked_isolated)) = (total.figures(), tracked.total.figures());
     Ok(Report {
         chunks: id.chunks,
         frames_evaluated: frames,
@@ -632,13 +633,13 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
         motion_max_abs_mm: max_abs,
         motion_error_rms_um: (!motion_error.is_empty()).then(|| [0, 1, 2].map(|a| 1e3 * (motion_error.iter().map(|e| e[a] * e[a]).sum::<f64>() / motion_error.len() as f64).sqrt())),
         motion_confidence_median: confidences.get(confidences.len() / 2).copied().unwrap_or(f64::NAN),
-        scores: scored.then(|| Figures::of(total.all())),
+        scores: scored.then_some(all),
         crowding_mm: crowding,
-        crowded: Figures::of_class(total.crowded).filter(|_| scored),
-        isolated: Figures::of_class(total.isolated).filter(|_| scored),
-        tracked: (scored && tracked.frames_scored > 0).then(|| Figures::of(tracked.total.all())),
-        tracked_crowded: Figures::of_class(tracked.total.crowded).filter(|_| scored),
-        tracked_isolated: Figures::of_class(tracked.total.isolated).filter(|_| scored),
+        crowded: crowded.filter(|_| scored),
+        isolated: isolated.filter(|_| scored),
+        tracked: (scored && tracked.frames_scored > 0).then_some(tracked_all),
+        tracked_crowded: tracked_crowded.filter(|_| scored),
+        tracked_isolated: tracked_isolated.filter(|_| scored),
         tracked_frames_scored: tracked.frames_scored,
         truth_note: (!scored).then(|| format!("no simulator truth ({} not in the run folder, as for a real recording): the scores are left out", crate::truth::BUBBLES_CSV)),
         tracks_kept: maps.tracks,

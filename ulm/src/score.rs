@@ -102,6 +102,12 @@ impl Scores {
         }
     }
 
+    /// The figures of the whole, of the crowded class and of the isolated
+    /// one (see [`Figures::of_class`]), as the reports give them.
+    pub fn figures(&self) -> (Figures, Option<Figures>, Option<Figures>) {
+        (Figures::of(self.all()), Figures::of_class(self.crowded), Figures::of_class(self.isolated))
+    }
+
     /// Both classes together.
     pub fn all(&self) -> Score {
         let mut s = self.isolated;
