@@ -8,9 +8,13 @@
 //! the probe frame; the stage then moves it. The box is large enough that
 //! the probe sees scatterers wherever the motion takes it.
 //!
-//! Bubble positions are a closed-form function of time (each bubble keeps
-//! its radial place and speed and re-enters at the channel's start when it
-//! leaves at its end, under a new id), so the truth at any time is exact.
+//! Bubble positions are a closed-form function of time, so the truth at any
+//! time is exact. A bubble keeps its radial place and speed along one
+//! passage; when it leaves at the channel's end it re-enters at its start,
+//! under a new id, on a streamline of its own drawn from the bubble and the
+//! passage. (Re-entering on the same streamline would put one line in the
+//! maps of both the even and the odd tracks, and the FSC between them would
+//! reach the grid's limit on any long recording.)
 
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
@@ -43,9 +47,68 @@ pub struct ChannelFlow {
     across: [[f64; 3]; 2],
     pub length_mm: f64,
     pub radius_mm: f64,
-    /// Per bubble: distance along the axis at t = 0, radial offset across
-    /// the axis (mm, in the `across` basis) and speed.
-    bubbles: Vec<([f64; 2], f64, f64)>,
+    mean_mm_s: f64,
+    /// Per bubble: distance along the axis at t = 0 and the streamline of
+    /// its first passage.
+    bubbles: Vec<(f64, Streamline)>,
+    /// Seeds the streamlines of later passages.
+    passage_seed: u64,
+}
+
+/// A place in the channel's cross-section and the Poiseuille speed there.
+#[derive(Debug, Clone, Copy)]
+struct Streamline {
+    /// Radial offset across the axis, mm, in the `across` basis.
+    offset_mm: [f64; 2],
+    speed_mm_s: f64,
+}
+
+impl Streamline {
+    /// From two uniform numbers in [0, 1): uniform over the cross-section
+    /// (r = R sqrt(u)).
+    fn at(u: [f64; 2], radius_mm: f64, mean_mm_s: f64) -> Streamline {
+        let r = radius_mm * u[0].sqrt();
+        let phi = std::f64::consts::TAU * u[1];
+        Streamline { offset_mm: [r * phi.cos(), r * phi.sin()], speed_mm_s: 2.0 * mean_mm_s * (1.0 - (r / radius_mm).powi(2)) }
+    }
+}
+
+/// splitmix64: independent numbers from consecutive keys.
+fn mix(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+fn unit_interval(z: u64) -> f64 {
+    (z >> 11) as f64 / (1u64 << 53) as f64
+}
+
+impl ChannelFlow {
+    /// Bubble `k`'s streamline on passage `passage` (the first is drawn
+    /// with the phantom).
+    fn streamline(&self, k: usize, passage: u64) -> Streamline {
+        if passage == 0 {
+            return self.bubbles[k].1;
+        }
+        let key = mix(self.passage_seed ^ mix(((k as u64) << 24) | passage));
+        Streamline::at([unit_interval(mix(key)), unit_interval(mix(key ^ 1))], self.radius_mm, self.mean_mm_s)
+    }
+
+    /// Bubble `k` at `t_s`: its passage, streamline and distance along the
+    /// axis.
+    fn place(&self, k: usize, t_s: f64) -> (u64, Streamline, f64) {
+        let (mut passage, mut line, mut entered_s, mut from_mm) = (0, self.streamline(k, 0), 0.0, self.bubbles[k].0);
+        loop {
+            let leaves_s = entered_s + (self.length_mm - from_mm) / line.speed_mm_s;
+            if t_s < leaves_s || passage == 0xff_ffff {
+                return (passage, line, from_mm + line.speed_mm_s * (t_s - entered_s));
+            }
+            passage += 1;
+            (line, entered_s, from_mm) = (self.streamline(k, passage), leaves_s, 0.0);
+        }
+    }
 }
 
 /// One bubble at one time.
@@ -115,15 +178,13 @@ impl ChannelFlow {
         let count = (bubbles_per_ml * area_mm2 * ch.length_mm * 1e-3).round() as usize;
         let bubbles = (0..count)
             .map(|_| {
-                // Uniform over the cross-section: r = R sqrt(u).
-                let r = radius * rng.random::<f64>().sqrt();
-                let phi = rng.random_range(0.0..std::f64::consts::TAU);
-                let speed = 2.0 * mean_mm_s * (1.0 - (r / radius).powi(2));
-                ([rng.random_range(0.0..ch.length_mm), speed], r * phi.cos(), r * phi.sin())
+                let u = [rng.random(), rng.random_range(0.0..std::f64::consts::TAU) / std::f64::consts::TAU];
+                let line = Streamline::at(u, radius, mean_mm_s);
+                (rng.random_range(0.0..ch.length_mm), line)
             })
             .collect();
         let start = [0, 1, 2].map(|i| ch.centre_mm[i] - 0.5 * ch.length_mm * axis[i]);
-        ChannelFlow { start_mm: start, axis, across: [a, b], length_mm: ch.length_mm, radius_mm: radius, bubbles }
+        ChannelFlow { start_mm: start, axis, across: [a, b], length_mm: ch.length_mm, radius_mm: radius, mean_mm_s, bubbles, passage_seed: 0 }
     }
 }
 
@@ -176,7 +237,11 @@ impl Phantom {
             positions.push([p[0] as f32, p[1] as f32, p[2] as f32]);
             reflectivity.push((cfg.speckle_amplitude * g) as f32);
         }
-        let channels = if cfg.preset == "landmark" { Vec::new() } else { cfg.channels.iter().map(|ch| ChannelFlow::plan(ch, cfg.bubbles_per_ml, &mut rng)).collect() };
+        let mut channels: Vec<ChannelFlow> = if cfg.preset == "landmark" { Vec::new() } else { cfg.channels.iter().map(|ch| ChannelFlow::plan(ch, cfg.bubbles_per_ml, &mut rng)).collect() };
+        // Drawn last, so that the first passages are those of the same seed before.
+        for ch in &mut channels {
+            ch.passage_seed = rng.random();
+        }
         Phantom {
             landmark_centre_mm: centre,
             landmark_radius_mm: radius,
@@ -208,16 +273,11 @@ impl Phantom {
     pub fn bubbles_at(&self, t_s: f64, out: &mut Vec<Bubble>) {
         out.clear();
         for (c, ch) in self.channels.iter().enumerate() {
-            for (k, &([s0, speed], a, b)) in ch.bubbles.iter().enumerate() {
-                let travelled = s0 + speed * t_s;
-                let passage = (travelled / ch.length_mm).floor();
-                let s = travelled - passage * ch.length_mm;
+            for k in 0..ch.bubbles.len() {
+                let (passage, line, s) = ch.place(k, t_s);
+                let [a, b] = line.offset_mm;
                 let position_mm = [0, 1, 2].map(|i| ch.start_mm[i] + s * ch.axis[i] + a * ch.across[0][i] + b * ch.across[1][i]);
-                out.push(Bubble {
-                    id: ((c as u64) << 48) | ((k as u64) << 24) | (passage.max(0.0) as u64 & 0xff_ffff),
-                    position_mm,
-                    velocity_mm_s: ch.axis.map(|v| v * speed),
-                });
+                out.push(Bubble { id: ((c as u64) << 48) | ((k as u64) << 24) | passage, position_mm, velocity_mm_s: ch.axis.map(|v| v * line.speed_mm_s) });
             }
         }
     }
@@ -297,6 +357,43 @@ mod tests {
         assert!(fastest > mean_mm_s, "the centre of the channel runs at up to twice the mean");
         let none = Phantom::generate(&PhantomConfig { preset: "landmark".into(), ..cfg }, &probe(), DEMO_REACH_MM, 45.0, 3);
         assert_eq!(none.bubble_count(), 0);
+    }
+
+    #[test]
+    fn a_bubble_re_enters_under_a_new_id_on_a_streamline_of_its_own() {
+        let p = Phantom::generate(&PhantomConfig::default(), &probe(), DEMO_REACH_MM, 45.0, 3);
+        let ch = &p.channels[0];
+        // Every bubble of the first channel over 120 s, every 50 ms: each
+        // passage's offset from the axis, and its speed.
+        let mut passages: std::collections::HashMap<u64, ([f64; 3], f64)> = std::collections::HashMap::new();
+        let mut now = Vec::new();
+        for step in 0..2400 {
+            p.bubbles_at(step as f64 * 0.05, &mut now);
+            for b in now.iter().filter(|b| b.id >> 48 == 0) {
+                let rel = [0, 1, 2].map(|i| b.position_mm[i] - ch.start_mm[i]);
+                let along: f64 = (0..3).map(|i| rel[i] * ch.axis[i]).sum();
+                assert!((0.0..=30.0).contains(&along), "{along}");
+                let off = [0, 1, 2].map(|i| rel[i] - along * ch.axis[i]);
+                let speed = b.velocity_mm_s.iter().map(|v| v * v).sum::<f64>().sqrt();
+                let seen = passages.entry(b.id).or_insert((off, speed));
+                // One streamline along a passage.
+                assert!((0..3).all(|i| (seen.0[i] - off[i]).abs() < 1e-9) && (seen.1 - speed).abs() < 1e-12);
+            }
+        }
+        // 38 bubbles at 1 to 2 mm/s near the axis lap the 30 mm several
+        // times in 120 s; no two passages of one bubble share a streamline.
+        let mut later = 0;
+        for (&id, &(off, _)) in &passages {
+            if id & 0xff_ffff == 0 {
+                continue;
+            }
+            later += 1;
+            let before = passages[&(id - 1)].0;
+            let moved = (0..3).map(|i| (off[i] - before[i]).powi(2)).sum::<f64>().sqrt();
+            assert!(moved > 1e-6, "passage {} of bubble {} on its last streamline", id & 0xff_ffff, (id >> 24) & 0xff_ffff);
+            assert!(off.iter().map(|v| v * v).sum::<f64>().sqrt() <= 0.09 + 1e-9);
+        }
+        assert!(later > 38, "{later} later passages");
     }
 
     #[test]
