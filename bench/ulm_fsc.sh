@@ -6,7 +6,8 @@
 # phantom's 5e4 per mL) of DURATION_S seconds (default 20), reconstructed
 # on every 2nd frame; prints
 # the report's figures as one JSON line: FSC resolution (even against odd
-# tracks, half-bit threshold), tracks, single-frame and tracked scores,
+# tracks, half-bit threshold) beside the true bubbles' own tracks' FSC on
+# the same frames (the most any localiser could reach), tracks, single-frame and tracked scores,
 # frames per second. Needs the release build and, for 20 s, about 20
 # minutes on two cores and 6 GB of disk. Usage: bench/ulm_fsc.sh [scratch dir]
 set -euo pipefail
@@ -20,5 +21,5 @@ target/release/supervisor start pipelines/demo.toml --out "$out/run" --quiet \
 target/release/ulm reconstruct "$out/run" --region=-4:4,-4:4,26.2:27.8 --every 2 --threads 2 --localiser gaussian --out "$out/ulm" \
   | python3 -c 'import json,sys; r=json.load(sys.stdin)["report"]
 fig=lambda v: {f: (v or {}).get(f) for f in ["rmse_um","rmse_axes_um","precision","recall","jaccard"]}
-print(json.dumps({"frames": r["frames_evaluated"], "localisations": r["localisations"], "tracks_kept": r["tracks_kept"], "tracks_following_one_bubble": r["tracks_following_one_bubble"], "fsc_resolution_um": r["fsc_resolution_um"], "fsc_nyquist_um": r["fsc_nyquist_um"], "single_frames": fig(r), "tracked": fig(r["tracked"]), "tracked_isolated": fig(r["tracked_isolated"]), "tracked_crowded": fig(r["tracked_crowded"]), "motion_error_rms_um": r["motion_error_rms_um"], "frames_per_s": r["processed"]["frames_per_s"]}))'
-rm -f "$out/run/rf.bin"
+print(json.dumps({"frames": r["frames_evaluated"], "localisations": r["localisations"], "tracks_kept": r["tracks_kept"], "tracks_following_one_bubble": r["tracks_following_one_bubble"], "fsc_resolution_um": r["fsc_resolution_um"], "fsc_nyquist_um": r["fsc_nyquist_um"], "true_tracks": r["true_tracks"], "fsc_true_tracks_resolution_um": r["fsc_true_tracks_resolution_um"], "single_frames": fig(r), "tracked": fig(r["tracked"]), "tracked_isolated": fig(r["tracked_isolated"]), "tracked_crowded": fig(r["tracked_crowded"]), "motion_error_rms_um": r["motion_error_rms_um"], "frames_per_s": r["processed"]["frames_per_s"]}))'
+[ -n "${KEEP_RF:-}" ] || rm -f "$out/run/rf.bin"

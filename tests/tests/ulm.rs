@@ -168,8 +168,8 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     let r = &whole["report"];
     // The figures quoted below (`cargo test --release -p tests --test ulm -- --nocapture`).
     eprintln!(
-        "reconstruct: motion error {} um, tracks {}, on one bubble {}, RMSE {} um, Jaccard {}; tracked: RMSE {} um, Jaccard {}",
-        r["motion_error_rms_um"], r["tracks_kept"], r["tracks_following_one_bubble"], r["rmse_um"], r["jaccard"], r["tracked"]["rmse_um"], r["tracked"]["jaccard"]
+        "reconstruct: motion error {} um, tracks {} (true {}), on one bubble {}, RMSE {} um, Jaccard {}; tracked: RMSE {} um, Jaccard {}; FSC {} um (true tracks {} um)",
+        r["motion_error_rms_um"], r["tracks_kept"], r["true_tracks"], r["tracks_following_one_bubble"], r["rmse_um"], r["jaccard"], r["tracked"]["rmse_um"], r["tracked"]["jaccard"], r["fsc_resolution_um"], r["fsc_true_tracks_resolution_um"]
     );
     assert_eq!((r["chunks"].as_u64(), r["frames_evaluated"].as_u64(), r["processed"]["chunks_computed"].as_u64()), (Some(4), Some(40), Some(4)), "{r}");
     // The motion against the landmark's true displacement (measured 2, 11
@@ -217,6 +217,23 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     assert!(bmode.origin_mm.iter().zip([-4.0, -4.0, 26.2]).all(|(a, b)| (a - b).abs() < 1e-4), "{:?}", bmode.origin_mm);
     assert!(bmode.data.iter().all(|v| v.is_finite()) && bmode.data.iter().any(|&v| v > 0.0));
     assert!(r["fsc"]["fsc"].as_array().unwrap().len() > 10 && r["fsc_nyquist_um"].as_f64() == Some(40.0), "{r}");
+    // The true bubbles' own tracks on the same frames, drawn alike: the
+    // FSC a perfect localiser would reach, on the same shells.
+    let true_tracks = r["true_tracks"].as_u64().unwrap();
+    assert!(true_tracks >= 2 && r["tracks_kept"].as_u64().unwrap() <= 3 * true_tracks, "{r}");
+    assert_eq!(r["fsc_true_tracks"]["frequency_per_mm"], r["fsc"]["frequency_per_mm"]);
+    // The same ceiling straight from the run's phantom (`ulm true-fsc`, no
+    // beamforming) over the same 40 frames: the same tracks, the same FSC
+    // (the recorded truth is rounded to 10 nm, and the true motion moved
+    // it back).
+    let o = Command::new(bin_dir().join("ulm")).arg("true-fsc").arg(&run.run_dir).args(["--region=-4:4,-4:4,26.2:27.8", "--duration-s", &(40.5 / 85.0).to_string()]).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let p = serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap();
+    assert_eq!((p["frames"].as_u64(), p["true_tracks"].as_u64()), (Some(40), Some(true_tracks)), "{p}");
+    match (p["fsc_resolution_um"].as_f64(), r["fsc_true_tracks_resolution_um"].as_f64()) {
+        (Some(a), Some(b)) => assert!((a - b).abs() < 0.02 * b, "true-fsc {a} um, reconstruct {b} um"),
+        (a, b) => assert_eq!(a, b),
+    }
     let rows = std::fs::read_to_string(dir.join("maps/localisations.csv")).unwrap();
     assert_eq!(rows.lines().count() as u64 - 1, r["localisations"].as_u64().unwrap());
 
@@ -241,7 +258,7 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     let o = merge(&["shard0", "shard1"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let m = &serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()["report"];
-    for f in ["localisations", "tracks_kept", "fsc_resolution_um", "rmse_um", "jaccard", "tracked", "isolated", "crowded", "tracked_isolated", "tracked_crowded", "motion_error_rms_um"] {
+    for f in ["localisations", "tracks_kept", "fsc_resolution_um", "true_tracks", "fsc_true_tracks", "rmse_um", "jaccard", "tracked", "isolated", "crowded", "tracked_isolated", "tracked_crowded", "motion_error_rms_um"] {
         assert_eq!(m[f], r[f], "{f}");
     }
     for f in ["density.nii.gz", "speed.nii.gz", "mean-bmode.nii.gz", "power-doppler.nii.gz"] {
@@ -267,6 +284,24 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     let table = std::fs::read_to_string(dir.join("compare/compare.md")).unwrap();
     assert_eq!(table.lines().count(), 4, "{table}");
     assert!(dir.join("compare/compare-density.png").is_file() && dir.join("compare/compare-bmode.png").is_file());
+
+    // No bubble truth (a real recording): the chain runs, the scores and
+    // the true tracks are left out with a note.
+    std::fs::rename(run.run_dir.join("truth-bubbles.csv"), dir.join("bubbles-aside.csv")).unwrap();
+    let o = Command::new(bin_dir().join("ulm"))
+        .arg("reconstruct")
+        .arg(&run.run_dir)
+        .args(["--region", "-4:4,-4:4,26.2:27.8", "--frames", "0..10", "--threads", "2", "--out"])
+        .arg(dir.join("no-truth"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let n = &serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()["report"];
+    assert!(n["truth_note"].as_str().unwrap().contains("no simulator truth"), "{n}");
+    for f in ["jaccard", "tracked", "true_tracks", "fsc_true_tracks"] {
+        assert!(n[f].is_null(), "{f}: {n}");
+    }
+    assert_eq!(n["frames_evaluated"].as_u64(), Some(10), "{n}");
     assert!(run.shm_leftovers().is_empty());
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -11,7 +11,7 @@
 use crate::UlmError;
 use crate::localise::{Denoise, Found, Localiser, Psf, denoise, estimate_psf, localise};
 use crate::score::{Figures, Scores, Zone, score, truth_reach_mm};
-use crate::truth::BubbleTruth;
+use crate::truth::{BubbleTruth, TrueBubble};
 use acquire::recording::Recording;
 use beamform::das::Beamformer;
 use beamform::{Contrast, DasParams, DasPlan};
@@ -152,9 +152,9 @@ pub fn crowding_mm(psf: &Psf, grid: &Grid) -> [f64; 3] {
 
 /// The true bubbles of `frame` within `reach` mm of `zone` (those a
 /// localisation in the zone can pair with), probe frame.
-pub fn truth_near(truth: &BubbleTruth, frame: u64, zone: &Zone, reach: f64) -> Vec<[f64; 3]> {
+pub fn truth_near(truth: &BubbleTruth, frame: u64, zone: &Zone, reach: f64) -> Vec<TrueBubble> {
     let near = zone.grown(reach);
-    truth.frames.get(&frame).map_or(Vec::new(), |b| b.iter().map(|b| b.probe_mm).filter(|p| near.contains(p)).collect())
+    truth.frames.get(&frame).map_or(Vec::new(), |b| b.iter().filter(|b| near.contains(&b.probe_mm)).copied().collect())
 }
 
 /// Localises the bubbles of every selected frame. `on_frame(frame, found)`
@@ -206,7 +206,7 @@ pub fn run(rec: &Recording, truth: Option<&BubbleTruth>, params: &Params, on_fra
         let found = localise(&raw, &clean, &grid, &psf, params.localiser, params.min_ncc);
         localisations += found.len();
         on_frame(frame, &found)?;
-        let truth_here = truth.map(|t| truth_near(t, frame, &zone, truth_reach_mm(wavelength, crowding)));
+        let truth_here = truth.map(|t| truth_near(t, frame, &zone, truth_reach_mm(wavelength, crowding)).iter().map(|b| b.probe_mm).collect::<Vec<_>>());
         let s = truth_here.as_ref().map(|t| {
             let f: Vec<[f64; 3]> = found.iter().map(|f| f.probe_mm).collect();
             score(&f, t, wavelength, &zone, crowding)

@@ -17,12 +17,13 @@ use crate::UlmError;
 use crate::localise::Psf;
 use crate::motion::FrameMotion;
 use crate::score::Scores;
+use crate::truth::TrueBubble;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
 /// What a chunk holds, in `run.json`'s `params.chunk_format` (2: the true
 /// bubbles' positions; 3: scores split by crowding).
-pub const CHUNK_FORMAT: u64 = 3;
+pub const CHUNK_FORMAT: u64 = 4;
 
 pub const DIR: &str = "chunks";
 pub const RUN_JSON: &str = "run.json";
@@ -50,7 +51,7 @@ pub struct FrameRecord {
     pub found: Vec<Localisation>,
     /// The true bubbles near the scored zone, probe frame (None without
     /// truth).
-    pub truth_mm: Option<Vec<[f64; 3]>>,
+    pub truth: Option<Vec<TrueBubble>>,
     pub score: Option<Scores>,
 }
 
@@ -240,7 +241,7 @@ mod tests {
     fn chunk(c: usize) -> Chunk {
         let lost = FrameMotion { displacement_mm: [f64::NAN; 3], confidence: 0.1, iterations: 0, converged: false, cold_start: true };
         let found = Localisation { probe_mm: [0.1, -0.2, 27.03], reference_mm: [0.1 + 1.0 / 3.0, -0.2, 27.03], ncc: 0.93, amplitude: 5.5e3, truth_id: Some(7) };
-        let frame = |f: u64, motion: FrameMotion| FrameRecord { frame: f, t_s: f as f64 / 85.0, motion, true_motion_mm: Some([1e-3, 0.0, -2e-3]), found: vec![found], truth_mm: Some(vec![[0.1, -0.2, 27.0]]), score: Some(Scores { isolated: Score { tp: 1, ..Score::default() }, ..Scores::default() }) };
+        let frame = |f: u64, motion: FrameMotion| FrameRecord { frame: f, t_s: f as f64 / 85.0, motion, true_motion_mm: Some([1e-3, 0.0, -2e-3]), found: vec![found], truth: Some(vec![TrueBubble { id: 7, probe_mm: [0.1, -0.2, 27.0] }]), score: Some(Scores { isolated: Score { tp: 1, ..Score::default() }, ..Scores::default() }) };
         Chunk { chunk: c, frames: vec![frame(40 * c as u64, FrameMotion::NONE), frame(40 * c as u64 + 1, lost)], skipped_bad_checksum: vec![3], bmode_frames: 1 }
     }
 

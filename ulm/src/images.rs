@@ -99,16 +99,21 @@ pub fn write_maps(out: &Path, maps: &Maps, mean_bmode: &[f32], region: &Grid, po
     Ok(files)
 }
 
-/// The FSC curve and its threshold as a PNG.
-pub fn write_fsc(out: &Path, f: &Fsc) -> Result<String, UlmError> {
-    let curve = plot::Series { name: "FSC, even against odd tracks".into(), points: f.frequency_per_mm.iter().zip(&f.fsc).map(|(x, v)| (*x, *v)).collect(), colour: plot::COLOURS[0], markers: false };
-    let threshold = plot::Series { name: "half-bit threshold".into(), points: f.frequency_per_mm.iter().zip(&f.threshold).map(|(x, v)| (*x, *v)).collect(), colour: plot::COLOURS[1], markers: false };
-    let title = match f.resolution_um {
-        Some(res) => format!("Fourier shell correlation: {res:.1} um"),
-        None => format!("Fourier shell correlation: no crossing up to Nyquist ({:.0} um)", f.nyquist_um),
+/// `fsc.png`: the curve, its threshold, and the true tracks' curve when
+/// there is one.
+pub fn write_fsc(out: &Path, f: &Fsc, of_true_tracks: Option<&Fsc>) -> Result<String, UlmError> {
+    let series = |name: &str, x: &[f64], y: &[f64], colour| plot::Series { name: name.into(), points: x.iter().zip(y).map(|(x, v)| (*x, *v)).collect(), colour, markers: false };
+    let mut curves = vec![series("FSC, even against odd tracks", &f.frequency_per_mm, &f.fsc, plot::COLOURS[0]), series("half-bit threshold", &f.frequency_per_mm, &f.threshold, plot::COLOURS[1])];
+    if let Some(t) = of_true_tracks {
+        curves.push(series("FSC of the true bubbles' tracks", &t.frequency_per_mm, &t.fsc, plot::COLOURS[2]));
+    }
+    let crossing = |f: &Fsc| f.resolution_um.map_or(format!("no crossing up to Nyquist ({:.0} um)", f.nyquist_um), |r| format!("{r:.1} um"));
+    let title = match of_true_tracks {
+        Some(t) => format!("Fourier shell correlation: {} (true tracks: {})", crossing(f), crossing(t)),
+        None => format!("Fourier shell correlation: {}", crossing(f)),
     };
     let path = out.join("fsc.png");
-    plot::line_plot(&path, &title, "spatial frequency (1/mm)", "correlation", &[curve, threshold]).map_err(|e| write_fail(&path, e))?;
+    plot::line_plot(&path, &title, "spatial frequency (1/mm)", "correlation", &curves).map_err(|e| write_fail(&path, e))?;
     Ok("fsc.png".into())
 }
 

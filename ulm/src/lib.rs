@@ -13,7 +13,8 @@
 //!   across machines ([`chunks`]): motion correction ([`motion`]),
 //!   Lagrangian contrast volumes, localisation, tracks ([`tracks`]),
 //!   density and speed maps at 20 um ([`maps`]), the resolution by Fourier
-//!   shell correlation ([`fsc`]), mean B-mode, power Doppler and their
+//!   shell correlation ([`fsc`]) beside the one the true bubbles' own
+//!   tracks give ([`true_tracks`]), mean B-mode, power Doppler and their
 //!   projections ([`images`]).
 //! - [`compare`]: several runs' projections and figures side by side.
 //!
@@ -34,6 +35,7 @@ pub mod residual;
 pub mod score;
 pub mod stats;
 pub mod tracks;
+pub mod true_tracks;
 pub mod truth;
 
 /// The recording's indices of the frames numbered in `frames` (all: None),

@@ -107,6 +107,34 @@ enum Command {
         #[command(flatten)]
         maps: MapArgs,
     },
+    /// The FSC the true bubbles' own tracks give, straight from a
+    /// pipeline's phantom (no recording, no beamforming): the most any
+    /// localiser could reach over a recording of --duration-s, to plan its
+    /// length and concentration. `ulm reconstruct` reports the same on the
+    /// frames it used.
+    TrueFsc {
+        /// A pipeline file, or a run folder (its pipeline.toml: that
+        /// recording's phantom and seed).
+        pipeline: PathBuf,
+        /// The maps' volume, X0:X1,Y0:Y1,Z0:Z1 in mm.
+        #[arg(long, value_parser = parse_region, allow_hyphen_values = true)]
+        region: [[f64; 2]; 3],
+        /// Length of the recording, s (default: the pipeline's run.duration_s).
+        #[arg(long)]
+        duration_s: Option<f64>,
+        /// Every n-th frame of the volume rate, as `ulm reconstruct --every`.
+        #[arg(long, default_value_t = 1)]
+        every: usize,
+        /// Microbubbles per mL (default: the pipeline's).
+        #[arg(long)]
+        bubbles_per_ml: Option<f64>,
+        /// The phantom's seed (default: the pipeline's run.seed).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Voxel of the maps, mm.
+        #[arg(long, default_value_t = 0.02)]
+        map_voxel_mm: f64,
+    },
     /// Several reconstructions side by side: density and B-mode
     /// projections on one scale, and their figures (compare.md, .json).
     Compare {
@@ -330,10 +358,56 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             println!("{}", serde_json::json!({"out": out, "report": json}));
             Ok(())
         }
+        Command::TrueFsc { pipeline, region, duration_s, every, bubbles_per_ml, seed, map_voxel_mm } => {
+            let json = true_fsc(&pipeline, region, duration_s, every, bubbles_per_ml, seed, map_voxel_mm)?;
+            println!("{json}");
+            Ok(())
+        }
         Command::Compare { runs, out } => {
             let json = ulm::compare::compare(&runs, &out)?;
             println!("{}", serde_json::json!({"out": out, "compare": json}));
             Ok(())
         }
     }
+}
+
+/// `ulm true-fsc`: the phantom of `pipeline` (a file or a run folder), its
+/// bubbles' true tracks over the recording's frames, their FSC.
+fn true_fsc(pipeline: &std::path::Path, region_mm: [[f64; 2]; 3], duration_s: Option<f64>, every: usize, bubbles_per_ml: Option<f64>, seed: Option<u64>, map_voxel_mm: f64) -> Result<serde_json::Value, Box<dyn std::error::Error>> {
+    let file = if pipeline.is_dir() { pipeline.join(wire::run::PIPELINE_FILE) } else { pipeline.to_path_buf() };
+    let text = std::fs::read_to_string(&file).map_err(|e| format!("{}: {e} (give a pipeline file or a run folder)", file.display()))?;
+    let mut cfg = wire::config::Pipeline::from_toml(&text).map_err(|e| format!("{}: {e}", file.display()))?;
+    if let Some(c) = bubbles_per_ml {
+        if !(c > 0.0 && c.is_finite()) {
+            return Err(format!("--bubbles-per-ml {c}: must be a positive number").into());
+        }
+        cfg.phantom.bubbles_per_ml = c;
+    }
+    cfg.run.seed = seed.unwrap_or(cfg.run.seed);
+    let duration_s = duration_s.unwrap_or(cfg.run.duration_s);
+    if !(duration_s > 0.0 && duration_s.is_finite()) || every == 0 {
+        return Err(format!("--duration-s {duration_s}, --every {every}: both must be positive").into());
+    }
+    let plan = acquire::Plan::new(&cfg).map_err(|e| format!("{}: {e}", file.display()))?;
+    // The region as `ulm reconstruct` grids it, and the same zone inside it.
+    let defaults = ulm::bubbles::Params::default();
+    let [x, y, z] = region_mm;
+    let region = wire::Grid::spanning(wire::ProbeMm([x[0], y[0], z[0]]), wire::ProbeMm([x[1], y[1], z[1]]), defaults.voxel_mm);
+    let zone = ulm::bubbles::zone_of(&region, defaults.psf_half);
+    let tracks = ulm::true_tracks::TrueTracks::new(&region, map_voxel_mm, zone, ulm::tracks::TrackParams::default().min_points)?;
+    let rate_hz = cfg.sequence.volume_rate_hz;
+    let frames = (duration_s * rate_hz).floor() as u64;
+    let maps = ulm::true_tracks::of_phantom(&plan.phantom, (0..frames).step_by(every).map(|f| f as f64 / rate_hz), tracks);
+    let fsc = ulm::fsc::fsc(&maps.halves[0], &maps.halves[1], maps.grid.dims_usize(), map_voxel_mm);
+    Ok(serde_json::json!({
+        "pipeline": file,
+        "duration_s": duration_s,
+        "frames": frames.div_ceil(every as u64),
+        "bubbles_per_ml": cfg.phantom.bubbles_per_ml,
+        "seed": cfg.run.seed,
+        "true_tracks": maps.tracks,
+        "fsc_resolution_um": fsc.resolution_um,
+        "fsc_nyquist_um": fsc.nyquist_um,
+        "fsc": fsc,
+    }))
 }

@@ -30,7 +30,8 @@ use crate::motion::{FrameMotion, Motion, MotionParams, Site};
 use crate::plans::ShiftedPlans;
 use crate::score::{Figures, Scores, Zone, score, truth_reach_mm};
 use crate::tracks::{Track, TrackParams, Tracker, distance};
-use crate::truth::{BubbleTruth, Truth};
+use crate::true_tracks::TrueTracks;
+use crate::truth::{BubbleTruth, TrueBubble, Truth};
 use acquire::recording::Recording;
 use beamform::{Contrast, DasParams};
 use serde::Serialize;
@@ -281,8 +282,8 @@ impl<'a> Worker<'a> {
             let zone = bubbles::zone_of(&grid, s.psf.half);
             let crowding = bubbles::crowding_mm(&s.psf, &grid);
             let truth = s.truth.map(|t| bubbles::truth_near(t, entry.frame, &zone, truth_reach_mm(s.wavelength_mm, crowding) + grid.spacing_mm[0]));
-            let score = truth.as_ref().map(|t| score(&found.iter().map(|f| f.probe_mm).collect::<Vec<_>>(), t, s.wavelength_mm, &zone, crowding));
-            records.push(FrameRecord { frame: entry.frame, t_s: entry.t_acq_ns as f64 * 1e-9, motion, true_motion_mm: s.true_motion(entry.frame), found, truth_mm: truth, score });
+            let score = truth.as_ref().map(|t| score(&found.iter().map(|f| f.probe_mm).collect::<Vec<_>>(), &t.iter().map(|b| b.probe_mm).collect::<Vec<_>>(), s.wavelength_mm, &zone, crowding));
+            records.push(FrameRecord { frame: entry.frame, t_s: entry.t_acq_ns as f64 * 1e-9, motion, true_motion_mm: s.true_motion(entry.frame), found, truth, score });
             rec.release(i);
             tick();
         }
@@ -398,6 +399,13 @@ pub struct Report {
     pub fsc_resolution_um: Option<f64>,
     pub fsc_nyquist_um: f64,
     pub fsc: Fsc,
+    /// The true bubbles' own tracks on the same frames, drawn alike
+    /// ([`crate::true_tracks`]): how many, and the FSC of their halves,
+    /// the most any localiser could reach on this recording (None without
+    /// truth).
+    pub true_tracks: Option<u64>,
+    pub fsc_true_tracks_resolution_um: Option<f64>,
+    pub fsc_true_tracks: Option<Fsc>,
     pub files: Vec<String>,
 }
 
@@ -502,6 +510,7 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
     let mut tracker = Tracker::new(params.tracks);
     let mut tracked = TrackedFrames::default();
     let zone = bubbles::zone_of(&region, psf.half);
+    let mut true_tracks = if id.has_truth { Some(TrueTracks::new(&region, params.map_voxel_mm, zone, params.tracks.min_points)?) } else { None };
     let crowding = bubbles::crowding_mm(&psf, &region);
     let (mut pure, mut judged) = (0u64, 0u64);
     // Each kept track: judged as localised, drawn and scored smoothed.
@@ -583,8 +592,11 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
                 // The truth where the maps are: moved back by the true
                 // motion when the motion is corrected.
                 let back = if id.motion.is_some() { f.true_motion_mm } else { Some([0.0; 3]) };
-                let truth_ref = f.truth_mm.as_ref().zip(back).map(|(t, d)| t.iter().map(|p| [0, 1, 2].map(|a| p[a] - d[a])).collect());
-                tracked.frame(tracker.pushes(), f.frame, f.t_s, truth_ref);
+                let truth_ref: Option<Vec<TrueBubble>> = f.truth.as_ref().zip(back).map(|(t, d)| t.iter().map(|b| TrueBubble { id: b.id, probe_mm: [0, 1, 2].map(|a| b.probe_mm[a] - d[a]) }).collect());
+                if let (Some(t), Some(bubbles)) = (true_tracks.as_mut(), &truth_ref) {
+                    t.frame(tracker.pushes(), f.frame, f.t_s, bubbles.iter().map(|b| (b.id, b.probe_mm)));
+                }
+                tracked.frame(tracker.pushes(), f.frame, f.t_s, truth_ref.map(|t| t.iter().map(|b| b.probe_mm).collect()));
             }
             let pts: Vec<[f64; 3]> = used.iter().map(|l| l.reference_mm).collect();
             let labels: Vec<Option<u64>> = used.iter().map(|l| l.truth_id).collect();
@@ -606,13 +618,15 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
     w(&tracks_path, tracks_csv.flush())?;
     tracked.settle(u64::MAX, id.wavelength_mm, &zone, crowding);
     let fsc = fsc(&maps.halves[0], &maps.halves[1], maps.grid.dims_usize(), params.map_voxel_mm);
+    let true_maps = true_tracks.map(TrueTracks::finish);
+    let fsc_true = true_maps.as_ref().map(|m| crate::fsc::fsc(&m.halves[0], &m.halves[1], m.grid.dims_usize(), params.map_voxel_mm));
     let n = frames.max(1) as f64;
     let mean_bmode: Vec<f32> = bmode_sum.iter().map(|v| (v / bmode_frames.max(1) as f64) as f32).collect();
     let power_doppler: Vec<f32> = power_sum.iter().map(|v| (v / n) as f32).collect();
     let files = crate::images::write_maps(out, &maps, &mean_bmode, &region, &power_doppler)?;
     let mut files = files;
     files.extend(["localisations.csv", "scores.csv", "motion.csv", "tracks.csv"].map(String::from));
-    files.push(crate::images::write_fsc(out, &fsc)?);
+    files.push(crate::images::write_fsc(out, &fsc, fsc_true.as_ref())?);
     confidences.sort_by(f64::total_cmp);
     let scored = id.has_truth;
     let ((all, crowded, isolated), (tracked_all, tracked_crowded, tracked_isolated)) = (total.figures(), tracked.total.figures());
@@ -651,6 +665,9 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
         fsc_resolution_um: fsc.resolution_um,
         fsc_nyquist_um: fsc.nyquist_um,
         fsc,
+        true_tracks: true_maps.map(|m| m.tracks),
+        fsc_true_tracks_resolution_um: fsc_true.as_ref().and_then(|f| f.resolution_um),
+        fsc_true_tracks: fsc_true,
         files,
     })
 }

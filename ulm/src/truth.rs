@@ -68,7 +68,7 @@ pub struct BubbleTruth {
     pub frames: HashMap<u64, Vec<TrueBubble>>,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct TrueBubble {
     pub id: u64,
     pub probe_mm: [f64; 3],
