@@ -587,40 +587,75 @@ impl Recording {
         &self.map[e.offset_bytes as usize..][..e.length_bytes as usize]
     }
 
-    /// Frame `i` (in index order), `[event][channel][sample]`, straight from the map.
-    pub fn frame(&self, i: usize) -> Result<&[i16], RecordError> {
+    /// Frame `i` (in index order), `[event][channel][sample]`, straight from
+    /// the map. Its pages leave this process's memory when the frame is
+    /// dropped (they are read from the file again if it is read again): a
+    /// pass over a long recording holds no more of it than the frames in
+    /// hand.
+    pub fn frame(&self, i: usize) -> Result<Frame<'_>, RecordError> {
         let e = self.frames.get(i).ok_or(RecordError::NoSuchFrame { i, len: self.len() })?;
         let b = self.bytes(e);
         if b.as_ptr().align_offset(align_of::<i16>()) != 0 {
             return Err(malformed(&self.data_path, format!("frame {} starts at byte {}, not 2-byte aligned", e.frame, e.offset_bytes)));
         }
         // SAFETY: aligned (checked), even length (checked at open), any bit pattern is an i16.
-        Ok(unsafe { std::slice::from_raw_parts(b.as_ptr().cast::<i16>(), b.len() / 2) })
+        let samples = unsafe { std::slice::from_raw_parts(b.as_ptr().cast::<i16>(), b.len() / 2) };
+        Ok(Frame { recording: self, entry: e, samples })
     }
 
-    /// Lets the system drop frame `i`'s pages from this process's memory
-    /// (they are read from the file again if the frame is read again): a
-    /// pass over a long recording then holds no more of it than the frames
-    /// in hand. Pages shared with the neighbouring frames are kept. (With
-    /// pages larger than 4 KiB the call may find its range unaligned and
-    /// do nothing: harmless.)
-    pub fn release(&self, i: usize) {
-        let Some(e) = self.frames.get(i) else { return };
-        let page = 4096;
+    /// Lets the system drop the whole pages of `e`'s bytes from this
+    /// process's memory. Pages shared with the neighbouring frames are kept.
+    fn release(&self, e: &IndexEntry) {
+        let page = page_size();
         let (start, end) = ((e.offset_bytes as usize).next_multiple_of(page), (e.offset_bytes + e.length_bytes) as usize / page * page);
         if end > start {
             // SAFETY: a read-only map of a file never rewritten in place:
             // a page dropped is read back unchanged, and the range holds
-            // whole pages of this frame only (`frame(i)` borrows it again
-            // through a fresh slice, never across this call).
+            // whole pages of this frame only, which no slice borrows across
+            // this call (a `Frame` releases when dropped, `check` after its
+            // sum).
             let _ = unsafe { self.map.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, start, end - start) };
         }
     }
 
-    /// Whether frame `i`'s checksum holds.
+    /// Whether frame `i`'s checksum holds (its pages are let go after, as
+    /// a dropped [`Frame`]'s).
     pub fn check(&self, i: usize) -> bool {
-        self.frames.get(i).is_some_and(|e| crc32fast::hash(self.bytes(e)) == e.crc32)
+        self.frames.get(i).is_some_and(|e| {
+            let ok = crc32fast::hash(self.bytes(e)) == e.crc32;
+            self.release(e);
+            ok
+        })
     }
+}
+
+/// One frame of a [`Recording`], read in place: derefs to its samples, and
+/// lets its pages go when dropped.
+pub struct Frame<'a> {
+    recording: &'a Recording,
+    entry: &'a IndexEntry,
+    samples: &'a [i16],
+}
+
+impl std::ops::Deref for Frame<'_> {
+    type Target = [i16];
+
+    fn deref(&self) -> &[i16] {
+        self.samples
+    }
+}
+
+impl Drop for Frame<'_> {
+    fn drop(&mut self) {
+        self.recording.release(self.entry);
+    }
+}
+
+/// The system's memory page, bytes.
+fn page_size() -> usize {
+    // SAFETY: sysconf only reads a constant of the system.
+    let page = unsafe { libc::sysconf(libc::_SC_PAGESIZE) };
+    if page > 0 { page as usize } else { 4096 }
 }
 
 /// The entries of an index, and whether its last line was torn.
@@ -862,7 +897,7 @@ mod tests {
     fn assert_reads_back(r: &Recording, frames: Range<u64>) {
         assert_eq!(r.len() as u64, frames.end - frames.start);
         for (i, k) in frames.enumerate() {
-            assert_eq!(r.frame(i).unwrap(), &data(k)[..], "frame {k}");
+            assert_eq!(&*r.frame(i).unwrap(), &data(k)[..], "frame {k}");
             assert!(r.check(i), "frame {k}");
             let e = r.frames[i];
             assert_eq!((e.frame, e.t_acq_ns, e.probe_pose), (k, t_ns(k), pose(k)));
@@ -883,6 +918,30 @@ mod tests {
         assert_eq!(j["torn_index_line"], false);
         assert_eq!(j["sequence"]["frame_bytes"], FB);
         assert!((j["mean_rate_hz"].as_f64().unwrap() - 85.0).abs() < 1e-3);
+    }
+
+    #[test]
+    fn a_frame_let_go_reads_back_the_same() {
+        // Frames of 64 KiB: whole pages of each are let go when it drops.
+        let d = Scratch::new("release");
+        let seq = SequenceDescriptor { n_samples: 4096, ..small() }.sealed();
+        let frame = |k: u64| -> Vec<i16> { (0..32768).map(|i| (i as i16).wrapping_mul(331) ^ (k as i16 * 7)).collect() };
+        let mut rec = Recorder::create(&d.0, &seq).unwrap();
+        for k in 0..6 {
+            rec.write_frame(k, t_ns(k), &pose(k), &frame(k)).unwrap();
+        }
+        rec.finish().unwrap();
+        let r = Recording::open(&d.0).unwrap();
+        for round in 0..2 {
+            for i in 0..6 {
+                assert!(r.check(i), "round {round}, frame {i}");
+                assert_eq!(&*r.frame(i).unwrap(), &frame(i as u64)[..], "round {round}, frame {i}");
+            }
+        }
+        // Two frames held at once, in either order of dropping.
+        let (a, b) = (r.frame(2).unwrap(), r.frame(3).unwrap());
+        drop(a);
+        assert_eq!(&*b, &frame(3)[..]);
     }
 
     #[test]

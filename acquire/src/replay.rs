@@ -86,7 +86,7 @@ pub fn run(ctx: &RunContext) -> wire::run::anyhow_like::Result {
             probe_pose: entry.probe_pose,
             truth,
         };
-        let sample = sample.write_from_slice(data);
+        let sample = sample.write_from_slice(&data);
         sample.send()?;
         notify.notify()?;
         // A stage that starts late gets the descriptor from history.

@@ -179,8 +179,7 @@ pub fn run(rec: &Recording, truth: Option<&BubbleTruth>, params: &Params, on_fra
     }
     let mut volume = |i: usize| -> Result<(Vec<f32>, Vec<f32>), UlmError> {
         let mut raw = vec![0f32; grid.len()];
-        plan.beamform(rec.frame(i)?, &mut scratch, &mut raw)?;
-        rec.release(i);
+        plan.beamform(&rec.frame(i)?, &mut scratch, &mut raw)?;
         let mut clean = Vec::new();
         denoise(&raw, &grid, &params.denoise, &mut clean);
         Ok((raw, clean))

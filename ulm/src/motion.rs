@@ -126,7 +126,7 @@ pub fn site(rec: &Recording, reference_frame: usize, voxel_mm: f64, params: &Mot
         return Ok(Site { grid: Grid::spanning(ProbeMm([b[0][0], b[1][0], b[2][0]]), ProbeMm([b[0][1], b[1][1], b[2][1]]), voxel_mm), landmark_mm: None });
     }
     let centre = FullView::new(&rec.sequence, das)?
-        .landmark(rec.frame(reference_frame)?)?
+        .landmark(&rec.frame(reference_frame)?)?
         .ok_or_else(|| UlmError::Input("motion correction: no landmark in the first frame's full view; give --motion-region X0:X1,Y0:Y1,Z0:Z1 (tissue to register), or --no-motion-correction".into()))?;
     let snapped = ProbeMm(centre.map(|c| (c / voxel_mm).round() * voxel_mm));
     let n = (2.0 * params.landmark_half_mm / voxel_mm).round() as u32 + 1;
@@ -145,7 +145,7 @@ impl<'a> Motion<'a> {
         let bmode = DasParams { contrast: Contrast::BMode, beamformer: beamform::das::Beamformer::Das, ..das.clone() };
         let mut plans = ShiftedPlans::new(&rec.sequence, grid, bmode, 24);
         let mut envelope = Vec::new();
-        plans.beamform(rec.frame(reference_frame)?, [0; 3], &mut envelope)?;
+        plans.beamform(&rec.frame(reference_frame)?, [0; 3], &mut envelope)?;
         let mut sorted = envelope.clone();
         let mid = sorted.len() / 2;
         let scale = sorted.select_nth_unstable_by(mid, f32::total_cmp).1.max(f32::MIN_POSITIVE);

@@ -171,7 +171,7 @@ pub fn process(rec: &Recording, truth: Option<&BubbleTruth>, motion_truth: Optio
             let mut set = Vec::new();
             for &i in selected.iter().filter(|&&i| rec.check(i)).take(l.psf_frames.max(1)) {
                 let mut raw = Vec::new();
-                plans.beamform(rec.frame(i)?, [0; 3], &mut raw)?;
+                plans.beamform(&rec.frame(i)?, [0; 3], &mut raw)?;
                 let mut clean = Vec::new();
                 denoise(&raw, &region, &l.denoise, &mut clean);
                 set.push((raw, clean));
@@ -266,7 +266,7 @@ impl<'a> Worker<'a> {
             let rf = rec.frame(i)?;
             let motion = match &mut self.motion {
                 Some(m) => {
-                    let m = m.estimate(rf, previous)?;
+                    let m = m.estimate(&rf, previous)?;
                     // A frame not trusted starts the next one cold.
                     previous = (m.confidence >= s.params.motion.min_confidence).then_some(m.displacement_mm);
                     m
@@ -275,7 +275,7 @@ impl<'a> Worker<'a> {
             };
             // Lost (the landmark out of view): no volume can be placed, and
             // the frame's bubbles count as missed.
-            let (found, grid) = if motion.confidence >= s.params.motion.min_confidence { self.localise(rf, entry.frame, motion.displacement_mm, (first + k) % s.params.bmode_every == 0, &mut sums)? } else { (Vec::new(), s.region) };
+            let (found, grid) = if motion.confidence >= s.params.motion.min_confidence { self.localise(&rf, entry.frame, motion.displacement_mm, (first + k) % s.params.bmode_every == 0, &mut sums)? } else { (Vec::new(), s.region) };
             // Near the zone as the scores need (see truth_reach_mm), and
             // by the part of a voxel the motion's remainder moves it in
             // the reference frame.
@@ -284,7 +284,6 @@ impl<'a> Worker<'a> {
             let truth = s.truth.map(|t| bubbles::truth_near(t, entry.frame, &zone, truth_reach_mm(s.wavelength_mm, crowding) + grid.spacing_mm[0]));
             let score = truth.as_ref().map(|t| score(&found.iter().map(|f| f.probe_mm).collect::<Vec<_>>(), &t.iter().map(|b| b.probe_mm).collect::<Vec<_>>(), s.wavelength_mm, &zone, crowding));
             records.push(FrameRecord { frame: entry.frame, t_s: entry.t_acq_ns as f64 * 1e-9, motion, true_motion_mm: s.true_motion(entry.frame), found, truth, score });
-            rec.release(i);
             tick();
         }
         let volume = |g: &Grid, sum: Vec<f64>| formats::Volume { data: sum.into_iter().map(|v| v as f32).collect(), dims: g.dims_usize(), spacing_mm: g.spacing_mm, origin_mm: g.origin_mm.0 };

@@ -179,7 +179,7 @@ pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &Params, progres
 
     // The landmark in the full view of the first good frame.
     let mut view = FullView::new(seq, &das)?;
-    let mut centre = view.landmark(rec.frame(first)?)?.map(ProbeMm).ok_or_else(|| UlmError::Input("no landmark in the first frame's full view: is there a bright target?".into()))?;
+    let mut centre = view.landmark(&rec.frame(first)?)?.map(ProbeMm).ok_or_else(|| UlmError::Input("no landmark in the first frame's full view: is there a bright target?".into()))?;
 
     let n = (2.0 * params.half_size_mm / params.voxel_mm).round() as u32 + 1;
     // The fine cube, centred on the voxel nearest the landmark.
@@ -196,7 +196,7 @@ pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &Params, progres
         let mut found = None;
         for _ in 0..4 {
             let shift = fine.nearest_shift(centre.0);
-            let grid = fine.beamform(rf, shift, &mut volume)?;
+            let grid = fine.beamform(&rf, shift, &mut volume)?;
             let Some((c, peak)) = weighted_centroid(&volume, &grid, CENTROID_RADIUS_MM) else { break };
             let grid_centre = grid.position(n as usize / 2, n as usize / 2, n as usize / 2).0;
             let off_centre = (0..3).map(|a| (c.0[a] - grid_centre[a]).abs()).fold(0.0, f64::max);
@@ -221,7 +221,7 @@ pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &Params, progres
                 lost_since += 1;
                 // Once a second, look for it in the whole view.
                 if (lost_since - 1) % search_every == 0
-                    && let Some(c) = view.landmark(rf)?.map(ProbeMm)
+                    && let Some(c) = view.landmark(&rf)?.map(ProbeMm)
                 {
                     centre = c;
                 }
@@ -242,7 +242,6 @@ pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &Params, progres
             stage_moving: frame_truth.map(|t| t.stage_moving),
             peak_relative: found.map_or(0.0, |f| f.1 as f64 / reference.max(1e-30) as f64),
         });
-        rec.release(i);
         progress(k + 1, good.len());
     }
 
