@@ -105,12 +105,18 @@ pub fn region_grid(rec: &Recording, params: &Params) -> Result<Grid, UlmError> {
         let (z0, z1) = (seq.t0_s * mm + 1.0, (seq.t0_s + seq.n_samples as f64 / seq.sampling_frequency_hz) * mm - 1.0);
         [[lo[0], hi[0]], [lo[1], hi[1]], [z0, z1]]
     });
-    if b.iter().any(|r| !(r[0] < r[1])) || !(b[2][0] > 0.0) || !(params.voxel_mm >= 0.01 && params.voxel_mm <= 1.0) {
-        return Err(UlmError::Input(format!("region {b:?} mm at {} mm voxels: each range from low to high, below the probe, voxels in [0.01, 1] mm", params.voxel_mm)));
+    grid_of(b, params.voxel_mm)
+}
+
+/// The grid of `bounds_mm` (X0:X1, Y0:Y1, Z0:Z1, probe frame) at
+/// `voxel_mm`, checked.
+pub fn grid_of(b: [[f64; 2]; 3], voxel_mm: f64) -> Result<Grid, UlmError> {
+    if b.iter().any(|r| !(r[0] < r[1])) || !(b[2][0] > 0.0) || !(voxel_mm >= 0.01 && voxel_mm <= 1.0) {
+        return Err(UlmError::Input(format!("region {b:?} mm at {voxel_mm} mm voxels: each range from low to high, below the probe, voxels in [0.01, 1] mm")));
     }
-    let g = Grid::spanning(ProbeMm([b[0][0], b[1][0], b[2][0]]), ProbeMm([b[0][1], b[1][1], b[2][1]]), params.voxel_mm);
+    let g = Grid::spanning(ProbeMm([b[0][0], b[1][0], b[2][0]]), ProbeMm([b[0][1], b[1][1], b[2][1]]), voxel_mm);
     if g.len() > 50_000_000 {
-        return Err(UlmError::Input(format!("region {b:?} mm is {} voxels at {} mm: more than 5e7; give a smaller --region", g.len(), params.voxel_mm)));
+        return Err(UlmError::Input(format!("region {b:?} mm is {} voxels at {voxel_mm} mm: more than 5e7; give a smaller --region", g.len())));
     }
     Ok(g)
 }

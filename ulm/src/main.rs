@@ -391,13 +391,15 @@ fn true_fsc(pipeline: &std::path::Path, region_mm: [[f64; 2]; 3], duration_s: Op
     let plan = acquire::Plan::new(&cfg).map_err(|e| format!("{}: {e}", file.display()))?;
     // The region as `ulm reconstruct` grids it, and the same zone inside it.
     let defaults = ulm::bubbles::Params::default();
-    let [x, y, z] = region_mm;
-    let region = wire::Grid::spanning(wire::ProbeMm([x[0], y[0], z[0]]), wire::ProbeMm([x[1], y[1], z[1]]), defaults.voxel_mm);
+    let region = ulm::bubbles::grid_of(region_mm, defaults.voxel_mm)?;
     let zone = ulm::bubbles::zone_of(&region, defaults.psf_half);
     let tracks = ulm::true_tracks::TrueTracks::new(&region, map_voxel_mm, zone, ulm::tracks::TrackParams::default().min_points)?;
     let rate_hz = cfg.sequence.volume_rate_hz;
     let frames = (duration_s * rate_hz).floor() as u64;
     let maps = ulm::true_tracks::of_phantom(&plan.phantom, (0..frames).step_by(every).map(|f| f as f64 / rate_hz), tracks);
+    if maps.tracks < 2 {
+        return Err(format!("{} true tracks in the region over {duration_s} s: an FSC needs two halves; give a region over the channels, a longer --duration-s or a higher --bubbles-per-ml", maps.tracks).into());
+    }
     let fsc = ulm::fsc::fsc(&maps.halves[0], &maps.halves[1], maps.grid.dims_usize(), map_voxel_mm);
     Ok(serde_json::json!({
         "pipeline": file,

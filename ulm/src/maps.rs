@@ -32,6 +32,9 @@ const MAX_VOXELS: usize = 150_000_000;
 impl Maps {
     /// Empty maps covering `region` at `voxel_mm`.
     pub fn new(region: &Grid, voxel_mm: f64) -> Result<Maps, UlmError> {
+        if !(voxel_mm >= 0.001 && voxel_mm <= 1.0) {
+            return Err(UlmError::Input(format!("--map-voxel-mm {voxel_mm}: give a voxel from 0.001 to 1 mm")));
+        }
         let lo = region.origin_mm.0;
         let hi = region.position(region.dims[0] as usize - 1, region.dims[1] as usize - 1, region.dims[2] as usize - 1).0;
         let grid = Grid::spanning(wire::ProbeMm(lo), wire::ProbeMm(hi), voxel_mm);
