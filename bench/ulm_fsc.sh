@@ -7,9 +7,11 @@
 # on every 2nd frame; prints
 # the report's figures as one JSON line: FSC resolution (even against odd
 # tracks, half-bit threshold) beside the true bubbles' own tracks' FSC on
-# the same frames (the most any localiser could reach), tracks, single-frame and tracked scores,
-# frames per second. Needs the release build and, for 20 s, about 20
-# minutes on two cores and 6 GB of disk. Usage: bench/ulm_fsc.sh [scratch dir]
+# the same frames (what perfect localisation would give), tracks,
+# single-frame and tracked scores, frames per second. Needs the release
+# build and, for 20 s, about 15 minutes on two cores and 6 GB of disk;
+# the recording's rf.bin is deleted after unless KEEP_RF is set.
+# Usage: bench/ulm_fsc.sh [scratch dir]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:-${TMPDIR:-/tmp}/tandem-ulm-fsc}

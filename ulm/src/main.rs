@@ -108,10 +108,10 @@ enum Command {
         maps: MapArgs,
     },
     /// The FSC the true bubbles' own tracks give, straight from a
-    /// pipeline's phantom (no recording, no beamforming): the most any
-    /// localiser could reach over a recording of --duration-s, to plan its
-    /// length and concentration. `ulm reconstruct` reports the same on the
-    /// frames it used.
+    /// pipeline's phantom (no recording, no beamforming): what perfect
+    /// localisation and tracking would give over a recording of
+    /// --duration-s, to plan its length and concentration. `ulm
+    /// reconstruct` reports the same on the frames it used.
     TrueFsc {
         /// A pipeline file, or a run folder (its pipeline.toml: that
         /// recording's phantom and seed).

@@ -400,8 +400,8 @@ pub struct Report {
     pub fsc: Fsc,
     /// The true bubbles' own tracks on the same frames, drawn alike
     /// ([`crate::true_tracks`]): how many, and the FSC of their halves,
-    /// the most any localiser could reach on this recording (None without
-    /// truth).
+    /// what perfect localisation and tracking would give on this recording
+    /// (None without truth).
     pub true_tracks: Option<u64>,
     pub fsc_true_tracks_resolution_um: Option<f64>,
     pub fsc_true_tracks: Option<Fsc>,

@@ -5,9 +5,11 @@
 //!
 //! The FSC of a density map measures how well two independent halves of
 //! the tracks fill the same vessels, so it depends on how many bubbles
-//! passed as much as on how well each was placed. This ceiling tells the
+//! passed as much as on how well each was placed. This reference tells the
 //! two apart: a measured FSC near it is limited by the recording, one far
-//! above it by the localisation. [`of_phantom`] draws it straight from a
+//! above it by the localisation. It is not a bound: a bubble whose
+//! measured track breaks into pieces lands in both halves, which then
+//! share it and agree finer. [`of_phantom`] draws it straight from a
 //! phantom, without beamforming, for recordings not made (how long, at
 //! what concentration, a resolution needs).
 
