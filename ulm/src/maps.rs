@@ -15,9 +15,10 @@ use wire::Grid;
 
 pub struct Maps {
     pub grid: Grid,
-    /// Tracks through each voxel.
+    /// Tracks through each voxel (empty in [`Maps::halves_only`]).
     pub density: Vec<f32>,
-    /// Sum of the mean speeds of those tracks, mm/s.
+    /// Sum of the mean speeds of those tracks, mm/s (empty in
+    /// [`Maps::halves_only`]).
     pub speed_sum: Vec<f32>,
     /// Density of the even-numbered and the odd-numbered tracks.
     pub halves: [Vec<f32>; 2],
@@ -45,6 +46,14 @@ impl Maps {
         Ok(Maps { grid, density: vec![0.0; n], speed_sum: vec![0.0; n], halves: [vec![0.0; n], vec![0.0; n]], tracks: 0, last: vec![0; n] })
     }
 
+    /// The even and odd halves only, for an FSC (the density is their
+    /// sum): three arrays of the grid instead of five.
+    pub fn halves_only(region: &Grid, voxel_mm: f64) -> Result<Maps, UlmError> {
+        let mut maps = Maps::new(region, voxel_mm)?;
+        (maps.density, maps.speed_sum) = (Vec::new(), Vec::new());
+        Ok(maps)
+    }
+
     fn voxel(&self, p: &[f64; 3]) -> Option<usize> {
         let mut ijk = [0usize; 3];
         for a in 0..3 {
@@ -68,8 +77,10 @@ impl Maps {
                 && m.last[v] != id
             {
                 m.last[v] = id;
-                m.density[v] += 1.0;
-                m.speed_sum[v] += speed;
+                if !m.density.is_empty() {
+                    m.density[v] += 1.0;
+                    m.speed_sum[v] += speed;
+                }
                 m.halves[half][v] += 1.0;
             }
         };
@@ -206,5 +217,11 @@ mod tests {
         assert!((t0 - t1).abs() < 1e-3 * t0);
         let ball = ball_mean(&speed, &whole.density, &whole.grid, 0.06);
         assert!((ball[at] - speed[at]).abs() < 1e-3);
+        // The halves alone are the same halves.
+        let mut halves = Maps::halves_only(&region, 0.02).unwrap();
+        halves.add(&a);
+        halves.add(&b);
+        assert!(halves.density.is_empty() && halves.speed_sum.is_empty());
+        assert_eq!((halves.halves, halves.tracks), (whole.halves, whole.tracks));
     }
 }

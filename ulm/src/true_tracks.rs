@@ -35,7 +35,7 @@ impl TrueTracks {
     /// `zone`; tracks of fewer than `min_points` frames are dropped, as the
     /// measured ones are.
     pub fn new(region: &Grid, voxel_mm: f64, zone: Zone, min_points: usize) -> Result<TrueTracks, UlmError> {
-        Ok(TrueTracks { open: BTreeMap::new(), maps: Maps::new(region, voxel_mm)?, zone, min_points, next_id: 0 })
+        Ok(TrueTracks { open: BTreeMap::new(), maps: Maps::halves_only(region, voxel_mm)?, zone, min_points, next_id: 0 })
     }
 
     /// One frame the maps use: its true bubbles, in the maps' frame. A
