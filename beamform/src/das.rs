@@ -226,6 +226,30 @@ pub enum Input {
     Iq { demodulation_hz: f64 },
 }
 
+/// IQ channel data that can be beamformed: no NaN or infinite value.
+fn check_finite(iq: &[f32]) -> Result<(), BeamformError> {
+    match iq.iter().position(|v| !v.is_finite()) {
+        Some(at) => Err(BeamformError::NotFinite(if iq[at].is_nan() { "NaN" } else { "infinite" }, at / 2)),
+        None => Ok(()),
+    }
+}
+
+/// Where a frame's voxels go: their values (magnitude, CoV), or the
+/// complex sums.
+enum Out<'a> {
+    Values(&'a mut [f32]),
+    Complex(&'a mut [[f32; 2]]),
+}
+
+impl Out<'_> {
+    fn len(&self) -> usize {
+        match self {
+            Out::Values(v) => v.len(),
+            Out::Complex(v) => v.len(),
+        }
+    }
+}
+
 /// One frame of channel data, as [`Input`] describes it.
 #[derive(Debug, Clone, Copy)]
 pub enum Channels<'a> {
@@ -619,7 +643,25 @@ impl DasPlan {
         if self.input != Input::Rf {
             return Err(BeamformError::InputMismatch { planned: "IQ", given: "RF" });
         }
-        self.beamform_channels(Channels::Rf(rf), scratch, out)
+        self.beamform_channels(Channels::Rf(rf), scratch, Out::Values(out))
+    }
+
+    /// The complex delay-and-sum of one frame (RF or IQ, as planned),
+    /// `(I, Q)` per voxel, in the grid's order, before any magnitude or
+    /// coherence weight (the CoV weight applies to magnitudes only): the
+    /// image in which the echoes of nearby scatterers add linearly. The
+    /// column kernels only (a plan on the lattice gives magnitudes).
+    pub fn beamform_complex(&self, data: Channels, scratch: &mut Scratch, out: &mut [[f32; 2]]) -> Result<(), BeamformError> {
+        match (data, self.input) {
+            (Channels::Rf(_), Input::Iq { .. }) => return Err(BeamformError::InputMismatch { planned: "IQ", given: "RF" }),
+            (Channels::Iq(_), Input::Rf) => return Err(BeamformError::InputMismatch { planned: "RF", given: "IQ" }),
+            (Channels::Iq(iq), _) => check_finite(iq)?,
+            (Channels::Rf(_), Input::Rf) => {}
+        }
+        if self.lattice.is_some() {
+            return Err(BeamformError::NotALattice("it gives magnitudes only; for complex voxels plan with kernel \"avx2\" or \"portable\""));
+        }
+        self.beamform_channels(data, scratch, Out::Complex(out))
     }
 
     /// Beamforms one frame of complex baseband channel data
@@ -628,13 +670,11 @@ impl DasPlan {
         if self.input == Input::Rf {
             return Err(BeamformError::InputMismatch { planned: "RF", given: "IQ" });
         }
-        if let Some(at) = iq.iter().position(|v| !v.is_finite()) {
-            return Err(BeamformError::NotFinite(if iq[at].is_nan() { "NaN" } else { "infinite" }, at / 2));
-        }
-        self.beamform_channels(Channels::Iq(iq), scratch, out)
+        check_finite(iq)?;
+        self.beamform_channels(Channels::Iq(iq), scratch, Out::Values(out))
     }
 
-    fn beamform_channels(&self, data: Channels, scratch: &mut Scratch, out: &mut [f32]) -> Result<(), BeamformError> {
+    fn beamform_channels(&self, data: Channels, scratch: &mut Scratch, out: Out) -> Result<(), BeamformError> {
         let Some((receive, range)) = &self.receive else {
             return self.beamform_one_event(data, scratch, out);
         };
@@ -654,7 +694,7 @@ impl DasPlan {
         }
     }
 
-    fn beamform_one_event(&self, data: Channels, scratch: &mut Scratch, out: &mut [f32]) -> Result<(), BeamformError> {
+    fn beamform_one_event(&self, data: Channels, scratch: &mut Scratch, mut out: Out) -> Result<(), BeamformError> {
         let per_event = self.n_channels * self.n_samples * data.per_sample();
         if data.len() % per_event != 0 || data.len() / per_event <= self.event {
             return Err(BeamformError::FrameSize { got: data.len(), per_event });
@@ -663,7 +703,7 @@ impl DasPlan {
             Channels::Rf(rf) => Channels::Rf(&rf[self.event * per_event..(self.event + 1) * per_event]),
             Channels::Iq(iq) => Channels::Iq(&iq[self.event * per_event..(self.event + 1) * per_event]),
         };
-        if let Some(l) = &self.lattice {
+        if let (Some(l), Out::Values(out)) = (&self.lattice, &mut out) {
             let s = scratch.lattice.as_mut().ok_or(BeamformError::ScratchMismatch)?;
             return l.beamform(&self.signal, data, s, out, self.cov());
         }
@@ -690,7 +730,20 @@ impl DasPlan {
             });
         });
         let (scale, cov) = (1.0 / (FRAC_ONE as f32 * gain), self.cov());
-        self.sum_columns(scratch, out, |cols, acc, power, out| self.voxel_values(cols, acc, power, scale, cov.as_ref(), out));
+        match out {
+            Out::Values(out) => self.sum_columns(scratch, out, |cols, acc, power, out| self.voxel_values(cols, acc, power, scale, cov.as_ref(), out)),
+            Out::Complex(out) => {
+                let acc_per_col = self.chunks * ACC_PER_CHUNK;
+                self.sum_columns(scratch, out, |cols, acc, _, out| {
+                    for k in 0..cols.len() {
+                        for iz in 0..self.nz {
+                            let (i, q) = self.lane_iq(&acc[k * acc_per_col..(k + 1) * acc_per_col], iz);
+                            out[k * self.nz + iz] = [i * scale, q * scale];
+                        }
+                    }
+                })
+            }
+        }
         Ok(())
     }
 

@@ -6,7 +6,7 @@
 //! Its tools run the same beamformer without a pipeline: `beamform volume`
 //! (channel data from NumPy to a NIfTI volume) and `beamform bench`.
 
-use beamform::das::{Beamformer, Input, Interpolation};
+use beamform::das::{Beamformer, Channels, Input, Interpolation};
 use beamform::{DasParams, DasPlan, grids, locate};
 use iceoryx2::prelude::*;
 use std::path::{Path, PathBuf};
@@ -86,9 +86,16 @@ struct VolumeArgs {
     /// Beamforming threads (0: every core).
     #[arg(long, value_name = "N", default_value_t = wire::config::Beamform::default().threads)]
     threads: u32,
-    /// The NIfTI volume to write (.nii, or .nii.gz compressed).
+    /// The NIfTI volume to write (.nii, or .nii.gz compressed); with
+    /// --complex a NumPy file (.npy).
     #[arg(long, value_name = "VOLUME.nii[.gz]")]
     out: PathBuf,
+    /// Write the complex delay-and-sum instead of magnitudes: complex64
+    /// NumPy of shape (x, y, z), before the CoV weight (the image where
+    /// nearby echoes add linearly, to fit several scatterers to). Needs a
+    /// column kernel ("avx2" or "portable") where the lattice would apply.
+    #[arg(long)]
+    complex: bool,
 }
 
 /// `--envelope-fwhm-mm`: the range the pipeline file allows.
@@ -235,18 +242,33 @@ fn volume_from_files(args: VolumeArgs) -> Result<(), Box<dyn std::error::Error>>
     };
     let depth_mm = (seq.t0_s + seq.n_samples as f64 / seq.sampling_frequency_hz) * seq.speed_of_sound_m_s * 1e3 / 2.0;
     let grid = grid_from_spec(&args.grid, &seq, &b, depth_mm)?;
+    if args.complex && out.extension().is_none_or(|e| e != "npy") {
+        return Err(format!("--out {}: --complex writes NumPy; name a .npy file", out.display()).into());
+    }
     let plan = DasPlan::new(&seq, grid, &params)?;
     let mut scratch = plan.scratch();
-    let mut volume = vec![0f32; grid.len()];
-    let t0 = now_ns();
-    match &data {
-        Frame::Rf(rf) => plan.beamform(rf, &mut scratch, &mut volume)?,
-        Frame::Iq(iq) => plan.beamform_iq(iq, &mut scratch, &mut volume)?,
-    }
-    let ms = (now_ns() - t0) as f64 * 1e-6;
+    let channels = match &data {
+        Frame::Rf(rf) => Channels::Rf(rf),
+        Frame::Iq(iq) => Channels::Iq(iq),
+    };
     let dims = grid.dims_usize();
-    let v = formats::Volume { data: volume, dims, spacing_mm: grid.spacing_mm, origin_mm: grid.origin_mm.0 };
-    formats::write_nifti(out, &v)?;
+    let t0 = now_ns();
+    let ms = if args.complex {
+        let mut volume = vec![[0f32; 2]; grid.len()];
+        plan.beamform_complex(channels, &mut scratch, &mut volume)?;
+        let ms = (now_ns() - t0) as f64 * 1e-6;
+        formats::write_npy_iq(out, volume.as_flattened(), &dims)?;
+        ms
+    } else {
+        let mut volume = vec![0f32; grid.len()];
+        match channels {
+            Channels::Rf(rf) => plan.beamform(rf, &mut scratch, &mut volume)?,
+            Channels::Iq(iq) => plan.beamform_iq(iq, &mut scratch, &mut volume)?,
+        }
+        let ms = (now_ns() - t0) as f64 * 1e-6;
+        formats::write_nifti(out, &formats::Volume { data: volume, dims, spacing_mm: grid.spacing_mm, origin_mm: grid.origin_mm.0 })?;
+        ms
+    };
     println!("{}", serde_json::json!({"out": out, "dims": dims, "spacing_mm": grid.spacing_mm, "origin_mm": grid.origin_mm.0, "kernel": plan.kernel().name(), "beamformer": b.beamformer, "interpolation": b.interpolation, "beamform_ms": ms}));
     Ok(())
 }

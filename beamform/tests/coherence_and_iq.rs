@@ -199,3 +199,45 @@ fn iq_channel_data_give_the_image_the_rf_gives() {
     let e = plan.beamform_iq(&bad, &mut scratch, &mut vol).unwrap_err().to_string();
     assert!(e.contains("NaN value at sample 500"), "{e}");
 }
+
+#[test]
+fn complex_voxels_are_the_magnitudes_phases_and_add_as_echoes_do() {
+    // Two bubbles 0.3 mm apart, closer than the PSF: their images overlap.
+    // (Each synthesis sets its own receive gain: the pair's frame is the
+    // sum of the two, halved to stay in range.)
+    let seq = sequence();
+    let (rf_a, rf_b) = (rf_of(&seq, &Phantom::points(&[[0.0, 0.2, 25.0]]), -90.0, 3), rf_of(&seq, &Phantom::points(&[[0.3, 0.2, 25.05]]), -90.0, 4));
+    let rf_ab: Vec<i16> = rf_a.iter().zip(&rf_b).map(|(x, y)| ((*x as i32 + *y as i32) / 2) as i16).collect();
+    let grid = Grid::centred(ProbeMm([0.15, 0.2, 25.0]), [0.1; 3], [12, 7, 9]);
+    for kernel in column_kernels() {
+        for beamformer in [Beamformer::Das, Beamformer::Cov] {
+            let params = DasParams { threads: 2, kernel, beamformer, ..DasParams::default() };
+            let plan = DasPlan::new(&seq, grid, &params).unwrap();
+            let mut scratch = plan.scratch();
+            let mut complex = |rf: &[i16]| {
+                let mut v = vec![[0f32; 2]; grid.len()];
+                plan.beamform_complex(Channels::Rf(rf), &mut scratch, &mut v).unwrap();
+                v
+            };
+            let (ca, cb, cab) = (complex(&rf_a), complex(&rf_b), complex(&rf_ab));
+            let peak = cab.iter().map(|c| c[0].hypot(c[1])).fold(0f32, f32::max);
+            // The two echoes add in the complex image (not in its magnitude).
+            let worst = cab.iter().zip(ca.iter().zip(&cb)).map(|(s, (x, y))| (2.0 * s[0] - x[0] - y[0]).hypot(2.0 * s[1] - x[1] - y[1])).fold(0f32, f32::max);
+            assert!(worst <= 0.01 * 2.0 * peak, "{kernel:?} {beamformer:?}: the pair's image departs from the sum of the two by {worst} (peak {peak})");
+            let magnitude_sum = ca.iter().zip(&cb).map(|(x, y)| x[0].hypot(x[1]) + y[0].hypot(y[1])).fold(0f32, f32::max);
+            assert!(magnitude_sum > 1.2 * 2.0 * peak || magnitude_sum < 0.8 * 2.0 * peak, "the two echoes should interfere: sum of magnitudes {magnitude_sum}, twice the pair's peak {}", 2.0 * peak);
+            if beamformer == Beamformer::Das {
+                // Its magnitude is the DAS volume.
+                let mut das = vec![0f32; grid.len()];
+                plan.beamform(&rf_ab, &mut scratch, &mut das).unwrap();
+                let worst = das.iter().zip(&cab).map(|(d, c)| (d - c[0].hypot(c[1])).abs()).fold(0f32, f32::max);
+                assert!(worst <= 1e-4 * peak, "{kernel:?}: magnitude off the DAS by {worst} (peak {peak})");
+            }
+        }
+    }
+    // The lattice kernel sums magnitudes only: refused, with what to do.
+    let lattice = lattice_grid(&seq, 0, ProbeMm([0.0, 0.0, 25.0]), [2.4, 1.8, 1.0], 0.1).unwrap();
+    let plan = DasPlan::new(&seq, lattice, &DasParams { threads: 2, kernel: Kernel::Lattice, ..DasParams::default() }).unwrap();
+    let e = plan.beamform_complex(Channels::Rf(&rf_ab), &mut plan.scratch(), &mut vec![[0f32; 2]; lattice.len()]).unwrap_err().to_string();
+    assert!(e.contains("complex voxels") && e.contains("portable"), "{e}");
+}

@@ -72,6 +72,25 @@ fn a_frame_from_numpy_beamforms_to_nifti_and_two_volumes_register_to_their_shift
     assert!(ball_am < 0.1 * ball_b, "the ball is cancelled: {ball_am} in contrast against {ball_b} in B-mode");
     let bubbles = am.data.iter().cloned().fold(0f32, f32::max);
     assert!(bubbles > 5.0 * ball_am, "the bubbles stay: brightest contrast voxel {bubbles}, the ball {ball_am}");
+    // The complex image of a fine volume, for NumPy: complex64 (x, y, z),
+    // whose magnitude is the DAS volume.
+    let (fine, iq, mag) = ("-0.6:0.6,-0.6:0.6,26.4:27.2@0.1", dir.join("am-iq.npy"), dir.join("am-das.nii"));
+    let common = ["volume", "--rf", s(&rf0), "--sequence", s(&seq), "--grid", fine, "--contrast", "am", "--beamformer", "das", "--kernel", "portable"];
+    let (code, out, err) = tool("beamform", &[&common[..], &["--complex", "--out", s(&iq)]].concat());
+    assert_eq!(code, 0, "{err}");
+    let (code, _, err) = tool("beamform", &[&common[..], &["--out", s(&mag)]].concat());
+    assert_eq!(code, 0, "{err}");
+    let (values, shape) = formats::read_npy_iq(&iq).unwrap();
+    assert_eq!((shape, &out["dims"]), (vec![12, 12, 9], &serde_json::json!([12, 12, 9])));
+    let mag = formats::read_nifti(&mag).unwrap();
+    let peak = mag.data.iter().cloned().fold(0f32, f32::max);
+    let worst = mag.data.iter().zip(values.chunks_exact(2)).map(|(m, c)| (m - c[0].hypot(c[1])).abs()).fold(0f32, f32::max);
+    assert!(peak > 0.0 && worst <= 1e-4 * peak, "|complex| off the DAS volume by {worst} (peak {peak})");
+    // Complex voxels go to NumPy, and the lattice kernel has none.
+    let (code, _, err) = tool("beamform", &[&common[..], &["--complex", "--out", s(&dir.join("x.nii"))]].concat());
+    assert!(code != 0 && err.contains("name a .npy file"), "{err}");
+    let (code, _, err) = tool("beamform", &["volume", "--rf", s(&rf0), "--sequence", s(&seq), "--grid", "tracking:0,0,25", "--complex", "--out", s(&iq)]);
+    assert!(code != 0 && err.contains("complex voxels"), "{err}");
 
     let (code, pair, err) = tool("register", &["pair", "--fixed", s(&v0), "--moving", s(&v1)]);
     assert_eq!(code, 0, "{err}");
