@@ -19,7 +19,10 @@ that works on a recording, against the simulator's truth:
    takes the median slope instead, for comparison). Reported: how far the
    free fit places a bubble from the truth (bias and spread: what the
    noise leaves on a single frame), and the share of each crop's energy
-   one point leaves.
+   one point leaves. CALIBRATE=maxima fits the model to the brightest
+   isolated maxima instead (no other above a quarter of it within 1.2 mm),
+   as a recording without truth would (the free-fit error is then
+   against the fit itself, 0).
 2. With the model fixed, one point fitted to each isolated bubble (its
    error against the truth, beside `ulm reconstruct`'s nearest
    single-frame localisation) and to each crowded pair (two true bubbles
@@ -143,9 +146,32 @@ with tempfile.TemporaryDirectory() as tmp:
                 c = crop(vols[frame], b, np.array([4, 4, 3]))
                 if c is not None:
                     isolated.append((frame, b, c))
-    for frame, b, (patch, grid) in isolated:
-        x, left = fit_free(patch, grid, b)
-        free.append((x, left, b))
+    if os.environ.get("CALIBRATE", "truth") == "maxima":
+        # As a real recording allows: the brightest isolated maxima, no
+        # truth (their fitted place stands in for it).
+        for frame in frames:
+            m = np.abs(vols[frame])
+            pad = np.pad(m, 1, constant_values=np.inf)
+            peak = np.ones(m.shape, bool)
+            for d in np.ndindex(3, 3, 3):
+                if d != (1, 1, 1):
+                    peak &= m >= pad[d[0]:d[0] + m.shape[0], d[1]:d[1] + m.shape[1], d[2]:d[2] + m.shape[2]]
+            at = np.argwhere(peak & (m > 8 * np.median(m)))
+            mm = origin + at * spacing
+            amp = m[tuple(at.T)]
+            for n, p in enumerate(mm):
+                near = np.linalg.norm(mm - p, axis=1) < 1.2
+                near[n] = False
+                if inside(p) and not np.any(amp[near] > 0.25 * amp[n]):
+                    c = crop(vols[frame], p, np.array([4, 4, 3]))
+                    if c is not None:
+                        x, left = fit_free(*c, p)
+                        if left < 0.3:
+                            free.append((x, left, x[:3]))
+    else:
+        for frame, b, (patch, grid) in isolated:
+            x, left = fit_free(patch, grid, b)
+            free.append((x, left, b))
     s = np.median([np.exp(x[3:6]) for x, _, _ in free], 0)
     k = np.median([x[6:9] for x, _, _ in free], 0)
     # How the phase slope moves with the position (least squares, R^2).
@@ -202,7 +228,7 @@ for lo, hi in [(0, 0.2), (0.2, 0.4), (0.4, 0.8)]:
                                   energy_left_1_point_median=med([p["left1"] for p in sel]), energy_left_2_points_median=med([p["left2"] for p in sel]))
 print(json.dumps(dict(
     frames=len(frames), wavelength_mm=lam,
-    model=dict(isolated_bubbles=len(free), envelope_sigma_mm=s.tolist(), phase_slope_rad_per_mm=np.median(ks, 0).tolist(), phase_model=os.environ.get("PHASE", "position"),
+    model=dict(isolated_bubbles=len(free), envelope_sigma_mm=s.tolist(), phase_slope_rad_per_mm=np.median(ks, 0).tolist(), phase_model=os.environ.get("PHASE", "position"), calibrated_on=os.environ.get("CALIBRATE", "truth"),
                free_fit_energy_left=dict(median=med([l for _, l, _ in free]), p90=q([l for _, l, _ in free], 90)),
                free_fit_error_um=dict(median=med([1e3 * np.linalg.norm(x[:3] - b) for x, _, b in free]), within_lambda_4=within([1e3 * np.linalg.norm(x[:3] - b) for x, _, b in free])),
                free_fit_bias_um=(1e3 * np.mean([x[:3] - b for x, _, b in free], 0)).tolist(),
