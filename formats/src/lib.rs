@@ -195,19 +195,35 @@ pub fn write_npy_i16(path: &Path, data: &[i16], shape: &[usize]) -> Result<(), F
 mod tests {
     use super::*;
 
-    fn scratch(name: &str) -> PathBuf {
-        let d = std::env::temp_dir().join(format!("tandem-formats-{}", std::process::id()));
-        std::fs::create_dir_all(&d).unwrap();
-        d.join(name)
+    /// One test's folder, removed when the test ends.
+    struct Scratch(PathBuf);
+
+    impl Scratch {
+        fn new(test: &str) -> Scratch {
+            let d = std::env::temp_dir().join(format!("tandem-formats-{}-{test}", std::process::id()));
+            std::fs::create_dir_all(&d).unwrap();
+            Scratch(d)
+        }
+
+        fn file(&self, name: &str) -> PathBuf {
+            self.0.join(name)
+        }
+    }
+
+    impl Drop for Scratch {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
     }
 
     #[test]
     fn a_volume_round_trips_with_its_grid_through_nii_and_nii_gz() {
+        let dir = Scratch::new("volume");
         let dims = [5, 4, 3];
         let data: Vec<f32> = (0..60).map(|i| i as f32 * 0.5 - 3.0).collect();
         let v = Volume { data, dims, spacing_mm: [0.3, 0.3, 0.4], origin_mm: [-6.0, -5.85, 18.8] };
         for name in ["v.nii", "v.nii.gz"] {
-            let p = scratch(name);
+            let p = dir.file(name);
             write_nifti(&p, &v).unwrap();
             let back = read_nifti(&p).unwrap();
             assert_eq!(back.dims, v.dims);
@@ -218,20 +234,21 @@ mod tests {
             }
         }
         let bad = Volume { data: vec![0.0; 3], ..v.clone() };
-        assert!(write_nifti(&scratch("bad.nii"), &bad).unwrap_err().to_string().contains("3 values for a grid"));
+        assert!(write_nifti(&dir.file("bad.nii"), &bad).unwrap_err().to_string().contains("3 values for a grid"));
         let nan = Volume { data: { let mut d = v.data.clone(); d[7] = f32::NAN; d }, ..v };
-        write_nifti(&scratch("nan.nii"), &nan).unwrap();
-        assert!(read_nifti(&scratch("nan.nii")).unwrap_err().to_string().contains("voxel 7 is NaN"));
+        write_nifti(&dir.file("nan.nii"), &nan).unwrap();
+        assert!(read_nifti(&dir.file("nan.nii")).unwrap_err().to_string().contains("voxel 7 is NaN"));
     }
 
     #[test]
     fn channel_data_round_trips_and_other_types_are_refused_with_advice() {
-        let p = scratch("rf.npy");
+        let dir = Scratch::new("rf");
+        let p = dir.file("rf.npy");
         let data: Vec<i16> = (0..24).map(|i| i * 100 - 1000).collect();
         write_npy_i16(&p, &data, &[2, 3, 4]).unwrap();
         let (back, shape) = read_npy_i16(&p).unwrap();
         assert_eq!((back, shape), (data, vec![2, 3, 4]));
-        let f = scratch("rf-f32.npy");
+        let f = dir.file("rf-f32.npy");
         ndarray_npy::write_npy(&f, &Array::<f32, _>::zeros(IxDyn(&[2, 2]))).unwrap();
         let e = read_npy_i16(&f).unwrap_err().to_string();
         assert!(e.contains("int16"), "{e}");
@@ -239,19 +256,20 @@ mod tests {
 
     #[test]
     fn iq_reads_as_complex64_or_float32_pairs() {
+        let dir = Scratch::new("iq");
         let data: Vec<f32> = (0..24).map(|i| i as f32 * 0.5 - 3.0).collect();
-        let c = scratch("iq-c64.npy");
+        let c = dir.file("iq-c64.npy");
         write_npy_iq(&c, &data, &[1, 3, 4]).unwrap();
         assert_eq!(read_npy_iq(&c).unwrap(), (data.clone(), vec![1, 3, 4]));
-        let f = scratch("iq-f32.npy");
+        let f = dir.file("iq-f32.npy");
         ndarray_npy::write_npy(&f, &Array::from_shape_vec(IxDyn(&[1, 3, 4, 2]), data.clone()).unwrap()).unwrap();
         assert_eq!(read_npy_iq(&f).unwrap(), (data, vec![1, 3, 4]));
         // Int16 is RF, not IQ.
-        let rf = scratch("iq-i16.npy");
+        let rf = dir.file("iq-i16.npy");
         ndarray_npy::write_npy(&rf, &Array::<i16, _>::zeros(IxDyn(&[1, 3, 4]))).unwrap();
         let e = read_npy_iq(&rf).unwrap_err().to_string();
         assert!(e.contains("complex64") && !e.contains("No such file"), "{e}");
-        let odd = scratch("iq-odd.npy");
+        let odd = dir.file("iq-odd.npy");
         ndarray_npy::write_npy(&odd, &Array::<f32, _>::zeros(IxDyn(&[2, 3]))).unwrap();
         assert!(read_npy_iq(&odd).unwrap_err().to_string().contains("shape [2, 3]"));
     }

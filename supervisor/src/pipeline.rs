@@ -213,12 +213,28 @@ fn origin_of(key: &str, text: &str, overrides: &[Override]) -> Origin {
 mod tests {
     use super::*;
 
-    fn write(name: &str, text: &str) -> PathBuf {
-        let dir = std::env::temp_dir().join(format!("tandem-pipeline-test-{}", std::process::id()));
+    /// A pipeline file in a folder of its own, removed when dropped.
+    struct File(PathBuf);
+
+    impl std::ops::Deref for File {
+        type Target = Path;
+        fn deref(&self) -> &Path {
+            &self.0
+        }
+    }
+
+    impl Drop for File {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_dir_all(self.0.parent().expect("made below"));
+        }
+    }
+
+    fn write(name: &str, text: &str) -> File {
+        let dir = std::env::temp_dir().join(format!("tandem-pipeline-test-{}-{name}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let p = dir.join(name);
         std::fs::write(&p, text).unwrap();
-        p
+        File(p)
     }
 
     #[test]
