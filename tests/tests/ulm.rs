@@ -168,8 +168,8 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     let r = &whole["report"];
     // The figures quoted below (`cargo test --release -p tests --test ulm -- --nocapture`).
     eprintln!(
-        "reconstruct: motion error {} um, tracks {} (true {}), on one bubble {}, RMSE {} um, Jaccard {}; tracked: RMSE {} um, Jaccard {}; FSC {} um (true tracks {} um)",
-        r["motion_error_rms_um"], r["tracks_kept"], r["true_tracks"], r["tracks_following_one_bubble"], r["rmse_um"], r["jaccard"], r["tracked"]["rmse_um"], r["tracked"]["jaccard"], r["fsc_resolution_um"], r["fsc_true_tracks_resolution_um"]
+        "reconstruct: motion error {} um, tracks {} (true {}), on one bubble {}, points on the main bubble {}, RMSE {} um, Jaccard {}; tracked: RMSE {} um, Jaccard {}; FSC {} um (true tracks {} um)",
+        r["motion_error_rms_um"], r["tracks_kept"], r["true_tracks"], r["tracks_following_one_bubble"], r["track_points_on_main_bubble"], r["rmse_um"], r["jaccard"], r["tracked"]["rmse_um"], r["tracked"]["jaccard"], r["fsc_resolution_um"], r["fsc_true_tracks_resolution_um"]
     );
     assert_eq!((r["chunks"].as_u64(), r["frames_evaluated"].as_u64(), r["processed"]["chunks_computed"].as_u64()), (Some(4), Some(40), Some(4)), "{r}");
     // The motion against the landmark's true displacement (measured 2, 11
@@ -183,6 +183,10 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     // bubble throughout (a regression bound, not the aim).
     assert!(r["tracks_kept"].as_u64().unwrap() >= 3, "{r}");
     assert!(r["tracks_following_one_bubble"].as_f64().unwrap() >= 0.3, "{r}");
+    // Of their points, most pair with their track's main bubble (measured
+    // 0.74); at most all.
+    let main = r["track_points_on_main_bubble"].as_f64().unwrap();
+    assert!((0.6..=1.0).contains(&main), "{r}");
     // The smoothed tracks (what the maps are made of) against the truth in
     // the reference frame: nearer than the single frames' localisations
     // though the motion's error now counts, and fewer false or missed.
@@ -298,7 +302,7 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let n = &serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()["report"];
     assert!(n["truth_note"].as_str().unwrap().contains("no simulator truth"), "{n}");
-    for f in ["jaccard", "tracked", "true_tracks", "fsc_true_tracks"] {
+    for f in ["jaccard", "tracked", "true_tracks", "fsc_true_tracks", "tracks_following_one_bubble", "track_points_on_main_bubble"] {
         assert!(n[f].is_null(), "{f}: {n}");
     }
     assert_eq!(n["frames_evaluated"].as_u64(), Some(10), "{n}");

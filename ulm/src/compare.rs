@@ -38,12 +38,13 @@ fn read_run(p: &Path) -> Result<Run, UlmError> {
 }
 
 /// The figures compared, as (column, JSON pointer into report.json).
-const FIGURES: [(&str, &str); 12] = [
+const FIGURES: [(&str, &str); 13] = [
     ("frames", "/frames_evaluated"),
     ("gated out", "/frames_gated_out"),
     ("localisations", "/localisations"),
     ("tracks", "/tracks_kept"),
     ("tracks on one bubble", "/tracks_following_one_bubble"),
+    ("track points on its main bubble", "/track_points_on_main_bubble"),
     ("FSC (um)", "/fsc_resolution_um"),
     ("RMSE (um)", "/rmse_um"),
     ("Jaccard", "/jaccard"),

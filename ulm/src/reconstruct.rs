@@ -392,6 +392,10 @@ pub struct Report {
     /// Share of kept tracks whose every point pairs (within lambda/2) with
     /// one and the same true bubble.
     pub tracks_following_one_bubble: Option<f64>,
+    /// Share of the kept tracks' points that pair with their track's most
+    /// frequent true bubble: how much of a track follows one, where a
+    /// single stray point takes a track out of the share above.
+    pub track_points_on_main_bubble: Option<f64>,
     pub map_dims: [u32; 3],
     pub map_voxel_mm: f64,
     pub map_origin_mm: [f64; 3],
@@ -512,12 +516,19 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
     let mut true_tracks = if id.has_truth { Some(TrueTracks::new(&region, params.map_voxel_mm, zone, params.tracks.min_points)?) } else { None };
     let crowding = bubbles::crowding_mm(&psf, &region);
     let (mut pure, mut judged) = (0u64, 0u64);
+    let (mut on_main, mut points) = (0u64, 0u64);
     // Each kept track: judged as localised, drawn and scored smoothed.
     let mut judge = |t: &Track, maps: &mut Maps, tracked: &mut TrackedFrames| -> Result<(), UlmError> {
         judged += 1;
         if t.points[0].label.is_some() && t.points.iter().all(|p| p.label == t.points[0].label) {
             pure += 1;
         }
+        let mut counts = BTreeMap::new();
+        for id in t.points.iter().filter_map(|p| p.label) {
+            *counts.entry(id).or_insert(0u64) += 1;
+        }
+        on_main += counts.values().max().copied().unwrap_or(0);
+        points += t.points.len() as u64;
         let smooth = t.smoothed(params.tracks.smooth_points, |push| tracked.time_of(push));
         let mut raw = t.points.iter().map(|p| p.push).peekable();
         for p in &smooth.points {
@@ -658,6 +669,7 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
         tracks_kept: maps.tracks,
         tracks_dropped_short: dropped,
         tracks_following_one_bubble: (scored && judged > 0).then(|| pure as f64 / judged as f64),
+        track_points_on_main_bubble: (scored && points > 0).then(|| on_main as f64 / points as f64),
         map_dims: maps.grid.dims,
         map_voxel_mm: params.map_voxel_mm,
         map_origin_mm: maps.grid.origin_mm.0,
