@@ -67,23 +67,26 @@ pub fn fsc(a: &[f32], b: &[f32], dims: [usize; 3], spacing_mm: f64) -> Fsc {
             .collect()
     };
     let (tx, ty, tz) = (taper(dims[0]), taper(dims[1]), taper(dims[2]));
-    let to_complex = |v: &[f32]| {
-        v.iter()
-            .enumerate()
-            .map(|(i, &x)| {
-                let (ix, iy, iz) = (i / (dims[1] * dims[2]), (i / dims[2]) % dims[1], i % dims[2]);
-                Complex::new(x as f64 * tx[ix] * ty[iy] * tz[iz], 0.0)
-            })
-            .collect::<Vec<_>>()
-    };
-    let (mut fa, mut fb) = (to_complex(a), to_complex(b));
-    fft3(&mut fa, dims);
-    fft3(&mut fb, dims);
+    // Both real maps in one complex volume, a + i b, and one FFT: the
+    // spectra part again by their symmetry (half the memory and time of
+    // two transforms).
+    let mut z: Vec<Complex<f64>> = a
+        .iter()
+        .zip(b)
+        .enumerate()
+        .map(|(i, (&x, &y))| {
+            let (ix, iy, iz) = (i / (dims[1] * dims[2]), (i / dims[2]) % dims[1], i % dims[2]);
+            let w = tx[ix] * ty[iy] * tz[iz];
+            Complex::new(x as f64 * w, y as f64 * w)
+        })
+        .collect();
+    fft3(&mut z, dims);
     let step = 1.0 / (*dims.iter().min().unwrap() as f64 * spacing_mm);
     let nyquist = 0.5 / spacing_mm;
     let shells = (nyquist / step).floor() as usize + 1;
     let (mut cross, mut pa, mut pb, mut count) = (vec![0f64; shells], vec![0f64; shells], vec![0f64; shells], vec![0usize; shells]);
     let [nx, ny, nz] = dims;
+    let spectrum = z;
     let signed = |k: usize, n: usize| if k <= n / 2 { k as f64 } else { k as f64 - n as f64 };
     for x in 0..nx {
         for y in 0..ny {
@@ -94,10 +97,12 @@ pub fn fsc(a: &[f32], b: &[f32], dims: [usize; 3], spacing_mm: f64) -> Fsc {
                 if s >= shells {
                     continue;
                 }
-                let i = (x * ny + y) * nz + z;
-                cross[s] += (fa[i] * fb[i].conj()).re;
-                pa[s] += fa[i].norm_sqr();
-                pb[s] += fb[i].norm_sqr();
+                // A(k) = (Z(k) + Z(-k)*) / 2, B(k) = (Z(k) - Z(-k)*) / 2i.
+                let (zk, zm) = (spectrum[(x * ny + y) * nz + z], spectrum[(((nx - x) % nx) * ny + (ny - y) % ny) * nz + (nz - z) % nz].conj());
+                let (fa, fb) = ((zk + zm) * 0.5, (zk - zm) * Complex::new(0.0, -0.5));
+                cross[s] += (fa * fb.conj()).re;
+                pa[s] += fa.norm_sqr();
+                pb[s] += fb.norm_sqr();
                 count[s] += 1;
             }
         }
@@ -187,5 +192,22 @@ mod tests {
         let mirrored: Vec<f32> = a.iter().rev().cloned().collect();
         let apart = fsc(&a, &mirrored, dims, 0.02).resolution_um.unwrap();
         assert!(apart > 150.0 && apart <= 640.0, "{apart} um");
+    }
+
+    #[test]
+    fn both_halves_come_apart_from_one_transform_on_any_grid() {
+        // Odd and even sizes: each frequency meets its mirror in the
+        // unpacking. A half and itself correlate to 1, with its negative
+        // to -1, and the order of the halves does not matter.
+        let dims = [9, 10, 7];
+        let n = dims.iter().product::<usize>();
+        let a: Vec<f32> = (0..n).map(|i| ((i * 7919) % 101) as f32 / 101.0).collect();
+        let b: Vec<f32> = (0..n).map(|i| ((i * 104729) % 97) as f32 / 97.0).collect();
+        let negative: Vec<f32> = a.iter().map(|v| -v).collect();
+        for s in 1..4 {
+            assert!((fsc(&a, &a, dims, 0.02).fsc[s] - 1.0).abs() < 1e-9);
+            assert!((fsc(&a, &negative, dims, 0.02).fsc[s] + 1.0).abs() < 1e-9);
+            assert!((fsc(&a, &b, dims, 0.02).fsc[s] - fsc(&b, &a, dims, 0.02).fsc[s]).abs() < 1e-9);
+        }
     }
 }
