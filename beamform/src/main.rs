@@ -269,7 +269,9 @@ fn volume_from_files(args: VolumeArgs) -> Result<(), Box<dyn std::error::Error>>
         formats::write_nifti(out, &formats::Volume { data: volume, dims, spacing_mm: grid.spacing_mm, origin_mm: grid.origin_mm.0 })?;
         ms
     };
-    println!("{}", serde_json::json!({"out": out, "dims": dims, "spacing_mm": grid.spacing_mm, "origin_mm": grid.origin_mm.0, "kernel": plan.kernel().name(), "beamformer": b.beamformer, "interpolation": b.interpolation, "beamform_ms": ms}));
+    // Complex voxels are the delay-and-sum whatever --beamformer says.
+    let voxels = if args.complex { "complex delay-and-sum".to_string() } else { b.beamformer.clone() };
+    println!("{}", serde_json::json!({"out": out, "dims": dims, "spacing_mm": grid.spacing_mm, "origin_mm": grid.origin_mm.0, "kernel": plan.kernel().name(), "beamformer": voxels, "interpolation": b.interpolation, "beamform_ms": ms}));
     Ok(())
 }
 

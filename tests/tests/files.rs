@@ -81,7 +81,7 @@ fn a_frame_from_numpy_beamforms_to_nifti_and_two_volumes_register_to_their_shift
     let (code, _, err) = tool("beamform", &[&common[..], &["--out", s(&mag)]].concat());
     assert_eq!(code, 0, "{err}");
     let (values, shape) = formats::read_npy_iq(&iq).unwrap();
-    assert_eq!((shape, &out["dims"]), (vec![12, 12, 9], &serde_json::json!([12, 12, 9])));
+    assert_eq!((shape, &out["dims"], &out["beamformer"]), (vec![12, 12, 9], &serde_json::json!([12, 12, 9]), &serde_json::json!("complex delay-and-sum")));
     let mag = formats::read_nifti(&mag).unwrap();
     let peak = mag.data.iter().cloned().fold(0f32, f32::max);
     let worst = mag.data.iter().zip(values.chunks_exact(2)).map(|(m, c)| (m - c[0].hypot(c[1])).abs()).fold(0f32, f32::max);
