@@ -41,146 +41,53 @@ run's rf.bin; `ulm reconstruct`'s chunks for the same frames (its
 localisations). Frames: every 8th of those reconstructed, at most
 [frames] (default 40). Prints one JSON object.
 """
-import csv, glob, json, math, os, subprocess, sys, tempfile
-from collections import defaultdict
+import glob, json, math, os, sys, tempfile
 
 import numpy as np
-from scipy.optimize import least_squares
 
-run, out = sys.argv[1], sys.argv[2]
+from complex_fit import Run, fit_free, fit_points, model
+
+run_dir, out = sys.argv[1], sys.argv[2]
 max_frames = int(sys.argv[3]) if len(sys.argv) > 3 else 40
-root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-beamform = os.path.join(root, "target/release/beamform")
-
-seq = json.load(open(f"{run}/sequence.json"))
-shape = (len(seq["events"]), seq["n_channels"], seq["n_samples"])
-lam = seq["speed_of_sound_m_s"] / seq["probe"]["centre_frequency_hz"] * 1e3
-index = {int(r["frame"]): int(r["offset_bytes"]) for r in csv.DictReader(open(f"{run}/rf-index.csv"))}
-truth = defaultdict(list)
-for r in csv.DictReader(open(f"{run}/truth-bubbles.csv")):
-    truth[int(r["frame"])].append(np.array([float(r["x_probe_mm"]), float(r["y_probe_mm"]), float(r["z_probe_mm"])]))
+run = Run(run_dir, out)
+lam = run.wavelength_mm
+truth = {f: [p for _, p in bs] for f, bs in run.truth.items()}
 found = {}
 for path in sorted(glob.glob(f"{out}/chunks/c*.json")):
     for f in json.load(open(path))["frames"]:
         found[f["frame"]] = [np.array(p["probe_mm"]) for p in f["found"]]
-region = json.load(open(f"{out}/chunks/run.json"))["region"]
-origin, spacing, dims = (np.array(region[k], float) for k in ("origin_mm", "spacing_mm", "dims"))
-dims = dims.astype(int)
-far = origin + (dims - 1) * spacing
-spec = ",".join(f"{origin[a]:.4f}:{far[a]:.4f}" for a in range(3)) + f"@{spacing[0]}"
 frames = sorted(found)[::8][:max_frames]
 
-def complex_volume(frame, tmp):
-    rf = np.memmap(f"{run}/rf.bin", dtype=np.int16, mode="r", offset=index[frame], shape=shape)
-    np.save(f"{tmp}/rf.npy", np.asarray(rf))
-    r = subprocess.run([beamform, "volume", "--rf", f"{tmp}/rf.npy", "--sequence", f"{run}/sequence.json", "--grid", spec, "--contrast", "am",
-                        "--beamformer", "das", "--kernel", "avx2", "--envelope-fwhm-mm", "0.2", "--threads", "2", "--complex", "--out", f"{tmp}/iq.npy"],
-                       capture_output=True, text=True)
-    if r.returncode != 0:
-        sys.exit(f"beamform volume: {r.stderr}")
-    v = np.load(f"{tmp}/iq.npy")
-    assert tuple(v.shape) == tuple(dims), (v.shape, dims)
-    return v
-
-def crop(v, centre, half):
-    c = np.round((centre - origin) / spacing).astype(int)
-    lo, hi = c - half, c + half + 1
-    if np.any(lo < 0) or np.any(hi > dims):
-        return None
-    sl = tuple(slice(lo[a], hi[a]) for a in range(3))
-    grid = np.stack(np.meshgrid(*[origin[a] + spacing[a] * np.arange(lo[a], hi[a]) for a in range(3)], indexing="ij"), -1)
-    return v[sl], grid
-
-def point(grid, p, s, k):
-    # k: a phase slope, or a (4, 3) map from the position (x, y, z, 1) to one.
-    d = grid - p
-    if np.ndim(k) == 2:
-        k = np.concatenate([p, [1.0]]) @ k
-    return np.exp(-0.5 * np.sum((d / s) ** 2, -1) + 1j * np.sum(d * k, -1))
-
-def stack(z):
-    return np.concatenate([z.real.ravel(), z.imag.ravel()])
-
-def fit_free(patch, grid, p0):
-    """One point, every parameter free: position, envelope, phase slope."""
-    def resid(x):
-        p, s, k, c = x[:3], np.exp(x[3:6]), x[6:9], x[9] + 1j * x[10]
-        return stack(patch - c * point(grid, p, s, k))
-    a = patch[tuple(np.array(patch.shape) // 2)]
-    x0 = np.concatenate([p0, np.log([0.17, 0.17, 0.09]), [0, 0, 0], [a.real, a.imag]])
-    r = least_squares(resid, x0, method="lm")
-    return r.x, float(np.sum(r.fun ** 2) / np.sum(np.abs(patch) ** 2))
-
-def fit_points(patch, grid, starts, s, k):
-    """len(starts) points of the fixed model: complex amplitudes solved
-    linearly for each set of positions (variable projection)."""
-    n = len(starts)
-    y = patch.ravel()
-    def amplitudes(ps):
-        a = np.stack([point(grid, p, s, k).ravel() for p in ps], 1)
-        c, *_ = np.linalg.lstsq(a, y, rcond=None)
-        return a, c
-    def resid(x):
-        a, c = amplitudes(x.reshape(n, 3))
-        return stack(y - a @ c)
-    r = least_squares(resid, np.concatenate(starts), method="lm")
-    ps = r.x.reshape(n, 3)
-    a, c = amplitudes(ps)
-    return ps, c, float(np.sum(r.fun ** 2) / np.sum(np.abs(y) ** 2)), (y - a @ c).reshape(patch.shape)
-
-zone_lo, zone_hi = origin + 0.6, far - 0.6
-inside = lambda p: np.all(p >= zone_lo) and np.all(p <= zone_hi)
+inside = run.inside
 lateral = lambda a, b: math.hypot(a[0] - b[0], a[1] - b[1])
 free, singles, pairs = [], [], []
 with tempfile.TemporaryDirectory() as tmp:
-    vols = {}
-    for frame in frames:
-        vols[frame] = complex_volume(frame, tmp)
+    vols = {frame: run.complex_volume(frame, tmp) for frame in frames}
     # 1. The model from isolated bubbles.
     isolated = []
     for frame in frames:
-        bs = truth[frame]
+        bs = truth.get(frame, [])
         for i, b in enumerate(bs):
             others = [np.linalg.norm(b - o) for j, o in enumerate(bs) if j != i]
             if inside(b) and (not others or min(others) > 1.2):
-                c = crop(vols[frame], b, np.array([4, 4, 3]))
+                c = run.crop(vols[frame], b, np.array([4, 4, 3]))
                 if c is not None:
                     isolated.append((frame, b, c))
     if os.environ.get("CALIBRATE", "truth") == "maxima":
         # As a real recording allows: the brightest isolated maxima, no
         # truth (their fitted place stands in for it).
         for frame in frames:
-            m = np.abs(vols[frame])
-            pad = np.pad(m, 1, constant_values=np.inf)
-            peak = np.ones(m.shape, bool)
-            for d in np.ndindex(3, 3, 3):
-                if d != (1, 1, 1):
-                    peak &= m >= pad[d[0]:d[0] + m.shape[0], d[1]:d[1] + m.shape[1], d[2]:d[2] + m.shape[2]]
-            at = np.argwhere(peak & (m > 8 * np.median(m)))
-            mm = origin + at * spacing
-            amp = m[tuple(at.T)]
-            for n, p in enumerate(mm):
-                near = np.linalg.norm(mm - p, axis=1) < 1.2
-                near[n] = False
-                if inside(p) and not np.any(amp[near] > 0.25 * amp[n]):
-                    c = crop(vols[frame], p, np.array([4, 4, 3]))
-                    if c is not None:
-                        x, left = fit_free(*c, p)
-                        if left < 0.3:
-                            free.append((x, left, x[:3]))
+            for p in run.isolated_maxima(vols[frame]):
+                c = run.crop(vols[frame], p, np.array([4, 4, 3]))
+                if c is not None:
+                    x, left = fit_free(*c, p)
+                    if left < 0.3:
+                        free.append((x, left, x[:3]))
     else:
         for frame, b, (patch, grid) in isolated:
             x, left = fit_free(patch, grid, b)
             free.append((x, left, b))
-    s = np.median([np.exp(x[3:6]) for x, _, _ in free], 0)
-    k = np.median([x[6:9] for x, _, _ in free], 0)
-    # How the phase slope moves with the position (least squares, R^2).
-    at = np.array([np.concatenate([b, [1.0]]) for _, _, b in free])
-    ks = np.array([x[6:9] for x, _, _ in free])
-    coef, *_ = np.linalg.lstsq(at, ks, rcond=None)
-    slope_r2 = (1 - np.sum((ks - at @ coef) ** 2, 0) / np.sum((ks - ks.mean(0)) ** 2, 0)).tolist()
-    if os.environ.get("PHASE", "position") == "position":
-        k = coef
+    s, k, ks, slope_r2 = model(free, os.environ.get("PHASE", "position"))
     # 2. Fixed model: isolated bubbles and crowded pairs.
     def nearest(frame, p):
         fs = found.get(frame, [])
@@ -191,7 +98,7 @@ with tempfile.TemporaryDirectory() as tmp:
         ps, _, left2, _ = fit_points(patch, grid, [p, grid[at]], s, k)
         singles.append(dict(error_um=1e3 * np.linalg.norm(p - b), ulm_um=1e3 * nearest(frame, b), left1=left1, left2=left2))
     for frame in frames:
-        bs = truth[frame]
+        bs = truth.get(frame, [])
         for i in range(len(bs)):
             for j in range(i + 1, len(bs)):
                 a, b = bs[i], bs[j]
@@ -200,7 +107,7 @@ with tempfile.TemporaryDirectory() as tmp:
                 mid = 0.5 * (a + b)
                 if any(np.linalg.norm(o - mid) < 1.0 for m, o in enumerate(bs) if m not in (i, j)):
                     continue
-                c = crop(vols[frame], mid, np.array([6, 6, 3]))
+                c = run.crop(vols[frame], mid, np.array([6, 6, 3]))
                 if c is None:
                     continue
                 patch, grid = c
