@@ -50,9 +50,10 @@ with tempfile.TemporaryDirectory() as tmp:
                 if left < 0.3:
                     free.append((x, left, x[:3], frame))
     s, k, _, _ = model([f[:3] for f in free])
-    single = [fit_points(*run.crop(volumes[frame], x[:3], np.array([6, 6, 3])), [x[:3]], s, k)[2] for x, _, _, frame in free if run.crop(volumes[frame], x[:3], np.array([6, 6, 3])) is not None]
+    crops = [run.crop(volumes[frame], x[:3], np.array([6, 6, 3])) for x, _, _, frame in free]
+    single = [fit_points(*c, [x[:3]], s, k)[2] for c, (x, *_) in zip(crops, free) if c is not None]
     threshold = float(np.percentile(single, 90))
-    added = refitted = 0
+    added = 0
     for path, chunk in records:
         for f in chunk["frames"]:
             if not f["found"]:
@@ -88,7 +89,6 @@ with tempfile.TemporaryDirectory() as tmp:
                     target["reference_mm"] = (q - d).tolist()
                     target["truth_id"] = label(q)
                 extra.append(target)
-                refitted += 1
             found.extend(extra)
             added += len(extra)
         json.dump(chunk, open(path, "w"))
@@ -103,4 +103,4 @@ fig = lambda v: {f: (v or {}).get(f) for f in ["rmse_um", "precision", "recall",
 both = lambda rep: dict(tracks=rep["tracks_kept"], tracks_following_one_bubble=rep["tracks_following_one_bubble"], track_points_on_main_bubble=rep.get("track_points_on_main_bubble"),
                         fsc_resolution_um=rep["fsc_resolution_um"], tracked=fig(rep["tracked"]), tracked_isolated=fig(rep["tracked_isolated"]), tracked_crowded=fig(rep["tracked_crowded"]))
 print(json.dumps(dict(model=dict(maxima=len(free), envelope_sigma_mm=s.tolist(), second_point_above_energy_left=threshold),
-                      localisations_refitted_as_two=refitted, localisations_added=added, magnitude=both(before), two_point=both(after)), indent=1))
+                      localisations_refitted_as_two=added, magnitude=both(before), two_point=both(after)), indent=1))

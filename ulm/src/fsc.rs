@@ -70,7 +70,7 @@ pub fn fsc(a: &[f32], b: &[f32], dims: [usize; 3], spacing_mm: f64) -> Fsc {
     // Both real maps in one complex volume, a + i b, and one FFT: the
     // spectra part again by their symmetry (half the memory and time of
     // two transforms).
-    let mut z: Vec<Complex<f64>> = a
+    let mut spectrum: Vec<Complex<f64>> = a
         .iter()
         .zip(b)
         .enumerate()
@@ -80,13 +80,12 @@ pub fn fsc(a: &[f32], b: &[f32], dims: [usize; 3], spacing_mm: f64) -> Fsc {
             Complex::new(x as f64 * w, y as f64 * w)
         })
         .collect();
-    fft3(&mut z, dims);
+    fft3(&mut spectrum, dims);
     let step = 1.0 / (*dims.iter().min().unwrap() as f64 * spacing_mm);
     let nyquist = 0.5 / spacing_mm;
     let shells = (nyquist / step).floor() as usize + 1;
     let (mut cross, mut pa, mut pb, mut count) = (vec![0f64; shells], vec![0f64; shells], vec![0f64; shells], vec![0usize; shells]);
     let [nx, ny, nz] = dims;
-    let spectrum = z;
     let signed = |k: usize, n: usize| if k <= n / 2 { k as f64 } else { k as f64 - n as f64 };
     for x in 0..nx {
         for y in 0..ny {

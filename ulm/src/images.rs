@@ -84,12 +84,13 @@ fn png(out: &Path, name: &str, title: &str, panels: &[plot::Panel]) -> Result<St
 pub fn write_maps(out: &Path, maps: &Maps, mean_bmode: &[f32], region: &Grid, power_doppler: &[f32]) -> Result<Vec<String>, UlmError> {
     let g = &maps.grid;
     let speed = maps.speed();
-    let smoothed = gaussian_smooth(&maps.density, g, 0.04);
+    let density = maps.density();
+    let smoothed = gaussian_smooth(&density, g, 0.04);
     let mut files = vec![
-        nifti(out, "density.nii.gz", g, maps.density.clone())?,
+        nifti(out, "density.nii.gz", g, density.clone())?,
         nifti(out, "speed.nii.gz", g, speed.clone())?,
         nifti(out, "density-smoothed.nii.gz", g, smoothed.clone())?,
-        nifti(out, "speed-smoothed.nii.gz", g, ball_mean(&speed, &maps.density, g, 0.06))?,
+        nifti(out, "speed-smoothed.nii.gz", g, ball_mean(&speed, &density, g, 0.06))?,
         nifti(out, "mean-bmode.nii.gz", region, mean_bmode.to_vec())?,
         nifti(out, "power-doppler.nii.gz", region, power_doppler.to_vec())?,
     ];

@@ -4,9 +4,9 @@
 //! Each track is drawn as the polyline through its points, sampled every
 //! half voxel; a voxel it passes counts the track once. Density is the
 //! number of tracks through a voxel, speed the mean of their mean speeds.
-//! The even and odd tracks (by id) are also counted apart: the two halves
-//! whose Fourier shell correlation measures the resolution (see
-//! [`crate::fsc`]). (Shards are merged before the tracks, from their
+//! The even and odd tracks (by id) are counted apart, the two halves whose
+//! Fourier shell correlation measures the resolution (see [`crate::fsc`]);
+//! the density is their sum. (Shards are merged before the tracks, from their
 //! localisations: a track may cross from one shard's frames to the next.)
 
 use crate::UlmError;
@@ -15,10 +15,8 @@ use wire::Grid;
 
 pub struct Maps {
     pub grid: Grid,
-    /// Tracks through each voxel (empty in [`Maps::halves_only`]).
-    pub density: Vec<f32>,
-    /// Sum of the mean speeds of those tracks, mm/s (empty in
-    /// [`Maps::halves_only`]).
+    /// Sum of the mean speeds of the tracks through each voxel, mm/s
+    /// (empty in [`Maps::halves_only`]).
     pub speed_sum: Vec<f32>,
     /// Density of the even-numbered and the odd-numbered tracks.
     pub halves: [Vec<f32>; 2],
@@ -43,15 +41,20 @@ impl Maps {
             return Err(UlmError::Input(format!("maps of {:?} voxels of {voxel_mm} mm are more than {MAX_VOXELS}: give a smaller --region or a coarser --map-voxel-mm", grid.dims)));
         }
         let n = grid.len();
-        Ok(Maps { grid, density: vec![0.0; n], speed_sum: vec![0.0; n], halves: [vec![0.0; n], vec![0.0; n]], tracks: 0, last: vec![0; n] })
+        Ok(Maps { grid, speed_sum: vec![0.0; n], halves: [vec![0.0; n], vec![0.0; n]], tracks: 0, last: vec![0; n] })
     }
 
-    /// The even and odd halves only, for an FSC (the density is their
-    /// sum): three arrays of the grid instead of five.
+    /// The even and odd halves only (no speed), for an FSC: three arrays
+    /// of the grid instead of four.
     pub fn halves_only(region: &Grid, voxel_mm: f64) -> Result<Maps, UlmError> {
         let mut maps = Maps::new(region, voxel_mm)?;
-        (maps.density, maps.speed_sum) = (Vec::new(), Vec::new());
+        maps.speed_sum = Vec::new();
         Ok(maps)
+    }
+
+    /// Tracks through each voxel: the two halves' sum.
+    pub fn density(&self) -> Vec<f32> {
+        self.halves[0].iter().zip(&self.halves[1]).map(|(a, b)| a + b).collect()
     }
 
     fn voxel(&self, p: &[f64; 3]) -> Option<usize> {
@@ -77,8 +80,7 @@ impl Maps {
                 && m.last[v] != id
             {
                 m.last[v] = id;
-                if !m.density.is_empty() {
-                    m.density[v] += 1.0;
+                if !m.speed_sum.is_empty() {
                     m.speed_sum[v] += speed;
                 }
                 m.halves[half][v] += 1.0;
@@ -100,7 +102,7 @@ impl Maps {
 
     /// Mean track speed per voxel, mm/s (0 where no track passed).
     pub fn speed(&self) -> Vec<f32> {
-        self.speed_sum.iter().zip(&self.density).map(|(s, d)| if *d > 0.0 { s / d } else { 0.0 }).collect()
+        self.speed_sum.iter().zip(&self.density()).map(|(s, d)| if *d > 0.0 { s / d } else { 0.0 }).collect()
     }
 }
 
@@ -204,24 +206,26 @@ mod tests {
         whole.add(&a);
         whole.add(&b);
         // 1 mm at 20 um: 51 voxels each, the crossing counted by both.
-        let lit = whole.density.iter().filter(|&&d| d > 0.0).count();
+        let density = whole.density();
+        let lit = density.iter().filter(|&&d| d > 0.0).count();
         assert_eq!(lit, 51 + 51 - 1);
-        assert_eq!(whole.density.iter().cloned().fold(0f32, f32::max), 2.0);
+        assert_eq!(density.iter().cloned().fold(0f32, f32::max), 2.0);
         let speed = whole.speed();
         let at = whole.voxel(&[0.3, 0.0, 26.5]).unwrap();
         assert!((speed[at] as f64 - a.speed_mm_s()).abs() < 1e-3, "{} against {}", speed[at], a.speed_mm_s());
-        assert_eq!(whole.halves[0].iter().sum::<f32>() + whole.halves[1].iter().sum::<f32>(), whole.density.iter().sum::<f32>());
+        // Track a (id 0) in the even half, b in the odd one.
+        assert_eq!((whole.halves[0].iter().sum::<f32>(), whole.halves[1].iter().sum::<f32>()), (51.0, 51.0));
         // Smoothing keeps the total.
-        let s = gaussian_smooth(&whole.density, &whole.grid, 0.04);
-        let (t0, t1): (f32, f32) = (whole.density.iter().sum(), s.iter().sum());
+        let s = gaussian_smooth(&density, &whole.grid, 0.04);
+        let (t0, t1): (f32, f32) = (density.iter().sum(), s.iter().sum());
         assert!((t0 - t1).abs() < 1e-3 * t0);
-        let ball = ball_mean(&speed, &whole.density, &whole.grid, 0.06);
+        let ball = ball_mean(&speed, &density, &whole.grid, 0.06);
         assert!((ball[at] - speed[at]).abs() < 1e-3);
         // The halves alone are the same halves.
         let mut halves = Maps::halves_only(&region, 0.02).unwrap();
         halves.add(&a);
         halves.add(&b);
-        assert!(halves.density.is_empty() && halves.speed_sum.is_empty());
+        assert!(halves.speed_sum.is_empty());
         assert_eq!((halves.halves, halves.tracks), (whole.halves, whole.tracks));
     }
 }
