@@ -261,7 +261,7 @@ fn a_nan_target_and_a_cut_motion_connection_end_in_a_restart_and_tracking() {
         assert_eq!(num(&r["frames_dropped"]), 0.0, "{fault}");
         assert_eq!(r["stage_restarts"]["robot"], 1, "{fault}: {}", r["stage_restarts"]);
         assert!(num(&r["in_fov_fraction"]) >= 0.95, "{fault}: {}", r["in_fov_fraction"]);
-        let exited = events(&run.run_dir).into_iter().find(|e| e.cause == "stage-exited").expect("the robot stage ended");
+        let exited = events(&run.run_dir).into_iter().find(|e| e.cause == "stage-exited" && e.outcome.starts_with("robot ")).expect("the robot stage ended");
         eprintln!("fault: {fault}: {}", exited.outcome);
         assert_safe_and_clean(&run);
     }
