@@ -208,8 +208,14 @@ pub struct ControlLaw {
     arm_speed_mm_s: f64,
     /// Acquisition time of the last estimate taken as a measurement.
     last_measured_ns: Option<u64>,
-    /// Where the last estimate put the target when it was held as a jump
-    /// from a stale prediction: the next one must agree with it.
+    /// Acquisition time of the last estimate that passed the screen
+    /// (tracked, confident, finite), taken or held.
+    last_seen_ns: Option<u64>,
+    /// Whether the target went unseen for longer than the predictor's
+    /// restart gap since the last estimate taken.
+    lost: bool,
+    /// Where the last estimate put a lost target when it was held as a
+    /// jump: the next one must agree with it.
     found_at: Option<WorldMm>,
     /// The tool rotation to hold (from the last estimate's pose).
     rotation_deg: [f64; 3],
@@ -234,6 +240,8 @@ impl ControlLaw {
             arm_accel_mm_s2: 250.0,
             arm_speed_mm_s: f64::INFINITY,
             last_measured_ns: None,
+            last_seen_ns: None,
+            lost: false,
             found_at: None,
             rotation_deg: [0.0; 3],
             streaming: false,
@@ -259,28 +267,39 @@ impl ControlLaw {
     /// moment the arm gets there (now, plus the time a trajectory limited to
     /// the arm's acceleration takes to match the target's speed). Holds and
     /// refusals as [`ControlLaw::decide`]; a jump is judged against the
-    /// prediction for the frame's own time. After a loss longer than the
-    /// predictor's restart gap, a jump held once is taken if the next
-    /// estimate agrees with it (within the jump limit): the target moved
-    /// while it was lost, and is tracked again from there.
+    /// prediction for the frame's own time. After the target went unseen
+    /// (no estimate through the screen) for longer than the predictor's
+    /// restart gap, a jump held once is taken if the very next estimate
+    /// agrees with it (within the jump limit): the target moved while it
+    /// was lost, and is tracked again from there, with a fresh prediction.
+    /// A jump without a loss is held however long it persists.
     pub fn decide_at(&mut self, estimate: &MotionEstimate, now_ns: u64) -> Decision {
         let decision = match self.screen(estimate) {
-            Err(d) => d,
+            Err(d) => {
+                self.found_at = None;
+                d
+            }
             Ok(measured) => {
+                // Unseen for longer than the predictor keeps its velocity:
+                // lost, and the extrapolation across the loss cannot tell a
+                // jump from where the target went meanwhile.
+                if self.last_seen_ns.is_some_and(|t| wire::clock::seconds_between(t, estimate.t_acq_ns) > self.predictor.restart_after_s()) {
+                    self.lost = true;
+                }
+                self.last_seen_ns = Some(estimate.t_acq_ns);
                 let expected = self.predictor.predict(estimate.t_acq_ns).or(self.last_sent).unwrap_or(estimate.probe_pose.position);
                 let jump_mm = (measured - expected).norm();
                 let jumped = self.predictor.is_started() && jump_mm > self.max_jump_mm;
-                // A prediction gone stale (the target lost for longer than
-                // the predictor keeps its velocity) cannot tell a jump from
-                // where the target went meanwhile: it is found again where
-                // two estimates in a row agree.
-                let stale = self.predictor.is_stale_at(estimate.t_acq_ns);
-                let found_again = jumped && stale && self.found_at.is_some_and(|p| (measured - p).norm() <= self.max_jump_mm);
-                self.found_at = (jumped && stale).then_some(measured);
+                // A lost target is found again where two estimates in a row agree.
+                let found_again = jumped && self.lost && self.found_at.is_some_and(|p| (measured - p).norm() <= self.max_jump_mm);
+                self.found_at = (jumped && self.lost).then_some(measured);
                 if jumped && !found_again {
                     Decision::Hold(HoldReason::Jump { jump_mm })
                 } else {
-                    self.found_at = None;
+                    if found_again {
+                        self.predictor.reset();
+                    }
+                    (self.lost, self.found_at) = (false, None);
                     self.predictor.update(measured, estimate.t_acq_ns);
                     self.last_measured_ns = Some(estimate.t_acq_ns);
                     self.rotation_deg = estimate.probe_pose.rotation_deg;
@@ -515,38 +534,42 @@ mod tests {
     fn a_target_lost_for_longer_than_the_prediction_holds_is_found_again_where_two_estimates_agree() {
         use crate::predict::{Predictor, PredictorParams};
         let mut l = law().with_predictor(Predictor::new(PredictorParams::default()), MotionLimits { max_speed_mm_s: 50.0, max_accel_mm_s2: 250.0 });
-        let at = |x_mm: f64, t_ns: u64| {
-            let mut e = estimate([0.0, 0.0, 100.0], [x_mm, 0.0, 0.0], 0.9);
-            e.t_acq_ns = t_ns;
-            e
-        };
         let frame_ns = 11_764_706;
+        let mut t = 0;
+        let mut next = |l: &mut ControlLaw, x_mm: f64, status: MotionStatus| {
+            t += frame_ns;
+            let mut e = estimate([0.0, 0.0, 100.0], [x_mm, 0.0, 0.0], 0.9);
+            (e.t_acq_ns, e.status) = (t, status as u32);
+            l.decide_at(&e, t + 5_000_000)
+        };
+        let tracked = MotionStatus::Tracked;
         // Tracked at 5 mm/s along x for half a second.
-        for k in 0..43u64 {
-            let t = k * frame_ns;
-            assert!(matches!(l.decide_at(&at(5.0 * t as f64 * 1e-9, t), t + 5_000_000), Decision::Send(_)));
+        for k in 1..=43 {
+            assert!(matches!(next(&mut l, 5.0 * (k * frame_ns) as f64 * 1e-9, tracked), Decision::Send(_)));
         }
-        // Lost for 2 s, during which the target turned back: the stale
-        // prediction puts it 12 mm on, the image finds it at x = 0.
-        let t = 43 * frame_ns + 2_000_000_000;
-        let held = l.decide_at(&at(0.0, t), t + 5_000_000);
-        assert!(matches!(held, Decision::Hold(HoldReason::Jump { jump_mm }) if jump_mm > 10.0), "{held:?}");
-        // A second estimate elsewhere does not confirm the first ...
-        let t = t + frame_ns;
-        assert!(matches!(l.decide_at(&at(7.0, t), t + 5_000_000), Decision::Hold(HoldReason::Jump { .. })));
-        // ... the next one, agreeing with it, re-acquires the target there.
-        let t = t + frame_ns;
-        let Decision::Send(p) = l.decide_at(&at(7.05, t), t + 5_000_000) else { panic!("not found again") };
-        assert!((p.position.0[0] - 7.05).abs() < 0.01, "{p:?}");
-        // Tracked from there on, with a fresh velocity.
-        let t = t + frame_ns;
-        assert!(matches!(l.decide_at(&at(7.1, t), t + 5_000_000), Decision::Send(_)));
-        // While the prediction is fresh, two wild estimates in a row stay held.
-        for k in 1..=2 {
-            let t = t + k * frame_ns;
-            assert!(matches!(l.decide_at(&at(20.0, t), t + 5_000_000), Decision::Hold(HoldReason::Jump { .. })));
+        // Lost for 2 s, during which the target turned back: the old
+        // velocity carried across the loss puts it 12 mm on, the image
+        // finds it at x = 0.
+        for _ in 0..170 {
+            assert!(matches!(next(&mut l, 0.0, MotionStatus::LowConfidence), Decision::Hold(HoldReason::NotTracked { .. })));
         }
-        assert_eq!(l.counts().held_jump, 4);
+        assert!(matches!(next(&mut l, 0.0, tracked), Decision::Hold(HoldReason::Jump { jump_mm }) if jump_mm > 10.0));
+        // A second estimate elsewhere does not confirm the first, nor does
+        // one after a frame not tracked ...
+        assert!(matches!(next(&mut l, 6.0, tracked), Decision::Hold(HoldReason::Jump { .. })));
+        assert!(matches!(next(&mut l, 6.0, MotionStatus::LowConfidence), Decision::Hold(HoldReason::NotTracked { .. })));
+        assert!(matches!(next(&mut l, 6.0, tracked), Decision::Hold(HoldReason::Jump { .. })));
+        // ... the next one, agreeing with it, finds the target there, with
+        // a fresh prediction (no velocity yet).
+        let Decision::Send(p) = next(&mut l, 6.05, tracked) else { panic!("not found again") };
+        assert!((p.position.0[0] - 6.05).abs() < 1e-9, "{p:?}");
+        assert_eq!(l.predictor().velocity().0, [0.0; 3]);
+        assert!(matches!(next(&mut l, 6.1, tracked), Decision::Send(_)));
+        // Without a loss, a jump is held however long it persists.
+        for _ in 0..170 {
+            assert!(matches!(next(&mut l, 30.0, tracked), Decision::Hold(HoldReason::Jump { .. })));
+        }
+        assert_eq!(l.counts().held_jump, 3 + 170);
     }
 
     #[test]

@@ -103,10 +103,9 @@ impl Predictor {
         self.t_ns.is_some()
     }
 
-    /// Whether a measurement at `t_ns` comes after a gap long enough to
-    /// restart the filter: its prediction for then has gone stale.
-    pub fn is_stale_at(&self, t_ns: u64) -> bool {
-        self.t_ns.is_some_and(|t| t_ns > t && (t_ns - t) as f64 * 1e-9 > self.params.restart_after_s)
+    /// A gap between measurements longer than this restarts the filter, s.
+    pub fn restart_after_s(&self) -> f64 {
+        self.params.restart_after_s
     }
 
     /// Takes the target's measured world position at `t_ns` (its frame's
@@ -119,7 +118,7 @@ impl Predictor {
             Some(t) => (t_ns - t) as f64 * 1e-9,
             None => f64::INFINITY,
         };
-        if self.is_stale_at(t_ns) {
+        if dt > p.restart_after_s {
             self.reset();
         }
         self.measurements += 1;
