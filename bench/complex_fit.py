@@ -65,12 +65,7 @@ class Run:
         """The maxima 8 times the median magnitude with no other above a
         quarter of theirs within `apart_mm`, inside the zone."""
         m = np.abs(v)
-        pad = np.pad(m, 1, constant_values=np.inf)
-        peak = np.ones(m.shape, bool)
-        for d in np.ndindex(3, 3, 3):
-            if d != (1, 1, 1):
-                peak &= m >= pad[d[0]:d[0] + m.shape[0], d[1]:d[1] + m.shape[1], d[2]:d[2] + m.shape[2]]
-        at = np.argwhere(peak & (m > 8 * np.median(m)))
+        at = np.argwhere(peaks(m) & (m > 8 * np.median(m)))
         mm = self.origin + at * self.spacing
         amp = m[tuple(at.T)]
         for n, p in enumerate(mm):
@@ -78,6 +73,17 @@ class Run:
             near[n] = False
             if self.inside(p) and not np.any(amp[near] > 0.25 * amp[n]):
                 yield p
+
+
+def peaks(m):
+    """The voxels of `m` not below any of their 26 neighbours (none on
+    the faces)."""
+    pad = np.pad(m, 1, constant_values=np.inf)
+    peak = np.ones(m.shape, bool)
+    for d in np.ndindex(3, 3, 3):
+        if d != (1, 1, 1):
+            peak &= m >= pad[d[0]:d[0] + m.shape[0], d[1]:d[1] + m.shape[1], d[2]:d[2] + m.shape[2]]
+    return peak
 
 
 def point(grid, p, s, k):
