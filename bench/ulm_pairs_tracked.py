@@ -36,6 +36,11 @@ from complex_fit import ROOT, Run, fit_free, fit_points, model, peaks
 
 if len(sys.argv) < 5 or sys.argv[4] != "--":
     sys.exit(__doc__)
+# REFIT=all: every localisation takes its fitted place; pairs (default):
+# only those fitted as two, the others keep the magnitude's.
+REFIT = os.environ.get("REFIT", "pairs")
+if REFIT not in ("pairs", "all"):
+    sys.exit(f"REFIT={REFIT}: expected pairs (the default) or all")
 run_dir, out, new = sys.argv[1:4]
 options = sys.argv[5:]
 run = Run(run_dir, out)
@@ -45,9 +50,6 @@ HALF = np.array([6, 6, 3])
 WINDOW = tuple(slice(HALF[a] - w, HALF[a] + w + 1) for a, w in enumerate([4, 4, 2]))
 # A maximum this close to a point (lateral, axial) is that point's.
 ACCOUNTED_MM = np.array([0.3, 0.3, 0.15])
-# REFIT=all: every localisation takes its fitted place; pairs (default):
-# only those fitted as two, the others keep the magnitude's.
-REFIT = os.environ.get("REFIT", "pairs")
 if os.path.exists(new):
     shutil.rmtree(new)
 shutil.copytree(f"{out}/chunks", f"{new}/chunks")
@@ -124,23 +126,19 @@ with tempfile.TemporaryDirectory() as tmp:
                 if c is None:
                     fitted.append(p)
                     continue
-                pts = [p] + neighbours(c, p, start[:n] + start[n + 1:])
+                rest = start[:n] + start[n + 1:]
+                pts = [p] + neighbours(c, p, rest)
                 neighbours_fitted.append(len(pts) - 1)
                 ps, amp, _, res = fit_points(*c, pts, s, k)
-                here = ps[0]
+                here = ps[0] if REFIT == "all" else p
                 if window_left(c[0], res) > threshold:
                     w = np.abs(res[WINDOW])
                     at = tuple(np.array(np.unravel_index(np.argmax(w), w.shape)) + [sl.start for sl in WINDOW])
                     ps2, amp2, _, _ = fit_points(*c, [ps[0], c[1][at]] + list(ps[1:]), s, k)
                     q = ps2[1]
-                    others = start[:n] + start[n + 1:] + [e for e in extra]
-                    if abs(amp2[1]) >= 0.25 * abs(amp2[0]) and np.linalg.norm(ps2[0] - q) >= 0.1 and not any(np.linalg.norm(q - o) <= lam / 2 for o in others):
+                    if abs(amp2[1]) >= 0.25 * abs(amp2[0]) and np.linalg.norm(ps2[0] - q) >= 0.1 and not any(np.linalg.norm(q - o) <= lam / 2 for o in rest + extra):
                         here = ps2[0]
                         extra.append(q)
-                    elif REFIT == "pairs":
-                        here = p
-                elif REFIT == "pairs":
-                    here = p
                 if np.linalg.norm(here - p) > lam:
                     kept_own += 1
                     here = p
