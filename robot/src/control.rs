@@ -296,9 +296,8 @@ impl ControlLaw {
                 if jumped && !found_again {
                     Decision::Hold(HoldReason::Jump { jump_mm })
                 } else {
-                    if found_again {
-                        self.predictor.reset();
-                    }
+                    // Found again, the predictor restarts by itself: its
+                    // last measurement is older than the loss.
                     (self.lost, self.found_at) = (false, None);
                     self.predictor.update(measured, estimate.t_acq_ns);
                     self.last_measured_ns = Some(estimate.t_acq_ns);
