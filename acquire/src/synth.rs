@@ -17,6 +17,17 @@
 //! full - (A + B) keeps half of the bubble's quadratic echo and nothing of
 //! the tissue at rest. The transmits of one receive sub-aperture share
 //! their geometry and are summed in one pass over its elements.
+//!
+//! Tissue is linear, and the two interleaved halves together are the full
+//! aperture, so the full transmit's tissue echo is the sum of the halves'
+//! (`scanner.full_transmit_from_halves`, the default): each half is
+//! synthesised at its own firing time and the full event's tissue is their
+//! sum, two thirds of the work; only the bubbles, which are not linear, are
+//! synthesised for all three transmits. What this leaves out is the
+//! tissue's own motion during the full transmit, to second order: the
+//! halves fire a pulse interval either side of it, so their sum lands where
+//! the full transmit's echo would to within (2 pi 2 v dt / lambda)^2 / 2 of
+//! its amplitude (-51 dB at 5 mm/s, 20 dB under the default channel noise).
 
 use crate::phantom::{Bubble, Phantom};
 use rand::rngs::SmallRng;
@@ -33,6 +44,8 @@ const TAPS_BEFORE: i64 = 7;
 /// Fractional-delay resolution of the pulse table.
 const PHASES: usize = 256;
 const NOISE_LEN: usize = 1 << 20;
+/// ln 99: where the transmit field's logistic edge falls to 1e-2.
+const LN_99: f64 = 4.59511985013459;
 /// Transmits of one sub-aperture synthesised together (half A, full, half B).
 const MAX_SLOTS: usize = 3;
 
@@ -54,6 +67,13 @@ struct Echoes {
     vx: Vec<f32>,
     vy: Vec<f32>,
     vz: Vec<f32>,
+}
+
+/// One sub-aperture's echoes: tissue (linear) and bubbles (not).
+#[derive(Default)]
+struct GroupEchoes {
+    tissue: Echoes,
+    bubbles: Echoes,
 }
 
 impl Echoes {
@@ -95,7 +115,12 @@ struct Group {
     /// Time of the group's full transmit after the volume's first, s.
     t_ref_s: f64,
     /// Per slot: time after the full transmit (s) and whether it is a half.
+    /// With `full_from_halves` the two halves come first and the full
+    /// transmit last.
     slots: Vec<(f32, bool)>,
+    /// The full transmit's tissue echo is the sum of the halves' (slot 2 =
+    /// slot 0 + slot 1); the bubbles get all three.
+    full_from_halves: bool,
 }
 
 /// The planned synthesiser: tables built once, buffers reused every frame.
@@ -116,7 +141,7 @@ pub struct Synthesiser {
     /// Amplitude attenuation per mm of path, nepers.
     attenuation_np_mm: f64,
     /// Per group (sub-aperture): its echoes this frame.
-    echoes: Vec<Echoes>,
+    echoes: Vec<GroupEchoes>,
     bubbles: Vec<Bubble>,
     noise: Vec<i16>,
     noise_offsets: Vec<usize>,
@@ -140,39 +165,57 @@ impl Synthesiser {
                 pulse[ph * TAPS + k] = ((-0.5 * (t / sigma_s).powi(2)).exp() * (2.0 * std::f64::consts::PI * fc * t).cos()) as f32;
             }
         }
-        // Group the events by sub-aperture; each group's slots in firing order.
+        // Group the events by sub-aperture; each group's slots in firing
+        // order, except that a sub-aperture fired as half A, half B and full
+        // on the same elements has them as A, B, full: its full transmit's
+        // tissue is made from the halves.
         let nc = seq.n_channels as usize;
-        let mut group_of = Vec::new();
-        let mut groups: Vec<(u32, Vec<usize>)> = Vec::new();
+        let mut slot_event: Vec<Vec<usize>> = Vec::new();
+        let mut sub_apertures: Vec<u32> = Vec::new();
         for (e, ev) in seq.events.iter().enumerate() {
-            let g = match groups.iter().position(|(k, _)| *k == ev.sub_aperture) {
-                Some(g) => g,
+            match sub_apertures.iter().position(|&k| k == ev.sub_aperture) {
+                Some(g) => slot_event[g].push(e),
                 None => {
-                    groups.push((ev.sub_aperture, Vec::new()));
-                    groups.len() - 1
+                    sub_apertures.push(ev.sub_aperture);
+                    slot_event.push(vec![e]);
                 }
-            };
-            group_of.push((g, groups[g].1.len()));
-            groups[g].1.push(e);
+            }
         }
-        let n_slots = groups.iter().map(|(_, ev)| ev.len()).max().unwrap_or(1);
+        let n_slots = slot_event.iter().map(Vec::len).max().unwrap_or(1);
         assert!(n_slots <= MAX_SLOTS, "a sub-aperture fires at most {MAX_SLOTS} transmits per volume");
-        let groups: Vec<Group> = groups
+        let role = |e: usize| seq.events[e].role;
+        let halves_then_full = |e: usize| match role(e) {
+            TransmitRole::HalfA => 0,
+            TransmitRole::HalfB => 1,
+            TransmitRole::Full => 2,
+        };
+        let from_halves: Vec<bool> = slot_event
+            .iter_mut()
+            .map(|evs| {
+                let same_elements = evs.iter().all(|&e| seq.events[e].rx_channel_elements == seq.events[evs[0]].rx_channel_elements);
+                let mut order: Vec<u32> = evs.iter().map(|&e| halves_then_full(e)).collect();
+                order.sort();
+                let yes = scanner.full_transmit_from_halves && same_elements && order == [0, 1, 2];
+                if yes {
+                    evs.sort_by_key(|&e| halves_then_full(e));
+                }
+                yes
+            })
+            .collect();
+        let groups: Vec<Group> = slot_event
             .iter()
-            .map(|(_, evs)| {
-                let reference = evs.iter().copied().find(|&e| seq.events[e].role == TransmitRole::Full).unwrap_or(evs[0]);
+            .zip(from_halves)
+            .map(|(evs, full_from_halves)| {
+                let reference = evs.iter().copied().find(|&e| role(e) == TransmitRole::Full).unwrap_or(evs[0]);
                 let t_ref = seq.events[reference].tx_time_s;
                 Group {
                     elements_mm: seq.events[reference].rx_channel_elements.iter().map(|&e| seq.probe.element_positions_mm[e as usize]).collect(),
                     t_ref_s: t_ref,
-                    slots: evs.iter().map(|&e| ((seq.events[e].tx_time_s - t_ref) as f32, seq.events[e].role != TransmitRole::Full)).collect(),
+                    slots: evs.iter().map(|&e| ((seq.events[e].tx_time_s - t_ref) as f32, role(e) != TransmitRole::Full)).collect(),
+                    full_from_halves,
                 }
             })
             .collect();
-        let mut slot_event = vec![Vec::new(); groups.len()];
-        for (e, &(g, _)) in group_of.iter().enumerate() {
-            slot_event[g].push(e);
-        }
         let aperture = crate::probe::aperture_mm(&seq.probe);
         let ns = seq.n_samples as usize;
         let c_mm_s = seq.speed_of_sound_m_s * 1e3;
@@ -216,12 +259,15 @@ impl Synthesiser {
     /// The plane wave's amplitude at a point: full under the aperture,
     /// fading over a diffraction-widened edge outside it.
     fn transmit_field(&self, x: f64, y: f64, z: f64) -> f64 {
-        let edge = |u: f64, half: f64, width: f64| {
-            let s = 0.5 * self.wavelength_mm.max(z * self.wavelength_mm / width);
-            1.0 / (1.0 + ((u.abs() - half) / s).exp())
-        };
         let [hx, hy] = self.half_aperture_mm;
-        edge(x, hx, 2.0 * hx) * edge(y, hy, 2.0 * hy)
+        let arg = |u: f64, half: f64| (u.abs() - half) / (0.5 * self.wavelength_mm.max(z * self.wavelength_mm / (2.0 * half)));
+        let (ax, ay) = (arg(x, hx), arg(y, hy));
+        // Past ln 99 on either axis the field is under 1e-2 there, so under
+        // the cut in push_echo: most of a wide phantom, without an exp.
+        if ax.max(ay) > LN_99 {
+            return 0.0;
+        }
+        1.0 / ((1.0 + ax.exp()) * (1.0 + ay.exp()))
     }
 
     /// Adds one scatterer to the echo list if the plane wave reaches it and
@@ -230,6 +276,7 @@ impl Synthesiser {
     /// pressure (the interleaved halves each make the same plane wave at
     /// half amplitude).
     fn push_echo(&mut self, g: usize, p: [f64; 3], v: [f64; 3], linear: f64, quadratic: f64) {
+        let bubble = quadratic != 0.0;
         let (x, y, z) = (p[0], p[1], p[2]);
         if z < 0.5 || z < self.depth_range_mm.0 || z > self.depth_range_mm.1 {
             return;
@@ -241,7 +288,8 @@ impl Synthesiser {
         // Attenuation over the path down and back (2 z to within the
         // aperture's size: a fraction of a dB).
         let a = tx * (-2.0 * z * self.attenuation_np_mm).exp() * z;
-        let e = &mut self.echoes[g];
+        let group = &mut self.echoes[g];
+        let e = if bubble { &mut group.bubbles } else { &mut group.tissue };
         e.x.push(x as f32);
         e.y.push(y as f32);
         e.z.push(z as f32);
@@ -259,7 +307,8 @@ impl Synthesiser {
         let v = motion.velocity_mm_s;
         let t_ref = self.groups[g].t_ref_s;
         let o = [0, 1, 2].map(|i| motion.offset.0[i] + v[i] * t_ref);
-        self.echoes[g].clear();
+        self.echoes[g].tissue.clear();
+        self.echoes[g].bubbles.clear();
         for i in 0..phantom.positions_mm.len() {
             let p = phantom.positions_mm[i];
             self.push_echo(g, [p[0] as f64 + o[0], p[1] as f64 + o[1], p[2] as f64 + o[2]], v, phantom.reflectivity[i] as f64, 0.0);
@@ -287,7 +336,7 @@ impl Synthesiser {
         self.noise_offsets.extend((0..n_rows).map(|_| rng.random::<u32>() as usize & mask));
         let gain = self.gain.unwrap_or(0.0);
         let out = rf.as_mut().map(|rf| FrameRows(rf.as_mut_ptr(), rf.len()));
-        self.echoes.resize_with(self.groups.len(), Echoes::default);
+        self.echoes.resize_with(self.groups.len(), GroupEchoes::default);
         for g in 0..self.groups.len() {
             self.gather_echoes(phantom, motion, g);
         }
@@ -307,9 +356,28 @@ impl Synthesiser {
                     let (group, events, echoes) = (&groups[g], &slot_event[g], &echoes[g]);
                     let mut peak = 0f32;
                     for c in t * per_task..((t + 1) * per_task).min(nc) {
+                        // The noise this channel's rows will read, from random
+                        // places of a table larger than L2: asked for now,
+                        // it is in cache by the time the echoes are summed.
+                        for &e in events {
+                            prefetch_noise(noise, offsets[e * nc + c], ns);
+                        }
                         rows.fill(0.0);
                         if let Some(el) = group.elements_mm.get(c) {
-                            add_echoes(std::slice::from_ref(el), echoes, pulse, spm, &group.slots, ns, rows);
+                            let el = std::slice::from_ref(el);
+                            if group.full_from_halves {
+                                // Tissue in the halves (rows 0 and 1), the
+                                // full transmit's as their sum (row 2).
+                                add_echoes(el, &echoes.tissue, pulse, spm, &group.slots[..2], ns, rows);
+                                let (halves, full) = rows.split_at_mut(2 * ns);
+                                let (a, b) = halves.split_at(ns);
+                                for ((f, a), b) in full[..ns].iter_mut().zip(a).zip(b) {
+                                    *f = a + b;
+                                }
+                            } else {
+                                add_echoes(el, &echoes.tissue, pulse, spm, &group.slots, ns, rows);
+                            }
+                            add_echoes(el, &echoes.bubbles, pulse, spm, &group.slots, ns, rows);
                         }
                         match &out {
                             Some(out) => {
@@ -348,7 +416,7 @@ impl Synthesiser {
 
     /// Scatterers the last sub-aperture of the last frame synthesised.
     pub fn echoes_last_frame(&self) -> usize {
-        self.echoes.last().map_or(0, Echoes::len)
+        self.echoes.last().map_or(0, |g| g.tissue.len() + g.bubbles.len())
     }
 
     /// The bubbles of the last frame, phantom frame, at its first transmit.
@@ -550,6 +618,23 @@ mod avx2 {
     }
 }
 
+/// Asks for `len` samples of the noise table from `start` on (wrapping)
+/// to be brought into the L2 cache.
+fn prefetch_noise(noise: &[i16], start: usize, len: usize) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_MM_HINT_T1, _mm_prefetch};
+        let mask = noise.len() - 1;
+        // One request per 64-byte line: 32 samples.
+        for i in (0..len + 32).step_by(32) {
+            // SAFETY: the index is masked into the table; a prefetch never faults.
+            unsafe { _mm_prefetch::<_MM_HINT_T1>(noise.as_ptr().add((start + i) & mask) as *const i8) };
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (noise, start, len);
+}
+
 /// Gain, noise, rounding to i16. RF row `k` reads accumulator row `rows[k]`
 /// and the noise table from its own offset.
 fn quantise(acc: &[f32], rows: &[usize], noise: &[i16], offsets: &[usize], gain: f32, ns: usize, rf: &mut [i16]) {
@@ -596,6 +681,11 @@ mod tests {
 
     fn quiet() -> ScannerConfig {
         ScannerConfig { channel_noise_db: -120.0, ..ScannerConfig::default() }
+    }
+
+    /// Every transmit's tissue at its own firing time.
+    fn exact() -> ScannerConfig {
+        ScannerConfig { full_transmit_from_halves: false, ..quiet() }
     }
 
     #[test]
@@ -650,10 +740,10 @@ mod tests {
     }
 
     #[test]
-    fn amplitude_modulation_cancels_tissue_at_rest_keeps_bubbles_and_motion_spoils_it() {
+    fn amplitude_modulation_cancels_tissue_at_rest_keeps_bubbles_and_motion_spoils_it_with_every_transmit_at_its_own_time() {
         let cfg = Pipeline::default();
         let seq = sequence("am");
-        let mut s = Synthesiser::plan(&seq, &quiet(), &cfg.phantom, 1);
+        let mut s = Synthesiser::plan(&seq, &exact(), &cfg.phantom, 1);
         let mut rf = vec![0i16; seq.frame_len()];
         let tissue = one_point([0.5, 0.3, 22.0]);
         s.synthesise(&tissue, FrameMotion::at_rest(ProbeMm::ZERO), 0, &mut rf);
@@ -673,10 +763,71 @@ mod tests {
         bubble.channels = Phantom::generate(&PhantomConfig { bubbles_per_ml: 3e4, ..PhantomConfig::default() }, &seq.probe, [20.0, 0.0, 0.0], 45.0, 5).channels;
         bubble.bubble_amplitude = 1.0;
         bubble.bubble_nonlinearity = 1.0;
-        let mut s = Synthesiser::plan(&seq, &quiet(), &cfg.phantom, 1);
+        let mut s = Synthesiser::plan(&seq, &exact(), &cfg.phantom, 1);
         s.synthesise(&bubble, FrameMotion::at_rest(ProbeMm::ZERO), 0, &mut rf);
         assert!(!s.bubbles_last_frame().is_empty());
         let kept = am_residual(&seq, &rf);
+        assert!((kept - 1.0 / 16.0).abs() < 0.01, "bubbles keep {kept}");
+    }
+
+    /// Channels (only bubbles) as one phantom.
+    fn bubbles_only(seq: &SequenceDescriptor) -> Phantom {
+        let mut bubbles = one_point([0.0, 0.0, 1.0]);
+        bubbles.reflectivity = vec![0.0];
+        bubbles.channels = Phantom::generate(&PhantomConfig { bubbles_per_ml: 3e4, ..PhantomConfig::default() }, &seq.probe, [20.0, 0.0, 0.0], 45.0, 5).channels;
+        bubbles.bubble_amplitude = 1.0;
+        bubbles.bubble_nonlinearity = 1.0;
+        bubbles
+    }
+
+    /// `full - (A + B)` of every sub-aperture, on every channel.
+    fn contrast(seq: &SequenceDescriptor, rf: &[i16]) -> Vec<i32> {
+        let (ns, nc) = (seq.n_samples as usize, seq.n_channels as usize);
+        let row = |e: usize, c: usize| &rf[(e * nc + c) * ns..(e * nc + c + 1) * ns];
+        (0..4).flat_map(|k| (0..nc).flat_map(move |c| (0..ns).map(move |i| row(3 * k + 1, c)[i] as i32 - row(3 * k, c)[i] as i32 - row(3 * k + 2, c)[i] as i32))).collect()
+    }
+
+    #[test]
+    fn the_full_transmit_made_from_the_halves_cancels_tissue_in_motion_and_keeps_the_bubbles_and_the_halves_as_they_were() {
+        let cfg = Pipeline::default();
+        let seq = sequence("am");
+        let (mut halves, mut own_time) = (Synthesiser::plan(&seq, &quiet(), &cfg.phantom, 1), Synthesiser::plan(&seq, &exact(), &cfg.phantom, 1));
+        let (mut a, mut b) = (vec![0i16; seq.frame_len()], vec![0i16; seq.frame_len()]);
+        // Tissue moving at 30 mm/s, where each transmit at its own time
+        // leaves a clear residual: the halves' sum leaves only i16 rounding.
+        let tissue = one_point([0.5, 0.3, 22.0]);
+        let moving = FrameMotion { velocity_mm_s: [4.0, -3.0, 30.0], ..FrameMotion::at_rest(ProbeMm::ZERO) };
+        // The receive gain set at rest, as the scanner does.
+        halves.calibrate(&tissue, FrameMotion::at_rest(ProbeMm::ZERO));
+        own_time.calibrate(&tissue, FrameMotion::at_rest(ProbeMm::ZERO));
+        halves.synthesise(&tissue, moving, 0, &mut a);
+        own_time.synthesise(&tissue, moving, 0, &mut b);
+        let (left, exact_left) = (am_residual(&seq, &a), am_residual(&seq, &b));
+        assert!(left < 1e-4 && exact_left > 1e-3, "the halves' sum leaves {left:e}, each transmit at its own time {exact_left:e}");
+        // The halves themselves are synthesised as before (to a unit of i16
+        // rounding), at their own firing times.
+        let (ns, nc) = (seq.n_samples as usize, seq.n_channels as usize);
+        for k in 0..4 {
+            for e in [3 * k, 3 * k + 2] {
+                let rows = e * nc * ns..(e + 1) * nc * ns;
+                let worst = a[rows.clone()].iter().zip(&b[rows]).map(|(x, y)| (*x as i32 - *y as i32).abs()).max().unwrap();
+                assert!(worst <= 1, "event {e} differs by {worst}");
+            }
+        }
+        // Bubbles flowing while the probe moves: the same contrast, sample
+        // for sample, as when every transmit is synthesised at its own time.
+        let bubbles = bubbles_only(&seq);
+        let (mut halves, mut own_time) = (Synthesiser::plan(&seq, &quiet(), &cfg.phantom, 1), Synthesiser::plan(&seq, &exact(), &cfg.phantom, 1));
+        let flowing = FrameMotion { velocity_mm_s: [5.0, 0.0, 1.0], t_s: 2.0, ..FrameMotion::at_rest(ProbeMm::ZERO) };
+        halves.calibrate(&bubbles, FrameMotion::at_rest(ProbeMm::ZERO));
+        own_time.calibrate(&bubbles, FrameMotion::at_rest(ProbeMm::ZERO));
+        halves.synthesise(&bubbles, flowing, 3, &mut a);
+        own_time.synthesise(&bubbles, flowing, 3, &mut b);
+        let (ca, cb) = (contrast(&seq, &a), contrast(&seq, &b));
+        let peak = cb.iter().map(|v| v.abs()).max().unwrap();
+        let worst = ca.iter().zip(&cb).map(|(x, y)| (x - y).abs()).max().unwrap();
+        assert!(peak > 1000 && worst <= 2, "bubble contrast peak {peak}, differs by {worst}");
+        let kept = am_residual(&seq, &a);
         assert!((kept - 1.0 / 16.0).abs() < 0.01, "bubbles keep {kept}");
     }
 
@@ -692,7 +843,7 @@ mod tests {
         // The last sub-aperture's echoes on a few of its channels, by both paths.
         let ns = seq.n_samples as usize;
         let last = s.groups.len() - 1;
-        let (group, echoes) = (&s.groups[last], &s.echoes[last]);
+        let (group, echoes) = (&s.groups[last], &s.echoes[last].tissue);
         let elements = &group.elements_mm[100..116];
         let mut fast = vec![0f32; elements.len() * s.n_slots * ns];
         let mut reference = fast.clone();

@@ -253,11 +253,21 @@ pub struct Scanner {
     /// cores now and then holds the simulation up for more than the 8
     /// intervals (94 ms) this was before.
     pub buffer_frames: u32,
+    /// Amplitude modulation: the full transmit's tissue echo is synthesised
+    /// as the sum of the two halves' (tissue is linear and the interleaved
+    /// halves together are the full aperture), each half at its own firing
+    /// time; bubbles get all three transmits exactly. Two thirds of the
+    /// synthesis work. It leaves out, from the full transmit only, the
+    /// tissue's motion between the pulses to second order (about -51 dB of
+    /// each echo at 5 mm/s, 20 dB under the default channel noise;
+    /// `acquire/src/synth.rs`). false: the full transmit's tissue at its
+    /// own firing time too. Default true.
+    pub full_transmit_from_halves: bool,
 }
 
 impl Default for Scanner {
     fn default() -> Self {
-        Scanner { channels: 256, channel_noise_db: -30.0, peak_fraction_of_full_scale: 0.25, transfer_ms: 1.0, buffer_frames: 32 }
+        Scanner { channels: 256, channel_noise_db: -30.0, peak_fraction_of_full_scale: 0.25, transfer_ms: 1.0, buffer_frames: 32, full_transmit_from_halves: true }
     }
 }
 
