@@ -6,7 +6,10 @@
 //! budget is stated in core-ms) and on two. Beside each AM case, the same
 //! frames with every transmit's tissue at its own time
 //! (`scanner.full_transmit_from_halves = false`), measured frame for frame
-//! in turn with it, so that the ratio is free of the machine's drift.
+//! in turn with it, so that the ratio is free of the machine's drift. The
+//! stage moves as the default profile says and the probe follows it, as
+//! the arm does when it tracks: the landmark stays under the probe (a probe
+//! left behind sees the landmark leave, and fewer echoes).
 
 use acquire::Scanner;
 use std::time::Instant;
@@ -18,14 +21,15 @@ const FRAMES: u64 = 80;
 /// Median ms per frame of each scanner, frames taken in turn.
 fn median_ms(scanners: &mut [Scanner], threads: usize) -> Vec<f64> {
     let mut rf: Vec<Vec<i16>> = scanners.iter().map(|s| vec![0i16; s.frame_len()]).collect();
-    let pose = Pose::at(WorldMm::ZERO);
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
     let mut times = vec![Vec::new(); scanners.len()];
     pool.install(|| {
         for k in 0..FRAMES {
             for (i, s) in scanners.iter_mut().enumerate() {
+                let t_s = 3.0 + k as f64 / 85.0;
+                let (pose, velocity) = (Pose::at(s.stage.displacement(t_s)), s.stage.velocity(t_s));
                 let t = Instant::now();
-                s.acquire(k, 3.0 + k as f64 / 85.0, &pose, WorldMm::ZERO, &mut rf[i]).unwrap();
+                s.acquire(k, t_s, &pose, velocity, &mut rf[i]).unwrap();
                 times[i].push(t.elapsed().as_secs_f64() * 1e3);
             }
         }

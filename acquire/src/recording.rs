@@ -378,8 +378,10 @@ pub struct Background {
     pub last_wait_ms: f64,
 }
 
-/// Niceness of the recording thread.
-const WRITER_NICE: i32 = 10;
+/// How much nicer than the acquisition the recording thread runs: below
+/// the scanner and the loop, above other work on the machine
+/// (docs/ARCHITECTURE.md, priorities).
+const WRITER_NICER_BY: i32 = 8;
 
 struct Job {
     frame: u64,
@@ -404,11 +406,12 @@ impl Background {
             .spawn(move || {
                 // Below the acquisition's threads: the disk waits a moment
                 // for them, never the other way round (on Linux a thread's
-                // niceness is its own).
+                // niceness is its own; raising it is always allowed).
                 #[cfg(target_os = "linux")]
-                // SAFETY: a plain syscall on the calling thread.
+                // SAFETY: plain syscalls on the calling thread.
                 unsafe {
-                    libc::setpriority(libc::PRIO_PROCESS, 0, WRITER_NICE);
+                    let own = libc::getpriority(libc::PRIO_PROCESS, 0);
+                    libc::setpriority(libc::PRIO_PROCESS, 0, (own + WRITER_NICER_BY).min(19));
                 }
                 let mut recorder = recorder;
                 for job in jobs {
@@ -491,11 +494,20 @@ const BLOCK: usize = 256 << 10;
 /// cache between the copy and the checksum (one pass over memory). Big
 /// frames are done in two halves at once: faulting in the map's fresh
 /// pages is half the cost, and it parallelises (5.5 -> 3.6 ms a frame).
+/// The second half runs on a thread of the caller's own (the writer's,
+/// at its priority), never on the process's rayon pool: that pool is the
+/// scanner's synthesis, and a page fault into the file there (which can
+/// wait on the file system for tens of milliseconds) held the synthesis
+/// up every few frames.
 fn copy_and_crc(dst: &mut [u8], src: &[u8]) -> u32 {
     if src.len() >= 2 * BLOCK {
         let half = src.len() / 2 / 4096 * 4096;
         let ((d0, d1), (s0, s1)) = (dst.split_at_mut(half), src.split_at(half));
-        let (mut h0, h1) = rayon::join(|| copy_and_hash(d0, s0), || copy_and_hash(d1, s1));
+        let (mut h0, h1) = std::thread::scope(|scope| {
+            let second = scope.spawn(|| copy_and_hash(d1, s1));
+            let first = copy_and_hash(d0, s0);
+            (first, second.join().expect("the copy thread does not panic"))
+        });
         h0.combine(&h1);
         return h0.finalize();
     }

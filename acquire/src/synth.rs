@@ -281,6 +281,15 @@ impl Synthesiser {
         if z < 0.5 || z < self.depth_range_mm.0 || z > self.depth_range_mm.1 {
             return;
         }
+        // Its echo must land in the record on some element: the path down
+        // and back to the nearest and the farthest point of the aperture
+        // bound where (with two samples for the motion between pulses).
+        let [hx, hy] = self.half_aperture_mm;
+        let path = |dx: f64, dy: f64| (z + (dx * dx + dy * dy + z * z).sqrt()) * self.samples_per_mm - self.t0_samples - TAPS_BEFORE as f64;
+        let (soonest, latest) = (path((x.abs() - hx).max(0.0), (y.abs() - hy).max(0.0)), path(x.abs() + hx, y.abs() + hy));
+        if latest < -2.0 || soonest > (self.n_samples - TAPS) as f64 + 2.0 {
+            return;
+        }
         let tx = self.transmit_field(x, y, z);
         if tx < 1e-2 {
             return;

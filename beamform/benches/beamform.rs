@@ -37,7 +37,7 @@ fn main() {
     // The grids the stage uses: on the element lattice (0.3 mm laterally,
     // 0.4 mm in depth).
     let b = &cfg.beamform;
-    let coarse_lattice = beamform::grids::tracking_cube(&seq, 0, b, ProbeMm([0.0, 0.0, 25.0]));
+    let coarse_lattice = beamform::grids::tracking_cube(&seq, 0, b, wire::config::ReceiveAperture::All, ProbeMm([0.0, 0.0, 25.0]));
     let full_lattice = beamform::grids::locate_view(&seq, 0, b, cfg.sequence.depth_mm);
     // As the stage runs it: the band-limited envelope (a longer filter).
     let envelope = b.envelope_fwhm_mm;

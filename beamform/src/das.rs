@@ -27,6 +27,7 @@ use crate::lattice::{LatticePlan, LatticeScratch};
 use crate::receive::{Contrast, Receive};
 use rayon::prelude::*;
 use wire::Grid;
+use wire::config::ReceiveAperture;
 use wire::sequence::SequenceDescriptor;
 
 /// Fixed-point delay: this many steps per sample.
@@ -126,6 +127,12 @@ pub struct DasParams {
     pub interpolation: Interpolation,
     /// RF or complex baseband channel data.
     pub input: Input,
+    /// The elements summed ([`crate::aperture`]); `Auto` sums them all
+    /// (the tracking plan resolves it, [`crate::tracking`]).
+    pub aperture: ReceiveAperture,
+    /// Where a block aperture is centred: lateral and elevational, mm (the
+    /// tracking volume's centre).
+    pub aperture_centre_mm: [f64; 2],
 }
 
 impl Default for DasParams {
@@ -143,6 +150,8 @@ impl Default for DasParams {
             cov_floor: 0.01,
             interpolation: Interpolation::Linear,
             input: Input::Rf,
+            aperture: ReceiveAperture::All,
+            aperture_centre_mm: [0.0; 2],
         }
     }
 }
@@ -159,6 +168,7 @@ impl DasParams {
             idle_workers: b.idle_workers,
             beamformer: Beamformer::from_name(&b.beamformer)?,
             interpolation: Interpolation::from_name(&b.interpolation)?,
+            aperture: ReceiveAperture::parse(&b.aperture).map_err(|expected| BeamformError::Aperture(format!("{:?}: expected {expected}", b.aperture)))?,
             ..DasParams::default()
         })
     }
@@ -448,7 +458,7 @@ impl DasPlan {
         {
             return Err(BeamformError::BadParameter("demodulation_hz", demodulation_hz));
         }
-        let receive = Receive::new(seq, params.contrast)?;
+        let receive = Receive::new(seq, params.contrast, params.aperture, params.aperture_centre_mm)?;
         let mut plan = if receive.is_identity() {
             DasPlan::new_one_event(seq, grid, params)?
         } else {

@@ -34,6 +34,8 @@ pub enum BeamformError {
     NoAmplitudeModulation,
     #[error("sub-aperture {0} lacks half A or half B of the amplitude-modulation triplet")]
     IncompleteAmplitudeModulation(u32),
+    #[error("beamform.aperture = {0}")]
+    Aperture(String),
     #[error("cannot start the worker threads: {0}")]
     Threads(String),
     #[error("no landmark in the volume: the brightest spot is only {contrast_db:.1} dB above the median (needs {needed_db} dB); is the landmark inside the locating volume?")]

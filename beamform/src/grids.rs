@@ -10,7 +10,7 @@
 //! both are `voxel_mm` in every direction.
 
 use crate::lattice::{self, TILE};
-use wire::config::Beamform;
+use wire::config::{Beamform, ReceiveAperture};
 use wire::sequence::SequenceDescriptor;
 use wire::{Grid, ProbeMm};
 
@@ -28,9 +28,18 @@ pub fn locate_view(seq: &SequenceDescriptor, event: usize, b: &Beamform, depth_m
         .unwrap_or_else(|| Grid::spanning(ProbeMm([-0.5 * wx, -0.5 * wy, z_min]), ProbeMm([0.5 * wx, 0.5 * wy, z_max]), b.voxel_mm))
 }
 
-/// The tracking cube of edge `tracking_size_mm` around `centre`.
-pub fn tracking_cube(seq: &SequenceDescriptor, event: usize, b: &Beamform, centre: ProbeMm) -> Grid {
+/// The tracking cube of edge `tracking_size_mm` around `centre`, summed
+/// over `aperture` (a sparse one is a lattice of its own, its lateral
+/// voxels as far apart as its elements).
+pub fn tracking_cube(seq: &SequenceDescriptor, event: usize, b: &Beamform, aperture: ReceiveAperture, centre: ProbeMm) -> Grid {
     let edge = b.tracking_size_mm;
+    // The lattice is that of the elements summed: the virtual event a plan
+    // composes for this aperture (the sequence itself if it has none).
+    let virtual_event = crate::Receive::new(seq, crate::Contrast::BMode, aperture, [centre.0[0], centre.0[1]]).ok();
+    let (seq, event) = match &virtual_event {
+        Some(r) => (r.sequence(), 0),
+        None => (seq, event),
+    };
     let on_lattice = b.lattice.then(|| lattice::lattice_grid(seq, event, centre, [1.0; 3], b.voxel_mm)).flatten();
     if let Some(probe) = on_lattice {
         let whole_tiles = |pitch: f64| (edge / pitch / TILE as f64).round().max(1.0) * TILE as f64 * pitch;
@@ -76,14 +85,19 @@ mod tests {
     fn the_cube_is_whole_tiles_on_the_lattice_and_the_paper_cube_without_it() {
         let seq = sequence();
         let mut b = Beamform::default();
-        let g = tracking_cube(&seq, 0, &b, ProbeMm([0.2, -0.1, 25.0]));
+        b.tracking_size_mm = 12.4;
+        let g = tracking_cube(&seq, 0, &b, ReceiveAperture::All, ProbeMm([0.2, -0.1, 25.0]));
         assert_eq!(g.dims, [40, 40, 31]);
         assert!((g.spacing_mm[0] - 0.3).abs() < 1e-6 && g.spacing_mm[2] == 0.4);
         // Lateral voxels are element positions plus whole pitches.
         let f = (g.origin_mm.0[0] + 4.65) / 0.3;
         assert!((f - f.round()).abs() < 1e-4);
+        // Every other element: a lattice 0.6 mm apart, whole tiles of it.
+        let g = tracking_cube(&seq, 0, &b, ReceiveAperture::Sparse { step: 2 }, ProbeMm([0.2, -0.1, 25.0]));
+        assert_eq!(g.dims, [24, 24, 31]);
+        assert!((g.spacing_mm[0] - 0.6).abs() < 1e-6);
         b.lattice = false;
-        let g = tracking_cube(&seq, 0, &b, ProbeMm([0.2, -0.1, 25.0]));
+        let g = tracking_cube(&seq, 0, &b, ReceiveAperture::All, ProbeMm([0.2, -0.1, 25.0]));
         assert_eq!(g.dims, [31, 31, 31]);
         assert_eq!(g.spacing_mm, [0.4; 3]);
         let v = locate_view(&seq, 0, &b, 45.0);

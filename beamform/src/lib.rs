@@ -10,6 +10,7 @@
 //! tracking volume is then formed every frame.
 
 pub mod analytic;
+pub mod aperture;
 pub mod das;
 pub mod error;
 pub mod grids;
@@ -20,6 +21,7 @@ pub mod lattice;
 pub mod locate;
 pub mod receive;
 pub mod reference;
+pub mod tracking;
 
 pub use das::{DasParams, DasPlan, Kernel, Scratch};
 pub use error::BeamformError;

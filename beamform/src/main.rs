@@ -7,7 +7,8 @@
 //! (channel data from NumPy to a NIfTI volume) and `beamform bench`.
 
 use beamform::das::{Beamformer, Channels, Input, Interpolation};
-use beamform::{DasParams, DasPlan, grids, locate};
+use beamform::{DasParams, DasPlan, grids, locate, tracking};
+use wire::config::ReceiveAperture;
 use iceoryx2::prelude::*;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -86,6 +87,11 @@ struct VolumeArgs {
     /// Beamforming threads (0: every core).
     #[arg(long, value_name = "N", default_value_t = wire::config::Beamform::default().threads)]
     threads: u32,
+    /// The elements summed: "all", "sparse:N" (every Nth along each axis;
+    /// "tracking:..." grids then space their lateral voxels N pitches
+    /// apart), "sub-aperture:K" or "centre:CxR".
+    #[arg(long, value_name = "APERTURE", default_value = "all")]
+    aperture: String,
     /// The NIfTI volume to write (.nii, or .nii.gz compressed); with
     /// --complex a NumPy file (.npy).
     #[arg(long, value_name = "VOLUME.nii[.gz]")]
@@ -137,8 +143,10 @@ fn bench() -> Result<(), Box<dyn std::error::Error>> {
     scanner.acquire(0, 0.0, &wire::Pose::at(wire::WorldMm::ZERO), wire::WorldMm::ZERO, &mut rf)?;
     let seq = scanner.sequence.clone();
     let b = &cfg.beamform;
-    let params = DasParams { idle_workers: false, ..DasParams::from_config(b)? };
-    let cube = grids::tracking_cube(&seq, 0, b, wire::ProbeMm([0.0, 0.0, 25.0]));
+    let params = DasParams { idle_workers: false, aperture: ReceiveAperture::All, ..DasParams::from_config(b)? };
+    let centre = wire::ProbeMm([0.0, 0.0, 25.0]);
+    let cube = grids::tracking_cube(&seq, 0, b, ReceiveAperture::All, centre);
+    let budget = DasParams { aperture: ReceiveAperture::BUDGET, aperture_centre_mm: [0.0; 2], ..params.clone() };
     let fine = Grid::spanning(wire::ProbeMm([-2.5, -2.5, 22.5]), wire::ProbeMm([2.5, 2.5, 27.5]), 0.1);
     let cov = DasParams { beamformer: Beamformer::Cov, ..params.clone() };
     let sinc = DasParams { interpolation: Interpolation::Sinc, ..params.clone() };
@@ -148,6 +156,7 @@ fn bench() -> Result<(), Box<dyn std::error::Error>> {
     let iq_params = DasParams { input: Input::Iq { demodulation_hz: fc }, ..params.clone() };
     let cases = [
         ("coarse_tracking_cube", cube, &params, 41, false),
+        ("tracking_cube_budget", grids::tracking_cube(&seq, 0, b, ReceiveAperture::BUDGET, centre), &budget, 41, false),
         ("full_view", grids::locate_view(&seq, 0, b, cfg.sequence.depth_mm), &params, 5, false),
         ("fine_0.1mm", fine, &params, 5, false),
         ("coarse_tracking_cube_cov", cube, &cov, 21, false),
@@ -161,11 +170,13 @@ fn bench() -> Result<(), Box<dyn std::error::Error>> {
         let mut scratch = plan.scratch();
         let mut vol = vec![0f32; grid.len()];
         let ms = if from_iq { median_ms(runs, || plan.beamform_iq(&iq, &mut scratch, &mut vol))? } else { median_ms(runs, || plan.beamform(&rf, &mut scratch, &mut vol))? };
+        let elements = beamform::aperture::elements(&seq, params.aperture, params.aperture_centre_mm)?.len();
         out.insert(name.into(), serde_json::json!({
             "dims": grid.dims, "spacing_mm": grid.spacing_mm, "voxels": grid.len(), "kernel": plan.kernel().name(),
             "beamformer": format!("{:?}", params.beamformer).to_lowercase(), "interpolation": format!("{:?}", params.interpolation).to_lowercase(),
             "input": if from_iq { "iq at 2 fc" } else { "rf at 4 fc" },
-            "median_ms": ms, "voxel_channels_per_s": grid.len() as f64 * seq.probe.element_positions_mm.len() as f64 / (ms * 1e-3), "runs": runs,
+            "aperture": params.aperture.to_string(), "elements": elements,
+            "median_ms": ms, "voxel_channels_per_s": grid.len() as f64 * elements as f64 / (ms * 1e-3), "runs": runs,
         }));
     }
     out.insert("elements".into(), serde_json::json!(seq.probe.element_positions_mm.len()));
@@ -173,13 +184,19 @@ fn bench() -> Result<(), Box<dyn std::error::Error>> {
     out.insert("channels_per_event".into(), serde_json::json!(seq.n_channels));
     out.insert("samples".into(), serde_json::json!(seq.n_samples));
     out.insert("threads".into(), serde_json::json!(rayon::current_num_threads()));
-    out.insert("frame_interval_ms".into(), serde_json::json!(1e3 / cfg.sequence.volume_rate_hz));
+    let interval_ms = 1e3 / cfg.sequence.volume_rate_hz;
+    out.insert("frame_interval_ms".into(), serde_json::json!(interval_ms));
+    // What "auto" takes on this machine with these threads.
+    let whole = out["coarse_tracking_cube"]["median_ms"].as_f64().unwrap_or(f64::INFINITY);
+    let (keep, budget) = tracking::keeps_whole_aperture(whole, rayon::current_num_threads(), tracking::cores(), interval_ms);
+    let auto = if keep { ReceiveAperture::All } else { ReceiveAperture::BUDGET };
+    out.insert("auto_aperture".into(), serde_json::json!({"chooses": auto.to_string(), "whole_aperture_core_ms": whole * rayon::current_num_threads() as f64, "budget_core_ms": budget}));
     println!("{}", serde_json::to_string_pretty(&serde_json::Value::Object(out))?);
     Ok(())
 }
 
 /// The grid a `--grid` spec names (all in mm, probe frame).
-fn grid_from_spec(spec: &str, seq: &SequenceDescriptor, b: &wire::config::Beamform, depth_mm: f64) -> Result<Grid, String> {
+fn grid_from_spec(spec: &str, seq: &SequenceDescriptor, b: &wire::config::Beamform, aperture: ReceiveAperture, depth_mm: f64) -> Result<Grid, String> {
     let nums = |t: &str| -> Result<Vec<f64>, String> { t.split([',', ':']).map(|x| x.trim().parse::<f64>().map_err(|_| format!("--grid {spec:?}: {x:?} is not a number"))).collect() };
     if spec == "view" {
         return Ok(grids::locate_view(seq, 0, b, depth_mm));
@@ -187,7 +204,7 @@ fn grid_from_spec(spec: &str, seq: &SequenceDescriptor, b: &wire::config::Beamfo
     if let Some(c) = spec.strip_prefix("tracking:") {
         let c = nums(c)?;
         let [x, y, z] = <[f64; 3]>::try_from(c).map_err(|_| format!("--grid {spec:?}: tracking:X,Y,Z, the cube's centre"))?;
-        return Ok(grids::tracking_cube(seq, 0, b, wire::ProbeMm([x, y, z])));
+        return Ok(grids::tracking_cube(seq, 0, b, aperture, wire::ProbeMm([x, y, z])));
     }
     let (ranges, spacing) = spec.split_once('@').ok_or_else(|| format!("--grid {spec:?}: expected view, tracking:X,Y,Z or X0:X1,Y0:Y1,Z0:Z1@SPACING"))?;
     let v = nums(ranges)?;
@@ -213,6 +230,7 @@ fn volume_from_files(args: VolumeArgs) -> Result<(), Box<dyn std::error::Error>>
         interpolation: args.interpolation,
         envelope_fwhm_mm: args.envelope_fwhm_mm,
         threads: args.threads,
+        aperture: args.aperture,
         ..Default::default()
     };
     let (seq_path, out) = (args.sequence.display(), &args.out);
@@ -241,7 +259,7 @@ fn volume_from_files(args: VolumeArgs) -> Result<(), Box<dyn std::error::Error>>
         _ => return Err("--rf RF.npy, or --iq IQ.npy with --demodulation-hz HZ: give one".into()),
     };
     let depth_mm = (seq.t0_s + seq.n_samples as f64 / seq.sampling_frequency_hz) * seq.speed_of_sound_m_s * 1e3 / 2.0;
-    let grid = grid_from_spec(&args.grid, &seq, &b, depth_mm)?;
+    let grid = grid_from_spec(&args.grid, &seq, &b, params.aperture, depth_mm)?;
     if args.complex && out.extension().is_none_or(|e| e != "npy") {
         return Err(format!("--out {}: --complex writes NumPy; name a .npy file", out.display()).into());
     }
@@ -318,7 +336,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
             }
             if let Some(seq) = &sequence {
                 let view = grids::locate_view(seq, params.event, &ctx.config.beamform, ctx.config.sequence.depth_mm);
-                match DasPlan::new(seq, view, &params) {
+                match DasPlan::new(seq, view, &locating_params(&params)) {
                     Ok(p) => {
                         locating = Some(p);
                         // Work done: on a loaded machine planning and the
@@ -432,13 +450,21 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     Ok(())
 }
 
-/// The landmark a beamformer before this one found in this run, if any.
-fn recorded_landmark(ctx: &RunContext) -> Option<wire::ProbeMm> {
+/// The landmark is found with every element, whatever the tracking
+/// volume sums: it is looked for once, over a large view.
+fn locating_params(params: &DasParams) -> DasParams {
+    DasParams { aperture: ReceiveAperture::All, ..params.clone() }
+}
+
+/// The landmark and the aperture a beamformer before this one tracked in
+/// this run, if any.
+fn recorded_tracking(ctx: &RunContext) -> Option<(wire::ProbeMm, Option<ReceiveAperture>)> {
     let text = std::fs::read_to_string(ctx.path("tracking-grid.json")).ok()?;
     let record: serde_json::Value = serde_json::from_str(&text).ok()?;
     let c = record["landmark_probe_mm"].as_array()?;
     let v: Vec<f64> = c.iter().filter_map(|x| x.as_f64()).collect();
-    (v.len() == 3 && v.iter().all(|x| x.is_finite())).then(|| wire::ProbeMm([v[0], v[1], v[2]]))
+    let aperture = record["aperture"].as_str().and_then(|a| ReceiveAperture::parse(a).ok());
+    (v.len() == 3 && v.iter().all(|x| x.is_finite())).then(|| (wire::ProbeMm([v[0], v[1], v[2]]), aperture))
 }
 
 /// Beamforms the first, larger volume, finds the landmark in it and plans
@@ -452,18 +478,25 @@ fn plan_tracking(
 ) -> Result<(DasPlan, Grid), Box<dyn std::error::Error + Send + Sync>> {
     let b = &ctx.config.beamform;
     let t0 = now_ns();
+    // The frame interval in wall time (a world run slower than the clock
+    // gives frames further apart): what "auto" weighs the whole aperture by.
+    let interval_ms = 1e3 * ctx.config.run.time_scale / ctx.config.sequence.volume_rate_hz;
     // A beamformer restarted (or swapped in) during a run takes over the
-    // tracking cube of the one before it: the register stage's reference
-    // stays valid, and tracking resumes without locating again.
-    if let Some(centre) = recorded_landmark(ctx) {
-        let grid = grids::tracking_cube(seq, params.event, b, centre);
-        let plan = DasPlan::new(seq, grid, params)?;
-        ctx.log(format!("tracking grid {:?} around the landmark at {:.2?} mm taken over from tracking-grid.json", grid.dims, centre.0));
-        return Ok((plan, grid));
+    // tracking cube of the one before it (and, for "auto", its aperture):
+    // the register stage's reference stays valid, and tracking resumes
+    // without locating again.
+    if let Some((centre, aperture)) = recorded_tracking(ctx) {
+        let params = match (params.aperture, aperture) {
+            (ReceiveAperture::Auto, Some(a)) => DasParams { aperture: a, ..params.clone() },
+            _ => params.clone(),
+        };
+        let t = tracking::plan(seq, &params, b, centre, rf, interval_ms)?;
+        ctx.log(format!("tracking grid {:?} over aperture {} around the landmark at {:.2?} mm taken over from tracking-grid.json", t.grid.dims, t.aperture, centre.0));
+        return Ok((t.plan, t.grid));
     }
     let plan = match locating {
         Some(p) => p,
-        None => DasPlan::new(seq, grids::locate_view(seq, params.event, b, ctx.config.sequence.depth_mm), params)?,
+        None => DasPlan::new(seq, grids::locate_view(seq, params.event, b, ctx.config.sequence.depth_mm), &locating_params(params))?,
     };
     let view = *plan.grid();
     let mut scratch = plan.scratch();
@@ -471,26 +504,33 @@ fn plan_tracking(
     plan.beamform(rf, &mut scratch, &mut volume)?;
     let landmark = locate::find_landmark(&volume, &view)?;
     drop((plan, scratch, volume));
-    let grid = grids::tracking_cube(seq, params.event, b, landmark.centre);
-    let plan = DasPlan::new(seq, grid, params)?;
+    let t = tracking::plan(seq, params, b, landmark.centre, rf, interval_ms)?;
+    let grid = t.grid;
+    let elements = beamform::aperture::elements(seq, t.aperture, [landmark.centre.0[0], landmark.centre.0[1]])?.len();
     let record = serde_json::json!({
         "landmark_probe_mm": landmark.centre.0,
         "contrast_db": landmark.contrast_db,
         "locate_grid": { "origin_mm": view.origin_mm.0, "spacing_mm": view.spacing_mm, "dims": view.dims },
         "tracking_grid": { "origin_mm": grid.origin_mm.0, "spacing_mm": grid.spacing_mm, "dims": grid.dims },
+        "aperture": t.aperture.to_string(),
+        "aperture_asked": params.aperture.to_string(),
+        "elements": elements,
+        "whole_aperture": t.whole_aperture_core_ms.map(|(cost, budget)| serde_json::json!({"core_ms": cost, "budget_core_ms": budget})),
         "locate_ms": (now_ns() - t0) as f64 * 1e-6,
     });
     std::fs::write(ctx.path("tracking-grid.json"), serde_json::to_string_pretty(&record)?)?;
+    let timed = t.whole_aperture_core_ms.map_or(String::new(), |(cost, budget)| format!(" (auto: the whole aperture costs {cost:.1} core-ms a frame, against {budget:.1})"));
     ctx.log(format!(
-        "landmark at {:.2?} mm ({:.1} dB above the median), tracking grid {:?} voxels of {:.2?} mm ({} kernel), located in {:.0} ms",
+        "landmark at {:.2?} mm ({:.1} dB above the median), tracking grid {:?} voxels of {:.2?} mm over aperture {} ({elements} elements){timed}, {} kernel, planned in {:.0} ms",
         landmark.centre.0,
         landmark.contrast_db,
         grid.dims,
         grid.spacing_mm,
-        plan.kernel().name(),
+        t.aperture,
+        t.plan.kernel().name(),
         (now_ns() - t0) as f64 * 1e-6
     ));
-    Ok((plan, grid))
+    Ok((t.plan, grid))
 }
 
 #[cfg(test)]

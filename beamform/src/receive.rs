@@ -9,9 +9,11 @@
 //! is linear, so this is beamforming once instead of three times). Either
 //! way the result is one virtual event in which every element has its own
 //! channel, and the delay-and-sum plans never see the multiplexer.
-//! Only the samples a plan reads are composed.
+//! Only the samples a plan reads are composed, and only the channels of
+//! the receive aperture ([`crate::aperture`]).
 
 use crate::error::BeamformError;
+use wire::config::ReceiveAperture;
 use wire::sequence::{SequenceDescriptor, TransmitEvent, TransmitRole};
 
 /// What a volume shows.
@@ -54,7 +56,10 @@ pub struct Receive {
 }
 
 impl Receive {
-    pub fn new(seq: &SequenceDescriptor, contrast: Contrast) -> Result<Receive, BeamformError> {
+    /// The virtual event of `contrast` over the elements of `aperture` (a
+    /// block centred under `centre_mm`, lateral and elevational).
+    pub fn new(seq: &SequenceDescriptor, contrast: Contrast, aperture: ReceiveAperture, centre_mm: [f64; 2]) -> Result<Receive, BeamformError> {
+        let kept = crate::aperture::elements(seq, aperture, centre_mm)?;
         let full = seq.events_with(TransmitRole::Full);
         if full.is_empty() {
             return Err(BeamformError::NoFullTransmit);
@@ -76,6 +81,9 @@ impl Receive {
                 },
             };
             for (c, &e) in ev.rx_channel_elements.iter().enumerate() {
+                if kept.binary_search(&e).is_err() {
+                    continue;
+                }
                 sources.push(Source { full: f * nc + c, halves: halves.map(|[a, b]| [a * nc + c, b * nc + c]) });
                 elements.push(e);
             }
@@ -164,7 +172,7 @@ mod tests {
     fn every_element_gets_one_channel_and_contrast_subtracts_the_halves() {
         let layout = acquire::probe::layout(&Probe::default(), 256).unwrap();
         let seq = acquire::sequence::build(&layout, &Sequence::default(), 256);
-        let b = Receive::new(&seq, Contrast::BMode).unwrap();
+        let b = Receive::new(&seq, Contrast::BMode, ReceiveAperture::All, [0.0; 2]).unwrap();
         assert!(!b.is_identity());
         let v = b.sequence();
         assert_eq!((v.events.len(), v.n_channels), (1, 1024));
@@ -179,17 +187,21 @@ mod tests {
         b.compose(&rf, 0..ns, 1, &mut out).unwrap();
         assert_eq!(out[0], 10, "sub-aperture 0's full transmit is event 1");
         assert_eq!(out[300 * ns], 40, "channel 300 is sub-aperture 1's, event 4");
-        let am = Receive::new(&seq, Contrast::AmplitudeModulation).unwrap();
+        let am = Receive::new(&seq, Contrast::AmplitudeModulation, ReceiveAperture::All, [0.0; 2]).unwrap();
         am.compose(&rf, 10..20, 1, &mut out).unwrap();
         assert_eq!(out[300 * ns + 15], 40 - 30 - 50);
         assert_eq!(out[300 * ns + 25], 40, "outside the range: untouched");
         // A B-mode-only sequence has no contrast.
         let bmode = acquire::sequence::build(&layout, &Sequence { kind: "bmode".into(), ..Sequence::default() }, 256);
-        let e = Receive::new(&bmode, Contrast::AmplitudeModulation).unwrap_err().to_string();
+        let e = Receive::new(&bmode, Contrast::AmplitudeModulation, ReceiveAperture::All, [0.0; 2]).unwrap_err().to_string();
         assert!(e.contains("sequence.kind = \"am\""), "{e}");
         assert!(b.compose(&rf[1..], 0..ns, 1, &mut out).is_err());
         // One event on every element needs no composing.
         let direct = acquire::sequence::build(&acquire::probe::layout(&Probe::default(), 1024).unwrap(), &Sequence { kind: "bmode".into(), ..Sequence::default() }, 1024);
-        assert!(Receive::new(&direct, Contrast::BMode).unwrap().is_identity());
+        assert!(Receive::new(&direct, Contrast::BMode, ReceiveAperture::All, [0.0; 2]).unwrap().is_identity());
+        // A sparse aperture reads a quarter of the channels, each once.
+        let sparse = Receive::new(&seq, Contrast::BMode, ReceiveAperture::Sparse { step: 2 }, [0.0; 2]).unwrap();
+        assert_eq!(sparse.sequence().n_channels as usize, crate::aperture::elements(&seq, ReceiveAperture::Sparse { step: 2 }, [0.0; 2]).unwrap().len());
+        assert!(!Receive::new(&direct, Contrast::BMode, ReceiveAperture::Sparse { step: 2 }, [0.0; 2]).unwrap().is_identity());
     }
 }

@@ -64,6 +64,7 @@
 //! assert!(est.confidence > 0.8);
 //! ```
 
+pub mod follow;
 mod gauss_newton;
 mod phase;
 pub mod reference;
@@ -72,6 +73,7 @@ pub mod rsgd;
 mod shift;
 pub mod synth;
 
+pub use follow::{Followed, Follower};
 pub use reference::{SearchWindow, brute_force_ssd};
 pub use shift::sample_trilinear;
 

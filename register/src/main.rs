@@ -7,11 +7,7 @@
 //! (two NIfTI volumes) and `register bench`.
 
 use iceoryx2::prelude::*;
-use register::{GlobalSearch, Params, TranslationTracker};
-
-/// How far below its recent typical value a confidence may fall before the
-/// estimate is searched for again globally.
-const CONFIDENCE_DROP: f64 = 0.04;
+use register::{Follower, Params, TranslationTracker};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -248,11 +244,8 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     let _heartbeat = waitset.attach_interval(Duration::from_millis(100))?;
     ctx.ready()?;
 
-    let mut tracker: Option<(TranslationTracker, VolumeHeader)> = None;
+    let mut tracker: Option<(Follower, VolumeHeader)> = None;
     let mut saved = saved_reference(&ctx);
-    let mut warm: Option<[f64; 3]> = None;
-    let mut typical_confidence: Option<f64> = None;
-    let mut rechecks = 0u64;
     let mut bad_volumes = 0u64;
     let (mut estimates, mut skipped) = (0u64, 0u64);
     let mut failure: Option<String> = None;
@@ -285,59 +278,27 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         let dims = h.grid.dims_usize();
         if tracker.is_none() {
             if let Some((meta, voxels)) = saved.take().filter(|(m, _)| m.grid == h.grid && m.grid_epoch == h.grid_epoch) {
-                if let Ok(t) = TranslationTracker::new(&voxels, dims, h.grid.spacing_mm, params.clone()) {
+                if let Ok(t) = Follower::new(&voxels, dims, h.grid.spacing_mm, params, cfg.min_confidence) {
                     ctx.log(format!("reference: frame {} taken over from {REFERENCE_FILE} (an earlier register of this run)", meta.frame));
                     tracker = Some((t, VolumeHeader { frame: meta.frame, ..h }));
                 }
             }
         }
         let (status, d_mm, confidence, iterations, global) = match &mut tracker {
-            Some((t, reference)) if reference.grid_epoch == h.grid_epoch && reference.grid == h.grid => {
-                // A confidence well below the recent ones means the
-                // warm-started refinement may have slipped into a wrong
-                // basin nearby (it stays there, since each frame starts from
-                // the last): search globally again and keep the better.
-                let mut first = t.estimate(sample.payload(), warm);
-                if let Ok(e) = &first {
-                    if typical_confidence.is_some_and(|c| e.confidence < c - CONFIDENCE_DROP) {
-                        t.set_global_search(GlobalSearch::Always);
-                        let again = t.estimate(sample.payload(), warm);
-                        t.set_global_search(GlobalSearch::Auto);
-                        rechecks += 1;
-                        if let Ok(g) = again {
-                            if g.confidence > e.confidence {
-                                first = Ok(g);
-                            }
-                        }
-                    }
+            Some((f, reference)) if reference.grid_epoch == h.grid_epoch && reference.grid == h.grid => {
+                let a = f.follow(sample.payload());
+                if let Some(err) = &a.error {
+                    ctx.log(format!("frame {}: {err}", h.frame));
                 }
-                match first {
-                    Ok(e) if e.displacement_mm.iter().all(|v| v.is_finite()) => {
-                        // The confidence decides: a refinement stopped by its divergence guard
-                        // next to the optimum is still a good answer.
-                        let status = if e.confidence >= cfg.min_confidence { MotionStatus::Tracked } else { MotionStatus::LowConfidence };
-                        if status == MotionStatus::Tracked {
-                            warm = Some(e.displacement_mm);
-                            typical_confidence = Some(typical_confidence.map_or(e.confidence, |c| 0.98 * c + 0.02 * e.confidence));
-                        }
-                        (status, e.displacement_mm, e.confidence, e.iterations, e.used_global_search)
-                    }
-                    Ok(e) => (MotionStatus::Failed, [f64::NAN; 3], e.confidence, e.iterations, e.used_global_search),
-                    Err(err) => {
-                        ctx.log(format!("frame {}: {err}", h.frame));
-                        (MotionStatus::Failed, [f64::NAN; 3], 0.0, 0, false)
-                    }
-                }
+                (a.status, a.displacement_mm, a.confidence, a.iterations, a.used_global_search)
             }
-            _ => match TranslationTracker::new(sample.payload(), dims, h.grid.spacing_mm, params.clone()) {
+            _ => match Follower::new(sample.payload(), dims, h.grid.spacing_mm, params, cfg.min_confidence) {
                 Ok(t) => {
                     ctx.log(format!("reference: frame {} from {} (grid epoch {})", h.frame, h.beamformer.as_str(), h.grid_epoch));
                     if let Err(e) = save_reference(&ctx, &h, sample.payload()) {
                         ctx.log(format!("cannot save the reference ({e}): a restarted register would take a new one"));
                     }
                     tracker = Some((t, h));
-                    warm = None;
-                    typical_confidence = None;
                     (MotionStatus::Reference, [0.0; 3], 1.0, 0, false)
                 }
                 Err(err) => {
@@ -387,7 +348,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         CallbackProgression::Continue
     });
     csv.flush()?;
-    ctx.log(format!("{estimates} estimates, {skipped} volumes overtaken, {bad_volumes} bad volumes skipped, {rechecks} global re-checks after a drop in confidence"));
+    ctx.log(format!("{estimates} estimates, {skipped} volumes overtaken, {bad_volumes} bad volumes skipped, {} global re-checks after a drop in confidence", tracker.as_ref().map_or(0, |(f, _)| f.rechecks)));
     if let Some(f) = failure {
         return Err(f.into());
     }

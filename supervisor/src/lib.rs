@@ -8,6 +8,7 @@
 
 pub mod arm;
 pub mod control;
+pub mod cpu;
 pub mod csv;
 pub mod pipeline;
 pub mod report;

@@ -119,11 +119,14 @@ pub fn load(path: &Path, overrides: &[Override]) -> Result<Pipeline, LoadError> 
     resolve_paths(&mut pipeline, path);
     // The files the pipeline names (probe, phantom, motion trace) are read
     // and checked now, before anything starts.
-    if pipeline.replay.from.is_empty() {
-        acquire::Plan::new(&pipeline).map_err(|e| LoadError::Plan { path: path.into(), message: e.to_string() })?;
+    let sequence = if pipeline.replay.from.is_empty() {
+        acquire::Plan::new(&pipeline).map_err(|e| LoadError::Plan { path: path.into(), message: e.to_string() })?.sequence
     } else {
-        acquire::recording::Recording::open(Path::new(&pipeline.replay.from)).map_err(|e| LoadError::Plan { path: path.into(), message: format!("replay.from: {e}") })?;
-    }
+        acquire::recording::Recording::open(Path::new(&pipeline.replay.from)).map_err(|e| LoadError::Plan { path: path.into(), message: format!("replay.from: {e}") })?.sequence
+    };
+    // The tracking volume can be formed on this probe and sequence (its
+    // aperture holds elements, its cube voxels).
+    beamform::tracking::check(&sequence, &pipeline.beamform).map_err(|message| LoadError::Plan { path: path.into(), message })?;
     Ok(pipeline)
 }
 

@@ -90,7 +90,9 @@ pub fn event_counts(run_dir: &Path) -> Value {
     json!({"total": events.len(), "by_level": by_level, "by_cause": by_cause, "file": wire::events::EVENTS_FILE})
 }
 
-pub fn write(run_dir: &Path, cfg: &Pipeline, extra: Value) -> Result<Value, ReportError> {
+/// `cpu`, the run's CPU account, gives `report.json`'s `cpu` (per stage,
+/// per acquired frame; [`crate::cpu`]).
+pub fn write(run_dir: &Path, cfg: &Pipeline, extra: Value, cpu: Option<&crate::cpu::CpuAccount>) -> Result<Value, ReportError> {
     let frames_path = run_dir.join("acquire-frames.csv");
     let frames = Table::read(&frames_path)?;
     let col = |name: &str| frames.column(name, &frames_path);
@@ -237,6 +239,7 @@ pub fn write(run_dir: &Path, cfg: &Pipeline, extra: Value) -> Result<Value, Repo
         "events": events,
         "motion": {"profile": cfg.motion.profile, "direction": cfg.motion.direction, "speed_mm_s": cfg.motion.speed_mm_s, "range_mm": cfg.motion.range_mm},
         "acquire": summary,
+        "cpu": cpu.map(|c| c.report(n as u64)),
     });
     if let Some(e) = plot_error {
         report["plot_error"] = json!(e);

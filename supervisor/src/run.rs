@@ -169,9 +169,7 @@ fn spawn(id: &'static str, exe: &Path, args: &[String], (nice, idle): (i32, bool
             libc::setpgid(0, 0);
             // If the supervisor dies, its stages are told to stop.
             libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
-            if nice != 0 {
-                libc::setpriority(libc::PRIO_PROCESS, 0, nice);
-            }
+            libc::setpriority(libc::PRIO_PROCESS, 0, nice);
             if idle {
                 let param = libc::sched_param { sched_priority: 0 };
                 libc::sched_setscheduler(0, libc::SCHED_IDLE, &param);
@@ -272,6 +270,10 @@ pub fn start(opts: &StartOptions) -> Result<RunResult, StartError> {
         let exe = find_executable(&spec.exec).map_err(|searched| StartError::Executable { stage: id.into(), exec: spec.exec.clone(), searched })?;
         executables.push((id, exe, spec.args.clone(), (spec.nice_for(id), spec.idle_for())));
     }
+    let priorities = Priorities::for_stages(executables.iter().map(|(id, _, _, (nice, _))| (*id, *nice)));
+    for (id, _, _, (nice, _)) in executables.iter_mut() {
+        *nice = priorities.applied(id);
+    }
     let run_dir = make_run_dir(&cfg, opts.out.as_deref())?;
     let transport = if cfg.run.iox_prefix.is_empty() {
         Transport::unique("td", &std::env::temp_dir().join("tandem-iox"))
@@ -314,11 +316,17 @@ pub fn start(opts: &StartOptions) -> Result<RunResult, StartError> {
             Stage { id, exe, args, nice, child: None, exit: None, restarts: RestartTracker::new(id, spec), restart_at_ns: None, starting_since_ns: None, down: false, ready_at_ns: None, while_missing: spec.while_missing }
         })
         .collect();
-    let mut sup = Supervision { cfg: &cfg, run_dir: &run_dir, transport: &transport, stages, events, verbose: opts.verbose, arm: None, watch: None, controller_gone: false, stop_requested: false, last_estimated: None, last_commanded: None, liveness: Default::default(), stalls: 0, longest_beat_gap_ns: Default::default(), hangs: 0, swap: None, retiring: Vec::new(), last_swap: None };
+    let mut sup = Supervision { cfg: &cfg, run_dir: &run_dir, transport: &transport, stages, events, verbose: opts.verbose, arm: None, watch: None, controller_gone: false, stop_requested: false, last_estimated: None, last_commanded: None, liveness: Default::default(), stalls: 0, longest_beat_gap_ns: Default::default(), hangs: 0, swap: None, retiring: Vec::new(), last_swap: None, cpu: crate::cpu::CpuAccount::new(now_ns()), cpu_sampled_ns: 0, starving: Default::default(), starved: 0 };
     if !cfg.safety.monitor {
         sup.event(Level::Stage, "safety-monitor-off", "none", "safety.monitor = false with safety.allow_unmonitored = true: levels 3 and 4 are not triggered by the supervisor");
     }
+    if priorities.shift != 0 {
+        sup.event(Level::Stage, "priorities-shifted", "none", format!("this user may not lower a process's niceness (run as root, or raise RLIMIT_NICE: `ulimit -e`): every stage runs {} steps nicer than asked, so the scanner still comes before the loop, but other jobs on the machine at niceness 0 now compete with the scanner", priorities.shift));
+    }
     let outcome = sup.run(&interrupted, &control);
+    // The CPU the run took, read before the stages stop (their cleanup is
+    // not per-frame work).
+    sup.sample_cpu(now_ns());
     drop(control);
     if let Some(mut swap) = sup.swap.take() {
         let _ = swap.child.kill();
@@ -360,12 +368,14 @@ pub fn start(opts: &StartOptions) -> Result<RunResult, StartError> {
         "stage_restarts": restarts,
         "stage_hangs": sup.hangs,
         "stage_stalls": sup.stalls,
+        "stage_starved": sup.starved,
+        "priorities": priorities.json(),
         "longest_heartbeat_gap_ms": sup.longest_beat_gap_ns.iter().map(|(k, v)| (k.to_string(), json!(*v as f64 * 1e-6))).collect::<serde_json::Map<_, _>>(),
         "safety": sup.safety_json(),
         "leftover_shm_files": leftover_shm,
         "run_dir": run_dir.display().to_string(),
     });
-    let (report, report_error) = match crate::report::write(&run_dir, &cfg, extra) {
+    let (report, report_error) = match crate::report::write(&run_dir, &cfg, extra, Some(&sup.cpu)) {
         Ok(r) => (Some(r), None),
         Err(e) => {
             let _ = std::fs::write(run_dir.join("report.json"), serde_json::to_string_pretty(&json!({"outcome": outcome_text, "report_error": e.to_string(), "events": crate::report::event_counts(&run_dir)})).unwrap_or_default());
@@ -394,6 +404,44 @@ fn owner_only(transport: &Transport) {
 
 /// How often the supervisor looks at its stages, the arm and its socket.
 const POLL: Duration = Duration::from_millis(5);
+
+/// The niceness each stage runs at: as asked, or, where this user may not
+/// lower niceness, all shifted up by the same amount so that the order
+/// among the stages holds.
+struct Priorities {
+    asked: Vec<(&'static str, i32)>,
+    shift: i32,
+}
+
+impl Priorities {
+    fn for_stages(asked: impl IntoIterator<Item = (&'static str, i32)>) -> Priorities {
+        let asked: Vec<_> = asked.into_iter().collect();
+        let lowest = asked.iter().map(|&(_, n)| n).min().unwrap_or(0);
+        // SAFETY: a plain query of this process's niceness.
+        let own = unsafe { libc::getpriority(libc::PRIO_PROCESS, 0) };
+        let shift = if lowest >= own || may_set_nice(lowest) { 0 } else { own - lowest };
+        Priorities { asked, shift }
+    }
+
+    fn applied(&self, id: &str) -> i32 {
+        self.asked.iter().find(|(s, _)| *s == id).map_or(0, |&(_, n)| (n + self.shift).min(19))
+    }
+
+    fn json(&self) -> serde_json::Value {
+        let nice: serde_json::Map<String, serde_json::Value> = self.asked.iter().map(|&(id, _)| (id.to_string(), json!(self.applied(id)))).collect();
+        json!({"nice": nice, "shifted_by": self.shift})
+    }
+}
+
+/// Whether this process may set a thread's niceness to `nice`: tried on a
+/// short-lived thread of its own (on Linux a thread's niceness is its own).
+fn may_set_nice(nice: i32) -> bool {
+    // SAFETY: a plain syscall on the probing thread, which then ends.
+    std::thread::spawn(move || unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, nice) == 0 }).join().unwrap_or(false)
+}
+
+/// How often every stage's CPU is read from /proc.
+const CPU_SAMPLE_NS: u64 = 250_000_000;
 
 /// A run in progress: the stages, the arm's watch, the event log.
 struct Supervision<'a> {
@@ -424,6 +472,12 @@ struct Supervision<'a> {
     retiring: Vec<(&'static str, Child, Instant)>,
     /// How the last swap went, for `supervisor status`.
     last_swap: Option<serde_json::Value>,
+    /// Every stage's CPU, from /proc.
+    cpu: crate::cpu::CpuAccount,
+    cpu_sampled_ns: u64,
+    /// Silent or stalled processes found waiting for a CPU, since when.
+    starving: std::collections::HashMap<u32, u64>,
+    starved: u32,
 }
 
 /// One process's heartbeats, on the supervisor's clock.
@@ -557,6 +611,9 @@ impl Supervision<'_> {
             while let Ok(Some(b)) = health.receive() {
                 self.on_heartbeat(b.payload().pid, b.payload().progress, now);
             }
+            if now.saturating_sub(self.cpu_sampled_ns) >= CPU_SAMPLE_NS {
+                self.sample_cpu(now);
+            }
             self.find_hangs(now);
             self.find_stalls(now);
             for a in actions {
@@ -586,7 +643,34 @@ impl Supervision<'_> {
         if l.progress != progress {
             l.progress = progress;
             l.progress_changed_ns = now;
+            self.starving.remove(&pid);
         }
+    }
+
+    /// Reads every stage process's CPU (a replacement starting and the
+    /// ones retiring count for their stage).
+    fn sample_cpu(&mut self, now: u64) {
+        let mut processes: Vec<(&'static str, u32)> = self.stages.iter().filter_map(|s| Some((s.id, s.pid()?))).collect();
+        processes.extend(self.swap.as_ref().map(|s| (s.stage, s.child.id())));
+        processes.extend(self.retiring.iter().map(|(id, c, _)| (*id, c.id())));
+        self.cpu.sample(now, processes);
+        self.cpu_sampled_ns = now;
+    }
+
+    /// Whether a silent or stalled stage is waiting for a CPU rather than
+    /// hung, and still within `run.starved_timeout_ms` of its wait: the
+    /// first time, the wait is recorded as an event.
+    fn spare_if_starved(&mut self, id: &'static str, pid: u32, quiet_ns: u64, now: u64) -> bool {
+        let limit = (self.cfg.run.starved_timeout_ms * 1e6) as u64;
+        if quiet_ns > limit || !self.cpu.starved(id, pid, now) {
+            return false;
+        }
+        if !self.starving.contains_key(&pid) {
+            self.starving.insert(pid, now);
+            self.starved += 1;
+            self.event(Level::Stage, "stage-starved", "wait", format!("{id} (pid {pid}) quiet for {:.0} ms but runnable, waiting for a CPU (other work holds the machine): not taken for hung for up to run.starved_timeout_ms = {:.0} ms", quiet_ns as f64 * 1e-6, self.cfg.run.starved_timeout_ms));
+        }
+        true
     }
 
     /// Kills a stage its heartbeats say is not working; its restart policy
@@ -613,6 +697,9 @@ impl Supervision<'_> {
             })
             .collect();
         for (id, pid, silent) in hung {
+            if self.spare_if_starved(id, pid, silent, now) {
+                continue;
+            }
             self.hangs += 1;
             self.kill_unresponsive(id, pid, "stage-hung", format!("sent no heartbeat for {:.0} ms", silent as f64 * 1e-6));
         }
@@ -638,6 +725,9 @@ impl Supervision<'_> {
             }
         }
         for (id, pid, idle) in stalled {
+            if self.spare_if_starved(id, pid, idle, now) {
+                continue;
+            }
             self.stalls += 1;
             self.kill_unresponsive(id, pid, "stage-stalled", format!("handled nothing for {:.0} ms while its input kept coming (its heartbeat went on)", idle as f64 * 1e-6));
         }
@@ -935,6 +1025,7 @@ impl Supervision<'_> {
             "swap_pending": self.swap.is_some(),
             "last_swap": self.last_swap,
             "safety": self.safety_json(),
+            "cpu": self.cpu.status(),
         })
     }
 

@@ -105,6 +105,11 @@ pub struct Run {
     /// stage before it did (a deadlock: heartbeats go on, work does not) is
     /// killed, and its restart policy applies, ms. Default 1000.
     pub stall_timeout_ms: f64,
+    /// A stage that is silent or stalled but waiting for a CPU (a thread
+    /// runnable, none stopped, and it ran less than it waited or a quarter
+    /// of the time: other work on the machine holds it back) is not taken
+    /// for hung until it has waited this long, ms. Default 5000.
+    pub starved_timeout_ms: f64,
 }
 
 impl Default for Run {
@@ -122,6 +127,7 @@ impl Default for Run {
             heartbeat_ms: 10.0,
             hang_timeout_ms: 100.0,
             stall_timeout_ms: 1000.0,
+            starved_timeout_ms: 5000.0,
         }
     }
 }
@@ -493,8 +499,13 @@ impl Default for Motion {
 pub struct Beamform {
     /// Voxel size of the tracking volume, mm. Default 0.4 (two wavelengths).
     pub voxel_mm: f64,
-    /// Edge of the tracking cube, mm, centred on the landmark. Default 12.4
-    /// (31 voxels of 0.4 mm, about 3e4 voxels).
+    /// Edge of the tracking cube, mm, centred on the landmark (laterally a
+    /// whole number of the lattice kernel's 8-voxel tiles). Default 7.2: on
+    /// the lattice 24 x 24 x 18 voxels, whose estimate errs as little as the
+    /// paper's 12.4 mm cube's at a third of the work (docs/BENCHMARKS.md,
+    /// the tracking-volume table); its registration captures motions of up
+    /// to about 2.9 mm from the reference (phase correlation's reach, about
+    /// 40 % of the volume).
     pub tracking_size_mm: f64,
     /// Extent of the first, larger volume in which the landmark is found:
     /// lateral, elevational, depth, mm. Default [20, 20, 45].
@@ -527,9 +538,11 @@ pub struct Beamform {
     /// Name this beamformer signs its volumes with. Default "das".
     pub name: String,
     /// Run the beamforming threads under SCHED_IDLE (see
-    /// `beamform::DasParams::idle_workers`): on a machine with few cores
-    /// the scanner then never waits for them; niceness alone let a
-    /// beamformer double the synthesis time on two cores. Default true.
+    /// `beamform::DasParams::idle_workers`): they then get only CPU time
+    /// nothing else on the machine wants, so any other job starves them.
+    /// Default false: the stage's niceness puts the loop below the scanner
+    /// and above other work (`stages.beamform.nice`), and the tracking
+    /// volume fits its budget (`beamform.aperture`).
     pub idle_workers: bool,
     /// What the volumes show: "bmode" (the full transmits: what tracking
     /// registers) or "am" (amplitude-modulation contrast, full - (half A +
@@ -545,13 +558,91 @@ pub struct Beamform {
     /// first: a 16-fold smaller interpolation error, a 4 times longer
     /// window of samples). Default "linear".
     pub interpolation: String,
+    /// The receive aperture the tracking volume is summed over (see
+    /// [`ReceiveAperture`]): "all" (every element), "block:CxR" (the C x R
+    /// elements under the landmark), "sparse:N" (every Nth element along
+    /// each axis, the volume's lateral voxels N pitches apart),
+    /// "sub-aperture:K" (the elements of the multiplexer's sub-aperture K)
+    /// or "auto": the whole aperture where one tracking volume costs at most
+    /// a quarter of the machine's CPU per frame interval (timed on the first
+    /// frame, on the stage's threads; a machine of 16 cores runs it at
+    /// 85 Hz), else "block:24x24", whose estimate errs within 0.01 mm of the
+    /// whole aperture's at half the work (docs/BENCHMARKS.md, the
+    /// tracking-volume table). The landmark is always found with every
+    /// element. Default "auto".
+    pub aperture: String,
+}
+
+/// Which elements a volume is summed over (`beamform.aperture`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ReceiveAperture {
+    /// Every element of the probe.
+    All,
+    /// Every `step`th element along each lattice axis: a sparse array of
+    /// the whole aperture's extent, 1/step^2 of its elements.
+    Sparse { step: u32 },
+    /// The elements of the multiplexer's sub-aperture `k` (one receive
+    /// event's channels).
+    SubAperture(u32),
+    /// The `columns` x `rows` block of elements under the volume's centre
+    /// (the landmark).
+    Block { columns: u32, rows: u32 },
+    /// The whole aperture when it fits the stage's time, else the
+    /// budgeted default ([`ReceiveAperture::BUDGET`]).
+    Auto,
+}
+
+impl ReceiveAperture {
+    /// What "auto" falls back to on a machine too slow for the whole
+    /// aperture: the cheapest choice whose estimate errs (p99) within
+    /// 0.01 mm of the whole aperture's on the same frames (the
+    /// tracking-volume table of docs/BENCHMARKS.md).
+    pub const BUDGET: ReceiveAperture = ReceiveAperture::Block { columns: 24, rows: 24 };
+
+    /// The accepted spellings, for messages.
+    pub const EXPECTED: &'static str = "\"auto\", \"all\", \"block:CxR\", \"sparse:N\" (N >= 2) or \"sub-aperture:K\"";
+
+    /// Reads `beamform.aperture`'s value; the error says what is expected.
+    pub fn parse(text: &str) -> Result<ReceiveAperture, String> {
+        let expected = || Self::EXPECTED.to_string();
+        let number = |v: &str| v.trim().parse::<u32>().map_err(|_| expected());
+        match text.trim().split_once(':') {
+            None if text.trim() == "all" => Ok(ReceiveAperture::All),
+            None if text.trim() == "auto" => Ok(ReceiveAperture::Auto),
+            Some(("sparse", n)) => match number(n)? {
+                step @ 2.. => Ok(ReceiveAperture::Sparse { step }),
+                _ => Err("\"sparse:N\" with N at least 2, every Nth element (\"all\" is every element)".into()),
+            },
+            Some(("sub-aperture", k)) => Ok(ReceiveAperture::SubAperture(number(k)?)),
+            Some(("block", cr)) => {
+                let (c, r) = cr.split_once('x').ok_or_else(expected)?;
+                match (number(c)?, number(r)?) {
+                    (columns @ 1.., rows @ 1..) => Ok(ReceiveAperture::Block { columns, rows }),
+                    _ => Err("\"block:CxR\" with at least one element each way".into()),
+                }
+            }
+            _ => Err(expected()),
+        }
+    }
+}
+
+impl std::fmt::Display for ReceiveAperture {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ReceiveAperture::All => write!(f, "all"),
+            ReceiveAperture::Auto => write!(f, "auto"),
+            ReceiveAperture::Sparse { step } => write!(f, "sparse:{step}"),
+            ReceiveAperture::SubAperture(k) => write!(f, "sub-aperture:{k}"),
+            ReceiveAperture::Block { columns, rows } => write!(f, "block:{columns}x{rows}"),
+        }
+    }
 }
 
 impl Default for Beamform {
     fn default() -> Self {
         Beamform {
             voxel_mm: 0.4,
-            tracking_size_mm: 12.4,
+            tracking_size_mm: 7.2,
             locate_size_mm: [20.0, 20.0, 45.0],
             locate_min_depth_mm: 3.0,
             envelope_fwhm_mm: 0.4,
@@ -562,9 +653,10 @@ impl Default for Beamform {
             kernel: "auto".into(),
             name: "das".into(),
             contrast: "bmode".into(),
-            idle_workers: true,
+            idle_workers: false,
             beamformer: "das".into(),
             interpolation: "linear".into(),
+            aperture: "auto".into(),
         }
     }
 }
@@ -785,9 +877,14 @@ pub struct StageSpec {
     /// (`--run-dir DIR`). Default none.
     #[serde(default)]
     pub args: Vec<String>,
-    /// Scheduling niceness of the process (-20 to 19). Default: 10 for
-    /// `beamform`, which uses every core it is given, so that the scanner
-    /// and the arm controller always run on time; 0 for the others.
+    /// Scheduling niceness of the process (-20 to 19). Default: the
+    /// pipeline's priorities (docs/ARCHITECTURE.md): -10 for the scanner
+    /// (`acquire`) and the arm's controller (`robot-sim`), which stand for
+    /// hardware that keeps its own time; -5 for the loop (`beamform`,
+    /// `register`, `robot`), ahead of anything else on the machine. Without
+    /// the right to lower niceness (root, or RLIMIT_NICE) every stage is
+    /// shifted up by the same amount, so the order among them holds, and
+    /// the run says so.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub nice: Option<i32>,
     /// Run the whole process under SCHED_IDLE: only on CPU time no other
@@ -855,7 +952,10 @@ impl StageSpec {
 
     /// The niceness to run stage `id` at.
     pub fn nice_for(&self, id: &str) -> i32 {
-        self.nice.unwrap_or(if id == "beamform" { 10 } else { 0 })
+        self.nice.unwrap_or(match id {
+            "acquire" | "robot-sim" => -10,
+            _ => -5,
+        })
     }
 
     /// Whether the stage runs under SCHED_IDLE.
@@ -968,6 +1068,7 @@ impl Pipeline {
         c.range("run.stop_timeout_s", r.stop_timeout_s, 0.0, 60.0, true, "seconds");
         c.range("run.heartbeat_ms", r.heartbeat_ms, 1.0, 1000.0, false, "milliseconds");
         c.range("run.stall_timeout_ms", r.stall_timeout_ms, 100.0, 600000.0, false, "milliseconds");
+        c.range("run.starved_timeout_ms", r.starved_timeout_ms, 0.0, 600000.0, false, "milliseconds");
         if r.hang_timeout_ms < 3.0 * r.heartbeat_ms {
             c.fail("run.hang_timeout_ms", format!("at least three heartbeats, {} ms", 3.0 * r.heartbeat_ms), r.hang_timeout_ms);
         }
@@ -1088,6 +1189,9 @@ impl Pipeline {
         }
         if !["linear", "sinc"].contains(&b.interpolation.as_str()) {
             c.fail("beamform.interpolation", "\"linear\" or \"sinc\"", format!("{:?}", b.interpolation));
+        }
+        if let Err(expected) = ReceiveAperture::parse(&b.aperture) {
+            c.fail("beamform.aperture", expected, format!("{:?}", b.aperture));
         }
         if !["bmode", "am"].contains(&b.contrast.as_str()) {
             c.fail("beamform.contrast", "\"bmode\" or \"am\"", format!("{:?}", b.contrast));

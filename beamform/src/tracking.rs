@@ -1,0 +1,114 @@
+//! The tracking volume the stage forms every frame: the cube around the
+//! landmark, summed over a receive aperture chosen for the time there is.
+//!
+//! At 85 Hz a frame interval is 11.8 ms, and on a machine of two cores the
+//! scanner, the recorder and the rest of the loop share it with the
+//! beamformer; the whole aperture's cube (about 1e7 voxel-element pairs at
+//! 7.2 mm, 5e7 at 12.4 mm) costs more there than the loop can give it. The
+//! registration needs the landmark's speckle at coarse resolution, which
+//! a block of elements under the landmark gives at a fraction of the work:
+//! its estimate errs within 0.01 mm (p99) of the whole aperture's on the
+//! same frames (docs/BENCHMARKS.md, the tracking-volume table).
+//! `beamform.aperture = "auto"` therefore times the whole aperture's cube
+//! on the frame the landmark was found in, on the stage's own threads,
+//! and keeps it where it costs at most [`WHOLE_APERTURE_SHARE`] of the
+//! machine's CPU per frame interval (a machine of 16 cores runs it at
+//! 85 Hz), else takes [`ReceiveAperture::BUDGET`].
+
+use crate::das::{DasParams, DasPlan};
+use crate::error::BeamformError;
+use wire::config::{Beamform, ReceiveAperture};
+use wire::sequence::SequenceDescriptor;
+use wire::{Grid, ProbeMm};
+
+/// Times the whole aperture is beamformed to decide `auto` (the median
+/// counts).
+const TIMING_RUNS: usize = 3;
+
+/// The share of the machine's CPU per frame interval the whole aperture's
+/// cube may cost for `auto` to keep it: the scanner, the recorder and the
+/// registration need the rest (on two cores the AM scanner alone takes a
+/// quarter).
+pub const WHOLE_APERTURE_SHARE: f64 = 0.25;
+
+/// Whether `auto` keeps the whole aperture whose cube took `wall_ms` on
+/// `threads` threads of a machine of `cores`, frames `interval_ms` apart;
+/// and the CPU budget it was held to, core-ms per frame.
+pub fn keeps_whole_aperture(wall_ms: f64, threads: usize, cores: usize, interval_ms: f64) -> (bool, f64) {
+    let budget = WHOLE_APERTURE_SHARE * cores as f64 * interval_ms;
+    (wall_ms * threads as f64 <= budget, budget)
+}
+
+/// The machine's cores, as the worker pools count them.
+pub fn cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+/// A planned tracking volume.
+pub struct Tracking {
+    pub plan: DasPlan,
+    pub grid: Grid,
+    /// The aperture summed (never `Auto`).
+    pub aperture: ReceiveAperture,
+    /// With `auto`: what the whole aperture's cube cost (core-ms: its
+    /// median wall time times the threads) against the budget.
+    pub whole_aperture_core_ms: Option<(f64, f64)>,
+}
+
+/// Plans the tracking cube around `centre` over `params.aperture`; `auto`
+/// is decided by beamforming `rf` (a frame of this sequence) with the
+/// whole aperture, frames `interval_ms` apart.
+pub fn plan(seq: &SequenceDescriptor, params: &DasParams, b: &Beamform, centre: ProbeMm, rf: &[i16], interval_ms: f64) -> Result<Tracking, BeamformError> {
+    let planned = |aperture: ReceiveAperture| -> Result<(DasPlan, Grid), BeamformError> {
+        let grid = crate::grids::tracking_cube(seq, params.event, b, aperture, centre);
+        Ok((DasPlan::new(seq, grid, &DasParams { aperture, aperture_centre_mm: [centre.0[0], centre.0[1]], ..params.clone() })?, grid))
+    };
+    if params.aperture != ReceiveAperture::Auto {
+        let (plan, grid) = planned(params.aperture)?;
+        return Ok(Tracking { plan, grid, aperture: params.aperture, whole_aperture_core_ms: None });
+    }
+    let (plan, grid) = planned(ReceiveAperture::All)?;
+    let threads = if params.threads == 0 { cores() } else { params.threads.min(cores()) };
+    let wall_ms = median_ms(&plan, rf)?;
+    let (keep, budget) = keeps_whole_aperture(wall_ms, threads, cores(), interval_ms);
+    let cost = Some((wall_ms * threads as f64, budget));
+    if keep {
+        return Ok(Tracking { plan, grid, aperture: ReceiveAperture::All, whole_aperture_core_ms: cost });
+    }
+    drop(plan);
+    let (plan, grid) = planned(ReceiveAperture::BUDGET)?;
+    Ok(Tracking { plan, grid, aperture: ReceiveAperture::BUDGET, whole_aperture_core_ms: cost })
+}
+
+/// Median wall time of beamforming `rf` with `plan`, after a first run
+/// that warms its buffers.
+fn median_ms(plan: &DasPlan, rf: &[i16]) -> Result<f64, BeamformError> {
+    let mut scratch = plan.scratch();
+    let mut out = vec![0f32; plan.grid().len()];
+    plan.beamform(rf, &mut scratch, &mut out)?;
+    let mut ms: Vec<f64> = (0..TIMING_RUNS)
+        .map(|_| {
+            let t = std::time::Instant::now();
+            plan.beamform(rf, &mut scratch, &mut out).map(|()| t.elapsed().as_secs_f64() * 1e3)
+        })
+        .collect::<Result<_, _>>()?;
+    ms.sort_by(f64::total_cmp);
+    Ok(ms[ms.len() / 2])
+}
+
+/// Whether `b` can be planned on `seq` at all: its aperture holds
+/// elements and its cube voxels. What `supervisor start` checks before
+/// anything runs, with the key to change.
+pub fn check(seq: &SequenceDescriptor, b: &Beamform) -> Result<(), String> {
+    let params = DasParams::from_config(b).map_err(|e| e.to_string())?;
+    let aperture = if params.aperture == ReceiveAperture::Auto { ReceiveAperture::BUDGET } else { params.aperture };
+    crate::aperture::elements(seq, aperture, [0.0; 2]).map_err(|e| e.to_string())?;
+    // Around the middle of the record's depths.
+    let depth_mm = |t_s: f64| t_s * seq.speed_of_sound_m_s * 1e3 / 2.0;
+    let middle = 0.5 * (depth_mm(seq.t0_s) + depth_mm(seq.t0_s + seq.n_samples as f64 / seq.sampling_frequency_hz));
+    let grid = crate::grids::tracking_cube(seq, params.event, b, aperture, ProbeMm([0.0, 0.0, middle]));
+    if grid.is_empty() {
+        return Err(format!("beamform.tracking_size_mm = {}: the tracking volume has no voxels", b.tracking_size_mm));
+    }
+    Ok(())
+}
