@@ -16,6 +16,7 @@ pub mod motion;
 pub mod phantom;
 pub mod probe;
 pub mod recording;
+pub mod schedule;
 pub mod sequence;
 pub mod synth;
 

@@ -290,6 +290,8 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     if !cfg.replay.from.is_empty() {
         return replay::run(&ctx);
     }
+    // The synthesis's workers, named for the CPU account (report.json cpu).
+    let _ = rayon::ThreadPoolBuilder::new().thread_name(|i| format!("synth-{i}")).build_global();
     let mut scanner = Scanner::plan(cfg)?;
     let frame_len = scanner.frame_len();
     std::fs::write(ctx.path("sequence.json"), serde_json::to_string_pretty(&scanner.sequence)?)?;
@@ -339,23 +341,34 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     let transfer_ns = (cfg.scanner.transfer_ms * 1e6) as u64;
     let buffer_ns = (cfg.scanner.buffer_frames as f64 * period_ns) as u64;
     // A short lead-in: the beamformer plans its first volume from the
-    // descriptor meanwhile.
+    // descriptor meanwhile, and the scanner times a synthesis (the second
+    // of two: the first warms its buffers), where its lead begins.
     let t0 = now_ns() + 300_000_000;
+    let timed_ns = {
+        let (pose, velocity) = arm.pose_at(now_ns()).expect("telemetry arrived before the loop");
+        let mut scratch = vec![0i16; frame_len];
+        let mut ns = 0;
+        for _ in 0..2 {
+            let start = now_ns();
+            scanner.acquire(0, 0.0, &pose, velocity * scale, &mut scratch)?;
+            ns = now_ns() - start;
+        }
+        ns as f64
+    };
     ctx.log(format!("{frames} frames at {} Hz, {:.1} MB each{}", cfg.sequence.volume_rate_hz, frame_len as f64 * 2e-6, if scale != 1.0 { format!(", the world {scale} times slower than the wall clock") } else { String::new() }));
 
     let (mut acquired, mut skipped, mut late) = (0u64, 0u64, 0u64);
     let mut synth_ms = Vec::with_capacity(frames as usize);
     let mut extrapolation_mm = Vec::with_capacity(frames as usize);
     // Synthesis (and the copy for the recording) starts ahead of the publish
-    // time by the longest it took over the last 64 frames, plus a
-    // millisecond: the frame then waits, ready, for its time.
-    let mut recent_ns = std::collections::VecDeque::from(vec![0.3 * period_ns; 64]);
+    // time by the longest it took lately (acquire::schedule): the frame
+    // then waits, ready, for its time.
+    let mut lead = acquire::schedule::Lead::new(timed_ns, period_ns);
     let mut stopped = false;
     for k in 0..frames {
         let t_acq = t0 + (k as f64 * period_ns).round() as u64;
         let t_publish = t_acq + transfer_ns;
-        let lead_ns = (recent_ns.iter().cloned().fold(0.0, f64::max) + 1e6).clamp(2e6, 0.8 * period_ns) as u64;
-        sleep_until_ns(t_publish.saturating_sub(lead_ns));
+        sleep_until_ns(t_publish.saturating_sub(lead.lead_ns()));
         if node.wait(Duration::ZERO).is_err() {
             stopped = true;
             break;
@@ -393,8 +406,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
                 break;
             }
         }
-        recent_ns.pop_front();
-        recent_ns.push_back((now_ns() - start) as f64);
+        lead.took((now_ns() - start) as f64);
         if let Some(w) = bubble_truth.as_mut() {
             for b in scanner.bubbles() {
                 let q = scanner.phantom_to_probe(b.position_mm, t_s, &pose).0;

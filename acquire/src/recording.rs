@@ -8,27 +8,28 @@
 //! - `rf-index.csv`: one line per frame, [`INDEX_HEADER`]. `crc32` is zlib's
 //!   CRC-32 of the frame's bytes, written as 0x-prefixed hex (8 digits).
 //!
-//! Why it survives kill -9: frames are copied into a `MAP_SHARED` map, whose
-//! dirty pages belong to the page cache, not to the process; a frame's index
-//! line is written (one plain `write`) only once all its bytes are in the
-//! map, so the index never names an incomplete frame, and a reader ignores a
-//! torn last line. Space is reserved ahead with `posix_fallocate`, not a
-//! sparse `set_len`: writing a sparse shared map on a full disk kills the
-//! process with SIGBUS, where a failed reservation is an error we can report.
+//! Why it survives kill -9: each frame goes into the file with `pwrite`, so
+//! its bytes belong to the page cache, not to the process, once the call
+//! returns; a frame's index line is written (one plain `write`) only after
+//! that, so the index never names an incomplete frame, and a reader ignores
+//! a torn last line. Space is reserved ahead with `posix_fallocate`, so a
+//! full disk is found as a failed reservation, before a frame is torn.
 //!
-//! Space is reserved and mapped a chunk at a time (up to 32 MB). A helper
-//! thread prepares the next chunk while one fills: it reserves it, starts
-//! writing back the chunk just filled, and drops the one before from the
-//! page cache, so a 70 GB recording does not fill the cache and the
-//! acquisition thread only copies (on ext4 a reservation takes ~100 ms while
-//! the file is being written back).
+//! Space is reserved a chunk at a time (up to 32 MB). A helper thread
+//! prepares the next chunk while one fills: it reserves it, starts writing
+//! back the chunk just filled, and drops the one before from the page
+//! cache, so a 70 GB recording does not fill the cache and the writer only
+//! copies (on ext4 a reservation takes ~100 ms while the file is being
+//! written back). Frames were copied into a shared map of the chunk before:
+//! every fresh page of it faulted in and was zeroed first, about three
+//! times the CPU of the kernel's own copy (docs/BENCHMARKS.md).
 //!
 //! `acquire export` writes an export folder: `rf.npy` (int16, shape
 //! (frames, events, channels, samples), C order), `frames.csv` (the index
 //! without `offset_bytes`) and `sequence.json`. [`Recording::open`] reads
 //! both kinds of folder.
 
-use memmap2::{Mmap, MmapMut, MmapOptions};
+use memmap2::Mmap;
 use ndarray_npy::ViewNpyExt;
 use rayon::prelude::*;
 use std::fmt::Write as _;
@@ -161,8 +162,8 @@ pub struct Recorder {
     index_len: u64,
     frame_bytes: u64,
     chunk_frames: u64,
-    /// The chunk being filled: its map and the file offset it starts at.
-    chunk: Option<(MmapMut, u64)>,
+    /// The reserved chunk being filled (file offsets).
+    chunk: Option<Range<u64>>,
     /// The helper reserving the next chunk (this range) while this one fills;
     /// it returns posix_fallocate's code.
     ahead: Option<(JoinHandle<i32>, Range<u64>)>,
@@ -246,14 +247,18 @@ impl Recorder {
         if self.full || self.max_bytes.is_some_and(|m| end > m) {
             return Err(self.disk_full());
         }
-        if self.chunk.as_ref().is_none_or(|(m, start)| end > start + m.len() as u64) {
+        if self.chunk.as_ref().is_none_or(|c| end > c.end) {
             self.next_chunk()?;
         }
-        let (map, start) = self.chunk.as_mut().expect("a chunk is mapped");
-        let dst = &mut map[(self.bytes_written - *start) as usize..][..self.frame_bytes as usize];
         // SAFETY: i16 has no padding; the frame's bytes, in the host's (little-endian) order.
         let src = unsafe { std::slice::from_raw_parts(data.as_ptr().cast::<u8>(), data.len() * 2) };
-        let crc32 = copy_and_crc(dst, src);
+        let crc32 = crc32fast::hash(src);
+        if let Err(e) = std::os::unix::fs::FileExt::write_all_at(&*self.rf, src, self.bytes_written) {
+            return Err(match e.raw_os_error() {
+                Some(libc::ENOSPC | libc::EFBIG) => self.disk_full(),
+                _ => io(&self.rf_path)(e),
+            });
+        }
         let entry = IndexEntry { frame, t_acq_ns, offset_bytes: self.bytes_written, length_bytes: self.frame_bytes, crc32, probe_pose: *probe_pose };
         self.line.clear();
         entry.write_line(&mut self.line, true);
@@ -286,7 +291,7 @@ impl Recorder {
         if let Some((helper, _)) = self.ahead.take() {
             let _ = helper.join();
         }
-        drop(self.chunk.take());
+        self.chunk = None;
         self.rf.set_len(self.bytes_written).map_err(io(&self.rf_path))?;
         writeback(&self.rf, 0..self.bytes_written);
         // Drops a line torn by a failed write.
@@ -307,16 +312,11 @@ impl Recorder {
         self.max_bytes.map_or(len, |max| len.min(max.saturating_sub(start) / self.frame_bytes * self.frame_bytes))
     }
 
-    /// Maps the next chunk, starting at the end of the last frame, and sets a
-    /// helper to prepare the one after it.
+    /// Reserves the next chunk, starting at the end of the last frame, and
+    /// sets a helper to prepare the one after it.
     fn next_chunk(&mut self) -> Result<(), RecordError> {
         let (start, fb) = (self.bytes_written, self.frame_bytes);
-        // Unmapping leaves the dirty pages in the page cache. (flush_async is
-        // msync(MS_ASYNC), a no-op on Linux: the helper starts the writeback.)
-        let filled = self.chunk.take().map(|(map, s)| {
-            let _ = map.flush_async();
-            s..s + map.len() as u64
-        });
+        let filled = self.chunk.take();
         let reserved = match self.ahead.take() {
             Some((helper, r)) => (helper.join().ok() == Some(0) && r.start == start && !r.is_empty()).then_some(r.end - r.start),
             None => None,
@@ -338,9 +338,7 @@ impl Recorder {
                 }
             }
         };
-        // SAFETY: rf.bin is ours alone (created here, create_new) and the range is allocated.
-        let map = unsafe { MmapOptions::new().offset(start).len(len as usize).map_mut(&*self.rf) }.map_err(io(&self.rf_path))?;
-        self.chunk = Some((map, start));
+        self.chunk = Some(start..start + len);
         // Off the acquisition thread (each can take tens of ms): start writing
         // back the chunk just filled, drop the one before it (clean by now)
         // from the cache, reserve the next chunk.
@@ -397,7 +395,7 @@ impl Background {
         let (to_writer, jobs) = std::sync::mpsc::sync_channel::<Job>(buffers);
         let (give_back, free) = std::sync::mpsc::channel();
         for _ in 0..buffers.max(1) {
-            let _ = give_back.send(vec![0i16; frame_len]);
+            let _ = give_back.send(touched(vec![0i16; frame_len]));
         }
         let failed = Arc::new(std::sync::Mutex::new(None));
         let failed_in = failed.clone();
@@ -460,6 +458,19 @@ impl Background {
     }
 }
 
+/// `buffer` with every page written: a zeroed allocation is mapped lazily,
+/// and the first frames copied into it would pay its page faults (4.3 MB a
+/// frame of the paper's sequence, for the first half second) on the
+/// scanner's time.
+fn touched(mut buffer: Vec<i16>) -> Vec<i16> {
+    for i in (0..buffer.len()).step_by(2048) {
+        // SAFETY: in bounds; volatile, so the write is not taken out as a
+        // store of the zero already there.
+        unsafe { std::ptr::write_volatile(buffer.as_mut_ptr().add(i), 0) };
+    }
+    buffer
+}
+
 /// posix_fallocate's code for `r` of `file` (0: reserved).
 fn fallocate(file: &File, r: Range<u64>) -> i32 {
     loop {
@@ -486,41 +497,6 @@ fn writeback(file: &File, r: Range<u64>) {
 fn fadvise_dontneed(file: &File, r: Range<u64>) {
     // SAFETY: a plain syscall on an open descriptor.
     unsafe { libc::posix_fadvise(file.as_raw_fd(), r.start as libc::off_t, (r.end - r.start) as libc::off_t, libc::POSIX_FADV_DONTNEED) };
-}
-
-const BLOCK: usize = 256 << 10;
-
-/// Copies `src` into `dst` and returns its CRC-32, in blocks that stay in
-/// cache between the copy and the checksum (one pass over memory). Big
-/// frames are done in two halves at once: faulting in the map's fresh
-/// pages is half the cost, and it parallelises (5.5 -> 3.6 ms a frame).
-/// The second half runs on a thread of the caller's own (the writer's,
-/// at its priority), never on the process's rayon pool: that pool is the
-/// scanner's synthesis, and a page fault into the file there (which can
-/// wait on the file system for tens of milliseconds) held the synthesis
-/// up every few frames.
-fn copy_and_crc(dst: &mut [u8], src: &[u8]) -> u32 {
-    if src.len() >= 2 * BLOCK {
-        let half = src.len() / 2 / 4096 * 4096;
-        let ((d0, d1), (s0, s1)) = (dst.split_at_mut(half), src.split_at(half));
-        let (mut h0, h1) = std::thread::scope(|scope| {
-            let second = scope.spawn(|| copy_and_hash(d1, s1));
-            let first = copy_and_hash(d0, s0);
-            (first, second.join().expect("the copy thread does not panic"))
-        });
-        h0.combine(&h1);
-        return h0.finalize();
-    }
-    copy_and_hash(dst, src).finalize()
-}
-
-fn copy_and_hash(dst: &mut [u8], src: &[u8]) -> crc32fast::Hasher {
-    let mut h = crc32fast::Hasher::new();
-    for (d, s) in dst.chunks_mut(BLOCK).zip(src.chunks(BLOCK)) {
-        d.copy_from_slice(s);
-        h.update(s);
-    }
-    h
 }
 
 fn read_sequence(path: &Path) -> Result<SequenceDescriptor, RecordError> {
@@ -1058,11 +1034,7 @@ mod tests {
     }
 
     #[test]
-    fn the_split_copy_checksums_like_zlib() {
-        let src: Vec<u8> = (0..3 * BLOCK + 777).map(|i| ((i * 2654435761usize) >> 13) as u8).collect();
-        let mut dst = vec![0; src.len()];
-        assert_eq!(copy_and_crc(&mut dst, &src), crc32fast::hash(&src));
-        assert_eq!(dst, src);
+    fn the_checksum_is_zlibs() {
         assert_eq!(crc32fast::hash(b"123456789"), 0xcbf43926, "zlib's check value");
     }
 

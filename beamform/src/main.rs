@@ -451,9 +451,11 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
 }
 
 /// The landmark is found with every element, whatever the tracking
-/// volume sums: it is looked for once, over a large view.
+/// volume sums: it is looked for once, over a large view, on one thread
+/// under SCHED_IDLE (the acquisition has begun: the scanner's frames come
+/// first, and the search takes what CPU they leave).
 fn locating_params(params: &DasParams) -> DasParams {
-    DasParams { aperture: ReceiveAperture::All, ..params.clone() }
+    DasParams { aperture: ReceiveAperture::All, threads: 1, idle_workers: true, ..params.clone() }
 }
 
 /// The landmark and the aperture a beamformer before this one tracked in

@@ -10,10 +10,10 @@
 //! its estimate errs within 0.01 mm (p99) of the whole aperture's on the
 //! same frames (docs/BENCHMARKS.md, the tracking-volume table).
 //! `beamform.aperture = "auto"` therefore times the whole aperture's cube
-//! on the frame the landmark was found in, on the stage's own threads,
-//! and keeps it where it costs at most [`WHOLE_APERTURE_SHARE`] of the
-//! machine's CPU per frame interval (a machine of 16 cores runs it at
-//! 85 Hz), else takes [`ReceiveAperture::BUDGET`].
+//! on the frame the landmark was found in, on one thread (its cost in
+//! core-ms), and keeps it where it costs at most [`WHOLE_APERTURE_SHARE`]
+//! of the machine's CPU per frame interval (a machine of 16 cores runs it
+//! at 85 Hz), else takes [`ReceiveAperture::BUDGET`].
 
 use crate::das::{DasParams, DasPlan};
 use crate::error::BeamformError;
@@ -67,15 +67,18 @@ pub fn plan(seq: &SequenceDescriptor, params: &DasParams, b: &Beamform, centre: 
         let (plan, grid) = planned(params.aperture)?;
         return Ok(Tracking { plan, grid, aperture: params.aperture, whole_aperture_core_ms: None });
     }
-    let (plan, grid) = planned(ReceiveAperture::All)?;
-    let threads = if params.threads == 0 { cores() } else { params.threads.min(cores()) };
-    let wall_ms = median_ms(&plan, rf)?;
-    let (keep, budget) = keeps_whole_aperture(wall_ms, threads, cores(), interval_ms);
-    let cost = Some((wall_ms * threads as f64, budget));
+    // Timed on one thread: its cost in core-ms, without taking the cores
+    // from the scanner while the acquisition has begun.
+    let grid = crate::grids::tracking_cube(seq, params.event, b, ReceiveAperture::All, centre);
+    let one_thread = DasPlan::new(seq, grid, &DasParams { aperture: ReceiveAperture::All, threads: 1, ..params.clone() })?;
+    let core_ms = median_ms(&one_thread, rf)?;
+    drop(one_thread);
+    let (keep, budget) = keeps_whole_aperture(core_ms, 1, cores(), interval_ms);
+    let cost = Some((core_ms, budget));
     if keep {
+        let (plan, grid) = planned(ReceiveAperture::All)?;
         return Ok(Tracking { plan, grid, aperture: ReceiveAperture::All, whole_aperture_core_ms: cost });
     }
-    drop(plan);
     let (plan, grid) = planned(ReceiveAperture::BUDGET)?;
     Ok(Tracking { plan, grid, aperture: ReceiveAperture::BUDGET, whole_aperture_core_ms: cost })
 }

@@ -146,6 +146,9 @@ struct StageCpu {
     earlier: HashMap<u32, (u64, Process)>,
     /// When `last` was taken.
     last_ns: HashMap<u32, u64>,
+    /// Every thread seen, by (pid, tid): its name and CPU at its last
+    /// reading (a thread that ended keeps it).
+    threads: HashMap<(u32, u32), (String, u64)>,
     /// When the live window began and the stage's CPU then, ns.
     live_window: Option<(u64, u64)>,
     /// The share of the machine over the last window, for status.
@@ -157,12 +160,16 @@ impl StageCpu {
         self.last.values().map(|p| p.cpu_ns).sum()
     }
 
+    /// CPU by thread name; what no thread seen accounts for (threads that
+    /// lived between two readings) under "(short-lived threads)".
     fn threads_ns(&self) -> BTreeMap<String, u64> {
         let mut by_name = BTreeMap::new();
-        for p in self.last.values() {
-            for t in &p.threads {
-                *by_name.entry(t.name.clone()).or_insert(0) += t.cpu_ns;
-            }
+        for (name, ns) in self.threads.values() {
+            *by_name.entry(name.clone()).or_insert(0) += ns;
+        }
+        let rest = self.total_ns().saturating_sub(by_name.values().sum());
+        if rest > 0 {
+            by_name.insert("(short-lived threads)".to_string(), rest);
         }
         by_name
     }
@@ -214,6 +221,9 @@ impl CpuAccount {
         for (id, pid) in processes {
             if let Some(p) = Process::read(pid) {
                 let s = self.stages.entry(id).or_default();
+                for t in &p.threads {
+                    s.threads.insert((pid, t.tid), (t.name.clone(), t.cpu_ns));
+                }
                 if let (Some(old), Some(&t)) = (s.last.insert(pid, p), s.last_ns.get(&pid)) {
                     s.earlier.insert(pid, (t, old));
                 }
