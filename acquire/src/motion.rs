@@ -86,19 +86,25 @@ impl Sine {
 }
 
 /// A recorded trace (`t_s, x_mm, y_mm, z_mm`), interpolated by cubic
-/// Hermite segments whose slopes are the neighbours' differences, so the
-/// velocity is continuous; it starts and ends at rest.
+/// Hermite segments whose slopes are the neighbours' differences (one-sided
+/// at the ends), so the velocity is continuous and a trace that starts or
+/// ends in motion keeps its own velocity there. The stage starts at rest:
+/// it ramps up to the first row's velocity (at `motion.accel_mm_s2`) and
+/// then plays the trace; after the last row it brakes at the same rate and
+/// holds.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Trace {
     pub start_s: f64,
     t_s: Vec<f64>,
     xyz_mm: Vec<[f64; 3]>,
     slope_mm_s: Vec<[f64; 3]>,
+    ramp_mm_s2: f64,
 }
 
 impl Trace {
-    /// Reads a CSV trace; displacement is relative to its first row.
-    pub fn read(path: &str, start_s: f64) -> Result<Trace, MotionError> {
+    /// Reads a CSV trace; displacement is relative to its first row. Its
+    /// ramps in and out are at `ramp_mm_s2`.
+    pub fn read(path: &str, start_s: f64, ramp_mm_s2: f64) -> Result<Trace, MotionError> {
         let bad = |why: String| MotionError::Csv { path: path.into(), why };
         let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
         let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty() && !l.trim_start().starts_with('#'));
@@ -131,36 +137,61 @@ impl Trace {
         let n = t_s.len();
         let slope_mm_s = (0..n)
             .map(|k| {
-                if k == 0 || k == n - 1 {
-                    return [0.0; 3];
-                }
-                [0, 1, 2].map(|i| (xyz_mm[k + 1][i] - xyz_mm[k - 1][i]) / (t_s[k + 1] - t_s[k - 1]))
+                let (a, b) = (k.saturating_sub(1), (k + 1).min(n - 1));
+                [0, 1, 2].map(|i| (xyz_mm[b][i] - xyz_mm[a][i]) / (t_s[b] - t_s[a]))
             })
             .collect();
-        Ok(Trace { start_s, t_s, xyz_mm, slope_mm_s })
+        Ok(Trace { start_s, t_s, xyz_mm, slope_mm_s, ramp_mm_s2 })
+    }
+
+    /// How long a ramp between rest and `v` takes, s.
+    fn ramp_s(&self, v: [f64; 3]) -> f64 {
+        (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt() / self.ramp_mm_s2
+    }
+
+    /// When the trace's first and last rows play, s after the acquisition
+    /// start: the span judged against the stage's limits.
+    pub fn played_s(&self) -> (f64, f64) {
+        let n = self.t_s.len();
+        let first = self.start_s + self.ramp_s(self.slope_mm_s[0]);
+        (first, first + self.t_s[n - 1] - self.t_s[0])
     }
 
     fn end_s(&self) -> f64 {
-        self.start_s + self.t_s[self.t_s.len() - 1] - self.t_s[0]
+        self.played_s().1 + self.ramp_s(self.slope_mm_s[self.t_s.len() - 1])
     }
 
     /// Displacement and velocity at `t` after the acquisition start.
     fn state(&self, t: f64) -> ([f64; 3], [f64; 3]) {
-        let tau = t - self.start_s + self.t_s[0];
         let n = self.t_s.len();
-        if tau <= self.t_s[0] {
+        let (v_first, v_last) = (self.slope_mm_s[0], self.slope_mm_s[n - 1]);
+        let (first_s, last_s) = self.played_s();
+        // Constant acceleration from `v0` over `ramp` s, `dt` s into it.
+        let ramp = |v0: [f64; 3], v1: [f64; 3], ramp: f64, dt: f64| {
+            let u = if ramp > 0.0 { (dt / ramp).min(1.0) } else { 1.0 };
+            let p = [0, 1, 2].map(|i| ramp * u * (v0[i] + 0.5 * u * (v1[i] - v0[i])));
+            (p, [0, 1, 2].map(|i| v0[i] + u * (v1[i] - v0[i])))
+        };
+        if t <= self.start_s {
             return ([0.0; 3], [0.0; 3]);
         }
-        if tau >= self.t_s[n - 1] {
-            return (self.xyz_mm[n - 1], [0.0; 3]);
+        let (lead_in, _) = ramp([0.0; 3], v_first, first_s - self.start_s, first_s - self.start_s);
+        if t < first_s {
+            return ramp([0.0; 3], v_first, first_s - self.start_s, t - self.start_s);
         }
+        let last = [0, 1, 2].map(|i| self.xyz_mm[n - 1][i] + lead_in[i]);
+        if t >= last_s {
+            let (p, v) = ramp(v_last, [0.0; 3], self.ramp_s(v_last), t - last_s);
+            return ([0, 1, 2].map(|i| last[i] + p[i]), v);
+        }
+        let tau = t - first_s + self.t_s[0];
         let k = self.t_s.partition_point(|&x| x <= tau) - 1;
         let h = self.t_s[k + 1] - self.t_s[k];
         let u = (tau - self.t_s[k]) / h;
         let (h00, h10, h01, h11) = (2.0 * u.powi(3) - 3.0 * u * u + 1.0, u.powi(3) - 2.0 * u * u + u, -2.0 * u.powi(3) + 3.0 * u * u, u.powi(3) - u * u);
         let (d00, d10, d01, d11) = (6.0 * u * u - 6.0 * u, 3.0 * u * u - 4.0 * u + 1.0, -6.0 * u * u + 6.0 * u, 3.0 * u * u - 2.0 * u);
         let (p0, p1, m0, m1) = (self.xyz_mm[k], self.xyz_mm[k + 1], self.slope_mm_s[k], self.slope_mm_s[k + 1]);
-        let p = [0, 1, 2].map(|i| h00 * p0[i] + h10 * h * m0[i] + h01 * p1[i] + h11 * h * m1[i]);
+        let p = [0, 1, 2].map(|i| lead_in[i] + h00 * p0[i] + h10 * h * m0[i] + h01 * p1[i] + h11 * h * m1[i]);
         let v = [0, 1, 2].map(|i| (d00 * p0[i] + d10 * h * m0[i] + d01 * p1[i] + d11 * h * m1[i]) / h);
         (p, v)
     }
@@ -185,7 +216,7 @@ impl StageMotion {
             }
         }
         if m.profile == "csv" {
-            let trace = Trace::read(&m.csv, m.start_delay_s)?;
+            let trace = Trace::read(&m.csv, m.start_delay_s, m.accel_mm_s2.min(m.max_accel_mm_s2))?;
             let motion = StageMotion { direction, legs: Vec::new(), sine: None, trace: Some(trace) };
             motion.check_limits(m)?;
             return Ok(motion);
@@ -225,12 +256,16 @@ impl StageMotion {
         Ok(StageMotion { direction, legs, sine: None, trace: None })
     }
 
-    /// Refuses a trace faster or harder than the stage (sampled every ms).
+    /// Refuses a trace faster or harder than the stage (sampled every ms
+    /// over the rows it plays; its ramps in and out are within the limits
+    /// by construction).
     fn check_limits(&self, m: &Motion) -> Result<(), MotionError> {
         let path = m.csv.clone();
+        let Some(trace) = &self.trace else { return Ok(()) };
+        let (first_s, last_s) = trace.played_s();
         let dt = 1e-3;
-        let (mut t, mut last_v) = (0.0, [0.0; 3]);
-        while t <= self.end_s() + dt {
+        let (mut t, mut last_v) = (first_s, self.velocity(first_s).0);
+        while t <= last_s {
             let v = self.velocity(t).0;
             let speed = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
             if speed > m.max_speed_mm_s {
@@ -434,10 +469,18 @@ mod tests {
         std::fs::write(&path, &text).unwrap();
         let m = Motion { profile: "csv".into(), csv: path.display().to_string(), ..Motion::default() };
         let s = StageMotion::from_config(&m).unwrap();
-        // Relative to its first row, from the start delay on.
+        // At rest until the start delay, then a ramp up to the first rows'
+        // speed (0.62 mm/s at 3 mm/s^2), then the trace relative to its
+        // first row, shifted by that ramp.
+        let (first_s, last_s) = s.trace.as_ref().unwrap().played_s();
+        let (v_first, lead_in_s) = (5.0 * (1.0 - (std::f64::consts::PI * 0.05).cos()) / 0.1, first_s - 1.0);
+        assert!((lead_in_s - v_first / 3.0).abs() < 1e-9, "{lead_in_s}");
+        assert!((last_s - first_s - 8.0).abs() < 1e-9);
+        let lead_in_mm = s.displacement(first_s).0[0];
         assert!(s.displacement(1.0).norm() < 1e-12 && s.displacement(0.5).norm() < 1e-12);
-        assert!((s.displacement(3.0).0[0] - 10.0).abs() < 0.01, "{:?}", s.displacement(3.0));
-        assert!((s.displacement(1.0 + 1.05).0[0] - 5.0 * (1.0 - (std::f64::consts::PI * 1.05 / 2.0).cos())).abs() < 0.01);
+        assert!((lead_in_mm - 0.5 * v_first * lead_in_s).abs() < 1e-9, "{lead_in_mm}");
+        assert!((s.displacement(first_s + 2.0).0[0] - lead_in_mm - 10.0).abs() < 0.01, "{:?}", s.displacement(first_s + 2.0));
+        assert!((s.displacement(first_s + 1.05).0[0] - lead_in_mm - 5.0 * (1.0 - (std::f64::consts::PI * 1.05 / 2.0).cos())).abs() < 0.01);
         assert!(s.is_moving(2.0) && !s.is_moving(9.5));
         let (v, _) = s.peaks();
         assert!((v - 5.0 * std::f64::consts::PI / 2.0).abs() < 0.1, "{v}");
@@ -449,6 +492,42 @@ mod tests {
         std::fs::write(&fast, "t_s,x_mm\n0,1\n").unwrap();
         let e = StageMotion::from_config(&Motion { csv: fast.display().to_string(), ..m }).unwrap_err().to_string();
         assert!(e.contains("no column \"y_mm\""), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn a_trace_that_ends_in_motion_brakes_within_the_limits_and_holds() {
+        let dir = std::env::temp_dir().join(format!("tandem-motion-end-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("cut.csv");
+        // A trace cut mid-motion: it starts and ends moving at 3 mm/s along
+        // (1, 2, 2) / 3, sampled at 20 Hz.
+        let mut text = String::from("t_s,x_mm,y_mm,z_mm\n");
+        for k in 0..=100 {
+            let t = k as f64 * 0.05;
+            let s = 3.0 * t;
+            text += &format!("{t},{},{},{}\n", s / 3.0, 2.0 * s / 3.0, 2.0 * s / 3.0);
+        }
+        std::fs::write(&path, &text).unwrap();
+        let m = Motion { profile: "csv".into(), csv: path.display().to_string(), accel_mm_s2: 20.0, ..Motion::default() };
+        let s = StageMotion::from_config(&m).expect("a trace ending at 3 mm/s is within a 100 mm/s^2 stage");
+        let (first_s, last_s) = s.trace.as_ref().unwrap().played_s();
+        // Ramps of 3 / 20 s at each end; the trace's own speed in between.
+        assert!((first_s - 1.15).abs() < 1e-9 && (s.end_s() - last_s - 0.15).abs() < 1e-9, "{first_s} {last_s} {}", s.end_s());
+        assert!((s.velocity(first_s + 2.5).norm() - 3.0).abs() < 1e-6);
+        assert!((s.velocity(last_s).norm() - 3.0).abs() < 1e-6, "{:?}", s.velocity(last_s));
+        let (peak_v, peak_a) = s.peaks();
+        assert!((peak_v - 3.0).abs() < 1e-3 && peak_a <= 20.0 + 1e-6, "{peak_v} {peak_a}");
+        // At rest after braking: 15 mm of trace, 0.225 mm of each ramp.
+        let rest = s.displacement(s.end_s() + 1.0);
+        assert!(s.velocity(s.end_s() + 0.01).norm() == 0.0 && !s.is_moving(s.end_s() + 0.01));
+        assert!((rest.norm() - 15.45).abs() < 1e-6 && (rest - s.displacement(s.end_s() + 5.0)).norm() < 1e-12, "{rest:?}");
+        // The trace itself is still judged: the same cut at 40 mm/s is over
+        // the stage's 30 mm/s, wherever its ramps are.
+        let fast = dir.join("fast.csv");
+        std::fs::write(&fast, "t_s,x_mm,y_mm,z_mm\n0,0,0,0\n1,40,0,0\n2,80,0,0\n").unwrap();
+        let e = StageMotion::from_config(&Motion { csv: fast.display().to_string(), ..m }).unwrap_err().to_string();
+        assert!(e.contains("motion.max_speed_mm_s"), "{e}");
         std::fs::remove_dir_all(&dir).ok();
     }
 

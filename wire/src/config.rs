@@ -463,9 +463,13 @@ pub struct Motion {
     /// Periods of "sine"; 0 runs until the acquisition ends. Default 0.
     pub cycles: u32,
     /// The trace of "csv": a file with columns `t_s, x_mm, y_mm, z_mm`
-    /// (world frame; displacement relative to its first row, from
-    /// `start_delay_s` on), interpolated with continuous velocity; a
-    /// recorded breathing trace replays as it was. Default "".
+    /// (world frame; displacement relative to its first row), interpolated
+    /// with continuous velocity; a recorded breathing trace replays as it
+    /// was. From `start_delay_s` the stage ramps up (at `accel_mm_s2`) to
+    /// the first row's velocity, plays the trace, then brakes at the same
+    /// rate and holds, so a trace may start and end in motion; only the
+    /// trace's own rows are judged against `max_speed_mm_s` and
+    /// `max_accel_mm_s2`. Default "".
     pub csv: String,
     /// Speed limit of the stage, mm/s: a profile above it is refused. Default 30.
     pub max_speed_mm_s: f64,
