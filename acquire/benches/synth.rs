@@ -14,7 +14,7 @@
 use acquire::Scanner;
 use std::time::Instant;
 use wire::config::Pipeline;
-use wire::{Pose, WorldMm};
+use wire::Pose;
 
 const FRAMES: u64 = 80;
 

@@ -22,6 +22,7 @@
 pub mod control;
 pub mod controller;
 pub mod driver;
+pub mod link;
 pub mod predict;
 pub mod protocol;
 pub mod sim_server;

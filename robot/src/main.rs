@@ -5,6 +5,7 @@
 
 use robot::control::{ControlLaw, Decision, DecisionEdges, Edge, SafeWorkspace};
 use robot::driver::ArmClient;
+use robot::link::{Fault, Link, Order, Report};
 use robot::predict::{Predictor, PredictorKind, PredictorParams};
 use robot::trajectory::MotionLimits;
 use std::io::Write;
@@ -15,7 +16,7 @@ use wire::clock::now_ns;
 use wire::events::{EventLog, Level};
 use wire::run::{RunContext, main_with};
 use wire::run::WorkspaceFile;
-use wire::{ControllerState, Pose, RobotCommand, iox, services};
+use wire::{CommandOutcome, ControllerState, Pose, RobotCommand, iox, services};
 
 fn main() {
     main_with("robot", run)
@@ -108,19 +109,17 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     let motion = iox::motion_service(&node)?.subscriber_builder().create()?;
     let wake = iox::wakeup(&node, services::MOTION)?.listener_builder().create()?;
     let commands = iox::robot_command_service(&node)?.publisher_builder().create()?;
-    let mut csv = ctx.append_csv("robot-commands.csv", "frame,t_acq_ns,t_estimated_ns,t_command_ns,t_acked_ns,outcome,reason,target_x,target_y,target_z,confidence")?;
+    let mut csv = ctx.append_csv("robot-commands.csv", "frame,t_acq_ns,t_estimated_ns,t_command_ns,outcome,reason,target_x,target_y,target_z,confidence")?;
 
     let waitset = WaitSetBuilder::new().create::<ipc::Service>()?;
     let on_motion = waitset.attach_notification(&wake)?;
-    // Re-send the target often enough that the watchdog never fires while
-    // this stage is alive and holding.
-    let keep_alive = Duration::from_secs_f64(watchdog_s / 3.0);
-    let tick = waitset.attach_interval(keep_alive)?;
     let stream_every = (cfg.robot.stream_interval_ms > 0.0).then(|| Duration::from_secs_f64(cfg.robot.stream_interval_ms * 1e-3));
     let stream = stream_every.map(|d| waitset.attach_interval(d)).transpose()?;
-    // How long the controller takes to answer a motion command: the lead
-    // the streamed targets need.
-    let mut answer_ns = 0.0f64;
+    // The arm's connection on its own thread (robot::link): the loop never
+    // waits for the controller's answers. It re-sends the target often
+    // enough that the watchdog never fires while this stage lives and holds.
+    let keep_alive = Duration::from_secs_f64(watchdog_s / 3.0);
+    let link = Link::start(arm, start, keep_alive, watchdog_s, cfg.tracking.enabled, ctx.events()?);
     ctx.ready()?;
     ctx.log(format!("connected to {addr}; workspace centred on {:?}; tracking {}, predictor {}", start.position.0, cfg.tracking.enabled, cfg.robot.predictor));
 
@@ -133,10 +132,18 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     let mut availability = Availability { unavailable_since: None };
     let mut edges = DecisionEdges::default();
     let mut last_target: Pose = start;
-    let mut last_sent_ns = now_ns();
     let mut skipped = 0u64;
     let mut failure: Option<String> = None;
     let result = waitset.wait_and_process(|id| {
+        for report in link.reports() {
+            match report {
+                Report::Failed(why) => {
+                    failure = Some(why);
+                    return CallbackProgression::Stop;
+                }
+                r => availability.note(&r, &mut events),
+            }
+        }
         if id.has_event_from(&on_motion) {
             let _ = wake.try_wait(|_| {});
             // Act on the newest estimate; older ones are stale.
@@ -149,12 +156,10 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
             };
             if let Some(e) = newest {
                 let fault = injection.as_ref().filter(|i| now_ns() > started_ns + i.after_ns).map(|i| i.kind);
-                if let Some(kind @ (FaultKind::OutOfBounds | FaultKind::Nan | FaultKind::DropConnection)) = fault {
+                if let Some(kind) = fault.and_then(FaultKind::on_the_connection) {
                     injection = None;
-                    if let Err(err) = inject_raw(&mut arm, kind, last_target, &ctx) {
-                        failure = Some(format!("after the injected fault {kind:?}: {err}"));
-                        return CallbackProgression::Stop;
-                    }
+                    ctx.log(format!("FAULT INJECTION: committing {kind:?}"));
+                    link.order(Order::Fault(kind));
                 }
                 let mut decision = law.decide_at(&e, now_ns());
                 if let (Some(FaultKind::RefusedTargets), Decision::Send(pose)) = (fault, decision) {
@@ -168,81 +173,36 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
                 // the controller's answer comes after its own latency.
                 let t_command_ns = now_ns();
                 let mut target = last_target;
-                // The arm's own refusal (e-stopped, stopped, faulted) makes a
-                // sent decision a hold in the records.
-                let mut unavailable: Option<u32> = None;
                 if let Decision::Send(pose) = decision {
-                    match send_target(&mut arm, pose, true, watchdog_s, &mut events) {
-                        Ok(sent) => {
-                            if let Sent::ArmUnavailable(state) = sent {
-                                unavailable = Some(state);
-                            }
-                            availability.note(&sent, &mut events)
-                        }
-                        Err(err) => {
-                            failure = Some(format!("sending a target: {err}"));
-                            return CallbackProgression::Stop;
-                        }
-                    }
+                    link.order(Order::Target { pose, fresh: true });
                     last_target = pose;
-                    last_sent_ns = now_ns();
                     target = pose;
-                    answer_ns = 0.9 * answer_ns + 0.1 * (last_sent_ns - t_command_ns) as f64;
                 }
-                let t_acked_ns = now_ns();
                 for edge in edges.observe(&decision, e.frame) {
                     if let Err(err) = record(&mut events, &edge) {
                         failure = Some(format!("writing {}: {err}", events.path().display()));
                         return CallbackProgression::Stop;
                     }
                 }
-                let (outcome, reason) = match (decision, unavailable) {
-                    (Decision::Send(_), Some(state)) => (2, format!("ArmUnavailable {{ state: {state} }}")),
-                    (Decision::Send(_), None) => (1, "sent".to_string()),
-                    (Decision::Hold(r), _) => (2, format!("{r:?}")),
-                    (Decision::Refuse(r), _) => (3, format!("{r:?}")),
+                // An arm that took no target at its last answer holds: a
+                // sent decision is a hold in the records then.
+                let (outcome, reason) = match (decision, availability.unavailable_since) {
+                    (Decision::Send(_), Some(state)) => (CommandOutcome::Held, format!("ArmUnavailable {{ state: {state} }}")),
+                    (Decision::Send(_), None) => (CommandOutcome::Sent, "sent".to_string()),
+                    (Decision::Hold(r), _) => (CommandOutcome::Held, format!("{r:?}")),
+                    (Decision::Refuse(r), _) => (CommandOutcome::Refused, format!("{r:?}")),
                 };
                 wire::run::progressed();
                 let p = target.position.0;
-                let _ = writeln!(
-                    csv,
-                    "{},{},{},{},{},{},\"{}\",{:.5},{:.5},{:.5},{:.4}",
-                    e.frame, e.t_acq_ns, e.t_estimated_ns, t_command_ns, t_acked_ns, outcome, reason, p[0], p[1], p[2], e.confidence
-                );
-                let _ = commands.send_copy(RobotCommand {
-                    frame: e.frame,
-                    t_acq_ns: e.t_acq_ns,
-                    t_command_ns,
-                    target: target.position,
-                    outcome,
-                    _reserved: 0,
-                });
+                let _ = writeln!(csv, "{},{},{},{},{},\"{}\",{:.5},{:.5},{:.5},{:.4}", e.frame, e.t_acq_ns, e.t_estimated_ns, t_command_ns, outcome as u32, reason, p[0], p[1], p[2], e.confidence);
+                let _ = commands.send_copy(RobotCommand { frame: e.frame, t_acq_ns: e.t_acq_ns, t_command_ns, target: target.position, outcome: outcome as u32, _reserved: 0 });
             }
         }
         if stream.as_ref().is_some_and(|s| id.has_event_from(s)) {
-            let now = now_ns();
-            if let Some(pose) = law.stream_at(now, answer_ns as u64, 4 * keep_alive.as_nanos() as u64) {
-                match send_target(&mut arm, pose, false, watchdog_s, &mut events) {
-                    Ok(sent) => availability.note(&sent, &mut events),
-                    Err(err) => {
-                        failure = Some(format!("streaming a target: {err}"));
-                        return CallbackProgression::Stop;
-                    }
-                }
+            if let Some(pose) = law.stream_at(now_ns(), link.answer_ns(), 4 * keep_alive.as_nanos() as u64) {
+                link.order(Order::Target { pose, fresh: false });
                 last_target = pose;
-                last_sent_ns = now_ns();
-                answer_ns = 0.9 * answer_ns + 0.1 * (last_sent_ns - now) as f64;
             }
-        }
-        if id.has_event_from(&tick) && cfg.tracking.enabled && now_ns() - last_sent_ns > keep_alive.as_nanos() as u64 {
-            match send_target(&mut arm, last_target, false, watchdog_s, &mut events) {
-                Ok(sent) => availability.note(&sent, &mut events),
-                Err(err) => {
-                    failure = Some(format!("keeping the watchdog alive: {err}"));
-                    return CallbackProgression::Stop;
-                }
-            }
-            last_sent_ns = now_ns();
         }
         CallbackProgression::Continue
     });
@@ -250,8 +210,8 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     if let Some((cause, since)) = edges.close() {
         events.record(event_level(cause), cause, "hold", format!("still holding when the run ended (since frame {since})"), None)?;
     }
-    // Leaving: bring the arm to rest, whatever ended the loop.
-    let stopped = arm.stop();
+    // Leaving: the link brings the arm to rest, whatever ended the loop.
+    let stopped = link.finish();
     let c = law.counts();
     ctx.log(format!("decisions: {} sent, {} held, {} refused; {} targets streamed between them; {skipped} stale estimates skipped", c.sent, c.held(), c.refused, c.streamed));
     if let Some(f) = failure {
@@ -276,6 +236,18 @@ enum FaultKind {
     Nan,
     /// The motion connection cut.
     DropConnection,
+}
+
+impl FaultKind {
+    /// The fault the connection commits, for those that are committed there.
+    fn on_the_connection(self) -> Option<Fault> {
+        match self {
+            FaultKind::OutOfBounds => Some(Fault::OutOfBounds),
+            FaultKind::Nan => Some(Fault::Nan),
+            FaultKind::DropConnection => Some(Fault::DropConnection),
+            FaultKind::RefusedTargets => None,
+        }
+    }
 }
 
 #[derive(Debug)]
@@ -306,70 +278,19 @@ impl Injection {
     }
 }
 
-/// Commits an injected fault on the motion connection, past level 1.
-fn inject_raw(arm: &mut ArmClient, kind: FaultKind, last: Pose, ctx: &RunContext) -> Result<(), robot::driver::DriverError> {
-    ctx.log(format!("FAULT INJECTION: committing {kind:?}"));
-    match kind {
-        FaultKind::OutOfBounds => {
-            let mut p = last;
-            p.position.0[0] += 80.0;
-            arm.update_target(p)
-        }
-        FaultKind::Nan => {
-            let mut p = last;
-            p.position.0[1] = f64::NAN;
-            arm.update_target(p)
-        }
-        FaultKind::DropConnection => arm.shutdown().map_err(Into::into),
-        FaultKind::RefusedTargets => Ok(()),
-    }
-}
-
-/// What became of a target.
-enum Sent {
-    Yes,
-    /// The arm takes no targets now (e-stop, fault, no power): held, not an
-    /// error of this stage; tracking resumes once a person has brought the
-    /// arm back to standby.
-    ArmUnavailable(u32),
-}
-
-/// Sends a tracking target. An arm that was brought to a controlled stop
-/// from outside (the supervisor, while a stage was missing; the watchdog)
-/// refuses targets until tracking is entered again: re-enter it, and record
-/// that.
-/// Only a target from a new estimate (`fresh`) re-enters tracking: one
-/// streamed or re-sent from the last estimate does not, so an arm stopped
-/// while a stage is missing stays stopped until estimates come again.
-fn send_target(arm: &mut ArmClient, pose: Pose, fresh: bool, watchdog_s: f64, events: &mut EventLog) -> Result<Sent, robot::driver::DriverError> {
-    match arm.update_target(pose) {
-        Ok(()) => Ok(Sent::Yes),
-        Err(e) if e.refusal_code() == Some(robot::protocol::code::REFUSED_IN_STATE) => {
-            let state = arm.read_state_id()?;
-            if state != ControllerState::Standby as u32 || !fresh {
-                return Ok(Sent::ArmUnavailable(state));
-            }
-            arm.start_tracking(watchdog_s)?;
-            let _ = events.record(Level::Tracking, "tracking-reentered", "re-enter tracking", "the arm had been stopped from outside; tracking again", None);
-            arm.update_target(pose).map(|()| Sent::Yes)
-        }
-        Err(e) => Err(e),
-    }
-}
-
 /// Records when the arm stops and starts taking targets.
 struct Availability {
     unavailable_since: Option<u32>,
 }
 
 impl Availability {
-    fn note(&mut self, sent: &Sent, events: &mut EventLog) {
-        match (sent, self.unavailable_since) {
-            (Sent::ArmUnavailable(state), None) => {
+    fn note(&mut self, report: &Report, events: &mut EventLog) {
+        match (report, self.unavailable_since) {
+            (Report::Unavailable(state), None) => {
                 self.unavailable_since = Some(*state);
                 let _ = events.record(Level::Tracking, "arm-unavailable", "hold", format!("the controller takes no targets in state {state} ({:?}); holding until it is back at standby", ControllerState::from_code(*state)), None);
             }
-            (Sent::Yes, Some(_)) => {
+            (Report::Taken, Some(_)) => {
                 self.unavailable_since = None;
                 let _ = events.record(Level::Tracking, "arm-unavailable", "resume", "the arm takes targets again", None);
             }

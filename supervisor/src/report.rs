@@ -127,9 +127,9 @@ pub fn write(run_dir: &Path, cfg: &Pipeline, extra: Value, cpu: Option<&crate::c
             if t_cmd >= t_acq && t_acq > 0 {
                 latency_ms.push((t_cmd - t_acq) as f64 * 1e-6);
             }
-            match r[o].as_str() {
-                "1" => sent += 1,
-                "2" => held += 1,
+            match r[o].parse().ok().and_then(wire::CommandOutcome::from_code) {
+                Some(wire::CommandOutcome::Sent) => sent += 1,
+                Some(wire::CommandOutcome::Held) => held += 1,
                 _ => refused += 1,
             }
         }

@@ -167,7 +167,7 @@ impl ArmWatch {
 
     /// One decision of the robot stage.
     pub fn on_command(&mut self, c: &RobotCommand) -> Vec<Action> {
-        if c.outcome != 3 {
+        if wire::CommandOutcome::from_code(c.outcome) != Some(wire::CommandOutcome::Refused) {
             self.refusals_in_a_row = 0;
             return Vec::new();
         }

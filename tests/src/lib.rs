@@ -174,3 +174,21 @@ pub fn arm_samples(run_dir: &Path) -> Vec<ArmSample> {
 pub fn events(run_dir: &Path) -> Vec<wire::events::Event> {
     wire::events::read(run_dir).expect("events.jsonl parses")
 }
+
+/// The frames whose decision sent a target to the arm, from
+/// `robot-commands.csv` (its columns found by name; those before `reason`,
+/// which may hold commas).
+pub fn sent_frames(run_dir: &Path) -> Vec<u64> {
+    let text = std::fs::read_to_string(run_dir.join("robot-commands.csv")).expect("robot-commands.csv");
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().expect("a header").split(',').collect();
+    let column = |name: &str| header.iter().position(|h| *h == name).unwrap_or_else(|| panic!("no column {name} in {header:?}"));
+    let (frame, outcome) = (column("frame"), column("outcome"));
+    let sent = (wire::CommandOutcome::Sent as u32).to_string();
+    lines
+        .filter_map(|l| {
+            let v: Vec<&str> = l.split(',').collect();
+            (v.get(outcome) == Some(&sent.as_str())).then(|| v[frame].parse().ok()).flatten()
+        })
+        .collect()
+}

@@ -24,6 +24,6 @@ pub mod services;
 
 pub use geometry::{Grid, Pose, ProbeMm, WorldMm};
 pub use messages::{
-    ControllerState, Heartbeat, MotionEstimate, MotionStatus, RfHeader, RobotCommand, RobotTelemetry,
+    CommandOutcome, ControllerState, Heartbeat, MotionEstimate, MotionStatus, RfHeader, RobotCommand, RobotTelemetry,
     SimTruth, VolumeHeader, VolumeKind,
 };

@@ -176,9 +176,34 @@ pub struct RobotCommand {
     pub t_acq_ns: u64,
     pub t_command_ns: u64,
     pub target: WorldMm,
-    /// 1 sent, 2 held (low confidence / tracking off), 3 refused by bounds.
+    /// A [`CommandOutcome`] code.
     pub outcome: u32,
     pub _reserved: u32,
+}
+
+/// What the robot stage did with one decision (`RobotCommand::outcome`,
+/// `robot-commands.csv`'s `outcome`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum CommandOutcome {
+    /// The target went to the arm.
+    Sent = 1,
+    /// Held: the estimate was not acted on (low confidence, not tracked,
+    /// tracking off, a jump) or the arm takes no targets now.
+    Held = 2,
+    /// Refused by the command bounds (level 1): never sent.
+    Refused = 3,
+}
+
+impl CommandOutcome {
+    pub fn from_code(c: u32) -> Option<CommandOutcome> {
+        match c {
+            1 => Some(CommandOutcome::Sent),
+            2 => Some(CommandOutcome::Held),
+            3 => Some(CommandOutcome::Refused),
+            _ => None,
+        }
+    }
 }
 
 /// The controller's state machine, with the arm's own state ids
