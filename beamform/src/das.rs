@@ -112,6 +112,10 @@ pub struct DasParams {
     /// normal), so a beamformer that takes every frame it can never slows
     /// the scanner on a machine with few cores.
     pub idle_workers: bool,
+    /// Run the worker threads this many steps nicer than the stage (0: as
+    /// the stage). Unlike SCHED_IDLE they still get their share beside
+    /// other jobs on the machine.
+    pub workers_nicer_by: i32,
     /// Length of the envelope in depth (full width at half maximum), mm:
     /// the analytic signal is band-limited so that a grid sampling depth at
     /// about this step samples a smooth image (see [`crate::analytic`]). 0
@@ -145,6 +149,7 @@ impl Default for DasParams {
             event: 0,
             contrast: Contrast::BMode,
             idle_workers: false,
+            workers_nicer_by: 0,
             envelope_fwhm_mm: 0.0,
             beamformer: Beamformer::Das,
             cov_floor: 0.01,
@@ -166,6 +171,7 @@ impl DasParams {
             envelope_fwhm_mm: b.envelope_fwhm_mm,
             contrast: Contrast::from_name(&b.contrast)?,
             idle_workers: b.idle_workers,
+            workers_nicer_by: 0,
             beamformer: Beamformer::from_name(&b.beamformer)?,
             interpolation: Interpolation::from_name(&b.interpolation)?,
             aperture: ReceiveAperture::parse(&b.aperture).map_err(|expected| BeamformError::Aperture(format!("{:?}: expected {expected}", b.aperture)))?,
@@ -606,7 +612,7 @@ impl DasPlan {
             kx[lane] = (2.0 * params.f_number[0] / z) as f32;
             ky[lane] = (2.0 * params.f_number[1] / z) as f32;
         }
-        let pool = worker_pool(params.threads, "das", params.idle_workers)?;
+        let pool = worker_pool(params.threads, "das", params.idle_workers, params.workers_nicer_by)?;
         Ok(DasPlan { chunks, columns, column_tx, z2, tx, kx, ky, ..common(None, kernel, pool, (window_lo, window_len)) })
     }
 
@@ -888,8 +894,9 @@ impl Cov<'_> {
     }
 }
 
-/// The plan's worker threads (`threads` 0: one per core).
-pub(crate) fn worker_pool(threads: usize, name: &'static str, idle: bool) -> Result<rayon::ThreadPool, BeamformError> {
+/// The plan's worker threads (`threads` 0: one per core), under SCHED_IDLE
+/// (`idle`) or `nicer_by` steps nicer than the stage.
+pub(crate) fn worker_pool(threads: usize, name: &'static str, idle: bool, nicer_by: i32) -> Result<rayon::ThreadPool, BeamformError> {
     let threads = if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
     rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
@@ -900,6 +907,15 @@ pub(crate) fn worker_pool(threads: usize, name: &'static str, idle: bool) -> Res
                 let param = libc::sched_param { sched_priority: 0 };
                 // SAFETY: a plain syscall on the calling thread (0: itself).
                 unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) };
+            }
+            #[cfg(target_os = "linux")]
+            if nicer_by > 0 {
+                // SAFETY: plain syscalls on the calling thread (0: itself);
+                // raising one's own niceness is always allowed.
+                unsafe {
+                    let own = libc::getpriority(libc::PRIO_PROCESS, 0);
+                    libc::setpriority(libc::PRIO_PROCESS, 0, (own + nicer_by).min(19));
+                }
             }
         })
         .build()

@@ -226,7 +226,7 @@ impl LatticePlan {
             }
         }
 
-        let pool = crate::das::worker_pool(threads, "das-lattice", params.idle_workers)?;
+        let pool = crate::das::worker_pool(threads, "das-lattice", params.idle_workers, params.workers_nicer_by)?;
         Ok(LatticePlan {
             grid,
             n_el,

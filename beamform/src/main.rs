@@ -452,11 +452,15 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
 
 /// The landmark is found with every element, whatever the tracking
 /// volume sums: it is looked for once, over a large view, on one thread
-/// under SCHED_IDLE (the acquisition has begun: the scanner's frames come
-/// first, and the search takes what CPU they leave).
+/// five steps nicer than the stage (the acquisition has begun: the
+/// scanner's frames come first). Not under SCHED_IDLE: behind another job
+/// on every core that thread got nothing, and the landmark was never found.
 fn locating_params(params: &DasParams) -> DasParams {
-    DasParams { aperture: ReceiveAperture::All, threads: 1, idle_workers: true, ..params.clone() }
+    DasParams { aperture: ReceiveAperture::All, threads: 1, idle_workers: false, workers_nicer_by: LOCATE_NICER_BY, ..params.clone() }
 }
+
+/// How much nicer than the stage the landmark's search runs.
+const LOCATE_NICER_BY: i32 = 5;
 
 /// The landmark and the aperture a beamformer before this one tracked in
 /// this run, if any.

@@ -485,6 +485,9 @@ struct Liveness {
     last_beat_ns: u64,
     progress: u64,
     progress_changed_ns: u64,
+    /// Whether it has handled any work yet (before that it may be planning:
+    /// the beamformer locates the landmark on its first frame).
+    worked: bool,
 }
 
 /// A swap in progress: the new process, until it is ready.
@@ -636,13 +639,14 @@ impl Supervision<'_> {
 
     fn on_heartbeat(&mut self, pid: u32, progress: u64, now: u64) {
         let Some(id) = self.stages.iter().find(|s| s.pid() == Some(pid)).map(|s| s.id) else { return };
-        let l = self.liveness.entry(pid).or_insert(Liveness { last_beat_ns: now, progress, progress_changed_ns: now });
+        let l = self.liveness.entry(pid).or_insert(Liveness { last_beat_ns: now, progress, progress_changed_ns: now, worked: false });
         let gap = self.longest_beat_gap_ns.entry(id).or_default();
         *gap = (*gap).max(now.saturating_sub(l.last_beat_ns));
         l.last_beat_ns = now;
         if l.progress != progress {
             l.progress = progress;
             l.progress_changed_ns = now;
+            l.worked = true;
             self.starving.remove(&pid);
         }
     }
@@ -712,6 +716,14 @@ impl Supervision<'_> {
         let timeout = (self.cfg.run.stall_timeout_ms * 1e6) as u64;
         let stage = |id: &str| self.stages.iter().find(|s| s.id == id).expect("a known stage");
         let last_change = |id: &str| stage(id).pid().and_then(|pid| self.liveness.get(&pid)).map(|l| l.progress_changed_ns);
+        // Until its first piece of work a stage may be planning it (the
+        // beamformer locating the landmark, slow on a busy machine): it
+        // has the startup's time for that.
+        let first_work = (self.cfg.run.startup_timeout_s * 1e9) as u64;
+        let allowed = |id: &str| match stage(id).pid().and_then(|pid| self.liveness.get(&pid)) {
+            Some(l) if !l.worked => first_work.max(timeout),
+            _ => timeout,
+        };
         // Ready for a whole timeout.
         let settled = |id: &str| stage(id).ready_at_ns.is_some_and(|t| now.saturating_sub(t) > timeout);
         let mut stalled = Vec::new();
@@ -720,7 +732,7 @@ impl Supervision<'_> {
             // Fed: the stage before it has been up all along and kept working
             // (a downstream stage waiting for a restarted one is not stalled).
             let fed = upstream.is_none_or(|u| settled(u) && last_change(u).is_some_and(|t| now.saturating_sub(t) < timeout / 2));
-            if settled(id) && now.saturating_sub(changed) > timeout && fed {
+            if settled(id) && now.saturating_sub(changed) > allowed(id) && fed {
                 stalled.push((id, pid, now - changed));
             }
         }

@@ -40,12 +40,7 @@ fn frame_now(run: &Running) -> u64 {
 
 /// The first frame after `after` for which the robot stage sent a target.
 fn first_sent_after(run_dir: &std::path::Path, after: u64) -> Option<u64> {
-    let text = std::fs::read_to_string(run_dir.join("robot-commands.csv")).unwrap();
-    text.lines().skip(1).filter_map(|l| {
-        let v: Vec<&str> = l.split(',').collect();
-        let frame: u64 = v[0].parse().ok()?;
-        (frame > after && v[5] == "1").then_some(frame)
-    }).min()
+    tests::sent_frames(run_dir).into_iter().filter(|&f| f > after).min()
 }
 
 /// Every telemetry sample inside the safe workspace (centred on the first).
@@ -101,6 +96,9 @@ fn signal_stages(name: &str, signal: i32, plan: &[(&'static str, f64)], cause: &
         run.signal(stage, signal);
         faults.push((stage, frame, at_ms));
     }
+    // Where the CPU goes, live: the scanner's share of the machine.
+    let live = run.status().expect("the run's status");
+    assert!(num(&live["cpu"]["cores"]) >= 1.0 && num(&live["cpu"]["stages"]["acquire"]["share"]) > 0.0, "{}", live["cpu"]);
     let run = run.finish();
     assert_eq!(run.code, 0, "{}", run.stderr);
     let r = run.report();
@@ -134,6 +132,59 @@ fn hung_processing_stages_are_found_killed_and_restarted() {
     // 100 ms (9 frames) of the time to tracking is the hang timeout itself.
     let r = signal_stages("hang-stages", libc::SIGSTOP, &[("beamform", 1.5), ("register", 4.5)], "stage-hung", 400, 60);
     assert_eq!(r["stage_hangs"], 2, "{r}");
+}
+
+/// CPU-bound work at niceness 0 on every core, for as long as it lives:
+/// another user's job on the machine.
+struct CompetingJob {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    threads: Vec<std::thread::JoinHandle<u64>>,
+}
+
+impl CompetingJob {
+    fn on_every_core() -> CompetingJob {
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
+        let threads = (0..cores)
+            .map(|_| {
+                let stop = stop.clone();
+                std::thread::spawn(move || {
+                    let mut spins = 0u64;
+                    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                        spins = std::hint::black_box(spins.wrapping_add(1));
+                    }
+                    spins
+                })
+            })
+            .collect();
+        CompetingJob { stop, threads }
+    }
+}
+
+impl Drop for CompetingJob {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        for t in self.threads.drain(..) {
+            let _ = t.join();
+        }
+    }
+}
+
+#[test]
+fn behind_a_competing_job_on_every_core_only_the_stopped_stage_is_taken_for_hung() {
+    let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    // The stages run above the job (the scanner first, then the loop); where
+    // they may not, they run below it, starved now and then: a starved
+    // stage is waited for, a stopped one is killed and restarted.
+    let job = CompetingJob::on_every_core();
+    let r = signal_stages("loaded", libc::SIGSTOP, &[("beamform", 2.5)], "stage-hung", 400, 60);
+    drop(job);
+    assert_eq!(r["stage_hangs"], 1, "only the stopped beamformer: {r}");
+    assert_eq!(r["stage_restarts"]["register"], 0, "{}", r["stage_restarts"]);
+    assert_eq!(r["stage_restarts"]["robot"], 0, "{}", r["stage_restarts"]);
+    let other = num(&r["cpu"]["other"]["share"]);
+    eprintln!("competing job: {:.2} of the machine; priorities {}", other, r["priorities"]);
+    assert!(other > 0.05, "the job ran beside the stages: {}", r["cpu"]);
 }
 
 #[test]
@@ -192,11 +243,7 @@ fn a_beamformer_swapped_during_tracking_takes_over_without_a_gap() {
     assert_eq!(num(&r["frames_dropped"]), 0.0, "the acquisition drops no frame");
     assert!(num(&r["in_fov_fraction"]) >= 0.99);
     // Tracking goes on through the handover: no long gap between targets sent.
-    let text = std::fs::read_to_string(run.run_dir.join("robot-commands.csv")).unwrap();
-    let sent: Vec<u64> = text.lines().skip(1).filter_map(|l| {
-        let v: Vec<&str> = l.split(',').collect();
-        (v[5] == "1").then(|| v[0].parse().unwrap())
-    }).collect();
+    let sent = tests::sent_frames(&run.run_dir);
     let longest = |from: u64, to: u64| sent.windows(2).filter(|w| w[1] > from && w[0] < to).map(|w| w[1] - w[0]).max().unwrap_or(0);
     let (gap, usual) = (longest(frame, frame + 85), longest(frame.saturating_sub(85), frame));
     eprintln!("fault: beamformer swap at frame {frame}: longest gap between targets in the second after it, {gap} frames (in the second before, {usual})");

@@ -32,13 +32,13 @@ fn a_frame_from_numpy_beamforms_to_nifti_and_two_volumes_register_to_their_shift
     for (rf, v) in [(&rf0, &v0), (&rf1, &v1)] {
         let (code, out, err) = tool("beamform", &["volume", "--rf", s(rf), "--sequence", s(&seq), "--grid", "tracking:0,0,25", "--out", s(v)]);
         assert_eq!(code, 0, "{err}");
-        assert_eq!(out["dims"], serde_json::json!([40, 40, 31]));
+        assert_eq!(out["dims"], serde_json::json!([24, 24, 18]));
     }
     // The file says where its voxels are.
     let vol = formats::read_nifti(&v0).unwrap();
-    assert_eq!(vol.dims, [40, 40, 31]);
+    assert_eq!(vol.dims, [24, 24, 18]);
     assert!((vol.spacing_mm[0] - 0.3).abs() < 1e-5 && (vol.spacing_mm[2] - 0.4).abs() < 1e-6, "{:?}", vol.spacing_mm);
-    assert!((vol.origin_mm[2] - 19.0).abs() < 0.05, "{:?}", vol.origin_mm);
+    assert!((vol.origin_mm[2] - 21.6).abs() < 0.05, "{:?}", vol.origin_mm);
     // The landmark (a 1 mm ball at 0, 0, 25 mm) is where the file says: bright
     // against the volume's median there.
     let mut sorted = vol.data.clone();
@@ -47,7 +47,7 @@ fn a_frame_from_numpy_beamforms_to_nifti_and_two_volumes_register_to_their_shift
     let (mut sum, mut n) = (0.0f64, 0);
     for (i, v) in vol.data.iter().enumerate() {
         // z fastest.
-        let (z, y, x) = (i % 31, i / 31 % 40, i / (31 * 40));
+        let (z, y, x) = (i % 18, i / 18 % 24, i / (18 * 24));
         let p = [vol.origin_mm[0] + x as f64 * vol.spacing_mm[0], vol.origin_mm[1] + y as f64 * vol.spacing_mm[1], vol.origin_mm[2] + z as f64 * vol.spacing_mm[2] - 25.0];
         if p.iter().map(|c| c * c).sum::<f64>() < 0.5 * 0.5 {
             sum += *v as f64;
@@ -63,7 +63,7 @@ fn a_frame_from_numpy_beamforms_to_nifti_and_two_volumes_register_to_their_shift
     let am = formats::read_nifti(&am).unwrap();
     let peak = |v: &formats::Volume, near: [f64; 3], r: f64| {
         v.data.iter().enumerate().filter(|(i, _)| {
-            let (z, y, x) = (i % 31, i / 31 % 40, i / (31 * 40));
+            let (z, y, x) = (i % 18, i / 18 % 24, i / (18 * 24));
             let p = [v.origin_mm[0] + x as f64 * v.spacing_mm[0], v.origin_mm[1] + y as f64 * v.spacing_mm[1], v.origin_mm[2] + z as f64 * v.spacing_mm[2]];
             (0..3).map(|a| (p[a] - near[a]).powi(2)).sum::<f64>() < r * r
         }).map(|(_, v)| *v).fold(0f32, f32::max)
@@ -136,7 +136,7 @@ fn iq_channel_data_and_the_cov_beamformer_from_files() {
         all.extend(args);
         let (code, json, err) = tool("beamform", &all);
         assert_eq!(code, 0, "{all:?}: {err}");
-        assert_eq!(json["dims"], serde_json::json!([40, 40, 31]));
+        assert_eq!(json["dims"], serde_json::json!([24, 24, 18]));
     }
     let (a, b, c) = (formats::read_nifti(&from_rf).unwrap(), formats::read_nifti(&from_iq).unwrap(), formats::read_nifti(&cov).unwrap());
     let correlation = |x: &[f32], y: &[f32]| {
@@ -152,7 +152,10 @@ fn iq_channel_data_and_the_cov_beamformer_from_files() {
     assert!(correlation(&a.data, &b.data) > 0.98, "IQ against RF: {}", correlation(&a.data, &b.data));
     // CoV keeps the landmark where DAS has it and darkens the speckle around it.
     let argmax = |v: &[f32]| v.iter().enumerate().max_by(|p, q| p.1.total_cmp(q.1)).unwrap().0;
-    assert_eq!(argmax(&a.data), argmax(&c.data));
+    // (Within a voxel: the landmark's peak is a 1 mm ball over 0.3-0.4 mm voxels.)
+    let at = |i: usize| [i / (a.dims[2] * a.dims[1]), i / a.dims[2] % a.dims[1], i % a.dims[2]];
+    let (peak_das, peak_cov) = (at(argmax(&a.data)), at(argmax(&c.data)));
+    assert!((0..3).all(|k| peak_das[k].abs_diff(peak_cov[k]) <= 1), "DAS peaks at voxel {peak_das:?}, CoV at {peak_cov:?}");
     let median_of_peak = |v: &[f32]| {
         let mut s = v.to_vec();
         s.sort_by(f32::total_cmp);

@@ -43,6 +43,23 @@ fn tracking_holds_the_target_and_without_it_the_target_is_lost() {
     assert!(num(&r_off["residual_mm"]["lateral"]["mean"]) > 3.0, "the stage moved the target laterally");
     assert_eq!(num(&r_on["commands"]["refused"]), 0.0);
 
+    // The CPU budget: every stage's CPU per frame and share of the machine,
+    // which with the supervisor, the rest of the machine and idle add up
+    // to the machine.
+    let cpu = &r_on["cpu"];
+    let mut total = 0.0;
+    for stage in ["acquire", "beamform", "register", "robot", "robot-sim"] {
+        let s = &cpu["stages"][stage];
+        assert!(num(&s["ms_per_frame"]) > 0.0 && num(&s["share"]) > 0.0, "{stage}: {s}");
+        total += num(&s["share"]);
+    }
+    assert!(cpu["stages"]["acquire"]["threads"].as_object().is_some_and(|t| !t.is_empty()), "acquire's threads: {cpu}");
+    for part in ["supervisor", "other", "idle"] {
+        total += num(&cpu[part]["share"]);
+    }
+    assert!((total - 1.0).abs() < 0.03, "the shares add up to the machine: {total} in {cpu}");
+    assert!(num(&cpu["stages"]["acquire"]["ms_per_frame"]) < 1e3 / 85.0 * num(&cpu["cores"]), "{cpu}");
+
     // The run folder holds what the README promises.
     for f in ["report.json", "frames.csv", "pipeline.toml", "acquire-frames.csv", "robot.csv", "logs/acquire.log", "logs/beamform.log", "logs/register.log", "logs/robot.log", "logs/robot-sim.log"] {
         assert!(on.run_dir.join(f).is_file(), "{f} missing from the run folder");
@@ -148,11 +165,15 @@ fn a_sweep_runs_its_runs_and_writes_the_table_and_plots() {
 fn bad_input_is_refused_before_anything_starts() {
     let dir = scratch_dir("bad");
     let demo = repo().join("pipelines/demo.toml");
-    let cases: [(&str, Vec<&str>, &str); 4] = [
+    let cases: [(&str, Vec<&str>, &str); 8] = [
         ("missing file", vec![], "cannot read pipeline file"),
         ("out of range", vec!["motion.speed_mm_s=45"], "motion.speed_mm_s = 45"),
         ("unknown key", vec!["motion.sped=2"], "unknown field `sped`"),
         ("missing executable", vec!["stages.beamform.exec=no-such-beamformer"], "stages.beamform.exec = \"no-such-beamformer\": no such executable"),
+        ("aperture past the probe", vec!["beamform.aperture=block:40x40"], "beamform.aperture = block:40x40: the probe is 32 x 35 elements"),
+        ("aperture of no elements", vec!["beamform.aperture=block:0x8"], "beamform.aperture = \"block:0x8\": expected \"block:CxR\" with at least one element each way"),
+        ("no such sub-aperture", vec!["beamform.aperture=sub-aperture:7"], "beamform.aperture = sub-aperture:7: the sequence's sub-apertures are [0, 1, 2, 3]"),
+        ("volume of no voxels", vec!["beamform.tracking_size_mm=0"], "beamform.tracking_size_mm = 0: expected an edge in mm in [2, 40]"),
     ];
     for (what, sets, expect) in cases {
         let pipeline = if what == "missing file" { dir.join("nope.toml") } else { demo.clone() };

@@ -103,7 +103,9 @@ pub struct Run {
     pub hang_timeout_ms: f64,
     /// A ready stage whose loop handled nothing for this long while the
     /// stage before it did (a deadlock: heartbeats go on, work does not) is
-    /// killed, and its restart policy applies, ms. Default 1000.
+    /// killed, and its restart policy applies, ms (before its first piece
+    /// of work, which it may spend planning, `startup_timeout_s`). Default
+    /// 1000.
     pub stall_timeout_ms: f64,
     /// A stage that is silent or stalled but waiting for a CPU (a thread
     /// runnable, none stopped, and it ran less than it waited or a quarter
@@ -570,9 +572,9 @@ pub struct Beamform {
     /// or "auto": the whole aperture where one tracking volume costs at most
     /// a quarter of the machine's CPU per frame interval (timed on the first
     /// frame, on the stage's threads; a machine of 16 cores runs it at
-    /// 85 Hz), else "block:24x24", whose estimate errs within 0.01 mm of the
-    /// whole aperture's at half the work (docs/BENCHMARKS.md, the
-    /// tracking-volume table). The landmark is always found with every
+    /// 85 Hz), else "block:16x16", whose estimate errs (p99) within 0.01 mm
+    /// of the whole aperture's at a quarter of the work (docs/BENCHMARKS.md,
+    /// the tracking-volume table). The landmark is always found with every
     /// element. Default "auto".
     pub aperture: String,
 }
@@ -601,7 +603,7 @@ impl ReceiveAperture {
     /// aperture: the cheapest choice whose estimate errs (p99) within
     /// 0.01 mm of the whole aperture's on the same frames (the
     /// tracking-volume table of docs/BENCHMARKS.md).
-    pub const BUDGET: ReceiveAperture = ReceiveAperture::Block { columns: 24, rows: 24 };
+    pub const BUDGET: ReceiveAperture = ReceiveAperture::Block { columns: 16, rows: 16 };
 
     /// The accepted spellings, for messages.
     pub const EXPECTED: &'static str = "\"auto\", \"all\", \"block:CxR\", \"sparse:N\" (N >= 2) or \"sub-aperture:K\"";
