@@ -1,7 +1,11 @@
 //! Replay: a recording published as the scanner would publish it.
 //!
 //! Frames leave at the recorded spacing (or `replay.rate_hz`) from absolute
-//! deadlines, with the probe pose they were acquired with and, when the
+//! deadlines, `scanner.transfer_ms` after their acquisition time as a live
+//! scanner's do: each frame is read, checked and copied ahead of that time
+//! (by the longest this took lately, [`acquire::schedule::Lead`]), so the
+//! disk's and the copy's time is not loop latency. They carry the probe
+//! pose they were acquired with and, when the
 //! source folder has it, the simulator's truth; a frame whose checksum
 //! fails is skipped and counted, never published. Every later stage runs on
 //! them exactly as on live data.
@@ -57,16 +61,23 @@ pub fn run(ctx: &RunContext) -> wire::run::anyhow_like::Result {
         if cfg.replay.rate_hz > 0.0 { (i as f64 * 1e9 / cfg.replay.rate_hz) as u64 } else { recording.frames[i].t_acq_ns - first_ns }
     };
     let t0 = now_ns() + 300_000_000;
+    let transfer_ns = (cfg.scanner.transfer_ms * 1e6) as u64;
+    let period_ns = if recording.len() > 1 { offset_ns(recording.len() - 1) as f64 / (recording.len() - 1) as f64 } else { 1e9 / seq.volume_rate_hz };
+    // The first frames' reads start a whole interval ahead; then as long
+    // ahead as they took lately.
+    let mut lead = acquire::schedule::Lead::new(period_ns / 1.5, period_ns);
     ctx.log(format!("replaying {} frames of {} ({:.1} MB each)", recording.len(), from.display(), frame_len as f64 * 2e-6));
     let (mut published, mut bad, mut stopped) = (0u64, Vec::new(), false);
     for i in 0..recording.len() {
         let entry = recording.frames[i];
         let t_acq = t0 + offset_ns(i);
-        sleep_until_ns(t_acq);
+        let t_publish = t_acq + transfer_ns;
+        sleep_until_ns(t_publish.saturating_sub(lead.lead_ns()));
         if node.wait(Duration::ZERO).is_err() {
             stopped = true;
             break;
         }
+        let start = now_ns();
         if !recording.check(i) {
             bad.push(entry.frame);
             continue;
@@ -77,7 +88,7 @@ pub fn run(ctx: &RunContext) -> wire::run::anyhow_like::Result {
         *sample.user_header_mut() = RfHeader {
             frame: entry.frame,
             t_acq_ns: t_acq,
-            t_published_ns: now_ns(),
+            t_published_ns: 0,
             sequence_id: seq.id,
             n_events: seq.events.len() as u32,
             n_channels: seq.n_channels,
@@ -86,14 +97,17 @@ pub fn run(ctx: &RunContext) -> wire::run::anyhow_like::Result {
             probe_pose: entry.probe_pose,
             truth,
         };
-        let sample = sample.write_from_slice(&data);
+        let mut sample = sample.write_from_slice(&data);
+        lead.took((now_ns() - start) as f64);
+        sleep_until_ns(t_publish);
+        sample.user_header_mut().t_published_ns = now_ns();
         sample.send()?;
         notify.notify()?;
         // A stage that starts late gets the descriptor from history.
         sequence.update_connections()?;
         published += 1;
         let (s, p, g) = (truth.stage_mm.0, entry.probe_pose.position.0, truth.target_probe.0);
-        let late_ms = now_ns().saturating_sub(t_acq) as f64 * 1e-6;
+        let late_ms = now_ns().saturating_sub(t_publish) as f64 * 1e-6;
         writeln!(
             csv,
             "{},{t_acq},{:.6},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{},0,0,{late_ms:.3}",
