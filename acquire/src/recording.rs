@@ -346,6 +346,7 @@ impl Recorder {
         let drop_range = std::mem::replace(&mut self.retired, filled.clone());
         let (file, reserve) = (self.rf.clone(), next.clone());
         let helper = std::thread::Builder::new().name("rf-reserve".into()).spawn(move || {
+            wire::run::leave_realtime();
             if let Some(r) = filled {
                 writeback(&file, r);
             }
@@ -405,6 +406,7 @@ impl Background {
                 // Below the acquisition's threads: the disk waits a moment
                 // for them, never the other way round (on Linux a thread's
                 // niceness is its own; raising it is always allowed).
+                wire::run::leave_realtime();
                 #[cfg(target_os = "linux")]
                 // SAFETY: plain syscalls on the calling thread.
                 unsafe {

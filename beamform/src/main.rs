@@ -337,13 +337,10 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
             if let Some(seq) = &sequence {
                 let view = grids::locate_view(seq, params.event, &ctx.config.beamform, ctx.config.sequence.depth_mm);
                 match DasPlan::new(seq, view, &locating_params(&params)) {
-                    Ok(p) => {
-                        locating = Some(p);
-                        // Work done: on a loaded machine planning and the
-                        // landmark's search below take long enough that
-                        // the supervisor would take them for a stall.
-                        wire::run::progressed();
-                    }
+                    // No progress counted until the first volume: before its
+                    // first piece of work a stage has the startup's time
+                    // (the search takes seconds on a loaded machine).
+                    Ok(p) => locating = Some(p),
                     Err(e) => {
                         failure = Some(e.into());
                         return CallbackProgression::Stop;

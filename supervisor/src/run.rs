@@ -85,7 +85,8 @@ struct Stage {
     exe: PathBuf,
     args: Vec<String>,
     /// Niceness and SCHED_IDLE.
-    nice: (i32, bool),
+    /// Niceness, SCHED_IDLE, SCHED_FIFO priority (0: none).
+    nice: (i32, bool, u32),
     child: Option<Child>,
     /// The last exit code (a signal is 128 + its number).
     exit: Option<i32>,
@@ -156,7 +157,7 @@ fn make_run_dir(cfg: &Pipeline, out: Option<&Path>) -> Result<PathBuf, StartErro
 
 /// `start` is what the process is told of its place (`TANDEM_START`): "0"
 /// for the first start, the restart count after, "swap" for a replacement.
-fn spawn(id: &'static str, exe: &Path, args: &[String], (nice, idle): (i32, bool), run_dir: &Path, start: &str) -> std::io::Result<Child> {
+fn spawn(id: &'static str, exe: &Path, args: &[String], (nice, idle, realtime): (i32, bool, u32), run_dir: &Path, start: &str) -> std::io::Result<Child> {
     // Appended to: a restarted stage's log follows its predecessor's.
     let log = std::fs::OpenOptions::new().create(true).append(true).open(run_dir.join("logs").join(format!("{id}.log")))?;
     let mut cmd = Command::new(exe);
@@ -173,6 +174,10 @@ fn spawn(id: &'static str, exe: &Path, args: &[String], (nice, idle): (i32, bool
             if idle {
                 let param = libc::sched_param { sched_priority: 0 };
                 libc::sched_setscheduler(0, libc::SCHED_IDLE, &param);
+            } else if realtime > 0 {
+                // Refused (no right to it): the stage runs at its niceness.
+                let param = libc::sched_param { sched_priority: realtime as i32 };
+                libc::sched_setscheduler(0, libc::SCHED_FIFO, &param);
             }
             Ok(())
         });
@@ -268,11 +273,17 @@ pub fn start(opts: &StartOptions) -> Result<RunResult, StartError> {
     for id in STAGE_IDS {
         let spec = cfg.stages.get(id).expect("every id has a spec");
         let exe = find_executable(&spec.exec).map_err(|searched| StartError::Executable { stage: id.into(), exec: spec.exec.clone(), searched })?;
-        executables.push((id, exe, spec.args.clone(), (spec.nice_for(id), spec.idle_for())));
+        executables.push((id, exe, spec.args.clone(), (spec.nice_for(id), spec.idle_for(), spec.realtime_for(id))));
     }
-    let priorities = Priorities::for_stages(executables.iter().map(|(id, _, _, (nice, _))| (*id, *nice)));
-    for (id, _, _, (nice, _)) in executables.iter_mut() {
+    let mut priorities = Priorities::for_stages(executables.iter().map(|(id, _, _, (nice, _, _))| (*id, *nice)));
+    let highest = executables.iter().map(|(_, _, _, (_, _, rt))| *rt).max().unwrap_or(0);
+    priorities.realtime_refused = highest > 0 && !may_set_fifo(highest);
+    for (id, _, _, (nice, idle, realtime)) in executables.iter_mut() {
         *nice = priorities.applied(id);
+        if *idle || priorities.realtime_refused {
+            *realtime = 0;
+        }
+        priorities.realtime.push((*id, *realtime));
     }
     let run_dir = make_run_dir(&cfg, opts.out.as_deref())?;
     let transport = if cfg.run.iox_prefix.is_empty() {
@@ -319,6 +330,9 @@ pub fn start(opts: &StartOptions) -> Result<RunResult, StartError> {
     let mut sup = Supervision { cfg: &cfg, run_dir: &run_dir, transport: &transport, stages, events, verbose: opts.verbose, arm: None, watch: None, controller_gone: false, stop_requested: false, last_estimated: None, last_commanded: None, liveness: Default::default(), stalls: 0, longest_beat_gap_ns: Default::default(), hangs: 0, swap: None, retiring: Vec::new(), last_swap: None, cpu: crate::cpu::CpuAccount::new(now_ns()), cpu_sampled_ns: 0, starving: Default::default(), starved: 0 };
     if !cfg.safety.monitor {
         sup.event(Level::Stage, "safety-monitor-off", "none", "safety.monitor = false with safety.allow_unmonitored = true: levels 3 and 4 are not triggered by the supervisor");
+    }
+    if priorities.realtime_refused {
+        sup.event(Level::Stage, "realtime-refused", "none", "this user may not run real-time (SCHED_FIFO) threads (run as root, or raise RLIMIT_RTPRIO: `ulimit -r`): the scanner and the arm's controller run at their niceness, and on a small machine the loop then slows the scanner");
     }
     if priorities.shift != 0 {
         sup.event(Level::Stage, "priorities-shifted", "none", format!("this user may not lower a process's niceness (run as root, or raise RLIMIT_NICE: `ulimit -e`): every stage runs {} steps nicer than asked, so the scanner still comes before the loop, but other jobs on the machine at niceness 0 now compete with the scanner", priorities.shift));
@@ -411,6 +425,10 @@ const POLL: Duration = Duration::from_millis(5);
 struct Priorities {
     asked: Vec<(&'static str, i32)>,
     shift: i32,
+    /// Each stage's SCHED_FIFO priority as run (0: none).
+    realtime: Vec<(&'static str, u32)>,
+    /// Whether this user may not run real-time threads.
+    realtime_refused: bool,
 }
 
 impl Priorities {
@@ -420,7 +438,7 @@ impl Priorities {
         // SAFETY: a plain query of this process's niceness.
         let own = unsafe { libc::getpriority(libc::PRIO_PROCESS, 0) };
         let shift = if lowest >= own || may_set_nice(lowest) { 0 } else { own - lowest };
-        Priorities { asked, shift }
+        Priorities { asked, shift, realtime: Vec::new(), realtime_refused: false }
     }
 
     fn applied(&self, id: &str) -> i32 {
@@ -429,7 +447,8 @@ impl Priorities {
 
     fn json(&self) -> serde_json::Value {
         let nice: serde_json::Map<String, serde_json::Value> = self.asked.iter().map(|&(id, _)| (id.to_string(), json!(self.applied(id)))).collect();
-        json!({"nice": nice, "shifted_by": self.shift})
+        let realtime: serde_json::Map<String, serde_json::Value> = self.realtime.iter().map(|&(id, p)| (id.to_string(), json!(p))).collect();
+        json!({"nice": nice, "shifted_by": self.shift, "realtime": realtime, "realtime_refused": self.realtime_refused})
     }
 }
 
@@ -438,6 +457,13 @@ impl Priorities {
 fn may_set_nice(nice: i32) -> bool {
     // SAFETY: a plain syscall on the probing thread, which then ends.
     std::thread::spawn(move || unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, nice) == 0 }).join().unwrap_or(false)
+}
+
+/// Whether this process may run a thread under SCHED_FIFO at `priority`:
+/// tried on a short-lived thread of its own.
+fn may_set_fifo(priority: u32) -> bool {
+    // SAFETY: a plain syscall on the probing thread, which then ends.
+    std::thread::spawn(move || unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &libc::sched_param { sched_priority: priority as i32 }) == 0 }).join().unwrap_or(false)
 }
 
 /// How often every stage's CPU is read from /proc.

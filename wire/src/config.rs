@@ -899,6 +899,18 @@ pub struct StageSpec {
     /// beamformer's compute threads.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub idle: Option<bool>,
+    /// Real-time priority (SCHED_FIFO, 1 to 99) of the process's threads;
+    /// 0 runs it under the normal scheduler at its niceness. Default: 20
+    /// for the arm's controller (`robot-sim`), 10 for the scanner
+    /// (`acquire`), 0 for the rest: the devices that keep their own time
+    /// come before the loop outright, not by a share (by niceness alone the
+    /// loop took a quarter of the scanner's core while the AM synthesis ran,
+    /// and the scanner fell behind). Their helper threads (the recording's
+    /// writer, CSV writers, heartbeats) leave it. Where the user may not
+    /// (not root, no RLIMIT_RTPRIO) they run at their niceness, and the run
+    /// says so.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub realtime: Option<u32>,
     /// "never", "on-failure" or "always". Default "on-failure" for
     /// beamform, register and robot; "never" for acquire (a new scanner
     /// process would restart the sequence) and robot-sim (the arm's
@@ -943,6 +955,7 @@ impl StageSpec {
             args: Vec::new(),
             nice: None,
             idle: None,
+            realtime: None,
             restart: None,
             max_restarts: default_max_restarts(),
             restart_window_s: default_restart_window_s(),
@@ -961,6 +974,15 @@ impl StageSpec {
         self.nice.unwrap_or(match id {
             "acquire" | "robot-sim" => -10,
             _ => -5,
+        })
+    }
+
+    /// The real-time (SCHED_FIFO) priority to run stage `id` at; 0: none.
+    pub fn realtime_for(&self, id: &str) -> u32 {
+        self.realtime.unwrap_or(match id {
+            "robot-sim" => 20,
+            "acquire" => 10,
+            _ => 0,
         })
     }
 
@@ -1289,6 +1311,9 @@ impl Pipeline {
                 }
                 if let Some(n) = s.nice {
                     c.range(&format!("stages.{id}.nice"), n as f64, -20.0, 19.0, false, "a niceness");
+                }
+                if let Some(p) = s.realtime {
+                    c.range(&format!("stages.{id}.realtime"), p as f64, 0.0, 99.0, false, "a SCHED_FIFO priority (0: none)");
                 }
                 c.range(&format!("stages.{id}.max_restarts"), s.max_restarts as f64, 0.0, 1000.0, false, "a count");
                 c.range(&format!("stages.{id}.restart_window_s"), s.restart_window_s, 0.0, 86400.0, true, "seconds");

@@ -116,6 +116,7 @@ impl RunContext {
         let mut file = self.append_csv(name, header)?;
         let (tx, rx) = std::sync::mpsc::channel::<String>();
         let handle = std::thread::Builder::new().name(format!("csv-{name}")).spawn(move || {
+            leave_realtime();
             for text in rx {
                 let _ = file.write_all(text.as_bytes());
             }
@@ -173,6 +174,20 @@ static PROGRESS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::ne
 /// [`progressed`] forever while the heartbeat goes on, as a deadlock would.
 static STALL_AT_NS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(u64::MAX);
 
+/// Puts the calling thread under the normal scheduler (keeping its
+/// niceness): a helper thread (a writer, a heartbeat) of a stage that runs
+/// real-time must not take the CPU from the loop.
+pub fn leave_realtime() {
+    #[cfg(target_os = "linux")]
+    // SAFETY: plain syscalls on the calling thread (0: itself).
+    unsafe {
+        if libc::sched_getscheduler(0) == libc::SCHED_FIFO {
+            let param = libc::sched_param { sched_priority: 0 };
+            libc::sched_setscheduler(0, libc::SCHED_OTHER, &param);
+        }
+    }
+}
+
 /// The stage's loop handled one more item.
 pub fn progressed() {
     PROGRESS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
@@ -212,6 +227,7 @@ impl Heartbeat {
         let thread = std::thread::Builder::new()
             .name("heartbeat".into())
             .spawn(move || {
+                leave_realtime();
                 let beat = || -> Result<(), Box<dyn std::error::Error>> {
                     let node = transport.node(&format!("{stage}.health"))?;
                     let publisher = crate::iox::health_service(&node)?.publisher_builder().create()?;
