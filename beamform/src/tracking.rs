@@ -27,8 +27,8 @@ const TIMING_RUNS: usize = 3;
 
 /// The share of the machine's CPU per frame interval the whole aperture's
 /// cube may cost for `auto` to keep it: the scanner, the recorder and the
-/// registration need the rest (on two cores the AM scanner alone takes a
-/// quarter).
+/// registration need the rest (on two Zen 1 cores the AM scanner alone
+/// takes two thirds of the machine).
 pub const WHOLE_APERTURE_SHARE: f64 = 0.25;
 
 /// Whether `auto` keeps the whole aperture whose cube took `wall_ms` on
