@@ -74,13 +74,9 @@ pub fn plan(seq: &SequenceDescriptor, params: &DasParams, b: &Beamform, centre: 
     let core_ms = median_ms(&one_thread, rf)?;
     drop(one_thread);
     let (keep, budget) = keeps_whole_aperture(core_ms, 1, cores(), interval_ms);
-    let cost = Some((core_ms, budget));
-    if keep {
-        let (plan, grid) = planned(ReceiveAperture::All)?;
-        return Ok(Tracking { plan, grid, aperture: ReceiveAperture::All, whole_aperture_core_ms: cost });
-    }
-    let (plan, grid) = planned(ReceiveAperture::BUDGET)?;
-    Ok(Tracking { plan, grid, aperture: ReceiveAperture::BUDGET, whole_aperture_core_ms: cost })
+    let aperture = if keep { ReceiveAperture::All } else { ReceiveAperture::BUDGET };
+    let (plan, grid) = planned(aperture)?;
+    Ok(Tracking { plan, grid, aperture, whole_aperture_core_ms: Some((core_ms, budget)) })
 }
 
 /// Median wall time of beamforming `rf` with `plan`, after a first run

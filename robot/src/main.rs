@@ -156,7 +156,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
             };
             if let Some(e) = newest {
                 let fault = injection.as_ref().filter(|i| now_ns() > started_ns + i.after_ns).map(|i| i.kind);
-                if let Some(kind) = fault.and_then(FaultKind::on_the_connection) {
+                if let Some(FaultKind::Connection(kind)) = fault {
                     injection = None;
                     ctx.log(format!("FAULT INJECTION: committing {kind:?}"));
                     link.order(Order::Fault(kind));
@@ -229,25 +229,8 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
 enum FaultKind {
     /// Targets shifted 80 mm after the law: level 1 refuses each.
     RefusedTargets,
-    /// One target 80 mm outside the workspace sent past level 1: the
-    /// controller (level 2) refuses it and stops the arm.
-    OutOfBounds,
-    /// One target with a NaN coordinate sent past level 1.
-    Nan,
-    /// The motion connection cut.
-    DropConnection,
-}
-
-impl FaultKind {
-    /// The fault the connection commits, for those that are committed there.
-    fn on_the_connection(self) -> Option<Fault> {
-        match self {
-            FaultKind::OutOfBounds => Some(Fault::OutOfBounds),
-            FaultKind::Nan => Some(Fault::Nan),
-            FaultKind::DropConnection => Some(Fault::DropConnection),
-            FaultKind::RefusedTargets => None,
-        }
-    }
+    /// A fault the connection commits past level 1 ([`Fault`]).
+    Connection(Fault),
 }
 
 #[derive(Debug)]
@@ -268,9 +251,9 @@ impl Injection {
         let (kind, at) = spec.split_once('@').ok_or_else(|| format!("--inject-fault {spec:?}: expected KIND@SECONDS"))?;
         let kind = match kind {
             "refused-targets" => FaultKind::RefusedTargets,
-            "out-of-bounds" => FaultKind::OutOfBounds,
-            "nan" => FaultKind::Nan,
-            "drop-connection" => FaultKind::DropConnection,
+            "out-of-bounds" => FaultKind::Connection(Fault::OutOfBounds),
+            "nan" => FaultKind::Connection(Fault::Nan),
+            "drop-connection" => FaultKind::Connection(Fault::DropConnection),
             other => return Err(format!("--inject-fault: unknown fault {other:?}: refused-targets, out-of-bounds, nan or drop-connection")),
         };
         let s: f64 = at.parse().map_err(|_| format!("--inject-fault {spec:?}: {at:?} is not a number of seconds"))?;
