@@ -120,6 +120,10 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     // enough that the watchdog never fires while this stage lives and holds.
     let keep_alive = Duration::from_secs_f64(watchdog_s / 3.0);
     let link = Link::start(arm, start, keep_alive, watchdog_s, cfg.tracking.enabled, ctx.events()?);
+    // The link's reports are read on every wake-up; this one comes even
+    // without estimates or streaming, so a failed connection ends the
+    // stage (and its restart policy applies) while it holds.
+    let _reports_tick = waitset.attach_interval(keep_alive)?;
     ctx.ready()?;
     ctx.log(format!("connected to {addr}; workspace centred on {:?}; tracking {}, predictor {}", start.position.0, cfg.tracking.enabled, cfg.robot.predictor));
 
