@@ -18,6 +18,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 use wire::clock::{now_ns, sleep_until_ns};
+use wire::config::WhenFull;
 use wire::run::{RunContext, main_with};
 use wire::{Pose, RfHeader, RobotTelemetry, WorldMm, iox, services};
 
@@ -308,11 +309,18 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         None
     };
     let mut bubble_truth = match cfg.record.enabled && scanner.phantom.bubble_count() > 0 {
-        true => Some(ctx.background_csv("truth-bubbles.csv", "frame,bubble,x_probe_mm,y_probe_mm,z_probe_mm,x_phantom_mm,y_phantom_mm,z_phantom_mm")?),
+        true => Some(ctx.append_csv("truth-bubbles.csv", "frame,bubble,x_probe_mm,y_probe_mm,z_probe_mm,x_phantom_mm,y_phantom_mm,z_phantom_mm")?),
         false => None,
     };
-    let mut record_stop: Option<String> = None;
+    // Where and why the recording stopped (a full disk, record.max_gb).
+    let mut record_stop: Option<acquire::recording::Stopped> = None;
+    let mut ended_early: Option<String> = None;
+    // Since which frame, and how many, the recording has been dropping
+    // frames because the disk is behind (an edge: one event each way).
+    let mut behind: Option<(u64, u64)> = None;
     let mut record_ms = Vec::new();
+    // Opened once: its writer thread, not this loop, waits for the disk.
+    let mut events = ctx.events()?;
 
     let node = ctx.transport.node("acquire")?;
     let ScannerPorts { rf, notify, sequence } = ScannerPorts::open(&node, &scanner.sequence)?;
@@ -330,7 +338,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         }
         node.wait(Duration::from_millis(5))?;
     }
-    let mut csv = ctx.background_csv("acquire-frames.csv", FRAMES_HEADER)?;
+    let mut csv = ctx.append_csv("acquire-frames.csv", FRAMES_HEADER)?;
     ctx.ready()?;
 
     let frames = cfg.frames();
@@ -390,23 +398,47 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         // The arm moves in wall time: per world second, k times as far.
         let truth = scanner.acquire(k, t_s, &pose, probe_velocity * scale, payload)?;
         let synth = now_ns() - start;
-        if let Some(r) = recorder.as_mut() {
+        if let Some(r) = recorder.as_mut().filter(|_| record_stop.is_none()) {
             let t_record = now_ns();
             let queued = r.submit(k, t_acq, &pose, payload);
             record_ms.push((now_ns() - t_record) as f64 * 1e-6);
-            if let Err(e) = queued {
-                // The disk is full (or failed): what is recorded stays
-                // intact, and the run ends here rather than lose frames.
-                ctx.log(format!("recording stopped: {e}"));
-                if let Ok(mut ev) = ctx.events() {
-                    let _ = ev.record(wire::events::Level::Stage, "recording", "acquisition ended", e.to_string(), Some(k));
+            match (&queued, behind) {
+                (Ok(acquire::recording::Submitted::Dropped), None) => {
+                    behind = Some((k, 1));
+                    let outcome = format!("the disk is behind the data rate (every buffer waits for it): frame {k} and those after it until it catches up are dropped from the recording only, and listed in rf-index.csv");
+                    ctx.log(&outcome);
+                    events.record(wire::events::Level::Stage, "recording-behind", "drop frames from the recording only", outcome, Some(k));
                 }
-                record_stop = Some(e.to_string());
-                stopped = true;
-                break;
+                (Ok(acquire::recording::Submitted::Dropped), Some((since, n))) => behind = Some((since, n + 1)),
+                (Ok(acquire::recording::Submitted::Queued), Some((since, n))) => {
+                    behind = None;
+                    let outcome = format!("the disk caught up: {n} frames from frame {since} were dropped from the recording; recording every frame again");
+                    ctx.log(&outcome);
+                    events.record(wire::events::Level::Stage, "recording-behind", "record every frame", outcome, Some(k));
+                }
+                _ => {}
+            }
+            if let Err(stop) = queued {
+                // A full disk is a recording event, not a run failure: what
+                // is recorded stays intact; record.when_full says the rest.
+                let (action, then) = match cfg.record.when_full {
+                    WhenFull::KeepTracking => ("keep tracking, unrecorded", "acquisition and tracking go on unrecorded"),
+                    WhenFull::EndRun => ("end the run", "the run ends (record.when_full = end-run)"),
+                };
+                let outcome = format!("{}; frames from {} on are not recorded: {then}", stop.why, stop.frame);
+                ctx.log(format!("recording stopped: {outcome}"));
+                events.record(wire::events::Level::Stage, "recording-stopped", action, outcome.clone(), Some(stop.frame));
+                record_stop = Some(stop);
+                drop(bubble_truth.take());
+                if cfg.record.when_full == WhenFull::EndRun {
+                    ended_early = Some(format!("the recording stopped and record.when_full = end-run: {outcome}"));
+                    stopped = true;
+                    break;
+                }
             }
         }
         lead.took((now_ns() - start) as f64);
+        // The bubbles' truth belongs to the recorded frames only.
         if let Some(w) = bubble_truth.as_mut() {
             for b in scanner.bubbles() {
                 let q = scanner.phantom_to_probe(b.position_mm, t_s, &pose).0;
@@ -464,7 +496,8 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     drop(bubble_truth.take());
     let recording = match recorder.take() {
         Some(r) => {
-            let late_error = r.error();
+            let late_stop = r.stopped();
+            let dropped = r.dropped;
             // The writer still has up to half a second of frames to put on
             // the disk, longer when it is busy: that is work going on, not a
             // stalled loop, and the supervisor is told so.
@@ -481,12 +514,15 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
                 done
             })?;
             if record_stop.is_none() {
-                record_stop = late_error;
+                record_stop = late_stop;
             }
             serde_json::json!({
                 "frames": done.frames,
                 "bytes": done.bytes,
-                "stopped": record_stop,
+                "stopped": record_stop.as_ref().map(|s| s.why.clone()),
+                "stopped_at_frame": record_stop.as_ref().map(|s| s.frame),
+                "when_full": cfg.record.when_full,
+                "frames_dropped_slow_disk": dropped,
                 "queue_ms": { "p50": percentile(&mut record_ms, 0.5), "p99": percentile(&mut record_ms, 0.99), "max": percentile(&mut record_ms, 1.0) },
             })
         }
@@ -507,13 +543,12 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         "scatterers": scanner.phantom.len(),
         "bubbles": scanner.phantom.bubble_count(),
         "recording": recording,
+        "ended_early": ended_early,
+        "records_lines_lost": wire::records::lost_by_file().into_iter().collect::<std::collections::BTreeMap<_, _>>(),
         "probe_start_world_mm": WorldMm(cfg.robot.start_position_mm).0,
     });
     std::fs::write(ctx.path("acquire-summary.json"), serde_json::to_string_pretty(&summary)?)?;
     ctx.log(format!("{acquired} frames acquired, {skipped} deadlines skipped, {late} late"));
-    if let Some(why) = record_stop {
-        return Err(format!("the acquisition ended after {acquired} frames: {why}").into());
-    }
     Ok(())
 }
 

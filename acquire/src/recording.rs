@@ -6,7 +6,10 @@
 //!   little-endian. That is the host's own order (x86, aarch64), so frames
 //!   are copied and read without conversion; a big-endian build is refused.
 //! - `rf-index.csv`: one line per frame, [`INDEX_HEADER`]. `crc32` is zlib's
-//!   CRC-32 of the frame's bytes, written as 0x-prefixed hex (8 digits).
+//!   CRC-32 of the frame's bytes, written as 0x-prefixed hex (8 digits). A
+//!   frame the scanner acquired but the recording had to drop (a disk too
+//!   slow for the data rate: see [`Background`]) has its line too, with
+//!   `length_bytes` 0: [`Recording::dropped`] lists them.
 //!
 //! Why it survives kill -9: each frame goes into the file with `pwrite`, so
 //! its bytes belong to the page cache, not to the process, once the call
@@ -14,6 +17,11 @@
 //! that, so the index never names an incomplete frame, and a reader ignores
 //! a torn last line. Space is reserved ahead with `posix_fallocate`, so a
 //! full disk is found as a failed reservation, before a frame is torn.
+//!
+//! A full disk stops the recording cleanly: every frame before it stays
+//! intact and indexed. It stops with [`KEEP_FREE_BYTES`] still free, so the
+//! run's other records (the arm's telemetry, the events, the report) go on
+//! being written after it.
 //!
 //! Space is reserved a chunk at a time (up to 32 MB). A helper thread
 //! prepares the next chunk while one fills: it reserves it, starts writing
@@ -60,15 +68,21 @@ const CHUNK_FRAMES: u64 = 64;
 /// 11.8 MB frames: 6.8 ms a frame in 32 MB chunks).
 const CHUNK_MIN_FRAMES: u64 = 4;
 const CHUNK_MAX_BYTES: u64 = 32 << 20;
+/// The recording stops when less than this would be left on its disk:
+/// about a minute of every other record of a run (telemetry, estimates,
+/// commands, the bubbles' truth: ~1 MB/s together).
+pub const KEEP_FREE_BYTES: u64 = 64 << 20;
 
 /// Why a recording could not be written or read.
 #[derive(Debug, thiserror::Error)]
 pub enum RecordError {
     #[error(
-        "the disk holding {} is full after {frames_written} frames ({:.2} GB): every one of them is intact and indexed; free space or set record.max_gb",
+        "the disk holding {} is full after {frames_written} frames ({:.2} GB; the recording leaves 64 MB for the run's other records): every one of them is intact and indexed; free space, set record.max_gb, or record to a larger disk",
         path.display(), *bytes_written as f64 / 1e9
     )]
     DiskFull { frames_written: u64, bytes_written: u64, path: PathBuf },
+    #[error("record.max_gb ({:.2} GB) is reached after {frames_written} frames: every one of them is intact and indexed", *max_bytes as f64 / 1e9)]
+    CapReached { frames_written: u64, max_bytes: u64 },
     #[error("{}: {source}", path.display())]
     Io { path: PathBuf, source: std::io::Error },
     #[error("{} already exists: a recording is never overwritten; use a new folder", path.display())]
@@ -244,7 +258,11 @@ impl Recorder {
             return Err(RecordError::FrameLength { got: data.len(), expected: (self.frame_bytes / 2) as usize });
         }
         let end = self.bytes_written + self.frame_bytes;
-        if self.full || self.max_bytes.is_some_and(|m| end > m) {
+        if let Some(max_bytes) = self.max_bytes.filter(|&m| end > m) {
+            self.full = true;
+            return Err(RecordError::CapReached { frames_written: self.frames_written, max_bytes });
+        }
+        if self.full {
             return Err(self.disk_full());
         }
         if self.chunk.as_ref().is_none_or(|c| end > c.end) {
@@ -272,6 +290,25 @@ impl Recorder {
         self.index_len += self.line.len() as u64;
         self.frames_written += 1;
         self.bytes_written = end;
+        Ok(())
+    }
+
+    /// Lists a frame the recording dropped (acquired, not recorded) in the
+    /// index, in its place among the frames: `length_bytes` 0.
+    pub fn write_dropped(&mut self, frame: u64, t_acq_ns: u64, probe_pose: &Pose) -> Result<(), RecordError> {
+        if self.full {
+            return Err(self.disk_full());
+        }
+        let entry = IndexEntry { frame, t_acq_ns, offset_bytes: self.bytes_written, length_bytes: 0, crc32: 0, probe_pose: *probe_pose };
+        self.line.clear();
+        entry.write_line(&mut self.line, true);
+        if let Err(e) = self.index.write_all(self.line.as_bytes()) {
+            return Err(match e.raw_os_error() {
+                Some(libc::ENOSPC | libc::EFBIG) => self.disk_full(),
+                _ => io(&self.index_path)(e),
+            });
+        }
+        self.index_len += self.line.len() as u64;
         Ok(())
     }
 
@@ -316,6 +353,10 @@ impl Recorder {
     /// sets a helper to prepare the one after it.
     fn next_chunk(&mut self) -> Result<(), RecordError> {
         let (start, fb) = (self.bytes_written, self.frame_bytes);
+        // What the chunk reserved ahead took is already off the free space.
+        if free_bytes(&self.rf).is_some_and(|free| free < KEEP_FREE_BYTES) {
+            return Err(self.disk_full());
+        }
         let filled = self.chunk.take();
         let reserved = match self.ahead.take() {
             Some((helper, r)) => (helper.join().ok() == Some(0) && r.start == start && !r.is_empty()).then_some(r.end - r.start),
@@ -362,19 +403,39 @@ impl Recorder {
 }
 
 /// A [`Recorder`] on its own thread, so that the disk's pauses (writeback
-/// throttling holds a writer for tens of milliseconds at a time) never
-/// delay the acquisition: [`Background::submit`] copies the frame into one
-/// of a few buffers and returns; the thread writes them in order. When all
-/// buffers wait for the disk, `submit` blocks: the acquisition is late and
-/// says so, no frame is dropped.
+/// throttling holds a writer for tens of milliseconds at a time, a slow
+/// disk for seconds) never delay the acquisition: [`Background::submit`]
+/// copies the frame into one of a few buffers and returns; the thread
+/// writes them in order. When every buffer still waits for the disk, the
+/// frame is dropped from the recording only (the scanner publishes it as
+/// ever): counted, and listed in the index in its place.
 pub struct Background {
-    to_writer: Option<std::sync::mpsc::SyncSender<Job>>,
+    to_writer: Option<std::sync::mpsc::Sender<Job>>,
     free: std::sync::mpsc::Receiver<Vec<i16>>,
     writer: Option<JoinHandle<Result<RecordingSummary, RecordError>>>,
-    /// The first error the writer met (then it stops writing).
-    failed: Arc<std::sync::Mutex<Option<String>>>,
-    /// How long the last `submit` waited for a free buffer, ms.
+    /// Why the writer stopped (then it writes nothing more), and the first
+    /// frame it could not record.
+    failed: Arc<std::sync::Mutex<Option<Stopped>>>,
+    /// Frames dropped from the recording because no buffer was free.
+    pub dropped: u64,
+    /// How long the last `submit` took to hand its frame over, ms.
     pub last_wait_ms: f64,
+}
+
+/// Why and where a recording stopped.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Stopped {
+    /// The first frame not recorded.
+    pub frame: u64,
+    pub why: String,
+}
+
+/// What [`Background::submit`] did with a frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Submitted {
+    Queued,
+    /// Every buffer waits for the disk: dropped from the recording.
+    Dropped,
 }
 
 /// How much nicer than the acquisition the recording thread runs: below
@@ -382,18 +443,19 @@ pub struct Background {
 /// (docs/ARCHITECTURE.md, priorities).
 const WRITER_NICER_BY: i32 = 8;
 
-struct Job {
-    frame: u64,
-    t_acq_ns: u64,
-    pose: Pose,
-    data: Vec<i16>,
+enum Job {
+    Frame { frame: u64, t_acq_ns: u64, pose: Pose, data: Vec<i16> },
+    /// Acquired, not recorded: a line in the index without bytes.
+    Dropped { frame: u64, t_acq_ns: u64, pose: Pose },
 }
 
 impl Background {
     /// Starts the writer with `buffers` frame buffers.
     pub fn start(recorder: Recorder, buffers: usize) -> Background {
         let frame_len = (recorder.frame_bytes / 2) as usize;
-        let (to_writer, jobs) = std::sync::mpsc::sync_channel::<Job>(buffers);
+        // Unbounded: frames in it are bounded by the buffers, and a dropped
+        // frame's job holds no samples.
+        let (to_writer, jobs) = std::sync::mpsc::channel::<Job>();
         let (give_back, free) = std::sync::mpsc::channel();
         for _ in 0..buffers.max(1) {
             let _ = give_back.send(touched(vec![0i16; frame_len]));
@@ -414,42 +476,62 @@ impl Background {
                     libc::setpriority(libc::PRIO_PROCESS, 0, (own + WRITER_NICER_BY).min(19));
                 }
                 let mut recorder = recorder;
+                let mut stopped = false;
                 for job in jobs {
-                    let ok = failed_in.lock().map(|f| f.is_none()).unwrap_or(false);
-                    if ok {
-                        if let Err(e) = recorder.write_frame(job.frame, job.t_acq_ns, &job.pose, &job.data) {
-                            if let Ok(mut f) = failed_in.lock() {
-                                *f = Some(e.to_string());
-                            }
+                    let (frame, written) = match job {
+                        Job::Frame { frame, t_acq_ns, pose, data } => {
+                            let written = if stopped { Ok(()) } else { recorder.write_frame(frame, t_acq_ns, &pose, &data) };
+                            let _ = give_back.send(data);
+                            (frame, written)
+                        }
+                        Job::Dropped { frame, t_acq_ns, pose } => (frame, if stopped { Ok(()) } else { recorder.write_dropped(frame, t_acq_ns, &pose) }),
+                    };
+                    if let Err(e) = written {
+                        stopped = true;
+                        if let Ok(mut f) = failed_in.lock() {
+                            *f = Some(Stopped { frame, why: e.to_string() });
                         }
                     }
-                    let _ = give_back.send(job.data);
                 }
                 recorder.finish()
             })
             .expect("the recording thread starts");
-        Background { to_writer: Some(to_writer), free, writer: Some(writer), failed, last_wait_ms: 0.0 }
+        Background { to_writer: Some(to_writer), free, writer: Some(writer), failed, dropped: 0, last_wait_ms: 0.0 }
     }
 
-    /// Queues one frame. Err: the recording stopped (disk full, an I/O
-    /// error): what was written before is intact.
-    pub fn submit(&mut self, frame: u64, t_acq_ns: u64, pose: &Pose, data: &[i16]) -> Result<(), String> {
-        if let Some(e) = self.error() {
+    /// Hands one frame to the writer, or drops it from the recording when
+    /// every buffer still waits for the disk; never waits. Err: the
+    /// recording has stopped (a full disk, `record.max_gb`, an I/O error):
+    /// what was written before is intact.
+    pub fn submit(&mut self, frame: u64, t_acq_ns: u64, pose: &Pose, data: &[i16]) -> Result<Submitted, Stopped> {
+        if let Some(e) = self.stopped() {
             return Err(e);
         }
         let t = std::time::Instant::now();
-        let mut buffer = self.free.recv().map_err(|_| self.error().unwrap_or_else(|| "the recording thread ended".into()))?;
+        let ended = || Stopped { frame, why: "the recording thread ended".into() };
+        let to_writer = self.to_writer.as_ref().expect("open until finish");
+        let submitted = match self.free.try_recv() {
+            Ok(mut buffer) => {
+                if buffer.len() != data.len() {
+                    return Err(Stopped { frame, why: RecordError::FrameLength { got: data.len(), expected: buffer.len() }.to_string() });
+                }
+                buffer.copy_from_slice(data);
+                to_writer.send(Job::Frame { frame, t_acq_ns, pose: *pose, data: buffer }).map_err(|_| ended())?;
+                Submitted::Queued
+            }
+            Err(std::sync::mpsc::TryRecvError::Empty) => {
+                to_writer.send(Job::Dropped { frame, t_acq_ns, pose: *pose }).map_err(|_| ended())?;
+                self.dropped += 1;
+                Submitted::Dropped
+            }
+            Err(std::sync::mpsc::TryRecvError::Disconnected) => return Err(self.stopped().unwrap_or_else(ended)),
+        };
         self.last_wait_ms = t.elapsed().as_secs_f64() * 1e3;
-        if buffer.len() != data.len() {
-            return Err(RecordError::FrameLength { got: data.len(), expected: buffer.len() }.to_string());
-        }
-        buffer.copy_from_slice(data);
-        let job = Job { frame, t_acq_ns, pose: *pose, data: buffer };
-        self.to_writer.as_ref().expect("open until finish").send(job).map_err(|_| "the recording thread ended".to_string())
+        Ok(submitted)
     }
 
-    /// The writer's first error, if any.
-    pub fn error(&self) -> Option<String> {
+    /// Why and from which frame the recording stopped, if it has.
+    pub fn stopped(&self) -> Option<Stopped> {
         self.failed.lock().ok().and_then(|f| f.clone())
     }
 
@@ -471,6 +553,13 @@ fn touched(mut buffer: Vec<i16>) -> Vec<i16> {
         unsafe { std::ptr::write_volatile(buffer.as_mut_ptr().add(i), 0) };
     }
     buffer
+}
+
+/// Bytes an unprivileged writer may still put on `file`'s filesystem.
+fn free_bytes(file: &File) -> Option<u64> {
+    // SAFETY: a plain syscall filling a struct we own.
+    let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
+    (unsafe { libc::fstatvfs(file.as_raw_fd(), &mut st) } == 0).then(|| st.f_bavail as u64 * st.f_frsize as u64)
 }
 
 /// posix_fallocate's code for `r` of `file` (0: reserved).
@@ -514,6 +603,9 @@ fn read_sequence(path: &Path) -> Result<SequenceDescriptor, RecordError> {
 pub struct Recording {
     pub sequence: SequenceDescriptor,
     pub frames: Vec<IndexEntry>,
+    /// Frames acquired but dropped from the recording (a disk too slow for
+    /// the data rate), listed in the index without bytes.
+    pub dropped: Vec<IndexEntry>,
     /// The index's last line was torn (the recorder was killed writing it) and is ignored.
     pub torn_index_line: bool,
     /// An export folder (rf.npy + frames.csv) rather than a run folder.
@@ -537,7 +629,8 @@ impl Recording {
         };
         let text = std::fs::read_to_string(&index_path).map_err(|e| missing(&index_path, e))?;
         let sequence = read_sequence(&dir.join("sequence.json"))?;
-        let (mut frames, torn_index_line) = parse_index(&index_path, &text, !is_export)?;
+        let (listed, torn_index_line) = parse_index(&index_path, &text, !is_export)?;
+        let (dropped, mut frames): (Vec<IndexEntry>, Vec<IndexEntry>) = listed.into_iter().partition(|e| e.length_bytes == 0 && !is_export);
         let file = File::open(&data_path).map_err(|e| missing(&data_path, e))?;
         // SAFETY: recordings are never rewritten in place (a recorder only
         // appends past what the index names; export refuses to overwrite).
@@ -562,7 +655,7 @@ impl Recording {
                 )));
             }
         }
-        Ok(Recording { sequence, frames, torn_index_line, is_export, data_path, map })
+        Ok(Recording { sequence, frames, dropped, torn_index_line, is_export, data_path, map })
     }
 
     pub fn len(&self) -> usize {
@@ -674,11 +767,16 @@ fn parse_index(path: &Path, text: &str, with_offset: bool) -> Result<(Vec<IndexE
 pub fn inspect(dir: &Path) -> Result<serde_json::Value, RecordError> {
     let r = Recording::open(dir)?;
     let bad: Vec<u64> = (0..r.len()).into_par_iter().filter(|&i| !r.check(i)).map(|i| r.frames[i].frame).collect();
+    // Frames never acquired (the scanner's skipped deadlines): gaps in the
+    // index that are not listed as dropped from the recording.
     let (mut missing, mut first_missing) = (0u64, None);
+    let dropped: std::collections::HashSet<u64> = r.dropped.iter().map(|e| e.frame).collect();
     for w in r.frames.windows(2) {
-        if w[1].frame > w[0].frame + 1 {
-            missing += w[1].frame - w[0].frame - 1;
-            first_missing.get_or_insert(w[0].frame + 1);
+        for f in w[0].frame + 1..w[1].frame {
+            if !dropped.contains(&f) {
+                missing += 1;
+                first_missing.get_or_insert(f);
+            }
         }
     }
     let (first, last) = (r.frames.first(), r.frames.last());
@@ -697,6 +795,8 @@ pub fn inspect(dir: &Path) -> Result<serde_json::Value, RecordError> {
         "first_bad_frame": bad.first(),
         "frames_missing": missing,
         "first_missing": first_missing,
+        "frames_dropped": r.dropped.len(),
+        "first_dropped": r.dropped.first().map(|e| e.frame),
         "duration_s": duration_s,
         "mean_rate_hz": rate_hz,
         "torn_index_line": r.torn_index_line,
@@ -987,8 +1087,8 @@ mod tests {
             rec.write_frame(k, t_ns(k), &pose(k), &data(k)).unwrap();
         }
         let e = rec.write_frame(5, t_ns(5), &pose(5), &data(5)).unwrap_err();
-        assert!(e.to_string().contains("full after 5 frames"), "{e}");
-        assert!(matches!(rec.write_frame(6, t_ns(6), &pose(6), &data(6)), Err(RecordError::DiskFull { .. })));
+        assert!(e.to_string().contains("record.max_gb (0.00 GB) is reached after 5 frames"), "{e}");
+        assert!(matches!(rec.write_frame(6, t_ns(6), &pose(6), &data(6)), Err(RecordError::CapReached { frames_written: 5, .. })));
         assert_eq!(rec.finish().unwrap().frames, 5);
         assert_reads_back(&Recording::open(&d.0).unwrap(), 0..5);
 
@@ -1004,6 +1104,27 @@ mod tests {
         let stdout = String::from_utf8_lossy(&out.stdout);
         assert!(out.status.success() && stdout.contains("child: the disk holding"), "{:?}\n{stdout}\n{}", out.status, String::from_utf8_lossy(&out.stderr));
         assert_reads_back(&Recording::open(&d.0).unwrap(), 0..5);
+    }
+
+    #[test]
+    fn a_frame_dropped_from_the_recording_is_listed_in_its_place_and_not_counted_missing() {
+        let d = Scratch::new("dropped");
+        let mut rec = record(&d.0, 3);
+        rec.write_dropped(3, t_ns(3), &pose(3)).unwrap();
+        rec.write_dropped(4, t_ns(4), &pose(4)).unwrap();
+        // Frame 5 was never acquired (a skipped deadline), 6 and 7 were.
+        for k in [6, 7] {
+            rec.write_frame(k, t_ns(k), &pose(k), &data(k)).unwrap();
+        }
+        assert_eq!(rec.finish().unwrap().frames, 5);
+        let r = Recording::open(&d.0).unwrap();
+        assert_eq!(r.frames.iter().map(|e| e.frame).collect::<Vec<_>>(), [0, 1, 2, 6, 7]);
+        assert_eq!(r.dropped.iter().map(|e| (e.frame, e.t_acq_ns, e.probe_pose)).collect::<Vec<_>>(), [(3, t_ns(3), pose(3)), (4, t_ns(4), pose(4))]);
+        assert_eq!(&*r.frame(3).unwrap(), &data(6)[..], "the frame after the dropped ones reads back whole");
+        let j = inspect(&d.0).unwrap();
+        assert_eq!((j["frames"].as_u64(), j["frames_dropped"].as_u64(), j["first_dropped"].as_u64()), (Some(5), Some(2), Some(3)));
+        assert_eq!((j["frames_missing"].as_u64(), j["first_missing"].as_u64()), (Some(1), Some(5)), "only the frame never acquired is missing");
+        assert_eq!(j["checksums_ok"], true);
     }
 
     #[test]

@@ -13,7 +13,7 @@
 use acquire::recording::Recording;
 use iceoryx2::port::update_connections::UpdateConnections;
 use std::collections::HashMap;
-use std::io::Write;
+use std::fmt::Write as _;
 use std::path::Path;
 use std::time::Duration;
 use wire::clock::{now_ns, sleep_until_ns};
@@ -108,16 +108,17 @@ pub fn run(ctx: &RunContext) -> wire::run::anyhow_like::Result {
         published += 1;
         let (s, p, g) = (truth.stage_mm.0, entry.probe_pose.position.0, truth.target_probe.0);
         let late_ms = now_ns().saturating_sub(t_publish) as f64 * 1e-6;
-        writeln!(
+        let _ = writeln!(
             csv,
             "{},{t_acq},{:.6},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{},0,0,{late_ms:.3}",
             entry.frame,
             offset_ns(i) as f64 * 1e-9,
             s[0], s[1], s[2], p[0], p[1], p[2], g[0], g[1], g[2], truth.stage_moving
-        )?;
+        );
+        csv.send();
         wire::run::progressed();
     }
-    csv.flush()?;
+    drop(csv);
     let summary = serde_json::json!({
         "replayed_from": from.display().to_string(),
         "frames_planned": recording.len(),

@@ -8,7 +8,7 @@
 
 use iceoryx2::prelude::*;
 use register::{Follower, Params, TranslationTracker};
-use std::io::Write;
+use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 use wire::clock::now_ns;
@@ -345,9 +345,10 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
             global as u8,
             (t_estimated_ns - t_start) as f64 * 1e-6
         );
+        csv.send();
         CallbackProgression::Continue
     });
-    csv.flush()?;
+    drop(csv);
     ctx.log(format!("{estimates} estimates, {skipped} volumes overtaken, {bad_volumes} bad volumes skipped, {} global re-checks after a drop in confidence", tracker.as_ref().map_or(0, |(f, _)| f.rechecks)));
     if let Some(f) = failure {
         return Err(f.into());

@@ -8,7 +8,7 @@ use robot::driver::ArmClient;
 use robot::link::{Fault, Link, Order, Report};
 use robot::predict::{Predictor, PredictorKind, PredictorParams};
 use robot::trajectory::MotionLimits;
-use std::io::Write;
+use std::fmt::Write as _;
 use std::net::SocketAddr;
 use std::time::Duration;
 use iceoryx2::prelude::*;
@@ -183,10 +183,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
                     target = pose;
                 }
                 for edge in edges.observe(&decision, e.frame) {
-                    if let Err(err) = record(&mut events, &edge) {
-                        failure = Some(format!("writing {}: {err}", events.path().display()));
-                        return CallbackProgression::Stop;
-                    }
+                    record(&mut events, &edge);
                 }
                 // An arm that took no target at its last answer holds: a
                 // sent decision is a hold in the records then.
@@ -199,6 +196,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
                 wire::run::progressed();
                 let p = target.position.0;
                 let _ = writeln!(csv, "{},{},{},{},{},\"{}\",{:.5},{:.5},{:.5},{:.4}", e.frame, e.t_acq_ns, e.t_estimated_ns, t_command_ns, outcome as u32, reason, p[0], p[1], p[2], e.confidence);
+                csv.send();
                 let _ = commands.send_copy(RobotCommand { frame: e.frame, t_acq_ns: e.t_acq_ns, t_command_ns, target: target.position, outcome: outcome as u32, _reserved: 0 });
             }
         }
@@ -210,9 +208,9 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         }
         CallbackProgression::Continue
     });
-    csv.flush()?;
+    drop(csv);
     if let Some((cause, since)) = edges.close() {
-        events.record(event_level(cause), cause, "hold", format!("still holding when the run ended (since frame {since})"), None)?;
+        events.record(event_level(cause), cause, "hold", format!("still holding when the run ended (since frame {since})"), None);
     }
     // Leaving: the link brings the arm to rest, whatever ended the loop.
     let stopped = link.finish();
@@ -292,15 +290,14 @@ fn event_level(cause: &str) -> Level {
     if cause.starts_with("refused") { Level::CommandBounds } else { Level::Tracking }
 }
 
-fn record(events: &mut EventLog, edge: &Edge) -> std::io::Result<()> {
+fn record(events: &mut EventLog, edge: &Edge) {
     match edge {
         Edge::Began { cause, frame, detail } => {
             let action = if cause.starts_with("refused") { "not-sent; arm holds its last target" } else { "hold" };
-            events.record(event_level(cause), cause, action, format!("began: {detail}"), Some(*frame))?;
+            events.record(event_level(cause), cause, action, format!("began: {detail}"), Some(*frame));
         }
         Edge::Ended { cause, frame, frames } => {
-            events.record(event_level(cause), cause, "resume", format!("ended after {frames} frames; tracking again"), Some(*frame))?;
+            events.record(event_level(cause), cause, "resume", format!("ended after {frames} frames; tracking again"), Some(*frame));
         }
     }
-    Ok(())
 }

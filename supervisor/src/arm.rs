@@ -84,6 +84,15 @@ impl ArmLink {
         self.client.emergency_stop()
     }
 
+    /// After an e-stop, once a person says so: releases the e-stop input
+    /// and brings the arm back to standby, its safe space and limits as
+    /// they were. Refused by the controller while the arm still moves.
+    pub fn reset_estop(&mut self) -> Result<(), DriverError> {
+        self.client.release_emergency_stop()?;
+        self.client.request(&Request::StartMaster)?;
+        self.client.request(&Request::GrpPowerOn).map(|_| ())
+    }
+
     /// A controlled stop (a stage is missing and its policy says stop).
     pub fn controlled_stop(&mut self) -> Result<(), DriverError> {
         self.client.stop()

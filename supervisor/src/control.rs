@@ -3,8 +3,8 @@
 //! JSON reply.
 //!
 //! Requests: `{"command": "status"}`, `{"command": "estop"}`,
-//! `{"command": "stop"}`, `{"command": "swap", "stage": "beamform", "exec":
-//! null, "args": null}`. `supervisor status|estop|stop|swap <run dir>` are
+//! `{"command": "reset"}`, `{"command": "stop"}`, `{"command": "swap", "stage": "beamform", "exec":
+//! null, "args": null}`. `supervisor status|estop|reset|stop|swap <run dir>` are
 //! the clients. The server answers only its own user: the socket's mode is 0600
 //! and each peer's uid is checked as well (`SO_PEERCRED`).
 
@@ -22,6 +22,9 @@ pub const SOCKET_FILE: &str = "control.sock";
 pub enum Request {
     Status,
     EStop,
+    /// Release an e-stop and bring the arm back to standby (a person has
+    /// looked and says it is safe); the robot stage then tracks again.
+    Reset,
     Stop,
     /// Start a replacement of `stage` (its executable, or `exec` with
     /// `args`), hand over, stop the old one.
@@ -33,6 +36,7 @@ impl Request {
         match self {
             Request::Status => "status",
             Request::EStop => "estop",
+            Request::Reset => "reset",
             Request::Stop => "stop",
             Request::Swap { .. } => "swap",
         }
@@ -50,6 +54,7 @@ impl Request {
         match v.get("command").and_then(Value::as_str) {
             Some("status") => Ok(Request::Status),
             Some("estop") => Ok(Request::EStop),
+            Some("reset") => Ok(Request::Reset),
             Some("stop") => Ok(Request::Stop),
             Some("swap") => {
                 let stage = v.get("stage").and_then(Value::as_str).ok_or("swap: no \"stage\"")?.to_string();
@@ -61,7 +66,7 @@ impl Request {
                 };
                 Ok(Request::Swap { stage, exec, args })
             }
-            Some(other) => Err(format!("unknown command {other:?}: use status, estop, stop or swap")),
+            Some(other) => Err(format!("unknown command {other:?}: use status, estop, reset, stop or swap")),
             None => Err("no \"command\"".into()),
         }
     }

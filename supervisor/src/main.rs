@@ -62,6 +62,12 @@ enum Cmd {
     Estop {
         run_dir: PathBuf,
     },
+    /// Release the e-stop of a running pipeline's arm and bring it back to
+    /// standby (once it is at rest and a person has checked it is safe);
+    /// the robot stage tracks again with its next estimate.
+    Reset {
+        run_dir: PathBuf,
+    },
     /// Stop a running pipeline cleanly (its records and report are written).
     Stop {
         run_dir: PathBuf,
@@ -88,7 +94,8 @@ fn control(run_dir: &std::path::Path, request: supervisor::control::Request) -> 
         Ok(reply) => {
             let shown = if request == supervisor::control::Request::Status { &reply["status"] } else { &reply };
             println!("{}", serde_json::to_string_pretty(shown).unwrap_or_default());
-            std::process::exit(0)
+            // Refused (an e-stop with no controller, a reset with no e-stop): say so in the exit code too.
+            std::process::exit(if reply["ok"] == false { 1 } else { 0 })
         }
         Err(e) => {
             eprintln!("supervisor: {e}");
@@ -103,6 +110,7 @@ fn main() {
         Cmd::Start { pipeline, set, out, quiet } => (pipeline, set, out, quiet),
         Cmd::Status { run_dir } => control(&run_dir, supervisor::control::Request::Status),
         Cmd::Estop { run_dir } => control(&run_dir, supervisor::control::Request::EStop),
+        Cmd::Reset { run_dir } => control(&run_dir, supervisor::control::Request::Reset),
         Cmd::Stop { run_dir } => control(&run_dir, supervisor::control::Request::Stop),
         Cmd::Swap { run_dir, stage, exec, args } => swap(&run_dir, stage, exec, args),
         Cmd::Sweep { sweep, out, resume } => match supervisor::sweep::sweep(&sweep, out.as_deref(), resume, true) {
@@ -137,6 +145,9 @@ fn main() {
     if let Some(r) = &result.report {
         if !quiet {
             print_summary(r);
+        }
+        if let Some(why) = r["ended_early"].as_str() {
+            eprintln!("supervisor: the run ended early: {why}");
         }
     }
     if let Some(e) = &result.report_error {
@@ -199,4 +210,17 @@ fn print_summary(r: &serde_json::Value) {
         f(&res["lateral"]["mean"]), f(&res["lateral"]["sd"]), f(&res["elevational"]["mean"]), f(&res["elevational"]["sd"]),
         f(&res["axial"]["mean"]), f(&res["axial"]["sd"]), f(&res["norm"]["max"]));
     eprintln!("supervisor: landmark in view in {} of frames", f(&r["in_fov_fraction"]));
+    let rec = &r["acquire"]["recording"];
+    if rec.is_object() {
+        let dropped = rec["frames_dropped_slow_disk"].as_u64().unwrap_or(0);
+        let behind = if dropped > 0 { format!(", {dropped} dropped from it (the disk was behind)") } else { String::new() };
+        match rec["stopped"].as_str() {
+            Some(why) => eprintln!("supervisor: recording: {} frames{behind}; stopped at frame {}: {why}", rec["frames"], rec["stopped_at_frame"]),
+            None => eprintln!("supervisor: recording: {} frames{behind}", rec["frames"]),
+        }
+    }
+    let lost: Vec<String> = r["records_lost"].as_object().into_iter().flatten().filter(|(_, n)| n.as_u64().unwrap_or(0) > 0).map(|(k, n)| format!("{k} {n}")).collect();
+    if !lost.is_empty() {
+        eprintln!("supervisor: lines of records not written (the stages went on): {}", lost.join(", "));
+    }
 }

@@ -11,6 +11,7 @@
 use std::fmt;
 use std::path::{Path, PathBuf};
 use wire::config::{Invalid, Pipeline};
+use wire::sequence::SequenceDescriptor;
 
 /// One `--set section.key=value`.
 #[derive(Debug, Clone, PartialEq)]
@@ -98,6 +99,11 @@ impl std::error::Error for LoadError {}
 
 /// Reads, overrides and validates a pipeline file.
 pub fn load(path: &Path, overrides: &[Override]) -> Result<Pipeline, LoadError> {
+    load_with_sequence(path, overrides).map(|(pipeline, _)| pipeline)
+}
+
+/// [`load`], with the sequence the scanner will acquire (or the recording replays).
+pub fn load_with_sequence(path: &Path, overrides: &[Override]) -> Result<(Pipeline, SequenceDescriptor), LoadError> {
     let text = std::fs::read_to_string(path).map_err(|source| LoadError::Read { path: path.into(), source })?;
     let file: Pipeline = toml::from_str(&text).map_err(|e| LoadError::Parse { path: path.into(), message: e.to_string() })?;
     let pipeline = apply_overrides(&file, overrides)?;
@@ -127,7 +133,15 @@ pub fn load(path: &Path, overrides: &[Override]) -> Result<Pipeline, LoadError> 
     // The tracking volume can be formed on this probe and sequence (its
     // aperture holds elements, its cube voxels).
     beamform::tracking::check(&sequence, &pipeline.beamform).map_err(|message| LoadError::Plan { path: path.into(), message })?;
-    Ok(pipeline)
+    // A cap that holds no frame would record nothing at all.
+    let frame_bytes = sequence.frame_len() as f64 * 2.0;
+    let r = &pipeline.record;
+    if r.enabled && r.max_gb > 0.0 && r.max_gb * 1e9 < frame_bytes {
+        let problem = Invalid { key: "record.max_gb".into(), expected: format!("at least one frame of this sequence, {:.4} GB (or 0: no cap)", frame_bytes / 1e9), found: r.max_gb.to_string() };
+        let origin = origin_of(&problem.key, &text, overrides);
+        return Err(LoadError::Invalid { path: path.into(), problems: vec![(problem, origin)] });
+    }
+    Ok((pipeline, sequence))
 }
 
 /// Files named relative: from the current folder if there, else from the

@@ -23,6 +23,12 @@ use std::path::Path;
 use wire::config::Pipeline;
 use wire::{Grid, ProbeMm};
 
+/// The run's report in its folder.
+pub const REPORT_FILE: &str = "report.json";
+/// Space reserved for the report when the run starts (it is a few tens of
+/// kB): it is written even when the recording has filled the disk.
+pub const RESERVED_BYTES: u64 = 1 << 20;
+
 #[derive(Debug, thiserror::Error)]
 pub enum ReportError {
     #[error(transparent)]
@@ -190,7 +196,10 @@ pub fn write(run_dir: &Path, cfg: &Pipeline, extra: Value, cpu: Option<&crate::c
     let planned = cfg.frames();
     // Deadlines the scanner missed; frames a run that ended early never reached
     // are counted apart.
-    let missing = planned.saturating_sub(n as u64 + skipped);
+    // The scanner's own count; acquire-frames.csv may lack rows its disk
+    // would not take (the figures below are over the rows it holds).
+    let acquired = summary.get("frames_acquired").and_then(|v| v.as_u64()).unwrap_or(n as u64);
+    let missing = planned.saturating_sub(acquired + skipped);
     let rate = if n > 1 { (n - 1) as f64 / (t_last - t_first) } else { f64::NAN };
     let processed = estimates.values().filter(|(_, _, s)| *s != wire::MotionStatus::Failed as u32).count();
     let axis = |a: usize| {
@@ -212,7 +221,8 @@ pub fn write(run_dir: &Path, cfg: &Pipeline, extra: Value, cpu: Option<&crate::c
     let events = event_counts(run_dir);
     let plot_error = residual_plot(run_dir, &over_time, cfg).err().map(|e| e.to_string());
     let mut report = json!({
-        "frames_acquired": n,
+        "frames_acquired": acquired,
+        "frames_without_row": acquired.saturating_sub(n as u64),
         "frames_dropped": skipped,
         "frames_not_reached": missing,
         "frames_late": summary.get("frames_late").cloned().unwrap_or(Value::Null),
@@ -222,7 +232,7 @@ pub fn write(run_dir: &Path, cfg: &Pipeline, extra: Value, cpu: Option<&crate::c
         "tracking": cfg.tracking.enabled,
         "predictor": cfg.robot.predictor,
         "frames_processed": processed,
-        "processed_fraction": if n > 0 { processed as f64 / n as f64 } else { 0.0 },
+        "processed_fraction": if acquired > 0 { processed as f64 / acquired as f64 } else { 0.0 },
         "loop_latency_ms": percentiles(&latency_ms),
         "residual_mm": {
             "lateral": axis(0),
@@ -244,6 +254,10 @@ pub fn write(run_dir: &Path, cfg: &Pipeline, extra: Value, cpu: Option<&crate::c
     if let Some(e) = plot_error {
         report["plot_error"] = json!(e);
     }
+    // A clean early end (record.when_full = end-run), and why.
+    if let Some(why) = summary.get("ended_early").filter(|v| v.is_string()) {
+        report["ended_early"] = why.clone();
+    }
     // A replayed recording without the simulator's truth (an export, a real
     // scanner's data): the figures measured against the truth mean nothing.
     if summary.get("truth").and_then(Value::as_bool) == Some(false) {
@@ -257,7 +271,7 @@ pub fn write(run_dir: &Path, cfg: &Pipeline, extra: Value, cpu: Option<&crate::c
             r.insert(k.clone(), v.clone());
         }
     }
-    std::fs::write(run_dir.join("report.json"), serde_json::to_string_pretty(&report).expect("json") + "\n")?;
+    wire::records::write_reserved(&run_dir.join(REPORT_FILE), (serde_json::to_string_pretty(&report).expect("json") + "\n").as_bytes())?;
     Ok(report)
 }
 

@@ -268,7 +268,7 @@ fn say(verbose: bool, message: impl std::fmt::Display) {
 
 /// Loads, starts, runs and stops a pipeline; writes its report.
 pub fn start(opts: &StartOptions) -> Result<RunResult, StartError> {
-    let mut cfg = pipeline::load(&opts.pipeline, &opts.overrides)?;
+    let (mut cfg, sequence) = pipeline::load_with_sequence(&opts.pipeline, &opts.overrides)?;
     let mut executables = Vec::new();
     for id in STAGE_IDS {
         let spec = cfg.stages.get(id).expect("every id has a spec");
@@ -305,6 +305,15 @@ pub fn start(opts: &StartOptions) -> Result<RunResult, StartError> {
     write(run_dir.join("pipeline.source.toml"), std::fs::read_to_string(&opts.pipeline).unwrap_or_default())?;
     let events = EventLog::open(&run_dir, "supervisor").map_err(|source| StartError::RunFolder { path: run_dir.join(wire::events::EVENTS_FILE), source })?;
     let control = ControlSocket::bind(&run_dir).map_err(|source| StartError::RunFolder { path: run_dir.join(crate::control::SOCKET_FILE), source })?;
+    // The safety record and the report are written even on a disk the
+    // recording fills: their space is taken now.
+    let mut disk_notes = Vec::new();
+    for (name, bytes) in [(wire::events::EVENTS_FILE, wire::events::RESERVED_BYTES), (crate::report::REPORT_FILE, crate::report::RESERVED_BYTES)] {
+        if let Err(e) = wire::records::reserve(&run_dir.join(name), bytes) {
+            disk_notes.push(format!("cannot reserve {} MB for {name} ({e}): on a full disk it may not be written", bytes >> 20));
+        }
+    }
+    disk_notes.extend(recording_will_not_fit(&cfg, sequence.frame_len() as u64 * 2, &run_dir));
 
     let interrupted = Arc::new(AtomicBool::new(false));
     {
@@ -327,12 +336,17 @@ pub fn start(opts: &StartOptions) -> Result<RunResult, StartError> {
             Stage { id, exe, args, nice, child: None, exit: None, restarts: RestartTracker::new(id, spec), restart_at_ns: None, starting_since_ns: None, down: false, ready_at_ns: None, while_missing: spec.while_missing }
         })
         .collect();
-    let mut sup = Supervision { cfg: &cfg, run_dir: &run_dir, transport: &transport, stages, events, verbose: opts.verbose, arm: None, watch: None, controller_gone: false, stop_requested: false, last_estimated: None, last_commanded: None, liveness: Default::default(), stalls: 0, longest_beat_gap_ns: Default::default(), hangs: 0, swap: None, retiring: Vec::new(), last_swap: None, cpu: crate::cpu::CpuAccount::new(now_ns()), cpu_sampled_ns: 0, starving: Default::default(), starved: 0 };
+    let mut sup = Supervision { cfg: &cfg, run_dir: &run_dir, transport: &transport, stages, events, verbose: opts.verbose, arm: None, watch: None, controller_gone: false, stop_requested: false, last_estimated: None, last_commanded: None, liveness: Default::default(), stalls: 0, longest_beat_gap_ns: Default::default(), hangs: 0, swap: None, retiring: Vec::new(), last_swap: None, cpu: crate::cpu::CpuAccount::new(now_ns()), cpu_sampled_ns: 0, starving: Default::default(), starved: 0, records_lost: Default::default() };
     if !cfg.safety.monitor {
         sup.event(Level::Stage, "safety-monitor-off", "none", "safety.monitor = false with safety.allow_unmonitored = true: levels 3 and 4 are not triggered by the supervisor");
     }
     if priorities.realtime_refused {
         sup.event(Level::Stage, "realtime-refused", "none", "this user may not run real-time (SCHED_FIFO) threads (run as root, or raise RLIMIT_RTPRIO: `ulimit -r`): the scanner and the arm's controller run at their niceness, and on a small machine the loop then slows the scanner");
+    }
+    for note in disk_notes {
+        // Said whatever the verbosity: the person starting the run can still act on it.
+        say(true, format!("WARNING: {note}"));
+        sup.event(Level::Stage, "disk-space", "none", note);
     }
     if priorities.shift != 0 {
         sup.event(Level::Stage, "priorities-shifted", "none", format!("this user may not lower a process's niceness (run as root, or raise RLIMIT_NICE: `ulimit -e`): every stage runs {} steps nicer than asked, so the scanner still comes before the loop, but other jobs on the machine at niceness 0 now compete with the scanner", priorities.shift));
@@ -389,14 +403,63 @@ pub fn start(opts: &StartOptions) -> Result<RunResult, StartError> {
         "leftover_shm_files": leftover_shm,
         "run_dir": run_dir.display().to_string(),
     });
-    let (report, report_error) = match crate::report::write(&run_dir, &cfg, extra, Some(&sup.cpu)) {
+    // Every event on the disk before the report counts them; the ones the
+    // disk would not take go where the person running it sees them.
+    for line in sup.events.close() {
+        eprint!("supervisor: EVENT NOT WRITTEN TO events.jsonl: {line}");
+    }
+    let mut extra = extra;
+    extra["records_lost"] = sup.records_lost_json();
+    let (report, report_error) = match crate::report::write(&run_dir, &cfg, extra.clone(), Some(&sup.cpu)) {
         Ok(r) => (Some(r), None),
         Err(e) => {
-            let _ = std::fs::write(run_dir.join("report.json"), serde_json::to_string_pretty(&json!({"outcome": outcome_text, "report_error": e.to_string(), "events": crate::report::event_counts(&run_dir)})).unwrap_or_default());
+            let mut short = extra;
+            short["report_error"] = json!(e.to_string());
+            short["events"] = crate::report::event_counts(&run_dir);
+            let text = serde_json::to_string_pretty(&short).unwrap_or_default() + "\n";
+            if let Err(why) = wire::records::write_reserved(&run_dir.join(crate::report::REPORT_FILE), text.as_bytes()) {
+                eprintln!("supervisor: cannot write {} ({why}); the report:\n{text}", crate::report::REPORT_FILE);
+            }
             (None, Some(e.to_string()))
         }
     };
     Ok(RunResult { run_dir, outcome, report, report_error, leftover_shm })
+}
+
+/// A warning when the disk holding `run_dir` has less free space than the
+/// recording will take (`record.max_gb`, or every frame of the run).
+fn recording_will_not_fit(cfg: &Pipeline, frame_bytes: u64, run_dir: &Path) -> Option<String> {
+    if !cfg.record.enabled || !cfg.replay.from.is_empty() || frame_bytes == 0 {
+        return None;
+    }
+    let every_frame = cfg.frames() * frame_bytes;
+    let need = if cfg.record.max_gb > 0.0 { every_frame.min((cfg.record.max_gb * 1e9) as u64) } else { every_frame };
+    let free = free_bytes(run_dir)?;
+    if need <= free {
+        return None;
+    }
+    let then = match cfg.record.when_full {
+        wire::config::WhenFull::KeepTracking => "then acquisition and tracking go on unrecorded (record.when_full = keep-tracking)",
+        wire::config::WhenFull::EndRun => "then the run ends (record.when_full = end-run)",
+    };
+    Some(format!(
+        "the disk holding {} has {:.2} GB free, and the recording needs {:.2} GB ({} frames of {:.1} MB): it will stop after about {} frames, {then}; free space, set record.max_gb, or --out a folder on a larger disk",
+        run_dir.display(),
+        free as f64 / 1e9,
+        need as f64 / 1e9,
+        need / frame_bytes,
+        frame_bytes as f64 / 1e6,
+        free / frame_bytes
+    ))
+}
+
+/// Bytes an unprivileged writer may still put on the filesystem holding `path`.
+fn free_bytes(path: &Path) -> Option<u64> {
+    use std::os::unix::ffi::OsStrExt;
+    let c = std::ffi::CString::new(path.as_os_str().as_bytes()).ok()?;
+    // SAFETY: a plain syscall filling a struct we own, with a NUL-terminated path.
+    let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
+    (unsafe { libc::statvfs(c.as_ptr(), &mut st) } == 0).then(|| st.f_bavail as u64 * st.f_frsize as u64)
 }
 
 /// iceoryx2 makes its global management segment readable and writable by
@@ -504,6 +567,9 @@ struct Supervision<'a> {
     /// Silent or stalled processes found waiting for a CPU, since when.
     starving: std::collections::HashMap<u32, u64>,
     starved: u32,
+    /// Lines of their records each process could not write (from its
+    /// heartbeats), by pid: its stage and the count.
+    records_lost: std::collections::BTreeMap<u32, (&'static str, u64)>,
 }
 
 /// One process's heartbeats, on the supervisor's clock.
@@ -529,9 +595,7 @@ impl Supervision<'_> {
     fn event(&mut self, level: Level, cause: &str, action: &str, outcome: impl Into<String>) {
         let outcome = outcome.into();
         say(self.verbose, format!("{cause}: {action}: {outcome}"));
-        if let Err(e) = self.events.record(level, cause, action, outcome, None) {
-            say(true, format!("cannot write {}: {e}", self.events.path().display()));
-        }
+        self.events.record(level, cause, action, outcome, None);
     }
 
     fn stage(&mut self, id: &str) -> &mut Stage {
@@ -638,7 +702,7 @@ impl Supervision<'_> {
                 self.last_estimated = Some(m.payload().frame);
             }
             while let Ok(Some(b)) = health.receive() {
-                self.on_heartbeat(b.payload().pid, b.payload().progress, now);
+                self.on_heartbeat(b.payload(), now);
             }
             if now.saturating_sub(self.cpu_sampled_ns) >= CPU_SAMPLE_NS {
                 self.sample_cpu(now);
@@ -663,8 +727,10 @@ impl Supervision<'_> {
         }
     }
 
-    fn on_heartbeat(&mut self, pid: u32, progress: u64, now: u64) {
+    fn on_heartbeat(&mut self, beat: &wire::Heartbeat, now: u64) {
+        let (pid, progress) = (beat.pid, beat.progress);
         let Some(id) = self.stages.iter().find(|s| s.pid() == Some(pid)).map(|s| s.id) else { return };
+        self.note_records_lost(id, pid, beat.records_lost as u64);
         let l = self.liveness.entry(pid).or_insert(Liveness { last_beat_ns: now, progress, progress_changed_ns: now, worked: false });
         let gap = self.longest_beat_gap_ns.entry(id).or_default();
         *gap = (*gap).max(now.saturating_sub(l.last_beat_ns));
@@ -675,6 +741,27 @@ impl Supervision<'_> {
             l.worked = true;
             self.starving.remove(&pid);
         }
+    }
+
+    /// A stage's count of lines it could not write: said once per stage,
+    /// when the first is lost (the stage goes on; its lines are counted).
+    fn note_records_lost(&mut self, id: &'static str, pid: u32, lost: u64) {
+        let before = self.stage_records_lost(id);
+        self.records_lost.insert(pid, (id, lost));
+        if before == 0 && lost > 0 {
+            self.event(Level::Stage, "records-lost", "none: the stage goes on", format!("{id} could not write {lost} lines of its records (a full or failing disk, or one too slow for them; logs/{id}.log names the file); it goes on and counts them (report.json records_lost)"));
+        }
+    }
+
+    fn stage_records_lost(&self, id: &str) -> u64 {
+        self.records_lost.values().filter(|(s, _)| *s == id).map(|(_, n)| n).sum()
+    }
+
+    /// Lines of records not written, per stage and the supervisor's own events.
+    fn records_lost_json(&self) -> serde_json::Value {
+        let mut m: serde_json::Map<String, serde_json::Value> = self.stages.iter().map(|s| (s.id.to_string(), json!(self.stage_records_lost(s.id)))).collect();
+        m.insert("supervisor_events_unwritten".into(), json!(self.events.unwritten()));
+        serde_json::Value::Object(m)
     }
 
     /// Reads every stage process's CPU (a replacement starting and the
@@ -843,7 +930,7 @@ impl Supervision<'_> {
                 s.ready_at_ns = Some(now);
                 let id = s.id;
                 say(self.verbose, format!("{id} ready again after {took_ms:.0} ms"));
-                let _ = self.events.record(Level::Stage, "stage-ready", "none", format!("{id} ready {took_ms:.0} ms after its restart"), None);
+                self.events.record(Level::Stage, "stage-ready", "none", format!("{id} ready {took_ms:.0} ms after its restart"), None);
             }
         }
         for (id, code) in ended {
@@ -876,6 +963,32 @@ impl Supervision<'_> {
             }
         }
         None
+    }
+
+    /// `supervisor reset`: only an arm latched in an e-stop, and at rest.
+    fn reset_estop(&mut self) -> Result<(), String> {
+        if self.controller_gone {
+            return Err("the arm's controller has ended: there is nothing to reset".into());
+        }
+        let last = self.watch.as_ref().and_then(|w| w.last());
+        if last.is_none_or(|t| t.state != wire::ControllerState::EmergencyStop as u32) {
+            return Err(format!("the arm is not in an e-stop (controller state {}): nothing to reset", last.map_or("unknown".to_string(), |t| t.state.to_string())));
+        }
+        if last.is_some_and(|t| t.velocity_mm_s != wire::WorldMm::ZERO) {
+            return Err("the arm is still braking: reset once it is at rest".into());
+        }
+        let arm = self.arm.as_mut().ok_or("the supervisor has no connection to the controller")?;
+        match arm.reset_estop() {
+            Ok(()) => {
+                self.event(Level::EStop, "estop-reset", "arm to standby", "supervisor reset from the control socket: e-stop released, the arm at standby; tracking resumes with the next estimate");
+                Ok(())
+            }
+            Err(e) => {
+                let why = format!("the controller refused the reset: {e}");
+                self.event(Level::EStop, "estop-reset", "none", why.clone());
+                Err(why)
+            }
+        }
     }
 
     fn on_exit(&mut self, id: &'static str, code: i32, now: u64) -> Option<Outcome> {
@@ -946,6 +1059,10 @@ impl Supervision<'_> {
                 self.estop("estop-requested", "supervisor estop from the control socket");
                 json!({"ok": true, "estop": "sent"})
             }
+            control::Request::Reset => match self.reset_estop() {
+                Ok(()) => json!({"ok": true, "reset": "the e-stop is released and the arm is at standby; the robot stage tracks again with its next estimate"}),
+                Err(e) => json!({"ok": false, "error": e}),
+            },
             control::Request::Stop => {
                 self.stop_requested = true;
                 json!({"ok": true, "stop": "stopping every stage"})
@@ -1053,6 +1170,7 @@ impl Supervision<'_> {
                     "last_exit_code": s.exit,
                     "restart_pending": s.restart_at_ns.is_some(),
                     "down": s.down,
+                    "records_lost": self.stage_records_lost(s.id),
                 })
             })
             .collect();
@@ -1064,6 +1182,7 @@ impl Supervision<'_> {
             "last_swap": self.last_swap,
             "safety": self.safety_json(),
             "cpu": self.cpu.status(),
+            "records_lost": self.records_lost_json(),
         })
     }
 

@@ -71,7 +71,7 @@ fn every_frame_is_recorded_with_the_truth_and_replays_through_the_pipeline() {
 }
 
 #[test]
-fn a_killed_scanner_leaves_a_readable_recording_and_a_full_disk_ends_the_run_cleanly() {
+fn a_killed_scanner_leaves_a_readable_recording_and_a_full_disk_stops_only_the_recording() {
     let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let dir = scratch_dir("recording-faults");
     // kill -9 in the middle of the acquisition.
@@ -86,15 +86,46 @@ fn a_killed_scanner_leaves_a_readable_recording_and_a_full_disk_ends_the_run_cle
     assert!(frames > 40 && frames < 340, "{i}");
     assert_eq!(i["checksums_ok"], true, "every indexed frame is whole: {i}");
 
-    // A cap of 0.2 GB stands for a disk that fills.
+    // A cap of 0.2 GB stands for a disk that fills: by default the
+    // recording stops and acquisition and tracking go on.
     let full = start(&repo().join("pipelines/demo.toml"), &dir.join("full"), &[&RUN[..], &["record.max_gb=0.2"]].concat());
-    assert_ne!(full.code, 0);
-    assert!(full.stderr.contains("full after") && full.stderr.contains("intact"), "says why it ended: {}", full.stderr);
+    assert_eq!(full.code, 0, "a full recording is not a failed run: {}", full.stderr);
     let i = inspect(&full.run_dir);
     let bytes = i["bytes"].as_u64().unwrap();
     assert!(bytes <= 200_000_000 && bytes > 150_000_000, "{i}");
     assert_eq!(i["checksums_ok"], true, "{i}");
     let s = summary(&full.run_dir);
-    assert_eq!(s["recording"]["frames"].as_u64(), i["frames"].as_u64(), "{s}");
+    let recorded = i["frames"].as_u64().unwrap();
+    assert_eq!(s["recording"]["frames"].as_u64(), Some(recorded), "{s}");
+    assert_eq!(s["recording"]["stopped_at_frame"].as_u64(), Some(recorded), "{s}");
+    assert!(s["recording"]["stopped"].as_str().unwrap().contains("record.max_gb"), "says why: {s}");
+    let r = full.report();
+    assert_eq!((r["outcome"].as_str(), r["frames_acquired"].as_u64()), (Some("completed"), Some(340)), "acquisition went on");
+    let tracked_after = sent_frames(&full.run_dir).into_iter().filter(|&f| f > recorded).count();
+    assert!(tracked_after > 100, "tracking went on after the recording stopped at frame {recorded}: {tracked_after} targets sent");
+    let ev = events(&full.run_dir);
+    let stop = ev.iter().find(|e| e.cause == "recording-stopped").unwrap_or_else(|| panic!("no recording-stopped event: {ev:?}"));
+    assert_eq!((stop.frame, stop.action.as_str()), (Some(recorded), "keep tracking, unrecorded"));
+    let truth = std::fs::read_to_string(full.run_dir.join("truth-bubbles.csv")).unwrap();
+    assert_eq!(truth.lines().count() as u64 - 1, s["bubbles"].as_u64().unwrap() * recorded, "the bubbles' truth of the recorded frames only");
+
+    // record.when_full = end-run: a clean stop, exit 0, the report says why.
+    let ended = start(&repo().join("pipelines/demo.toml"), &dir.join("end-run"), &[&RUN[..], &["record.max_gb=0.2", "record.when_full=end-run"]].concat());
+    assert_eq!(ended.code, 0, "{}", ended.stderr);
+    assert!(ended.stderr.contains("ended early") && ended.stderr.contains("record.max_gb"), "says why it ended: {}", ended.stderr);
+    let r = ended.report();
+    let acquired = r["frames_acquired"].as_u64().unwrap();
+    assert!(r["ended_early"].as_str().is_some_and(|w| w.contains("end-run")), "{}", r["ended_early"]);
+    assert!(acquired < 340 && acquired >= inspect(&ended.run_dir)["frames"].as_u64().unwrap(), "{acquired} frames acquired");
+    assert_eq!(inspect(&ended.run_dir)["checksums_ok"], true);
+
+    // A cap that holds no frame is refused before anything starts.
+    let refused = start(&repo().join("pipelines/demo.toml"), &dir.join("tiny"), &[&RUN[..], &["record.max_gb=0.0001"]].concat());
+    assert_eq!(refused.code, 2, "{}", refused.stderr);
+    assert!(refused.stderr.contains("record.max_gb") && refused.stderr.contains("at least one frame"), "{}", refused.stderr);
+    assert!(!dir.join("tiny").join("rf.bin").exists());
+    let refused = start(&repo().join("pipelines/demo.toml"), &dir.join("bad"), &[&RUN[..], &["record.when_full=overwrite"]].concat());
+    assert_eq!(refused.code, 2, "{}", refused.stderr);
+    assert!(refused.stderr.contains("when_full") && refused.stderr.contains("keep-tracking"), "{}", refused.stderr);
     std::fs::remove_dir_all(&dir).ok();
 }

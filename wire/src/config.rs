@@ -36,16 +36,33 @@ pub struct Record {
     /// Record the channel data (`rf.bin`, `rf-index.csv`) and the bubbles'
     /// truth (`truth-bubbles.csv`). Default true.
     pub enabled: bool,
-    /// Stop after this many GB of channel data, as if the disk were full
-    /// (the run ends cleanly, everything recorded intact); 0: no cap.
-    /// Default 0.
+    /// Stop recording after this many GB of channel data, as if the disk
+    /// were full (everything recorded before stays intact and indexed; what
+    /// happens next is `when_full`); 0: no cap. The supervisor warns at the
+    /// start when the disk's free space will not hold the recording (this
+    /// cap, or the sequence's data rate times the duration). Default 0.
     pub max_gb: f64,
+    /// What a full disk (or `max_gb`) does to the run: "keep-tracking" (the
+    /// default): the recording stops cleanly, acquisition and tracking go
+    /// on unrecorded, and the event says from which frame; "end-run": the
+    /// run ends cleanly (exit 0), the report says why.
+    pub when_full: WhenFull,
 }
 
 impl Default for Record {
     fn default() -> Self {
-        Record { enabled: true, max_gb: 0.0 }
+        Record { enabled: true, max_gb: 0.0, when_full: WhenFull::KeepTracking }
     }
+}
+
+/// What a full recording disk does to the run (`record.when_full`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum WhenFull {
+    /// Acquisition and tracking go on, unrecorded.
+    KeepTracking,
+    /// The run ends cleanly.
+    EndRun,
 }
 
 /// `[replay]`: publish a recording instead of simulating, so every later

@@ -7,10 +7,11 @@
 //!
 //! Every stage and the supervisor append to the same file. Each event is one
 //! `write` of one line to a file opened with `O_APPEND`, so lines from
-//! different processes never interleave.
+//! different processes never interleave. The lines are written by a thread
+//! of each log ([`crate::records`]), into space the supervisor reserved when
+//! the run started: a slow or full disk never holds up, or loses, an event.
 
 use serde::{Deserialize, Serialize};
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 /// The event log's file name in the run folder.
@@ -66,29 +67,37 @@ pub struct Event {
     pub frame: Option<u64>,
 }
 
-/// Appends events to a run's `events.jsonl`.
-#[derive(Debug)]
+/// Appends events to a run's `events.jsonl`, through a writer thread
+/// ([`crate::records`]): recording an event never waits for the disk and
+/// never fails; an event the disk will not take is kept, tried again, and
+/// printed on standard error if it is still unwritten when the log closes.
 pub struct EventLog {
     path: PathBuf,
     stage: String,
-    file: std::fs::File,
+    writer: crate::records::EventWriter,
+    /// Every event this log recorded, in order (the supervisor's report
+    /// counts them even when the file could not take them).
+    recorded: Vec<Event>,
 }
+
+/// Space the supervisor reserves for `events.jsonl` when a run starts: about
+/// 60 000 events, written even when the disk is full.
+pub const RESERVED_BYTES: u64 = 16 << 20;
 
 impl EventLog {
     /// Opens (or creates) the log of the run in `run_dir`, for `stage`.
     pub fn open(run_dir: &Path, stage: &str) -> std::io::Result<EventLog> {
         let path = run_dir.join(EVENTS_FILE);
-        let file = std::fs::OpenOptions::new().create(true).append(true).open(&path)?;
-        Ok(EventLog { path, stage: stage.to_string(), file })
+        let writer = crate::records::EventWriter::open(&path)?;
+        Ok(EventLog { path, stage: stage.to_string(), writer, recorded: Vec::new() })
     }
 
     pub fn path(&self) -> &Path {
         &self.path
     }
 
-    /// Records one event. A failure to write is returned, never hidden: the
-    /// caller decides whether the run can go on without its record.
-    pub fn record(&mut self, level: Level, cause: &str, action: &str, outcome: impl Into<String>, frame: Option<u64>) -> std::io::Result<Event> {
+    /// Records one event (written by the log's thread, in order).
+    pub fn record(&mut self, level: Level, cause: &str, action: &str, outcome: impl Into<String>, frame: Option<u64>) -> Event {
         let unix_ms = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64);
         let event = Event {
             t_ns: crate::clock::now_ns(),
@@ -101,11 +110,33 @@ impl EventLog {
             outcome: outcome.into(),
             frame,
         };
-        let mut line = serde_json::to_string(&event).map_err(std::io::Error::other)?;
+        let mut line = serde_json::to_string(&event).expect("an event serialises");
         line.push('\n');
-        // One write per line: O_APPEND makes it atomic against other writers.
-        self.file.write_all(line.as_bytes())?;
-        Ok(event)
+        self.writer.send(line);
+        self.recorded.push(event.clone());
+        event
+    }
+
+    /// Every event recorded through this log.
+    pub fn recorded(&self) -> &[Event] {
+        &self.recorded
+    }
+
+    /// Events recorded but not (yet) on the disk.
+    pub fn unwritten(&self) -> u64 {
+        self.writer.unwritten.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// Writes what is queued; returns the lines the disk would not take
+    /// (the caller shows them where a person sees them).
+    pub fn close(&mut self) -> Vec<String> {
+        self.writer.close()
+    }
+}
+
+impl std::fmt::Debug for EventLog {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("EventLog").field("path", &self.path).field("stage", &self.stage).field("recorded", &self.recorded.len()).finish()
     }
 }
 
@@ -138,7 +169,7 @@ mod tests {
                 std::thread::spawn(move || {
                     let mut log = EventLog::open(&dir, &format!("writer-{w}")).unwrap();
                     for i in 0..200 {
-                        log.record(Level::Tracking, "hold", "hold", format!("{w} {i} {}", "x".repeat(300)), Some(i)).unwrap();
+                        log.record(Level::Tracking, "hold", "hold", format!("{w} {i} {}", "x".repeat(300)), Some(i));
                     }
                 })
             })

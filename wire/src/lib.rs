@@ -18,6 +18,7 @@ pub mod events;
 pub mod geometry;
 pub mod iox;
 pub mod messages;
+pub mod records;
 pub mod run;
 pub mod sequence;
 pub mod services;

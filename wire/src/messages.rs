@@ -256,7 +256,9 @@ pub struct Heartbeat {
     /// decisions): a loop that stops while the process lives stops this.
     pub progress: u64,
     pub pid: u32,
-    pub _reserved: u32,
+    /// Lines of its records the stage could not write (a full or failing
+    /// disk, a queue a slow disk overflowed): the stage goes on without them.
+    pub records_lost: u32,
     pub stage: ShortName,
 }
 

@@ -21,6 +21,10 @@ pub mod exit {
     pub const BAD_START: i32 = 2;
 }
 
+/// Records of a CSV file that may wait for the disk: ten seconds of the
+/// arm's 1 kHz telemetry. A disk slower than that drops lines (counted).
+const CSV_QUEUE: usize = 10_000;
+
 /// The resolved pipeline file inside a run folder.
 pub const PIPELINE_FILE: &str = "pipeline.toml";
 
@@ -84,9 +88,15 @@ impl RunContext {
         self.run_dir.join(name)
     }
 
-    /// Tells the supervisor this stage has opened its services and can run.
+    /// Tells the supervisor this stage has opened its services and can run:
+    /// the file's existence says so; its content (the pid, for a swap) is
+    /// written where the disk still takes it.
     pub fn ready(&self) -> std::io::Result<()> {
-        std::fs::write(ready_file(&self.run_dir, self.stage), format!("{}\n", std::process::id()))
+        let mut file = std::fs::File::create(ready_file(&self.run_dir, self.stage))?;
+        if let Err(e) = write!(file, "{}\n", std::process::id()) {
+            log(self.stage, format!("ready, but its ready file holds no pid ({e})"));
+        }
+        Ok(())
     }
 
     /// One line on the stage's log (stderr, which the supervisor keeps).
@@ -96,75 +106,19 @@ impl RunContext {
 
     /// A CSV record of this stage in the run folder, appended to: a
     /// restarted stage continues its predecessor's file instead of
-    /// replacing it. The header is written when the file is new. Each line
-    /// goes to the file as it is written, so a killed stage loses none.
-    pub fn append_csv(&self, name: &str, header: &str) -> std::io::Result<std::io::LineWriter<std::fs::File>> {
-        let file = std::fs::OpenOptions::new().create(true).append(true).open(self.path(name))?;
-        let fresh = file.metadata()?.len() == 0;
-        let mut w = std::io::LineWriter::new(file);
-        if fresh {
-            writeln!(w, "{header}")?;
-        }
-        Ok(w)
-    }
-
-    /// Like [`RunContext::append_csv`], written by a thread of its own: a
-    /// loop on a deadline never waits for the disk (appends block behind
-    /// writeback for tens of milliseconds when the disk is busy). Lines are
-    /// written in order; dropping the writer writes what is queued.
-    pub fn background_csv(&self, name: &str, header: &str) -> std::io::Result<BackgroundLines> {
-        let mut file = self.append_csv(name, header)?;
-        let (tx, rx) = std::sync::mpsc::channel::<String>();
-        let handle = std::thread::Builder::new().name(format!("csv-{name}")).spawn(move || {
-            leave_realtime();
-            for text in rx {
-                let _ = file.write_all(text.as_bytes());
-            }
-            let _ = file.flush();
-        })?;
-        Ok(BackgroundLines { tx: Some(tx), handle: Some(handle), pending: String::new() })
+    /// replacing it. The header is written when the file is new. Lines are
+    /// written by a thread of their own ([`crate::records`]): a loop on a
+    /// deadline never waits for the disk (appends block behind writeback
+    /// for tens of milliseconds when the disk is busy, seconds when it is
+    /// slow), and a line the disk will not take is counted, not fatal.
+    /// `write!` into it, then `send()` once per record.
+    pub fn append_csv(&self, name: &str, header: &str) -> std::io::Result<crate::records::RecordFile> {
+        crate::records::RecordFile::append(&self.path(name), header, CSV_QUEUE)
     }
 
     /// The run's event log, written as this stage.
     pub fn events(&self) -> std::io::Result<crate::events::EventLog> {
         crate::events::EventLog::open(&self.run_dir, self.stage)
-    }
-}
-
-/// A CSV file written by its own thread (see [`RunContext::background_csv`]).
-/// `write!` into it, then [`BackgroundLines::send`] once per record.
-pub struct BackgroundLines {
-    tx: Option<std::sync::mpsc::Sender<String>>,
-    handle: Option<std::thread::JoinHandle<()>>,
-    pending: String,
-}
-
-impl BackgroundLines {
-    /// Hands what was written since the last call to the writer thread.
-    pub fn send(&mut self) {
-        if !self.pending.is_empty() {
-            let text = std::mem::take(&mut self.pending);
-            if let Some(tx) = &self.tx {
-                let _ = tx.send(text);
-            }
-        }
-    }
-}
-
-impl std::fmt::Write for BackgroundLines {
-    fn write_str(&mut self, s: &str) -> std::fmt::Result {
-        self.pending.push_str(s);
-        Ok(())
-    }
-}
-
-impl Drop for BackgroundLines {
-    fn drop(&mut self) {
-        self.send();
-        drop(self.tx.take());
-        if let Some(h) = self.handle.take() {
-            let _ = h.join();
-        }
     }
 }
 
@@ -237,7 +191,8 @@ impl Heartbeat {
                     while !flag.load(std::sync::atomic::Ordering::Relaxed) {
                         seq += 1;
                         let progress = PROGRESS.load(std::sync::atomic::Ordering::Relaxed);
-                        publisher.send_copy(crate::Heartbeat { t_ns: crate::clock::now_ns(), seq, progress, pid, _reserved: 0, stage: crate::messages::ShortName::new(stage) })?;
+                        let records_lost = crate::records::lines_lost().min(u32::MAX as u64) as u32;
+                        publisher.send_copy(crate::Heartbeat { t_ns: crate::clock::now_ns(), seq, progress, pid, records_lost, stage: crate::messages::ShortName::new(stage) })?;
                         std::thread::sleep(every);
                     }
                     Ok(())

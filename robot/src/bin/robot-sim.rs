@@ -5,7 +5,7 @@
 //! scanner simulation then puts the probe) and records it as `robot.csv`.
 
 use robot::sim_server::SimServer;
-use std::io::Write;
+use std::fmt::Write as _;
 use std::net::SocketAddr;
 use std::time::Duration;
 use wire::iox;
@@ -31,8 +31,10 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
 
     let node = ctx.transport.node("robot-sim")?;
     let telemetry = iox::telemetry_service(&node)?.publisher_builder().create()?;
-    // Line by line: a power cut ends this process with SIGKILL, and the
-    // telemetry up to that moment is the record of the arm coming to rest.
+    // Line by line, off the servo tick (wire::records): a power cut ends
+    // this process with SIGKILL, and the telemetry up to that moment is the
+    // record of the arm coming to rest; a disk that is slow or full never
+    // holds up or stops the controller (its lost lines are counted).
     let mut csv = ctx.append_csv("robot.csv", "t_ns,state,cmd_x,cmd_y,cmd_z,act_x,act_y,act_z,vel_x,vel_y,vel_z")?;
     ctx.ready()?;
     let scope = if bound.ip().is_loopback() { "loopback only" } else { "NOT loopback: robot.allow_remote_bind = true, reachable from the network" };
@@ -40,21 +42,14 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
 
     let mut publish_error = None;
     let mut leaving_since: Option<u64> = None;
-    let mut write_error = None;
     let summary = server.run(|t| {
         if let Err(e) = telemetry.send_copy(*t) {
             publish_error = Some(format!("{e:?}"));
             return false;
         }
         let (c, a, v) = (t.commanded.position.0, t.actual.position.0, t.velocity_mm_s.0);
-        if let Err(e) = writeln!(
-            csv,
-            "{},{},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.4},{:.4},{:.4}",
-            t.t_ns, t.state, c[0], c[1], c[2], a[0], a[1], a[2], v[0], v[1], v[2]
-        ) {
-            write_error = Some(e);
-            return false;
-        }
+        let _ = writeln!(csv, "{},{},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.4},{:.4},{:.4}", t.t_ns, t.state, c[0], c[1], c[2], a[0], a[1], a[2], v[0], v[1], v[2]);
+        csv.send();
         // On SIGTERM / SIGINT (iceoryx2 catches them for us), or when the
         // supervisor dies: a controller does not drop a moving arm. Keep
         // serving until the arm is at rest and out of tracking (the robot
@@ -70,7 +65,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
             Some(since) => (t.velocity_mm_s != wire::WorldMm::ZERO || t.state == wire::ControllerState::Moving as u32) && t.t_ns.saturating_sub(since) < LEAVE_WITHIN_NS,
         }
     })?;
-    csv.flush()?;
+    let lines_lost = csv.finish();
     let c = summary.controller;
     ctx.log(format!(
         "stopped after {} ticks ({} late, {} folded), {} connections; {} requests refused, {} watchdog stops, {} safe-space stops, {} safe-space clamps, {} e-stops",
@@ -79,8 +74,8 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     if let Some(e) = publish_error {
         return Err(format!("publishing telemetry: {e}").into());
     }
-    if let Some(e) = write_error {
-        return Err(format!("writing robot.csv: {e}").into());
+    if lines_lost > 0 {
+        ctx.log(format!("robot.csv: {lines_lost} lines of telemetry could not be written (the controller went on)"));
     }
     Ok(())
 }
