@@ -315,9 +315,11 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     // Where and why the recording stopped (a full disk, record.max_gb).
     let mut record_stop: Option<acquire::recording::Stopped> = None;
     let mut ended_early: Option<String> = None;
-    // Since which frame, and how many, the recording has been dropping
-    // frames because the disk is behind (an edge: one event each way).
-    let mut behind: Option<(u64, u64)> = None;
+    // Since which frame, how many and the last, the recording has been
+    // dropping frames because the disk is behind: one event when it begins,
+    // one when none was dropped for two seconds.
+    let mut behind: Option<(u64, u64, u64)> = None;
+    let caught_up_after = (2.0 * cfg.sequence.volume_rate_hz) as u64;
     let mut record_ms = Vec::new();
     // Opened once: its writer thread, not this loop, waits for the disk.
     let mut events = ctx.events()?;
@@ -336,7 +338,10 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         if now_ns() > give_up {
             return Err("no arm telemetry: is robot-sim running?".into());
         }
-        node.wait(Duration::from_millis(5))?;
+        if iox::asked_to_stop(&node) {
+            return Err("asked to stop before the arm's first telemetry".into());
+        }
+        std::thread::sleep(Duration::from_millis(5));
     }
     let mut csv = ctx.append_csv("acquire-frames.csv", FRAMES_HEADER)?;
     ctx.ready()?;
@@ -377,7 +382,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         let t_acq = t0 + (k as f64 * period_ns).round() as u64;
         let t_publish = t_acq + transfer_ns;
         sleep_until_ns(t_publish.saturating_sub(lead.lead_ns()));
-        if node.wait(Duration::ZERO).is_err() {
+        if iox::asked_to_stop(&node) {
             stopped = true;
             break;
         }
@@ -404,15 +409,15 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
             record_ms.push((now_ns() - t_record) as f64 * 1e-6);
             match (&queued, behind) {
                 (Ok(acquire::recording::Submitted::Dropped), None) => {
-                    behind = Some((k, 1));
+                    behind = Some((k, 1, k));
                     let outcome = format!("the disk is behind the data rate (every buffer waits for it): frame {k} and those after it until it catches up are dropped from the recording only, and listed in rf-index.csv");
                     ctx.log(&outcome);
                     events.record(wire::events::Level::Stage, "recording-behind", "drop frames from the recording only", outcome, Some(k));
                 }
-                (Ok(acquire::recording::Submitted::Dropped), Some((since, n))) => behind = Some((since, n + 1)),
-                (Ok(acquire::recording::Submitted::Queued), Some((since, n))) => {
+                (Ok(acquire::recording::Submitted::Dropped), Some((since, n, _))) => behind = Some((since, n + 1, k)),
+                (Ok(acquire::recording::Submitted::Queued), Some((since, n, last))) if k - last >= caught_up_after => {
                     behind = None;
-                    let outcome = format!("the disk caught up: {n} frames from frame {since} were dropped from the recording; recording every frame again");
+                    let outcome = format!("the disk caught up: {n} frames of {since}..={last} were dropped from the recording; recording every frame again");
                     ctx.log(&outcome);
                     events.record(wire::events::Level::Stage, "recording-behind", "record every frame", outcome, Some(k));
                 }
@@ -491,7 +496,12 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         csv.send();
         wire::run::progressed();
     }
-    // Everything queued is written before the summary says the run is done.
+    if let Some((since, n, last)) = behind {
+        events.record(wire::events::Level::Stage, "recording-behind", "none", format!("the disk was still behind when the acquisition ended: {n} frames of {since}..={last} were dropped from the recording"), Some(last));
+    }
+    // Everything queued is written before the summary says the run is done;
+    // the stages after this one get nothing more meanwhile.
+    wire::run::finishing();
     drop(csv);
     drop(bubble_truth.take());
     let recording = match recorder.take() {

@@ -408,7 +408,10 @@ impl Recorder {
 /// copies the frame into one of a few buffers and returns; the thread
 /// writes them in order. When every buffer still waits for the disk, the
 /// frame is dropped from the recording only (the scanner publishes it as
-/// ever): counted, and listed in the index in its place.
+/// ever): counted, and listed in the index in its place. Frames are then
+/// dropped until half the buffers are free again, so that what is recorded
+/// comes in runs of consecutive frames (what tracking bubbles needs), not
+/// one frame in four.
 pub struct Background {
     to_writer: Option<std::sync::mpsc::Sender<Job>>,
     free: std::sync::mpsc::Receiver<Vec<i16>>,
@@ -418,6 +421,11 @@ pub struct Background {
     failed: Arc<std::sync::Mutex<Option<Stopped>>>,
     /// Frames dropped from the recording because no buffer was free.
     pub dropped: u64,
+    /// Frames handed to the writer and not yet written, of `buffers`.
+    in_flight: Arc<std::sync::atomic::AtomicUsize>,
+    buffers: usize,
+    /// Dropping until half the buffers are free.
+    draining: bool,
     /// How long the last `submit` took to hand its frame over, ms.
     pub last_wait_ms: f64,
 }
@@ -462,6 +470,8 @@ impl Background {
         }
         let failed = Arc::new(std::sync::Mutex::new(None));
         let failed_in = failed.clone();
+        let in_flight = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let written_in = in_flight.clone();
         let writer = std::thread::Builder::new()
             .name("rf-writer".into())
             .spawn(move || {
@@ -482,6 +492,7 @@ impl Background {
                         Job::Frame { frame, t_acq_ns, pose, data } => {
                             let written = if stopped { Ok(()) } else { recorder.write_frame(frame, t_acq_ns, &pose, &data) };
                             let _ = give_back.send(data);
+                            written_in.fetch_sub(1, std::sync::atomic::Ordering::AcqRel);
                             (frame, written)
                         }
                         Job::Dropped { frame, t_acq_ns, pose } => (frame, if stopped { Ok(()) } else { recorder.write_dropped(frame, t_acq_ns, &pose) }),
@@ -496,7 +507,7 @@ impl Background {
                 recorder.finish()
             })
             .expect("the recording thread starts");
-        Background { to_writer: Some(to_writer), free, writer: Some(writer), failed, dropped: 0, last_wait_ms: 0.0 }
+        Background { to_writer: Some(to_writer), free, writer: Some(writer), failed, dropped: 0, in_flight, buffers: buffers.max(1), draining: false, last_wait_ms: 0.0 }
     }
 
     /// Hands one frame to the writer, or drops it from the recording when
@@ -510,8 +521,12 @@ impl Background {
         let t = std::time::Instant::now();
         let ended = || Stopped { frame, why: "the recording thread ended".into() };
         let to_writer = self.to_writer.as_ref().expect("open until finish");
-        let submitted = match self.free.try_recv() {
+        let behind = self.draining && self.in_flight.load(std::sync::atomic::Ordering::Acquire) > self.buffers / 2;
+        let next = if behind { Err(std::sync::mpsc::TryRecvError::Empty) } else { self.free.try_recv() };
+        let submitted = match next {
             Ok(mut buffer) => {
+                self.draining = false;
+                self.in_flight.fetch_add(1, std::sync::atomic::Ordering::AcqRel);
                 if buffer.len() != data.len() {
                     return Err(Stopped { frame, why: RecordError::FrameLength { got: data.len(), expected: buffer.len() }.to_string() });
                 }
@@ -521,6 +536,7 @@ impl Background {
             }
             Err(std::sync::mpsc::TryRecvError::Empty) => {
                 to_writer.send(Job::Dropped { frame, t_acq_ns, pose: *pose }).map_err(|_| ended())?;
+                self.draining = true;
                 self.dropped += 1;
                 Submitted::Dropped
             }

@@ -15,7 +15,6 @@ use iceoryx2::port::update_connections::UpdateConnections;
 use std::collections::HashMap;
 use std::fmt::Write as _;
 use std::path::Path;
-use std::time::Duration;
 use wire::clock::{now_ns, sleep_until_ns};
 use wire::run::RunContext;
 use wire::{ProbeMm, RfHeader, SimTruth, WorldMm};
@@ -73,7 +72,7 @@ pub fn run(ctx: &RunContext) -> wire::run::anyhow_like::Result {
         let t_acq = t0 + offset_ns(i);
         let t_publish = t_acq + transfer_ns;
         sleep_until_ns(t_publish.saturating_sub(lead.lead_ns()));
-        if node.wait(Duration::ZERO).is_err() {
+        if wire::iox::asked_to_stop(&node) {
             stopped = true;
             break;
         }

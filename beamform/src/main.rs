@@ -326,7 +326,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     let mut tracking = None;
     let (mut volumes, mut skipped) = (0u64, 0u64);
     let mut failure: Option<Box<dyn std::error::Error + Send + Sync>> = None;
-    let result = waitset.wait_and_process(|id| {
+    let result = iox::run_waitset(&waitset, |id| {
         if sequence.is_none() {
             while let Ok(Some(s)) = sequences.receive() {
                 match SequenceDescriptor::from_bytes(s.payload()) {

@@ -249,7 +249,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     let mut bad_volumes = 0u64;
     let (mut estimates, mut skipped) = (0u64, 0u64);
     let mut failure: Option<String> = None;
-    let result = waitset.wait_and_process(|id| {
+    let result = iox::run_waitset(&waitset, |id| {
         if !id.has_event_from(&on_volume) {
             return CallbackProgression::Continue;
         }

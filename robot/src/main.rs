@@ -138,7 +138,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     let mut last_target: Pose = start;
     let mut skipped = 0u64;
     let mut failure: Option<String> = None;
-    let result = waitset.wait_and_process(|id| {
+    let result = iox::run_waitset(&waitset, |id| {
         for report in link.reports() {
             match report {
                 Report::Failed(why) => {

@@ -285,6 +285,14 @@ pub fn start(opts: &StartOptions) -> Result<RunResult, StartError> {
         }
         priorities.realtime.push((*id, *realtime));
     }
+    // The supervisor watches the arm and the stages: it runs with the loop,
+    // above other work, or a busy machine makes it late for its own polls
+    // (a late poll reads as a silent stage or lost telemetry). Threads it
+    // starts from now on (the event log's writer) inherit it; the stages
+    // set their own niceness when they start.
+    let watcher_nice = priorities.applied("robot");
+    // SAFETY: a plain syscall on the calling thread (on Linux niceness is per thread).
+    priorities.supervisor = (unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, watcher_nice) } == 0).then_some(watcher_nice);
     let run_dir = make_run_dir(&cfg, opts.out.as_deref())?;
     let transport = if cfg.run.iox_prefix.is_empty() {
         Transport::unique("td", &std::env::temp_dir().join("tandem-iox"))
@@ -492,6 +500,8 @@ struct Priorities {
     realtime: Vec<(&'static str, u32)>,
     /// Whether this user may not run real-time threads.
     realtime_refused: bool,
+    /// The niceness the supervisor's watching runs at, where it could set it.
+    supervisor: Option<i32>,
 }
 
 impl Priorities {
@@ -501,7 +511,7 @@ impl Priorities {
         // SAFETY: a plain query of this process's niceness.
         let own = unsafe { libc::getpriority(libc::PRIO_PROCESS, 0) };
         let shift = if lowest >= own || may_set_nice(lowest) { 0 } else { own - lowest };
-        Priorities { asked, shift, realtime: Vec::new(), realtime_refused: false }
+        Priorities { asked, shift, realtime: Vec::new(), realtime_refused: false, supervisor: None }
     }
 
     fn applied(&self, id: &str) -> i32 {
@@ -511,7 +521,7 @@ impl Priorities {
     fn json(&self) -> serde_json::Value {
         let nice: serde_json::Map<String, serde_json::Value> = self.asked.iter().map(|&(id, _)| (id.to_string(), json!(self.applied(id)))).collect();
         let realtime: serde_json::Map<String, serde_json::Value> = self.realtime.iter().map(|&(id, p)| (id.to_string(), json!(p))).collect();
-        json!({"nice": nice, "shifted_by": self.shift, "realtime": realtime, "realtime_refused": self.realtime_refused})
+        json!({"nice": nice, "shifted_by": self.shift, "realtime": realtime, "realtime_refused": self.realtime_refused, "supervisor_nice": self.supervisor})
     }
 }
 
@@ -580,6 +590,8 @@ struct Liveness {
     /// Whether it has handled any work yet (before that it may be planning:
     /// the beamformer locates the landmark on its first frame).
     worked: bool,
+    /// Its loop has ended; it is writing out what it holds.
+    finishing: bool,
 }
 
 /// A swap in progress: the new process, until it is ready.
@@ -731,7 +743,8 @@ impl Supervision<'_> {
         let (pid, progress) = (beat.pid, beat.progress);
         let Some(id) = self.stages.iter().find(|s| s.pid() == Some(pid)).map(|s| s.id) else { return };
         self.note_records_lost(id, pid, beat.records_lost as u64);
-        let l = self.liveness.entry(pid).or_insert(Liveness { last_beat_ns: now, progress, progress_changed_ns: now, worked: false });
+        let l = self.liveness.entry(pid).or_insert(Liveness { last_beat_ns: now, progress, progress_changed_ns: now, worked: false, finishing: false });
+        l.finishing = beat.finishing != 0;
         let gap = self.longest_beat_gap_ns.entry(id).or_default();
         *gap = (*gap).max(now.saturating_sub(l.last_beat_ns));
         l.last_beat_ns = now;
@@ -829,6 +842,7 @@ impl Supervision<'_> {
         let timeout = (self.cfg.run.stall_timeout_ms * 1e6) as u64;
         let stage = |id: &str| self.stages.iter().find(|s| s.id == id).expect("a known stage");
         let last_change = |id: &str| stage(id).pid().and_then(|pid| self.liveness.get(&pid)).map(|l| l.progress_changed_ns);
+        let finishing = |id: &str| stage(id).pid().and_then(|pid| self.liveness.get(&pid)).is_some_and(|l| l.finishing);
         // Until its first piece of work a stage may be planning it (the
         // beamformer locating the landmark, slow on a busy machine): it
         // has the startup's time for that.
@@ -843,8 +857,10 @@ impl Supervision<'_> {
         for (id, upstream) in [("acquire", None), ("beamform", Some("acquire")), ("register", Some("beamform")), ("robot", Some("register"))] {
             let (Some(pid), Some(changed)) = (stage(id).pid(), last_change(id)) else { continue };
             // Fed: the stage before it has been up all along and kept working
-            // (a downstream stage waiting for a restarted one is not stalled).
-            let fed = upstream.is_none_or(|u| settled(u) && last_change(u).is_some_and(|t| now.saturating_sub(t) < timeout / 2));
+            // on input for it (a downstream stage waiting for a restarted
+            // one, or for a scanner that only writes out its recording, is
+            // not stalled).
+            let fed = upstream.is_none_or(|u| settled(u) && !finishing(u) && last_change(u).is_some_and(|t| now.saturating_sub(t) < timeout / 2));
             if settled(id) && now.saturating_sub(changed) > allowed(id) && fed {
                 stalled.push((id, pid, now - changed));
             }

@@ -16,7 +16,25 @@ const RUN: [&str; 6] = ["run.duration_s=8", "motion.range_mm=10", "motion.speed_
 /// A filesystem mounted for one test, unmounted when dropped.
 struct Mounted {
     dir: PathBuf,
-    loop_device: Option<String>,
+    loop_device: Option<LoopDevice>,
+}
+
+/// A loop device on an image file, its writes throttled.
+struct LoopDevice {
+    path: String,
+    /// "MAJ:MIN", for the throttle rule.
+    number: String,
+    image: PathBuf,
+    /// The device's dirty-page settings to restore: strict_limit, max_ratio_fine.
+    bdi_saved: (String, String),
+}
+
+const BLKIO_WRITE_BPS: &str = "/sys/fs/cgroup/blkio/blkio.throttle.write_bps_device";
+
+fn sh(cmd: &mut std::process::Command) -> String {
+    let out = cmd.output().unwrap_or_else(|e| panic!("{cmd:?}: {e}"));
+    assert!(out.status.success(), "{cmd:?}: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).trim().to_string()
 }
 
 impl Mounted {
@@ -26,16 +44,50 @@ impl Mounted {
         mount("tmpfs", dir, "tmpfs", &format!("size={mb}m,mode=0755"));
         Mounted { dir: dir.to_path_buf(), loop_device: None }
     }
+
+    /// ext4 on a loop device at `dir` whose writes the block layer holds
+    /// to `bytes_per_s` (a cgroup-v1 blkio rule), and which may hold at
+    /// most `dirty_mb` of unwritten pages (its backing device's own
+    /// strict limit): past that, every writer to it waits for the disk, as
+    /// on a disk that degrades or that a neighbour saturates. Without the
+    /// second limit the kernel's global dirty limits (gigabytes) would
+    /// hide the slow disk from a short run.
+    fn slow_ext4(dir: &Path, image: &Path, bytes_per_s: u64, dirty_mb: u64) -> Mounted {
+        std::fs::create_dir_all(dir).unwrap();
+        sh(std::process::Command::new("truncate").arg("-s").arg("8G").arg(image));
+        sh(std::process::Command::new("mkfs.ext4").args(["-q", "-F"]).arg(image));
+        let path = sh(std::process::Command::new("losetup").args(["-f", "--show", "--direct-io=on"]).arg(image));
+        let name = path.trim_start_matches("/dev/");
+        let number = std::fs::read_to_string(format!("/sys/block/{name}/dev")).unwrap().trim().to_string();
+        let bdi = format!("/sys/class/bdi/{number}");
+        let read = |f: &str| std::fs::read_to_string(format!("{bdi}/{f}")).unwrap_or_else(|e| panic!("{bdi}/{f}: {e}")).trim().to_string();
+        let bdi_saved = (read("strict_limit"), read("max_ratio_fine"));
+        let mut mounted = Mounted { dir: dir.to_path_buf(), loop_device: Some(LoopDevice { path: path.clone(), number: number.clone(), image: image.to_path_buf(), bdi_saved }) };
+        mount(&path, dir, "ext4", "");
+        std::fs::write(format!("{bdi}/strict_limit"), "1").unwrap();
+        std::fs::write(format!("{bdi}/max_bytes"), (dirty_mb << 20).to_string()).unwrap();
+        std::fs::write(BLKIO_WRITE_BPS, format!("{number} {bytes_per_s}")).unwrap_or_else(|e| panic!("{BLKIO_WRITE_BPS}: {e}: this test throttles a loop device with cgroup v1's blkio controller"));
+        mounted.dir = dir.to_path_buf();
+        mounted
+    }
 }
 
 impl Drop for Mounted {
     fn drop(&mut self) {
+        if let Some(dev) = &self.loop_device {
+            // Full speed again first, so what is still dirty drains in a moment.
+            let _ = std::fs::write(BLKIO_WRITE_BPS, format!("{} 0", dev.number));
+            let bdi = format!("/sys/class/bdi/{}", dev.number);
+            let _ = std::fs::write(format!("{bdi}/strict_limit"), &dev.bdi_saved.0);
+            let _ = std::fs::write(format!("{bdi}/max_ratio_fine"), &dev.bdi_saved.1);
+        }
         let c = std::ffi::CString::new(self.dir.as_os_str().as_encoded_bytes()).unwrap();
         // SAFETY: a plain syscall with a NUL-terminated path. Lazily, so a
         // failed test's stragglers never keep it mounted.
         unsafe { libc::umount2(c.as_ptr(), libc::MNT_DETACH) };
         if let Some(dev) = &self.loop_device {
-            let _ = std::process::Command::new("losetup").arg("-d").arg(dev).status();
+            let _ = std::process::Command::new("losetup").arg("-d").arg(&dev.path).status();
+            let _ = std::fs::remove_file(&dev.image);
         }
     }
 }
@@ -141,6 +193,47 @@ fn a_disk_that_fills_stops_the_recording_only_and_every_safety_record_survives_i
     assert!(samples.iter().all(|s| (0..3).all(|a| (s.actual_mm[a] - c[a]).abs() <= [50.0, 50.0, 5.0][a])));
     assert!(run.shm_leftovers().is_empty(), "{:?}", run.shm_leftovers());
     assert!(!still_running("target/", &run.run_dir));
+    drop(disk);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_disk_too_slow_for_the_data_rate_drops_frames_from_the_recording_only_and_delays_no_deadline() {
+    let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = scratch_dir("disk-slow");
+    // 30 MiB/s against the demo's 120 MB/s; 256 MiB of dirty pages fill in
+    // about 3 s, then every write waits for the disk.
+    let disk = Mounted::slow_ext4(&dir.join("disk"), &dir.join("disk.img"), 30 << 20, 256);
+    let run = spawn_start(&repo().join("pipelines/demo.toml"), &disk.dir.join("run"), &RUN).finish();
+    let run_dir = run.run_dir.clone();
+    assert_eq!(run.code, 0, "{}", run.stderr);
+    let r = run.report();
+    let rec = &r["acquire"]["recording"];
+    let (recorded, dropped) = (num(&rec["frames"]), num(&rec["frames_dropped_slow_disk"]));
+    eprintln!(
+        "slow disk: {recorded} frames recorded, {dropped} dropped from the recording; scanner skipped {} late {}; loop latency p99 {} ms; in view {}",
+        r["frames_dropped"], r["acquire"]["frames_late"], r["loop_latency_ms"]["p99"], r["in_fov_fraction"]
+    );
+    // The scanner kept every deadline: no frame lost, none published late.
+    assert_eq!((num(&r["frames_acquired"]), num(&r["frames_dropped"])), (680.0, 0.0), "{}", r["acquire"]);
+    assert!(num(&r["acquire"]["frames_late"]) <= 7.0, "frames published more than half a period late: {}", r["acquire"]["frames_late"]);
+    // The disk took about a quarter of the frames once it was full of
+    // dirty pages: the rest were dropped from the recording, each listed.
+    assert!(dropped >= 100.0, "{rec}");
+    assert_eq!(recorded + dropped, 680.0, "every frame recorded or listed as dropped: {rec}");
+    let out = std::process::Command::new(tests::bin_dir().join("acquire")).arg("inspect").arg(&run_dir).output().unwrap();
+    let i: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!((i["frames"].as_f64(), i["frames_dropped"].as_f64(), i["frames_missing"].as_u64()), (Some(recorded), Some(dropped), Some(0)), "{i}");
+    assert_eq!(i["checksums_ok"], true, "{i}");
+    let ev = events(&run_dir);
+    assert!(ev.iter().any(|e| e.cause == "recording-behind" && e.stage == "acquire"), "{ev:?}");
+    // The loop and the arm went on as on a fast disk.
+    assert!(num(&r["in_fov_fraction"]) >= 0.99, "{}", r["in_fov_fraction"]);
+    assert_eq!((num(&r["safety"]["power_cuts"]), num(&r["safety"]["estops"])), (0.0, 0.0), "{}", r["safety"]);
+    assert!(num(&r["residual_mm"]["norm"]["max"]) < 0.5, "{}", r["residual_mm"]);
+    assert_eq!(r["stage_restarts"], serde_json::json!({"acquire": 0, "beamform": 0, "register": 0, "robot": 0, "robot-sim": 0}));
+    assert!(run.shm_leftovers().is_empty(), "{:?}", run.shm_leftovers());
+    assert!(!still_running("target/", &run_dir));
     drop(disk);
     let _ = std::fs::remove_dir_all(&dir);
 }

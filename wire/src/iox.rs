@@ -8,7 +8,8 @@
 use crate::messages::{Heartbeat, MotionEstimate, RfHeader, RobotCommand, RobotTelemetry, VolumeHeader};
 use crate::services;
 use iceoryx2::config::Config;
-use iceoryx2::node::{NodeState, NodeView};
+use iceoryx2::node::{NodeState, NodeView, NodeWaitFailure};
+use iceoryx2::waitset::{WaitSetRunError, WaitSetRunResult};
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
 use std::path::{Path as StdPath, PathBuf};
@@ -252,4 +253,34 @@ pub fn wakeup(node: &Node, name: &'static str) -> Result<Event, IoxError> {
         .event()
         .open_or_create()
         .map_err(|e| fail(name)(format!("{e:?}")))
+}
+
+/// Runs a stage's WaitSet until its callback stops it or the process is
+/// asked to end (SIGTERM, SIGINT). iceoryx2 reports every interrupted wait
+/// as `Interrupt`, and a process stopped and continued (SIGSTOP, SIGCONT:
+/// a debugger, a job-control pause, the supervisor's own fault tests) has
+/// its wait interrupted with no such request: that one is waited again, or
+/// a paused stage would end as if told to.
+pub fn run_waitset<F: FnMut(WaitSetAttachmentId<ipc::Service>) -> CallbackProgression>(waitset: &WaitSet<ipc::Service>, mut on_event: F) -> Result<WaitSetRunResult, WaitSetRunError> {
+    loop {
+        match waitset.wait_and_process(&mut on_event)? {
+            WaitSetRunResult::Interrupt if !termination_requested() => continue,
+            done => return Ok(done),
+        }
+    }
+}
+
+/// Whether this process has been asked to end (SIGTERM, SIGINT), as a
+/// stage's loop checks between frames; a wait interrupted by anything else
+/// (SIGCONT after a pause) is not a request.
+pub fn asked_to_stop(node: &Node) -> bool {
+    match node.wait(std::time::Duration::ZERO) {
+        Ok(()) => false,
+        Err(NodeWaitFailure::Interrupt) => termination_requested(),
+        Err(_) => true,
+    }
+}
+
+fn termination_requested() -> bool {
+    iceoryx2_bb_posix::signal::SignalHandler::termination_requested()
 }

@@ -259,6 +259,11 @@ pub struct Heartbeat {
     /// Lines of its records the stage could not write (a full or failing
     /// disk, a queue a slow disk overflowed): the stage goes on without them.
     pub records_lost: u32,
+    /// 1 once the stage's loop has ended and it only writes out what it
+    /// holds (the scanner's recording): the stages after it get no more
+    /// input, and are not stalled for having none.
+    pub finishing: u32,
+    pub _reserved: u32,
     pub stage: ShortName,
 }
 

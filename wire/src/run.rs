@@ -122,6 +122,16 @@ impl RunContext {
     }
 }
 
+/// Set by [`finishing`]; sent with every heartbeat.
+static FINISHING: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// The stage's loop has ended; it writes out what it holds (which may take
+/// seconds on a slow disk) and calls [`progressed`] meanwhile so as not to
+/// look stalled. The supervisor then expects nothing of the stages after it.
+pub fn finishing() {
+    FINISHING.store(true, std::sync::atomic::Ordering::Relaxed);
+}
+
 /// Items this process's loop has handled; sent with every heartbeat.
 static PROGRESS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
 /// Test hook (`--stall-after SECONDS`): from this time on the loop blocks in
@@ -192,7 +202,8 @@ impl Heartbeat {
                         seq += 1;
                         let progress = PROGRESS.load(std::sync::atomic::Ordering::Relaxed);
                         let records_lost = crate::records::lines_lost().min(u32::MAX as u64) as u32;
-                        publisher.send_copy(crate::Heartbeat { t_ns: crate::clock::now_ns(), seq, progress, pid, records_lost, stage: crate::messages::ShortName::new(stage) })?;
+                        let finishing = FINISHING.load(std::sync::atomic::Ordering::Relaxed) as u32;
+                        publisher.send_copy(crate::Heartbeat { t_ns: crate::clock::now_ns(), seq, progress, pid, records_lost, finishing, _reserved: 0, stage: crate::messages::ShortName::new(stage) })?;
                         std::thread::sleep(every);
                     }
                     Ok(())
@@ -230,11 +241,55 @@ pub fn ready_file(run_dir: &Path, stage: &str) -> PathBuf {
     run_dir.join(format!(".{stage}.ready"))
 }
 
-/// One timestamped line on stderr.
+/// One timestamped line on stderr, written by a thread of its own: a
+/// stage's stderr is its log file in the run folder, and on a slow disk a
+/// write there can wait for seconds (writeback throttling holds whichever
+/// thread dirties the next page), which a loop on a deadline must not.
 pub fn log(stage: &str, message: impl std::fmt::Display) {
     let t = crate::clock::now_ns();
-    let mut e = std::io::stderr().lock();
-    let _ = writeln!(e, "[{:>10.3}] {stage}: {message}", t as f64 * 1e-9);
+    let line = format!("[{:>10.3}] {stage}: {message}\n", t as f64 * 1e-9);
+    let queued = LOG.lock().ok().and_then(|mut w| {
+        let w = w.get_or_insert_with(LogWriter::start);
+        w.tx.as_ref().map(|tx| tx.send(line.clone()).is_ok())
+    });
+    if queued != Some(true) {
+        let _ = std::io::stderr().lock().write_all(line.as_bytes());
+    }
+}
+
+/// Writes what [`log`] queued and waits for it (before the process exits).
+pub fn flush_log() {
+    let writer = LOG.lock().ok().and_then(|mut w| w.take());
+    if let Some(mut w) = writer {
+        drop(w.tx.take());
+        if let Some(h) = w.thread.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+static LOG: std::sync::Mutex<Option<LogWriter>> = std::sync::Mutex::new(None);
+
+struct LogWriter {
+    tx: Option<std::sync::mpsc::Sender<String>>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl LogWriter {
+    fn start() -> LogWriter {
+        let (tx, rx) = std::sync::mpsc::channel::<String>();
+        let thread = std::thread::Builder::new()
+            .name("log".into())
+            .spawn(move || {
+                leave_realtime();
+                for line in rx {
+                    let _ = std::io::stderr().lock().write_all(line.as_bytes());
+                }
+            })
+            .ok();
+        // No thread (out of resources): log() writes in line.
+        LogWriter { tx: thread.is_some().then_some(tx), thread }
+    }
 }
 
 /// A stage binary's tools as the subcommands of a clap parser `C`: when the
@@ -276,6 +331,7 @@ pub fn main_with(stage: &'static str, body: impl FnOnce(RunContext) -> anyhow_li
     let code = match RunContext::from_args(stage) {
         Err(e) => {
             log(stage, format!("cannot start: {e}"));
+            flush_log();
             exit::BAD_START
         }
         Ok(ctx) => {
@@ -290,6 +346,7 @@ pub fn main_with(stage: &'static str, body: impl FnOnce(RunContext) -> anyhow_li
                 }
             };
             drop(heartbeat);
+            flush_log();
             // The stage's own node is gone now; whatever a killed process of
             // the run left (the supervisor's, if it died) goes with it.
             let _ = transport.remove_dead_nodes();

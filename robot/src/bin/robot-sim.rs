@@ -7,7 +7,6 @@
 use robot::sim_server::SimServer;
 use std::fmt::Write as _;
 use std::net::SocketAddr;
-use std::time::Duration;
 use wire::iox;
 use wire::run::{RunContext, main_with};
 
@@ -55,7 +54,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         // serving until the arm is at rest and out of tracking (the robot
         // stage stops it, or the watchdog does once its targets stop), at
         // most LEAVE_WITHIN_NS.
-        if leaving_since.is_none() && t.tick % 10 == 0 && node.wait(Duration::ZERO).is_err() {
+        if leaving_since.is_none() && t.tick % 10 == 0 && iox::asked_to_stop(&node) {
             leaving_since = Some(t.t_ns);
         }
         match leaving_since {
