@@ -1,5 +1,6 @@
-//! A chaos soak (issue 23): the demo runs for `TANDEM_SOAK_S` seconds
-//! (default 180) while, every 10 to 30 s, a fault drawn from a printed seed
+//! A chaos soak: the demo runs for `TANDEM_SOAK_S` seconds of faults
+//! (default 150) and 30 s after the last (a three-minute run), while, every
+//! 10 to 30 s, a fault drawn from a printed seed
 //! lands on it: a stage killed, hung or paused, the arm's connection cut, an
 //! e-stop then its reset, the beamformer swapped, a burst of CPU load. Then,
 //! from the run folder: the arm never left its workspace nor passed its
@@ -12,7 +13,7 @@
 //! names its seed and faults):
 //!
 //! ```sh
-//! TANDEM_SOAK_S=1800 cargo test --release -p tests --test soak -- --nocapture
+//! TANDEM_SOAK_S=1770 cargo test --release -p tests --test soak -- --nocapture
 //! TANDEM_SOAK_SEED=<seed> TANDEM_SOAK_FAULTS=kill,hang cargo test --release -p tests --test soak -- --nocapture
 //! ```
 //!
@@ -419,7 +420,7 @@ fn unasked<'a>(ev: &'a [Event], faults: &[Fault], hang_timeout_ns: u64) -> Optio
 #[test]
 fn a_three_minute_chaos_soak_never_leaves_the_arm_unsafe_or_loses_an_unexplained_frame() {
     let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let soak_s: f64 = std::env::var("TANDEM_SOAK_S").ok().map_or(180.0, |v| v.parse().expect("TANDEM_SOAK_S: seconds"));
+    let soak_s: f64 = std::env::var("TANDEM_SOAK_S").ok().map_or(150.0, |v| v.parse().expect("TANDEM_SOAK_S: seconds"));
     let seed: u64 = std::env::var("TANDEM_SOAK_SEED").ok().map_or_else(|| std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos() as u64 % 1_000_000_007, |v| v.parse().expect("TANDEM_SOAK_SEED: a number"));
     let mut kinds: Vec<Kind> = match std::env::var("TANDEM_SOAK_FAULTS") {
         Ok(list) if !list.trim().is_empty() => list
