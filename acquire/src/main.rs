@@ -443,7 +443,9 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
             }
         }
         lead.took((now_ns() - start) as f64);
-        // The bubbles' truth belongs to the recorded frames only.
+        // The bubbles' truth goes with the recording (it stops when the recording
+        // is found stopped: a few frames queued for the disk then have truth
+        // and no bytes).
         if let Some(w) = bubble_truth.as_mut() {
             for b in scanner.bubbles() {
                 let q = scanner.phantom_to_probe(b.position_mm, t_s, &pose).0;

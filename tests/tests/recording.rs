@@ -106,8 +106,12 @@ fn a_killed_scanner_leaves_a_readable_recording_and_a_full_disk_stops_only_the_r
     let ev = events(&full.run_dir);
     let stop = ev.iter().find(|e| e.cause == "recording-stopped").unwrap_or_else(|| panic!("no recording-stopped event: {ev:?}"));
     assert_eq!((stop.frame, stop.action.as_str()), (Some(recorded), "keep tracking, unrecorded"));
+    // The bubbles' truth stops with the recording: it covers every frame
+    // recorded, and at most the half second of frames (42) that were on
+    // their way to the disk when it stopped.
     let truth = std::fs::read_to_string(full.run_dir.join("truth-bubbles.csv")).unwrap();
-    assert_eq!(truth.lines().count() as u64 - 1, s["bubbles"].as_u64().unwrap() * recorded, "the bubbles' truth of the recorded frames only");
+    let truth_frames = (truth.lines().count() as u64 - 1) / s["bubbles"].as_u64().unwrap();
+    assert!(truth_frames >= recorded && truth_frames <= recorded + 42, "the bubbles' truth of {truth_frames} frames, {recorded} recorded");
 
     // record.when_full = end-run: a clean stop, exit 0, the report says why.
     let ended = start(&repo().join("pipelines/demo.toml"), &dir.join("end-run"), &[&RUN[..], &["record.max_gb=0.2", "record.when_full=end-run"]].concat());
