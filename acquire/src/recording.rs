@@ -487,7 +487,9 @@ impl Background {
                 }
                 let mut recorder = recorder;
                 let mut stopped = false;
-                for job in jobs {
+                // Polled (wire::records::POLL_EVERY): the scanner, real-time,
+                // never waits on a lock this thread, eight steps nicer, holds.
+                while let Some(job) = wire::records::next(&jobs) {
                     let (frame, written) = match job {
                         Job::Frame { frame, t_acq_ns, pose, data } => {
                             let written = if stopped { Ok(()) } else { recorder.write_frame(frame, t_acq_ns, &pose, &data) };

@@ -842,6 +842,10 @@ impl Supervision<'_> {
         let timeout = (self.cfg.run.stall_timeout_ms * 1e6) as u64;
         let stage = |id: &str| self.stages.iter().find(|s| s.id == id).expect("a known stage");
         let last_change = |id: &str| stage(id).pid().and_then(|pid| self.liveness.get(&pid)).map(|l| l.progress_changed_ns);
+        // When the stage before it last handled something: only once it has
+        // worked (a heartbeat that arrives from a process just killed makes a
+        // fresh entry, which is no sign of input for the next stage).
+        let last_work = |id: &str| stage(id).pid().and_then(|pid| self.liveness.get(&pid)).filter(|l| l.worked).map(|l| l.progress_changed_ns);
         let finishing = |id: &str| stage(id).pid().and_then(|pid| self.liveness.get(&pid)).is_some_and(|l| l.finishing);
         // Until its first piece of work a stage may be planning it (the
         // beamformer locating the landmark, slow on a busy machine): it
@@ -860,7 +864,7 @@ impl Supervision<'_> {
             // on input for it (a downstream stage waiting for a restarted
             // one, or for a scanner that only writes out its recording, is
             // not stalled).
-            let fed = upstream.is_none_or(|u| settled(u) && !finishing(u) && last_change(u).is_some_and(|t| now.saturating_sub(t) < timeout / 2));
+            let fed = upstream.is_none_or(|u| settled(u) && !finishing(u) && last_work(u).is_some_and(|t| now.saturating_sub(t) < timeout / 2));
             if settled(id) && now.saturating_sub(changed) > allowed(id) && fed {
                 stalled.push((id, pid, now - changed));
             }

@@ -232,7 +232,10 @@ fn a_disk_too_slow_for_the_data_rate_drops_frames_from_the_recording_only_and_de
     // The loop and the arm went on as on a fast disk.
     assert!(num(&r["in_fov_fraction"]) >= 0.99, "{}", r["in_fov_fraction"]);
     assert_eq!((num(&r["safety"]["power_cuts"]), num(&r["safety"]["estops"])), (0.0, 0.0), "{}", r["safety"]);
-    assert!(num(&r["residual_mm"]["norm"]["max"]) < 0.5, "{}", r["residual_mm"]);
+    // The mean residual (the peak is the start, before the landmark is found):
+    // 0.03 mm on a fast disk; 0.19-0.22 mm before the recorder stopped
+    // holding the scanner on this disk (docs/SAFETY.md, "The disk").
+    assert!(num(&r["residual_mm"]["norm"]["mean"]) < 0.1, "{}", r["residual_mm"]);
     assert_eq!(r["stage_restarts"], serde_json::json!({"acquire": 0, "beamform": 0, "register": 0, "robot": 0, "robot-sim": 0}));
     assert!(run.shm_leftovers().is_empty(), "{:?}", run.shm_leftovers());
     assert!(!still_running("target/", &run_dir));

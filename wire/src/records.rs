@@ -26,10 +26,19 @@ use std::fs::File;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::mpsc::{Receiver, SyncSender, TryRecvError, TrySendError};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration;
+
+/// How long a writer thread sleeps when its queue is empty. The writers
+/// poll rather than block in `recv`: a thread blocked in `recv` registers
+/// itself under the channel's lock, which the sending thread then takes,
+/// and a sender that runs real-time (the arm's servo tick, the scanner)
+/// would wait for a writer preempted while holding it (a priority
+/// inversion: 53 ms of the controller's silence, and a power cut, behind
+/// a CPU-bound job). With nobody blocked, a send is a few atomics.
+pub const POLL_EVERY: Duration = Duration::from_millis(10);
 
 /// Lines this process could not write to its records, all files together.
 static LINES_LOST: AtomicU64 = AtomicU64::new(0);
@@ -112,7 +121,7 @@ impl RecordFile {
         let handle = std::thread::Builder::new().name(thread_name(path)).spawn(move || {
             crate::run::leave_realtime();
             let mut file = file;
-            for text in rx {
+            while let Some(text) = next(&rx) {
                 match file.write_all(text.as_bytes()) {
                     Ok(()) => {
                         len += text.len() as u64;
@@ -173,6 +182,18 @@ impl std::fmt::Write for RecordFile {
 impl Drop for RecordFile {
     fn drop(&mut self) {
         self.close();
+    }
+}
+
+/// The next item of `rx`, polling every [`POLL_EVERY`]; None once every
+/// sender is gone and the queue is empty.
+pub fn next<T>(rx: &Receiver<T>) -> Option<T> {
+    loop {
+        match rx.try_recv() {
+            Ok(item) => return Some(item),
+            Err(std::sync::mpsc::TryRecvError::Empty) => std::thread::sleep(POLL_EVERY),
+            Err(std::sync::mpsc::TryRecvError::Disconnected) => return None,
+        }
     }
 }
 
@@ -279,12 +300,21 @@ impl Drop for EventWriter {
 fn event_writer(mut file: File, path: &PathBuf, rx: Receiver<String>, unwritten: &AtomicU64, tally: &Tally) -> Vec<String> {
     let mut waiting = std::collections::VecDeque::new();
     let mut open = true;
+    let mut last_try = std::time::Instant::now();
     while open || !waiting.is_empty() {
-        match rx.recv_timeout(RETRY_EVERY) {
+        // Polled, not blocked in (see POLL_EVERY); a waiting line is tried
+        // again with the next one, or every RETRY_EVERY.
+        match rx.try_recv() {
             Ok(line) => waiting.push_back(line),
-            Err(RecvTimeoutError::Timeout) => {}
-            Err(RecvTimeoutError::Disconnected) => open = false,
+            Err(TryRecvError::Empty) => {
+                std::thread::sleep(POLL_EVERY);
+                if waiting.is_empty() || last_try.elapsed() < RETRY_EVERY {
+                    continue;
+                }
+            }
+            Err(TryRecvError::Disconnected) => open = false,
         }
+        last_try = std::time::Instant::now();
         while let Some(line) = waiting.front() {
             // One write a line: O_APPEND keeps lines of several processes whole.
             match file.write_all(line.as_bytes()) {

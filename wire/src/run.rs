@@ -282,7 +282,7 @@ impl LogWriter {
             .name("log".into())
             .spawn(move || {
                 leave_realtime();
-                for line in rx {
+                while let Some(line) = crate::records::next(&rx) {
                     let _ = std::io::stderr().lock().write_all(line.as_bytes());
                 }
             })
