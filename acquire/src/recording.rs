@@ -277,17 +277,8 @@ impl Recorder {
                 _ => io(&self.rf_path)(e),
             });
         }
-        let entry = IndexEntry { frame, t_acq_ns, offset_bytes: self.bytes_written, length_bytes: self.frame_bytes, crc32, probe_pose: *probe_pose };
-        self.line.clear();
-        entry.write_line(&mut self.line, true);
         // After the copy, one write: the index never names an incomplete frame.
-        if let Err(e) = self.index.write_all(self.line.as_bytes()) {
-            return Err(match e.raw_os_error() {
-                Some(libc::ENOSPC | libc::EFBIG) => self.disk_full(),
-                _ => io(&self.index_path)(e),
-            });
-        }
-        self.index_len += self.line.len() as u64;
+        self.index_line(IndexEntry { frame, t_acq_ns, offset_bytes: self.bytes_written, length_bytes: self.frame_bytes, crc32, probe_pose: *probe_pose })?;
         self.frames_written += 1;
         self.bytes_written = end;
         Ok(())
@@ -299,7 +290,11 @@ impl Recorder {
         if self.full {
             return Err(self.disk_full());
         }
-        let entry = IndexEntry { frame, t_acq_ns, offset_bytes: self.bytes_written, length_bytes: 0, crc32: 0, probe_pose: *probe_pose };
+        self.index_line(IndexEntry { frame, t_acq_ns, offset_bytes: self.bytes_written, length_bytes: 0, crc32: 0, probe_pose: *probe_pose })
+    }
+
+    /// Appends `entry`'s line to the index in one write.
+    fn index_line(&mut self, entry: IndexEntry) -> Result<(), RecordError> {
         self.line.clear();
         entry.write_line(&mut self.line, true);
         if let Err(e) = self.index.write_all(self.line.as_bytes()) {
@@ -354,7 +349,7 @@ impl Recorder {
     fn next_chunk(&mut self) -> Result<(), RecordError> {
         let (start, fb) = (self.bytes_written, self.frame_bytes);
         // What the chunk reserved ahead took is already off the free space.
-        if free_bytes(&self.rf).is_some_and(|free| free < KEEP_FREE_BYTES) {
+        if wire::records::free_bytes(&self.rf_path).is_some_and(|free| free < KEEP_FREE_BYTES) {
             return Err(self.disk_full());
         }
         let filled = self.chunk.take();
@@ -571,13 +566,6 @@ fn touched(mut buffer: Vec<i16>) -> Vec<i16> {
         unsafe { std::ptr::write_volatile(buffer.as_mut_ptr().add(i), 0) };
     }
     buffer
-}
-
-/// Bytes an unprivileged writer may still put on `file`'s filesystem.
-fn free_bytes(file: &File) -> Option<u64> {
-    // SAFETY: a plain syscall filling a struct we own.
-    let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
-    (unsafe { libc::fstatvfs(file.as_raw_fd(), &mut st) } == 0).then(|| st.f_bavail as u64 * st.f_frsize as u64)
 }
 
 /// posix_fallocate's code for `r` of `file` (0: reserved).

@@ -442,7 +442,7 @@ fn recording_will_not_fit(cfg: &Pipeline, frame_bytes: u64, run_dir: &Path) -> O
     }
     let every_frame = cfg.frames() * frame_bytes;
     let need = if cfg.record.max_gb > 0.0 { every_frame.min((cfg.record.max_gb * 1e9) as u64) } else { every_frame };
-    let free = free_bytes(run_dir)?;
+    let free = wire::records::free_bytes(run_dir)?;
     if need <= free {
         return None;
     }
@@ -459,15 +459,6 @@ fn recording_will_not_fit(cfg: &Pipeline, frame_bytes: u64, run_dir: &Path) -> O
         frame_bytes as f64 / 1e6,
         free / frame_bytes
     ))
-}
-
-/// Bytes an unprivileged writer may still put on the filesystem holding `path`.
-fn free_bytes(path: &Path) -> Option<u64> {
-    use std::os::unix::ffi::OsStrExt;
-    let c = std::ffi::CString::new(path.as_os_str().as_bytes()).ok()?;
-    // SAFETY: a plain syscall filling a struct we own, with a NUL-terminated path.
-    let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
-    (unsafe { libc::statvfs(c.as_ptr(), &mut st) } == 0).then(|| st.f_bavail as u64 * st.f_frsize as u64)
 }
 
 /// iceoryx2 makes its global management segment readable and writable by

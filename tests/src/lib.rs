@@ -192,3 +192,39 @@ pub fn sent_frames(run_dir: &Path) -> Vec<u64> {
         })
         .collect()
 }
+
+/// CPU-bound work at niceness 0 on every core, for as long as it lives:
+/// another user's job on the machine.
+pub struct CompetingJob {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    threads: Vec<std::thread::JoinHandle<u64>>,
+}
+
+impl CompetingJob {
+    pub fn on_every_core() -> CompetingJob {
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
+        let threads = (0..cores)
+            .map(|_| {
+                let stop = stop.clone();
+                std::thread::spawn(move || {
+                    let mut spins = 0u64;
+                    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                        spins = std::hint::black_box(spins.wrapping_add(1));
+                    }
+                    spins
+                })
+            })
+            .collect();
+        CompetingJob { stop, threads }
+    }
+}
+
+impl Drop for CompetingJob {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        for t in self.threads.drain(..) {
+            let _ = t.join();
+        }
+    }
+}

@@ -62,12 +62,11 @@ impl Mounted {
         let bdi = format!("/sys/class/bdi/{number}");
         let read = |f: &str| std::fs::read_to_string(format!("{bdi}/{f}")).unwrap_or_else(|e| panic!("{bdi}/{f}: {e}")).trim().to_string();
         let bdi_saved = (read("strict_limit"), read("max_ratio_fine"));
-        let mut mounted = Mounted { dir: dir.to_path_buf(), loop_device: Some(LoopDevice { path: path.clone(), number: number.clone(), image: image.to_path_buf(), bdi_saved }) };
+        let mounted = Mounted { dir: dir.to_path_buf(), loop_device: Some(LoopDevice { path: path.clone(), number: number.clone(), image: image.to_path_buf(), bdi_saved }) };
         mount(&path, dir, "ext4", "");
         std::fs::write(format!("{bdi}/strict_limit"), "1").unwrap();
         std::fs::write(format!("{bdi}/max_bytes"), (dirty_mb << 20).to_string()).unwrap();
         std::fs::write(BLKIO_WRITE_BPS, format!("{number} {bytes_per_s}")).unwrap_or_else(|e| panic!("{BLKIO_WRITE_BPS}: {e}: this test throttles a loop device with cgroup v1's blkio controller"));
-        mounted.dir = dir.to_path_buf();
         mounted
     }
 }

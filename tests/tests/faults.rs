@@ -4,7 +4,7 @@
 //! restarted stages resume tracking, and nothing is left behind.
 
 use std::time::{Duration, Instant};
-use tests::{ONE_RUN_AT_A_TIME, Running, arm_samples, events, repo, scratch_dir, spawn_start, still_running};
+use tests::{CompetingJob, ONE_RUN_AT_A_TIME, Running, arm_samples, events, repo, scratch_dir, spawn_start, still_running};
 
 /// 10 s at 85 Hz: two round trips of 10 mm at 5 mm/s.
 /// The recording has its own tests (tests/recording.rs); these runs keep
@@ -155,42 +155,6 @@ fn a_stage_paused_briefly_and_continued_goes_on_without_a_restart() {
     assert!(!ev.iter().any(|e| e.cause.starts_with("stage-")), "no stage ended, hung or stalled: {ev:?}");
     assert_eq!(num(&r["safety"]["estops"]), 0.0, "{}", r["safety"]);
     assert_safe_and_clean(&run);
-}
-
-/// CPU-bound work at niceness 0 on every core, for as long as it lives:
-/// another user's job on the machine.
-struct CompetingJob {
-    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
-    threads: Vec<std::thread::JoinHandle<u64>>,
-}
-
-impl CompetingJob {
-    fn on_every_core() -> CompetingJob {
-        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-        let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
-        let threads = (0..cores)
-            .map(|_| {
-                let stop = stop.clone();
-                std::thread::spawn(move || {
-                    let mut spins = 0u64;
-                    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
-                        spins = std::hint::black_box(spins.wrapping_add(1));
-                    }
-                    spins
-                })
-            })
-            .collect();
-        CompetingJob { stop, threads }
-    }
-}
-
-impl Drop for CompetingJob {
-    fn drop(&mut self) {
-        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
-        for t in self.threads.drain(..) {
-            let _ = t.join();
-        }
-    }
 }
 
 #[test]

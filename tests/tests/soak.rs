@@ -27,7 +27,7 @@ use std::io::{Read, Seek};
 use std::os::fd::{AsRawFd, FromRawFd, OwnedFd};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
-use tests::{ONE_RUN_AT_A_TIME, Running, arm_samples, repo, scratch_dir, spawn_start, still_running};
+use tests::{CompetingJob, ONE_RUN_AT_A_TIME, Running, arm_samples, repo, scratch_dir, spawn_start, still_running};
 use wire::clock::now_ns;
 use wire::config::{Pipeline, Restart};
 use wire::events::{Event, Level};
@@ -226,42 +226,6 @@ fn cut_connections(pid: u32, port: u16) -> Result<usize, String> {
         (0, Some(e)) => Err(format!("pidfd_getfd: {e}")),
         (0, None) => Err(format!("no connection of pid {pid} to port {port}")),
         (n, _) => Ok(n),
-    }
-}
-
-/// CPU-bound work at niceness 0 on every core while it lives: another
-/// user's job on the machine (faults.rs `CompetingJob`).
-struct CompetingJob {
-    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
-    threads: Vec<std::thread::JoinHandle<u64>>,
-}
-
-impl CompetingJob {
-    fn on_every_core() -> CompetingJob {
-        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-        let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
-        let threads = (0..cores)
-            .map(|_| {
-                let stop = stop.clone();
-                std::thread::spawn(move || {
-                    let mut spins = 0u64;
-                    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
-                        spins = std::hint::black_box(spins.wrapping_add(1));
-                    }
-                    spins
-                })
-            })
-            .collect();
-        CompetingJob { stop, threads }
-    }
-}
-
-impl Drop for CompetingJob {
-    fn drop(&mut self) {
-        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
-        for t in self.threads.drain(..) {
-            let _ = t.join();
-        }
     }
 }
 

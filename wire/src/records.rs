@@ -227,6 +227,15 @@ pub fn reserve(path: &Path, bytes: u64) -> std::io::Result<()> {
     }
 }
 
+/// Bytes an unprivileged writer may still put on the filesystem holding `path`.
+pub fn free_bytes(path: &Path) -> Option<u64> {
+    use std::os::unix::ffi::OsStrExt;
+    let c = std::ffi::CString::new(path.as_os_str().as_bytes()).ok()?;
+    // SAFETY: a plain syscall filling a struct we own, with a NUL-terminated path.
+    let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
+    (unsafe { libc::statvfs(c.as_ptr(), &mut st) } == 0).then(|| st.f_bavail as u64 * st.f_frsize as u64)
+}
+
 /// Bytes allocated to `path` beyond its end (what is left of a [`reserve`]).
 pub fn reserved_left(path: &Path) -> std::io::Result<u64> {
     use std::os::unix::fs::MetadataExt;
