@@ -18,6 +18,11 @@ use wire::run::{RunContext, main_with};
 use wire::run::WorkspaceFile;
 use wire::{CommandOutcome, ControllerState, Pose, RobotCommand, iox, services};
 
+/// How long a refused command's line may take to reach the file before
+/// the command is published anyway (a disk that slow loses the line if
+/// the stage is then killed; it is not worth more of the loop's time).
+const REFUSAL_WRITTEN_WITHIN: Duration = Duration::from_millis(20);
+
 fn main() {
     main_with("robot", run)
 }
@@ -196,7 +201,15 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
                 wire::run::progressed();
                 let p = target.position.0;
                 let _ = writeln!(csv, "{},{},{},{},{},\"{}\",{:.5},{:.5},{:.5},{:.4}", e.frame, e.t_acq_ns, e.t_estimated_ns, t_command_ns, outcome as u32, reason, p[0], p[1], p[2], e.confidence);
-                csv.send();
+                if outcome == CommandOutcome::Refused {
+                    // Refusals are the evidence of a level-1 kill, which
+                    // comes a moment after the last of them: on the disk
+                    // before the supervisor can see it. Nothing goes to
+                    // the arm while this waits.
+                    csv.send_and_wait(REFUSAL_WRITTEN_WITHIN);
+                } else {
+                    csv.send();
+                }
                 let _ = commands.send_copy(RobotCommand { frame: e.frame, t_acq_ns: e.t_acq_ns, t_command_ns, target: target.position, outcome: outcome as u32, _reserved: 0 });
             }
         }

@@ -260,7 +260,9 @@ fn a_robot_stage_whose_targets_level_1_keeps_refusing_is_killed_and_restarted() 
     assert_eq!(r["stage_restarts"]["robot"], 1);
     let ev = events(&run.run_dir);
     assert!(ev.iter().any(|e| e.safety_level == 1 && e.cause == "robot-refused-repeatedly"), "{ev:?}");
-    assert!(num(&r["commands"]["refused"]) >= 10.0);
+    // Every refusal the supervisor counted is in the records, the last
+    // one included (written before it was published).
+    assert!(num(&r["commands"]["refused"]) >= 10.0, "{}", r["commands"]);
     // The restarted stage tracks again, and nothing refused reached the arm.
     assert!(num(&r["in_fov_fraction"]) >= 0.95, "{}", r["in_fov_fraction"]);
     assert_safe_and_clean(&run);

@@ -102,6 +102,10 @@ pub struct RecordFile {
     handle: Option<JoinHandle<()>>,
     pending: String,
     tally: Arc<Tally>,
+    /// Records handed to the writer, and those it has finished with
+    /// (written or counted lost), for [`RecordFile::send_and_wait`].
+    queued: u64,
+    done: Arc<AtomicU64>,
 }
 
 impl RecordFile {
@@ -113,11 +117,13 @@ impl RecordFile {
         let mut len = file.metadata()?.len();
         let tally = Tally::new(path);
         let (tx, rx) = std::sync::mpsc::sync_channel::<String>(queue.max(1));
+        let mut queued = 0;
         if len == 0 {
             // Through the queue like any line: a full disk must not stop the stage here either.
-            let _ = tx.try_send(format!("{header}\n"));
+            queued += u64::from(tx.try_send(format!("{header}\n")).is_ok());
         }
-        let t = tally.clone();
+        let (t, done) = (tally.clone(), Arc::new(AtomicU64::new(0)));
+        let finished = done.clone();
         let handle = std::thread::Builder::new().name(thread_name(path)).spawn(move || {
             crate::run::leave_realtime();
             let mut file = file;
@@ -133,9 +139,10 @@ impl RecordFile {
                         t.lost(lines_in(&text), &e);
                     }
                 }
+                finished.fetch_add(1, Ordering::Release);
             }
         })?;
-        Ok(RecordFile { tx: Some(tx), handle: Some(handle), pending: String::new(), tally })
+        Ok(RecordFile { tx: Some(tx), handle: Some(handle), pending: String::new(), tally, queued, done })
     }
 
     /// Hands what was written since the last call to the writer thread.
@@ -146,9 +153,32 @@ impl RecordFile {
         let text = std::mem::take(&mut self.pending);
         let Some(tx) = &self.tx else { return };
         match tx.try_send(text) {
-            Ok(()) => {}
+            Ok(()) => self.queued += 1,
             Err(TrySendError::Full(text)) => self.tally.lost(lines_in(&text), &"the disk is slower than the records (its queue is full)"),
             Err(TrySendError::Disconnected(text)) => self.tally.lost(lines_in(&text), &"its writer thread ended"),
+        }
+    }
+
+    /// Hands the record over like [`RecordFile::send`], then waits at most
+    /// `at_most` for the writer to have put everything queued into the
+    /// file; true when it has. For a record that must survive the process
+    /// being killed a moment later (a queued line dies with the process, a
+    /// written one is the kernel's). The wait wakes the writer and then
+    /// sleeps in short steps: it takes no lock the writer could hold.
+    pub fn send_and_wait(&mut self, at_most: Duration) -> bool {
+        self.send();
+        if let Some(h) = &self.handle {
+            h.thread().unpark();
+        }
+        let until = std::time::Instant::now() + at_most;
+        loop {
+            if self.done.load(Ordering::Acquire) >= self.queued {
+                return true;
+            }
+            if std::time::Instant::now() >= until {
+                return false;
+            }
+            std::thread::sleep(Duration::from_micros(200));
         }
     }
 
@@ -185,13 +215,14 @@ impl Drop for RecordFile {
     }
 }
 
-/// The next item of `rx`, polling every [`POLL_EVERY`]; None once every
-/// sender is gone and the queue is empty.
+/// The next item of `rx`, polling every [`POLL_EVERY`] (or sooner, when
+/// the thread is unparked); None once every sender is gone and the queue
+/// is empty.
 pub fn next<T>(rx: &Receiver<T>) -> Option<T> {
     loop {
         match rx.try_recv() {
             Ok(item) => return Some(item),
-            Err(std::sync::mpsc::TryRecvError::Empty) => std::thread::sleep(POLL_EVERY),
+            Err(std::sync::mpsc::TryRecvError::Empty) => std::thread::park_timeout(POLL_EVERY),
             Err(std::sync::mpsc::TryRecvError::Disconnected) => return None,
         }
     }
@@ -380,6 +411,29 @@ mod tests {
         }
         let text = std::fs::read_to_string(&path).unwrap();
         assert_eq!(text, "a,b\n0,0\n0,1\n0,2\n1,0\n1,1\n1,2\n");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_record_sent_and_waited_for_is_in_the_file_while_the_writer_still_runs() {
+        let dir = scratch("wait");
+        let path = dir.join("x.csv");
+        let mut f = RecordFile::append(&path, "a", 16).unwrap();
+        for i in 0..5 {
+            let _ = writeln!(f, "{i}");
+            // Well under the writer's idle poll: the wait wakes it.
+            let t = std::time::Instant::now();
+            assert!(f.send_and_wait(Duration::from_secs(2)));
+            assert!(t.elapsed() < Duration::from_secs(2));
+            let text = std::fs::read_to_string(&path).unwrap();
+            assert!(text.ends_with(&format!("{i}\n")), "{text:?}");
+        }
+        // A writer that cannot write finishes with the line too (counted lost).
+        let mut full = RecordFile::append(Path::new("/dev/full"), "h", 4).unwrap();
+        let _ = writeln!(full, "x");
+        assert!(full.send_and_wait(Duration::from_secs(2)));
+        assert_eq!(full.lines_lost(), 2);
+        assert_eq!(f.finish(), 0);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
