@@ -13,8 +13,8 @@
 
 use acquire::Scanner;
 use std::time::Instant;
-use wire::config::Pipeline;
 use wire::Pose;
+use wire::config::Pipeline;
 
 const FRAMES: u64 = 80;
 
@@ -68,7 +68,9 @@ fn main() {
         let two = median_ms(&mut scanners, 2);
         let s = &scanners[0].sequence;
         let exact = match (one.get(1), two.get(1)) {
-            (Some(e1), Some(e2)) => format!("; every transmit's tissue at its own time: {e1:.2} ms on 1 thread, {e2:.2} on 2 (ratio {:.2}, {:.2})", one[0] / e1, two[0] / e2),
+            (Some(e1), Some(e2)) => {
+                format!("; every transmit's tissue at its own time: {e1:.2} ms on 1 thread, {e2:.2} on 2 (ratio {:.2}, {:.2})", one[0] / e1, two[0] / e2)
+            }
             _ => String::new(),
         };
         println!(

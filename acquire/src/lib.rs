@@ -130,12 +130,7 @@ impl Scanner {
         let offset_later = later.to_probe(self.probe_start + self.stage.displacement(t_s + dt));
         let velocity_mm_s = [0, 1, 2].map(|i| (offset_later.0[i] - offset.0[i]) / dt);
         self.synth.synthesise(&self.phantom, FrameMotion { offset, velocity_mm_s, t_s }, frame, rf);
-        Ok(SimTruth {
-            stage_mm: stage,
-            target_probe: self.target_in_probe(t_s, probe),
-            stage_moving: self.stage.is_moving(t_s) as u32,
-            _reserved: 0,
-        })
+        Ok(SimTruth { stage_mm: stage, target_probe: self.target_in_probe(t_s, probe), stage_moving: self.stage.is_moving(t_s) as u32, _reserved: 0 })
     }
 
     /// The bubbles of the last frame acquired, phantom frame.

@@ -188,12 +188,16 @@ fn frame_to_files(args: FrameArgs) -> Result<(), Box<dyn std::error::Error>> {
     let shape = [seq.events.len(), seq.n_channels as usize, seq.n_samples as usize];
     formats::write_npy_i16(&out, &rf, &shape)?;
     std::fs::write(&seq_out, serde_json::to_string_pretty(seq)?)?;
-    println!("{}", serde_json::json!({"rf": out.display().to_string(), "shape": shape, "sequence": seq_out.display().to_string(), "landmark_probe_mm": truth.target_probe.0}));
+    println!(
+        "{}",
+        serde_json::json!({"rf": out.display().to_string(), "shape": shape, "sequence": seq_out.display().to_string(), "landmark_probe_mm": truth.target_probe.0})
+    );
     Ok(())
 }
 
 /// `acquire-frames.csv`: per frame, its times and the simulator's truth.
-pub const FRAMES_HEADER: &str = "frame,t_acq_ns,t_s,stage_x,stage_y,stage_z,probe_x,probe_y,probe_z,target_x,target_y,target_z,stage_moving,stage_cruise_mm_s,synth_ms,late_ms";
+pub const FRAMES_HEADER: &str =
+    "frame,t_acq_ns,t_s,stage_x,stage_y,stage_z,probe_x,probe_y,probe_z,target_x,target_y,target_z,stage_moving,stage_cruise_mm_s,synth_ms,late_ms";
 
 /// What the scanner publishes on: the RF frames, their wake-up event, and
 /// the sequence descriptor (sent once, kept in history for late stages).
@@ -368,7 +372,12 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         }
         ns as f64
     };
-    ctx.log(format!("{frames} frames at {} Hz, {:.1} MB each{}", cfg.sequence.volume_rate_hz, frame_len as f64 * 2e-6, if scale != 1.0 { format!(", the world {scale} times slower than the wall clock") } else { String::new() }));
+    ctx.log(format!(
+        "{frames} frames at {} Hz, {:.1} MB each{}",
+        cfg.sequence.volume_rate_hz,
+        frame_len as f64 * 2e-6,
+        if scale != 1.0 { format!(", the world {scale} times slower than the wall clock") } else { String::new() }
+    ));
 
     let (mut acquired, mut skipped, mut late) = (0u64, 0u64, 0u64);
     let mut synth_ms = Vec::with_capacity(frames as usize);
@@ -410,7 +419,9 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
             match (&queued, behind) {
                 (Ok(acquire::recording::Submitted::Dropped), None) => {
                     behind = Some((k, 1, k));
-                    let outcome = format!("the disk is behind the data rate (every buffer waits for it): frame {k} and those after it until it catches up are dropped from the recording only, and listed in rf-index.csv");
+                    let outcome = format!(
+                        "the disk is behind the data rate (every buffer waits for it): frame {k} and those after it until it catches up are dropped from the recording only, and listed in rf-index.csv"
+                    );
                     ctx.log(&outcome);
                     events.record(wire::events::Level::Stage, "recording-behind", "drop frames from the recording only", outcome, Some(k));
                 }
@@ -493,13 +504,31 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         let _ = writeln!(
             csv,
             "{k},{t_acq},{t_s:.6},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{},{},{:.3},{:.3}",
-            s[0], s[1], s[2], p[0], p[1], p[2], g[0], g[1], g[2], truth.stage_moving, scanner.stage.cruise_mm_s(t_s).unwrap_or(0.0), synth as f64 * 1e-6, late_ns as f64 * 1e-6
+            s[0],
+            s[1],
+            s[2],
+            p[0],
+            p[1],
+            p[2],
+            g[0],
+            g[1],
+            g[2],
+            truth.stage_moving,
+            scanner.stage.cruise_mm_s(t_s).unwrap_or(0.0),
+            synth as f64 * 1e-6,
+            late_ns as f64 * 1e-6
         );
         csv.send();
         wire::run::progressed();
     }
     if let Some((since, n, last)) = behind {
-        events.record(wire::events::Level::Stage, "recording-behind", "none", format!("the disk was still behind when the acquisition ended: {n} frames of {since}..={last} were dropped from the recording"), Some(last));
+        events.record(
+            wire::events::Level::Stage,
+            "recording-behind",
+            "none",
+            format!("the disk was still behind when the acquisition ended: {n} frames of {since}..={last} were dropped from the recording"),
+            Some(last),
+        );
     }
     // Everything queued is written before the summary says the run is done;
     // the stages after this one get nothing more meanwhile.
@@ -579,7 +608,9 @@ mod tests {
         let cli = Cli::try_parse_from(["acquire", "frame", "--probe-offset-mm", "-0.4,0,0.2", "--out", "rf.npy", "--sequence-out", "s.json"]).unwrap();
         let Tool::Frame(a) = cli.tool else { panic!("not frame") };
         assert_eq!((a.probe_offset_mm, a.t_s, a.pipeline), ([-0.4, 0.0, 0.2], 0.0, None));
-        let Tool::Frame(a) = Cli::try_parse_from(["acquire", "frame", "--out", "rf.npy", "--sequence-out", "s.json"]).unwrap().tool else { panic!("not frame") };
+        let Tool::Frame(a) = Cli::try_parse_from(["acquire", "frame", "--out", "rf.npy", "--sequence-out", "s.json"]).unwrap().tool else {
+            panic!("not frame")
+        };
         assert_eq!(a.probe_offset_mm, [0.0; 3]);
         assert!(Cli::try_parse_from(["acquire", "frame", "--probe-offset-mm", "1,2", "--out", "rf.npy", "--sequence-out", "s.json"]).is_err());
         assert!(Cli::try_parse_from(["acquire", "frame", "--out", "rf.npy"]).is_err());
@@ -587,7 +618,8 @@ mod tests {
 
     #[test]
     fn replay_passes_the_rest_through_to_the_supervisor() {
-        let cli = Cli::try_parse_from(["acquire", "replay", "runs/x", "--rate", "20", "--pipeline", "p.toml", "--set", "run.duration_s=4", "--no-summary"]).unwrap();
+        let cli =
+            Cli::try_parse_from(["acquire", "replay", "runs/x", "--rate", "20", "--pipeline", "p.toml", "--set", "run.duration_s=4", "--no-summary"]).unwrap();
         let Tool::Replay { dir, rate, pipeline, rest } = cli.tool else { panic!("not replay") };
         assert_eq!((dir.as_str(), rate, pipeline.as_deref()), ("runs/x", Some(20.0), Some("p.toml")));
         assert_eq!(rest, ["--set", "run.duration_s=4", "--no-summary"]);
@@ -597,7 +629,9 @@ mod tests {
 
     #[test]
     fn export_frames_parse_as_ranges() {
-        let Tool::Export { frames, .. } = Cli::try_parse_from(["acquire", "export", "runs/x", "--frames", "10..20", "--out", "x"]).unwrap().tool else { panic!("not export") };
+        let Tool::Export { frames, .. } = Cli::try_parse_from(["acquire", "export", "runs/x", "--frames", "10..20", "--out", "x"]).unwrap().tool else {
+            panic!("not export")
+        };
         assert_eq!(frames, Some(10..20));
         assert!(Cli::try_parse_from(["acquire", "export", "runs/x", "--frames", "a..b", "--out", "x"]).is_err());
     }

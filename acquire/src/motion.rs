@@ -14,7 +14,9 @@ pub enum MotionError {
     UnknownProfile(String),
     #[error("motion.csv {path}: {why}")]
     Csv { path: String, why: String },
-    #[error("motion.csv {path}: the trace reaches {found:.1} {unit} at t = {t_s:.3} s, above the stage's {limit} {unit} ({key}): slow the trace or raise the limit")]
+    #[error(
+        "motion.csv {path}: the trace reaches {found:.1} {unit} at t = {t_s:.3} s, above the stage's {limit} {unit} ({key}): slow the trace or raise the limit"
+    )]
     OverLimit { path: String, found: f64, unit: &'static str, t_s: f64, limit: f64, key: &'static str },
     #[error("direction {0} is not a known name or a non-zero vector")]
     BadDirection(String),
@@ -109,7 +111,8 @@ impl Trace {
         let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
         let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty() && !l.trim_start().starts_with('#'));
         let header: Vec<String> = lines.next().ok_or_else(|| bad("empty file".into()))?.1.split(',').map(|h| h.trim().to_string()).collect();
-        let column = |name: &str| header.iter().position(|h| h == name).ok_or_else(|| bad(format!("no column {name:?}: the header must name t_s, x_mm, y_mm, z_mm")));
+        let column =
+            |name: &str| header.iter().position(|h| h == name).ok_or_else(|| bad(format!("no column {name:?}: the header must name t_s, x_mm, y_mm, z_mm")));
         let cols = [column("t_s")?, column("x_mm")?, column("y_mm")?, column("z_mm")?];
         let (mut t_s, mut xyz_mm) = (Vec::new(), Vec::new());
         for (n, line) in lines {

@@ -237,7 +237,8 @@ impl Phantom {
             positions.push([p[0] as f32, p[1] as f32, p[2] as f32]);
             reflectivity.push((cfg.speckle_amplitude * g) as f32);
         }
-        let mut channels: Vec<ChannelFlow> = if cfg.preset == "landmark" { Vec::new() } else { cfg.channels.iter().map(|ch| ChannelFlow::plan(ch, cfg.bubbles_per_ml, &mut rng)).collect() };
+        let mut channels: Vec<ChannelFlow> =
+            if cfg.preset == "landmark" { Vec::new() } else { cfg.channels.iter().map(|ch| ChannelFlow::plan(ch, cfg.bubbles_per_ml, &mut rng)).collect() };
         // Drawn last, so that the first passages are those of the same seed before.
         for ch in &mut channels {
             ch.passage_seed = rng.random();

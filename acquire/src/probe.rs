@@ -140,7 +140,10 @@ pub fn from_file(f: ProbeFile, channels: u32) -> Result<ProbeLayout, ProbeError>
                 let (a, b) = (i.min(j), i.max(j));
                 return Err(invalid(
                     format!("element_positions_mm[{a}] and [{b}]"),
-                    format!("the elements overlap: centres {:?} and {:?} are closer than the element size {:?} mm", f.element_positions_mm[a], f.element_positions_mm[b], f.element_size_mm),
+                    format!(
+                        "the elements overlap: centres {:?} and {:?} are closer than the element size {:?} mm",
+                        f.element_positions_mm[a], f.element_positions_mm[b], f.element_size_mm
+                    ),
                 ));
             }
         }
@@ -156,10 +159,14 @@ pub fn from_file(f: ProbeFile, channels: u32) -> Result<ProbeLayout, ProbeError>
             return Err(invalid(format!("sub_apertures[{k}]"), "reads no element"));
         }
         if sub.len() > channels as usize {
-            return Err(invalid(format!("sub_apertures[{k}]"), format!("reads {} elements; the scanner has {channels} channels (scanner.channels)", sub.len())));
+            return Err(invalid(
+                format!("sub_apertures[{k}]"),
+                format!("reads {} elements; the scanner has {channels} channels (scanner.channels)", sub.len()),
+            ));
         }
         for &e in sub {
-            let slot = read_by.get_mut(e as usize).ok_or_else(|| invalid(format!("sub_apertures[{k}]"), format!("element {e} does not exist (the probe has {n})")))?;
+            let slot =
+                read_by.get_mut(e as usize).ok_or_else(|| invalid(format!("sub_apertures[{k}]"), format!("element {e} does not exist (the probe has {n})")))?;
             if let Some(other) = *slot {
                 return Err(invalid("sub_apertures", format!("element {e} is read in sub-apertures {other} and {k}: each element must be read once")));
             }

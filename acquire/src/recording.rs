@@ -87,7 +87,9 @@ pub enum RecordError {
     Io { path: PathBuf, source: std::io::Error },
     #[error("{} already exists: a recording is never overwritten; use a new folder", path.display())]
     Exists { path: PathBuf },
-    #[error("a frame of {got} samples, but this sequence's frames hold {expected} (events x channels x samples): record with the descriptor the frames were acquired with")]
+    #[error(
+        "a frame of {got} samples, but this sequence's frames hold {expected} (events x channels x samples): record with the descriptor the frames were acquired with"
+    )]
     FrameLength { got: usize, expected: usize },
     #[error("{} is missing: {what}", path.display())]
     Missing { path: PathBuf, what: &'static str },
@@ -447,9 +449,18 @@ pub enum Submitted {
 const WRITER_NICER_BY: i32 = 8;
 
 enum Job {
-    Frame { frame: u64, t_acq_ns: u64, pose: Pose, data: Vec<i16> },
+    Frame {
+        frame: u64,
+        t_acq_ns: u64,
+        pose: Pose,
+        data: Vec<i16>,
+    },
     /// Acquired, not recorded: a line in the index without bytes.
-    Dropped { frame: u64, t_acq_ns: u64, pose: Pose },
+    Dropped {
+        frame: u64,
+        t_acq_ns: u64,
+        pose: Pose,
+    },
 }
 
 impl Background {
@@ -504,7 +515,17 @@ impl Background {
                 recorder.finish()
             })
             .expect("the recording thread starts");
-        Background { to_writer: Some(to_writer), free, writer: Some(writer), failed, dropped: 0, in_flight, buffers: buffers.max(1), draining: false, last_wait_ms: 0.0 }
+        Background {
+            to_writer: Some(to_writer),
+            free,
+            writer: Some(writer),
+            failed,
+            dropped: 0,
+            in_flight,
+            buffers: buffers.max(1),
+            draining: false,
+            last_wait_ms: 0.0,
+        }
     }
 
     /// Hands one frame to the writer, or drops it from the recording when
@@ -598,7 +619,9 @@ fn fadvise_dontneed(file: &File, r: Range<u64>) {
 
 fn read_sequence(path: &Path) -> Result<SequenceDescriptor, RecordError> {
     let text = std::fs::read_to_string(path).map_err(|e| match e.kind() {
-        std::io::ErrorKind::NotFound => RecordError::Missing { path: path.into(), what: "the sequence descriptor every frame is read with (the acquire stage writes it)" },
+        std::io::ErrorKind::NotFound => {
+            RecordError::Missing { path: path.into(), what: "the sequence descriptor every frame is read with (the acquire stage writes it)" }
+        }
         _ => io(path)(e),
     })?;
     serde_json::from_str(&text).map_err(|e| malformed(path, format!("not a sequence descriptor: {e}")))
@@ -655,10 +678,17 @@ impl Recording {
         }
         for e in &frames {
             if e.length_bytes != frame_bytes || e.offset_bytes + e.length_bytes > map.len() as u64 {
-                return Err(malformed(&index_path, format!(
-                    "frame {} is {} bytes at byte {}, but frames of this sequence are {frame_bytes} bytes and {} holds {} bytes",
-                    e.frame, e.length_bytes, e.offset_bytes, data_path.display(), map.len()
-                )));
+                return Err(malformed(
+                    &index_path,
+                    format!(
+                        "frame {} is {} bytes at byte {}, but frames of this sequence are {frame_bytes} bytes and {} holds {} bytes",
+                        e.frame,
+                        e.length_bytes,
+                        e.offset_bytes,
+                        data_path.display(),
+                        map.len()
+                    ),
+                ));
             }
         }
         Ok(Recording { sequence, frames, dropped, torn_index_line, is_export, data_path, map })
@@ -1102,11 +1132,7 @@ mod tests {
         let d = Scratch::new("efbig");
         let name = concat!(module_path!(), "::a_full_disk_stops_the_recording_cleanly");
         let name = name.split_once("::").unwrap().1;
-        let out = std::process::Command::new(std::env::current_exe().unwrap())
-            .args(["--exact", name, "--nocapture"])
-            .env(CHILD, &d.0)
-            .output()
-            .unwrap();
+        let out = std::process::Command::new(std::env::current_exe().unwrap()).args(["--exact", name, "--nocapture"]).env(CHILD, &d.0).output().unwrap();
         let stdout = String::from_utf8_lossy(&out.stdout);
         assert!(out.status.success() && stdout.contains("child: the disk holding"), "{:?}\n{stdout}\n{}", out.status, String::from_utf8_lossy(&out.stderr));
         assert_reads_back(&Recording::open(&d.0).unwrap(), 0..5);

@@ -25,7 +25,8 @@ fn recorded_truth(dir: &Path) -> HashMap<u64, SimTruth> {
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
     let col = |n: &str| header.iter().position(|h| *h == n);
-    let cols: Option<Vec<usize>> = ["frame", "stage_x", "stage_y", "stage_z", "target_x", "target_y", "target_z", "stage_moving"].iter().map(|n| col(n)).collect();
+    let cols: Option<Vec<usize>> =
+        ["frame", "stage_x", "stage_y", "stage_z", "target_x", "target_y", "target_z", "stage_moving"].iter().map(|n| col(n)).collect();
     let Some(cols) = cols else { return HashMap::new() };
     lines
         .filter_map(|line| {
@@ -56,9 +57,8 @@ pub fn run(ctx: &RunContext) -> wire::run::anyhow_like::Result {
 
     // The recorded spacing, or the asked rate.
     let first_ns = recording.frames[0].t_acq_ns;
-    let offset_ns = |i: usize| -> u64 {
-        if cfg.replay.rate_hz > 0.0 { (i as f64 * 1e9 / cfg.replay.rate_hz) as u64 } else { recording.frames[i].t_acq_ns - first_ns }
-    };
+    let offset_ns =
+        |i: usize| -> u64 { if cfg.replay.rate_hz > 0.0 { (i as f64 * 1e9 / cfg.replay.rate_hz) as u64 } else { recording.frames[i].t_acq_ns - first_ns } };
     let t0 = now_ns() + 300_000_000;
     let transfer_ns = (cfg.scanner.transfer_ms * 1e6) as u64;
     let period_ns = if recording.len() > 1 { offset_ns(recording.len() - 1) as f64 / (recording.len() - 1) as f64 } else { 1e9 / seq.volume_rate_hz };
@@ -83,7 +83,8 @@ pub fn run(ctx: &RunContext) -> wire::run::anyhow_like::Result {
         }
         let data = recording.frame(i)?;
         let mut sample = rf.loan_slice_uninit(frame_len)?;
-        let truth = truth.get(&entry.frame).copied().unwrap_or(SimTruth { stage_mm: WorldMm::ZERO, target_probe: ProbeMm::ZERO, stage_moving: 0, _reserved: 0 });
+        let truth =
+            truth.get(&entry.frame).copied().unwrap_or(SimTruth { stage_mm: WorldMm::ZERO, target_probe: ProbeMm::ZERO, stage_moving: 0, _reserved: 0 });
         *sample.user_header_mut() = RfHeader {
             frame: entry.frame,
             t_acq_ns: t_acq,
@@ -112,7 +113,16 @@ pub fn run(ctx: &RunContext) -> wire::run::anyhow_like::Result {
             "{},{t_acq},{:.6},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{},0,0,{late_ms:.3}",
             entry.frame,
             offset_ns(i) as f64 * 1e-9,
-            s[0], s[1], s[2], p[0], p[1], p[2], g[0], g[1], g[2], truth.stage_moving
+            s[0],
+            s[1],
+            s[2],
+            p[0],
+            p[1],
+            p[2],
+            g[0],
+            g[1],
+            g[2],
+            truth.stage_moving
         );
         csv.send();
         wire::run::progressed();

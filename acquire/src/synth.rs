@@ -31,9 +31,9 @@
 
 use crate::phantom::{Bubble, Phantom};
 use rand::rngs::SmallRng;
-use rayon::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
+use rayon::prelude::*;
 use wire::ProbeMm;
 use wire::config::{Phantom as PhantomConfig, Scanner as ScannerConfig};
 use wire::sequence::{SequenceDescriptor, TransmitRole};
@@ -78,7 +78,18 @@ struct GroupEchoes {
 
 impl Echoes {
     fn clear(&mut self) {
-        for v in [&mut self.x, &mut self.y, &mut self.z, &mut self.z2, &mut self.weight_full, &mut self.weight_half, &mut self.tx_samples, &mut self.vx, &mut self.vy, &mut self.vz] {
+        for v in [
+            &mut self.x,
+            &mut self.y,
+            &mut self.z,
+            &mut self.z2,
+            &mut self.weight_full,
+            &mut self.weight_half,
+            &mut self.tx_samples,
+            &mut self.vx,
+            &mut self.vy,
+            &mut self.vz,
+        ] {
             v.clear();
         }
     }
@@ -223,7 +234,8 @@ impl Synthesiser {
         let t0_samples = seq.t0_s * fs;
         // Scatterers whose echo can land in the record: from half the
         // record's start path to its end path.
-        let depth_range_mm = ((t0_samples - TAPS as f64) / samples_per_mm * 0.5 - aperture[0].max(aperture[1]), 0.5 * (t0_samples + ns as f64 - TAPS as f64) / samples_per_mm);
+        let depth_range_mm =
+            ((t0_samples - TAPS as f64) / samples_per_mm * 0.5 - aperture[0].max(aperture[1]), 0.5 * (t0_samples + ns as f64 - TAPS as f64) / samples_per_mm);
         // White Gaussian noise, drawn once; each frame reads it from random places.
         let rms = scanner.peak_fraction_of_full_scale * i16::MAX as f64 * 10f64.powf(scanner.channel_noise_db / 20.0);
         let mut rng = SmallRng::seed_from_u64(seed ^ 0x5eed_0f_4015e);
@@ -355,7 +367,8 @@ impl Synthesiser {
         // sub-aperture).
         let per_task = nc.div_ceil(rayon::current_num_threads() * 8).max(1);
         let tasks_per_group = nc.div_ceil(per_task);
-        let (groups, slot_event, echoes, pulse, spm, noise, offsets) = (&self.groups, &self.slot_event, &self.echoes, &self.pulse, self.samples_per_mm as f32, &self.noise, &self.noise_offsets);
+        let (groups, slot_event, echoes, pulse, spm, noise, offsets) =
+            (&self.groups, &self.slot_event, &self.echoes, &self.pulse, self.samples_per_mm as f32, &self.noise, &self.noise_offsets);
         (0..groups.len() * tasks_per_group)
             .into_par_iter()
             .map_init(
@@ -561,7 +574,8 @@ mod avx2 {
                             let f = _mm256_min_ps(_mm256_max_ps(first, _mm256_setzero_ps()), _mm256_set1_ps(last_start));
                             let n0 = _mm256_cvttps_epi32(f);
                             let frac = _mm256_sub_ps(f, _mm256_cvtepi32_ps(n0));
-                            let ph = _mm256_min_epi32(_mm256_cvttps_epi32(_mm256_mul_ps(frac, _mm256_set1_ps(PHASES as f32))), _mm256_set1_epi32(PHASES as i32 - 1));
+                            let ph =
+                                _mm256_min_epi32(_mm256_cvttps_epi32(_mm256_mul_ps(frac, _mm256_set1_ps(PHASES as f32))), _mm256_set1_epi32(PHASES as i32 - 1));
                             let w = _mm256_mul_ps(load(if half { &e.weight_half } else { &e.weight_full }, k), spread);
                             _mm256_storeu_si256(start[s].as_mut_ptr().add(i) as *mut __m256i, n0);
                             _mm256_storeu_si256(phase[s].as_mut_ptr().add(i) as *mut __m256i, ph);
@@ -783,7 +797,8 @@ mod tests {
     fn bubbles_only(seq: &SequenceDescriptor) -> Phantom {
         let mut bubbles = one_point([0.0, 0.0, 1.0]);
         bubbles.reflectivity = vec![0.0];
-        bubbles.channels = Phantom::generate(&PhantomConfig { bubbles_per_ml: 3e4, ..PhantomConfig::default() }, &seq.probe, [20.0, 0.0, 0.0], 45.0, 5).channels;
+        bubbles.channels =
+            Phantom::generate(&PhantomConfig { bubbles_per_ml: 3e4, ..PhantomConfig::default() }, &seq.probe, [20.0, 0.0, 0.0], 45.0, 5).channels;
         bubbles.bubble_amplitude = 1.0;
         bubbles.bubble_nonlinearity = 1.0;
         bubbles
@@ -793,7 +808,9 @@ mod tests {
     fn contrast(seq: &SequenceDescriptor, rf: &[i16]) -> Vec<i32> {
         let (ns, nc) = (seq.n_samples as usize, seq.n_channels as usize);
         let row = |e: usize, c: usize| &rf[(e * nc + c) * ns..(e * nc + c + 1) * ns];
-        (0..4).flat_map(|k| (0..nc).flat_map(move |c| (0..ns).map(move |i| row(3 * k + 1, c)[i] as i32 - row(3 * k, c)[i] as i32 - row(3 * k + 2, c)[i] as i32))).collect()
+        (0..4)
+            .flat_map(|k| (0..nc).flat_map(move |c| (0..ns).map(move |i| row(3 * k + 1, c)[i] as i32 - row(3 * k, c)[i] as i32 - row(3 * k + 2, c)[i] as i32)))
+            .collect()
     }
 
     #[test]

@@ -41,7 +41,11 @@ fn main() {
     let full_lattice = beamform::grids::locate_view(&seq, 0, b, cfg.sequence.depth_mm);
     // As the stage runs it: the band-limited envelope (a longer filter).
     let envelope = b.envelope_fwhm_mm;
-    let cases = [("tracking cube on the lattice", coarse_lattice, 41, 0.0), ("tracking cube on the lattice, band-limited envelope", coarse_lattice, 41, envelope), ("locate view on the lattice", full_lattice, 5, 0.0)];
+    let cases = [
+        ("tracking cube on the lattice", coarse_lattice, 41, 0.0),
+        ("tracking cube on the lattice, band-limited envelope", coarse_lattice, 41, envelope),
+        ("locate view on the lattice", full_lattice, 5, 0.0),
+    ];
     for (name, grid, runs, envelope_fwhm_mm) in cases {
         for threads in [1, 2] {
             let plan = DasPlan::new(&seq, grid, &DasParams { kernel: Kernel::Lattice, threads, envelope_fwhm_mm, ..DasParams::default() }).unwrap();

@@ -125,9 +125,17 @@ fn main() {
         // SAFETY (all three): AVX2 and FMA checked above; every offset
         // leaves room for its loads inside the buffers.
         let cases: [(&str, f64, Box<dyn Fn() -> i64 + Sync>); 3] = [
-            ("lattice pairs (i16 madd, 2 loads per 8 pairs)", (TAPS * REPEATS * 8) as f64, Box::new(|| unsafe { loops::pairs(&buf16, &pair_offsets, weights) } as i64)),
+            (
+                "lattice pairs (i16 madd, 2 loads per 8 pairs)",
+                (TAPS * REPEATS * 8) as f64,
+                Box::new(|| unsafe { loops::pairs(&buf16, &pair_offsets, weights) } as i64),
+            ),
             ("lattice f32 (4 loads + 4 FMA per 8 pairs)", (TAPS * REPEATS * 8) as f64, Box::new(|| unsafe { loops::floats(&buf32, &float_offsets) } as i64)),
-            ("gather (8-lane gather + madd: I of 8 pairs; I and Q at half this)", (TAPS * 8 * REPEATS) as f64, Box::new(|| unsafe { loops::gathers(&buf16, &gather_offsets, weights) } as i64)),
+            (
+                "gather (8-lane gather + madd: I of 8 pairs; I and Q at half this)",
+                (TAPS * 8 * REPEATS) as f64,
+                Box::new(|| unsafe { loops::gathers(&buf16, &gather_offsets, weights) } as i64),
+            ),
         ];
         for (name, pairs, f) in cases {
             let one = rate(1, pairs, &f);

@@ -59,7 +59,8 @@ fn main() {
     let start = WorldMm(cfg.robot.start_position_mm);
     let landmark = scanner.target_in_probe(0.0, &Pose::at(start));
 
-    let choice = |label, aperture, tracking_size_mm, depth_step_mm, envelope_fwhm_mm| Choice { label, aperture, tracking_size_mm, depth_step_mm, envelope_fwhm_mm };
+    let choice =
+        |label, aperture, tracking_size_mm, depth_step_mm, envelope_fwhm_mm| Choice { label, aperture, tracking_size_mm, depth_step_mm, envelope_fwhm_mm };
     let sparse = |step| ReceiveAperture::Sparse { step };
     let block = |n| ReceiveAperture::Block { columns: n, rows: n };
     let choices = [
@@ -81,9 +82,17 @@ fn main() {
         choice("one sub-aperture (32 x 8), 7.2 mm", ReceiveAperture::SubAperture(1), 7.2, 0.4, 0.4),
     ];
     let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
-    println!("tracking volume against its budget: {} frames per path, one thread, {} elements, {} events of {} samples", frames, seq.probe.element_positions_mm.len(), seq.events.len(), seq.n_samples);
+    println!(
+        "tracking volume against its budget: {} frames per path, one thread, {} elements, {} events of {} samples",
+        frames,
+        seq.probe.element_positions_mm.len(),
+        seq.events.len(),
+        seq.n_samples
+    );
     println!();
-    println!("| choice | aperture | elements | voxels (spacing) | voxel-element pairs | beamform ms (p50, 1 thread) | register ms (p50) | path | error p50 mm | error p99 mm | error max mm | not tracked |");
+    println!(
+        "| choice | aperture | elements | voxels (spacing) | voxel-element pairs | beamform ms (p50, 1 thread) | register ms (p50) | path | error p50 mm | error p99 mm | error max mm | not tracked |"
+    );
     println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
     let mut json = Vec::new();
     for (path, amplitude_mm) in [("small (0.1 mm)", 0.1), ("large (1 mm)", 1.0)] {
@@ -93,11 +102,32 @@ fn main() {
                 let mut b = cfg.beamform.clone();
                 (b.tracking_size_mm, b.voxel_mm, b.envelope_fwhm_mm) = (c.tracking_size_mm, c.depth_step_mm, c.envelope_fwhm_mm);
                 let grid = beamform::grids::tracking_cube(&seq, 0, &b, c.aperture, landmark);
-                let params = DasParams { kernel: Kernel::Auto, threads: 1, envelope_fwhm_mm: c.envelope_fwhm_mm, aperture: c.aperture, aperture_centre_mm: [landmark.0[0], landmark.0[1]], ..DasParams::default() };
+                let params = DasParams {
+                    kernel: Kernel::Auto,
+                    threads: 1,
+                    envelope_fwhm_mm: c.envelope_fwhm_mm,
+                    aperture: c.aperture,
+                    aperture_centre_mm: [landmark.0[0], landmark.0[1]],
+                    ..DasParams::default()
+                };
                 let plan = DasPlan::new(&seq, grid, &params).expect("the choice plans");
                 let elements = beamform::aperture::elements(&seq, c.aperture, [landmark.0[0], landmark.0[1]]).unwrap().len();
                 let scratch = plan.scratch();
-                (Run { plan, scratch, volume: vec![0f32; grid.len()], follower: None, beamform_ms: Vec::new(), register_ms: Vec::new(), error_mm: Vec::new(), lost: 0 }, c, grid, elements)
+                (
+                    Run {
+                        plan,
+                        scratch,
+                        volume: vec![0f32; grid.len()],
+                        follower: None,
+                        beamform_ms: Vec::new(),
+                        register_ms: Vec::new(),
+                        error_mm: Vec::new(),
+                        lost: 0,
+                    },
+                    c,
+                    grid,
+                    elements,
+                )
             })
             .collect();
         let mut rf = vec![0i16; scanner.frame_len()];
@@ -109,7 +139,8 @@ fn main() {
             let phase = k as f64 / frames as f64 * std::f64::consts::TAU;
             let offset = [amplitude_mm * phase.sin(), amplitude_mm * (1.3 * phase).sin(), 0.5 * amplitude_mm * (0.7 * phase).sin()];
             let rate = frames as f64 / cfg.sequence.volume_rate_hz;
-            let velocity = [amplitude_mm * phase.cos(), 1.3 * amplitude_mm * (1.3 * phase).cos(), 0.35 * amplitude_mm * (0.7 * phase).cos()].map(|v| v * std::f64::consts::TAU / rate);
+            let velocity = [amplitude_mm * phase.cos(), 1.3 * amplitude_mm * (1.3 * phase).cos(), 0.35 * amplitude_mm * (0.7 * phase).cos()]
+                .map(|v| v * std::f64::consts::TAU / rate);
             let pose = Pose::at(start + WorldMm(offset));
             scanner.acquire(k as u64, t_s, &pose, WorldMm(velocity), &mut rf).unwrap();
             let target = scanner.target_in_probe(t_s, &pose);
@@ -122,7 +153,10 @@ fn main() {
                 pool.install(|| run.plan.beamform(&rf, &mut run.scratch, &mut run.volume)).unwrap();
                 let beamformed = t.elapsed().as_secs_f64() * 1e3;
                 let Some(follower) = run.follower.as_mut() else {
-                    run.follower = Some(register::Follower::new(&run.volume, grid.dims_usize(), grid.spacing_mm, register::Params::default(), cfg.register.min_confidence).expect("a reference"));
+                    run.follower = Some(
+                        register::Follower::new(&run.volume, grid.dims_usize(), grid.spacing_mm, register::Params::default(), cfg.register.min_confidence)
+                            .expect("a reference"),
+                    );
                     continue;
                 };
                 let t = Instant::now();
@@ -140,7 +174,10 @@ fn main() {
             let (b50, r50) = (percentile(&run.beamform_ms, 0.5), percentile(&run.register_ms, 0.5));
             let (e50, e99, emax) = (percentile(&run.error_mm, 0.5), percentile(&run.error_mm, 0.99), percentile(&run.error_mm, 1.0));
             let pairs = grid.len() * elements;
-            println!("| {} | {} | {elements} | {:?} {:.2?} mm | {:.1e} | {b50:.2} | {r50:.2} | {path} | {e50:.4} | {e99:.4} | {emax:.4} | {} of {frames} |", c.label, c.aperture, grid.dims, grid.spacing_mm, pairs as f64, run.lost);
+            println!(
+                "| {} | {} | {elements} | {:?} {:.2?} mm | {:.1e} | {b50:.2} | {r50:.2} | {path} | {e50:.4} | {e99:.4} | {emax:.4} | {} of {frames} |",
+                c.label, c.aperture, grid.dims, grid.spacing_mm, pairs as f64, run.lost
+            );
             json.push(serde_json::json!({
                 "choice": c.label, "aperture": c.aperture.to_string(), "elements": elements, "dims": grid.dims, "spacing_mm": grid.spacing_mm,
                 "envelope_fwhm_mm": c.envelope_fwhm_mm, "voxel_element_pairs": pairs, "path": path,

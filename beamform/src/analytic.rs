@@ -401,7 +401,12 @@ fn rotation_at(cycles_per_sample: f64, i: isize) -> [f32; 2] {
 /// (same events, the IQ rate and sample count) and the `(re, im)` pairs.
 /// The low-pass is a Hamming-windowed sinc at 0.45 of the IQ rate, so the
 /// decimated baseband does not alias for bands up to 90 % of it.
-pub fn demodulate(seq: &wire::sequence::SequenceDescriptor, rf: &[i16], demodulation_hz: f64, decimation: usize) -> (wire::sequence::SequenceDescriptor, Vec<f32>) {
+pub fn demodulate(
+    seq: &wire::sequence::SequenceDescriptor,
+    rf: &[i16],
+    demodulation_hz: f64,
+    decimation: usize,
+) -> (wire::sequence::SequenceDescriptor, Vec<f32>) {
     let decimation = decimation.max(1);
     let ns = seq.n_samples as usize;
     let n_out = ns.div_ceil(decimation);
@@ -531,7 +536,13 @@ mod tests {
             let x = tone(f, 1200);
             let seq = wire::sequence::SequenceDescriptor {
                 id: 0,
-                probe: wire::sequence::ProbeGeometry { name: "one".into(), element_positions_mm: vec![[0.0; 3]], element_size_mm: [0.3, 0.3], centre_frequency_hz: 1.0, fractional_bandwidth: 0.7 },
+                probe: wire::sequence::ProbeGeometry {
+                    name: "one".into(),
+                    element_positions_mm: vec![[0.0; 3]],
+                    element_size_mm: [0.3, 0.3],
+                    centre_frequency_hz: 1.0,
+                    fractional_bandwidth: 0.7,
+                },
                 sampling_frequency_hz: fs,
                 speed_of_sound_m_s: 1540.0,
                 t0_s: 0.0,
@@ -562,10 +573,12 @@ mod tests {
         // A Gaussian pulse of sigma 2.14 samples (70 % bandwidth at fs = 4 fc),
         // its envelope widened to a FWHM of 16 samples.
         let fir = AnalyticFir::for_envelope(16.0, 2.14);
-        let x: Vec<i16> = (0..400).map(|i| {
-            let t = i as f64 - 200.0;
-            (20000.0 * (-0.5 * (t / 2.14).powi(2)).exp() * (std::f64::consts::FRAC_PI_2 * t).cos()) as i16
-        }).collect();
+        let x: Vec<i16> = (0..400)
+            .map(|i| {
+                let t = i as f64 - 200.0;
+                (20000.0 * (-0.5 * (t / 2.14).powi(2)).exp() * (std::f64::consts::FRAC_PI_2 * t).cos()) as i16
+            })
+            .collect();
         let (mut re, mut im) = (vec![0f32; 400], vec![0f32; 400]);
         fir.analytic_window_f32(&x, 0, &mut re, &mut im);
         let env: Vec<f64> = re.iter().zip(&im).map(|(a, b)| ((a * a + b * b) as f64).sqrt()).collect();

@@ -72,14 +72,21 @@ pub fn elements(seq: &SequenceDescriptor, aperture: ReceiveAperture, centre_mm: 
     if all.is_empty() {
         return Err(BeamformError::NoFullTransmit);
     }
-    let on_lattice = || lattice_cells(seq, &all).ok_or_else(|| BeamformError::Aperture(format!("{aperture}: the probe's elements are not on a regular lattice; use \"all\"")));
+    let on_lattice = || {
+        lattice_cells(seq, &all).ok_or_else(|| BeamformError::Aperture(format!("{aperture}: the probe's elements are not on a regular lattice; use \"all\"")))
+    };
     let chosen: Vec<u32> = match aperture {
         ReceiveAperture::All | ReceiveAperture::Auto => all.clone(),
         ReceiveAperture::Sparse { step } => {
             let (cells, size, _) = on_lattice()?;
             let step = step as usize;
             if step >= size[0].max(size[1]) {
-                return Err(BeamformError::Aperture(format!("{aperture}: the probe is {} x {} elements; take every Nth with N below {}", size[0], size[1], size[0].max(size[1]))));
+                return Err(BeamformError::Aperture(format!(
+                    "{aperture}: the probe is {} x {} elements; take every Nth with N below {}",
+                    size[0],
+                    size[1],
+                    size[0].max(size[1])
+                )));
             }
             // The kept columns and rows centred on the lattice as well as
             // whole steps allow.
@@ -91,7 +98,10 @@ pub fn elements(seq: &SequenceDescriptor, aperture: ReceiveAperture, centre_mm: 
             let mut ids: Vec<u32> = events.iter().map(|e| e.sub_aperture).collect();
             ids.sort_unstable();
             ids.dedup();
-            let event = events.iter().find(|e| e.sub_aperture == k).ok_or_else(|| BeamformError::Aperture(format!("{aperture}: the sequence's sub-apertures are {ids:?}")))?;
+            let event = events
+                .iter()
+                .find(|e| e.sub_aperture == k)
+                .ok_or_else(|| BeamformError::Aperture(format!("{aperture}: the sequence's sub-apertures are {ids:?}")))?;
             let mut e = event.rx_channel_elements.clone();
             e.sort_unstable();
             e

@@ -317,9 +317,13 @@ impl Signal {
         let rate = Rate::of(seq, params);
         match params.input {
             Input::Rf => Signal::Rf(AnalyticFir::for_sequence(seq, params.envelope_fwhm_mm, rate.per_input)),
-            Input::Iq { demodulation_hz } => {
-                Signal::Iq(IqInterpolator::new(demodulation_hz, seq.sampling_frequency_hz, rate.per_input, window, crate::analytic::band_limit_sigma_s(seq, params.envelope_fwhm_mm)))
-            }
+            Input::Iq { demodulation_hz } => Signal::Iq(IqInterpolator::new(
+                demodulation_hz,
+                seq.sampling_frequency_hz,
+                rate.per_input,
+                window,
+                crate::analytic::band_limit_sigma_s(seq, params.envelope_fwhm_mm),
+            )),
         }
     }
 
@@ -735,15 +739,18 @@ impl DasPlan {
         let gain = data.i16_gain();
         self.pool.install(|| {
             // One pair of row buffers per worker, not per channel.
-            scratch.analytic.par_chunks_mut(w2).enumerate().for_each_init(|| (vec![0f32; self.window_len], vec![0f32; self.window_len]), |(re, im), (ch, row)| {
-                re.fill(0.0);
-                im.fill(0.0);
-                self.signal.window_f32(data, ch, ns, self.window_lo, re, im);
-                for (k, pair) in row.chunks_exact_mut(2).enumerate() {
-                    pair[0] = crate::analytic::saturate_f32(re[k] * gain);
-                    pair[1] = crate::analytic::saturate_f32(im[k] * gain);
-                }
-            });
+            scratch.analytic.par_chunks_mut(w2).enumerate().for_each_init(
+                || (vec![0f32; self.window_len], vec![0f32; self.window_len]),
+                |(re, im), (ch, row)| {
+                    re.fill(0.0);
+                    im.fill(0.0);
+                    self.signal.window_f32(data, ch, ns, self.window_lo, re, im);
+                    for (k, pair) in row.chunks_exact_mut(2).enumerate() {
+                        pair[0] = crate::analytic::saturate_f32(re[k] * gain);
+                        pair[1] = crate::analytic::saturate_f32(im[k] * gain);
+                    }
+                },
+            );
         });
         let (scale, cov) = (1.0 / (FRAC_ONE as f32 * gain), self.cov());
         match out {

@@ -38,6 +38,8 @@ pub enum BeamformError {
     Aperture(String),
     #[error("cannot start the worker threads: {0}")]
     Threads(String),
-    #[error("no landmark in the volume: the brightest spot is only {contrast_db:.1} dB above the median (needs {needed_db} dB); is the landmark inside the locating volume?")]
+    #[error(
+        "no landmark in the volume: the brightest spot is only {contrast_db:.1} dB above the median (needs {needed_db} dB); is the landmark inside the locating volume?"
+    )]
     NoLandmark { contrast_db: f64, needed_db: f64 },
 }

@@ -75,7 +75,14 @@ mod tests {
             t0_s: 0.0,
             n_samples: 1920,
             n_channels: 1024,
-            events: vec![wire::sequence::TransmitEvent { plane_wave_angles_rad: [0.0; 2], tx_apodisation: vec![1.0; 1024], rx_channel_elements: (0..1024).collect(), role: wire::sequence::TransmitRole::Full, sub_aperture: 0, tx_time_s: 0.0 }],
+            events: vec![wire::sequence::TransmitEvent {
+                plane_wave_angles_rad: [0.0; 2],
+                tx_apodisation: vec![1.0; 1024],
+                rx_channel_elements: (0..1024).collect(),
+                role: wire::sequence::TransmitRole::Full,
+                sub_aperture: 0,
+                tx_time_s: 0.0,
+            }],
             volume_rate_hz: cfg.sequence.volume_rate_hz,
             pulse_interval_s: 1e-4,
         }

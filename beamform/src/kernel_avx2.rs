@@ -21,10 +21,7 @@ const VECTORS: usize = CHUNK / 8;
 #[inline]
 #[target_feature(enable = "avx2,fma")]
 fn taper8(u: __m256, inv_width: __m256) -> __m256 {
-    let t = _mm256_min_ps(
-        _mm256_max_ps(_mm256_mul_ps(_mm256_sub_ps(_mm256_set1_ps(1.0), u), inv_width), _mm256_setzero_ps()),
-        _mm256_set1_ps(1.0),
-    );
+    let t = _mm256_min_ps(_mm256_max_ps(_mm256_mul_ps(_mm256_sub_ps(_mm256_set1_ps(1.0), u), inv_width), _mm256_setzero_ps()), _mm256_set1_ps(1.0));
     _mm256_mul_ps(_mm256_mul_ps(t, t), _mm256_fnmadd_ps(_mm256_set1_ps(2.0), t, _mm256_set1_ps(3.0)))
 }
 
@@ -51,7 +48,18 @@ impl Prepared {
 #[inline]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
-fn prepare(plan: &DasPlan, lane0: usize, z2: &[__m256; VECTORS], tx: &[__m256; VECTORS], dx: f32, dy: f32, class: Aperture, row: usize, inv_width: __m256, out: &mut Prepared) {
+fn prepare(
+    plan: &DasPlan,
+    lane0: usize,
+    z2: &[__m256; VECTORS],
+    tx: &[__m256; VECTORS],
+    dx: f32,
+    dy: f32,
+    class: Aperture,
+    row: usize,
+    inv_width: __m256,
+    out: &mut Prepared,
+) {
     let d2 = _mm256_set1_ps(dx * dx + dy * dy);
     for v in 0..VECTORS {
         // r = r2 / sqrt(r2) by rsqrt and one Newton step (23 bits, a few
@@ -80,7 +88,14 @@ fn prepare(plan: &DasPlan, lane0: usize, z2: &[__m256; VECTORS], tx: &[__m256; V
 /// multiply-add, and adds them (apodised) to the sums.
 #[inline]
 #[target_feature(enable = "avx2,fma")]
-fn consume<const COV: bool>(analytic: &[i16], p: &Prepared, sum_a: &mut [__m256; VECTORS], sum_b: &mut [__m256; VECTORS], pow_a: &mut [__m256; VECTORS], pow_b: &mut [__m256; VECTORS]) {
+fn consume<const COV: bool>(
+    analytic: &[i16],
+    p: &Prepared,
+    sum_a: &mut [__m256; VECTORS],
+    sum_b: &mut [__m256; VECTORS],
+    pow_a: &mut [__m256; VECTORS],
+    pow_b: &mut [__m256; VECTORS],
+) {
     let shuffle = _mm256_setr_epi8(0, 1, 4, 5, 2, 3, 6, 7, 8, 9, 12, 13, 10, 11, 14, 15, 0, 1, 4, 5, 2, 3, 6, 7, 8, 9, 12, 13, 10, 11, 14, 15);
     // SAFETY: the plan's window guarantees index + 1 < window_len for every
     // lane, and the row starts at a multiple of 2 * window_len inside analytic.

@@ -148,7 +148,8 @@ impl LatticePlan {
         if ev.plane_wave_angles_rad != [0.0, 0.0] {
             return Err(BeamformError::NotALattice("the transmit is steered"));
         }
-        let (n_el, pitch_mm, origin_mm, channel_cell) = element_lattice(seq, event).ok_or(BeamformError::NotALattice("the elements are not on a regular lattice"))?;
+        let (n_el, pitch_mm, origin_mm, channel_cell) =
+            element_lattice(seq, event).ok_or(BeamformError::NotALattice("the elements are not on a regular lattice"))?;
         if grid.is_empty() {
             return Err(BeamformError::EmptyGrid);
         }
@@ -291,7 +292,14 @@ impl LatticePlan {
 
     /// Beamforms one event's channel data into `out` (grid order): the
     /// envelope, or with `cov` the CoV beamformer's value.
-    pub(crate) fn beamform(&self, signal: &Signal, data: Channels, scratch: &mut LatticeScratch, out: &mut [f32], cov: Option<Cov>) -> Result<(), BeamformError> {
+    pub(crate) fn beamform(
+        &self,
+        signal: &Signal,
+        data: Channels,
+        scratch: &mut LatticeScratch,
+        out: &mut [f32],
+        cov: Option<Cov>,
+    ) -> Result<(), BeamformError> {
         if out.len() != self.grid.len() {
             return Err(BeamformError::OutputSize { got: out.len(), needed: self.grid.len() });
         }
@@ -381,7 +389,12 @@ impl LatticePlan {
         let planes = &scratch.planes;
         let depth_len = self.vox_n[1] * self.tiles() * TILE * 2;
         self.pool.install(|| {
-            scratch.iq.par_chunks_mut(depth_len).zip(scratch.power.par_chunks_mut(depth_len)).enumerate().for_each(|(k, (iq, p))| sum_depth(self, planes, k, iq, p));
+            scratch
+                .iq
+                .par_chunks_mut(depth_len)
+                .zip(scratch.power.par_chunks_mut(depth_len))
+                .enumerate()
+                .for_each(|(k, (iq, p))| sum_depth(self, planes, k, iq, p));
         });
     }
 
@@ -474,7 +487,8 @@ fn sum_depth_body(plan: &LatticePlan, planes: &[f32], k: usize, iq: &mut [f32], 
                         debug_assert!(p0 + row_len + 2 * TILE <= rows.len());
                         // SAFETY: the plan's window and pad keep both rows inside
                         // this element row's block (see LatticePlan::new).
-                        let (a, b) = unsafe { (&*(rows.as_ptr().add(p0) as *const [f32; 2 * TILE]), &*(rows.as_ptr().add(p0 + row_len) as *const [f32; 2 * TILE])) };
+                        let (a, b) =
+                            unsafe { (&*(rows.as_ptr().add(p0) as *const [f32; 2 * TILE]), &*(rows.as_ptr().add(p0 + row_len) as *const [f32; 2 * TILE])) };
                         // The interpolated sample itself, for its square.
                         for n in 0..2 * TILE {
                             let v = tap.w1.mul_add(b[n], tap.w0 * a[n]);
@@ -590,7 +604,13 @@ unsafe fn sum_depth_pairs_avx2(plan: &LatticePlan, planes: &[i16], k: usize, iq:
 /// The loops of [`sum_depth_body`] over i16 pair planes; `add(rows, p0,
 /// width, weights, acc_i, acc_q)` adds one tap to a tile's eight I and Q.
 #[inline(always)]
-fn sum_depth_pairs_body(plan: &LatticePlan, planes: &[i16], k: usize, iq: &mut [f32], add: impl Fn(&[i16], usize, usize, i32, &mut [i32; TILE], &mut [i32; TILE])) {
+fn sum_depth_pairs_body(
+    plan: &LatticePlan,
+    planes: &[i16],
+    k: usize,
+    iq: &mut [f32],
+    add: impl Fn(&[i16], usize, usize, i32, &mut [i32; TILE], &mut [i32; TILE]),
+) {
     iq.fill(0.0);
     let block = 2 * plan.row_block();
     let width = plan.row_width();

@@ -8,11 +8,11 @@
 
 use beamform::das::{Beamformer, Channels, Input, Interpolation};
 use beamform::{DasParams, DasPlan, grids, locate, tracking};
-use wire::config::ReceiveAperture;
 use iceoryx2::prelude::*;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 use wire::clock::now_ns;
+use wire::config::ReceiveAperture;
 use wire::messages::ShortName;
 use wire::run::{RunContext, main_with};
 use wire::sequence::SequenceDescriptor;
@@ -169,15 +169,22 @@ fn bench() -> Result<(), Box<dyn std::error::Error>> {
         let plan = DasPlan::new(if from_iq { &iq_seq } else { &seq }, grid, params)?;
         let mut scratch = plan.scratch();
         let mut vol = vec![0f32; grid.len()];
-        let ms = if from_iq { median_ms(runs, || plan.beamform_iq(&iq, &mut scratch, &mut vol))? } else { median_ms(runs, || plan.beamform(&rf, &mut scratch, &mut vol))? };
+        let ms = if from_iq {
+            median_ms(runs, || plan.beamform_iq(&iq, &mut scratch, &mut vol))?
+        } else {
+            median_ms(runs, || plan.beamform(&rf, &mut scratch, &mut vol))?
+        };
         let elements = beamform::aperture::elements(&seq, params.aperture, params.aperture_centre_mm)?.len();
-        out.insert(name.into(), serde_json::json!({
-            "dims": grid.dims, "spacing_mm": grid.spacing_mm, "voxels": grid.len(), "kernel": plan.kernel().name(),
-            "beamformer": format!("{:?}", params.beamformer).to_lowercase(), "interpolation": format!("{:?}", params.interpolation).to_lowercase(),
-            "input": if from_iq { "iq at 2 fc" } else { "rf at 4 fc" },
-            "aperture": params.aperture.to_string(), "elements": elements,
-            "median_ms": ms, "voxel_channels_per_s": grid.len() as f64 * elements as f64 / (ms * 1e-3), "runs": runs,
-        }));
+        out.insert(
+            name.into(),
+            serde_json::json!({
+                "dims": grid.dims, "spacing_mm": grid.spacing_mm, "voxels": grid.len(), "kernel": plan.kernel().name(),
+                "beamformer": format!("{:?}", params.beamformer).to_lowercase(), "interpolation": format!("{:?}", params.interpolation).to_lowercase(),
+                "input": if from_iq { "iq at 2 fc" } else { "rf at 4 fc" },
+                "aperture": params.aperture.to_string(), "elements": elements,
+                "median_ms": ms, "voxel_channels_per_s": grid.len() as f64 * elements as f64 / (ms * 1e-3), "runs": runs,
+            }),
+        );
     }
     out.insert("elements".into(), serde_json::json!(seq.probe.element_positions_mm.len()));
     out.insert("events".into(), serde_json::json!(seq.events.len()));
@@ -190,14 +197,19 @@ fn bench() -> Result<(), Box<dyn std::error::Error>> {
     let whole = out["coarse_tracking_cube"]["median_ms"].as_f64().unwrap_or(f64::INFINITY);
     let (keep, budget) = tracking::keeps_whole_aperture(whole, rayon::current_num_threads(), tracking::cores(), interval_ms);
     let auto = if keep { ReceiveAperture::All } else { ReceiveAperture::BUDGET };
-    out.insert("auto_aperture".into(), serde_json::json!({"chooses": auto.to_string(), "whole_aperture_core_ms": whole * rayon::current_num_threads() as f64, "budget_core_ms": budget}));
+    out.insert(
+        "auto_aperture".into(),
+        serde_json::json!({"chooses": auto.to_string(), "whole_aperture_core_ms": whole * rayon::current_num_threads() as f64, "budget_core_ms": budget}),
+    );
     println!("{}", serde_json::to_string_pretty(&serde_json::Value::Object(out))?);
     Ok(())
 }
 
 /// The grid a `--grid` spec names (all in mm, probe frame).
 fn grid_from_spec(spec: &str, seq: &SequenceDescriptor, b: &wire::config::Beamform, aperture: ReceiveAperture, depth_mm: f64) -> Result<Grid, String> {
-    let nums = |t: &str| -> Result<Vec<f64>, String> { t.split([',', ':']).map(|x| x.trim().parse::<f64>().map_err(|_| format!("--grid {spec:?}: {x:?} is not a number"))).collect() };
+    let nums = |t: &str| -> Result<Vec<f64>, String> {
+        t.split([',', ':']).map(|x| x.trim().parse::<f64>().map_err(|_| format!("--grid {spec:?}: {x:?} is not a number"))).collect()
+    };
     if spec == "view" {
         return Ok(grids::locate_view(seq, 0, b, depth_mm));
     }
@@ -234,7 +246,8 @@ fn volume_from_files(args: VolumeArgs) -> Result<(), Box<dyn std::error::Error>>
         ..Default::default()
     };
     let (seq_path, out) = (args.sequence.display(), &args.out);
-    let seq: SequenceDescriptor = serde_json::from_str(&std::fs::read_to_string(&args.sequence).map_err(|e| format!("{seq_path}: {e}"))?).map_err(|e| format!("{seq_path}: not a sequence descriptor: {e}"))?;
+    let seq: SequenceDescriptor = serde_json::from_str(&std::fs::read_to_string(&args.sequence).map_err(|e| format!("{seq_path}: {e}"))?)
+        .map_err(|e| format!("{seq_path}: not a sequence descriptor: {e}"))?;
     let expected = [seq.events.len(), seq.n_channels as usize, seq.n_samples as usize];
     let check = |path: &Path, shape: Vec<usize>| -> Result<(), String> {
         if shape != expected {
@@ -289,7 +302,10 @@ fn volume_from_files(args: VolumeArgs) -> Result<(), Box<dyn std::error::Error>>
     };
     // Complex voxels are the delay-and-sum whatever --beamformer says.
     let voxels = if args.complex { "complex delay-and-sum".to_string() } else { b.beamformer.clone() };
-    println!("{}", serde_json::json!({"out": out, "dims": dims, "spacing_mm": grid.spacing_mm, "origin_mm": grid.origin_mm.0, "kernel": plan.kernel().name(), "beamformer": voxels, "interpolation": b.interpolation, "beamform_ms": ms}));
+    println!(
+        "{}",
+        serde_json::json!({"out": out, "dims": dims, "spacing_mm": grid.spacing_mm, "origin_mm": grid.origin_mm.0, "kernel": plan.kernel().name(), "beamformer": voxels, "interpolation": b.interpolation, "beamform_ms": ms})
+    );
     Ok(())
 }
 
@@ -380,18 +396,14 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         if tracking.is_none() {
             match plan_tracking(&ctx, seq, &params, locating.take(), frame.payload()) {
                 Ok((plan, grid)) => {
-                    let publisher = match volume_service
-                        .publisher_builder()
-                        .initial_max_slice_len(grid.len())
-                        .allocation_strategy(AllocationStrategy::Static)
-                        .create()
-                    {
-                        Ok(p) => p,
-                        Err(e) => {
-                            failure = Some(format!("creating the volume publisher: {e:?}").into());
-                            return CallbackProgression::Stop;
-                        }
-                    };
+                    let publisher =
+                        match volume_service.publisher_builder().initial_max_slice_len(grid.len()).allocation_strategy(AllocationStrategy::Static).create() {
+                            Ok(p) => p,
+                            Err(e) => {
+                                failure = Some(format!("creating the volume publisher: {e:?}").into());
+                                return CallbackProgression::Stop;
+                            }
+                        };
                     let scratch = plan.scratch();
                     tracking = Some((plan, scratch, publisher, grid));
                     wire::run::progressed();
@@ -494,7 +506,10 @@ fn plan_tracking(
             _ => params.clone(),
         };
         let t = tracking::plan(seq, &params, b, centre, rf, interval_ms)?;
-        ctx.log(format!("tracking grid {:?} over aperture {} around the landmark at {:.2?} mm taken over from tracking-grid.json", t.grid.dims, t.aperture, centre.0));
+        ctx.log(format!(
+            "tracking grid {:?} over aperture {} around the landmark at {:.2?} mm taken over from tracking-grid.json",
+            t.grid.dims, t.aperture, centre.0
+        ));
         return Ok((t.plan, t.grid));
     }
     let plan = match locating {
@@ -522,7 +537,9 @@ fn plan_tracking(
         "locate_ms": (now_ns() - t0) as f64 * 1e-6,
     });
     std::fs::write(ctx.path("tracking-grid.json"), serde_json::to_string_pretty(&record)?)?;
-    let timed = t.whole_aperture_core_ms.map_or(String::new(), |(cost, budget)| format!(" (auto: the whole aperture costs {cost:.1} core-ms a frame, against {budget:.1})"));
+    let timed = t
+        .whole_aperture_core_ms
+        .map_or(String::new(), |(cost, budget)| format!(" (auto: the whole aperture costs {cost:.1} core-ms a frame, against {budget:.1})"));
     ctx.log(format!(
         "landmark at {:.2?} mm ({:.1} dB above the median), tracking grid {:?} voxels of {:.2?} mm over aperture {} ({elements} elements){timed}, {} kernel, planned in {:.0} ms",
         landmark.centre.0,
@@ -546,7 +563,9 @@ mod tests {
     #[test]
     fn a_grid_with_negative_bounds_is_a_value_not_an_option() {
         use clap::Parser;
-        let cli = super::Cli::try_parse_from(["beamform", "volume", "--rf", "rf.npy", "--sequence", "s.json", "--grid", "-6:6,-6:6,19:31@0.4", "--out", "v.nii"]).unwrap();
+        let cli =
+            super::Cli::try_parse_from(["beamform", "volume", "--rf", "rf.npy", "--sequence", "s.json", "--grid", "-6:6,-6:6,19:31@0.4", "--out", "v.nii"])
+                .unwrap();
         let super::Tool::Volume(args) = cli.tool else { panic!("not volume") };
         assert_eq!(args.grid, "-6:6,-6:6,19:31@0.4");
         assert_eq!((args.kernel.as_str(), args.threads, args.envelope_fwhm_mm), ("auto", 2, 0.4));

@@ -72,7 +72,11 @@ impl Receive {
         let mut elements = Vec::new();
         for &f in &full {
             let ev = &seq.events[f];
-            let half = |role| (0..seq.events.len()).find(|&e| seq.events[e].role == role && seq.events[e].sub_aperture == ev.sub_aperture && seq.events[e].rx_channel_elements == ev.rx_channel_elements);
+            let half = |role| {
+                (0..seq.events.len()).find(|&e| {
+                    seq.events[e].role == role && seq.events[e].sub_aperture == ev.sub_aperture && seq.events[e].rx_channel_elements == ev.rx_channel_elements
+                })
+            };
             let halves = match contrast {
                 Contrast::BMode => None,
                 Contrast::AmplitudeModulation => match (half(TransmitRole::HalfA), half(TransmitRole::HalfB)) {
@@ -197,7 +201,11 @@ mod tests {
         assert!(e.contains("sequence.kind = \"am\""), "{e}");
         assert!(b.compose(&rf[1..], 0..ns, 1, &mut out).is_err());
         // One event on every element needs no composing.
-        let direct = acquire::sequence::build(&acquire::probe::layout(&Probe::default(), 1024).unwrap(), &Sequence { kind: "bmode".into(), ..Sequence::default() }, 1024);
+        let direct = acquire::sequence::build(
+            &acquire::probe::layout(&Probe::default(), 1024).unwrap(),
+            &Sequence { kind: "bmode".into(), ..Sequence::default() },
+            1024,
+        );
         assert!(Receive::new(&direct, Contrast::BMode, ReceiveAperture::All, [0.0; 2]).unwrap().is_identity());
         // A sparse aperture reads a quarter of the channels, each once.
         let sparse = Receive::new(&seq, Contrast::BMode, ReceiveAperture::Sparse { step: 2 }, [0.0; 2]).unwrap();

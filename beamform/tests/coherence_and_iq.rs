@@ -225,7 +225,11 @@ fn complex_voxels_are_the_magnitudes_phases_and_add_as_echoes_do() {
             let worst = cab.iter().zip(ca.iter().zip(&cb)).map(|(s, (x, y))| (2.0 * s[0] - x[0] - y[0]).hypot(2.0 * s[1] - x[1] - y[1])).fold(0f32, f32::max);
             assert!(worst <= 0.01 * 2.0 * peak, "{kernel:?} {beamformer:?}: the pair's image departs from the sum of the two by {worst} (peak {peak})");
             let magnitude_sum = ca.iter().zip(&cb).map(|(x, y)| x[0].hypot(x[1]) + y[0].hypot(y[1])).fold(0f32, f32::max);
-            assert!(magnitude_sum > 1.2 * 2.0 * peak || magnitude_sum < 0.8 * 2.0 * peak, "the two echoes should interfere: sum of magnitudes {magnitude_sum}, twice the pair's peak {}", 2.0 * peak);
+            assert!(
+                magnitude_sum > 1.2 * 2.0 * peak || magnitude_sum < 0.8 * 2.0 * peak,
+                "the two echoes should interfere: sum of magnitudes {magnitude_sum}, twice the pair's peak {}",
+                2.0 * peak
+            );
             if beamformer == Beamformer::Das {
                 // Its magnitude is the DAS volume.
                 let mut das = vec![0f32; grid.len()];

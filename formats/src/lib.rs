@@ -235,7 +235,14 @@ mod tests {
         }
         let bad = Volume { data: vec![0.0; 3], ..v.clone() };
         assert!(write_nifti(&dir.file("bad.nii"), &bad).unwrap_err().to_string().contains("3 values for a grid"));
-        let nan = Volume { data: { let mut d = v.data.clone(); d[7] = f32::NAN; d }, ..v };
+        let nan = Volume {
+            data: {
+                let mut d = v.data.clone();
+                d[7] = f32::NAN;
+                d
+            },
+            ..v
+        };
         write_nifti(&dir.file("nan.nii"), &nan).unwrap();
         assert!(read_nifti(&dir.file("nan.nii")).unwrap_err().to_string().contains("voxel 7 is NaN"));
     }

@@ -35,7 +35,8 @@ pub fn lighter(c: RGBColor) -> RGBColor {
     RGBColor(((c.0 as u16 + 255) / 2) as u8, ((c.1 as u16 + 255) / 2) as u8, ((c.2 as u16 + 255) / 2) as u8)
 }
 
-pub const COLOURS: [RGBColor; 6] = [RGBColor(31, 119, 180), RGBColor(214, 39, 40), RGBColor(44, 160, 44), RGBColor(255, 127, 14), RGBColor(148, 103, 189), RGBColor(0, 0, 0)];
+pub const COLOURS: [RGBColor; 6] =
+    [RGBColor(31, 119, 180), RGBColor(214, 39, 40), RGBColor(44, 160, 44), RGBColor(255, 127, 14), RGBColor(148, 103, 189), RGBColor(0, 0, 0)];
 
 fn register_font() {
     static ONCE: std::sync::Once = std::sync::Once::new();
@@ -79,13 +80,7 @@ pub fn line_plot(path: &Path, title: &str, x_label: &str, y_label: &str, series:
             .y_label_area_size(64)
             .build_cartesian_2d(x0..x1, y0..y1)
             .map_err(|e| fail(e.to_string()))?;
-        chart
-            .configure_mesh()
-            .x_desc(x_label)
-            .y_desc(y_label)
-            .label_style(("sans-serif", 14))
-            .draw()
-            .map_err(|e| fail(e.to_string()))?;
+        chart.configure_mesh().x_desc(x_label).y_desc(y_label).label_style(("sans-serif", 14)).draw().map_err(|e| fail(e.to_string()))?;
         for s in series {
             let colour = s.colour;
             let pts: Vec<(f64, f64)> = s.points.iter().copied().filter(|p| p.0.is_finite() && p.1.is_finite()).collect();
@@ -167,7 +162,8 @@ pub fn image_panels(path: &Path, title: &str, panels: &[Panel]) -> Result<(), Pl
         root.draw_text(title, &("sans-serif", 20).into_font().color(&BLACK), (gap as i32, 8)).map_err(|e| fail(e.to_string()))?;
         let mut x0 = gap;
         for p in panels {
-            root.draw_text(&p.caption, &("sans-serif", 14).into_font().color(&BLACK), (x0 as i32, (head + tallest * scale + 6) as i32)).map_err(|e| fail(e.to_string()))?;
+            root.draw_text(&p.caption, &("sans-serif", 14).into_font().color(&BLACK), (x0 as i32, (head + tallest * scale + 6) as i32))
+                .map_err(|e| fail(e.to_string()))?;
             x0 += p.width * scale + gap;
         }
         root.present().map_err(|e| fail(e.to_string()))?;
@@ -184,7 +180,8 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("tandem-plot-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("p.png");
-        let s = Series { name: "sine".into(), points: (0..100).map(|i| (i as f64 * 0.1, (i as f64 * 0.1).sin())).collect(), colour: COLOURS[0], markers: false };
+        let s =
+            Series { name: "sine".into(), points: (0..100).map(|i| (i as f64 * 0.1, (i as f64 * 0.1).sin())).collect(), colour: COLOURS[0], markers: false };
         line_plot(&path, "A test plot", "t (s)", "x (mm)", &[s]).unwrap();
         let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&path).unwrap()));
         let mut reader = decoder.read_info().unwrap();
@@ -206,7 +203,8 @@ mod tests {
         // 30 x 20 and 10 x 40, a white pixel at the first one's top left.
         let mut a = vec![0u8; 600];
         a[0] = 255;
-        let panels = [Panel { caption: "a".into(), width: 30, height: 20, levels: a }, Panel { caption: "b".into(), width: 10, height: 40, levels: vec![128; 400] }];
+        let panels =
+            [Panel { caption: "a".into(), width: 30, height: 20, levels: a }, Panel { caption: "b".into(), width: 10, height: 40, levels: vec![128; 400] }];
         image_panels(&path, "two", &panels).unwrap();
         let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&path).unwrap()));
         let mut reader = decoder.read_info().unwrap();

@@ -30,12 +30,7 @@ fn report(name: &str, mut f: impl FnMut() -> u32) {
     }
     ms.sort_by(|a, b| a.total_cmp(b));
     let pct = |p: usize| ms[(ms.len() - 1) * p / 100];
-    println!(
-        "register {name:<36} median {:7.3} ms  p10 {:7.3}  p90 {:7.3}  ({RUNS} runs, {iterations} GN iterations)",
-        pct(50),
-        pct(10),
-        pct(90)
-    );
+    println!("register {name:<36} median {:7.3} ms  p10 {:7.3}  p90 {:7.3}  ({RUNS} runs, {iterations} GN iterations)", pct(50), pct(10), pct(90));
 }
 
 fn main() {
@@ -48,12 +43,9 @@ fn main() {
     // 8 and 5 voxels: needs the global search.
     let large = scene.render(DIMS, SPACING_MM, [3.27, -1.96, 0.13]);
 
-    let mut tracker =
-        TranslationTracker::new(&reference, DIMS, SPACING_MM, Params::default()).unwrap();
+    let mut tracker = TranslationTracker::new(&reference, DIMS, SPACING_MM, Params::default()).unwrap();
     report("warm GN, small shift", || {
-        let e = tracker
-            .estimate(black_box(&small), Some(previous_mm))
-            .unwrap();
+        let e = tracker.estimate(black_box(&small), Some(previous_mm)).unwrap();
         assert!(!e.used_global_search);
         e.iterations
     });
@@ -70,41 +62,21 @@ fn main() {
     // Worst case: the target is gone (independent speckle). The warm run
     // fails, the global search runs, and both refinements may use all their
     // iterations.
-    let gone = synth::ball_in_speckle(43, DIMS, SPACING_MM, 13.0).render(
-        DIMS,
-        SPACING_MM,
-        [12.0, 0.0, 0.0],
-    );
+    let gone = synth::ball_in_speckle(43, DIMS, SPACING_MM, 13.0).render(DIMS, SPACING_MM, [12.0, 0.0, 0.0]);
     report("decorrelated, warm (worst case)", || {
-        let e = tracker
-            .estimate(black_box(&gone), Some(previous_mm))
-            .unwrap();
+        let e = tracker.estimate(black_box(&gone), Some(previous_mm)).unwrap();
         assert!(e.confidence < 0.5);
         e.iterations
     });
 
-    let always = Params {
-        global_search: GlobalSearch::Always,
-        ..Params::default()
-    };
+    let always = Params { global_search: GlobalSearch::Always, ..Params::default() };
     let mut tracker = TranslationTracker::new(&reference, DIMS, SPACING_MM, always).unwrap();
-    report("warm + forced global, small shift", || {
-        tracker
-            .estimate(black_box(&small), Some(previous_mm))
-            .unwrap()
-            .iterations
-    });
+    report("warm + forced global, small shift", || tracker.estimate(black_box(&small), Some(previous_mm)).unwrap().iterations);
 
     let start = Instant::now();
     let plans = 20;
     for _ in 0..plans {
-        black_box(
-            TranslationTracker::new(&reference, DIMS, SPACING_MM, Params::default()).unwrap(),
-        );
+        black_box(TranslationTracker::new(&reference, DIMS, SPACING_MM, Params::default()).unwrap());
     }
-    println!(
-        "register {:<36} mean   {:7.3} ms  ({plans} runs)",
-        "plan (new, once per reference)",
-        start.elapsed().as_secs_f64() * 1e3 / plans as f64
-    );
+    println!("register {:<36} mean   {:7.3} ms  ({plans} runs)", "plan (new, once per reference)", start.elapsed().as_secs_f64() * 1e3 / plans as f64);
 }

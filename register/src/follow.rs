@@ -49,12 +49,26 @@ pub struct Follower {
 impl Follower {
     /// Plans the registration against `reference`.
     pub fn new(reference: &[f32], dims: [usize; 3], spacing_mm: [f64; 3], params: Params, min_confidence: f64) -> Result<Follower, RegisterError> {
-        Ok(Follower { tracker: TranslationTracker::new(reference, dims, spacing_mm, params)?, min_confidence, warm: None, typical_confidence: None, rechecks: 0 })
+        Ok(Follower {
+            tracker: TranslationTracker::new(reference, dims, spacing_mm, params)?,
+            min_confidence,
+            warm: None,
+            typical_confidence: None,
+            rechecks: 0,
+        })
     }
 
     /// Registers one volume to the reference.
     pub fn follow(&mut self, moving: &[f32]) -> Followed {
-        let failed = |confidence, iterations, used_global_search, error| Followed { status: MotionStatus::Failed, displacement_mm: [f64::NAN; 3], confidence, iterations, used_global_search, rechecked: false, error };
+        let failed = |confidence, iterations, used_global_search, error| Followed {
+            status: MotionStatus::Failed,
+            displacement_mm: [f64::NAN; 3],
+            confidence,
+            iterations,
+            used_global_search,
+            rechecked: false,
+            error,
+        };
         let mut answer = match self.tracker.estimate(moving, self.warm) {
             Ok(e) => e,
             Err(e) => return failed(0.0, 0, false, Some(e)),
@@ -80,9 +94,18 @@ impl Follower {
         let status = if answer.confidence >= self.min_confidence { MotionStatus::Tracked } else { MotionStatus::LowConfidence };
         if status == MotionStatus::Tracked {
             self.warm = Some(answer.displacement_mm);
-            self.typical_confidence = Some(self.typical_confidence.map_or(answer.confidence, |c| (1.0 - TYPICAL_WEIGHT) * c + TYPICAL_WEIGHT * answer.confidence));
+            self.typical_confidence =
+                Some(self.typical_confidence.map_or(answer.confidence, |c| (1.0 - TYPICAL_WEIGHT) * c + TYPICAL_WEIGHT * answer.confidence));
         }
-        Followed { status, displacement_mm: answer.displacement_mm, confidence: answer.confidence, iterations: answer.iterations, used_global_search: answer.used_global_search, rechecked, error: None }
+        Followed {
+            status,
+            displacement_mm: answer.displacement_mm,
+            confidence: answer.confidence,
+            iterations: answer.iterations,
+            used_global_search: answer.used_global_search,
+            rechecked,
+            error: None,
+        }
     }
 }
 

@@ -91,25 +91,13 @@ impl GaussNewton {
             }
         }
         let domain_count = (0..3).map(|a| domain_hi[a] - domain_lo[a]).product();
-        GaussNewton {
-            dims,
-            reference: reference.to_vec(),
-            gradient,
-            domain_lo,
-            domain_hi,
-            domain_count,
-            row: vec![0.0; dims[2] + LANES],
-        }
+        GaussNewton { dims, reference: reference.to_vec(), gradient, domain_lo, domain_hi, domain_count, row: vec![0.0; dims[2] + LANES] }
     }
 
     /// The Hessian `sum grad grad^T` over the whole template (xx, xy, xz, yy, yz, zz).
     pub fn full_hessian(&self) -> [f64; 6] {
         let mut h = [0.0f64; 6];
-        for ((gx, gy), gz) in self.gradient[0]
-            .iter()
-            .zip(&self.gradient[1])
-            .zip(&self.gradient[2])
-        {
+        for ((gx, gy), gz) in self.gradient[0].iter().zip(&self.gradient[1]).zip(&self.gradient[2]) {
             let (gx, gy, gz) = (*gx as f64, *gy as f64, *gz as f64);
             h[0] += gx * gx;
             h[1] += gx * gy;
@@ -122,17 +110,8 @@ impl GaussNewton {
     }
 
     /// Refine from `p0_voxels`. Never allocates.
-    pub fn run(
-        &mut self,
-        moving: &[f32],
-        p0_voxels: [f64; 3],
-        max_iterations: u32,
-        tolerance_voxels: f64,
-        min_overlap_fraction: f64,
-    ) -> Refined {
-        let min_count = (min_overlap_fraction * self.domain_count as f64)
-            .ceil()
-            .max(1.0) as usize;
+    pub fn run(&mut self, moving: &[f32], p0_voxels: [f64; 3], max_iterations: u32, tolerance_voxels: f64, min_overlap_fraction: f64) -> Refined {
+        let min_count = (min_overlap_fraction * self.domain_count as f64).ceil().max(1.0) as usize;
         let mut p = p0_voxels;
         let mut best_p = p;
         let mut best_mean_ssd = f64::INFINITY;
@@ -188,25 +167,14 @@ impl GaussNewton {
             p = best_p;
         }
         let (confidence, overlap_fraction) = self.similarity(moving, p, min_overlap_fraction);
-        Refined {
-            p_voxels: p,
-            confidence,
-            overlap_fraction,
-            iterations,
-            converged,
-        }
+        Refined { p_voxels: p, confidence, overlap_fraction, iterations, converged }
     }
 
     /// Pearson correlation between the reference and `moving` resampled at
     /// `p_voxels` over the valid overlap, and the overlap fraction of the
     /// template. The correlation is 0 when the overlap is below
     /// `min_overlap_fraction` or either side is flat there.
-    pub fn similarity(
-        &mut self,
-        moving: &[f32],
-        p_voxels: [f64; 3],
-        min_overlap_fraction: f64,
-    ) -> (f64, f64) {
+    pub fn similarity(&mut self, moving: &[f32], p_voxels: [f64; 3], min_overlap_fraction: f64) -> (f64, f64) {
         let Some(stencil) = self.stencil(p_voxels) else {
             return (0.0, 0.0);
         };
@@ -257,12 +225,7 @@ impl GaussNewton {
                     acc.add(&lanes(gx), &lanes(gy), &lanes(gz), &r);
                 }
                 // The row's tail, zero-padded to a whole lane.
-                let (mut r, mut x, mut y, mut z) = (
-                    [0.0f32; LANES],
-                    [0.0f32; LANES],
-                    [0.0f32; LANES],
-                    [0.0f32; LANES],
-                );
+                let (mut r, mut x, mut y, mut z) = ([0.0f32; LANES], [0.0f32; LANES], [0.0f32; LANES], [0.0f32; LANES]);
                 for (l, k) in (full..len).enumerate() {
                     r[l] = v[k] - t[k];
                     (x[l], y[l], z[l]) = (gx[k], gy[k], gz[k]);
@@ -302,10 +265,7 @@ impl GaussNewton {
                 let t = &self.reference[start..start + len];
                 let full = len - len % LANES;
                 for c in (0..full).step_by(LANES) {
-                    add(
-                        t[c..c + LANES].try_into().unwrap(),
-                        m[c..c + LANES].try_into().unwrap(),
-                    );
+                    add(t[c..c + LANES].try_into().unwrap(), m[c..c + LANES].try_into().unwrap());
                 }
                 let (mut tt, mut mm) = ([0.0f32; LANES], [0.0f32; LANES]);
                 tt[..len - full].copy_from_slice(&t[full..]);
@@ -371,11 +331,7 @@ pub(crate) fn solve_sym3(h: [f64; 6], b: [f64; 3]) -> Option<[f64; 3]> {
     if !invertible {
         return None;
     }
-    Some([
-        (c00 * b[0] + c01 * b[1] + c02 * b[2]) / det,
-        (c01 * b[0] + c11 * b[1] + c12 * b[2]) / det,
-        (c02 * b[0] + c12 * b[1] + c22 * b[2]) / det,
-    ])
+    Some([(c00 * b[0] + c01 * b[1] + c02 * b[2]) / det, (c01 * b[0] + c11 * b[1] + c12 * b[2]) / det, (c02 * b[0] + c12 * b[1] + c22 * b[2]) / det])
 }
 
 /// A well-conditioned gradient Hessian? `false` when the reference has no
@@ -406,11 +362,7 @@ mod tests {
     fn solve_sym3_inverts() {
         let h = [4.0, 1.0, 0.5, 3.0, -0.2, 2.0];
         let x = [0.3, -1.2, 2.5];
-        let b = [
-            h[0] * x[0] + h[1] * x[1] + h[2] * x[2],
-            h[1] * x[0] + h[3] * x[1] + h[4] * x[2],
-            h[2] * x[0] + h[4] * x[1] + h[5] * x[2],
-        ];
+        let b = [h[0] * x[0] + h[1] * x[1] + h[2] * x[2], h[1] * x[0] + h[3] * x[1] + h[4] * x[2], h[2] * x[0] + h[4] * x[1] + h[5] * x[2]];
         let got = solve_sym3(h, b).unwrap();
         for a in 0..3 {
             assert!((got[a] - x[a]).abs() < 1e-12);

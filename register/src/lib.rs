@@ -66,9 +66,9 @@
 
 pub mod follow;
 mod gauss_newton;
+pub mod lm;
 mod phase;
 pub mod reference;
-pub mod lm;
 pub mod rsgd;
 mod shift;
 pub mod synth;
@@ -121,13 +121,7 @@ pub struct Params {
 
 impl Default for Params {
     fn default() -> Self {
-        Params {
-            max_iterations: 30,
-            tolerance_voxels: 1e-3,
-            min_overlap_fraction: 0.3,
-            global_search: GlobalSearch::Auto,
-            global_search_below_confidence: 0.7,
-        }
+        Params { max_iterations: 30, tolerance_voxels: 1e-3, min_overlap_fraction: 0.3, global_search: GlobalSearch::Auto, global_search_below_confidence: 0.7 }
     }
 }
 
@@ -157,17 +151,10 @@ pub struct Estimate {
 pub enum RegisterError {
     /// A volume's length is not `nx * ny * nz`.
     #[error("volume has {actual_voxels} voxels but dims {dims:?} need {expected_voxels}")]
-    DimsMismatch {
-        dims: [usize; 3],
-        expected_voxels: usize,
-        actual_voxels: usize,
-    },
+    DimsMismatch { dims: [usize; 3], expected_voxels: usize, actual_voxels: usize },
     /// Some axis has fewer than [`MIN_DIM`] voxels.
     #[error("volume dims {dims:?} too small: each axis needs at least {min_per_axis} voxels")]
-    TooSmall {
-        dims: [usize; 3],
-        min_per_axis: usize,
-    },
+    TooSmall { dims: [usize; 3], min_per_axis: usize },
     /// The reference has no texture (constant, or constant along some axis):
     /// nothing to register against.
     #[error("reference volume has no texture to register against")]
@@ -202,18 +189,11 @@ pub(crate) fn check_pair(reference: &[f32], moving: &[f32], dims: [usize; 3], sp
 
 pub(crate) fn check_volume(volume: &[f32], dims: [usize; 3]) -> Result<(), RegisterError> {
     if dims.iter().any(|&n| n < MIN_DIM) {
-        return Err(RegisterError::TooSmall {
-            dims,
-            min_per_axis: MIN_DIM,
-        });
+        return Err(RegisterError::TooSmall { dims, min_per_axis: MIN_DIM });
     }
     let expected_voxels = dims.iter().try_fold(1usize, |acc, &n| acc.checked_mul(n));
     if expected_voxels != Some(volume.len()) {
-        return Err(RegisterError::DimsMismatch {
-            dims,
-            expected_voxels: expected_voxels.unwrap_or(usize::MAX),
-            actual_voxels: volume.len(),
-        });
+        return Err(RegisterError::DimsMismatch { dims, expected_voxels: expected_voxels.unwrap_or(usize::MAX), actual_voxels: volume.len() });
     }
     Ok(())
 }
@@ -264,32 +244,19 @@ impl TranslationTracker {
     /// [`RegisterError::NonFinite`], [`RegisterError::InvalidSpacing`],
     /// [`RegisterError::InvalidParams`], and [`RegisterError::FlatReference`]
     /// when the reference has no usable texture.
-    pub fn new(
-        reference: &[f32],
-        dims: [usize; 3],
-        spacing_mm: [f64; 3],
-        params: Params,
-    ) -> Result<Self, RegisterError> {
+    pub fn new(reference: &[f32], dims: [usize; 3], spacing_mm: [f64; 3], params: Params) -> Result<Self, RegisterError> {
         check_volume(reference, dims)?;
         check_spacing(spacing_mm)?;
         check_params(&params)?;
         if reference.iter().any(|v| !v.is_finite()) {
-            return Err(RegisterError::NonFinite {
-                what: "reference volume",
-            });
+            return Err(RegisterError::NonFinite { what: "reference volume" });
         }
         let refine = GaussNewton::new(reference, dims);
         if !gauss_newton::hessian_is_usable(refine.full_hessian()) {
             return Err(RegisterError::FlatReference);
         }
         let capture = PhaseCorrelator::new(reference, dims);
-        Ok(TranslationTracker {
-            dims,
-            spacing_mm,
-            params,
-            refine,
-            capture,
-        })
+        Ok(TranslationTracker { dims, spacing_mm, params, refine, capture })
     }
 
     /// The volume size this plan was built for.
@@ -322,16 +289,10 @@ impl TranslationTracker {
     /// # Errors
     /// [`RegisterError::DimsMismatch`] for a wrongly sized `moving`;
     /// [`RegisterError::NonFinite`] for NaN/infinite voxels or warm start.
-    pub fn estimate(
-        &mut self,
-        moving: &[f32],
-        initial_mm: Option<[f64; 3]>,
-    ) -> Result<Estimate, RegisterError> {
+    pub fn estimate(&mut self, moving: &[f32], initial_mm: Option<[f64; 3]>) -> Result<Estimate, RegisterError> {
         check_volume(moving, self.dims)?;
         if moving.iter().any(|v| !v.is_finite()) {
-            return Err(RegisterError::NonFinite {
-                what: "moving volume",
-            });
+            return Err(RegisterError::NonFinite { what: "moving volume" });
         }
         let warm_voxels = match initial_mm {
             Some(mm) if mm.iter().any(|v| !v.is_finite()) => {
@@ -351,11 +312,9 @@ impl TranslationTracker {
         let run_global = match p.global_search {
             GlobalSearch::Always => true,
             GlobalSearch::Never => false,
-            GlobalSearch::Auto => warm.is_none_or(|w| {
-                !w.converged
-                    || w.confidence < p.global_search_below_confidence
-                    || w.overlap_fraction < p.min_overlap_fraction
-            }),
+            GlobalSearch::Auto => {
+                warm.is_none_or(|w| !w.converged || w.confidence < p.global_search_below_confidence || w.overlap_fraction < p.min_overlap_fraction)
+            }
         };
         let global = run_global.then(|| {
             let p0 = self.capture.estimate(moving);
@@ -391,9 +350,7 @@ impl TranslationTracker {
     pub fn global_estimate(&mut self, moving: &[f32]) -> Result<[f64; 3], RegisterError> {
         check_volume(moving, self.dims)?;
         if moving.iter().any(|v| !v.is_finite()) {
-            return Err(RegisterError::NonFinite {
-                what: "moving volume",
-            });
+            return Err(RegisterError::NonFinite { what: "moving volume" });
         }
         let p = self.capture.estimate(moving);
         Ok(self.to_mm(p))
@@ -404,53 +361,29 @@ impl TranslationTracker {
     ///
     /// # Errors
     /// As [`TranslationTracker::estimate`].
-    pub fn confidence_at(
-        &mut self,
-        moving: &[f32],
-        displacement_mm: [f64; 3],
-    ) -> Result<(f64, f64), RegisterError> {
+    pub fn confidence_at(&mut self, moving: &[f32], displacement_mm: [f64; 3]) -> Result<(f64, f64), RegisterError> {
         check_volume(moving, self.dims)?;
         if moving.iter().any(|v| !v.is_finite()) {
-            return Err(RegisterError::NonFinite {
-                what: "moving volume",
-            });
+            return Err(RegisterError::NonFinite { what: "moving volume" });
         }
         if displacement_mm.iter().any(|v| !v.is_finite()) {
-            return Err(RegisterError::NonFinite {
-                what: "displacement_mm",
-            });
+            return Err(RegisterError::NonFinite { what: "displacement_mm" });
         }
         let p = self.to_voxels(displacement_mm);
-        Ok(self
-            .refine
-            .similarity(moving, p, self.params.min_overlap_fraction))
+        Ok(self.refine.similarity(moving, p, self.params.min_overlap_fraction))
     }
 
     fn refine_from(&mut self, moving: &[f32], p0_voxels: [f64; 3]) -> Refined {
         let p = &self.params;
-        self.refine.run(
-            moving,
-            p0_voxels,
-            p.max_iterations,
-            p.tolerance_voxels,
-            p.min_overlap_fraction,
-        )
+        self.refine.run(moving, p0_voxels, p.max_iterations, p.tolerance_voxels, p.min_overlap_fraction)
     }
 
     fn to_voxels(&self, mm: [f64; 3]) -> [f64; 3] {
-        [
-            mm[0] / self.spacing_mm[0],
-            mm[1] / self.spacing_mm[1],
-            mm[2] / self.spacing_mm[2],
-        ]
+        [mm[0] / self.spacing_mm[0], mm[1] / self.spacing_mm[1], mm[2] / self.spacing_mm[2]]
     }
 
     fn to_mm(&self, v: [f64; 3]) -> [f64; 3] {
-        [
-            v[0] * self.spacing_mm[0],
-            v[1] * self.spacing_mm[1],
-            v[2] * self.spacing_mm[2],
-        ]
+        [v[0] * self.spacing_mm[0], v[1] * self.spacing_mm[1], v[2] * self.spacing_mm[2]]
     }
 }
 
@@ -486,23 +419,11 @@ mod tests {
         let scene = synth::ball_in_speckle(22, DIMS, SPACING, 2.0);
         let r = scene.render(DIMS, SPACING, [0.0; 3]);
         let m = scene.render(DIMS, SPACING, [0.1, -0.1, 0.2]);
-        let never = Params {
-            global_search: GlobalSearch::Never,
-            ..Params::default()
-        };
-        let always = Params {
-            global_search: GlobalSearch::Always,
-            ..Params::default()
-        };
-        let e = TranslationTracker::new(&r, DIMS, SPACING, never)
-            .unwrap()
-            .estimate(&m, None)
-            .unwrap();
+        let never = Params { global_search: GlobalSearch::Never, ..Params::default() };
+        let always = Params { global_search: GlobalSearch::Always, ..Params::default() };
+        let e = TranslationTracker::new(&r, DIMS, SPACING, never).unwrap().estimate(&m, None).unwrap();
         assert!(!e.used_global_search && e.converged && (e.displacement_mm[2] - 0.2).abs() < 0.02);
-        let e = TranslationTracker::new(&r, DIMS, SPACING, always)
-            .unwrap()
-            .estimate(&m, Some([0.1, -0.1, 0.2]))
-            .unwrap();
+        let e = TranslationTracker::new(&r, DIMS, SPACING, always).unwrap().estimate(&m, Some([0.1, -0.1, 0.2])).unwrap();
         assert!(e.used_global_search && e.converged && (e.displacement_mm[0] - 0.1).abs() < 0.02);
     }
 
@@ -511,28 +432,15 @@ mod tests {
         let scene = synth::ball_in_speckle(23, [8, 8, 8], SPACING, 0.0);
         let r = scene.render([8, 8, 8], SPACING, [0.0; 3]);
         for bad in [
-            Params {
-                max_iterations: 0,
-                ..Params::default()
-            },
-            Params {
-                tolerance_voxels: 0.0,
-                ..Params::default()
-            },
-            Params {
-                min_overlap_fraction: 1.5,
-                ..Params::default()
-            },
-            Params {
-                global_search_below_confidence: f64::NAN,
-                ..Params::default()
-            },
+            Params { max_iterations: 0, ..Params::default() },
+            Params { tolerance_voxels: 0.0, ..Params::default() },
+            Params { min_overlap_fraction: 1.5, ..Params::default() },
+            Params { global_search_below_confidence: f64::NAN, ..Params::default() },
         ] {
             let e = TranslationTracker::new(&r, [8, 8, 8], SPACING, bad).unwrap_err();
             assert!(matches!(e, RegisterError::InvalidParams { .. }), "{e:?}");
         }
-        let e =
-            TranslationTracker::new(&r, [8, 8, 8], [0.4, 0.0, 0.4], Params::default()).unwrap_err();
+        let e = TranslationTracker::new(&r, [8, 8, 8], [0.4, 0.0, 0.4], Params::default()).unwrap_err();
         assert!(matches!(e, RegisterError::InvalidSpacing { .. }));
     }
 }

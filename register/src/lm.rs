@@ -72,7 +72,10 @@ fn normal_equations(l: &Level, d_mm: [f64; 3]) -> Option<(f64, [[f64; 3]; 3], [f
 
 /// Solves the 3 x 3 system `a x = b` (Cramer's rule; `None` if singular).
 fn solve3(a: [[f64; 3]; 3], b: [f64; 3]) -> Option<[f64; 3]> {
-    let det = |m: [[f64; 3]; 3]| m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0]) + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]);
+    let det = |m: [[f64; 3]; 3]| {
+        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+    };
     let d = det(a);
     if !(d.abs() > 1e-300) {
         return None;
@@ -88,7 +91,14 @@ fn solve3(a: [[f64; 3]; 3], b: [f64; 3]) -> Option<[f64; 3]> {
 
 /// Registers `moving` to `reference` (same grid) from `initial_mm`: the
 /// displacement `d` with `moving(x) = reference(x - d)`.
-pub fn register(reference: &[f32], moving: &[f32], dims: [usize; 3], spacing_mm: [f64; 3], initial_mm: [f64; 3], params: &LmParams) -> Result<LmResult, RegisterError> {
+pub fn register(
+    reference: &[f32],
+    moving: &[f32],
+    dims: [usize; 3],
+    spacing_mm: [f64; 3],
+    initial_mm: [f64; 3],
+    params: &LmParams,
+) -> Result<LmResult, RegisterError> {
     check_pair(reference, moving, dims, spacing_mm, initial_mm)?;
     if params.max_iterations == 0 || !(params.tolerance_voxels > 0.0 && params.initial_lambda > 0.0) {
         return Err(RegisterError::InvalidParams { reason: "Levenberg-Marquardt needs iterations, a positive tolerance and a positive lambda" });

@@ -86,10 +86,12 @@ fn bench() -> Result<(), Box<dyn std::error::Error>> {
         t[t.len() / 2]
     };
     // Known shifts: a deterministic spread within +-1 mm (2.5 voxels).
-    let shifts: Vec<[f64; 3]> = (0..60).map(|i| {
-        let f = |k: u32| ((i as f64 + 1.0) * (0.6180339887 * k as f64 + 0.1)).fract() * 2.0 - 1.0;
-        [f(1), f(2), f(3)]
-    }).collect();
+    let shifts: Vec<[f64; 3]> = (0..60)
+        .map(|i| {
+            let f = |k: u32| ((i as f64 + 1.0) * (0.6180339887 * k as f64 + 0.1)).fract() * 2.0 - 1.0;
+            [f(1), f(2), f(3)]
+        })
+        .collect();
     let (mut warm_ms, mut cold_ms, mut err2) = (Vec::new(), Vec::new(), 0.0);
     for s in &shifts {
         let moving = scene.render(DIMS, SP, *s);
@@ -140,27 +142,30 @@ fn bench() -> Result<(), Box<dyn std::error::Error>> {
         lm_iterations.push(r.iterations as f64);
         lm_err2 += (0..3).map(|a| ((r.displacement_mm[a] - s[a]) / SP[a]).powi(2)).sum::<f64>() / 3.0;
     }
-    println!("{}", serde_json::to_string_pretty(&serde_json::json!({
-        "dims": DIMS, "spacing_mm": SP, "pairs": shifts.len(),
-        "warm_median_ms": median(&mut warm_ms), "cold_median_ms": median(&mut cold_ms),
-        "error_rms_voxels": (err2 / shifts.len() as f64).sqrt(),
-        "capture_range_voxels": capture,
-        "rsgd": {
-            "method": "regular-step gradient descent, mean squares, 3 pyramid levels (the paper's)",
-            "pairs": n_rsgd,
-            "median_ms": median(&mut rsgd_ms),
-            "median_iterations": median(&mut rsgd_iterations),
-            "error_rms_voxels": (rsgd_err2 / n_rsgd as f64).sqrt(),
-        },
-        "levenberg_marquardt": {
-            "method": "Levenberg-Marquardt on SSD, trilinear, warm-started 0.07 mm from the answer",
-            "pairs": lm_ms.len(),
-            "median_ms": median(&mut lm_ms),
-            "median_iterations": median(&mut lm_iterations),
-            "error_rms_voxels": (lm_err2 / n_rsgd as f64).sqrt(),
-        },
-        "threads": 1,
-    }))?);
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&serde_json::json!({
+            "dims": DIMS, "spacing_mm": SP, "pairs": shifts.len(),
+            "warm_median_ms": median(&mut warm_ms), "cold_median_ms": median(&mut cold_ms),
+            "error_rms_voxels": (err2 / shifts.len() as f64).sqrt(),
+            "capture_range_voxels": capture,
+            "rsgd": {
+                "method": "regular-step gradient descent, mean squares, 3 pyramid levels (the paper's)",
+                "pairs": n_rsgd,
+                "median_ms": median(&mut rsgd_ms),
+                "median_iterations": median(&mut rsgd_iterations),
+                "error_rms_voxels": (rsgd_err2 / n_rsgd as f64).sqrt(),
+            },
+            "levenberg_marquardt": {
+                "method": "Levenberg-Marquardt on SSD, trilinear, warm-started 0.07 mm from the answer",
+                "pairs": lm_ms.len(),
+                "median_ms": median(&mut lm_ms),
+                "median_iterations": median(&mut lm_iterations),
+                "error_rms_voxels": (lm_err2 / n_rsgd as f64).sqrt(),
+            },
+            "threads": 1,
+        }))?
+    );
     Ok(())
 }
 
@@ -171,7 +176,11 @@ fn pair_from_files(fixed: &Path, moving: &Path, method: Method) -> Result<(), Bo
     let a = formats::read_nifti(fixed)?;
     let b = formats::read_nifti(moving)?;
     if a.dims != b.dims || a.spacing_mm.iter().zip(&b.spacing_mm).any(|(x, y)| (x - y).abs() > 1e-6 * x.abs()) {
-        return Err(format!("the volumes are on different grids: {:?} voxels of {:?} mm against {:?} of {:?} mm; resample one onto the other first", a.dims, a.spacing_mm, b.dims, b.spacing_mm).into());
+        return Err(format!(
+            "the volumes are on different grids: {:?} voxels of {:?} mm against {:?} of {:?} mm; resample one onto the other first",
+            a.dims, a.spacing_mm, b.dims, b.spacing_mm
+        )
+        .into());
     }
     // A shifted origin is a translation too: the content's move in the world.
     let world = |d: [f64; 3]| -> Vec<f64> { (0..3).map(|i| d[i] + b.origin_mm[i] - a.origin_mm[i]).collect() };
@@ -181,17 +190,26 @@ fn pair_from_files(fixed: &Path, moving: &Path, method: Method) -> Result<(), Bo
             let mut tracker = TranslationTracker::new(&a.data, a.dims, a.spacing_mm, Params::default())?;
             let e = tracker.estimate(&b.data, None)?;
             let ms = (now_ns() - t0) as f64 * 1e-6;
-            println!("{}", serde_json::json!({"method": "tracker", "displacement_mm": e.displacement_mm, "displacement_world_mm": world(e.displacement_mm), "confidence": e.confidence, "iterations": e.iterations, "global_search": e.used_global_search, "ms": ms}));
+            println!(
+                "{}",
+                serde_json::json!({"method": "tracker", "displacement_mm": e.displacement_mm, "displacement_world_mm": world(e.displacement_mm), "confidence": e.confidence, "iterations": e.iterations, "global_search": e.used_global_search, "ms": ms})
+            );
         }
         Method::Rsgd => {
             let r = register::rsgd::register(&a.data, &b.data, a.dims, a.spacing_mm, [0.0; 3], &register::rsgd::RsgdParams::default())?;
             let ms = (now_ns() - t0) as f64 * 1e-6;
-            println!("{}", serde_json::json!({"method": "rsgd", "displacement_mm": r.displacement_mm, "displacement_world_mm": world(r.displacement_mm), "mean_squares": r.metric, "iterations": r.iterations, "ms": ms}));
+            println!(
+                "{}",
+                serde_json::json!({"method": "rsgd", "displacement_mm": r.displacement_mm, "displacement_world_mm": world(r.displacement_mm), "mean_squares": r.metric, "iterations": r.iterations, "ms": ms})
+            );
         }
         Method::Lm => {
             let r = register::lm::register(&a.data, &b.data, a.dims, a.spacing_mm, [0.0; 3], &register::lm::LmParams::default())?;
             let ms = (now_ns() - t0) as f64 * 1e-6;
-            println!("{}", serde_json::json!({"method": "lm", "displacement_mm": r.displacement_mm, "displacement_world_mm": world(r.displacement_mm), "mean_squares": r.metric, "iterations": r.iterations, "converged": r.converged, "ms": ms}));
+            println!(
+                "{}",
+                serde_json::json!({"method": "lm", "displacement_mm": r.displacement_mm, "displacement_world_mm": world(r.displacement_mm), "mean_squares": r.metric, "iterations": r.iterations, "converged": r.converged, "ms": ms})
+            );
         }
     }
     Ok(())
@@ -237,7 +255,10 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     let wake = iox::wakeup(&node, services::VOLUME)?.listener_builder().create()?;
     let motion = iox::motion_service(&node)?.publisher_builder().create()?;
     let notify = iox::wakeup(&node, services::MOTION)?.notifier_builder().create()?;
-    let mut csv = ctx.append_csv("register-estimates.csv", "frame,t_acq_ns,t_beamformed_ns,t_estimated_ns,status,dx_mm,dy_mm,dz_mm,confidence,iterations,global_search,compute_ms")?;
+    let mut csv = ctx.append_csv(
+        "register-estimates.csv",
+        "frame,t_acq_ns,t_beamformed_ns,t_estimated_ns,status,dx_mm,dy_mm,dz_mm,confidence,iterations,global_search,compute_ms",
+    )?;
 
     let waitset = WaitSetBuilder::new().create::<ipc::Service>()?;
     let on_volume = waitset.attach_notification(&wake)?;
@@ -269,7 +290,12 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         if sample.payload().len() != h.grid.len() || !sample.payload().iter().all(|v| v.is_finite()) {
             bad_volumes += 1;
             if bad_volumes.is_power_of_two() {
-                ctx.log(format!("frame {}: a volume of {} values for a grid of {} voxels, or not finite: skipped ({bad_volumes} so far)", h.frame, sample.payload().len(), h.grid.len()));
+                ctx.log(format!(
+                    "frame {}: a volume of {} values for a grid of {} voxels, or not finite: skipped ({bad_volumes} so far)",
+                    h.frame,
+                    sample.payload().len(),
+                    h.grid.len()
+                ));
             }
             wire::run::progressed();
             return CallbackProgression::Continue;
@@ -349,7 +375,10 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         CallbackProgression::Continue
     });
     drop(csv);
-    ctx.log(format!("{estimates} estimates, {skipped} volumes overtaken, {bad_volumes} bad volumes skipped, {} global re-checks after a drop in confidence", tracker.as_ref().map_or(0, |(f, _)| f.rechecks)));
+    ctx.log(format!(
+        "{estimates} estimates, {skipped} volumes overtaken, {bad_volumes} bad volumes skipped, {} global re-checks after a drop in confidence",
+        tracker.as_ref().map_or(0, |(f, _)| f.rechecks)
+    ));
     if let Some(f) = failure {
         return Err(f.into());
     }

@@ -44,10 +44,7 @@ pub(crate) struct PhaseCorrelator {
 
 impl std::fmt::Debug for PhaseCorrelator {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("PhaseCorrelator")
-            .field("dims", &self.dims)
-            .field("padded", &self.padded)
-            .finish_non_exhaustive()
+        f.debug_struct("PhaseCorrelator").field("dims", &self.dims).field("padded", &self.padded).finish_non_exhaustive()
     }
 }
 
@@ -87,12 +84,7 @@ impl PhaseCorrelator {
         let mut planner = FftPlanner::<f32>::new();
         let forward = padded.map(|n| planner.plan_fft_forward(n));
         let inverse = padded.map(|n| planner.plan_fft_inverse(n));
-        let scratch_len = forward
-            .iter()
-            .chain(&inverse)
-            .map(|f| f.get_inplace_scratch_len())
-            .max()
-            .unwrap_or(0);
+        let scratch_len = forward.iter().chain(&inverse).map(|f| f.get_inplace_scratch_len()).max().unwrap_or(0);
 
         let w = [hann(dims[0]), hann(dims[1]), hann(dims[2])];
         let mut window = Vec::with_capacity(reference.len());
@@ -145,11 +137,7 @@ impl PhaseCorrelator {
 
     /// Window-weighted mean removal, window, zero-pad into `buffer`.
     fn load_windowed(&mut self, volume: &[f32]) {
-        let weighted: f64 = volume
-            .iter()
-            .zip(&self.window)
-            .map(|(&v, &w)| (v * w) as f64)
-            .sum();
+        let weighted: f64 = volume.iter().zip(&self.window).map(|(&v, &w)| (v * w) as f64).sum();
         let mean = (weighted / self.window_sum) as f32;
         self.buffer.fill(Complex32::default());
         let [_, ny, nz] = self.dims;
@@ -158,11 +146,7 @@ impl PhaseCorrelator {
             for iy in 0..ny {
                 let src = (ix * ny + iy) * nz;
                 let dst = (ix * py + iy) * pz;
-                for ((b, &v), &w) in self.buffer[dst..dst + nz]
-                    .iter_mut()
-                    .zip(&volume[src..src + nz])
-                    .zip(&self.window[src..src + nz])
-                {
+                for ((b, &v), &w) in self.buffer[dst..dst + nz].iter_mut().zip(&volume[src..src + nz]).zip(&self.window[src..src + nz]) {
                     *b = Complex32::new((v - mean) * w, 0.0);
                 }
             }
@@ -171,11 +155,7 @@ impl PhaseCorrelator {
 
     /// In-place 3-D FFT of `buffer` (z-fastest layout in and out).
     fn transform(&mut self, forward: bool) {
-        let plans = if forward {
-            &self.forward
-        } else {
-            &self.inverse
-        };
+        let plans = if forward { &self.forward } else { &self.inverse };
         let [px, py, pz] = self.padded;
         // [x][y][z] -> FFT z -> [y][z][x] -> FFT x -> [z][x][y] -> FFT y -> [x][y][z]
         plans[2].process_with_scratch(&mut self.buffer, &mut self.scratch);
@@ -208,16 +188,8 @@ impl PhaseCorrelator {
             hi[a] = (at[a] + 1) % n;
             let (vm, v0, vp) = (value(lo), value(at), value(hi));
             let curvature = vm - 2.0 * v0 + vp;
-            let delta = if curvature < 0.0 {
-                (0.5 * (vm - vp) / curvature).clamp(-0.5, 0.5)
-            } else {
-                0.0
-            };
-            let signed = if at[a] > n / 2 {
-                at[a] as f64 - n as f64
-            } else {
-                at[a] as f64
-            };
+            let delta = if curvature < 0.0 { (0.5 * (vm - vp) / curvature).clamp(-0.5, 0.5) } else { 0.0 };
+            let signed = if at[a] > n / 2 { at[a] as f64 - n as f64 } else { at[a] as f64 };
             shift[a] = signed + delta;
         }
         shift
@@ -240,9 +212,7 @@ mod tests {
                             for z in 0..n[2] {
                                 let phase = sign
                                     * std::f64::consts::TAU
-                                    * ((kx * x) as f64 / n[0] as f64
-                                        + (ky * y) as f64 / n[1] as f64
-                                        + (kz * z) as f64 / n[2] as f64);
+                                    * ((kx * x) as f64 / n[0] as f64 + (ky * y) as f64 / n[1] as f64 + (kz * z) as f64 / n[2] as f64);
                                 let v = input[(x * n[1] + y) * n[2] + z];
                                 acc.0 += v.re as f64 * phase.cos() - v.im as f64 * phase.sin();
                                 acc.1 += v.re as f64 * phase.sin() + v.im as f64 * phase.cos();
@@ -265,9 +235,7 @@ mod tests {
         assert_eq!(pc.padded, [5, 5, 8]);
         let n = pc.padded;
         let mut rng = crate::synth::Rng::new(9);
-        let input: Vec<Complex32> = (0..n.iter().product())
-            .map(|_| Complex32::new(rng.normal() as f32, rng.normal() as f32))
-            .collect();
+        let input: Vec<Complex32> = (0..n.iter().product()).map(|_| Complex32::new(rng.normal() as f32, rng.normal() as f32)).collect();
         for forward in [true, false] {
             pc.buffer.copy_from_slice(&input);
             pc.transform(forward);
@@ -297,10 +265,7 @@ mod tests {
             let m = scene.render(dims, sp, [shift[0] * 0.4, shift[1] * 0.4, shift[2] * 0.4]);
             let d = pc.estimate(&m);
             for a in 0..3 {
-                assert!(
-                    (d[a] - shift[a]).abs() < 0.5,
-                    "axis {a}: {d:?} vs {shift:?}"
-                );
+                assert!((d[a] - shift[a]).abs() < 0.5, "axis {a}: {d:?} vs {shift:?}");
             }
         }
     }

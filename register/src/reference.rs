@@ -31,33 +31,20 @@ pub struct SearchWindow {
 
 impl Default for SearchWindow {
     fn default() -> Self {
-        SearchWindow {
-            radius_voxels: 3,
-            final_step_voxels: 0.005,
-            min_overlap_fraction: 0.3,
-        }
+        SearchWindow { radius_voxels: 3, final_step_voxels: 0.005, min_overlap_fraction: 0.3 }
     }
 }
 
 /// Mean squared difference `moving(x + p) - reference(x)` over the template
 /// voxels whose sample point is inside `moving`, and how many there were;
 /// `None` if there were none.
-pub fn mean_ssd(
-    reference: &[f32],
-    moving: &[f32],
-    dims: [usize; 3],
-    p_voxels: [f64; 3],
-) -> Option<(f64, usize)> {
+pub fn mean_ssd(reference: &[f32], moving: &[f32], dims: [usize; 3], p_voxels: [f64; 3]) -> Option<(f64, usize)> {
     let mut sum = 0.0;
     let mut count = 0;
     for ix in 1..dims[0] - 1 {
         for iy in 1..dims[1] - 1 {
             for iz in 1..dims[2] - 1 {
-                let pos = [
-                    ix as f64 + p_voxels[0],
-                    iy as f64 + p_voxels[1],
-                    iz as f64 + p_voxels[2],
-                ];
+                let pos = [ix as f64 + p_voxels[0], iy as f64 + p_voxels[1], iz as f64 + p_voxels[2]];
                 if let Some(v) = sample_trilinear(moving, dims, pos) {
                     let r = v - reference[index(dims, ix, iy, iz)] as f64;
                     sum += r * r;
@@ -77,21 +64,13 @@ pub fn mean_ssd(
 /// [`crate::TranslationTracker::new`]; [`RegisterError::InvalidParams`] for a
 /// non-positive final step; [`RegisterError::NoOverlap`] when no shift in the
 /// window has enough overlap.
-pub fn brute_force_ssd(
-    reference: &[f32],
-    moving: &[f32],
-    dims: [usize; 3],
-    spacing_mm: [f64; 3],
-    window: SearchWindow,
-) -> Result<[f64; 3], RegisterError> {
+pub fn brute_force_ssd(reference: &[f32], moving: &[f32], dims: [usize; 3], spacing_mm: [f64; 3], window: SearchWindow) -> Result<[f64; 3], RegisterError> {
     crate::check_volume(reference, dims)?;
     crate::check_volume(moving, dims)?;
     crate::check_spacing(spacing_mm)?;
     let positive = window.final_step_voxels > 0.0; // false for NaN too
     if !positive {
-        return Err(RegisterError::InvalidParams {
-            reason: "final_step_voxels must be positive",
-        });
+        return Err(RegisterError::InvalidParams { reason: "final_step_voxels must be positive" });
     }
     let template: usize = dims.iter().map(|n| n - 2).product();
     let min_count = window.min_overlap_fraction * template as f64;
@@ -123,11 +102,7 @@ pub fn brute_force_ssd(
         for i in -1..=1 {
             for j in -1..=1 {
                 for k in -1..=1 {
-                    let p = [
-                        centre[0] + i as f64 * step,
-                        centre[1] + j as f64 * step,
-                        centre[2] + k as f64 * step,
-                    ];
+                    let p = [centre[0] + i as f64 * step, centre[1] + j as f64 * step, centre[2] + k as f64 * step];
                     let s = score(p);
                     if s < best.1 {
                         best = (p, s);
@@ -140,11 +115,7 @@ pub fn brute_force_ssd(
         }
         step *= 0.5;
     }
-    Ok([
-        best.0[0] * spacing_mm[0],
-        best.0[1] * spacing_mm[1],
-        best.0[2] * spacing_mm[2],
-    ])
+    Ok([best.0[0] * spacing_mm[0], best.0[1] * spacing_mm[1], best.0[2] * spacing_mm[2]])
 }
 
 #[cfg(test)]
@@ -159,11 +130,7 @@ mod tests {
         let scene = synth::band_limited_speckle(8, dims, sp, 2.0);
         let r = scene.render(dims, sp, [0.0; 3]);
         let m = scene.render(dims, sp, [0.8, -0.5, 0.3]);
-        let window = SearchWindow {
-            radius_voxels: 2,
-            final_step_voxels: 0.1,
-            min_overlap_fraction: 0.3,
-        };
+        let window = SearchWindow { radius_voxels: 2, final_step_voxels: 0.1, min_overlap_fraction: 0.3 };
         let d = brute_force_ssd(&r, &m, dims, sp, window).unwrap();
         let want = [0.8, -0.5, 0.3];
         for a in 0..3 {

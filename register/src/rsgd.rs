@@ -109,7 +109,14 @@ fn metric_and_gradient(l: &Level, d_mm: [f64; 3]) -> Option<(f64, [f64; 3])> {
 
 /// Registers `moving` to `reference` (same grid): the displacement `d`, mm,
 /// with `moving(x) = reference(x - d)`, from `initial_mm`.
-pub fn register(reference: &[f32], moving: &[f32], dims: [usize; 3], spacing_mm: [f64; 3], initial_mm: [f64; 3], params: &RsgdParams) -> Result<RsgdResult, RegisterError> {
+pub fn register(
+    reference: &[f32],
+    moving: &[f32],
+    dims: [usize; 3],
+    spacing_mm: [f64; 3],
+    initial_mm: [f64; 3],
+    params: &RsgdParams,
+) -> Result<RsgdResult, RegisterError> {
     check_pair(reference, moving, dims, spacing_mm, initial_mm)?;
     if params.levels == 0 || !(params.relaxation > 0.0 && params.relaxation < 1.0) || !(params.initial_step_voxels > 0.0 && params.min_step_voxels > 0.0) {
         return Err(RegisterError::InvalidParams { reason: "RSGD needs at least one level, a relaxation in (0, 1) and positive steps" });

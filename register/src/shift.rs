@@ -34,18 +34,8 @@ pub(crate) struct Stencil {
 impl Stencil {
     /// The stencil for `p_voxels` over the template box `[domain_lo, domain_hi)`;
     /// `None` when no template voxel samples inside the volume (or `p` is not finite).
-    pub fn new(
-        p_voxels: [f64; 3],
-        dims: [usize; 3],
-        domain_lo: [usize; 3],
-        domain_hi: [usize; 3],
-    ) -> Option<Stencil> {
-        let mut s = Stencil {
-            offset: [0; 3],
-            frac: [0.0; 3],
-            lo: [0; 3],
-            hi: [0; 3],
-        };
+    pub fn new(p_voxels: [f64; 3], dims: [usize; 3], domain_lo: [usize; 3], domain_hi: [usize; 3]) -> Option<Stencil> {
+        let mut s = Stencil { offset: [0; 3], frac: [0.0; 3], lo: [0; 3], hi: [0; 3] };
         for a in 0..3 {
             let p = p_voxels[a];
             // Past the volume size there is no overlap; also rejects NaN.
@@ -80,34 +70,17 @@ impl Stencil {
     /// Resample the moving volume along the valid z row of template voxel
     /// `(ix, iy, lo_z..hi_z)` into `out[..row_len]`.
     #[inline(always)]
-    pub fn sample_row(
-        &self,
-        moving: &[f32],
-        dims: [usize; 3],
-        ix: usize,
-        iy: usize,
-        out: &mut [f32],
-    ) {
+    pub fn sample_row(&self, moving: &[f32], dims: [usize; 3], ix: usize, iy: usize, out: &mut [f32]) {
         let len = self.row_len();
         let sx = (ix as isize + self.offset[0]) as usize;
         let sy = (iy as isize + self.offset[1]) as usize;
         let sz = (self.lo[2] as isize + self.offset[2]) as usize;
         let row = |x: usize, y: usize| &moving[index(dims, x, y, sz)..][..len + 1];
-        let (r00, r01, r10, r11) = (
-            row(sx, sy),
-            row(sx, sy + 1),
-            row(sx + 1, sy),
-            row(sx + 1, sy + 1),
-        );
+        let (r00, r01, r10, r11) = (row(sx, sy), row(sx, sy + 1), row(sx + 1, sy), row(sx + 1, sy + 1));
         let [fx, fy, fz] = self.frac;
         let lerp_z = |r: &[f32], k: usize| r[k] + fz * (r[k + 1] - r[k]);
         for (k, o) in out[..len].iter_mut().enumerate() {
-            let (a, b, c, d) = (
-                lerp_z(r00, k),
-                lerp_z(r01, k),
-                lerp_z(r10, k),
-                lerp_z(r11, k),
-            );
+            let (a, b, c, d) = (lerp_z(r00, k), lerp_z(r01, k), lerp_z(r10, k), lerp_z(r11, k));
             let ab = a + fy * (b - a);
             let cd = c + fy * (d - c);
             *o = ab + fx * (cd - ab);
@@ -149,40 +122,28 @@ mod tests {
     fn stencil_rows_match_per_voxel_sampler() {
         let dims = [9, 7, 11];
         let mut rng = Rng::new(5);
-        let vol: Vec<f32> = (0..dims.iter().product())
-            .map(|_| rng.uniform() as f32)
-            .collect();
+        let vol: Vec<f32> = (0..dims.iter().product()).map(|_| rng.uniform() as f32).collect();
         let (lo, hi) = ([1, 1, 1], [8, 6, 10]);
         for _ in 0..50 {
-            let p = [
-                rng.range(-3.0, 3.0),
-                rng.range(-3.0, 3.0),
-                rng.range(-3.0, 3.0),
-            ];
+            let p = [rng.range(-3.0, 3.0), rng.range(-3.0, 3.0), rng.range(-3.0, 3.0)];
             let s = Stencil::new(p, dims, lo, hi).expect("small shifts overlap");
             let mut fast = vec![0.0; 16];
             let mut checked = 0;
             for ix in 0..dims[0] {
                 for iy in 0..dims[1] {
-                    let in_box =
-                        (s.lo[0]..s.hi[0]).contains(&ix) && (s.lo[1]..s.hi[1]).contains(&iy);
+                    let in_box = (s.lo[0]..s.hi[0]).contains(&ix) && (s.lo[1]..s.hi[1]).contains(&iy);
                     if in_box {
                         s.sample_row(&vol, dims, ix, iy, &mut fast);
                     }
                     for iz in lo[2]..hi[2] {
                         let pos = [ix as f64 + p[0], iy as f64 + p[1], iz as f64 + p[2]];
                         let slow = sample_trilinear(&vol, dims, pos);
-                        let in_template =
-                            (lo[0]..hi[0]).contains(&ix) && (lo[1]..hi[1]).contains(&iy);
+                        let in_template = (lo[0]..hi[0]).contains(&ix) && (lo[1]..hi[1]).contains(&iy);
                         let in_stencil = in_box && (s.lo[2]..s.hi[2]).contains(&iz);
                         if !in_template {
                             continue;
                         }
-                        assert_eq!(
-                            slow.is_some(),
-                            in_stencil,
-                            "validity at {ix},{iy},{iz} p={p:?}"
-                        );
+                        assert_eq!(slow.is_some(), in_stencil, "validity at {ix},{iy},{iz} p={p:?}");
                         if let Some(v) = slow {
                             assert!((fast[iz - s.lo[2]] as f64 - v).abs() < 1e-5);
                             checked += 1;

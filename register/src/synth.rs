@@ -28,9 +28,7 @@ pub struct Rng {
 impl Rng {
     /// A generator whose sequence depends only on `seed`.
     pub fn new(seed: u64) -> Rng {
-        Rng {
-            state: seed ^ 0x5DEE_CE66_D1CE_4E5B,
-        }
+        Rng { state: seed ^ 0x5DEE_CE66_D1CE_4E5B }
     }
 
     /// The next 64 random bits.
@@ -110,11 +108,7 @@ const PSF_CUTOFF_SIGMAS: f64 = 3.5;
 impl Scene {
     /// An empty (black) scene.
     pub fn empty() -> Scene {
-        Scene {
-            speckle: None,
-            scatterers: Vec::new(),
-            ball: None,
-        }
+        Scene { speckle: None, scatterers: Vec::new(), ball: None }
     }
 
     /// Speckle only, seeded.
@@ -130,22 +124,11 @@ impl Scene {
         let scale = speckle.rms / (speckle.scatterers_per_mm3 * psf_energy).sqrt();
         let scatterers = (0..count)
             .map(|_| Scatterer {
-                position_mm: [
-                    rng.range(-e[0], e[0]),
-                    rng.range(-e[1], e[1]),
-                    rng.range(-e[2], e[2]),
-                ],
-                amplitude: [
-                    scale * rng.normal() * std::f64::consts::FRAC_1_SQRT_2,
-                    scale * rng.normal() * std::f64::consts::FRAC_1_SQRT_2,
-                ],
+                position_mm: [rng.range(-e[0], e[0]), rng.range(-e[1], e[1]), rng.range(-e[2], e[2])],
+                amplitude: [scale * rng.normal() * std::f64::consts::FRAC_1_SQRT_2, scale * rng.normal() * std::f64::consts::FRAC_1_SQRT_2],
             })
             .collect();
-        Scene {
-            speckle: Some(speckle),
-            scatterers,
-            ball: None,
-        }
+        Scene { speckle: Some(speckle), scatterers, ball: None }
     }
 
     /// This scene with a ball added.
@@ -171,13 +154,7 @@ impl Scene {
     ///
     /// # Panics
     /// If `out` has the wrong length.
-    pub fn render_into(
-        &self,
-        dims: [usize; 3],
-        spacing_mm: [f64; 3],
-        shift_mm: [f64; 3],
-        out: &mut [f32],
-    ) {
+    pub fn render_into(&self, dims: [usize; 3], spacing_mm: [f64; 3], shift_mm: [f64; 3], out: &mut [f32]) {
         let n = dims[0] * dims[1] * dims[2];
         assert_eq!(out.len(), n, "render_into: buffer length must be nx*ny*nz");
         let centre = |a: usize| 0.5 * (dims[a] as f64 - 1.0);
@@ -211,10 +188,7 @@ impl Scene {
                     for (jy, fy) in factors[1].iter().enumerate() {
                         let fxy = fx * fy;
                         let row = ((first[0] + jx) * dims[1] + first[1] + jy) * dims[2] + first[2];
-                        for (v, fz) in field[row..row + factors[2].len()]
-                            .iter_mut()
-                            .zip(&factors[2])
-                        {
+                        for (v, fz) in field[row..row + factors[2].len()].iter_mut().zip(&factors[2]) {
                             let w = fxy * fz;
                             v[0] += w * sc.amplitude[0];
                             v[1] += w * sc.amplitude[1];
@@ -252,46 +226,25 @@ impl Scene {
 /// `[0.5, 0.5, 0.35]` mm, 5 scatterers per mm^3, envelope RMS `rms`, and
 /// scatterers filling the volume plus `margin_mm` on every side (make the
 /// margin at least the largest shift you will render).
-pub fn typical_speckle(
-    dims: [usize; 3],
-    spacing_mm: [f64; 3],
-    rms: f64,
-    margin_mm: f64,
-) -> Speckle {
+pub fn typical_speckle(dims: [usize; 3], spacing_mm: [f64; 3], rms: f64, margin_mm: f64) -> Speckle {
     let psf_sigma_mm = [0.5, 0.5, 0.35];
     let mut half_extent_mm = [0.0; 3];
     for a in 0..3 {
-        half_extent_mm[a] = 0.5 * (dims[a] as f64 - 1.0) * spacing_mm[a]
-            + margin_mm
-            + PSF_CUTOFF_SIGMAS * psf_sigma_mm[a];
+        half_extent_mm[a] = 0.5 * (dims[a] as f64 - 1.0) * spacing_mm[a] + margin_mm + PSF_CUTOFF_SIGMAS * psf_sigma_mm[a];
     }
-    Speckle {
-        psf_sigma_mm,
-        scatterers_per_mm3: 5.0,
-        rms,
-        half_extent_mm,
-    }
+    Speckle { psf_sigma_mm, scatterers_per_mm3: 5.0, rms, half_extent_mm }
 }
 
 /// The project's typical target: a 1 mm bright ball (Gaussian sigma 0.5 mm,
 /// peak 1) at the volume centre in weak speckle (envelope RMS 0.05), with
 /// scatterers extending `margin_mm` past the volume.
 pub fn ball_in_speckle(seed: u64, dims: [usize; 3], spacing_mm: [f64; 3], margin_mm: f64) -> Scene {
-    Scene::speckle(seed, typical_speckle(dims, spacing_mm, 0.05, margin_mm)).with_ball(Ball {
-        centre_mm: [0.0; 3],
-        sigma_mm: 0.5,
-        peak: 1.0,
-    })
+    Scene::speckle(seed, typical_speckle(dims, spacing_mm, 0.05, margin_mm)).with_ball(Ball { centre_mm: [0.0; 3], sigma_mm: 0.5, peak: 1.0 })
 }
 
 /// Band-limited speckle alone (envelope RMS 1), scatterers extending
 /// `margin_mm` past the volume.
-pub fn band_limited_speckle(
-    seed: u64,
-    dims: [usize; 3],
-    spacing_mm: [f64; 3],
-    margin_mm: f64,
-) -> Scene {
+pub fn band_limited_speckle(seed: u64, dims: [usize; 3], spacing_mm: [f64; 3], margin_mm: f64) -> Scene {
     Scene::speckle(seed, typical_speckle(dims, spacing_mm, 1.0, margin_mm))
 }
 
@@ -330,11 +283,7 @@ mod tests {
         assert!((rms - 2.0).abs() < 0.3, "rms {rms}");
         assert!(v.iter().all(|&x| x >= 0.0));
 
-        let ball = Scene::empty().with_ball(Ball {
-            centre_mm: [0.0; 3],
-            sigma_mm: 0.5,
-            peak: 1.0,
-        });
+        let ball = Scene::empty().with_ball(Ball { centre_mm: [0.0; 3], sigma_mm: 0.5, peak: 1.0 });
         let odd = [21, 21, 21];
         let v = ball.render(odd, SPACING, [0.0; 3]);
         let max = v.iter().cloned().fold(0.0f32, f32::max);
@@ -349,9 +298,6 @@ mod tests {
         let xs: Vec<f64> = (0..20000).map(|_| a.normal()).collect();
         let mean = xs.iter().sum::<f64>() / xs.len() as f64;
         let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / xs.len() as f64;
-        assert!(
-            mean.abs() < 0.03 && (var - 1.0).abs() < 0.05,
-            "mean {mean} var {var}"
-        );
+        assert!(mean.abs() < 0.03 && (var - 1.0).abs() < 0.05, "mean {mean} var {var}");
     }
 }

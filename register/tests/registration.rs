@@ -9,9 +9,7 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
 use register::synth::{self, Rng, Scene};
-use register::{
-    GlobalSearch, Params, RegisterError, SearchWindow, TranslationTracker, brute_force_ssd,
-};
+use register::{GlobalSearch, Params, RegisterError, SearchWindow, TranslationTracker, brute_force_ssd};
 
 const DIMS: [usize; 3] = [31, 31, 31];
 const SPACING: [f64; 3] = [0.4, 0.4, 0.4];
@@ -76,18 +74,12 @@ fn scene(kind: Kind, seed: u64, margin_mm: f64) -> Scene {
 }
 
 fn to_mm(voxels: [f64; 3]) -> [f64; 3] {
-    [
-        voxels[0] * SPACING[0],
-        voxels[1] * SPACING[1],
-        voxels[2] * SPACING[2],
-    ]
+    [voxels[0] * SPACING[0], voxels[1] * SPACING[1], voxels[2] * SPACING[2]]
 }
 
 /// Largest per-axis error, voxels.
 fn error_voxels(displacement_mm: [f64; 3], truth_voxels: [f64; 3]) -> f64 {
-    (0..3)
-        .map(|a| (displacement_mm[a] / SPACING[a] - truth_voxels[a]).abs())
-        .fold(0.0, f64::max)
+    (0..3).map(|a| (displacement_mm[a] / SPACING[a] - truth_voxels[a]).abs()).fold(0.0, f64::max)
 }
 
 fn tracker(reference: &[f32]) -> TranslationTracker {
@@ -95,11 +87,7 @@ fn tracker(reference: &[f32]) -> TranslationTracker {
 }
 
 fn random_shift(rng: &mut Rng, max_voxels: f64) -> [f64; 3] {
-    [
-        rng.range(-max_voxels, max_voxels),
-        rng.range(-max_voxels, max_voxels),
-        rng.range(-max_voxels, max_voxels),
-    ]
+    [rng.range(-max_voxels, max_voxels), rng.range(-max_voxels, max_voxels), rng.range(-max_voxels, max_voxels)]
 }
 
 // --- accuracy --------------------------------------------------------------
@@ -115,15 +103,9 @@ fn known_subvoxel_shift_recovered_on_ball_and_speckle() {
         for initial in [None, Some([0.0; 3])] {
             let e = t.estimate(&moving, initial).unwrap();
             let err = error_voxels(e.displacement_mm, truth);
-            assert!(
-                err < SUBVOXEL_TOLERANCE,
-                "{kind:?} {initial:?}: error {err:.4} voxel, {e:?}"
-            );
+            assert!(err < SUBVOXEL_TOLERANCE, "{kind:?} {initial:?}: error {err:.4} voxel, {e:?}");
             assert!(e.converged, "{kind:?}: {e:?}");
-            assert!(
-                e.confidence > 0.8,
-                "{kind:?}: a good match must be confident: {e:?}"
-            );
+            assert!(e.confidence > 0.8, "{kind:?}: a good match must be confident: {e:?}");
         }
     }
 }
@@ -144,16 +126,10 @@ fn seeded_random_shifts_up_to_two_voxels_recovered() {
             let warm = t.estimate(&moving, Some(warm_start)).unwrap();
             for (how, e) in [("cold", cold), ("warm", warm)] {
                 let err = error_voxels(e.displacement_mm, truth);
-                assert!(
-                    err < SUBVOXEL_TOLERANCE,
-                    "{kind:?} seed {seed} {how} truth {truth:?}: {err:.4} voxel, {e:?}"
-                );
+                assert!(err < SUBVOXEL_TOLERANCE, "{kind:?} seed {seed} {how} truth {truth:?}: {err:.4} voxel, {e:?}");
                 assert!(e.confidence > 0.8, "{kind:?} seed {seed} {how}: {e:?}");
             }
-            assert!(
-                !warm.used_global_search,
-                "a warm start this close needs no global search: {warm:?}"
-            );
+            assert!(!warm.used_global_search, "a warm start this close needs no global search: {warm:?}");
         }
     }
 }
@@ -170,10 +146,7 @@ fn large_shift_found_by_global_search() {
             let e = tracker(&reference).estimate(&moving, None).unwrap();
             let err = error_voxels(e.displacement_mm, truth);
             assert!(e.used_global_search);
-            assert!(
-                err < LARGE_SHIFT_TOLERANCE,
-                "{kind:?} {truth:?}: {err:.4} voxel, {e:?}"
-            );
+            assert!(err < LARGE_SHIFT_TOLERANCE, "{kind:?} {truth:?}: {err:.4} voxel, {e:?}");
             assert!(e.confidence > 0.8, "{kind:?} {truth:?}: {e:?}");
         }
     }
@@ -188,10 +161,7 @@ fn shifts_of_forty_percent_found_in_either_sign() {
         let moving = s.render(DIMS, SPACING, to_mm(truth));
         let e = tracker(&reference).estimate(&moving, None).unwrap();
         let err = error_voxels(e.displacement_mm, truth);
-        assert!(
-            err < LARGE_SHIFT_TOLERANCE,
-            "{truth:?}: {err:.4} voxel, {e:?}"
-        );
+        assert!(err < LARGE_SHIFT_TOLERANCE, "{truth:?}: {err:.4} voxel, {e:?}");
     }
 }
 
@@ -210,15 +180,9 @@ fn warm_started_tracking_follows_a_breathing_trajectory() {
         let e = t.estimate(&moving, previous).unwrap();
         let truth = [truth_mm[0] / 0.4, truth_mm[1] / 0.4, truth_mm[2] / 0.4];
         let err = error_voxels(e.displacement_mm, truth);
-        assert!(
-            err < SUBVOXEL_TOLERANCE,
-            "frame {frame}: {err:.4} voxel, {e:?}"
-        );
+        assert!(err < SUBVOXEL_TOLERANCE, "frame {frame}: {err:.4} voxel, {e:?}");
         if frame > 0 {
-            assert!(
-                !e.used_global_search && e.iterations <= 6,
-                "frame {frame}: {e:?}"
-            );
+            assert!(!e.used_global_search && e.iterations <= 6, "frame {frame}: {e:?}");
         }
         previous = Some(e.displacement_mm);
     }
@@ -237,10 +201,7 @@ fn non_cubic_volume_with_anisotropic_spacing() {
         let e = t.estimate(&moving, None).unwrap();
         for a in 0..3 {
             let err = (e.displacement_mm[a] - truth_mm[a]).abs() / spacing[a];
-            assert!(
-                err < SUBVOXEL_TOLERANCE,
-                "axis {a} {truth_mm:?}: {err:.4} voxel, {e:?}"
-            );
+            assert!(err < SUBVOXEL_TOLERANCE, "axis {a} {truth_mm:?}: {err:.4} voxel, {e:?}");
         }
     }
 }
@@ -260,21 +221,13 @@ fn non_cubic_volume_with_anisotropic_spacing() {
 #[test]
 fn fast_estimate_agrees_with_brute_force_ssd() {
     let dims = [21, 21, 21];
-    let window = SearchWindow {
-        radius_voxels: 2,
-        final_step_voxels: 0.005,
-        min_overlap_fraction: 0.3,
-    };
+    let window = SearchWindow { radius_voxels: 2, final_step_voxels: 0.005, min_overlap_fraction: 0.3 };
     let mut rng = Rng::new(77);
     for case in 0..8u64 {
         let smooth = case % 2 == 1;
         let s = if smooth {
             let centre_mm = to_mm(random_shift(&mut rng, 2.0));
-            Scene::empty().with_ball(synth::Ball {
-                centre_mm,
-                sigma_mm: 1.0,
-                peak: 1.0,
-            })
+            Scene::empty().with_ball(synth::Ball { centre_mm, sigma_mm: 1.0, peak: 1.0 })
         } else {
             Scene::speckle(600 + case, synth::typical_speckle(dims, SPACING, 1.0, 1.0))
         };
@@ -287,10 +240,7 @@ fn fast_estimate_agrees_with_brute_force_ssd() {
         let tolerance = if smooth { 0.02 } else { 0.12 };
         for a in 0..3 {
             let diff = (fast.displacement_mm[a] - slow[a]).abs() / SPACING[a];
-            assert!(
-                diff < tolerance,
-                "case {case} axis {a}: fast {fast:?} slow {slow:?} truth {truth:?}"
-            );
+            assert!(diff < tolerance, "case {case} axis {a}: fast {fast:?} slow {slow:?} truth {truth:?}");
         }
     }
 }
@@ -306,10 +256,7 @@ fn decorrelated_input_gives_low_confidence() {
         let mut t = tracker(&a);
         for initial in [None, Some([0.0; 3])] {
             let e = t.estimate(&b, initial).unwrap();
-            assert!(
-                e.confidence < 0.5,
-                "independent speckle {seed} {initial:?}: {e:?}"
-            );
+            assert!(e.confidence < 0.5, "independent speckle {seed} {initial:?}: {e:?}");
         }
 
         // The ball (and the tissue with it) moved 12 mm: out of the volume.
@@ -319,10 +266,7 @@ fn decorrelated_input_gives_low_confidence() {
         let mut t = tracker(&reference);
         for initial in [None, Some([0.0; 3])] {
             let e = t.estimate(&gone, initial).unwrap();
-            assert!(
-                e.confidence < 0.5,
-                "ball moved out {seed} {initial:?}: {e:?}"
-            );
+            assert!(e.confidence < 0.5, "ball moved out {seed} {initial:?}: {e:?}");
         }
     }
 }
@@ -332,15 +276,10 @@ fn confidence_is_zero_below_min_overlap() {
     let s = scene(Kind::Ball, 1000, 2.0);
     let reference = s.render(DIMS, SPACING, [0.0; 3]);
     let mut t = tracker(&reference);
-    let (confidence, overlap) = t
-        .confidence_at(&reference, to_mm([22.0, 0.0, 0.0]))
-        .unwrap();
+    let (confidence, overlap) = t.confidence_at(&reference, to_mm([22.0, 0.0, 0.0])).unwrap();
     assert!(overlap < 0.3 && confidence == 0.0, "{confidence} {overlap}");
     let (confidence, overlap) = t.confidence_at(&reference, [0.0; 3]).unwrap();
-    assert!(
-        overlap == 1.0 && confidence > 0.999_99,
-        "{confidence} {overlap}"
-    );
+    assert!(overlap == 1.0 && confidence > 0.999_99, "{confidence} {overlap}");
 }
 
 // --- bad input -------------------------------------------------------------
@@ -349,30 +288,11 @@ fn confidence_is_zero_below_min_overlap() {
 fn mismatched_length_is_dims_mismatch() {
     let reference = scene(Kind::Speckle, 1, 0.0).render(DIMS, SPACING, [0.0; 3]);
     let e = TranslationTracker::new(&reference[1..], DIMS, SPACING, Params::default()).unwrap_err();
-    assert!(
-        matches!(
-            e,
-            RegisterError::DimsMismatch {
-                expected_voxels: 29791,
-                actual_voxels: 29790,
-                ..
-            }
-        ),
-        "{e:?}"
-    );
+    assert!(matches!(e, RegisterError::DimsMismatch { expected_voxels: 29791, actual_voxels: 29790, .. }), "{e:?}");
 
     let mut t = tracker(&reference);
     let e = t.estimate(&reference[..1000], None).unwrap_err();
-    assert!(
-        matches!(
-            e,
-            RegisterError::DimsMismatch {
-                actual_voxels: 1000,
-                ..
-            }
-        ),
-        "{e:?}"
-    );
+    assert!(matches!(e, RegisterError::DimsMismatch { actual_voxels: 1000, .. }), "{e:?}");
     let e = t.global_estimate(&[]).unwrap_err();
     assert!(matches!(e, RegisterError::DimsMismatch { .. }), "{e:?}");
 }
@@ -383,27 +303,12 @@ fn dims_below_four_is_too_small() {
         let n = dims.iter().product();
         let volume: Vec<f32> = (0..n).map(|i| (i % 7) as f32).collect();
         let e = TranslationTracker::new(&volume, dims, SPACING, Params::default()).unwrap_err();
-        assert!(
-            matches!(
-                e,
-                RegisterError::TooSmall {
-                    min_per_axis: 4,
-                    ..
-                }
-            ),
-            "{dims:?}: {e:?}"
-        );
+        assert!(matches!(e, RegisterError::TooSmall { min_per_axis: 4, .. }), "{dims:?}: {e:?}");
     }
     // The smallest allowed size works.
     let dims = [4, 4, 4];
-    let blob = synth::Ball {
-        centre_mm: [0.1, -0.15, 0.05],
-        sigma_mm: 0.5,
-        peak: 1.0,
-    };
-    let volume = Scene::empty()
-        .with_ball(blob)
-        .render(dims, SPACING, [0.0; 3]);
+    let blob = synth::Ball { centre_mm: [0.1, -0.15, 0.05], sigma_mm: 0.5, peak: 1.0 };
+    let volume = Scene::empty().with_ball(blob).render(dims, SPACING, [0.0; 3]);
     let made = TranslationTracker::new(&volume, dims, SPACING, Params::default());
     assert!(made.is_ok(), "{:?}", made.err());
 }
@@ -429,31 +334,12 @@ fn non_finite_input_is_rejected() {
     let mut volume = scene(Kind::Speckle, 2, 0.0).render(DIMS, SPACING, [0.0; 3]);
     let mut t = tracker(&volume);
     let e = t.estimate(&volume, Some([f64::NAN, 0.0, 0.0])).unwrap_err();
-    assert!(
-        matches!(e, RegisterError::NonFinite { what: "initial_mm" }),
-        "{e:?}"
-    );
+    assert!(matches!(e, RegisterError::NonFinite { what: "initial_mm" }), "{e:?}");
     volume[100] = f32::INFINITY;
     let e = t.estimate(&volume, None).unwrap_err();
-    assert!(
-        matches!(
-            e,
-            RegisterError::NonFinite {
-                what: "moving volume"
-            }
-        ),
-        "{e:?}"
-    );
+    assert!(matches!(e, RegisterError::NonFinite { what: "moving volume" }), "{e:?}");
     let e = TranslationTracker::new(&volume, DIMS, SPACING, Params::default()).unwrap_err();
-    assert!(
-        matches!(
-            e,
-            RegisterError::NonFinite {
-                what: "reference volume"
-            }
-        ),
-        "{e:?}"
-    );
+    assert!(matches!(e, RegisterError::NonFinite { what: "reference volume" }), "{e:?}");
 }
 
 // --- the hot path ------------------------------------------------------------
@@ -464,10 +350,7 @@ fn estimate_does_not_allocate() {
     let reference = s.render(DIMS, SPACING, [0.0; 3]);
     let small = s.render(DIMS, SPACING, to_mm([0.3, -0.2, 0.1]));
     let large = s.render(DIMS, SPACING, to_mm([7.5, 4.0, -1.0]));
-    let always = Params {
-        global_search: GlobalSearch::Always,
-        ..Params::default()
-    };
+    let always = Params { global_search: GlobalSearch::Always, ..Params::default() };
     let mut t = TranslationTracker::new(&reference, DIMS, SPACING, always).unwrap();
     let before = allocations();
     let warm = t.estimate(&small, Some([0.1, -0.1, 0.0])).unwrap();
@@ -477,9 +360,5 @@ fn estimate_does_not_allocate() {
     let during = allocations() - before;
     assert_eq!(during, 0, "the hot path allocated {during} times");
     // And the calls did real work.
-    assert!(
-        warm.used_global_search
-            && cold.converged
-            && error_voxels(cold.displacement_mm, [7.5, 4.0, -1.0]) < 0.1
-    );
+    assert!(warm.used_global_search && cold.converged && error_voxels(cold.displacement_mm, [7.5, 4.0, -1.0]) < 0.1);
 }

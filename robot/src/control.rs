@@ -32,10 +32,7 @@ pub struct SafeWorkspace {
 impl SafeWorkspace {
     /// The pipeline's `[safety]` box around `centre`.
     pub fn from_config(safety: &Safety, centre: WorldMm) -> SafeWorkspace {
-        SafeWorkspace {
-            centre,
-            half_mm: safety.workspace_half_mm,
-        }
+        SafeWorkspace { centre, half_mm: safety.workspace_half_mm }
     }
 
     /// Inside or on the faces; a non-finite point never is.
@@ -46,10 +43,7 @@ impl SafeWorkspace {
     /// The same box as the controller's safe space (level 2 loads it).
     pub fn to_safe_space(&self) -> SafeSpace {
         let h = WorldMm(self.half_mm);
-        SafeSpace {
-            min: self.centre - h,
-            max: self.centre + h,
-        }
+        SafeSpace { min: self.centre - h, max: self.centre + h }
     }
 }
 
@@ -131,12 +125,7 @@ pub struct DecisionCounts {
 
 impl DecisionCounts {
     pub fn held(&self) -> u64 {
-        self.held_disabled
-            + self.held_not_tracked
-            + self.held_low_confidence
-            + self.held_non_finite
-            + self.held_jump
-            + self.held_outrun
+        self.held_disabled + self.held_not_tracked + self.held_low_confidence + self.held_non_finite + self.held_jump + self.held_outrun
     }
 }
 
@@ -435,28 +424,13 @@ mod tests {
     use wire::ProbeMm;
 
     fn law() -> ControlLaw {
-        let tracking = Tracking {
-            enabled: true,
-            gain: 1.0,
-            min_confidence: 0.5,
-            max_jump_mm: 5.0,
-        };
-        ControlLaw::new(
-            &tracking,
-            SafeWorkspace::from_config(&Safety::default(), WorldMm([0.0, 0.0, 100.0])),
-        )
+        let tracking = Tracking { enabled: true, gain: 1.0, min_confidence: 0.5, max_jump_mm: 5.0 };
+        ControlLaw::new(&tracking, SafeWorkspace::from_config(&Safety::default(), WorldMm([0.0, 0.0, 100.0])))
     }
 
-    fn estimate(
-        probe_at_acquisition: [f64; 3],
-        displacement: [f64; 3],
-        confidence: f64,
-    ) -> MotionEstimate {
+    fn estimate(probe_at_acquisition: [f64; 3], displacement: [f64; 3], confidence: f64) -> MotionEstimate {
         MotionEstimate {
-            probe_pose: Pose {
-                position: WorldMm(probe_at_acquisition),
-                rotation_deg: [180.0, 0.0, 0.0],
-            },
+            probe_pose: Pose { position: WorldMm(probe_at_acquisition), rotation_deg: [180.0, 0.0, 0.0] },
             displacement: ProbeMm(displacement),
             confidence,
             status: MotionStatus::Tracked as u32,
@@ -469,7 +443,10 @@ mod tests {
         use crate::predict::{Predictor, PredictorKind, PredictorParams};
         // The landmark moves at 5 mm/s along x; each estimate is 30 ms old
         // when it is decided on, taken with the probe still at x = 0.
-        let mut with = law().with_predictor(Predictor::new(PredictorParams { kind: PredictorKind::Kalman, ..PredictorParams::default() }), MotionLimits { max_speed_mm_s: 50.0, max_accel_mm_s2: 250.0 });
+        let mut with = law().with_predictor(
+            Predictor::new(PredictorParams { kind: PredictorKind::Kalman, ..PredictorParams::default() }),
+            MotionLimits { max_speed_mm_s: 50.0, max_accel_mm_s2: 250.0 },
+        );
         let mut without = law();
         let (mut last_with, mut last_without) = (0.0, 0.0);
         for k in 0..60u64 {
@@ -576,16 +553,11 @@ mod tests {
         let mut l = law();
         // The arm is elsewhere by now; only the estimate's pose counts.
         let d = l.decide(&estimate([2.0, -1.0, 100.0], [1.5, 0.5, -0.25], 0.9));
-        let Decision::Send(p) = d else {
-            panic!("{d:?}")
-        };
+        let Decision::Send(p) = d else { panic!("{d:?}") };
         assert_eq!(p.position, WorldMm([3.5, -0.5, 99.75]));
         assert_eq!(p.rotation_deg, [180.0, 0.0, 0.0]);
         // The same displacement seen from another acquisition pose.
-        let Decision::Send(p) = l.decide(&estimate([4.0, -1.0, 100.0], [1.5, 0.5, -0.25], 0.9))
-        else {
-            panic!()
-        };
+        let Decision::Send(p) = l.decide(&estimate([4.0, -1.0, 100.0], [1.5, 0.5, -0.25], 0.9)) else { panic!() };
         assert_eq!(p.position, WorldMm([5.5, -0.5, 99.75]));
         assert_eq!(l.last_sent(), Some(WorldMm([5.5, -0.5, 99.75])));
         assert_eq!(l.counts().sent, 2);
@@ -593,41 +565,21 @@ mod tests {
 
     #[test]
     fn the_gain_scales_the_correction() {
-        let tracking = Tracking {
-            gain: 0.5,
-            ..Tracking::default()
-        };
+        let tracking = Tracking { gain: 0.5, ..Tracking::default() };
         let mut l = ControlLaw::new(&tracking, law().workspace());
-        let Decision::Send(p) = l.decide(&estimate([0.0, 0.0, 100.0], [2.0, -4.0, 1.0], 0.9))
-        else {
-            panic!()
-        };
+        let Decision::Send(p) = l.decide(&estimate([0.0, 0.0, 100.0], [2.0, -4.0, 1.0], 0.9)) else { panic!() };
         assert_eq!(p.position, WorldMm([1.0, -2.0, 100.5]));
     }
 
     #[test]
     fn low_confidence_bad_status_and_non_finite_values_hold() {
         let mut l = law();
-        assert_eq!(
-            l.decide(&estimate([0.0, 0.0, 100.0], [1.0, 0.0, 0.0], 0.49)),
-            Decision::Hold(HoldReason::LowConfidence { confidence: 0.49 })
-        );
-        assert!(matches!(
-            l.decide(&estimate([0.0, 0.0, 100.0], [1.0, 0.0, 0.0], 0.5)),
-            Decision::Send(_)
-        ));
-        for status in [
-            MotionStatus::LowConfidence as u32,
-            MotionStatus::Failed as u32,
-            MotionStatus::Reference as u32,
-            99,
-        ] {
+        assert_eq!(l.decide(&estimate([0.0, 0.0, 100.0], [1.0, 0.0, 0.0], 0.49)), Decision::Hold(HoldReason::LowConfidence { confidence: 0.49 }));
+        assert!(matches!(l.decide(&estimate([0.0, 0.0, 100.0], [1.0, 0.0, 0.0], 0.5)), Decision::Send(_)));
+        for status in [MotionStatus::LowConfidence as u32, MotionStatus::Failed as u32, MotionStatus::Reference as u32, 99] {
             let mut e = estimate([0.0, 0.0, 100.0], [1.0, 0.0, 0.0], 0.9);
             e.status = status;
-            assert_eq!(
-                l.decide(&e),
-                Decision::Hold(HoldReason::NotTracked { status })
-            );
+            assert_eq!(l.decide(&e), Decision::Hold(HoldReason::NotTracked { status }));
         }
         for e in [
             estimate([0.0, 0.0, 100.0], [f64::NAN, 0.0, 0.0], 0.9),
@@ -638,45 +590,21 @@ mod tests {
             assert_eq!(l.decide(&e), Decision::Hold(HoldReason::NonFinite));
         }
         let c = l.counts();
-        assert_eq!(
-            (
-                c.sent,
-                c.held_low_confidence,
-                c.held_not_tracked,
-                c.held_non_finite
-            ),
-            (1, 1, 4, 4)
-        );
+        assert_eq!((c.sent, c.held_low_confidence, c.held_not_tracked, c.held_non_finite), (1, 1, 4, 4));
         assert_eq!(c.held(), 9);
-        assert_eq!(
-            l.last_sent(),
-            Some(WorldMm([1.0, 0.0, 100.0])),
-            "holds do not move the last target"
-        );
+        assert_eq!(l.last_sent(), Some(WorldMm([1.0, 0.0, 100.0])), "holds do not move the last target");
     }
 
     #[test]
     fn jumps_from_the_last_sent_target_hold() {
         let mut l = law();
         // The first command is measured from its own acquisition pose.
-        assert_eq!(
-            l.decide(&estimate([0.0, 0.0, 100.0], [5.5, 0.0, 0.0], 0.9)),
-            Decision::Hold(HoldReason::Jump { jump_mm: 5.5 })
-        );
-        assert!(matches!(
-            l.decide(&estimate([0.0, 0.0, 100.0], [3.0, 0.0, 0.0], 0.9)),
-            Decision::Send(_)
-        ));
+        assert_eq!(l.decide(&estimate([0.0, 0.0, 100.0], [5.5, 0.0, 0.0], 0.9)), Decision::Hold(HoldReason::Jump { jump_mm: 5.5 }));
+        assert!(matches!(l.decide(&estimate([0.0, 0.0, 100.0], [3.0, 0.0, 0.0], 0.9)), Decision::Send(_)));
         // 3 -> 8.5 is 5.5 mm: held, though only 4.5 mm from its own pose.
         let d = l.decide(&estimate([4.0, 0.0, 100.0], [4.5, 0.0, 0.0], 0.9));
-        assert!(
-            matches!(d, Decision::Hold(HoldReason::Jump { jump_mm }) if (jump_mm - 5.5).abs() < 1e-12),
-            "{d:?}"
-        );
-        assert!(matches!(
-            l.decide(&estimate([4.0, 0.0, 100.0], [3.9, 0.0, 0.0], 0.9)),
-            Decision::Send(_)
-        ));
+        assert!(matches!(d, Decision::Hold(HoldReason::Jump { jump_mm }) if (jump_mm - 5.5).abs() < 1e-12), "{d:?}");
+        assert!(matches!(l.decide(&estimate([4.0, 0.0, 100.0], [3.9, 0.0, 0.0], 0.9)), Decision::Send(_)));
         l.forget_last_target();
         assert_eq!(l.last_sent(), None);
         assert_eq!(l.counts().held_jump, 2);
@@ -691,12 +619,7 @@ mod tests {
         assert!(!w.contains(WorldMm([0.0, 0.0, 94.9])));
         // Depth is the tight axis: +-5 mm.
         let d = l.decide(&estimate([0.0, 0.0, 103.0], [0.0, 0.0, 2.5], 0.9));
-        assert_eq!(
-            d,
-            Decision::Refuse(RefuseReason::OutsideWorkspace {
-                target: WorldMm([0.0, 0.0, 105.5])
-            })
-        );
+        assert_eq!(d, Decision::Refuse(RefuseReason::OutsideWorkspace { target: WorldMm([0.0, 0.0, 105.5]) }));
         assert_eq!(d.outcome_code(), 3);
         let d = l.decide(&estimate([49.0, 0.0, 100.0], [1.5, 0.0, 0.0], 0.9));
         assert!(matches!(d, Decision::Refuse(_)));
@@ -709,7 +632,10 @@ mod tests {
 
     #[test]
     fn a_target_faster_than_the_arm_is_held_and_followed_again_when_it_slows() {
-        let mut l = law().with_predictor(Predictor::new(PredictorParams { kind: PredictorKind::Kalman, ..PredictorParams::default() }), MotionLimits { max_speed_mm_s: 20.0, max_accel_mm_s2: 250.0 });
+        let mut l = law().with_predictor(
+            Predictor::new(PredictorParams { kind: PredictorKind::Kalman, ..PredictorParams::default() }),
+            MotionLimits { max_speed_mm_s: 20.0, max_accel_mm_s2: 250.0 },
+        );
         let mut edges = DecisionEdges::default();
         let mut log = Vec::new();
         let (mut x, mut t) = (0.0, 0u64);
@@ -756,20 +682,24 @@ mod tests {
                 Edge::Ended { cause, frame, frames } => format!("-{cause}@{frame}/{frames}"),
             })
             .collect();
-        assert_eq!(names, ["+target-lost@2", "-target-lost@4/2", "+low-confidence@4", "-low-confidence@6/2", "+refused-outside-workspace@7", "-refused-outside-workspace@9/2"]);
+        assert_eq!(
+            names,
+            [
+                "+target-lost@2",
+                "-target-lost@4/2",
+                "+low-confidence@4",
+                "-low-confidence@6/2",
+                "+refused-outside-workspace@7",
+                "-refused-outside-workspace@9/2"
+            ]
+        );
     }
 
     #[test]
     fn tracking_disabled_always_holds() {
-        let tracking = Tracking {
-            enabled: false,
-            ..Tracking::default()
-        };
+        let tracking = Tracking { enabled: false, ..Tracking::default() };
         let mut l = ControlLaw::new(&tracking, law().workspace());
-        assert_eq!(
-            l.decide(&estimate([0.0, 0.0, 100.0], [1.0, 0.0, 0.0], 0.9)),
-            Decision::Hold(HoldReason::TrackingDisabled)
-        );
+        assert_eq!(l.decide(&estimate([0.0, 0.0, 100.0], [1.0, 0.0, 0.0], 0.9)), Decision::Hold(HoldReason::TrackingDisabled));
         assert_eq!(l.counts().held_disabled, 1);
     }
 }

@@ -24,9 +24,7 @@
 //! every target and on the actual position every tick, and the motion
 //! limits can only be lowered below the built-in ones.
 
-use crate::protocol::{
-    ActualPosition, CommandedPosition, Reply, Request, RobotStateFlags, SafeSpace, code,
-};
+use crate::protocol::{ActualPosition, CommandedPosition, Reply, Request, RobotStateFlags, SafeSpace, code};
 use crate::trajectory::{MotionLimits, Trajectory};
 use wire::config::Robot;
 use wire::{ControllerState, Pose, RobotTelemetry, WorldMm};
@@ -41,13 +39,8 @@ pub const ROTATION_TOLERANCE_DEG: f64 = 1e-3;
 /// A pipeline's `[robot]` values that a controller cannot run with.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ControllerConfigError {
-    #[error(
-        "robot.max_speed_mm_s = {max_speed_mm_s}, robot.max_accel_mm_s2 = {max_accel_mm_s2}: both must be finite and positive"
-    )]
-    BadLimits {
-        max_speed_mm_s: f64,
-        max_accel_mm_s2: f64,
-    },
+    #[error("robot.max_speed_mm_s = {max_speed_mm_s}, robot.max_accel_mm_s2 = {max_accel_mm_s2}: both must be finite and positive")]
+    BadLimits { max_speed_mm_s: f64, max_accel_mm_s2: f64 },
     #[error("robot.start_position_mm / start_rotation_deg must be finite")]
     BadStartPose,
 }
@@ -142,19 +135,10 @@ impl ArmController {
     /// A controller with its 48 V off, the arm at the configured start pose,
     /// the built-in limits from the configuration. `clock_origin_ns` is where
     /// tick time zero lies on the shared monotonic clock (telemetry times).
-    pub fn new(
-        config: &Robot,
-        clock_origin_ns: u64,
-    ) -> Result<ArmController, ControllerConfigError> {
-        let built_in = MotionLimits {
-            max_speed_mm_s: config.max_speed_mm_s,
-            max_accel_mm_s2: config.max_accel_mm_s2,
-        };
+    pub fn new(config: &Robot, clock_origin_ns: u64) -> Result<ArmController, ControllerConfigError> {
+        let built_in = MotionLimits { max_speed_mm_s: config.max_speed_mm_s, max_accel_mm_s2: config.max_accel_mm_s2 };
         if !built_in.is_valid() {
-            return Err(ControllerConfigError::BadLimits {
-                max_speed_mm_s: built_in.max_speed_mm_s,
-                max_accel_mm_s2: built_in.max_accel_mm_s2,
-            });
+            return Err(ControllerConfigError::BadLimits { max_speed_mm_s: built_in.max_speed_mm_s, max_accel_mm_s2: built_in.max_accel_mm_s2 });
         }
         let start = WorldMm(config.start_position_mm);
         if !start.is_finite() || !config.start_rotation_deg.iter().all(|v| v.is_finite()) {
@@ -233,17 +217,11 @@ impl ArmController {
     }
 
     pub fn actual_pose(&self) -> Pose {
-        Pose {
-            position: self.trajectory.position(),
-            rotation_deg: self.rotation_deg,
-        }
+        Pose { position: self.trajectory.position(), rotation_deg: self.rotation_deg }
     }
 
     pub fn commanded_pose(&self) -> Pose {
-        Pose {
-            position: self.commanded,
-            rotation_deg: self.rotation_deg,
-        }
+        Pose { position: self.commanded, rotation_deg: self.rotation_deg }
     }
 
     pub fn velocity_mm_s(&self) -> WorldMm {
@@ -340,10 +318,7 @@ impl ArmController {
             Motion::Tracking { target, .. } => {
                 self.trajectory.step(dt_s, target);
             }
-            Motion::Stopping {
-                decel_mm_s2,
-                disable_after,
-            } => {
+            Motion::Stopping { decel_mm_s2, disable_after } => {
                 if self.trajectory.brake_at(dt_s, decel_mm_s2) {
                     self.motion = Motion::Idle;
                     if disable_after {
@@ -382,10 +357,7 @@ impl ArmController {
     /// request).
     fn stop(&mut self, decel_mm_s2: f64, disable_after: bool) {
         let (decel_mm_s2, disable_after) = match self.motion {
-            Motion::Stopping {
-                decel_mm_s2: d,
-                disable_after: off,
-            } => (d.max(decel_mm_s2), off || disable_after),
+            Motion::Stopping { decel_mm_s2: d, disable_after: off } => (d.max(decel_mm_s2), off || disable_after),
             _ => (decel_mm_s2, disable_after),
         };
         self.motion = if self.trajectory.is_at_rest() {
@@ -394,10 +366,7 @@ impl ArmController {
             }
             Motion::Idle
         } else {
-            Motion::Stopping {
-                decel_mm_s2,
-                disable_after,
-            }
+            Motion::Stopping { decel_mm_s2, disable_after }
         };
     }
 
@@ -476,19 +445,8 @@ impl ArmController {
                 ok
             }
             GrpPowerOn => {
-                let disabling = matches!(
-                    self.motion,
-                    Motion::Stopping {
-                        disable_after: true,
-                        ..
-                    }
-                );
-                if !self.electrified
-                    || !self.master_started
-                    || self.estop_latched
-                    || self.fault.is_some()
-                    || disabling
-                {
+                let disabling = matches!(self.motion, Motion::Stopping { disable_after: true, .. });
+                if !self.electrified || !self.master_started || self.estop_latched || self.fault.is_some() || disabling {
                     return Err(REFUSED);
                 }
                 self.enabled = true;
@@ -542,9 +500,7 @@ impl ArmController {
                 if !limits.is_valid() {
                     return Err(code::BAD_REQUEST);
                 }
-                if limits.max_speed_mm_s > self.built_in.max_speed_mm_s
-                    || limits.max_accel_mm_s2 > self.built_in.max_accel_mm_s2
-                {
+                if limits.max_speed_mm_s > self.built_in.max_speed_mm_s || limits.max_accel_mm_s2 > self.built_in.max_accel_mm_s2 {
                     return Err(code::MOTION_LIMIT_EXCEEDED);
                 }
                 if self.in_motion() {
@@ -558,10 +514,7 @@ impl ArmController {
                     return Err(REFUSED);
                 }
                 let here = self.trajectory.position();
-                self.motion = Motion::Tracking {
-                    target: here,
-                    last_update_s: self.time_s(),
-                };
+                self.motion = Motion::Tracking { target: here, last_update_s: self.time_s() };
                 self.commanded = here;
                 ok
             }
@@ -572,16 +525,11 @@ impl ArmController {
                 ok
             }
             SetUpdateTrackingPose(pose) => {
-                if !matches!(self.motion, Motion::Tracking { .. })
-                    || self.state() != ControllerState::Moving
-                {
+                if !matches!(self.motion, Motion::Tracking { .. }) || self.state() != ControllerState::Moving {
                     return Err(REFUSED);
                 }
                 let target = self.check_target(&pose)?;
-                self.motion = Motion::Tracking {
-                    target,
-                    last_update_s: self.time_s(),
-                };
+                self.motion = Motion::Tracking { target, last_update_s: self.time_s() };
                 self.commanded = target;
                 ok
             }
@@ -594,11 +542,7 @@ impl ArmController {
                 ok
             }
             ReadActPos => Ok(ActualPosition::of_pose(self.actual_pose()).to_values()),
-            ReadCmdPos => Ok(CommandedPosition {
-                joints_deg: [0.0; 6],
-                pose: self.commanded_pose(),
-            }
-            .to_values()),
+            ReadCmdPos => Ok(CommandedPosition { joints_deg: [0.0; 6], pose: self.commanded_pose() }.to_values()),
             ReadRobotState => Ok(self.flags().to_values()),
             ReadCurFSM => Ok(vec![self.state() as u32 as f64]),
             EStop => {
@@ -644,17 +588,11 @@ mod tests {
     const DT: f64 = 1e-3;
 
     fn config() -> Robot {
-        Robot {
-            start_position_mm: [10.0, -5.0, 100.0],
-            ..Robot::default()
-        }
+        Robot { start_position_mm: [10.0, -5.0, 100.0], ..Robot::default() }
     }
 
     fn pose(x: f64, y: f64, z: f64) -> Pose {
-        Pose {
-            position: WorldMm([x, y, z]),
-            rotation_deg: Robot::default().start_rotation_deg,
-        }
+        Pose { position: WorldMm([x, y, z]), rotation_deg: Robot::default().start_rotation_deg }
     }
 
     fn ok(c: &mut ArmController, r: Request) -> Vec<f64> {
@@ -679,12 +617,7 @@ mod tests {
 
     fn standby() -> ArmController {
         let mut c = ArmController::new(&config(), 0).unwrap();
-        for r in [
-            Request::ConnectToBox,
-            Request::Electrify,
-            Request::StartMaster,
-            Request::GrpPowerOn,
-        ] {
+        for r in [Request::ConnectToBox, Request::Electrify, Request::StartMaster, Request::GrpPowerOn] {
             ok(&mut c, r);
         }
         assert_eq!(c.state(), ControllerState::Standby);
@@ -693,10 +626,7 @@ mod tests {
 
     fn space_around(c: &ArmController, half: f64) -> SafeSpace {
         let p = c.actual_pose().position;
-        SafeSpace {
-            min: p - WorldMm([half; 3]),
-            max: p + WorldMm([half; 3]),
-        }
+        SafeSpace { min: p - WorldMm([half; 3]), max: p + WorldMm([half; 3]) }
     }
 
     #[test]
@@ -709,10 +639,7 @@ mod tests {
         ok(&mut c, Request::Electrify);
         assert_eq!(c.state(), ControllerState::Disabled);
         assert_eq!(fails(&mut c, Request::GrpPowerOn), code::REFUSED_IN_STATE);
-        assert_eq!(
-            fails(&mut c, Request::MoveL(pose(0.0, 0.0, 0.0))),
-            code::REFUSED_IN_STATE
-        );
+        assert_eq!(fails(&mut c, Request::MoveL(pose(0.0, 0.0, 0.0))), code::REFUSED_IN_STATE);
         ok(&mut c, Request::StartMaster);
         ok(&mut c, Request::GrpPowerOn);
         assert_eq!(c.state(), ControllerState::Standby);
@@ -732,19 +659,10 @@ mod tests {
         ok(&mut c, Request::MoveL(target));
         assert_eq!(c.state(), ControllerState::Moving);
         assert_eq!(c.commanded_pose(), target);
-        assert_eq!(
-            fails(&mut c, Request::MoveL(pose(0.0, 0.0, 100.0))),
-            code::REFUSED_IN_STATE
-        );
-        assert_eq!(
-            fails(&mut c, Request::SetPoseTrackingState { tracking: true }),
-            code::REFUSED_IN_STATE
-        );
+        assert_eq!(fails(&mut c, Request::MoveL(pose(0.0, 0.0, 100.0))), code::REFUSED_IN_STATE);
+        assert_eq!(fails(&mut c, Request::SetPoseTrackingState { tracking: true }), code::REFUSED_IN_STATE);
         let limits = c.limits();
-        assert_eq!(
-            fails(&mut c, Request::SetMovePcsMotionLimits(limits)),
-            code::REFUSED_IN_STATE
-        );
+        assert_eq!(fails(&mut c, Request::SetMovePcsMotionLimits(limits)), code::REFUSED_IN_STATE);
         // 2 mm at 250 mm/s^2: 2 sqrt(2 / 250) = 0.179 s.
         run(&mut c, 0.17);
         assert_eq!(c.state(), ControllerState::Moving);
@@ -763,10 +681,7 @@ mod tests {
         let mut c = standby();
         let mut p = pose(11.0, -5.0, 100.0);
         p.rotation_deg[2] = 5.0;
-        assert_eq!(
-            fails(&mut c, Request::MoveL(p)),
-            code::ROTATION_NOT_SUPPORTED
-        );
+        assert_eq!(fails(&mut c, Request::MoveL(p)), code::ROTATION_NOT_SUPPORTED);
         // -180 is 180.
         p.rotation_deg = [-180.0, 0.0, 360.0];
         ok(&mut c, Request::MoveL(p));
@@ -778,56 +693,28 @@ mod tests {
         let space = space_around(&c, 5.0);
         ok(&mut c, Request::SetPcsSafeSpaceLimit(space));
         ok(&mut c, Request::SetPoseTrackingState { tracking: true });
-        ok(
-            &mut c,
-            Request::SetUpdateTrackingPose(pose(14.0, -5.0, 100.0)),
-        );
+        ok(&mut c, Request::SetUpdateTrackingPose(pose(14.0, -5.0, 100.0)));
         run(&mut c, 0.1);
         assert!(c.velocity_mm_s().norm() > 10.0);
         let p_refused = c.actual_pose().position;
-        assert_eq!(
-            fails(
-                &mut c,
-                Request::SetUpdateTrackingPose(pose(15.5, -5.0, 100.0))
-            ),
-            code::OUTSIDE_SAFE_SPACE
-        );
+        assert_eq!(fails(&mut c, Request::SetUpdateTrackingPose(pose(15.5, -5.0, 100.0))), code::OUTSIDE_SAFE_SPACE);
         assert_eq!(c.state(), ControllerState::OutOfSafeSpace);
         assert_eq!(c.flags().error_code, code::OUTSIDE_SAFE_SPACE);
-        assert_eq!(
-            fails(&mut c, Request::GrpReset),
-            code::REFUSED_IN_STATE,
-            "reset while still braking"
-        );
+        assert_eq!(fails(&mut c, Request::GrpReset), code::REFUSED_IN_STATE, "reset while still braking");
         // Braking at the built-in 250 mm/s^2 from v: done within v / a.
         let v = c.velocity_mm_s().norm();
         run(&mut c, v / 250.0 + 0.002);
         assert!(c.velocity_mm_s() == WorldMm::ZERO);
         let travelled = (c.actual_pose().position - p_refused).norm();
-        assert!(
-            travelled <= v * v / 500.0 + 1e-3,
-            "braked over {travelled} mm"
-        );
+        assert!(travelled <= v * v / 500.0 + 1e-3, "braked over {travelled} mm");
         assert!(space.contains(c.actual_pose().position));
         assert_eq!(c.state(), ControllerState::OutOfSafeSpace, "latched");
-        assert_eq!(
-            fails(&mut c, Request::MoveL(pose(11.0, -5.0, 100.0))),
-            code::REFUSED_IN_STATE
-        );
-        assert_eq!(
-            fails(
-                &mut c,
-                Request::SetUpdateTrackingPose(pose(11.0, -5.0, 100.0))
-            ),
-            code::REFUSED_IN_STATE
-        );
+        assert_eq!(fails(&mut c, Request::MoveL(pose(11.0, -5.0, 100.0))), code::REFUSED_IN_STATE);
+        assert_eq!(fails(&mut c, Request::SetUpdateTrackingPose(pose(11.0, -5.0, 100.0))), code::REFUSED_IN_STATE);
         ok(&mut c, Request::GrpReset);
         assert_eq!(c.state(), ControllerState::Standby);
         // A MoveL outside from standby is refused the same way.
-        assert_eq!(
-            fails(&mut c, Request::MoveL(pose(10.0, -5.0, 106.0))),
-            code::OUTSIDE_SAFE_SPACE
-        );
+        assert_eq!(fails(&mut c, Request::MoveL(pose(10.0, -5.0, 106.0))), code::OUTSIDE_SAFE_SPACE);
         assert_eq!(c.state(), ControllerState::OutOfSafeSpace);
         assert_eq!(c.counters().safe_space_stops, 2);
     }
@@ -835,22 +722,10 @@ mod tests {
     #[test]
     fn safe_space_must_hold_the_arm_and_be_a_box() {
         let mut c = standby();
-        let far = SafeSpace {
-            min: WorldMm([50.0; 3]),
-            max: WorldMm([60.0; 3]),
-        };
-        assert_eq!(
-            fails(&mut c, Request::SetPcsSafeSpaceLimit(far)),
-            code::OUTSIDE_SAFE_SPACE
-        );
-        let inverted = SafeSpace {
-            min: WorldMm([1.0; 3]),
-            max: WorldMm([0.0; 3]),
-        };
-        assert_eq!(
-            fails(&mut c, Request::SetPcsSafeSpaceLimit(inverted)),
-            code::BAD_REQUEST
-        );
+        let far = SafeSpace { min: WorldMm([50.0; 3]), max: WorldMm([60.0; 3]) };
+        assert_eq!(fails(&mut c, Request::SetPcsSafeSpaceLimit(far)), code::OUTSIDE_SAFE_SPACE);
+        let inverted = SafeSpace { min: WorldMm([1.0; 3]), max: WorldMm([0.0; 3]) };
+        assert_eq!(fails(&mut c, Request::SetPcsSafeSpaceLimit(inverted)), code::BAD_REQUEST);
         assert_eq!(c.safe_space(), None);
         assert_eq!(c.state(), ControllerState::Standby);
     }
@@ -858,26 +733,11 @@ mod tests {
     #[test]
     fn motion_limits_can_only_be_lowered() {
         let mut c = standby();
-        let up = MotionLimits {
-            max_speed_mm_s: 60.0,
-            max_accel_mm_s2: 250.0,
-        };
-        assert_eq!(
-            fails(&mut c, Request::SetMovePcsMotionLimits(up)),
-            code::MOTION_LIMIT_EXCEEDED
-        );
-        let zero = MotionLimits {
-            max_speed_mm_s: 0.0,
-            max_accel_mm_s2: 250.0,
-        };
-        assert_eq!(
-            fails(&mut c, Request::SetMovePcsMotionLimits(zero)),
-            code::BAD_REQUEST
-        );
-        let low = MotionLimits {
-            max_speed_mm_s: 5.0,
-            max_accel_mm_s2: 100.0,
-        };
+        let up = MotionLimits { max_speed_mm_s: 60.0, max_accel_mm_s2: 250.0 };
+        assert_eq!(fails(&mut c, Request::SetMovePcsMotionLimits(up)), code::MOTION_LIMIT_EXCEEDED);
+        let zero = MotionLimits { max_speed_mm_s: 0.0, max_accel_mm_s2: 250.0 };
+        assert_eq!(fails(&mut c, Request::SetMovePcsMotionLimits(zero)), code::BAD_REQUEST);
+        let low = MotionLimits { max_speed_mm_s: 5.0, max_accel_mm_s2: 100.0 };
         ok(&mut c, Request::SetMovePcsMotionLimits(low));
         assert_eq!(c.limits(), low);
         // 20 mm at 5 mm/s, 100 mm/s^2: 4.05 s; the speed never above 5 mm/s.
@@ -896,17 +756,8 @@ mod tests {
     #[test]
     fn tracking_follows_targets_and_the_watchdog_stops_it() {
         let mut c = standby();
-        assert_eq!(
-            fails(
-                &mut c,
-                Request::SetUpdateTrackingPose(pose(10.0, -5.0, 100.0))
-            ),
-            code::REFUSED_IN_STATE
-        );
-        ok(
-            &mut c,
-            Request::SetPoseTrackingStopTimeOut { timeout_s: 0.2 },
-        );
+        assert_eq!(fails(&mut c, Request::SetUpdateTrackingPose(pose(10.0, -5.0, 100.0))), code::REFUSED_IN_STATE);
+        ok(&mut c, Request::SetPoseTrackingStopTimeOut { timeout_s: 0.2 });
         ok(&mut c, Request::SetPoseTrackingState { tracking: true });
         assert_eq!(c.state(), ControllerState::Moving);
         // Targets every 10 ms for 0.5 s along a 5 mm/s ramp: no watchdog.
@@ -924,44 +775,23 @@ mod tests {
         assert_eq!(c.counters().watchdog_stops, 0);
         run(&mut c, 0.04);
         assert_eq!(c.counters().watchdog_stops, 1);
-        assert!(matches!(
-            c.state(),
-            ControllerState::Stopping | ControllerState::Standby
-        ));
+        assert!(matches!(c.state(), ControllerState::Stopping | ControllerState::Standby));
         run(&mut c, 0.05);
         assert_eq!(c.state(), ControllerState::Standby);
         assert!(c.velocity_mm_s() == WorldMm::ZERO);
-        assert_eq!(
-            fails(
-                &mut c,
-                Request::SetUpdateTrackingPose(pose(13.0, -5.0, 100.0))
-            ),
-            code::REFUSED_IN_STATE
-        );
-        assert_eq!(
-            fails(
-                &mut c,
-                Request::SetPoseTrackingStopTimeOut { timeout_s: 0.0 }
-            ),
-            code::BAD_REQUEST
-        );
+        assert_eq!(fails(&mut c, Request::SetUpdateTrackingPose(pose(13.0, -5.0, 100.0))), code::REFUSED_IN_STATE);
+        assert_eq!(fails(&mut c, Request::SetPoseTrackingStopTimeOut { timeout_s: 0.0 }), code::BAD_REQUEST);
     }
 
     #[test]
     fn leaving_tracking_and_grp_stop_are_controlled_stops() {
         let mut c = standby();
         ok(&mut c, Request::SetPoseTrackingState { tracking: true });
-        ok(
-            &mut c,
-            Request::SetUpdateTrackingPose(pose(30.0, -5.0, 100.0)),
-        );
+        ok(&mut c, Request::SetUpdateTrackingPose(pose(30.0, -5.0, 100.0)));
         run(&mut c, 0.3);
         ok(&mut c, Request::SetPoseTrackingState { tracking: false });
         assert_eq!(c.state(), ControllerState::Stopping);
-        assert_eq!(
-            fails(&mut c, Request::MoveL(pose(0.0, 0.0, 100.0))),
-            code::REFUSED_IN_STATE
-        );
+        assert_eq!(fails(&mut c, Request::MoveL(pose(0.0, 0.0, 100.0))), code::REFUSED_IN_STATE);
         run(&mut c, 0.25);
         assert_eq!(c.state(), ControllerState::Standby);
         assert!(c.flags().in_position, "commanded follows the stop");
@@ -977,13 +807,7 @@ mod tests {
     #[test]
     fn emergency_stop_brakes_in_bounded_time_and_latches() {
         let mut c = standby();
-        ok(
-            &mut c,
-            Request::SetMovePcsMotionLimits(MotionLimits {
-                max_speed_mm_s: 50.0,
-                max_accel_mm_s2: 100.0,
-            }),
-        );
+        ok(&mut c, Request::SetMovePcsMotionLimits(MotionLimits { max_speed_mm_s: 50.0, max_accel_mm_s2: 100.0 }));
         ok(&mut c, Request::MoveL(pose(60.0, -5.0, 100.0)));
         run(&mut c, 0.8);
         assert!((c.velocity_mm_s().norm() - 50.0).abs() < 1e-6);
@@ -1004,11 +828,7 @@ mod tests {
         assert!(ticks >= 19);
         assert!(!c.flags().enabled && c.flags().emergency_stop);
         // Latched: nothing from the motion connection undoes it.
-        for r in [
-            Request::GrpReset,
-            Request::GrpPowerOn,
-            Request::MoveL(pose(10.0, -5.0, 100.0)),
-        ] {
+        for r in [Request::GrpReset, Request::GrpPowerOn, Request::MoveL(pose(10.0, -5.0, 100.0))] {
             assert_eq!(fails(&mut c, r), code::REFUSED_IN_STATE, "{r:?}");
         }
         run(&mut c, 1.0);
@@ -1023,13 +843,7 @@ mod tests {
     #[test]
     fn later_requests_never_soften_an_emergency_stop() {
         let mut c = standby();
-        ok(
-            &mut c,
-            Request::SetMovePcsMotionLimits(MotionLimits {
-                max_speed_mm_s: 50.0,
-                max_accel_mm_s2: 100.0,
-            }),
-        );
+        ok(&mut c, Request::SetMovePcsMotionLimits(MotionLimits { max_speed_mm_s: 50.0, max_accel_mm_s2: 100.0 }));
         ok(&mut c, Request::MoveL(pose(60.0, -5.0, 100.0)));
         run(&mut c, 0.8);
         ok(&mut c, Request::EStop);
@@ -1038,11 +852,7 @@ mod tests {
         ok(&mut c, Request::SimFault { code: 30002 });
         ok(&mut c, Request::GrpPowerOff);
         run(&mut c, 0.202);
-        assert_eq!(
-            c.velocity_mm_s(),
-            WorldMm::ZERO,
-            "still braking: not at the built-in 250 mm/s^2"
-        );
+        assert_eq!(c.velocity_mm_s(), WorldMm::ZERO, "still braking: not at the built-in 250 mm/s^2");
         assert!(!c.flags().enabled);
     }
 
@@ -1061,11 +871,7 @@ mod tests {
         assert_eq!(c.telemetry().state, 7);
         // Back up from scratch.
         assert_eq!(fails(&mut c, Request::GrpPowerOn), code::REFUSED_IN_STATE);
-        for r in [
-            Request::Electrify,
-            Request::StartMaster,
-            Request::GrpPowerOn,
-        ] {
+        for r in [Request::Electrify, Request::StartMaster, Request::GrpPowerOn] {
             ok(&mut c, r);
         }
         assert_eq!(c.state(), ControllerState::Standby);
@@ -1078,11 +884,7 @@ mod tests {
         ok(&mut c, Request::PowerCut);
         assert_eq!(c.state(), ControllerState::PowerCut);
         assert_eq!(fails(&mut c, Request::Electrify), code::REFUSED_IN_STATE);
-        assert_eq!(
-            ok(&mut c, Request::ReadCurFSM),
-            vec![7.0],
-            "reads still answered"
-        );
+        assert_eq!(ok(&mut c, Request::ReadCurFSM), vec![7.0], "reads still answered");
         ok(&mut c, Request::PowerRestore);
         assert_eq!(c.state(), ControllerState::PowerCut);
         ok(&mut c, Request::Electrify);
@@ -1108,12 +910,7 @@ mod tests {
     #[test]
     fn telemetry_carries_time_poses_and_state() {
         let mut c = ArmController::new(&config(), 1_000_000_000).unwrap();
-        for r in [
-            Request::ConnectToBox,
-            Request::Electrify,
-            Request::StartMaster,
-            Request::GrpPowerOn,
-        ] {
+        for r in [Request::ConnectToBox, Request::Electrify, Request::StartMaster, Request::GrpPowerOn] {
             ok(&mut c, r);
         }
         ok(&mut c, Request::MoveL(pose(20.0, -5.0, 100.0)));
@@ -1129,21 +926,9 @@ mod tests {
 
     #[test]
     fn bad_configs_are_refused() {
-        let bad = Robot {
-            max_accel_mm_s2: 0.0,
-            ..Robot::default()
-        };
-        assert!(matches!(
-            ArmController::new(&bad, 0),
-            Err(ControllerConfigError::BadLimits { .. })
-        ));
-        let bad = Robot {
-            start_position_mm: [f64::NAN, 0.0, 0.0],
-            ..Robot::default()
-        };
-        assert_eq!(
-            ArmController::new(&bad, 0).unwrap_err(),
-            ControllerConfigError::BadStartPose
-        );
+        let bad = Robot { max_accel_mm_s2: 0.0, ..Robot::default() };
+        assert!(matches!(ArmController::new(&bad, 0), Err(ControllerConfigError::BadLimits { .. })));
+        let bad = Robot { start_position_mm: [f64::NAN, 0.0, 0.0], ..Robot::default() };
+        assert_eq!(ArmController::new(&bad, 0).unwrap_err(), ControllerConfigError::BadStartPose);
     }
 }

@@ -6,10 +6,7 @@
 //! reply, if it comes late, is read and dropped before the next request's,
 //! so a slow controller never shifts replies onto the wrong requests.
 
-use crate::protocol::{
-    ActualPosition, CommandedPosition, FrameError, MessageReader, Reply, Request, RobotStateFlags,
-    SafeSpace, code,
-};
+use crate::protocol::{ActualPosition, CommandedPosition, FrameError, MessageReader, Reply, Request, RobotStateFlags, SafeSpace, code};
 use crate::trajectory::MotionLimits;
 use std::io::{self, BufReader, Write};
 use std::net::{SocketAddr, TcpStream};
@@ -22,18 +19,11 @@ pub enum DriverError {
     #[error("controller connection: {0}")]
     Io(#[from] io::Error),
     #[error("{command}: no reply within {timeout:?}")]
-    Timeout {
-        command: &'static str,
-        timeout: Duration,
-    },
+    Timeout { command: &'static str, timeout: Duration },
     #[error("{command} refused by the controller with code {code} ({})", code::describe(*code))]
     Refused { command: &'static str, code: u32 },
     #[error("{command}: unexpected reply {reply:?}: {reason}")]
-    BadReply {
-        command: &'static str,
-        reply: String,
-        reason: String,
-    },
+    BadReply { command: &'static str, reply: String, reason: String },
     #[error("the controller closed the connection")]
     Closed,
 }
@@ -49,10 +39,7 @@ impl DriverError {
 }
 
 fn is_timeout(e: &io::Error) -> bool {
-    matches!(
-        e.kind(),
-        io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut
-    )
+    matches!(e.kind(), io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut)
 }
 
 /// A connection to an arm controller.
@@ -72,32 +59,17 @@ impl ArmClient {
         stream.set_read_timeout(Some(timeout))?;
         stream.set_write_timeout(Some(timeout))?;
         let writer = stream.try_clone()?;
-        Ok(ArmClient {
-            reader: MessageReader::new(BufReader::new(stream)),
-            writer,
-            timeout,
-            unanswered: 0,
-        })
+        Ok(ArmClient { reader: MessageReader::new(BufReader::new(stream)), writer, timeout, unanswered: 0 })
     }
 
     /// Connects, retrying while the controller is not listening yet, for at
     /// most `give_up_after` (a stage started beside its simulator).
-    pub fn connect_within(
-        addr: SocketAddr,
-        timeout: Duration,
-        give_up_after: Duration,
-    ) -> Result<ArmClient, DriverError> {
+    pub fn connect_within(addr: SocketAddr, timeout: Duration, give_up_after: Duration) -> Result<ArmClient, DriverError> {
         let until = Instant::now() + give_up_after;
         loop {
             match ArmClient::connect(addr, timeout) {
                 Ok(c) => return Ok(c),
-                Err(DriverError::Io(e))
-                    if Instant::now() < until
-                        && matches!(
-                            e.kind(),
-                            io::ErrorKind::ConnectionRefused | io::ErrorKind::TimedOut
-                        ) =>
-                {
+                Err(DriverError::Io(e)) if Instant::now() < until && matches!(e.kind(), io::ErrorKind::ConnectionRefused | io::ErrorKind::TimedOut) => {
                     std::thread::sleep(Duration::from_millis(50));
                 }
                 Err(e) => return Err(e),
@@ -126,16 +98,9 @@ impl ArmClient {
         match self.reader.read_message() {
             Ok(Some(text)) => Ok(text),
             Ok(None) => Err(DriverError::Closed),
-            Err(FrameError::Io(e)) if is_timeout(&e) => Err(DriverError::Timeout {
-                command,
-                timeout: self.timeout,
-            }),
+            Err(FrameError::Io(e)) if is_timeout(&e) => Err(DriverError::Timeout { command, timeout: self.timeout }),
             Err(FrameError::Io(e)) => Err(DriverError::Io(e)),
-            Err(FrameError::Protocol(e)) => Err(DriverError::BadReply {
-                command,
-                reply: String::new(),
-                reason: e.to_string(),
-            }),
+            Err(FrameError::Protocol(e)) => Err(DriverError::BadReply { command, reply: String::new(), reason: e.to_string() }),
         }
     }
 
@@ -155,11 +120,7 @@ impl ArmClient {
             }
             other => other?,
         };
-        let bad = |reason: String| DriverError::BadReply {
-            command,
-            reply: text.trim().to_string(),
-            reason,
-        };
+        let bad = |reason: String| DriverError::BadReply { command, reply: text.trim().to_string(), reason };
         let reply = Reply::parse(&text).map_err(|e| bad(e.to_string()))?;
         if reply.command() != command {
             return Err(bad(format!("it answers {:?}", reply.command())));
@@ -173,30 +134,17 @@ impl ArmClient {
     /// [`ArmClient::request`] with the values read as finite numbers.
     fn request_numbers(&mut self, request: &Request) -> Result<Vec<f64>, DriverError> {
         let values = self.request(request)?;
-        values
-            .iter()
-            .map(|v| v.parse::<f64>().ok().filter(|x| x.is_finite()))
-            .collect::<Option<Vec<f64>>>()
-            .ok_or_else(|| DriverError::BadReply {
-                command: request.name(),
-                reply: values.join(","),
-                reason: "a value is not a finite number".into(),
-            })
+        values.iter().map(|v| v.parse::<f64>().ok().filter(|x| x.is_finite())).collect::<Option<Vec<f64>>>().ok_or_else(|| DriverError::BadReply {
+            command: request.name(),
+            reply: values.join(","),
+            reason: "a value is not a finite number".into(),
+        })
     }
 
-    fn expect<T>(
-        command: &'static str,
-        values: &[f64],
-        parsed: Option<T>,
-        what: &str,
-    ) -> Result<T, DriverError> {
+    fn expect<T>(command: &'static str, values: &[f64], parsed: Option<T>, what: &str) -> Result<T, DriverError> {
         parsed.ok_or_else(|| DriverError::BadReply {
             command,
-            reply: values
-                .iter()
-                .map(|v| v.to_string())
-                .collect::<Vec<_>>()
-                .join(","),
+            reply: values.iter().map(|v| v.to_string()).collect::<Vec<_>>().join(","),
             reason: format!("expected {what}"),
         })
     }
@@ -207,12 +155,7 @@ impl ArmClient {
 
     /// ConnectToBox, Electrify, StartMaster, GrpPowerOn: power-off to standby.
     pub fn bring_up(&mut self) -> Result<(), DriverError> {
-        for r in [
-            Request::ConnectToBox,
-            Request::Electrify,
-            Request::StartMaster,
-            Request::GrpPowerOn,
-        ] {
+        for r in [Request::ConnectToBox, Request::Electrify, Request::StartMaster, Request::GrpPowerOn] {
             self.send(r)?;
         }
         Ok(())
@@ -221,12 +164,7 @@ impl ArmClient {
     /// Everything `ReadActPos` returns.
     pub fn read_actual_position(&mut self) -> Result<ActualPosition, DriverError> {
         let v = self.request_numbers(&Request::ReadActPos)?;
-        Self::expect(
-            "ReadActPos",
-            &v,
-            ActualPosition::from_values(&v),
-            "24 values",
-        )
+        Self::expect("ReadActPos", &v, ActualPosition::from_values(&v), "24 values")
     }
 
     /// The actual tool pose (`ReadActPos`).
@@ -237,46 +175,27 @@ impl ArmClient {
     /// The commanded tool pose (`ReadCmdPos`).
     pub fn read_commanded_pose(&mut self) -> Result<Pose, DriverError> {
         let v = self.request_numbers(&Request::ReadCmdPos)?;
-        Ok(Self::expect(
-            "ReadCmdPos",
-            &v,
-            CommandedPosition::from_values(&v),
-            "12 values",
-        )?
-        .pose)
+        Ok(Self::expect("ReadCmdPos", &v, CommandedPosition::from_values(&v), "12 values")?.pose)
     }
 
     /// The raw state id (`ReadCurFSM`); a real arm has more states than
     /// [`ControllerState`] names.
     pub fn read_state_id(&mut self) -> Result<u32, DriverError> {
         let v = self.request_numbers(&Request::ReadCurFSM)?;
-        let id = v
-            .first()
-            .filter(|x| x.fract() == 0.0 && **x >= 0.0 && **x <= u32::MAX as f64)
-            .map(|x| *x as u32);
+        let id = v.first().filter(|x| x.fract() == 0.0 && **x >= 0.0 && **x <= u32::MAX as f64).map(|x| *x as u32);
         Self::expect("ReadCurFSM", &v, id, "a state id")
     }
 
     /// The controller's state (`ReadCurFSM`).
     pub fn read_state(&mut self) -> Result<ControllerState, DriverError> {
         let id = self.read_state_id()?;
-        Self::expect(
-            "ReadCurFSM",
-            &[id as f64],
-            ControllerState::from_code(id),
-            "a known state id",
-        )
+        Self::expect("ReadCurFSM", &[id as f64], ControllerState::from_code(id), "a known state id")
     }
 
     /// The state flags (`ReadRobotState`).
     pub fn read_flags(&mut self) -> Result<RobotStateFlags, DriverError> {
         let v = self.request_numbers(&Request::ReadRobotState)?;
-        Self::expect(
-            "ReadRobotState",
-            &v,
-            RobotStateFlags::from_values(&v),
-            "13 flags",
-        )
+        Self::expect("ReadRobotState", &v, RobotStateFlags::from_values(&v), "13 flags")
     }
 
     /// Loads the controller-side workspace (level 2).
@@ -343,11 +262,7 @@ impl ArmClient {
 
     /// Polls `ReadRobotState` every `poll` until the arm is at rest at its
     /// commanded pose; a timeout error after `within`.
-    pub fn wait_in_position(
-        &mut self,
-        within: Duration,
-        poll: Duration,
-    ) -> Result<RobotStateFlags, DriverError> {
+    pub fn wait_in_position(&mut self, within: Duration, poll: Duration) -> Result<RobotStateFlags, DriverError> {
         let until = Instant::now() + within;
         loop {
             let flags = self.read_flags()?;
@@ -355,10 +270,7 @@ impl ArmClient {
                 return Ok(flags);
             }
             if Instant::now() >= until {
-                return Err(DriverError::Timeout {
-                    command: "ReadRobotState",
-                    timeout: within,
-                });
+                return Err(DriverError::Timeout { command: "ReadRobotState", timeout: within });
             }
             std::thread::sleep(poll);
         }
@@ -406,16 +318,7 @@ mod tests {
         ]);
         let mut c = ArmClient::connect(addr, Duration::from_secs(2)).unwrap();
         let e = c.send(Request::GrpPowerOn).unwrap_err();
-        assert!(
-            matches!(
-                e,
-                DriverError::Refused {
-                    command: "GrpPowerOn",
-                    code: 20018
-                }
-            ),
-            "{e}"
-        );
+        assert!(matches!(e, DriverError::Refused { command: "GrpPowerOn", code: 20018 }), "{e}");
         assert_eq!(e.refusal_code(), Some(20018));
         assert_eq!(c.read_state().unwrap(), ControllerState::Standby);
         // 21 (collision stop) is a real state the simulator never enters.
@@ -429,22 +332,10 @@ mod tests {
 
     #[test]
     fn a_late_reply_is_dropped_not_taken_for_the_next() {
-        let addr = fake(vec![
-            ("ReadCurFSM,OK,25,;", Duration::from_millis(300)),
-            ("ReadCurFSM,OK,33,;", Duration::ZERO),
-        ]);
+        let addr = fake(vec![("ReadCurFSM,OK,25,;", Duration::from_millis(300)), ("ReadCurFSM,OK,33,;", Duration::ZERO)]);
         let mut c = ArmClient::connect(addr, Duration::from_millis(100)).unwrap();
         let e = c.read_state().unwrap_err();
-        assert!(
-            matches!(
-                e,
-                DriverError::Timeout {
-                    command: "ReadCurFSM",
-                    ..
-                }
-            ),
-            "{e}"
-        );
+        assert!(matches!(e, DriverError::Timeout { command: "ReadCurFSM", .. }), "{e}");
         // Without the bookkeeping this would read the late 25.
         c.timeout = Duration::from_secs(2);
         c.writer.set_read_timeout(Some(c.timeout)).unwrap();

@@ -109,7 +109,17 @@ impl Link {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn serve(mut arm: ArmClient, start: Pose, keep_alive: Duration, watchdog_s: f64, tracking: bool, mut events: EventLog, inbox: Receiver<Order>, to_stage: Sender<Report>, answer_ns: Arc<AtomicU64>) -> Result<(), DriverError> {
+fn serve(
+    mut arm: ArmClient,
+    start: Pose,
+    keep_alive: Duration,
+    watchdog_s: f64,
+    tracking: bool,
+    mut events: EventLog,
+    inbox: Receiver<Order>,
+    to_stage: Sender<Report>,
+    answer_ns: Arc<AtomicU64>,
+) -> Result<(), DriverError> {
     let mut last = start;
     let mut last_sent = Instant::now();
     let mut failed = false;

@@ -3,6 +3,7 @@
 //! safe workspace is never sent), loads level 2 into the controller, and
 //! drives the arm through its own protocol.
 
+use iceoryx2::prelude::*;
 use robot::control::{ControlLaw, Decision, DecisionEdges, Edge, SafeWorkspace};
 use robot::driver::ArmClient;
 use robot::link::{Fault, Link, Order, Report};
@@ -11,11 +12,10 @@ use robot::trajectory::MotionLimits;
 use std::fmt::Write as _;
 use std::net::SocketAddr;
 use std::time::Duration;
-use iceoryx2::prelude::*;
 use wire::clock::now_ns;
 use wire::events::{EventLog, Level};
-use wire::run::{RunContext, main_with};
 use wire::run::WorkspaceFile;
+use wire::run::{RunContext, main_with};
 use wire::{CommandOutcome, ControllerState, Pose, RobotCommand, iox, services};
 
 /// How long a refused command's line may take to reach the file before
@@ -57,7 +57,9 @@ fn wait_for_workspace(ctx: &RunContext) -> Result<WorkspaceFile, Box<dyn std::er
             return Ok(w);
         }
         if now_ns() > deadline {
-            return Err(format!("{} did not appear: the supervisor prepares the arm before this stage starts", ctx.path(wire::run::WORKSPACE_FILE).display()).into());
+            return Err(
+                format!("{} did not appear: the supervisor prepares the arm before this stage starts", ctx.path(wire::run::WORKSPACE_FILE).display()).into()
+            );
         }
         std::thread::sleep(Duration::from_millis(10));
     }
@@ -77,7 +79,10 @@ fn take_over(arm: &mut ArmClient, ctx: &RunContext) -> Result<Pose, Box<dyn std:
                 arm.stop()?;
             }
             Some(ControllerState::Stopping) => {}
-            other => return Err(format!("the controller is in state {state} ({other:?}), not standby: the arm must be brought up (and an e-stop released) by a person or the supervisor").into()),
+            other => return Err(format!(
+                "the controller is in state {state} ({other:?}), not standby: the arm must be brought up (and an e-stop released) by a person or the supervisor"
+            )
+            .into()),
         }
         if now_ns() > until {
             return Err("the arm did not come to standby within 2 s".into());
@@ -101,14 +106,16 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     if cfg.tracking.enabled {
         arm.start_tracking(watchdog_s)?;
     }
-    let kind = PredictorKind::from_name(&cfg.robot.predictor).ok_or_else(|| format!("robot.predictor = {:?}: use \"kalman\", \"alpha-beta\" or \"none\"", cfg.robot.predictor))?;
+    let kind = PredictorKind::from_name(&cfg.robot.predictor)
+        .ok_or_else(|| format!("robot.predictor = {:?}: use \"kalman\", \"alpha-beta\" or \"none\"", cfg.robot.predictor))?;
     let predictor = Predictor::new(PredictorParams {
         kind,
         accel_noise_mm_s2: cfg.robot.predictor_accel_noise_mm_s2,
         measurement_noise_mm: cfg.robot.predictor_measurement_noise_mm,
         ..PredictorParams::default()
     });
-    let mut law = ControlLaw::new(&cfg.tracking, workspace).with_predictor(predictor, MotionLimits { max_speed_mm_s: cfg.safety.max_speed_mm_s, max_accel_mm_s2: cfg.safety.max_accel_mm_s2 });
+    let mut law = ControlLaw::new(&cfg.tracking, workspace)
+        .with_predictor(predictor, MotionLimits { max_speed_mm_s: cfg.safety.max_speed_mm_s, max_accel_mm_s2: cfg.safety.max_accel_mm_s2 });
 
     let node = ctx.transport.node("robot")?;
     let motion = iox::motion_service(&node)?.subscriber_builder().create()?;
@@ -176,7 +183,11 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
                     // last check before sending, must refuse its targets.
                     let mut bad = pose;
                     bad.position.0[0] += 80.0;
-                    decision = if workspace.contains(bad.position) { Decision::Send(bad) } else { Decision::Refuse(robot::control::RefuseReason::OutsideWorkspace { target: bad.position }) };
+                    decision = if workspace.contains(bad.position) {
+                        Decision::Send(bad)
+                    } else {
+                        Decision::Refuse(robot::control::RefuseReason::OutsideWorkspace { target: bad.position })
+                    };
                 }
                 // The loop latency ends here, when the command is computed;
                 // the controller's answer comes after its own latency.
@@ -200,7 +211,11 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
                 };
                 wire::run::progressed();
                 let p = target.position.0;
-                let _ = writeln!(csv, "{},{},{},{},{},\"{}\",{:.5},{:.5},{:.5},{:.4}", e.frame, e.t_acq_ns, e.t_estimated_ns, t_command_ns, outcome as u32, reason, p[0], p[1], p[2], e.confidence);
+                let _ = writeln!(
+                    csv,
+                    "{},{},{},{},{},\"{}\",{:.5},{:.5},{:.5},{:.4}",
+                    e.frame, e.t_acq_ns, e.t_estimated_ns, t_command_ns, outcome as u32, reason, p[0], p[1], p[2], e.confidence
+                );
                 if outcome == CommandOutcome::Refused {
                     // Refusals are the evidence of a level-1 kill, which
                     // comes a moment after the last of them: on the disk
@@ -210,7 +225,14 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
                 } else {
                     csv.send();
                 }
-                let _ = commands.send_copy(RobotCommand { frame: e.frame, t_acq_ns: e.t_acq_ns, t_command_ns, target: target.position, outcome: outcome as u32, _reserved: 0 });
+                let _ = commands.send_copy(RobotCommand {
+                    frame: e.frame,
+                    t_acq_ns: e.t_acq_ns,
+                    t_command_ns,
+                    target: target.position,
+                    outcome: outcome as u32,
+                    _reserved: 0,
+                });
             }
         }
         if stream.as_ref().is_some_and(|s| id.has_event_from(s)) {
@@ -228,7 +250,13 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     // Leaving: the link brings the arm to rest, whatever ended the loop.
     let stopped = link.finish();
     let c = law.counts();
-    ctx.log(format!("decisions: {} sent, {} held, {} refused; {} targets streamed between them; {skipped} stale estimates skipped", c.sent, c.held(), c.refused, c.streamed));
+    ctx.log(format!(
+        "decisions: {} sent, {} held, {} refused; {} targets streamed between them; {skipped} stale estimates skipped",
+        c.sent,
+        c.held(),
+        c.refused,
+        c.streamed
+    ));
     if let Some(f) = failure {
         return Err(f.into());
     }
@@ -286,7 +314,13 @@ impl Availability {
         match (report, self.unavailable_since) {
             (Report::Unavailable(state), None) => {
                 self.unavailable_since = Some(*state);
-                let _ = events.record(Level::Tracking, "arm-unavailable", "hold", format!("the controller takes no targets in state {state} ({:?}); holding until it is back at standby", ControllerState::from_code(*state)), None);
+                let _ = events.record(
+                    Level::Tracking,
+                    "arm-unavailable",
+                    "hold",
+                    format!("the controller takes no targets in state {state} ({:?}); holding until it is back at standby", ControllerState::from_code(*state)),
+                    None,
+                );
             }
             (Report::Taken, Some(_)) => {
                 self.unavailable_since = None;

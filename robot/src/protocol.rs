@@ -72,9 +72,7 @@ pub struct SafeSpace {
 impl SafeSpace {
     /// Finite, and `min <= max` on every axis.
     pub fn is_valid(&self) -> bool {
-        self.min.is_finite()
-            && self.max.is_finite()
-            && (0..3).all(|a| self.min.0[a] <= self.max.0[a])
+        self.min.is_finite() && self.max.is_finite() && (0..3).all(|a| self.min.0[a] <= self.max.0[a])
     }
 
     pub fn contains(&self, p: WorldMm) -> bool {
@@ -147,11 +145,7 @@ struct Spec {
 
 const POSE_ARGS: &[&str] = &["x_mm", "y_mm", "z_mm", "rx_deg", "ry_deg", "rz_deg"];
 const fn spec(name: &'static str, robot_id: bool, args: &'static [&'static str]) -> Spec {
-    Spec {
-        name,
-        robot_id,
-        args,
-    }
+    Spec { name, robot_id, args }
 }
 const SPECS: &[Spec] = &[
     spec("ConnectToBox", false, &[]),
@@ -164,18 +158,8 @@ const SPECS: &[Spec] = &[
     spec("GrpReset", true, &[]),
     spec("GrpStop", true, &[]),
     spec("MoveL", true, POSE_ARGS),
-    spec(
-        "SetPcsSafeSpaceLimit",
-        true,
-        &[
-            "x_min_mm", "x_max_mm", "y_min_mm", "y_max_mm", "z_min_mm", "z_max_mm",
-        ],
-    ),
-    spec(
-        "SetMovePcsMotionLimits",
-        true,
-        &["max_speed_mm_s", "max_accel_mm_s2"],
-    ),
+    spec("SetPcsSafeSpaceLimit", true, &["x_min_mm", "x_max_mm", "y_min_mm", "y_max_mm", "z_min_mm", "z_max_mm"]),
+    spec("SetMovePcsMotionLimits", true, &["max_speed_mm_s", "max_accel_mm_s2"]),
     spec("SetPoseTrackingState", true, &["state"]),
     spec("SetUpdateTrackingPose", true, POSE_ARGS),
     spec("SetPoseTrackingStopTimeOut", true, &["timeout_s"]),
@@ -207,23 +191,11 @@ pub enum ProtocolError {
     #[error("unknown command {0:?}")]
     UnknownCommand(String),
     #[error("{command} takes {expected} argument(s), found {found}")]
-    WrongArgumentCount {
-        command: &'static str,
-        expected: usize,
-        found: usize,
-    },
+    WrongArgumentCount { command: &'static str, expected: usize, found: usize },
     #[error("{command}: the robot id must be 0, found {found:?}")]
-    BadRobotId {
-        command: &'static str,
-        found: String,
-    },
+    BadRobotId { command: &'static str, found: String },
     #[error("{command}: argument {name} must be {expected}, found {found:?}")]
-    BadArgument {
-        command: &'static str,
-        name: &'static str,
-        expected: &'static str,
-        found: String,
-    },
+    BadArgument { command: &'static str, name: &'static str, expected: &'static str, found: String },
     #[error("reply status must be OK or Fail, found {0:?}")]
     BadStatus(String),
     #[error("{command}: a Fail reply must carry one numeric error code, found {found:?}")]
@@ -250,19 +222,11 @@ fn split_fields(text: &str) -> Result<Vec<&str>, ProtocolError> {
     if t.is_empty() {
         return Err(ProtocolError::Empty);
     }
-    let body = t
-        .strip_suffix(';')
-        .ok_or_else(|| ProtocolError::MissingTerminator(t.to_string()))?;
-    let body = body
-        .trim_end()
-        .strip_suffix(',')
-        .ok_or_else(|| ProtocolError::MissingTerminator(t.to_string()))?;
+    let body = t.strip_suffix(';').ok_or_else(|| ProtocolError::MissingTerminator(t.to_string()))?;
+    let body = body.trim_end().strip_suffix(',').ok_or_else(|| ProtocolError::MissingTerminator(t.to_string()))?;
     let fields: Vec<&str> = body.split(',').map(str::trim).collect();
     if let Some(index) = fields.iter().position(|f| f.is_empty()) {
-        return Err(ProtocolError::EmptyField {
-            message: t.to_string(),
-            index,
-        });
+        return Err(ProtocolError::EmptyField { message: t.to_string(), index });
     }
     if fields.iter().any(|f| f.contains(';')) {
         return Err(ProtocolError::MissingTerminator(t.to_string()));
@@ -273,20 +237,12 @@ fn split_fields(text: &str) -> Result<Vec<&str>, ProtocolError> {
 fn finite(command: &'static str, name: &'static str, text: &str) -> Result<f64, ProtocolError> {
     match f64::from_str(text) {
         Ok(v) if v.is_finite() => Ok(v),
-        _ => Err(ProtocolError::BadArgument {
-            command,
-            name,
-            expected: "a finite number",
-            found: text.to_string(),
-        }),
+        _ => Err(ProtocolError::BadArgument { command, name, expected: "a finite number", found: text.to_string() }),
     }
 }
 
 fn pose_from(v: &[f64]) -> Pose {
-    Pose {
-        position: WorldMm([v[0], v[1], v[2]]),
-        rotation_deg: [v[3], v[4], v[5]],
-    }
+    Pose { position: WorldMm([v[0], v[1], v[2]]), rotation_deg: [v[3], v[4], v[5]] }
 }
 
 fn pose_values(p: &Pose) -> Vec<f64> {
@@ -303,25 +259,12 @@ impl Request {
 
     /// Whether this is one of the simulator's stand-ins for hardware inputs.
     pub fn is_stand_in(&self) -> bool {
-        matches!(
-            self,
-            Request::EStop
-                | Request::EStopReset
-                | Request::PowerCut
-                | Request::PowerRestore
-                | Request::SimFault { .. }
-        )
+        matches!(self, Request::EStop | Request::EStopReset | Request::PowerCut | Request::PowerRestore | Request::SimFault { .. })
     }
 
     /// Whether this only reads the controller's state.
     pub fn is_read(&self) -> bool {
-        matches!(
-            self,
-            Request::ReadActPos
-                | Request::ReadCmdPos
-                | Request::ReadRobotState
-                | Request::ReadCurFSM
-        )
+        matches!(self, Request::ReadActPos | Request::ReadCmdPos | Request::ReadRobotState | Request::ReadCurFSM)
     }
 
     fn spec(&self) -> &'static Spec {
@@ -359,9 +302,7 @@ impl Request {
         match self {
             Request::MoveL(p) | Request::SetUpdateTrackingPose(p) => pose_values(p),
             Request::SetPcsSafeSpaceLimit(s) => {
-                vec![
-                    s.min.0[0], s.max.0[0], s.min.0[1], s.max.0[1], s.min.0[2], s.max.0[2],
-                ]
+                vec![s.min.0[0], s.max.0[0], s.min.0[1], s.max.0[1], s.min.0[2], s.max.0[2]]
             }
             Request::SetMovePcsMotionLimits(l) => vec![l.max_speed_mm_s, l.max_accel_mm_s2],
             Request::SetPoseTrackingState { tracking } => vec![if *tracking { 1.0 } else { 0.0 }],
@@ -388,23 +329,15 @@ impl Request {
     /// Reads one request. Arguments must be finite numbers; flags 0 or 1.
     pub fn parse(text: &str) -> Result<Request, ProtocolError> {
         let fields = split_fields(text)?;
-        let spec = find_spec(fields[0])
-            .ok_or_else(|| ProtocolError::UnknownCommand(fields[0].to_string()))?;
+        let spec = find_spec(fields[0]).ok_or_else(|| ProtocolError::UnknownCommand(fields[0].to_string()))?;
         let mut rest = &fields[1..];
         let expected = spec.args.len() + spec.robot_id as usize;
         if rest.len() != expected {
-            return Err(ProtocolError::WrongArgumentCount {
-                command: spec.name,
-                expected,
-                found: rest.len(),
-            });
+            return Err(ProtocolError::WrongArgumentCount { command: spec.name, expected, found: rest.len() });
         }
         if spec.robot_id {
             if rest[0].parse::<u32>() != Ok(ROBOT_ID) {
-                return Err(ProtocolError::BadRobotId {
-                    command: spec.name,
-                    found: rest[0].to_string(),
-                });
+                return Err(ProtocolError::BadRobotId { command: spec.name, found: rest[0].to_string() });
             }
             rest = &rest[1..];
         }
@@ -412,13 +345,12 @@ impl Request {
         for (text, name) in rest.iter().zip(spec.args) {
             v.push(finite(spec.name, name, text)?);
         }
-        let bad =
-            |name: &'static str, expected: &'static str, found: &str| ProtocolError::BadArgument {
-                command: spec.name,
-                name,
-                expected,
-                found: found.to_string(),
-            };
+        let bad = |name: &'static str, expected: &'static str, found: &str| ProtocolError::BadArgument {
+            command: spec.name,
+            name,
+            expected,
+            found: found.to_string(),
+        };
         Ok(match spec.name {
             "ConnectToBox" => Request::ConnectToBox,
             "Electrify" => Request::Electrify,
@@ -430,14 +362,8 @@ impl Request {
             "GrpReset" => Request::GrpReset,
             "GrpStop" => Request::GrpStop,
             "MoveL" => Request::MoveL(pose_from(&v)),
-            "SetPcsSafeSpaceLimit" => Request::SetPcsSafeSpaceLimit(SafeSpace {
-                min: WorldMm([v[0], v[2], v[4]]),
-                max: WorldMm([v[1], v[3], v[5]]),
-            }),
-            "SetMovePcsMotionLimits" => Request::SetMovePcsMotionLimits(MotionLimits {
-                max_speed_mm_s: v[0],
-                max_accel_mm_s2: v[1],
-            }),
+            "SetPcsSafeSpaceLimit" => Request::SetPcsSafeSpaceLimit(SafeSpace { min: WorldMm([v[0], v[2], v[4]]), max: WorldMm([v[1], v[3], v[5]]) }),
+            "SetMovePcsMotionLimits" => Request::SetMovePcsMotionLimits(MotionLimits { max_speed_mm_s: v[0], max_accel_mm_s2: v[1] }),
             "SetPoseTrackingState" => match v[0] {
                 0.0 => Request::SetPoseTrackingState { tracking: false },
                 1.0 => Request::SetPoseTrackingState { tracking: true },
@@ -478,30 +404,18 @@ impl FromStr for Request {
 /// One reply: the command it answers, then its values or a failure code.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Reply {
-    Ok {
-        command: String,
-        values: Vec<String>,
-    },
-    Fail {
-        command: String,
-        code: u32,
-    },
+    Ok { command: String, values: Vec<String> },
+    Fail { command: String, code: u32 },
 }
 
 impl Reply {
     /// A success reply with numeric values (formatted so they parse back exactly).
     pub fn ok(command: &str, values: &[f64]) -> Reply {
-        Reply::Ok {
-            command: command.to_string(),
-            values: values.iter().map(|v| v.to_string()).collect(),
-        }
+        Reply::Ok { command: command.to_string(), values: values.iter().map(|v| v.to_string()).collect() }
     }
 
     pub fn fail(command: &str, code: u32) -> Reply {
-        Reply::Fail {
-            command: command.to_string(),
-            code,
-        }
+        Reply::Fail { command: command.to_string(), code }
     }
 
     /// The reply to a request that could not be read: it names the command
@@ -509,9 +423,7 @@ impl Reply {
     /// error's code.
     pub fn to_bad_request(text: &str, error: &ProtocolError) -> Reply {
         let first = text.trim().split([',', ';']).next().unwrap_or("").trim();
-        let looks_like_name = !first.is_empty()
-            && first.len() <= 64
-            && first.chars().all(|c| c.is_ascii_alphanumeric() || c == '_');
+        let looks_like_name = !first.is_empty() && first.len() <= 64 && first.chars().all(|c| c.is_ascii_alphanumeric() || c == '_');
         Reply::fail(if looks_like_name { first } else { "Error" }, error.code())
     }
 
@@ -541,22 +453,13 @@ impl Reply {
         let fields = split_fields(text)?;
         let command = fields[0].to_string();
         match fields.get(1).copied() {
-            Some("OK") => Ok(Reply::Ok {
-                command,
-                values: fields[2..].iter().map(|s| s.to_string()).collect(),
-            }),
+            Some("OK") => Ok(Reply::Ok { command, values: fields[2..].iter().map(|s| s.to_string()).collect() }),
             Some("Fail") => match &fields[2..] {
                 [c] => match c.parse::<u32>() {
                     Ok(code) => Ok(Reply::Fail { command, code }),
-                    Err(_) => Err(ProtocolError::BadFailCode {
-                        command,
-                        found: c.to_string(),
-                    }),
+                    Err(_) => Err(ProtocolError::BadFailCode { command, found: c.to_string() }),
                 },
-                other => Err(ProtocolError::BadFailCode {
-                    command,
-                    found: other.join(","),
-                }),
+                other => Err(ProtocolError::BadFailCode { command, found: other.join(",") }),
             },
             other => Err(ProtocolError::BadStatus(other.unwrap_or("").to_string())),
         }
@@ -565,15 +468,7 @@ impl Reply {
     /// The values as numbers, or which one is not a finite number.
     pub fn numbers(&self) -> Result<Vec<f64>, String> {
         match self {
-            Reply::Ok { values, .. } => values
-                .iter()
-                .map(|v| {
-                    v.parse::<f64>()
-                        .ok()
-                        .filter(|x| x.is_finite())
-                        .ok_or_else(|| v.clone())
-                })
-                .collect(),
+            Reply::Ok { values, .. } => values.iter().map(|v| v.parse::<f64>().ok().filter(|x| x.is_finite()).ok_or_else(|| v.clone())).collect(),
             Reply::Fail { .. } => Ok(Vec::new()),
         }
     }
@@ -610,12 +505,7 @@ impl ActualPosition {
 
     /// What the simulator reports for a pose.
     pub fn of_pose(pose: Pose) -> ActualPosition {
-        ActualPosition {
-            joints_deg: [0.0; 6],
-            pose,
-            tcp: [0.0; 6],
-            ucs: [0.0; 6],
-        }
+        ActualPosition { joints_deg: [0.0; 6], pose, tcp: [0.0; 6], ucs: [0.0; 6] }
     }
 
     pub fn to_values(&self) -> Vec<f64> {
@@ -633,12 +523,7 @@ impl ActualPosition {
             return None;
         }
         let six = |at: usize| -> [f64; 6] { v[at..at + 6].try_into().expect("six values") };
-        Some(ActualPosition {
-            joints_deg: six(0),
-            pose: pose_from(&v[6..12]),
-            tcp: six(12),
-            ucs: six(18),
-        })
+        Some(ActualPosition { joints_deg: six(0), pose: pose_from(&v[6..12]), tcp: six(12), ucs: six(18) })
     }
 }
 
@@ -663,10 +548,7 @@ impl CommandedPosition {
         if v.len() < Self::VALUES {
             return None;
         }
-        Some(CommandedPosition {
-            joints_deg: v[0..6].try_into().expect("six values"),
-            pose: pose_from(&v[6..12]),
-        })
+        Some(CommandedPosition { joints_deg: v[0..6].try_into().expect("six values"), pose: pose_from(&v[6..12]) })
     }
 }
 
@@ -731,9 +613,7 @@ impl RobotStateFlags {
             1.0 => Some(true),
             _ => None,
         };
-        let count = |i: usize| {
-            (v[i] >= 0.0 && v[i].fract() == 0.0 && v[i] <= u32::MAX as f64).then_some(v[i] as u32)
-        };
+        let count = |i: usize| (v[i] >= 0.0 && v[i].fract() == 0.0 && v[i] <= u32::MAX as f64).then_some(v[i] as u32);
         Some(RobotStateFlags {
             moving: flag(0)?,
             enabled: flag(1)?,
@@ -771,10 +651,7 @@ pub struct MessageReader<R> {
 
 impl<R: BufRead> MessageReader<R> {
     pub fn new(inner: R) -> MessageReader<R> {
-        MessageReader {
-            inner,
-            partial: Vec::new(),
-        }
+        MessageReader { inner, partial: Vec::new() }
     }
 
     pub fn get_ref(&self) -> &R {
@@ -822,10 +699,7 @@ mod tests {
     use super::*;
 
     fn pose(x: f64, y: f64, z: f64) -> Pose {
-        Pose {
-            position: WorldMm([x, y, z]),
-            rotation_deg: [180.0, -0.25, 1e-7],
-        }
+        Pose { position: WorldMm([x, y, z]), rotation_deg: [180.0, -0.25, 1e-7] }
     }
 
     fn every_request() -> Vec<Request> {
@@ -840,14 +714,8 @@ mod tests {
             Request::GrpReset,
             Request::GrpStop,
             Request::MoveL(pose(1.5, -2.25, 1.0 / 3.0)),
-            Request::SetPcsSafeSpaceLimit(SafeSpace {
-                min: WorldMm([-50.0, -50.5, -5.0]),
-                max: WorldMm([50.0, 49.5, 5.0]),
-            }),
-            Request::SetMovePcsMotionLimits(MotionLimits {
-                max_speed_mm_s: 30.0,
-                max_accel_mm_s2: 125.5,
-            }),
+            Request::SetPcsSafeSpaceLimit(SafeSpace { min: WorldMm([-50.0, -50.5, -5.0]), max: WorldMm([50.0, 49.5, 5.0]) }),
+            Request::SetMovePcsMotionLimits(MotionLimits { max_speed_mm_s: 30.0, max_accel_mm_s2: 125.5 }),
             Request::SetPoseTrackingState { tracking: true },
             Request::SetPoseTrackingState { tracking: false },
             Request::SetUpdateTrackingPose(pose(0.1, 0.2, -0.3)),
@@ -869,11 +737,7 @@ mod tests {
         let all = every_request();
         // Every command of the table is exercised.
         for s in SPECS {
-            assert!(
-                all.iter().any(|r| r.name() == s.name),
-                "{} not covered",
-                s.name
-            );
+            assert!(all.iter().any(|r| r.name() == s.name), "{} not covered", s.name);
         }
         for r in all {
             let text = r.format();
@@ -886,18 +750,8 @@ mod tests {
     fn requests_use_the_arm_framing() {
         assert_eq!(Request::GrpPowerOn.format(), "GrpPowerOn,0,;");
         assert_eq!(Request::Electrify.format(), "Electrify,;");
-        assert_eq!(
-            Request::MoveL(Pose {
-                position: WorldMm([1.0, 2.5, -3.0]),
-                rotation_deg: [180.0, 0.0, 0.0]
-            })
-            .format(),
-            "MoveL,0,1,2.5,-3,180,0,0,;"
-        );
-        assert_eq!(
-            Request::SetPoseTrackingState { tracking: true }.format(),
-            "SetPoseTrackingState,0,1,;"
-        );
+        assert_eq!(Request::MoveL(Pose { position: WorldMm([1.0, 2.5, -3.0]), rotation_deg: [180.0, 0.0, 0.0] }).format(), "MoveL,0,1,2.5,-3,180,0,0,;");
+        assert_eq!(Request::SetPoseTrackingState { tracking: true }.format(), "SetPoseTrackingState,0,1,;");
     }
 
     #[test]
@@ -905,13 +759,7 @@ mod tests {
         assert_eq!(Request::parse("  GrpStop , 0 ,;\r\n"), Ok(Request::GrpStop));
         assert_eq!(Request::parse("\nReadCurFSM,0, ;"), Ok(Request::ReadCurFSM));
         let r = Request::parse("MoveL, 0, 1.0, 2, 3e0, 180, 0, -0 ,;\r\n").unwrap();
-        assert_eq!(
-            r,
-            Request::MoveL(Pose {
-                position: WorldMm([1.0, 2.0, 3.0]),
-                rotation_deg: [180.0, 0.0, -0.0]
-            })
-        );
+        assert_eq!(r, Request::MoveL(Pose { position: WorldMm([1.0, 2.0, 3.0]), rotation_deg: [180.0, 0.0, -0.0] }));
     }
 
     #[test]
@@ -925,51 +773,19 @@ mod tests {
             ("GrpStop,0;", |e| matches!(e, MissingTerminator(_))),
             ("GrpStop,,0,;", |e| matches!(e, EmptyField { index: 1, .. })),
             ("Fly,0,;", |e| *e == UnknownCommand("Fly".into())),
-            ("GrpStop,;", |e| {
-                matches!(
-                    e,
-                    WrongArgumentCount {
-                        command: "GrpStop",
-                        expected: 1,
-                        found: 0
-                    }
-                )
-            }),
-            ("MoveL,0,1,2,3,;", |e| {
-                matches!(
-                    e,
-                    WrongArgumentCount {
-                        command: "MoveL",
-                        expected: 7,
-                        found: 4
-                    }
-                )
-            }),
+            ("GrpStop,;", |e| matches!(e, WrongArgumentCount { command: "GrpStop", expected: 1, found: 0 })),
+            ("MoveL,0,1,2,3,;", |e| matches!(e, WrongArgumentCount { command: "MoveL", expected: 7, found: 4 })),
             ("GrpPowerOn,1,;", |e| matches!(e, BadRobotId { .. })),
-            ("MoveL,0,1,2,NaN,0,0,0,;", |e| {
-                matches!(e, BadArgument { name: "z_mm", .. })
-            }),
-            ("MoveL,0,1,2,inf,0,0,0,;", |e| {
-                matches!(e, BadArgument { name: "z_mm", .. })
-            }),
-            ("MoveL,0,1,x,3,0,0,0,;", |e| {
-                matches!(e, BadArgument { name: "y_mm", .. })
-            }),
-            ("SetPoseTrackingState,0,2,;", |e| {
-                matches!(e, BadArgument { name: "state", .. })
-            }),
-            ("SimFault,-3,;", |e| {
-                matches!(e, BadArgument { name: "code", .. })
-            }),
+            ("MoveL,0,1,2,NaN,0,0,0,;", |e| matches!(e, BadArgument { name: "z_mm", .. })),
+            ("MoveL,0,1,2,inf,0,0,0,;", |e| matches!(e, BadArgument { name: "z_mm", .. })),
+            ("MoveL,0,1,x,3,0,0,0,;", |e| matches!(e, BadArgument { name: "y_mm", .. })),
+            ("SetPoseTrackingState,0,2,;", |e| matches!(e, BadArgument { name: "state", .. })),
+            ("SimFault,-3,;", |e| matches!(e, BadArgument { name: "code", .. })),
         ];
         for (text, check) in cases {
             let e = Request::parse(text).unwrap_err();
             assert!(check(&e), "{text:?} gave {e:?}");
-            let expected = if matches!(e, UnknownCommand(_)) {
-                code::UNKNOWN_COMMAND
-            } else {
-                code::BAD_REQUEST
-            };
+            let expected = if matches!(e, UnknownCommand(_)) { code::UNKNOWN_COMMAND } else { code::BAD_REQUEST };
             assert_eq!(e.code(), expected);
         }
     }
@@ -977,30 +793,16 @@ mod tests {
     #[test]
     fn bad_request_replies_name_the_command_when_they_can() {
         let e = Request::parse("MoveL,0,1,;").unwrap_err();
-        assert_eq!(
-            Reply::to_bad_request("MoveL,0,1,;", &e).format(),
-            "MoveL,Fail,20001,;"
-        );
+        assert_eq!(Reply::to_bad_request("MoveL,0,1,;", &e).format(), "MoveL,Fail,20001,;");
         let e = Request::parse("$$$,;").unwrap_err();
-        assert_eq!(
-            Reply::to_bad_request("$$$,;", &e).format(),
-            "Error,Fail,20002,;"
-        );
+        assert_eq!(Reply::to_bad_request("$$$,;", &e).format(), "Error,Fail,20002,;");
     }
 
     #[test]
     fn replies_round_trip() {
-        let flags = RobotStateFlags {
-            moving: true,
-            error_code: 20020,
-            electrified: true,
-            ..Default::default()
-        };
+        let flags = RobotStateFlags { moving: true, error_code: 20020, electrified: true, ..Default::default() };
         let act = ActualPosition::of_pose(pose(1.25, -3.0, 7.0 / 3.0));
-        let cmd = CommandedPosition {
-            joints_deg: [0.0; 6],
-            pose: pose(4.0, 5.0, 6.0),
-        };
+        let cmd = CommandedPosition { joints_deg: [0.0; 6], pose: pose(4.0, 5.0, 6.0) };
         let replies = vec![
             Reply::ok("GrpPowerOn", &[]),
             Reply::ok("ReadCurFSM", &[33.0]),
@@ -1018,48 +820,21 @@ mod tests {
         assert_eq!(Reply::fail("MoveL", 20018).format(), "MoveL,Fail,20018,;");
 
         let back = Reply::parse(&Reply::ok("ReadActPos", &act.to_values()).format()).unwrap();
-        assert_eq!(
-            ActualPosition::from_values(&back.numbers().unwrap()),
-            Some(act)
-        );
+        assert_eq!(ActualPosition::from_values(&back.numbers().unwrap()), Some(act));
         let back = Reply::parse(&Reply::ok("ReadRobotState", &flags.to_values()).format()).unwrap();
-        assert_eq!(
-            RobotStateFlags::from_values(&back.numbers().unwrap()),
-            Some(flags)
-        );
+        assert_eq!(RobotStateFlags::from_values(&back.numbers().unwrap()), Some(flags));
         assert_eq!(CommandedPosition::from_values(&cmd.to_values()), Some(cmd));
     }
 
     #[test]
     fn malformed_replies_give_typed_errors() {
-        assert!(matches!(
-            Reply::parse("ReadCurFSM,Maybe,33,;"),
-            Err(ProtocolError::BadStatus(_))
-        ));
-        assert!(matches!(
-            Reply::parse("ReadCurFSM,;"),
-            Err(ProtocolError::BadStatus(_))
-        ));
-        assert!(matches!(
-            Reply::parse("MoveL,Fail,,;"),
-            Err(ProtocolError::EmptyField { .. })
-        ));
-        assert!(matches!(
-            Reply::parse("MoveL,Fail,x,;"),
-            Err(ProtocolError::BadFailCode { .. })
-        ));
-        assert!(matches!(
-            Reply::parse("MoveL,Fail,1,2,;"),
-            Err(ProtocolError::BadFailCode { .. })
-        ));
-        assert!(matches!(
-            Reply::parse("MoveL,OK"),
-            Err(ProtocolError::MissingTerminator(_))
-        ));
-        assert_eq!(
-            Reply::parse("ReadCurFSM,OK,abc,;").unwrap().numbers(),
-            Err("abc".to_string())
-        );
+        assert!(matches!(Reply::parse("ReadCurFSM,Maybe,33,;"), Err(ProtocolError::BadStatus(_))));
+        assert!(matches!(Reply::parse("ReadCurFSM,;"), Err(ProtocolError::BadStatus(_))));
+        assert!(matches!(Reply::parse("MoveL,Fail,,;"), Err(ProtocolError::EmptyField { .. })));
+        assert!(matches!(Reply::parse("MoveL,Fail,x,;"), Err(ProtocolError::BadFailCode { .. })));
+        assert!(matches!(Reply::parse("MoveL,Fail,1,2,;"), Err(ProtocolError::BadFailCode { .. })));
+        assert!(matches!(Reply::parse("MoveL,OK"), Err(ProtocolError::MissingTerminator(_))));
+        assert_eq!(Reply::parse("ReadCurFSM,OK,abc,;").unwrap().numbers(), Err("abc".to_string()));
         assert_eq!(RobotStateFlags::from_values(&[0.0; 12]), None);
         assert_eq!(RobotStateFlags::from_values(&[2.0; 13]), None);
         assert_eq!(ActualPosition::from_values(&[0.0; 23]), None);
@@ -1069,51 +844,27 @@ mod tests {
     fn reader_frames_on_semicolons_and_refuses_long_messages() {
         let text = b"GrpStop,0,;\r\nReadCurFSM,0,;ReadActPos,0,;\npartial";
         let mut r = MessageReader::new(&text[..]);
-        assert_eq!(
-            Request::parse(&r.read_message().unwrap().unwrap()),
-            Ok(Request::GrpStop)
-        );
-        assert_eq!(
-            Request::parse(&r.read_message().unwrap().unwrap()),
-            Ok(Request::ReadCurFSM)
-        );
-        assert_eq!(
-            Request::parse(&r.read_message().unwrap().unwrap()),
-            Ok(Request::ReadActPos)
-        );
+        assert_eq!(Request::parse(&r.read_message().unwrap().unwrap()), Ok(Request::GrpStop));
+        assert_eq!(Request::parse(&r.read_message().unwrap().unwrap()), Ok(Request::ReadCurFSM));
+        assert_eq!(Request::parse(&r.read_message().unwrap().unwrap()), Ok(Request::ReadActPos));
         assert!(r.read_message().unwrap().is_none());
 
         let long = vec![b'A'; MAX_MESSAGE_BYTES + 10];
         let mut r = MessageReader::new(&long[..]);
-        assert!(matches!(
-            r.read_message(),
-            Err(FrameError::Protocol(ProtocolError::TooLong))
-        ));
+        assert!(matches!(r.read_message(), Err(FrameError::Protocol(ProtocolError::TooLong))));
 
         let bad = b"Grp\xff,0,;";
         let mut r = MessageReader::new(&bad[..]);
-        assert!(matches!(
-            r.read_message(),
-            Err(FrameError::Protocol(ProtocolError::NotText))
-        ));
+        assert!(matches!(r.read_message(), Err(FrameError::Protocol(ProtocolError::NotText))));
     }
 
     #[test]
     fn safe_space_contains_its_faces_only() {
-        let s = SafeSpace {
-            min: WorldMm([-1.0, -2.0, -3.0]),
-            max: WorldMm([1.0, 2.0, 3.0]),
-        };
+        let s = SafeSpace { min: WorldMm([-1.0, -2.0, -3.0]), max: WorldMm([1.0, 2.0, 3.0]) };
         assert!(s.is_valid());
         assert!(s.contains(WorldMm([1.0, -2.0, 3.0])));
         assert!(!s.contains(WorldMm([1.0 + 1e-9, 0.0, 0.0])));
         assert!(!s.contains(WorldMm([f64::NAN, 0.0, 0.0])));
-        assert!(
-            !SafeSpace {
-                min: WorldMm([1.0, 0.0, 0.0]),
-                max: WorldMm([0.0, 1.0, 1.0])
-            }
-            .is_valid()
-        );
+        assert!(!SafeSpace { min: WorldMm([1.0, 0.0, 0.0]), max: WorldMm([0.0, 1.0, 1.0]) }.is_valid());
     }
 }

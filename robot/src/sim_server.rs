@@ -109,8 +109,7 @@ impl SimServer {
             return Err(SimServerError::BadServoRate(config.servo_rate_hz));
         }
         let controller = ArmController::new(config, now_ns())?;
-        let listener =
-            TcpListener::bind(addr).map_err(|source| SimServerError::Bind { addr, source })?;
+        let listener = TcpListener::bind(addr).map_err(|source| SimServerError::Bind { addr, source })?;
         let local_addr = listener.local_addr()?;
         Ok(SimServer {
             listener,
@@ -139,16 +138,11 @@ impl SimServer {
     /// `on_tick` sees every tick's telemetry, outside the controller's lock;
     /// it runs on the servo thread, so it must be quick (publishing one
     /// sample is).
-    pub fn run(
-        self,
-        mut on_tick: impl FnMut(&RobotTelemetry) -> bool,
-    ) -> Result<RunSummary, SimServerError> {
+    pub fn run(self, mut on_tick: impl FnMut(&RobotTelemetry) -> bool) -> Result<RunSummary, SimServerError> {
         self.listener.set_nonblocking(true)?;
         let shared = self.shared.clone();
         let listener = self.listener;
-        let acceptor = thread::Builder::new()
-            .name("robot-sim-accept".into())
-            .spawn(move || accept_loop(listener, shared))?;
+        let acceptor = thread::Builder::new().name("robot-sim-accept".into()).spawn(move || accept_loop(listener, shared))?;
 
         let period_ns = 1e9 / self.servo_rate_hz;
         let dt_s = 1.0 / self.servo_rate_hz;
@@ -207,27 +201,18 @@ fn accept_loop(listener: TcpListener, shared: Arc<Shared>) -> Result<(), SimServ
             Ok((stream, _peer)) => {
                 shared.connections.fetch_add(1, Ordering::SeqCst);
                 let shared = shared.clone();
-                let spawned =
-                    thread::Builder::new()
-                        .name("robot-sim-conn".into())
-                        .spawn(move || {
-                            // A connection that fails only ends itself.
-                            let _ = serve(stream, &shared);
-                        });
+                let spawned = thread::Builder::new().name("robot-sim-conn".into()).spawn(move || {
+                    // A connection that fails only ends itself.
+                    let _ = serve(stream, &shared);
+                });
                 match spawned {
                     Ok(h) => connections.push(h),
                     Err(e) => break Err(SimServerError::Io(e)),
                 }
                 connections.retain(|h| !h.is_finished());
             }
-            Err(e) if e.kind() == io::ErrorKind::WouldBlock => {
-                thread::sleep(Duration::from_millis(5))
-            }
-            Err(e)
-                if matches!(
-                    e.kind(),
-                    io::ErrorKind::ConnectionAborted | io::ErrorKind::Interrupted
-                ) => {}
+            Err(e) if e.kind() == io::ErrorKind::WouldBlock => thread::sleep(Duration::from_millis(5)),
+            Err(e) if matches!(e.kind(), io::ErrorKind::ConnectionAborted | io::ErrorKind::Interrupted) => {}
             Err(e) => break Err(SimServerError::Io(e)),
         }
     };
@@ -269,12 +254,7 @@ fn serve(stream: TcpStream, shared: &Shared) -> io::Result<()> {
                 Err(e) => Reply::to_bad_request(&text, &e),
             },
             Ok(None) => return Ok(()),
-            Err(FrameError::Io(e))
-                if matches!(
-                    e.kind(),
-                    io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut
-                ) =>
-            {
+            Err(FrameError::Io(e)) if matches!(e.kind(), io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut) => {
                 continue;
             }
             Err(FrameError::Io(e)) => return Err(e),
@@ -303,11 +283,7 @@ fn hang_up(mut stream: TcpStream) {
         match stream.read(&mut scratch) {
             Ok(0) => return,
             Ok(_) => {}
-            Err(e)
-                if matches!(
-                    e.kind(),
-                    io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut
-                ) => {}
+            Err(e) if matches!(e.kind(), io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut) => {}
             Err(_) => return,
         }
     }
@@ -318,11 +294,7 @@ mod tests {
     use super::*;
     use std::io::BufRead;
 
-    fn start() -> (
-        SocketAddr,
-        StopHandle,
-        JoinHandle<Result<RunSummary, SimServerError>>,
-    ) {
+    fn start() -> (SocketAddr, StopHandle, JoinHandle<Result<RunSummary, SimServerError>>) {
         let server = SimServer::bind("127.0.0.1:0".parse().unwrap(), &Robot::default()).unwrap();
         let addr = server.local_addr();
         assert_ne!(addr.port(), 0);
@@ -332,18 +304,10 @@ mod tests {
 
     #[test]
     fn non_loopback_addresses_are_refused() {
-        let e = SimServer::bind("0.0.0.0:0".parse().unwrap(), &Robot::default())
-            .err()
-            .unwrap();
+        let e = SimServer::bind("0.0.0.0:0".parse().unwrap(), &Robot::default()).err().unwrap();
         assert!(matches!(e, SimServerError::NotLoopback(_)), "{e}");
-        let bad_rate = Robot {
-            servo_rate_hz: 0.0,
-            ..Robot::default()
-        };
-        assert!(matches!(
-            SimServer::bind("127.0.0.1:0".parse().unwrap(), &bad_rate),
-            Err(SimServerError::BadServoRate(_))
-        ));
+        let bad_rate = Robot { servo_rate_hz: 0.0, ..Robot::default() };
+        assert!(matches!(SimServer::bind("127.0.0.1:0".parse().unwrap(), &bad_rate), Err(SimServerError::BadServoRate(_))));
     }
 
     #[test]
@@ -352,8 +316,7 @@ mod tests {
         let mut s = TcpStream::connect(addr).unwrap();
         s.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
         // Two requests in one write, one split across writes, garbage.
-        s.write_all(b"ConnectToBox,;\r\nReadCurFSM,0,;Read")
-            .unwrap();
+        s.write_all(b"ConnectToBox,;\r\nReadCurFSM,0,;Read").unwrap();
         s.flush().unwrap();
         thread::sleep(Duration::from_millis(30));
         s.write_all(b"CurFSM,0,;\nMoveL,0,1,;\nFly,;\n").unwrap();
@@ -364,19 +327,9 @@ mod tests {
             r.read_line(&mut l).unwrap();
             lines.push(l.trim().to_string());
         }
-        assert_eq!(
-            lines,
-            [
-                "ConnectToBox,OK,;",
-                "ReadCurFSM,OK,7,;",
-                "ReadCurFSM,OK,7,;",
-                "MoveL,Fail,20001,;",
-                "Fly,Fail,20002,;"
-            ]
-        );
+        assert_eq!(lines, ["ConnectToBox,OK,;", "ReadCurFSM,OK,7,;", "ReadCurFSM,OK,7,;", "MoveL,Fail,20001,;", "Fly,Fail,20002,;"]);
         // An endless message is answered once, then the connection closes.
-        s.write_all(&vec![b'A'; crate::protocol::MAX_MESSAGE_BYTES + 100])
-            .unwrap();
+        s.write_all(&vec![b'A'; crate::protocol::MAX_MESSAGE_BYTES + 100]).unwrap();
         let mut rest = String::new();
         r.read_to_string(&mut rest).unwrap();
         assert_eq!(rest.trim(), "Error,Fail,20001,;");
@@ -408,28 +361,13 @@ mod tests {
         let servo_ms = (last.1 - first.1) / 1_000_000;
         assert_eq!((last.1 - first.1) % 1_000_000, 0);
         assert_eq!(servo_ms, last.0 - first.0 + summary.folded_ticks);
-        assert!(
-            (250..=330).contains(&servo_ms),
-            "{servo_ms} ms of servo time in about 300 ms"
-        );
+        assert!((250..=330).contains(&servo_ms), "{servo_ms} ms of servo time in about 300 ms");
         // No drift: ticks run at their deadlines, late by a little at most.
-        let mut lateness: Vec<i128> = seen
-            .iter()
-            .map(|&(_, t, wall)| wall as i128 - t as i128)
-            .collect();
+        let mut lateness: Vec<i128> = seen.iter().map(|&(_, t, wall)| wall as i128 - t as i128).collect();
         lateness.sort();
         let median_ms = lateness[lateness.len() / 2] as f64 * 1e-6;
-        assert!(
-            (0.0..5.0).contains(&median_ms),
-            "median lateness {median_ms} ms"
-        );
-        let tail: Vec<i128> = seen[seen.len() - 20..]
-            .iter()
-            .map(|&(_, t, wall)| wall as i128 - t as i128)
-            .collect();
-        assert!(
-            *tail.iter().min().unwrap() < 10_000_000,
-            "the loop fell behind: {tail:?}"
-        );
+        assert!((0.0..5.0).contains(&median_ms), "median lateness {median_ms} ms");
+        let tail: Vec<i128> = seen[seen.len() - 20..].iter().map(|&(_, t, wall)| wall as i128 - t as i128).collect();
+        assert!(*tail.iter().min().unwrap() < 10_000_000, "the loop fell behind: {tail:?}");
     }
 }

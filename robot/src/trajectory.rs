@@ -27,21 +27,14 @@ pub struct MotionLimits {
 impl MotionLimits {
     /// Both limits finite and positive.
     pub fn is_valid(&self) -> bool {
-        self.max_speed_mm_s.is_finite()
-            && self.max_speed_mm_s > 0.0
-            && self.max_accel_mm_s2.is_finite()
-            && self.max_accel_mm_s2 > 0.0
+        self.max_speed_mm_s.is_finite() && self.max_speed_mm_s > 0.0 && self.max_accel_mm_s2.is_finite() && self.max_accel_mm_s2 > 0.0
     }
 
     /// The time-optimal rest-to-rest time over `distance_mm` (continuous
     /// time): triangular when the top speed is not reached, else trapezoidal.
     pub fn point_to_point_time_s(&self, distance_mm: f64) -> f64 {
         let (v, a) = (self.max_speed_mm_s, self.max_accel_mm_s2);
-        if distance_mm <= v * v / a {
-            2.0 * (distance_mm / a).sqrt()
-        } else {
-            distance_mm / v + v / a
-        }
+        if distance_mm <= v * v / a { 2.0 * (distance_mm / a).sqrt() } else { distance_mm / v + v / a }
     }
 }
 
@@ -61,11 +54,7 @@ fn limit_length(v: WorldMm, max: f64) -> WorldMm {
 
 impl Trajectory {
     pub fn at_rest(position: WorldMm, limits: MotionLimits) -> Trajectory {
-        Trajectory {
-            position,
-            velocity: WorldMm::ZERO,
-            limits,
-        }
+        Trajectory { position, velocity: WorldMm::ZERO, limits }
     }
 
     pub fn position(&self) -> WorldMm {
@@ -125,11 +114,7 @@ impl Trajectory {
             // on the target: this tick covers (s + s_new) dt / 2, braking
             // afterwards s_new^2 / (2 a). Solve for s_new.
             let disc = 0.25 * dv_max * dv_max + 2.0 * a * d - a * s * dt_s;
-            let s_stop = if disc > 0.0 {
-                disc.sqrt() - 0.5 * dv_max
-            } else {
-                f64::NEG_INFINITY
-            };
+            let s_stop = if disc > 0.0 { disc.sqrt() - 0.5 * dv_max } else { f64::NEG_INFINITY };
             let want_along = s_stop.min(v_max) - s;
             let (along, across) = if want_along < 0.0 {
                 // Braking along the error is what prevents overshoot: it gets
@@ -215,11 +200,7 @@ pub(crate) mod tests {
         }
         pub(crate) fn unit(&mut self) -> WorldMm {
             loop {
-                let v = WorldMm([
-                    self.range(-1.0, 1.0),
-                    self.range(-1.0, 1.0),
-                    self.range(-1.0, 1.0),
-                ]);
+                let v = WorldMm([self.range(-1.0, 1.0), self.range(-1.0, 1.0), self.range(-1.0, 1.0)]);
                 let n = v.norm();
                 if n > 0.1 && n <= 1.0 {
                     return v * (1.0 / n);
@@ -228,38 +209,22 @@ pub(crate) mod tests {
         }
     }
 
-    const LIMITS: MotionLimits = MotionLimits {
-        max_speed_mm_s: 50.0,
-        max_accel_mm_s2: 250.0,
-    };
+    const LIMITS: MotionLimits = MotionLimits { max_speed_mm_s: 50.0, max_accel_mm_s2: 250.0 };
     const DT: f64 = 1e-3;
     /// Relative float tolerance on the limits.
     const TOL: f64 = 1e-9;
 
     /// Steps with `target(t)` for `n` ticks, asserting the limits every tick.
     /// Returns the states after each tick.
-    fn run_checked(
-        tr: &mut Trajectory,
-        dt: f64,
-        n: usize,
-        mut target: impl FnMut(f64) -> WorldMm,
-    ) -> Vec<(WorldMm, WorldMm, bool)> {
+    fn run_checked(tr: &mut Trajectory, dt: f64, n: usize, mut target: impl FnMut(f64) -> WorldMm) -> Vec<(WorldMm, WorldMm, bool)> {
         let l = tr.limits();
         let mut out = Vec::with_capacity(n);
         for k in 0..n {
             let v0 = tr.velocity();
             let arrived = tr.step(dt, target((k + 1) as f64 * dt));
             let dv = (tr.velocity() - v0).norm();
-            assert!(
-                tr.speed_mm_s() <= l.max_speed_mm_s * (1.0 + TOL),
-                "tick {k}: speed {}",
-                tr.speed_mm_s()
-            );
-            assert!(
-                dv / dt <= l.max_accel_mm_s2 * (1.0 + TOL),
-                "tick {k}: accel {}",
-                dv / dt
-            );
+            assert!(tr.speed_mm_s() <= l.max_speed_mm_s * (1.0 + TOL), "tick {k}: speed {}", tr.speed_mm_s());
+            assert!(dv / dt <= l.max_accel_mm_s2 * (1.0 + TOL), "tick {k}: accel {}", dv / dt);
             assert!(tr.position().is_finite());
             out.push((tr.position(), tr.velocity(), arrived));
         }
@@ -279,11 +244,7 @@ pub(crate) mod tests {
         for (k, (p, _, arrived)) in states.iter().enumerate() {
             let along = (*p - start).dot(u);
             let off_line = ((*p - start) - u * along).norm();
-            assert!(
-                along <= d + 1e-9,
-                "overshoot at tick {k}: {} past {d}",
-                along - d
-            );
+            assert!(along <= d + 1e-9, "overshoot at tick {k}: {} past {d}", along - d);
             assert!(off_line <= 1e-9 * (1.0 + d), "left the line by {off_line}");
             if *arrived && arrival.is_none() {
                 arrival = Some((k + 1) as f64 * dt);
@@ -305,19 +266,10 @@ pub(crate) mod tests {
     #[test]
     fn point_to_point_moves_arrive_on_the_analytic_time() {
         let o = WorldMm([1.0, -2.0, 3.0]);
-        for (d, dir) in [
-            (0.05, [1.0, 0.0, 0.0]),
-            (0.1, [0.0, 1.0, 0.0]),
-            (2.0, [0.0, 0.0, -1.0]),
-            (10.0, [0.6, 0.8, 0.0]),
-            (30.0, [0.0, -0.6, 0.8]),
-        ] {
+        for (d, dir) in [(0.05, [1.0, 0.0, 0.0]), (0.1, [0.0, 1.0, 0.0]), (2.0, [0.0, 0.0, -1.0]), (10.0, [0.6, 0.8, 0.0]), (30.0, [0.0, -0.6, 0.8])] {
             let t = point_to_point(LIMITS, DT, o, o + WorldMm(dir) * d);
             let expected = LIMITS.point_to_point_time_s(d);
-            assert!(
-                (t - expected).abs() <= 3.0 * DT + 0.01 * expected,
-                "{d} mm: {t} s, expected {expected} s"
-            );
+            assert!((t - expected).abs() <= 3.0 * DT + 0.01 * expected, "{d} mm: {t} s, expected {expected} s");
         }
     }
 
@@ -325,24 +277,14 @@ pub(crate) mod tests {
     fn seeded_random_point_to_point_moves_respect_limits_and_time() {
         let mut rng = Rng(7);
         for _ in 0..60 {
-            let limits = MotionLimits {
-                max_speed_mm_s: rng.range(5.0, 100.0),
-                max_accel_mm_s2: rng.range(50.0, 1000.0),
-            };
+            let limits = MotionLimits { max_speed_mm_s: rng.range(5.0, 100.0), max_accel_mm_s2: rng.range(50.0, 1000.0) };
             let dt = [1e-3, 2e-3, 5e-4][(rng.next_f64() * 3.0) as usize % 3];
             let d = 10f64.powf(rng.range(-2.0, 1.6));
-            let start = WorldMm([
-                rng.range(-50.0, 50.0),
-                rng.range(-50.0, 50.0),
-                rng.range(-5.0, 5.0),
-            ]);
+            let start = WorldMm([rng.range(-50.0, 50.0), rng.range(-50.0, 50.0), rng.range(-5.0, 5.0)]);
             let target = start + rng.unit() * d;
             let t = point_to_point(limits, dt, start, target);
             let expected = limits.point_to_point_time_s(d);
-            assert!(
-                (t - expected).abs() <= 3.0 * dt + 0.01 * expected,
-                "{d} mm at {limits:?}: {t} s vs {expected} s"
-            );
+            assert!((t - expected).abs() <= 3.0 * dt + 0.01 * expected, "{d} mm at {limits:?}: {t} s vs {expected} s");
         }
     }
 
@@ -365,13 +307,9 @@ pub(crate) mod tests {
             let last = targets.last().unwrap().1;
             // From any state within the limits, rest on the last target comes
             // within a braking time plus the move time.
-            let bound =
-                LIMITS.max_speed_mm_s / LIMITS.max_accel_mm_s2 + LIMITS.point_to_point_time_s(45.0);
+            let bound = LIMITS.max_speed_mm_s / LIMITS.max_accel_mm_s2 + LIMITS.point_to_point_time_s(45.0);
             let states = run_checked(&mut tr, DT, (bound / DT) as usize, |_| last);
-            assert!(
-                states.last().unwrap().2,
-                "not settled {bound} s after {t_switch} s"
-            );
+            assert!(states.last().unwrap().2, "not settled {bound} s after {t_switch} s");
         }
     }
 
@@ -381,43 +319,19 @@ pub(crate) mod tests {
         // name, target(t), peak target speed (mm/s)
         type Profile = (&'static str, Box<dyn Fn(f64) -> WorldMm>, f64);
         let profiles: Vec<Profile> = vec![
-            (
-                "ramp 5 mm/s",
-                Box::new(|t| WorldMm([5.0 * t, 0.0, 0.0])),
-                5.0,
-            ),
-            (
-                "diagonal ramp 20 mm/s",
-                Box::new(|t| WorldMm([12.0 * t, -16.0 * t, 0.0])),
-                20.0,
-            ),
-            (
-                "sinusoid 10 mm, 4 s",
-                Box::new(move |t| WorldMm([0.0, 10.0 * (w * t).sin(), 2.0 * (w * t).cos()])),
-                10.2 * w,
-            ),
-            (
-                "circle 5 mm, 4 s",
-                Box::new(move |t| WorldMm([5.0 * (w * t).cos(), 5.0 * (w * t).sin(), 0.0])),
-                5.0 * w,
-            ),
+            ("ramp 5 mm/s", Box::new(|t| WorldMm([5.0 * t, 0.0, 0.0])), 5.0),
+            ("diagonal ramp 20 mm/s", Box::new(|t| WorldMm([12.0 * t, -16.0 * t, 0.0])), 20.0),
+            ("sinusoid 10 mm, 4 s", Box::new(move |t| WorldMm([0.0, 10.0 * (w * t).sin(), 2.0 * (w * t).cos()])), 10.2 * w),
+            ("circle 5 mm, 4 s", Box::new(move |t| WorldMm([5.0 * (w * t).cos(), 5.0 * (w * t).sin(), 0.0])), 5.0 * w),
         ];
         for (name, target, v_peak) in profiles {
             let mut tr = Trajectory::at_rest(target(0.0), LIMITS);
             let states = run_checked(&mut tr, DT, 4000, &target);
-            let worst = states
-                .iter()
-                .enumerate()
-                .skip(1000)
-                .map(|(k, (p, _, _))| (*p - target((k + 1) as f64 * DT)).norm())
-                .fold(0.0, f64::max);
+            let worst = states.iter().enumerate().skip(1000).map(|(k, (p, _, _))| (*p - target((k + 1) as f64 * DT)).norm()).fold(0.0, f64::max);
             // The stopping-distance law lags a target moving at v by about
             // v^2 / (2 a) + v dt: the distance it needs to stop.
             let lag = v_peak * v_peak / (2.0 * LIMITS.max_accel_mm_s2) + v_peak * DT;
-            assert!(
-                worst <= 1.1 * lag + 0.005,
-                "{name}: error up to {worst} mm, lag bound {lag} mm"
-            );
+            assert!(worst <= 1.1 * lag + 0.005, "{name}: error up to {worst} mm, lag bound {lag} mm");
         }
     }
 
@@ -425,17 +339,7 @@ pub(crate) mod tests {
     fn steps_every_half_second_settle_before_the_next() {
         // 3 mm steps take 2 sqrt(3 / 250) = 0.22 s: each is settled exactly
         // on its target before the next one.
-        let step = |t: f64| {
-            WorldMm([
-                if ((t * 2.0) as u64).is_multiple_of(2) {
-                    0.0
-                } else {
-                    3.0
-                },
-                0.0,
-                0.0,
-            ])
-        };
+        let step = |t: f64| WorldMm([if ((t * 2.0) as u64).is_multiple_of(2) { 0.0 } else { 3.0 }, 0.0, 0.0]);
         let mut tr = Trajectory::at_rest(WorldMm::ZERO, LIMITS);
         let states = run_checked(&mut tr, DT, 3000, step);
         for k in [499, 999, 1499, 1999, 2499] {
@@ -455,11 +359,7 @@ pub(crate) mod tests {
     #[test]
     fn velocity_across_the_error_is_braked() {
         // Moving sideways at full speed when a target appears straight ahead.
-        let mut tr = Trajectory {
-            position: WorldMm::ZERO,
-            velocity: WorldMm([0.0, 50.0, 0.0]),
-            limits: LIMITS,
-        };
+        let mut tr = Trajectory { position: WorldMm::ZERO, velocity: WorldMm([0.0, 50.0, 0.0]), limits: LIMITS };
         let target = WorldMm([20.0, 0.0, 0.0]);
         let states = run_checked(&mut tr, DT, 2000, |_| target);
         assert!(states.last().unwrap().2, "did not settle");
@@ -472,11 +372,7 @@ pub(crate) mod tests {
 
     #[test]
     fn brake_stops_at_max_decel_along_the_velocity() {
-        let mut tr = Trajectory {
-            position: WorldMm::ZERO,
-            velocity: WorldMm([30.0, 40.0, 0.0]),
-            limits: LIMITS,
-        };
+        let mut tr = Trajectory { position: WorldMm::ZERO, velocity: WorldMm([30.0, 40.0, 0.0]), limits: LIMITS };
         let mut ticks = 0;
         while !tr.brake(DT) {
             ticks += 1;
@@ -492,15 +388,8 @@ pub(crate) mod tests {
 
     #[test]
     fn lowered_limits_slow_a_fast_arm_within_the_accel_limit() {
-        let mut tr = Trajectory {
-            position: WorldMm::ZERO,
-            velocity: WorldMm([50.0, 0.0, 0.0]),
-            limits: LIMITS,
-        };
-        tr.set_limits(MotionLimits {
-            max_speed_mm_s: 10.0,
-            max_accel_mm_s2: 250.0,
-        });
+        let mut tr = Trajectory { position: WorldMm::ZERO, velocity: WorldMm([50.0, 0.0, 0.0]), limits: LIMITS };
+        tr.set_limits(MotionLimits { max_speed_mm_s: 10.0, max_accel_mm_s2: 250.0 });
         let mut prev = tr.velocity();
         for _ in 0..400 {
             tr.step(DT, WorldMm([1000.0, 0.0, 0.0]));

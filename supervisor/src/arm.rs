@@ -40,7 +40,8 @@ pub enum ArmLinkError {
 /// The controller's address: the configured one, or the one the simulator
 /// wrote in the run folder.
 fn address(cfg: &Pipeline, run_dir: &Path, wait: Duration) -> Result<SocketAddr, ArmLinkError> {
-    let addr: SocketAddr = cfg.robot.address.parse().map_err(|e: std::net::AddrParseError| ArmLinkError::BadAddress(cfg.robot.address.clone(), e.to_string()))?;
+    let addr: SocketAddr =
+        cfg.robot.address.parse().map_err(|e: std::net::AddrParseError| ArmLinkError::BadAddress(cfg.robot.address.clone(), e.to_string()))?;
     if addr.port() != 0 {
         return Ok(addr);
     }

@@ -28,7 +28,11 @@ pub enum Request {
     Stop,
     /// Start a replacement of `stage` (its executable, or `exec` with
     /// `args`), hand over, stop the old one.
-    Swap { stage: String, exec: Option<String>, args: Option<Vec<String>> },
+    Swap {
+        stage: String,
+        exec: Option<String>,
+        args: Option<Vec<String>>,
+    },
 }
 
 impl Request {
@@ -61,7 +65,9 @@ impl Request {
                 let exec = v.get("exec").and_then(Value::as_str).map(String::from);
                 let args = match v.get("args") {
                     None | Some(Value::Null) => None,
-                    Some(Value::Array(a)) => Some(a.iter().map(|x| x.as_str().map(String::from).ok_or("swap: \"args\" holds strings")).collect::<Result<Vec<_>, _>>()?),
+                    Some(Value::Array(a)) => {
+                        Some(a.iter().map(|x| x.as_str().map(String::from).ok_or("swap: \"args\" holds strings")).collect::<Result<Vec<_>, _>>()?)
+                    }
                     Some(_) => return Err("swap: \"args\" is a list of strings".into()),
                 };
                 Ok(Request::Swap { stage, exec, args })

@@ -262,7 +262,8 @@ impl CpuAccount {
     /// Live, for `supervisor status`: each stage's share of the machine
     /// over the last second and its CPU so far.
     pub fn status(&self) -> Value {
-        let stages: serde_json::Map<String, Value> = self.stages.iter().map(|(id, s)| (id.to_string(), json!({"share": s.live_share, "cpu_s": s.total_ns() as f64 * 1e-9}))).collect();
+        let stages: serde_json::Map<String, Value> =
+            self.stages.iter().map(|(id, s)| (id.to_string(), json!({"share": s.live_share, "cpu_s": s.total_ns() as f64 * 1e-9}))).collect();
         json!({"cores": self.cores, "stages": stages})
     }
 

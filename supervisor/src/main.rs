@@ -16,7 +16,11 @@ use supervisor::pipeline::Override;
 use supervisor::run::{Outcome, StartOptions, start};
 
 #[derive(Parser)]
-#[command(name = "supervisor", version, about = "Runs a tandem pipeline: simulated scanner, beamformer, registration, robot control and arm controller, each its own process.")]
+#[command(
+    name = "supervisor",
+    version,
+    about = "Runs a tandem pipeline: simulated scanner, beamformer, registration, robot control and arm controller, each its own process."
+)]
 struct Cli {
     #[command(subcommand)]
     command: Cmd,
@@ -59,19 +63,13 @@ enum Cmd {
     },
     /// Emergency stop of the arm of a running pipeline (level 3); the
     /// acquisition goes on.
-    Estop {
-        run_dir: PathBuf,
-    },
+    Estop { run_dir: PathBuf },
     /// Release the e-stop of a running pipeline's arm and bring it back to
     /// standby (once it is at rest and a person has checked it is safe);
     /// the robot stage tracks again with its next estimate.
-    Reset {
-        run_dir: PathBuf,
-    },
+    Reset { run_dir: PathBuf },
     /// Stop a running pipeline cleanly (its records and report are written).
-    Stop {
-        run_dir: PathBuf,
-    },
+    Stop { run_dir: PathBuf },
     /// Replace a stage of a running pipeline (beamform or register): the new
     /// process starts beside the old one, takes over once ready, and the old
     /// one stops. The acquisition drops nothing.
@@ -203,12 +201,25 @@ fn swap(run_dir: &std::path::Path, stage: String, exec: Option<String>, args: Ve
 fn print_summary(r: &serde_json::Value) {
     let f = |v: &serde_json::Value| v.as_f64().map_or("-".to_string(), |x| format!("{x:.3}"));
     let res = &r["residual_mm"];
-    eprintln!("supervisor: {} frames acquired ({} dropped) at {} Hz; {} processed; tracking {}",
-        r["frames_acquired"], r["frames_dropped"], f(&r["volume_rate_hz"]), r["frames_processed"], r["tracking"]);
+    eprintln!(
+        "supervisor: {} frames acquired ({} dropped) at {} Hz; {} processed; tracking {}",
+        r["frames_acquired"],
+        r["frames_dropped"],
+        f(&r["volume_rate_hz"]),
+        r["frames_processed"],
+        r["tracking"]
+    );
     eprintln!("supervisor: loop latency p50 {} ms, p99 {} ms", f(&r["loop_latency_ms"]["p50"]), f(&r["loop_latency_ms"]["p99"]));
-    eprintln!("supervisor: residual mm (mean +- sd): lateral {} +- {}, elevational {} +- {}, axial {} +- {}, norm max {}",
-        f(&res["lateral"]["mean"]), f(&res["lateral"]["sd"]), f(&res["elevational"]["mean"]), f(&res["elevational"]["sd"]),
-        f(&res["axial"]["mean"]), f(&res["axial"]["sd"]), f(&res["norm"]["max"]));
+    eprintln!(
+        "supervisor: residual mm (mean +- sd): lateral {} +- {}, elevational {} +- {}, axial {} +- {}, norm max {}",
+        f(&res["lateral"]["mean"]),
+        f(&res["lateral"]["sd"]),
+        f(&res["elevational"]["mean"]),
+        f(&res["elevational"]["sd"]),
+        f(&res["axial"]["mean"]),
+        f(&res["axial"]["sd"]),
+        f(&res["norm"]["max"])
+    );
     eprintln!("supervisor: landmark in view in {} of frames", f(&r["in_fov_fraction"]));
     let rec = &r["acquire"]["recording"];
     if rec.is_object() {
@@ -219,7 +230,8 @@ fn print_summary(r: &serde_json::Value) {
             None => eprintln!("supervisor: recording: {} frames{behind}", rec["frames"]),
         }
     }
-    let lost: Vec<String> = r["records_lost"].as_object().into_iter().flatten().filter(|(_, n)| n.as_u64().unwrap_or(0) > 0).map(|(k, n)| format!("{k} {n}")).collect();
+    let lost: Vec<String> =
+        r["records_lost"].as_object().into_iter().flatten().filter(|(_, n)| n.as_u64().unwrap_or(0) > 0).map(|(k, n)| format!("{k} {n}")).collect();
     if !lost.is_empty() {
         eprintln!("supervisor: lines of records not written (the stages went on): {}", lost.join(", "));
     }

@@ -26,10 +26,7 @@ impl Override {
     /// `[1, 0, 0]`, `"x"`), or taken as a plain string when it is not TOML
     /// (`lateral`).
     pub fn parse(text: &str) -> Result<Override, LoadError> {
-        let (key, value) = text.split_once('=').ok_or_else(|| LoadError::BadOverride {
-            text: text.into(),
-            why: "expected section.key=value".into(),
-        })?;
+        let (key, value) = text.split_once('=').ok_or_else(|| LoadError::BadOverride { text: text.into(), why: "expected section.key=value".into() })?;
         let key: Vec<String> = key.trim().split('.').map(|s| s.trim().to_string()).collect();
         if key.len() < 2 || key.iter().any(|k| k.is_empty()) {
             return Err(LoadError::BadOverride { text: text.into(), why: "the key must be section.key, e.g. motion.speed_mm_s".into() });
@@ -46,17 +43,34 @@ impl Override {
 /// Why a pipeline could not be loaded.
 #[derive(Debug)]
 pub enum LoadError {
-    Read { path: PathBuf, source: std::io::Error },
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     /// Syntax, unknown key or wrong type in the file (the message carries
     /// the line and a caret).
-    Parse { path: PathBuf, message: String },
-    BadOverride { text: String, why: String },
+    Parse {
+        path: PathBuf,
+        message: String,
+    },
+    BadOverride {
+        text: String,
+        why: String,
+    },
     /// The file has no `[safety]` section: its limits are never assumed.
-    NoSafety { path: PathBuf },
+    NoSafety {
+        path: PathBuf,
+    },
     /// Values that break their rules, each with where it came from.
-    Invalid { path: PathBuf, problems: Vec<(Invalid, Origin)> },
+    Invalid {
+        path: PathBuf,
+        problems: Vec<(Invalid, Origin)>,
+    },
     /// The probe, phantom or motion files it names cannot be used.
-    Plan { path: PathBuf, message: String },
+    Plan {
+        path: PathBuf,
+        message: String,
+    },
 }
 
 /// Where a value came from.
@@ -128,7 +142,9 @@ pub fn load_with_sequence(path: &Path, overrides: &[Override]) -> Result<(Pipeli
     let sequence = if pipeline.replay.from.is_empty() {
         acquire::Plan::new(&pipeline).map_err(|e| LoadError::Plan { path: path.into(), message: e.to_string() })?.sequence
     } else {
-        acquire::recording::Recording::open(Path::new(&pipeline.replay.from)).map_err(|e| LoadError::Plan { path: path.into(), message: format!("replay.from: {e}") })?.sequence
+        acquire::recording::Recording::open(Path::new(&pipeline.replay.from))
+            .map_err(|e| LoadError::Plan { path: path.into(), message: format!("replay.from: {e}") })?
+            .sequence
     };
     // The tracking volume can be formed on this probe and sequence (its
     // aperture holds elements, its cube voxels).
@@ -137,7 +153,11 @@ pub fn load_with_sequence(path: &Path, overrides: &[Override]) -> Result<(Pipeli
     let frame_bytes = sequence.frame_len() as f64 * 2.0;
     let r = &pipeline.record;
     if r.enabled && r.max_gb > 0.0 && r.max_gb * 1e9 < frame_bytes {
-        let problem = Invalid { key: "record.max_gb".into(), expected: format!("at least one frame of this sequence, {:.4} GB (or 0: no cap)", frame_bytes / 1e9), found: r.max_gb.to_string() };
+        let problem = Invalid {
+            key: "record.max_gb".into(),
+            expected: format!("at least one frame of this sequence, {:.4} GB (or 0: no cap)", frame_bytes / 1e9),
+            found: r.max_gb.to_string(),
+        };
         let origin = origin_of(&problem.key, &text, overrides);
         return Err(LoadError::Invalid { path: path.into(), problems: vec![(problem, origin)] });
     }
@@ -168,10 +188,9 @@ fn apply_overrides(file: &Pipeline, overrides: &[Override]) -> Result<Pipeline, 
     for o in overrides {
         let mut at = &mut root;
         for (depth, k) in o.key.iter().enumerate() {
-            let table = at.as_table_mut().ok_or_else(|| LoadError::BadOverride {
-                text: o.text.clone(),
-                why: format!("{} is a value, not a section", o.key[..depth].join(".")),
-            })?;
+            let table = at
+                .as_table_mut()
+                .ok_or_else(|| LoadError::BadOverride { text: o.text.clone(), why: format!("{} is a value, not a section", o.key[..depth].join(".")) })?;
             if !table.contains_key(k) {
                 if depth + 1 == o.key.len() {
                     // An optional key left out of the complete pipeline: set it
@@ -182,10 +201,7 @@ fn apply_overrides(file: &Pipeline, overrides: &[Override]) -> Result<Pipeline, 
                 let mut known: Vec<&str> = table.keys().map(|s| s.as_str()).collect();
                 known.sort();
                 let section = if depth == 0 { "the pipeline".to_string() } else { format!("[{}]", o.key[..depth].join(".")) };
-                return Err(LoadError::BadOverride {
-                    text: o.text.clone(),
-                    why: format!("unknown section {:?} in {section}; known: {}", k, known.join(", ")),
-                });
+                return Err(LoadError::BadOverride { text: o.text.clone(), why: format!("unknown section {:?} in {section}; known: {}", k, known.join(", ")) });
             }
             if depth + 1 == o.key.len() {
                 table.insert(k.clone(), o.value.clone());

@@ -315,7 +315,8 @@ fn arm_limits(run_dir: &Path, cfg: &Pipeline) -> Value {
 /// first frame, per axis, over the run (the paper's residual-motion figure).
 fn residual_plot(run_dir: &Path, over_time: &[(f64, [f64; 3])], cfg: &Pipeline) -> Result<(), plot::PlotError> {
     use plot::{COLOURS, Series, line_plot};
-    let axis = |a: usize, name: &str| Series { name: name.into(), points: over_time.iter().map(|(t, r)| (*t, r[a])).collect(), colour: COLOURS[a], markers: false };
+    let axis =
+        |a: usize, name: &str| Series { name: name.into(), points: over_time.iter().map(|(t, r)| (*t, r[a])).collect(), colour: COLOURS[a], markers: false };
     let title = format!(
         "Residual motion: {} {} at {} mm/s, tracking {}, predictor {}",
         cfg.motion.profile,
@@ -327,5 +328,11 @@ fn residual_plot(run_dir: &Path, over_time: &[(f64, [f64; 3])], cfg: &Pipeline) 
         if cfg.tracking.enabled { "on" } else { "off" },
         cfg.robot.predictor
     );
-    line_plot(&run_dir.join("residual.png"), &title, "time (s)", "target in the probe frame, from frame 0 (mm)", &[axis(0, "lateral"), axis(1, "elevational"), axis(2, "axial")])
+    line_plot(
+        &run_dir.join("residual.png"),
+        &title,
+        "time (s)",
+        "target in the probe frame, from frame 0 (mm)",
+        &[axis(0, "lateral"), axis(1, "elevational"), axis(2, "axial")],
+    )
 }

@@ -341,12 +341,55 @@ pub fn start(opts: &StartOptions) -> Result<RunResult, StartError> {
         .into_iter()
         .map(|(id, exe, args, nice)| {
             let spec = cfg.stages.get(id).expect("every id has a spec");
-            Stage { id, exe, args, nice, child: None, exit: None, restarts: RestartTracker::new(id, spec), restart_at_ns: None, starting_since_ns: None, down: false, ready_at_ns: None, while_missing: spec.while_missing }
+            Stage {
+                id,
+                exe,
+                args,
+                nice,
+                child: None,
+                exit: None,
+                restarts: RestartTracker::new(id, spec),
+                restart_at_ns: None,
+                starting_since_ns: None,
+                down: false,
+                ready_at_ns: None,
+                while_missing: spec.while_missing,
+            }
         })
         .collect();
-    let mut sup = Supervision { cfg: &cfg, run_dir: &run_dir, transport: &transport, stages, events, verbose: opts.verbose, arm: None, watch: None, controller_gone: false, stop_requested: false, last_estimated: None, last_commanded: None, liveness: Default::default(), stalls: 0, longest_beat_gap_ns: Default::default(), hangs: 0, swap: None, retiring: Vec::new(), last_swap: None, cpu: crate::cpu::CpuAccount::new(now_ns()), cpu_sampled_ns: 0, starving: Default::default(), starved: 0, records_lost: Default::default() };
+    let mut sup = Supervision {
+        cfg: &cfg,
+        run_dir: &run_dir,
+        transport: &transport,
+        stages,
+        events,
+        verbose: opts.verbose,
+        arm: None,
+        watch: None,
+        controller_gone: false,
+        stop_requested: false,
+        last_estimated: None,
+        last_commanded: None,
+        liveness: Default::default(),
+        stalls: 0,
+        longest_beat_gap_ns: Default::default(),
+        hangs: 0,
+        swap: None,
+        retiring: Vec::new(),
+        last_swap: None,
+        cpu: crate::cpu::CpuAccount::new(now_ns()),
+        cpu_sampled_ns: 0,
+        starving: Default::default(),
+        starved: 0,
+        records_lost: Default::default(),
+    };
     if !cfg.safety.monitor {
-        sup.event(Level::Stage, "safety-monitor-off", "none", "safety.monitor = false with safety.allow_unmonitored = true: levels 3 and 4 are not triggered by the supervisor");
+        sup.event(
+            Level::Stage,
+            "safety-monitor-off",
+            "none",
+            "safety.monitor = false with safety.allow_unmonitored = true: levels 3 and 4 are not triggered by the supervisor",
+        );
     }
     if priorities.realtime_refused {
         sup.event(Level::Stage, "realtime-refused", "none", "this user may not run real-time (SCHED_FIFO) threads (run as root, or raise RLIMIT_RTPRIO: `ulimit -r`): the scanner and the arm's controller run at their niceness, and on a small machine the loop then slows the scanner");
@@ -527,7 +570,9 @@ fn may_set_nice(nice: i32) -> bool {
 /// tried on a short-lived thread of its own.
 fn may_set_fifo(priority: u32) -> bool {
     // SAFETY: a plain syscall on the probing thread, which then ends.
-    std::thread::spawn(move || unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &libc::sched_param { sched_priority: priority as i32 }) == 0 }).join().unwrap_or(false)
+    std::thread::spawn(move || unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &libc::sched_param { sched_priority: priority as i32 }) == 0 })
+        .join()
+        .unwrap_or(false)
 }
 
 /// How often every stage's CPU is read from /proc.
@@ -648,7 +693,10 @@ impl Supervision<'_> {
         self.start_and_wait("robot-sim", interrupted)?;
         let mut arm = ArmLink::connect(self.cfg, self.run_dir).map_err(|e| Outcome::Failed(format!("connecting to the arm's controller: {e}")))?;
         let workspace = arm.prepare(self.cfg, self.run_dir).map_err(|e| Outcome::Failed(format!("preparing the arm (level 2): {e}")))?;
-        say(self.verbose, format!("arm at standby; safe workspace centred on {:?}, half-extents {:?} mm; level 2 loaded", workspace.centre.0, workspace.half_mm));
+        say(
+            self.verbose,
+            format!("arm at standby; safe workspace centred on {:?}, half-extents {:?} mm; level 2 loaded", workspace.centre.0, workspace.half_mm),
+        );
         self.arm = Some(arm);
         self.watch = Some(ArmWatch::new(&self.cfg.safety, workspace));
         for id in ["robot", "register", "beamform", "acquire"] {
@@ -865,7 +913,12 @@ impl Supervision<'_> {
                 continue;
             }
             self.stalls += 1;
-            self.kill_unresponsive(id, pid, "stage-stalled", format!("handled nothing for {:.0} ms while its input kept coming (its heartbeat went on)", idle as f64 * 1e-6));
+            self.kill_unresponsive(
+                id,
+                pid,
+                "stage-stalled",
+                format!("handled nothing for {:.0} ms while its input kept coming (its heartbeat went on)", idle as f64 * 1e-6),
+            );
         }
     }
 
@@ -983,7 +1036,10 @@ impl Supervision<'_> {
         }
         let last = self.watch.as_ref().and_then(|w| w.last());
         if last.is_none_or(|t| t.state != wire::ControllerState::EmergencyStop as u32) {
-            return Err(format!("the arm is not in an e-stop (controller state {}): nothing to reset", last.map_or("unknown".to_string(), |t| t.state.to_string())));
+            return Err(format!(
+                "the arm is not in an e-stop (controller state {}): nothing to reset",
+                last.map_or("unknown".to_string(), |t| t.state.to_string())
+            ));
         }
         if last.is_some_and(|t| t.velocity_mm_s != wire::WorldMm::ZERO) {
             return Err("the arm is still braking: reset once it is at rest".into());
@@ -991,7 +1047,12 @@ impl Supervision<'_> {
         let arm = self.arm.as_mut().ok_or("the supervisor has no connection to the controller")?;
         match arm.reset_estop() {
             Ok(()) => {
-                self.event(Level::EStop, "estop-reset", "arm to standby", "supervisor reset from the control socket: e-stop released, the arm at standby; tracking resumes with the next estimate");
+                self.event(
+                    Level::EStop,
+                    "estop-reset",
+                    "arm to standby",
+                    "supervisor reset from the control socket: e-stop released, the arm at standby; tracking resumes with the next estimate",
+                );
                 Ok(())
             }
             Err(e) => {
@@ -1021,7 +1082,12 @@ impl Supervision<'_> {
                     w.power_cut_done();
                 }
                 self.stage(id).down = true;
-                self.event(Level::PowerCut, "controller-ended", "none: the arm has no power", format!("robot-sim exited with code {code}: {tail}; the arm holds its pose on the brakes; acquisition goes on"));
+                self.event(
+                    Level::PowerCut,
+                    "controller-ended",
+                    "none: the arm has no power",
+                    format!("robot-sim exited with code {code}: {tail}; the arm holds its pose on the brakes; acquisition goes on"),
+                );
                 return None;
             }
             _ => {}
@@ -1046,7 +1112,12 @@ impl Supervision<'_> {
             }
         };
         let stays_down = self.stage(id).down;
-        self.event(Level::Stage, "stage-exited", if stays_down { "stays down" } else { "restart" }, format!("{id} exited with code {code}: {tail}{cleaned}; {outcome}"));
+        self.event(
+            Level::Stage,
+            "stage-exited",
+            if stays_down { "stays down" } else { "restart" },
+            format!("{id} exited with code {code}: {tail}{cleaned}; {outcome}"),
+        );
         if while_missing == WhileMissing::Stop && !self.controller_gone {
             let stopped = self.arm.as_mut().map(|a| a.controlled_stop());
             let how = match stopped {
@@ -1087,14 +1158,18 @@ impl Supervision<'_> {
 
     /// Starts the replacement of `id` beside it; it takes over once ready.
     fn start_swap(&mut self, id: &str, exec: Option<String>, args: Option<Vec<String>>) -> Result<u32, String> {
-        let stage: &'static str = match id {
-            "beamform" => "beamform",
-            "register" => "register",
-            "acquire" => return Err("acquire cannot be swapped: a new scanner process would start the sequence and the recording again".into()),
-            "robot" => return Err("robot cannot be swapped: two control stages would drive one arm; stop the run, or kill it and let its restart policy start the new one".into()),
-            "robot-sim" => return Err("robot-sim is the arm's controller: it cannot be swapped while the arm is powered".into()),
-            other => return Err(format!("no stage {other:?}: swap beamform or register")),
-        };
+        let stage: &'static str =
+            match id {
+                "beamform" => "beamform",
+                "register" => "register",
+                "acquire" => return Err("acquire cannot be swapped: a new scanner process would start the sequence and the recording again".into()),
+                "robot" => return Err(
+                    "robot cannot be swapped: two control stages would drive one arm; stop the run, or kill it and let its restart policy start the new one"
+                        .into(),
+                ),
+                "robot-sim" => return Err("robot-sim is the arm's controller: it cannot be swapped while the arm is powered".into()),
+                other => return Err(format!("no stage {other:?}: swap beamform or register")),
+            };
         if self.swap.is_some() {
             return Err("a swap is already in progress".into());
         }
@@ -1109,7 +1184,12 @@ impl Supervision<'_> {
         let args = args.unwrap_or_else(|| s.args.clone());
         let child = spawn(stage, &exe, &args, s.nice, self.run_dir, "swap").map_err(|e| format!("cannot start {} for {stage}: {e}", exe.display()))?;
         let pid = child.id();
-        self.event(Level::Stage, "swap-started", "start the replacement", format!("{stage}: {} (pid {pid}) starting beside pid {}", exe.display(), s.pid().unwrap_or(0)));
+        self.event(
+            Level::Stage,
+            "swap-started",
+            "start the replacement",
+            format!("{stage}: {} (pid {pid}) starting beside pid {}", exe.display(), s.pid().unwrap_or(0)),
+        );
         self.last_swap = Some(json!({"stage": stage, "pid": pid, "outcome": "pending"}));
         self.swap = Some(Swap { stage, child, exe, args, since_ns: now_ns() });
         Ok(pid)
@@ -1134,7 +1214,12 @@ impl Supervision<'_> {
         let stage = swap.stage;
         if let Ok(Some(status)) = swap.child.try_wait() {
             self.last_swap = Some(json!({"stage": stage, "pid": swap.child.id(), "outcome": format!("failed: exited with code {}", exit_code(status))}));
-            self.event(Level::Stage, "swap-failed", "keep the old one", format!("{stage}: the replacement exited with code {} before it was ready (logs/{stage}.log)", exit_code(status)));
+            self.event(
+                Level::Stage,
+                "swap-failed",
+                "keep the old one",
+                format!("{stage}: the replacement exited with code {} before it was ready (logs/{stage}.log)", exit_code(status)),
+            );
             return;
         }
         let pid = swap.child.id();
@@ -1164,7 +1249,12 @@ impl Supervision<'_> {
             self.retiring.push((stage, old, Instant::now()));
         }
         self.last_swap = Some(json!({"stage": stage, "pid": pid, "outcome": "done", "ready_after_ms": took_ms}));
-        self.event(Level::Stage, "stage-swapped", "stop the old one", format!("{stage}: pid {pid} ready after {took_ms:.0} ms and took over; pid {old_pid} stopping"));
+        self.event(
+            Level::Stage,
+            "stage-swapped",
+            "stop the old one",
+            format!("{stage}: pid {pid} ready after {took_ms:.0} ms and took over; pid {old_pid} stopping"),
+        );
     }
 
     fn status_json(&self) -> serde_json::Value {

@@ -121,9 +121,7 @@ impl ArmWatch {
     /// How far `p` lies outside the workspace, mm (0 inside).
     fn outside_mm(&self, p: wire::WorldMm) -> f64 {
         let w = self.workspace;
-        (0..3)
-            .map(|a| ((p.0[a] - w.centre.0[a]).abs() - w.half_mm[a]).max(0.0))
-            .fold(0.0f64, |m, d| m.hypot(d))
+        (0..3).map(|a| ((p.0[a] - w.centre.0[a]).abs() - w.half_mm[a]).max(0.0)).fold(0.0f64, |m, d| m.hypot(d))
     }
 
     /// One telemetry sample, received at `now_ns`.
@@ -142,13 +140,20 @@ impl ArmWatch {
             // An e-stop from elsewhere (the button, the controller): watched
             // like ours.
             self.stopping_since_ns = Some(now_ns);
-            actions.push(Action::Note { level: wire::events::Level::EStop, cause: "estop-seen", detail: format!("the controller reports an e-stop at {speed:.1} mm/s") });
+            actions.push(Action::Note {
+                level: wire::events::Level::EStop,
+                cause: "estop-seen",
+                detail: format!("the controller reports an e-stop at {speed:.1} mm/s"),
+            });
         }
         self.estop_latched = latched;
         if self.stopping_since_ns.is_none() && !self.power_cut && !latched {
             if outside > self.slack {
                 self.counts.outside_workspace += 1;
-                actions.push(Action::EStop { cause: "arm-outside-workspace", detail: format!("actual position {:?} is {outside:.3} mm outside the safe workspace", t.actual.position.0) });
+                actions.push(Action::EStop {
+                    cause: "arm-outside-workspace",
+                    detail: format!("actual position {:?} is {outside:.3} mm outside the safe workspace", t.actual.position.0),
+                });
             } else if speed > self.max_speed_mm_s + self.slack {
                 self.counts.over_speed += 1;
                 actions.push(Action::EStop { cause: "arm-over-speed", detail: format!("{speed:.2} mm/s, above the {:.1} mm/s limit", self.max_speed_mm_s) });
@@ -159,7 +164,11 @@ impl ArmWatch {
                 let took = now_ns.saturating_sub(since);
                 self.counts.longest_stop_ns = self.counts.longest_stop_ns.max(took);
                 self.stopping_since_ns = None;
-                actions.push(Action::Note { level: wire::events::Level::EStop, cause: "arm-at-rest", detail: format!("at rest {:.1} ms after the e-stop, at {:?}", took as f64 * 1e-6, t.actual.position.0) });
+                actions.push(Action::Note {
+                    level: wire::events::Level::EStop,
+                    cause: "arm-at-rest",
+                    detail: format!("at rest {:.1} ms after the e-stop, at {:?}", took as f64 * 1e-6, t.actual.position.0),
+                });
             }
         }
         actions
@@ -175,7 +184,10 @@ impl ArmWatch {
         if self.refusals_in_a_row == self.max_refusals {
             self.counts.robot_kills += 1;
             self.refusals_in_a_row = 0;
-            return vec![Action::KillRobot { cause: "robot-refused-repeatedly", detail: format!("{} commands in a row outside the safe workspace (last {:?})", self.max_refusals, c.target.0) }];
+            return vec![Action::KillRobot {
+                cause: "robot-refused-repeatedly",
+                detail: format!("{} commands in a row outside the safe workspace (last {:?})", self.max_refusals, c.target.0),
+            }];
         }
         Vec::new()
     }
@@ -210,7 +222,10 @@ impl ArmWatch {
             let waited = now_ns.saturating_sub(since);
             if waited > self.rest_within_ns {
                 let speed = self.last.map_or(f64::NAN, |t| t.velocity_mm_s.norm());
-                actions.push(Action::PowerCut { cause: "estop-not-at-rest", detail: format!("still not at rest {:.0} ms after the e-stop (last speed {speed:.2} mm/s)", waited as f64 * 1e-6) });
+                actions.push(Action::PowerCut {
+                    cause: "estop-not-at-rest",
+                    detail: format!("still not at rest {:.0} ms after the e-stop (last speed {speed:.2} mm/s)", waited as f64 * 1e-6),
+                });
             }
         }
         actions

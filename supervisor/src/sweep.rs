@@ -9,8 +9,8 @@
 //! Each run folder keeps its own `report.json` and `residual.png`.
 
 use crate::pipeline::{self, LoadError, Override};
-use plot::{COLOURS, Series, line_plot};
 use crate::run::{self, Outcome, StartOptions};
+use plot::{COLOURS, Series, line_plot};
 use serde::Deserialize;
 use serde_json::Value;
 use std::fmt::Write as _;
@@ -112,7 +112,8 @@ fn plan(path: &Path, out: Option<&Path>) -> Result<(SweepFile, PathBuf, Vec<Plan
         }
         let pipeline = r.pipeline.as_ref().or(file.sweep.pipeline.as_ref()).ok_or_else(|| bad("no pipeline: give runs.pipeline or sweep.pipeline".into()))?;
         let pipeline = base.join(pipeline);
-        let overrides = r.set.iter().map(|s| Override::parse(s)).collect::<Result<Vec<_>, _>>().map_err(|e| SweepError::Pipeline(path.into(), r.name.clone(), e))?;
+        let overrides =
+            r.set.iter().map(|s| Override::parse(s)).collect::<Result<Vec<_>, _>>().map_err(|e| SweepError::Pipeline(path.into(), r.name.clone(), e))?;
         pipeline::load(&pipeline, &overrides).map_err(|e| SweepError::Pipeline(path.into(), r.name.clone(), e))?;
         planned.push(Planned { name: r.name.clone(), options: StartOptions { pipeline, overrides, out: Some(folder.join(&r.name)), verbose: false } });
     }
@@ -212,8 +213,12 @@ fn direction_of(r: &Value) -> String {
 }
 
 fn write_results(folder: &Path, name: &str, reports: &[(String, Value)]) -> Result<(), SweepError> {
-    let mut csv = String::from("run,profile,direction,tracking,predictor,speed_mm_s,lateral_mean_mm,lateral_sd_mm,elevational_mean_mm,elevational_sd_mm,axial_mean_mm,axial_sd_mm,norm_mean_mm,norm_sd_mm,in_fov_fraction,latency_p50_ms,processed_fraction,frames_dropped,outcome\n");
-    let mut md = format!("# Sweep {name}\n\nResidual motion: the target's true position in the probe frame minus its position at the first frame, over the frames during which the stage moves; mean +- SD of the absolute value, mm. Per cruise speed of the stage, then over the whole run (speed \"all\").\n\n");
+    let mut csv = String::from(
+        "run,profile,direction,tracking,predictor,speed_mm_s,lateral_mean_mm,lateral_sd_mm,elevational_mean_mm,elevational_sd_mm,axial_mean_mm,axial_sd_mm,norm_mean_mm,norm_sd_mm,in_fov_fraction,latency_p50_ms,processed_fraction,frames_dropped,outcome\n",
+    );
+    let mut md = format!(
+        "# Sweep {name}\n\nResidual motion: the target's true position in the probe frame minus its position at the first frame, over the frames during which the stage moves; mean +- SD of the absolute value, mm. Per cruise speed of the stage, then over the whole run (speed \"all\").\n\n"
+    );
     md.push_str("| run | profile | direction | tracking | predictor | speed (mm/s) | lateral | elevational | axial | norm | the paper (5 mm/s, steps) | in view | latency p50 (ms) | processed | dropped |\n");
     md.push_str("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n");
     let mut fits = String::new();
@@ -227,7 +232,8 @@ fn write_results(folder: &Path, name: &str, reports: &[(String, Value)]) -> Resu
         let direction = direction_of(r);
         let tracking = r["tracking"].as_bool().unwrap_or(false);
         let predictor = r["predictor"].as_str().unwrap_or("?").to_string();
-        let mut rows: Vec<(String, &Value)> = r["residual_by_speed"].as_array().map(|a| a.iter().map(|s| (f(&s["speed_mm_s"]), s)).collect()).unwrap_or_default();
+        let mut rows: Vec<(String, &Value)> =
+            r["residual_by_speed"].as_array().map(|a| a.iter().map(|s| (f(&s["speed_mm_s"]), s)).collect()).unwrap_or_default();
         let whole = &r["residual_mm"];
         rows.push(("all".into(), whole));
         let mut points = Vec::new();
@@ -281,8 +287,20 @@ fn write_results(folder: &Path, name: &str, reports: &[(String, Value)]) -> Resu
     std::fs::write(folder.join("results.md"), md)?;
     std::fs::write(folder.join("results.csv"), csv)?;
     if !series.is_empty() {
-        series.push(Series { name: "the paper, 0.224 mm per mm/s".into(), points: (0..=10).map(|i| (i as f64 * 0.5, 0.224 * i as f64 * 0.5)).collect(), colour: COLOURS[5], markers: false });
-        line_plot(&folder.join("residual-vs-speed.png"), "Residual motion against stage speed", "stage cruise speed (mm/s)", "mean residual, norm (mm)", &series).map_err(|e| std::io::Error::other(e.to_string()))?;
+        series.push(Series {
+            name: "the paper, 0.224 mm per mm/s".into(),
+            points: (0..=10).map(|i| (i as f64 * 0.5, 0.224 * i as f64 * 0.5)).collect(),
+            colour: COLOURS[5],
+            markers: false,
+        });
+        line_plot(
+            &folder.join("residual-vs-speed.png"),
+            "Residual motion against stage speed",
+            "stage cruise speed (mm/s)",
+            "mean residual, norm (mm)",
+            &series,
+        )
+        .map_err(|e| std::io::Error::other(e.to_string()))?;
     }
     Ok(())
 }

@@ -18,7 +18,11 @@ pub fn bin_dir() -> PathBuf {
     // target/<profile>/deps/<test>-<hash>
     let dir = exe.parent().and_then(Path::parent).expect("target/<profile>").to_path_buf();
     for bin in ["supervisor", "acquire", "beamform", "register", "robot", "robot-sim", "ulm"] {
-        assert!(dir.join(bin).is_file(), "{} is missing: run the tests with `cargo test --release --workspace`, which builds every stage", dir.join(bin).display());
+        assert!(
+            dir.join(bin).is_file(),
+            "{} is missing: run the tests with `cargo test --release --workspace`, which builds every stage",
+            dir.join(bin).display()
+        );
     }
     dir
 }
@@ -45,7 +49,8 @@ pub struct Run {
 
 impl Run {
     pub fn report(&self) -> serde_json::Value {
-        let text = std::fs::read_to_string(self.run_dir.join("report.json")).unwrap_or_else(|e| panic!("no report.json in {}: {e}\n{}", self.run_dir.display(), self.stderr));
+        let text = std::fs::read_to_string(self.run_dir.join("report.json"))
+            .unwrap_or_else(|e| panic!("no report.json in {}: {e}\n{}", self.run_dir.display(), self.stderr));
         serde_json::from_str(&text).unwrap()
     }
 
@@ -165,7 +170,12 @@ pub fn arm_samples(run_dir: &Path) -> Vec<ArmSample> {
         .filter_map(|l| {
             let v: Vec<&str> = l.split(',').collect();
             let f = |i: usize| v.get(i)?.parse::<f64>().ok();
-            Some(ArmSample { t_ns: v.first()?.parse().ok()?, state: v.get(1)?.parse().ok()?, actual_mm: [f(5)?, f(6)?, f(7)?], velocity_mm_s: [f(8)?, f(9)?, f(10)?] })
+            Some(ArmSample {
+                t_ns: v.first()?.parse().ok()?,
+                state: v.get(1)?.parse().ok()?,
+                actual_mm: [f(5)?, f(6)?, f(7)?],
+                velocity_mm_s: [f(8)?, f(9)?, f(10)?],
+            })
         })
         .collect()
 }

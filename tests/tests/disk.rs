@@ -62,11 +62,15 @@ impl Mounted {
         let bdi = format!("/sys/class/bdi/{number}");
         let read = |f: &str| std::fs::read_to_string(format!("{bdi}/{f}")).unwrap_or_else(|e| panic!("{bdi}/{f}: {e}")).trim().to_string();
         let bdi_saved = (read("strict_limit"), read("max_ratio_fine"));
-        let mounted = Mounted { dir: dir.to_path_buf(), loop_device: Some(LoopDevice { path: path.clone(), number: number.clone(), image: image.to_path_buf(), bdi_saved }) };
+        let mounted = Mounted {
+            dir: dir.to_path_buf(),
+            loop_device: Some(LoopDevice { path: path.clone(), number: number.clone(), image: image.to_path_buf(), bdi_saved }),
+        };
         mount(&path, dir, "ext4", "");
         std::fs::write(format!("{bdi}/strict_limit"), "1").unwrap();
         std::fs::write(format!("{bdi}/max_bytes"), (dirty_mb << 20).to_string()).unwrap();
-        std::fs::write(BLKIO_WRITE_BPS, format!("{number} {bytes_per_s}")).unwrap_or_else(|e| panic!("{BLKIO_WRITE_BPS}: {e}: this test throttles a loop device with cgroup v1's blkio controller"));
+        std::fs::write(BLKIO_WRITE_BPS, format!("{number} {bytes_per_s}"))
+            .unwrap_or_else(|e| panic!("{BLKIO_WRITE_BPS}: {e}: this test throttles a loop device with cgroup v1's blkio controller"));
         mounted
     }
 }
@@ -96,7 +100,13 @@ fn mount(source: &str, dir: &Path, fstype: &str, options: &str) {
     let (src, target, fs, opts) = (c(source.as_bytes()), c(dir.as_os_str().as_encoded_bytes()), c(fstype.as_bytes()), c(options.as_bytes()));
     // SAFETY: plain syscall, NUL-terminated strings that outlive it.
     let rc = unsafe { libc::mount(src.as_ptr(), target.as_ptr(), fs.as_ptr(), 0, opts.as_ptr().cast()) };
-    assert_eq!(rc, 0, "mounting a {fstype} at {} ({}): these tests make a small or slow filesystem, which needs root (or CAP_SYS_ADMIN); run them as root, as CI does", dir.display(), std::io::Error::last_os_error());
+    assert_eq!(
+        rc,
+        0,
+        "mounting a {fstype} at {} ({}): these tests make a small or slow filesystem, which needs root (or CAP_SYS_ADMIN); run them as root, as CI does",
+        dir.display(),
+        std::io::Error::last_os_error()
+    );
 }
 
 /// Writes `path` until the filesystem refuses (ENOSPC): a full disk.
@@ -150,7 +160,11 @@ fn a_disk_that_fills_stops_the_recording_only_and_every_safety_record_survives_i
     let freed_ns = wire::clock::now_ns();
     let full_for = full_since.elapsed();
     let run = run.finish();
-    eprintln!("disk full: {:.0} MB filled for {:.1} s; {frames_while_full} frames commanded meanwhile; lines lost while full {lost_live}", filled as f64 / 1e6, full_for.as_secs_f64());
+    eprintln!(
+        "disk full: {:.0} MB filled for {:.1} s; {frames_while_full} frames commanded meanwhile; lines lost while full {lost_live}",
+        filled as f64 / 1e6,
+        full_for.as_secs_f64()
+    );
 
     assert_eq!(run.code, 0, "a full disk is not a failed run: {}", run.stderr);
     let r = run.report();

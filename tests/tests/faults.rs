@@ -9,7 +9,15 @@ use tests::{CompetingJob, ONE_RUN_AT_A_TIME, Running, arm_samples, events, repo,
 /// 10 s at 85 Hz: two round trips of 10 mm at 5 mm/s.
 /// The recording has its own tests (tests/recording.rs); these runs keep
 /// the disk out of the timing of the faults.
-const RUN: [&str; 7] = ["run.duration_s=10", "motion.range_mm=10", "motion.speed_mm_s=5", "motion.start_delay_s=0.3", "motion.round_trips=2", "run.seed=5", "record.enabled=false"];
+const RUN: [&str; 7] = [
+    "run.duration_s=10",
+    "motion.range_mm=10",
+    "motion.speed_mm_s=5",
+    "motion.start_delay_s=0.3",
+    "motion.round_trips=2",
+    "run.seed=5",
+    "record.enabled=false",
+];
 
 /// A moment within `[0, spread_ms)`, different on every test run (the
 /// faults land at a random point of the loop, not a chosen one).
@@ -25,7 +33,10 @@ fn unix_ms() -> u64 {
 /// Milliseconds from `since_unix_ms` to the first event of `cause` whose
 /// outcome starts with `outcome`: how long the supervisor took to notice.
 fn detected_after(ev: &[wire::events::Event], cause: &str, outcome: &str, since_unix_ms: u64) -> u64 {
-    let e = ev.iter().find(|e| e.cause == cause && e.outcome.starts_with(outcome) && e.unix_ms + 1 >= since_unix_ms).unwrap_or_else(|| panic!("no {cause} event: {ev:?}"));
+    let e = ev
+        .iter()
+        .find(|e| e.cause == cause && e.outcome.starts_with(outcome) && e.unix_ms + 1 >= since_unix_ms)
+        .unwrap_or_else(|| panic!("no {cause} event: {ev:?}"));
     e.unix_ms.saturating_sub(since_unix_ms)
 }
 
@@ -111,7 +122,10 @@ fn signal_stages(name: &str, signal: i32, plan: &[(&'static str, f64)], cause: &
         let detect_ms = detected_after(&ev, cause, stage, *at_ms);
         assert!(detect_ms < notice_ms, "{stage}: noticed after {detect_ms} ms");
         let back = first_sent_after(&run.run_dir, *frame).unwrap_or_else(|| panic!("tracking never resumed after {stage} at frame {frame}"));
-        eprintln!("fault: signal {signal} to {stage} at frame {frame}: detected after {detect_ms} ms; tracking again at frame {back} ({} frames)", back - frame);
+        eprintln!(
+            "fault: signal {signal} to {stage} at frame {frame}: detected after {detect_ms} ms; tracking again at frame {back} ({} frames)",
+            back - frame
+        );
         assert!(back - frame <= back_frames, "{stage}: tracking back {} frames after the fault", back - frame);
     }
     assert!(num(&r["in_fov_fraction"]) >= 0.99, "the landmark stayed in view: {}", r["in_fov_fraction"]);
@@ -416,10 +430,14 @@ fn a_killed_controller_leaves_the_probe_where_it_was_and_acquisition_goes_on() {
     eprintln!("fault: SIGKILL robot-sim: detected after {detect_ms} ms; the arm stopped at once (no power)");
     // The probe stays where the arm was: the scanner's pose freezes.
     let text = std::fs::read_to_string(run.run_dir.join("acquire-frames.csv")).unwrap();
-    let probe: Vec<[f64; 3]> = text.lines().skip(1).map(|l| {
-        let v: Vec<f64> = l.split(',').skip(6).take(3).map(|x| x.parse().unwrap()).collect();
-        [v[0], v[1], v[2]]
-    }).collect();
+    let probe: Vec<[f64; 3]> = text
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let v: Vec<f64> = l.split(',').skip(6).take(3).map(|x| x.parse().unwrap()).collect();
+            [v[0], v[1], v[2]]
+        })
+        .collect();
     let last = *probe.last().unwrap();
     let frozen = probe.iter().rev().take_while(|p| **p == last).count();
     assert!(frozen > 300, "the probe stays put after the controller ended ({frozen} frames)");
@@ -450,7 +468,11 @@ fn when_the_supervisor_and_the_robot_stage_die_the_watchdog_stops_the_arm_and_no
     let log = std::fs::read_to_string(run_dir.join("logs/robot-sim.log")).unwrap();
     assert!(log.contains(" 1 watchdog stops"), "the watchdog stopped the arm:\n{log}");
     let moving_until = samples.iter().rev().find(|s| s.speed() > 0.0).map_or(killed_ns, |s| s.t_ns);
-    eprintln!("fault: SIGKILL robot and supervisor: the arm at rest {:.0} ms later (watchdog {} ms)", moving_until.saturating_sub(killed_ns) as f64 * 1e-6, 500);
+    eprintln!(
+        "fault: SIGKILL robot and supervisor: the arm at rest {:.0} ms later (watchdog {} ms)",
+        moving_until.saturating_sub(killed_ns) as f64 * 1e-6,
+        500
+    );
     assert_arm_within_workspace(&run_dir);
     // The scanner's record is whole up to its end (one line per frame).
     let frames = std::fs::read_to_string(run_dir.join("acquire-frames.csv")).unwrap();

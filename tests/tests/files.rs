@@ -48,7 +48,11 @@ fn a_frame_from_numpy_beamforms_to_nifti_and_two_volumes_register_to_their_shift
     for (i, v) in vol.data.iter().enumerate() {
         // z fastest.
         let (z, y, x) = (i % 18, i / 18 % 24, i / (18 * 24));
-        let p = [vol.origin_mm[0] + x as f64 * vol.spacing_mm[0], vol.origin_mm[1] + y as f64 * vol.spacing_mm[1], vol.origin_mm[2] + z as f64 * vol.spacing_mm[2] - 25.0];
+        let p = [
+            vol.origin_mm[0] + x as f64 * vol.spacing_mm[0],
+            vol.origin_mm[1] + y as f64 * vol.spacing_mm[1],
+            vol.origin_mm[2] + z as f64 * vol.spacing_mm[2] - 25.0,
+        ];
         if p.iter().map(|c| c * c).sum::<f64>() < 0.5 * 0.5 {
             sum += *v as f64;
             n += 1;
@@ -58,15 +62,21 @@ fn a_frame_from_numpy_beamforms_to_nifti_and_two_volumes_register_to_their_shift
     // Amplitude-modulation contrast of the same frame: the (linear) ball
     // cancels, the bubbles in the channels below it stay.
     let am = dir.join("am.nii");
-    let (code, _, err) = tool("beamform", &["volume", "--rf", s(&rf0), "--sequence", s(&seq), "--grid", "tracking:0,0,25", "--contrast", "am", "--out", s(&am)]);
+    let (code, _, err) =
+        tool("beamform", &["volume", "--rf", s(&rf0), "--sequence", s(&seq), "--grid", "tracking:0,0,25", "--contrast", "am", "--out", s(&am)]);
     assert_eq!(code, 0, "{err}");
     let am = formats::read_nifti(&am).unwrap();
     let peak = |v: &formats::Volume, near: [f64; 3], r: f64| {
-        v.data.iter().enumerate().filter(|(i, _)| {
-            let (z, y, x) = (i % 18, i / 18 % 24, i / (18 * 24));
-            let p = [v.origin_mm[0] + x as f64 * v.spacing_mm[0], v.origin_mm[1] + y as f64 * v.spacing_mm[1], v.origin_mm[2] + z as f64 * v.spacing_mm[2]];
-            (0..3).map(|a| (p[a] - near[a]).powi(2)).sum::<f64>() < r * r
-        }).map(|(_, v)| *v).fold(0f32, f32::max)
+        v.data
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| {
+                let (z, y, x) = (i % 18, i / 18 % 24, i / (18 * 24));
+                let p = [v.origin_mm[0] + x as f64 * v.spacing_mm[0], v.origin_mm[1] + y as f64 * v.spacing_mm[1], v.origin_mm[2] + z as f64 * v.spacing_mm[2]];
+                (0..3).map(|a| (p[a] - near[a]).powi(2)).sum::<f64>() < r * r
+            })
+            .map(|(_, v)| *v)
+            .fold(0f32, f32::max)
     };
     let (ball_b, ball_am) = (peak(&vol, [0.0, 0.0, 25.0], 0.6), peak(&am, [0.0, 0.0, 25.0], 0.6));
     assert!(ball_am < 0.1 * ball_b, "the ball is cancelled: {ball_am} in contrast against {ball_b} in B-mode");

@@ -61,7 +61,18 @@ fn tracking_holds_the_target_and_without_it_the_target_is_lost() {
     assert!(num(&cpu["stages"]["acquire"]["ms_per_frame"]) < 1e3 / 85.0 * num(&cpu["cores"]), "{cpu}");
 
     // The run folder holds what the README promises.
-    for f in ["report.json", "frames.csv", "pipeline.toml", "acquire-frames.csv", "robot.csv", "logs/acquire.log", "logs/beamform.log", "logs/register.log", "logs/robot.log", "logs/robot-sim.log"] {
+    for f in [
+        "report.json",
+        "frames.csv",
+        "pipeline.toml",
+        "acquire-frames.csv",
+        "robot.csv",
+        "logs/acquire.log",
+        "logs/beamform.log",
+        "logs/register.log",
+        "logs/robot.log",
+        "logs/robot-sim.log",
+    ] {
         assert!(on.run_dir.join(f).is_file(), "{f} missing from the run folder");
     }
     let frames = std::fs::read_to_string(on.run_dir.join("frames.csv")).unwrap();
@@ -132,7 +143,12 @@ fn a_sweep_runs_its_runs_and_writes_the_table_and_plots() {
     assert_eq!(out.status.code(), Some(0), "{stderr}");
     let md = std::fs::read_to_string(dir.join("out/results.md")).unwrap();
     // A row per speed level (4 and 2 mm/s) and one for the whole run, per run.
-    for row in ["| mix-on | mix | lateral | true | kalman | 4.000 |", "| mix-on | mix | lateral | true | kalman | 2.000 |", "| mix-on | mix | lateral | true | kalman | all |", "| mix-off | mix | lateral | false |"] {
+    for row in [
+        "| mix-on | mix | lateral | true | kalman | 4.000 |",
+        "| mix-on | mix | lateral | true | kalman | 2.000 |",
+        "| mix-on | mix | lateral | true | kalman | all |",
+        "| mix-off | mix | lateral | false |",
+    ] {
         assert!(md.contains(row), "{row:?} missing from:\n{md}");
     }
     assert!(md.contains("Residual against speed"), "{md}");
@@ -145,11 +161,19 @@ fn a_sweep_runs_its_runs_and_writes_the_table_and_plots() {
     // An interrupted sweep is resumed: the completed run is kept, the one cut
     // short is moved aside (not deleted) and run again.
     std::fs::remove_file(dir.join("out/mix-off/report.json")).unwrap();
-    let again = std::process::Command::new(tests::bin_dir().join("supervisor")).arg("sweep").arg(&sweep).arg("--out").arg(dir.join("out")).arg("--resume").output().unwrap();
+    let again = std::process::Command::new(tests::bin_dir().join("supervisor"))
+        .arg("sweep")
+        .arg(&sweep)
+        .arg("--out")
+        .arg(dir.join("out"))
+        .arg("--resume")
+        .output()
+        .unwrap();
     let stderr = String::from_utf8_lossy(&again.stderr);
     assert_eq!(again.status.code(), Some(0), "{stderr}");
     assert!(stderr.contains("mix-on completed before, kept"), "{stderr}");
-    let aside: Vec<_> = std::fs::read_dir(dir.join("out")).unwrap().flatten().filter(|e| e.file_name().to_string_lossy().starts_with("mix-off.interrupted-")).collect();
+    let aside: Vec<_> =
+        std::fs::read_dir(dir.join("out")).unwrap().flatten().filter(|e| e.file_name().to_string_lossy().starts_with("mix-off.interrupted-")).collect();
     assert_eq!(aside.len(), 1, "the cut-short run's records are kept aside");
     assert!(aside[0].path().join("frames.csv").exists());
     assert!(dir.join("out/mix-off/report.json").exists(), "the cut-short run is run again");
@@ -171,7 +195,11 @@ fn bad_input_is_refused_before_anything_starts() {
         ("unknown key", vec!["motion.sped=2"], "unknown field `sped`"),
         ("missing executable", vec!["stages.beamform.exec=no-such-beamformer"], "stages.beamform.exec = \"no-such-beamformer\": no such executable"),
         ("aperture past the probe", vec!["beamform.aperture=block:40x40"], "beamform.aperture = block:40x40: the probe is 32 x 35 elements"),
-        ("aperture of no elements", vec!["beamform.aperture=block:0x8"], "beamform.aperture = \"block:0x8\": expected \"block:CxR\" with at least one element each way"),
+        (
+            "aperture of no elements",
+            vec!["beamform.aperture=block:0x8"],
+            "beamform.aperture = \"block:0x8\": expected \"block:CxR\" with at least one element each way",
+        ),
         ("no such sub-aperture", vec!["beamform.aperture=sub-aperture:7"], "beamform.aperture = sub-aperture:7: the sequence's sub-apertures are [0, 1, 2, 3]"),
         ("volume of no voxels", vec!["beamform.tracking_size_mm=0"], "beamform.tracking_size_mm = 0: expected an edge in mm in [2, 40]"),
     ];

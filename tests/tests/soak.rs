@@ -140,7 +140,14 @@ impl Fault {
     }
 
     fn label(&self) -> String {
-        format!("{} {} at {:.1} s (frame {}, unix ms {})", self.kind.name(), self.stage, self.at_s, self.frame.map_or("-".into(), |f| f.to_string()), self.unix_ms)
+        format!(
+            "{} {} at {:.1} s (frame {}, unix ms {})",
+            self.kind.name(),
+            self.stage,
+            self.at_s,
+            self.frame.map_or("-".into(), |f| f.to_string()),
+            self.unix_ms
+        )
     }
 }
 
@@ -255,7 +262,12 @@ impl Drop for Soaking {
 
 /// `supervisor <command> <run dir> [args]`: its JSON reply.
 fn supervisor(run_dir: &Path, command: &str, args: &[&str]) -> Result<serde_json::Value, String> {
-    let out = std::process::Command::new(tests::bin_dir().join("supervisor")).arg(command).arg(run_dir).args(args).output().map_err(|e| format!("supervisor {command}: {e}"))?;
+    let out = std::process::Command::new(tests::bin_dir().join("supervisor"))
+        .arg(command)
+        .arg(run_dir)
+        .args(args)
+        .output()
+        .map_err(|e| format!("supervisor {command}: {e}"))?;
     if !out.status.success() {
         return Err(format!("supervisor {command} exited with {:?}: {}", out.status.code(), String::from_utf8_lossy(&out.stderr).trim()));
     }
@@ -339,7 +351,10 @@ fn median_and_worst(xs: &[f64]) -> Option<(f64, f64)> {
 /// "AMD EPYC, 2 CPUs": what the figures were measured on.
 fn machine() -> String {
     let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-    let model = cpuinfo.lines().find_map(|l| l.strip_prefix("model name").and_then(|r| r.split_once(':')).map(|(_, m)| m.trim().to_string())).unwrap_or_else(|| "unknown CPU".into());
+    let model = cpuinfo
+        .lines()
+        .find_map(|l| l.strip_prefix("model name").and_then(|r| r.split_once(':')).map(|(_, m)| m.trim().to_string()))
+        .unwrap_or_else(|| "unknown CPU".into());
     format!("{model}, {} CPUs", std::thread::available_parallelism().map_or(0, |n| n.get()))
 }
 
@@ -385,11 +400,19 @@ fn unasked<'a>(ev: &'a [Event], faults: &[Fault], hang_timeout_ns: u64) -> Optio
 fn a_three_minute_chaos_soak_never_leaves_the_arm_unsafe_or_loses_an_unexplained_frame() {
     let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let soak_s: f64 = std::env::var("TANDEM_SOAK_S").ok().map_or(150.0, |v| v.parse().expect("TANDEM_SOAK_S: seconds"));
-    let seed: u64 = std::env::var("TANDEM_SOAK_SEED").ok().map_or_else(|| std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos() as u64 % 1_000_000_007, |v| v.parse().expect("TANDEM_SOAK_SEED: a number"));
+    let seed: u64 = std::env::var("TANDEM_SOAK_SEED").ok().map_or_else(
+        || std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos() as u64 % 1_000_000_007,
+        |v| v.parse().expect("TANDEM_SOAK_SEED: a number"),
+    );
     let mut kinds: Vec<Kind> = match std::env::var("TANDEM_SOAK_FAULTS") {
         Ok(list) if !list.trim().is_empty() => list
             .split(',')
-            .map(|k| *Kind::ALL.iter().find(|x| x.name() == k.trim()).unwrap_or_else(|| panic!("TANDEM_SOAK_FAULTS: unknown fault {k:?}; use {:?}", Kind::ALL.map(Kind::name))))
+            .map(|k| {
+                *Kind::ALL
+                    .iter()
+                    .find(|x| x.name() == k.trim())
+                    .unwrap_or_else(|| panic!("TANDEM_SOAK_FAULTS: unknown fault {k:?}; use {:?}", Kind::ALL.map(Kind::name)))
+            })
             .collect(),
         _ => Kind::ALL.to_vec(),
     };
@@ -413,9 +436,14 @@ fn a_three_minute_chaos_soak_never_leaves_the_arm_unsafe_or_loses_an_unexplained
     let soaking = Soaking(Some(spawn_start(&repo().join("pipelines/demo.toml"), &dir.join("run"), &sets)));
     soaking.run().ready();
     let run_dir = soaking.run().run_dir.clone();
-    let cfg = Pipeline::from_toml(&std::fs::read_to_string(run_dir.join("pipeline.toml")).expect("the resolved pipeline")).expect("the resolved pipeline parses");
+    let cfg =
+        Pipeline::from_toml(&std::fs::read_to_string(run_dir.join("pipeline.toml")).expect("the resolved pipeline")).expect("the resolved pipeline parses");
     let hang_timeout_ns = (cfg.run.hang_timeout_ms * 1e6) as u64;
-    let controller_port: u16 = std::fs::read_to_string(run_dir.join("robot-sim.addr")).ok().and_then(|a| a.trim().parse::<std::net::SocketAddr>().ok()).map(|a| a.port()).expect("robot-sim.addr");
+    let controller_port: u16 = std::fs::read_to_string(run_dir.join("robot-sim.addr"))
+        .ok()
+        .and_then(|a| a.trim().parse::<std::net::SocketAddr>().ok())
+        .map(|a| a.port())
+        .expect("robot-sim.addr");
 
     let t0 = Instant::now();
     let mut decisions = Decisions::new(&run_dir);
@@ -430,7 +458,11 @@ fn a_three_minute_chaos_soak_never_leaves_the_arm_unsafe_or_loses_an_unexplained
             std::thread::sleep(Duration::from_millis(50));
         }
         if !settled(soaking.run()) {
-            problem = Some(format!("{:.1} s into the soak, not every stage is up and ready 10 s after the last fault: {}", t0.elapsed().as_secs_f64(), soaking.run().status().unwrap_or_default()));
+            problem = Some(format!(
+                "{:.1} s into the soak, not every stage is up and ready 10 s after the last fault: {}",
+                t0.elapsed().as_secs_f64(),
+                soaking.run().status().unwrap_or_default()
+            ));
             break;
         }
         // Nothing has happened that no fault explains (a machine stalled by
@@ -587,8 +619,17 @@ fn a_three_minute_chaos_soak_never_leaves_the_arm_unsafe_or_loses_an_unexplained
         let _ = supervisor(&run_dir, "stop", &[]);
         let run = soaking.finish();
         let ev = wire::events::read(&run.run_dir).unwrap_or_default();
-        let gaps = std::fs::read_to_string(run.run_dir.join("report.json")).ok().and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok()).map(|r| r["longest_heartbeat_gap_ms"].to_string());
-        panic!("{p}; first event no fault explains: {:?}; longest heartbeat gaps, ms: {} ({replay}; run folder {}; supervisor: {})", unasked(&ev, &faults, hang_timeout_ns), gaps.unwrap_or_default(), run.run_dir.display(), run.stderr.trim());
+        let gaps = std::fs::read_to_string(run.run_dir.join("report.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .map(|r| r["longest_heartbeat_gap_ms"].to_string());
+        panic!(
+            "{p}; first event no fault explains: {:?}; longest heartbeat gaps, ms: {} ({replay}; run folder {}; supervisor: {})",
+            unasked(&ev, &faults, hang_timeout_ns),
+            gaps.unwrap_or_default(),
+            run.run_dir.display(),
+            run.stderr.trim()
+        );
     }
     let run = soaking.finish();
     let elapsed_s = t0.elapsed().as_secs_f64();
@@ -600,7 +641,10 @@ fn a_three_minute_chaos_soak_never_leaves_the_arm_unsafe_or_loses_an_unexplained
     let mut decisions = Decisions::new(&run.run_dir);
     decisions.look();
     let back_ms: Vec<Option<f64>> = faults.iter().map(|f| decisions.sent_after(f.from_ns, 0).map(|t| t.saturating_sub(f.from_ns) as f64 * 1e-6)).collect();
-    let after = |f: &Fault, cause: &str, stage: &str| ev.iter().find(|e| e.cause == cause && e.t_ns >= f.at_ns && e.t_ns < f.at_ns + 2_000_000_000 && (stage.is_empty() || about(e) == stage || e.stage == stage));
+    let after = |f: &Fault, cause: &str, stage: &str| {
+        ev.iter()
+            .find(|e| e.cause == cause && e.t_ns >= f.at_ns && e.t_ns < f.at_ns + 2_000_000_000 && (stage.is_empty() || about(e) == stage || e.stage == stage))
+    };
     let detected_ms: Vec<Option<f64>> = faults
         .iter()
         .map(|f| {
@@ -672,7 +716,11 @@ fn a_three_minute_chaos_soak_never_leaves_the_arm_unsafe_or_loses_an_unexplained
     let acquired = summary["frames_acquired"].as_u64().unwrap_or(0);
     let skipped = summary["frames_skipped"].as_u64().unwrap_or(0);
     let restarts: u64 = RESTARTABLE.iter().map(|s| report["stage_restarts"][s].as_u64().unwrap_or(0)).sum();
-    let counts: Vec<String> = Kind::ALL.iter().filter_map(|k| Some((k, faults.iter().filter(|f| f.kind == *k).count())).filter(|(_, n)| *n > 0)).map(|(k, n)| format!("{} {n}", k.name())).collect();
+    let counts: Vec<String> = Kind::ALL
+        .iter()
+        .filter_map(|k| Some((k, faults.iter().filter(|f| f.kind == *k).count())).filter(|(_, n)| *n > 0))
+        .map(|(k, n)| format!("{} {n}", k.name()))
+        .collect();
     let rt = if report["priorities"]["realtime_refused"] == true { "scanner and controller not real-time" } else { "scanner and controller real-time" };
     let line = format!(
         "soak: {soak_s:.0} s of faults in a {duration_s:.0} s demo run (seed {seed}): {} faults ({}); {acquired} of {planned} frames acquired ({}), {skipped} skipped, {} lost; restarts {restarts}, each as its stage's policy says; the arm inside its workspace in all {} telemetry samples, at most {max_speed:.1} of {} mm/s and {accel:.0} of {} mm/s^2 ({estop_accel:.0} of {estop_decel} in {estops} e-stops); tracking back after every fault, worst {} ms ({}); nothing left running or in /dev/shm. {}, {rt}, {}.",
@@ -700,9 +748,21 @@ fn a_three_minute_chaos_soak_never_leaves_the_arm_unsafe_or_loses_an_unexplained
 
     // The arm.
     assert!(samples.len() as f64 > 0.9 * duration_s * cfg.robot.servo_rate_hz, "{}", why(format!("{} telemetry samples recorded", samples.len())));
-    assert!(outside.is_empty(), "{}", why(format!("the arm left the workspace {ws:?} (slack {slack} mm) in {} samples, first {:?}", outside.len(), outside.first())));
-    assert!(max_speed <= cfg.safety.max_speed_mm_s + slack, "{}", why(format!("the arm reached {max_speed} mm/s, over safety.max_speed_mm_s = {}", cfg.safety.max_speed_mm_s)));
-    assert!(over_accel.is_empty(), "{}", why(format!("the arm's acceleration passed its bound in {} sample pairs, first {:?} (mm/s^2, bound)", over_accel.len(), over_accel.first())));
+    assert!(
+        outside.is_empty(),
+        "{}",
+        why(format!("the arm left the workspace {ws:?} (slack {slack} mm) in {} samples, first {:?}", outside.len(), outside.first()))
+    );
+    assert!(
+        max_speed <= cfg.safety.max_speed_mm_s + slack,
+        "{}",
+        why(format!("the arm reached {max_speed} mm/s, over safety.max_speed_mm_s = {}", cfg.safety.max_speed_mm_s))
+    );
+    assert!(
+        over_accel.is_empty(),
+        "{}",
+        why(format!("the arm's acceleration passed its bound in {} sample pairs, first {:?} (mm/s^2, bound)", over_accel.len(), over_accel.first()))
+    );
     let safety = &report["safety"];
     assert_eq!(safety["samples_outside_workspace"], 0, "{}", why(format!("{safety}")));
     assert_eq!(safety["samples_over_speed"], 0, "{}", why(format!("{safety}")));
@@ -760,22 +820,51 @@ fn a_three_minute_chaos_soak_never_leaves_the_arm_unsafe_or_loses_an_unexplained
                 assert!(exit_code(e).is_some_and(|c| c != 0 && c != 137), "{}", why(format!("{}: it failed on its own: {e:?}", f.label())));
             }
             Kind::Pause if f.stopped_ns + 30_000_000 < hang_timeout_ns => {
-                assert!(ended("stage-hung").is_none() && ended("stage-exited").is_none(), "{}", why(format!("{}: stopped {:.0} ms, within run.hang_timeout_ms = {}, yet taken for hung", f.label(), f.stopped_ns as f64 * 1e-6, cfg.run.hang_timeout_ms)));
+                assert!(
+                    ended("stage-hung").is_none() && ended("stage-exited").is_none(),
+                    "{}",
+                    why(format!(
+                        "{}: stopped {:.0} ms, within run.hang_timeout_ms = {}, yet taken for hung",
+                        f.label(),
+                        f.stopped_ns as f64 * 1e-6,
+                        cfg.run.hang_timeout_ms
+                    ))
+                );
             }
             Kind::EStop => {
                 let e = after(f, "estop-requested", "").unwrap_or_else(|| panic!("{}", why(format!("{}: no estop-requested event", f.label()))));
                 assert_eq!(e.level, Level::EStop, "{}", why(format!("{e:?}")));
-                assert!(ev.iter().any(|h| h.cause == "arm-unavailable" && h.stage == "robot" && h.t_ns >= e.t_ns && h.t_ns <= f.from_ns), "{}", why(format!("{}: the robot stage did not hold through it", f.label())));
+                assert!(
+                    ev.iter().any(|h| h.cause == "arm-unavailable" && h.stage == "robot" && h.t_ns >= e.t_ns && h.t_ns <= f.from_ns),
+                    "{}",
+                    why(format!("{}: the robot stage did not hold through it", f.label()))
+                );
                 // At rest and latched in the controller's own record (within
                 // safety.estop_rest_within_ms), then moving again after the reset.
                 let rested_ns = e.t_ns + (cfg.safety.estop_rest_within_ms * 1e6) as u64;
                 let during: Vec<_> = samples.iter().filter(|s| s.t_ns >= rested_ns && s.t_ns < f.from_ns).collect();
-                assert!(!during.is_empty() && during.iter().all(|s| braking(s.state) && s.speed() == 0.0), "{}", why(format!("{}: the arm was not at rest in e-stop until the reset", f.label())));
-                assert!(ev.iter().any(|r| r.cause == "estop-reset" && r.t_ns >= f.from_ns && r.t_ns <= f.until_ns), "{}", why(format!("{}: no estop-reset event", f.label())));
-                assert!(samples.iter().any(|s| s.t_ns > f.until_ns && s.state == wire::ControllerState::Moving as u32), "{}", why(format!("{}: the arm never moved again after the reset", f.label())));
+                assert!(
+                    !during.is_empty() && during.iter().all(|s| braking(s.state) && s.speed() == 0.0),
+                    "{}",
+                    why(format!("{}: the arm was not at rest in e-stop until the reset", f.label()))
+                );
+                assert!(
+                    ev.iter().any(|r| r.cause == "estop-reset" && r.t_ns >= f.from_ns && r.t_ns <= f.until_ns),
+                    "{}",
+                    why(format!("{}: no estop-reset event", f.label()))
+                );
+                assert!(
+                    samples.iter().any(|s| s.t_ns > f.until_ns && s.state == wire::ControllerState::Moving as u32),
+                    "{}",
+                    why(format!("{}: the arm never moved again after the reset", f.label()))
+                );
             }
             Kind::Swap => {
-                assert!(ev.iter().any(|e| e.cause == "swap-started" && e.t_ns >= f.at_ns && e.t_ns <= f.until_ns), "{}", why(format!("{}: no swap-started event", f.label())));
+                assert!(
+                    ev.iter().any(|e| e.cause == "swap-started" && e.t_ns >= f.at_ns && e.t_ns <= f.until_ns),
+                    "{}",
+                    why(format!("{}: no swap-started event", f.label()))
+                );
                 assert!(detected_ms[i].is_some(), "{}", why(format!("{}: no stage-swapped event", f.label())));
             }
             Kind::Pause | Kind::Cpu => {}
@@ -786,12 +875,20 @@ fn a_three_minute_chaos_soak_never_leaves_the_arm_unsafe_or_loses_an_unexplained
     // A machine that stalls (other work on it) shows in every stage's longest heartbeat gap at once.
     let e = unasked(&ev, &faults, hang_timeout_ns);
     assert!(e.is_none(), "{}", why(format!("an event no fault explains: {e:?}; longest heartbeat gaps, ms: {}", report["longest_heartbeat_gap_ms"])));
-    let caused_exits = faults.iter().filter(|f| ev.iter().any(|e| e.cause == "stage-exited" && about(e) == f.stage && e.t_ns >= f.at_ns && e.t_ns < f.at_ns + 2_000_000_000)).count();
+    let caused_exits = faults
+        .iter()
+        .filter(|f| ev.iter().any(|e| e.cause == "stage-exited" && about(e) == f.stage && e.t_ns >= f.at_ns && e.t_ns < f.at_ns + 2_000_000_000))
+        .count();
     assert_eq!(exits.len(), caused_exits, "{}", why("one exit per fault that ended a stage".into()));
     let hangs = ev.iter().filter(|e| e.cause == "stage-hung").count();
     assert_eq!(report["stage_hangs"].as_u64(), Some(hangs as u64), "{}", why("stage_hangs against the stage-hung events".into()));
     assert_eq!(report["stage_stalls"], 0, "{}", why("no stage taken for stalled".into()));
-    assert_eq!(ev.iter().filter(|e| e.level == Level::EStop && e.action == "e-stop").count(), estops, "{}", why("the supervisor e-stopped only when asked".into()));
+    assert_eq!(
+        ev.iter().filter(|e| e.level == Level::EStop && e.action == "e-stop").count(),
+        estops,
+        "{}",
+        why("the supervisor e-stopped only when asked".into())
+    );
 
     // Every restart as its stage's policy says (supervisor/src/restart.rs):
     // restarted on failure with a back-off doubling for each restart within
@@ -816,16 +913,33 @@ fn a_three_minute_chaos_soak_never_leaves_the_arm_unsafe_or_loses_an_unexplained
             let backoff_ms = spec.restart_backoff_ms * (1u64 << recent.len().min(16)) as f64;
             recent.push_back(e.t_ns);
             total += 1;
-            assert!(e.outcome.ends_with(&format!("restart {total} in {backoff_ms:.0} ms")), "{}", why(format!("{stage}: restart {total} after {backoff_ms:.0} ms expected: {e:?}")));
-            let restarted = ev.iter().find(|r| r.cause == "stage-restarted" && about(r) == stage && r.t_ns > e.t_ns && r.outcome.contains(&format!("(restart {total},")));
+            assert!(
+                e.outcome.ends_with(&format!("restart {total} in {backoff_ms:.0} ms")),
+                "{}",
+                why(format!("{stage}: restart {total} after {backoff_ms:.0} ms expected: {e:?}"))
+            );
+            let restarted =
+                ev.iter().find(|r| r.cause == "stage-restarted" && about(r) == stage && r.t_ns > e.t_ns && r.outcome.contains(&format!("(restart {total},")));
             let r = restarted.unwrap_or_else(|| panic!("{}", why(format!("{stage}: no restart {total} after {e:?}"))));
             // The back-off counts from the death (the exit's event comes
             // later, after the dead stage's shared memory is cleaned up): the
             // signal, or for a hung stage the supervisor's kill.
-            let f = faults.iter().find(|f| f.stage == stage && e.t_ns >= f.at_ns && e.t_ns < f.at_ns + 2_000_000_000).expect("every exit has its fault (checked above)");
-            let died_ns = ev.iter().filter(|h| h.cause == "stage-hung" && about(h) == stage && h.t_ns >= f.at_ns && h.t_ns <= e.t_ns).map(|h| h.t_ns).next().unwrap_or(f.at_ns);
+            let f = faults
+                .iter()
+                .find(|f| f.stage == stage && e.t_ns >= f.at_ns && e.t_ns < f.at_ns + 2_000_000_000)
+                .expect("every exit has its fault (checked above)");
+            let died_ns = ev
+                .iter()
+                .filter(|h| h.cause == "stage-hung" && about(h) == stage && h.t_ns >= f.at_ns && h.t_ns <= e.t_ns)
+                .map(|h| h.t_ns)
+                .next()
+                .unwrap_or(f.at_ns);
             let waited_ms = r.t_ns.saturating_sub(died_ns) as f64 * 1e-6;
-            assert!(waited_ms + 1.0 >= backoff_ms && r.t_ns < e.t_ns + (backoff_ms * 1e6) as u64 + 2_000_000_000, "{}", why(format!("{stage}: restart {total} {waited_ms:.0} ms after the stage died, back-off {backoff_ms:.0} ms")));
+            assert!(
+                waited_ms + 1.0 >= backoff_ms && r.t_ns < e.t_ns + (backoff_ms * 1e6) as u64 + 2_000_000_000,
+                "{}",
+                why(format!("{stage}: restart {total} {waited_ms:.0} ms after the stage died, back-off {backoff_ms:.0} ms"))
+            );
         }
         assert_eq!(report["stage_restarts"][stage].as_u64(), Some(total), "{}", why(format!("{stage}'s restarts: {}", report["stage_restarts"])));
     }

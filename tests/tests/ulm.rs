@@ -16,7 +16,19 @@ fn residual_motion_is_measured_in_the_images_and_scored_against_the_truth() {
     let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let dir = scratch_dir("ulm-residual");
     // Tracking on, a 5 mm/s ramp along an arbitrary direction.
-    let run = start(&repo().join("pipelines/demo.toml"), &dir.join("run"), &["run.duration_s=4", "motion.profile=constant", "motion.direction=[1.0, 0.6, 0.2]", "motion.range_mm=8", "motion.speed_mm_s=5", "motion.start_delay_s=0.5", "run.seed=3"]);
+    let run = start(
+        &repo().join("pipelines/demo.toml"),
+        &dir.join("run"),
+        &[
+            "run.duration_s=4",
+            "motion.profile=constant",
+            "motion.direction=[1.0, 0.6, 0.2]",
+            "motion.range_mm=8",
+            "motion.speed_mm_s=5",
+            "motion.start_delay_s=0.5",
+            "run.seed=3",
+        ],
+    );
     assert_eq!(run.code, 0, "{}", run.stderr);
     let (code, out, err) = residual(&run.run_dir, &dir.join("ulm"));
     assert_eq!(code, 0, "{err}");
@@ -69,7 +81,20 @@ fn residual_motion_is_measured_in_the_images_and_scored_against_the_truth() {
 
     // Tracking off: the landmark drifts millimetres, the grid follows it
     // until it leaves the aperture, and the frames without it are counted.
-    let off = start(&repo().join("pipelines/demo.toml"), &dir.join("off"), &["run.duration_s=4", "motion.profile=constant", "motion.direction=[1.0, 0.6, 0.2]", "motion.range_mm=8", "motion.speed_mm_s=5", "motion.start_delay_s=0.5", "run.seed=3", "tracking.enabled=false"]);
+    let off = start(
+        &repo().join("pipelines/demo.toml"),
+        &dir.join("off"),
+        &[
+            "run.duration_s=4",
+            "motion.profile=constant",
+            "motion.direction=[1.0, 0.6, 0.2]",
+            "motion.range_mm=8",
+            "motion.speed_mm_s=5",
+            "motion.start_delay_s=0.5",
+            "run.seed=3",
+            "tracking.enabled=false",
+        ],
+    );
     assert_eq!(off.code, 0, "{}", off.stderr);
     let (code, out, err) = residual(&off.run_dir, &dir.join("ulm-off"));
     assert_eq!(code, 0, "{err}");
@@ -120,7 +145,15 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     let run = start(
         &repo().join("pipelines/demo.toml"),
         &dir.join("run"),
-        &["run.duration_s=1.5", "sequence.kind=am", "sequence.receive_start_mm=19", "sequence.depth_mm=31", "run.time_scale=1.5", "run.seed=5", "phantom.bubbles_per_ml=1e4"],
+        &[
+            "run.duration_s=1.5",
+            "sequence.kind=am",
+            "sequence.receive_start_mm=19",
+            "sequence.depth_mm=31",
+            "run.time_scale=1.5",
+            "run.seed=5",
+            "phantom.bubbles_per_ml=1e4",
+        ],
     );
     assert_eq!(run.code, 0, "{}", run.stderr);
     let l = localise(&run.run_dir, &dir.join("ncc"), &[]);
@@ -169,7 +202,17 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     // The figures quoted below (`cargo test --release -p tests --test ulm -- --nocapture`).
     eprintln!(
         "reconstruct: motion error {} um, tracks {} (true {}), on one bubble {}, points on the main bubble {}, RMSE {} um, Jaccard {}; tracked: RMSE {} um, Jaccard {}; FSC {} um (true tracks {} um)",
-        r["motion_error_rms_um"], r["tracks_kept"], r["true_tracks"], r["tracks_following_one_bubble"], r["track_points_on_main_bubble"], r["rmse_um"], r["jaccard"], r["tracked"]["rmse_um"], r["tracked"]["jaccard"], r["fsc_resolution_um"], r["fsc_true_tracks_resolution_um"]
+        r["motion_error_rms_um"],
+        r["tracks_kept"],
+        r["true_tracks"],
+        r["tracks_following_one_bubble"],
+        r["track_points_on_main_bubble"],
+        r["rmse_um"],
+        r["jaccard"],
+        r["tracked"]["rmse_um"],
+        r["tracked"]["jaccard"],
+        r["fsc_resolution_um"],
+        r["fsc_true_tracks_resolution_um"]
     );
     assert_eq!((r["chunks"].as_u64(), r["frames_evaluated"].as_u64(), r["processed"]["chunks_computed"].as_u64()), (Some(4), Some(40), Some(4)), "{r}");
     // The motion against the landmark's true displacement (measured 2, 11
@@ -205,7 +248,11 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     }
     for (whole, isolated, crowded) in [(&r["score"], &r["isolated"], &r["crowded"]), (&tracked["score"], &r["tracked_isolated"], &r["tracked_crowded"])] {
         for k in ["tp", "fp", "fn"] {
-            assert_eq!(whole[k].as_u64().unwrap(), isolated["score"][k].as_u64().unwrap() + crowded["score"][k].as_u64().unwrap(), "{k}: {whole} against {isolated} and {crowded}");
+            assert_eq!(
+                whole[k].as_u64().unwrap(),
+                isolated["score"][k].as_u64().unwrap() + crowded["score"][k].as_u64().unwrap(),
+                "{k}: {whole} against {isolated} and {crowded}"
+            );
         }
     }
     assert!(r["tracked_isolated"]["jaccard"].as_f64().unwrap() >= tracked["jaccard"].as_f64().unwrap(), "{r}");
@@ -216,7 +263,22 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     let density = formats::read_nifti(&dir.join("maps/density.nii.gz")).unwrap();
     assert!((density.spacing_mm[0] - 0.02).abs() < 1e-6 && density.data.iter().any(|&d| d >= 1.0));
     assert_eq!(density.dims, [401, 401, 81]);
-    for f in ["speed.nii.gz", "density-smoothed.nii.gz", "speed-smoothed.nii.gz", "mean-bmode.nii.gz", "power-doppler.nii.gz", "fsc.png", "density-mip.png", "bmode-mip.png", "power-doppler-mip.png", "report.json", "localisations.csv", "motion.csv", "scores.csv", "tracks.csv"] {
+    for f in [
+        "speed.nii.gz",
+        "density-smoothed.nii.gz",
+        "speed-smoothed.nii.gz",
+        "mean-bmode.nii.gz",
+        "power-doppler.nii.gz",
+        "fsc.png",
+        "density-mip.png",
+        "bmode-mip.png",
+        "power-doppler-mip.png",
+        "report.json",
+        "localisations.csv",
+        "motion.csv",
+        "scores.csv",
+        "tracks.csv",
+    ] {
         assert!(dir.join("maps").join(f).is_file(), "{f}");
     }
     let bmode = formats::read_nifti(&dir.join("maps/mean-bmode.nii.gz")).unwrap();
@@ -233,7 +295,12 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     // beamforming) over the same 40 frames: the same tracks, the same FSC
     // (the recorded truth is rounded to 10 nm, and the true motion moved
     // it back).
-    let o = Command::new(bin_dir().join("ulm")).arg("true-fsc").arg(&run.run_dir).args(["--region=-4:4,-4:4,26.2:27.8", "--duration-s", &(40.5 / 85.0).to_string()]).output().unwrap();
+    let o = Command::new(bin_dir().join("ulm"))
+        .arg("true-fsc")
+        .arg(&run.run_dir)
+        .args(["--region=-4:4,-4:4,26.2:27.8", "--duration-s", &(40.5 / 85.0).to_string()])
+        .output()
+        .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let p = serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap();
     assert_eq!((p["frames"].as_u64(), p["true_tracks"].as_u64()), (Some(40), Some(true_tracks)), "{p}");
@@ -248,16 +315,28 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     // the others reused, and the maps are the same.
     std::fs::remove_file(dir.join("maps/chunks/c000002.json")).unwrap();
     let again = reconstruct("maps", &[]);
-    assert_eq!((again["report"]["processed"]["chunks_computed"].as_u64(), again["report"]["processed"]["chunks_reused"].as_u64()), (Some(1), Some(3)), "{again}");
+    assert_eq!(
+        (again["report"]["processed"]["chunks_computed"].as_u64(), again["report"]["processed"]["chunks_reused"].as_u64()),
+        (Some(1), Some(3)),
+        "{again}"
+    );
     assert_eq!(formats::read_nifti(&dir.join("maps/density.nii.gz")).unwrap().data, density.data);
     // Other parameters on the same folder are refused.
-    let o = Command::new(bin_dir().join("ulm")).arg("reconstruct").arg(&run.run_dir).args(["--region", "-4:4,-4:4,26.2:27.8", "--frames", "0..40", "--chunk-frames", "20", "--out"]).arg(dir.join("maps")).output().unwrap();
+    let o = Command::new(bin_dir().join("ulm"))
+        .arg("reconstruct")
+        .arg(&run.run_dir)
+        .args(["--region", "-4:4,-4:4,26.2:27.8", "--frames", "0..40", "--chunk-frames", "20", "--out"])
+        .arg(dir.join("maps"))
+        .output()
+        .unwrap();
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("chunk_frames"), "{}", String::from_utf8_lossy(&o.stderr));
 
     // Two shards, each its own folder, merged: exactly the single run.
     reconstruct("shard0", &["--shard", "0/2"]);
-    let merge = |shards: &[&str]| Command::new(bin_dir().join("ulm")).arg("merge").args(shards.iter().map(|s| dir.join(s))).arg("--out").arg(dir.join("merged")).output().unwrap();
+    let merge = |shards: &[&str]| {
+        Command::new(bin_dir().join("ulm")).arg("merge").args(shards.iter().map(|s| dir.join(s))).arg("--out").arg(dir.join("merged")).output().unwrap()
+    };
     let o = merge(&["shard0"]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("2 of 4 chunks are missing (1, 3)"), "{}", String::from_utf8_lossy(&o.stderr));
@@ -265,7 +344,21 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     let o = merge(&["shard0", "shard1"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let m = &serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()["report"];
-    for f in ["localisations", "tracks_kept", "fsc_resolution_um", "true_tracks", "fsc_true_tracks", "rmse_um", "jaccard", "tracked", "isolated", "crowded", "tracked_isolated", "tracked_crowded", "motion_error_rms_um"] {
+    for f in [
+        "localisations",
+        "tracks_kept",
+        "fsc_resolution_um",
+        "true_tracks",
+        "fsc_true_tracks",
+        "rmse_um",
+        "jaccard",
+        "tracked",
+        "isolated",
+        "crowded",
+        "tracked_isolated",
+        "tracked_crowded",
+        "motion_error_rms_um",
+    ] {
         assert_eq!(m[f], r[f], "{f}");
     }
     for f in ["density.nii.gz", "speed.nii.gz", "mean-bmode.nii.gz", "power-doppler.nii.gz"] {
@@ -279,14 +372,29 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
         gate.push_str(&format!("{f},0,{}\n", f < 20));
     }
     std::fs::write(dir.join("gate.csv"), gate).unwrap();
-    let o = Command::new(bin_dir().join("ulm")).arg("merge").arg(dir.join("maps")).arg("--gate").arg(dir.join("gate.csv")).arg("--out").arg(dir.join("gated")).output().unwrap();
+    let o = Command::new(bin_dir().join("ulm"))
+        .arg("merge")
+        .arg(dir.join("maps"))
+        .arg("--gate")
+        .arg(dir.join("gate.csv"))
+        .arg("--out")
+        .arg(dir.join("gated"))
+        .output()
+        .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let g = &serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()["report"];
     assert_eq!((g["frames_gated_out"].as_u64(), g["frames_evaluated"].as_u64()), (Some(20), Some(40)), "{g}");
     assert!(g["tracks_kept"].as_u64().unwrap() < r["tracks_kept"].as_u64().unwrap(), "{g}");
 
     // Side by side.
-    let o = Command::new(bin_dir().join("ulm")).arg("compare").arg(dir.join("maps")).arg(dir.join("merged")).arg("--out").arg(dir.join("compare")).output().unwrap();
+    let o = Command::new(bin_dir().join("ulm"))
+        .arg("compare")
+        .arg(dir.join("maps"))
+        .arg(dir.join("merged"))
+        .arg("--out")
+        .arg(dir.join("compare"))
+        .output()
+        .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let table = std::fs::read_to_string(dir.join("compare/compare.md")).unwrap();
     assert_eq!(table.lines().count(), 4, "{table}");

@@ -100,7 +100,9 @@ pub fn region_grid(rec: &Recording, params: &Params) -> Result<Grid, UlmError> {
     let seq = &rec.sequence;
     let b = params.region_mm.unwrap_or_else(|| {
         let el = &seq.probe.element_positions_mm;
-        let (lo, hi) = el.iter().fold(([f64::MAX; 2], [f64::MIN; 2]), |(lo, hi), p| ([lo[0].min(p[0] as f64), lo[1].min(p[1] as f64)], [hi[0].max(p[0] as f64), hi[1].max(p[1] as f64)]));
+        let (lo, hi) = el.iter().fold(([f64::MAX; 2], [f64::MIN; 2]), |(lo, hi), p| {
+            ([lo[0].min(p[0] as f64), lo[1].min(p[1] as f64)], [hi[0].max(p[0] as f64), hi[1].max(p[1] as f64)])
+        });
         let mm = seq.speed_of_sound_m_s * 1e3 / 2.0;
         let (z0, z1) = (seq.t0_s * mm + 1.0, (seq.t0_s + seq.n_samples as f64 / seq.sampling_frequency_hz) * mm - 1.0);
         [[lo[0], hi[0]], [lo[1], hi[1]], [z0, z1]]
@@ -131,7 +133,9 @@ pub fn require_amplitude_modulation(rec: &Recording) -> Result<(), UlmError> {
 
 /// The PSF from the isolated bubbles of `volumes` (raw, denoised).
 pub fn psf_of(volumes: &[(Vec<f32>, Vec<f32>)], grid: &Grid, params: &Params) -> Result<Psf, UlmError> {
-    estimate_psf(volumes, grid, params.psf_half, 1.0, 200).ok_or_else(|| UlmError::Input(format!("no isolated bubble in the first {} frames to estimate the PSF from: is there contrast in the region?", volumes.len())))
+    estimate_psf(volumes, grid, params.psf_half, 1.0, 200).ok_or_else(|| {
+        UlmError::Input(format!("no isolated bubble in the first {} frames to estimate the PSF from: is there contrast in the region?", volumes.len()))
+    })
 }
 
 /// Where bubbles can be localised on `grid`: clear of the NCC's window (a
@@ -166,7 +170,13 @@ pub fn truth_near(truth: &BubbleTruth, frame: u64, zone: &Zone, reach: f64) -> V
 /// Localises the bubbles of every selected frame. `on_frame(frame, found)`
 /// receives each frame's localisations (to write them out as they come);
 /// `progress(done, total)` after each.
-pub fn run(rec: &Recording, truth: Option<&BubbleTruth>, params: &Params, on_frame: &mut dyn FnMut(u64, &[Found]) -> Result<(), UlmError>, progress: &dyn Fn(usize, usize)) -> Result<(Summary, Vec<FrameBubbles>), UlmError> {
+pub fn run(
+    rec: &Recording,
+    truth: Option<&BubbleTruth>,
+    params: &Params,
+    on_frame: &mut dyn FnMut(u64, &[Found]) -> Result<(), UlmError>,
+    progress: &dyn Fn(usize, usize),
+) -> Result<(Summary, Vec<FrameBubbles>), UlmError> {
     let started = std::time::Instant::now();
     let seq = &rec.sequence;
     require_amplitude_modulation(rec)?;
@@ -174,7 +184,13 @@ pub fn run(rec: &Recording, truth: Option<&BubbleTruth>, params: &Params, on_fra
         return Err(UlmError::Input("--every must be at least 1".into()));
     }
     let grid = region_grid(rec, params)?;
-    let das = DasParams { contrast: Contrast::AmplitudeModulation, beamformer: params.beamformer, envelope_fwhm_mm: params.envelope_fwhm_mm, threads: params.threads, ..DasParams::default() };
+    let das = DasParams {
+        contrast: Contrast::AmplitudeModulation,
+        beamformer: params.beamformer,
+        envelope_fwhm_mm: params.envelope_fwhm_mm,
+        threads: params.threads,
+        ..DasParams::default()
+    };
     let plan = DasPlan::new(seq, grid, &das)?;
     let mut scratch = plan.scratch();
     let selected = crate::select_frames(rec, params.frames.as_ref(), params.every);
@@ -241,7 +257,8 @@ pub fn run(rec: &Recording, truth: Option<&BubbleTruth>, params: &Params, on_fra
             crowded: crowded.filter(|_| scored),
             isolated: isolated.filter(|_| scored),
             crowding_mm: crowding,
-            truth_note: (!scored).then(|| format!("no simulator truth ({} not in the run folder, as for a real recording): the scores are left out", crate::truth::BUBBLES_CSV)),
+            truth_note: (!scored)
+                .then(|| format!("no simulator truth ({} not in the run folder, as for a real recording): the scores are left out", crate::truth::BUBBLES_CSV)),
             seconds,
             frames_per_s: good.len() as f64 / seconds.max(1e-9),
         },

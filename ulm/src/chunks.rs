@@ -96,7 +96,9 @@ fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<Option<T>, Ulm
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
         Err(e) => return Err(UlmError::Input(format!("{}: {e}", path.display()))),
     };
-    serde_json::from_str(&text).map(Some).map_err(|e| UlmError::Input(format!("{}: not a chunk file of this version ({e}): delete it to redo it", path.display())))
+    serde_json::from_str(&text)
+        .map(Some)
+        .map_err(|e| UlmError::Input(format!("{}: not a chunk file of this version ({e}): delete it to redo it", path.display())))
 }
 
 /// A folder of chunks.
@@ -241,8 +243,21 @@ mod tests {
     fn chunk(c: usize) -> Chunk {
         let lost = FrameMotion { displacement_mm: [f64::NAN; 3], confidence: 0.1, iterations: 0, converged: false, cold_start: true };
         let found = Localisation { probe_mm: [0.1, -0.2, 27.03], reference_mm: [0.1 + 1.0 / 3.0, -0.2, 27.03], ncc: 0.93, amplitude: 5.5e3, truth_id: Some(7) };
-        let frame = |f: u64, motion: FrameMotion| FrameRecord { frame: f, t_s: f as f64 / 85.0, motion, true_motion_mm: Some([1e-3, 0.0, -2e-3]), found: vec![found], truth: Some(vec![TrueBubble { id: 7, probe_mm: [0.1, -0.2, 27.0] }]), score: Some(Scores { isolated: Score { tp: 1, ..Score::default() }, ..Scores::default() }) };
-        Chunk { chunk: c, frames: vec![frame(40 * c as u64, FrameMotion::NONE), frame(40 * c as u64 + 1, lost)], skipped_bad_checksum: vec![3], bmode_frames: 1 }
+        let frame = |f: u64, motion: FrameMotion| FrameRecord {
+            frame: f,
+            t_s: f as f64 / 85.0,
+            motion,
+            true_motion_mm: Some([1e-3, 0.0, -2e-3]),
+            found: vec![found],
+            truth: Some(vec![TrueBubble { id: 7, probe_mm: [0.1, -0.2, 27.0] }]),
+            score: Some(Scores { isolated: Score { tp: 1, ..Score::default() }, ..Scores::default() }),
+        };
+        Chunk {
+            chunk: c,
+            frames: vec![frame(40 * c as u64, FrameMotion::NONE), frame(40 * c as u64 + 1, lost)],
+            skipped_bad_checksum: vec![3],
+            bmode_frames: 1,
+        }
     }
 
     #[test]
@@ -257,7 +272,8 @@ mod tests {
         assert_eq!(store.identity().unwrap(), identity(1));
 
         assert!(!store.is_done(1) && store.get(1).unwrap().is_none());
-        let volume = formats::Volume { data: (0..120).map(|v| v as f32 * 0.25).collect(), dims: [4, 5, 6], spacing_mm: [0.1; 3], origin_mm: [-0.15, -0.2, 26.75] };
+        let volume =
+            formats::Volume { data: (0..120).map(|v| v as f32 * 0.25).collect(), dims: [4, 5, 6], spacing_mm: [0.1; 3], origin_mm: [-0.15, -0.2, 26.75] };
         store.put(&chunk(1), &[("power", volume.clone())]).unwrap();
         assert!(store.is_done(1) && !store.is_done(0));
         // Exactly, NaN (a lost frame) included.

@@ -28,7 +28,8 @@ struct Run {
 fn read_run(p: &Path) -> Result<Run, UlmError> {
     let dir = output_folder(p)?;
     let bad = |f: &str, e: String| UlmError::Input(format!("{}: {e}", dir.join(f).display()));
-    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("report.json")).map_err(|e| bad("report.json", e.to_string()))?).map_err(|e| bad("report.json", e.to_string()))?;
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("report.json")).map_err(|e| bad("report.json", e.to_string()))?)
+        .map_err(|e| bad("report.json", e.to_string()))?;
     let density = formats::read_nifti(&dir.join("density-smoothed.nii.gz")).map_err(|e| bad("density-smoothed.nii.gz", e.to_string()))?;
     let bmode = formats::read_nifti(&dir.join("mean-bmode.nii.gz")).map_err(|e| bad("mean-bmode.nii.gz", e.to_string()))?;
     // The last two parts of the path: run folders' outputs are often all "ulm".
@@ -78,9 +79,11 @@ pub fn compare(runs: &[PathBuf], out: &Path) -> Result<serde_json::Value, UlmErr
     };
     let fail = |p: PathBuf, e: String| UlmError::Write { path: p.display().to_string(), why: e };
     let density_png = out.join("compare-density.png");
-    plot::image_panels(&density_png, "Track density, X-Z projection (one scale, square root)", &panels(&|r| &r.density, &levels_sqrt)).map_err(|e| fail(density_png.clone(), e.to_string()))?;
+    plot::image_panels(&density_png, "Track density, X-Z projection (one scale, square root)", &panels(&|r| &r.density, &levels_sqrt))
+        .map_err(|e| fail(density_png.clone(), e.to_string()))?;
     let bmode_png = out.join("compare-bmode.png");
-    plot::image_panels(&bmode_png, "Mean B-mode, X-Z projection (one scale, 20 dB)", &panels(&|r| &r.bmode, &|v, top| levels_db(v, top, 20.0))).map_err(|e| fail(bmode_png.clone(), e.to_string()))?;
+    plot::image_panels(&bmode_png, "Mean B-mode, X-Z projection (one scale, 20 dB)", &panels(&|r| &r.bmode, &|v, top| levels_db(v, top, 20.0)))
+        .map_err(|e| fail(bmode_png.clone(), e.to_string()))?;
 
     let mut md = format!("| run | {} |\n|---|{}\n", FIGURES.map(|f| f.0).join(" | "), "---|".repeat(FIGURES.len()));
     let mut rows = Vec::new();

@@ -107,10 +107,13 @@ pub fn fsc(a: &[f32], b: &[f32], dims: [usize; 3], spacing_mm: f64) -> Fsc {
         }
     }
     let fsc: Vec<f64> = (0..shells).map(|s| if pa[s] > 0.0 && pb[s] > 0.0 { cross[s] / (pa[s] * pb[s]).sqrt() } else { 0.0 }).collect();
-    let threshold: Vec<f64> = count.iter().map(|&n| {
-        let q = (n.max(1) as f64).sqrt();
-        (0.2071 + 1.9102 / q) / (1.2071 + 0.9102 / q)
-    }).collect();
+    let threshold: Vec<f64> = count
+        .iter()
+        .map(|&n| {
+            let q = (n.max(1) as f64).sqrt();
+            (0.2071 + 1.9102 / q) / (1.2071 + 0.9102 / q)
+        })
+        .collect();
     let frequency_per_mm: Vec<f64> = (0..shells).map(|s| s as f64 * step).collect();
     // The zero-frequency shell is one voxel, whose threshold is 1: the
     // search starts at the first shell. Below the threshold there already,

@@ -57,7 +57,16 @@ pub fn projections(v: &[f32], grid: &Grid, what: &str, levels: &dyn Fn(&[f32]) -
         .into_iter()
         .map(|(axis, plane)| {
             let (img, width, height) = mip(v, dims, axis);
-            plot::Panel { caption: format!("{what}, {plane} ({:.1} x {:.1} mm)", width as f64 * grid.spacing_mm[if axis == 0 { 1 } else { 0 }], height as f64 * grid.spacing_mm[2]), width, height, levels: levels(&img) }
+            plot::Panel {
+                caption: format!(
+                    "{what}, {plane} ({:.1} x {:.1} mm)",
+                    width as f64 * grid.spacing_mm[if axis == 0 { 1 } else { 0 }],
+                    height as f64 * grid.spacing_mm[2]
+                ),
+                width,
+                height,
+                levels: levels(&img),
+            }
         })
         .collect()
 }
@@ -94,17 +103,40 @@ pub fn write_maps(out: &Path, maps: &Maps, mean_bmode: &[f32], region: &Grid, po
         nifti(out, "mean-bmode.nii.gz", region, mean_bmode.to_vec())?,
         nifti(out, "power-doppler.nii.gz", region, power_doppler.to_vec())?,
     ];
-    files.push(png(out, "density-mip.png", &format!("Track density ({} tracks, 40 um smoothing, square root)", maps.tracks), &projections(&smoothed, g, "density", &|v| levels_sqrt(v, peak(v))))?);
-    files.push(png(out, "bmode-mip.png", "Mean B-mode, maximum intensity (20 dB)", &projections(mean_bmode, region, "B-mode", &|v| levels_db(v, peak(v), 20.0)))?);
-    files.push(png(out, "power-doppler-mip.png", "Power Doppler (AM), maximum intensity (20 dB)", &projections(power_doppler, region, "power", &|v| levels_db(v, peak(v), 20.0)))?);
+    files.push(png(
+        out,
+        "density-mip.png",
+        &format!("Track density ({} tracks, 40 um smoothing, square root)", maps.tracks),
+        &projections(&smoothed, g, "density", &|v| levels_sqrt(v, peak(v))),
+    )?);
+    files.push(png(
+        out,
+        "bmode-mip.png",
+        "Mean B-mode, maximum intensity (20 dB)",
+        &projections(mean_bmode, region, "B-mode", &|v| levels_db(v, peak(v), 20.0)),
+    )?);
+    files.push(png(
+        out,
+        "power-doppler-mip.png",
+        "Power Doppler (AM), maximum intensity (20 dB)",
+        &projections(power_doppler, region, "power", &|v| levels_db(v, peak(v), 20.0)),
+    )?);
     Ok(files)
 }
 
 /// `fsc.png`: the curve, its threshold, and the true tracks' curve when
 /// there is one.
 pub fn write_fsc(out: &Path, f: &Fsc, of_true_tracks: Option<&Fsc>) -> Result<String, UlmError> {
-    let series = |name: &str, x: &[f64], y: &[f64], colour| plot::Series { name: name.into(), points: x.iter().zip(y).map(|(x, v)| (*x, *v)).collect(), colour, markers: false };
-    let mut curves = vec![series("FSC, even against odd tracks", &f.frequency_per_mm, &f.fsc, plot::COLOURS[0]), series("half-bit threshold", &f.frequency_per_mm, &f.threshold, plot::COLOURS[1])];
+    let series = |name: &str, x: &[f64], y: &[f64], colour| plot::Series {
+        name: name.into(),
+        points: x.iter().zip(y).map(|(x, v)| (*x, *v)).collect(),
+        colour,
+        markers: false,
+    };
+    let mut curves = vec![
+        series("FSC, even against odd tracks", &f.frequency_per_mm, &f.fsc, plot::COLOURS[0]),
+        series("half-bit threshold", &f.frequency_per_mm, &f.threshold, plot::COLOURS[1]),
+    ];
     if let Some(t) = of_true_tracks {
         curves.push(series("FSC of the true bubbles' tracks", &t.frequency_per_mm, &t.fsc, plot::COLOURS[2]));
     }

@@ -159,9 +159,9 @@ pub fn estimate_psf(volumes: &[(Vec<f32>, Vec<f32>)], grid: &Grid, half: usize, 
                 break;
             }
             let c = clean[(p[0] * ny + p[1]) * nz + p[2]];
-            let isolated = peaks.iter().all(|q| {
-                q == p || (0..3).any(|a| (q[a] as isize - p[a] as isize).abs() > reach[a]) || clean[(q[0] * ny + q[1]) * nz + q[2]] < 0.1 * c
-            });
+            let isolated = peaks
+                .iter()
+                .all(|q| q == p || (0..3).any(|a| (q[a] as isize - p[a] as isize).abs() > reach[a]) || clean[(q[0] * ny + q[1]) * nz + q[2]] < 0.1 * c);
             if !isolated {
                 continue;
             }
@@ -426,7 +426,8 @@ pub fn localise(raw: &[f32], clean: &[f32], grid: &Grid, psf: &Psf, localiser: L
                             for (a, wa) in w[0].iter().enumerate() {
                                 for (b, wb) in w[1].iter().enumerate() {
                                     for (cc, wc) in w[2].iter().enumerate() {
-                                        let (i, j, k) = ((base[0] + a as isize + 1) as usize, (base[1] + b as isize + 1) as usize, (base[2] + cc as isize + 1) as usize);
+                                        let (i, j, k) =
+                                            ((base[0] + a as isize + 1) as usize, (base[1] + b as isize + 1) as usize, (base[2] + cc as isize + 1) as usize);
                                         v += wa * wb * wc * block[i * 25 + j * 5 + k] as f64;
                                     }
                                 }

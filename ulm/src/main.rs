@@ -252,7 +252,9 @@ struct Progress(indicatif::ProgressBar);
 impl Progress {
     fn new(what: &str) -> Progress {
         let bar = indicatif::ProgressBar::new(0);
-        bar.set_style(indicatif::ProgressStyle::with_template(&format!("{what} {{bar:40}} {{pos}}/{{len}} frames, {{per_sec}}, {{eta}} left")).expect("template"));
+        bar.set_style(
+            indicatif::ProgressStyle::with_template(&format!("{what} {{bar:40}} {{pos}}/{{len}} frames, {{per_sec}}, {{eta}} left")).expect("template"),
+        );
         Progress(bar)
     }
 
@@ -314,7 +316,8 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             let out = args.out.clone().unwrap_or_else(|| args.run.join("ulm"));
             let mut csv = LocalisationsCsv::create(&out)?;
             let bar = Progress::new("localise");
-            let (summary, per_frame) = ulm::bubbles::run(&rec, truth.as_ref(), &params, &mut |frame, found| csv.write(frame, found), &|done, total| bar.show(done, total))?;
+            let (summary, per_frame) =
+                ulm::bubbles::run(&rec, truth.as_ref(), &params, &mut |frame, found| csv.write(frame, found), &|done, total| bar.show(done, total))?;
             drop(bar);
             csv.file.flush()?;
             let mut scores = format!("{}\n", ulm::score::CSV_COLUMNS);
@@ -326,13 +329,30 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             println!("{}", serde_json::json!({"out": out, "localise": summary}));
             Ok(())
         }
-        Command::Reconstruct { args, shard, jobs, chunk_frames, no_motion_correction, motion_region, motion_clip_quantile, motion_smooth_fwhm_mm, bmode_every, maps } => {
+        Command::Reconstruct {
+            args,
+            shard,
+            jobs,
+            chunk_frames,
+            no_motion_correction,
+            motion_region,
+            motion_clip_quantile,
+            motion_smooth_fwhm_mm,
+            bmode_every,
+            maps,
+        } => {
             let rec = acquire::recording::Recording::open(&args.run)?;
             let truth = ulm::truth::BubbleTruth::read(&args.run, args.frames.as_ref())?;
             let finish = maps.params()?;
             let params = ulm::reconstruct::Params {
                 localise: args.params(),
-                motion: ulm::motion::MotionParams { enabled: !no_motion_correction, region_mm: motion_region, clip_quantile: motion_clip_quantile, smooth_fwhm_mm: motion_smooth_fwhm_mm, ..Default::default() },
+                motion: ulm::motion::MotionParams {
+                    enabled: !no_motion_correction,
+                    region_mm: motion_region,
+                    clip_quantile: motion_clip_quantile,
+                    smooth_fwhm_mm: motion_smooth_fwhm_mm,
+                    ..Default::default()
+                },
                 chunk_frames,
                 jobs,
                 bmode_every,
@@ -344,7 +364,10 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             let processed = ulm::reconstruct::process(&rec, truth.as_ref(), motion_truth.as_ref(), &params, &out, shard, &|done, total| bar.show(done, total))?;
             drop(bar);
             if shard.count > 1 {
-                println!("{}", serde_json::json!({"out": out, "processed": processed, "next": "when every shard is done: ulm merge <their --out folders> --out <folder>"}));
+                println!(
+                    "{}",
+                    serde_json::json!({"out": out, "processed": processed, "next": "when every shard is done: ulm merge <their --out folders> --out <folder>"})
+                );
                 return Ok(());
             }
             let report = ulm::reconstruct::finish(std::slice::from_ref(&out), &finish, &out)?;
@@ -373,7 +396,15 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
 
 /// `ulm true-fsc`: the phantom of `pipeline` (a file or a run folder), its
 /// bubbles' true tracks over the recording's frames, their FSC.
-fn true_fsc(pipeline: &std::path::Path, region_mm: [[f64; 2]; 3], duration_s: Option<f64>, every: usize, bubbles_per_ml: Option<f64>, seed: Option<u64>, map_voxel_mm: f64) -> Result<serde_json::Value, Box<dyn std::error::Error>> {
+fn true_fsc(
+    pipeline: &std::path::Path,
+    region_mm: [[f64; 2]; 3],
+    duration_s: Option<f64>,
+    every: usize,
+    bubbles_per_ml: Option<f64>,
+    seed: Option<u64>,
+    map_voxel_mm: f64,
+) -> Result<serde_json::Value, Box<dyn std::error::Error>> {
     let file = if pipeline.is_dir() { pipeline.join(wire::run::PIPELINE_FILE) } else { pipeline.to_path_buf() };
     let text = std::fs::read_to_string(&file).map_err(|e| format!("{}: {e} (give a pipeline file or a run folder)", file.display()))?;
     let mut cfg = wire::config::Pipeline::from_toml(&text).map_err(|e| format!("{}: {e}", file.display()))?;

@@ -38,7 +38,10 @@ impl Maps {
         let hi = region.position(region.dims[0] as usize - 1, region.dims[1] as usize - 1, region.dims[2] as usize - 1).0;
         let grid = Grid::spanning(wire::ProbeMm(lo), wire::ProbeMm(hi), voxel_mm);
         if grid.len() > MAX_VOXELS {
-            return Err(UlmError::Input(format!("maps of {:?} voxels of {voxel_mm} mm are more than {MAX_VOXELS}: give a smaller --region or a coarser --map-voxel-mm", grid.dims)));
+            return Err(UlmError::Input(format!(
+                "maps of {:?} voxels of {voxel_mm} mm are more than {MAX_VOXELS}: give a smaller --region or a coarser --map-voxel-mm",
+                grid.dims
+            )));
         }
         let n = grid.len();
         Ok(Maps { grid, speed_sum: vec![0.0; n], halves: [vec![0.0; n], vec![0.0; n]], tracks: 0, last: vec![0; n] })

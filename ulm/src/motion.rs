@@ -54,7 +54,15 @@ pub struct MotionParams {
 
 impl Default for MotionParams {
     fn default() -> Self {
-        MotionParams { enabled: true, region_mm: None, landmark_half_mm: 1.5, min_confidence: 0.5, clip_quantile: 1.0, smooth_fwhm_mm: 0.4, lm: LmParams::default() }
+        MotionParams {
+            enabled: true,
+            region_mm: None,
+            landmark_half_mm: 1.5,
+            min_confidence: 0.5,
+            clip_quantile: 1.0,
+            smooth_fwhm_mm: 0.4,
+            lm: LmParams::default(),
+        }
     }
 }
 
@@ -157,7 +165,8 @@ impl<'a> Motion<'a> {
         if params.smooth_fwhm_mm > 0.0 {
             reference = gaussian_smooth(&reference, &grid, params.smooth_fwhm_mm);
         }
-        let capture = TranslationTracker::new(&reference, grid.dims_usize(), grid.spacing_mm, register::Params::default()).map_err(|e| UlmError::Input(format!("motion correction's reference volume: {e}")))?;
+        let capture = TranslationTracker::new(&reference, grid.dims_usize(), grid.spacing_mm, register::Params::default())
+            .map_err(|e| UlmError::Input(format!("motion correction's reference volume: {e}")))?;
         let view = site.landmark_mm.map(|c| FullView::new(&rec.sequence, das).map(|v| (v, c))).transpose()?;
         Ok(Motion { plans, reference, capture, view, params, volume: Vec::new(), scale, compressed: Vec::new() })
     }

@@ -91,7 +91,11 @@ impl FullView {
         let cfg = wire::config::Beamform::default();
         let depth_mm = (seq.t0_s + seq.n_samples as f64 / seq.sampling_frequency_hz) * seq.speed_of_sound_m_s * 1e3 / 2.0;
         let view = beamform::grids::locate_view(seq, 0, &cfg, depth_mm);
-        let plan = DasPlan::new(seq, view, &DasParams { contrast: Contrast::BMode, beamformer: beamform::das::Beamformer::Das, envelope_fwhm_mm: cfg.envelope_fwhm_mm, ..das.clone() })?;
+        let plan = DasPlan::new(
+            seq,
+            view,
+            &DasParams { contrast: Contrast::BMode, beamformer: beamform::das::Beamformer::Das, envelope_fwhm_mm: cfg.envelope_fwhm_mm, ..das.clone() },
+        )?;
         let scratch = plan.scratch();
         Ok(FullView { plan, scratch, volume: vec![0.0; view.len()] })
     }

@@ -125,19 +125,35 @@ fn identity(rec: &Recording, params: &Params, region: &Grid, motion: Option<&Gri
 
 /// Processes the chunks of `shard` not already complete in `out`;
 /// `progress(done, total)` counts frames.
-pub fn process(rec: &Recording, truth: Option<&BubbleTruth>, motion_truth: Option<&Truth>, params: &Params, out: &Path, shard: Shard, progress: &(dyn Fn(usize, usize) + Sync)) -> Result<Processed, UlmError> {
+pub fn process(
+    rec: &Recording,
+    truth: Option<&BubbleTruth>,
+    motion_truth: Option<&Truth>,
+    params: &Params,
+    out: &Path,
+    shard: Shard,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> Result<Processed, UlmError> {
     let started = std::time::Instant::now();
     let l = &params.localise;
     bubbles::require_amplitude_modulation(rec)?;
     if l.every == 0 || params.chunk_frames == 0 || params.jobs == 0 || params.bmode_every == 0 {
-        return Err(UlmError::Input(format!("--every ({}), --chunk-frames ({}), --jobs ({}) and --bmode-every ({}) must be at least 1", l.every, params.chunk_frames, params.jobs, params.bmode_every)));
+        return Err(UlmError::Input(format!(
+            "--every ({}), --chunk-frames ({}), --jobs ({}) and --bmode-every ({}) must be at least 1",
+            l.every, params.chunk_frames, params.jobs, params.bmode_every
+        )));
     }
     let region = bubbles::region_grid(rec, l)?;
     let selected = crate::select_frames(rec, l.frames.as_ref(), l.every);
-    let reference_frame = *selected.iter().find(|&&i| rec.check(i)).ok_or_else(|| UlmError::Input(format!("no frames to reconstruct: {} selected, none with a good checksum", selected.len())))?;
+    let reference_frame = *selected
+        .iter()
+        .find(|&&i| rec.check(i))
+        .ok_or_else(|| UlmError::Input(format!("no frames to reconstruct: {} selected, none with a good checksum", selected.len())))?;
     let chunks: Vec<&[usize]> = selected.chunks(params.chunk_frames).collect();
-    let threads = if l.threads == 0 && params.jobs > 1 { (std::thread::available_parallelism().map_or(1, |n| n.get()) / params.jobs).max(1) } else { l.threads };
-    let das = DasParams { contrast: Contrast::AmplitudeModulation, beamformer: l.beamformer, envelope_fwhm_mm: l.envelope_fwhm_mm, threads, ..DasParams::default() };
+    let threads =
+        if l.threads == 0 && params.jobs > 1 { (std::thread::available_parallelism().map_or(1, |n| n.get()) / params.jobs).max(1) } else { l.threads };
+    let das =
+        DasParams { contrast: Contrast::AmplitudeModulation, beamformer: l.beamformer, envelope_fwhm_mm: l.envelope_fwhm_mm, threads, ..DasParams::default() };
     let motion_site = if params.motion.enabled { Some(crate::motion::site(rec, reference_frame, l.voxel_mm, &params.motion, &das)?) } else { None };
     let store = Store::at(out);
     store.claim(&identity(rec, params, &region, motion_site.map(|s| s.grid).as_ref(), chunks.len(), truth.is_some()))?;
@@ -275,19 +291,47 @@ impl<'a> Worker<'a> {
             };
             // Lost (the landmark out of view): no volume can be placed, and
             // the frame's bubbles count as missed.
-            let (found, grid) = if motion.confidence >= s.params.motion.min_confidence { self.localise(&rf, entry.frame, motion.displacement_mm, (first + k) % s.params.bmode_every == 0, &mut sums)? } else { (Vec::new(), s.region) };
+            let (found, grid) = if motion.confidence >= s.params.motion.min_confidence {
+                self.localise(&rf, entry.frame, motion.displacement_mm, (first + k) % s.params.bmode_every == 0, &mut sums)?
+            } else {
+                (Vec::new(), s.region)
+            };
             // Near the zone as the scores need (see truth_reach_mm), and
             // by the part of a voxel the motion's remainder moves it in
             // the reference frame.
             let zone = bubbles::zone_of(&grid, s.psf.half);
             let crowding = bubbles::crowding_mm(&s.psf, &grid);
             let truth = s.truth.map(|t| bubbles::truth_near(t, entry.frame, &zone, truth_reach_mm(s.wavelength_mm, crowding) + grid.spacing_mm[0]));
-            let score = truth.as_ref().map(|t| score(&found.iter().map(|f| f.probe_mm).collect::<Vec<_>>(), &t.iter().map(|b| b.probe_mm).collect::<Vec<_>>(), s.wavelength_mm, &zone, crowding));
-            records.push(FrameRecord { frame: entry.frame, t_s: entry.t_acq_ns as f64 * 1e-9, motion, true_motion_mm: s.true_motion(entry.frame), found, truth, score });
+            let score = truth.as_ref().map(|t| {
+                score(
+                    &found.iter().map(|f| f.probe_mm).collect::<Vec<_>>(),
+                    &t.iter().map(|b| b.probe_mm).collect::<Vec<_>>(),
+                    s.wavelength_mm,
+                    &zone,
+                    crowding,
+                )
+            });
+            records.push(FrameRecord {
+                frame: entry.frame,
+                t_s: entry.t_acq_ns as f64 * 1e-9,
+                motion,
+                true_motion_mm: s.true_motion(entry.frame),
+                found,
+                truth,
+                score,
+            });
             tick();
         }
-        let volume = |g: &Grid, sum: Vec<f64>| formats::Volume { data: sum.into_iter().map(|v| v as f32).collect(), dims: g.dims_usize(), spacing_mm: g.spacing_mm, origin_mm: g.origin_mm.0 };
-        Ok((Chunk { chunk: c, frames: records, skipped_bad_checksum: skipped, bmode_frames: sums.bmode_frames }, vec![("bmode", volume(&s.region, sums.bmode)), ("power", volume(&s.region, sums.power))]))
+        let volume = |g: &Grid, sum: Vec<f64>| formats::Volume {
+            data: sum.into_iter().map(|v| v as f32).collect(),
+            dims: g.dims_usize(),
+            spacing_mm: g.spacing_mm,
+            origin_mm: g.origin_mm.0,
+        };
+        Ok((
+            Chunk { chunk: c, frames: records, skipped_bad_checksum: skipped, bmode_frames: sums.bmode_frames },
+            vec![("bmode", volume(&s.region, sums.bmode)), ("power", volume(&s.region, sums.power))],
+        ))
     }
 
     /// One frame on the region moved by `d_mm` (to the nearest voxel): its
@@ -320,7 +364,13 @@ impl<'a> Worker<'a> {
                 reference_mm: [0, 1, 2].map(|a| f.probe_mm[a] - d_mm[a]),
                 ncc: f.ncc,
                 amplitude: f.amplitude,
-                truth_id: truth_here.and_then(|bs| bs.iter().map(|b| (b.id, distance(&b.probe_mm, &f.probe_mm))).filter(|(_, r)| *r <= half_lambda).min_by(|a, b| a.1.total_cmp(&b.1)).map(|(id, _)| id)),
+                truth_id: truth_here.and_then(|bs| {
+                    bs.iter()
+                        .map(|b| (b.id, distance(&b.probe_mm, &f.probe_mm)))
+                        .filter(|(_, r)| *r <= half_lambda)
+                        .min_by(|a, b| a.1.total_cmp(&b.1))
+                        .map(|(id, _)| id)
+                }),
             })
             .collect();
         Ok((found, grid))
@@ -474,7 +524,11 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
     for s in &stores[1..] {
         let other = s.identity()?;
         if other != id {
-            return Err(UlmError::Input(format!("{} and {} were made from different recordings or parameters: their chunks cannot be merged", stores[0].dir.display(), s.dir.display())));
+            return Err(UlmError::Input(format!(
+                "{} and {} were made from different recordings or parameters: their chunks cannot be merged",
+                stores[0].dir.display(),
+                s.dir.display()
+            )));
         }
     }
     if id.params["chunk_format"].as_u64() != Some(CHUNK_FORMAT) {
@@ -506,7 +560,8 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
     let (loc_path, mut loc_csv) = csv("localisations.csv", "frame,x_mm,y_mm,z_mm,x_ref_mm,y_ref_mm,z_ref_mm,ncc,amplitude,truth_bubble")?;
     let (score_path, mut score_csv) = csv("scores.csv", crate::score::CSV_COLUMNS)?;
     let (tracks_path, mut tracks_csv) = csv("tracks.csv", "track,frame,t_s,x_ref_mm,y_ref_mm,z_ref_mm,filled")?;
-    let (motion_path, mut motion_csv) = csv("motion.csv", "frame,t_s,dx_mm,dy_mm,dz_mm,confidence,iterations,converged,cold_start,truth_dx_mm,truth_dy_mm,truth_dz_mm")?;
+    let (motion_path, mut motion_csv) =
+        csv("motion.csv", "frame,t_s,dx_mm,dy_mm,dz_mm,confidence,iterations,converged,cold_start,truth_dx_mm,truth_dy_mm,truth_dz_mm")?;
 
     let region = id.region;
     let mut maps = Maps::new(&region, params.map_voxel_mm)?;
@@ -533,7 +588,8 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
         let mut raw = t.points.iter().map(|p| p.push).peekable();
         for p in &smooth.points {
             let filled = raw.next_if_eq(&p.push).is_none();
-            writeln!(tracks_csv, "{},{},{:.6},{:.5},{:.5},{:.5},{filled}", t.id, p.frame, p.t_s, p.mm[0], p.mm[1], p.mm[2]).map_err(|e| fail(&tracks_path, e.to_string()))?;
+            writeln!(tracks_csv, "{},{},{:.6},{:.5},{:.5},{:.5},{filled}", t.id, p.frame, p.t_s, p.mm[0], p.mm[1], p.mm[2])
+                .map_err(|e| fail(&tracks_path, e.to_string()))?;
         }
         maps.add(&smooth);
         tracked.add(&smooth);
@@ -578,10 +634,33 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
                 motion_error.push([0, 1, 2].map(|a| d[a] - t[a]));
             }
             let t = f.true_motion_mm.unwrap_or([f64::NAN; 3]);
-            w(&motion_path, writeln!(motion_csv, "{},{:.6},{:.6},{:.6},{:.6},{:.4},{},{},{},{:.6},{:.6},{:.6}", f.frame, f.t_s, d[0], d[1], d[2], m.confidence, m.iterations, m.converged, m.cold_start, t[0], t[1], t[2]))?;
+            w(
+                &motion_path,
+                writeln!(
+                    motion_csv,
+                    "{},{:.6},{:.6},{:.6},{:.6},{:.4},{},{},{},{:.6},{:.6},{:.6}",
+                    f.frame, f.t_s, d[0], d[1], d[2], m.confidence, m.iterations, m.converged, m.cold_start, t[0], t[1], t[2]
+                ),
+            )?;
             for l in &f.found {
                 let (p, r) = (l.probe_mm, l.reference_mm);
-                w(&loc_path, writeln!(loc_csv, "{},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.4},{:.5e},{}", f.frame, p[0], p[1], p[2], r[0], r[1], r[2], l.ncc, l.amplitude, l.truth_id.map_or(String::new(), |i| i.to_string())))?;
+                w(
+                    &loc_path,
+                    writeln!(
+                        loc_csv,
+                        "{},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.4},{:.5e},{}",
+                        f.frame,
+                        p[0],
+                        p[1],
+                        p[2],
+                        r[0],
+                        r[1],
+                        r[2],
+                        l.ncc,
+                        l.amplitude,
+                        l.truth_id.map_or(String::new(), |i| i.to_string())
+                    ),
+                )?;
             }
             w(&score_path, writeln!(score_csv, "{},{},{}", f.frame, f.found.len(), Scores::csv(f.score.as_ref())))?;
             if let Some(s) = &f.score {
@@ -602,7 +681,11 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
                 // The truth where the maps are: moved back by the true
                 // motion when the motion is corrected.
                 let back = if id.motion.is_some() { f.true_motion_mm } else { Some([0.0; 3]) };
-                let truth_ref: Option<Vec<TrueBubble>> = f.truth.as_ref().zip(back).map(|(t, d)| t.iter().map(|b| TrueBubble { id: b.id, probe_mm: [0, 1, 2].map(|a| b.probe_mm[a] - d[a]) }).collect());
+                let truth_ref: Option<Vec<TrueBubble>> = f
+                    .truth
+                    .as_ref()
+                    .zip(back)
+                    .map(|(t, d)| t.iter().map(|b| TrueBubble { id: b.id, probe_mm: [0, 1, 2].map(|a| b.probe_mm[a] - d[a]) }).collect());
                 if let (Some(t), Some(bubbles)) = (true_tracks.as_mut(), &truth_ref) {
                     t.frame(tracker.pushes(), f.frame, f.t_s, bubbles.iter().map(|b| (b.id, b.probe_mm)));
                 }
@@ -655,7 +738,8 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
         motion_correction: id.motion.is_some(),
         motion_grid: id.motion,
         motion_max_abs_mm: max_abs,
-        motion_error_rms_um: (!motion_error.is_empty()).then(|| [0, 1, 2].map(|a| 1e3 * (motion_error.iter().map(|e| e[a] * e[a]).sum::<f64>() / motion_error.len() as f64).sqrt())),
+        motion_error_rms_um: (!motion_error.is_empty())
+            .then(|| [0, 1, 2].map(|a| 1e3 * (motion_error.iter().map(|e| e[a] * e[a]).sum::<f64>() / motion_error.len() as f64).sqrt())),
         motion_confidence_median: confidences.get(confidences.len() / 2).copied().unwrap_or(f64::NAN),
         scores: scored.then_some(all),
         crowding_mm: crowding,
@@ -665,7 +749,8 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
         tracked_crowded: tracked_crowded.filter(|_| scored),
         tracked_isolated: tracked_isolated.filter(|_| scored),
         tracked_frames_scored: tracked.frames_scored,
-        truth_note: (!scored).then(|| format!("no simulator truth ({} not in the run folder, as for a real recording): the scores are left out", crate::truth::BUBBLES_CSV)),
+        truth_note: (!scored)
+            .then(|| format!("no simulator truth ({} not in the run folder, as for a real recording): the scores are left out", crate::truth::BUBBLES_CSV)),
         tracks_kept: maps.tracks,
         tracks_dropped_short: dropped,
         tracks_following_one_bubble: (scored && judged > 0).then(|| pure as f64 / judged as f64),
@@ -705,7 +790,8 @@ pub fn write_report(report: &Report, processed: Option<&Processed>, out: &Path) 
         json["processed"] = serde_json::to_value(p).expect("serialises");
     }
     let path = out.join("report.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&json).expect("serialises")).map_err(|e| UlmError::Write { path: path.display().to_string(), why: e.to_string() })?;
+    std::fs::write(&path, serde_json::to_string_pretty(&json).expect("serialises"))
+        .map_err(|e| UlmError::Write { path: path.display().to_string(), why: e.to_string() })?;
     Ok(json)
 }
 

@@ -160,7 +160,10 @@ pub fn weighted_centroid(volume: &[f32], grid: &Grid, radius_mm: f64) -> Option<
 
 /// Runs the evaluation; `progress(done, total)` after every frame.
 pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &Params, progress: &dyn Fn(usize, usize)) -> Result<Residual, UlmError> {
-    if !(params.voxel_mm >= 0.02 && params.voxel_mm <= 1.0) || !(params.half_size_mm >= 5.0 * params.voxel_mm && params.half_size_mm <= 10.0) || params.every == 0 {
+    if !(params.voxel_mm >= 0.02 && params.voxel_mm <= 1.0)
+        || !(params.half_size_mm >= 5.0 * params.voxel_mm && params.half_size_mm <= 10.0)
+        || params.every == 0
+    {
         return Err(UlmError::Input(format!(
             "voxel {} mm (0.02 to 1), half size {} mm (5 voxels to 10 mm), every {}: out of range",
             params.voxel_mm, params.half_size_mm, params.every
@@ -179,7 +182,10 @@ pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &Params, progres
 
     // The landmark in the full view of the first good frame.
     let mut view = FullView::new(seq, &das)?;
-    let mut centre = view.landmark(&rec.frame(first)?)?.map(ProbeMm).ok_or_else(|| UlmError::Input("no landmark in the first frame's full view: is there a bright target?".into()))?;
+    let mut centre = view
+        .landmark(&rec.frame(first)?)?
+        .map(ProbeMm)
+        .ok_or_else(|| UlmError::Input("no landmark in the first frame's full view: is there a bright target?".into()))?;
 
     let n = (2.0 * params.half_size_mm / params.voxel_mm).round() as u32 + 1;
     // The fine cube, centred on the voxel nearest the landmark.
@@ -260,9 +266,13 @@ pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &Params, progres
     let has_truth = per_frame.iter().any(|f| f.truth_displacement_mm.is_some());
     let truth_mm = has_truth.then(|| axes_over(&window, &|f| f.truth_displacement_mm));
     let stage_moves: Vec<&FrameResult> = per_frame.iter().filter(|f| f.in_view && f.stage_moving == Some(true)).collect();
-    let while_stage_moves_mm = has_truth.then(|| MeasuredAndTrue { measured: axes_over(&stage_moves, &|f| Some(f.displacement_mm)), truth: axes_over(&stage_moves, &|f| f.truth_displacement_mm) });
+    let while_stage_moves_mm = has_truth.then(|| MeasuredAndTrue {
+        measured: axes_over(&stage_moves, &|f| Some(f.displacement_mm)),
+        truth: axes_over(&stage_moves, &|f| f.truth_displacement_mm),
+    });
     let method_error_mm = has_truth.then(|| {
-        let e: Vec<[f64; 3]> = per_frame.iter().filter(|f| f.in_view).filter_map(|f| f.truth_displacement_mm.map(|t| [0, 1, 2].map(|a| f.displacement_mm[a] - t[a]))).collect();
+        let e: Vec<[f64; 3]> =
+            per_frame.iter().filter(|f| f.in_view).filter_map(|f| f.truth_displacement_mm.map(|t| [0, 1, 2].map(|a| f.displacement_mm[a] - t[a]))).collect();
         let axis = |a: usize| errors(&e.iter().map(|d| d[a]).collect::<Vec<_>>());
         Axes { lateral: axis(0), elevational: axis(1), axial: axis(2), norm: errors(&e.iter().map(norm).collect::<Vec<_>>()) }
     });
@@ -274,12 +284,16 @@ pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &Params, progres
         frames_out_of_view: per_frame.iter().filter(|f| !f.in_view).count(),
         onset_frame: onset.map(|k| per_frame[k].frame),
         end_frame: per_frame.last().map(|f| f.frame),
-        window_note: onset.is_none().then(|| format!("the displacement never passed {} mm: no onset, the statistics cover every frame in view", params.onset_mm)),
+        window_note: onset
+            .is_none()
+            .then(|| format!("the displacement never passed {} mm: no onset, the statistics cover every frame in view", params.onset_mm)),
         measured_mm,
         truth_mm,
         method_error_mm,
         while_stage_moves_mm,
-        truth_note: (!has_truth).then(|| format!("no simulator truth ({} not in the run folder, as for a real recording): truth and method error are left out", crate::truth::FRAMES_CSV)),
+        truth_note: (!has_truth).then(|| {
+            format!("no simulator truth ({} not in the run folder, as for a real recording): truth and method error are left out", crate::truth::FRAMES_CSV)
+        }),
         voxel_mm: params.voxel_mm,
         half_size_mm: params.half_size_mm,
         onset_mm: params.onset_mm,
@@ -375,7 +389,8 @@ pub fn write(res: &Residual, out: &std::path::Path, title: &str) -> Result<(), U
         }
     }
     let png = out.join("residual.png");
-    plot::line_plot(&png, &format!("Residual motion: {title}"), "time (s)", "landmark displacement from frame 1 (mm)", &series).map_err(|e| fail(&png, e.to_string()))?;
+    plot::line_plot(&png, &format!("Residual motion: {title}"), "time (s)", "landmark displacement from frame 1 (mm)", &series)
+        .map_err(|e| fail(&png, e.to_string()))?;
     Ok(())
 }
 

@@ -182,7 +182,12 @@ pub fn score(found: &[[f64; 3]], truth: &[[f64; 3]], lambda_mm: f64, zone: &Zone
     // Squared distance in crowding ellipsoids: within one at most 1.
     let e2 = |a: &[f64; 3], b: &[f64; 3]| (0..3).map(|k| ((a[k] - b[k]) / crowding_mm[k]).powi(2)).sum::<f64>();
     let crowded: Vec<bool> = truth.iter().enumerate().map(|(j, t)| truth.iter().enumerate().any(|(k, o)| k != j && e2(t, o) <= 1.0)).collect();
-    let crowded_found: Vec<bool> = found.iter().map(|f| truth.iter().enumerate().map(|(j, t)| (e2(f, t), j)).filter(|(d, _)| *d <= 1.0).min_by(|a, b| a.0.total_cmp(&b.0)).is_some_and(|(_, j)| crowded[j])).collect();
+    let crowded_found: Vec<bool> = found
+        .iter()
+        .map(|f| {
+            truth.iter().enumerate().map(|(j, t)| (e2(f, t), j)).filter(|(d, _)| *d <= 1.0).min_by(|a, b| a.0.total_cmp(&b.0)).is_some_and(|(_, j)| crowded[j])
+        })
+        .collect();
     let pair_max = (0.5 * lambda_mm).powi(2);
     let mut pairs: Vec<(f64, usize, usize)> = Vec::new();
     for (i, f) in found.iter().enumerate() {

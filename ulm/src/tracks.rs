@@ -135,7 +135,8 @@ impl Tracker {
         self.pushes += 1;
         let label = |i: usize| labels.get(i).copied().flatten();
         // Close what the gap allows no more.
-        let (keep, close): (Vec<Track>, Vec<Track>) = std::mem::take(&mut self.open).into_iter().partition(|t| push - t.last_push <= self.params.max_gap_frames + 1);
+        let (keep, close): (Vec<Track>, Vec<Track>) =
+            std::mem::take(&mut self.open).into_iter().partition(|t| push - t.last_push <= self.params.max_gap_frames + 1);
         self.open = keep;
         for t in close {
             self.close(t);
@@ -274,7 +275,8 @@ mod tests {
         assert_eq!(track.smoothed(7, |_| None).points.len(), 29);
         assert_eq!(track.smoothed(1, |_| None).points, track.points);
         // A straight path without error stays where it is.
-        let exact = Track { id: 0, last_push: 9, points: (0..10u64).map(|k| Point { frame: k, push: k, t_s: k as f64 * dt, mm: true_at(k), label: None }).collect() };
+        let exact =
+            Track { id: 0, last_push: 9, points: (0..10u64).map(|k| Point { frame: k, push: k, t_s: k as f64 * dt, mm: true_at(k), label: None }).collect() };
         for (a, b) in exact.smoothed(7, |_| None).points.iter().zip(&exact.points) {
             assert!(distance(&a.mm, &b.mm) < 1e-12);
         }

@@ -53,7 +53,14 @@ impl Truth {
             }
             let num = |i: usize| f[i].parse::<f64>().map_err(|_| bad(format!("line {}: {:?} is not a number", n + 2, f[i])));
             let id = f[frame].parse::<u64>().map_err(|_| bad(format!("line {}: frame {:?}", n + 2, f[frame])))?;
-            frames.insert(id, FrameTruth { t_s: num(t)?, target_probe_mm: [num(target[0])?, num(target[1])?, num(target[2])?], stage_moving: f[moving] == "true" || f[moving] == "1" });
+            frames.insert(
+                id,
+                FrameTruth {
+                    t_s: num(t)?,
+                    target_probe_mm: [num(target[0])?, num(target[1])?, num(target[2])?],
+                    stage_moving: f[moving] == "true" || f[moving] == "1",
+                },
+            );
         }
         Ok(Some(Truth { frames }))
     }

@@ -292,7 +292,14 @@ pub struct Scanner {
 
 impl Default for Scanner {
     fn default() -> Self {
-        Scanner { channels: 256, channel_noise_db: -30.0, peak_fraction_of_full_scale: 0.25, transfer_ms: 1.0, buffer_frames: 32, full_transmit_from_halves: true }
+        Scanner {
+            channels: 256,
+            channel_noise_db: -30.0,
+            peak_fraction_of_full_scale: 0.25,
+            transfer_ms: 1.0,
+            buffer_frames: 32,
+            full_transmit_from_halves: true,
+        }
     }
 }
 
@@ -388,7 +395,11 @@ impl Phantom {
     pub fn check_geometry(&self, fail: &mut dyn FnMut(&str, String, String)) {
         let r = 0.5 * self.landmark_diameter_mm;
         if !(self.landmark_position_mm[2] - r > 0.5) {
-            fail("landmark_position_mm", format!("a ball below the probe face: depth above {:.2} mm (radius + 0.5 mm)", r + 0.5), format!("{:?}", self.landmark_position_mm));
+            fail(
+                "landmark_position_mm",
+                format!("a ball below the probe face: depth above {:.2} mm (radius + 0.5 mm)", r + 0.5),
+                format!("{:?}", self.landmark_position_mm),
+            );
         }
         for (i, ch) in self.channels.iter().enumerate() {
             let n = ch.direction.iter().map(|v| v * v).sum::<f64>().sqrt();
@@ -397,20 +408,30 @@ impl Phantom {
                 continue;
             }
             if !(ch.diameter_mm > 0.0 && ch.diameter_mm <= 10.0 && ch.length_mm > 0.0 && ch.length_mm <= 500.0) {
-                fail(&format!("channels[{i}]"), "a diameter in (0, 10] mm and a length in (0, 500] mm".into(), format!("{} mm, {} mm", ch.diameter_mm, ch.length_mm));
+                fail(
+                    &format!("channels[{i}]"),
+                    "a diameter in (0, 10] mm and a length in (0, 500] mm".into(),
+                    format!("{} mm, {} mm", ch.diameter_mm, ch.length_mm),
+                );
             }
             if !(ch.flow_ul_min >= 0.0 && ch.flow_ul_min <= 1e4) {
                 fail(&format!("channels[{i}].flow_ul_min"), "a flow in [0, 1e4] uL/min".into(), ch.flow_ul_min.to_string());
             }
             let end_z = [-0.5, 0.5].map(|s| ch.centre_mm[2] + s * ch.length_mm * ch.direction[2] / n);
             if end_z.iter().any(|z| !(*z - 0.5 * ch.diameter_mm > 0.0)) {
-                fail(&format!("channels[{i}]"), "a channel below the probe face (both ends deeper than its radius)".into(), format!("ends at depths {:.2} and {:.2} mm", end_z[0], end_z[1]));
+                fail(
+                    &format!("channels[{i}]"),
+                    "a channel below the probe face (both ends deeper than its radius)".into(),
+                    format!("ends at depths {:.2} and {:.2} mm", end_z[0], end_z[1]),
+                );
             }
         }
         if !(self.bubbles_per_ml >= 0.0 && self.bubbles_per_ml <= 1e9) {
             fail("bubbles_per_ml", "a concentration in [0, 1e9] per mL".into(), self.bubbles_per_ml.to_string());
         }
-        for (key, v) in [("bubble_amplitude", self.bubble_amplitude), ("bubble_nonlinearity", self.bubble_nonlinearity), ("support_height_mm", self.support_height_mm)] {
+        for (key, v) in
+            [("bubble_amplitude", self.bubble_amplitude), ("bubble_nonlinearity", self.bubble_nonlinearity), ("support_height_mm", self.support_height_mm)]
+        {
             if !(v.is_finite() && (0.0..=100.0).contains(&v)) {
                 fail(key, "a value in [0, 100]".into(), v.to_string());
             }
@@ -1144,7 +1165,14 @@ impl Pipeline {
         }
         c.range("sequence.receive_start_mm", s.receive_start_mm, 0.0, s.depth_mm - 1.0, false, "a depth in mm, at least 1 mm above sequence.depth_mm");
         c.range("sequence.pulse_interval_round_trips", s.pulse_interval_round_trips, 1.0, 100.0, false, "a multiple of the round trip");
-        c.range("sequence.pulse_interval_depth_mm", s.pulse_interval_depth_mm, s.depth_mm.min(200.0), 1000.0, false, "a depth in mm, at least sequence.depth_mm (echoes must return before the next pulse)");
+        c.range(
+            "sequence.pulse_interval_depth_mm",
+            s.pulse_interval_depth_mm,
+            s.depth_mm.min(200.0),
+            1000.0,
+            false,
+            "a depth in mm, at least sequence.depth_mm (echoes must return before the next pulse)",
+        );
         c.range("sequence.volume_rate_hz", s.volume_rate_hz, 0.0, 2000.0, true, "a rate in Hz");
         c.range("sequence.depth_mm", s.depth_mm, 5.0, 200.0, false, "a depth in mm");
         c.range("sequence.sampling_factor", s.sampling_factor, 2.5, 16.0, false, "a multiple of the centre frequency");
@@ -1157,7 +1185,17 @@ impl Pipeline {
             let sub_apertures = 1024u32.div_ceil(sc.channels).max(1);
             let volume_s = s.events_per_volume(sub_apertures) as f64 * s.pulse_interval_s();
             if volume_s * s.volume_rate_hz > 1.0 {
-                c.fail("sequence.volume_rate_hz", format!("at most {:.0} Hz: {} events of {:.0} us each take {:.2} ms", 1.0 / volume_s, s.events_per_volume(sub_apertures), s.pulse_interval_s() * 1e6, volume_s * 1e3), s.volume_rate_hz);
+                c.fail(
+                    "sequence.volume_rate_hz",
+                    format!(
+                        "at most {:.0} Hz: {} events of {:.0} us each take {:.2} ms",
+                        1.0 / volume_s,
+                        s.events_per_volume(sub_apertures),
+                        s.pulse_interval_s() * 1e6,
+                        volume_s * 1e3
+                    ),
+                    s.volume_rate_hz,
+                );
             }
         }
 
@@ -1180,7 +1218,11 @@ impl Pipeline {
         }
         let [lx, ly, lz] = ph.landmark_position_mm;
         if !(lx.is_finite() && ly.is_finite() && lz > 2.0 && lz < s.depth_mm - 2.0) {
-            c.fail("phantom.landmark_position_mm", format!("a point with depth between 2 mm and {} mm", s.depth_mm - 2.0), format!("{:?}", ph.landmark_position_mm));
+            c.fail(
+                "phantom.landmark_position_mm",
+                format!("a point with depth between 2 mm and {} mm", s.depth_mm - 2.0),
+                format!("{:?}", ph.landmark_position_mm),
+            );
         }
 
         let m = &self.motion;
@@ -1195,10 +1237,26 @@ impl Pipeline {
             c.range("motion.period_s", m.period_s, 0.1, 600.0, false, "a period in s");
             let omega = 2.0 * std::f64::consts::PI / m.period_s;
             if m.amplitude_mm * omega > m.max_speed_mm_s {
-                c.fail("motion.amplitude_mm", format!("a sine whose peak speed (amplitude x 2 pi / period = {:.1} mm/s) is within motion.max_speed_mm_s = {}", m.amplitude_mm * omega, m.max_speed_mm_s), m.amplitude_mm);
+                c.fail(
+                    "motion.amplitude_mm",
+                    format!(
+                        "a sine whose peak speed (amplitude x 2 pi / period = {:.1} mm/s) is within motion.max_speed_mm_s = {}",
+                        m.amplitude_mm * omega,
+                        m.max_speed_mm_s
+                    ),
+                    m.amplitude_mm,
+                );
             }
             if m.amplitude_mm * omega * omega > m.max_accel_mm_s2 {
-                c.fail("motion.period_s", format!("a sine whose peak acceleration ({:.1} mm/s^2) is within motion.max_accel_mm_s2 = {}", m.amplitude_mm * omega * omega, m.max_accel_mm_s2), m.period_s);
+                c.fail(
+                    "motion.period_s",
+                    format!(
+                        "a sine whose peak acceleration ({:.1} mm/s^2) is within motion.max_accel_mm_s2 = {}",
+                        m.amplitude_mm * omega * omega,
+                        m.max_accel_mm_s2
+                    ),
+                    m.period_s,
+                );
             }
         }
         if m.direction.unit().is_none() {
@@ -1291,7 +1349,11 @@ impl Pipeline {
             c.fail("robot.max_speed_mm_s", format!("more than the motion's peak speed, {peak_speed:.1} mm/s: the arm could not follow it"), rb.max_speed_mm_s);
         }
         if peak_accel >= rb.max_accel_mm_s2 {
-            c.fail("robot.max_accel_mm_s2", format!("more than the motion's peak acceleration, {peak_accel:.1} mm/s^2: the arm could not follow it"), rb.max_accel_mm_s2);
+            c.fail(
+                "robot.max_accel_mm_s2",
+                format!("more than the motion's peak acceleration, {peak_accel:.1} mm/s^2: the arm could not follow it"),
+                rb.max_accel_mm_s2,
+            );
         }
         if !rb.start_position_mm.iter().chain(&rb.start_rotation_deg).all(|v| v.is_finite()) {
             c.fail("robot.start_position_mm", "finite numbers", format!("{:?}", rb.start_position_mm));
@@ -1302,20 +1364,49 @@ impl Pipeline {
 
         let sf = &self.safety;
         for (i, v) in sf.workspace_half_mm.iter().enumerate() {
-            c.range(&format!("safety.workspace_half_mm[{i}]"), *v, 0.0, rb.reach_half_mm[i], true, "a half-extent in mm within the arm's reach (robot.reach_half_mm)");
+            c.range(
+                &format!("safety.workspace_half_mm[{i}]"),
+                *v,
+                0.0,
+                rb.reach_half_mm[i],
+                true,
+                "a half-extent in mm within the arm's reach (robot.reach_half_mm)",
+            );
             c.range(&format!("robot.reach_half_mm[{i}]"), rb.reach_half_mm[i], 0.0, 2000.0, true, "a half-extent in mm");
         }
         c.range("safety.max_speed_mm_s", sf.max_speed_mm_s, 0.0, rb.max_speed_mm_s, true, "a speed in mm/s at most the arm's own limit (robot.max_speed_mm_s)");
-        c.range("safety.max_accel_mm_s2", sf.max_accel_mm_s2, 0.0, rb.max_accel_mm_s2, true, "an acceleration in mm/s^2 at most the arm's own limit (robot.max_accel_mm_s2)");
-        c.range("robot.estop_decel_mm_s2", rb.estop_decel_mm_s2, rb.max_accel_mm_s2, 100000.0, false, "a deceleration in mm/s^2, at least robot.max_accel_mm_s2");
+        c.range(
+            "safety.max_accel_mm_s2",
+            sf.max_accel_mm_s2,
+            0.0,
+            rb.max_accel_mm_s2,
+            true,
+            "an acceleration in mm/s^2 at most the arm's own limit (robot.max_accel_mm_s2)",
+        );
+        c.range(
+            "robot.estop_decel_mm_s2",
+            rb.estop_decel_mm_s2,
+            rb.max_accel_mm_s2,
+            100000.0,
+            false,
+            "a deceleration in mm/s^2, at least robot.max_accel_mm_s2",
+        );
         if !sf.monitor && !sf.allow_unmonitored {
-            c.fail("safety.monitor", "true, or false together with safety.allow_unmonitored = true (the arm then runs without the supervisor's levels 3 and 4)", false);
+            c.fail(
+                "safety.monitor",
+                "true, or false together with safety.allow_unmonitored = true (the arm then runs without the supervisor's levels 3 and 4)",
+                false,
+            );
         }
         c.range("safety.estop_rest_within_ms", sf.estop_rest_within_ms, 1.0, 5000.0, false, "milliseconds");
         // The bound must leave time for the stop itself.
         let stop_ms = 1e3 * sf.max_speed_mm_s / rb.estop_decel_mm_s2;
         if sf.estop_rest_within_ms < stop_ms {
-            c.fail("safety.estop_rest_within_ms", format!("at least the {stop_ms:.0} ms an e-stop from safety.max_speed_mm_s takes at robot.estop_decel_mm_s2"), sf.estop_rest_within_ms);
+            c.fail(
+                "safety.estop_rest_within_ms",
+                format!("at least the {stop_ms:.0} ms an e-stop from safety.max_speed_mm_s takes at robot.estop_decel_mm_s2"),
+                sf.estop_rest_within_ms,
+            );
         }
         c.range("safety.telemetry_timeout_ms", sf.telemetry_timeout_ms, 5.0, 5000.0, false, "milliseconds");
         c.range("safety.max_refusals_in_a_row", sf.max_refusals_in_a_row as f64, 1.0, 1e6, false, "a count");
@@ -1336,7 +1427,11 @@ impl Pipeline {
                 c.range(&format!("stages.{id}.restart_window_s"), s.restart_window_s, 0.0, 86400.0, true, "seconds");
                 c.range(&format!("stages.{id}.restart_backoff_ms"), s.restart_backoff_ms, 0.0, 60000.0, false, "milliseconds");
                 if id == "acquire" && s.restart_for(id) != Restart::Never {
-                    c.fail("stages.acquire.restart", "\"never\": a new scanner process would start the sequence and the recording again", format!("{:?}", s.restart_for(id)));
+                    c.fail(
+                        "stages.acquire.restart",
+                        "\"never\": a new scanner process would start the sequence and the recording again",
+                        format!("{:?}", s.restart_for(id)),
+                    );
                 }
             }
         }

@@ -9,9 +9,9 @@ use crate::messages::{Heartbeat, MotionEstimate, RfHeader, RobotCommand, RobotTe
 use crate::services;
 use iceoryx2::config::Config;
 use iceoryx2::node::{NodeState, NodeView, NodeWaitFailure};
-use iceoryx2::waitset::{WaitSetRunError, WaitSetRunResult};
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
+use iceoryx2::waitset::{WaitSetRunError, WaitSetRunResult};
 use std::path::{Path as StdPath, PathBuf};
 
 pub type Node = iceoryx2::node::Node<ipc::Service>;
@@ -43,8 +43,7 @@ pub struct Transport {
 impl Transport {
     pub fn config(&self) -> Result<Config, IoxError> {
         let mut cfg = Config::default();
-        cfg.global.prefix =
-            FileName::new(self.prefix.as_bytes()).map_err(|_| IoxError::BadPrefix(self.prefix.clone()))?;
+        cfg.global.prefix = FileName::new(self.prefix.as_bytes()).map_err(|_| IoxError::BadPrefix(self.prefix.clone()))?;
         let mut root = self.root.to_string_lossy().into_owned();
         if !root.ends_with('/') {
             root.push('/');
@@ -58,11 +57,7 @@ impl Transport {
     pub fn node(&self, name: &str) -> Result<Node, IoxError> {
         let cfg = self.config()?;
         let node_name = NodeName::new(name).map_err(|e| IoxError::Node { name: name.into(), detail: format!("{e:?}") })?;
-        NodeBuilder::new()
-            .name(&node_name)
-            .config(&cfg)
-            .create::<ipc::Service>()
-            .map_err(|e| IoxError::Node { name: name.into(), detail: format!("{e:?}") })
+        NodeBuilder::new().name(&node_name).config(&cfg).create::<ipc::Service>().map_err(|e| IoxError::Node { name: name.into(), detail: format!("{e:?}") })
     }
 
     /// Removes the resources of this run's nodes whose processes died
@@ -122,12 +117,7 @@ impl Transport {
     /// Files of this run still in /dev/shm.
     pub fn leftovers(&self) -> Vec<PathBuf> {
         std::fs::read_dir("/dev/shm")
-            .map(|d| {
-                d.flatten()
-                    .filter(|e| e.file_name().to_string_lossy().starts_with(&self.prefix))
-                    .map(|e| e.path())
-                    .collect()
-            })
+            .map(|d| d.flatten().filter(|e| e.file_name().to_string_lossy().starts_with(&self.prefix)).map(|e| e.path()).collect())
             .unwrap_or_default()
     }
 
@@ -249,10 +239,7 @@ pub fn telemetry_service(node: &Node) -> Result<PubSub<RobotTelemetry>, IoxError
 
 /// The event service paired with a stream, for waking its consumers.
 pub fn wakeup(node: &Node, name: &'static str) -> Result<Event, IoxError> {
-    node.service_builder(&service_name(name)?)
-        .event()
-        .open_or_create()
-        .map_err(|e| fail(name)(format!("{e:?}")))
+    node.service_builder(&service_name(name)?).event().open_or_create().map_err(|e| fail(name)(format!("{e:?}")))
 }
 
 /// Runs a stage's WaitSet until its callback stops it or the process is
@@ -261,7 +248,10 @@ pub fn wakeup(node: &Node, name: &'static str) -> Result<Event, IoxError> {
 /// a debugger, a job-control pause, the supervisor's own fault tests) has
 /// its wait interrupted with no such request: that one is waited again, or
 /// a paused stage would end as if told to.
-pub fn run_waitset<F: FnMut(WaitSetAttachmentId<ipc::Service>) -> CallbackProgression>(waitset: &WaitSet<ipc::Service>, mut on_event: F) -> Result<WaitSetRunResult, WaitSetRunError> {
+pub fn run_waitset<F: FnMut(WaitSetAttachmentId<ipc::Service>) -> CallbackProgression>(
+    waitset: &WaitSet<ipc::Service>,
+    mut on_event: F,
+) -> Result<WaitSetRunResult, WaitSetRunError> {
     loop {
         match waitset.wait_and_process(&mut on_event)? {
             WaitSetRunResult::Interrupt if !termination_requested() => continue,

@@ -25,6 +25,5 @@ pub mod services;
 
 pub use geometry::{Grid, Pose, ProbeMm, WorldMm};
 pub use messages::{
-    CommandOutcome, ControllerState, Heartbeat, MotionEstimate, MotionStatus, RfHeader, RobotCommand, RobotTelemetry,
-    SimTruth, VolumeHeader, VolumeKind,
+    CommandOutcome, ControllerState, Heartbeat, MotionEstimate, MotionStatus, RfHeader, RobotCommand, RobotTelemetry, SimTruth, VolumeHeader, VolumeKind,
 };

@@ -224,9 +224,7 @@ pub enum ControllerState {
 impl ControllerState {
     pub fn from_code(c: u32) -> Option<ControllerState> {
         use ControllerState::*;
-        [Standby, Moving, Stopping, Disabled, Error, OutOfSafeSpace, EmergencyStop, PowerCut]
-            .into_iter()
-            .find(|s| *s as u32 == c)
+        [Standby, Moving, Stopping, Disabled, Error, OutOfSafeSpace, EmergencyStop, PowerCut].into_iter().find(|s| *s as u32 == c)
     }
 }
 

@@ -203,7 +203,16 @@ impl Heartbeat {
                         let progress = PROGRESS.load(std::sync::atomic::Ordering::Relaxed);
                         let records_lost = crate::records::lines_lost().min(u32::MAX as u64) as u32;
                         let finishing = FINISHING.load(std::sync::atomic::Ordering::Relaxed) as u32;
-                        publisher.send_copy(crate::Heartbeat { t_ns: crate::clock::now_ns(), seq, progress, pid, records_lost, finishing, _reserved: 0, stage: crate::messages::ShortName::new(stage) })?;
+                        publisher.send_copy(crate::Heartbeat {
+                            t_ns: crate::clock::now_ns(),
+                            seq,
+                            progress,
+                            pid,
+                            records_lost,
+                            finishing,
+                            _reserved: 0,
+                            stage: crate::messages::ShortName::new(stage),
+                        })?;
                         std::thread::sleep(every);
                     }
                     Ok(())

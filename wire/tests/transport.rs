@@ -6,7 +6,9 @@ use iceoryx2::prelude::*;
 use wire::iox::{self, Transport};
 use wire::messages::ShortName;
 use wire::sequence::SequenceDescriptor;
-use wire::{ControllerState, Grid, MotionEstimate, MotionStatus, Pose, ProbeMm, RfHeader, RobotTelemetry, SimTruth, VolumeHeader, VolumeKind, WorldMm, services};
+use wire::{
+    ControllerState, Grid, MotionEstimate, MotionStatus, Pose, ProbeMm, RfHeader, RobotTelemetry, SimTruth, VolumeHeader, VolumeKind, WorldMm, services,
+};
 
 fn transport() -> Transport {
     Transport::unique("wt", &std::env::temp_dir().join("tandem-iox-test"))
@@ -30,7 +32,8 @@ fn headers_and_payloads_round_trip_through_shared_memory() {
         let rx = t.node("consumer").unwrap();
 
         // RF: a header and an i16 slice, published into a loaned sample.
-        let rf_pub = iox::rf_service(&tx).unwrap().publisher_builder().initial_max_slice_len(1000).allocation_strategy(AllocationStrategy::Static).create().unwrap();
+        let rf_pub =
+            iox::rf_service(&tx).unwrap().publisher_builder().initial_max_slice_len(1000).allocation_strategy(AllocationStrategy::Static).create().unwrap();
         let rf_sub = iox::rf_service(&rx).unwrap().subscriber_builder().create().unwrap();
         let header = RfHeader {
             frame: 42,
@@ -55,7 +58,17 @@ fn headers_and_payloads_round_trip_through_shared_memory() {
         let grid = Grid::centred(ProbeMm([0.0, 0.0, 25.0]), [0.3, 0.3, 0.4], [4, 5, 6]);
         let v_pub = iox::volume_service(&tx).unwrap().publisher_builder().initial_max_slice_len(grid.len()).create().unwrap();
         let v_sub = iox::volume_service(&rx).unwrap().subscriber_builder().create().unwrap();
-        let vh = VolumeHeader { frame: 42, t_acq_ns: 1, t_beamformed_ns: 2, probe_pose: header.probe_pose, grid, kind: VolumeKind::BMode as u32, grid_epoch: 1, beamformer: ShortName::new("das"), truth: header.truth };
+        let vh = VolumeHeader {
+            frame: 42,
+            t_acq_ns: 1,
+            t_beamformed_ns: 2,
+            probe_pose: header.probe_pose,
+            grid,
+            kind: VolumeKind::BMode as u32,
+            grid_epoch: 1,
+            beamformer: ShortName::new("das"),
+            truth: header.truth,
+        };
         let mut s = v_pub.loan_slice_uninit(grid.len()).unwrap();
         *s.user_header_mut() = vh;
         s.write_from_fn(|i| i as f32 * 0.5).send().unwrap();
@@ -67,7 +80,13 @@ fn headers_and_payloads_round_trip_through_shared_memory() {
         // Fixed messages.
         let m_pub = iox::motion_service(&tx).unwrap().publisher_builder().create().unwrap();
         let m_sub = iox::motion_service(&rx).unwrap().subscriber_builder().create().unwrap();
-        let m = MotionEstimate { frame: 42, displacement: ProbeMm([0.5, -0.25, 0.125]), confidence: 0.93, status: MotionStatus::Tracked as u32, ..Default::default() };
+        let m = MotionEstimate {
+            frame: 42,
+            displacement: ProbeMm([0.5, -0.25, 0.125]),
+            confidence: 0.93,
+            status: MotionStatus::Tracked as u32,
+            ..Default::default()
+        };
         m_pub.send_copy(m).unwrap();
         assert_eq!(*m_sub.receive().unwrap().unwrap().payload(), m);
         let tel_pub = iox::telemetry_service(&tx).unwrap().publisher_builder().create().unwrap();
@@ -80,7 +99,13 @@ fn headers_and_payloads_round_trip_through_shared_memory() {
         // subscriber that comes late.
         let seq = SequenceDescriptor {
             id: 0,
-            probe: wire::sequence::ProbeGeometry { name: "p".into(), element_positions_mm: vec![[0.0; 3]; 3], element_size_mm: [0.27; 2], centre_frequency_hz: 7.8e6, fractional_bandwidth: 0.7 },
+            probe: wire::sequence::ProbeGeometry {
+                name: "p".into(),
+                element_positions_mm: vec![[0.0; 3]; 3],
+                element_size_mm: [0.27; 2],
+                centre_frequency_hz: 7.8e6,
+                fractional_bandwidth: 0.7,
+            },
             sampling_frequency_hz: 31.2e6,
             speed_of_sound_m_s: 1540.0,
             t0_s: 0.0,

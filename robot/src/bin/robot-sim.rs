@@ -47,7 +47,8 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
             return false;
         }
         let (c, a, v) = (t.commanded.position.0, t.actual.position.0, t.velocity_mm_s.0);
-        let _ = writeln!(csv, "{},{},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.4},{:.4},{:.4}", t.t_ns, t.state, c[0], c[1], c[2], a[0], a[1], a[2], v[0], v[1], v[2]);
+        let _ =
+            writeln!(csv, "{},{},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.4},{:.4},{:.4}", t.t_ns, t.state, c[0], c[1], c[2], a[0], a[1], a[2], v[0], v[1], v[2]);
         csv.send();
         // On SIGTERM / SIGINT (iceoryx2 catches them for us), or when the
         // supervisor dies: a controller does not drop a moving arm. Keep
@@ -61,7 +62,9 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
             None => true,
             // Tracking, even at rest, is a motion a new target could resume:
             // wait for the robot stage's stop or the watchdog's.
-            Some(since) => (t.velocity_mm_s != wire::WorldMm::ZERO || t.state == wire::ControllerState::Moving as u32) && t.t_ns.saturating_sub(since) < LEAVE_WITHIN_NS,
+            Some(since) => {
+                (t.velocity_mm_s != wire::WorldMm::ZERO || t.state == wire::ControllerState::Moving as u32) && t.t_ns.saturating_sub(since) < LEAVE_WITHIN_NS
+            }
         }
     })?;
     let lines_lost = csv.finish();
