@@ -80,8 +80,7 @@ fn main() {
     let total_s = t0.elapsed().as_secs_f64();
     std::fs::remove_dir_all(&dir).unwrap();
 
-    times.sort_by(f64::total_cmp);
-    let pct = |p: f64| times[((times.len() - 1) as f64 * p).round() as usize];
+    let mut pct = |p: f64| wire::stats::percentile(&mut times, p);
     println!(
         "record: write_frame median {:.2} ms, p99 {:.2} ms, max {:.2} ms per {frame_mb:.1} MB frame{}; {:.0} MB/s sustained over {} frames including finish ({finish_s:.2} s); page cache grew {cached:.0} MB, {dirty:.0} MB dirty before finish",
         pct(0.5),

@@ -34,13 +34,7 @@ fn median_ms(scanners: &mut [Scanner], threads: usize) -> Vec<f64> {
             }
         }
     });
-    times
-        .iter_mut()
-        .map(|t| {
-            t.sort_by(f64::total_cmp);
-            t[t.len() / 2]
-        })
-        .collect()
+    times.iter_mut().map(|t| wire::stats::median(t)).collect()
 }
 
 fn main() {

@@ -20,6 +20,7 @@ use std::time::Duration;
 use wire::clock::{now_ns, sleep_until_ns};
 use wire::config::WhenFull;
 use wire::run::{RunContext, main_with};
+use wire::stats::percentile;
 use wire::{Pose, RfHeader, RobotTelemetry, WorldMm, iox, services};
 
 #[derive(clap::Parser)]
@@ -282,15 +283,7 @@ fn extrapolate(s: &RobotTelemetry, t_ns: u64) -> Pose {
     Pose { position: s.actual.position + s.velocity_mm_s * dt, rotation_deg: s.actual.rotation_deg }
 }
 
-fn percentile(v: &mut [f64], p: f64) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v.sort_by(f64::total_cmp);
-    v[((v.len() - 1) as f64 * p).round() as usize]
-}
-
-fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
+fn run(ctx: RunContext) -> wire::run::StageResult {
     let cfg = &ctx.config;
     if !cfg.replay.from.is_empty() {
         return replay::run(&ctx);
@@ -303,7 +296,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     // Every frame goes to disk as it is acquired; a recording is never
     // overwritten, so a second acquire in the same folder is refused here.
     let mut recorder = if cfg.record.enabled {
-        let max = (cfg.record.max_gb > 0.0).then(|| (cfg.record.max_gb * 1e9) as u64);
+        let max = (cfg.record.max_gb > 0.0).then_some((cfg.record.max_gb * 1e9) as u64);
         // Frames wait for the disk in these buffers, off the acquisition's
         // deadline (about half a second of frames).
         let buffers = ((0.5 * cfg.sequence.volume_rate_hz) as usize).clamp(4, 64);

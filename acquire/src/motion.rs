@@ -122,10 +122,10 @@ impl Trace {
                 f.parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| bad(format!("line {}: {f:?} is not a number", n + 1)))
             };
             let t = value(cols[0])?;
-            if let Some(&last) = t_s.last() {
-                if t <= last {
-                    return Err(bad(format!("line {}: t_s = {t} does not increase (previous {last})", n + 1)));
-                }
+            if let Some(&last) = t_s.last()
+                && t <= last
+            {
+                return Err(bad(format!("line {}: t_s = {t} does not increase (previous {last})", n + 1)));
             }
             t_s.push(t);
             xyz_mm.push([value(cols[1])?, value(cols[2])?, value(cols[3])?]);

@@ -73,13 +73,8 @@ impl Streamline {
     }
 }
 
-/// splitmix64: independent numbers from consecutive keys.
-fn mix(mut z: u64) -> u64 {
-    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
-}
+// Independent numbers from consecutive keys.
+use wire::rng::mix;
 
 fn unit_interval(z: u64) -> f64 {
     (z >> 11) as f64 / (1u64 << 53) as f64

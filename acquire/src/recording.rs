@@ -887,7 +887,7 @@ pub fn export(dir: &Path, frames: Range<u64>, out: &Path) -> Result<serde_json::
     let shape = [picked.len(), s.events.len(), s.n_channels as usize, s.n_samples as usize];
     let mut w = BufWriter::with_capacity(1 << 20, file);
     let mut csv = format!("{EXPORT_HEADER}\n");
-    w.write_all(&npy_header(shape)).map_err(io(&npy_path))?;
+    w.write_all(&formats::npy_i16_header(&shape)).map_err(io(&npy_path))?;
     for (&i, &crc32) in picked.iter().zip(&crcs) {
         let e = &r.frames[i];
         w.write_all(r.bytes(e)).map_err(io(&npy_path))?;
@@ -905,20 +905,6 @@ pub fn export(dir: &Path, frames: Range<u64>, out: &Path) -> Result<serde_json::
         "shape": shape,
         "bytes": picked.len() as u64 * s.frame_len() as u64 * 2,
     }))
-}
-
-/// A .npy version 1.0 header for int16 of `shape`, C order: the dict padded
-/// with spaces and a newline so the data starts at a multiple of 64 bytes.
-fn npy_header(shape: [usize; 4]) -> Vec<u8> {
-    let [f, e, c, s] = shape;
-    let dict = format!("{{'descr': '<i2', 'fortran_order': False, 'shape': ({f}, {e}, {c}, {s}), }}");
-    let total = (10 + dict.len() + 1).div_ceil(64) * 64;
-    let mut h = b"\x93NUMPY\x01\x00".to_vec();
-    h.extend(((total - 10) as u16).to_le_bytes());
-    h.extend(dict.as_bytes());
-    h.resize(total - 1, b' ');
-    h.push(b'\n');
-    h
 }
 
 /// Frame numbers: "A..B" (B exclusive), "A..=B", "A.." (to the end), "..B", or "N".

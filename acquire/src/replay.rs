@@ -38,7 +38,7 @@ fn recorded_truth(dir: &Path) -> HashMap<u64, SimTruth> {
         .collect()
 }
 
-pub fn run(ctx: &RunContext) -> wire::run::anyhow_like::Result {
+pub fn run(ctx: &RunContext) -> wire::run::StageResult {
     let cfg = &ctx.config;
     let from = Path::new(&cfg.replay.from);
     let recording = Recording::open(from)?;

@@ -238,7 +238,7 @@ impl Synthesiser {
             ((t0_samples - TAPS as f64) / samples_per_mm * 0.5 - aperture[0].max(aperture[1]), 0.5 * (t0_samples + ns as f64 - TAPS as f64) / samples_per_mm);
         // White Gaussian noise, drawn once; each frame reads it from random places.
         let rms = scanner.peak_fraction_of_full_scale * i16::MAX as f64 * 10f64.powf(scanner.channel_noise_db / 20.0);
-        let mut rng = SmallRng::seed_from_u64(seed ^ 0x5eed_0f_4015e);
+        let mut rng = SmallRng::seed_from_u64(seed ^ 0x05ee_d0f4_015e);
         let noise = (0..NOISE_LEN)
             .map(|_| {
                 let g: f64 = StandardNormal.sample(&mut rng);

@@ -4,21 +4,15 @@
 
 use acquire::Scanner;
 use beamform::{DasParams, DasPlan, Kernel};
-use std::time::Instant;
 use wire::config::Pipeline;
 use wire::{Grid, Pose, ProbeMm, WorldMm};
 
 fn median_ms(runs: usize, mut f: impl FnMut()) -> f64 {
-    f();
-    let mut t: Vec<f64> = (0..runs)
-        .map(|_| {
-            let s = Instant::now();
-            f();
-            s.elapsed().as_secs_f64() * 1e3
-        })
-        .collect();
-    t.sort_by(f64::total_cmp);
-    t[t.len() / 2]
+    let r: Result<f64, std::convert::Infallible> = wire::stats::median_ms(runs, || {
+        f();
+        Ok(())
+    });
+    r.unwrap_or_else(|e| match e {})
 }
 
 fn main() {

@@ -124,7 +124,8 @@ fn main() {
         let weights = 3000 | (1000 << 16);
         // SAFETY (all three): AVX2 and FMA checked above; every offset
         // leaves room for its loads inside the buffers.
-        let cases: [(&str, f64, Box<dyn Fn() -> i64 + Sync>); 3] = [
+        type Case<'a> = (&'a str, f64, Box<dyn Fn() -> i64 + Sync + 'a>);
+        let cases: [Case; 3] = [
             (
                 "lattice pairs (i16 madd, 2 loads per 8 pairs)",
                 (TAPS * REPEATS * 8) as f64,

@@ -44,9 +44,7 @@ struct Run {
 }
 
 fn percentile(v: &[f64], p: f64) -> f64 {
-    let mut s = v.to_vec();
-    s.sort_by(f64::total_cmp);
-    if s.is_empty() { f64::NAN } else { s[((s.len() - 1) as f64 * p).round() as usize] }
+    wire::stats::percentile(&mut v.to_vec(), p)
 }
 
 fn main() {

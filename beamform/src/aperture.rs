@@ -28,38 +28,55 @@ fn received(seq: &SequenceDescriptor) -> Vec<u32> {
     all
 }
 
-/// Each element's lattice column and row, the lattice's size, and where
-/// its first cell is and its pitch (mm), from the element positions: the
-/// pitch is the smallest gap between distinct coordinates. None when the
-/// elements are not on a lattice.
-fn lattice_cells(seq: &SequenceDescriptor, elements: &[u32]) -> Option<(Vec<[usize; 2]>, [usize; 2], ([f64; 2], [f64; 2]))> {
-    let pos: Vec<[f64; 2]> = elements.iter().map(|&e| seq.probe.element_positions_mm[e as usize]).map(|p| [p[0] as f64, p[1] as f64]).collect();
-    let mut lo = [0.0; 2];
-    let mut pitch = [1.0; 2];
-    for a in 0..2 {
-        let mut v: Vec<f64> = pos.iter().map(|p| p[a]).collect();
-        v.sort_by(f64::total_cmp);
-        v.dedup_by(|x, y| (*x - *y).abs() < 1e-4);
-        lo[a] = *v.first()?;
-        if v.len() > 1 {
-            pitch[a] = v.windows(2).map(|w| w[1] - w[0]).fold(f64::MAX, f64::min);
+/// Elements on a regular, flat 2-D lattice (a matrix probe's columns and
+/// rows), found from their positions: the pitch is the smallest gap between
+/// distinct coordinates.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ElementLattice {
+    /// Each element's (column, row), in the order given.
+    pub cells: Vec<[usize; 2]>,
+    /// Columns and rows from the first cell to the last.
+    pub size: [usize; 2],
+    /// The first cell's position, mm (lateral, elevational).
+    pub origin_mm: [f64; 2],
+    /// Lateral and elevational pitch, mm (1 along an axis with one coordinate).
+    pub pitch_mm: [f64; 2],
+}
+
+impl ElementLattice {
+    /// The lattice of `elements` (indices into the probe's positions); None
+    /// when there are none, they are not flat, or not on a lattice.
+    pub fn of(seq: &SequenceDescriptor, elements: &[u32]) -> Option<ElementLattice> {
+        let pos: Vec<[f64; 3]> = elements.iter().map(|&e| seq.probe.element_positions_mm[e as usize].map(f64::from)).collect();
+        if pos.is_empty() || pos.iter().any(|p| p[2].abs() > 1e-6) {
+            return None;
         }
-    }
-    let mut size = [0usize; 2];
-    let mut cells = Vec::with_capacity(pos.len());
-    for p in &pos {
-        let mut cell = [0usize; 2];
+        let (mut origin_mm, mut pitch_mm) = ([0.0; 2], [1.0; 2]);
         for a in 0..2 {
-            let f = (p[a] - lo[a]) / pitch[a];
-            if (f - f.round()).abs() > 1e-3 {
-                return None;
+            let mut v: Vec<f64> = pos.iter().map(|p| p[a]).collect();
+            v.sort_by(f64::total_cmp);
+            v.dedup_by(|x, y| (*x - *y).abs() < 1e-4);
+            origin_mm[a] = v[0];
+            if v.len() > 1 {
+                pitch_mm[a] = v.windows(2).map(|w| w[1] - w[0]).fold(f64::MAX, f64::min);
             }
-            cell[a] = f.round() as usize;
-            size[a] = size[a].max(cell[a] + 1);
         }
-        cells.push(cell);
+        let mut size = [0usize; 2];
+        let mut cells = Vec::with_capacity(pos.len());
+        for p in &pos {
+            let mut cell = [0usize; 2];
+            for a in 0..2 {
+                let f = (p[a] - origin_mm[a]) / pitch_mm[a];
+                if (f - f.round()).abs() > 1e-3 {
+                    return None;
+                }
+                cell[a] = f.round() as usize;
+                size[a] = size[a].max(cell[a] + 1);
+            }
+            cells.push(cell);
+        }
+        Some(ElementLattice { cells, size, origin_mm, pitch_mm })
     }
-    Some((cells, size, (lo, pitch)))
 }
 
 /// The elements `aperture` sums, in probe order (indices into the probe's
@@ -73,12 +90,13 @@ pub fn elements(seq: &SequenceDescriptor, aperture: ReceiveAperture, centre_mm: 
         return Err(BeamformError::NoFullTransmit);
     }
     let on_lattice = || {
-        lattice_cells(seq, &all).ok_or_else(|| BeamformError::Aperture(format!("{aperture}: the probe's elements are not on a regular lattice; use \"all\"")))
+        ElementLattice::of(seq, &all)
+            .ok_or_else(|| BeamformError::Aperture(format!("{aperture}: the probe's elements are not on a regular lattice; use \"all\"")))
     };
     let chosen: Vec<u32> = match aperture {
         ReceiveAperture::All | ReceiveAperture::Auto => all.clone(),
         ReceiveAperture::Sparse { step } => {
-            let (cells, size, _) = on_lattice()?;
+            let ElementLattice { cells, size, .. } = on_lattice()?;
             let step = step as usize;
             if step >= size[0].max(size[1]) {
                 return Err(BeamformError::Aperture(format!(
@@ -107,7 +125,7 @@ pub fn elements(seq: &SequenceDescriptor, aperture: ReceiveAperture, centre_mm: 
             e
         }
         ReceiveAperture::Block { columns, rows } => {
-            let (cells, size, (lo, pitch)) = on_lattice()?;
+            let ElementLattice { cells, size, origin_mm: lo, pitch_mm: pitch } = on_lattice()?;
             let want = [columns as usize, rows as usize];
             if want[0] > size[0] || want[1] > size[1] {
                 return Err(BeamformError::Aperture(format!("{aperture}: the probe is {} x {} elements", size[0], size[1])));
@@ -145,7 +163,7 @@ mod tests {
         // Every other column of 32 and every other row of 35 (of which 3
         // are blank): 16 x 18 lattice points, minus the blank rows' ones.
         let sparse = elements(&seq, ReceiveAperture::Sparse { step: 2 }, middle).unwrap();
-        let (cells, size, (_, pitch)) = lattice_cells(&seq, &sparse).unwrap();
+        let ElementLattice { cells, size, pitch_mm: pitch, .. } = ElementLattice::of(&seq, &sparse).unwrap();
         assert!(sparse.len() >= 240 && sparse.len() <= 288, "{}", sparse.len());
         assert_eq!(size[0], 16, "a lattice of its own, two pitches apart");
         assert!((pitch[0] - 0.6).abs() < 1e-4 && cells.iter().all(|c| c[0] < 16));

@@ -716,7 +716,7 @@ impl DasPlan {
 
     fn beamform_one_event(&self, data: Channels, scratch: &mut Scratch, mut out: Out) -> Result<(), BeamformError> {
         let per_event = self.n_channels * self.n_samples * data.per_sample();
-        if data.len() % per_event != 0 || data.len() / per_event <= self.event {
+        if !data.len().is_multiple_of(per_event) || data.len() / per_event <= self.event {
             return Err(BeamformError::FrameSize { got: data.len(), per_event });
         }
         let data = match data {

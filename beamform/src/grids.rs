@@ -91,8 +91,7 @@ mod tests {
     #[test]
     fn the_cube_is_whole_tiles_on_the_lattice_and_the_paper_cube_without_it() {
         let seq = sequence();
-        let mut b = Beamform::default();
-        b.tracking_size_mm = 12.4;
+        let mut b = Beamform { tracking_size_mm: 12.4, ..Beamform::default() };
         let g = tracking_cube(&seq, 0, &b, ReceiveAperture::All, ProbeMm([0.2, -0.1, 25.0]));
         assert_eq!(g.dims, [40, 40, 31]);
         assert!((g.spacing_mm[0] - 0.3).abs() < 1e-6 && g.spacing_mm[2] == 0.4);

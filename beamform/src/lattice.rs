@@ -18,6 +18,7 @@
 //! lateral field is sampled near its Nyquist limit and bilinear
 //! interpolation of I and Q errs by up to a sixth of the peak.
 
+use crate::aperture::ElementLattice;
 use crate::das::{Channels, Cov, DasParams, Rate, Signal, taper};
 use crate::error::BeamformError;
 use rayon::prelude::*;
@@ -100,42 +101,9 @@ pub struct LatticeScratch {
     power: Vec<f32>,
 }
 
-/// The element lattice of an event, if its elements form one.
-fn element_lattice(seq: &SequenceDescriptor, event: usize) -> Option<([usize; 2], [f64; 2], [f64; 2], Vec<usize>)> {
-    let ev = &seq.events[event];
-    let pos: Vec<[f64; 3]> = ev.rx_channel_elements.iter().map(|&e| seq.probe.element_positions_mm[e as usize].map(|v| v as f64)).collect();
-    if pos.is_empty() || pos.iter().any(|p| p[2].abs() > 1e-6) {
-        return None;
-    }
-    let mut pitch = [0.0; 2];
-    let mut lo = [f64::MAX; 2];
-    let mut hi = [f64::MIN; 2];
-    for a in 0..2 {
-        let mut v: Vec<f64> = pos.iter().map(|p| p[a]).collect();
-        v.sort_by(f64::total_cmp);
-        v.dedup_by(|x, y| (*x - *y).abs() < 1e-4);
-        lo[a] = v[0];
-        hi[a] = *v.last().unwrap();
-        // The smallest gap between distinct coordinates is the pitch.
-        pitch[a] = v.windows(2).map(|w| w[1] - w[0]).fold(f64::MAX, f64::min);
-        if v.len() == 1 {
-            pitch[a] = 1.0;
-        }
-    }
-    let n = [0, 1].map(|a| ((hi[a] - lo[a]) / pitch[a]).round() as usize + 1);
-    let mut cells = Vec::with_capacity(pos.len());
-    for p in &pos {
-        let mut idx = [0usize; 2];
-        for a in 0..2 {
-            let f = (p[a] - lo[a]) / pitch[a];
-            if (f - f.round()).abs() > 1e-3 {
-                return None;
-            }
-            idx[a] = f.round() as usize;
-        }
-        cells.push(idx[1] * n[0] + idx[0]);
-    }
-    Some((n, pitch, lo, cells))
+/// The element lattice of an event's receive channels, if they form one.
+fn element_lattice(seq: &SequenceDescriptor, event: usize) -> Option<ElementLattice> {
+    ElementLattice::of(seq, &seq.events[event].rx_channel_elements)
 }
 
 impl LatticePlan {
@@ -148,8 +116,10 @@ impl LatticePlan {
         if ev.plane_wave_angles_rad != [0.0, 0.0] {
             return Err(BeamformError::NotALattice("the transmit is steered"));
         }
-        let (n_el, pitch_mm, origin_mm, channel_cell) =
+        let ElementLattice { cells, size: n_el, pitch_mm, origin_mm } =
             element_lattice(seq, event).ok_or(BeamformError::NotALattice("the elements are not on a regular lattice"))?;
+        // Each channel's cell, row-major (columns fastest).
+        let channel_cell: Vec<usize> = cells.iter().map(|c| c[1] * n_el[0] + c[0]).collect();
         if grid.is_empty() {
             return Err(BeamformError::EmptyGrid);
         }
@@ -666,7 +636,7 @@ impl LatticePlan {
 /// to the nearest lattice point), depths at `depth_spacing_mm`. `None` when
 /// the elements are not on a lattice.
 pub fn lattice_grid(seq: &SequenceDescriptor, event: usize, centre: wire::ProbeMm, extent_mm: [f64; 3], depth_spacing_mm: f64) -> Option<Grid> {
-    let (_, pitch, origin, _) = element_lattice(seq, event)?;
+    let ElementLattice { pitch_mm: pitch, origin_mm: origin, .. } = element_lattice(seq, event)?;
     let mut grid_origin = [0.0; 3];
     let mut dims = [0u32; 3];
     for a in 0..2 {

@@ -120,19 +120,6 @@ fn main() {
     main_with("beamform", run)
 }
 
-/// Median milliseconds of `runs` calls (after one to warm up).
-fn median_ms(runs: usize, mut f: impl FnMut() -> Result<(), beamform::BeamformError>) -> Result<f64, beamform::BeamformError> {
-    f()?;
-    let mut t = Vec::with_capacity(runs);
-    for _ in 0..runs {
-        let s = now_ns();
-        f()?;
-        t.push((now_ns() - s) as f64 * 1e-6);
-    }
-    t.sort_by(f64::total_cmp);
-    Ok(t[t.len() / 2])
-}
-
 /// The stage's own volumes and a fine one, on RF of the default phantom
 /// (the paper's probe size, one plane wave), every core, as the stage
 /// runs them (the pipeline's default beamform settings).
@@ -170,9 +157,9 @@ fn bench() -> Result<(), Box<dyn std::error::Error>> {
         let mut scratch = plan.scratch();
         let mut vol = vec![0f32; grid.len()];
         let ms = if from_iq {
-            median_ms(runs, || plan.beamform_iq(&iq, &mut scratch, &mut vol))?
+            wire::stats::median_ms(runs, || plan.beamform_iq(&iq, &mut scratch, &mut vol))?
         } else {
-            median_ms(runs, || plan.beamform(&rf, &mut scratch, &mut vol))?
+            wire::stats::median_ms(runs, || plan.beamform(&rf, &mut scratch, &mut vol))?
         };
         let elements = beamform::aperture::elements(&seq, params.aperture, params.aperture_centre_mm)?.len();
         out.insert(
@@ -221,7 +208,7 @@ fn grid_from_spec(spec: &str, seq: &SequenceDescriptor, b: &wire::config::Beamfo
     let (ranges, spacing) = spec.split_once('@').ok_or_else(|| format!("--grid {spec:?}: expected view, tracking:X,Y,Z or X0:X1,Y0:Y1,Z0:Z1@SPACING"))?;
     let v = nums(ranges)?;
     let spacing: f64 = spacing.trim().parse().map_err(|_| format!("--grid {spec:?}: the spacing after @ is not a number"))?;
-    if v.len() != 6 || !(spacing.is_finite() && spacing >= 0.01 && spacing <= 5.0) {
+    if v.len() != 6 || !(spacing.is_finite() && (0.01..=5.0).contains(&spacing)) {
         return Err(format!("--grid {spec:?}: six bounds and a spacing in [0.01, 5] mm"));
     }
     if v[1] <= v[0] || v[3] <= v[2] || v[5] <= v[4] {
@@ -315,7 +302,7 @@ enum Frame {
     Iq(Vec<f32>),
 }
 
-fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
+fn run(ctx: RunContext) -> wire::run::StageResult {
     let cfg = &ctx.config.beamform;
     let params = DasParams::from_config(cfg)?;
     let kernel = params.kernel;

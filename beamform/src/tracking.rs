@@ -84,15 +84,7 @@ pub fn plan(seq: &SequenceDescriptor, params: &DasParams, b: &Beamform, centre: 
 fn median_ms(plan: &DasPlan, rf: &[i16]) -> Result<f64, BeamformError> {
     let mut scratch = plan.scratch();
     let mut out = vec![0f32; plan.grid().len()];
-    plan.beamform(rf, &mut scratch, &mut out)?;
-    let mut ms: Vec<f64> = (0..TIMING_RUNS)
-        .map(|_| {
-            let t = std::time::Instant::now();
-            plan.beamform(rf, &mut scratch, &mut out).map(|()| t.elapsed().as_secs_f64() * 1e3)
-        })
-        .collect::<Result<_, _>>()?;
-    ms.sort_by(f64::total_cmp);
-    Ok(ms[ms.len() / 2])
+    wire::stats::median_ms(TIMING_RUNS, || plan.beamform(rf, &mut scratch, &mut out))
 }
 
 /// Whether `b` can be planned on `seq` at all: its aperture holds

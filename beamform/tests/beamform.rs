@@ -222,7 +222,7 @@ fn bad_input_is_refused_with_what_is_wrong() {
     let plan = DasPlan::new(&seq, grid, &DasParams::default()).unwrap();
     let mut scratch = plan.scratch();
     let mut vol = vec![0f32; grid.len()];
-    let e = plan.beamform(&vec![0i16; 100], &mut scratch, &mut vol).unwrap_err();
+    let e = plan.beamform(&[0i16; 100], &mut scratch, &mut vol).unwrap_err();
     assert!(e.to_string().contains("its sequence needs"), "{e}");
     let e = plan.beamform(&vec![0i16; seq.frame_len()], &mut scratch, &mut vol[..10]).unwrap_err();
     assert!(e.to_string().contains("grid has 512"), "{e}");

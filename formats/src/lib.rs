@@ -191,6 +191,24 @@ pub fn write_npy_i16(path: &Path, data: &[i16], shape: &[usize]) -> Result<(), F
     ndarray_npy::write_npy(path, &array).map_err(|e| bad(e.to_string()))
 }
 
+/// The header of an `int16` `.npy` (version 1.0, C order) of `shape`, for
+/// an array written in pieces after it (frames streamed to disk): the dict
+/// padded with spaces and a newline so the data starts at a multiple of 64
+/// bytes, as numpy writes it.
+pub fn npy_i16_header(shape: &[usize]) -> Vec<u8> {
+    let dims: Vec<String> = shape.iter().map(|n| n.to_string()).collect();
+    // A 1-tuple needs its trailing comma.
+    let tuple = if dims.len() == 1 { format!("({},)", dims[0]) } else { format!("({})", dims.join(", ")) };
+    let dict = format!("{{'descr': '<i2', 'fortran_order': False, 'shape': {tuple}, }}");
+    let total = (10 + dict.len() + 1).div_ceil(64) * 64;
+    let mut h = b"\x93NUMPY\x01\x00".to_vec();
+    h.extend(((total - 10) as u16).to_le_bytes());
+    h.extend(dict.as_bytes());
+    h.resize(total - 1, b' ');
+    h.push(b'\n');
+    h
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -245,6 +263,23 @@ mod tests {
         };
         write_nifti(&dir.file("nan.nii"), &nan).unwrap();
         assert!(read_nifti(&dir.file("nan.nii")).unwrap_err().to_string().contains("voxel 7 is NaN"));
+    }
+
+    #[test]
+    fn an_array_streamed_after_its_header_reads_back_as_written() {
+        let dir = Scratch::new("stream");
+        for shape in [vec![24], vec![2, 3, 4], vec![1, 2, 3, 2, 2]] {
+            let p = dir.file("s.npy");
+            let header = npy_i16_header(&shape);
+            assert_eq!(header.len() % 64, 0);
+            let data: Vec<i16> = (0..24).map(|i| i * 7 - 80).collect();
+            let mut bytes = header;
+            for x in &data {
+                bytes.extend(x.to_le_bytes());
+            }
+            std::fs::write(&p, bytes).unwrap();
+            assert_eq!(read_npy_i16(&p).unwrap(), (data, shape));
+        }
     }
 
     #[test]

@@ -81,10 +81,7 @@ fn bench() -> Result<(), Box<dyn std::error::Error>> {
     let scene = synth::ball_in_speckle(42, DIMS, SP, 6.0);
     let reference = scene.render(DIMS, SP, [0.0; 3]);
     let mut tracker = TranslationTracker::new(&reference, DIMS, SP, Params::default())?;
-    let median = |t: &mut Vec<f64>| {
-        t.sort_by(f64::total_cmp);
-        t[t.len() / 2]
-    };
+    let median = |t: &mut Vec<f64>| wire::stats::median(t);
     // Known shifts: a deterministic spread within +-1 mm (2.5 voxels).
     let shifts: Vec<[f64; 3]> = (0..60)
         .map(|i| {
@@ -247,7 +244,7 @@ fn saved_reference(ctx: &RunContext) -> Option<(ReferenceMeta, Vec<f32>)> {
     (voxels.len() == meta.grid.len()).then_some((meta, voxels))
 }
 
-fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
+fn run(ctx: RunContext) -> wire::run::StageResult {
     let cfg = &ctx.config.register;
     let params = Params { max_iterations: cfg.max_iterations, tolerance_voxels: cfg.tolerance_voxels, ..Params::default() };
     let node = ctx.transport.node("register")?;
@@ -279,7 +276,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         let newest = match iox::newest(|| volumes.receive(), &mut skipped) {
             Ok(n) => n,
             Err(e) => {
-                failure = Some(format!("receiving volumes: {e:?}").into());
+                failure = Some(format!("receiving volumes: {e:?}"));
                 return CallbackProgression::Stop;
             }
         };
@@ -302,13 +299,12 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
         }
         let t_start = now_ns();
         let dims = h.grid.dims_usize();
-        if tracker.is_none() {
-            if let Some((meta, voxels)) = saved.take().filter(|(m, _)| m.grid == h.grid && m.grid_epoch == h.grid_epoch) {
-                if let Ok(t) = Follower::new(&voxels, dims, h.grid.spacing_mm, params, cfg.min_confidence) {
-                    ctx.log(format!("reference: frame {} taken over from {REFERENCE_FILE} (an earlier register of this run)", meta.frame));
-                    tracker = Some((t, VolumeHeader { frame: meta.frame, ..h }));
-                }
-            }
+        if tracker.is_none()
+            && let Some((meta, voxels)) = saved.take().filter(|(m, _)| m.grid == h.grid && m.grid_epoch == h.grid_epoch)
+            && let Ok(t) = Follower::new(&voxels, dims, h.grid.spacing_mm, params, cfg.min_confidence)
+        {
+            ctx.log(format!("reference: frame {} taken over from {REFERENCE_FILE} (an earlier register of this run)", meta.frame));
+            tracker = Some((t, VolumeHeader { frame: meta.frame, ..h }));
         }
         let (status, d_mm, confidence, iterations, global) = match &mut tracker {
             Some((f, reference)) if reference.grid_epoch == h.grid_epoch && reference.grid == h.grid => {

@@ -234,7 +234,7 @@ mod tests {
         let mut pc = PhaseCorrelator::new(&vol, dims);
         assert_eq!(pc.padded, [5, 5, 8]);
         let n = pc.padded;
-        let mut rng = crate::synth::Rng::new(9);
+        let mut rng = crate::synth::rng(9);
         let input: Vec<Complex32> = (0..n.iter().product()).map(|_| Complex32::new(rng.normal() as f32, rng.normal() as f32)).collect();
         for forward in [true, false] {
             pc.buffer.copy_from_slice(&input);

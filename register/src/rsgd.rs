@@ -147,10 +147,10 @@ pub fn register(
             if norm <= params.gradient_tolerance * reference_norm || norm == 0.0 {
                 break;
             }
-            if let Some(p) = last {
-                if p[0] * g[0] + p[1] * g[1] + p[2] * g[2] < 0.0 {
-                    step *= params.relaxation;
-                }
+            if let Some(p) = last
+                && p[0] * g[0] + p[1] * g[1] + p[2] * g[2] < 0.0
+            {
+                step *= params.relaxation;
             }
             if step < params.min_step_voxels * voxel_mm {
                 break;

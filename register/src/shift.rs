@@ -113,15 +113,33 @@ pub fn sample_trilinear(volume: &[f32], dims: [usize; 3], pos: [f64; 3]) -> Opti
     Some(v)
 }
 
+/// The trilinear interpolant of `volume` at voxel coordinates `pos` and its
+/// gradient (per voxel along each axis), or `None` outside `[0, n-1)`.
+#[inline(always)]
+pub(crate) fn trilinear_with_gradient(volume: &[f32], dims: [usize; 3], pos: [f64; 3]) -> Option<(f64, [f64; 3])> {
+    if !(0..3).all(|a| pos[a] >= 0.0 && pos[a] < dims[a] as f64 - 1.0) {
+        return None;
+    }
+    let i0 = pos.map(|v| v.floor() as usize);
+    let f = [0, 1, 2].map(|a| pos[a] - i0[a] as f64);
+    let c = |dx: usize, dy: usize, dz: usize| volume[index(dims, i0[0] + dx, i0[1] + dy, i0[2] + dz)] as f64;
+    let (c000, c001, c010, c011, c100, c101, c110, c111) = (c(0, 0, 0), c(0, 0, 1), c(0, 1, 0), c(0, 1, 1), c(1, 0, 0), c(1, 0, 1), c(1, 1, 0), c(1, 1, 1));
+    let lerp = |a: f64, b: f64, t: f64| a + t * (b - a);
+    let (c00, c01, c10, c11) = (lerp(c000, c100, f[0]), lerp(c001, c101, f[0]), lerp(c010, c110, f[0]), lerp(c011, c111, f[0]));
+    let (c0, c1) = (lerp(c00, c10, f[1]), lerp(c01, c11, f[1]));
+    let gx = lerp(lerp(c100 - c000, c110 - c010, f[1]), lerp(c101 - c001, c111 - c011, f[1]), f[2]);
+    Some((lerp(c0, c1, f[2]), [gx, lerp(c10 - c00, c11 - c01, f[2]), c1 - c0]))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::synth::Rng;
+    use crate::synth::rng;
 
     #[test]
     fn stencil_rows_match_per_voxel_sampler() {
         let dims = [9, 7, 11];
-        let mut rng = Rng::new(5);
+        let mut rng = rng(5);
         let vol: Vec<f32> = (0..dims.iter().product()).map(|_| rng.uniform() as f32).collect();
         let (lo, hi) = ([1, 1, 1], [8, 6, 10]);
         for _ in 0..50 {
@@ -160,22 +178,4 @@ mod tests {
         assert!(Stencil::new([9.5, 0.0, 0.0], [10, 10, 10], [1; 3], [9; 3]).is_none());
         assert!(Stencil::new([f64::NAN, 0.0, 0.0], [10, 10, 10], [1; 3], [9; 3]).is_none());
     }
-}
-
-/// The trilinear interpolant of `volume` at voxel coordinates `pos` and its
-/// gradient (per voxel along each axis), or `None` outside `[0, n-1)`.
-#[inline(always)]
-pub(crate) fn trilinear_with_gradient(volume: &[f32], dims: [usize; 3], pos: [f64; 3]) -> Option<(f64, [f64; 3])> {
-    if !(0..3).all(|a| pos[a] >= 0.0 && pos[a] < dims[a] as f64 - 1.0) {
-        return None;
-    }
-    let i0 = pos.map(|v| v.floor() as usize);
-    let f = [0, 1, 2].map(|a| pos[a] - i0[a] as f64);
-    let c = |dx: usize, dy: usize, dz: usize| volume[index(dims, i0[0] + dx, i0[1] + dy, i0[2] + dz)] as f64;
-    let (c000, c001, c010, c011, c100, c101, c110, c111) = (c(0, 0, 0), c(0, 0, 1), c(0, 1, 0), c(0, 1, 1), c(1, 0, 0), c(1, 0, 1), c(1, 1, 0), c(1, 1, 1));
-    let lerp = |a: f64, b: f64, t: f64| a + t * (b - a);
-    let (c00, c01, c10, c11) = (lerp(c000, c100, f[0]), lerp(c001, c101, f[0]), lerp(c010, c110, f[0]), lerp(c011, c111, f[0]));
-    let (c0, c1) = (lerp(c00, c10, f[1]), lerp(c01, c11, f[1]));
-    let gx = lerp(lerp(c100 - c000, c110 - c010, f[1]), lerp(c101 - c001, c111 - c011, f[1]), f[2]);
-    Some((lerp(c0, c1, f[2]), [gx, lerp(c10 - c00, c11 - c01, f[2]), c1 - c0]))
 }

@@ -18,44 +18,12 @@
 //! scene's origin is the centre of the volume. Storage is z fastest, as in the
 //! rest of the crate. Everything is seeded; the same seed gives the same scene.
 
-/// A small, seeded pseudo-random generator (SplitMix64): deterministic across
-/// platforms, no dependency.
-#[derive(Debug, Clone)]
-pub struct Rng {
-    state: u64,
-}
+pub use wire::rng::SplitMix64;
 
-impl Rng {
-    /// A generator whose sequence depends only on `seed`.
-    pub fn new(seed: u64) -> Rng {
-        Rng { state: seed ^ 0x5DEE_CE66_D1CE_4E5B }
-    }
-
-    /// The next 64 random bits.
-    pub fn next_u64(&mut self) -> u64 {
-        self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in `[0, 1)`.
-    pub fn uniform(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
-    }
-
-    /// Uniform in `[lo, hi)`.
-    pub fn range(&mut self, lo: f64, hi: f64) -> f64 {
-        lo + (hi - lo) * self.uniform()
-    }
-
-    /// Standard normal (Box-Muller).
-    pub fn normal(&mut self) -> f64 {
-        let u1 = 1.0 - self.uniform(); // (0, 1]: ln is finite
-        let u2 = self.uniform();
-        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
-    }
+/// The scenes' generator for `seed`: SplitMix64, its seed offset as the
+/// scenes were first drawn (the same seed gives the same scene as before).
+pub fn rng(seed: u64) -> SplitMix64 {
+    SplitMix64::new(seed ^ 0x5DEE_CE66_D1CE_4E5B)
 }
 
 /// Band-limited speckle: Gaussian-blurred random scatterers, envelope-detected.
@@ -113,7 +81,7 @@ impl Scene {
 
     /// Speckle only, seeded.
     pub fn speckle(seed: u64, speckle: Speckle) -> Scene {
-        let mut rng = Rng::new(seed);
+        let mut rng = rng(seed);
         let e = speckle.half_extent_mm;
         let volume_mm3 = 8.0 * e[0] * e[1] * e[2];
         let count = (volume_mm3 * speckle.scatterers_per_mm3).round().max(0.0) as usize;
@@ -292,8 +260,8 @@ mod tests {
 
     #[test]
     fn rng_is_seeded_and_roughly_normal() {
-        let mut a = Rng::new(11);
-        let mut b = Rng::new(11);
+        let mut a = rng(11);
+        let mut b = rng(11);
         assert_eq!(a.next_u64(), b.next_u64());
         let xs: Vec<f64> = (0..20000).map(|_| a.normal()).collect();
         let mean = xs.iter().sum::<f64>() / xs.len() as f64;

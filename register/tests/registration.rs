@@ -8,7 +8,7 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
-use register::synth::{self, Rng, Scene};
+use register::synth::{self, Scene, SplitMix64};
 use register::{GlobalSearch, Params, RegisterError, SearchWindow, TranslationTracker, brute_force_ssd};
 
 const DIMS: [usize; 3] = [31, 31, 31];
@@ -86,7 +86,7 @@ fn tracker(reference: &[f32]) -> TranslationTracker {
     TranslationTracker::new(reference, DIMS, SPACING, Params::default()).expect("valid reference")
 }
 
-fn random_shift(rng: &mut Rng, max_voxels: f64) -> [f64; 3] {
+fn random_shift(rng: &mut SplitMix64, max_voxels: f64) -> [f64; 3] {
     [rng.range(-max_voxels, max_voxels), rng.range(-max_voxels, max_voxels), rng.range(-max_voxels, max_voxels)]
 }
 
@@ -113,7 +113,7 @@ fn known_subvoxel_shift_recovered_on_ball_and_speckle() {
 #[test]
 fn seeded_random_shifts_up_to_two_voxels_recovered() {
     for kind in [Kind::Ball, Kind::Speckle] {
-        let mut rng = Rng::new(2024);
+        let mut rng = synth::rng(2024);
         for seed in 0..8 {
             let truth = random_shift(&mut rng, 2.0);
             let s = scene(kind, 100 + seed, 2.0);
@@ -222,7 +222,7 @@ fn non_cubic_volume_with_anisotropic_spacing() {
 fn fast_estimate_agrees_with_brute_force_ssd() {
     let dims = [21, 21, 21];
     let window = SearchWindow { radius_voxels: 2, final_step_voxels: 0.005, min_overlap_fraction: 0.3 };
-    let mut rng = Rng::new(77);
+    let mut rng = synth::rng(77);
     for case in 0..8u64 {
         let smooth = case % 2 == 1;
         let s = if smooth {

@@ -13,39 +13,12 @@
 //! workspace is refused here and never sent. The law is pure (no I/O, no
 //! clock), so every rule is tested without an arm.
 
-use wire::config::{Safety, Tracking};
-use wire::{MotionEstimate, MotionStatus, Pose, WorldMm};
+pub use wire::SafeWorkspace;
+use wire::config::Tracking;
+use wire::{CommandOutcome, MotionEstimate, MotionStatus, Pose, WorldMm};
 
 use crate::predict::{Predictor, PredictorKind, PredictorParams};
-use crate::protocol::SafeSpace;
 use crate::trajectory::MotionLimits;
-
-/// The safe workspace: a box of half-extents `half_mm` (x lateral, y
-/// elevational, z depth; world axes are parallel to the probe's) around
-/// `centre`, the arm's position when the acquisition started.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct SafeWorkspace {
-    pub centre: WorldMm,
-    pub half_mm: [f64; 3],
-}
-
-impl SafeWorkspace {
-    /// The pipeline's `[safety]` box around `centre`.
-    pub fn from_config(safety: &Safety, centre: WorldMm) -> SafeWorkspace {
-        SafeWorkspace { centre, half_mm: safety.workspace_half_mm }
-    }
-
-    /// Inside or on the faces; a non-finite point never is.
-    pub fn contains(&self, p: WorldMm) -> bool {
-        p.is_finite() && (0..3).all(|a| (p.0[a] - self.centre.0[a]).abs() <= self.half_mm[a])
-    }
-
-    /// The same box as the controller's safe space (level 2 loads it).
-    pub fn to_safe_space(&self) -> SafeSpace {
-        let h = WorldMm(self.half_mm);
-        SafeSpace { min: self.centre - h, max: self.centre + h }
-    }
-}
 
 /// Why an estimate was not acted on; the arm keeps its last target.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -98,12 +71,12 @@ pub enum Decision {
 }
 
 impl Decision {
-    /// The `wire::RobotCommand::outcome` code: 1 sent, 2 held, 3 refused.
-    pub fn outcome_code(&self) -> u32 {
+    /// What became of the estimate (`wire::RobotCommand::outcome`).
+    pub fn outcome(&self) -> CommandOutcome {
         match self {
-            Decision::Send(_) => 1,
-            Decision::Hold(_) => 2,
-            Decision::Refuse(_) => 3,
+            Decision::Send(_) => CommandOutcome::Sent,
+            Decision::Hold(_) => CommandOutcome::Held,
+            Decision::Refuse(_) => CommandOutcome::Refused,
         }
     }
 }
@@ -156,17 +129,17 @@ impl DecisionEdges {
             Decision::Refuse(r) => Some(("refused-outside-workspace", format!("{r:?}"))),
         };
         let mut edges = Vec::new();
-        if let Some((open, since)) = self.open {
-            if cause.as_ref().map(|c| c.0) != Some(open) {
-                edges.push(Edge::Ended { cause: open, frame, frames: frame.saturating_sub(since) });
-                self.open = None;
-            }
+        if let Some((open, since)) = self.open
+            && cause.as_ref().map(|c| c.0) != Some(open)
+        {
+            edges.push(Edge::Ended { cause: open, frame, frames: frame.saturating_sub(since) });
+            self.open = None;
         }
-        if let Some((name, detail)) = cause {
-            if self.open.is_none() {
-                edges.push(Edge::Began { cause: name, frame, detail });
-                self.open = Some((name, frame));
-            }
+        if let Some((name, detail)) = cause
+            && self.open.is_none()
+        {
+            edges.push(Edge::Began { cause: name, frame, detail });
+            self.open = Some((name, frame));
         }
         edges
     }
@@ -422,6 +395,7 @@ impl ControlLaw {
 mod tests {
     use super::*;
     use wire::ProbeMm;
+    use wire::config::Safety;
 
     fn law() -> ControlLaw {
         let tracking = Tracking { enabled: true, gain: 1.0, min_confidence: 0.5, max_jump_mm: 5.0 };
@@ -620,12 +594,12 @@ mod tests {
         // Depth is the tight axis: +-5 mm.
         let d = l.decide(&estimate([0.0, 0.0, 103.0], [0.0, 0.0, 2.5], 0.9));
         assert_eq!(d, Decision::Refuse(RefuseReason::OutsideWorkspace { target: WorldMm([0.0, 0.0, 105.5]) }));
-        assert_eq!(d.outcome_code(), 3);
+        assert_eq!(d.outcome(), CommandOutcome::Refused);
         let d = l.decide(&estimate([49.0, 0.0, 100.0], [1.5, 0.0, 0.0], 0.9));
         assert!(matches!(d, Decision::Refuse(_)));
         assert_eq!(l.counts().refused, 2);
         assert_eq!(l.last_sent(), None, "a refused target is never sent");
-        let s = w.to_safe_space();
+        let s = crate::protocol::SafeSpace::from(w);
         assert_eq!(s.min, WorldMm([-50.0, -50.0, 95.0]));
         assert_eq!(s.max, WorldMm([50.0, 50.0, 105.0]));
     }

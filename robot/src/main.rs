@@ -14,7 +14,6 @@ use std::net::SocketAddr;
 use std::time::Duration;
 use wire::clock::now_ns;
 use wire::events::{EventLog, Level};
-use wire::run::WorkspaceFile;
 use wire::run::{RunContext, main_with};
 use wire::{CommandOutcome, ControllerState, Pose, RobotCommand, iox, services};
 
@@ -37,10 +36,10 @@ fn controller_address(ctx: &RunContext) -> Result<SocketAddr, Box<dyn std::error
     let file = ctx.path("robot-sim.addr");
     let deadline = now_ns() + (ctx.config.robot.connect_timeout_s * 1e9) as u64;
     loop {
-        if let Ok(text) = std::fs::read_to_string(&file) {
-            if let Ok(a) = text.trim().parse() {
-                return Ok(a);
-            }
+        if let Ok(text) = std::fs::read_to_string(&file)
+            && let Ok(a) = text.trim().parse()
+        {
+            return Ok(a);
         }
         if now_ns() > deadline {
             return Err(format!("{} did not appear: is robot-sim running?", file.display()).into());
@@ -50,10 +49,10 @@ fn controller_address(ctx: &RunContext) -> Result<SocketAddr, Box<dyn std::error
 }
 
 /// The workspace the supervisor wrote for this acquisition.
-fn wait_for_workspace(ctx: &RunContext) -> Result<WorkspaceFile, Box<dyn std::error::Error + Send + Sync>> {
+fn wait_for_workspace(ctx: &RunContext) -> Result<SafeWorkspace, Box<dyn std::error::Error + Send + Sync>> {
     let deadline = now_ns() + (ctx.config.robot.connect_timeout_s * 1e9) as u64;
     loop {
-        if let Some(w) = WorkspaceFile::read(&ctx.run_dir)? {
+        if let Some(w) = SafeWorkspace::read(&ctx.run_dir)? {
             return Ok(w);
         }
         if now_ns() > deadline {
@@ -91,7 +90,7 @@ fn take_over(arm: &mut ArmClient, ctx: &RunContext) -> Result<Pose, Box<dyn std:
     }
 }
 
-fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
+fn run(ctx: RunContext) -> wire::run::StageResult {
     let cfg = &ctx.config;
     let addr = controller_address(&ctx)?;
     let timeout = Duration::from_secs_f64(cfg.robot.connect_timeout_s);
@@ -99,8 +98,7 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
     // The supervisor brought the arm up, centred the safe workspace on its
     // pose at the start of the acquisition and loaded level 2; this stage
     // keeps level 1 on the same box, also after a restart.
-    let ws = wait_for_workspace(&ctx)?;
-    let workspace = SafeWorkspace { centre: wire::WorldMm(ws.centre_mm), half_mm: ws.half_mm };
+    let workspace = wait_for_workspace(&ctx)?;
     let start = take_over(&mut arm, &ctx)?;
     let watchdog_s = cfg.robot.watchdog_ms * 1e-3;
     if cfg.tracking.enabled {
@@ -235,11 +233,11 @@ fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
                 });
             }
         }
-        if stream.as_ref().is_some_and(|s| id.has_event_from(s)) {
-            if let Some(pose) = law.stream_at(now_ns(), link.answer_ns(), 4 * keep_alive.as_nanos() as u64) {
-                link.order(Order::Target { pose, fresh: false });
-                last_target = pose;
-            }
+        if stream.as_ref().is_some_and(|s| id.has_event_from(s))
+            && let Some(pose) = law.stream_at(now_ns(), link.answer_ns(), 4 * keep_alive.as_nanos() as u64)
+        {
+            link.order(Order::Target { pose, fresh: false });
+            last_target = pose;
         }
         CallbackProgression::Continue
     });

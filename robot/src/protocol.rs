@@ -1,9 +1,9 @@
 //! The arm's ASCII protocol, both ways: typed requests and replies, parsed
 //! and formatted.
 //!
-//! The framing is the Han's Robot Elfin controller's (see `PROTOCOL.md` and
-//! `shared/notes/robot-protocol.md`): a request is `Name,arg1,...,argN,;`, a
-//! reply `Name,OK,v1,...,vn,;` or `Name,Fail,<code>,;`. The `;` ends a
+//! The framing is the Han's Robot Elfin controller's (see `robot/PROTOCOL.md`):
+//! a request is `Name,arg1,...,argN,;`, a reply `Name,OK,v1,...,vn,;` or
+//! `Name,Fail,<code>,;`. The `;` ends a
 //! message, so line ends are not needed; whitespace around fields and between
 //! messages (a CRLF a terminal adds) is ignored. The simulator parses requests
 //! and formats replies; the driver does the reverse, so both directions live
@@ -77,6 +77,14 @@ impl SafeSpace {
 
     pub fn contains(&self, p: WorldMm) -> bool {
         p.is_finite() && (0..3).all(|a| p.0[a] >= self.min.0[a] && p.0[a] <= self.max.0[a])
+    }
+}
+
+impl From<wire::SafeWorkspace> for SafeSpace {
+    /// The box as the controller takes it (level 2 loads it).
+    fn from(w: wire::SafeWorkspace) -> SafeSpace {
+        let h = WorldMm(w.half_mm);
+        SafeSpace { min: w.centre - h, max: w.centre + h }
     }
 }
 

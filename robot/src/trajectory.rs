@@ -185,26 +185,15 @@ impl Trajectory {
 pub(crate) mod tests {
     use super::*;
 
-    /// SplitMix64: a seeded generator small enough to need no crate.
-    pub(crate) struct Rng(pub u64);
-    impl Rng {
-        pub(crate) fn next_f64(&mut self) -> f64 {
-            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = self.0;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-        }
-        pub(crate) fn range(&mut self, lo: f64, hi: f64) -> f64 {
-            lo + (hi - lo) * self.next_f64()
-        }
-        pub(crate) fn unit(&mut self) -> WorldMm {
-            loop {
-                let v = WorldMm([self.range(-1.0, 1.0), self.range(-1.0, 1.0), self.range(-1.0, 1.0)]);
-                let n = v.norm();
-                if n > 0.1 && n <= 1.0 {
-                    return v * (1.0 / n);
-                }
+    pub(crate) use wire::rng::SplitMix64 as Rng;
+
+    /// A random direction (uniform on the sphere).
+    pub(crate) fn unit(rng: &mut Rng) -> WorldMm {
+        loop {
+            let v = WorldMm([rng.range(-1.0, 1.0), rng.range(-1.0, 1.0), rng.range(-1.0, 1.0)]);
+            let n = v.norm();
+            if n > 0.1 && n <= 1.0 {
+                return v * (1.0 / n);
             }
         }
     }
@@ -275,13 +264,13 @@ pub(crate) mod tests {
 
     #[test]
     fn seeded_random_point_to_point_moves_respect_limits_and_time() {
-        let mut rng = Rng(7);
+        let mut rng = Rng::new(7);
         for _ in 0..60 {
             let limits = MotionLimits { max_speed_mm_s: rng.range(5.0, 100.0), max_accel_mm_s2: rng.range(50.0, 1000.0) };
-            let dt = [1e-3, 2e-3, 5e-4][(rng.next_f64() * 3.0) as usize % 3];
+            let dt = [1e-3, 2e-3, 5e-4][(rng.uniform() * 3.0) as usize % 3];
             let d = 10f64.powf(rng.range(-2.0, 1.6));
             let start = WorldMm([rng.range(-50.0, 50.0), rng.range(-50.0, 50.0), rng.range(-5.0, 5.0)]);
-            let target = start + rng.unit() * d;
+            let target = start + unit(&mut rng) * d;
             let t = point_to_point(limits, dt, start, target);
             let expected = limits.point_to_point_time_s(d);
             assert!((t - expected).abs() <= 3.0 * dt + 0.01 * expected, "{d} mm at {limits:?}: {t} s vs {expected} s");
@@ -290,13 +279,13 @@ pub(crate) mod tests {
 
     #[test]
     fn targets_changing_mid_move_respect_limits_and_settle() {
-        let mut rng = Rng(11);
+        let mut rng = Rng::new(11);
         for _ in 0..20 {
             let mut tr = Trajectory::at_rest(WorldMm::ZERO, LIMITS);
             // A new random target every 20 to 200 ms, the arm never at rest.
             let mut targets = Vec::new();
             for _ in 0..8 {
-                targets.push((rng.range(0.02, 0.2), rng.unit() * rng.range(0.0, 20.0)));
+                targets.push((rng.range(0.02, 0.2), unit(&mut rng) * rng.range(0.0, 20.0)));
             }
             let mut t_switch = 0.0;
             for (hold_s, target) in &targets {

@@ -88,7 +88,7 @@ fn bring_up_then_tracking_moves_the_arm_to_the_target_in_the_expected_time() {
     assert_eq!(start, at([5.0, -3.0, 120.0]));
 
     let workspace = SafeWorkspace::from_config(&Safety::default(), start.position);
-    c.set_safe_space(workspace.to_safe_space()).unwrap();
+    c.set_safe_space(workspace.into()).unwrap();
     c.set_motion_limits(MotionLimits { max_speed_mm_s: 50.0, max_accel_mm_s2: 250.0 }).unwrap();
     c.start_tracking(0.5).unwrap();
     assert_eq!(c.read_state().unwrap(), ControllerState::Moving);

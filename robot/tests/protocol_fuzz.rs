@@ -9,22 +9,8 @@ use robot::protocol::{MAX_MESSAGE_BYTES, MessageReader, Reply, Request, SafeSpac
 use wire::config::Robot;
 use wire::{Pose, WorldMm};
 
-/// SplitMix64: seeded, so a failure is reproducible from its seed.
-struct Rng(u64);
-
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    fn below(&mut self, n: usize) -> usize {
-        (self.next() % n as u64) as usize
-    }
-}
+// Seeded, so a failure is reproducible from its seed.
+use wire::rng::SplitMix64 as Rng;
 
 /// Requests of every kind, rendered as the driver sends them.
 fn valid_lines() -> Vec<String> {
@@ -62,7 +48,7 @@ fn mutate(line: &str, rng: &mut Rng) -> Vec<u8> {
             // Flip bytes.
             for _ in 0..1 + rng.below(4) {
                 let i = rng.below(b.len());
-                b[i] = rng.next() as u8;
+                b[i] = rng.next_u64() as u8;
             }
         }
         1 => b.truncate(rng.below(b.len())),
@@ -82,7 +68,7 @@ fn mutate(line: &str, rng: &mut Rng) -> Vec<u8> {
             fields.insert(i, fields[i]);
             b = fields.join(",").into_bytes();
         }
-        4 => b = (0..rng.below(200)).map(|_| rng.next() as u8).collect(),
+        4 => b = (0..rng.below(200)).map(|_| rng.next_u64() as u8).collect(),
         _ => {
             // Another command's name with these arguments.
             let other = valid_lines()[rng.below(15)].clone();
@@ -107,13 +93,13 @@ fn standby() -> ArmController {
 
 #[test]
 fn hostile_input_is_refused_without_a_panic_and_never_moves_the_arm_out_of_bounds() {
-    for seed in [0x7A4D_E5, 1, 2, 3, 4] {
+    for seed in [0x007A_4DE5, 1, 2, 3, 4] {
         hostile_input_from(seed);
     }
 }
 
 fn hostile_input_from(seed: u64) {
-    let mut rng = Rng(seed);
+    let mut rng = Rng::new(seed);
     let lines = valid_lines();
     let mut controller = standby();
     let space = SafeSpace { min: WorldMm([-50.0, -50.0, -5.0]), max: WorldMm([50.0, 50.0, 5.0]) };

@@ -8,15 +8,14 @@
 //! power cut (level 4). Every request has a short reply timeout: a
 //! controller that does not answer an e-stop in time has its power cut.
 
-use robot::control::SafeWorkspace;
 use robot::driver::{ArmClient, DriverError};
 use robot::protocol::Request;
 use robot::trajectory::MotionLimits;
 use std::net::SocketAddr;
 use std::path::Path;
 use std::time::{Duration, Instant};
+use wire::SafeWorkspace;
 use wire::config::Pipeline;
-use wire::run::WorkspaceFile;
 
 /// How long an e-stop or a stop may take to be answered.
 pub const SAFETY_REPLY_TIMEOUT: Duration = Duration::from_millis(20);
@@ -72,10 +71,9 @@ impl ArmLink {
         self.client.bring_up()?;
         let start = self.client.read_pose()?;
         let workspace = SafeWorkspace::from_config(&cfg.safety, start.position);
-        self.client.set_safe_space(workspace.to_safe_space())?;
+        self.client.set_safe_space(workspace.into())?;
         self.client.set_motion_limits(MotionLimits { max_speed_mm_s: cfg.safety.max_speed_mm_s, max_accel_mm_s2: cfg.safety.max_accel_mm_s2 })?;
-        let file = WorkspaceFile { centre_mm: workspace.centre.0, half_mm: workspace.half_mm };
-        file.write(run_dir).map_err(|e| ArmLinkError::Write(wire::run::WORKSPACE_FILE.into(), e))?;
+        workspace.write(run_dir).map_err(|e| ArmLinkError::Write(wire::run::WORKSPACE_FILE.into(), e))?;
         self.client.set_timeout(SAFETY_REPLY_TIMEOUT)?;
         Ok(workspace)
     }

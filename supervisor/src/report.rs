@@ -52,13 +52,10 @@ fn stats(v: &[f64]) -> Value {
 }
 
 fn percentiles(v: &[f64]) -> Value {
-    if v.is_empty() {
-        return json!({"p50": null, "p99": null, "max": null, "n": 0});
+    match wire::stats::Percentiles::of(v) {
+        Some(p) => json!(p),
+        None => json!({"p50": null, "p99": null, "max": null, "n": 0}),
     }
-    let mut s = v.to_vec();
-    s.sort_by(f64::total_cmp);
-    let at = |p: f64| s[((s.len() - 1) as f64 * p).round() as usize];
-    json!({"p50": at(0.5), "p90": at(0.9), "p99": at(0.99), "max": at(1.0), "n": s.len()})
 }
 
 fn num(row: &[String], i: usize) -> f64 {

@@ -510,12 +510,12 @@ fn owner_only(transport: &Transport) {
     use std::os::unix::fs::PermissionsExt;
     let Ok(dir) = std::fs::read_dir("/dev/shm") else { return };
     for e in dir.flatten() {
-        if e.file_name().to_string_lossy().starts_with(&transport.prefix) {
-            if let Ok(m) = e.metadata() {
-                let mode = m.permissions().mode();
-                if mode & 0o077 != 0 {
-                    let _ = std::fs::set_permissions(e.path(), std::fs::Permissions::from_mode(mode & 0o700));
-                }
+        if e.file_name().to_string_lossy().starts_with(&transport.prefix)
+            && let Ok(m) = e.metadata()
+        {
+            let mode = m.permissions().mode();
+            if mode & 0o077 != 0 {
+                let _ = std::fs::set_permissions(e.path(), std::fs::Permissions::from_mode(mode & 0o700));
             }
         }
     }
@@ -834,8 +834,8 @@ impl Supervision<'_> {
         if quiet_ns > limit || !self.cpu.starved(id, pid, now) {
             return false;
         }
-        if !self.starving.contains_key(&pid) {
-            self.starving.insert(pid, now);
+        if let std::collections::hash_map::Entry::Vacant(e) = self.starving.entry(pid) {
+            e.insert(now);
             self.starved += 1;
             self.event(Level::Stage, "stage-starved", "wait", format!("{id} (pid {pid}) quiet for {:.0} ms but runnable, waiting for a CPU (other work holds the machine): not taken for hung for up to run.starved_timeout_ms = {:.0} ms", quiet_ns as f64 * 1e-6, self.cfg.run.starved_timeout_ms));
         }

@@ -17,7 +17,7 @@
 //! - `safety.max_refusals_in_a_row` level-1 refusals in a row from the robot
 //!   stage: kill it (its policy may restart it).
 
-use robot::control::SafeWorkspace;
+use wire::SafeWorkspace;
 use wire::config::Safety;
 use wire::{ControllerState, RobotCommand, RobotTelemetry};
 
@@ -118,19 +118,13 @@ impl ArmWatch {
         self.stopping_since_ns.is_some()
     }
 
-    /// How far `p` lies outside the workspace, mm (0 inside).
-    fn outside_mm(&self, p: wire::WorldMm) -> f64 {
-        let w = self.workspace;
-        (0..3).map(|a| ((p.0[a] - w.centre.0[a]).abs() - w.half_mm[a]).max(0.0)).fold(0.0f64, |m, d| m.hypot(d))
-    }
-
     /// One telemetry sample, received at `now_ns`.
     pub fn on_telemetry(&mut self, t: &RobotTelemetry, now_ns: u64) -> Vec<Action> {
         self.counts.telemetry_samples += 1;
         self.last_seen_ns = Some(now_ns);
         self.last = Some(*t);
         let mut actions = Vec::new();
-        let outside = self.outside_mm(t.actual.position);
+        let outside = self.workspace.outside_mm(t.actual.position);
         if outside > 0.0 {
             self.counts.max_outside_mm = self.counts.max_outside_mm.max(outside);
         }
@@ -159,17 +153,17 @@ impl ArmWatch {
                 actions.push(Action::EStop { cause: "arm-over-speed", detail: format!("{speed:.2} mm/s, above the {:.1} mm/s limit", self.max_speed_mm_s) });
             }
         }
-        if let Some(since) = self.stopping_since_ns {
-            if speed == 0.0 {
-                let took = now_ns.saturating_sub(since);
-                self.counts.longest_stop_ns = self.counts.longest_stop_ns.max(took);
-                self.stopping_since_ns = None;
-                actions.push(Action::Note {
-                    level: wire::events::Level::EStop,
-                    cause: "arm-at-rest",
-                    detail: format!("at rest {:.1} ms after the e-stop, at {:?}", took as f64 * 1e-6, t.actual.position.0),
-                });
-            }
+        if let Some(since) = self.stopping_since_ns
+            && speed == 0.0
+        {
+            let took = now_ns.saturating_sub(since);
+            self.counts.longest_stop_ns = self.counts.longest_stop_ns.max(took);
+            self.stopping_since_ns = None;
+            actions.push(Action::Note {
+                level: wire::events::Level::EStop,
+                cause: "arm-at-rest",
+                detail: format!("at rest {:.1} ms after the e-stop, at {:?}", took as f64 * 1e-6, t.actual.position.0),
+            });
         }
         actions
     }

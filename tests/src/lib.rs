@@ -1,9 +1,11 @@
 //! Helpers for the end-to-end tests: find the built binaries, run the
 //! supervisor on a pipeline, read what the run left.
 //!
-//! The stage binaries are built by the same `cargo test` (each stage crate
-//! has integration tests, which makes cargo build its binaries), into the
-//! profile folder beside this test's own executable.
+//! The stage binaries are built into the profile folder beside this test's
+//! own executable. `cargo test --workspace` builds them (each stage crate
+//! has integration tests, which makes cargo build its binaries); run alone
+//! (`cargo test -p tests`), the first test to need them builds them with
+//! the same cargo and profile, so a test never runs a stale stage.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -12,17 +14,43 @@ use std::sync::Mutex;
 /// Pipeline runs take both cores; one at a time keeps their timing honest.
 pub static ONE_RUN_AT_A_TIME: Mutex<()> = Mutex::new(());
 
-/// The folder holding the workspace's binaries for this profile.
+/// The binaries the tests start.
+const STAGE_BINARIES: [&str; 7] = ["supervisor", "acquire", "beamform", "register", "robot", "robot-sim", "ulm"];
+
+/// The folder holding the workspace's binaries for this profile, brought up
+/// to date with the sources once per test process.
 pub fn bin_dir() -> PathBuf {
+    static BUILT: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    BUILT.get_or_init(build_binaries).clone()
+}
+
+/// `cargo build --bins` for the profile this test was built with (a no-op
+/// of a second when `cargo test --workspace` has just built them).
+fn build_binaries() -> PathBuf {
     let exe = std::env::current_exe().expect("test executable path");
     // target/<profile>/deps/<test>-<hash>
     let dir = exe.parent().and_then(Path::parent).expect("target/<profile>").to_path_buf();
-    for bin in ["supervisor", "acquire", "beamform", "register", "robot", "robot-sim", "ulm"] {
-        assert!(
-            dir.join(bin).is_file(),
-            "{} is missing: run the tests with `cargo test --release --workspace`, which builds every stage",
-            dir.join(bin).display()
-        );
+    let profile = dir.file_name().and_then(|n| n.to_str()).unwrap_or("debug").to_string();
+    let target = dir.parent().expect("target/").to_path_buf();
+    // Cargo sets CARGO for what it runs; a test run by hand has none, and
+    // then the binaries must be there already.
+    if let Some(cargo) = std::env::var_os("CARGO") {
+        let mut cmd = Command::new(cargo);
+        cmd.args(["build", "--quiet", "--workspace", "--bins", "--manifest-path"]).arg(repo().join("Cargo.toml")).env("CARGO_TARGET_DIR", &target);
+        match profile.as_str() {
+            "debug" => {}
+            "release" => {
+                cmd.arg("--release");
+            }
+            other => {
+                cmd.args(["--profile", other]);
+            }
+        }
+        let status = cmd.status().expect("run cargo build for the stage binaries");
+        assert!(status.success(), "cargo build --bins ({profile}) failed: the stages do not build");
+    }
+    for bin in STAGE_BINARIES {
+        assert!(dir.join(bin).is_file(), "{} is missing: build it with `cargo build --release --bins`", dir.join(bin).display());
     }
     dir
 }

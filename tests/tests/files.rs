@@ -221,12 +221,21 @@ fn the_benches_print_their_figures_as_json() {
     assert_eq!(code, 0, "{err}");
     assert!(r["error_rms_voxels"].as_f64().unwrap() <= 0.05, "{r}");
     assert!(r["capture_range_voxels"].as_array().unwrap().iter().all(|c| c.as_u64().unwrap() >= 8), "{r}");
-    assert!(r["cold_median_ms"].as_f64().unwrap() > 0.0);
+    // Timings are the bench's to judge (docs/BENCHMARKS.md); here, that
+    // they are there and finite.
+    for key in ["cold_median_ms", "warm_median_ms"] {
+        assert!(r[key].as_f64().is_some_and(f64::is_finite), "{key}: {r}");
+    }
     let (code, b, err) = tool("beamform", &["bench"]);
     assert_eq!(code, 0, "{err}");
     for case in ["coarse_tracking_cube", "full_view", "fine_0.1mm"] {
-        assert!(b[case]["median_ms"].as_f64().unwrap() > 0.0, "{case}: {b}");
-        assert!(b[case]["voxel_channels_per_s"].as_f64().unwrap() > 1e7, "{case}: {b}");
+        let c = &b[case];
+        let (ms, rate) = (c["median_ms"].as_f64().unwrap(), c["voxel_channels_per_s"].as_f64().unwrap());
+        // The rate is the grid's voxels times the aperture's elements per
+        // second of the median run.
+        let work = c["voxels"].as_f64().unwrap() * c["elements"].as_f64().unwrap();
+        assert!(ms.is_finite() && (rate * ms * 1e-3 / work - 1.0).abs() < 1e-9, "{case}: {c}");
+        assert!(c["elements"].as_u64().unwrap() <= b["elements"].as_u64().unwrap(), "{case}: {c}");
     }
     assert_eq!(b["fine_0.1mm"]["spacing_mm"], serde_json::json!([0.1, 0.1, 0.1]));
 }

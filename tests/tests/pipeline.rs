@@ -31,7 +31,15 @@ fn tracking_holds_the_target_and_without_it_the_target_is_lost() {
         assert_eq!(num(&r["frames_acquired"]), 8.0 * 85.0, "{name}: every planned frame is acquired: {}", r["acquire"]);
         assert_eq!(num(&r["frames_dropped"]), 0.0, "{name}: {}", r["acquire"]);
         assert!((num(&r["volume_rate_hz"]) - 85.0).abs() < 0.5);
-        assert!(num(&r["frames_processed"]) > 40.0, "processing keeps up at least now and then: {}", r["frames_processed"]);
+        eprintln!(
+            "pipeline: {name}: processed {:.3} of the frames, residual mean {:.4} mm, in view {:.3}",
+            num(&r["processed_fraction"]),
+            num(&r["residual_mm"]["norm"]["mean"]),
+            num(&r["in_fov_fraction"])
+        );
+        // Measured 0.95 with tracking and 0.89 without (2 cores, Zen 1); the
+        // margin is for a machine loaded by something else.
+        assert!(num(&r["processed_fraction"]) >= 0.75, "{name}: processing falls behind: {}", r["processed_fraction"]);
     }
     let fov_on = num(&r_on["in_fov_fraction"]);
     let fov_off = num(&r_off["in_fov_fraction"]);
@@ -39,7 +47,8 @@ fn tracking_holds_the_target_and_without_it_the_target_is_lost() {
     assert!(fov_off < 0.8, "without tracking it leaves: {fov_off}");
     let res_on = num(&r_on["residual_mm"]["norm"]["mean"]);
     let res_off = num(&r_off["residual_mm"]["norm"]["mean"]);
-    assert!(res_on < 1.0 && res_on < 0.2 * res_off, "residual with tracking {res_on} mm, without {res_off} mm");
+    // Measured 0.02 mm with tracking, 5 mm without.
+    assert!(res_on < 0.1 && res_on < 0.2 * res_off, "residual with tracking {res_on} mm, without {res_off} mm");
     assert!(num(&r_off["residual_mm"]["lateral"]["mean"]) > 3.0, "the stage moved the target laterally");
     assert_eq!(num(&r_on["commands"]["refused"]), 0.0);
 

@@ -87,26 +87,8 @@ impl Kind {
     }
 }
 
-/// SplitMix64: the whole fault plan follows from the seed.
-struct SplitMix64(u64);
-
-impl SplitMix64 {
-    fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    fn range(&mut self, lo: f64, hi: f64) -> f64 {
-        lo + (hi - lo) * ((self.next_u64() >> 11) as f64 / (1u64 << 53) as f64)
-    }
-
-    fn pick<T: Copy>(&mut self, xs: &[T]) -> T {
-        xs[(self.next_u64() % xs.len() as u64) as usize]
-    }
-}
+// The whole fault plan follows from the seed.
+use wire::rng::SplitMix64;
 
 /// One injected fault.
 #[derive(Debug, Clone)]
@@ -338,14 +320,7 @@ impl Decisions {
 }
 
 fn median_and_worst(xs: &[f64]) -> Option<(f64, f64)> {
-    let mut v: Vec<f64> = xs.iter().copied().filter(|x| x.is_finite()).collect();
-    if v.is_empty() {
-        return None;
-    }
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    let median = if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) };
-    Some((median, v[n - 1]))
+    wire::stats::Percentiles::of(xs).map(|p| (p.p50, p.max))
 }
 
 /// "AMD EPYC, 2 CPUs": what the figures were measured on.
@@ -419,7 +394,7 @@ fn a_three_minute_chaos_soak_never_leaves_the_arm_unsafe_or_loses_an_unexplained
     let names = |ks: &[Kind]| ks.iter().map(|k| k.name()).collect::<Vec<_>>().join(",");
     let replay = format!("replay: TANDEM_SOAK_SEED={seed} TANDEM_SOAK_S={soak_s} TANDEM_SOAK_FAULTS={}", names(&kinds));
     eprintln!("soak: seed {seed}, {soak_s} s, faults {} ({replay})", names(&kinds));
-    let mut rng = SplitMix64(seed);
+    let mut rng = SplitMix64::new(seed);
 
     // The demo, its stage moving to and fro (5 mm/s over 20 mm) the whole
     // run, recording until its cap (at 120 MB/s every frame of a long soak
@@ -681,10 +656,10 @@ fn a_three_minute_chaos_soak_never_leaves_the_arm_unsafe_or_loses_an_unexplained
 
     // The arm: inside the workspace the supervisor loaded, within its
     // limits (an e-stop brakes at the arm's own, harder limit, by design).
-    let ws = wire::run::WorkspaceFile::read(&run.run_dir).ok().flatten().unwrap_or_else(|| panic!("{}", why("no workspace.json".into())));
+    let ws = wire::SafeWorkspace::read(&run.run_dir).ok().flatten().unwrap_or_else(|| panic!("{}", why("no workspace.json".into())));
     let samples = arm_samples(&run.run_dir);
     let slack = cfg.safety.telemetry_slack;
-    let outside: Vec<_> = samples.iter().filter(|s| (0..3).any(|a| (s.actual_mm[a] - ws.centre_mm[a]).abs() > ws.half_mm[a] + slack)).collect();
+    let outside: Vec<_> = samples.iter().filter(|s| (0..3).any(|a| (s.actual_mm[a] - ws.centre.0[a]).abs() > ws.half_mm[a] + slack)).collect();
     let max_speed = samples.iter().map(|s| s.speed()).fold(0.0, f64::max);
     let braking = |state: u32| state == wire::ControllerState::EmergencyStop as u32;
     let estop_decel = cfg.robot.estop_decel_mm_s2.max(cfg.robot.max_accel_mm_s2);

@@ -113,7 +113,7 @@ pub fn region_grid(rec: &Recording, params: &Params) -> Result<Grid, UlmError> {
 /// The grid of `bounds_mm` (X0:X1, Y0:Y1, Z0:Z1, probe frame) at
 /// `voxel_mm`, checked.
 pub fn grid_of(b: [[f64; 2]; 3], voxel_mm: f64) -> Result<Grid, UlmError> {
-    if b.iter().any(|r| !(r[0] < r[1])) || !(b[2][0] > 0.0) || !(voxel_mm >= 0.01 && voxel_mm <= 1.0) {
+    if b.iter().any(|r| !(r[0] < r[1])) || !(b[2][0] > 0.0) || !(0.01..=1.0).contains(&voxel_mm) {
         return Err(UlmError::Input(format!("region {b:?} mm at {voxel_mm} mm voxels: each range from low to high, below the probe, voxels in [0.01, 1] mm")));
     }
     let g = Grid::spanning(ProbeMm([b[0][0], b[1][0], b[2][0]]), ProbeMm([b[0][1], b[1][1], b[2][1]]), voxel_mm);
@@ -167,6 +167,9 @@ pub fn truth_near(truth: &BubbleTruth, frame: u64, zone: &Zone, reach: f64) -> V
     truth.frames.get(&frame).map_or(Vec::new(), |b| b.iter().filter(|b| near.contains(&b.probe_mm)).copied().collect())
 }
 
+/// What receives each frame's localisations as they come.
+pub type OnFrame<'a> = dyn FnMut(u64, &[Found]) -> Result<(), UlmError> + 'a;
+
 /// Localises the bubbles of every selected frame. `on_frame(frame, found)`
 /// receives each frame's localisations (to write them out as they come);
 /// `progress(done, total)` after each.
@@ -174,7 +177,7 @@ pub fn run(
     rec: &Recording,
     truth: Option<&BubbleTruth>,
     params: &Params,
-    on_frame: &mut dyn FnMut(u64, &[Found]) -> Result<(), UlmError>,
+    on_frame: &mut OnFrame,
     progress: &dyn Fn(usize, usize),
 ) -> Result<(Summary, Vec<FrameBubbles>), UlmError> {
     let started = std::time::Instant::now();

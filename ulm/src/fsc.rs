@@ -151,14 +151,8 @@ mod tests {
         let points: Vec<[f64; 3]> = (0..60).map(|_| [rnd(&mut x) * nx as f64, rnd(&mut x) * ny as f64, rnd(&mut x) * nz as f64]).collect();
         // Independent noise per seed (splitmix64: nearby seeds of a plain
         // LCG give correlated sequences, which the FSC would see).
-        let mut state = seed as u64;
-        let mut noise_sample = move || {
-            state = state.wrapping_add(0x9e3779b97f4a7c15);
-            let mut z = state;
-            z = (z ^ (z >> 30)).wrapping_mul(0xbf58476d1ce4e5b9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94d049bb133111eb);
-            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut rng = wire::rng::SplitMix64::new(seed as u64);
+        let mut noise_sample = move || rng.uniform();
         for i in 0..nx {
             for j in 0..ny {
                 for k in 0..nz {

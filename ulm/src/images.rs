@@ -155,6 +155,8 @@ mod tests {
     use super::*;
 
     #[test]
+    // Indices written out as (x * ny + y) * nz + z, zeros included.
+    #[allow(clippy::erasing_op, clippy::identity_op)]
     fn projections_keep_the_brightest_voxel_of_each_ray_with_depth_down() {
         let dims = [3, 2, 4];
         let mut v = vec![0f32; 24];

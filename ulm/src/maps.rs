@@ -31,7 +31,7 @@ const MAX_VOXELS: usize = 150_000_000;
 impl Maps {
     /// Empty maps covering `region` at `voxel_mm`.
     pub fn new(region: &Grid, voxel_mm: f64) -> Result<Maps, UlmError> {
-        if !(voxel_mm >= 0.001 && voxel_mm <= 1.0) {
+        if !(0.001..=1.0).contains(&voxel_mm) {
             return Err(UlmError::Input(format!("--map-voxel-mm {voxel_mm}: give a voxel from 0.001 to 1 mm")));
         }
         let lo = region.origin_mm.0;

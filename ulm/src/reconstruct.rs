@@ -30,6 +30,9 @@ use crate::motion::{FrameMotion, Motion, MotionParams, Site};
 use crate::plans::ShiftedPlans;
 use crate::score::{Figures, Scores, Zone, score, truth_reach_mm};
 use crate::tracks::{Track, TrackParams, Tracker, distance};
+
+/// A volume a chunk adds to the sums, by name.
+type NamedVolume = (&'static str, formats::Volume);
 use crate::true_tracks::TrueTracks;
 use crate::truth::{BubbleTruth, TrueBubble, Truth};
 use acquire::recording::Recording;
@@ -266,7 +269,7 @@ impl<'a> Worker<'a> {
     /// One chunk (`first`: its first frame's place in the selection): its
     /// frames' records and its sums of the B-mode and the contrast power
     /// volumes.
-    fn chunk(&mut self, c: usize, first: usize, frames: &[usize], tick: &dyn Fn()) -> Result<(Chunk, Vec<(&'static str, formats::Volume)>), UlmError> {
+    fn chunk(&mut self, c: usize, first: usize, frames: &[usize], tick: &dyn Fn()) -> Result<(Chunk, Vec<NamedVolume>), UlmError> {
         let s = self.setup;
         let rec = s.rec;
         let mut sums = Sums { bmode: vec![0.0; s.region.len()], bmode_frames: 0, power: vec![0.0; s.region.len()] };
@@ -292,7 +295,7 @@ impl<'a> Worker<'a> {
             // Lost (the landmark out of view): no volume can be placed, and
             // the frame's bubbles count as missed.
             let (found, grid) = if motion.confidence >= s.params.motion.min_confidence {
-                self.localise(&rf, entry.frame, motion.displacement_mm, (first + k) % s.params.bmode_every == 0, &mut sums)?
+                self.localise(&rf, entry.frame, motion.displacement_mm, (first + k).is_multiple_of(s.params.bmode_every), &mut sums)?
             } else {
                 (Vec::new(), s.region)
             };
@@ -707,7 +710,6 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
     for t in &rest {
         judge(t, &mut maps, &mut tracked)?;
     }
-    drop(judge);
     w(&tracks_path, tracks_csv.flush())?;
     tracked.settle(u64::MAX, id.wavelength_mm, &zone, crowding);
     let fsc = fsc(&maps.halves[0], &maps.halves[1], maps.grid.dims_usize(), params.map_voxel_mm);

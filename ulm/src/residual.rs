@@ -160,10 +160,7 @@ pub fn weighted_centroid(volume: &[f32], grid: &Grid, radius_mm: f64) -> Option<
 
 /// Runs the evaluation; `progress(done, total)` after every frame.
 pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &Params, progress: &dyn Fn(usize, usize)) -> Result<Residual, UlmError> {
-    if !(params.voxel_mm >= 0.02 && params.voxel_mm <= 1.0)
-        || !(params.half_size_mm >= 5.0 * params.voxel_mm && params.half_size_mm <= 10.0)
-        || params.every == 0
-    {
+    if !(0.02..=1.0).contains(&params.voxel_mm) || !(5.0 * params.voxel_mm..=10.0).contains(&params.half_size_mm) || params.every == 0 {
         return Err(UlmError::Input(format!(
             "voxel {} mm (0.02 to 1), half size {} mm (5 voxels to 10 mm), every {}: out of range",
             params.voxel_mm, params.half_size_mm, params.every
@@ -226,7 +223,7 @@ pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &Params, progres
             _ => {
                 lost_since += 1;
                 // Once a second, look for it in the whole view.
-                if (lost_since - 1) % search_every == 0
+                if (lost_since - 1).is_multiple_of(search_every)
                     && let Some(c) = view.landmark(&rf)?.map(ProbeMm)
                 {
                     centre = c;

@@ -3,7 +3,7 @@
 //! (each used once, closest pairs first); a pair within lambda/4 is a true
 //! positive; unpaired or farther localisations are false positives, true
 //! bubbles without a true positive are false negatives. Jaccard = TP / (TP
-//! + FP + FN), precision = TP / (TP + FP), recall = TP / (TP + FN); the
+//! \+ FP + FN), precision = TP / (TP + FP), recall = TP / (TP + FN); the
 //! RMSE is over the true positives.
 //!
 //! Only a [`Zone`] is scored (where a bubble can be localised: clear of the

@@ -18,17 +18,10 @@ const FRAMES: u64 = 300;
 const RATE_HZ: f64 = 85.0;
 
 fn header(frame: u64, samples: usize) -> RfHeader {
-    let mut h = RfHeader::default();
-    h.frame = frame;
-    h.n_samples = samples as u32;
-    h.t_published_ns = now_ns();
-    h
+    RfHeader { frame, n_samples: samples as u32, t_published_ns: now_ns(), ..RfHeader::default() }
 }
 
-fn percentile(v: &mut [f64], p: f64) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[((v.len() - 1) as f64 * p).round() as usize]
-}
+use wire::stats::percentile;
 
 /// The subscriber: receives until the last frame, then prints the
 /// latencies' median and p99 (us).

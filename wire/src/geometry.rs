@@ -55,6 +55,36 @@ macro_rules! vector_ops {
 vector_ops!(WorldMm);
 vector_ops!(ProbeMm);
 
+/// The safe workspace: a box of half-extents `half_mm` (x lateral, y
+/// elevational, z depth; world axes are parallel to the probe's) around
+/// `centre`, the arm's position when the acquisition started. Level 1 (the
+/// robot stage) and level 2 (the controller) keep the arm inside it; the
+/// supervisor writes it to the run folder (`workspace.json`), which a
+/// restarted robot stage reads, so the box never moves with the arm.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SafeWorkspace {
+    #[serde(rename = "centre_mm")]
+    pub centre: WorldMm,
+    pub half_mm: [f64; 3],
+}
+
+impl SafeWorkspace {
+    /// The pipeline's `[safety]` box around `centre`.
+    pub fn from_config(safety: &crate::config::Safety, centre: WorldMm) -> SafeWorkspace {
+        SafeWorkspace { centre, half_mm: safety.workspace_half_mm }
+    }
+
+    /// Inside or on the faces; a non-finite point never is.
+    pub fn contains(&self, p: WorldMm) -> bool {
+        p.is_finite() && (0..3).all(|a| (p.0[a] - self.centre.0[a]).abs() <= self.half_mm[a])
+    }
+
+    /// How far `p` lies outside, mm (0 inside or on a face).
+    pub fn outside_mm(&self, p: WorldMm) -> f64 {
+        (0..3).map(|a| ((p.0[a] - self.centre.0[a]).abs() - self.half_mm[a]).max(0.0)).fold(0.0f64, |m, d| m.hypot(d))
+    }
+}
+
 /// The probe's pose in the world frame: where the aperture centre is, and the
 /// arm's reported tool rotation (Rx, Ry, Rz in degrees, as the controller
 /// reports it). The probe axes are parallel to the world axes when the

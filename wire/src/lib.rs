@@ -19,11 +19,13 @@ pub mod geometry;
 pub mod iox;
 pub mod messages;
 pub mod records;
+pub mod rng;
 pub mod run;
 pub mod sequence;
 pub mod services;
+pub mod stats;
 
-pub use geometry::{Grid, Pose, ProbeMm, WorldMm};
+pub use geometry::{Grid, Pose, ProbeMm, SafeWorkspace, WorldMm};
 pub use messages::{
     CommandOutcome, ControllerState, Heartbeat, MotionEstimate, MotionStatus, RfHeader, RobotCommand, RobotTelemetry, SimTruth, VolumeHeader, VolumeKind,
 };

@@ -12,6 +12,7 @@ use iceoryx2::prelude::ZeroCopySend;
 /// A short name carried in fixed-size messages (UTF-8, zero padded).
 #[derive(Clone, Copy, PartialEq, Eq, ZeroCopySend)]
 #[repr(C)]
+#[derive(Default)]
 pub struct ShortName(pub [u8; 32]);
 
 impl ShortName {
@@ -25,12 +26,6 @@ impl ShortName {
     pub fn as_str(&self) -> &str {
         let n = self.0.iter().position(|&c| c == 0).unwrap_or(32);
         std::str::from_utf8(&self.0[..n]).unwrap_or("?")
-    }
-}
-
-impl Default for ShortName {
-    fn default() -> Self {
-        ShortName([0; 32])
     }
 }
 

@@ -24,7 +24,7 @@
 
 use std::fs::File;
 use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, TryRecvError, TrySendError};
 use std::sync::{Arc, Mutex};
@@ -337,7 +337,7 @@ impl Drop for EventWriter {
 /// Writes lines in order; a line that fails waits, with those after it,
 /// and all are tried again with the next line or after [`RETRY_EVERY`].
 /// Returns what was still unwritten when the log closed.
-fn event_writer(mut file: File, path: &PathBuf, rx: Receiver<String>, unwritten: &AtomicU64, tally: &Tally) -> Vec<String> {
+fn event_writer(mut file: File, path: &Path, rx: Receiver<String>, unwritten: &AtomicU64, tally: &Tally) -> Vec<String> {
     let mut waiting = std::collections::VecDeque::new();
     let mut open = true;
     let mut last_try = std::time::Instant::now();
@@ -389,6 +389,7 @@ fn event_writer(mut file: File, path: &PathBuf, rx: Receiver<String>, unwritten:
 mod tests {
     use super::*;
     use std::fmt::Write as _;
+    use std::path::PathBuf;
 
     fn scratch(name: &str) -> PathBuf {
         let d = std::env::temp_dir().join(format!("tandem-records-{name}-{}", std::process::id()));

@@ -93,7 +93,7 @@ impl RunContext {
     /// written where the disk still takes it.
     pub fn ready(&self) -> std::io::Result<()> {
         let mut file = std::fs::File::create(ready_file(&self.run_dir, self.stage))?;
-        if let Err(e) = write!(file, "{}\n", std::process::id()) {
+        if let Err(e) = writeln!(file, "{}", std::process::id()) {
             log(self.stage, format!("ready, but its ready file holds no pid ({e})"));
         }
         Ok(())
@@ -336,7 +336,7 @@ fn exit_tool(bin: &str, name: &str, outcome: Result<(), Box<dyn std::error::Erro
 
 /// Runs a stage's body, printing the error chain once and mapping the
 /// outcome to the documented exit codes.
-pub fn main_with(stage: &'static str, body: impl FnOnce(RunContext) -> anyhow_like::Result) -> ! {
+pub fn main_with(stage: &'static str, body: impl FnOnce(RunContext) -> StageResult) -> ! {
     let code = match RunContext::from_args(stage) {
         Err(e) => {
             log(stage, format!("cannot start: {e}"));
@@ -386,10 +386,10 @@ pub fn chain(e: &(dyn std::error::Error + 'static)) -> String {
 }
 
 /// The error type stage bodies return: any error with a readable chain.
-pub mod anyhow_like {
-    pub type Error = Box<dyn std::error::Error + Send + Sync + 'static>;
-    pub type Result = std::result::Result<(), Error>;
-}
+/// What a stage's body returns: any error, boxed, its chain printed once
+/// to the stage's log by [`main_with`] (and the exit code `exit::FAILED`).
+/// `?` takes every library's typed error and a `String` alike.
+pub type StageResult = Result<(), Box<dyn std::error::Error + Send + Sync + 'static>>;
 
 /// `workspace.json` in the run folder: the safe workspace of this
 /// acquisition, written by the supervisor once it has read the arm's pose at
@@ -397,14 +397,8 @@ pub mod anyhow_like {
 /// same file, so the workspace never moves with the arm.
 pub const WORKSPACE_FILE: &str = "workspace.json";
 
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct WorkspaceFile {
-    /// The arm's position when the acquisition started, world frame, mm.
-    pub centre_mm: [f64; 3],
-    pub half_mm: [f64; 3],
-}
-
-impl WorkspaceFile {
+/// Reading and writing `workspace.json`.
+impl crate::SafeWorkspace {
     pub fn write(&self, run_dir: &Path) -> std::io::Result<()> {
         // Written whole then renamed: a reader never sees half a file.
         let tmp = run_dir.join(format!(".{WORKSPACE_FILE}.tmp"));
@@ -413,7 +407,7 @@ impl WorkspaceFile {
     }
 
     /// The file, once it exists (`None` before).
-    pub fn read(run_dir: &Path) -> std::io::Result<Option<WorkspaceFile>> {
+    pub fn read(run_dir: &Path) -> std::io::Result<Option<crate::SafeWorkspace>> {
         match std::fs::read_to_string(run_dir.join(WORKSPACE_FILE)) {
             Ok(t) => serde_json::from_str(&t).map(Some).map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidData, format!("{WORKSPACE_FILE}: {e}"))),
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),

@@ -21,7 +21,7 @@ fn main() {
     main_with("robot-sim", run)
 }
 
-fn run(ctx: RunContext) -> wire::run::anyhow_like::Result {
+fn run(ctx: RunContext) -> wire::run::StageResult {
     let cfg = &ctx.config.robot;
     let addr: SocketAddr = cfg.address.parse()?;
     let server = SimServer::bind(addr, cfg)?;
