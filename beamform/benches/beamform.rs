@@ -3,7 +3,7 @@
 //! default phantom. One line per case, median of repeated runs.
 
 use acquire::Scanner;
-use beamform::{DasParams, DasPlan, Kernel};
+use beamform::{BeamformParams, BeamformPlan, Kernel};
 use wire::config::Pipeline;
 use wire::{Grid, Pose, ProbeMm, WorldMm};
 
@@ -42,7 +42,8 @@ fn main() {
     ];
     for (name, grid, runs, envelope_fwhm_mm) in cases {
         for threads in [1, 2] {
-            let plan = DasPlan::new(&seq, grid, &DasParams { kernel: Kernel::Lattice, threads, envelope_fwhm_mm, ..DasParams::default() }).unwrap();
+            let plan =
+                BeamformPlan::new(&seq, grid, &BeamformParams { kernel: Kernel::Lattice, threads, envelope_fwhm_mm, ..BeamformParams::default() }).unwrap();
             let mut scratch = plan.scratch();
             let mut vol = vec![0f32; grid.len()];
             let ms = median_ms(runs, || plan.beamform(&rf, &mut scratch, &mut vol).unwrap());
@@ -53,7 +54,7 @@ fn main() {
     for (name, grid, runs) in [("coarse 31^3", coarse, 41), ("full 20x20x42 mm", full, 3)] {
         for &kernel in &kernels {
             for threads in [1, 2] {
-                let plan = DasPlan::new(&seq, grid, &DasParams { kernel, threads, ..DasParams::default() }).unwrap();
+                let plan = BeamformPlan::new(&seq, grid, &BeamformParams { kernel, threads, ..BeamformParams::default() }).unwrap();
                 let mut scratch = plan.scratch();
                 let mut vol = vec![0f32; grid.len()];
                 let ms = median_ms(runs, || plan.beamform(&rf, &mut scratch, &mut vol).unwrap());

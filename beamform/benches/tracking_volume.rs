@@ -17,7 +17,7 @@
 //! `TRACKING_FRAMES=N` for more frames per path, default 80).
 
 use acquire::Scanner;
-use beamform::{DasParams, DasPlan, Kernel};
+use beamform::{BeamformParams, BeamformPlan, Kernel};
 use std::time::Instant;
 use wire::config::{Pipeline, ReceiveAperture};
 use wire::{Pose, ProbeMm, WorldMm};
@@ -33,7 +33,7 @@ struct Choice {
 
 /// A choice planned, with its reference and what it measured.
 struct Run {
-    plan: DasPlan,
+    plan: BeamformPlan,
     scratch: beamform::Scratch,
     volume: Vec<f32>,
     follower: Option<register::Follower>,
@@ -100,15 +100,15 @@ fn main() {
                 let mut b = cfg.beamform.clone();
                 (b.tracking_size_mm, b.voxel_mm, b.envelope_fwhm_mm) = (c.tracking_size_mm, c.depth_step_mm, c.envelope_fwhm_mm);
                 let grid = beamform::grids::tracking_cube(&seq, 0, &b, c.aperture, landmark);
-                let params = DasParams {
+                let params = BeamformParams {
                     kernel: Kernel::Auto,
                     threads: 1,
                     envelope_fwhm_mm: c.envelope_fwhm_mm,
                     aperture: c.aperture,
                     aperture_centre_mm: [landmark.0[0], landmark.0[1]],
-                    ..DasParams::default()
+                    ..BeamformParams::default()
                 };
-                let plan = DasPlan::new(&seq, grid, &params).expect("the choice plans");
+                let plan = BeamformPlan::new(&seq, grid, &params).expect("the choice plans");
                 let elements = beamform::aperture::elements(&seq, c.aperture, [landmark.0[0], landmark.0[1]]).unwrap().len();
                 let scratch = plan.scratch();
                 (

@@ -19,8 +19,9 @@
 //! interpolation of I and Q errs by up to a sixth of the peak.
 
 use crate::aperture::ElementLattice;
-use crate::das::{Channels, Cov, DasParams, Rate, Signal, taper};
 use crate::error::BeamformError;
+use crate::params::BeamformParams;
+use crate::signal::{Channels, Cov, Rate, Signal, taper};
 use rayon::prelude::*;
 use wire::Grid;
 use wire::sequence::SequenceDescriptor;
@@ -109,7 +110,7 @@ fn element_lattice(seq: &SequenceDescriptor, event: usize) -> Option<ElementLatt
 impl LatticePlan {
     /// Plans the grid, or says why the lattice does not apply (steered
     /// transmit, elements off a lattice).
-    pub fn new(seq: &SequenceDescriptor, grid: Grid, params: &DasParams) -> Result<LatticePlan, BeamformError> {
+    pub fn new(seq: &SequenceDescriptor, grid: Grid, params: &BeamformParams) -> Result<LatticePlan, BeamformError> {
         let (f_number, taper_fraction, threads, event) = (params.f_number, params.taper_fraction, params.threads, params.event);
         let rate = Rate::of(seq, params);
         let ev = seq.events.get(event).ok_or(BeamformError::NoSuchEvent(event, seq.events.len()))?;
@@ -197,7 +198,7 @@ impl LatticePlan {
             }
         }
 
-        let pool = crate::das::worker_pool(threads, "das-lattice", params.idle_workers, params.workers_nicer_by)?;
+        let pool = crate::workers::worker_pool(threads, "das-lattice", params.idle_workers, params.workers_nicer_by)?;
         Ok(LatticePlan {
             grid,
             n_el,
@@ -661,7 +662,7 @@ mod tests {
         let layout = acquire::probe::layout(&Probe::default(), 1024).unwrap();
         let seq = acquire::sequence::build(&layout, &Sequence { kind: "bmode".into(), ..Sequence::default() }, 1024);
         let grid = lattice_grid(&seq, 0, wire::ProbeMm([0.4, -0.3, 24.0]), [4.8, 3.0, 2.0], 0.4).unwrap();
-        let plan = LatticePlan::new(&seq, grid, &DasParams::default()).unwrap();
+        let plan = LatticePlan::new(&seq, grid, &BeamformParams::default()).unwrap();
         let mut scratch = plan.scratch(false);
         // Full-scale values: the i32 runs must not overflow either.
         let mut x = 12345u32;

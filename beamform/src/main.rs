@@ -6,8 +6,8 @@
 //! Its tools run the same beamformer without a pipeline: `beamform volume`
 //! (channel data from NumPy to a NIfTI volume) and `beamform bench`.
 
-use beamform::das::{Beamformer, Channels, Input, Interpolation};
-use beamform::{DasParams, DasPlan, grids, locate, tracking};
+use beamform::{BeamformParams, BeamformPlan, grids, locate, tracking};
+use beamform::{Beamformer, Channels, Input, Interpolation};
 use iceoryx2::prelude::*;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -130,17 +130,17 @@ fn bench() -> Result<(), Box<dyn std::error::Error>> {
     scanner.acquire(0, 0.0, &wire::Pose::at(wire::WorldMm::ZERO), wire::WorldMm::ZERO, &mut rf)?;
     let seq = scanner.sequence.clone();
     let b = &cfg.beamform;
-    let params = DasParams { idle_workers: false, aperture: ReceiveAperture::All, ..DasParams::from_config(b)? };
+    let params = BeamformParams { idle_workers: false, aperture: ReceiveAperture::All, ..BeamformParams::from_config(b)? };
     let centre = wire::ProbeMm([0.0, 0.0, 25.0]);
     let cube = grids::tracking_cube(&seq, 0, b, ReceiveAperture::All, centre);
-    let budget = DasParams { aperture: ReceiveAperture::BUDGET, aperture_centre_mm: [0.0; 2], ..params.clone() };
+    let budget = BeamformParams { aperture: ReceiveAperture::BUDGET, aperture_centre_mm: [0.0; 2], ..params.clone() };
     let fine = Grid::spanning(wire::ProbeMm([-2.5, -2.5, 22.5]), wire::ProbeMm([2.5, 2.5, 27.5]), 0.1);
-    let cov = DasParams { beamformer: Beamformer::Cov, ..params.clone() };
-    let sinc = DasParams { interpolation: Interpolation::Sinc, ..params.clone() };
+    let cov = BeamformParams { beamformer: Beamformer::Cov, ..params.clone() };
+    let sinc = BeamformParams { interpolation: Interpolation::Sinc, ..params.clone() };
     // IQ at 2 fc, as a scanner would deliver it (demodulated once here).
     let fc = seq.probe.centre_frequency_hz;
     let (iq_seq, iq) = beamform::analytic::demodulate(&seq, &rf, fc, 2);
-    let iq_params = DasParams { input: Input::Iq { demodulation_hz: fc }, ..params.clone() };
+    let iq_params = BeamformParams { input: Input::Iq { demodulation_hz: fc }, ..params.clone() };
     let cases = [
         ("coarse_tracking_cube", cube, &params, 41, false),
         ("tracking_cube_budget", grids::tracking_cube(&seq, 0, b, ReceiveAperture::BUDGET, centre), &budget, 41, false),
@@ -153,7 +153,7 @@ fn bench() -> Result<(), Box<dyn std::error::Error>> {
     ];
     let mut out = serde_json::Map::new();
     for (name, grid, params, runs, from_iq) in cases {
-        let plan = DasPlan::new(if from_iq { &iq_seq } else { &seq }, grid, params)?;
+        let plan = BeamformPlan::new(if from_iq { &iq_seq } else { &seq }, grid, params)?;
         let mut scratch = plan.scratch();
         let mut vol = vec![0f32; grid.len()];
         let ms = if from_iq {
@@ -165,7 +165,7 @@ fn bench() -> Result<(), Box<dyn std::error::Error>> {
         out.insert(
             name.into(),
             serde_json::json!({
-                "dims": grid.dims, "spacing_mm": grid.spacing_mm, "voxels": grid.len(), "kernel": plan.kernel().name(),
+                "dims": grid.dims, "spacing_mm": grid.spacing_mm, "voxels": grid.len(), "kernel": plan.engine().name(),
                 "beamformer": format!("{:?}", params.beamformer).to_lowercase(), "interpolation": format!("{:?}", params.interpolation).to_lowercase(),
                 "input": if from_iq { "iq at 2 fc" } else { "rf at 4 fc" },
                 "aperture": params.aperture.to_string(), "elements": elements,
@@ -242,7 +242,7 @@ fn volume_from_files(args: VolumeArgs) -> Result<(), Box<dyn std::error::Error>>
         }
         Ok(())
     };
-    let mut params = DasParams::from_config(&b)?;
+    let mut params = BeamformParams::from_config(&b)?;
     // clap lets through one of --rf and --iq, --iq with --demodulation-hz.
     let data = match (&args.rf, args.iq.as_ref().zip(args.demodulation_hz)) {
         (Some(p), None) => {
@@ -263,7 +263,7 @@ fn volume_from_files(args: VolumeArgs) -> Result<(), Box<dyn std::error::Error>>
     if args.complex && out.extension().is_none_or(|e| e != "npy") {
         return Err(format!("--out {}: --complex writes NumPy; name a .npy file", out.display()).into());
     }
-    let plan = DasPlan::new(&seq, grid, &params)?;
+    let plan = BeamformPlan::new(&seq, grid, &params)?;
     let mut scratch = plan.scratch();
     let channels = match &data {
         Frame::Rf(rf) => Channels::Rf(rf),
@@ -291,7 +291,7 @@ fn volume_from_files(args: VolumeArgs) -> Result<(), Box<dyn std::error::Error>>
     let voxels = if args.complex { "complex delay-and-sum".to_string() } else { b.beamformer.clone() };
     println!(
         "{}",
-        serde_json::json!({"out": out, "dims": dims, "spacing_mm": grid.spacing_mm, "origin_mm": grid.origin_mm.0, "kernel": plan.kernel().name(), "beamformer": voxels, "interpolation": b.interpolation, "beamform_ms": ms})
+        serde_json::json!({"out": out, "dims": dims, "spacing_mm": grid.spacing_mm, "origin_mm": grid.origin_mm.0, "kernel": plan.engine().name(), "beamformer": voxels, "interpolation": b.interpolation, "beamform_ms": ms})
     );
     Ok(())
 }
@@ -304,7 +304,7 @@ enum Frame {
 
 fn run(ctx: RunContext) -> wire::run::StageResult {
     let cfg = &ctx.config.beamform;
-    let params = DasParams::from_config(cfg)?;
+    let params = BeamformParams::from_config(cfg)?;
     let kernel = params.kernel;
     let kind = if params.contrast == beamform::Contrast::AmplitudeModulation { VolumeKind::Contrast } else { VolumeKind::BMode };
     let name = ShortName::new(&cfg.name);
@@ -325,7 +325,7 @@ fn run(ctx: RunContext) -> wire::run::StageResult {
     // first frame, so that its cost does not land on the scanner's first
     // frames); the tracking plan, its scratch and its publisher, made once
     // the landmark is found.
-    let mut locating: Option<DasPlan> = None;
+    let mut locating: Option<BeamformPlan> = None;
     let mut tracking = None;
     let (mut volumes, mut skipped) = (0u64, 0u64);
     let mut failure: Option<Box<dyn std::error::Error + Send + Sync>> = None;
@@ -339,7 +339,7 @@ fn run(ctx: RunContext) -> wire::run::StageResult {
             }
             if let Some(seq) = &sequence {
                 let view = grids::locate_view(seq, params.event, &ctx.config.beamform, ctx.config.sequence.depth_mm);
-                match DasPlan::new(seq, view, &locating_params(&params)) {
+                match BeamformPlan::new(seq, view, &locating_params(&params)) {
                     // No progress counted until the first volume: before its
                     // first piece of work a stage has the startup's time
                     // (the search takes seconds on a loaded machine).
@@ -451,8 +451,8 @@ fn run(ctx: RunContext) -> wire::run::StageResult {
 /// five steps nicer than the stage (the acquisition has begun: the
 /// scanner's frames come first). Not under SCHED_IDLE: behind another job
 /// on every core that thread got nothing, and the landmark was never found.
-fn locating_params(params: &DasParams) -> DasParams {
-    DasParams { aperture: ReceiveAperture::All, threads: 1, idle_workers: false, workers_nicer_by: LOCATE_NICER_BY, ..params.clone() }
+fn locating_params(params: &BeamformParams) -> BeamformParams {
+    BeamformParams { aperture: ReceiveAperture::All, threads: 1, idle_workers: false, workers_nicer_by: LOCATE_NICER_BY, ..params.clone() }
 }
 
 /// How much nicer than the stage the landmark's search runs.
@@ -474,10 +474,10 @@ fn recorded_tracking(ctx: &RunContext) -> Option<(wire::ProbeMm, Option<ReceiveA
 fn plan_tracking(
     ctx: &RunContext,
     seq: &SequenceDescriptor,
-    params: &DasParams,
-    locating: Option<DasPlan>,
+    params: &BeamformParams,
+    locating: Option<BeamformPlan>,
     rf: &[i16],
-) -> Result<(DasPlan, Grid), Box<dyn std::error::Error + Send + Sync>> {
+) -> Result<(BeamformPlan, Grid), Box<dyn std::error::Error + Send + Sync>> {
     let b = &ctx.config.beamform;
     let t0 = now_ns();
     // The frame interval in wall time (a world run slower than the clock
@@ -489,7 +489,7 @@ fn plan_tracking(
     // without locating again.
     if let Some((centre, aperture)) = recorded_tracking(ctx) {
         let params = match (params.aperture, aperture) {
-            (ReceiveAperture::Auto, Some(a)) => DasParams { aperture: a, ..params.clone() },
+            (ReceiveAperture::Auto, Some(a)) => BeamformParams { aperture: a, ..params.clone() },
             _ => params.clone(),
         };
         let t = tracking::plan(seq, &params, b, centre, rf, interval_ms)?;
@@ -501,7 +501,7 @@ fn plan_tracking(
     }
     let plan = match locating {
         Some(p) => p,
-        None => DasPlan::new(seq, grids::locate_view(seq, params.event, b, ctx.config.sequence.depth_mm), &locating_params(params))?,
+        None => BeamformPlan::new(seq, grids::locate_view(seq, params.event, b, ctx.config.sequence.depth_mm), &locating_params(params))?,
     };
     let view = *plan.grid();
     let mut scratch = plan.scratch();
@@ -534,7 +534,7 @@ fn plan_tracking(
         grid.dims,
         grid.spacing_mm,
         t.aperture,
-        t.plan.kernel().name(),
+        t.plan.engine().name(),
         (now_ns() - t0) as f64 * 1e-6
     ));
     Ok((t.plan, grid))

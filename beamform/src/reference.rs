@@ -7,19 +7,20 @@
 //! half B), formed per voxel with no composing of channel data first. The
 //! fast kernels are tested against it, for delay-and-sum and CoV alike.
 
-use crate::das::{Beamformer, Channels, DasParams, Rate, Signal, cov_value, taper};
+use crate::params::{BeamformParams, Beamformer};
 use crate::receive::Contrast;
+use crate::signal::{Channels, Rate, Signal, cov_value, taper};
 use wire::Grid;
 use wire::sequence::{SequenceDescriptor, TransmitRole};
 
 /// Beamforms an RF frame (`[event][channel][sample]`) on `grid`; values in
 /// the grid's order.
-pub fn beamform(seq: &SequenceDescriptor, grid: &Grid, params: &DasParams, rf: &[i16]) -> Vec<f32> {
+pub fn beamform(seq: &SequenceDescriptor, grid: &Grid, params: &BeamformParams, rf: &[i16]) -> Vec<f32> {
     beamform_channels(seq, grid, params, Channels::Rf(rf))
 }
 
 /// The same for RF or IQ channel data (as `params.input` says).
-pub fn beamform_channels(seq: &SequenceDescriptor, grid: &Grid, params: &DasParams, data: Channels) -> Vec<f32> {
+pub fn beamform_channels(seq: &SequenceDescriptor, grid: &Grid, params: &BeamformParams, data: Channels) -> Vec<f32> {
     let ns = seq.n_samples as usize;
     let nc = seq.n_channels as usize;
     // (event, sign) of every event the volume sums.

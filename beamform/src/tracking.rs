@@ -15,8 +15,9 @@
 //! of the machine's CPU per frame interval (a machine of 16 cores runs it
 //! at 85 Hz), else takes [`ReceiveAperture::BUDGET`].
 
-use crate::das::{DasParams, DasPlan};
 use crate::error::BeamformError;
+use crate::params::BeamformParams;
+use crate::plan::BeamformPlan;
 use wire::config::{Beamform, ReceiveAperture};
 use wire::sequence::SequenceDescriptor;
 use wire::{Grid, ProbeMm};
@@ -46,7 +47,7 @@ pub fn cores() -> usize {
 
 /// A planned tracking volume.
 pub struct Tracking {
-    pub plan: DasPlan,
+    pub plan: BeamformPlan,
     pub grid: Grid,
     /// The aperture summed (never `Auto`).
     pub aperture: ReceiveAperture,
@@ -58,10 +59,10 @@ pub struct Tracking {
 /// Plans the tracking cube around `centre` over `params.aperture`; `auto`
 /// is decided by beamforming `rf` (a frame of this sequence) with the
 /// whole aperture, frames `interval_ms` apart.
-pub fn plan(seq: &SequenceDescriptor, params: &DasParams, b: &Beamform, centre: ProbeMm, rf: &[i16], interval_ms: f64) -> Result<Tracking, BeamformError> {
-    let planned = |aperture: ReceiveAperture| -> Result<(DasPlan, Grid), BeamformError> {
+pub fn plan(seq: &SequenceDescriptor, params: &BeamformParams, b: &Beamform, centre: ProbeMm, rf: &[i16], interval_ms: f64) -> Result<Tracking, BeamformError> {
+    let planned = |aperture: ReceiveAperture| -> Result<(BeamformPlan, Grid), BeamformError> {
         let grid = crate::grids::tracking_cube(seq, params.event, b, aperture, centre);
-        Ok((DasPlan::new(seq, grid, &DasParams { aperture, aperture_centre_mm: [centre.0[0], centre.0[1]], ..params.clone() })?, grid))
+        Ok((BeamformPlan::new(seq, grid, &BeamformParams { aperture, aperture_centre_mm: [centre.0[0], centre.0[1]], ..params.clone() })?, grid))
     };
     if params.aperture != ReceiveAperture::Auto {
         let (plan, grid) = planned(params.aperture)?;
@@ -70,7 +71,7 @@ pub fn plan(seq: &SequenceDescriptor, params: &DasParams, b: &Beamform, centre: 
     // Timed on one thread: its cost in core-ms, without taking the cores
     // from the scanner while the acquisition has begun.
     let grid = crate::grids::tracking_cube(seq, params.event, b, ReceiveAperture::All, centre);
-    let one_thread = DasPlan::new(seq, grid, &DasParams { aperture: ReceiveAperture::All, threads: 1, ..params.clone() })?;
+    let one_thread = BeamformPlan::new(seq, grid, &BeamformParams { aperture: ReceiveAperture::All, threads: 1, ..params.clone() })?;
     let core_ms = median_ms(&one_thread, rf)?;
     drop(one_thread);
     let (keep, budget) = keeps_whole_aperture(core_ms, 1, cores(), interval_ms);
@@ -81,7 +82,7 @@ pub fn plan(seq: &SequenceDescriptor, params: &DasParams, b: &Beamform, centre: 
 
 /// Median wall time of beamforming `rf` with `plan`, after a first run
 /// that warms its buffers.
-fn median_ms(plan: &DasPlan, rf: &[i16]) -> Result<f64, BeamformError> {
+fn median_ms(plan: &BeamformPlan, rf: &[i16]) -> Result<f64, BeamformError> {
     let mut scratch = plan.scratch();
     let mut out = vec![0f32; plan.grid().len()];
     wire::stats::median_ms(TIMING_RUNS, || plan.beamform(rf, &mut scratch, &mut out))
@@ -91,7 +92,7 @@ fn median_ms(plan: &DasPlan, rf: &[i16]) -> Result<f64, BeamformError> {
 /// elements and its cube voxels. What `supervisor start` checks before
 /// anything runs, with the key to change.
 pub fn check(seq: &SequenceDescriptor, b: &Beamform) -> Result<(), String> {
-    let params = DasParams::from_config(b).map_err(|e| e.to_string())?;
+    let params = BeamformParams::from_config(b).map_err(|e| e.to_string())?;
     let aperture = if params.aperture == ReceiveAperture::Auto { ReceiveAperture::BUDGET } else { params.aperture };
     crate::aperture::elements(seq, aperture, [0.0; 2]).map_err(|e| e.to_string())?;
     // Around the middle of the record's depths.

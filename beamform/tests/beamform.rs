@@ -4,7 +4,7 @@
 use acquire::phantom::Phantom;
 use acquire::synth::Synthesiser;
 use beamform::lattice::lattice_grid;
-use beamform::{DasParams, DasPlan, Kernel, locate, reference};
+use beamform::{BeamformParams, BeamformPlan, Engine, Kernel, locate, reference};
 use wire::config::Pipeline;
 use wire::sequence::SequenceDescriptor;
 use wire::{Grid, ProbeMm};
@@ -52,7 +52,7 @@ fn a_point_target_beamforms_to_its_voxel() {
         let rf = rf_of(&seq, &points(&[p]), -40.0);
         let grid = Grid::centred(ProbeMm([0.0, 0.0, 25.0]), [0.4; 3], [31, 31, 31]);
         for kernel in kernels() {
-            let plan = DasPlan::new(&seq, grid, &DasParams { kernel, threads: 2, ..DasParams::default() }).unwrap();
+            let plan = BeamformPlan::new(&seq, grid, &BeamformParams { kernel, threads: 2, ..BeamformParams::default() }).unwrap();
             let mut scratch = plan.scratch();
             let mut vol = vec![0f32; grid.len()];
             plan.beamform(&rf, &mut scratch, &mut vol).unwrap();
@@ -63,7 +63,7 @@ fn a_point_target_beamforms_to_its_voxel() {
                 assert!((at[a] - p[a] as f64).abs() < 1e-3, "point {i} kernel {kernel:?} axis {a}: voxel at {at:?}, point at {p:?}");
             }
             // The peak stands far above the volume's median (a focused image).
-            assert_eq!(plan.kernel(), kernel);
+            assert_eq!(plan.engine().name(), kernel.name());
             let mut sorted = vol.clone();
             sorted.sort_by(f32::total_cmp);
             assert!(vol[best] > 30.0 * sorted[sorted.len() / 2], "kernel {kernel:?}: weak focus");
@@ -77,8 +77,8 @@ fn a_point_on_a_lattice_voxel_peaks_there_with_the_lattice_kernel() {
     for p in [[0.15f32, -0.3, 25.0], [1.35, 0.9, 21.4], [-2.85, 3.6, 29.0]] {
         let rf = rf_of(&seq, &points(&[p]), -40.0);
         let grid = lattice_grid(&seq, 0, ProbeMm([0.0, 0.0, 25.0]), [12.4; 3], 0.4).unwrap();
-        let plan = DasPlan::new(&seq, grid, &DasParams { threads: 2, ..DasParams::default() }).unwrap();
-        assert_eq!(plan.kernel(), Kernel::Lattice);
+        let plan = BeamformPlan::new(&seq, grid, &BeamformParams { threads: 2, ..BeamformParams::default() }).unwrap();
+        assert_eq!(plan.engine(), Engine::Lattice);
         let mut scratch = plan.scratch();
         let mut vol = vec![0f32; grid.len()];
         plan.beamform(&rf, &mut scratch, &mut vol).unwrap();
@@ -99,12 +99,12 @@ fn fast_kernels_match_the_reference_on_a_phantom() {
     let rf = rf_of(&seq, &phantom, -30.0);
     // A slab through the landmark, small enough for the slow reference.
     let grid = Grid::centred(ProbeMm([0.2, -0.1, 25.0]), [0.4; 3], [9, 7, 40]);
-    let params = DasParams { threads: 2, ..DasParams::default() };
+    let params = BeamformParams { threads: 2, ..BeamformParams::default() };
     let truth = reference::beamform(&seq, &grid, &params, &rf);
     let peak = truth.iter().cloned().fold(0f32, f32::max);
     for kernel in kernels() {
-        let plan = DasPlan::new(&seq, grid, &DasParams { kernel, ..params.clone() }).unwrap();
-        assert_eq!(plan.kernel(), kernel);
+        let plan = BeamformPlan::new(&seq, grid, &BeamformParams { kernel, ..params.clone() }).unwrap();
+        assert_eq!(plan.engine().name(), kernel.name());
         let mut scratch = plan.scratch();
         let mut vol = vec![0f32; grid.len()];
         plan.beamform(&rf, &mut scratch, &mut vol).unwrap();
@@ -121,14 +121,14 @@ fn band_limited_kernels_match_the_band_limited_reference() {
     let cfg = Pipeline::default();
     let phantom = Phantom::generate(&cfg.phantom, &seq.probe, [20.0, 0.0, 0.0], 45.0, 13);
     let rf = rf_of(&seq, &phantom, -30.0);
-    let params = DasParams { threads: 2, envelope_fwhm_mm: 0.4, ..DasParams::default() };
+    let params = BeamformParams { threads: 2, envelope_fwhm_mm: 0.4, ..BeamformParams::default() };
     let lattice = Grid { origin_mm: ProbeMm([-1.35, -0.6, 23.0]), spacing_mm: [0.3, 0.3, 0.4], dims: [8, 6, 12], _reserved: 0 };
     let columns = Grid::centred(ProbeMm([0.1, 0.2, 25.0]), [0.4; 3], [6, 5, 12]);
     for (grid, kernels) in [(lattice, vec![Kernel::Lattice]), (columns, kernels())] {
         let truth = reference::beamform(&seq, &grid, &params, &rf);
         let peak = truth.iter().cloned().fold(0f32, f32::max);
         for kernel in kernels {
-            let plan = DasPlan::new(&seq, grid, &DasParams { kernel, ..params.clone() }).unwrap();
+            let plan = BeamformPlan::new(&seq, grid, &BeamformParams { kernel, ..params.clone() }).unwrap();
             let mut scratch = plan.scratch();
             let mut vol = vec![0f32; grid.len()];
             plan.beamform(&rf, &mut scratch, &mut vol).unwrap();
@@ -146,8 +146,8 @@ fn band_limiting_lengthens_a_points_envelope_in_depth_to_what_was_asked() {
     // A column of fine depth steps through the point.
     let grid = Grid { origin_mm: ProbeMm([0.15, -0.3, 24.0]), spacing_mm: [0.3, 0.3, 0.01], dims: [1, 1, 201], _reserved: 0 };
     for (fwhm, expect) in [(0.0, 0.12), (0.4, 0.4), (0.8, 0.8)] {
-        let params = DasParams { threads: 1, envelope_fwhm_mm: fwhm, kernel: Kernel::Lattice, ..DasParams::default() };
-        let plan = DasPlan::new(&seq, grid, &params).unwrap();
+        let params = BeamformParams { threads: 1, envelope_fwhm_mm: fwhm, kernel: Kernel::Lattice, ..BeamformParams::default() };
+        let plan = BeamformPlan::new(&seq, grid, &params).unwrap();
         let mut scratch = plan.scratch();
         let mut vol = vec![0f32; grid.len()];
         plan.beamform(&rf, &mut scratch, &mut vol).unwrap();
@@ -166,10 +166,10 @@ fn the_lattice_kernel_is_exact_on_lattice_voxels() {
     // Voxels on element positions (pitch 0.3 mm, elements at x = +-0.15 +
     // 0.3 k, y = 0.3 k), reaching past the aperture on one side.
     let grid = Grid { origin_mm: ProbeMm([-1.35, 3.9, 22.0]), spacing_mm: [0.3, 0.3, 0.4], dims: [9, 8, 20], _reserved: 0 };
-    let params = DasParams { threads: 2, kernel: Kernel::Lattice, ..DasParams::default() };
+    let params = BeamformParams { threads: 2, kernel: Kernel::Lattice, ..BeamformParams::default() };
     let truth = reference::beamform(&seq, &grid, &params, &rf);
     let peak = truth.iter().cloned().fold(0f32, f32::max);
-    let plan = DasPlan::new(&seq, grid, &params).unwrap();
+    let plan = BeamformPlan::new(&seq, grid, &params).unwrap();
     let mut scratch = plan.scratch();
     let mut vol = vec![0f32; grid.len()];
     plan.beamform(&rf, &mut scratch, &mut vol).unwrap();
@@ -181,18 +181,18 @@ fn the_lattice_kernel_is_exact_on_lattice_voxels() {
 fn auto_picks_the_lattice_for_a_plane_wave_and_refuses_it_when_steered() {
     let seq = sequence();
     let grid = Grid::centred(ProbeMm([0.0, 0.0, 25.0]), [0.4; 3], [8, 8, 8]);
-    assert_ne!(DasPlan::new(&seq, grid, &DasParams::default()).unwrap().kernel(), Kernel::Lattice, "0.4 mm voxels are off the lattice");
-    let e = DasPlan::new(&seq, grid, &DasParams { kernel: Kernel::Lattice, ..DasParams::default() }).err().unwrap();
+    assert_ne!(BeamformPlan::new(&seq, grid, &BeamformParams::default()).unwrap().engine(), Engine::Lattice, "0.4 mm voxels are off the lattice");
+    let e = BeamformPlan::new(&seq, grid, &BeamformParams { kernel: Kernel::Lattice, ..BeamformParams::default() }).err().unwrap();
     assert!(e.to_string().contains("not on the element lattice"), "{e}");
     let grid = lattice_grid(&seq, 0, ProbeMm([0.1, 0.0, 25.0]), [3.0, 3.0, 3.2], 0.4).unwrap();
     assert_eq!(grid.dims, [10, 10, 8]);
-    assert_eq!(DasPlan::new(&seq, grid, &DasParams::default()).unwrap().kernel(), Kernel::Lattice);
+    assert_eq!(BeamformPlan::new(&seq, grid, &BeamformParams::default()).unwrap().engine(), Engine::Lattice);
     let mut steered = seq.clone();
     for e in &mut steered.events {
         e.plane_wave_angles_rad = [0.1, 0.0];
     }
-    assert_ne!(DasPlan::new(&steered, grid, &DasParams::default()).unwrap().kernel(), Kernel::Lattice);
-    let e = DasPlan::new(&steered, grid, &DasParams { kernel: Kernel::Lattice, ..DasParams::default() }).err().unwrap();
+    assert_ne!(BeamformPlan::new(&steered, grid, &BeamformParams::default()).unwrap().engine(), Engine::Lattice);
+    let e = BeamformPlan::new(&steered, grid, &BeamformParams { kernel: Kernel::Lattice, ..BeamformParams::default() }).err().unwrap();
     assert!(e.to_string().contains("steered"), "{e}");
 }
 
@@ -205,7 +205,7 @@ fn the_landmark_is_located_in_the_full_view() {
     let phantom = Phantom::generate(&phantom_cfg, &seq.probe, [20.0, 0.0, 0.0], 45.0, 2);
     let rf = rf_of(&seq, &phantom, -30.0);
     let grid = Grid::spanning(ProbeMm([-10.0, -10.0, 3.0]), ProbeMm([10.0, 10.0, 45.0]), 0.4);
-    let plan = DasPlan::new(&seq, grid, &DasParams { threads: 2, ..DasParams::default() }).unwrap();
+    let plan = BeamformPlan::new(&seq, grid, &BeamformParams { threads: 2, ..BeamformParams::default() }).unwrap();
     let mut scratch = plan.scratch();
     let mut vol = vec![0f32; grid.len()];
     plan.beamform(&rf, &mut scratch, &mut vol).unwrap();
@@ -219,7 +219,7 @@ fn the_landmark_is_located_in_the_full_view() {
 fn bad_input_is_refused_with_what_is_wrong() {
     let seq = sequence();
     let grid = Grid::centred(ProbeMm([0.0, 0.0, 25.0]), [0.4; 3], [8, 8, 8]);
-    let plan = DasPlan::new(&seq, grid, &DasParams::default()).unwrap();
+    let plan = BeamformPlan::new(&seq, grid, &BeamformParams::default()).unwrap();
     let mut scratch = plan.scratch();
     let mut vol = vec![0f32; grid.len()];
     let e = plan.beamform(&[0i16; 100], &mut scratch, &mut vol).unwrap_err();
@@ -227,16 +227,16 @@ fn bad_input_is_refused_with_what_is_wrong() {
     let e = plan.beamform(&vec![0i16; seq.frame_len()], &mut scratch, &mut vol[..10]).unwrap_err();
     assert!(e.to_string().contains("grid has 512"), "{e}");
     let above = Grid::centred(ProbeMm([0.0, 0.0, 1.0]), [0.4; 3], [8, 8, 8]);
-    assert!(DasPlan::new(&seq, above, &DasParams::default()).is_err());
+    assert!(BeamformPlan::new(&seq, above, &BeamformParams::default()).is_err());
     // A one-event sequence (1024 channels, no multiplexer) has no event 3.
     let mut cfg = Pipeline::default();
     (cfg.scanner.channels, cfg.sequence.kind) = (1024, "bmode".into());
     let direct = acquire::Plan::new(&cfg).unwrap().sequence;
-    let e = DasPlan::new(&direct, grid, &DasParams { event: 3, ..DasParams::default() }).err().unwrap();
+    let e = BeamformPlan::new(&direct, grid, &BeamformParams { event: 3, ..BeamformParams::default() }).err().unwrap();
     assert!(e.to_string().contains("event 3 does not exist"), "{e}");
     // Contrast needs the amplitude-modulation halves.
     cfg.scanner.channels = 256;
     let bmode = acquire::Plan::new(&cfg).unwrap().sequence;
-    let e = DasPlan::new(&bmode, grid, &DasParams { contrast: beamform::Contrast::AmplitudeModulation, ..DasParams::default() }).err().unwrap();
+    let e = BeamformPlan::new(&bmode, grid, &BeamformParams { contrast: beamform::Contrast::AmplitudeModulation, ..BeamformParams::default() }).err().unwrap();
     assert!(e.to_string().contains("sequence.kind = \"am\""), "{e}");
 }

@@ -5,9 +5,9 @@
 use acquire::phantom::Phantom;
 use acquire::synth::Synthesiser;
 use beamform::analytic::demodulate;
-use beamform::das::{Beamformer, Channels, Input, Interpolation};
 use beamform::lattice::lattice_grid;
-use beamform::{DasParams, DasPlan, Kernel, reference};
+use beamform::{BeamformParams, BeamformPlan, Kernel, reference};
+use beamform::{Beamformer, Channels, Input, Interpolation};
 use wire::config::Pipeline;
 use wire::sequence::SequenceDescriptor;
 use wire::{Grid, ProbeMm};
@@ -33,9 +33,9 @@ fn column_kernels() -> Vec<Kernel> {
     k
 }
 
-fn run(seq: &SequenceDescriptor, grid: Grid, params: &DasParams, rf: &[i16]) -> Vec<f32> {
-    let plan = DasPlan::new(seq, grid, params).unwrap();
-    assert!(params.kernel == Kernel::Auto || plan.kernel() == params.kernel);
+fn run(seq: &SequenceDescriptor, grid: Grid, params: &BeamformParams, rf: &[i16]) -> Vec<f32> {
+    let plan = BeamformPlan::new(seq, grid, params).unwrap();
+    assert!(params.kernel == Kernel::Auto || plan.engine().name() == params.kernel.name());
     let mut scratch = plan.scratch();
     let mut vol = vec![0f32; grid.len()];
     plan.beamform(rf, &mut scratch, &mut vol).unwrap();
@@ -66,15 +66,15 @@ fn cov_kernels_match_the_reference_on_a_phantom() {
     let cfg = Pipeline::default();
     let phantom = Phantom::generate(&cfg.phantom, &seq.probe, [20.0, 0.0, 0.0], 45.0, 21);
     let rf = rf_of(&seq, &phantom, -30.0, 3);
-    let params = DasParams { threads: 2, beamformer: Beamformer::Cov, ..DasParams::default() };
+    let params = BeamformParams { threads: 2, beamformer: Beamformer::Cov, ..BeamformParams::default() };
     let lattice = Grid { origin_mm: ProbeMm([-1.35, -0.6, 23.0]), spacing_mm: [0.3, 0.3, 0.4], dims: [8, 6, 12], _reserved: 0 };
     let columns = Grid::centred(ProbeMm([0.1, 0.2, 25.0]), [0.4; 3], [6, 5, 12]);
     for (grid, kernels) in [(lattice, vec![Kernel::Lattice]), (columns, column_kernels())] {
         let truth = reference::beamform(&seq, &grid, &params, &rf);
-        let das = reference::beamform(&seq, &grid, &DasParams { beamformer: Beamformer::Das, ..params.clone() }, &rf);
+        let das = reference::beamform(&seq, &grid, &BeamformParams { beamformer: Beamformer::Das, ..params.clone() }, &rf);
         assert!(truth.iter().zip(&das).any(|(c, d)| (c - d).abs() > 0.1 * d), "CoV must differ from DAS");
         for kernel in kernels {
-            let vol = run(&seq, grid, &DasParams { kernel, ..params.clone() }, &rf);
+            let vol = run(&seq, grid, &BeamformParams { kernel, ..params.clone() }, &rf);
             let (worst, peak) = worst_error(&truth, &vol);
             // A ratio of differences of sums: f32 sums and fixed-point delays
             // give 0.5 % of the peak at worst.
@@ -105,8 +105,8 @@ fn cov_narrows_a_bubble_and_darkens_what_is_not_one() {
     let (a, b) = ([-0.6f32, 0.3, 24.0], [0.6f32, 0.3, 24.0]);
     let rf = rf_of(&seq, &Phantom::points(&[a, b]), -20.0, 8);
     let line = Grid { origin_mm: ProbeMm([-4.0, 0.3, 24.0]), spacing_mm: [0.02, 0.3, 0.1], dims: [401, 1, 1], _reserved: 0 };
-    let das = run(&seq, line, &DasParams { threads: 2, ..DasParams::default() }, &rf);
-    let cov = run(&seq, line, &DasParams { threads: 2, beamformer: Beamformer::Cov, ..DasParams::default() }, &rf);
+    let das = run(&seq, line, &BeamformParams { threads: 2, ..BeamformParams::default() }, &rf);
+    let cov = run(&seq, line, &BeamformParams { threads: 2, beamformer: Beamformer::Cov, ..BeamformParams::default() }, &rf);
     // Around bubble a: voxels -1.2 .. 0 mm.
     let (wa_das, wa_cov) = (width_at_half(&das[140..201]) * 0.02, width_at_half(&cov[140..201]) * 0.02);
     assert!(wa_cov < 0.8 * wa_das, "-6 dB width: CoV {wa_cov:.3} mm, DAS {wa_das:.3} mm");
@@ -126,19 +126,19 @@ fn sinc_interpolation_matches_its_reference_and_moves_the_image_little() {
     let cfg = Pipeline::default();
     let phantom = Phantom::generate(&cfg.phantom, &seq.probe, [20.0, 0.0, 0.0], 45.0, 5);
     let rf = rf_of(&seq, &phantom, -30.0, 4);
-    let params = DasParams { threads: 2, interpolation: Interpolation::Sinc, ..DasParams::default() };
+    let params = BeamformParams { threads: 2, interpolation: Interpolation::Sinc, ..BeamformParams::default() };
     let lattice = Grid { origin_mm: ProbeMm([-1.35, -0.6, 23.0]), spacing_mm: [0.3, 0.3, 0.4], dims: [8, 6, 10], _reserved: 0 };
     let columns = Grid::centred(ProbeMm([0.1, 0.2, 25.0]), [0.4; 3], [6, 5, 10]);
     for (grid, kernels) in [(lattice, vec![Kernel::Lattice]), (columns, column_kernels())] {
         let truth = reference::beamform(&seq, &grid, &params, &rf);
         for kernel in kernels {
-            let vol = run(&seq, grid, &DasParams { kernel, ..params.clone() }, &rf);
+            let vol = run(&seq, grid, &BeamformParams { kernel, ..params.clone() }, &rf);
             let (worst, peak) = worst_error(&truth, &vol);
             assert!(worst <= 1e-3 * peak, "kernel {kernel:?}: worst {worst}, peak {peak}");
         }
         // Linear interpolation's error is small after summing a thousand
         // channels: the two images agree closely.
-        let linear = reference::beamform(&seq, &grid, &DasParams { interpolation: Interpolation::Linear, ..params.clone() }, &rf);
+        let linear = reference::beamform(&seq, &grid, &BeamformParams { interpolation: Interpolation::Linear, ..params.clone() }, &rf);
         assert!(correlation(&truth, &linear) > 0.99);
     }
 }
@@ -150,7 +150,7 @@ fn iq_channel_data_give_the_image_the_rf_gives() {
     let phantom = Phantom::generate(&cfg.phantom, &seq.probe, [20.0, 0.0, 0.0], 45.0, 9);
     let rf = rf_of(&seq, &phantom, -30.0, 6);
     let fc = seq.probe.centre_frequency_hz;
-    let iq_params = DasParams { threads: 2, input: Input::Iq { demodulation_hz: fc }, ..DasParams::default() };
+    let iq_params = BeamformParams { threads: 2, input: Input::Iq { demodulation_hz: fc }, ..BeamformParams::default() };
     let lattice = lattice_grid(&seq, 0, ProbeMm([0.0, 0.0, 25.0]), [2.4, 1.8, 4.0], 0.4).unwrap();
     let columns = Grid::centred(ProbeMm([0.1, 0.2, 25.0]), [0.4; 3], [6, 5, 10]);
     // Demodulated at fc and kept at 2 fc (half the RF's samples, the whole
@@ -160,14 +160,14 @@ fn iq_channel_data_give_the_image_the_rf_gives() {
     // on the baseband instead of the RF's band-pass.
     for (decimation, agreement, envelope_fwhm_mm) in [(2, 0.98, 0.0), (4, 0.95, 0.0), (2, 0.98, 0.4), (4, 0.98, 0.4)] {
         let (iq_seq, iq) = demodulate(&seq, &rf, fc, decimation);
-        let iq_params = DasParams { envelope_fwhm_mm, ..iq_params.clone() };
+        let iq_params = BeamformParams { envelope_fwhm_mm, ..iq_params.clone() };
         for (grid, kernels) in [(lattice, vec![Kernel::Lattice]), (columns, column_kernels())] {
-            let from_rf = run(&seq, grid, &DasParams { threads: 2, envelope_fwhm_mm, ..DasParams::default() }, &rf);
+            let from_rf = run(&seq, grid, &BeamformParams { threads: 2, envelope_fwhm_mm, ..BeamformParams::default() }, &rf);
             let truth = reference::beamform_channels(&iq_seq, &grid, &iq_params, Channels::Iq(&iq));
             let r = correlation(&from_rf, &truth);
             assert!(r > agreement, "IQ at fs / {decimation}, envelope {envelope_fwhm_mm} mm: correlation with the RF image {r:.4}");
             for kernel in kernels {
-                let plan = DasPlan::new(&iq_seq, grid, &DasParams { kernel, ..iq_params.clone() }).unwrap();
+                let plan = BeamformPlan::new(&iq_seq, grid, &BeamformParams { kernel, ..iq_params.clone() }).unwrap();
                 let mut scratch = plan.scratch();
                 let mut vol = vec![0f32; grid.len()];
                 plan.beamform_iq(&iq, &mut scratch, &mut vol).unwrap();
@@ -184,10 +184,10 @@ fn iq_channel_data_give_the_image_the_rf_gives() {
     // quadratic echo's residue lies at 0 and 2 fc, mostly outside an IQ
     // band around fc, so it is checked against the reference, not the RF).
     let (iq_seq, iq) = demodulate(&seq, &rf, fc, 2);
-    let am = DasParams { contrast: beamform::Contrast::AmplitudeModulation, ..iq_params.clone() };
+    let am = BeamformParams { contrast: beamform::Contrast::AmplitudeModulation, ..iq_params.clone() };
     let grid = Grid::centred(ProbeMm([0.1, 0.2, 25.0]), [0.4; 3], [6, 6, 8]);
     let truth = reference::beamform_channels(&iq_seq, &grid, &am, Channels::Iq(&iq));
-    let plan = DasPlan::new(&iq_seq, grid, &am).unwrap();
+    let plan = BeamformPlan::new(&iq_seq, grid, &am).unwrap();
     let mut scratch = plan.scratch();
     let mut vol = vec![0f32; grid.len()];
     plan.beamform_iq(&iq, &mut scratch, &mut vol).unwrap();
@@ -211,8 +211,8 @@ fn complex_voxels_are_the_magnitudes_phases_and_add_as_echoes_do() {
     let grid = Grid::centred(ProbeMm([0.15, 0.2, 25.0]), [0.1; 3], [12, 7, 9]);
     for kernel in column_kernels() {
         for beamformer in [Beamformer::Das, Beamformer::Cov] {
-            let params = DasParams { threads: 2, kernel, beamformer, ..DasParams::default() };
-            let plan = DasPlan::new(&seq, grid, &params).unwrap();
+            let params = BeamformParams { threads: 2, kernel, beamformer, ..BeamformParams::default() };
+            let plan = BeamformPlan::new(&seq, grid, &params).unwrap();
             let mut scratch = plan.scratch();
             let mut complex = |rf: &[i16]| {
                 let mut v = vec![[0f32; 2]; grid.len()];
@@ -241,7 +241,7 @@ fn complex_voxels_are_the_magnitudes_phases_and_add_as_echoes_do() {
     }
     // The lattice kernel sums magnitudes only: refused, with what to do.
     let lattice = lattice_grid(&seq, 0, ProbeMm([0.0, 0.0, 25.0]), [2.4, 1.8, 1.0], 0.1).unwrap();
-    let plan = DasPlan::new(&seq, lattice, &DasParams { threads: 2, kernel: Kernel::Lattice, ..DasParams::default() }).unwrap();
+    let plan = BeamformPlan::new(&seq, lattice, &BeamformParams { threads: 2, kernel: Kernel::Lattice, ..BeamformParams::default() }).unwrap();
     let e = plan.beamform_complex(Channels::Rf(&rf_ab), &mut plan.scratch(), &mut vec![[0f32; 2]; lattice.len()]).unwrap_err().to_string();
     assert!(e.contains("complex voxels") && e.contains("portable"), "{e}");
 }

@@ -13,8 +13,8 @@ use crate::localise::{Denoise, Found, Localiser, Psf, denoise, estimate_psf, loc
 use crate::score::{Figures, Scores, Zone, score, truth_reach_mm};
 use crate::truth::{BubbleTruth, TrueBubble};
 use acquire::recording::Recording;
-use beamform::das::Beamformer;
-use beamform::{Contrast, DasParams, DasPlan};
+use beamform::Beamformer;
+use beamform::{BeamformParams, BeamformPlan, Contrast};
 use serde::Serialize;
 use std::ops::Range;
 use wire::{Grid, ProbeMm};
@@ -187,14 +187,14 @@ pub fn run(
         return Err(UlmError::Input("--every must be at least 1".into()));
     }
     let grid = region_grid(rec, params)?;
-    let das = DasParams {
+    let das = BeamformParams {
         contrast: Contrast::AmplitudeModulation,
         beamformer: params.beamformer,
         envelope_fwhm_mm: params.envelope_fwhm_mm,
         threads: params.threads,
-        ..DasParams::default()
+        ..BeamformParams::default()
     };
-    let plan = DasPlan::new(seq, grid, &das)?;
+    let plan = BeamformPlan::new(seq, grid, &das)?;
     let mut scratch = plan.scratch();
     let selected = crate::select_frames(rec, params.frames.as_ref(), params.every);
     let (good, bad): (Vec<usize>, Vec<usize>) = selected.iter().partition(|&&i| rec.check(i));

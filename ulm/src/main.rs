@@ -194,8 +194,8 @@ struct LocaliseArgs {
     #[arg(long, default_value = "ncc-cubic", value_parser = ulm::localise::Localiser::from_name)]
     localiser: ulm::localise::Localiser,
     /// "cov" (the paper's) or "das".
-    #[arg(long, default_value = "cov", value_parser = |s: &str| beamform::das::Beamformer::from_name(s).map_err(|e| e.to_string()))]
-    beamformer: beamform::das::Beamformer,
+    #[arg(long, default_value = "cov", value_parser = |s: &str| beamform::Beamformer::from_name(s).map_err(|e| e.to_string()))]
+    beamformer: beamform::Beamformer,
     #[arg(long, default_value_t = 0.1)]
     voxel_mm: f64,
     #[arg(long, default_value_t = 0.2)]

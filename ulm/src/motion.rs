@@ -18,7 +18,7 @@ use crate::UlmError;
 use crate::maps::gaussian_smooth;
 use crate::plans::{FullView, ShiftedPlans};
 use acquire::recording::Recording;
-use beamform::{Contrast, DasParams};
+use beamform::{BeamformParams, Contrast};
 use register::TranslationTracker;
 use register::lm::{self, LmParams};
 use serde::{Deserialize, Serialize};
@@ -126,7 +126,7 @@ pub struct Site {
 /// landmark): in a weakly scattering phantom the contrast region holds
 /// little tissue and the flowing bubbles dominate its B-mode, while the
 /// landmark moves with the tissue and nothing else.
-pub fn site(rec: &Recording, reference_frame: usize, voxel_mm: f64, params: &MotionParams, das: &DasParams) -> Result<Site, UlmError> {
+pub fn site(rec: &Recording, reference_frame: usize, voxel_mm: f64, params: &MotionParams, das: &BeamformParams) -> Result<Site, UlmError> {
     if let Some(b) = params.region_mm {
         if b.iter().any(|r| !(r[0] < r[1])) || !(b[2][0] > 0.0) {
             return Err(UlmError::Input(format!("motion region {b:?} mm: each range from low to high, below the probe")));
@@ -148,9 +148,9 @@ const REFINEMENTS: usize = 1;
 impl<'a> Motion<'a> {
     /// Beamforms the reference frame (`reference_frame`, an index into the
     /// recording) on the site's grid (see [`site`]).
-    pub fn new(rec: &'a Recording, site: &Site, reference_frame: usize, das: &DasParams, params: MotionParams) -> Result<Motion<'a>, UlmError> {
+    pub fn new(rec: &'a Recording, site: &Site, reference_frame: usize, das: &BeamformParams, params: MotionParams) -> Result<Motion<'a>, UlmError> {
         let grid = site.grid;
-        let bmode = DasParams { contrast: Contrast::BMode, beamformer: beamform::das::Beamformer::Das, ..das.clone() };
+        let bmode = BeamformParams { contrast: Contrast::BMode, beamformer: beamform::Beamformer::Das, ..das.clone() };
         let mut plans = ShiftedPlans::new(&rec.sequence, grid, bmode, 24);
         let mut envelope = Vec::new();
         plans.beamform(&rec.frame(reference_frame)?, [0; 3], &mut envelope)?;

@@ -7,22 +7,22 @@
 //! ([`FullView`]).
 
 use crate::UlmError;
-use beamform::{Contrast, DasParams, DasPlan, Scratch};
+use beamform::{BeamformParams, BeamformPlan, Contrast, Scratch};
 use std::collections::VecDeque;
 use wire::sequence::SequenceDescriptor;
 use wire::{Grid, ProbeMm};
 
 pub struct ShiftedPlans<'a> {
     seq: &'a SequenceDescriptor,
-    params: DasParams,
+    params: BeamformParams,
     base: Grid,
     /// Most recently used first.
-    plans: VecDeque<([i64; 3], DasPlan, Scratch)>,
+    plans: VecDeque<([i64; 3], BeamformPlan, Scratch)>,
     capacity: usize,
 }
 
 impl<'a> ShiftedPlans<'a> {
-    pub fn new(seq: &'a SequenceDescriptor, base: Grid, params: DasParams, capacity: usize) -> ShiftedPlans<'a> {
+    pub fn new(seq: &'a SequenceDescriptor, base: Grid, params: BeamformParams, capacity: usize) -> ShiftedPlans<'a> {
         ShiftedPlans { seq, params, base, plans: VecDeque::new(), capacity: capacity.max(1) }
     }
 
@@ -54,7 +54,7 @@ impl<'a> ShiftedPlans<'a> {
                 if self.plans.len() >= self.capacity {
                     self.plans.pop_back();
                 }
-                let plan = DasPlan::new(self.seq, grid, &self.params)?;
+                let plan = BeamformPlan::new(self.seq, grid, &self.params)?;
                 let scratch = plan.scratch();
                 self.plans.push_front((shift, plan, scratch));
             }
@@ -70,7 +70,7 @@ impl<'a> ShiftedPlans<'a> {
     pub fn beamform_at(&self, rf: &[i16], offset_mm: [f64; 3], out: &mut Vec<f32>) -> Result<Grid, UlmError> {
         let o = self.base.origin_mm.0;
         let grid = Grid { origin_mm: ProbeMm([0, 1, 2].map(|a| o[a] + offset_mm[a])), ..self.base };
-        let plan = DasPlan::new(self.seq, grid, &self.params)?;
+        let plan = BeamformPlan::new(self.seq, grid, &self.params)?;
         out.resize(grid.len(), 0.0);
         plan.beamform(rf, &mut plan.scratch(), out)?;
         Ok(grid)
@@ -80,21 +80,21 @@ impl<'a> ShiftedPlans<'a> {
 /// The full view at the stage's coarse voxel, in B-mode, to find the
 /// landmark in.
 pub struct FullView {
-    plan: DasPlan,
+    plan: BeamformPlan,
     scratch: Scratch,
     volume: Vec<f32>,
 }
 
 impl FullView {
     /// `das`'s kernel and threads; B-mode DAS with the stage's envelope.
-    pub fn new(seq: &SequenceDescriptor, das: &DasParams) -> Result<FullView, UlmError> {
+    pub fn new(seq: &SequenceDescriptor, das: &BeamformParams) -> Result<FullView, UlmError> {
         let cfg = wire::config::Beamform::default();
         let depth_mm = (seq.t0_s + seq.n_samples as f64 / seq.sampling_frequency_hz) * seq.speed_of_sound_m_s * 1e3 / 2.0;
         let view = beamform::grids::locate_view(seq, 0, &cfg, depth_mm);
-        let plan = DasPlan::new(
+        let plan = BeamformPlan::new(
             seq,
             view,
-            &DasParams { contrast: Contrast::BMode, beamformer: beamform::das::Beamformer::Das, envelope_fwhm_mm: cfg.envelope_fwhm_mm, ..das.clone() },
+            &BeamformParams { contrast: Contrast::BMode, beamformer: beamform::Beamformer::Das, envelope_fwhm_mm: cfg.envelope_fwhm_mm, ..das.clone() },
         )?;
         let scratch = plan.scratch();
         Ok(FullView { plan, scratch, volume: vec![0.0; view.len()] })

@@ -36,7 +36,7 @@ type NamedVolume = (&'static str, formats::Volume);
 use crate::true_tracks::TrueTracks;
 use crate::truth::{BubbleTruth, TrueBubble, Truth};
 use acquire::recording::Recording;
-use beamform::{Contrast, DasParams};
+use beamform::{BeamformParams, Contrast};
 use serde::Serialize;
 use std::collections::{BTreeMap, HashSet};
 use std::io::Write;
@@ -83,7 +83,7 @@ struct Setup<'a> {
     /// The landmark's true position per frame, and at the reference frame.
     motion_truth: Option<(&'a Truth, [f64; 3])>,
     params: &'a Params,
-    das: DasParams,
+    das: BeamformParams,
     region: Grid,
     motion_site: Option<Site>,
     psf: Psf,
@@ -155,8 +155,13 @@ pub fn process(
     let chunks: Vec<&[usize]> = selected.chunks(params.chunk_frames).collect();
     let threads =
         if l.threads == 0 && params.jobs > 1 { (std::thread::available_parallelism().map_or(1, |n| n.get()) / params.jobs).max(1) } else { l.threads };
-    let das =
-        DasParams { contrast: Contrast::AmplitudeModulation, beamformer: l.beamformer, envelope_fwhm_mm: l.envelope_fwhm_mm, threads, ..DasParams::default() };
+    let das = BeamformParams {
+        contrast: Contrast::AmplitudeModulation,
+        beamformer: l.beamformer,
+        envelope_fwhm_mm: l.envelope_fwhm_mm,
+        threads,
+        ..BeamformParams::default()
+    };
     let motion_site = if params.motion.enabled { Some(crate::motion::site(rec, reference_frame, l.voxel_mm, &params.motion, &das)?) } else { None };
     let store = Store::at(out);
     store.claim(&identity(rec, params, &region, motion_site.map(|s| s.grid).as_ref(), chunks.len(), truth.is_some()))?;
@@ -261,7 +266,7 @@ impl<'a> Worker<'a> {
     fn new(setup: &'a Setup<'a>) -> Result<Worker<'a>, UlmError> {
         let motion = setup.motion_site.map(|site| Motion::new(setup.rec, &site, setup.reference_frame, &setup.das, setup.params.motion)).transpose()?;
         let contrast = ShiftedPlans::new(&setup.rec.sequence, setup.region, setup.das.clone(), 24);
-        let bmode_das = DasParams { contrast: Contrast::BMode, beamformer: beamform::das::Beamformer::Das, ..setup.das.clone() };
+        let bmode_das = BeamformParams { contrast: Contrast::BMode, beamformer: beamform::Beamformer::Das, ..setup.das.clone() };
         let bmode = ShiftedPlans::new(&setup.rec.sequence, setup.region, bmode_das, 8);
         Ok(Worker { setup, motion, contrast, bmode, raw: Vec::new(), clean: Vec::new() })
     }

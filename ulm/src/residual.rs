@@ -20,7 +20,7 @@ use crate::plans::{FullView, ShiftedPlans};
 use crate::stats::{ErrorSummary, Summary, errors, summary};
 use crate::truth::Truth;
 use acquire::recording::Recording;
-use beamform::{DasParams, Kernel};
+use beamform::{BeamformParams, Kernel};
 use serde::Serialize;
 use std::ops::Range;
 use wire::{Grid, ProbeMm};
@@ -168,7 +168,7 @@ pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &Params, progres
     }
     let started = std::time::Instant::now();
     let seq = &rec.sequence;
-    let das = DasParams { threads: params.threads, kernel: Kernel::Auto, envelope_fwhm_mm: params.envelope_fwhm_mm, ..DasParams::default() };
+    let das = BeamformParams { threads: params.threads, kernel: Kernel::Auto, envelope_fwhm_mm: params.envelope_fwhm_mm, ..BeamformParams::default() };
     let selected = crate::select_frames(rec, params.frames.as_ref(), params.every);
     if selected.is_empty() {
         return Err(UlmError::Input(format!("no frames to evaluate: the recording holds {} frames ({:?} asked)", rec.len(), params.frames)));

@@ -582,7 +582,7 @@ pub struct Beamform {
     /// Name this beamformer signs its volumes with. Default "das".
     pub name: String,
     /// Run the beamforming threads under SCHED_IDLE (see
-    /// `beamform::DasParams::idle_workers`): they then get only CPU time
+    /// `beamform::BeamformParams::idle_workers`): they then get only CPU time
     /// nothing else on the machine wants, so any other job starves them.
     /// Default false: the stage's niceness puts the loop below the scanner
     /// and above other work (`stages.beamform.nice`), and the tracking

@@ -6,12 +6,12 @@
 //! one `vpmaddwd` against `(1 - w, w)` interpolates both. The unpacks that
 //! duplicate each lane's weight put lanes 0,1,4,5 in one register and
 //! 2,3,6,7 in the other, so the accumulators are kept in that order (see
-//! `DasPlan::lane_iq`).
+//! `ColumnPlan::lane_iq`).
 
 #![cfg(target_arch = "x86_64")]
 
-use crate::das::{ACC_PER_CHUNK, CHUNK, DasPlan, ELEMENT_BLOCK, FRAC_ONE};
-use crate::kernel_portable::{Aperture, aperture};
+use super::portable::{Aperture, aperture};
+use super::{ACC_PER_CHUNK, CHUNK, ColumnPlan, ELEMENT_BLOCK, FRAC_ONE};
 use std::arch::x86_64::*;
 use std::ops::Range;
 
@@ -49,7 +49,7 @@ impl Prepared {
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
 fn prepare(
-    plan: &DasPlan,
+    plan: &ColumnPlan,
     lane0: usize,
     z2: &[__m256; VECTORS],
     tx: &[__m256; VECTORS],
@@ -135,7 +135,7 @@ fn consume<const COV: bool>(
 /// The CPU must support AVX2 and FMA; `acc` (and `power`) must hold the
 /// columns' chunks.
 #[target_feature(enable = "avx2,fma")]
-pub(crate) unsafe fn accumulate(plan: &DasPlan, analytic: &[i16], cols: Range<usize>, acc: &mut [f32], power: Option<&mut [f32]>) {
+pub(crate) unsafe fn accumulate(plan: &ColumnPlan, analytic: &[i16], cols: Range<usize>, acc: &mut [f32], power: Option<&mut [f32]>) {
     match power {
         // SAFETY: the caller's guarantees, passed on.
         Some(p) => unsafe { accumulate_sums::<true>(plan, analytic, cols, acc, p) },
@@ -144,7 +144,7 @@ pub(crate) unsafe fn accumulate(plan: &DasPlan, analytic: &[i16], cols: Range<us
 }
 
 #[target_feature(enable = "avx2,fma")]
-unsafe fn accumulate_sums<const COV: bool>(plan: &DasPlan, analytic: &[i16], cols: Range<usize>, acc: &mut [f32], power: &mut [f32]) {
+unsafe fn accumulate_sums<const COV: bool>(plan: &ColumnPlan, analytic: &[i16], cols: Range<usize>, acc: &mut [f32], power: &mut [f32]) {
     let w2 = 2 * plan.window_len;
     let acc_per_col = plan.chunks * ACC_PER_CHUNK;
     let n_el = plan.elements.len();

@@ -3,7 +3,8 @@
 //! Same arithmetic as the vector kernel (fixed-point delays, i16 sample
 //! pairs, smoothstep apodisation), one lane at a time.
 
-use crate::das::{ACC_PER_CHUNK, CHUNK, DasPlan, ELEMENT_BLOCK, FRAC_BITS, FRAC_ONE, taper};
+use super::{ACC_PER_CHUNK, CHUNK, ColumnPlan, ELEMENT_BLOCK, FRAC_BITS, FRAC_ONE};
+use crate::signal::taper;
 use std::ops::Range;
 
 /// Apodisation of one element over one chunk of depths.
@@ -20,7 +21,7 @@ pub(crate) enum Aperture {
 /// Classifies an element against a chunk from its shallowest and deepest
 /// lanes (k = 2F/z is largest at the top).
 #[inline(always)]
-pub(crate) fn aperture(plan: &DasPlan, chunk: usize, dx: f32, dy: f32) -> Aperture {
+pub(crate) fn aperture(plan: &ColumnPlan, chunk: usize, dx: f32, dy: f32) -> Aperture {
     let (top, bottom) = (chunk * CHUNK, chunk * CHUNK + CHUNK - 1);
     if dx * plan.kx[bottom] >= 1.0 || dy * plan.ky[bottom] >= 1.0 {
         Aperture::Outside
@@ -33,7 +34,7 @@ pub(crate) fn aperture(plan: &DasPlan, chunk: usize, dx: f32, dy: f32) -> Apertu
 
 /// Adds every element's apodised samples to the columns' sums `acc` and,
 /// for the CoV beamformer, their squared magnitudes to `power` (same layout).
-pub(crate) fn accumulate(plan: &DasPlan, analytic: &[i16], cols: Range<usize>, acc: &mut [f32], mut power: Option<&mut [f32]>) {
+pub(crate) fn accumulate(plan: &ColumnPlan, analytic: &[i16], cols: Range<usize>, acc: &mut [f32], mut power: Option<&mut [f32]>) {
     let w2 = 2 * plan.window_len;
     let acc_per_col = plan.chunks * ACC_PER_CHUNK;
     let n_el = plan.elements.len();
