@@ -19,6 +19,10 @@
 //! builds everything (gradients, FFT plans, reference spectrum, buffers);
 //! [`TranslationTracker::estimate`] runs per frame and does not allocate.
 //!
+//! The register stage follows the target volume after volume against one
+//! reference ([`follow`]), kept for the whole run ([`keeper`]: taken over
+//! from a predecessor, renewed only when the grid changes).
+//!
 //! # Conventions
 //! - Volumes are `&[f32]`, `dims = [nx, ny, nz]`, z fastest:
 //!   `index = (ix * ny + iy) * nz + iz`. Axes x, y, z are the volume's index
@@ -66,6 +70,7 @@
 
 pub mod follow;
 mod gauss_newton;
+pub mod keeper;
 pub mod lm;
 mod phase;
 pub mod reference;

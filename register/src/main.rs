@@ -6,14 +6,21 @@
 //! Its tools run the same registration without a pipeline: `register pair`
 //! (two NIfTI volumes) and `register bench`.
 
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
-use register::{Follower, Params, TranslationTracker};
+use iceoryx2::sample::Sample;
+use register::keeper::{self, BadVolumes, Measured, ReferenceKeeper, ReferenceMeta};
+use register::{Params, TranslationTracker};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 use wire::clock::now_ns;
+use wire::records::RecordFile;
 use wire::run::{RunContext, main_with};
-use wire::{MotionEstimate, MotionStatus, ProbeMm, VolumeHeader, iox, services};
+use wire::{MotionEstimate, ProbeMm, VolumeHeader, iox, services};
 
 #[derive(clap::Parser)]
 #[command(
@@ -218,19 +225,12 @@ fn pair_from_files(fixed: &Path, moving: &Path, method: Method) -> Result<(), Bo
 const REFERENCE_FILE: &str = "register-reference.f32";
 const REFERENCE_META: &str = "register-reference.json";
 
-#[derive(serde::Serialize, serde::Deserialize)]
-struct ReferenceMeta {
-    frame: u64,
-    grid: wire::Grid,
-    grid_epoch: u32,
-}
-
 fn save_reference(ctx: &RunContext, h: &VolumeHeader, voxels: &[f32]) -> std::io::Result<()> {
     let bytes: Vec<u8> = voxels.iter().flat_map(|v| v.to_le_bytes()).collect();
     let tmp = ctx.path(&format!(".{REFERENCE_FILE}.tmp"));
     std::fs::write(&tmp, bytes)?;
     std::fs::rename(&tmp, ctx.path(REFERENCE_FILE))?;
-    let meta = ReferenceMeta { frame: h.frame, grid: h.grid, grid_epoch: h.grid_epoch };
+    let meta = ReferenceMeta::of(h);
     let tmp = ctx.path(&format!(".{REFERENCE_META}.tmp"));
     std::fs::write(&tmp, serde_json::to_string_pretty(&meta).map_err(std::io::Error::other)?)?;
     std::fs::rename(&tmp, ctx.path(REFERENCE_META))
@@ -252,7 +252,7 @@ fn run(ctx: RunContext) -> wire::run::StageResult {
     let wake = iox::wakeup(&node, services::VOLUME)?.listener_builder().create()?;
     let motion = iox::motion_service(&node)?.publisher_builder().create()?;
     let notify = iox::wakeup(&node, services::MOTION)?.notifier_builder().create()?;
-    let mut csv = ctx.append_csv(
+    let csv = ctx.append_csv(
         "register-estimates.csv",
         "frame,t_acq_ns,t_beamformed_ns,t_estimated_ns,status,dx_mm,dy_mm,dz_mm,confidence,iterations,global_search,compute_ms",
     )?;
@@ -262,73 +262,112 @@ fn run(ctx: RunContext) -> wire::run::StageResult {
     let _heartbeat = waitset.attach_interval(Duration::from_millis(100))?;
     ctx.ready()?;
 
-    let mut tracker: Option<(Follower, VolumeHeader)> = None;
-    let mut saved = saved_reference(&ctx);
-    let mut bad_volumes = 0u64;
-    let (mut estimates, mut skipped) = (0u64, 0u64);
+    let mut stage = Stage {
+        ctx: &ctx,
+        volumes: &volumes,
+        wake: &wake,
+        motion: &motion,
+        notify: &notify,
+        csv,
+        keeper: ReferenceKeeper::new(params, cfg.min_confidence, saved_reference(&ctx)),
+        bad_volumes: BadVolumes::default(),
+        estimates: 0,
+        skipped: 0,
+    };
     let mut failure: Option<String> = None;
     let result = iox::run_waitset(&waitset, |id| {
         if !id.has_event_from(&on_volume) {
             return CallbackProgression::Continue;
         }
-        let _ = wake.try_wait(|_| {});
-        // Work on the newest volume only; count what it overtook.
-        let newest = match iox::newest(|| volumes.receive(), &mut skipped) {
-            Ok(n) => n,
-            Err(e) => {
-                failure = Some(format!("receiving volumes: {e:?}"));
-                return CallbackProgression::Stop;
+        match stage.handle_volumes() {
+            Ok(()) => CallbackProgression::Continue,
+            Err(why) => {
+                failure = Some(why);
+                CallbackProgression::Stop
             }
-        };
-        let Some(sample) = newest else { return CallbackProgression::Continue };
+        }
+    });
+    let Stage { csv, keeper, bad_volumes, estimates, skipped, .. } = stage;
+    drop(csv);
+    ctx.log(format!(
+        "{estimates} estimates, {skipped} volumes overtaken, {} bad volumes skipped, {} global re-checks after a drop in confidence",
+        bad_volumes.count,
+        keeper.rechecks()
+    ));
+    if let Some(f) = failure {
+        return Err(f.into());
+    }
+    result?;
+    Ok(())
+}
+
+/// The loop's ports and memory.
+struct Stage<'a> {
+    ctx: &'a RunContext,
+    volumes: &'a Subscriber<ipc::Service, [f32], VolumeHeader>,
+    wake: &'a Listener<ipc::Service>,
+    motion: &'a Publisher<ipc::Service, MotionEstimate, ()>,
+    notify: &'a Notifier<ipc::Service>,
+    csv: RecordFile,
+    keeper: ReferenceKeeper,
+    bad_volumes: BadVolumes,
+    estimates: u64,
+    /// Volumes overtaken by a newer one before they were measured.
+    skipped: u64,
+}
+
+impl Stage<'_> {
+    /// A wake-up from the beamformer: the newest volume, if any. `Err`: why
+    /// the stage ends.
+    fn handle_volumes(&mut self) -> Result<(), String> {
+        let _ = self.wake.try_wait(|_| {});
+        // Work on the newest volume only; count what it overtook.
+        let newest = iox::newest(|| self.volumes.receive(), &mut self.skipped).map_err(|e| format!("receiving volumes: {e:?}"))?;
+        match newest {
+            Some(sample) => self.handle_volume(sample),
+            None => Ok(()),
+        }
+    }
+
+    /// One volume: measured (or made the reference), then its estimate
+    /// published and recorded.
+    fn handle_volume(&mut self, sample: Sample<ipc::Service, [f32], VolumeHeader>) -> Result<(), String> {
         let h = *sample.user_header();
         // A volume that does not fill its grid, or holds NaN or infinity, is
         // skipped and counted: never measured, never passed on as a number.
-        if sample.payload().len() != h.grid.len() || !sample.payload().iter().all(|v| v.is_finite()) {
-            bad_volumes += 1;
-            if bad_volumes.is_power_of_two() {
-                ctx.log(format!(
-                    "frame {}: a volume of {} values for a grid of {} voxels, or not finite: skipped ({bad_volumes} so far)",
+        if !keeper::measurable(&h.grid, sample.payload()) {
+            if self.bad_volumes.count_one() {
+                self.ctx.log(format!(
+                    "frame {}: a volume of {} values for a grid of {} voxels, or not finite: skipped ({} so far)",
                     h.frame,
                     sample.payload().len(),
-                    h.grid.len()
+                    h.grid.len(),
+                    self.bad_volumes.count
                 ));
             }
             wire::run::progressed();
-            return CallbackProgression::Continue;
+            return Ok(());
         }
         let t_start = now_ns();
-        let dims = h.grid.dims_usize();
-        if tracker.is_none()
-            && let Some((meta, voxels)) = saved.take().filter(|(m, _)| m.grid == h.grid && m.grid_epoch == h.grid_epoch)
-            && let Ok(t) = Follower::new(&voxels, dims, h.grid.spacing_mm, params, cfg.min_confidence)
-        {
-            ctx.log(format!("reference: frame {} taken over from {REFERENCE_FILE} (an earlier register of this run)", meta.frame));
-            tracker = Some((t, VolumeHeader { frame: meta.frame, ..h }));
-        }
-        let (status, d_mm, confidence, iterations, global) = match &mut tracker {
-            Some((f, reference)) if reference.grid_epoch == h.grid_epoch && reference.grid == h.grid => {
-                let a = f.follow(sample.payload());
-                if let Some(err) = &a.error {
-                    ctx.log(format!("frame {}: {err}", h.frame));
+        let measured = self.keeper.measure(&h, sample.payload());
+        match &measured {
+            Measured::Followed { answer, taken_over } => {
+                if let Some(frame) = taken_over {
+                    self.ctx.log(format!("reference: frame {frame} taken over from {REFERENCE_FILE} (an earlier register of this run)"));
                 }
-                (a.status, a.displacement_mm, a.confidence, a.iterations, a.used_global_search)
+                if let Some(err) = &answer.error {
+                    self.ctx.log(format!("frame {}: {err}", h.frame));
+                }
             }
-            _ => match Follower::new(sample.payload(), dims, h.grid.spacing_mm, params, cfg.min_confidence) {
-                Ok(t) => {
-                    ctx.log(format!("reference: frame {} from {} (grid epoch {})", h.frame, h.beamformer.as_str(), h.grid_epoch));
-                    if let Err(e) = save_reference(&ctx, &h, sample.payload()) {
-                        ctx.log(format!("cannot save the reference ({e}): a restarted register would take a new one"));
-                    }
-                    tracker = Some((t, h));
-                    (MotionStatus::Reference, [0.0; 3], 1.0, 0, false)
+            Measured::NewReference => {
+                self.ctx.log(format!("reference: frame {} from {} (grid epoch {})", h.frame, h.beamformer.as_str(), h.grid_epoch));
+                if let Err(e) = save_reference(self.ctx, &h, sample.payload()) {
+                    self.ctx.log(format!("cannot save the reference ({e}): a restarted register would take a new one"));
                 }
-                Err(err) => {
-                    ctx.log(format!("frame {} cannot be a reference: {err}", h.frame));
-                    (MotionStatus::Failed, [f64::NAN; 3], 0.0, 0, false)
-                }
-            },
-        };
+            }
+            Measured::NotAReference(err) => self.ctx.log(format!("frame {} cannot be a reference: {err}", h.frame)),
+        }
+        let a = measured.answer();
         let t_estimated_ns = now_ns();
         let estimate = MotionEstimate {
             frame: h.frame,
@@ -336,50 +375,38 @@ fn run(ctx: RunContext) -> wire::run::StageResult {
             t_beamformed_ns: h.t_beamformed_ns,
             t_estimated_ns,
             probe_pose: h.probe_pose,
-            displacement: ProbeMm(d_mm),
-            confidence,
-            iterations,
-            status: status as u32,
-            reference_frame: tracker.as_ref().map_or(0, |(_, r)| r.frame),
+            displacement: ProbeMm(a.displacement_mm),
+            confidence: a.confidence,
+            iterations: a.iterations,
+            status: a.status as u32,
+            reference_frame: self.keeper.reference_frame(),
             truth: h.truth,
         };
         drop(sample);
-        if let Err(e) = motion.send_copy(estimate) {
-            failure = Some(format!("publishing an estimate: {e:?}"));
-            return CallbackProgression::Stop;
-        }
-        let _ = notify.notify();
-        estimates += 1;
+        self.motion.send_copy(estimate).map_err(|e| format!("publishing an estimate: {e:?}"))?;
+        let _ = self.notify.notify();
+        self.estimates += 1;
         wire::run::progressed();
+        let d_mm = a.displacement_mm;
         let _ = writeln!(
-            csv,
+            self.csv,
             "{},{},{},{},{},{:.5},{:.5},{:.5},{:.4},{},{},{:.3}",
             h.frame,
             h.t_acq_ns,
             h.t_beamformed_ns,
             t_estimated_ns,
-            status as u32,
+            a.status as u32,
             d_mm[0],
             d_mm[1],
             d_mm[2],
-            confidence,
-            iterations,
-            global as u8,
+            a.confidence,
+            a.iterations,
+            a.used_global_search as u8,
             (t_estimated_ns - t_start) as f64 * 1e-6
         );
-        csv.send();
-        CallbackProgression::Continue
-    });
-    drop(csv);
-    ctx.log(format!(
-        "{estimates} estimates, {skipped} volumes overtaken, {bad_volumes} bad volumes skipped, {} global re-checks after a drop in confidence",
-        tracker.as_ref().map_or(0, |(f, _)| f.rechecks)
-    ));
-    if let Some(f) = failure {
-        return Err(f.into());
+        self.csv.send();
+        Ok(())
     }
-    result?;
-    Ok(())
 }
 
 #[cfg(test)]
