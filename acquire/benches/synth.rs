@@ -14,7 +14,7 @@
 use acquire::Scanner;
 use std::time::Instant;
 use wire::Pose;
-use wire::config::Pipeline;
+use wire::config::{Pipeline, SequenceKind};
 
 const FRAMES: u64 = 80;
 
@@ -38,22 +38,22 @@ fn median_ms(scanners: &mut [Scanner], threads: usize) -> Vec<f64> {
 }
 
 fn main() {
-    let pipeline = |kind: &str, window: bool| {
+    let pipeline = |kind: SequenceKind, window: bool| {
         let mut cfg = Pipeline::default();
-        cfg.sequence.kind = kind.into();
+        cfg.sequence.kind = kind;
         if window {
             (cfg.sequence.receive_start_mm, cfg.sequence.depth_mm) = (17.0, 33.0);
         }
         cfg
     };
     for (name, cfg) in [
-        ("am, full record 0-45 mm", pipeline("am", false)),
-        ("am, receive window 17-33 mm", pipeline("am", true)),
-        ("bmode, full record 0-45 mm", pipeline("bmode", false)),
-        ("bmode, receive window 17-33 mm", pipeline("bmode", true)),
+        ("am, full record 0-45 mm", pipeline(SequenceKind::Am, false)),
+        ("am, receive window 17-33 mm", pipeline(SequenceKind::Am, true)),
+        ("bmode, full record 0-45 mm", pipeline(SequenceKind::BMode, false)),
+        ("bmode, receive window 17-33 mm", pipeline(SequenceKind::BMode, true)),
     ] {
         let mut scanners = vec![Scanner::plan(&cfg).expect("pipeline plans")];
-        if cfg.sequence.kind == "am" {
+        if cfg.sequence.kind == SequenceKind::Am {
             let mut exact = cfg.clone();
             exact.scanner.full_transmit_from_halves = false;
             scanners.push(Scanner::plan(&exact).expect("pipeline plans"));

@@ -65,7 +65,7 @@ impl Plan {
         let phantom_cfg = phantom::resolve(&cfg.phantom)?;
         let stage = StageMotion::from_config(&cfg.motion)?;
         // A recorded trace's peaks are known only once it is read.
-        if cfg.motion.profile == "csv" {
+        if cfg.motion.profile == wire::config::MotionProfile::Csv {
             let (speed, accel) = stage.peaks();
             if speed >= cfg.robot.max_speed_mm_s {
                 return Err(PlanError::ArmTooSlow { found: speed, unit: "mm/s", key: "robot.max_speed_mm_s", limit: cfg.robot.max_speed_mm_s });

@@ -6,12 +6,10 @@
 //! integration error.
 
 use wire::WorldMm;
-use wire::config::Motion;
+use wire::config::{Motion, MotionProfile};
 
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum MotionError {
-    #[error("unknown profile {0:?}: use \"constant\", \"steps\", \"mix\", \"sine\", \"csv\" or \"none\"")]
-    UnknownProfile(String),
     #[error("motion.csv {path}: {why}")]
     Csv { path: String, why: String },
     #[error(
@@ -218,34 +216,33 @@ impl StageMotion {
                 return Err(MotionError::NotPositive { what, value });
             }
         }
-        if m.profile == "csv" {
-            let trace = Trace::read(&m.csv, m.start_delay_s, m.accel_mm_s2.min(m.max_accel_mm_s2))?;
-            let motion = StageMotion { direction, legs: Vec::new(), sine: None, trace: Some(trace) };
-            motion.check_limits(m)?;
-            return Ok(motion);
-        }
-        if m.profile == "sine" {
-            for (what, value) in [("motion.amplitude_mm", m.amplitude_mm), ("motion.period_s", m.period_s)] {
-                if !(value.is_finite() && value > 0.0) {
-                    return Err(MotionError::NotPositive { what, value });
-                }
+        let speeds: Vec<f64> = match m.profile {
+            MotionProfile::Csv => {
+                let trace = Trace::read(&m.csv, m.start_delay_s, m.accel_mm_s2.min(m.max_accel_mm_s2))?;
+                let motion = StageMotion { direction, legs: Vec::new(), sine: None, trace: Some(trace) };
+                motion.check_limits(m)?;
+                return Ok(motion);
             }
-            let sine = Sine { start_s: m.start_delay_s, amplitude_mm: m.amplitude_mm, period_s: m.period_s, cycles: m.cycles };
-            return Ok(StageMotion { direction, legs: Vec::new(), sine: Some(sine), trace: None });
-        }
-        let speeds: Vec<f64> = match m.profile.as_str() {
-            "none" => Vec::new(),
-            "constant" => {
+            MotionProfile::Sine => {
+                for (what, value) in [("motion.amplitude_mm", m.amplitude_mm), ("motion.period_s", m.period_s)] {
+                    if !(value.is_finite() && value > 0.0) {
+                        return Err(MotionError::NotPositive { what, value });
+                    }
+                }
+                let sine = Sine { start_s: m.start_delay_s, amplitude_mm: m.amplitude_mm, period_s: m.period_s, cycles: m.cycles };
+                return Ok(StageMotion { direction, legs: Vec::new(), sine: Some(sine), trace: None });
+            }
+            MotionProfile::None => Vec::new(),
+            MotionProfile::Constant => {
                 if !(m.speed_mm_s.is_finite() && m.speed_mm_s > 0.0) {
                     return Err(MotionError::NotPositive { what: "motion.speed_mm_s", value: m.speed_mm_s });
                 }
                 vec![m.speed_mm_s; m.round_trips as usize]
             }
             // The paper's protocol: five round trips, one at each speed.
-            "steps" => vec![1.0, 2.0, 3.0, 4.0, 5.0],
+            MotionProfile::Steps => vec![1.0, 2.0, 3.0, 4.0, 5.0],
             // Round trips whose speed varies between 4 and 2 mm/s.
-            "mix" => (0..m.round_trips.max(1)).map(|k| if k % 2 == 0 { 4.0 } else { 2.0 }).collect(),
-            other => return Err(MotionError::UnknownProfile(other.into())),
+            MotionProfile::Mix => (0..m.round_trips.max(1)).map(|k| if k % 2 == 0 { 4.0 } else { 2.0 }).collect(),
         };
         let mut legs = Vec::new();
         let mut t = m.start_delay_s;
@@ -408,7 +405,7 @@ mod tests {
 
     #[test]
     fn ramps_respect_the_acceleration_and_velocity_is_continuous() {
-        let s = StageMotion::from_config(&Motion { profile: "steps".into(), ..Motion::default() }).unwrap();
+        let s = StageMotion::from_config(&Motion { profile: wire::config::MotionProfile::Steps, ..Motion::default() }).unwrap();
         assert_eq!(s.legs.len(), 10);
         let dt = 1e-3;
         let mut t = 0.0;
@@ -438,7 +435,7 @@ mod tests {
 
     #[test]
     fn a_sine_starts_at_rest_and_peaks_at_amplitude_omega() {
-        let m = Motion { profile: "sine".into(), amplitude_mm: 10.0, period_s: 4.0, cycles: 2, ..Motion::default() };
+        let m = Motion { profile: wire::config::MotionProfile::Sine, amplitude_mm: 10.0, period_s: 4.0, cycles: 2, ..Motion::default() };
         let s = StageMotion::from_config(&m).unwrap();
         assert_eq!(s.displacement(1.0).norm(), 0.0);
         assert!(s.velocity(1.0 + 1e-6).norm() < 1e-3);
@@ -451,7 +448,7 @@ mod tests {
 
     #[test]
     fn mix_alternates_4_and_2_mm_s_and_legs_report_their_speed() {
-        let s = StageMotion::from_config(&Motion { profile: "mix".into(), round_trips: 3, ..Motion::default() }).unwrap();
+        let s = StageMotion::from_config(&Motion { profile: wire::config::MotionProfile::Mix, round_trips: 3, ..Motion::default() }).unwrap();
         let speeds: Vec<f64> = s.legs.iter().map(|l| l.cruise_mm_s).collect();
         assert_eq!(speeds, [4.0, 4.0, 2.0, 2.0, 4.0, 4.0]);
         assert_eq!(s.cruise_mm_s(0.5), None);
@@ -470,7 +467,7 @@ mod tests {
             text += &format!("{t},{},{},0.5\n", 3.0 + 5.0 * (1.0 - (std::f64::consts::PI * t / 2.0).cos()), 0.0);
         }
         std::fs::write(&path, &text).unwrap();
-        let m = Motion { profile: "csv".into(), csv: path.display().to_string(), ..Motion::default() };
+        let m = Motion { profile: wire::config::MotionProfile::Csv, csv: path.display().to_string(), ..Motion::default() };
         let s = StageMotion::from_config(&m).unwrap();
         // At rest until the start delay, then a ramp up to the first rows'
         // speed (0.62 mm/s at 3 mm/s^2), then the trace relative to its
@@ -512,7 +509,7 @@ mod tests {
             text += &format!("{t},{},{},{}\n", s / 3.0, 2.0 * s / 3.0, 2.0 * s / 3.0);
         }
         std::fs::write(&path, &text).unwrap();
-        let m = Motion { profile: "csv".into(), csv: path.display().to_string(), accel_mm_s2: 20.0, ..Motion::default() };
+        let m = Motion { profile: wire::config::MotionProfile::Csv, csv: path.display().to_string(), accel_mm_s2: 20.0, ..Motion::default() };
         let s = StageMotion::from_config(&m).expect("a trace ending at 3 mm/s is within a 100 mm/s^2 stage");
         let (first_s, last_s) = s.trace.as_ref().unwrap().played_s();
         // Ramps of 3 / 20 s at each end; the trace's own speed in between.
@@ -532,11 +529,5 @@ mod tests {
         let e = StageMotion::from_config(&Motion { csv: fast.display().to_string(), ..m }).unwrap_err().to_string();
         assert!(e.contains("motion.max_speed_mm_s"), "{e}");
         std::fs::remove_dir_all(&dir).ok();
-    }
-
-    #[test]
-    fn bad_profiles_are_refused() {
-        let m = Motion { profile: "zigzag".into(), ..Motion::default() };
-        assert_eq!(StageMotion::from_config(&m), Err(MotionError::UnknownProfile("zigzag".into())));
     }
 }

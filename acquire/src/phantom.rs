@@ -20,7 +20,7 @@ use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 use wire::ProbeMm;
-use wire::config::Phantom as PhantomConfig;
+use wire::config::{Phantom as PhantomConfig, PhantomPreset};
 use wire::sequence::ProbeGeometry;
 
 /// Point scatterers; the first `n_landmark` form the ball.
@@ -232,8 +232,11 @@ impl Phantom {
             positions.push([p[0] as f32, p[1] as f32, p[2] as f32]);
             reflectivity.push((cfg.speckle_amplitude * g) as f32);
         }
-        let mut channels: Vec<ChannelFlow> =
-            if cfg.preset == "landmark" { Vec::new() } else { cfg.channels.iter().map(|ch| ChannelFlow::plan(ch, cfg.bubbles_per_ml, &mut rng)).collect() };
+        let mut channels: Vec<ChannelFlow> = if cfg.preset == PhantomPreset::Landmark {
+            Vec::new()
+        } else {
+            cfg.channels.iter().map(|ch| ChannelFlow::plan(ch, cfg.bubbles_per_ml, &mut rng)).collect()
+        };
         // Drawn last, so that the first passages are those of the same seed before.
         for ch in &mut channels {
             ch.passage_seed = rng.random();
@@ -351,7 +354,7 @@ mod tests {
             }
         }
         assert!(fastest > mean_mm_s, "the centre of the channel runs at up to twice the mean");
-        let none = Phantom::generate(&PhantomConfig { preset: "landmark".into(), ..cfg }, &probe(), DEMO_REACH_MM, 45.0, 3);
+        let none = Phantom::generate(&PhantomConfig { preset: wire::config::PhantomPreset::Landmark, ..cfg }, &probe(), DEMO_REACH_MM, 45.0, 3);
         assert_eq!(none.bubble_count(), 0);
     }
 

@@ -5,7 +5,7 @@
 //! ([`ProbeFile`], TOML or JSON), checked field by field before use.
 
 use serde::Deserialize;
-use wire::config::Probe as ProbeConfig;
+use wire::config::{Probe as ProbeConfig, ProbePreset};
 use wire::sequence::ProbeGeometry;
 
 /// Rows of the Vermon 1024 matrix that carry no elements: the 35 rows are
@@ -64,10 +64,11 @@ pub fn layout(cfg: &ProbeConfig, channels: u32) -> Result<ProbeLayout, ProbeErro
     let file = if !cfg.file.is_empty() {
         read_file(&cfg.file)?
     } else {
-        match cfg.preset.as_str() {
-            "vermon-1024" => lattice_file(cfg, 32, 35, 0.3, &VERMON_BLANK_ROWS, "vermon-1024"),
-            "matrix" => lattice_file(cfg, cfg.columns as usize, cfg.rows as usize, cfg.pitch_mm, &[], &format!("matrix-{}x{}", cfg.columns, cfg.rows)),
-            other => return Err(invalid("preset", format!("{other:?} is not a preset: use \"vermon-1024\" or \"matrix\", or set probe.file"))),
+        match cfg.preset {
+            ProbePreset::Vermon1024 => lattice_file(cfg, 32, 35, 0.3, &VERMON_BLANK_ROWS, "vermon-1024"),
+            ProbePreset::Matrix => {
+                lattice_file(cfg, cfg.columns as usize, cfg.rows as usize, cfg.pitch_mm, &[], &format!("matrix-{}x{}", cfg.columns, cfg.rows))
+            }
         }
     };
     from_file(file, channels)

@@ -9,7 +9,7 @@
 //! aperture once per sub-aperture. Events are `pulse_interval_s` apart.
 
 use crate::probe::ProbeLayout;
-use wire::config::Sequence as SequenceConfig;
+use wire::config::{Sequence as SequenceConfig, SequenceKind};
 use wire::sequence::{SequenceDescriptor, TransmitEvent, TransmitRole};
 
 /// The sequence the pipeline asks for, on `probe` read through `channels`.
@@ -28,7 +28,8 @@ pub fn build(probe: &ProbeLayout, cfg: &SequenceConfig, channels: u32) -> Sequen
     // Multiples of 64 keep channel rows aligned for vector loads.
     let n_samples = samples.div_ceil(64) * 64;
 
-    let roles: &[TransmitRole] = if cfg.kind == "am" { &[TransmitRole::HalfA, TransmitRole::Full, TransmitRole::HalfB] } else { &[TransmitRole::Full] };
+    let roles: &[TransmitRole] =
+        if cfg.kind == SequenceKind::Am { &[TransmitRole::HalfA, TransmitRole::Full, TransmitRole::HalfB] } else { &[TransmitRole::Full] };
     let interval_s = cfg.pulse_interval_s();
     let mut events = Vec::new();
     for (k, sub) in probe.sub_apertures.iter().enumerate() {
@@ -104,7 +105,7 @@ mod tests {
     #[test]
     fn b_mode_and_a_receive_window_shrink_the_frame() {
         let full = build(&vermon(), &SequenceConfig::default(), 256);
-        let bmode = build(&vermon(), &SequenceConfig { kind: "bmode".into(), ..SequenceConfig::default() }, 256);
+        let bmode = build(&vermon(), &SequenceConfig { kind: wire::config::SequenceKind::BMode, ..SequenceConfig::default() }, 256);
         assert_eq!(bmode.events.len(), 4);
         assert!(!bmode.has_amplitude_modulation());
         let window = build(&vermon(), &SequenceConfig { receive_start_mm: 15.0, depth_mm: 35.0, ..SequenceConfig::default() }, 256);

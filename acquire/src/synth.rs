@@ -699,7 +699,7 @@ mod tests {
     }
 
     fn sequence(kind: &str) -> SequenceDescriptor {
-        crate::sequence::build(&vermon(), &Sequence { kind: kind.into(), ..Sequence::default() }, 256)
+        crate::sequence::build(&vermon(), &Sequence { kind: kind.parse().unwrap(), ..Sequence::default() }, 256)
     }
 
     fn quiet() -> ScannerConfig {

@@ -24,8 +24,8 @@ fn main() {
     let coarse = Grid::centred(ProbeMm([0.0, 0.0, 25.0]), [0.4; 3], [31, 31, 31]);
     let full = Grid::spanning(ProbeMm([-10.0, -10.0, 3.0]), ProbeMm([10.0, 10.0, 45.0]), 0.4);
     let mut kernels = vec![Kernel::Portable];
-    if Kernel::best() != Kernel::Portable {
-        kernels.push(Kernel::best());
+    if beamform::best_column_kernel() != Kernel::Portable {
+        kernels.push(beamform::best_column_kernel());
     }
     // The same cubes on the element lattice (0.3 mm laterally, 0.4 mm in depth).
     // The grids the stage uses: on the element lattice (0.3 mm laterally,

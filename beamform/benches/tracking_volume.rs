@@ -51,7 +51,7 @@ fn main() {
     let frames: usize = std::env::var("TRACKING_FRAMES").ok().and_then(|v| v.parse().ok()).unwrap_or(80);
     let mut cfg = Pipeline::default();
     (cfg.sequence.receive_start_mm, cfg.sequence.depth_mm) = (17.0, 33.0);
-    cfg.motion.profile = "none".into();
+    cfg.motion.profile = wire::config::MotionProfile::None;
     let mut scanner = Scanner::plan(&cfg).expect("the paper's acquisition plans");
     let seq = scanner.sequence.clone();
     let start = WorldMm(cfg.robot.start_position_mm);

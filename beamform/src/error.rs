@@ -20,8 +20,6 @@ pub enum BeamformError {
     ScratchMismatch,
     #[error("kernel {0:?} is not supported by this CPU: use \"auto\" or \"portable\"")]
     KernelUnavailable(&'static str),
-    #[error("unknown {0} {1:?}: use {2}")]
-    UnknownName(&'static str, String, &'static str),
     #[error("the plan was made for {planned} channel data, and was given {given}: make the plan with BeamformParams::input matching the data")]
     InputMismatch { planned: &'static str, given: &'static str },
     #[error("the IQ channel data hold a {0} value at sample {1}: check the file (NaN or infinite values cannot be beamformed)")]

@@ -660,7 +660,7 @@ mod tests {
     #[test]
     fn the_portable_pair_sums_equal_the_vector_ones() {
         let layout = acquire::probe::layout(&Probe::default(), 1024).unwrap();
-        let seq = acquire::sequence::build(&layout, &Sequence { kind: "bmode".into(), ..Sequence::default() }, 1024);
+        let seq = acquire::sequence::build(&layout, &Sequence { kind: wire::config::SequenceKind::BMode, ..Sequence::default() }, 1024);
         let grid = lattice_grid(&seq, 0, wire::ProbeMm([0.4, -0.3, 24.0]), [4.8, 3.0, 2.0], 0.4).unwrap();
         let plan = LatticePlan::new(&seq, grid, &BeamformParams::default()).unwrap();
         let mut scratch = plan.scratch(false);

@@ -35,8 +35,9 @@ pub mod signal;
 pub mod tracking;
 pub mod workers;
 
+pub use column::best_column_kernel;
 pub use error::BeamformError;
-pub use params::{BeamformParams, Beamformer, Engine, Input, Interpolation, Kernel};
+pub use params::{BeamformParams, Beamformer, Contrast, Engine, Input, Interpolation, Kernel};
 pub use plan::{BeamformPlan, Scratch};
-pub use receive::{Contrast, Receive};
+pub use receive::Receive;
 pub use signal::Channels;

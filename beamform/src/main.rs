@@ -7,7 +7,7 @@
 //! (channel data from NumPy to a NIfTI volume) and `beamform bench`.
 
 use beamform::{BeamformParams, BeamformPlan, grids, locate, tracking};
-use beamform::{Beamformer, Channels, Input, Interpolation};
+use beamform::{Beamformer, Channels, Contrast, Input, Interpolation, Kernel};
 use iceoryx2::prelude::*;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -67,19 +67,18 @@ struct VolumeArgs {
     /// "X0:X1,Y0:Y1,Z0:Z1@SPACING" (spacing in [0.01, 5] mm).
     #[arg(long, value_name = "SPEC", default_value = "view", allow_hyphen_values = true)]
     grid: String,
-    /// "auto", "portable", "avx2" or "lattice".
+    /// Which inner loop runs.
     #[arg(long, default_value_t = wire::config::Beamform::default().kernel)]
-    kernel: String,
-    /// "bmode" or "am" (amplitude-modulation contrast: full - (half A +
-    /// half B), the bubbles; needs an AM sequence).
+    kernel: Kernel,
+    /// What the volume shows ("am" needs an amplitude-modulation sequence).
     #[arg(long, default_value_t = wire::config::Beamform::default().contrast)]
-    contrast: String,
-    /// "das" (delay-and-sum) or "cov" (coherence-weighted).
+    contrast: Contrast,
+    /// What a voxel's value is.
     #[arg(long, default_value_t = wire::config::Beamform::default().beamformer)]
-    beamformer: String,
-    /// "linear" or "sinc" (band-limited, 4x upsampled).
+    beamformer: Beamformer,
+    /// How the channel data are read between samples.
     #[arg(long, default_value_t = wire::config::Beamform::default().interpolation)]
-    interpolation: String,
+    interpolation: Interpolation,
     /// One scatterer's envelope length in depth (FWHM), mm, in [0, 5]; 0:
     /// the full band (Hilbert envelope).
     #[arg(long, value_name = "MM", default_value_t = wire::config::Beamform::default().envelope_fwhm_mm, value_parser = envelope_fwhm_mm, allow_hyphen_values = true)]
@@ -166,7 +165,7 @@ fn bench() -> Result<(), Box<dyn std::error::Error>> {
             name.into(),
             serde_json::json!({
                 "dims": grid.dims, "spacing_mm": grid.spacing_mm, "voxels": grid.len(), "kernel": plan.engine().name(),
-                "beamformer": format!("{:?}", params.beamformer).to_lowercase(), "interpolation": format!("{:?}", params.interpolation).to_lowercase(),
+                "beamformer": params.beamformer, "interpolation": params.interpolation,
                 "input": if from_iq { "iq at 2 fc" } else { "rf at 4 fc" },
                 "aperture": params.aperture.to_string(), "elements": elements,
                 "median_ms": ms, "voxel_channels_per_s": grid.len() as f64 * elements as f64 / (ms * 1e-3), "runs": runs,
@@ -288,7 +287,7 @@ fn volume_from_files(args: VolumeArgs) -> Result<(), Box<dyn std::error::Error>>
         ms
     };
     // Complex voxels are the delay-and-sum whatever --beamformer says.
-    let voxels = if args.complex { "complex delay-and-sum".to_string() } else { b.beamformer.clone() };
+    let voxels = if args.complex { "complex delay-and-sum" } else { b.beamformer.name() };
     println!(
         "{}",
         serde_json::json!({"out": out, "dims": dims, "spacing_mm": grid.spacing_mm, "origin_mm": grid.origin_mm.0, "kernel": plan.engine().name(), "beamformer": voxels, "interpolation": b.interpolation, "beamform_ms": ms})
@@ -555,6 +554,6 @@ mod tests {
                 .unwrap();
         let super::Tool::Volume(args) = cli.tool else { panic!("not volume") };
         assert_eq!(args.grid, "-6:6,-6:6,19:31@0.4");
-        assert_eq!((args.kernel.as_str(), args.threads, args.envelope_fwhm_mm), ("auto", 2, 0.4));
+        assert_eq!((args.kernel, args.threads, args.envelope_fwhm_mm), (beamform::Kernel::Auto, 2, 0.4));
     }
 }

@@ -3,55 +3,19 @@
 //! asked for stays a [`Kernel`] (`auto` among them).
 
 use crate::error::BeamformError;
-use crate::receive::Contrast;
 use wire::config::ReceiveAperture;
 
-/// Which inner loop runs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Kernel {
-    /// The fastest that applies: [`Kernel::Lattice`] for an unsteered plane
-    /// wave on a lattice probe, else the best column kernel for this CPU.
-    Auto,
-    /// Plain Rust, any CPU.
-    Portable,
-    /// x86-64 AVX2 + FMA: per-voxel distances, sample pairs loaded and
-    /// interpolated with i16 multiply-adds.
-    Avx2,
-    /// Voxels on the element lattice share each offset's delay (see
-    /// [`crate::lattice`]); vectorised for any CPU, AVX2 when present.
-    Lattice,
-}
+/// The choices a beamformer is asked for, defined once with the pipeline's
+/// other options ([`wire::config`]): which inner loop ([`Kernel`]), what a
+/// voxel's value is ([`Beamformer`]), how samples are read between samples
+/// ([`Interpolation`]) and what the volumes show ([`Contrast`]).
+pub use wire::config::{Beamformer, Contrast, Interpolation, Kernel};
 
-impl Kernel {
-    /// The fastest kernel this CPU runs.
-    pub fn best() -> Kernel {
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            return Kernel::Avx2;
-        }
-        Kernel::Portable
-    }
-
-    /// `"auto"`, `"lattice"`, `"avx2"` or `"portable"`; `avx2` on a CPU
-    /// without it is an error.
-    pub fn from_name(name: &str) -> Result<Kernel, BeamformError> {
-        match name {
-            "auto" => Ok(Kernel::Auto),
-            "lattice" => Ok(Kernel::Lattice),
-            "portable" => Ok(Kernel::Portable),
-            "avx2" if Kernel::best() == Kernel::Avx2 => Ok(Kernel::Avx2),
-            "avx2" => Err(BeamformError::KernelUnavailable("avx2")),
-            other => Err(BeamformError::UnknownName("kernel", other.into(), "\"auto\", \"lattice\", \"avx2\" or \"portable\"")),
-        }
-    }
-
-    pub fn name(self) -> &'static str {
-        match self {
-            Kernel::Auto => "auto",
-            Kernel::Portable => "portable",
-            Kernel::Avx2 => "avx2",
-            Kernel::Lattice => "lattice",
-        }
+/// How many times the analytic signal is upsampled before it is read.
+pub(crate) fn upsampling(interpolation: Interpolation) -> usize {
+    match interpolation {
+        Interpolation::Linear => 1,
+        Interpolation::Sinc => 4,
     }
 }
 
@@ -132,68 +96,17 @@ impl BeamformParams {
     pub fn from_config(b: &wire::config::Beamform) -> Result<BeamformParams, BeamformError> {
         Ok(BeamformParams {
             f_number: [b.f_number_lateral, b.f_number_elevational],
-            kernel: Kernel::from_name(&b.kernel)?,
+            kernel: b.kernel,
             threads: b.threads as usize,
             envelope_fwhm_mm: b.envelope_fwhm_mm,
-            contrast: Contrast::from_name(&b.contrast)?,
+            contrast: b.contrast,
             idle_workers: b.idle_workers,
             workers_nicer_by: 0,
-            beamformer: Beamformer::from_name(&b.beamformer)?,
-            interpolation: Interpolation::from_name(&b.interpolation)?,
+            beamformer: b.beamformer,
+            interpolation: b.interpolation,
             aperture: ReceiveAperture::parse(&b.aperture).map_err(|expected| BeamformError::Aperture(format!("{:?}: expected {expected}", b.aperture)))?,
             ..BeamformParams::default()
         })
-    }
-}
-
-/// What a voxel's value is.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Beamformer {
-    /// The magnitude of the delay-and-sum of the analytic signal.
-    Das,
-    /// Covariance-to-variance: the DAS magnitude weighted by the ratio of
-    /// the delayed channels' mean covariance (coherent power) to their
-    /// variance (incoherent power); see `docs/BEAMFORMING.md`.
-    Cov,
-}
-
-impl Beamformer {
-    /// `"das"` or `"cov"`.
-    pub fn from_name(name: &str) -> Result<Beamformer, BeamformError> {
-        match name {
-            "das" => Ok(Beamformer::Das),
-            "cov" => Ok(Beamformer::Cov),
-            other => Err(BeamformError::UnknownName("beamformer", other.into(), "\"das\" or \"cov\"")),
-        }
-    }
-}
-
-/// How the analytic signal is read between its samples.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Interpolation {
-    /// Linear, at 4 samples a period: phase within 4 degrees for one channel.
-    Linear,
-    /// The analytic signal upsampled 4 times by its band-limited (windowed
-    /// sinc) interpolator, then linear: a 16-fold smaller delay error, for
-    /// fine offline grids; the window of samples is 4 times longer.
-    Sinc,
-}
-
-impl Interpolation {
-    /// `"linear"` or `"sinc"`.
-    pub fn from_name(name: &str) -> Result<Interpolation, BeamformError> {
-        match name {
-            "linear" => Ok(Interpolation::Linear),
-            "sinc" => Ok(Interpolation::Sinc),
-            other => Err(BeamformError::UnknownName("interpolation", other.into(), "\"linear\" or \"sinc\"")),
-        }
-    }
-
-    pub(crate) fn upsample(self) -> usize {
-        match self {
-            Interpolation::Linear => 1,
-            Interpolation::Sinc => 4,
-        }
     }
 }
 

@@ -16,25 +16,7 @@ use crate::error::BeamformError;
 use wire::config::ReceiveAperture;
 use wire::sequence::{SequenceDescriptor, TransmitEvent, TransmitRole};
 
-/// What a volume shows.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Contrast {
-    /// Echo amplitude of the full-aperture transmits.
-    BMode,
-    /// What amplitude modulation keeps: the nonlinear echoes (bubbles).
-    AmplitudeModulation,
-}
-
-impl Contrast {
-    /// `"bmode"` or `"am"`.
-    pub fn from_name(name: &str) -> Result<Contrast, BeamformError> {
-        match name {
-            "bmode" => Ok(Contrast::BMode),
-            "am" => Ok(Contrast::AmplitudeModulation),
-            other => Err(BeamformError::UnknownName("contrast", other.into(), "\"bmode\" or \"am\"")),
-        }
-    }
-}
+pub use wire::config::Contrast;
 
 /// Rows of the real frame that make one virtual channel.
 #[derive(Debug, Clone, Copy)]
@@ -196,14 +178,14 @@ mod tests {
         assert_eq!(out[300 * ns + 15], 40 - 30 - 50);
         assert_eq!(out[300 * ns + 25], 40, "outside the range: untouched");
         // A B-mode-only sequence has no contrast.
-        let bmode = acquire::sequence::build(&layout, &Sequence { kind: "bmode".into(), ..Sequence::default() }, 256);
+        let bmode = acquire::sequence::build(&layout, &Sequence { kind: wire::config::SequenceKind::BMode, ..Sequence::default() }, 256);
         let e = Receive::new(&bmode, Contrast::AmplitudeModulation, ReceiveAperture::All, [0.0; 2]).unwrap_err().to_string();
         assert!(e.contains("sequence.kind = \"am\""), "{e}");
         assert!(b.compose(&rf[1..], 0..ns, 1, &mut out).is_err());
         // One event on every element needs no composing.
         let direct = acquire::sequence::build(
             &acquire::probe::layout(&Probe::default(), 1024).unwrap(),
-            &Sequence { kind: "bmode".into(), ..Sequence::default() },
+            &Sequence { kind: wire::config::SequenceKind::BMode, ..Sequence::default() },
             1024,
         );
         assert!(Receive::new(&direct, Contrast::BMode, ReceiveAperture::All, [0.0; 2]).unwrap().is_identity());

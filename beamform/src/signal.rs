@@ -114,7 +114,7 @@ pub(crate) struct Rate {
 
 impl Rate {
     pub(crate) fn of(seq: &SequenceDescriptor, params: &BeamformParams) -> Rate {
-        let up = params.interpolation.upsample();
+        let up = crate::params::upsampling(params.interpolation);
         let per_input = match params.input {
             Input::Rf => up,
             // Baseband at, say, fc is brought to at least 4 fc first, the

@@ -31,8 +31,8 @@ fn rf_of(seq: &SequenceDescriptor, phantom: &Phantom, noise_db: f64) -> Vec<i16>
 /// The column kernels, which take any grid.
 fn kernels() -> Vec<Kernel> {
     let mut k = vec![Kernel::Portable];
-    if Kernel::best() != Kernel::Portable {
-        k.push(Kernel::best());
+    if beamform::best_column_kernel() != Kernel::Portable {
+        k.push(beamform::best_column_kernel());
     }
     k
 }
@@ -230,7 +230,7 @@ fn bad_input_is_refused_with_what_is_wrong() {
     assert!(BeamformPlan::new(&seq, above, &BeamformParams::default()).is_err());
     // A one-event sequence (1024 channels, no multiplexer) has no event 3.
     let mut cfg = Pipeline::default();
-    (cfg.scanner.channels, cfg.sequence.kind) = (1024, "bmode".into());
+    (cfg.scanner.channels, cfg.sequence.kind) = (1024, wire::config::SequenceKind::BMode);
     let direct = acquire::Plan::new(&cfg).unwrap().sequence;
     let e = BeamformPlan::new(&direct, grid, &BeamformParams { event: 3, ..BeamformParams::default() }).err().unwrap();
     assert!(e.to_string().contains("event 3 does not exist"), "{e}");

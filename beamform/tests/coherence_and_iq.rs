@@ -27,8 +27,8 @@ fn rf_of(seq: &SequenceDescriptor, phantom: &Phantom, noise_db: f64, seed: u64) 
 
 fn column_kernels() -> Vec<Kernel> {
     let mut k = vec![Kernel::Portable];
-    if Kernel::best() != Kernel::Portable {
-        k.push(Kernel::best());
+    if beamform::best_column_kernel() != Kernel::Portable {
+        k.push(beamform::best_column_kernel());
     }
     k
 }

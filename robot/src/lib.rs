@@ -9,6 +9,10 @@
 //! The simulated arm moves by [`trajectory`]: online re-planning every servo
 //! tick within speed and acceleration limits.
 //!
+//! The robot stage's own rules beside the law: what each estimate's command
+//! records and orders ([`command`]), and the faults it can be told to
+//! commit to test the levels behind level 1 ([`fault`]).
+//!
 //! Safety levels in this crate: level 1 (command bounds) is
 //! [`control::ControlLaw`], which never sends a target outside the safe
 //! workspace; level 2 (controller limits), the e-stop input (level 3) and
@@ -19,9 +23,11 @@
 //! The binaries `robot` and `robot-sim` wire this library to iceoryx2; no
 //! algorithm lives in them.
 
+pub mod command;
 pub mod control;
 pub mod controller;
 pub mod driver;
+pub mod fault;
 pub mod link;
 pub mod predict;
 pub mod protocol;

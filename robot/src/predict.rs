@@ -18,25 +18,8 @@
 
 use wire::WorldMm;
 
-/// Which predictor runs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum PredictorKind {
-    None,
-    AlphaBeta,
-    Kalman,
-}
-
-impl PredictorKind {
-    /// `"none"`, `"alpha-beta"` or `"kalman"`.
-    pub fn from_name(name: &str) -> Option<PredictorKind> {
-        match name {
-            "none" => Some(PredictorKind::None),
-            "alpha-beta" => Some(PredictorKind::AlphaBeta),
-            "kalman" => Some(PredictorKind::Kalman),
-            _ => None,
-        }
-    }
-}
+/// Which predictor runs (`robot.predictor`; defined with the other options in `wire`).
+pub use wire::config::PredictorKind;
 
 /// A predictor's tuning.
 #[derive(Debug, Clone, Copy, PartialEq)]

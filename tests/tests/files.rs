@@ -192,9 +192,9 @@ fn bad_files_and_grids_get_a_clear_error() {
     let short = dir.join("short.npy");
     formats::write_npy_i16(&short, &vec![0i16; 1024 * 100], &[1, 1024, 100]).unwrap();
     let cases: [(&[&str], &str); 7] = [
-        (&["volume", "--rf", s(&rf), "--sequence", s(&seq), "--contrast", "doppler", "--out", "x.nii"], "contrast \"doppler\""),
-        (&["volume", "--rf", s(&rf), "--sequence", s(&seq), "--beamformer", "mv", "--out", "x.nii"], "beamformer \"mv\": use \"das\" or \"cov\""),
-        (&["volume", "--rf", s(&rf), "--sequence", s(&seq), "--interpolation", "cubic", "--out", "x.nii"], "interpolation \"cubic\""),
+        (&["volume", "--rf", s(&rf), "--sequence", s(&seq), "--contrast", "doppler", "--out", "x.nii"], "invalid value 'doppler' for '--contrast <CONTRAST>'"),
+        (&["volume", "--rf", s(&rf), "--sequence", s(&seq), "--beamformer", "mv", "--out", "x.nii"], "[possible values: das, cov]"),
+        (&["volume", "--rf", s(&rf), "--sequence", s(&seq), "--interpolation", "cubic", "--out", "x.nii"], "[possible values: linear, sinc]"),
         (&["volume", "--rf", s(&short), "--sequence", s(&seq), "--out", "x.nii"], "but the sequence reads [12, 256, 1856]"),
         (&["volume", "--rf", s(&rf), "--sequence", s(&seq), "--grid", "1:0,0:1,0:1@0.4", "--out", "x.nii"], "from low to high"),
         (&["volume", "--rf", s(&rf), "--sequence", s(&seq), "--grid", "0:1,0:1,0:1@0", "--out", "x.nii"], "spacing in [0.01, 5] mm"),

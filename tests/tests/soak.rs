@@ -654,6 +654,9 @@ fn a_three_minute_chaos_soak_never_leaves_the_arm_unsafe_or_loses_an_unexplained
         eprintln!("soak: {:<16} {:>3}  {:>24}  {:>28}{from}", k.name(), idx.len(), cell(idx.iter().filter_map(|&i| detected_ms[i]).collect()), cell(back));
     }
 
+    let norm = &report["residual_mm"]["norm"];
+    eprintln!("soak: landmark in view {}, residual |r| mean {} mm, max {} mm (report.json)", report["in_fov_fraction"], norm["mean"], norm["max"]);
+
     // The arm: inside the workspace the supervisor loaded, within its
     // limits (an e-stop brakes at the arm's own, harder limit, by design).
     let ws = wire::SafeWorkspace::read(&run.run_dir).ok().flatten().unwrap_or_else(|| panic!("{}", why("no workspace.json".into())));

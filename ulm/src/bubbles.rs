@@ -252,7 +252,7 @@ pub fn run(
             grid_dims: grid.dims,
             grid_origin_mm: grid.origin_mm.0,
             voxel_mm: params.voxel_mm,
-            beamformer: format!("{:?}", params.beamformer).to_lowercase(),
+            beamformer: params.beamformer.name().to_string(),
             localiser: params.localiser.name().into(),
             psf_samples: psf.samples,
             wavelength_mm: wavelength,

@@ -193,8 +193,8 @@ struct LocaliseArgs {
     /// "ncc-cubic" (the paper's) or "gaussian".
     #[arg(long, default_value = "ncc-cubic", value_parser = ulm::localise::Localiser::from_name)]
     localiser: ulm::localise::Localiser,
-    /// "cov" (the paper's) or "das".
-    #[arg(long, default_value = "cov", value_parser = |s: &str| beamform::Beamformer::from_name(s).map_err(|e| e.to_string()))]
+    /// What a voxel's value is ("cov": the paper's).
+    #[arg(long, default_value = "cov")]
     beamformer: beamform::Beamformer,
     #[arg(long, default_value_t = 0.1)]
     voxel_mm: f64,

@@ -106,7 +106,7 @@ fn identity(rec: &Recording, params: &Params, region: &Grid, motion: Option<&Gri
             "chunk_format": CHUNK_FORMAT,
             "voxel_mm": l.voxel_mm,
             "envelope_fwhm_mm": l.envelope_fwhm_mm,
-            "beamformer": format!("{:?}", l.beamformer).to_lowercase(),
+            "beamformer": l.beamformer,
             "localiser": l.localiser.name(),
             "min_ncc": l.min_ncc,
             "denoise": [l.denoise.noise_peak_factor, l.denoise.local_factor, l.denoise.window as f32],

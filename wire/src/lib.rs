@@ -12,6 +12,8 @@
 //! parallel to the base axes, so a pose is a translation plus the arm's
 //! reported rotation, which the 3-DoF loop keeps constant.
 
+#[macro_use]
+pub mod choice;
 pub mod clock;
 pub mod config;
 pub mod events;

@@ -65,6 +65,14 @@ impl ColumnKernel {
     }
 }
 
+/// The fastest column kernel this CPU runs, as the kernel to ask for.
+pub fn best_column_kernel() -> Kernel {
+    match ColumnKernel::best() {
+        ColumnKernel::Avx2 => Kernel::Avx2,
+        ColumnKernel::Portable => Kernel::Portable,
+    }
+}
+
 /// Everything about a grid that the column kernels read, frame after frame.
 pub struct ColumnPlan {
     pub(crate) nz: usize,
@@ -103,7 +111,9 @@ impl ColumnPlan {
     pub(crate) fn new(seq: &SequenceDescriptor, grid: Grid, params: &BeamformParams, kernel: Kernel) -> Result<ColumnPlan, BeamformError> {
         let event = &seq.events[params.event];
         let kernel = match kernel {
-            Kernel::Avx2 => ColumnKernel::Avx2,
+            // The AVX2 kernel's safety rests on this check.
+            Kernel::Avx2 if ColumnKernel::best() == ColumnKernel::Avx2 => ColumnKernel::Avx2,
+            Kernel::Avx2 => return Err(BeamformError::KernelUnavailable("avx2")),
             Kernel::Portable => ColumnKernel::Portable,
             Kernel::Auto | Kernel::Lattice => ColumnKernel::best(),
         };

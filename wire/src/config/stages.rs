@@ -1,0 +1,219 @@
+//! `[stages.<id>]`: the processes of a pipeline, how each is started and
+//! what the supervisor does when one ends.
+
+use super::Checker;
+use serde::{Deserialize, Serialize};
+
+/// What the supervisor does when a stage ends by itself (dora-rs's words).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Restart {
+    /// The run ends (every stage stopped, records kept).
+    Never,
+    /// Restarted when it fails (a non-zero exit or a signal); a clean exit
+    /// ends it for the run.
+    OnFailure,
+    /// Restarted whenever it ends.
+    Always,
+}
+
+/// What the arm does while a stage is missing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum WhileMissing {
+    /// Keep the last target: the robot stage holds (for beamform and
+    /// register); for the robot stage itself the controller's watchdog
+    /// brings the arm to a controlled stop.
+    Hold,
+    /// A controlled stop, through the supervisor's own channel to the
+    /// controller; tracking resumes when the stage is back.
+    Stop,
+}
+
+/// One stage process.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StageSpec {
+    /// Executable: a bare name is looked up beside the supervisor's own
+    /// executable, then on PATH; a path is used as given.
+    pub exec: String,
+    /// Extra arguments, after the ones the supervisor passes
+    /// (`--run-dir DIR`). Default none.
+    #[serde(default)]
+    pub args: Vec<String>,
+    /// Scheduling niceness of the process (-20 to 19). Default: the
+    /// pipeline's priorities (docs/ARCHITECTURE.md): -10 for the scanner
+    /// (`acquire`) and the arm's controller (`robot-sim`), which stand for
+    /// hardware that keeps its own time; -5 for the loop (`beamform`,
+    /// `register`, `robot`), ahead of anything else on the machine. Without
+    /// the right to lower niceness (root, or RLIMIT_NICE) every stage is
+    /// shifted up by the same amount, so the order among them holds, and
+    /// the run says so.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub nice: Option<i32>,
+    /// Run the whole process under SCHED_IDLE: only on CPU time no other
+    /// process wants, its heartbeat too (so a busy machine can make it look
+    /// hung). Default false; `beamform.idle_workers` idles only the
+    /// beamformer's compute threads.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub idle: Option<bool>,
+    /// Real-time priority (SCHED_FIFO, 1 to 99) of the process's threads;
+    /// 0 runs it under the normal scheduler at its niceness. Default: 20
+    /// for the arm's controller (`robot-sim`), 10 for the scanner
+    /// (`acquire`), 0 for the rest: the devices that keep their own time
+    /// come before the loop outright, not by a share (by niceness alone the
+    /// loop took a quarter of the scanner's core while the AM synthesis ran,
+    /// and the scanner fell behind). Their helper threads (the recording's
+    /// writer, CSV writers, heartbeats) leave it. Where the user may not
+    /// (not root, no RLIMIT_RTPRIO) they run at their niceness, and the run
+    /// says so.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub realtime: Option<u32>,
+    /// "never", "on-failure" or "always". Default "on-failure" for
+    /// beamform, register and robot; "never" for acquire (a new scanner
+    /// process would restart the sequence) and robot-sim (the arm's
+    /// controller: its loss is a power cut, and a person brings it back).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub restart: Option<Restart>,
+    /// At most this many restarts within `restart_window_s`; one more and
+    /// the stage stays down (for beamform, register, robot the acquisition
+    /// goes on; for the others the run ends). Default 5.
+    #[serde(default = "default_max_restarts")]
+    pub max_restarts: u32,
+    /// Default 60.
+    #[serde(default = "default_restart_window_s")]
+    pub restart_window_s: f64,
+    /// Wait before a restart, doubled for each restart in the window, ms.
+    /// Default 50.
+    #[serde(default = "default_restart_backoff_ms")]
+    pub restart_backoff_ms: f64,
+    /// What the arm does while this stage is missing: "hold" or "stop".
+    /// Default "hold".
+    #[serde(default = "default_while_missing")]
+    pub while_missing: WhileMissing,
+}
+
+fn default_max_restarts() -> u32 {
+    5
+}
+fn default_restart_window_s() -> f64 {
+    60.0
+}
+fn default_restart_backoff_ms() -> f64 {
+    50.0
+}
+fn default_while_missing() -> WhileMissing {
+    WhileMissing::Hold
+}
+
+impl StageSpec {
+    fn named(exec: &str) -> StageSpec {
+        StageSpec {
+            exec: exec.into(),
+            args: Vec::new(),
+            nice: None,
+            idle: None,
+            realtime: None,
+            restart: None,
+            max_restarts: default_max_restarts(),
+            restart_window_s: default_restart_window_s(),
+            restart_backoff_ms: default_restart_backoff_ms(),
+            while_missing: default_while_missing(),
+        }
+    }
+
+    /// The restart policy of stage `id`.
+    pub fn restart_for(&self, id: &str) -> Restart {
+        self.restart.unwrap_or(if matches!(id, "acquire" | "robot-sim") { Restart::Never } else { Restart::OnFailure })
+    }
+
+    /// The niceness to run stage `id` at.
+    pub fn nice_for(&self, id: &str) -> i32 {
+        self.nice.unwrap_or(match id {
+            "acquire" | "robot-sim" => -10,
+            _ => -5,
+        })
+    }
+
+    /// The real-time (SCHED_FIFO) priority to run stage `id` at; 0: none.
+    pub fn realtime_for(&self, id: &str) -> u32 {
+        self.realtime.unwrap_or(match id {
+            "robot-sim" => 20,
+            "acquire" => 10,
+            _ => 0,
+        })
+    }
+
+    /// Whether the stage runs under SCHED_IDLE.
+    pub fn idle_for(&self) -> bool {
+        self.idle.unwrap_or(false)
+    }
+}
+
+/// `[stages.<id>]`: the processes of the pipeline. The ids are fixed; an
+/// unknown id is refused.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Stages {
+    pub acquire: StageSpec,
+    pub beamform: StageSpec,
+    pub register: StageSpec,
+    pub robot: StageSpec,
+    #[serde(rename = "robot-sim")]
+    pub robot_sim: StageSpec,
+}
+
+impl Default for Stages {
+    fn default() -> Self {
+        Stages {
+            acquire: StageSpec::named("acquire"),
+            beamform: StageSpec::named("beamform"),
+            register: StageSpec::named("register"),
+            robot: StageSpec::named("robot"),
+            robot_sim: StageSpec::named("robot-sim"),
+        }
+    }
+}
+
+/// The stage ids, in start order (the controller first, the scanner last).
+pub const STAGE_IDS: [&str; 5] = ["robot-sim", "robot", "register", "beamform", "acquire"];
+
+impl Stages {
+    pub fn get(&self, id: &str) -> Option<&StageSpec> {
+        match id {
+            "acquire" => Some(&self.acquire),
+            "beamform" => Some(&self.beamform),
+            "register" => Some(&self.register),
+            "robot" => Some(&self.robot),
+            "robot-sim" => Some(&self.robot_sim),
+            _ => None,
+        }
+    }
+}
+
+impl Stages {
+    pub(super) fn check(&self, c: &mut Checker) {
+        for id in STAGE_IDS {
+            let Some(s) = self.get(id) else { continue };
+            if s.exec.trim().is_empty() {
+                c.fail(&format!("stages.{id}.exec"), "an executable name or path", "\"\"");
+            }
+            if let Some(n) = s.nice {
+                c.range(&format!("stages.{id}.nice"), n as f64, -20.0, 19.0, false, "a niceness");
+            }
+            if let Some(p) = s.realtime {
+                c.range(&format!("stages.{id}.realtime"), p as f64, 0.0, 99.0, false, "a SCHED_FIFO priority (0: none)");
+            }
+            c.range(&format!("stages.{id}.max_restarts"), s.max_restarts as f64, 0.0, 1000.0, false, "a count");
+            c.range(&format!("stages.{id}.restart_window_s"), s.restart_window_s, 0.0, 86400.0, true, "seconds");
+            c.range(&format!("stages.{id}.restart_backoff_ms"), s.restart_backoff_ms, 0.0, 60000.0, false, "milliseconds");
+            if id == "acquire" && s.restart_for(id) != Restart::Never {
+                c.fail(
+                    "stages.acquire.restart",
+                    "\"never\": a new scanner process would start the sequence and the recording again",
+                    format!("{:?}", s.restart_for(id)),
+                );
+            }
+        }
+    }
+}
