@@ -12,6 +12,7 @@
 //! [`Scanner::acquire`] one frame at a time into a caller-owned buffer (in
 //! the stage, the loaned shared-memory sample).
 
+pub mod arm;
 pub mod motion;
 pub mod phantom;
 pub mod probe;

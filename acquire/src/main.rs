@@ -13,12 +13,20 @@
 mod replay;
 
 use acquire::Scanner;
+use acquire::arm::ArmHistory;
+use acquire::recording::{Behind, BehindEdge, Submitted};
+use acquire::schedule::{Deadlines, Lead};
+use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::ipc;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 use wire::clock::{now_ns, sleep_until_ns};
 use wire::config::WhenFull;
+use wire::events::{EventLog, Level};
+use wire::records::RecordFile;
 use wire::run::{RunContext, main_with};
 use wire::stats::percentile;
 use wire::{Pose, RfHeader, RobotTelemetry, WorldMm, iox, services};
@@ -224,65 +232,6 @@ impl ScannerPorts {
     }
 }
 
-/// Telemetry older than this is from an arm that no longer reports (the
-/// servo publishes every millisecond).
-const TELEMETRY_STALE_NS: u64 = 20_000_000;
-
-/// Arm states seen on the telemetry stream, the last two seconds of them:
-/// a frame the simulation delivers late is still acquired with the pose the
-/// arm really had at its acquisition time.
-struct ArmState {
-    latest: Option<RobotTelemetry>,
-    recent: std::collections::VecDeque<RobotTelemetry>,
-}
-
-/// Telemetry samples kept (the servo publishes every millisecond).
-const HISTORY: usize = 2048;
-
-impl ArmState {
-    fn absorb(&mut self, t: RobotTelemetry) {
-        self.latest = Some(t);
-        if self.recent.len() == HISTORY {
-            self.recent.pop_front();
-        }
-        self.recent.push_back(t);
-    }
-
-    /// The probe pose and velocity at `t_ns`: from the sample nearest to it
-    /// when the history holds one within 2 ms, else extrapolated at constant
-    /// velocity from the newest. Telemetry that has stopped (the controller
-    /// lost its power or ended) leaves the probe where it last was, on the
-    /// arm's brakes, rather than extrapolated away.
-    fn pose_at(&self, t_ns: u64) -> Option<(Pose, WorldMm)> {
-        if let Some(s) = self.nearest(t_ns) {
-            return Some((extrapolate(s, t_ns), s.velocity_mm_s));
-        }
-        let s = self.latest?;
-        if t_ns.saturating_sub(s.t_ns) > TELEMETRY_STALE_NS {
-            return Some((s.actual, WorldMm::ZERO));
-        }
-        Some((extrapolate(&s, t_ns), s.velocity_mm_s))
-    }
-
-    fn nearest(&self, t_ns: u64) -> Option<&RobotTelemetry> {
-        // Sorted by time: the first sample at or after t_ns, or the one before it.
-        let i = self.recent.partition_point(|s| s.t_ns < t_ns);
-        let candidates = [i.checked_sub(1), Some(i)];
-        let s = candidates.into_iter().flatten().filter_map(|k| self.recent.get(k)).min_by_key(|s| s.t_ns.abs_diff(t_ns))?;
-        (s.t_ns.abs_diff(t_ns) <= 2_000_000).then_some(s)
-    }
-
-    /// The pose at `t_ns` from the sample nearest to it, once it exists.
-    fn measured_at(&self, t_ns: u64) -> Option<Pose> {
-        self.nearest(t_ns).map(|s| extrapolate(s, t_ns))
-    }
-}
-
-fn extrapolate(s: &RobotTelemetry, t_ns: u64) -> Pose {
-    let dt = wire::clock::seconds_between(s.t_ns, t_ns);
-    Pose { position: s.actual.position + s.velocity_mm_s * dt, rotation_deg: s.actual.rotation_deg }
-}
-
 fn run(ctx: RunContext) -> wire::run::StageResult {
     let cfg = &ctx.config;
     if !cfg.replay.from.is_empty() {
@@ -290,183 +239,326 @@ fn run(ctx: RunContext) -> wire::run::StageResult {
     }
     // The synthesis's workers, named for the CPU account (report.json cpu).
     let _ = rayon::ThreadPoolBuilder::new().thread_name(|i| format!("synth-{i}")).build_global();
-    let mut scanner = Scanner::plan(cfg)?;
-    let frame_len = scanner.frame_len();
+    let scanner = Scanner::plan(cfg)?;
     std::fs::write(ctx.path("sequence.json"), serde_json::to_string_pretty(&scanner.sequence)?)?;
-    // Every frame goes to disk as it is acquired; a recording is never
-    // overwritten, so a second acquire in the same folder is refused here.
-    let mut recorder = if cfg.record.enabled {
-        let max = (cfg.record.max_gb > 0.0).then_some((cfg.record.max_gb * 1e9) as u64);
-        // Frames wait for the disk in these buffers, off the acquisition's
-        // deadline (about half a second of frames).
-        let buffers = ((0.5 * cfg.sequence.volume_rate_hz) as usize).clamp(4, 64);
-        let recorder = acquire::recording::Recorder::create(&ctx.run_dir, &scanner.sequence)?.with_max_bytes(max);
-        Some(acquire::recording::Background::start(recorder, buffers))
-    } else {
-        None
-    };
-    let mut bubble_truth = match cfg.record.enabled && scanner.phantom.bubble_count() > 0 {
-        true => Some(ctx.append_csv("truth-bubbles.csv", "frame,bubble,x_probe_mm,y_probe_mm,z_probe_mm,x_phantom_mm,y_phantom_mm,z_phantom_mm")?),
-        false => None,
-    };
-    // Where and why the recording stopped (a full disk, record.max_gb).
-    let mut record_stop: Option<acquire::recording::Stopped> = None;
-    let mut ended_early: Option<String> = None;
-    // Since which frame, how many and the last, the recording has been
-    // dropping frames because the disk is behind: one event when it begins,
-    // one when none was dropped for two seconds.
-    let mut behind: Option<(u64, u64, u64)> = None;
-    let caught_up_after = (2.0 * cfg.sequence.volume_rate_hz) as u64;
-    let mut record_ms = Vec::new();
-    // Opened once: its writer thread, not this loop, waits for the disk.
-    let mut events = ctx.events()?;
-
+    let recording = Recording::start(&ctx, &scanner)?;
     let node = ctx.transport.node("acquire")?;
-    let ScannerPorts { rf, notify, sequence } = ScannerPorts::open(&node, &scanner.sequence)?;
+    let ports = ScannerPorts::open(&node, &scanner.sequence)?;
     let telemetry = iox::telemetry_service(&node)?.subscriber_builder().create()?;
+    let arm = first_telemetry(&ctx, &node, &telemetry)?;
+    let csv = ctx.append_csv("acquire-frames.csv", FRAMES_HEADER)?;
+    ctx.ready()?;
 
-    // The probe is wherever the arm is: wait for its first telemetry.
-    let mut arm = ArmState { latest: None, recent: std::collections::VecDeque::with_capacity(HISTORY) };
-    let give_up = now_ns() + (cfg.run.startup_timeout_s * 1e9) as u64;
-    while arm.latest.is_none() {
+    let mut acquisition = Acquisition::start(&ctx, scanner, recording, arm, csv)?;
+    for k in 0..cfg.frames() {
+        if iox::asked_to_stop(&node) {
+            acquisition.stopped = true;
+            break;
+        }
+        if acquisition.handle_frame(&ctx, k, &ports, &telemetry)? == Step::EndRun {
+            break;
+        }
+    }
+    acquisition.finish(&ctx)
+}
+
+/// The probe is wherever the arm is: waits for its first telemetry.
+fn first_telemetry(ctx: &RunContext, node: &iox::Node, telemetry: &Subscriber<ipc::Service, RobotTelemetry, ()>) -> Result<ArmHistory, StageError> {
+    let mut arm = ArmHistory::new();
+    let give_up = now_ns() + (ctx.config.run.startup_timeout_s * 1e9) as u64;
+    while !arm.has_reported() {
         while let Some(s) = telemetry.receive()? {
             arm.absorb(*s.payload());
         }
         if now_ns() > give_up {
             return Err("no arm telemetry: is robot-sim running?".into());
         }
-        if iox::asked_to_stop(&node) {
+        if iox::asked_to_stop(node) {
             return Err("asked to stop before the arm's first telemetry".into());
         }
         std::thread::sleep(Duration::from_millis(5));
     }
-    let mut csv = ctx.append_csv("acquire-frames.csv", FRAMES_HEADER)?;
-    ctx.ready()?;
+    Ok(arm)
+}
 
-    let frames = cfg.frames();
-    // With run.time_scale k the world runs k times slower than the wall
-    // clock: frames leave k intervals apart, each simulated at its world time.
-    let scale = cfg.run.time_scale;
-    let period_ns = 1e9 * scale / cfg.sequence.volume_rate_hz;
-    let transfer_ns = (cfg.scanner.transfer_ms * 1e6) as u64;
-    let buffer_ns = (cfg.scanner.buffer_frames as f64 * period_ns) as u64;
-    // A short lead-in: the beamformer plans its first volume from the
-    // descriptor meanwhile, and the scanner times a synthesis (the second
-    // of two: the first warms its buffers), where its lead begins.
-    let t0 = now_ns() + 300_000_000;
-    let timed_ns = {
+type StageError = Box<dyn std::error::Error + Send + Sync>;
+
+/// What the acquisition does after a frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Step {
+    Next,
+    /// The recording stopped and `record.when_full = "end-run"`.
+    EndRun,
+}
+
+/// The recording beside the acquisition: the frames' writer, the bubbles'
+/// truth, and where and why it stopped.
+struct Recording {
+    writer: Option<acquire::recording::Background>,
+    bubble_truth: Option<RecordFile>,
+    /// Where and why the recording stopped (a full disk, record.max_gb).
+    stopped: Option<acquire::recording::Stopped>,
+    behind: Behind,
+    /// Time to hand each frame to the writer, ms.
+    queue_ms: Vec<f64>,
+}
+
+impl Recording {
+    /// Every frame goes to disk as it is acquired; a recording is never
+    /// overwritten, so a second acquire in the same folder is refused here.
+    fn start(ctx: &RunContext, scanner: &Scanner) -> Result<Recording, StageError> {
+        let cfg = &ctx.config;
+        let writer = if cfg.record.enabled {
+            let max = (cfg.record.max_gb > 0.0).then_some((cfg.record.max_gb * 1e9) as u64);
+            // Frames wait for the disk in these buffers, off the
+            // acquisition's deadline (about half a second of frames).
+            let buffers = ((0.5 * cfg.sequence.volume_rate_hz) as usize).clamp(4, 64);
+            let recorder = acquire::recording::Recorder::create(&ctx.run_dir, &scanner.sequence)?.with_max_bytes(max);
+            Some(acquire::recording::Background::start(recorder, buffers))
+        } else {
+            None
+        };
+        let bubble_truth = match cfg.record.enabled && scanner.phantom.bubble_count() > 0 {
+            true => Some(ctx.append_csv("truth-bubbles.csv", "frame,bubble,x_probe_mm,y_probe_mm,z_probe_mm,x_phantom_mm,y_phantom_mm,z_phantom_mm")?),
+            false => None,
+        };
+        // A run of dropped frames ends after two seconds without one.
+        let behind = Behind::new((2.0 * cfg.sequence.volume_rate_hz) as u64);
+        Ok(Recording { writer, bubble_truth, stopped: None, behind, queue_ms: Vec::new() })
+    }
+
+    /// Hands frame `k` to the writer, while the recording goes on; says so
+    /// once when the disk falls behind and when it catches up, and when the
+    /// recording stops. `Some`: why the run ends (record.when_full).
+    fn submit(&mut self, ctx: &RunContext, events: &mut EventLog, k: u64, t_acq: u64, pose: &Pose, payload: &[i16]) -> Option<String> {
+        let writer = self.writer.as_mut().filter(|_| self.stopped.is_none())?;
+        let t_record = now_ns();
+        let queued = writer.submit(k, t_acq, pose, payload);
+        self.queue_ms.push((now_ns() - t_record) as f64 * 1e-6);
+        let stop = match queued {
+            Ok(submitted) => {
+                self.note_behind(ctx, events, k, submitted);
+                return None;
+            }
+            Err(stop) => stop,
+        };
+        // A full disk is a recording event, not a run failure: what is
+        // recorded stays intact; record.when_full says the rest.
+        let when_full = ctx.config.record.when_full;
+        let (action, then) = match when_full {
+            WhenFull::KeepTracking => ("keep tracking, unrecorded", "acquisition and tracking go on unrecorded"),
+            WhenFull::EndRun => ("end the run", "the run ends (record.when_full = end-run)"),
+        };
+        let outcome = format!("{}; frames from {} on are not recorded: {then}", stop.why, stop.frame);
+        ctx.log(format!("recording stopped: {outcome}"));
+        events.record(Level::Stage, "recording-stopped", action, outcome.clone(), Some(stop.frame));
+        self.stopped = Some(stop);
+        drop(self.bubble_truth.take());
+        (when_full == WhenFull::EndRun).then(|| format!("the recording stopped and record.when_full = end-run: {outcome}"))
+    }
+
+    fn note_behind(&mut self, ctx: &RunContext, events: &mut EventLog, k: u64, submitted: Submitted) {
+        let (action, outcome) = match self.behind.note(k, submitted) {
+            None => return,
+            Some(BehindEdge::Began(k)) => (
+                "drop frames from the recording only",
+                format!(
+                    "the disk is behind the data rate (every buffer waits for it): frame {k} and those after it until it catches up are dropped from the recording only, and listed in rf-index.csv"
+                ),
+            ),
+            Some(BehindEdge::CaughtUp(run)) => (
+                "record every frame",
+                format!(
+                    "the disk caught up: {} frames of {}..={} were dropped from the recording; recording every frame again",
+                    run.dropped, run.since, run.last
+                ),
+            ),
+        };
+        ctx.log(&outcome);
+        events.record(Level::Stage, "recording-behind", action, outcome, Some(k));
+    }
+
+    /// The bubbles' truth of frame `k` goes with the recording (it stops
+    /// when the recording is found stopped: a few frames queued for the
+    /// disk then have truth and no bytes).
+    fn bubbles(&mut self, scanner: &Scanner, k: u64, t_s: f64, pose: &Pose) {
+        let Some(w) = self.bubble_truth.as_mut() else { return };
+        for b in scanner.bubbles() {
+            let q = scanner.phantom_to_probe(b.position_mm, t_s, pose).0;
+            let p = b.position_mm;
+            let _ = writeln!(w, "{k},{},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5}", b.id, q[0], q[1], q[2], p[0], p[1], p[2]);
+        }
+        w.send();
+    }
+
+    /// Everything queued on the disk; the recording's part of the summary.
+    fn finish(mut self, events: &mut EventLog, when_full: WhenFull) -> Result<serde_json::Value, StageError> {
+        if let Some(run) = self.behind.still_behind() {
+            events.record(
+                Level::Stage,
+                "recording-behind",
+                "none",
+                format!(
+                    "the disk was still behind when the acquisition ended: {} frames of {}..={} were dropped from the recording",
+                    run.dropped, run.since, run.last
+                ),
+                Some(run.last),
+            );
+        }
+        drop(self.bubble_truth.take());
+        let Some(writer) = self.writer.take() else { return Ok(serde_json::Value::Null) };
+        let late_stop = writer.stopped();
+        let dropped = writer.dropped;
+        // The writer still has up to half a second of frames to put on the
+        // disk, longer when it is busy: that is work going on, not a stalled
+        // loop, and the supervisor is told so.
+        let writing = AtomicBool::new(true);
+        let done = std::thread::scope(|scope| {
+            scope.spawn(|| {
+                while writing.load(Ordering::Relaxed) {
+                    wire::run::progressed();
+                    std::thread::sleep(Duration::from_millis(50));
+                }
+            });
+            let done = writer.finish();
+            writing.store(false, Ordering::Relaxed);
+            done
+        })?;
+        let stopped = self.stopped.or(late_stop);
+        Ok(serde_json::json!({
+            "frames": done.frames,
+            "bytes": done.bytes,
+            "stopped": stopped.as_ref().map(|s| s.why.clone()),
+            "stopped_at_frame": stopped.as_ref().map(|s| s.frame),
+            "when_full": when_full,
+            "frames_dropped_slow_disk": dropped,
+            "queue_ms": p50_p99_max(&mut self.queue_ms),
+        }))
+    }
+}
+
+fn p50_p99_max(v: &mut [f64]) -> serde_json::Value {
+    serde_json::json!({ "p50": percentile(v, 0.5), "p99": percentile(v, 0.99), "max": percentile(v, 1.0) })
+}
+
+/// The acquisition under way: the scanner, its deadlines, the arm it reads
+/// the probe pose from, the recording, and what it counted.
+struct Acquisition {
+    scanner: Scanner,
+    recording: Recording,
+    arm: ArmHistory,
+    csv: RecordFile,
+    events: EventLog,
+    deadlines: Deadlines,
+    /// Synthesis (and the copy for the recording) starts ahead of the
+    /// publish time by the longest it took lately: the frame then waits,
+    /// ready, for its time.
+    lead: Lead,
+    t0_ns: u64,
+    volume_rate_hz: f64,
+    /// With run.time_scale k the arm moves k times as far per world second.
+    time_scale: f64,
+    acquired: u64,
+    skipped: u64,
+    late: u64,
+    stopped: bool,
+    ended_early: Option<String>,
+    synth_ms: Vec<f64>,
+    extrapolation_mm: Vec<f64>,
+}
+
+impl Acquisition {
+    /// Sets the deadlines after a short lead-in: the beamformer plans its
+    /// first volume from the descriptor meanwhile, and the scanner times a
+    /// synthesis (the second of two: the first warms its buffers), where
+    /// its lead begins.
+    fn start(ctx: &RunContext, mut scanner: Scanner, recording: Recording, arm: ArmHistory, csv: RecordFile) -> Result<Acquisition, StageError> {
+        let cfg = &ctx.config;
+        let t0_ns = now_ns() + 300_000_000;
+        let deadlines = Deadlines::new(t0_ns, cfg.sequence.volume_rate_hz, cfg.run.time_scale, cfg.scanner.transfer_ms, cfg.scanner.buffer_frames);
         let (pose, velocity) = arm.pose_at(now_ns()).expect("telemetry arrived before the loop");
-        let mut scratch = vec![0i16; frame_len];
-        let mut ns = 0;
+        let mut scratch = vec![0i16; scanner.frame_len()];
+        let mut timed_ns = 0;
         for _ in 0..2 {
             let start = now_ns();
-            scanner.acquire(0, 0.0, &pose, velocity * scale, &mut scratch)?;
-            ns = now_ns() - start;
+            scanner.acquire(0, 0.0, &pose, velocity * cfg.run.time_scale, &mut scratch)?;
+            timed_ns = now_ns() - start;
         }
-        ns as f64
-    };
-    ctx.log(format!(
-        "{frames} frames at {} Hz, {:.1} MB each{}",
-        cfg.sequence.volume_rate_hz,
-        frame_len as f64 * 2e-6,
-        if scale != 1.0 { format!(", the world {scale} times slower than the wall clock") } else { String::new() }
-    ));
+        let frames = cfg.frames();
+        ctx.log(format!(
+            "{frames} frames at {} Hz, {:.1} MB each{}",
+            cfg.sequence.volume_rate_hz,
+            scanner.frame_len() as f64 * 2e-6,
+            if cfg.run.time_scale != 1.0 { format!(", the world {} times slower than the wall clock", cfg.run.time_scale) } else { String::new() }
+        ));
+        Ok(Acquisition {
+            scanner,
+            recording,
+            arm,
+            csv,
+            // Opened once: its writer thread, not this loop, waits for the disk.
+            events: ctx.events()?,
+            lead: Lead::new(timed_ns as f64, deadlines.period_ns()),
+            deadlines,
+            t0_ns,
+            volume_rate_hz: cfg.sequence.volume_rate_hz,
+            time_scale: cfg.run.time_scale,
+            acquired: 0,
+            skipped: 0,
+            late: 0,
+            stopped: false,
+            ended_early: None,
+            synth_ms: Vec::with_capacity(frames as usize),
+            extrapolation_mm: Vec::with_capacity(frames as usize),
+        })
+    }
 
-    let (mut acquired, mut skipped, mut late) = (0u64, 0u64, 0u64);
-    let mut synth_ms = Vec::with_capacity(frames as usize);
-    let mut extrapolation_mm = Vec::with_capacity(frames as usize);
-    // Synthesis (and the copy for the recording) starts ahead of the publish
-    // time by the longest it took lately (acquire::schedule): the frame
-    // then waits, ready, for its time.
-    let mut lead = acquire::schedule::Lead::new(timed_ns, period_ns);
-    let mut stopped = false;
-    for k in 0..frames {
-        let t_acq = t0 + (k as f64 * period_ns).round() as u64;
-        let t_publish = t_acq + transfer_ns;
-        sleep_until_ns(t_publish.saturating_sub(lead.lead_ns()));
-        if iox::asked_to_stop(&node) {
-            stopped = true;
-            break;
-        }
-        if now_ns() > t_publish + buffer_ns {
-            // The scanner's buffer would have overflowed: this frame is lost.
-            skipped += 1;
-            continue;
+    /// Frame `k`: synthesised for the probe pose at its acquisition time
+    /// straight into a loaned sample, recorded, published at its deadline,
+    /// logged. A frame the scanner's buffer would have lost is skipped.
+    fn handle_frame(
+        &mut self,
+        ctx: &RunContext,
+        k: u64,
+        ports: &ScannerPorts,
+        telemetry: &Subscriber<ipc::Service, RobotTelemetry, ()>,
+    ) -> Result<Step, StageError> {
+        let (t_acq, t_publish) = (self.deadlines.acquired_at(k), self.deadlines.published_at(k));
+        sleep_until_ns(t_publish.saturating_sub(self.lead.lead_ns()));
+        if self.deadlines.lost(k, now_ns()) {
+            self.skipped += 1;
+            return Ok(Step::Next);
         }
         while let Some(s) = telemetry.receive()? {
-            arm.absorb(*s.payload());
+            self.arm.absorb(*s.payload());
         }
-        let (pose, probe_velocity) = arm.pose_at(t_acq).expect("telemetry arrived before the loop");
+        let (pose, probe_velocity) = self.arm.pose_at(t_acq).expect("telemetry arrived before the loop");
         let start = now_ns();
-        let mut sample = rf.loan_slice_uninit(frame_len)?;
+        let frame_len = self.scanner.frame_len();
+        let mut sample = ports.rf.loan_slice_uninit(frame_len)?;
         // SAFETY: i16 has no invalid bit patterns and synthesis writes every sample.
         let payload = unsafe { sample.payload_mut().assume_init_mut() };
-        let t_s = k as f64 / cfg.sequence.volume_rate_hz;
-        // The arm moves in wall time: per world second, k times as far.
-        let truth = scanner.acquire(k, t_s, &pose, probe_velocity * scale, payload)?;
-        let synth = now_ns() - start;
-        if let Some(r) = recorder.as_mut().filter(|_| record_stop.is_none()) {
-            let t_record = now_ns();
-            let queued = r.submit(k, t_acq, &pose, payload);
-            record_ms.push((now_ns() - t_record) as f64 * 1e-6);
-            match (&queued, behind) {
-                (Ok(acquire::recording::Submitted::Dropped), None) => {
-                    behind = Some((k, 1, k));
-                    let outcome = format!(
-                        "the disk is behind the data rate (every buffer waits for it): frame {k} and those after it until it catches up are dropped from the recording only, and listed in rf-index.csv"
-                    );
-                    ctx.log(&outcome);
-                    events.record(wire::events::Level::Stage, "recording-behind", "drop frames from the recording only", outcome, Some(k));
-                }
-                (Ok(acquire::recording::Submitted::Dropped), Some((since, n, _))) => behind = Some((since, n + 1, k)),
-                (Ok(acquire::recording::Submitted::Queued), Some((since, n, last))) if k - last >= caught_up_after => {
-                    behind = None;
-                    let outcome = format!("the disk caught up: {n} frames of {since}..={last} were dropped from the recording; recording every frame again");
-                    ctx.log(&outcome);
-                    events.record(wire::events::Level::Stage, "recording-behind", "record every frame", outcome, Some(k));
-                }
-                _ => {}
-            }
-            if let Err(stop) = queued {
-                // A full disk is a recording event, not a run failure: what
-                // is recorded stays intact; record.when_full says the rest.
-                let (action, then) = match cfg.record.when_full {
-                    WhenFull::KeepTracking => ("keep tracking, unrecorded", "acquisition and tracking go on unrecorded"),
-                    WhenFull::EndRun => ("end the run", "the run ends (record.when_full = end-run)"),
-                };
-                let outcome = format!("{}; frames from {} on are not recorded: {then}", stop.why, stop.frame);
-                ctx.log(format!("recording stopped: {outcome}"));
-                events.record(wire::events::Level::Stage, "recording-stopped", action, outcome.clone(), Some(stop.frame));
-                record_stop = Some(stop);
-                drop(bubble_truth.take());
-                if cfg.record.when_full == WhenFull::EndRun {
-                    ended_early = Some(format!("the recording stopped and record.when_full = end-run: {outcome}"));
-                    stopped = true;
-                    break;
-                }
-            }
+        let t_s = k as f64 / self.volume_rate_hz;
+        // The arm moves in wall time: per world second, time_scale times as far.
+        let truth = self.scanner.acquire(k, t_s, &pose, probe_velocity * self.time_scale, payload)?;
+        let synth_ns = now_ns() - start;
+        if let Some(why) = self.recording.submit(ctx, &mut self.events, k, t_acq, &pose, payload) {
+            self.ended_early = Some(why);
+            self.stopped = true;
+            return Ok(Step::EndRun);
         }
-        lead.took((now_ns() - start) as f64);
-        // The bubbles' truth goes with the recording (it stops when the recording
-        // is found stopped: a few frames queued for the disk then have truth
-        // and no bytes).
-        if let Some(w) = bubble_truth.as_mut() {
-            for b in scanner.bubbles() {
-                let q = scanner.phantom_to_probe(b.position_mm, t_s, &pose).0;
-                let p = b.position_mm;
-                let _ = writeln!(w, "{k},{},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5}", b.id, q[0], q[1], q[2], p[0], p[1], p[2]);
-            }
-            w.send();
-        }
+        self.lead.took((now_ns() - start) as f64);
+        self.recording.bubbles(&self.scanner, k, t_s, &pose);
+        let sequence = &self.scanner.sequence;
         *sample.user_header_mut() = RfHeader {
             frame: k,
             t_acq_ns: t_acq,
             t_published_ns: 0,
-            sequence_id: scanner.sequence.id,
-            n_events: scanner.sequence.events.len() as u32,
-            n_channels: scanner.sequence.n_channels,
-            n_samples: scanner.sequence.n_samples,
-            skipped_deadlines: skipped as u32,
+            sequence_id: sequence.id,
+            n_events: sequence.events.len() as u32,
+            n_channels: sequence.n_channels,
+            n_samples: sequence.n_samples,
+            skipped_deadlines: self.skipped as u32,
             probe_pose: pose,
             truth,
         };
@@ -475,31 +567,31 @@ fn run(ctx: RunContext) -> wire::run::StageResult {
         // SAFETY: every sample was written by the synthesis above.
         let sample = unsafe { sample.assume_init() };
         sample.send()?;
-        notify.notify()?;
+        ports.notify.notify()?;
         // A stage that starts late (a restarted or swapped beamformer) gets
         // the descriptor from history once the publisher sees it.
-        sequence.update_connections()?;
-        acquired += 1;
-        let late_ns = now_ns().saturating_sub(t_publish);
-        if late_ns as f64 > 0.5 * period_ns {
-            late += 1;
+        ports.sequence.update_connections()?;
+        self.acquired += 1;
+        let published = now_ns();
+        if self.deadlines.late(k, published) {
+            self.late += 1;
         }
-        synth_ms.push(synth as f64 * 1e-6);
+        self.synth_ms.push(synth_ns as f64 * 1e-6);
 
         // How far the extrapolated pose was from where the arm really was.
         while let Some(s) = telemetry.receive()? {
-            arm.absorb(*s.payload());
+            self.arm.absorb(*s.payload());
         }
-        if let Some(m) = arm.measured_at(t_acq) {
-            extrapolation_mm.push((m.position - pose.position).norm());
+        if let Some(m) = self.arm.measured_at(t_acq) {
+            self.extrapolation_mm.push((m.position - pose.position).norm());
         }
-        let (s, p, g) = (truth.stage_mm.0, pose.position.0, truth.target_probe.0);
+        let (st, p, g) = (truth.stage_mm.0, pose.position.0, truth.target_probe.0);
         let _ = writeln!(
-            csv,
+            self.csv,
             "{k},{t_acq},{t_s:.6},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{},{},{:.3},{:.3}",
-            s[0],
-            s[1],
-            s[2],
+            st[0],
+            st[1],
+            st[2],
             p[0],
             p[1],
             p[2],
@@ -507,83 +599,47 @@ fn run(ctx: RunContext) -> wire::run::StageResult {
             g[1],
             g[2],
             truth.stage_moving,
-            scanner.stage.cruise_mm_s(t_s).unwrap_or(0.0),
-            synth as f64 * 1e-6,
-            late_ns as f64 * 1e-6
+            self.scanner.stage.cruise_mm_s(t_s).unwrap_or(0.0),
+            synth_ns as f64 * 1e-6,
+            published.saturating_sub(t_publish) as f64 * 1e-6
         );
-        csv.send();
+        self.csv.send();
         wire::run::progressed();
+        Ok(Step::Next)
     }
-    if let Some((since, n, last)) = behind {
-        events.record(
-            wire::events::Level::Stage,
-            "recording-behind",
-            "none",
-            format!("the disk was still behind when the acquisition ended: {n} frames of {since}..={last} were dropped from the recording"),
-            Some(last),
-        );
+
+    /// Everything queued is written before the summary says the run is
+    /// done; the stages after this one get nothing more meanwhile.
+    fn finish(self, ctx: &RunContext) -> wire::run::StageResult {
+        let cfg = &ctx.config;
+        wire::run::finishing();
+        let Acquisition {
+            scanner, recording, csv, mut events, t0_ns, acquired, skipped, late, stopped, ended_early, mut synth_ms, mut extrapolation_mm, ..
+        } = self;
+        drop(csv);
+        let recording = recording.finish(&mut events, cfg.record.when_full)?;
+        let summary = serde_json::json!({
+            "frames_planned": cfg.frames(),
+            "frames_acquired": acquired,
+            "frames_skipped": skipped,
+            "frames_late": late,
+            "stopped_early": stopped,
+            "t0_ns": t0_ns,
+            "volume_rate_hz": cfg.sequence.volume_rate_hz,
+            "rf_bytes_per_frame": scanner.frame_len() * 2,
+            "synth_ms": p50_p99_max(&mut synth_ms),
+            "pose_extrapolation_mm": { "p50": percentile(&mut extrapolation_mm, 0.5), "max": percentile(&mut extrapolation_mm, 1.0) },
+            "scatterers": scanner.phantom.len(),
+            "bubbles": scanner.phantom.bubble_count(),
+            "recording": recording,
+            "ended_early": ended_early,
+            "records_lines_lost": wire::records::lost_by_file().into_iter().collect::<std::collections::BTreeMap<_, _>>(),
+            "probe_start_world_mm": WorldMm(cfg.robot.start_position_mm).0,
+        });
+        std::fs::write(ctx.path("acquire-summary.json"), serde_json::to_string_pretty(&summary)?)?;
+        ctx.log(format!("{acquired} frames acquired, {skipped} deadlines skipped, {late} late"));
+        Ok(())
     }
-    // Everything queued is written before the summary says the run is done;
-    // the stages after this one get nothing more meanwhile.
-    wire::run::finishing();
-    drop(csv);
-    drop(bubble_truth.take());
-    let recording = match recorder.take() {
-        Some(r) => {
-            let late_stop = r.stopped();
-            let dropped = r.dropped;
-            // The writer still has up to half a second of frames to put on
-            // the disk, longer when it is busy: that is work going on, not a
-            // stalled loop, and the supervisor is told so.
-            let writing = std::sync::atomic::AtomicBool::new(true);
-            let done = std::thread::scope(|scope| {
-                scope.spawn(|| {
-                    while writing.load(std::sync::atomic::Ordering::Relaxed) {
-                        wire::run::progressed();
-                        std::thread::sleep(Duration::from_millis(50));
-                    }
-                });
-                let done = r.finish();
-                writing.store(false, std::sync::atomic::Ordering::Relaxed);
-                done
-            })?;
-            if record_stop.is_none() {
-                record_stop = late_stop;
-            }
-            serde_json::json!({
-                "frames": done.frames,
-                "bytes": done.bytes,
-                "stopped": record_stop.as_ref().map(|s| s.why.clone()),
-                "stopped_at_frame": record_stop.as_ref().map(|s| s.frame),
-                "when_full": cfg.record.when_full,
-                "frames_dropped_slow_disk": dropped,
-                "queue_ms": { "p50": percentile(&mut record_ms, 0.5), "p99": percentile(&mut record_ms, 0.99), "max": percentile(&mut record_ms, 1.0) },
-            })
-        }
-        None => serde_json::Value::Null,
-    };
-    let planned = frames;
-    let summary = serde_json::json!({
-        "frames_planned": planned,
-        "frames_acquired": acquired,
-        "frames_skipped": skipped,
-        "frames_late": late,
-        "stopped_early": stopped,
-        "t0_ns": t0,
-        "volume_rate_hz": cfg.sequence.volume_rate_hz,
-        "rf_bytes_per_frame": frame_len * 2,
-        "synth_ms": { "p50": percentile(&mut synth_ms, 0.5), "p99": percentile(&mut synth_ms, 0.99), "max": percentile(&mut synth_ms, 1.0) },
-        "pose_extrapolation_mm": { "p50": percentile(&mut extrapolation_mm, 0.5), "max": percentile(&mut extrapolation_mm, 1.0) },
-        "scatterers": scanner.phantom.len(),
-        "bubbles": scanner.phantom.bubble_count(),
-        "recording": recording,
-        "ended_early": ended_early,
-        "records_lines_lost": wire::records::lost_by_file().into_iter().collect::<std::collections::BTreeMap<_, _>>(),
-        "probe_start_world_mm": WorldMm(cfg.robot.start_position_mm).0,
-    });
-    std::fs::write(ctx.path("acquire-summary.json"), serde_json::to_string_pretty(&summary)?)?;
-    ctx.log(format!("{acquired} frames acquired, {skipped} deadlines skipped, {late} late"));
-    Ok(())
 }
 
 #[cfg(test)]

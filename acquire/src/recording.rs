@@ -443,6 +443,69 @@ pub enum Submitted {
     Dropped,
 }
 
+/// A run of frames dropped from the recording because the disk is behind:
+/// it begins with the first frame dropped and ends once none was dropped
+/// for `caught_up_after` frames, so that one event marks each end, not
+/// each frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct BehindRun {
+    /// The first frame dropped.
+    pub since: u64,
+    /// Frames dropped so far.
+    pub dropped: u64,
+    /// The last frame dropped.
+    pub last: u64,
+}
+
+/// The edges of the runs of [`BehindRun`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BehindEdge {
+    /// Frame `.0` was the first one dropped.
+    Began(u64),
+    /// No frame dropped for a while: the run that ended.
+    CaughtUp(BehindRun),
+}
+
+/// Follows what [`Background::submit`] did with each frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Behind {
+    run: Option<BehindRun>,
+    caught_up_after: u64,
+}
+
+impl Behind {
+    /// A run ends after `caught_up_after` frames recorded in a row.
+    pub fn new(caught_up_after: u64) -> Behind {
+        Behind { run: None, caught_up_after }
+    }
+
+    /// Frame `frame` was `submitted`; the edge it makes, if any.
+    pub fn note(&mut self, frame: u64, submitted: Submitted) -> Option<BehindEdge> {
+        match (submitted, self.run.as_mut()) {
+            (Submitted::Dropped, None) => {
+                self.run = Some(BehindRun { since: frame, dropped: 1, last: frame });
+                Some(BehindEdge::Began(frame))
+            }
+            (Submitted::Dropped, Some(run)) => {
+                run.dropped += 1;
+                run.last = frame;
+                None
+            }
+            (Submitted::Queued, Some(run)) if frame - run.last >= self.caught_up_after => {
+                let ended = *run;
+                self.run = None;
+                Some(BehindEdge::CaughtUp(ended))
+            }
+            (Submitted::Queued, _) => None,
+        }
+    }
+
+    /// The run still going, if any (at the end of the acquisition).
+    pub fn still_behind(&self) -> Option<BehindRun> {
+        self.run
+    }
+}
+
 /// How much nicer than the acquisition the recording thread runs: below
 /// the scanner and the loop, above other work on the machine
 /// (docs/ARCHITECTURE.md, priorities).
@@ -934,6 +997,23 @@ pub fn parse_frame_range(s: &str) -> Result<Range<u64>, String> {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn a_run_of_frames_dropped_for_a_slow_disk_begins_at_the_first_and_ends_after_enough_recorded_in_a_row() {
+        let mut b = Behind::new(3);
+        assert_eq!(b.note(0, Submitted::Queued), None);
+        assert_eq!(b.note(1, Submitted::Dropped), Some(BehindEdge::Began(1)));
+        assert_eq!(b.note(2, Submitted::Dropped), None);
+        assert_eq!(b.note(3, Submitted::Queued), None, "one frame recorded is not caught up");
+        assert_eq!(b.note(4, Submitted::Dropped), None, "the same run goes on");
+        assert_eq!(b.note(5, Submitted::Queued), None);
+        assert_eq!(b.note(6, Submitted::Queued), None);
+        assert_eq!(b.still_behind(), Some(BehindRun { since: 1, dropped: 3, last: 4 }));
+        assert_eq!(b.note(7, Submitted::Queued), Some(BehindEdge::CaughtUp(BehindRun { since: 1, dropped: 3, last: 4 })));
+        assert_eq!(b.still_behind(), None);
+        assert_eq!(b.note(8, Submitted::Dropped), Some(BehindEdge::Began(8)), "a new run");
+    }
+
     use super::*;
     use wire::sequence::{ProbeGeometry, TransmitEvent, TransmitRole};
 

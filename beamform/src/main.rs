@@ -304,9 +304,6 @@ enum Frame {
 fn run(ctx: RunContext) -> wire::run::StageResult {
     let cfg = &ctx.config.beamform;
     let params = BeamformParams::from_config(cfg)?;
-    let kernel = params.kernel;
-    let kind = if params.contrast == beamform::Contrast::AmplitudeModulation { VolumeKind::Contrast } else { VolumeKind::BMode };
-    let name = ShortName::new(&cfg.name);
     let node = ctx.transport.node("beamform")?;
     let sequences = iox::sequence_service(&node)?.subscriber_builder().create()?;
     let rf = iox::rf_service(&node)?.subscriber_builder().create()?;
@@ -317,132 +314,170 @@ fn run(ctx: RunContext) -> wire::run::StageResult {
     let on_rf = waitset.attach_notification(&wake)?;
     let _heartbeat = waitset.attach_interval(Duration::from_millis(100))?;
     ctx.ready()?;
-    ctx.log(format!("kernel {}, {} threads, beamformer {}, {} interpolation", kernel.name(), cfg.threads, cfg.beamformer, cfg.interpolation));
+    ctx.log(format!("kernel {}, {} threads, beamformer {}, {} interpolation", params.kernel.name(), cfg.threads, cfg.beamformer, cfg.interpolation));
 
-    let mut sequence: Option<SequenceDescriptor> = None;
-    // The locating plan, made as soon as the descriptor is known (before the
-    // first frame, so that its cost does not land on the scanner's first
-    // frames); the tracking plan, its scratch and its publisher, made once
-    // the landmark is found.
-    let mut locating: Option<BeamformPlan> = None;
-    let mut tracking = None;
-    let (mut volumes, mut skipped) = (0u64, 0u64);
-    let mut failure: Option<Box<dyn std::error::Error + Send + Sync>> = None;
-    let result = iox::run_waitset(&waitset, |id| {
-        if sequence.is_none() {
-            while let Ok(Some(s)) = sequences.receive() {
-                match SequenceDescriptor::from_bytes(s.payload()) {
-                    Ok(d) => sequence = Some(d),
-                    Err(e) => ctx.log(format!("unreadable sequence descriptor: {e}")),
-                }
-            }
-            if let Some(seq) = &sequence {
-                let view = grids::locate_view(seq, params.event, &ctx.config.beamform, ctx.config.sequence.depth_mm);
-                match BeamformPlan::new(seq, view, &locating_params(&params)) {
-                    // No progress counted until the first volume: before its
-                    // first piece of work a stage has the startup's time
-                    // (the search takes seconds on a loaded machine).
-                    Ok(p) => locating = Some(p),
-                    Err(e) => {
-                        failure = Some(e.into());
-                        return CallbackProgression::Stop;
-                    }
-                }
-            }
+    let mut stage = Stage {
+        ctx: &ctx,
+        sequences: &sequences,
+        rf: &rf,
+        wake: &wake,
+        volume_service: &volume_service,
+        notify: &notify,
+        kind: if params.contrast == Contrast::AmplitudeModulation { VolumeKind::Contrast } else { VolumeKind::BMode },
+        name: ShortName::new(&cfg.name),
+        params,
+        sequence: None,
+        locating: None,
+        tracking: None,
+        volumes: 0,
+        skipped: 0,
+    };
+    let mut failure: Option<StageError> = None;
+    let result = iox::run_waitset(&waitset, |id| match stage.handle(id.has_event_from(&on_rf)) {
+        Ok(()) => CallbackProgression::Continue,
+        Err(e) => {
+            failure = Some(e);
+            CallbackProgression::Stop
         }
-        if !id.has_event_from(&on_rf) {
-            return CallbackProgression::Continue;
-        }
-        let _ = wake.try_wait(|_| {});
-        let newest = match iox::newest(|| rf.receive(), &mut skipped) {
-            Ok(n) => n,
-            Err(e) => {
-                failure = Some(format!("receiving RF: {e:?}").into());
-                return CallbackProgression::Stop;
-            }
-        };
-        let Some(frame) = newest else { return CallbackProgression::Continue };
-        let h = *frame.user_header();
-        if sequence.as_ref().map(|s| s.id) != Some(h.sequence_id) {
-            // A frame of a sequence we do not know yet: its descriptor is in history.
-            while let Ok(Some(s)) = sequences.receive() {
-                match SequenceDescriptor::from_bytes(s.payload()) {
-                    Ok(d) => sequence = Some(d),
-                    Err(e) => ctx.log(format!("unreadable sequence descriptor: {e}")),
-                }
-            }
-            if sequence.as_ref().map(|s| s.id) != Some(h.sequence_id) {
-                ctx.log(format!("frame {}: no descriptor for sequence {:#x} yet", h.frame, h.sequence_id));
-                return CallbackProgression::Continue;
-            }
-            tracking = None;
-            locating = None;
-        }
-        let seq = sequence.as_ref().expect("checked above");
-        if tracking.is_none() {
-            match plan_tracking(&ctx, seq, &params, locating.take(), frame.payload()) {
-                Ok((plan, grid)) => {
-                    let publisher =
-                        match volume_service.publisher_builder().initial_max_slice_len(grid.len()).allocation_strategy(AllocationStrategy::Static).create() {
-                            Ok(p) => p,
-                            Err(e) => {
-                                failure = Some(format!("creating the volume publisher: {e:?}").into());
-                                return CallbackProgression::Stop;
-                            }
-                        };
-                    let scratch = plan.scratch();
-                    tracking = Some((plan, scratch, publisher, grid));
-                    wire::run::progressed();
-                }
-                Err(e) => {
-                    failure = Some(e);
-                    return CallbackProgression::Stop;
-                }
-            }
-        }
-        let (plan, scratch, publisher, grid) = tracking.as_mut().expect("planned above");
-        let mut sample = match publisher.loan_slice_uninit(grid.len()) {
-            Ok(s) => s,
-            Err(e) => {
-                failure = Some(format!("loaning a volume: {e:?}").into());
-                return CallbackProgression::Stop;
-            }
-        };
-        // SAFETY: beamform writes every voxel of the slice before it is sent.
-        let out = unsafe { sample.payload_mut().assume_init_mut() };
-        if let Err(e) = plan.beamform(frame.payload(), scratch, out) {
-            failure = Some(e.into());
-            return CallbackProgression::Stop;
-        }
-        *sample.user_header_mut() = VolumeHeader {
-            frame: h.frame,
-            t_acq_ns: h.t_acq_ns,
-            t_beamformed_ns: now_ns(),
-            probe_pose: h.probe_pose,
-            grid: *grid,
-            kind: kind as u32,
-            grid_epoch: 1,
-            beamformer: name,
-            truth: h.truth,
-        };
-        drop(frame);
-        // SAFETY: initialised in full by beamform above.
-        let sample = unsafe { sample.assume_init() };
-        if let Err(e) = sample.send() {
-            failure = Some(format!("publishing a volume: {e:?}").into());
-            return CallbackProgression::Stop;
-        }
-        let _ = notify.notify();
-        volumes += 1;
-        wire::run::progressed();
-        CallbackProgression::Continue
     });
-    ctx.log(format!("{volumes} volumes, {skipped} RF frames overtaken"));
+    ctx.log(format!("{} volumes, {} RF frames overtaken", stage.volumes, stage.skipped));
     if let Some(f) = failure {
         return Err(f);
     }
     result?;
     Ok(())
+}
+
+type StageError = Box<dyn std::error::Error + Send + Sync>;
+
+/// The tracking plan, its scratch, its publisher and its grid.
+struct Tracking {
+    plan: BeamformPlan,
+    scratch: beamform::Scratch,
+    publisher: iceoryx2::port::publisher::Publisher<ipc::Service, [f32], VolumeHeader>,
+    grid: Grid,
+}
+
+/// The loop's ports and plans: everything one wake-up needs.
+struct Stage<'a> {
+    ctx: &'a RunContext,
+    sequences: &'a iceoryx2::port::subscriber::Subscriber<ipc::Service, [u8], ()>,
+    rf: &'a iceoryx2::port::subscriber::Subscriber<ipc::Service, [i16], wire::RfHeader>,
+    wake: &'a iceoryx2::port::listener::Listener<ipc::Service>,
+    volume_service: &'a iox::PubSub<[f32], VolumeHeader>,
+    notify: &'a iceoryx2::port::notifier::Notifier<ipc::Service>,
+    params: BeamformParams,
+    kind: VolumeKind,
+    name: ShortName,
+    sequence: Option<SequenceDescriptor>,
+    /// The locating plan, made as soon as the descriptor is known (before
+    /// the first frame, so that its cost does not land on the scanner's
+    /// first frames).
+    locating: Option<BeamformPlan>,
+    /// Made once the landmark is found.
+    tracking: Option<Tracking>,
+    volumes: u64,
+    /// RF frames overtaken by a newer one before they were beamformed.
+    skipped: u64,
+}
+
+impl Stage<'_> {
+    /// One wake-up: the descriptor until it is known, then the newest RF
+    /// frame when the scanner published one.
+    fn handle(&mut self, rf_published: bool) -> Result<(), StageError> {
+        if self.sequence.is_none() && self.read_descriptors() {
+            self.plan_locating()?;
+        }
+        if !rf_published {
+            return Ok(());
+        }
+        let _ = self.wake.try_wait(|_| {});
+        let newest = iox::newest(|| self.rf.receive(), &mut self.skipped).map_err(|e| format!("receiving RF: {e:?}"))?;
+        match newest {
+            Some(frame) => self.handle_frame(frame),
+            None => Ok(()),
+        }
+    }
+
+    /// Takes the newest descriptor in the service's history; true when it
+    /// brought one.
+    fn read_descriptors(&mut self) -> bool {
+        let mut read = false;
+        while let Ok(Some(s)) = self.sequences.receive() {
+            match SequenceDescriptor::from_bytes(s.payload()) {
+                Ok(d) => {
+                    self.sequence = Some(d);
+                    read = true;
+                }
+                Err(e) => self.ctx.log(format!("unreadable sequence descriptor: {e}")),
+            }
+        }
+        read
+    }
+
+    /// The landmark-finding plan of the sequence. No progress is counted
+    /// until the first volume: before its first piece of work a stage has
+    /// the startup's time (the search takes seconds on a loaded machine).
+    fn plan_locating(&mut self) -> Result<(), StageError> {
+        let Some(seq) = &self.sequence else { return Ok(()) };
+        let view = grids::locate_view(seq, self.params.event, &self.ctx.config.beamform, self.ctx.config.sequence.depth_mm);
+        self.locating = Some(BeamformPlan::new(seq, view, &locating_params(&self.params))?);
+        Ok(())
+    }
+
+    /// One RF frame: the tracking volume beamformed from it straight into
+    /// a loaned sample, and published. A frame of a new sequence drops the
+    /// plans; the first frame of a sequence finds the landmark and plans.
+    fn handle_frame(&mut self, frame: iceoryx2::sample::Sample<ipc::Service, [i16], wire::RfHeader>) -> Result<(), StageError> {
+        let h = *frame.user_header();
+        if self.sequence.as_ref().map(|s| s.id) != Some(h.sequence_id) {
+            // A frame of a sequence we do not know yet: its descriptor is in history.
+            self.read_descriptors();
+            if self.sequence.as_ref().map(|s| s.id) != Some(h.sequence_id) {
+                self.ctx.log(format!("frame {}: no descriptor for sequence {:#x} yet", h.frame, h.sequence_id));
+                return Ok(());
+            }
+            self.tracking = None;
+            self.locating = None;
+        }
+        if self.tracking.is_none() {
+            let seq = self.sequence.as_ref().expect("checked above");
+            let (plan, grid) = plan_tracking(self.ctx, seq, &self.params, self.locating.take(), frame.payload())?;
+            let publisher = self
+                .volume_service
+                .publisher_builder()
+                .initial_max_slice_len(grid.len())
+                .allocation_strategy(AllocationStrategy::Static)
+                .create()
+                .map_err(|e| format!("creating the volume publisher: {e:?}"))?;
+            self.tracking = Some(Tracking { scratch: plan.scratch(), plan, publisher, grid });
+            wire::run::progressed();
+        }
+        let t = self.tracking.as_mut().expect("planned above");
+        let mut sample = t.publisher.loan_slice_uninit(t.grid.len()).map_err(|e| format!("loaning a volume: {e:?}"))?;
+        // SAFETY: beamform writes every voxel of the slice before it is sent.
+        let out = unsafe { sample.payload_mut().assume_init_mut() };
+        t.plan.beamform(frame.payload(), &mut t.scratch, out)?;
+        *sample.user_header_mut() = VolumeHeader {
+            frame: h.frame,
+            t_acq_ns: h.t_acq_ns,
+            t_beamformed_ns: now_ns(),
+            probe_pose: h.probe_pose,
+            grid: t.grid,
+            kind: self.kind as u32,
+            grid_epoch: 1,
+            beamformer: self.name,
+            truth: h.truth,
+        };
+        drop(frame);
+        // SAFETY: initialised in full by beamform above.
+        let sample = unsafe { sample.assume_init() };
+        sample.send().map_err(|e| format!("publishing a volume: {e:?}"))?;
+        let _ = self.notify.notify();
+        self.volumes += 1;
+        wire::run::progressed();
+        Ok(())
+    }
 }
 
 /// The landmark is found with every element, whatever the tracking

@@ -419,8 +419,8 @@ pub fn start(opts: &StartOptions) -> Result<RunResult, StartError> {
     // Stop whatever still runs: the scanner first, the controller last, so
     // the robot stage can still bring the arm to rest.
     let timeout = Duration::from_secs_f64(cfg.run.stop_timeout_s);
-    for id in ["acquire", "beamform", "register", "robot", "robot-sim"] {
-        if let Some(s) = sup.stages.iter_mut().find(|s| s.id == id) {
+    for id in STAGE_IDS.iter().rev() {
+        if let Some(s) = sup.stages.iter_mut().find(|s| s.id == *id) {
             s.stop(timeout);
         }
     }

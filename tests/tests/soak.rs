@@ -655,7 +655,8 @@ fn a_three_minute_chaos_soak_never_leaves_the_arm_unsafe_or_loses_an_unexplained
     }
 
     let norm = &report["residual_mm"]["norm"];
-    eprintln!("soak: landmark in view {}, residual |r| mean {} mm, max {} mm (report.json)", report["in_fov_fraction"], norm["mean"], norm["max"]);
+    let mm = |v: &serde_json::Value| v.as_f64().map_or("-".to_string(), |x| format!("{x:.3}"));
+    eprintln!("soak: landmark in view {}, residual |r| mean {} mm, max {} mm (report.json)", report["in_fov_fraction"], mm(&norm["mean"]), mm(&norm["max"]));
 
     // The arm: inside the workspace the supervisor loaded, within its
     // limits (an e-stop brakes at the arm's own, harder limit, by design).

@@ -124,24 +124,17 @@ impl StageSpec {
 
     /// The restart policy of stage `id`.
     pub fn restart_for(&self, id: &str) -> Restart {
-        self.restart.unwrap_or(if matches!(id, "acquire" | "robot-sim") { Restart::Never } else { Restart::OnFailure })
+        self.restart.unwrap_or_else(|| StageDefaults::of(id).restart)
     }
 
     /// The niceness to run stage `id` at.
     pub fn nice_for(&self, id: &str) -> i32 {
-        self.nice.unwrap_or(match id {
-            "acquire" | "robot-sim" => -10,
-            _ => -5,
-        })
+        self.nice.unwrap_or_else(|| StageDefaults::of(id).nice)
     }
 
     /// The real-time (SCHED_FIFO) priority to run stage `id` at; 0: none.
     pub fn realtime_for(&self, id: &str) -> u32 {
-        self.realtime.unwrap_or(match id {
-            "robot-sim" => 20,
-            "acquire" => 10,
-            _ => 0,
-        })
+        self.realtime.unwrap_or_else(|| StageDefaults::of(id).realtime)
     }
 
     /// Whether the stage runs under SCHED_IDLE.
@@ -150,45 +143,77 @@ impl StageSpec {
     }
 }
 
-/// `[stages.<id>]`: the processes of the pipeline. The ids are fixed; an
-/// unknown id is refused.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct Stages {
-    pub acquire: StageSpec,
-    pub beamform: StageSpec,
-    pub register: StageSpec,
-    pub robot: StageSpec,
-    #[serde(rename = "robot-sim")]
-    pub robot_sim: StageSpec,
+/// What a stage is by default: how it is restarted and how it is scheduled.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StageDefaults {
+    pub restart: Restart,
+    pub nice: i32,
+    /// SCHED_FIFO priority; 0: the normal scheduler.
+    pub realtime: u32,
 }
 
-impl Default for Stages {
-    fn default() -> Self {
-        Stages {
-            acquire: StageSpec::named("acquire"),
-            beamform: StageSpec::named("beamform"),
-            register: StageSpec::named("register"),
-            robot: StageSpec::named("robot"),
-            robot_sim: StageSpec::named("robot-sim"),
-        }
+impl StageDefaults {
+    /// The defaults of stage `id` (one of [`STAGE_IDS`]); an unknown id
+    /// gets a loop stage's.
+    pub fn of(id: &str) -> StageDefaults {
+        STAGES.iter().find(|(i, _)| *i == id).map_or(LOOP_STAGE, |(_, d)| *d)
     }
 }
 
-/// The stage ids, in start order (the controller first, the scanner last).
-pub const STAGE_IDS: [&str; 5] = ["robot-sim", "robot", "register", "beamform", "acquire"];
+/// A stage of the loop: restarted on failure, ahead of anything else on the
+/// machine but behind the devices.
+const LOOP_STAGE: StageDefaults = StageDefaults { restart: Restart::OnFailure, nice: -5, realtime: 0 };
 
-impl Stages {
-    pub fn get(&self, id: &str) -> Option<&StageSpec> {
-        match id {
-            "acquire" => Some(&self.acquire),
-            "beamform" => Some(&self.beamform),
-            "register" => Some(&self.register),
-            "robot" => Some(&self.robot),
-            "robot-sim" => Some(&self.robot_sim),
-            _ => None,
+/// Declares the stages once: the `[stages]` section's fields, its default,
+/// [`STAGE_IDS`] and [`Stages::get`] all come from this list. Adding a stage
+/// is one line here (and its binary).
+macro_rules! stages {
+    ($($(#[doc = $doc:literal])* $id:literal => $field:ident: $defaults:expr),+ $(,)?) => {
+        /// `[stages.<id>]`: the processes of the pipeline. The ids are fixed; an
+        /// unknown id is refused.
+        #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+        #[serde(deny_unknown_fields, default)]
+        pub struct Stages {
+            $($(#[doc = $doc])* #[serde(rename = $id)] pub $field: StageSpec),+
         }
-    }
+
+        impl Default for Stages {
+            fn default() -> Self {
+                Stages { $($field: StageSpec::named($id)),+ }
+            }
+        }
+
+        /// The stage ids, in start order (the controller first, the scanner
+        /// last); the supervisor stops them in the reverse order.
+        pub const STAGE_IDS: [&str; [$($id),+].len()] = [$($id),+];
+
+        /// Each stage's defaults, in start order.
+        const STAGES: [(&str, StageDefaults); [$($id),+].len()] = [$(($id, $defaults)),+];
+
+        impl Stages {
+            pub fn get(&self, id: &str) -> Option<&StageSpec> {
+                match id {
+                    $($id => Some(&self.$field),)+
+                    _ => None,
+                }
+            }
+        }
+    };
+}
+
+stages! {
+    /// The arm's controller (simulated): hardware that keeps its own time,
+    /// first of all; its loss is a power cut, and a person brings it back.
+    "robot-sim" => robot_sim: StageDefaults { restart: Restart::Never, nice: -10, realtime: 20 },
+    /// The control stage: estimates to arm targets.
+    "robot" => robot: LOOP_STAGE,
+    /// The 3-DoF translation estimate.
+    "register" => register: LOOP_STAGE,
+    /// The tracking volume.
+    "beamform" => beamform: LOOP_STAGE,
+    /// The scanner (simulated): a new process would start the sequence and
+    /// the recording again, so it is never restarted.
+    "acquire" => acquire: StageDefaults { restart: Restart::Never, nice: -10, realtime: 10 },
 }
 
 impl Stages {
