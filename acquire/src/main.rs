@@ -208,6 +208,45 @@ fn frame_to_files(args: FrameArgs) -> Result<(), Box<dyn std::error::Error>> {
 pub const FRAMES_HEADER: &str =
     "frame,t_acq_ns,t_s,stage_x,stage_y,stage_z,probe_x,probe_y,probe_z,target_x,target_y,target_z,stage_moving,stage_cruise_mm_s,synth_ms,late_ms";
 
+/// One line of `acquire-frames.csv` (see [`FRAMES_HEADER`]).
+pub struct FrameLine {
+    pub frame: u64,
+    pub t_acq_ns: u64,
+    pub t_s: f64,
+    pub pose: Pose,
+    pub truth: wire::SimTruth,
+    pub stage_cruise_mm_s: f64,
+    pub synth_ms: f64,
+    pub late_ms: f64,
+}
+
+impl FrameLine {
+    pub fn write_to(&self, csv: &mut RecordFile) {
+        let (s, p, g) = (self.truth.stage_mm.0, self.pose.position.0, self.truth.target_probe.0);
+        let _ = writeln!(
+            csv,
+            "{},{},{:.6},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{},{},{:.3},{:.3}",
+            self.frame,
+            self.t_acq_ns,
+            self.t_s,
+            s[0],
+            s[1],
+            s[2],
+            p[0],
+            p[1],
+            p[2],
+            g[0],
+            g[1],
+            g[2],
+            self.truth.stage_moving,
+            self.stage_cruise_mm_s,
+            self.synth_ms,
+            self.late_ms
+        );
+        csv.send();
+    }
+}
+
 /// What the scanner publishes on: the RF frames, their wake-up event, and
 /// the sequence descriptor (sent once, kept in history for late stages).
 pub struct ScannerPorts {
@@ -585,25 +624,17 @@ impl Acquisition {
         if let Some(m) = self.arm.measured_at(t_acq) {
             self.extrapolation_mm.push((m.position - pose.position).norm());
         }
-        let (st, p, g) = (truth.stage_mm.0, pose.position.0, truth.target_probe.0);
-        let _ = writeln!(
-            self.csv,
-            "{k},{t_acq},{t_s:.6},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{},{},{:.3},{:.3}",
-            st[0],
-            st[1],
-            st[2],
-            p[0],
-            p[1],
-            p[2],
-            g[0],
-            g[1],
-            g[2],
-            truth.stage_moving,
-            self.scanner.stage.cruise_mm_s(t_s).unwrap_or(0.0),
-            synth_ns as f64 * 1e-6,
-            published.saturating_sub(t_publish) as f64 * 1e-6
-        );
-        self.csv.send();
+        FrameLine {
+            frame: k,
+            t_acq_ns: t_acq,
+            t_s,
+            pose,
+            truth,
+            stage_cruise_mm_s: self.scanner.stage.cruise_mm_s(t_s).unwrap_or(0.0),
+            synth_ms: synth_ns as f64 * 1e-6,
+            late_ms: published.saturating_sub(t_publish) as f64 * 1e-6,
+        }
+        .write_to(&mut self.csv);
         wire::run::progressed();
         Ok(Step::Next)
     }

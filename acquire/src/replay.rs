@@ -13,7 +13,6 @@
 use acquire::recording::Recording;
 use iceoryx2::port::update_connections::UpdateConnections;
 use std::collections::HashMap;
-use std::fmt::Write as _;
 use std::path::Path;
 use wire::clock::{now_ns, sleep_until_ns};
 use wire::run::RunContext;
@@ -106,25 +105,19 @@ pub fn run(ctx: &RunContext) -> wire::run::StageResult {
         // A stage that starts late gets the descriptor from history.
         sequence.update_connections()?;
         published += 1;
-        let (s, p, g) = (truth.stage_mm.0, entry.probe_pose.position.0, truth.target_probe.0);
-        let late_ms = now_ns().saturating_sub(t_publish) as f64 * 1e-6;
-        let _ = writeln!(
-            csv,
-            "{},{t_acq},{:.6},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{},0,0,{late_ms:.3}",
-            entry.frame,
-            offset_ns(i) as f64 * 1e-9,
-            s[0],
-            s[1],
-            s[2],
-            p[0],
-            p[1],
-            p[2],
-            g[0],
-            g[1],
-            g[2],
-            truth.stage_moving
-        );
-        csv.send();
+        // A replayed frame is not synthesised, and the stage's cruise speed
+        // is not in the recording: both 0.
+        crate::FrameLine {
+            frame: entry.frame,
+            t_acq_ns: t_acq,
+            t_s: offset_ns(i) as f64 * 1e-9,
+            pose: entry.probe_pose,
+            truth,
+            stage_cruise_mm_s: 0.0,
+            synth_ms: 0.0,
+            late_ms: now_ns().saturating_sub(t_publish) as f64 * 1e-6,
+        }
+        .write_to(&mut csv);
         wire::run::progressed();
     }
     drop(csv);
