@@ -47,13 +47,13 @@ fn main() {
         cfg
     };
     for (name, cfg) in [
-        ("am, full record 0-45 mm", pipeline(SequenceKind::Am, false)),
-        ("am, receive window 17-33 mm", pipeline(SequenceKind::Am, true)),
+        ("am, full record 0-45 mm", pipeline(SequenceKind::AmplitudeModulation, false)),
+        ("am, receive window 17-33 mm", pipeline(SequenceKind::AmplitudeModulation, true)),
         ("bmode, full record 0-45 mm", pipeline(SequenceKind::BMode, false)),
         ("bmode, receive window 17-33 mm", pipeline(SequenceKind::BMode, true)),
     ] {
         let mut scanners = vec![Scanner::plan(&cfg).expect("pipeline plans")];
-        if cfg.sequence.kind == SequenceKind::Am {
+        if cfg.sequence.kind == SequenceKind::AmplitudeModulation {
             let mut exact = cfg.clone();
             exact.scanner.full_transmit_from_halves = false;
             scanners.push(Scanner::plan(&exact).expect("pipeline plans"));

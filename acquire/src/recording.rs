@@ -774,7 +774,7 @@ impl Recording {
     /// dropped (they are read from the file again if it is read again): a
     /// pass over a long recording holds no more of it than the frames in
     /// hand.
-    pub fn frame(&self, i: usize) -> Result<Frame<'_>, RecordError> {
+    pub fn frame(&self, i: usize) -> Result<RecordedFrame<'_>, RecordError> {
         let e = self.frames.get(i).ok_or(RecordError::NoSuchFrame { i, len: self.len() })?;
         let b = self.bytes(e);
         if b.as_ptr().align_offset(align_of::<i16>()) != 0 {
@@ -782,7 +782,7 @@ impl Recording {
         }
         // SAFETY: aligned (checked), even length (checked at open), any bit pattern is an i16.
         let samples = unsafe { std::slice::from_raw_parts(b.as_ptr().cast::<i16>(), b.len() / 2) };
-        Ok(Frame { recording: self, entry: e, samples })
+        Ok(RecordedFrame { recording: self, entry: e, samples })
     }
 
     /// Lets the system drop the whole pages of `e`'s bytes from this
@@ -801,7 +801,7 @@ impl Recording {
     }
 
     /// Whether frame `i`'s checksum holds (its pages are let go after, as
-    /// a dropped [`Frame`]'s).
+    /// a dropped [`RecordedFrame`]'s).
     pub fn check(&self, i: usize) -> bool {
         self.frames.get(i).is_some_and(|e| {
             let ok = crc32fast::hash(self.bytes(e)) == e.crc32;
@@ -813,13 +813,13 @@ impl Recording {
 
 /// One frame of a [`Recording`], read in place: derefs to its samples, and
 /// lets its pages go when dropped.
-pub struct Frame<'a> {
+pub struct RecordedFrame<'a> {
     recording: &'a Recording,
     entry: &'a IndexEntry,
     samples: &'a [i16],
 }
 
-impl std::ops::Deref for Frame<'_> {
+impl std::ops::Deref for RecordedFrame<'_> {
     type Target = [i16];
 
     fn deref(&self) -> &[i16] {
@@ -827,7 +827,7 @@ impl std::ops::Deref for Frame<'_> {
     }
 }
 
-impl Drop for Frame<'_> {
+impl Drop for RecordedFrame<'_> {
     fn drop(&mut self) {
         self.recording.release(self.entry);
     }

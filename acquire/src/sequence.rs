@@ -29,7 +29,7 @@ pub fn build(probe: &ProbeLayout, cfg: &SequenceConfig, channels: u32) -> Sequen
     let n_samples = samples.div_ceil(64) * 64;
 
     let roles: &[TransmitRole] =
-        if cfg.kind == SequenceKind::Am { &[TransmitRole::HalfA, TransmitRole::Full, TransmitRole::HalfB] } else { &[TransmitRole::Full] };
+        if cfg.kind == SequenceKind::AmplitudeModulation { &[TransmitRole::HalfA, TransmitRole::Full, TransmitRole::HalfB] } else { &[TransmitRole::Full] };
     let interval_s = cfg.pulse_interval_s();
     let mut events = Vec::new();
     for (k, sub) in probe.sub_apertures.iter().enumerate() {

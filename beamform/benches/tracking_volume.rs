@@ -152,8 +152,14 @@ fn main() {
                 let beamformed = t.elapsed().as_secs_f64() * 1e3;
                 let Some(follower) = run.follower.as_mut() else {
                     run.follower = Some(
-                        register::Follower::new(&run.volume, grid.dims_usize(), grid.spacing_mm, register::Params::default(), cfg.register.min_confidence)
-                            .expect("a reference"),
+                        register::Follower::new(
+                            &run.volume,
+                            grid.dims_usize(),
+                            grid.spacing_mm,
+                            register::RegisterParams::default(),
+                            cfg.register.min_confidence,
+                        )
+                        .expect("a reference"),
                     );
                     continue;
                 };

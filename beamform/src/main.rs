@@ -247,13 +247,13 @@ fn volume_from_files(args: VolumeArgs) -> Result<(), Box<dyn std::error::Error>>
         (Some(p), None) => {
             let (rf, shape) = formats::read_npy_i16(p)?;
             check(p, shape)?;
-            Frame::Rf(rf)
+            ChannelData::Rf(rf)
         }
         (None, Some((p, f))) => {
             let (iq, shape) = formats::read_npy_iq(p)?;
             check(p, shape)?;
             params.input = Input::Iq { demodulation_hz: f };
-            Frame::Iq(iq)
+            ChannelData::Iq(iq)
         }
         _ => return Err("--rf RF.npy, or --iq IQ.npy with --demodulation-hz HZ: give one".into()),
     };
@@ -265,8 +265,8 @@ fn volume_from_files(args: VolumeArgs) -> Result<(), Box<dyn std::error::Error>>
     let plan = BeamformPlan::new(&seq, grid, &params)?;
     let mut scratch = plan.scratch();
     let channels = match &data {
-        Frame::Rf(rf) => Channels::Rf(rf),
-        Frame::Iq(iq) => Channels::Iq(iq),
+        ChannelData::Rf(rf) => Channels::Rf(rf),
+        ChannelData::Iq(iq) => Channels::Iq(iq),
     };
     let dims = grid.dims_usize();
     let t0 = now_ns();
@@ -296,7 +296,7 @@ fn volume_from_files(args: VolumeArgs) -> Result<(), Box<dyn std::error::Error>>
 }
 
 /// Channel data read from a file.
-enum Frame {
+enum ChannelData {
     Rf(Vec<i16>),
     Iq(Vec<f32>),
 }

@@ -11,7 +11,7 @@
 use std::hint::black_box;
 use std::time::Instant;
 
-use register::{GlobalSearch, Params, TranslationTracker, synth};
+use register::{GlobalSearch, RegisterParams, TranslationTracker, synth};
 
 const DIMS: [usize; 3] = [31, 31, 31];
 const SPACING_MM: [f64; 3] = [0.4, 0.4, 0.4];
@@ -43,7 +43,7 @@ fn main() {
     // 8 and 5 voxels: needs the global search.
     let large = scene.render(DIMS, SPACING_MM, [3.27, -1.96, 0.13]);
 
-    let mut tracker = TranslationTracker::new(&reference, DIMS, SPACING_MM, Params::default()).unwrap();
+    let mut tracker = TranslationTracker::new(&reference, DIMS, SPACING_MM, RegisterParams::default()).unwrap();
     report("warm GN, small shift", || {
         let e = tracker.estimate(black_box(&small), Some(previous_mm)).unwrap();
         assert!(!e.used_global_search);
@@ -69,14 +69,14 @@ fn main() {
         e.iterations
     });
 
-    let always = Params { global_search: GlobalSearch::Always, ..Params::default() };
+    let always = RegisterParams { global_search: GlobalSearch::Always, ..RegisterParams::default() };
     let mut tracker = TranslationTracker::new(&reference, DIMS, SPACING_MM, always).unwrap();
     report("warm + forced global, small shift", || tracker.estimate(black_box(&small), Some(previous_mm)).unwrap().iterations);
 
     let start = Instant::now();
     let plans = 20;
     for _ in 0..plans {
-        black_box(TranslationTracker::new(&reference, DIMS, SPACING_MM, Params::default()).unwrap());
+        black_box(TranslationTracker::new(&reference, DIMS, SPACING_MM, RegisterParams::default()).unwrap());
     }
     println!("register {:<36} mean   {:7.3} ms  ({plans} runs)", "plan (new, once per reference)", start.elapsed().as_secs_f64() * 1e3 / plans as f64);
 }

@@ -11,7 +11,7 @@
 //! below `min_confidence` is reported as low-confidence and not followed:
 //! the next volume starts from the last good answer again.
 
-use crate::{GlobalSearch, Params, RegisterError, TranslationTracker};
+use crate::{GlobalSearch, RegisterError, RegisterParams, TranslationTracker};
 use wire::MotionStatus;
 
 /// How far below its typical value a confidence may fall before the
@@ -48,7 +48,7 @@ pub struct Follower {
 
 impl Follower {
     /// Plans the registration against `reference`.
-    pub fn new(reference: &[f32], dims: [usize; 3], spacing_mm: [f64; 3], params: Params, min_confidence: f64) -> Result<Follower, RegisterError> {
+    pub fn new(reference: &[f32], dims: [usize; 3], spacing_mm: [f64; 3], params: RegisterParams, min_confidence: f64) -> Result<Follower, RegisterError> {
         Ok(Follower {
             tracker: TranslationTracker::new(reference, dims, spacing_mm, params)?,
             min_confidence,
@@ -120,7 +120,7 @@ mod tests {
     #[test]
     fn each_volume_starts_from_the_last_followed_answer_and_a_poor_match_is_not_followed() {
         let scene = synth::ball_in_speckle(7, DIMS, SP, 5.0);
-        let mut f = Follower::new(&scene.render(DIMS, SP, [0.0; 3]), DIMS, SP, Params::default(), 0.5).unwrap();
+        let mut f = Follower::new(&scene.render(DIMS, SP, [0.0; 3]), DIMS, SP, RegisterParams::default(), 0.5).unwrap();
         for k in 1..6 {
             let shift = [0.1 * k as f64, -0.05 * k as f64, 0.03 * k as f64];
             let a = f.follow(&scene.render(DIMS, SP, shift));
@@ -143,7 +143,7 @@ mod tests {
         let scene = synth::ball_in_speckle(3, DIMS, SP, 5.0);
         // The tracker left to itself never searches globally: only the
         // drop in confidence can make it.
-        let params = Params { global_search: GlobalSearch::Never, ..Params::default() };
+        let params = RegisterParams { global_search: GlobalSearch::Never, ..RegisterParams::default() };
         let mut f = Follower::new(&scene.render(DIMS, SP, [0.0; 3]), DIMS, SP, params, 0.2).unwrap();
         for k in 0..20 {
             let a = f.follow(&scene.render(DIMS, SP, [0.01 * k as f64, 0.0, 0.0]));

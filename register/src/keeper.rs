@@ -16,7 +16,7 @@
 //!    volume becomes the new reference; if it cannot be one, its estimate
 //!    fails and the old reference, if any, stays.
 
-use crate::{Followed, Follower, Params, RegisterError};
+use crate::{Followed, Follower, RegisterError, RegisterParams};
 use wire::{Grid, MotionStatus, VolumeHeader};
 
 /// Which volume a reference is, and the grid it is on: what is saved beside
@@ -109,7 +109,7 @@ impl Measured {
 
 /// The reference of the run and the registration against it.
 pub struct ReferenceKeeper {
-    params: Params,
+    params: RegisterParams,
     min_confidence: f64,
     held: Option<(Follower, ReferenceMeta)>,
     /// A reference an earlier register of this run saved, until the first
@@ -119,7 +119,7 @@ pub struct ReferenceKeeper {
 
 impl ReferenceKeeper {
     /// No reference yet; `saved`, if any, is offered to the first volume.
-    pub fn new(params: Params, min_confidence: f64, saved: Option<(ReferenceMeta, Vec<f32>)>) -> ReferenceKeeper {
+    pub fn new(params: RegisterParams, min_confidence: f64, saved: Option<(ReferenceMeta, Vec<f32>)>) -> ReferenceKeeper {
         ReferenceKeeper { params, min_confidence, held: None, saved }
     }
 
@@ -177,7 +177,7 @@ mod tests {
     }
 
     fn keeper(saved: Option<(ReferenceMeta, Vec<f32>)>) -> ReferenceKeeper {
-        ReferenceKeeper::new(Params::default(), 0.5, saved)
+        ReferenceKeeper::new(RegisterParams::default(), 0.5, saved)
     }
 
     #[test]

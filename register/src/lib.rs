@@ -35,8 +35,8 @@
 //! In order:
 //! 1. With a warm start (`initial_mm`), refine from it.
 //! 2. With no warm start, or if that run did not converge, or its confidence
-//!    is below [`Params::global_search_below_confidence`] (default 0.7), or
-//!    its overlap is below [`Params::min_overlap_fraction`]: phase
+//!    is below [`RegisterParams::global_search_below_confidence`] (default 0.7), or
+//!    its overlap is below [`RegisterParams::min_overlap_fraction`]: phase
 //!    correlation, then refine from its answer.
 //! 3. If both ran, keep the one with the higher confidence.
 //!
@@ -57,12 +57,12 @@
 //!
 //! # Example
 //! ```
-//! use register::{Params, TranslationTracker, synth};
+//! use register::{RegisterParams, TranslationTracker, synth};
 //! let (dims, spacing_mm) = ([31, 31, 31], [0.4; 3]);
 //! let scene = synth::ball_in_speckle(1, dims, spacing_mm, 4.0);
 //! let reference = scene.render(dims, spacing_mm, [0.0; 3]);
 //! let moving = scene.render(dims, spacing_mm, [1.3, -0.7, 0.25]);
-//! let mut tracker = TranslationTracker::new(&reference, dims, spacing_mm, Params::default()).unwrap();
+//! let mut tracker = TranslationTracker::new(&reference, dims, spacing_mm, RegisterParams::default()).unwrap();
 //! let est = tracker.estimate(&moving, None).unwrap();
 //! assert!((est.displacement_mm[0] - 1.3).abs() < 0.02);
 //! assert!(est.confidence > 0.8);
@@ -103,9 +103,9 @@ pub enum GlobalSearch {
 }
 
 /// Tuning of [`TranslationTracker`]. Every field has a default (see
-/// [`Params::default`]).
+/// [`RegisterParams::default`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Params {
+pub struct RegisterParams {
     /// Most Gauss-Newton iterations per refinement. Default 30; a warm start
     /// on a small motion takes 2-5.
     pub max_iterations: u32,
@@ -124,9 +124,15 @@ pub struct Params {
     pub global_search_below_confidence: f64,
 }
 
-impl Default for Params {
+impl Default for RegisterParams {
     fn default() -> Self {
-        Params { max_iterations: 30, tolerance_voxels: 1e-3, min_overlap_fraction: 0.3, global_search: GlobalSearch::Auto, global_search_below_confidence: 0.7 }
+        RegisterParams {
+            max_iterations: 30,
+            tolerance_voxels: 1e-3,
+            min_overlap_fraction: 0.3,
+            global_search: GlobalSearch::Auto,
+            global_search_below_confidence: 0.7,
+        }
     }
 }
 
@@ -137,7 +143,7 @@ pub struct Estimate {
     pub displacement_mm: [f64; 3],
     /// Pearson correlation of the reference and the moving volume resampled
     /// at the answer, over the shared voxels, in [-1, 1]; 0 when the shared
-    /// part is below [`Params::min_overlap_fraction`]. Above ~0.8: a good
+    /// part is below [`RegisterParams::min_overlap_fraction`]. Above ~0.8: a good
     /// match; below 0.5: do not trust.
     pub confidence: f64,
     /// Fraction of the reference's (interior) voxels shared with the moving
@@ -145,7 +151,7 @@ pub struct Estimate {
     pub overlap_fraction: f64,
     /// Gauss-Newton iterations of the refinement that produced the answer.
     pub iterations: u32,
-    /// Whether that refinement met [`Params::tolerance_voxels`].
+    /// Whether that refinement met [`RegisterParams::tolerance_voxels`].
     pub converged: bool,
     /// Whether phase correlation ran during this call.
     pub used_global_search: bool,
@@ -170,7 +176,7 @@ pub enum RegisterError {
     /// A spacing is not positive.
     #[error("voxel spacing {spacing_mm:?} mm must be positive on every axis")]
     InvalidSpacing { spacing_mm: [f64; 3] },
-    /// A [`Params`] (or [`SearchWindow`]) field is out of range.
+    /// A [`RegisterParams`] (or [`SearchWindow`]) field is out of range.
     #[error("invalid parameters: {reason}")]
     InvalidParams { reason: &'static str },
     /// No candidate shift has enough overlap (brute-force reference only).
@@ -213,7 +219,7 @@ pub(crate) fn check_spacing(spacing_mm: [f64; 3]) -> Result<(), RegisterError> {
     Ok(())
 }
 
-fn check_params(p: &Params) -> Result<(), RegisterError> {
+fn check_params(p: &RegisterParams) -> Result<(), RegisterError> {
     let bad = |reason| Err(RegisterError::InvalidParams { reason });
     if p.max_iterations == 0 {
         return bad("max_iterations must be at least 1");
@@ -235,7 +241,7 @@ fn check_params(p: &Params) -> Result<(), RegisterError> {
 pub struct TranslationTracker {
     dims: [usize; 3],
     spacing_mm: [f64; 3],
-    params: Params,
+    params: RegisterParams,
     refine: GaussNewton,
     capture: PhaseCorrelator,
 }
@@ -249,7 +255,7 @@ impl TranslationTracker {
     /// [`RegisterError::NonFinite`], [`RegisterError::InvalidSpacing`],
     /// [`RegisterError::InvalidParams`], and [`RegisterError::FlatReference`]
     /// when the reference has no usable texture.
-    pub fn new(reference: &[f32], dims: [usize; 3], spacing_mm: [f64; 3], params: Params) -> Result<Self, RegisterError> {
+    pub fn new(reference: &[f32], dims: [usize; 3], spacing_mm: [f64; 3], params: RegisterParams) -> Result<Self, RegisterError> {
         check_volume(reference, dims)?;
         check_spacing(spacing_mm)?;
         check_params(&params)?;
@@ -275,7 +281,7 @@ impl TranslationTracker {
     }
 
     /// The parameters in force.
-    pub fn params(&self) -> &Params {
+    pub fn params(&self) -> &RegisterParams {
         &self.params
     }
 
@@ -405,7 +411,7 @@ mod tests {
         let r = scene.render(DIMS, SPACING, [0.0; 3]);
         let truth = [3.2, 2.0, 0.0]; // 8 and 5 voxels
         let m = scene.render(DIMS, SPACING, truth);
-        let mut t = TranslationTracker::new(&r, DIMS, SPACING, Params::default()).unwrap();
+        let mut t = TranslationTracker::new(&r, DIMS, SPACING, RegisterParams::default()).unwrap();
 
         let good = t.estimate(&m, Some([3.1, 2.1, 0.05])).unwrap();
         assert!(!good.used_global_search, "{good:?}");
@@ -424,8 +430,8 @@ mod tests {
         let scene = synth::ball_in_speckle(22, DIMS, SPACING, 2.0);
         let r = scene.render(DIMS, SPACING, [0.0; 3]);
         let m = scene.render(DIMS, SPACING, [0.1, -0.1, 0.2]);
-        let never = Params { global_search: GlobalSearch::Never, ..Params::default() };
-        let always = Params { global_search: GlobalSearch::Always, ..Params::default() };
+        let never = RegisterParams { global_search: GlobalSearch::Never, ..RegisterParams::default() };
+        let always = RegisterParams { global_search: GlobalSearch::Always, ..RegisterParams::default() };
         let e = TranslationTracker::new(&r, DIMS, SPACING, never).unwrap().estimate(&m, None).unwrap();
         assert!(!e.used_global_search && e.converged && (e.displacement_mm[2] - 0.2).abs() < 0.02);
         let e = TranslationTracker::new(&r, DIMS, SPACING, always).unwrap().estimate(&m, Some([0.1, -0.1, 0.2])).unwrap();
@@ -437,15 +443,15 @@ mod tests {
         let scene = synth::ball_in_speckle(23, [8, 8, 8], SPACING, 0.0);
         let r = scene.render([8, 8, 8], SPACING, [0.0; 3]);
         for bad in [
-            Params { max_iterations: 0, ..Params::default() },
-            Params { tolerance_voxels: 0.0, ..Params::default() },
-            Params { min_overlap_fraction: 1.5, ..Params::default() },
-            Params { global_search_below_confidence: f64::NAN, ..Params::default() },
+            RegisterParams { max_iterations: 0, ..RegisterParams::default() },
+            RegisterParams { tolerance_voxels: 0.0, ..RegisterParams::default() },
+            RegisterParams { min_overlap_fraction: 1.5, ..RegisterParams::default() },
+            RegisterParams { global_search_below_confidence: f64::NAN, ..RegisterParams::default() },
         ] {
             let e = TranslationTracker::new(&r, [8, 8, 8], SPACING, bad).unwrap_err();
             assert!(matches!(e, RegisterError::InvalidParams { .. }), "{e:?}");
         }
-        let e = TranslationTracker::new(&r, [8, 8, 8], [0.4, 0.0, 0.4], Params::default()).unwrap_err();
+        let e = TranslationTracker::new(&r, [8, 8, 8], [0.4, 0.0, 0.4], RegisterParams::default()).unwrap_err();
         assert!(matches!(e, RegisterError::InvalidSpacing { .. }));
     }
 }

@@ -13,7 +13,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use register::keeper::{self, BadVolumes, Measured, ReferenceKeeper, ReferenceMeta};
-use register::{Params, TranslationTracker};
+use register::{RegisterParams, TranslationTracker};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -87,7 +87,7 @@ fn bench() -> Result<(), Box<dyn std::error::Error>> {
     const SP: [f64; 3] = [0.4, 0.4, 0.4];
     let scene = synth::ball_in_speckle(42, DIMS, SP, 6.0);
     let reference = scene.render(DIMS, SP, [0.0; 3]);
-    let mut tracker = TranslationTracker::new(&reference, DIMS, SP, Params::default())?;
+    let mut tracker = TranslationTracker::new(&reference, DIMS, SP, RegisterParams::default())?;
     let median = |t: &mut Vec<f64>| wire::stats::median(t);
     // Known shifts: a deterministic spread within +-1 mm (2.5 voxels).
     let shifts: Vec<[f64; 3]> = (0..60)
@@ -191,7 +191,7 @@ fn pair_from_files(fixed: &Path, moving: &Path, method: Method) -> Result<(), Bo
     let t0 = now_ns();
     match method {
         Method::Tracker => {
-            let mut tracker = TranslationTracker::new(&a.data, a.dims, a.spacing_mm, Params::default())?;
+            let mut tracker = TranslationTracker::new(&a.data, a.dims, a.spacing_mm, RegisterParams::default())?;
             let e = tracker.estimate(&b.data, None)?;
             let ms = (now_ns() - t0) as f64 * 1e-6;
             println!(
@@ -246,7 +246,7 @@ fn saved_reference(ctx: &RunContext) -> Option<(ReferenceMeta, Vec<f32>)> {
 
 fn run(ctx: RunContext) -> wire::run::StageResult {
     let cfg = &ctx.config.register;
-    let params = Params { max_iterations: cfg.max_iterations, tolerance_voxels: cfg.tolerance_voxels, ..Params::default() };
+    let params = RegisterParams { max_iterations: cfg.max_iterations, tolerance_voxels: cfg.tolerance_voxels, ..RegisterParams::default() };
     let node = ctx.transport.node("register")?;
     let volumes = iox::volume_service(&node)?.subscriber_builder().create()?;
     let wake = iox::wakeup(&node, services::VOLUME)?.listener_builder().create()?;

@@ -9,7 +9,7 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
 use register::synth::{self, Scene, SplitMix64};
-use register::{GlobalSearch, Params, RegisterError, SearchWindow, TranslationTracker, brute_force_ssd};
+use register::{GlobalSearch, RegisterError, RegisterParams, SearchWindow, TranslationTracker, brute_force_ssd};
 
 const DIMS: [usize; 3] = [31, 31, 31];
 const SPACING: [f64; 3] = [0.4, 0.4, 0.4];
@@ -83,7 +83,7 @@ fn error_voxels(displacement_mm: [f64; 3], truth_voxels: [f64; 3]) -> f64 {
 }
 
 fn tracker(reference: &[f32]) -> TranslationTracker {
-    TranslationTracker::new(reference, DIMS, SPACING, Params::default()).expect("valid reference")
+    TranslationTracker::new(reference, DIMS, SPACING, RegisterParams::default()).expect("valid reference")
 }
 
 fn random_shift(rng: &mut SplitMix64, max_voxels: f64) -> [f64; 3] {
@@ -197,7 +197,7 @@ fn non_cubic_volume_with_anisotropic_spacing() {
     let reference = s.render(dims, spacing, [0.0; 3]);
     for truth_mm in [[0.61, -0.23, 0.17], [-3.1, 1.7, 0.9]] {
         let moving = s.render(dims, spacing, truth_mm);
-        let mut t = TranslationTracker::new(&reference, dims, spacing, Params::default()).unwrap();
+        let mut t = TranslationTracker::new(&reference, dims, spacing, RegisterParams::default()).unwrap();
         let e = t.estimate(&moving, None).unwrap();
         for a in 0..3 {
             let err = (e.displacement_mm[a] - truth_mm[a]).abs() / spacing[a];
@@ -235,7 +235,7 @@ fn fast_estimate_agrees_with_brute_force_ssd() {
         let reference = s.render(dims, SPACING, [0.0; 3]);
         let moving = s.render(dims, SPACING, to_mm(truth));
         let slow = brute_force_ssd(&reference, &moving, dims, SPACING, window).unwrap();
-        let mut t = TranslationTracker::new(&reference, dims, SPACING, Params::default()).unwrap();
+        let mut t = TranslationTracker::new(&reference, dims, SPACING, RegisterParams::default()).unwrap();
         let fast = t.estimate(&moving, None).unwrap();
         let tolerance = if smooth { 0.02 } else { 0.12 };
         for a in 0..3 {
@@ -287,7 +287,7 @@ fn confidence_is_zero_below_min_overlap() {
 #[test]
 fn mismatched_length_is_dims_mismatch() {
     let reference = scene(Kind::Speckle, 1, 0.0).render(DIMS, SPACING, [0.0; 3]);
-    let e = TranslationTracker::new(&reference[1..], DIMS, SPACING, Params::default()).unwrap_err();
+    let e = TranslationTracker::new(&reference[1..], DIMS, SPACING, RegisterParams::default()).unwrap_err();
     assert!(matches!(e, RegisterError::DimsMismatch { expected_voxels: 29791, actual_voxels: 29790, .. }), "{e:?}");
 
     let mut t = tracker(&reference);
@@ -302,21 +302,21 @@ fn dims_below_four_is_too_small() {
     for dims in [[3, 31, 31], [31, 2, 31], [31, 31, 0]] {
         let n = dims.iter().product();
         let volume: Vec<f32> = (0..n).map(|i| (i % 7) as f32).collect();
-        let e = TranslationTracker::new(&volume, dims, SPACING, Params::default()).unwrap_err();
+        let e = TranslationTracker::new(&volume, dims, SPACING, RegisterParams::default()).unwrap_err();
         assert!(matches!(e, RegisterError::TooSmall { min_per_axis: 4, .. }), "{dims:?}: {e:?}");
     }
     // The smallest allowed size works.
     let dims = [4, 4, 4];
     let blob = synth::Ball { centre_mm: [0.1, -0.15, 0.05], sigma_mm: 0.5, peak: 1.0 };
     let volume = Scene::empty().with_ball(blob).render(dims, SPACING, [0.0; 3]);
-    let made = TranslationTracker::new(&volume, dims, SPACING, Params::default());
+    let made = TranslationTracker::new(&volume, dims, SPACING, RegisterParams::default());
     assert!(made.is_ok(), "{:?}", made.err());
 }
 
 #[test]
 fn textureless_reference_is_flat() {
     let constant = vec![0.7f32; 29791];
-    let e = TranslationTracker::new(&constant, DIMS, SPACING, Params::default()).unwrap_err();
+    let e = TranslationTracker::new(&constant, DIMS, SPACING, RegisterParams::default()).unwrap_err();
     assert_eq!(e, RegisterError::FlatReference);
 
     // Texture along x and y only: the z shift cannot be measured.
@@ -325,7 +325,7 @@ fn textureless_reference_is_flat() {
         let (ix, iy) = (i / (31 * 31), (i / 31) % 31);
         *v = ((ix as f32) * 0.7).sin() + ((iy as f32) * 0.4).cos();
     }
-    let e = TranslationTracker::new(&sheets, DIMS, SPACING, Params::default()).unwrap_err();
+    let e = TranslationTracker::new(&sheets, DIMS, SPACING, RegisterParams::default()).unwrap_err();
     assert_eq!(e, RegisterError::FlatReference);
 }
 
@@ -338,7 +338,7 @@ fn non_finite_input_is_rejected() {
     volume[100] = f32::INFINITY;
     let e = t.estimate(&volume, None).unwrap_err();
     assert!(matches!(e, RegisterError::NonFinite { what: "moving volume" }), "{e:?}");
-    let e = TranslationTracker::new(&volume, DIMS, SPACING, Params::default()).unwrap_err();
+    let e = TranslationTracker::new(&volume, DIMS, SPACING, RegisterParams::default()).unwrap_err();
     assert!(matches!(e, RegisterError::NonFinite { what: "reference volume" }), "{e:?}");
 }
 
@@ -350,7 +350,7 @@ fn estimate_does_not_allocate() {
     let reference = s.render(DIMS, SPACING, [0.0; 3]);
     let small = s.render(DIMS, SPACING, to_mm([0.3, -0.2, 0.1]));
     let large = s.render(DIMS, SPACING, to_mm([7.5, 4.0, -1.0]));
-    let always = Params { global_search: GlobalSearch::Always, ..Params::default() };
+    let always = RegisterParams { global_search: GlobalSearch::Always, ..RegisterParams::default() };
     let mut t = TranslationTracker::new(&reference, DIMS, SPACING, always).unwrap();
     let before = allocations();
     let warm = t.estimate(&small, Some([0.1, -0.1, 0.0])).unwrap();

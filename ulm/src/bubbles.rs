@@ -20,7 +20,7 @@ use std::ops::Range;
 use wire::{Grid, ProbeMm};
 
 #[derive(Debug, Clone)]
-pub struct Params {
+pub struct LocaliseParams {
     /// Bounds of the volume, probe frame, mm: [[x0, x1], [y0, y1], [z0, z1]]
     /// (None: the probe's aperture over the recorded depths).
     pub region_mm: Option<[[f64; 2]; 3]>,
@@ -41,9 +41,9 @@ pub struct Params {
     pub threads: usize,
 }
 
-impl Default for Params {
+impl Default for LocaliseParams {
     fn default() -> Self {
-        Params {
+        LocaliseParams {
             region_mm: None,
             voxel_mm: 0.1,
             envelope_fwhm_mm: 0.2,
@@ -96,7 +96,7 @@ pub struct Summary {
 
 /// The region's grid: `region_mm`, or the probe's aperture over the depths
 /// the record holds.
-pub fn region_grid(rec: &Recording, params: &Params) -> Result<Grid, UlmError> {
+pub fn region_grid(rec: &Recording, params: &LocaliseParams) -> Result<Grid, UlmError> {
     let seq = &rec.sequence;
     let b = params.region_mm.unwrap_or_else(|| {
         let el = &seq.probe.element_positions_mm;
@@ -132,7 +132,7 @@ pub fn require_amplitude_modulation(rec: &Recording) -> Result<(), UlmError> {
 }
 
 /// The PSF from the isolated bubbles of `volumes` (raw, denoised).
-pub fn psf_of(volumes: &[(Vec<f32>, Vec<f32>)], grid: &Grid, params: &Params) -> Result<Psf, UlmError> {
+pub fn psf_of(volumes: &[(Vec<f32>, Vec<f32>)], grid: &Grid, params: &LocaliseParams) -> Result<Psf, UlmError> {
     estimate_psf(volumes, grid, params.psf_half, 1.0, 200).ok_or_else(|| {
         UlmError::Input(format!("no isolated bubble in the first {} frames to estimate the PSF from: is there contrast in the region?", volumes.len()))
     })
@@ -176,7 +176,7 @@ pub type OnFrame<'a> = dyn FnMut(u64, &[Found]) -> Result<(), UlmError> + 'a;
 pub fn run(
     rec: &Recording,
     truth: Option<&BubbleTruth>,
-    params: &Params,
+    params: &LocaliseParams,
     on_frame: &mut OnFrame,
     progress: &dyn Fn(usize, usize),
 ) -> Result<(Summary, Vec<FrameBubbles>), UlmError> {

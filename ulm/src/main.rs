@@ -205,8 +205,8 @@ struct LocaliseArgs {
 }
 
 impl LocaliseArgs {
-    fn params(&self) -> ulm::bubbles::Params {
-        ulm::bubbles::Params {
+    fn params(&self) -> ulm::bubbles::LocaliseParams {
+        ulm::bubbles::LocaliseParams {
             region_mm: self.region,
             frames: self.frames.clone(),
             every: self.every,
@@ -298,7 +298,7 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
         Command::Residual { run, out, frames, every, voxel_mm, half_size_mm, onset_mm, threads, envelope_fwhm_mm } => {
             let rec = acquire::recording::Recording::open(&run)?;
             let truth = ulm::truth::Truth::read(&run)?;
-            let params = ulm::residual::Params { voxel_mm, half_size_mm, onset_mm, frames, every, threads, envelope_fwhm_mm, ..Default::default() };
+            let params = ulm::residual::ResidualParams { voxel_mm, half_size_mm, onset_mm, frames, every, threads, envelope_fwhm_mm, ..Default::default() };
             let bar = Progress::new("residual");
             let res = ulm::residual::evaluate(&rec, truth.as_ref(), &params, &|done, total| bar.show(done, total))?;
             drop(bar);
@@ -344,7 +344,7 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             let rec = acquire::recording::Recording::open(&args.run)?;
             let truth = ulm::truth::BubbleTruth::read(&args.run, args.frames.as_ref())?;
             let finish = maps.params()?;
-            let params = ulm::reconstruct::Params {
+            let params = ulm::reconstruct::ReconstructParams {
                 localise: args.params(),
                 motion: ulm::motion::MotionParams {
                     enabled: !no_motion_correction,
@@ -421,7 +421,7 @@ fn true_fsc(
     }
     let plan = acquire::Plan::new(&cfg).map_err(|e| format!("{}: {e}", file.display()))?;
     // The region as `ulm reconstruct` grids it, and the same zone inside it.
-    let defaults = ulm::bubbles::Params::default();
+    let defaults = ulm::bubbles::LocaliseParams::default();
     let region = ulm::bubbles::grid_of(region_mm, defaults.voxel_mm)?;
     let zone = ulm::bubbles::zone_of(&region, defaults.psf_half);
     let tracks = ulm::true_tracks::TrueTracks::new(&region, map_voxel_mm, zone, ulm::tracks::TrackParams::default().min_points)?;

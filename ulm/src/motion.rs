@@ -165,7 +165,7 @@ impl<'a> Motion<'a> {
         if params.smooth_fwhm_mm > 0.0 {
             reference = gaussian_smooth(&reference, &grid, params.smooth_fwhm_mm);
         }
-        let capture = TranslationTracker::new(&reference, grid.dims_usize(), grid.spacing_mm, register::Params::default())
+        let capture = TranslationTracker::new(&reference, grid.dims_usize(), grid.spacing_mm, register::RegisterParams::default())
             .map_err(|e| UlmError::Input(format!("motion correction's reference volume: {e}")))?;
         let view = site.landmark_mm.map(|c| FullView::new(&rec.sequence, das).map(|v| (v, c))).transpose()?;
         Ok(Motion { plans, reference, capture, view, params, volume: Vec::new(), scale, compressed: Vec::new() })

@@ -45,8 +45,8 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use wire::Grid;
 
 #[derive(Debug, Clone)]
-pub struct Params {
-    pub localise: bubbles::Params,
+pub struct ReconstructParams {
+    pub localise: bubbles::LocaliseParams,
     pub motion: MotionParams,
     /// Selected frames per chunk.
     pub chunk_frames: usize,
@@ -56,9 +56,9 @@ pub struct Params {
     pub bmode_every: usize,
 }
 
-impl Default for Params {
+impl Default for ReconstructParams {
     fn default() -> Self {
-        Params { localise: bubbles::Params::default(), motion: MotionParams::default(), chunk_frames: 64, jobs: 1, bmode_every: 8 }
+        ReconstructParams { localise: bubbles::LocaliseParams::default(), motion: MotionParams::default(), chunk_frames: 64, jobs: 1, bmode_every: 8 }
     }
 }
 
@@ -82,7 +82,7 @@ struct Setup<'a> {
     truth: Option<&'a BubbleTruth>,
     /// The landmark's true position per frame, and at the reference frame.
     motion_truth: Option<(&'a Truth, [f64; 3])>,
-    params: &'a Params,
+    params: &'a ReconstructParams,
     das: BeamformParams,
     region: Grid,
     motion_site: Option<Site>,
@@ -92,7 +92,7 @@ struct Setup<'a> {
 }
 
 /// The record's identity for `run.json`: what changes a result.
-fn identity(rec: &Recording, params: &Params, region: &Grid, motion: Option<&Grid>, chunks: usize, has_truth: bool) -> RunIdentity {
+fn identity(rec: &Recording, params: &ReconstructParams, region: &Grid, motion: Option<&Grid>, chunks: usize, has_truth: bool) -> RunIdentity {
     let l = &params.localise;
     let sequence = serde_json::to_string(&rec.sequence).expect("serialises");
     RunIdentity {
@@ -132,7 +132,7 @@ pub fn process(
     rec: &Recording,
     truth: Option<&BubbleTruth>,
     motion_truth: Option<&Truth>,
-    params: &Params,
+    params: &ReconstructParams,
     out: &Path,
     shard: Shard,
     progress: &(dyn Fn(usize, usize) + Sync),

@@ -27,7 +27,7 @@ use wire::{Grid, ProbeMm};
 
 /// How the evaluation runs.
 #[derive(Debug, Clone)]
-pub struct Params {
+pub struct ResidualParams {
     /// Voxel of the fine grid, mm. The paper: 0.1.
     pub voxel_mm: f64,
     /// Half the edge of the fine cube around the landmark, mm.
@@ -50,9 +50,9 @@ pub struct Params {
     pub envelope_fwhm_mm: f64,
 }
 
-impl Default for Params {
+impl Default for ResidualParams {
     fn default() -> Self {
-        Params { voxel_mm: 0.1, half_size_mm: 1.5, onset_mm: 0.1, in_view_fraction: 0.25, frames: None, every: 1, threads: 0, envelope_fwhm_mm: 0.2 }
+        ResidualParams { voxel_mm: 0.1, half_size_mm: 1.5, onset_mm: 0.1, in_view_fraction: 0.25, frames: None, every: 1, threads: 0, envelope_fwhm_mm: 0.2 }
     }
 }
 
@@ -159,7 +159,7 @@ pub fn weighted_centroid(volume: &[f32], grid: &Grid, radius_mm: f64) -> Option<
 }
 
 /// Runs the evaluation; `progress(done, total)` after every frame.
-pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &Params, progress: &dyn Fn(usize, usize)) -> Result<Residual, UlmError> {
+pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &ResidualParams, progress: &dyn Fn(usize, usize)) -> Result<Residual, UlmError> {
     if !(0.02..=1.0).contains(&params.voxel_mm) || !(5.0 * params.voxel_mm..=10.0).contains(&params.half_size_mm) || params.every == 0 {
         return Err(UlmError::Input(format!(
             "voxel {} mm (0.02 to 1), half size {} mm (5 voxels to 10 mm), every {}: out of range",

@@ -284,7 +284,7 @@ impl Beamform {
         if let Err(expected) = ReceiveAperture::parse(&b.aperture) {
             c.fail("beamform.aperture", expected, format!("{:?}", b.aperture));
         }
-        if b.contrast == Contrast::AmplitudeModulation && sequence.kind != SequenceKind::Am {
+        if b.contrast == Contrast::AmplitudeModulation && sequence.kind != SequenceKind::AmplitudeModulation {
             c.fail("beamform.contrast", "\"bmode\": contrast volumes need sequence.kind = \"am\"", format!("{:?}", b.contrast.name()));
         }
         if b.name.is_empty() || b.name.len() > 32 {

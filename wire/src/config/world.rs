@@ -61,7 +61,7 @@ choice! {
     /// What is fired (`sequence.kind`).
     pub enum SequenceKind {
         /// Amplitude modulation: half A, full, half B per sub-aperture.
-        Am = "am",
+        AmplitudeModulation = "am",
         /// The full aperture only.
         BMode = "bmode",
     }
@@ -99,7 +99,7 @@ pub struct Sequence {
 impl Default for Sequence {
     fn default() -> Self {
         Sequence {
-            kind: SequenceKind::Am,
+            kind: SequenceKind::AmplitudeModulation,
             volume_rate_hz: 85.0,
             depth_mm: 45.0,
             receive_start_mm: 0.0,
@@ -114,7 +114,7 @@ impl Default for Sequence {
 impl Sequence {
     /// Transmit events per volume for `sub_apertures` receive sub-apertures.
     pub fn events_per_volume(&self, sub_apertures: u32) -> u32 {
-        sub_apertures * if self.kind == SequenceKind::Am { 3 } else { 1 }
+        sub_apertures * if self.kind == SequenceKind::AmplitudeModulation { 3 } else { 1 }
     }
 
     /// Time between two transmits, s.
