@@ -79,15 +79,14 @@ def run_json(cmd):
 
 def demo(bin_dir, pipeline, out_dir):
     subprocess.run([os.path.join(bin_dir, "supervisor"), "start", pipeline, "--out", out_dir], check=True, capture_output=True, text=True)
-    runs = sorted(os.path.join(out_dir, d) for d in os.listdir(out_dir))
-    with open(os.path.join(runs[-1], "report.json")) as f:
+    # `--out` is the run folder itself.
+    with open(os.path.join(out_dir, "report.json")) as f:
         report = json.load(f)
     # The recording is gigabytes; the report is what is compared.
-    for d in runs:
-        try:
-            os.remove(os.path.join(d, "rf.bin"))
-        except OSError:
-            pass
+    try:
+        os.remove(os.path.join(out_dir, "rf.bin"))
+    except OSError:
+        pass
     return report
 
 

@@ -196,12 +196,15 @@ pub fn read_transform(content: &[u8]) -> Result<Pose, IgtlError> {
 /// STATUS codes of the protocol that tandem sends.
 pub mod status_code {
     pub const OK: u16 = 1;
+    pub const UNKNOWN_ERROR: u16 = 2;
     /// The protocol's "panic mode (emergency)": an e-stop.
     pub const PANIC: u16 = 3;
     /// "Device not ready": the arm is not enabled, or has no power.
     pub const NOT_READY: u16 = 13;
     /// "Manual mode (device does not accept commands)".
     pub const MANUAL_MODE: u16 = 14;
+    pub const DISABLED: u16 = 15;
+    pub const HARDWARE_FAILURE: u16 = 18;
     /// "Exiting / shut down in progress".
     pub const SHUTTING_DOWN: u16 = 19;
 }

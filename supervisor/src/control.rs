@@ -3,7 +3,8 @@
 //! JSON reply.
 //!
 //! Requests: `{"command": "status"}`, `{"command": "estop"}`,
-//! `{"command": "reset"}`, `{"command": "stop"}`, `{"command": "swap", "stage": "beamform", "exec":
+//! `{"command": "reset"}`, `{"command": "stop"}` (e-stop and stop may say who
+//! asks: `"source": "console"`; the event records it), `{"command": "swap", "stage": "beamform", "exec":
 //! null, "args": null}`. `supervisor status|estop|reset|stop|swap <run dir>` are
 //! the clients. The server answers only its own user: the socket's mode is 0600
 //! and each peer's uid is checked as well (`SO_PEERCRED`).
@@ -21,11 +22,16 @@ pub const SOCKET_FILE: &str = "control.sock";
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Request {
     Status,
-    EStop,
+    /// `source`: who asks ("console"); `supervisor estop` is the "command line".
+    EStop {
+        source: Option<String>,
+    },
     /// Release an e-stop and bring the arm back to standby (a person has
     /// looked and says it is safe); the robot stage then tracks again.
     Reset,
-    Stop,
+    Stop {
+        source: Option<String>,
+    },
     /// Start a replacement of `stage` (its executable, or `exec` with
     /// `args`), hand over, stop the old one.
     Swap {
@@ -39,9 +45,9 @@ impl Request {
     pub fn name(&self) -> &'static str {
         match self {
             Request::Status => "status",
-            Request::EStop => "estop",
+            Request::EStop { .. } => "estop",
             Request::Reset => "reset",
-            Request::Stop => "stop",
+            Request::Stop { .. } => "stop",
             Request::Swap { .. } => "swap",
         }
     }
@@ -49,6 +55,7 @@ impl Request {
     fn to_json(&self) -> Value {
         match self {
             Request::Swap { stage, exec, args } => json!({"command": "swap", "stage": stage, "exec": exec, "args": args}),
+            Request::EStop { source: Some(source) } | Request::Stop { source: Some(source) } => json!({"command": self.name(), "source": source}),
             other => json!({"command": other.name()}),
         }
     }
@@ -57,9 +64,9 @@ impl Request {
         let v: Value = serde_json::from_str(line).map_err(|e| format!("not JSON: {e}"))?;
         match v.get("command").and_then(Value::as_str) {
             Some("status") => Ok(Request::Status),
-            Some("estop") => Ok(Request::EStop),
+            Some("estop") => Ok(Request::EStop { source: source(&v)? }),
             Some("reset") => Ok(Request::Reset),
-            Some("stop") => Ok(Request::Stop),
+            Some("stop") => Ok(Request::Stop { source: source(&v)? }),
             Some("swap") => {
                 let stage = v.get("stage").and_then(Value::as_str).ok_or("swap: no \"stage\"")?.to_string();
                 let exec = v.get("exec").and_then(Value::as_str).map(String::from);
@@ -75,6 +82,15 @@ impl Request {
             Some(other) => Err(format!("unknown command {other:?}: use status, estop, reset, stop or swap")),
             None => Err("no \"command\"".into()),
         }
+    }
+}
+
+/// Who asks, where a request says: a short name.
+fn source(v: &Value) -> Result<Option<String>, String> {
+    match v.get("source") {
+        None | Some(Value::Null) => Ok(None),
+        Some(Value::String(s)) if !s.is_empty() && s.len() <= 32 && s.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == ' ') => Ok(Some(s.clone())),
+        Some(_) => Err("\"source\" is a short name (letters, digits, spaces, dashes; at most 32)".into()),
     }
 }
 
@@ -205,7 +221,7 @@ mod tests {
         assert_eq!(mode, 0o600);
         let client = {
             let dir = dir.clone();
-            std::thread::spawn(move || (send(&dir, &Request::Status), send(&dir, &Request::EStop)))
+            std::thread::spawn(move || (send(&dir, &Request::Status), send(&dir, &Request::EStop { source: None })))
         };
         let mut seen = Vec::new();
         let until = std::time::Instant::now() + Duration::from_secs(5);
@@ -220,11 +236,11 @@ mod tests {
         let (status, estop) = client.join().unwrap();
         assert_eq!(status.unwrap()["command"], "status");
         assert_eq!(estop.unwrap()["command"], "estop");
-        assert_eq!(seen, [Request::Status, Request::EStop]);
+        assert_eq!(seen, [Request::Status, Request::EStop { source: None }]);
         // A client of another user is refused, whatever it asks.
         let other = {
             let dir = dir.clone();
-            std::thread::spawn(move || send(&dir, &Request::EStop))
+            std::thread::spawn(move || send(&dir, &Request::EStop { source: None }))
         };
         // SAFETY: geteuid has no preconditions.
         let someone_else = unsafe { libc::geteuid() } + 1;

@@ -107,9 +107,9 @@ fn main() {
     let (pipeline, set, out, quiet) = match cli.command {
         Cmd::Start { pipeline, set, out, quiet } => (pipeline, set, out, quiet),
         Cmd::Status { run_dir } => control(&run_dir, supervisor::control::Request::Status),
-        Cmd::Estop { run_dir } => control(&run_dir, supervisor::control::Request::EStop),
+        Cmd::Estop { run_dir } => control(&run_dir, supervisor::control::Request::EStop { source: Some("command line".into()) }),
         Cmd::Reset { run_dir } => control(&run_dir, supervisor::control::Request::Reset),
-        Cmd::Stop { run_dir } => control(&run_dir, supervisor::control::Request::Stop),
+        Cmd::Stop { run_dir } => control(&run_dir, supervisor::control::Request::Stop { source: Some("command line".into()) }),
         Cmd::Swap { run_dir, stage, exec, args } => swap(&run_dir, stage, exec, args),
         Cmd::Sweep { sweep, out, resume } => match supervisor::sweep::sweep(&sweep, out.as_deref(), resume, true) {
             Ok((folder, done, all)) => {

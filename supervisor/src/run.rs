@@ -271,6 +271,9 @@ pub fn start(opts: &StartOptions) -> Result<RunResult, StartError> {
     let (mut cfg, sequence) = pipeline::load_with_sequence(&opts.pipeline, &opts.overrides)?;
     let mut executables = Vec::new();
     for id in STAGE_IDS {
+        if id == "console" && !cfg.console.enabled {
+            continue;
+        }
         let spec = cfg.stages.get(id).expect("every id has a spec");
         let exe = find_executable(&spec.exec).map_err(|searched| StartError::Executable { stage: id.into(), exec: spec.exec.clone(), searched })?;
         executables.push((id, exe, spec.args.clone(), (spec.nice_for(id), spec.idle_for(), spec.realtime_for(id))));
@@ -641,9 +644,14 @@ struct Swap {
 
 impl Supervision<'_> {
     fn event(&mut self, level: Level, cause: &str, action: &str, outcome: impl Into<String>) {
+        self.event_from(None, level, cause, action, outcome)
+    }
+
+    /// An event an operator's request caused: `source` says who asked.
+    fn event_from(&mut self, source: Option<&str>, level: Level, cause: &str, action: &str, outcome: impl Into<String>) {
         let outcome = outcome.into();
         say(self.verbose, format!("{cause}: {action}: {outcome}"));
-        self.events.record(level, cause, action, outcome, None);
+        self.events.record_from(source, level, cause, action, outcome, None);
     }
 
     fn stage(&mut self, id: &str) -> &mut Stage {
@@ -680,6 +688,42 @@ impl Supervision<'_> {
         Ok(())
     }
 
+    /// The console is no part of the loop: a console that cannot start is
+    /// an event, and the run goes on without it. Its URL is printed.
+    fn start_console(&mut self, interrupted: &AtomicBool) -> Result<(), Outcome> {
+        match self.start_and_wait("console", interrupted) {
+            Ok(()) => {
+                let file = std::fs::read_to_string(self.run_dir.join("console.json")).ok().and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
+                match file.as_ref().and_then(|v| Some((v["url"].as_str()?.to_string(), v["igtl_port"].as_u64()?))) {
+                    Some((url, igtl_port)) => {
+                        eprintln!("console: {url}  (3D Slicer: OpenIGTLinkIF, client, {}, port {igtl_port})", self.cfg.console.listen);
+                        if self.cfg.console.listen_address().is_ok_and(|a| !a.is_loopback()) {
+                            eprintln!(
+                                "WARNING: console.listen = {:?}: the console's page and images can be reached from other machines (each request still needs the token)",
+                                self.cfg.console.listen
+                            );
+                        }
+                    }
+                    None => eprintln!("console: started, but its console.json cannot be read"),
+                }
+                Ok(())
+            }
+            Err(Outcome::Interrupted) => Err(Outcome::Interrupted),
+            Err(why) => {
+                let why = match why {
+                    Outcome::Failed(w) => w,
+                    _ => "did not start".into(),
+                };
+                if let Some(s) = self.stages.iter_mut().find(|s| s.id == "console") {
+                    s.stop(Duration::from_millis(500));
+                    s.down = true;
+                }
+                self.event(Level::Stage, "console-not-started", "run goes on without it", why);
+                Ok(())
+            }
+        }
+    }
+
     fn run(&mut self, interrupted: &AtomicBool, control: &ControlSocket) -> Outcome {
         match self.start_all(interrupted) {
             Ok(()) => self.watch_loop(interrupted, control),
@@ -699,6 +743,9 @@ impl Supervision<'_> {
         );
         self.arm = Some(arm);
         self.watch = Some(ArmWatch::new(&self.cfg.safety, workspace));
+        if self.cfg.console.enabled {
+            self.start_console(interrupted)?;
+        }
         for id in ["robot", "register", "beamform", "acquire"] {
             self.start_and_wait(id, interrupted)?;
         }
@@ -938,6 +985,11 @@ impl Supervision<'_> {
     /// Level 3, through the supervisor's own channel; a controller that does
     /// not take it has its power cut at once.
     fn estop(&mut self, cause: &str, detail: &str) {
+        self.estop_from(None, cause, detail)
+    }
+
+    /// As [`Self::estop`], for an operator's request: the event says who asked.
+    fn estop_from(&mut self, source: Option<&str>, cause: &str, detail: &str) {
         if self.controller_gone {
             return;
         }
@@ -947,10 +999,10 @@ impl Supervision<'_> {
                 if let Some(w) = self.watch.as_mut() {
                     w.estop_sent(now_ns());
                 }
-                self.event(Level::EStop, cause, "e-stop", format!("{detail}; e-stop sent"));
+                self.event_from(source, Level::EStop, cause, "e-stop", format!("{detail}; e-stop sent"));
             }
             Some(Err(e)) => {
-                self.event(Level::EStop, cause, "e-stop", format!("{detail}; the e-stop was not taken: {e}"));
+                self.event_from(source, Level::EStop, cause, "e-stop", format!("{detail}; the e-stop was not taken: {e}"));
                 self.power_cut("estop-not-taken", "the controller did not answer the e-stop");
             }
             None => self.power_cut(cause, detail),
@@ -1134,18 +1186,21 @@ impl Supervision<'_> {
     fn answer(&mut self, r: control::Request) -> serde_json::Value {
         match r {
             control::Request::Status => json!({"ok": true, "status": self.status_json()}),
-            control::Request::EStop => {
+            control::Request::EStop { source } => {
                 if self.controller_gone {
                     return json!({"ok": false, "error": "the arm's controller has ended: the arm has no power already"});
                 }
-                self.estop("estop-requested", "supervisor estop from the control socket");
+                let source = source.unwrap_or_else(|| "control socket".into());
+                self.estop_from(Some(&source), "estop-requested", &format!("e-stop asked for from the {source}"));
                 json!({"ok": true, "estop": "sent"})
             }
             control::Request::Reset => match self.reset_estop() {
                 Ok(()) => json!({"ok": true, "reset": "the e-stop is released and the arm is at standby; the robot stage tracks again with its next estimate"}),
                 Err(e) => json!({"ok": false, "error": e}),
             },
-            control::Request::Stop => {
+            control::Request::Stop { source } => {
+                let source = source.unwrap_or_else(|| "control socket".into());
+                self.event_from(Some(&source), Level::Stage, "stop-requested", "every stage stopped", format!("stop asked for from the {source}"));
                 self.stop_requested = true;
                 json!({"ok": true, "stop": "stopping every stage"})
             }

@@ -15,7 +15,7 @@ use std::sync::Mutex;
 pub static ONE_RUN_AT_A_TIME: Mutex<()> = Mutex::new(());
 
 /// The binaries the tests start.
-const STAGE_BINARIES: [&str; 7] = ["supervisor", "acquire", "beamform", "register", "robot", "robot-sim", "ulm"];
+const STAGE_BINARIES: [&str; 8] = ["supervisor", "acquire", "beamform", "register", "robot", "robot-sim", "console", "ulm"];
 
 /// The folder holding the workspace's binaries for this profile, brought up
 /// to date with the sources once per test process.

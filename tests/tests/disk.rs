@@ -175,7 +175,12 @@ fn a_disk_that_fills_stops_the_recording_only_and_every_safety_record_survives_i
     assert!(frames_while_full > 100, "the loop commanded {frames_while_full} frames in 1.5 s of a full disk");
     assert!(num(&r["in_fov_fraction"]) >= 0.99, "the landmark stayed in view: {}", r["in_fov_fraction"]);
     // The controller kept its servo and its power; no stage died of it.
-    assert_eq!(r["stage_restarts"], serde_json::json!({"acquire": 0, "beamform": 0, "register": 0, "robot": 0, "robot-sim": 0}), "{}", r["stage_restarts"]);
+    assert_eq!(
+        r["stage_restarts"],
+        serde_json::json!({"acquire": 0, "beamform": 0, "console": 0, "register": 0, "robot": 0, "robot-sim": 0}),
+        "{}",
+        r["stage_restarts"]
+    );
     assert_eq!((num(&r["safety"]["power_cuts"]), num(&r["safety"]["estops"])), (0.0, 0.0), "{}", r["safety"]);
     // Its telemetry lines that found the disk full are counted, said once
     // live and once in the report, and writing resumed once there was room.
@@ -249,7 +254,7 @@ fn a_disk_too_slow_for_the_data_rate_drops_frames_from_the_recording_only_and_de
     // 0.03 mm on a fast disk; 0.19-0.22 mm before the recorder stopped
     // holding the scanner on this disk (docs/SAFETY.md, "The disk").
     assert!(num(&r["residual_mm"]["norm"]["mean"]) < 0.1, "{}", r["residual_mm"]);
-    assert_eq!(r["stage_restarts"], serde_json::json!({"acquire": 0, "beamform": 0, "register": 0, "robot": 0, "robot-sim": 0}));
+    assert_eq!(r["stage_restarts"], serde_json::json!({"acquire": 0, "beamform": 0, "console": 0, "register": 0, "robot": 0, "robot-sim": 0}));
     assert!(run.shm_leftovers().is_empty(), "{:?}", run.shm_leftovers());
     assert!(!still_running("target/", &run_dir));
     drop(disk);

@@ -154,8 +154,8 @@ fn a_stage_paused_briefly_and_continued_goes_on_without_a_restart() {
     // SIGSTOP then SIGCONT within the hang timeout (a debugger's break, a
     // job-control pause): the interrupted wait is not a request to end.
     let run = started("pause-stages", &[]);
-    for stage in ["beamform", "register", "robot", "acquire", "robot-sim"] {
-        std::thread::sleep(Duration::from_millis(1300) + jitter(300));
+    for stage in ["beamform", "register", "robot", "acquire", "robot-sim", "console"] {
+        std::thread::sleep(Duration::from_millis(1100) + jitter(300));
         run.signal(stage, libc::SIGSTOP);
         std::thread::sleep(Duration::from_millis(30));
         run.signal(stage, libc::SIGCONT);
@@ -163,7 +163,12 @@ fn a_stage_paused_briefly_and_continued_goes_on_without_a_restart() {
     let run = run.finish();
     assert_eq!(run.code, 0, "{}", run.stderr);
     let r = run.report();
-    assert_eq!(r["stage_restarts"], serde_json::json!({"acquire": 0, "beamform": 0, "register": 0, "robot": 0, "robot-sim": 0}), "{}", r["stage_restarts"]);
+    assert_eq!(
+        r["stage_restarts"],
+        serde_json::json!({"acquire": 0, "beamform": 0, "console": 0, "register": 0, "robot": 0, "robot-sim": 0}),
+        "{}",
+        r["stage_restarts"]
+    );
     assert_eq!((num(&r["frames_acquired"]), num(&r["frames_dropped"])), (850.0, 0.0));
     let ev = events(&run.run_dir);
     assert!(!ev.iter().any(|e| e.cause.starts_with("stage-")), "no stage ended, hung or stalled: {ev:?}");

@@ -65,6 +65,9 @@ pub struct Event {
     /// The frame it concerns, where there is one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub frame: Option<u64>,
+    /// Who asked, for an operator's action ("console", "command line").
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source: Option<String>,
 }
 
 /// Appends events to a run's `events.jsonl`, through a writer thread
@@ -98,6 +101,11 @@ impl EventLog {
 
     /// Records one event (written by the log's thread, in order).
     pub fn record(&mut self, level: Level, cause: &str, action: &str, outcome: impl Into<String>, frame: Option<u64>) -> Event {
+        self.record_from(None, level, cause, action, outcome, frame)
+    }
+
+    /// Records one event an operator asked for, with who asked (`source`).
+    pub fn record_from(&mut self, source: Option<&str>, level: Level, cause: &str, action: &str, outcome: impl Into<String>, frame: Option<u64>) -> Event {
         let unix_ms = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64);
         let event = Event {
             t_ns: crate::clock::now_ns(),
@@ -109,6 +117,7 @@ impl EventLog {
             action: action.to_string(),
             outcome: outcome.into(),
             frame,
+            source: source.map(str::to_string),
         };
         let mut line = serde_json::to_string(&event).expect("an event serialises");
         line.push('\n');

@@ -9,17 +9,19 @@
 //!
 //! One file per concern, each section's rules beside its struct: the run
 //! and its records ([`run`]), the simulated world ([`world`]), the
-//! processing ([`processing`]), the arm and its safety ([`safety`]) and the
-//! processes ([`stages`]).
+//! processing ([`processing`]), the arm and its safety ([`safety`]), the
+//! processes ([`stages`]) and the operator's console ([`console`]).
 
 use serde::{Deserialize, Serialize};
 
+mod console;
 mod processing;
 mod run;
 mod safety;
 mod stages;
 mod world;
 
+pub use console::*;
 pub use processing::*;
 pub use run::*;
 pub use safety::*;
@@ -43,6 +45,7 @@ pub struct Pipeline {
     pub safety: Safety,
     pub record: Record,
     pub replay: Replay,
+    pub console: Console,
     pub stages: Stages,
 }
 
@@ -117,6 +120,7 @@ impl Pipeline {
         self.record.check(&mut c);
         self.replay.check(&mut c);
         self.safety.check(&mut c, &self.robot);
+        self.console.check(&mut c);
         self.stages.check(&mut c);
         if c.0.is_empty() { Ok(()) } else { Err(c.0) }
     }
@@ -176,8 +180,15 @@ mod tests {
 
     #[test]
     fn every_key_documents_its_default_and_the_documented_default_is_the_default() {
-        let source =
-            [include_str!("run.rs"), include_str!("world.rs"), include_str!("processing.rs"), include_str!("safety.rs"), include_str!("stages.rs")].concat();
+        let source = [
+            include_str!("run.rs"),
+            include_str!("world.rs"),
+            include_str!("processing.rs"),
+            include_str!("safety.rs"),
+            include_str!("stages.rs"),
+            include_str!("console.rs"),
+        ]
+        .concat();
         let defaults = toml::Value::try_from(Pipeline::default()).unwrap();
         let (mut checked, mut in_words, mut wrong, mut undocumented) = (0, Vec::new(), Vec::new(), Vec::new());
         let mut section: Option<String> = None;

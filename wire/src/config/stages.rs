@@ -205,6 +205,9 @@ stages! {
     /// The arm's controller (simulated): hardware that keeps its own time,
     /// first of all; its loss is a power cut, and a person brings it back.
     "robot-sim" => robot_sim: StageDefaults { restart: Restart::Never, nice: -10, realtime: 20 },
+    /// The operator's console (`[console]`): beside the loop, never on its
+    /// path, below it in priority; started only when `console.enabled`.
+    "console" => console: StageDefaults { restart: Restart::OnFailure, nice: 10, realtime: 0 },
     /// The control stage: estimates to arm targets.
     "robot" => robot: LOOP_STAGE,
     /// The 3-DoF translation estimate.

@@ -1,0 +1,182 @@
+//! The console's web server: the page (embedded in the binary: no CDN,
+//! the machine may have no network), `GET /api/state`, the live updates
+//! `GET /api/live?after=<frame>&events=<n>` (a long poll: answered when a
+//! volume newer than `frame` is there, or after half a second; the page
+//! asks again at its `update_hz`) and the two actions, `POST /api/estop` and `POST /api/stop`, which go
+//! through the supervisor's control socket exactly as `supervisor estop`
+//! does. HTTP parsing is tiny_http's; each request is checked by
+//! [`crate::access`] before anything is read or done.
+
+use crate::access::{Access, Refusal, Request as Checked, Route};
+use crate::live::Live;
+use serde_json::{Value, json};
+use std::io::Read;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use tiny_http::{Header, Method, Request, Response, Server};
+
+const PAGE: &str = include_str!("../assets/index.html");
+const SCRIPT: &str = include_str!("../assets/console.js");
+const STYLE: &str = include_str!("../assets/console.css");
+
+/// An action's body is empty or a small JSON object.
+const MAX_BODY_BYTES: usize = 4096;
+/// Live requests waiting at once (each holds a thread).
+pub const MAX_STREAMS: usize = 8;
+/// How long a live request waits for a newer volume.
+const LONG_POLL: Duration = Duration::from_millis(500);
+
+/// What the console does for an action; the stage wires it to the
+/// supervisor's control socket.
+pub trait Actions: Send + Sync + 'static {
+    fn estop(&self) -> Result<Value, String>;
+    fn stop(&self) -> Result<Value, String>;
+}
+
+pub struct Console {
+    pub access: Access,
+    pub live: Arc<Mutex<Live>>,
+    pub actions: Box<dyn Actions>,
+    /// How often the page asks for an update (it says so in `/api/state`).
+    pub update_hz: f64,
+    pub streams: AtomicUsize,
+    /// Counts for `GET /api/state` and the report.
+    pub refused: AtomicUsize,
+}
+
+/// Serves until the server is dropped or fails; a live request waits on a
+/// thread of its own.
+pub fn serve(server: Arc<Server>, console: Arc<Console>) {
+    for request in server.incoming_requests() {
+        let console = console.clone();
+        if request.url().split('?').next() == Some("/api/live") {
+            if console.streams.fetch_add(1, Ordering::SeqCst) >= MAX_STREAMS {
+                console.streams.fetch_sub(1, Ordering::SeqCst);
+                let _ = request.respond(text(503, "too many live views open: close one"));
+                continue;
+            }
+            let spawned = std::thread::Builder::new().name("console-live".into()).spawn(move || {
+                handle(&console, request);
+                console.streams.fetch_sub(1, Ordering::SeqCst);
+            });
+            if spawned.is_err() {
+                continue;
+            }
+        } else {
+            handle(&console, request);
+        }
+    }
+}
+
+fn header<'a>(request: &'a Request, name: &'static str) -> Option<&'a str> {
+    request.headers().iter().find(|h| h.field.equiv(name)).map(|h| h.value.as_str())
+}
+
+fn content_type(value: &str) -> Header {
+    Header::from_bytes(&b"Content-Type"[..], value.as_bytes()).expect("a valid header")
+}
+
+fn text(status: u16, body: &str) -> Response<std::io::Cursor<Vec<u8>>> {
+    Response::from_string(body).with_status_code(status).with_header(content_type("text/plain; charset=utf-8"))
+}
+
+fn json_response(status: u16, v: &Value) -> Response<std::io::Cursor<Vec<u8>>> {
+    Response::from_string(v.to_string()).with_status_code(status).with_header(content_type("application/json")).with_header(no_store())
+}
+
+fn no_store() -> Header {
+    Header::from_bytes(&b"Cache-Control"[..], &b"no-store"[..]).expect("a valid header")
+}
+
+fn route(path: &str) -> Option<Route> {
+    match path {
+        "/" | "/index.html" | "/console.js" | "/console.css" => Some(Route::Shell),
+        "/api/state" | "/api/live" => Some(Route::Data),
+        "/api/estop" | "/api/stop" => Some(Route::Action),
+        _ => None,
+    }
+}
+
+fn handle(console: &Console, mut request: Request) {
+    let path = request.url().split('?').next().unwrap_or("").to_string();
+    let Some(kind) = route(&path) else {
+        let _ = request.respond(text(404, "no such page: open the URL the supervisor printed"));
+        return;
+    };
+    let method = request.method().to_string();
+    let checked =
+        Checked { method: &method, host: header(&request, "Host"), origin: header(&request, "Origin"), authorization: header(&request, "Authorization") };
+    if let Err(Refusal { status, why }) = console.access.check(kind, &checked) {
+        console.refused.fetch_add(1, Ordering::Relaxed);
+        let mut response = text(status, &why);
+        if status == 401 {
+            response = response.with_header(Header::from_bytes(&b"WWW-Authenticate"[..], &b"Bearer"[..]).expect("a valid header"));
+        }
+        let _ = request.respond(response);
+        return;
+    }
+    if request.body_length().unwrap_or(0) > MAX_BODY_BYTES {
+        let _ = request.respond(text(413, "the request's body is too large: actions take no body"));
+        return;
+    }
+    let mut body = Vec::new();
+    if (&mut request.as_reader()).take(MAX_BODY_BYTES as u64 + 1).read_to_end(&mut body).is_err() || body.len() > MAX_BODY_BYTES {
+        let _ = request.respond(text(413, "the request's body is too large: actions take no body"));
+        return;
+    }
+    let response = match (request.method(), path.as_str()) {
+        (_, "/" | "/index.html") => Response::from_string(PAGE).with_header(content_type("text/html; charset=utf-8")),
+        (_, "/console.js") => Response::from_string(SCRIPT).with_header(content_type("text/javascript; charset=utf-8")),
+        (_, "/console.css") => Response::from_string(STYLE).with_header(content_type("text/css; charset=utf-8")),
+        (Method::Get, "/api/state") => {
+            let mut state = console.live.lock().unwrap_or_else(|p| p.into_inner()).state_json();
+            state["console"] = json!({
+                "update_hz": console.update_hz,
+                "live_requests_waiting": console.streams.load(Ordering::Relaxed),
+                "refused_requests": console.refused.load(Ordering::Relaxed),
+            });
+            json_response(200, &state)
+        }
+        (Method::Get, "/api/live") => {
+            let (after, events_after) = cursor(request.url());
+            json_response(200, &next_update(console, after, events_after))
+        }
+        (Method::Post, "/api/estop") => action(console.actions.estop()),
+        (Method::Post, "/api/stop") => action(console.actions.stop()),
+        _ => text(405, "not a method this route takes"),
+    };
+    let _ = request.respond(response);
+}
+
+fn action(result: Result<Value, String>) -> Response<std::io::Cursor<Vec<u8>>> {
+    match result {
+        Ok(reply) => json_response(200, &reply),
+        Err(e) => json_response(502, &json!({"ok": false, "error": e})),
+    }
+}
+
+/// `after=<frame>&events=<n>` of a live request: the newest volume frame
+/// and the number of events the page has.
+fn cursor(url: &str) -> (Option<u64>, u64) {
+    let query = url.split_once('?').map(|(_, q)| q).unwrap_or("");
+    let value = |key: &str| query.split('&').find_map(|kv| kv.strip_prefix(key)?.strip_prefix('=')?.parse::<u64>().ok());
+    (value("after"), value("events").unwrap_or(0))
+}
+
+/// Waits (up to half a second) for a volume newer than `after`, then
+/// answers with the update: a long poll, so a page gets each volume as
+/// soon as it is beamformed and asks again at the pace it can draw.
+fn next_update(console: &Console, after: Option<u64>, events_after: u64) -> Value {
+    let until = std::time::Instant::now() + LONG_POLL;
+    loop {
+        {
+            let live = console.live.lock().unwrap_or_else(|p| p.into_inner());
+            let newer = live.volume.as_ref().is_some_and(|v| after.is_none_or(|a| v.frame > a));
+            if newer || std::time::Instant::now() >= until {
+                return live.update_json(events_after, wire::clock::now_ns());
+            }
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
