@@ -116,6 +116,12 @@ fn handle(console: &Console, mut request: Request) {
         let _ = request.respond(response);
         return;
     }
+    // tiny_http reads a Content-Length it cannot parse as none: an action
+    // sent with one is malformed, and is not acted on.
+    if header(&request, "Content-Length").is_some_and(|l| l.trim().parse::<u64>().is_err()) {
+        let _ = request.respond(text(400, "a malformed Content-Length"));
+        return;
+    }
     if request.body_length().unwrap_or(0) > MAX_BODY_BYTES {
         let _ = request.respond(text(413, "the request's body is too large: actions take no body"));
         return;

@@ -101,8 +101,7 @@ fn nice_of(pid: u32) -> i64 {
 #[test]
 fn the_console_answers_only_its_token_and_origin_and_bad_requests_leave_it_serving() {
     let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    // Long enough for the bad requests that keep their connection open (each waits out the read timeout).
-    let run = started("console-access", &["run.duration_s=25"]);
+    let run = started("console-access", &["run.duration_s=15"]);
     let c = console_file(&run.run_dir);
     let port = c.http_port;
     let bearer = format!("Bearer {}", c.token);
@@ -127,8 +126,9 @@ fn the_console_answers_only_its_token_and_origin_and_bad_requests_leave_it_servi
     let rebinding = format!("GET /api/state HTTP/1.1\r\nHost: attacker.example:{port}\r\nAuthorization: {bearer}\r\nConnection: close\r\n\r\n");
     assert_eq!(http(port, rebinding.as_bytes()).map(|r| r.0), Some(403), "a foreign Host (DNS rebinding)");
     // Malformed and oversized requests: refused or dropped, and the console serves on.
-    let header_flood = format!("GET /api/state HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nX-Pad: {}\r\n\r\n", "a".repeat(1 << 20));
-    for bad in [&b"\x00\x01\x02 garbage \xff\r\n\r\n"[..], b"GET\r\n\r\n", b"POST /api/estop HTTP/1.1\r\nContent-Length: -5\r\n\r\n", header_flood.as_bytes()] {
+    let header_flood = format!("GET /api/state HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nConnection: close\r\nX-Pad: {}\r\n\r\n", "a".repeat(1 << 20));
+    let bad_length = format!("POST /api/estop HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nAuthorization: {bearer}\r\nConnection: close\r\nContent-Length: -5\r\n\r\n");
+    for bad in [&b"\x00\x01\x02 garbage \xff\r\n\r\n"[..], b"GET\r\n\r\n", bad_length.as_bytes(), header_flood.as_bytes()] {
         if let Some((status, _)) = http(port, bad) {
             assert!((400..500).contains(&status), "a bad request is refused, got {status}");
         }
