@@ -164,7 +164,11 @@ function show(u) {
     drawProjection($("mip-top"), top, m && [m[0], m[1]]);
     drawProjection($("mip-front"), front, m && [m[0], m[2]]);
     drawProjection($("mip-side"), side, m && [m[1], m[2]]);
-    $("volume-info").textContent = `frame ${u.volume.frame}, ${u.volume.age_ms.toFixed(1)} ms after acquisition`;
+    // Acquisition to this drawing: the volume's age when the console
+    // answered, plus the time since (the same machine's clock).
+    const drawnAfterMs = u.volume.age_ms + Math.max(0, Date.now() - u.sent_unix_ms);
+    $("volume-info").textContent = `frame ${u.volume.frame}, drawn ${drawnAfterMs.toFixed(1)} ms after acquisition`;
+    $("volume-info").dataset.latencyMs = drawnAfterMs;
     $("volume-info").dataset.frame = u.volume.frame;
   }
   if (u.estimate) {

@@ -180,7 +180,11 @@ fn next_update(console: &Console, after: Option<u64>, events_after: u64) -> Valu
             let live = console.live.lock().unwrap_or_else(|p| p.into_inner());
             let newer = live.volume.as_ref().is_some_and(|v| after.is_none_or(|a| v.frame > a));
             if newer || std::time::Instant::now() >= until {
-                return live.update_json(events_after, wire::clock::now_ns());
+                let mut update = live.update_json(events_after, wire::clock::now_ns());
+                // With the volume's age at this moment, the page works out
+                // how long after acquisition it drew it (one machine, one clock).
+                update["sent_unix_ms"] = json!(std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64() * 1e3));
+                return update;
             }
         }
         std::thread::sleep(Duration::from_millis(5));

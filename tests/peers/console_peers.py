@@ -110,6 +110,7 @@ def main():
             check(np.isfinite(image.image).all() and image.image.max() > 0, "finite voxels with an echo")
             latencies.append((received - image.timestamp) * 1e3)
         figures["igtl_latency_ms_p50"] = float(np.median(latencies))
+        figures["igtl_latency_ms_max"] = float(np.max(latencies))
 
         # The page in a browser no one here wrote.
         url = c["url"]
@@ -137,12 +138,14 @@ def main():
             shot = os.path.join(out, "console.png")
             page.screenshot(path=shot)
             figures["screenshot"] = shot
-            # Acquisition to the page: the volume's age when the console sent
-            # it plus the time to the page, read by the page itself.
+            # Acquisition to the page's drawing, as the page works it out.
             ages = page.evaluate("""async () => { const out = [];
-                for (let i = 0; i < 20; i++) { const t = document.getElementById('volume-info').textContent; out.push(parseFloat(t.split(', ')[1]));
-                    await new Promise(r => setTimeout(r, 60)); } return out; }""")
-            figures["page_volume_age_ms_p50"] = float(np.median([a for a in ages if a == a]))
+                for (let i = 0; i < 40; i++) { out.push(parseFloat(document.getElementById('volume-info').dataset.latencyMs));
+                    await new Promise(r => setTimeout(r, 53)); } return out; }""")
+            ages = [a for a in ages if a == a]
+            check(len(ages) > 30, f"the page reports when it drew each volume: {ages}")
+            figures["page_latency_ms_p50"] = float(np.median(ages))
+            figures["page_latency_ms_p99"] = float(np.percentile(ages, 99))
             page.click("#estop")
             page.wait_for_function("document.getElementById('arm-state').textContent.includes('EmergencyStop')", timeout=5000)
             figures["estop_clicked_unix_s"] = time.time()

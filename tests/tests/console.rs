@@ -127,7 +127,8 @@ fn the_console_answers_only_its_token_and_origin_and_bad_requests_leave_it_servi
     assert_eq!(http(port, rebinding.as_bytes()).map(|r| r.0), Some(403), "a foreign Host (DNS rebinding)");
     // Malformed and oversized requests: refused or dropped, and the console serves on.
     let header_flood = format!("GET /api/state HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nConnection: close\r\nX-Pad: {}\r\n\r\n", "a".repeat(1 << 20));
-    let bad_length = format!("POST /api/estop HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nAuthorization: {bearer}\r\nConnection: close\r\nContent-Length: -5\r\n\r\n");
+    let bad_length =
+        format!("POST /api/estop HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nAuthorization: {bearer}\r\nConnection: close\r\nContent-Length: -5\r\n\r\n");
     for bad in [&b"\x00\x01\x02 garbage \xff\r\n\r\n"[..], b"GET\r\n\r\n", bad_length.as_bytes(), header_flood.as_bytes()] {
         if let Some((status, _)) = http(port, bad) {
             assert!((400..500).contains(&status), "a bad request is refused, got {status}");
