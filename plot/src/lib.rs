@@ -1,5 +1,7 @@
 //! PNG figures for reports: line plots (runs, sweeps, residual motion) and
-//! grey images (projections of volumes).
+//! grey images (projections of volumes); and [`html`], the pages that show
+//! them with the figures, readable with a double click (no server, no
+//! network: the images are inside the page).
 //!
 //! Rendered with plotters into an RGB buffer and encoded with `png`. The font
 //! ships with the crate (DejaVu Sans, `assets/`), so plots render the same on
@@ -7,6 +9,8 @@
 
 use plotters::prelude::*;
 use std::path::Path;
+
+pub mod html;
 
 const FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
 
@@ -46,8 +50,37 @@ fn register_font() {
     });
 }
 
+/// Ten colours that stay apart (matplotlib's tab10): one per run of a sweep.
+pub const PALETTE: [RGBColor; 10] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
+    RGBColor(188, 189, 34),
+    RGBColor(23, 190, 207),
+];
+
+/// The y axis of a [`line_plot_scaled`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum YScale {
+    Linear,
+    /// Decades: values a hundred times apart both readable (a tracked run's
+    /// 0.01 mm beside an untracked one's 10 mm). Points at or below zero are
+    /// left out.
+    Log,
+}
+
 /// Draws `series` into a PNG at `path`.
 pub fn line_plot(path: &Path, title: &str, x_label: &str, y_label: &str, series: &[Series]) -> Result<(), PlotError> {
+    line_plot_scaled(path, title, x_label, y_label, series, YScale::Linear)
+}
+
+/// As [`line_plot`], with the y axis `scale`.
+pub fn line_plot_scaled(path: &Path, title: &str, x_label: &str, y_label: &str, series: &[Series], scale: YScale) -> Result<(), PlotError> {
     register_font();
     let (w, h) = (1000u32, 560u32);
     let mut buffer = vec![255u8; (w * h * 3) as usize];
@@ -56,7 +89,8 @@ pub fn line_plot(path: &Path, title: &str, x_label: &str, y_label: &str, series:
     {
         let root = BitMapBackend::with_buffer(&mut buffer, (w, h)).into_drawing_area();
         root.fill(&WHITE).map_err(|e| fail(e.to_string()))?;
-        let all: Vec<(f64, f64)> = series.iter().flat_map(|s| s.points.iter().copied()).filter(|p| p.0.is_finite() && p.1.is_finite()).collect();
+        let shown = |p: &(f64, f64)| p.0.is_finite() && p.1.is_finite() && (scale == YScale::Linear || p.1 > 0.0);
+        let all: Vec<(f64, f64)> = series.iter().flat_map(|s| s.points.iter().copied()).filter(shown).collect();
         let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
         for &(x, y) in &all {
             x0 = x0.min(x);
@@ -72,39 +106,62 @@ pub fn line_plot(path: &Path, title: &str, x_label: &str, y_label: &str, series:
             (lo - 0.05 * d, hi + 0.05 * d)
         };
         let (x0, x1) = pad(x0, x1);
-        let (y0, y1) = pad(y0.min(0.0), y1);
-        let mut chart = ChartBuilder::on(&root)
-            .caption(title, ("sans-serif", 22))
-            .margin(14)
-            .x_label_area_size(44)
-            .y_label_area_size(64)
-            .build_cartesian_2d(x0..x1, y0..y1)
-            .map_err(|e| fail(e.to_string()))?;
-        chart.configure_mesh().x_desc(x_label).y_desc(y_label).label_style(("sans-serif", 14)).draw().map_err(|e| fail(e.to_string()))?;
-        for s in series {
-            let colour = s.colour;
-            let pts: Vec<(f64, f64)> = s.points.iter().copied().filter(|p| p.0.is_finite() && p.1.is_finite()).collect();
-            if s.markers {
+        // The two axes are two chart types: one drawing, written once.
+        macro_rules! draw {
+            ($chart:expr) => {{
+                let mut chart = $chart.map_err(|e| fail(e.to_string()))?;
+                chart.configure_mesh().x_desc(x_label).y_desc(y_label).label_style(("sans-serif", 14)).draw().map_err(|e| fail(e.to_string()))?;
+                for s in series {
+                    let colour = s.colour;
+                    let pts: Vec<(f64, f64)> = s.points.iter().copied().filter(shown).collect();
+                    if s.markers {
+                        chart
+                            .draw_series(pts.iter().map(|&p| Circle::new(p, 4, colour.filled())))
+                            .map_err(|e| fail(e.to_string()))?
+                            .label(s.name.clone())
+                            .legend(move |(x, y)| Circle::new((x + 10, y), 4, colour.filled()));
+                    } else {
+                        chart
+                            .draw_series(LineSeries::new(pts, colour.stroke_width(2)))
+                            .map_err(|e| fail(e.to_string()))?
+                            .label(s.name.clone())
+                            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
+                    }
+                }
                 chart
-                    .draw_series(pts.iter().map(|&p| Circle::new(p, 4, colour.filled())))
-                    .map_err(|e| fail(e.to_string()))?
-                    .label(s.name.clone())
-                    .legend(move |(x, y)| Circle::new((x + 10, y), 4, colour.filled()));
-            } else {
-                chart
-                    .draw_series(LineSeries::new(pts, colour.stroke_width(2)))
-                    .map_err(|e| fail(e.to_string()))?
-                    .label(s.name.clone())
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
+                    .configure_series_labels()
+                    .background_style(WHITE.mix(0.85))
+                    .border_style(BLACK)
+                    .label_font(("sans-serif", 14))
+                    .draw()
+                    .map_err(|e| fail(e.to_string()))?;
+            }};
+        }
+        match scale {
+            YScale::Linear => {
+                let (y0, y1) = pad(y0.min(0.0), y1);
+                draw!(
+                    ChartBuilder::on(&root)
+                        .caption(title, ("sans-serif", 22))
+                        .margin(14)
+                        .x_label_area_size(44)
+                        .y_label_area_size(64)
+                        .build_cartesian_2d(x0..x1, y0..y1)
+                );
+            }
+            YScale::Log => {
+                // Half a decade of room each side.
+                let (y0, y1) = if all.is_empty() { (0.01, 1.0) } else { (y0 / 3.0, y1 * 3.0) };
+                draw!(
+                    ChartBuilder::on(&root)
+                        .caption(title, ("sans-serif", 22))
+                        .margin(14)
+                        .x_label_area_size(44)
+                        .y_label_area_size(64)
+                        .build_cartesian_2d(x0..x1, (y0..y1).log_scale())
+                );
             }
         }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 14))
-            .draw()
-            .map_err(|e| fail(e.to_string()))?;
         root.present().map_err(|e| fail(e.to_string()))?;
     }
     write_png(path, w, h, &buffer)
@@ -192,6 +249,40 @@ mod tests {
         let blue = buf.chunks(3).filter(|p| p[2] > 150 && p[0] < 80).count();
         assert!(dark > 2000, "text and axes are drawn: {dark}");
         assert!(blue > 500, "the line is drawn: {blue}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// The rows of a drawn plot that hold `colour`.
+    fn rows_holding(path: &Path, colour: RGBColor) -> Vec<usize> {
+        let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(path).unwrap()));
+        let mut reader = decoder.read_info().unwrap();
+        let mut buf = vec![0; reader.output_buffer_size().unwrap()];
+        let info = reader.next_frame(&mut buf).unwrap();
+        let w = info.width as usize;
+        let mut rows: Vec<usize> =
+            buf.chunks(3).enumerate().filter(|(_, p)| p[0] == colour.0 && p[1] == colour.1 && p[2] == colour.2).map(|(i, _)| i / w).collect();
+        rows.dedup();
+        rows
+    }
+
+    #[test]
+    fn on_a_log_axis_values_near_zero_stay_apart_where_a_linear_axis_merges_them() {
+        let dir = std::env::temp_dir().join(format!("tandem-plot-log-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let (a, b, c) = (PALETTE[2], PALETTE[3], PALETTE[4]);
+        let series = [
+            Series { name: "tracked, slow".into(), points: vec![(1.0, 0.01)], colour: a, markers: true },
+            Series { name: "tracked, fast".into(), points: vec![(2.0, 0.02)], colour: b, markers: true },
+            Series { name: "untracked".into(), points: vec![(1.0, 5.0), (2.0, 10.0), (3.0, 0.0)], colour: c, markers: true },
+        ];
+        let (lin, log) = (dir.join("lin.png"), dir.join("log.png"));
+        line_plot(&lin, "linear", "x", "y", &series).unwrap();
+        line_plot_scaled(&log, "log", "x", "y", &series, YScale::Log).unwrap();
+        // The lowest row of each colour is its data point (the legend's
+        // markers are above): 0.01 and 0.02 mm, twice apart.
+        let apart = |p: &Path| rows_holding(p, a).into_iter().max().unwrap() as i64 - rows_holding(p, b).into_iter().max().unwrap() as i64;
+        assert!(apart(&lin).abs() <= 2, "linear: {} px", apart(&lin));
+        assert!(apart(&log) > 20, "log: {} px", apart(&log));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

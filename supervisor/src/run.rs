@@ -465,7 +465,13 @@ pub fn start(opts: &StartOptions) -> Result<RunResult, StartError> {
     let mut extra = extra;
     extra["records_lost"] = sup.records_lost_json();
     let (report, report_error) = match crate::report::write(&run_dir, &cfg, extra.clone(), Some(&sup.cpu)) {
-        Ok(r) => (Some(r), None),
+        Ok(r) => {
+            // The page is for people; the report it shows is already safe on the disk.
+            if let Err(e) = crate::report_page::write(&run_dir, &r) {
+                eprintln!("supervisor: cannot write {}: {e} (report.json has every figure)", crate::report_page::PAGE_FILE);
+            }
+            (Some(r), None)
+        }
         Err(e) => {
             let mut short = extra;
             short["report_error"] = json!(e.to_string());

@@ -10,7 +10,7 @@
 
 use crate::pipeline::{self, LoadError, Override};
 use crate::run::{self, Outcome, StartOptions};
-use plot::{COLOURS, Series, line_plot};
+use plot::{COLOURS, PALETTE, Series, YScale, line_plot_scaled};
 use serde::Deserialize;
 use serde_json::Value;
 use std::fmt::Write as _;
@@ -276,32 +276,48 @@ fn write_results(folder: &Path, name: &str, reports: &[(String, Value)]) -> Resu
             let _ = writeln!(fits, "| {run} | {direction} | {slope:.4} | {intercept:.3} | {:.2} |", 0.224 / slope.abs().max(1e-9));
         }
         if !points.is_empty() {
-            series.push(Series { name: run.clone(), points, colour: COLOURS[k % COLOURS.len()], markers: true });
+            series.push(Series { name: run.clone(), points, colour: PALETTE[k % PALETTE.len()], markers: true });
         }
     }
     if !fits.is_empty() {
         md.push_str("\n## Residual against speed\n\nLeast-squares line of the mean residual (norm) against the stage's cruise speed. The paper's residual grows linearly with speed, about 1.12 mm at 5 mm/s: through the origin, 0.224 mm per mm/s.\n\n| run | direction | slope (mm per mm/s) | intercept (mm) | the paper's slope / this slope |\n| --- | --- | --- | --- | --- |\n");
         md.push_str(&fits);
     }
-    md.push_str("\nPlots: `residual-vs-speed.png` here; `<run>/residual.png` for each run's residual over time.\n");
-    std::fs::write(folder.join("results.md"), md)?;
+    md.push_str("\nPlots: `residual-vs-speed.png` here; `<run>/residual.png` for each run's residual over time; `index.html`, this page with the plot and each run's `report.html`.\n");
+    std::fs::write(folder.join("results.md"), &md)?;
     std::fs::write(folder.join("results.csv"), csv)?;
+    let plot = folder.join("residual-vs-speed.png");
     if !series.is_empty() {
         series.push(Series {
             name: "the paper, 0.224 mm per mm/s".into(),
-            points: (0..=10).map(|i| (i as f64 * 0.5, 0.224 * i as f64 * 0.5)).collect(),
+            points: (1..=10).map(|i| (i as f64 * 0.5, 0.224 * i as f64 * 0.5)).collect(),
             colour: COLOURS[5],
             markers: false,
         });
-        line_plot(
-            &folder.join("residual-vs-speed.png"),
+        // A log axis: an untracked run's 10 mm and a tracked one's 0.01 mm
+        // both readable (on a linear axis every tracked point sat on zero).
+        line_plot_scaled(
+            &plot,
             "Residual motion against stage speed",
             "stage cruise speed (mm/s)",
-            "mean residual, norm (mm)",
+            "mean residual, norm (mm, log scale)",
             &series,
+            YScale::Log,
         )
         .map_err(|e| std::io::Error::other(e.to_string()))?;
     }
+    let mut page = plot::html::Page::new(&format!("Sweep {name}"));
+    page.markdown(md.split_once('\n').map_or(md.as_str(), |(_, rest)| rest));
+    if !series.is_empty() {
+        page.image(&plot, "Mean residual (norm) against the stage's cruise speed, one colour per run; the paper's line in black");
+    }
+    page.heading("Each run");
+    for (run, r) in reports {
+        if !r.is_null() {
+            page.link(&format!("{run}/{}", crate::report_page::PAGE_FILE), run);
+        }
+    }
+    page.write(&folder.join("index.html"))?;
     Ok(())
 }
 

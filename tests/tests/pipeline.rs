@@ -163,9 +163,19 @@ fn a_sweep_runs_its_runs_and_writes_the_table_and_plots() {
     assert!(md.contains("Residual against speed"), "{md}");
     let csv = std::fs::read_to_string(dir.join("out/results.csv")).unwrap();
     assert_eq!(csv.lines().count(), 1 + 2 * 3, "{csv}");
-    for f in ["out/residual-vs-speed.png", "out/mix-on/residual.png", "out/mix-off/report.json"] {
+    for f in ["out/residual-vs-speed.png", "out/mix-on/residual.png", "out/mix-off/report.json", "out/mix-on/report.html", "out/index.html"] {
         let bytes = std::fs::read(dir.join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
         assert!(bytes.len() > 1000, "{f} is too small");
+    }
+    // The pages read with a double click: the plot inside, nothing to fetch.
+    let index = std::fs::read_to_string(dir.join("out/index.html")).unwrap();
+    assert!(index.contains("data:image/png;base64,") && index.contains("href=\"mix-on/report.html\"") && index.contains("<td>mix-off</td>"), "index.html");
+    let page = std::fs::read_to_string(dir.join("out/mix-on/report.html")).unwrap();
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("out/mix-on/report.json")).unwrap()).unwrap();
+    assert!(page.contains(&plot::html::figure(report["processed_fraction"].as_f64())), "the report's figures on its page");
+    assert!(page.contains("data:image/png;base64,"), "the residual plot inside the page");
+    for p in [&index, &page] {
+        assert!(!p.contains("http://") && !p.contains("https://") && !p.contains("<script"), "a page that needs nothing else");
     }
     // An interrupted sweep is resumed: the completed run is kept, the one cut
     // short is moved aside (not deleted) and run again.

@@ -199,6 +199,9 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     };
     let whole = reconstruct("maps", &["--jobs", "2"]);
     let r = &whole["report"];
+    let page = std::fs::read_to_string(dir.join("maps/index.html")).expect("the reconstruction's page");
+    assert!(page.matches("data:image/png;base64,").count() >= 3, "the projections and the FSC curve inside the page");
+    assert!(page.contains("fsc_resolution_um") && !page.contains("http://"), "its scores, nothing to fetch");
     // The figures quoted below (`cargo test --release -p tests --test ulm -- --nocapture`).
     eprintln!(
         "reconstruct: motion error {} um, tracks {} (true {}), on one bubble {}, points on the main bubble {}, RMSE {} um, Jaccard {}; tracked: RMSE {} um, Jaccard {}; FSC {} um (true tracks {} um)",

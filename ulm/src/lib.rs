@@ -29,6 +29,7 @@ pub mod images;
 pub mod localise;
 pub mod maps;
 pub mod motion;
+pub mod page;
 pub mod plans;
 pub mod reconstruct;
 pub mod residual;

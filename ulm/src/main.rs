@@ -372,12 +372,14 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             }
             let report = ulm::reconstruct::finish(std::slice::from_ref(&out), &finish, &out)?;
             let json = ulm::reconstruct::write_report(&report, Some(&processed), &out)?;
+            ulm::page::write(&out, &json)?;
             println!("{}", serde_json::json!({"out": out, "report": json}));
             Ok(())
         }
         Command::Merge { shards, out, maps } => {
             let report = ulm::reconstruct::finish(&shards, &maps.params()?, &out)?;
             let json = ulm::reconstruct::write_report(&report, None, &out)?;
+            ulm::page::write(&out, &json)?;
             println!("{}", serde_json::json!({"out": out, "report": json}));
             Ok(())
         }
