@@ -1,6 +1,6 @@
 // The console page: reads the run's token from the URL's fragment (never
-// sent to the server in the URL), asks /api/state once for the samples,
-// then long-polls /api/live at the rate the console says and draws.
+// sent to the server in the URL), asks /api/state once for the history,
+// then draws each update the console streams (/api/events).
 "use strict";
 
 const token = new URLSearchParams(location.hash.slice(1)).get("token");
@@ -8,7 +8,7 @@ const auth = { Authorization: "Bearer " + token };
 const $ = (id) => document.getElementById(id);
 const samples = [];
 const HISTORY_S = 60;
-let frame = null, eventsSeen = 0, updateHz = 20, updates = 0, lastUpdateAt = 0;
+let updates = 0;
 let workspace = null;
 
 function notice(text) {
@@ -156,9 +156,7 @@ function showEvents(events) {
 
 function show(u) {
   updates++;
-  lastUpdateAt = performance.now();
   if (u.volume) {
-    frame = u.volume.frame;
     const m = u.volume.estimate_voxel;
     const [top, front, side] = u.volume.projections;
     drawProjection($("mip-top"), top, m && [m[0], m[1]]);
@@ -189,23 +187,42 @@ function show(u) {
   addSample(u.sample);
   drawPlots();
   if (u.events && u.events.length) showEvents(u.events);
-  eventsSeen = u.events_seen;
   $("footer").textContent = `${updates} updates; token ${token.slice(0, 4)}…`;
 }
 
-async function loop() {
+// Server-sent events read through fetch, which (unlike EventSource) can
+// send the token in a header; one `data:` line of JSON per update.
+async function stream() {
+  const r = await fetch("/api/events", { headers: auth, cache: "no-store" });
+  if (!r.ok) throw new Error("/api/events: " + r.status + " " + (await r.text()));
+  // Each stream starts with the events the console keeps.
+  $("events").replaceChildren();
+  const reader = r.body.getReader();
+  const decoder = new TextDecoder();
+  let text = "";
   for (;;) {
-    const started = performance.now();
+    const { value, done } = await reader.read();
+    if (done) throw new Error("the console closed the stream");
+    text += decoder.decode(value, { stream: true });
+    let end;
+    while ((end = text.indexOf("\n\n")) >= 0) {
+      const event = text.slice(0, end);
+      text = text.slice(end + 2);
+      const data = event.split("\n").filter((l) => l.startsWith("data: ")).map((l) => l.slice(6)).join("\n");
+      if (data) { show(JSON.parse(data)); notice(""); }
+    }
+  }
+}
+
+async function loop() {
+  // A restarted console keeps its address and token: reconnect.
+  for (;;) {
     try {
-      const q = (frame == null ? "" : "after=" + frame + "&") + "events=" + eventsSeen;
-      show(await get("/api/live?" + q));
-      notice("");
+      await stream();
     } catch (e) {
       notice("no data from the console (" + e.message + "); trying again");
-      await new Promise((r) => setTimeout(r, 1000));
     }
-    const wait = 1000 / updateHz - (performance.now() - started);
-    if (wait > 0) await new Promise((r) => setTimeout(r, wait));
+    await new Promise((r) => setTimeout(r, 1000));
   }
 }
 
@@ -216,9 +233,7 @@ async function start() {
   }
   try {
     const state = await get("/api/state");
-    updateHz = (state.console && state.console.update_hz) || updateHz;
     (state.samples || []).forEach(addSample);
-    eventsSeen = 0;
     showSupervisor(state.supervisor);
   } catch (e) {
     notice("the console refused: " + e.message);

@@ -1,8 +1,9 @@
 //! The console's web server: the page (embedded in the binary: no CDN,
-//! the machine may have no network), `GET /api/state`, the live updates
-//! `GET /api/live?after=<frame>&events=<n>` (a long poll: answered when a
-//! volume newer than `frame` is there, or after half a second; the page
-//! asks again at its `update_hz`) and the two actions, `POST /api/estop` and `POST /api/stop`, which go
+//! the machine may have no network), `GET /api/state`, the live updates as
+//! server-sent events `GET /api/events` (what the page reads, at
+//! `update_hz`; the token in the header, or `?token=` for EventSource) or one at a time `GET /api/live?after=<frame>&events=<n>`
+//! (a long poll for scripts: answered when a volume newer than `frame` is
+//! there, or after half a second) and the two actions, `POST /api/estop` and `POST /api/stop`, which go
 //! through the supervisor's control socket exactly as `supervisor estop`
 //! does. HTTP parsing is tiny_http's; each request is checked by
 //! [`crate::access`] before anything is read or done.
@@ -22,7 +23,7 @@ const STYLE: &str = include_str!("../assets/console.css");
 
 /// An action's body is empty or a small JSON object.
 const MAX_BODY_BYTES: usize = 4096;
-/// Live requests waiting at once (each holds a thread).
+/// Live streams and requests open at once (each holds a thread).
 pub const MAX_STREAMS: usize = 8;
 /// How long a live request waits for a newer volume.
 const LONG_POLL: Duration = Duration::from_millis(500);
@@ -50,7 +51,7 @@ pub struct Console {
 pub fn serve(server: Arc<Server>, console: Arc<Console>) {
     for request in server.incoming_requests() {
         let console = console.clone();
-        if request.url().split('?').next() == Some("/api/live") {
+        if matches!(request.url().split('?').next(), Some("/api/live" | "/api/events")) {
             if console.streams.fetch_add(1, Ordering::SeqCst) >= MAX_STREAMS {
                 console.streams.fetch_sub(1, Ordering::SeqCst);
                 let _ = request.respond(text(503, "too many live views open: close one"));
@@ -92,7 +93,7 @@ fn no_store() -> Header {
 fn route(path: &str) -> Option<Route> {
     match path {
         "/" | "/index.html" | "/console.js" | "/console.css" => Some(Route::Shell),
-        "/api/state" | "/api/live" => Some(Route::Data),
+        "/api/state" | "/api/live" | "/api/events" => Some(Route::Data),
         "/api/estop" | "/api/stop" => Some(Route::Action),
         _ => None,
     }
@@ -105,8 +106,10 @@ fn handle(console: &Console, mut request: Request) {
         return;
     };
     let method = request.method().to_string();
-    let checked =
-        Checked { method: &method, host: header(&request, "Host"), origin: header(&request, "Origin"), authorization: header(&request, "Authorization") };
+    // EventSource cannot send a header: the stream takes the token from its URL.
+    let from_query = (path == "/api/events").then(|| query_token(request.url())).flatten();
+    let authorization = header(&request, "Authorization").map(str::to_string).or(from_query);
+    let checked = Checked { method: &method, host: header(&request, "Host"), origin: header(&request, "Origin"), authorization: authorization.as_deref() };
     if let Err(Refusal { status, why }) = console.access.check(kind, &checked) {
         console.refused.fetch_add(1, Ordering::Relaxed);
         let mut response = text(status, &why);
@@ -144,6 +147,10 @@ fn handle(console: &Console, mut request: Request) {
             });
             json_response(200, &state)
         }
+        (Method::Get, "/api/events") => {
+            stream_events(&console.live, Duration::from_secs_f64(1.0 / console.update_hz), request.into_writer());
+            return;
+        }
         (Method::Get, "/api/live") => {
             let (after, events_after) = cursor(request.url());
             json_response(200, &next_update(console, after, events_after))
@@ -162,6 +169,35 @@ fn action(result: Result<Value, String>) -> Response<std::io::Cursor<Vec<u8>>> {
     }
 }
 
+/// `GET /api/events`: one `data:` line of JSON (the update of
+/// [`wait_for_update`]) at most `update_hz` times a second, each as soon as
+/// a newer volume is there (or after half a second without one), until the
+/// client goes. Written on the connection itself, each event flushed: as a
+/// tiny_http body, io::copy gathered the events into 8 KiB chunks, and a
+/// browser saw each one an update late.
+fn stream_events(live: &Mutex<Live>, every: Duration, mut out: Box<dyn std::io::Write + Send>) {
+    let head = "HTTP/1.1 200 OK\r\nContent-Type: text/event-stream\r\nCache-Control: no-store\r\nX-Content-Type-Options: nosniff\r\nConnection: close\r\n\r\n";
+    if out.write_all(head.as_bytes()).and_then(|()| out.flush()).is_err() {
+        return;
+    }
+    let (mut after, mut events_after) = (None, 0);
+    loop {
+        let update = wait_for_update(live, after, events_after);
+        after = update["volume"]["frame"].as_u64().or(after);
+        events_after = update["events_seen"].as_u64().unwrap_or(events_after);
+        if out.write_all(format!("data: {update}\n\n").as_bytes()).and_then(|()| out.flush()).is_err() {
+            return;
+        }
+        std::thread::sleep(every);
+    }
+}
+
+/// `token=<token>` of a URL, as an Authorization header would carry it.
+fn query_token(url: &str) -> Option<String> {
+    let query = url.split_once('?')?.1;
+    query.split('&').find_map(|kv| kv.strip_prefix("token=")).map(|t| format!("Bearer {t}"))
+}
+
 /// `after=<frame>&events=<n>` of a live request: the newest volume frame
 /// and the number of events the page has.
 fn cursor(url: &str) -> (Option<u64>, u64) {
@@ -174,10 +210,14 @@ fn cursor(url: &str) -> (Option<u64>, u64) {
 /// answers with the update: a long poll, so a page gets each volume as
 /// soon as it is beamformed and asks again at the pace it can draw.
 fn next_update(console: &Console, after: Option<u64>, events_after: u64) -> Value {
+    wait_for_update(&console.live, after, events_after)
+}
+
+fn wait_for_update(live: &Mutex<Live>, after: Option<u64>, events_after: u64) -> Value {
     let until = std::time::Instant::now() + LONG_POLL;
     loop {
         {
-            let live = console.live.lock().unwrap_or_else(|p| p.into_inner());
+            let live = live.lock().unwrap_or_else(|p| p.into_inner());
             let newer = live.volume.as_ref().is_some_and(|v| after.is_none_or(|a| v.frame > a));
             if newer || std::time::Instant::now() >= until {
                 let mut update = live.update_json(events_after, wire::clock::now_ns());

@@ -58,8 +58,8 @@ fn run(ctx: RunContext) -> wire::run::StageResult {
         None => new_token(16)?,
     };
     let http_port = earlier.as_ref().map_or(cfg.http_port, |e| e.http_port);
-    let server = tiny_http::Server::http(SocketAddr::new(listen, http_port))
-        .or_else(|e| if http_port != cfg.http_port { tiny_http::Server::http(SocketAddr::new(listen, cfg.http_port)) } else { Err(e) })
+    let server = page_server(SocketAddr::new(listen, http_port))
+        .or_else(|e| if http_port != cfg.http_port { page_server(SocketAddr::new(listen, cfg.http_port)) } else { Err(e) })
         .map_err(|e| format!("the page's port {http_port}: {e}"))?;
     let http_port = server.server_addr().to_ip().map(|a| a.port()).ok_or("the page's server has no IP address")?;
     let igtl_port = earlier.as_ref().map_or(cfg.igtl_port, |e| e.igtl_port);
@@ -142,6 +142,30 @@ fn run(ctx: RunContext) -> wire::run::StageResult {
     }
     ctx.log(format!("stopped; OpenIGTLink: {:?}", igtl.counts()));
     Ok(())
+}
+
+/// The page's server on `address`. Its sockets send at once (TCP_NODELAY,
+/// which Linux's accepted sockets take from the listener): an update
+/// written in pieces otherwise waits out the browser's delayed ACK, about
+/// 40 ms on loopback.
+fn page_server(address: SocketAddr) -> Result<tiny_http::Server, Box<dyn std::error::Error + Send + Sync>> {
+    use std::os::fd::AsRawFd;
+    let listener = std::net::TcpListener::bind(address)?;
+    let on: libc::c_int = 1;
+    // SAFETY: a plain setsockopt on an open socket, with a c_int value.
+    let rc = unsafe {
+        libc::setsockopt(
+            listener.as_raw_fd(),
+            libc::IPPROTO_TCP,
+            libc::TCP_NODELAY,
+            (&on as *const libc::c_int).cast(),
+            std::mem::size_of::<libc::c_int>() as libc::socklen_t,
+        )
+    };
+    if rc != 0 {
+        return Err(std::io::Error::last_os_error().into());
+    }
+    tiny_http::Server::from_listener(listener, None)
 }
 
 /// A monotonic time stamp as Unix time, for OpenIGTLink receivers.

@@ -8,11 +8,13 @@ Starts the demo (short, unrecorded) with `BIN_DIR/supervisor`, then:
 - pyigtl (PyPI) connects to the console's OpenIGTLink server as 3D Slicer
   would and receives IMAGE and TRANSFORM. Its `ijk_to_world_matrix` and
   dimensions must agree with the tracking grid the stage published (the
-  console's /api/state) placed at the probe's pose, its voxels be finite
-  with an echo, and the transform agree with the arm's telemetry at that
-  acquisition (robot.csv).
+  console's /api/state) placed at the probe's pose, and the transform with
+  the arm's telemetry at that acquisition (robot.csv). The voxels as pyigtl
+  decoded them go to OUT/igtl-images.f32 and .json (then OUT/igtl-done),
+  for tests/console.rs to hold against the volumes the beamform stage
+  published.
 - headless Chromium (Debian's, driven by Playwright) opens the page: the
-  projections are drawn (the canvas is not uniform), the numbers change over
+  projections are drawn (a screenshot of each canvas is not uniform), the numbers change over
   two seconds, the update rate is at least 10 a second, and a click on E-STOP
   brings the arm to rest within safety.estop_rest_within_ms while
   acquisition goes on (checked from the run folder at the end).
@@ -21,6 +23,7 @@ Prints one JSON object of figures (update rate, latencies, CPU share) and
 exits non-zero with the reason when a check fails.
 """
 
+import io
 import json
 import os
 import subprocess
@@ -29,6 +32,7 @@ import time
 
 import numpy as np
 import pyigtl
+from PIL import Image
 from playwright.sync_api import sync_playwright
 
 CHROMIUM = os.environ.get("CHROMIUM", "/usr/bin/chromium")
@@ -91,6 +95,15 @@ def main():
                 pairs.append((image, transform, received))
         client.stop()
         check(len(pairs) >= 3, f"pyigtl received {len(pairs)} IMAGE+TRANSFORM pairs of one acquisition in 20 s")
+        # The voxels as pyigtl decoded them, for the caller to hold against
+        # the volumes the beamform stage published: raw float32, each image
+        # (k, j, i) in C order, and their timestamps.
+        with open(os.path.join(out, "igtl-images.f32"), "wb") as f:
+            for image, _, _ in pairs:
+                f.write(np.ascontiguousarray(image.image, dtype="<f4").tobytes())
+        with open(os.path.join(out, "igtl-images.json"), "w") as f:
+            json.dump({"shape": list(pairs[0][0].image.shape), "timestamps_unix_s": [image.timestamp for image, _, _ in pairs]}, f)
+        open(os.path.join(out, "igtl-done"), "w").close()
 
         import urllib.request
         req = urllib.request.Request(f"http://127.0.0.1:{c['http_port']}/api/state", headers={"Authorization": "Bearer " + c["token"]})
@@ -138,6 +151,11 @@ def main():
             shot = os.path.join(out, "console.png")
             page.screenshot(path=shot)
             figures["screenshot"] = shot
+            # The screenshot itself: each projection's canvas, as drawn on the screen, is not uniform.
+            for canvas in ("mip-top", "mip-front", "mip-side"):
+                png = page.locator("#" + canvas).screenshot()
+                grey = np.asarray(Image.open(io.BytesIO(png)).convert("L"), dtype=float)
+                check(grey.max() - grey.min() > 100 and grey.std() > 10, f"the screenshot of {canvas} is near uniform (spread {grey.max() - grey.min()}, SD {grey.std():.1f})")
             # Acquisition to the page's drawing, as the page works it out.
             ages = page.evaluate("""async () => { const out = [];
                 for (let i = 0; i < 40; i++) { out.push(parseFloat(document.getElementById('volume-info').dataset.latencyMs));

@@ -64,6 +64,45 @@ fn request(port: u16, method: &str, path: &str, headers: &[(&str, &str)], body: 
     http(port, r.as_bytes()).unwrap_or_else(|| panic!("{method} {path}: no answer"))
 }
 
+/// The volume frames of the first `n` server-sent events of `/api/events`
+/// (`query`: the token in the URL, as EventSource sends it, instead of the
+/// header).
+fn stream_frames(port: u16, bearer: &str, query: bool, n: usize) -> Vec<u64> {
+    use std::io::BufRead;
+    let mut s = TcpStream::connect(("127.0.0.1", port)).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    let token = bearer.strip_prefix("Bearer ").unwrap();
+    if query {
+        write!(s, "GET /api/events?token={token} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n\r\n").unwrap();
+    } else {
+        write!(s, "GET /api/events HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nAuthorization: {bearer}\r\n\r\n").unwrap();
+    }
+    let mut r = std::io::BufReader::new(s);
+    let mut line = String::new();
+    r.read_line(&mut line).unwrap();
+    assert!(line.starts_with("HTTP/1.1 200"), "{line}");
+    loop {
+        line.clear();
+        r.read_line(&mut line).unwrap();
+        if line.trim().is_empty() {
+            break;
+        }
+        if line.to_ascii_lowercase().starts_with("content-type:") {
+            assert!(line.contains("text/event-stream"), "{line}");
+        }
+    }
+    let mut frames = Vec::new();
+    while frames.len() < n {
+        line.clear();
+        assert!(r.read_line(&mut line).expect("an event within 5 s") > 0, "the stream ended");
+        if let Some(data) = line.trim_end().strip_prefix("data: ") {
+            let update: Value = serde_json::from_str(data).expect("an update as JSON");
+            frames.push(update["volume"]["frame"].as_u64().expect("a volume in the update"));
+        }
+    }
+    frames
+}
+
 /// The OpenIGTLink messages a client gets in `for_how_long`, by type.
 fn igtl_messages(port: u16, for_how_long: Duration, mut until: impl FnMut(&igtl::Received) -> bool) -> Vec<igtl::Received> {
     let mut s = TcpStream::connect(("127.0.0.1", port)).expect("the OpenIGTLink server listens");
@@ -110,7 +149,7 @@ fn the_console_answers_only_its_token_and_origin_and_bad_requests_leave_it_servi
     let (status, page) = request(port, "GET", "/", &[], "");
     assert_eq!(status, 200, "the page's shell loads without the token");
     assert!(page.contains("E-STOP") && !page.contains(&c.token), "a shell with the buttons and no data");
-    for path in ["/api/state", "/api/live"] {
+    for path in ["/api/state", "/api/live", "/api/events"] {
         assert_eq!(request(port, "GET", path, &[], "").0, 401, "{path} without the token");
         assert_eq!(request(port, "GET", path, &[("Authorization", "Bearer 0123456789abcdef0123456789abcdef")], "").0, 401, "{path} with a wrong token");
         assert_eq!(request(port, "GET", path, &[("Authorization", &bearer), ("Origin", "http://evil.example")], "").0, 403, "{path} from another origin");
@@ -159,6 +198,14 @@ fn the_console_answers_only_its_token_and_origin_and_bad_requests_leave_it_servi
         assert_eq!(px.len() as u64, p["width"].as_u64().unwrap() * p["height"].as_u64().unwrap());
         assert!(px.iter().max() == Some(&255) && px.iter().min() < Some(&128), "a projection with contrast: {:?}", &px[..20]);
     }
+
+    // The page's stream: server-sent events, each a newer volume.
+    for query in [false, true] {
+        let frames = stream_frames(port, &bearer, query, 3);
+        assert!(frames.windows(2).all(|w| w[1] > w[0]), "each event a newer volume: {frames:?}");
+    }
+    let wrong = format!("GET /api/events?token=0123456789abcdef0123456789abcdef HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nConnection: close\r\n\r\n");
+    assert_eq!(http(port, wrong.as_bytes()).map(|r| r.0), Some(401), "a wrong token in the URL");
 
     // Beside the loop, below it: the console's niceness is above the loop's.
     let status = run.status().unwrap();
@@ -317,19 +364,81 @@ fn peers_python() -> std::path::PathBuf {
     python
 }
 
+/// A published tracking volume: its acquisition time and voxels (z fastest).
+struct Published {
+    t_acq_ns: u64,
+    dims: [usize; 3],
+    voxels: Vec<f32>,
+}
+
+/// Subscribes to the run's volumes (as any stage would) once its
+/// pipeline.toml names the transport, and keeps the last few hundred until
+/// `done` appears.
+fn collect_volumes(run_dir: &Path, done: &Path) -> Vec<Published> {
+    let pipeline = run_dir.join("pipeline.toml");
+    let until = Instant::now() + Duration::from_secs(30);
+    while !pipeline.exists() || !run_dir.join("console.json").exists() {
+        assert!(Instant::now() < until, "the run did not start");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let cfg = wire::config::Pipeline::from_toml(&std::fs::read_to_string(&pipeline).unwrap()).unwrap();
+    let transport = wire::iox::Transport { prefix: cfg.run.iox_prefix.clone(), root: cfg.run.iox_root.clone().into() };
+    let node = transport.node("test-volumes").expect("a node in the run");
+    let volumes = wire::iox::volume_service(&node).unwrap().subscriber_builder().create().unwrap();
+    let mut kept = std::collections::VecDeque::new();
+    while !done.exists() {
+        assert!(Instant::now() < until + Duration::from_secs(30), "the peers never finished with OpenIGTLink");
+        while let Some(s) = volumes.receive().unwrap() {
+            let h = s.user_header();
+            kept.push_back(Published { t_acq_ns: h.t_acq_ns, dims: h.grid.dims_usize(), voxels: s.payload().to_vec() });
+            if kept.len() > 400 {
+                kept.pop_front();
+            }
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    kept.into()
+}
+
 #[test]
 fn pyigtl_and_a_headless_chromium_see_the_run_and_the_pages_estop_stops_the_arm() {
     let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let dir = scratch_dir("console-peers");
-    let out = std::process::Command::new(peers_python())
+    let child = std::process::Command::new(peers_python())
         .arg(repo().join("tests/peers/console_peers.py"))
         .arg(tests::bin_dir())
         .arg(repo())
         .arg(&dir)
-        .output()
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
         .expect("the peers' script runs");
+    let published = collect_volumes(&dir.join("run"), &dir.join("igtl-done"));
+    let out = child.wait_with_output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
+    // Every volume pyigtl decoded is, voxel for voxel, one the stage published.
+    let meta: Value = serde_json::from_str(&std::fs::read_to_string(dir.join("igtl-images.json")).unwrap()).unwrap();
+    let shape: Vec<usize> = meta["shape"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).collect();
+    let raw = std::fs::read(dir.join("igtl-images.f32")).unwrap();
+    let images: Vec<f32> = raw.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect();
+    let unix_minus_mono = unix_ns() as i128 - mono_ns() as i128;
+    let per_image = shape.iter().product::<usize>();
+    for (n, t) in meta["timestamps_unix_s"].as_array().unwrap().iter().enumerate() {
+        let t_mono = ((t.as_f64().unwrap() * 1e9) as i128 - unix_minus_mono) as u64;
+        let v = published.iter().min_by_key(|p| p.t_acq_ns.abs_diff(t_mono)).expect("volumes were published");
+        assert!(v.t_acq_ns.abs_diff(t_mono) < 2_000_000, "image {n}: no published volume within 2 ms of its acquisition time");
+        let [nx, ny, nz] = v.dims;
+        assert_eq!(shape, [nz, ny, nx], "pyigtl's (k, j, i) is the grid's (z, y, x)");
+        let image = &images[n * per_image..(n + 1) * per_image];
+        for x in 0..nx {
+            for y in 0..ny {
+                for z in 0..nz {
+                    assert_eq!(image[(z * ny + y) * nx + x], v.voxels[z + nz * (y + ny * x)], "image {n}, voxel ({x}, {y}, {z})");
+                }
+            }
+        }
+    }
     let figures: Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)));
     eprintln!("console peers: {figures}");
     assert!(figures["browser_updates_per_s"].as_f64().unwrap() >= 10.0);
