@@ -41,14 +41,20 @@ pub fn write(run_dir: &Path, report: &Value) -> std::io::Result<()> {
         row("processed fraction", figure(at(report, "/processed_fraction")), "frames whose estimate reached the arm"),
         row("landmark in view", figure(at(report, "/in_fov_fraction")), "share of frames with the whole landmark inside the tracking volume"),
     ];
-    for (axis, key) in [("lateral", "lateral"), ("elevational", "elevational"), ("axial", "axial"), ("norm", "norm")] {
-        let s = format!("/residual_mm/{key}");
+    // Per axis the report keeps the mean and SD of the absolute value; the norm its maximum too.
+    for axis in ["lateral", "elevational", "axial"] {
+        let s = format!("/residual_mm/{axis}");
         rows.push(row(
-            &format!("residual, {axis}: mean / SD / max, mm"),
-            format!("{} / {} / {}", figure(at(report, &format!("{s}/mean"))), figure(at(report, &format!("{s}/sd"))), figure(at(report, &format!("{s}/max")))),
-            if key == "norm" { "the target's true position in the probe frame against the first frame's, while the stage moves" } else { "" },
+            &format!("residual, {axis}: mean / SD of |r|, mm"),
+            format!("{} / {}", figure(at(report, &format!("{s}/mean"))), figure(at(report, &format!("{s}/sd")))),
+            "",
         ));
     }
+    rows.push(row(
+        "residual, norm: mean / SD / max, mm",
+        format!("{} / {} / {}", figure(at(report, "/residual_mm/norm/mean")), figure(at(report, "/residual_mm/norm/sd")), figure(at(report, "/residual_mm/norm/max"))),
+        "the target's true position in the probe frame against the first frame's, while the stage moves",
+    ));
     rows.extend([
         row(
             "loop latency p50 / p99 / max, ms",
