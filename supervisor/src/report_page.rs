@@ -52,7 +52,12 @@ pub fn write(run_dir: &Path, report: &Value) -> std::io::Result<()> {
     }
     rows.push(row(
         "residual, norm: mean / SD / max, mm",
-        format!("{} / {} / {}", figure(at(report, "/residual_mm/norm/mean")), figure(at(report, "/residual_mm/norm/sd")), figure(at(report, "/residual_mm/norm/max"))),
+        format!(
+            "{} / {} / {}",
+            figure(at(report, "/residual_mm/norm/mean")),
+            figure(at(report, "/residual_mm/norm/sd")),
+            figure(at(report, "/residual_mm/norm/max"))
+        ),
         "the target's true position in the probe frame against the first frame's, while the stage moves",
     ));
     rows.extend([

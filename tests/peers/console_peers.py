@@ -64,6 +64,33 @@ def arm_samples(run_dir):
     return header, col, rows
 
 
+def raw_igtl_latency_ms(port, seconds):
+    """Acquisition to receipt of each IMAGE on a bare socket (no pyigtl):
+    the header's timestamp against the clock when the body is in."""
+    import socket
+    import struct
+    s = socket.create_connection(("127.0.0.1", port))
+    s.settimeout(5)
+
+    def exactly(n):
+        b = b""
+        while len(b) < n:
+            more = s.recv(n - len(b))
+            check(more, "the OpenIGTLink server closed the connection")
+            b += more
+        return b
+
+    out, end = [], time.time() + seconds
+    while time.time() < end:
+        head = exactly(58)
+        stamp, size = struct.unpack(">QQ", head[34:50])
+        exactly(size)
+        if head[2:14].rstrip(b"\0") == b"IMAGE":
+            out.append((time.time() - ((stamp >> 32) + (stamp & 0xFFFFFFFF) / 2**32)) * 1e3)
+    s.close()
+    return out
+
+
 def main():
     bin_dir, repo, out = sys.argv[1], sys.argv[2], sys.argv[3]
     run_dir = os.path.join(out, "run")
@@ -124,6 +151,10 @@ def main():
             latencies.append((received - image.timestamp) * 1e3)
         figures["igtl_latency_ms_p50"] = float(np.median(latencies))
         figures["igtl_latency_ms_max"] = float(np.max(latencies))
+        raw = raw_igtl_latency_ms(c["igtl_port"], 2.0)
+        check(len(raw) >= 10, f"{len(raw)} images in 2 s on a bare socket")
+        figures["igtl_raw_latency_ms_p50"] = float(np.median(raw))
+        figures["igtl_raw_latency_ms_max"] = float(np.max(raw))
 
         # The page in a browser no one here wrote.
         url = c["url"]
