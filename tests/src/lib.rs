@@ -132,6 +132,16 @@ pub fn spawn_start(pipeline: &Path, run_dir: &Path, sets: &[&str]) -> Running {
     Running { child: cmd.spawn().expect("supervisor starts"), run_dir: run_dir.to_path_buf() }
 }
 
+/// The demo in a scratch folder of its own (`name`), with `sets` then
+/// `extra` applied, once it is going (see [`Running::ready`]).
+pub fn started_demo(name: &str, sets: &[&str], extra: &[&str]) -> Running {
+    let dir = scratch_dir(name);
+    let sets: Vec<&str> = sets.iter().chain(extra).copied().collect();
+    let run = spawn_start(&repo().join("pipelines/demo.toml"), &dir.join("run"), &sets);
+    run.ready();
+    run
+}
+
 impl Running {
     /// The run's status through its control socket (`supervisor status`).
     pub fn status(&self) -> Option<serde_json::Value> {

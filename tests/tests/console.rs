@@ -9,17 +9,12 @@ use std::io::{Read, Write};
 use std::net::TcpStream;
 use std::path::Path;
 use std::time::{Duration, Instant};
-use tests::{ONE_RUN_AT_A_TIME, Running, arm_samples, events, repo, scratch_dir, spawn_start, still_running};
+use tests::{ONE_RUN_AT_A_TIME, Running, arm_samples, events, repo, scratch_dir, still_running};
 
 const RUN: [&str; 6] = ["run.duration_s=10", "motion.range_mm=10", "motion.speed_mm_s=5", "motion.round_trips=2", "run.seed=11", "record.enabled=false"];
 
 fn started(name: &str, extra: &[&str]) -> Running {
-    let dir = scratch_dir(name);
-    let mut sets = RUN.to_vec();
-    sets.extend_from_slice(extra);
-    let run = spawn_start(&repo().join("pipelines/demo.toml"), &dir.join("run"), &sets);
-    run.ready();
-    run
+    tests::started_demo(name, &RUN, extra)
 }
 
 struct ConsoleFile {
@@ -347,7 +342,30 @@ fn a_console_killed_mid_run_is_restarted_on_its_url_and_the_loop_never_notices()
     let ev = events(&run.run_dir);
     assert!(ev.iter().any(|e| e.cause == "stage-exited" && e.outcome.starts_with("console exited")), "{ev:?}");
     assert!(run.shm_leftovers().is_empty() && !still_running("target/", &run.run_dir));
-    let _ = std::fs::remove_dir_all(run.run_dir.parent().unwrap());
+
+    // The same run without a console: no console process, no console.json,
+    // and the loop's figures alike.
+    let without = started("console-none", &["console.enabled=false"]).finish();
+    assert_eq!(without.code, 0, "{}", without.stderr);
+    let w = without.report();
+    assert!(w["stage_restarts"].get("console").is_none() && !without.run_dir.join("console.json").exists(), "{}", w["stage_restarts"]);
+    assert!(!without.stderr.contains("console: http"), "no URL printed");
+    assert_eq!(w["frames_acquired"], 850);
+    let processed = |r: &Value| r["processed_fraction"].as_f64().unwrap();
+    assert!((processed(&r) - processed(&w)).abs() < 0.05, "processed {} with the killed console, {} without one", processed(&r), processed(&w));
+    let residual = |r: &Value| r["residual_mm"]["norm"]["mean"].as_f64().unwrap();
+    let ratio = residual(&r) / residual(&w);
+    assert!((0.5..2.0).contains(&ratio), "residual mean {} mm with the killed console, {} without one", residual(&r), residual(&w));
+    eprintln!(
+        "console killed: processed {:.3}, residual mean {:.4} mm; without a console: {:.3}, {:.4} mm",
+        processed(&r),
+        residual(&r),
+        processed(&w),
+        residual(&w)
+    );
+    for dir in [&run.run_dir, &without.run_dir] {
+        let _ = std::fs::remove_dir_all(dir.parent().unwrap());
+    }
 }
 
 /// The Python the peers run under: `TANDEM_PEERS_PYTHON`, else the venv

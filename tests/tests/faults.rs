@@ -4,7 +4,7 @@
 //! restarted stages resume tracking, and nothing is left behind.
 
 use std::time::{Duration, Instant};
-use tests::{CompetingJob, ONE_RUN_AT_A_TIME, Running, arm_samples, events, repo, scratch_dir, spawn_start, still_running};
+use tests::{CompetingJob, ONE_RUN_AT_A_TIME, Running, arm_samples, events, still_running};
 
 /// 10 s at 85 Hz: two round trips of 10 mm at 5 mm/s.
 /// The recording has its own tests (tests/recording.rs); these runs keep
@@ -69,12 +69,7 @@ fn assert_arm_within_workspace(run_dir: &std::path::Path) {
 
 /// A fresh run of `RUN` plus `extra`, going (every stage ready).
 fn started(name: &str, extra: &[&str]) -> Running {
-    let dir = scratch_dir(name);
-    let mut sets = RUN.to_vec();
-    sets.extend_from_slice(extra);
-    let run = spawn_start(&repo().join("pipelines/demo.toml"), &dir.join("run"), &sets);
-    run.ready();
-    run
+    tests::started_demo(name, &RUN, extra)
 }
 
 /// What every fault must leave: the arm inside its workspace all along,
