@@ -311,6 +311,15 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
         (Some(a), Some(b)) => assert!((a - b).abs() < 0.02 * b, "true-fsc {a} um, reconstruct {b} um"),
         (a, b) => assert_eq!(a, b),
     }
+    // The resolution is always said in words, never null: a number of um,
+    // or finer than the map's Nyquist when the curve never crosses.
+    for (what, text, um) in [("true-fsc", &p["fsc_resolution"], &p["fsc_resolution_um"]), ("reconstruct", &r["fsc_resolution"], &r["fsc_resolution_um"])] {
+        let text = text.as_str().unwrap_or_else(|| panic!("{what}: no fsc_resolution"));
+        match um.as_f64() {
+            Some(v) => assert!(text.starts_with(&format!("{v:.1} um")), "{what}: {text} for {v} um"),
+            None => assert!(text.starts_with("finer than the map's Nyquist"), "{what}: {text}"),
+        }
+    }
     let rows = std::fs::read_to_string(dir.join("maps/localisations.csv")).unwrap();
     assert_eq!(rows.lines().count() as u64 - 1, r["localisations"].as_u64().unwrap());
 
@@ -351,6 +360,8 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
         "localisations",
         "tracks_kept",
         "fsc_resolution_um",
+        "fsc_resolution",
+        "fsc_last_crossing_um",
         "true_tracks",
         "fsc_true_tracks",
         "rmse_um",

@@ -46,7 +46,7 @@ const FIGURES: [(&str, &str); 13] = [
     ("tracks", "/tracks_kept"),
     ("tracks on one bubble", "/tracks_following_one_bubble"),
     ("track points on its main bubble", "/track_points_on_main_bubble"),
-    ("FSC (um)", "/fsc_resolution_um"),
+    ("FSC", "/fsc_resolution"),
     ("RMSE (um)", "/rmse_um"),
     ("Jaccard", "/jaccard"),
     ("tracked Jaccard", "/tracked/jaccard"),
@@ -59,6 +59,7 @@ fn cell(v: Option<&serde_json::Value>) -> String {
     match v {
         Some(serde_json::Value::Number(n)) if n.is_f64() => format!("{:.3}", n.as_f64().unwrap_or(f64::NAN)),
         Some(serde_json::Value::Null) | None => "-".into(),
+        Some(serde_json::Value::String(s)) => s.clone(),
         Some(v) => v.to_string(),
     }
 }

@@ -24,10 +24,32 @@ pub struct Fsc {
     pub fsc: Vec<f64>,
     pub threshold: Vec<f64>,
     pub voxels: Vec<usize>,
-    /// 1 / the first crossing's frequency, um.
+    /// 1 / the first crossing's frequency, um: the resolution, as the paper
+    /// reports it.
     pub resolution_um: Option<f64>,
+    /// 1 / the last crossing's frequency, um. The FSC of straight tubes
+    /// swings with the tubes' own spectrum: a first crossing can be a zero
+    /// of the phantom, and the curve climb back above the threshold after
+    /// it; this is where it leaves for good (the same as the first when it
+    /// crosses once).
+    pub last_crossing_um: Option<f64>,
     /// Two voxels: the finest resolution the grid can show, um.
     pub nyquist_um: f64,
+}
+
+impl Fsc {
+    /// The resolution in words, never empty: the first crossing, or, when
+    /// the curve stays above the threshold, that the maps are finer than
+    /// the grid can show.
+    pub fn resolution_text(&self) -> String {
+        match self.resolution_um {
+            Some(r) if self.last_crossing_um.is_some_and(|l| l < 0.99 * r) => {
+                format!("{r:.1} um (first crossing; it crosses again down to {:.1} um)", self.last_crossing_um.unwrap_or(r))
+            }
+            Some(r) => format!("{r:.1} um"),
+            None => format!("finer than the map's Nyquist ({:.0} um): the curve never crosses; a finer map voxel would show more", self.nyquist_um),
+        }
+    }
 }
 
 /// In-place 3-D FFT of a z-fastest volume.
@@ -115,24 +137,33 @@ pub fn fsc(a: &[f32], b: &[f32], dims: [usize; 3], spacing_mm: f64) -> Fsc {
         })
         .collect();
     let frequency_per_mm: Vec<f64> = (0..shells).map(|s| s as f64 * step).collect();
-    // The zero-frequency shell is one voxel, whose threshold is 1: the
-    // search starts at the first shell. Below the threshold there already,
-    // the halves share nothing finer than the map itself: its size.
-    let mut resolution_um = None;
+    let (resolution_um, last_crossing_um) = crossings(&frequency_per_mm, &fsc, &threshold);
+    Fsc { frequency_per_mm, fsc, threshold, voxels: count, resolution_um, last_crossing_um, nyquist_um: 2e3 * spacing_mm }
+}
+
+/// The first and the last downward crossing of the threshold, as 1 / the
+/// frequency, um (linearly between shells). The search starts at the first
+/// shell (the zero-frequency shell is one voxel, whose threshold is 1);
+/// below the threshold there already, the halves share nothing finer than
+/// the map itself. A curve that is above the threshold at Nyquist has not
+/// left it: no last crossing.
+fn crossings(frequency_per_mm: &[f64], fsc: &[f64], threshold: &[f64]) -> (Option<f64>, Option<f64>) {
+    let shells = fsc.len();
+    let mut found = Vec::new();
     for s in 1..shells {
-        if fsc[s] < threshold[s] {
+        if fsc[s] < threshold[s] && (s == 1 || fsc[s - 1] >= threshold[s - 1]) {
             let f = if s == 1 {
                 frequency_per_mm[1]
             } else {
                 // Between shell s - 1 (above) and s (below).
                 let (d0, d1) = (fsc[s - 1] - threshold[s - 1], fsc[s] - threshold[s]);
-                frequency_per_mm[s - 1] + (d0 / (d0 - d1)).clamp(0.0, 1.0) * step
+                frequency_per_mm[s - 1] + (d0 / (d0 - d1)).clamp(0.0, 1.0) * (frequency_per_mm[s] - frequency_per_mm[s - 1])
             };
-            resolution_um = Some(1e3 / f);
-            break;
+            found.push(1e3 / f);
         }
     }
-    Fsc { frequency_per_mm, fsc, threshold, voxels: count, resolution_um, nyquist_um: 2e3 * spacing_mm }
+    let ends_above = shells > 1 && fsc[shells - 1] >= threshold[shells - 1];
+    (found.first().copied(), if ends_above { None } else { found.last().copied() })
 }
 
 #[cfg(test)]
@@ -176,6 +207,7 @@ mod tests {
         let same = fsc(&a, &a, dims, 0.02);
         assert!(same.resolution_um.is_none() && (same.fsc[5] - 1.0).abs() < 1e-9);
         assert_eq!(same.nyquist_um, 40.0);
+        assert_eq!(same.resolution_text(), "finer than the map's Nyquist (40 um): the curve never crosses; a finer map voxel would show more");
         // Two noisy halves of a structure blurred by 2 voxels: they part
         // where the blur has taken the signal below the noise, coarser than
         // a structure blurred by 1 voxel.
@@ -183,11 +215,39 @@ mod tests {
         let soft = fsc(&blurred_points(dims, 2.0, 2, 0.3), &blurred_points(dims, 2.0, 3, 0.3), dims, 0.02);
         let (r1, r2) = (sharp.resolution_um.unwrap(), soft.resolution_um.unwrap());
         assert!(r2 > 1.3 * r1 && r1 > 40.0, "blur 1: {r1} um, blur 2: {r2} um");
+        assert!(sharp.last_crossing_um.is_some_and(|l| l <= r1), "the last crossing is at or past the first");
+        assert!(sharp.resolution_text().starts_with(&format!("{r1:.1} um")), "{}", sharp.resolution_text());
         // Unrelated halves: no finer than the map (32 voxels of 20 um).
         // (Its mirror image: other points, the same statistics.)
         let mirrored: Vec<f32> = a.iter().rev().cloned().collect();
         let apart = fsc(&a, &mirrored, dims, 0.02).resolution_um.unwrap();
         assert!(apart > 150.0 && apart <= 640.0, "{apart} um");
+    }
+
+    #[test]
+    fn a_curve_that_swings_gives_its_first_crossing_and_where_it_leaves_for_good() {
+        let frequency: Vec<f64> = (0..9).map(|s| s as f64).collect();
+        let threshold = vec![0.5; 9];
+        // Above, below at shell 3, above again, below from shell 7 on.
+        let swings = [1.0, 0.9, 0.7, 0.3, 0.6, 0.8, 0.6, 0.2, 0.1];
+        let (first, last) = crossings(&frequency, &swings, &threshold);
+        // 0.7 -> 0.3 between shells 2 and 3: at 2.5 per mm; 0.6 -> 0.2 between 6 and 7: at 6.25.
+        assert!((first.unwrap() - 400.0).abs() < 1e-9 && (last.unwrap() - 160.0).abs() < 1e-9, "{first:?} {last:?}");
+        let c = Fsc {
+            frequency_per_mm: frequency.clone(),
+            fsc: swings.to_vec(),
+            threshold: threshold.clone(),
+            voxels: vec![100; 9],
+            resolution_um: first,
+            last_crossing_um: last,
+            nyquist_um: 40.0,
+        };
+        assert_eq!(c.resolution_text(), "400.0 um (first crossing; it crosses again down to 160.0 um)");
+        // Back above at Nyquist: it never left for good.
+        let (first, last) = crossings(&frequency, &[1.0, 0.9, 0.7, 0.3, 0.6, 0.8, 0.6, 0.2, 0.6], &threshold);
+        assert!(first.is_some() && last.is_none());
+        // Never below: no crossing at all.
+        assert_eq!(crossings(&frequency, &[1.0; 9], &threshold), (None, None));
     }
 
     #[test]

@@ -442,6 +442,8 @@ fn true_fsc(
         "seed": cfg.run.seed,
         "true_tracks": maps.tracks,
         "fsc_resolution_um": fsc.resolution_um,
+        "fsc_resolution": fsc.resolution_text(),
+        "fsc_last_crossing_um": fsc.last_crossing_um,
         "fsc_nyquist_um": fsc.nyquist_um,
         "fsc": fsc,
     }))

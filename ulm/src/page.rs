@@ -34,11 +34,10 @@ fn leaves(v: &Value, path: &str, out: &mut Vec<Vec<String>>) {
 pub fn write(out: &Path, report: &Value) -> std::io::Result<()> {
     let mut page = Page::new("ULM reconstruction");
     page.paragraph(&format!(
-        "{} localisations in {} frames; FSC resolution {} um (Nyquist {} um); map voxel {} mm.",
+        "{} localisations in {} frames; FSC resolution {}; map voxel {} mm.",
         report["localisations"],
         report["frames_evaluated"],
-        figure(report["fsc_resolution_um"].as_f64()),
-        figure(report["fsc_nyquist_um"].as_f64()),
+        report["fsc_resolution"].as_str().map_or_else(|| format!("{} um", figure(report["fsc_resolution_um"].as_f64())), str::to_string),
         figure(report["map_voxel_mm"].as_f64()),
     ));
     if let Some(note) = report["truth_note"].as_str() {

@@ -458,6 +458,12 @@ pub struct Report {
     pub map_voxel_mm: f64,
     pub map_origin_mm: [f64; 3],
     pub fsc_resolution_um: Option<f64>,
+    /// The resolution in words: the first crossing (and the last, where
+    /// the curve swings), or "finer than the map's Nyquist" when it never
+    /// crosses (`fsc_resolution_um` is then null).
+    pub fsc_resolution: String,
+    /// Where the curve leaves the threshold for good, um.
+    pub fsc_last_crossing_um: Option<f64>,
     pub fsc_nyquist_um: f64,
     pub fsc: Fsc,
     /// The true bubbles' own tracks on the same frames, drawn alike
@@ -466,6 +472,7 @@ pub struct Report {
     /// (None without truth).
     pub true_tracks: Option<u64>,
     pub fsc_true_tracks_resolution_um: Option<f64>,
+    pub fsc_true_tracks_resolution: Option<String>,
     pub fsc_true_tracks: Option<Fsc>,
     pub files: Vec<String>,
 }
@@ -766,10 +773,13 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
         map_voxel_mm: params.map_voxel_mm,
         map_origin_mm: maps.grid.origin_mm.0,
         fsc_resolution_um: fsc.resolution_um,
+        fsc_resolution: fsc.resolution_text(),
+        fsc_last_crossing_um: fsc.last_crossing_um,
         fsc_nyquist_um: fsc.nyquist_um,
         fsc,
         true_tracks: true_maps.map(|m| m.tracks),
         fsc_true_tracks_resolution_um: fsc_true.as_ref().and_then(|f| f.resolution_um),
+        fsc_true_tracks_resolution: fsc_true.as_ref().map(|f| f.resolution_text()),
         fsc_true_tracks: fsc_true,
         files,
     })
