@@ -276,3 +276,17 @@ impl Drop for CompetingJob {
         }
     }
 }
+
+/// The Python the peers run under: `TANDEM_PEERS_PYTHON`, else the venv
+/// `.ci/run` makes (target/peers-venv, from tests/peers/requirements.txt).
+pub fn peers_python() -> std::path::PathBuf {
+    let python = std::env::var_os("TANDEM_PEERS_PYTHON").map(std::path::PathBuf::from).unwrap_or_else(|| repo().join("target/peers-venv/bin/python"));
+    assert!(
+        python.is_file(),
+        "{} is missing: the tests' peers (pyigtl, nibabel, headless Chromium) need it. Make it with \
+         `python3 -m venv target/peers-venv && target/peers-venv/bin/pip install -r tests/peers/requirements.txt` \
+         and `apt-get install chromium` (as .ci/run does), or point TANDEM_PEERS_PYTHON at a Python that has them",
+        python.display()
+    );
+    python
+}

@@ -368,20 +368,6 @@ fn a_console_killed_mid_run_is_restarted_on_its_url_and_the_loop_never_notices()
     }
 }
 
-/// The Python the peers run under: `TANDEM_PEERS_PYTHON`, else the venv
-/// `.ci/run` makes (target/peers-venv, with pyigtl, numpy and playwright).
-fn peers_python() -> std::path::PathBuf {
-    let python = std::env::var_os("TANDEM_PEERS_PYTHON").map(std::path::PathBuf::from).unwrap_or_else(|| repo().join("target/peers-venv/bin/python"));
-    assert!(
-        python.is_file(),
-        "{} is missing: the console's peers (pyigtl, headless Chromium) need it. Make it with \
-         `python3 -m venv target/peers-venv && target/peers-venv/bin/pip install -r tests/peers/requirements.txt` \
-         and `apt-get install chromium` (as .ci/run does), or point TANDEM_PEERS_PYTHON at a Python that has them",
-        python.display()
-    );
-    python
-}
-
 /// A published tracking volume: its acquisition time and voxels (z fastest).
 struct Published {
     t_acq_ns: u64,
@@ -422,7 +408,7 @@ fn collect_volumes(run_dir: &Path, done: &Path) -> Vec<Published> {
 fn pyigtl_and_a_headless_chromium_see_the_run_and_the_pages_estop_stops_the_arm() {
     let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let dir = scratch_dir("console-peers");
-    let child = std::process::Command::new(peers_python())
+    let child = std::process::Command::new(tests::peers_python())
         .arg(repo().join("tests/peers/console_peers.py"))
         .arg(tests::bin_dir())
         .arg(repo())

@@ -199,6 +199,27 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     };
     let whole = reconstruct("maps", &["--jobs", "2"]);
     let r = &whole["report"];
+    // Every NIfTI it wrote, as nibabel (no one here wrote it) reads it: the
+    // maps on the report's map grid, the averages on the region's.
+    let peek = Command::new(tests::peers_python()).arg(tests::repo().join("tests/peers/nifti_peek.py")).arg(dir.join("maps")).output().unwrap();
+    assert!(peek.status.success(), "{}", String::from_utf8_lossy(&peek.stderr));
+    let niftis: serde_json::Value = serde_json::from_slice(&peek.stdout).unwrap();
+    let num = |v: &serde_json::Value| v.as_f64().unwrap();
+    for name in ["density.nii.gz", "speed.nii.gz", "density-smoothed.nii.gz", "speed-smoothed.nii.gz", "mean-bmode.nii.gz", "power-doppler.nii.gz"] {
+        let n = &niftis[name];
+        assert_eq!((n["unit"].as_str(), n["finite"].as_bool()), (Some("mm"), Some(true)), "{name}: {n}");
+        let region = [(-4.0, 4.0), (-4.0, 4.0), (26.2, 27.8)];
+        for a in 0..3 {
+            let (spacing, origin) = (num(&n["spacing_mm"][a]), num(&n["origin_mm"][a]));
+            if name.starts_with("density") || name.starts_with("speed") {
+                assert_eq!(n["shape"][a], whole["report"]["map_dims"][a], "{name}: {n}");
+                assert!((spacing - num(&whole["report"]["map_voxel_mm"])).abs() < 1e-6, "{name}: spacing {spacing} mm");
+                assert!((origin - num(&whole["report"]["map_origin_mm"][a])).abs() < 1e-4, "{name}: origin {origin} mm");
+            } else {
+                assert!(spacing > 0.0 && origin >= region[a].0 - spacing && origin <= region[a].1, "{name}: axis {a} origin {origin} mm, spacing {spacing} mm");
+            }
+        }
+    }
     let page = std::fs::read_to_string(dir.join("maps/index.html")).expect("the reconstruction's page");
     assert!(page.matches("data:image/png;base64,").count() >= 3, "the projections and the FSC curve inside the page");
     assert!(page.contains("fsc_resolution_um") && !page.contains("http://"), "its scores, nothing to fetch");
