@@ -13,32 +13,7 @@ use std::path::{Path, PathBuf};
 use wire::config::{Invalid, Pipeline};
 use wire::sequence::SequenceDescriptor;
 
-/// One `--set section.key=value`.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Override {
-    pub key: Vec<String>,
-    pub value: toml::Value,
-    pub text: String,
-}
-
-impl Override {
-    /// `section.key=value`; the value is read as TOML (`5`, `false`,
-    /// `[1, 0, 0]`, `"x"`), or taken as a plain string when it is not TOML
-    /// (`lateral`).
-    pub fn parse(text: &str) -> Result<Override, LoadError> {
-        let (key, value) = text.split_once('=').ok_or_else(|| LoadError::BadOverride { text: text.into(), why: "expected section.key=value".into() })?;
-        let key: Vec<String> = key.trim().split('.').map(|s| s.trim().to_string()).collect();
-        if key.len() < 2 || key.iter().any(|k| k.is_empty()) {
-            return Err(LoadError::BadOverride { text: text.into(), why: "the key must be section.key, e.g. motion.speed_mm_s".into() });
-        }
-        let value = value.trim();
-        let value = toml::from_str::<toml::Table>(&format!("v = {value}"))
-            .ok()
-            .and_then(|mut t| t.remove("v"))
-            .unwrap_or_else(|| toml::Value::String(value.to_string()));
-        Ok(Override { key, value, text: text.into() })
-    }
-}
+pub use wire::config::Override;
 
 /// Why a pipeline could not be loaded.
 #[derive(Debug)]
@@ -111,6 +86,12 @@ impl fmt::Display for LoadError {
 
 impl std::error::Error for LoadError {}
 
+impl From<wire::config::BadOverride> for LoadError {
+    fn from(e: wire::config::BadOverride) -> LoadError {
+        LoadError::BadOverride { text: e.text, why: e.why }
+    }
+}
+
 /// Reads, overrides and validates a pipeline file.
 pub fn load(path: &Path, overrides: &[Override]) -> Result<Pipeline, LoadError> {
     load_with_sequence(path, overrides).map(|(pipeline, _)| pipeline)
@@ -120,7 +101,7 @@ pub fn load(path: &Path, overrides: &[Override]) -> Result<Pipeline, LoadError> 
 pub fn load_with_sequence(path: &Path, overrides: &[Override]) -> Result<(Pipeline, SequenceDescriptor), LoadError> {
     let text = std::fs::read_to_string(path).map_err(|source| LoadError::Read { path: path.into(), source })?;
     let file: Pipeline = toml::from_str(&text).map_err(|e| LoadError::Parse { path: path.into(), message: e.to_string() })?;
-    let pipeline = apply_overrides(&file, overrides)?;
+    let pipeline = wire::config::apply_overrides(&file, overrides)?;
     if let Err(problems) = pipeline.validate() {
         let problems = problems
             .into_iter()
@@ -178,42 +159,6 @@ fn resolve_paths(p: &mut Pipeline, pipeline_file: &Path) {
             *value = abs.display().to_string();
         }
     }
-}
-
-fn apply_overrides(file: &Pipeline, overrides: &[Override]) -> Result<Pipeline, LoadError> {
-    if overrides.is_empty() {
-        return Ok(file.clone());
-    }
-    let mut root = toml::Value::try_from(file).expect("a pipeline serialises");
-    for o in overrides {
-        let mut at = &mut root;
-        for (depth, k) in o.key.iter().enumerate() {
-            let table = at
-                .as_table_mut()
-                .ok_or_else(|| LoadError::BadOverride { text: o.text.clone(), why: format!("{} is a value, not a section", o.key[..depth].join(".")) })?;
-            if !table.contains_key(k) {
-                if depth + 1 == o.key.len() {
-                    // An optional key left out of the complete pipeline: set it
-                    // and let the schema accept it or name what it expects.
-                    table.insert(k.clone(), o.value.clone());
-                    break;
-                }
-                let mut known: Vec<&str> = table.keys().map(|s| s.as_str()).collect();
-                known.sort();
-                let section = if depth == 0 { "the pipeline".to_string() } else { format!("[{}]", o.key[..depth].join(".")) };
-                return Err(LoadError::BadOverride { text: o.text.clone(), why: format!("unknown section {:?} in {section}; known: {}", k, known.join(", ")) });
-            }
-            if depth + 1 == o.key.len() {
-                table.insert(k.clone(), o.value.clone());
-                break;
-            }
-            at = table.get_mut(k).expect("checked");
-        }
-    }
-    root.try_into::<Pipeline>().map_err(|e| LoadError::BadOverride {
-        text: overrides.iter().map(|o| o.text.as_str()).collect::<Vec<_>>().join(" "),
-        why: e.to_string().trim_end().to_string(),
-    })
 }
 
 /// The line of `key` (dotted, optionally ending in `[i]`) in the file, the

@@ -113,7 +113,7 @@ fn plan(path: &Path, out: Option<&Path>) -> Result<(SweepFile, PathBuf, Vec<Plan
         let pipeline = r.pipeline.as_ref().or(file.sweep.pipeline.as_ref()).ok_or_else(|| bad("no pipeline: give runs.pipeline or sweep.pipeline".into()))?;
         let pipeline = base.join(pipeline);
         let overrides =
-            r.set.iter().map(|s| Override::parse(s)).collect::<Result<Vec<_>, _>>().map_err(|e| SweepError::Pipeline(path.into(), r.name.clone(), e))?;
+            r.set.iter().map(|s| Override::parse(s)).collect::<Result<Vec<_>, _>>().map_err(|e| SweepError::Pipeline(path.into(), r.name.clone(), e.into()))?;
         pipeline::load(&pipeline, &overrides).map_err(|e| SweepError::Pipeline(path.into(), r.name.clone(), e))?;
         planned.push(Planned { name: r.name.clone(), options: StartOptions { pipeline, overrides, out: Some(folder.join(&r.name)), verbose: false } });
     }

@@ -6,7 +6,7 @@
 //! `DIR/pipeline.toml`, which the supervisor wrote with every default filled
 //! in and the run's iceoryx2 prefix set.
 
-use crate::config::Pipeline;
+use crate::config::{Override, Pipeline};
 use crate::iox::Transport;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -50,6 +50,8 @@ pub enum RunError {
     NoTransport { path: PathBuf },
     #[error("--stall-after needs a number of seconds, 0 or more")]
     BadStallHook,
+    #[error("{0}")]
+    BadSet(String),
 }
 
 impl RunContext {
@@ -69,7 +71,14 @@ impl RunContext {
         }
         let run_dir = run_dir.ok_or(RunError::Usage(stage))?;
         take_stall_hook(&mut extra_args)?;
-        RunContext::load(stage, &run_dir, extra_args)
+        let sets = take_sets(&mut extra_args)?;
+        let mut ctx = RunContext::load(stage, &run_dir, extra_args)?;
+        if !sets.is_empty() {
+            ctx.config = with_sets(&ctx.config, &sets)?;
+            let texts: Vec<&str> = sets.iter().map(|o| o.text.as_str()).collect();
+            log(stage, format!("this process's settings beside the run's: {}", texts.join(" ")));
+        }
+        Ok(ctx)
     }
 
     pub fn load(stage: &'static str, run_dir: &Path, extra_args: Vec<String>) -> Result<RunContext, RunError> {
@@ -163,6 +172,29 @@ pub fn progressed() {
     }
 }
 
+/// `--set SECTION.KEY=VALUE` arguments (as `supervisor start` takes them):
+/// settings of this process alone, such as a swapped-in beamformer's
+/// `beamform.device=gpu`. The run's own keys stay as they are.
+fn take_sets(args: &mut Vec<String>) -> Result<Vec<Override>, RunError> {
+    let mut sets = Vec::new();
+    while let Some(i) = args.iter().position(|a| a == "--set") {
+        let text = args.get(i + 1).cloned().ok_or_else(|| RunError::BadSet("--set: expected SECTION.KEY=VALUE after it".into()))?;
+        args.drain(i..i + 2);
+        sets.push(Override::parse(&text).map_err(|e| RunError::BadSet(e.to_string()))?);
+    }
+    Ok(sets)
+}
+
+/// `config` with `sets` applied and checked as a pipeline file is.
+fn with_sets(config: &Pipeline, sets: &[Override]) -> Result<Pipeline, RunError> {
+    let changed = crate::config::apply_overrides(config, sets).map_err(|e| RunError::BadSet(e.to_string()))?;
+    changed.validate().map_err(|problems| {
+        let what: Vec<String> = problems.iter().map(|p| p.to_string()).collect();
+        RunError::BadSet(format!("{}: {}", sets.iter().map(|o| format!("--set {}", o.text)).collect::<Vec<_>>().join(" "), what.join("; ")))
+    })?;
+    Ok(changed)
+}
+
 /// Takes `--stall-after SECONDS` out of the stage's arguments (first start
 /// only, like every injected fault).
 fn take_stall_hook(args: &mut Vec<String>) -> Result<(), RunError> {
@@ -243,6 +275,13 @@ pub const START_ENV: &str = "TANDEM_START";
 /// Whether this process is its stage's first start in the run.
 pub fn first_start() -> bool {
     std::env::var(START_ENV).map_or(true, |v| v == "0")
+}
+
+/// Whether this process was started by its stage's restart policy (not
+/// first, nor as a swap's replacement): what a fault injected on purpose
+/// is not committed again by.
+pub fn restarted() -> bool {
+    std::env::var(START_ENV).is_ok_and(|v| v.parse::<u32>().is_ok_and(|n| n > 0))
 }
 
 /// The file a stage creates when it is ready.
@@ -420,6 +459,24 @@ impl crate::SafeWorkspace {
 mod tests {
     use super::*;
     use clap::CommandFactory;
+
+    #[test]
+    fn a_stages_own_sets_change_its_settings_and_are_checked_as_the_runs_are() {
+        let mut args: Vec<String> = ["--inject-fault", "gpu-lost@3", "--set", "beamform.device=gpu", "--set", "beamform.threads=1"].map(String::from).into();
+        let sets = take_sets(&mut args).unwrap();
+        assert_eq!(args, ["--inject-fault", "gpu-lost@3"], "the stage's other arguments stay");
+        let run = Pipeline::default();
+        let mine = with_sets(&run, &sets).unwrap();
+        assert_eq!((mine.beamform.device, mine.beamform.threads), (crate::config::Device::Gpu, 1));
+        assert_eq!(run.beamform.device, crate::config::Device::Cpu);
+        for (bad, says) in
+            [("beamform.voxel_mm=-1", "beamform.voxel_mm"), ("beamform.devise=gpu", "devise"), ("beamform.device=tpu", "tpu"), ("device=gpu", "section.key")]
+        {
+            let e = take_sets(&mut vec!["--set".into(), bad.into()]).and_then(|sets| with_sets(&run, &sets)).unwrap_err().to_string();
+            assert!(e.contains(says), "{bad}: {e}");
+        }
+        assert!(take_sets(&mut vec!["--set".into()]).is_err());
+    }
 
     #[derive(clap::Parser)]
     #[command(name = "stage")]

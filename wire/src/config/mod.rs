@@ -10,11 +10,13 @@
 //! One file per concern, each section's rules beside its struct: the run
 //! and its records ([`run`]), the simulated world ([`world`]), the
 //! processing ([`processing`]), the arm and its safety ([`safety`]), the
-//! processes ([`stages`]) and the operator's console ([`console`]).
+//! processes ([`stages`]) and the operator's console ([`console`]); the
+//! command line's `--set` ([`overrides`]).
 
 use serde::{Deserialize, Serialize};
 
 mod console;
+mod overrides;
 mod processing;
 mod run;
 mod safety;
@@ -22,6 +24,7 @@ mod stages;
 mod world;
 
 pub use console::*;
+pub use overrides::*;
 pub use processing::*;
 pub use run::*;
 pub use safety::*;

@@ -83,6 +83,25 @@ pub struct Beamform {
     /// the tracking-volume table). The landmark is always found with every
     /// element. Default "auto".
     pub aperture: String,
+    /// Where the volumes are beamformed: "cpu" (the column and lattice
+    /// kernels), "gpu" (the GPU engine on the first adapter the system
+    /// offers, a software one such as Mesa's lavapipe included; the stage
+    /// fails at start when there is none) or "auto" (a hardware GPU where
+    /// one is found, else the CPU). The report and the stage's log name the
+    /// adapter that ran. Default "cpu".
+    pub device: Device,
+}
+
+choice! {
+    /// Where a beamformer runs (`beamform.device`).
+    pub enum Device {
+        /// The CPU engines (column and lattice kernels).
+        Cpu = "cpu",
+        /// The GPU engine (wgpu: Vulkan, Metal or DX12), on any adapter.
+        Gpu = "gpu",
+        /// A hardware GPU where the system has one, else the CPU.
+        Auto = "auto",
+    }
 }
 
 choice! {
@@ -221,6 +240,7 @@ impl Default for Beamform {
             beamformer: Beamformer::Das,
             interpolation: Interpolation::Linear,
             aperture: "auto".into(),
+            device: Device::Cpu,
         }
     }
 }
