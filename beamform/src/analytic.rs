@@ -173,6 +173,27 @@ impl AnalyticFir {
         self.upsample
     }
 
+    /// The taps as flat tables, for an engine that runs the filter itself
+    /// (the GPU's): per phase `[re first, re count, im first, im count]`
+    /// into the offsets and weights.
+    #[cfg(feature = "gpu")]
+    pub(crate) fn flat_taps(&self) -> (Vec<[u32; 4]>, Vec<i32>, Vec<f32>) {
+        let (mut phases, mut offsets, mut weights) = (Vec::new(), Vec::new(), Vec::new());
+        for phase in &self.phases {
+            let mut entry = [0u32; 4];
+            for (half, taps) in [&phase.re_taps, &phase.im_taps].into_iter().enumerate() {
+                entry[2 * half] = offsets.len() as u32;
+                entry[2 * half + 1] = taps.len() as u32;
+                for &(k, w) in taps {
+                    offsets.push(k as i32);
+                    weights.push(w);
+                }
+            }
+            phases.push(entry);
+        }
+        (phases, offsets, weights)
+    }
+
     /// The analytic signal of `x` at output sample `i` (zero outside `x`), in f64.
     pub fn at(&self, x: &[i16], i: isize) -> (f64, f64) {
         let u = self.upsample as isize;

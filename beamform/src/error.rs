@@ -40,4 +40,8 @@ pub enum BeamformError {
         "no landmark in the volume: the brightest spot is only {contrast_db:.1} dB above the median (needs {needed_db} dB); is the landmark inside the locating volume?"
     )]
     NoLandmark { contrast_db: f64, needed_db: f64 },
+    #[error("GPU: {0}")]
+    Gpu(String),
+    #[error("beamform.device = \"gpu\": this build has no GPU engine (built without the \"gpu\" feature); rebuild with it, or use \"cpu\"")]
+    NoGpuEngine,
 }

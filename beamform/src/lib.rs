@@ -17,6 +17,7 @@
 //!   frames), [`workers`];
 //! - the engines: [`column`] (any grid; portable and AVX2 kernels) and
 //!   [`lattice`] (grids on the element lattice), each using only the leaves;
+//!   and `gpu` (any grid, on a GPU through wgpu; the "gpu" feature);
 //! - [`plan`]: [`BeamformPlan`] over an engine, what every caller uses;
 //! - [`reference`], [`grids`], [`locate`], [`tracking`].
 
@@ -24,6 +25,8 @@ pub mod analytic;
 pub mod aperture;
 pub mod column;
 pub mod error;
+#[cfg(feature = "gpu")]
+pub mod gpu;
 pub mod grids;
 pub mod lattice;
 pub mod locate;
@@ -37,7 +40,7 @@ pub mod workers;
 
 pub use column::best_column_kernel;
 pub use error::BeamformError;
-pub use params::{BeamformParams, Beamformer, Contrast, Engine, Input, Interpolation, Kernel};
+pub use params::{BeamformParams, Beamformer, Contrast, Device, Engine, Input, Interpolation, Kernel};
 pub use plan::{BeamformPlan, Scratch};
 pub use receive::Receive;
 pub use signal::Channels;

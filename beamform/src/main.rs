@@ -6,11 +6,11 @@
 //! Its tools run the same beamformer without a pipeline: `beamform volume`
 //! (channel data from NumPy to a NIfTI volume) and `beamform bench`.
 
-use beamform::{BeamformParams, BeamformPlan, grids, locate, tracking};
+use beamform::{BeamformError, BeamformParams, BeamformPlan, grids, locate, tracking};
 use beamform::{Beamformer, Channels, Contrast, Input, Interpolation, Kernel};
 use iceoryx2::prelude::*;
 use std::path::{Path, PathBuf};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 use wire::clock::now_ns;
 use wire::config::ReceiveAperture;
 use wire::messages::ShortName;
@@ -35,11 +35,22 @@ enum Tool {
     ///
     /// The stage's volumes and a fine one, on RF of the default phantom,
     /// every core, the pipeline's beamform settings.
-    Bench,
+    Bench(BenchArgs),
     /// One frame of channel data (NumPy) to a NIfTI volume, no pipeline.
     ///
     /// Prints the volume's grid, the kernel and the time as JSON.
     Volume(Box<VolumeArgs>),
+}
+
+/// `beamform bench`: where it runs.
+#[derive(clap::Args)]
+struct BenchArgs {
+    /// The CPU's engines, the GPU's (any adapter, a software one too), or
+    /// a hardware GPU where there is one. On a GPU each case also gives the
+    /// upload, kernel and read-back times apart, and how far its volume is
+    /// from the CPU's.
+    #[arg(long, default_value_t = wire::config::Beamform::default().device)]
+    device: beamform::Device,
 }
 
 /// `beamform volume`: one of `--rf` and `--iq`, the sequence, the output.
@@ -70,6 +81,9 @@ struct VolumeArgs {
     /// Which inner loop runs.
     #[arg(long, default_value_t = wire::config::Beamform::default().kernel)]
     kernel: Kernel,
+    /// Where it runs (a GPU ignores --kernel and --threads).
+    #[arg(long, default_value_t = wire::config::Beamform::default().device)]
+    device: beamform::Device,
     /// What the volume shows ("am" needs an amplitude-modulation sequence).
     #[arg(long, default_value_t = wire::config::Beamform::default().contrast)]
     contrast: Contrast,
@@ -113,7 +127,7 @@ fn envelope_fwhm_mm(text: &str) -> Result<f64, String> {
 
 fn main() {
     wire::run::tools(|cli: Cli| match cli.tool {
-        Tool::Bench => bench(),
+        Tool::Bench(args) => bench(args),
         Tool::Volume(args) => volume_from_files(*args),
     });
     main_with("beamform", run)
@@ -122,14 +136,14 @@ fn main() {
 /// The stage's own volumes and a fine one, on RF of the default phantom
 /// (the paper's probe size, one plane wave), every core, as the stage
 /// runs them (the pipeline's default beamform settings).
-fn bench() -> Result<(), Box<dyn std::error::Error>> {
+fn bench(args: BenchArgs) -> Result<(), Box<dyn std::error::Error>> {
     let cfg = wire::config::Pipeline::default();
     let mut scanner = acquire::Scanner::plan(&cfg)?;
     let mut rf = vec![0i16; scanner.frame_len()];
     scanner.acquire(0, 0.0, &wire::Pose::at(wire::WorldMm::ZERO), wire::WorldMm::ZERO, &mut rf)?;
     let seq = scanner.sequence.clone();
     let b = &cfg.beamform;
-    let params = BeamformParams { idle_workers: false, aperture: ReceiveAperture::All, ..BeamformParams::from_config(b)? };
+    let params = BeamformParams { idle_workers: false, aperture: ReceiveAperture::All, device: args.device, ..BeamformParams::from_config(b)? };
     let centre = wire::ProbeMm([0.0, 0.0, 25.0]);
     let cube = grids::tracking_cube(&seq, 0, b, ReceiveAperture::All, centre);
     let budget = BeamformParams { aperture: ReceiveAperture::BUDGET, aperture_centre_mm: [0.0; 2], ..params.clone() };
@@ -140,6 +154,9 @@ fn bench() -> Result<(), Box<dyn std::error::Error>> {
     let fc = seq.probe.centre_frequency_hz;
     let (iq_seq, iq) = beamform::analytic::demodulate(&seq, &rf, fc, 2);
     let iq_params = BeamformParams { input: Input::Iq { demodulation_hz: fc }, ..params.clone() };
+    // The contrast volumes offline ULM forms (the default sequence is AM).
+    let am = BeamformParams { contrast: Contrast::AmplitudeModulation, ..params.clone() };
+    let am_cov = BeamformParams { beamformer: Beamformer::Cov, ..am.clone() };
     let cases = [
         ("coarse_tracking_cube", cube, &params, 41, false),
         ("tracking_cube_budget", grids::tracking_cube(&seq, 0, b, ReceiveAperture::BUDGET, centre), &budget, 41, false),
@@ -149,34 +166,61 @@ fn bench() -> Result<(), Box<dyn std::error::Error>> {
         ("fine_0.1mm_cov", fine, &cov, 5, false),
         ("fine_0.1mm_sinc", fine, &sinc, 5, false),
         ("coarse_tracking_cube_iq", cube, &iq_params, 21, true),
+        ("coarse_tracking_cube_am", cube, &am, 21, false),
+        ("fine_0.1mm_am_cov", fine, &am_cov, 5, false),
     ];
     let mut out = serde_json::Map::new();
     for (name, grid, params, runs, from_iq) in cases {
-        let plan = BeamformPlan::new(if from_iq { &iq_seq } else { &seq }, grid, params)?;
+        let case_seq = if from_iq { &iq_seq } else { &seq };
+        let plan = BeamformPlan::new(case_seq, grid, params)?;
         let mut scratch = plan.scratch();
         let mut vol = vec![0f32; grid.len()];
-        let ms = if from_iq {
-            wire::stats::median_ms(runs, || plan.beamform_iq(&iq, &mut scratch, &mut vol))?
-        } else {
-            wire::stats::median_ms(runs, || plan.beamform(&rf, &mut scratch, &mut vol))?
+        let beamform = |plan: &BeamformPlan, scratch: &mut beamform::Scratch, vol: &mut [f32]| {
+            if from_iq { plan.beamform_iq(&iq, scratch, vol) } else { plan.beamform(&rf, scratch, vol) }
         };
+        #[cfg(feature = "gpu")]
+        let mut steps = Vec::new();
+        let ms = wire::stats::median_ms(runs, || {
+            let done = beamform(&plan, &mut scratch, &mut vol);
+            #[cfg(feature = "gpu")]
+            if let Some(g) = plan.gpu() {
+                steps.push(g.timings());
+            }
+            done
+        })?;
         let elements = beamform::aperture::elements(&seq, params.aperture, params.aperture_centre_mm)?.len();
-        out.insert(
-            name.into(),
-            serde_json::json!({
+        #[cfg_attr(not(feature = "gpu"), allow(unused_mut))]
+        let mut case = serde_json::json!({
                 "dims": grid.dims, "spacing_mm": grid.spacing_mm, "voxels": grid.len(), "kernel": plan.engine().name(),
                 "beamformer": params.beamformer, "interpolation": params.interpolation,
                 "input": if from_iq { "iq at 2 fc" } else { "rf at 4 fc" },
                 "aperture": params.aperture.to_string(), "elements": elements,
                 "median_ms": ms, "voxel_channels_per_s": grid.len() as f64 * elements as f64 / (ms * 1e-3), "runs": runs,
-            }),
-        );
+                "adapter": plan.adapter(),
+        });
+        // On a GPU: where the time goes, and the volume against the CPU's.
+        #[cfg(feature = "gpu")]
+        if plan.gpu().is_some() {
+            let median = |f: fn(&beamform::gpu::GpuTimings) -> f64| wire::stats::median(&mut steps.iter().map(f).collect::<Vec<_>>());
+            case["upload_ms"] = serde_json::json!(median(|t| t.upload_ms));
+            case["kernel_ms"] = serde_json::json!(median(|t| t.kernel_ms));
+            case["readback_ms"] = serde_json::json!(median(|t| t.readback_ms));
+            let cpu = BeamformPlan::new(case_seq, grid, &BeamformParams { device: beamform::Device::Cpu, ..params.clone() })?;
+            let mut cpu_vol = vec![0f32; grid.len()];
+            beamform(&cpu, &mut cpu.scratch(), &mut cpu_vol)?;
+            let peak = cpu_vol.iter().cloned().fold(0f32, f32::max);
+            let worst = cpu_vol.iter().zip(&vol).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            case["cpu_kernel"] = serde_json::json!(cpu.engine().name());
+            case["worst_difference_from_cpu_of_peak"] = serde_json::json!(worst / peak);
+        }
+        out.insert(name.into(), case);
     }
     out.insert("elements".into(), serde_json::json!(seq.probe.element_positions_mm.len()));
     out.insert("events".into(), serde_json::json!(seq.events.len()));
     out.insert("channels_per_event".into(), serde_json::json!(seq.n_channels));
     out.insert("samples".into(), serde_json::json!(seq.n_samples));
     out.insert("threads".into(), serde_json::json!(rayon::current_num_threads()));
+    out.insert("device".into(), serde_json::json!(args.device));
     let interval_ms = 1e3 / cfg.sequence.volume_rate_hz;
     out.insert("frame_interval_ms".into(), serde_json::json!(interval_ms));
     // What "auto" takes on this machine with these threads.
@@ -229,6 +273,7 @@ fn volume_from_files(args: VolumeArgs) -> Result<(), Box<dyn std::error::Error>>
         envelope_fwhm_mm: args.envelope_fwhm_mm,
         threads: args.threads,
         aperture: args.aperture,
+        device: args.device,
         ..Default::default()
     };
     let (seq_path, out) = (args.sequence.display(), &args.out);
@@ -290,7 +335,7 @@ fn volume_from_files(args: VolumeArgs) -> Result<(), Box<dyn std::error::Error>>
     let voxels = if args.complex { "complex delay-and-sum" } else { b.beamformer.name() };
     println!(
         "{}",
-        serde_json::json!({"out": out, "dims": dims, "spacing_mm": grid.spacing_mm, "origin_mm": grid.origin_mm.0, "kernel": plan.engine().name(), "beamformer": voxels, "interpolation": b.interpolation, "beamform_ms": ms})
+        serde_json::json!({"out": out, "dims": dims, "spacing_mm": grid.spacing_mm, "origin_mm": grid.origin_mm.0, "kernel": plan.engine().name(), "adapter": plan.adapter(), "beamformer": voxels, "interpolation": b.interpolation, "beamform_ms": ms})
     );
     Ok(())
 }
@@ -301,9 +346,41 @@ enum ChannelData {
     Iq(Vec<f32>),
 }
 
+/// Left in the run folder by a beamformer whose GPU failed (lost, a
+/// driver error, out of memory): the beamformers restarted after it in
+/// this run use the CPU.
+const GPU_FAILED_FILE: &str = "beamform-gpu-failed.json";
+
+/// One line per beamformer process that planned a tracking volume: which
+/// engine and adapter ran from when (the report's `beamformers`).
+const ENGINES_FILE: &str = "beamform-engines.jsonl";
+
+/// When the stage's arguments ask it to lose its GPU on purpose
+/// (`--inject-fault gpu-lost@SECONDS`, not again after a restart);
+/// any other argument is refused.
+fn gpu_loss_after(args: &[String]) -> Result<Option<Duration>, String> {
+    match args {
+        [] => Ok(None),
+        [flag, spec] if flag == "--inject-fault" => {
+            let seconds = spec.strip_prefix("gpu-lost@").and_then(|s| s.parse::<f64>().ok()).filter(|s| s.is_finite() && *s >= 0.0);
+            seconds
+                .map(|s| Some(Duration::from_secs_f64(s)))
+                .ok_or_else(|| format!("--inject-fault {spec:?}: the beamform stage's one fault is gpu-lost@SECONDS"))
+        }
+        _ => Err(format!("unknown arguments {args:?}: the beamform stage takes only --inject-fault gpu-lost@SECONDS")),
+    }
+}
+
 fn run(ctx: RunContext) -> wire::run::StageResult {
     let cfg = &ctx.config.beamform;
-    let params = BeamformParams::from_config(cfg)?;
+    let mut params = BeamformParams::from_config(cfg)?;
+    let gpu_loss = gpu_loss_after(&ctx.extra_args)?.filter(|_| !wire::run::restarted());
+    if params.device != beamform::Device::Cpu
+        && let Ok(why) = std::fs::read_to_string(ctx.path(GPU_FAILED_FILE))
+    {
+        ctx.log(format!("the GPU failed earlier in this run ({}): beamforming on the CPU; remove {GPU_FAILED_FILE} to try the GPU again", why.trim()));
+        params.device = beamform::Device::Cpu;
+    }
     let node = ctx.transport.node("beamform")?;
     let sequences = iox::sequence_service(&node)?.subscriber_builder().create()?;
     let rf = iox::rf_service(&node)?.subscriber_builder().create()?;
@@ -314,7 +391,14 @@ fn run(ctx: RunContext) -> wire::run::StageResult {
     let on_rf = waitset.attach_notification(&wake)?;
     let _heartbeat = waitset.attach_interval(Duration::from_millis(100))?;
     ctx.ready()?;
-    ctx.log(format!("kernel {}, {} threads, beamformer {}, {} interpolation", params.kernel.name(), cfg.threads, cfg.beamformer, cfg.interpolation));
+    ctx.log(format!(
+        "device {}, kernel {}, {} threads, beamformer {}, {} interpolation",
+        params.device,
+        params.kernel.name(),
+        cfg.threads,
+        cfg.beamformer,
+        cfg.interpolation
+    ));
 
     let mut stage = Stage {
         ctx: &ctx,
@@ -331,6 +415,7 @@ fn run(ctx: RunContext) -> wire::run::StageResult {
         tracking: None,
         volumes: 0,
         skipped: 0,
+        gpu_loss: gpu_loss.map(|after| Instant::now() + after),
     };
     let mut failure: Option<StageError> = None;
     let result = iox::run_waitset(&waitset, |id| match stage.handle(id.has_event_from(&on_rf)) {
@@ -342,6 +427,14 @@ fn run(ctx: RunContext) -> wire::run::StageResult {
     });
     ctx.log(format!("{} volumes, {} RF frames overtaken", stage.volumes, stage.skipped));
     if let Some(f) = failure {
+        // A failing GPU is the device's fault, not the frame's: the
+        // beamformer restarted after this one uses the CPU.
+        if let Some(BeamformError::Gpu(why)) = f.downcast_ref::<BeamformError>() {
+            let record = serde_json::json!({"error": why, "after_volumes": stage.volumes});
+            if let Err(e) = std::fs::write(ctx.path(GPU_FAILED_FILE), record.to_string()) {
+                ctx.log(format!("cannot write {GPU_FAILED_FILE}: {e}"));
+            }
+        }
         return Err(f);
     }
     result?;
@@ -379,6 +472,9 @@ struct Stage<'a> {
     volumes: u64,
     /// RF frames overtaken by a newer one before they were beamformed.
     skipped: u64,
+    /// When the injected fault loses the GPU, if one is due.
+    #[cfg_attr(not(feature = "gpu"), allow(dead_code))]
+    gpu_loss: Option<Instant>,
 }
 
 impl Stage<'_> {
@@ -454,6 +550,14 @@ impl Stage<'_> {
             wire::run::progressed();
         }
         let t = self.tracking.as_mut().expect("planned above");
+        #[cfg(feature = "gpu")]
+        if let (Some(at), Some(gpu)) = (self.gpu_loss, t.plan.gpu())
+            && Instant::now() >= at
+        {
+            self.ctx.log("injected fault: losing the GPU");
+            gpu.gpu().lose();
+            self.gpu_loss = None;
+        }
         let mut sample = t.publisher.loan_slice_uninit(t.grid.len()).map_err(|e| format!("loaning a volume: {e:?}"))?;
         // SAFETY: beamform writes every voxel of the slice before it is sent.
         let out = unsafe { sample.payload_mut().assume_init_mut() };
@@ -485,8 +589,12 @@ impl Stage<'_> {
 /// five steps nicer than the stage (the acquisition has begun: the
 /// scanner's frames come first). Not under SCHED_IDLE: behind another job
 /// on every core that thread got nothing, and the landmark was never found.
+///
+/// On a GPU only when it is hardware (`auto`): a software one (lavapipe)
+/// takes seconds for the view the CPU forms in a tenth of one.
 fn locating_params(params: &BeamformParams) -> BeamformParams {
-    BeamformParams { aperture: ReceiveAperture::All, threads: 1, idle_workers: false, workers_nicer_by: LOCATE_NICER_BY, ..params.clone() }
+    let device = if params.device == beamform::Device::Cpu { beamform::Device::Cpu } else { beamform::Device::Auto };
+    BeamformParams { aperture: ReceiveAperture::All, threads: 1, idle_workers: false, workers_nicer_by: LOCATE_NICER_BY, device, ..params.clone() }
 }
 
 /// How much nicer than the stage the landmark's search runs.
@@ -528,9 +636,14 @@ fn plan_tracking(
         };
         let t = tracking::plan(seq, &params, b, centre, rf, interval_ms)?;
         ctx.log(format!(
-            "tracking grid {:?} over aperture {} around the landmark at {:.2?} mm taken over from tracking-grid.json",
-            t.grid.dims, t.aperture, centre.0
+            "tracking grid {:?} over aperture {} around the landmark at {:.2?} mm taken over from tracking-grid.json, {} kernel on {}",
+            t.grid.dims,
+            t.aperture,
+            centre.0,
+            t.plan.engine().name(),
+            t.plan.adapter()
         ));
+        record_engine(ctx, &t.plan, &params);
         return Ok((t.plan, t.grid));
     }
     let plan = match locating {
@@ -558,20 +671,35 @@ fn plan_tracking(
         "locate_ms": (now_ns() - t0) as f64 * 1e-6,
     });
     std::fs::write(ctx.path("tracking-grid.json"), serde_json::to_string_pretty(&record)?)?;
+    record_engine(ctx, &t.plan, params);
+    let fell_back = if params.device == beamform::Device::Auto && t.plan.adapter() == "cpu" { " (auto: no hardware GPU found)" } else { "" };
     let timed = t
         .whole_aperture_core_ms
         .map_or(String::new(), |(cost, budget)| format!(" (auto: the whole aperture costs {cost:.1} core-ms a frame, against {budget:.1})"));
     ctx.log(format!(
-        "landmark at {:.2?} mm ({:.1} dB above the median), tracking grid {:?} voxels of {:.2?} mm over aperture {} ({elements} elements){timed}, {} kernel, planned in {:.0} ms",
+        "landmark at {:.2?} mm ({:.1} dB above the median), tracking grid {:?} voxels of {:.2?} mm over aperture {} ({elements} elements){timed}, {} kernel on {}{fell_back}, planned in {:.0} ms",
         landmark.centre.0,
         landmark.contrast_db,
         grid.dims,
         grid.spacing_mm,
         t.aperture,
         t.plan.engine().name(),
+        t.plan.adapter(),
         (now_ns() - t0) as f64 * 1e-6
     ));
     Ok((t.plan, grid))
+}
+
+/// Appends which engine and adapter this process tracks with to
+/// [`ENGINES_FILE`] (a line is enough to lose on a full disk: the log
+/// says it too).
+fn record_engine(ctx: &RunContext, plan: &BeamformPlan, params: &BeamformParams) {
+    use std::io::Write;
+    let line = serde_json::json!({"t_ns": now_ns(), "device_asked": params.device, "engine": plan.engine().name(), "adapter": plan.adapter()});
+    let written = std::fs::OpenOptions::new().create(true).append(true).open(ctx.path(ENGINES_FILE)).and_then(|mut f| writeln!(f, "{line}"));
+    if let Err(e) = written {
+        ctx.log(format!("cannot write {ENGINES_FILE}: {e}"));
+    }
 }
 
 #[cfg(test)]
@@ -590,5 +718,16 @@ mod tests {
         let super::Tool::Volume(args) = cli.tool else { panic!("not volume") };
         assert_eq!(args.grid, "-6:6,-6:6,19:31@0.4");
         assert_eq!((args.kernel, args.threads, args.envelope_fwhm_mm), (beamform::Kernel::Auto, 2, 0.4));
+    }
+
+    #[test]
+    fn the_stage_takes_only_a_gpu_loss_to_inject_and_refuses_anything_else() {
+        let args = |a: &[&str]| super::gpu_loss_after(&a.iter().map(|s| s.to_string()).collect::<Vec<_>>());
+        assert_eq!(args(&[]), Ok(None));
+        assert_eq!(args(&["--inject-fault", "gpu-lost@2.5"]), Ok(Some(std::time::Duration::from_millis(2500))));
+        for bad in [&["--inject-fault", "gpu-lost@-1"][..], &["--inject-fault", "nan@2"], &["--inject-fault"], &["--fast"]] {
+            let e = args(bad).unwrap_err();
+            assert!(e.contains("gpu-lost@SECONDS"), "{bad:?}: {e}");
+        }
     }
 }

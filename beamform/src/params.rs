@@ -9,7 +9,7 @@ use wire::config::ReceiveAperture;
 /// other options ([`wire::config`]): which inner loop ([`Kernel`]), what a
 /// voxel's value is ([`Beamformer`]), how samples are read between samples
 /// ([`Interpolation`]) and what the volumes show ([`Contrast`]).
-pub use wire::config::{Beamformer, Contrast, Interpolation, Kernel};
+pub use wire::config::{Beamformer, Contrast, Device, Interpolation, Kernel};
 
 /// How many times the analytic signal is upsampled before it is read.
 pub(crate) fn upsampling(interpolation: Interpolation) -> usize {
@@ -67,6 +67,9 @@ pub struct BeamformParams {
     /// Where a block aperture is centred: lateral and elevational, mm (the
     /// tracking volume's centre).
     pub aperture_centre_mm: [f64; 2],
+    /// The CPU's engines, the GPU's, or the GPU where a hardware one is
+    /// found ([`Device`]); on the GPU, `kernel` and `threads` do not apply.
+    pub device: Device,
 }
 
 impl Default for BeamformParams {
@@ -87,6 +90,7 @@ impl Default for BeamformParams {
             input: Input::Rf,
             aperture: ReceiveAperture::All,
             aperture_centre_mm: [0.0; 2],
+            device: Device::Cpu,
         }
     }
 }
@@ -104,6 +108,7 @@ impl BeamformParams {
             workers_nicer_by: 0,
             beamformer: b.beamformer,
             interpolation: b.interpolation,
+            device: b.device,
             aperture: ReceiveAperture::parse(&b.aperture).map_err(|expected| BeamformError::Aperture(format!("{:?}: expected {expected}", b.aperture)))?,
             ..BeamformParams::default()
         })
@@ -130,6 +135,8 @@ pub enum Engine {
     Avx2,
     /// The lattice engine ([`crate::lattice`]).
     Lattice,
+    /// The GPU engine (`crate::gpu`, with the "gpu" feature).
+    Gpu,
 }
 
 impl Engine {
@@ -139,6 +146,7 @@ impl Engine {
             Engine::Portable => "portable",
             Engine::Avx2 => "avx2",
             Engine::Lattice => "lattice",
+            Engine::Gpu => "gpu",
         }
     }
 }

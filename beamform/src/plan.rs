@@ -8,12 +8,14 @@
 //! voxel's apodisation sums. The engine does the delay-and-sum:
 //! - the column engine ([`crate::column`]) on any grid;
 //! - the lattice engine ([`crate::lattice`]) on a grid whose lateral voxels
-//!   are element positions, for an unsteered plane wave.
+//!   are element positions, for an unsteered plane wave;
+//! - the GPU engine (`crate::gpu`) on any grid, when `device` asks for it;
+//!   it reads the RF frame as it comes and composes AM itself.
 
 use crate::column::{ColumnPlan, ColumnScratch};
 use crate::error::BeamformError;
 use crate::lattice::{LatticePlan, LatticeScratch};
-use crate::params::{BeamformParams, Beamformer, Engine, Input, Kernel};
+use crate::params::{BeamformParams, Beamformer, Device, Engine, Input, Kernel};
 use crate::receive::Receive;
 use crate::signal::{Channels, Cov, Rate, Signal, check_finite};
 use wire::Grid;
@@ -45,6 +47,52 @@ pub struct BeamformPlan {
 enum EnginePlan {
     Column(ColumnPlan),
     Lattice(LatticePlan),
+    #[cfg(feature = "gpu")]
+    Gpu(crate::gpu::GpuPlan),
+}
+
+/// What a GPU plan reads beside the one-event sequence: the frame as it
+/// comes, and per virtual channel the frame rows it is composed from.
+#[cfg(feature = "gpu")]
+struct GpuFrame {
+    gpu: std::sync::Arc<crate::gpu::Gpu>,
+    rows: Vec<i32>,
+    rows_per_channel: usize,
+    frame_len: usize,
+}
+
+#[cfg(feature = "gpu")]
+type GpuHandle = std::sync::Arc<crate::gpu::Gpu>;
+/// Without the GPU engine there is never a GPU.
+#[cfg(not(feature = "gpu"))]
+type GpuHandle = std::convert::Infallible;
+#[cfg(not(feature = "gpu"))]
+type GpuFrame = std::convert::Infallible;
+
+/// The GPU `device` asks for, if any (None: the CPU's engines).
+#[cfg(feature = "gpu")]
+fn open_gpu(device: Device) -> Result<Option<GpuHandle>, BeamformError> {
+    crate::gpu::open(device)
+}
+
+/// The adapter `device` would beamform on, without opening it (None: the
+/// CPU); an error for `gpu` where there is none, or no GPU engine.
+#[cfg(feature = "gpu")]
+pub fn find_adapter(device: Device) -> Result<Option<String>, BeamformError> {
+    crate::gpu::find(device)
+}
+
+#[cfg(not(feature = "gpu"))]
+pub fn find_adapter(device: Device) -> Result<Option<String>, BeamformError> {
+    open_gpu(device).map(|_| None)
+}
+
+#[cfg(not(feature = "gpu"))]
+fn open_gpu(device: Device) -> Result<Option<GpuHandle>, BeamformError> {
+    match device {
+        Device::Gpu => Err(BeamformError::NoGpuEngine),
+        Device::Cpu | Device::Auto => Ok(None),
+    }
 }
 
 /// Caller-owned buffers for [`BeamformPlan::beamform`], so a frame
@@ -58,6 +106,9 @@ pub struct Scratch {
 enum EngineScratch {
     Column(ColumnScratch),
     Lattice(LatticeScratch),
+    /// IQ only: the analytic rows made on the host, `(re, im)` per sample.
+    #[cfg(feature = "gpu")]
+    Gpu(Vec<f32>),
 }
 
 /// Where a frame's voxels go: their values (magnitude, CoV), or the
@@ -78,6 +129,17 @@ impl Out<'_> {
 
 impl BeamformPlan {
     pub fn new(seq: &SequenceDescriptor, grid: Grid, params: &BeamformParams) -> Result<BeamformPlan, BeamformError> {
+        BeamformPlan::new_with(seq, grid, params, open_gpu(params.device)?)
+    }
+
+    /// A plan on this GPU, whatever `params.device` says (a context of
+    /// the caller's: tests that lose one, a tool choosing its adapter).
+    #[cfg(feature = "gpu")]
+    pub fn new_on(seq: &SequenceDescriptor, grid: Grid, params: &BeamformParams, gpu: GpuHandle) -> Result<BeamformPlan, BeamformError> {
+        BeamformPlan::new_with(seq, grid, params, Some(gpu))
+    }
+
+    fn new_with(seq: &SequenceDescriptor, grid: Grid, params: &BeamformParams, gpu: Option<GpuHandle>) -> Result<BeamformPlan, BeamformError> {
         if !(params.cov_floor.is_finite() && params.cov_floor > 0.0) {
             return Err(BeamformError::BadParameter("cov_floor", params.cov_floor));
         }
@@ -87,10 +149,16 @@ impl BeamformPlan {
             return Err(BeamformError::BadParameter("demodulation_hz", demodulation_hz));
         }
         let receive = Receive::new(seq, params.contrast, params.aperture, params.aperture_centre_mm)?;
+        #[cfg(feature = "gpu")]
+        let gpu = gpu.map(|gpu| {
+            let nc = seq.n_channels as usize;
+            let (rows, rows_per_channel) = if receive.is_identity() { ((0..nc).map(|c| (params.event * nc + c) as i32).collect(), 1) } else { receive.rows() };
+            GpuFrame { gpu, rows, rows_per_channel, frame_len: seq.frame_len() }
+        });
         let mut plan = if receive.is_identity() {
-            BeamformPlan::new_one_event(seq, grid, params)?
+            BeamformPlan::new_one_event(seq, grid, params, gpu)?
         } else {
-            let mut plan = BeamformPlan::new_one_event(receive.sequence(), grid, &BeamformParams { event: 0, ..params.clone() })?;
+            let mut plan = BeamformPlan::new_one_event(receive.sequence(), grid, &BeamformParams { event: 0, ..params.clone() }, gpu)?;
             // The input samples the kernels read: the window and the filter's reach.
             let (lo, len) = plan.window;
             let u = plan.per_input as isize;
@@ -104,12 +172,67 @@ impl BeamformPlan {
             plan.apodisation_sums = match &plan.engine {
                 EnginePlan::Lattice(l) => l.apodisation_sums(),
                 EnginePlan::Column(c) => c.apodisation_sums(plan.grid.len()),
+                // Summed with the voxels, on the device.
+                #[cfg(feature = "gpu")]
+                EnginePlan::Gpu(_) => Vec::new(),
             };
         }
         Ok(plan)
     }
 
-    fn new_one_event(seq: &SequenceDescriptor, grid: Grid, params: &BeamformParams) -> Result<BeamformPlan, BeamformError> {
+    #[cfg(feature = "gpu")]
+    fn new_one_event(seq: &SequenceDescriptor, grid: Grid, params: &BeamformParams, gpu: Option<GpuFrame>) -> Result<BeamformPlan, BeamformError> {
+        BeamformPlan::checked(seq, grid, params)?;
+        let Some(frame) = gpu else {
+            return BeamformPlan::new_on_cpu(seq, grid, params);
+        };
+        let window = crate::column::reach_window(seq, &grid, params);
+        let signal = Signal::new(seq, params, window);
+        let rate = Rate::of(seq, params);
+        let event = &seq.events[params.event];
+        let spm = rate.samples_per_mm(seq);
+        let [ax, ay] = event.plane_wave_angles_rad;
+        let taps = match &signal {
+            Signal::Rf(fir) => fir.flat_taps(),
+            // IQ rows are made on the host.
+            Signal::Iq(_) => (vec![[0; 4]], vec![0], vec![0.0]),
+        };
+        let layout = crate::gpu::Layout {
+            grid: &grid,
+            elements: event
+                .rx_channel_elements
+                .iter()
+                .map(|&e| {
+                    let p = seq.probe.element_positions_mm[e as usize];
+                    [(p[0] as f64 * spm) as f32, (p[1] as f64 * spm) as f32]
+                })
+                .collect(),
+            rows: frame.rows,
+            rows_per_channel: frame.rows_per_channel,
+            frame_len: frame.frame_len,
+            n_samples: seq.n_samples as usize,
+            window,
+            taps,
+            upsample: rate.per_input,
+            samples_per_mm: spm,
+            direction: [ax.sin(), ay.sin(), (1.0 - ax.sin().powi(2) - ay.sin().powi(2)).max(0.0).sqrt()],
+            t0_samples: seq.t0_s * rate.hz,
+            f_number: params.f_number,
+            taper: params.taper_fraction,
+            cov_floor: params.cov_floor,
+        };
+        let engine = EnginePlan::Gpu(crate::gpu::GpuPlan::new(frame.gpu, layout)?);
+        Ok(BeamformPlan::with_engine(seq, grid, params, engine, window))
+    }
+
+    #[cfg(not(feature = "gpu"))]
+    fn new_one_event(seq: &SequenceDescriptor, grid: Grid, params: &BeamformParams, _gpu: Option<GpuFrame>) -> Result<BeamformPlan, BeamformError> {
+        BeamformPlan::checked(seq, grid, params)?;
+        BeamformPlan::new_on_cpu(seq, grid, params)
+    }
+
+    /// What every engine needs of the sequence, grid and parameters.
+    fn checked(seq: &SequenceDescriptor, grid: Grid, params: &BeamformParams) -> Result<(), BeamformError> {
         seq.events.get(params.event).ok_or(BeamformError::NoSuchEvent(params.event, seq.events.len()))?;
         if grid.is_empty() {
             return Err(BeamformError::EmptyGrid);
@@ -125,6 +248,10 @@ impl BeamformPlan {
         if grid.origin_mm.0[2] - 0.5 * grid.spacing_mm[2] <= 0.0 {
             return Err(BeamformError::GridAboveProbe(grid.origin_mm.0[2]));
         }
+        Ok(())
+    }
+
+    fn new_on_cpu(seq: &SequenceDescriptor, grid: Grid, params: &BeamformParams) -> Result<BeamformPlan, BeamformError> {
         // The kernel asked for, resolved: the lattice where it applies.
         let lattice = match params.kernel {
             Kernel::Lattice => Some(LatticePlan::new(seq, grid, params)?),
@@ -142,7 +269,11 @@ impl BeamformPlan {
                 (EnginePlan::Column(c), window)
             }
         };
-        Ok(BeamformPlan {
+        Ok(BeamformPlan::with_engine(seq, grid, params, engine, window))
+    }
+
+    fn with_engine(seq: &SequenceDescriptor, grid: Grid, params: &BeamformParams, engine: EnginePlan, window: (isize, usize)) -> BeamformPlan {
+        BeamformPlan {
             grid,
             engine,
             window,
@@ -156,7 +287,7 @@ impl BeamformPlan {
             beamformer: params.beamformer,
             cov_floor: params.cov_floor as f32,
             apodisation_sums: Vec::new(),
-        })
+        }
     }
 
     pub fn grid(&self) -> &Grid {
@@ -171,7 +302,27 @@ impl BeamformPlan {
                 crate::column::ColumnKernel::Portable => Engine::Portable,
                 crate::column::ColumnKernel::Avx2 => Engine::Avx2,
             },
+            #[cfg(feature = "gpu")]
+            EnginePlan::Gpu(_) => Engine::Gpu,
         }
+    }
+
+    /// The GPU plan, when the plan runs on one.
+    #[cfg(feature = "gpu")]
+    pub fn gpu(&self) -> Option<&crate::gpu::GpuPlan> {
+        match &self.engine {
+            EnginePlan::Gpu(g) => Some(g),
+            _ => None,
+        }
+    }
+
+    /// The adapter that beamforms, as reports name it: the GPU's, or "cpu".
+    pub fn adapter(&self) -> String {
+        #[cfg(feature = "gpu")]
+        if let Some(g) = self.gpu() {
+            return g.gpu().adapter();
+        }
+        "cpu".into()
     }
 
     /// Samples of each channel the grid reads (the analytic window), in
@@ -189,6 +340,8 @@ impl BeamformPlan {
         let engine = match &self.engine {
             EnginePlan::Lattice(l) => EngineScratch::Lattice(l.scratch(self.beamformer == Beamformer::Cov)),
             EnginePlan::Column(c) => EngineScratch::Column(c.scratch()),
+            #[cfg(feature = "gpu")]
+            EnginePlan::Gpu(g) => EngineScratch::Gpu(if matches!(self.input, Input::Iq { .. }) { vec![0.0; g.analytic_len()] } else { Vec::new() }),
         };
         Scratch { engine, composed, composed_iq }
     }
@@ -231,6 +384,11 @@ impl BeamformPlan {
     }
 
     fn beamform_channels(&self, data: Channels, scratch: &mut Scratch, out: Out) -> Result<(), BeamformError> {
+        // The GPU reads the RF frame as it comes, rows and all.
+        #[cfg(feature = "gpu")]
+        if let (EnginePlan::Gpu(g), Channels::Rf(rf)) = (&self.engine, data) {
+            return self.beamform_on_gpu(g, crate::gpu::Rows::Frame(rf), out);
+        }
         let Some((receive, range)) = &self.receive else {
             return self.beamform_one_event(data, scratch, out);
         };
@@ -270,10 +428,35 @@ impl BeamformPlan {
                     Out::Complex(out) => c.beamform_complex(&self.signal, data, self.n_samples, s, out),
                 }
             }
+            #[cfg(feature = "gpu")]
+            (EnginePlan::Gpu(g), EngineScratch::Gpu(rows), out) => {
+                // IQ: the analytic rows on the host, beamformed on the device.
+                let (lo, len) = self.window;
+                let (mut re, mut im) = (vec![0f32; len], vec![0f32; len]);
+                for (ch, row) in rows.chunks_exact_mut(2 * len).enumerate() {
+                    re.fill(0.0);
+                    im.fill(0.0);
+                    self.signal.window_f32(data, ch, self.n_samples, lo, &mut re, &mut im);
+                    for (k, pair) in row.chunks_exact_mut(2).enumerate() {
+                        pair[0] = re[k];
+                        pair[1] = im[k];
+                    }
+                }
+                self.beamform_on_gpu(g, crate::gpu::Rows::Analytic(rows), out)
+            }
             (EnginePlan::Lattice(_), _, Out::Complex(_)) => {
                 Err(BeamformError::NotALattice("it gives magnitudes only; for complex voxels plan with kernel \"avx2\" or \"portable\""))
             }
             _ => Err(BeamformError::ScratchMismatch),
+        }
+    }
+
+    #[cfg(feature = "gpu")]
+    fn beamform_on_gpu(&self, g: &crate::gpu::GpuPlan, rows: crate::gpu::Rows, out: Out) -> Result<(), BeamformError> {
+        use crate::gpu::Mode;
+        match out {
+            Out::Values(out) => g.beamform(rows, if self.beamformer == Beamformer::Cov { Mode::Cov } else { Mode::Magnitude }, out),
+            Out::Complex(out) => g.beamform(rows, Mode::Complex, out.as_flattened_mut()),
         }
     }
 

@@ -93,6 +93,23 @@ impl Receive {
         &self.virtual_sequence
     }
 
+    /// Per virtual channel, the frame rows it is composed from: the full
+    /// transmit's, then the halves' for AM (subtracted), -1 where there are
+    /// none; `rows_per_channel` (1 or 3) each.
+    #[cfg(feature = "gpu")]
+    pub(crate) fn rows(&self) -> (Vec<i32>, usize) {
+        let per_channel = if self.sources.iter().any(|s| s.halves.is_some()) { 3 } else { 1 };
+        let mut rows = Vec::with_capacity(self.sources.len() * per_channel);
+        for s in &self.sources {
+            rows.push(s.full as i32);
+            if per_channel == 3 {
+                let [a, b] = s.halves.map_or([-1, -1], |h| h.map(|r| r as i32));
+                rows.extend([a, b]);
+            }
+        }
+        (rows, per_channel)
+    }
+
     pub fn is_identity(&self) -> bool {
         self.identity
     }

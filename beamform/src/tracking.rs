@@ -13,7 +13,9 @@
 //! on the frame the landmark was found in, on one thread (its cost in
 //! core-ms), and keeps it where it costs at most [`WHOLE_APERTURE_SHARE`]
 //! of the machine's CPU per frame interval (a machine of 16 cores runs it
-//! at 85 Hz), else takes [`ReceiveAperture::BUDGET`].
+//! at 85 Hz), else takes [`ReceiveAperture::BUDGET`]. On a hardware GPU
+//! the whole aperture is kept where the GPU forms its cube in
+//! [`GPU_WHOLE_APERTURE_SHARE`] of an interval.
 
 use crate::error::BeamformError;
 use crate::params::BeamformParams;
@@ -31,6 +33,15 @@ const TIMING_RUNS: usize = 3;
 /// registration need the rest (on two Zen 1 cores the AM scanner alone
 /// takes two thirds of the machine).
 pub const WHOLE_APERTURE_SHARE: f64 = 0.25;
+
+/// The share of a frame interval a hardware GPU's whole-aperture cube may
+/// take, transfers included (the GPU is the beamformer's alone; the rest
+/// leaves room for a frame that comes late).
+pub const GPU_WHOLE_APERTURE_SHARE: f64 = 0.5;
+
+/// How far over the budget a first timing may be for `auto` to decide on
+/// it alone.
+const CLEARLY_OVER: f64 = 4.0;
 
 /// Whether `auto` keeps the whole aperture whose cube took `wall_ms` on
 /// `threads` threads of a machine of `cores`, frames `interval_ms` apart;
@@ -69,27 +80,58 @@ pub fn plan(seq: &SequenceDescriptor, params: &BeamformParams, b: &Beamform, cen
         return Ok(Tracking { plan, grid, aperture: params.aperture, whole_aperture_core_ms: None });
     }
     // Timed on one thread: its cost in core-ms, without taking the cores
-    // from the scanner while the acquisition has begun.
+    // from the scanner while the acquisition has begun. On a hardware GPU
+    // the cost is the GPU's wall time, against its own share of the
+    // interval; a software one (lavapipe) runs on the CPU's cores, and its
+    // wall time counts as theirs.
     let grid = crate::grids::tracking_cube(seq, params.event, b, ReceiveAperture::All, centre);
     let one_thread = BeamformPlan::new(seq, grid, &BeamformParams { aperture: ReceiveAperture::All, threads: 1, ..params.clone() })?;
-    let core_ms = median_ms(&one_thread, rf)?;
+    // The cores whose time one millisecond of its wall time takes, and the
+    // core-ms (GPU-ms on a hardware GPU) per frame it may cost.
+    let (cores_taken, budget) = match plan_gpu_is_hardware(&one_thread) {
+        Some(true) => (1, GPU_WHOLE_APERTURE_SHARE * interval_ms),
+        Some(false) => (cores(), WHOLE_APERTURE_SHARE * cores() as f64 * interval_ms),
+        None => (1, WHOLE_APERTURE_SHARE * cores() as f64 * interval_ms),
+    };
+    let core_ms = cost_ms(&one_thread, rf, budget / cores_taken as f64)? * cores_taken as f64;
     drop(one_thread);
-    let (keep, budget) = keeps_whole_aperture(core_ms, 1, cores(), interval_ms);
+    let keep = core_ms <= budget;
     let aperture = if keep { ReceiveAperture::All } else { ReceiveAperture::BUDGET };
     let (plan, grid) = planned(aperture)?;
     Ok(Tracking { plan, grid, aperture, whole_aperture_core_ms: Some((core_ms, budget)) })
 }
 
 /// Median wall time of beamforming `rf` with `plan`, after a first run
-/// that warms its buffers.
-fn median_ms(plan: &BeamformPlan, rf: &[i16]) -> Result<f64, BeamformError> {
+/// that warms its buffers; that first run alone when it took more than
+/// [`CLEARLY_OVER`] times `budget_ms` (the answer is plain, and a slow
+/// device would otherwise hold the start of tracking for seconds).
+fn cost_ms(plan: &BeamformPlan, rf: &[i16], budget_ms: f64) -> Result<f64, BeamformError> {
     let mut scratch = plan.scratch();
     let mut out = vec![0f32; plan.grid().len()];
+    let t = std::time::Instant::now();
+    plan.beamform(rf, &mut scratch, &mut out)?;
+    let first_ms = t.elapsed().as_secs_f64() * 1e3;
+    if first_ms > CLEARLY_OVER * budget_ms {
+        return Ok(first_ms);
+    }
     wire::stats::median_ms(TIMING_RUNS, || plan.beamform(rf, &mut scratch, &mut out))
 }
 
+/// Whether the plan runs on a hardware GPU (`Some(true)`), a software one
+/// (`Some(false)`), or the CPU (`None`).
+fn plan_gpu_is_hardware(plan: &BeamformPlan) -> Option<bool> {
+    #[cfg(feature = "gpu")]
+    if let Some(g) = plan.gpu() {
+        return Some(!g.gpu().is_software());
+    }
+    let _ = plan;
+    None
+}
+
 /// Whether `b` can be planned on `seq` at all: its aperture holds
-/// elements and its cube voxels. What `supervisor start` checks before
+/// elements, its cube voxels, and `device = "gpu"` an adapter (its
+/// shaders and limits are the stage's to check, on the device). What
+/// `supervisor start` checks before
 /// anything runs, with the key to change.
 pub fn check(seq: &SequenceDescriptor, b: &Beamform) -> Result<(), String> {
     let params = BeamformParams::from_config(b).map_err(|e| e.to_string())?;
@@ -101,6 +143,9 @@ pub fn check(seq: &SequenceDescriptor, b: &Beamform) -> Result<(), String> {
     let grid = crate::grids::tracking_cube(seq, params.event, b, aperture, ProbeMm([0.0, 0.0, middle]));
     if grid.is_empty() {
         return Err(format!("beamform.tracking_size_mm = {}: the tracking volume has no voxels", b.tracking_size_mm));
+    }
+    if params.device == crate::Device::Gpu {
+        crate::plan::find_adapter(params.device).map_err(|e| format!("beamform.device = \"gpu\": {e}"))?;
     }
     Ok(())
 }

@@ -73,6 +73,48 @@ pub fn best_column_kernel() -> Kernel {
     }
 }
 
+/// The window of analytic samples (first, length) that any voxel of `grid`
+/// and element of event `params.event` can reach: per voxel, the nearest
+/// and farthest corner of the aperture's bounding box, with margins for
+/// the interpolation. Every engine reads this window.
+pub(crate) fn reach_window(seq: &SequenceDescriptor, grid: &Grid, params: &BeamformParams) -> (isize, usize) {
+    let event = &seq.events[params.event];
+    let rate = Rate::of(seq, params);
+    let spm = rate.samples_per_mm(seq);
+    let [nx, ny, nz] = grid.dims_usize();
+    let [ax, ay] = event.plane_wave_angles_rad;
+    let n = [ax.sin(), ay.sin(), (1.0 - ax.sin().powi(2) - ay.sin().powi(2)).max(0.0).sqrt()];
+    let t0 = seq.t0_s * rate.hz;
+    let (mut ex_lo, mut ex_hi, mut ey_lo, mut ey_hi) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    for e in &event.rx_channel_elements {
+        let p = seq.probe.element_positions_mm[*e as usize];
+        ex_lo = ex_lo.min(p[0] as f64);
+        ex_hi = ex_hi.max(p[0] as f64);
+        ey_lo = ey_lo.min(p[1] as f64);
+        ey_hi = ey_hi.max(p[1] as f64);
+    }
+    let (mut tau_min, mut tau_max) = (f64::MAX, f64::MIN);
+    for ix in 0..nx {
+        for iy in 0..ny {
+            for iz in [0, nz - 1] {
+                let p = grid.position(ix, iy, iz).0;
+                let tx = (n[0] * p[0] + n[1] * p[1] + n[2] * p[2]) * spm - t0;
+                let near_x = p[0].clamp(ex_lo, ex_hi) - p[0];
+                let near_y = p[1].clamp(ey_lo, ey_hi) - p[1];
+                let far_x = (p[0] - ex_lo).abs().max((p[0] - ex_hi).abs());
+                let far_y = (p[1] - ey_lo).abs().max((p[1] - ey_hi).abs());
+                let r_min = (near_x * near_x + near_y * near_y + p[2] * p[2]).sqrt() * spm;
+                let r_max = (far_x * far_x + far_y * far_y + p[2] * p[2]).sqrt() * spm;
+                tau_min = tau_min.min(tx + r_min);
+                tau_max = tau_max.max(tx + r_max);
+            }
+        }
+    }
+    let window_lo = tau_min.floor() as isize - 2;
+    let window_len = (tau_max.ceil() as isize + 3 - window_lo) as usize;
+    (window_lo, window_len)
+}
+
 /// Everything about a grid that the column kernels read, frame after frame.
 pub struct ColumnPlan {
     pub(crate) nz: usize,
@@ -144,35 +186,7 @@ impl ColumnPlan {
             }
         }
 
-        // The window of samples any voxel-element pair can reach: nearest
-        // and farthest element of the aperture's bounding box per voxel.
-        let (mut ex_lo, mut ex_hi, mut ey_lo, mut ey_hi) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
-        for e in &event.rx_channel_elements {
-            let p = seq.probe.element_positions_mm[*e as usize];
-            ex_lo = ex_lo.min(p[0] as f64);
-            ex_hi = ex_hi.max(p[0] as f64);
-            ey_lo = ey_lo.min(p[1] as f64);
-            ey_hi = ey_hi.max(p[1] as f64);
-        }
-        let (mut tau_min, mut tau_max) = (f64::MAX, f64::MIN);
-        for ix in 0..nx {
-            for iy in 0..ny {
-                for iz in [0, nz - 1] {
-                    let p = grid.position(ix, iy, iz).0;
-                    let tx = (n[0] * p[0] + n[1] * p[1] + n[2] * p[2]) * spm - t0;
-                    let near_x = p[0].clamp(ex_lo, ex_hi) - p[0];
-                    let near_y = p[1].clamp(ey_lo, ey_hi) - p[1];
-                    let far_x = (p[0] - ex_lo).abs().max((p[0] - ex_hi).abs());
-                    let far_y = (p[1] - ey_lo).abs().max((p[1] - ey_hi).abs());
-                    let r_min = (near_x * near_x + near_y * near_y + p[2] * p[2]).sqrt() * spm;
-                    let r_max = (far_x * far_x + far_y * far_y + p[2] * p[2]).sqrt() * spm;
-                    tau_min = tau_min.min(tx + r_min);
-                    tau_max = tau_max.max(tx + r_max);
-                }
-            }
-        }
-        let window_lo = tau_min.floor() as isize - 2;
-        let window_len = (tau_max.ceil() as isize + 3 - window_lo) as usize;
+        let (window_lo, window_len) = reach_window(seq, &grid, params);
 
         let chunks = nz.div_ceil(CHUNK);
         let lanes = chunks * CHUNK;
