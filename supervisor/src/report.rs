@@ -66,6 +66,13 @@ fn read_json(path: &Path) -> Option<Value> {
     std::fs::read_to_string(path).ok().and_then(|t| serde_json::from_str(&t).ok())
 }
 
+/// Each beamformer process that tracked, in order: the device asked for,
+/// the engine and the adapter that ran (`beamform-engines.jsonl`).
+fn beamformers(run_dir: &Path) -> Value {
+    let text = std::fs::read_to_string(run_dir.join("beamform-engines.jsonl")).unwrap_or_default();
+    Value::Array(text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect())
+}
+
 /// The tracking grid the beamformer recorded, if it got that far.
 fn tracking_grid(run_dir: &Path) -> Option<Grid> {
     let v = read_json(&run_dir.join("tracking-grid.json"))?;
@@ -251,6 +258,7 @@ pub fn write(run_dir: &Path, cfg: &Pipeline, extra: Value, cpu: Option<&crate::c
     if let Some(e) = plot_error {
         report["plot_error"] = json!(e);
     }
+    report["beamformers"] = beamformers(run_dir);
     // A clean early end (record.when_full = end-run), and why.
     if let Some(why) = summary.get("ended_early").filter(|v| v.is_string()) {
         report["ended_early"] = why.clone();

@@ -173,6 +173,44 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     let g = localise(&run.run_dir, &dir.join("gaussian"), &["--localiser", "gaussian"]);
     assert!(g["rmse_um"].as_f64().unwrap() < lambda_um / 5.0, "{g}");
     assert_eq!(g["localiser"], "gaussian");
+    // The same localisation on GPU volumes (lavapipe in CI: a few frames),
+    // against the CPU's on those frames. The GPU's volumes are the nearer
+    // to the reference beamformer (2.6e-5 of the peak against the CPU
+    // kernels' 2.0e-4 on this recording's bubbles), so the two differ by
+    // the CPU's rounding, which moves a fit by microns, rarely by more.
+    let few = |device: &str| {
+        let out = dir.join(format!("few-{device}"));
+        let o = Command::new(bin_dir().join("ulm"))
+            .arg("localise")
+            .arg(&run.run_dir)
+            .args(["--region", "-4:4,-4:4,26.2:27.8", "--frames", "0..4", "--threads", "2", "--device", device, "--out"])
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "--device {device}: {}", String::from_utf8_lossy(&o.stderr));
+        let rows = std::fs::read_to_string(out.join("localisations.csv")).unwrap();
+        rows.lines()
+            .skip(1)
+            .map(|l| {
+                let v: Vec<f64> = l.split(',').map(|x| x.parse().unwrap()).collect();
+                (v[0] as u64, [v[1], v[2], v[3]])
+            })
+            .collect::<Vec<_>>()
+    };
+    let (cpu, gpu) = (few("cpu"), few("gpu"));
+    assert!(!cpu.is_empty() && cpu.len().abs_diff(gpu.len()) <= 1, "CPU {} localisations, GPU {}", cpu.len(), gpu.len());
+    let apart_um: Vec<f64> = gpu
+        .iter()
+        .map(|(f, g)| {
+            let near =
+                cpu.iter().filter(|(fc, _)| fc == f).map(|(_, c)| (0..3).map(|k| (c[k] - g[k]).powi(2)).sum::<f64>().sqrt()).fold(f64::INFINITY, f64::min);
+            1e3 * near
+        })
+        .collect();
+    let matched = apart_um.iter().filter(|d| **d <= lambda_um / 5.0).count();
+    eprintln!("localise on the GPU: {} localisations, {matched} within lambda/5 of the CPU's, apart (um) {apart_um:.1?}", gpu.len());
+    assert!(matched + 1 >= cpu.len().max(gpu.len()), "{apart_um:?}");
+
     // At 1e4 per mL some bubbles travel in pairs: both classes are there,
     // and add up to the whole.
     for k in ["tp", "fp", "fn"] {

@@ -39,6 +39,8 @@ pub struct LocaliseParams {
     pub frames: Option<Range<u64>>,
     pub every: usize,
     pub threads: usize,
+    /// Where the contrast volumes are beamformed (`beamform.device`'s choices).
+    pub device: beamform::Device,
 }
 
 impl Default for LocaliseParams {
@@ -56,6 +58,7 @@ impl Default for LocaliseParams {
             frames: None,
             every: 1,
             threads: 0,
+            device: beamform::Device::Cpu,
         }
     }
 }
@@ -192,6 +195,7 @@ pub fn run(
         beamformer: params.beamformer,
         envelope_fwhm_mm: params.envelope_fwhm_mm,
         threads: params.threads,
+        device: params.device,
         ..BeamformParams::default()
     };
     let plan = BeamformPlan::new(seq, grid, &das)?;

@@ -202,6 +202,10 @@ struct LocaliseArgs {
     envelope_fwhm_mm: f64,
     #[arg(long, default_value_t = 0)]
     threads: usize,
+    /// Where the contrast volumes are beamformed: "cpu", "gpu" (any
+    /// adapter) or "auto" (a hardware GPU where there is one).
+    #[arg(long, default_value = "cpu")]
+    device: beamform::Device,
 }
 
 impl LocaliseArgs {
@@ -215,6 +219,7 @@ impl LocaliseArgs {
             threads: self.threads,
             localiser: self.localiser,
             beamformer: self.beamformer,
+            device: self.device,
             ..Default::default()
         }
     }

@@ -160,6 +160,7 @@ pub fn process(
         beamformer: l.beamformer,
         envelope_fwhm_mm: l.envelope_fwhm_mm,
         threads,
+        device: l.device,
         ..BeamformParams::default()
     };
     let motion_site = if params.motion.enabled { Some(crate::motion::site(rec, reference_frame, l.voxel_mm, &params.motion, &das)?) } else { None };
