@@ -11,12 +11,18 @@
 //! contiguous row of voxels, summed with two vector multiply-adds per
 //! eight floats.
 //!
-//! The grid's lateral voxels must lie on the lattice (spacing = the pitch,
-//! positions = element positions plus whole pitches); [`lattice_grid`] makes
-//! such a grid. Its depths are free. Interpolating a lattice volume onto
-//! another lateral spacing is not done here: at a 0.3 mm pitch the complex
-//! lateral field is sampled near its Nyquist limit and bilinear
-//! interpolation of I and Q errs by up to a sixth of the peak.
+//! The grid's lateral spacing must be the pitch or a whole part of it
+//! (up to [`MAX_SUBDIVISION`]); its positions and depths are free. A grid
+//! at the pitch / m is m x m sub-lattices, each on the pitch and shifted
+//! from the elements by the same fraction of it: within one, the offset of
+//! a voxel-element pair is `dx * pitch + shift`, and the sharing above
+//! holds. The sub-lattices read one set of planes (the channels are
+//! filtered once) and are summed one after the other ([`Phase`]).
+//! [`lattice_grid`] makes a grid on the elements themselves. Interpolating
+//! a lattice volume onto another lateral spacing is not done here: at a
+//! 0.3 mm pitch the complex lateral field is sampled near its Nyquist
+//! limit and bilinear interpolation of I and Q errs by up to a sixth of
+//! the peak.
 
 use crate::aperture::ElementLattice;
 use crate::error::BeamformError;
@@ -60,6 +66,11 @@ const WEIGHT_ONE: f32 = 4096.0;
 /// 2^31, so full-scale samples cannot overflow.
 const PAIR_RUN: usize = 15;
 
+/// Finest lateral subdivision of the pitch the lattice kernel takes: a grid
+/// whose lateral spacing is the pitch / m (m up to this) is m x m
+/// sub-lattices, each on the pitch.
+pub const MAX_SUBDIVISION: usize = 8;
+
 /// The lattice plan: built once per grid.
 pub struct LatticePlan {
     grid: Grid,
@@ -69,10 +80,26 @@ pub struct LatticePlan {
     origin_mm: [f64; 2],
     /// Lattice cell of each receive channel (None: not on this event).
     channel_cell: Vec<usize>,
-    /// Lattice voxels formed: first index and count per axis.
+    /// The grid's lateral voxels per pitch (1 on the lattice itself).
+    step: [usize; 2],
+    /// The sub-lattices, `ix % step[0]` major, `iy % step[1]` minor.
+    phases: Vec<Phase>,
+    nz: usize,
+    window_lo: isize,
+    window_len: usize,
+    n_samples: usize,
+    pool: rayon::ThreadPool,
+}
+
+/// One sub-lattice of the grid: the voxels `step` apart from its first,
+/// one pitch apart, all at the same lateral shift from the element lattice
+/// (0 for a grid on the lattice). For a voxel and an element `dx` pitches
+/// apart the lateral offset is `dx * pitch + shift`, the same for every
+/// such pair: the lattice kernel's sharing holds within a sub-lattice.
+struct Phase {
+    /// Lattice index of the first voxel and voxels per axis.
     vox_lo: [i64; 2],
     vox_n: [usize; 2],
-    nz: usize,
     /// Taps per (depth, dy, dx); offsets run dy in [dy_lo, dy_lo + n_dy).
     taps: Vec<Tap>,
     pair_taps: Vec<PairTap>,
@@ -82,10 +109,20 @@ pub struct LatticePlan {
     n_dy: usize,
     /// Per (depth, dy): the dx range inside the aperture, as indices into taps.
     dx_range: Vec<(u16, u16)>,
-    window_lo: isize,
-    window_len: usize,
-    n_samples: usize,
-    pool: rayon::ThreadPool,
+    /// Where its sums start in the scratch's `iq` and `power`.
+    iq_at: usize,
+}
+
+impl Phase {
+    /// Voxels per depth row, rounded up to whole tiles.
+    fn tiles(&self) -> usize {
+        self.vox_n[0].div_ceil(TILE)
+    }
+
+    /// Floats of `iq` per depth: (I, Q) of every tile's voxels, every row.
+    fn depth_len(&self) -> usize {
+        self.vox_n[1] * self.tiles() * TILE * 2
+    }
 }
 
 /// Buffers of a lattice plan.
@@ -97,6 +134,7 @@ pub struct LatticeScratch {
     /// Delay-and-sum: per element row and sample, the i16 pairs (this
     /// sample, the next) of re for every padded column, then of im.
     pair_planes: Vec<i16>,
+    /// Every sub-lattice's sums, one after the other.
     iq: Vec<f32>,
     /// CoV only: the sums of squares, laid out as `iq`.
     power: Vec<f32>,
@@ -109,7 +147,8 @@ fn element_lattice(seq: &SequenceDescriptor, event: usize) -> Option<ElementLatt
 
 impl LatticePlan {
     /// Plans the grid, or says why the lattice does not apply (steered
-    /// transmit, elements off a lattice).
+    /// transmit, elements off a lattice, a lateral spacing that is not the
+    /// pitch or a whole part of it).
     pub fn new(seq: &SequenceDescriptor, grid: Grid, params: &BeamformParams) -> Result<LatticePlan, BeamformError> {
         let (f_number, taper_fraction, threads, event) = (params.f_number, params.taper_fraction, params.threads, params.event);
         let rate = Rate::of(seq, params);
@@ -127,99 +166,110 @@ impl LatticePlan {
         if grid.origin_mm.0[2] - 0.5 * grid.spacing_mm[2] <= 0.0 {
             return Err(BeamformError::GridAboveProbe(grid.origin_mm.0[2]));
         }
-        let [_, _, nz] = grid.dims_usize();
-        // The grid's lateral voxels must be lattice points.
-        let mut vox_lo = [0i64; 2];
-        let mut vox_n = [0usize; 2];
+        let [nx, ny, nz] = grid.dims_usize();
+        // The grid's lateral spacing: the pitch, or a whole part of it.
+        let mut step = [1usize; 2];
         for a in 0..2 {
-            let f = (grid.origin_mm.0[a] - origin_mm[a]) / pitch_mm[a];
-            if (grid.spacing_mm[a] - pitch_mm[a]).abs() > 1e-6 * pitch_mm[a] || (f - f.round()).abs() > 1e-4 {
-                return Err(BeamformError::NotALattice("the grid's lateral voxels are not on the element lattice (see lattice_grid)"));
+            let m = (pitch_mm[a] / grid.spacing_mm[a]).round();
+            if !(1.0..=MAX_SUBDIVISION as f64).contains(&m) || (grid.spacing_mm[a] * m - pitch_mm[a]).abs() > 1e-6 * pitch_mm[a] {
+                return Err(BeamformError::NotALattice("the grid's lateral spacing is not the element pitch or a whole part of it (see lattice_grid)"));
             }
-            vox_lo[a] = f.round() as i64;
-            vox_n[a] = grid.dims[a] as usize;
+            step[a] = m as usize;
         }
-        let dx_lo = vox_lo[0] - (n_el[0] as i64 - 1);
-        let n_dx = vox_n[0] + n_el[0] - 1;
-        let dy_lo = vox_lo[1] - (n_el[1] as i64 - 1);
-        let n_dy = vox_n[1] + n_el[1] - 1;
-
         let spm = rate.samples_per_mm(seq);
         let t0 = seq.t0_s * rate.hz;
         let depths: Vec<f64> = (0..nz).map(|k| grid.position(0, 0, k).0[2]).collect();
-        let tau = |dx: i64, dy: i64, z: f64| {
-            let (x, y) = (dx as f64 * pitch_mm[0], dy as f64 * pitch_mm[1]);
+        let (z_lo, z_hi) = (depths[0], *depths.last().unwrap());
+
+        // Each sub-lattice's place on the element lattice: the lattice
+        // index of its first voxel and the shift (mm, in [0, pitch)).
+        struct Place {
+            vox_lo: [i64; 2],
+            vox_n: [usize; 2],
+            shift_mm: [f64; 2],
+        }
+        let mut places = Vec::with_capacity(step[0] * step[1]);
+        for rx in 0..step[0] {
+            for ry in 0..step[1] {
+                let (mut vox_lo, mut shift_mm) = ([0i64; 2], [0f64; 2]);
+                for (a, r) in [(0, rx), (1, ry)] {
+                    let f = (grid.origin_mm.0[a] + r as f64 * grid.spacing_mm[a] - origin_mm[a]) / pitch_mm[a];
+                    // On the lattice to within rounding: no shift at all.
+                    let lo = if (f - f.round()).abs() <= 1e-4 { f.round() } else { f.floor() };
+                    vox_lo[a] = lo as i64;
+                    shift_mm[a] = if lo == f.round() && (f - f.round()).abs() <= 1e-4 { 0.0 } else { (f - lo) * pitch_mm[a] };
+                }
+                let vox_n = [(nx - rx).div_ceil(step[0]), (ny - ry).div_ceil(step[1])];
+                places.push(Place { vox_lo, vox_n, shift_mm });
+            }
+        }
+        let tau = |dx: i64, dy: i64, shift: [f64; 2], z: f64| {
+            let (x, y) = (dx as f64 * pitch_mm[0] + shift[0], dy as f64 * pitch_mm[1] + shift[1]);
             (z + (x * x + y * y + z * z).sqrt()) * spm - t0
         };
-        let z_lo = depths[0];
-        let z_hi = *depths.last().unwrap();
+        // One window of samples for every sub-lattice: their planes are one.
         let mut tau_min = f64::MAX;
         let mut tau_max = f64::MIN;
-        for dy in [0, dy_lo, dy_lo + n_dy as i64 - 1] {
-            for dx in [0, dx_lo, dx_lo + n_dx as i64 - 1] {
-                let (dxc, dyc) = (dx.clamp(dx_lo, dx_lo + n_dx as i64 - 1), dy.clamp(dy_lo, dy_lo + n_dy as i64 - 1));
-                for z in [z_lo, z_hi] {
-                    tau_min = tau_min.min(tau(dxc, dyc, z));
-                    tau_max = tau_max.max(tau(dxc, dyc, z));
+        for p in places.iter().filter(|p| p.vox_n[0] > 0 && p.vox_n[1] > 0) {
+            let (dx_lo, n_dx) = (p.vox_lo[0] - (n_el[0] as i64 - 1), p.vox_n[0] + n_el[0] - 1);
+            let (dy_lo, n_dy) = (p.vox_lo[1] - (n_el[1] as i64 - 1), p.vox_n[1] + n_el[1] - 1);
+            for dy in [0, -1, dy_lo, dy_lo + n_dy as i64 - 1] {
+                for dx in [0, -1, dx_lo, dx_lo + n_dx as i64 - 1] {
+                    let (dxc, dyc) = (dx.clamp(dx_lo, dx_lo + n_dx as i64 - 1), dy.clamp(dy_lo, dy_lo + n_dy as i64 - 1));
+                    for z in [z_lo, z_hi] {
+                        tau_min = tau_min.min(tau(dxc, dyc, p.shift_mm, z));
+                        tau_max = tau_max.max(tau(dxc, dyc, p.shift_mm, z));
+                    }
                 }
             }
         }
         let window_lo = tau_min.floor() as isize - 2;
         let window_len = (tau_max.ceil() as isize + 3 - window_lo) as usize;
 
-        let mut taps = vec![Tap::default(); nz * n_dy * n_dx];
-        let mut pair_taps = vec![PairTap::default(); nz * n_dy * n_dx];
-        let mut dx_range = vec![(0u16, 0u16); nz * n_dy];
-        for (k, &z) in depths.iter().enumerate() {
-            let (kx, ky) = (2.0 * f_number[0] / z, 2.0 * f_number[1] / z);
-            for j in 0..n_dy {
-                let dy = dy_lo + j as i64;
-                let gy = taper((dy.abs() as f64 * pitch_mm[1] * ky) as f32, taper_fraction as f32);
-                let (mut first, mut last) = (u16::MAX, 0u16);
-                for i in 0..n_dx {
-                    let dx = dx_lo + i as i64;
-                    let g = gy * taper((dx.abs() as f64 * pitch_mm[0] * kx) as f32, taper_fraction as f32);
-                    if g == 0.0 {
-                        continue;
+        let mut phases = Vec::with_capacity(places.len());
+        let mut iq_at = 0;
+        for Place { vox_lo, vox_n, shift_mm } in places {
+            let dx_lo = vox_lo[0] - (n_el[0] as i64 - 1);
+            let n_dx = vox_n[0] + n_el[0] - 1;
+            let dy_lo = vox_lo[1] - (n_el[1] as i64 - 1);
+            let n_dy = vox_n[1] + n_el[1] - 1;
+            let mut taps = vec![Tap::default(); nz * n_dy * n_dx];
+            let mut pair_taps = vec![PairTap::default(); nz * n_dy * n_dx];
+            let mut dx_range = vec![(0u16, 0u16); nz * n_dy];
+            for (k, &z) in depths.iter().enumerate() {
+                let (kx, ky) = (2.0 * f_number[0] / z, 2.0 * f_number[1] / z);
+                for j in 0..n_dy {
+                    let dy = dy_lo + j as i64;
+                    let gy = taper(((dy as f64 * pitch_mm[1] + shift_mm[1]).abs() * ky) as f32, taper_fraction as f32);
+                    let (mut first, mut last) = (u16::MAX, 0u16);
+                    for i in 0..n_dx {
+                        let dx = dx_lo + i as i64;
+                        let g = gy * taper(((dx as f64 * pitch_mm[0] + shift_mm[0]).abs() * kx) as f32, taper_fraction as f32);
+                        if g == 0.0 {
+                            continue;
+                        }
+                        let t = tau(dx, dy, shift_mm, z) - window_lo as f64;
+                        let s = t.floor();
+                        let f = (t - s) as f32;
+                        let row_len = 2 * (n_el[0] + 2 * PAD) as i64;
+                        let offset = s as i64 * row_len + 2 * (PAD as i64 - i as i64);
+                        taps[(k * n_dy + j) * n_dx + i] = Tap { offset: offset as i32, w0: g * (1.0 - f), w1: g * f };
+                        let pair_offset = s as i64 * 2 * row_len + 2 * (PAD as i64 - i as i64);
+                        let (w0, w1) = ((g * (1.0 - f) * WEIGHT_ONE).round() as i32, (g * f * WEIGHT_ONE).round() as i32);
+                        pair_taps[(k * n_dy + j) * n_dx + i] = PairTap { offset: pair_offset as i32, weights: (w0 & 0xffff) | (w1 << 16) };
+                        first = first.min(i as u16);
+                        last = last.max(i as u16 + 1);
                     }
-                    let t = tau(dx, dy, z) - window_lo as f64;
-                    let s = t.floor();
-                    let f = (t - s) as f32;
-                    let row_len = 2 * (n_el[0] + 2 * PAD) as i64;
-                    let offset = s as i64 * row_len + 2 * (PAD as i64 - i as i64);
-                    taps[(k * n_dy + j) * n_dx + i] = Tap { offset: offset as i32, w0: g * (1.0 - f), w1: g * f };
-                    let pair_offset = s as i64 * 2 * row_len + 2 * (PAD as i64 - i as i64);
-                    let (w0, w1) = ((g * (1.0 - f) * WEIGHT_ONE).round() as i32, (g * f * WEIGHT_ONE).round() as i32);
-                    pair_taps[(k * n_dy + j) * n_dx + i] = PairTap { offset: pair_offset as i32, weights: (w0 & 0xffff) | (w1 << 16) };
-                    first = first.min(i as u16);
-                    last = last.max(i as u16 + 1);
+                    dx_range[k * n_dy + j] = if first < last { (first, last) } else { (0, 0) };
                 }
-                dx_range[k * n_dy + j] = if first < last { (first, last) } else { (0, 0) };
             }
+            let phase = Phase { vox_lo, vox_n, taps, pair_taps, dx_lo, n_dx, dy_lo, n_dy, dx_range, iq_at };
+            iq_at += nz * phase.depth_len();
+            phases.push(phase);
         }
 
         let pool = crate::workers::worker_pool(threads, "das-lattice", params.idle_workers, params.workers_nicer_by)?;
-        Ok(LatticePlan {
-            grid,
-            n_el,
-            pitch_mm,
-            origin_mm,
-            channel_cell,
-            vox_lo,
-            vox_n,
-            nz,
-            taps,
-            pair_taps,
-            dx_lo,
-            n_dx,
-            dy_lo,
-            n_dy,
-            dx_range,
-            window_lo,
-            window_len,
-            n_samples: seq.n_samples as usize,
-            pool,
-        })
+        Ok(LatticePlan { grid, n_el, pitch_mm, origin_mm, channel_cell, step, phases, nz, window_lo, window_len, n_samples: seq.n_samples as usize, pool })
     }
 
     pub fn grid(&self) -> &Grid {
@@ -240,13 +290,25 @@ impl LatticePlan {
         self.row_len() * self.window_len
     }
 
-    /// Lattice voxels per depth row, rounded up to whole tiles.
-    fn tiles(&self) -> usize {
-        self.vox_n[0].div_ceil(TILE)
+    /// Floats of every sub-lattice's sums.
+    fn iq_len(&self) -> usize {
+        self.phases.iter().map(|p| self.nz * p.depth_len()).sum()
+    }
+
+    /// Where voxel `column * nz + k` of the grid (`column = ix * ny + iy`)
+    /// has its sums in `iq`: the index of its I in the f32 layout (I, Q
+    /// interleaved), and of its tile and place in the pair layout.
+    fn sums_of(&self, column: usize, k: usize) -> (usize, usize) {
+        let ny = self.grid.dims[1] as usize;
+        let (ix, iy) = (column / ny, column % ny);
+        let p = &self.phases[(ix % self.step[0]) * self.step[1] + iy % self.step[1]];
+        let (i, j) = (ix / self.step[0], iy / self.step[1]);
+        let row = p.iq_at + (k * p.vox_n[1] + j) * p.tiles() * TILE * 2;
+        (row + 2 * i, row + (i / TILE) * 2 * TILE + i % TILE)
     }
 
     pub fn scratch(&self, cov: bool) -> LatticeScratch {
-        let iq_len = self.nz * self.vox_n[1] * self.tiles() * TILE * 2;
+        let iq_len = self.iq_len();
         LatticeScratch {
             analytic: vec![0.0; self.n_el[1] * 2 * self.window_len],
             planes: if cov { vec![0.0; self.n_el[1] * self.row_block()] } else { Vec::new() },
@@ -300,13 +362,11 @@ impl LatticePlan {
             });
         });
         self.sum_planes(scratch);
-        let (iq, power) = (&scratch.iq, &scratch.power);
-        let (nz, ny, row_len) = (self.nz, self.vox_n[1], self.tiles() * TILE * 2);
+        let (iq, power, nz) = (&scratch.iq, &scratch.power, self.nz);
         self.pool.install(|| {
             out.par_chunks_mut(nz).enumerate().for_each(|(column, o)| {
-                let (ix, iy) = (column / ny, column % ny);
                 for (k, v) in o.iter_mut().enumerate() {
-                    let i = (k * ny + iy) * row_len + 2 * ix;
+                    let (i, _) = self.sums_of(column, k);
                     let s2 = iq[i] * iq[i] + iq[i + 1] * iq[i + 1];
                     *v = cov.value(s2, power[i] + power[i + 1], column * nz + k);
                 }
@@ -334,19 +394,18 @@ impl LatticePlan {
                 }
             });
             let planes = &scratch.pair_planes;
-            let depth_len = self.vox_n[1] * self.tiles() * TILE * 2;
-            scratch.iq.par_chunks_mut(depth_len).enumerate().for_each(|(k, iq)| sum_depth_pairs(self, planes, k, iq));
+            for phase in &self.phases {
+                let (at, depth_len) = (phase.iq_at, phase.depth_len());
+                scratch.iq[at..at + self.nz * depth_len].par_chunks_mut(depth_len).enumerate().for_each(|(k, iq)| sum_depth_pairs(self, phase, planes, k, iq));
+            }
         });
-        let iq = &scratch.iq;
-        let (nz, ny, row_len) = (self.nz, self.vox_n[1], self.tiles() * TILE * 2);
+        let (iq, nz) = (&scratch.iq, self.nz);
         let scale = 1.0 / (WEIGHT_ONE * gain);
         self.pool.install(|| {
             out.par_chunks_mut(nz).enumerate().for_each(|(column, o)| {
-                let (ix, iy) = (column / ny, column % ny);
                 // Per tile: the eight voxels' I, then their Q.
-                let (tile, n) = (ix / TILE, ix % TILE);
                 for (k, v) in o.iter_mut().enumerate() {
-                    let i = (k * ny + iy) * row_len + tile * 2 * TILE + n;
+                    let (_, i) = self.sums_of(column, k);
                     *v = (iq[i] * iq[i] + iq[i + TILE] * iq[i + TILE]).sqrt() * scale;
                 }
             });
@@ -355,17 +414,19 @@ impl LatticePlan {
     }
 
     /// Sums every depth of the planes in `scratch` into its `iq` and
-    /// `power`.
+    /// `power`, sub-lattice by sub-lattice.
     fn sum_planes(&self, scratch: &mut LatticeScratch) {
         let planes = &scratch.planes;
-        let depth_len = self.vox_n[1] * self.tiles() * TILE * 2;
         self.pool.install(|| {
-            scratch
-                .iq
-                .par_chunks_mut(depth_len)
-                .zip(scratch.power.par_chunks_mut(depth_len))
-                .enumerate()
-                .for_each(|(k, (iq, p))| sum_depth(self, planes, k, iq, p));
+            for phase in &self.phases {
+                let (at, depth_len) = (phase.iq_at, phase.depth_len());
+                let end = at + self.nz * depth_len;
+                scratch.iq[at..end]
+                    .par_chunks_mut(depth_len)
+                    .zip(scratch.power[at..end].par_chunks_mut(depth_len))
+                    .enumerate()
+                    .for_each(|(k, (iq, p))| sum_depth(self, phase, planes, k, iq, p));
+            }
         });
     }
 
@@ -382,12 +443,10 @@ impl LatticePlan {
             }
         }
         self.sum_planes(&mut scratch);
-        let (nz, ny, row_len) = (self.nz, self.vox_n[1], self.tiles() * TILE * 2);
+        let nz = self.nz;
         (0..self.grid.len())
             .map(|voxel| {
-                let (column, k) = (voxel / nz, voxel % nz);
-                let (ix, iy) = (column / ny, column % ny);
-                let i = (k * ny + iy) * row_len + 2 * ix;
+                let (i, _) = self.sums_of(voxel / nz, voxel % nz);
                 [scratch.iq[i], scratch.power[i]]
             })
             .collect()
@@ -398,53 +457,53 @@ impl LatticePlan {
 /// and the squared magnitudes of each interpolated, apodised sample into
 /// `power` (same layout): CoV's sums (delay-and-sum alone runs on i16
 /// pairs, [`sum_depth_pairs`]).
-fn sum_depth(plan: &LatticePlan, planes: &[f32], k: usize, iq: &mut [f32], power: &mut [f32]) {
+fn sum_depth(plan: &LatticePlan, phase: &Phase, planes: &[f32], k: usize, iq: &mut [f32], power: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
         // SAFETY: the CPU has the features the function is compiled for.
-        return unsafe { sum_depth_avx2(plan, planes, k, iq, power) };
+        return unsafe { sum_depth_avx2(plan, phase, planes, k, iq, power) };
     }
-    sum_depth_body(plan, planes, k, iq, power)
+    sum_depth_body(plan, phase, planes, k, iq, power)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn sum_depth_avx2(plan: &LatticePlan, planes: &[f32], k: usize, iq: &mut [f32], power: &mut [f32]) {
-    sum_depth_body(plan, planes, k, iq, power)
+unsafe fn sum_depth_avx2(plan: &LatticePlan, phase: &Phase, planes: &[f32], k: usize, iq: &mut [f32], power: &mut [f32]) {
+    sum_depth_body(plan, phase, planes, k, iq, power)
 }
 
 /// Loop order: element row, then voxel row (so one offset row dy), then
 /// tiles of eight voxels, then the offsets dx; the element row's samples
 /// that one depth reaches stay in L1 throughout.
 #[inline(always)]
-fn sum_depth_body(plan: &LatticePlan, planes: &[f32], k: usize, iq: &mut [f32], power: &mut [f32]) {
+fn sum_depth_body(plan: &LatticePlan, phase: &Phase, planes: &[f32], k: usize, iq: &mut [f32], power: &mut [f32]) {
     iq.fill(0.0);
     power.fill(0.0);
     let row_len = plan.row_len();
     let block = plan.row_block();
-    let tiles = plan.tiles();
+    let tiles = phase.tiles();
     let voxel_row = tiles * TILE * 2;
     let nx_e = plan.n_el[0] as i64;
     for ey in 0..plan.n_el[1] {
         let rows = &planes[ey * block..(ey + 1) * block];
-        for v in 0..plan.vox_n[1] {
-            let iy = plan.vox_lo[1] + v as i64;
-            let j = (iy - ey as i64 - plan.dy_lo) as usize;
-            let (first, last) = plan.dx_range[k * plan.n_dy + j];
+        for v in 0..phase.vox_n[1] {
+            let iy = phase.vox_lo[1] + v as i64;
+            let j = (iy - ey as i64 - phase.dy_lo) as usize;
+            let (first, last) = phase.dx_range[k * phase.n_dy + j];
             if first >= last {
                 continue;
             }
-            let taps = &plan.taps[(k * plan.n_dy + j) * plan.n_dx..][..plan.n_dx];
+            let taps = &phase.taps[(k * phase.n_dy + j) * phase.n_dx..][..phase.n_dx];
             for tile in 0..tiles {
-                let ix0 = plan.vox_lo[0] + (tile * TILE) as i64;
+                let ix0 = phase.vox_lo[0] + (tile * TILE) as i64;
                 // Offsets for which some voxel of the tile meets an element.
-                let lo = ((ix0 - nx_e + 1 - plan.dx_lo).max(0) as usize).max(first as usize);
-                let hi = ((ix0 + TILE as i64 - plan.dx_lo) as usize).min(plan.n_dx).min(last as usize);
+                let lo = ((ix0 - nx_e + 1 - phase.dx_lo).max(0) as usize).max(first as usize);
+                let hi = ((ix0 + TILE as i64 - phase.dx_lo) as usize).min(phase.n_dx).min(last as usize);
                 let out: &mut [f32; 2 * TILE] = (&mut iq[v * voxel_row + tile * 2 * TILE..][..2 * TILE]).try_into().unwrap();
                 // The element under the tile's first voxel for offset dx is
                 // ix0 - dx (it may overhang into the zero pad): the tap's
                 // offset already holds sample * row_len - 2 dx + 2 PAD.
-                let base = 2 * (ix0 - plan.dx_lo) as isize;
+                let base = 2 * (ix0 - phase.dx_lo) as isize;
                 // Two independent sums (even and odd offsets) so that the
                 // multiply-adds do not wait on each other.
                 let mut acc = [[0f32; 2 * TILE]; 2];
@@ -534,17 +593,17 @@ fn fill_pairs_body(re: &mut [f32], im: &mut [f32], gain: f32, rows: &mut [i16], 
 
 /// Every lattice voxel at depth `k` into `iq` (`[row][tile][I x 8, Q x 8]`)
 /// from the i16 pair planes.
-fn sum_depth_pairs(plan: &LatticePlan, planes: &[i16], k: usize, iq: &mut [f32]) {
+fn sum_depth_pairs(plan: &LatticePlan, phase: &Phase, planes: &[i16], k: usize, iq: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU has the features the function is compiled for.
-        return unsafe { sum_depth_pairs_avx2(plan, planes, k, iq) };
+        return unsafe { sum_depth_pairs_avx2(plan, phase, planes, k, iq) };
     }
-    sum_depth_pairs_portable(plan, planes, k, iq)
+    sum_depth_pairs_portable(plan, phase, planes, k, iq)
 }
 
-fn sum_depth_pairs_portable(plan: &LatticePlan, planes: &[i16], k: usize, iq: &mut [f32]) {
-    sum_depth_pairs_body(plan, planes, k, iq, |rows, p0, width, weights, acc_i, acc_q| {
+fn sum_depth_pairs_portable(plan: &LatticePlan, phase: &Phase, planes: &[i16], k: usize, iq: &mut [f32]) {
+    sum_depth_pairs_body(plan, phase, planes, k, iq, |rows, p0, width, weights, acc_i, acc_q| {
         let (w0, w1) = ((weights << 16) >> 16, weights >> 16);
         for n in 0..TILE {
             acc_i[n] += rows[p0 + 2 * n] as i32 * w0 + rows[p0 + 2 * n + 1] as i32 * w1;
@@ -555,9 +614,9 @@ fn sum_depth_pairs_portable(plan: &LatticePlan, planes: &[i16], k: usize, iq: &m
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn sum_depth_pairs_avx2(plan: &LatticePlan, planes: &[i16], k: usize, iq: &mut [f32]) {
+unsafe fn sum_depth_pairs_avx2(plan: &LatticePlan, phase: &Phase, planes: &[i16], k: usize, iq: &mut [f32]) {
     use std::arch::x86_64::*;
-    sum_depth_pairs_body(plan, planes, k, iq, |rows, p0, width, weights, acc_i, acc_q| {
+    sum_depth_pairs_body(plan, phase, planes, k, iq, |rows, p0, width, weights, acc_i, acc_q| {
         // SAFETY: the plan's window and pad keep both pair rows inside this
         // element row's block (see LatticePlan::new); unaligned loads.
         unsafe {
@@ -577,6 +636,7 @@ unsafe fn sum_depth_pairs_avx2(plan: &LatticePlan, planes: &[i16], k: usize, iq:
 #[inline(always)]
 fn sum_depth_pairs_body(
     plan: &LatticePlan,
+    phase: &Phase,
     planes: &[i16],
     k: usize,
     iq: &mut [f32],
@@ -585,25 +645,25 @@ fn sum_depth_pairs_body(
     iq.fill(0.0);
     let block = 2 * plan.row_block();
     let width = plan.row_width();
-    let tiles = plan.tiles();
+    let tiles = phase.tiles();
     let voxel_row = tiles * TILE * 2;
     let nx_e = plan.n_el[0] as i64;
     for ey in 0..plan.n_el[1] {
         let rows = &planes[ey * block..(ey + 1) * block];
-        for v in 0..plan.vox_n[1] {
-            let iy = plan.vox_lo[1] + v as i64;
-            let j = (iy - ey as i64 - plan.dy_lo) as usize;
-            let (first, last) = plan.dx_range[k * plan.n_dy + j];
+        for v in 0..phase.vox_n[1] {
+            let iy = phase.vox_lo[1] + v as i64;
+            let j = (iy - ey as i64 - phase.dy_lo) as usize;
+            let (first, last) = phase.dx_range[k * phase.n_dy + j];
             if first >= last {
                 continue;
             }
-            let taps = &plan.pair_taps[(k * plan.n_dy + j) * plan.n_dx..][..plan.n_dx];
+            let taps = &phase.pair_taps[(k * phase.n_dy + j) * phase.n_dx..][..phase.n_dx];
             for tile in 0..tiles {
-                let ix0 = plan.vox_lo[0] + (tile * TILE) as i64;
-                let lo = ((ix0 - nx_e + 1 - plan.dx_lo).max(0) as usize).max(first as usize);
-                let hi = ((ix0 + TILE as i64 - plan.dx_lo) as usize).min(plan.n_dx).min(last as usize);
+                let ix0 = phase.vox_lo[0] + (tile * TILE) as i64;
+                let lo = ((ix0 - nx_e + 1 - phase.dx_lo).max(0) as usize).max(first as usize);
+                let hi = ((ix0 + TILE as i64 - phase.dx_lo) as usize).min(phase.n_dx).min(last as usize);
                 let out: &mut [f32; 2 * TILE] = (&mut iq[v * voxel_row + tile * 2 * TILE..][..2 * TILE]).try_into().unwrap();
-                let base = 2 * (ix0 - plan.dx_lo) as isize;
+                let base = 2 * (ix0 - phase.dx_lo) as isize;
                 let mut i = lo;
                 while i < hi {
                     // Runs short enough that the i32 sums cannot overflow.
@@ -670,11 +730,12 @@ mod tests {
             x = x.wrapping_mul(1664525).wrapping_add(1013904223);
             *v = if x >> 31 == 1 { i16::MAX } else { (x >> 16) as i16 };
         }
-        let depth_len = plan.vox_n[1] * plan.tiles() * TILE * 2;
+        let phase = &plan.phases[0];
+        let depth_len = phase.depth_len();
         for k in 0..plan.nz {
             let (mut a, mut b) = (vec![0f32; depth_len], vec![0f32; depth_len]);
-            sum_depth_pairs(&plan, &scratch.pair_planes, k, &mut a);
-            sum_depth_pairs_portable(&plan, &scratch.pair_planes, k, &mut b);
+            sum_depth_pairs(&plan, phase, &scratch.pair_planes, k, &mut a);
+            sum_depth_pairs_portable(&plan, phase, &scratch.pair_planes, k, &mut b);
             assert_eq!(a, b, "depth {k}");
             assert!(a.iter().any(|&v| v.abs() > 1e9), "full-scale sums reach past 1e9");
         }

@@ -4,7 +4,7 @@
 use acquire::phantom::Phantom;
 use acquire::synth::Synthesiser;
 use beamform::lattice::lattice_grid;
-use beamform::{BeamformParams, BeamformPlan, Engine, Kernel, locate, reference};
+use beamform::{BeamformParams, BeamformPlan, Beamformer, Contrast, Engine, Kernel, locate, reference};
 use wire::config::Pipeline;
 use wire::sequence::SequenceDescriptor;
 use wire::{Grid, ProbeMm};
@@ -177,13 +177,51 @@ fn the_lattice_kernel_is_exact_on_lattice_voxels() {
     assert!(worst <= 1e-3 * peak, "worst {worst}, peak {peak}");
 }
 
+/// Grids finer than the pitch (a half, a third) and grids on the pitch
+/// but off the element positions are sub-lattices of it: the lattice
+/// kernel forms them, as exactly as it forms the lattice's own voxels,
+/// for delay-and-sum, CoV and AM contrast.
+#[test]
+fn the_lattice_kernel_is_exact_on_grids_finer_than_the_pitch_and_off_it() {
+    let seq = sequence();
+    let cfg = Pipeline::default();
+    let phantom = Phantom::generate(&cfg.phantom, &seq.probe, [20.0, 0.0, 0.0], 45.0, 14);
+    let rf = rf_of(&seq, &phantom, -30.0);
+    let grids = [
+        Grid { origin_mm: ProbeMm([-0.52, 0.37, 24.6]), spacing_mm: [0.1, 0.1, 0.1], dims: [13, 11, 9], _reserved: 0 },
+        Grid { origin_mm: ProbeMm([0.9, -1.0, 25.1]), spacing_mm: [0.15, 0.1, 0.2], dims: [9, 10, 6], _reserved: 0 },
+        Grid { origin_mm: ProbeMm([-1.28, 0.07, 23.0]), spacing_mm: [0.3, 0.3, 0.4], dims: [8, 6, 10], _reserved: 0 },
+    ];
+    for grid in grids {
+        for (what, params) in [
+            ("das", BeamformParams { threads: 2, ..BeamformParams::default() }),
+            ("cov", BeamformParams { threads: 2, beamformer: Beamformer::Cov, envelope_fwhm_mm: 0.2, ..BeamformParams::default() }),
+            ("am", BeamformParams { threads: 2, contrast: Contrast::AmplitudeModulation, ..BeamformParams::default() }),
+        ] {
+            let truth = reference::beamform(&seq, &grid, &params, &rf);
+            let peak = truth.iter().cloned().fold(0f32, f32::max);
+            let plan = BeamformPlan::new(&seq, grid, &params).unwrap();
+            assert_eq!(plan.engine(), Engine::Lattice, "auto takes the lattice for {:?} mm", grid.spacing_mm);
+            let mut scratch = plan.scratch();
+            let mut vol = vec![0f32; grid.len()];
+            plan.beamform(&rf, &mut scratch, &mut vol).unwrap();
+            let worst = truth.iter().zip(&vol).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            eprintln!("{what} on {:?} mm from {:?}: worst {:.1e} of the peak", grid.spacing_mm, grid.origin_mm.0, worst / peak);
+            assert!(worst <= 1e-3 * peak, "{what}, {:?}: worst {worst}, peak {peak}", grid.spacing_mm);
+        }
+    }
+    // A spacing that is no whole part of the pitch stays with the columns.
+    let grid = Grid { spacing_mm: [0.12, 0.1, 0.1], ..grids[0] };
+    assert_ne!(BeamformPlan::new(&seq, grid, &BeamformParams::default()).unwrap().engine(), Engine::Lattice);
+}
+
 #[test]
 fn auto_picks_the_lattice_for_a_plane_wave_and_refuses_it_when_steered() {
     let seq = sequence();
     let grid = Grid::centred(ProbeMm([0.0, 0.0, 25.0]), [0.4; 3], [8, 8, 8]);
     assert_ne!(BeamformPlan::new(&seq, grid, &BeamformParams::default()).unwrap().engine(), Engine::Lattice, "0.4 mm voxels are off the lattice");
     let e = BeamformPlan::new(&seq, grid, &BeamformParams { kernel: Kernel::Lattice, ..BeamformParams::default() }).err().unwrap();
-    assert!(e.to_string().contains("not on the element lattice"), "{e}");
+    assert!(e.to_string().contains("not the element pitch or a whole part of it"), "{e}");
     let grid = lattice_grid(&seq, 0, ProbeMm([0.1, 0.0, 25.0]), [3.0, 3.0, 3.2], 0.4).unwrap();
     assert_eq!(grid.dims, [10, 10, 8]);
     assert_eq!(BeamformPlan::new(&seq, grid, &BeamformParams::default()).unwrap().engine(), Engine::Lattice);
