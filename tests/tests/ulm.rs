@@ -174,10 +174,9 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     assert!(g["rmse_um"].as_f64().unwrap() < lambda_um / 5.0, "{g}");
     assert_eq!(g["localiser"], "gaussian");
     // The same localisation on GPU volumes (lavapipe in CI: a few frames),
-    // against the CPU's on those frames. The GPU's volumes are the nearer
-    // to the reference beamformer (2.6e-5 of the peak against the CPU
-    // kernels' 2.0e-4 on this recording's bubbles), so the two differ by
-    // the CPU's rounding, which moves a fit by microns, rarely by more.
+    // against the CPU's on those frames (measured: every fit within 0.05 um
+    // of the CPU lattice kernel's; a rounding may still tip a fit to its
+    // next optimum, so the bound is lambda/5).
     let few = |device: &str| {
         let out = dir.join(format!("few-{device}"));
         let o = Command::new(bin_dir().join("ulm"))

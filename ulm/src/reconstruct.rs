@@ -74,6 +74,63 @@ pub struct Processed {
     pub frames_computed: usize,
     pub seconds: f64,
     pub frames_per_s: f64,
+    /// Where the computed frames' time went, ms a frame (each step's
+    /// wall time in its worker; with `jobs` > 1 the workers' add up).
+    pub timings_ms_per_frame: Timings,
+}
+
+/// Time spent per step of [`process`]: seconds summed over frames (or
+/// their share, as ms a frame, in [`Processed`]).
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct Timings {
+    /// Reading the frame from the recording and checking its CRC.
+    pub read: f64,
+    /// The tissue's motion: the motion site's volume and its registration.
+    pub motion: f64,
+    /// The mean B-mode's volumes (every `bmode_every`-th frame).
+    pub bmode: f64,
+    /// Beamforming the contrast volume on the moved region.
+    pub contrast: f64,
+    pub denoise: f64,
+    /// Localising the bubbles and adding the power Doppler's sum.
+    pub localise: f64,
+    /// Scoring against the truth, where there is one.
+    pub score: f64,
+    /// Writing the chunks.
+    pub store: f64,
+}
+
+impl Timings {
+    fn add(&mut self, o: &Timings) {
+        for (a, b) in self.steps_mut().into_iter().zip(o.steps()) {
+            *a += b;
+        }
+    }
+
+    fn steps(&self) -> [f64; 8] {
+        [self.read, self.motion, self.bmode, self.contrast, self.denoise, self.localise, self.score, self.store]
+    }
+
+    fn steps_mut(&mut self) -> [&mut f64; 8] {
+        [&mut self.read, &mut self.motion, &mut self.bmode, &mut self.contrast, &mut self.denoise, &mut self.localise, &mut self.score, &mut self.store]
+    }
+
+    /// Seconds over `frames` frames as ms a frame.
+    fn per_frame_ms(&self, frames: usize) -> Timings {
+        let mut t = *self;
+        for v in t.steps_mut() {
+            *v *= 1e3 / frames.max(1) as f64;
+        }
+        t
+    }
+}
+
+/// Runs `f`, adding its wall time to `into` (seconds).
+fn timed<T>(into: &mut f64, f: impl FnOnce() -> T) -> T {
+    let t = std::time::Instant::now();
+    let r = f();
+    *into += t.elapsed().as_secs_f64();
+    r
 }
 
 /// Everything a chunk's worker needs that does not change.
@@ -170,7 +227,7 @@ pub fn process(
     let mine = shard.chunks(chunks.len());
     let pending: Vec<usize> = mine.iter().copied().filter(|&c| !store.is_done(c)).collect();
     let total: usize = pending.iter().map(|&c| chunks[c].len()).sum();
-    let processed = |computed: usize, frames: usize| {
+    let processed = |computed: usize, frames: usize, timings: Timings| {
         let seconds = started.elapsed().as_secs_f64();
         Processed {
             shard: format!("{}/{}", shard.index, shard.count),
@@ -181,10 +238,11 @@ pub fn process(
             frames_computed: frames,
             seconds,
             frames_per_s: frames as f64 / seconds.max(1e-9),
+            timings_ms_per_frame: timings.per_frame_ms(frames),
         }
     };
     if pending.is_empty() {
-        return Ok(processed(0, 0));
+        return Ok(processed(0, 0, Timings::default()));
     }
 
     // The PSF from the first frames' isolated bubbles, the same for every
@@ -210,16 +268,16 @@ pub fn process(
     let setup = Setup { rec, truth, motion_truth, params, das, region, motion_site, psf, reference_frame, wavelength_mm: rec.sequence.wavelength_mm() };
 
     let (next, done, stop) = (AtomicUsize::new(0), AtomicUsize::new(0), AtomicBool::new(false));
-    let work = || -> Result<(), UlmError> {
+    let work = || -> Result<Timings, UlmError> {
         let mut worker = Worker::new(&setup)?;
         while !stop.load(Ordering::Relaxed) {
             let Some(&c) = pending.get(next.fetch_add(1, Ordering::Relaxed)) else { break };
             let (chunk, volumes) = worker.chunk(c, c * params.chunk_frames, chunks[c], &|| progress(done.fetch_add(1, Ordering::Relaxed) + 1, total))?;
-            store.put(&chunk, &volumes)?;
+            timed(&mut worker.timings.store, || store.put(&chunk, &volumes))?;
         }
-        Ok(())
+        Ok(worker.timings)
     };
-    let outcomes: Vec<Result<(), UlmError>> = std::thread::scope(|s| {
+    let outcomes: Vec<Result<Timings, UlmError>> = std::thread::scope(|s| {
         let handles: Vec<_> = (0..params.jobs.min(pending.len()))
             .map(|_| {
                 s.spawn(|| {
@@ -233,8 +291,11 @@ pub fn process(
             .collect();
         handles.into_iter().map(|h| h.join().expect("a chunk worker panicked")).collect()
     });
-    outcomes.into_iter().collect::<Result<Vec<()>, _>>()?;
-    Ok(processed(pending.len(), total))
+    let mut timings = Timings::default();
+    for t in outcomes.into_iter().collect::<Result<Vec<Timings>, _>>()? {
+        timings.add(&t);
+    }
+    Ok(processed(pending.len(), total, timings))
 }
 
 impl Setup<'_> {
@@ -261,6 +322,7 @@ struct Worker<'a> {
     bmode: ShiftedPlans<'a>,
     raw: Vec<f32>,
     clean: Vec<f32>,
+    timings: Timings,
 }
 
 impl<'a> Worker<'a> {
@@ -269,7 +331,7 @@ impl<'a> Worker<'a> {
         let contrast = ShiftedPlans::new(&setup.rec.sequence, setup.region, setup.das.clone(), 24);
         let bmode_das = BeamformParams { contrast: Contrast::BMode, beamformer: beamform::Beamformer::Das, ..setup.das.clone() };
         let bmode = ShiftedPlans::new(&setup.rec.sequence, setup.region, bmode_das, 8);
-        Ok(Worker { setup, motion, contrast, bmode, raw: Vec::new(), clean: Vec::new() })
+        Ok(Worker { setup, motion, contrast, bmode, raw: Vec::new(), clean: Vec::new(), timings: Timings::default() })
     }
 
     /// One chunk (`first`: its first frame's place in the selection): its
@@ -283,15 +345,15 @@ impl<'a> Worker<'a> {
         let mut previous = None;
         for (k, &i) in frames.iter().enumerate() {
             let entry = &rec.frames[i];
-            if !rec.check(i) {
+            if !timed(&mut self.timings.read, || rec.check(i)) {
                 skipped.push(entry.frame);
                 tick();
                 continue;
             }
-            let rf = rec.frame(i)?;
+            let rf = timed(&mut self.timings.read, || rec.frame(i))?;
             let motion = match &mut self.motion {
                 Some(m) => {
-                    let m = m.estimate(&rf, previous)?;
+                    let m = timed(&mut self.timings.motion, || m.estimate(&rf, previous))?;
                     // A frame not trusted starts the next one cold.
                     previous = (m.confidence >= s.params.motion.min_confidence).then_some(m.displacement_mm);
                     m
@@ -310,6 +372,7 @@ impl<'a> Worker<'a> {
             // the reference frame.
             let zone = bubbles::zone_of(&grid, s.psf.half);
             let crowding = bubbles::crowding_mm(&s.psf, &grid);
+            let scored = std::time::Instant::now();
             let truth = s.truth.map(|t| bubbles::truth_near(t, entry.frame, &zone, truth_reach_mm(s.wavelength_mm, crowding) + grid.spacing_mm[0]));
             let score = truth.as_ref().map(|t| {
                 score(
@@ -320,6 +383,7 @@ impl<'a> Worker<'a> {
                     crowding,
                 )
             });
+            self.timings.score += scored.elapsed().as_secs_f64();
             records.push(FrameRecord {
                 frame: entry.frame,
                 t_s: entry.t_acq_ns as f64 * 1e-9,
@@ -352,15 +416,20 @@ impl<'a> Worker<'a> {
         let shift = self.contrast.nearest_shift(d_mm);
         // The moved grid is the reference grid to within half a voxel:
         // summed where the voxels' reference positions lie.
+        let t = &mut self.timings;
         if with_bmode {
-            self.bmode.beamform(rf, shift, &mut self.raw)?;
-            for (a, &b) in sums.bmode.iter_mut().zip(&self.raw) {
-                *a += b as f64;
-            }
-            sums.bmode_frames += 1;
+            timed(&mut t.bmode, || -> Result<(), UlmError> {
+                self.bmode.beamform(rf, shift, &mut self.raw)?;
+                for (a, &b) in sums.bmode.iter_mut().zip(&self.raw) {
+                    *a += b as f64;
+                }
+                sums.bmode_frames += 1;
+                Ok(())
+            })?;
         }
-        let grid = self.contrast.beamform(rf, shift, &mut self.raw)?;
-        denoise(&self.raw, &grid, &l.denoise, &mut self.clean);
+        let grid = timed(&mut t.contrast, || self.contrast.beamform(rf, shift, &mut self.raw))?;
+        timed(&mut t.denoise, || denoise(&self.raw, &grid, &l.denoise, &mut self.clean));
+        let localised = std::time::Instant::now();
         for (a, &v) in sums.power.iter_mut().zip(&self.raw) {
             *a += (v as f64) * (v as f64);
         }
@@ -382,6 +451,7 @@ impl<'a> Worker<'a> {
                 }),
             })
             .collect();
+        self.timings.localise += localised.elapsed().as_secs_f64();
         Ok((found, grid))
     }
 }
