@@ -195,9 +195,10 @@ impl LatticePlan {
                 for (a, r) in [(0, rx), (1, ry)] {
                     let f = (grid.origin_mm.0[a] + r as f64 * grid.spacing_mm[a] - origin_mm[a]) / pitch_mm[a];
                     // On the lattice to within rounding: no shift at all.
-                    let lo = if (f - f.round()).abs() <= 1e-4 { f.round() } else { f.floor() };
+                    let on_lattice = (f - f.round()).abs() <= 1e-4;
+                    let lo = if on_lattice { f.round() } else { f.floor() };
                     vox_lo[a] = lo as i64;
-                    shift_mm[a] = if lo == f.round() && (f - f.round()).abs() <= 1e-4 { 0.0 } else { (f - lo) * pitch_mm[a] };
+                    shift_mm[a] = if on_lattice { 0.0 } else { (f - lo) * pitch_mm[a] };
                 }
                 let vox_n = [(nx - rx).div_ceil(step[0]), (ny - ry).div_ceil(step[1])];
                 places.push(Place { vox_lo, vox_n, shift_mm });
@@ -295,16 +296,17 @@ impl LatticePlan {
         self.phases.iter().map(|p| self.nz * p.depth_len()).sum()
     }
 
-    /// Where voxel `column * nz + k` of the grid (`column = ix * ny + iy`)
-    /// has its sums in `iq`: the index of its I in the f32 layout (I, Q
-    /// interleaved), and of its tile and place in the pair layout.
-    fn sums_of(&self, column: usize, k: usize) -> (usize, usize) {
+    /// Where a column of the grid (`column = ix * ny + iy`) has its sums in
+    /// `iq`: the index of its first depth's I in the f32 layout (I, Q
+    /// interleaved) and in the pair layout (a tile's eight I, then its Q),
+    /// and the step from one depth to the next.
+    fn column_sums(&self, column: usize) -> (usize, usize, usize) {
         let ny = self.grid.dims[1] as usize;
         let (ix, iy) = (column / ny, column % ny);
         let p = &self.phases[(ix % self.step[0]) * self.step[1] + iy % self.step[1]];
         let (i, j) = (ix / self.step[0], iy / self.step[1]);
-        let row = p.iq_at + (k * p.vox_n[1] + j) * p.tiles() * TILE * 2;
-        (row + 2 * i, row + (i / TILE) * 2 * TILE + i % TILE)
+        let row = p.iq_at + j * p.tiles() * TILE * 2;
+        (row + 2 * i, row + (i / TILE) * 2 * TILE + i % TILE, p.depth_len())
     }
 
     pub fn scratch(&self, cov: bool) -> LatticeScratch {
@@ -365,8 +367,9 @@ impl LatticePlan {
         let (iq, power, nz) = (&scratch.iq, &scratch.power, self.nz);
         self.pool.install(|| {
             out.par_chunks_mut(nz).enumerate().for_each(|(column, o)| {
+                let (first, _, step) = self.column_sums(column);
                 for (k, v) in o.iter_mut().enumerate() {
-                    let (i, _) = self.sums_of(column, k);
+                    let i = first + k * step;
                     let s2 = iq[i] * iq[i] + iq[i + 1] * iq[i + 1];
                     *v = cov.value(s2, power[i] + power[i + 1], column * nz + k);
                 }
@@ -404,8 +407,9 @@ impl LatticePlan {
         self.pool.install(|| {
             out.par_chunks_mut(nz).enumerate().for_each(|(column, o)| {
                 // Per tile: the eight voxels' I, then their Q.
+                let (_, first, step) = self.column_sums(column);
                 for (k, v) in o.iter_mut().enumerate() {
-                    let (_, i) = self.sums_of(column, k);
+                    let i = first + k * step;
                     *v = (iq[i] * iq[i] + iq[i + TILE] * iq[i + TILE]).sqrt() * scale;
                 }
             });
@@ -446,7 +450,8 @@ impl LatticePlan {
         let nz = self.nz;
         (0..self.grid.len())
             .map(|voxel| {
-                let (i, _) = self.sums_of(voxel / nz, voxel % nz);
+                let (first, _, step) = self.column_sums(voxel / nz);
+                let i = first + (voxel % nz) * step;
                 [scratch.iq[i], scratch.power[i]]
             })
             .collect()

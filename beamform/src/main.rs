@@ -169,6 +169,10 @@ fn bench(args: BenchArgs) -> Result<(), Box<dyn std::error::Error>> {
         ("coarse_tracking_cube_am", cube, &am, 21, false),
         ("fine_0.1mm_am_cov", fine, &am_cov, 5, false),
     ];
+    let interval_ms = 1e3 / cfg.sequence.volume_rate_hz;
+    // What "auto" takes on this machine with these threads, from the
+    // whole aperture's cube.
+    let mut auto_aperture = None;
     let mut out = serde_json::Map::new();
     for (name, grid, params, runs, from_iq) in cases {
         let case_seq = if from_iq { &iq_seq } else { &seq };
@@ -188,6 +192,9 @@ fn bench(args: BenchArgs) -> Result<(), Box<dyn std::error::Error>> {
             }
             done
         })?;
+        if name == "coarse_tracking_cube" {
+            auto_aperture = Some(tracking::keeps_whole_aperture(ms, &plan, rayon::current_num_threads(), interval_ms));
+        }
         let elements = beamform::aperture::elements(&seq, params.aperture, params.aperture_centre_mm)?.len();
         #[cfg_attr(not(feature = "gpu"), allow(unused_mut))]
         let mut case = serde_json::json!({
@@ -221,16 +228,10 @@ fn bench(args: BenchArgs) -> Result<(), Box<dyn std::error::Error>> {
     out.insert("samples".into(), serde_json::json!(seq.n_samples));
     out.insert("threads".into(), serde_json::json!(rayon::current_num_threads()));
     out.insert("device".into(), serde_json::json!(args.device));
-    let interval_ms = 1e3 / cfg.sequence.volume_rate_hz;
     out.insert("frame_interval_ms".into(), serde_json::json!(interval_ms));
-    // What "auto" takes on this machine with these threads.
-    let whole = out["coarse_tracking_cube"]["median_ms"].as_f64().unwrap_or(f64::INFINITY);
-    let (keep, budget) = tracking::keeps_whole_aperture(whole, rayon::current_num_threads(), tracking::cores(), interval_ms);
+    let (keep, cost, budget) = auto_aperture.expect("the cases hold the whole aperture's cube");
     let auto = if keep { ReceiveAperture::All } else { ReceiveAperture::BUDGET };
-    out.insert(
-        "auto_aperture".into(),
-        serde_json::json!({"chooses": auto.to_string(), "whole_aperture_core_ms": whole * rayon::current_num_threads() as f64, "budget_core_ms": budget}),
-    );
+    out.insert("auto_aperture".into(), serde_json::json!({"chooses": auto.to_string(), "whole_aperture_core_ms": cost, "budget_core_ms": budget}));
     println!("{}", serde_json::to_string_pretty(&serde_json::Value::Object(out))?);
     Ok(())
 }

@@ -55,7 +55,7 @@ enum EnginePlan {
 /// comes, and per virtual channel the frame rows it is composed from.
 #[cfg(feature = "gpu")]
 struct GpuFrame {
-    gpu: std::sync::Arc<crate::gpu::Gpu>,
+    gpu: GpuHandle,
     rows: Vec<i32>,
     rows_per_channel: usize,
     frame_len: usize,
@@ -106,9 +106,14 @@ pub struct Scratch {
 enum EngineScratch {
     Column(ColumnScratch),
     Lattice(LatticeScratch),
-    /// IQ only: the analytic rows made on the host, `(re, im)` per sample.
+    /// IQ only: the analytic rows made on the host, `(re, im)` per
+    /// sample, and one channel's window of each on the way.
     #[cfg(feature = "gpu")]
-    Gpu(Vec<f32>),
+    Gpu {
+        rows: Vec<f32>,
+        re: Vec<f32>,
+        im: Vec<f32>,
+    },
 }
 
 /// Where a frame's voxels go: their values (magnitude, CoV), or the
@@ -191,7 +196,6 @@ impl BeamformPlan {
         let rate = Rate::of(seq, params);
         let event = &seq.events[params.event];
         let spm = rate.samples_per_mm(seq);
-        let [ax, ay] = event.plane_wave_angles_rad;
         let taps = match &signal {
             Signal::Rf(fir) => fir.flat_taps(),
             // IQ rows are made on the host.
@@ -215,7 +219,7 @@ impl BeamformPlan {
             taps,
             upsample: rate.per_input,
             samples_per_mm: spm,
-            direction: [ax.sin(), ay.sin(), (1.0 - ax.sin().powi(2) - ay.sin().powi(2)).max(0.0).sqrt()],
+            direction: crate::signal::plane_wave_direction(event.plane_wave_angles_rad),
             t0_samples: seq.t0_s * rate.hz,
             f_number: params.f_number,
             taper: params.taper_fraction,
@@ -341,7 +345,11 @@ impl BeamformPlan {
             EnginePlan::Lattice(l) => EngineScratch::Lattice(l.scratch(self.beamformer == Beamformer::Cov)),
             EnginePlan::Column(c) => EngineScratch::Column(c.scratch()),
             #[cfg(feature = "gpu")]
-            EnginePlan::Gpu(g) => EngineScratch::Gpu(if matches!(self.input, Input::Iq { .. }) { vec![0.0; g.analytic_len()] } else { Vec::new() }),
+            EnginePlan::Gpu(g) => {
+                let iq = matches!(self.input, Input::Iq { .. });
+                let sized = |n: usize| if iq { vec![0.0; n] } else { Vec::new() };
+                EngineScratch::Gpu { rows: sized(g.analytic_len()), re: sized(self.window.1), im: sized(self.window.1) }
+            }
         };
         Scratch { engine, composed, composed_iq }
     }
@@ -429,14 +437,16 @@ impl BeamformPlan {
                 }
             }
             #[cfg(feature = "gpu")]
-            (EnginePlan::Gpu(g), EngineScratch::Gpu(rows), out) => {
+            (EnginePlan::Gpu(g), EngineScratch::Gpu { rows, re, im }, out) => {
                 // IQ: the analytic rows on the host, beamformed on the device.
                 let (lo, len) = self.window;
-                let (mut re, mut im) = (vec![0f32; len], vec![0f32; len]);
+                if re.len() != len || im.len() != len {
+                    return Err(BeamformError::ScratchMismatch);
+                }
                 for (ch, row) in rows.chunks_exact_mut(2 * len).enumerate() {
                     re.fill(0.0);
                     im.fill(0.0);
-                    self.signal.window_f32(data, ch, self.n_samples, lo, &mut re, &mut im);
+                    self.signal.window_f32(data, ch, self.n_samples, lo, re, im);
                     for (k, pair) in row.chunks_exact_mut(2).enumerate() {
                         pair[0] = re[k];
                         pair[1] = im[k];

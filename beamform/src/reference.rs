@@ -50,8 +50,7 @@ pub fn beamform_channels(seq: &SequenceDescriptor, grid: &Grid, params: &Beamfor
     let signal = Signal::new(seq, params, (0, 0));
     let spm = rate.samples_per_mm(seq);
     let t0 = seq.t0_s * rate.hz;
-    let [ax, ay] = event.plane_wave_angles_rad;
-    let n = [ax.sin(), ay.sin(), (1.0 - ax.sin().powi(2) - ay.sin().powi(2)).max(0.0).sqrt()];
+    let n = crate::signal::plane_wave_direction(event.plane_wave_angles_rad);
     let [nx, ny, nz] = grid.dims_usize();
     let mut out = vec![0f32; grid.len()];
     for ix in 0..nx {

@@ -165,6 +165,12 @@ impl Cov<'_> {
     }
 }
 
+/// The unit direction a plane wave steered by `[ax, ay]` (rad) travels
+/// in: its wavefront reaches `p` at `n . p / c`.
+pub(crate) fn plane_wave_direction([ax, ay]: [f64; 2]) -> [f64; 3] {
+    [ax.sin(), ay.sin(), (1.0 - ax.sin().powi(2) - ay.sin().powi(2)).max(0.0).sqrt()]
+}
+
 /// Smoothstep taper of the receive aperture: 1 inside, falling to 0 at u = 1.
 #[inline(always)]
 pub(crate) fn taper(u: f32, width: f32) -> f32 {

@@ -43,12 +43,26 @@ pub const GPU_WHOLE_APERTURE_SHARE: f64 = 0.5;
 /// it alone.
 const CLEARLY_OVER: f64 = 4.0;
 
-/// Whether `auto` keeps the whole aperture whose cube took `wall_ms` on
-/// `threads` threads of a machine of `cores`, frames `interval_ms` apart;
-/// and the CPU budget it was held to, core-ms per frame.
-pub fn keeps_whole_aperture(wall_ms: f64, threads: usize, cores: usize, interval_ms: f64) -> (bool, f64) {
-    let budget = WHOLE_APERTURE_SHARE * cores as f64 * interval_ms;
-    (wall_ms * threads as f64 <= budget, budget)
+/// What `auto` holds the whole aperture's cube to on `plan`'s engine,
+/// timed on `threads` threads, frames `interval_ms` apart: the cores one
+/// millisecond of its wall time takes, and the budget a frame (core-ms;
+/// GPU-ms on a hardware GPU, which has the interval to itself; a software
+/// GPU such as lavapipe runs on every core, whatever `threads` says).
+pub fn whole_aperture_budget(plan: &BeamformPlan, threads: usize, interval_ms: f64) -> (usize, f64) {
+    let cpu_budget = WHOLE_APERTURE_SHARE * cores() as f64 * interval_ms;
+    match plan_gpu_is_hardware(plan) {
+        Some(true) => (1, GPU_WHOLE_APERTURE_SHARE * interval_ms),
+        Some(false) => (cores(), cpu_budget),
+        None => (threads, cpu_budget),
+    }
+}
+
+/// Whether `auto` keeps the whole aperture whose cube took `wall_ms` with
+/// `plan` (see [`whole_aperture_budget`]); and its cost and budget a frame.
+pub fn keeps_whole_aperture(wall_ms: f64, plan: &BeamformPlan, threads: usize, interval_ms: f64) -> (bool, f64, f64) {
+    let (cores_taken, budget) = whole_aperture_budget(plan, threads, interval_ms);
+    let cost = wall_ms * cores_taken as f64;
+    (cost <= budget, cost, budget)
 }
 
 /// The machine's cores, as the worker pools count them.
@@ -80,22 +94,14 @@ pub fn plan(seq: &SequenceDescriptor, params: &BeamformParams, b: &Beamform, cen
         return Ok(Tracking { plan, grid, aperture: params.aperture, whole_aperture_core_ms: None });
     }
     // Timed on one thread: its cost in core-ms, without taking the cores
-    // from the scanner while the acquisition has begun. On a hardware GPU
-    // the cost is the GPU's wall time, against its own share of the
-    // interval; a software one (lavapipe) runs on the CPU's cores, and its
-    // wall time counts as theirs.
+    // from the scanner while the acquisition has begun (on a GPU, by
+    // whole_aperture_budget's rule).
     let grid = crate::grids::tracking_cube(seq, params.event, b, ReceiveAperture::All, centre);
     let one_thread = BeamformPlan::new(seq, grid, &BeamformParams { aperture: ReceiveAperture::All, threads: 1, ..params.clone() })?;
-    // The cores whose time one millisecond of its wall time takes, and the
-    // core-ms (GPU-ms on a hardware GPU) per frame it may cost.
-    let (cores_taken, budget) = match plan_gpu_is_hardware(&one_thread) {
-        Some(true) => (1, GPU_WHOLE_APERTURE_SHARE * interval_ms),
-        Some(false) => (cores(), WHOLE_APERTURE_SHARE * cores() as f64 * interval_ms),
-        None => (1, WHOLE_APERTURE_SHARE * cores() as f64 * interval_ms),
-    };
-    let core_ms = cost_ms(&one_thread, rf, budget / cores_taken as f64)? * cores_taken as f64;
+    let (cores_taken, budget) = whole_aperture_budget(&one_thread, 1, interval_ms);
+    let wall_ms = cost_ms(&one_thread, rf, budget / cores_taken as f64)?;
+    let (keep, core_ms, budget) = keeps_whole_aperture(wall_ms, &one_thread, 1, interval_ms);
     drop(one_thread);
-    let keep = core_ms <= budget;
     let aperture = if keep { ReceiveAperture::All } else { ReceiveAperture::BUDGET };
     let (plan, grid) = planned(aperture)?;
     Ok(Tracking { plan, grid, aperture, whole_aperture_core_ms: Some((core_ms, budget)) })
@@ -129,10 +135,9 @@ fn plan_gpu_is_hardware(plan: &BeamformPlan) -> Option<bool> {
 }
 
 /// Whether `b` can be planned on `seq` at all: its aperture holds
-/// elements, its cube voxels, and `device = "gpu"` an adapter (its
-/// shaders and limits are the stage's to check, on the device). What
-/// `supervisor start` checks before
-/// anything runs, with the key to change.
+/// elements, its cube voxels, and `device = "gpu"` an adapter (its shaders
+/// and limits are the stage's to check, on the device). What `supervisor
+/// start` checks before anything runs, with the key to change.
 pub fn check(seq: &SequenceDescriptor, b: &Beamform) -> Result<(), String> {
     let params = BeamformParams::from_config(b).map_err(|e| e.to_string())?;
     let aperture = if params.aperture == ReceiveAperture::Auto { ReceiveAperture::BUDGET } else { params.aperture };

@@ -41,6 +41,21 @@ fn argmax(v: &[f32]) -> usize {
     v.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).unwrap().0
 }
 
+/// One frame beamformed on `grid` as `params` plan it: the engine the
+/// plan took, and the volume.
+fn formed(seq: &SequenceDescriptor, grid: Grid, params: &BeamformParams, rf: &[i16]) -> (Engine, Vec<f32>) {
+    let plan = BeamformPlan::new(seq, grid, params).unwrap();
+    let mut scratch = plan.scratch();
+    let mut vol = vec![0f32; grid.len()];
+    plan.beamform(rf, &mut scratch, &mut vol).unwrap();
+    (plan.engine(), vol)
+}
+
+/// The worst voxel's difference of `vol` from `truth`, and `truth`'s peak.
+fn worst_and_peak(truth: &[f32], vol: &[f32]) -> (f32, f32) {
+    (truth.iter().zip(vol).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max), truth.iter().cloned().fold(0f32, f32::max))
+}
+
 /// Points on voxel centres: the envelope's axial width (about 0.12 mm at
 /// 70% bandwidth) is far below the 0.4 mm voxel, so a point between voxel
 /// depths would peak wherever the coarse samples best catch the PSF's
@@ -101,14 +116,10 @@ fn fast_kernels_match_the_reference_on_a_phantom() {
     let grid = Grid::centred(ProbeMm([0.2, -0.1, 25.0]), [0.4; 3], [9, 7, 40]);
     let params = BeamformParams { threads: 2, ..BeamformParams::default() };
     let truth = reference::beamform(&seq, &grid, &params, &rf);
-    let peak = truth.iter().cloned().fold(0f32, f32::max);
     for kernel in kernels() {
-        let plan = BeamformPlan::new(&seq, grid, &BeamformParams { kernel, ..params.clone() }).unwrap();
-        assert_eq!(plan.engine().name(), kernel.name());
-        let mut scratch = plan.scratch();
-        let mut vol = vec![0f32; grid.len()];
-        plan.beamform(&rf, &mut scratch, &mut vol).unwrap();
-        let worst = truth.iter().zip(&vol).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        let (engine, vol) = formed(&seq, grid, &BeamformParams { kernel, ..params.clone() }, &rf);
+        assert_eq!(engine.name(), kernel.name());
+        let (worst, peak) = worst_and_peak(&truth, &vol);
         // Fixed-point delays (1/16384 sample) and f32 sums: 0.1 % of the peak.
         assert!(worst <= 1e-3 * peak, "kernel {kernel:?}: worst {worst}, peak {peak}");
         assert_eq!(argmax(&vol), argmax(&truth), "kernel {kernel:?}: the brightest voxel moved");
@@ -126,13 +137,9 @@ fn band_limited_kernels_match_the_band_limited_reference() {
     let columns = Grid::centred(ProbeMm([0.1, 0.2, 25.0]), [0.4; 3], [6, 5, 12]);
     for (grid, kernels) in [(lattice, vec![Kernel::Lattice]), (columns, kernels())] {
         let truth = reference::beamform(&seq, &grid, &params, &rf);
-        let peak = truth.iter().cloned().fold(0f32, f32::max);
         for kernel in kernels {
-            let plan = BeamformPlan::new(&seq, grid, &BeamformParams { kernel, ..params.clone() }).unwrap();
-            let mut scratch = plan.scratch();
-            let mut vol = vec![0f32; grid.len()];
-            plan.beamform(&rf, &mut scratch, &mut vol).unwrap();
-            let worst = truth.iter().zip(&vol).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            let (_, vol) = formed(&seq, grid, &BeamformParams { kernel, ..params.clone() }, &rf);
+            let (worst, peak) = worst_and_peak(&truth, &vol);
             assert!(worst <= 1e-3 * peak, "kernel {kernel:?}: worst {worst}, peak {peak}");
         }
     }
@@ -168,12 +175,8 @@ fn the_lattice_kernel_is_exact_on_lattice_voxels() {
     let grid = Grid { origin_mm: ProbeMm([-1.35, 3.9, 22.0]), spacing_mm: [0.3, 0.3, 0.4], dims: [9, 8, 20], _reserved: 0 };
     let params = BeamformParams { threads: 2, kernel: Kernel::Lattice, ..BeamformParams::default() };
     let truth = reference::beamform(&seq, &grid, &params, &rf);
-    let peak = truth.iter().cloned().fold(0f32, f32::max);
-    let plan = BeamformPlan::new(&seq, grid, &params).unwrap();
-    let mut scratch = plan.scratch();
-    let mut vol = vec![0f32; grid.len()];
-    plan.beamform(&rf, &mut scratch, &mut vol).unwrap();
-    let worst = truth.iter().zip(&vol).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+    let (_, vol) = formed(&seq, grid, &params, &rf);
+    let (worst, peak) = worst_and_peak(&truth, &vol);
     assert!(worst <= 1e-3 * peak, "worst {worst}, peak {peak}");
 }
 
@@ -199,13 +202,9 @@ fn the_lattice_kernel_is_exact_on_grids_finer_than_the_pitch_and_off_it() {
             ("am", BeamformParams { threads: 2, contrast: Contrast::AmplitudeModulation, ..BeamformParams::default() }),
         ] {
             let truth = reference::beamform(&seq, &grid, &params, &rf);
-            let peak = truth.iter().cloned().fold(0f32, f32::max);
-            let plan = BeamformPlan::new(&seq, grid, &params).unwrap();
-            assert_eq!(plan.engine(), Engine::Lattice, "auto takes the lattice for {:?} mm", grid.spacing_mm);
-            let mut scratch = plan.scratch();
-            let mut vol = vec![0f32; grid.len()];
-            plan.beamform(&rf, &mut scratch, &mut vol).unwrap();
-            let worst = truth.iter().zip(&vol).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            let (engine, vol) = formed(&seq, grid, &params, &rf);
+            assert_eq!(engine, Engine::Lattice, "auto takes the lattice for {:?} mm", grid.spacing_mm);
+            let (worst, peak) = worst_and_peak(&truth, &vol);
             eprintln!("{what} on {:?} mm from {:?}: worst {:.1e} of the peak", grid.spacing_mm, grid.origin_mm.0, worst / peak);
             assert!(worst <= 1e-3 * peak, "{what}, {:?}: worst {worst}, peak {peak}", grid.spacing_mm);
         }

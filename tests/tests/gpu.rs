@@ -54,6 +54,7 @@ fn a_swap_to_the_gpu_whose_device_is_then_lost_comes_back_on_the_cpu() {
     let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let run = started_demo("gpu-swap", &RUN, &[]);
     std::thread::sleep(Duration::from_millis(1500));
+    let frame = run.status().and_then(|s| s["frames"]["last_commanded"].as_u64()).expect("a frame count");
     // The GPU beamformer replaces the CPU's while the run goes, and loses
     // its device 3 s later.
     let out = std::process::Command::new(tests::bin_dir().join("supervisor"))
@@ -77,6 +78,16 @@ fn a_swap_to_the_gpu_whose_device_is_then_lost_comes_back_on_the_cpu() {
     assert_eq!(names[1], "gpu", "{engines:?}");
     assert_ne!(names[2], "gpu", "after the loss the restart policy brings back a CPU beamformer: {engines:?}");
     assert_eq!(r["stage_restarts"]["beamform"], 1, "{}", r["stage_restarts"]);
+    // The handover's gap, as tests/faults.rs measures the CPU's (the GPU
+    // compiles its shaders after it takes over; on lavapipe its cadence is
+    // its own).
+    let sent = tests::sent_frames(&run.run_dir);
+    let longest = |from: u64, to: u64| sent.windows(2).filter(|w| w[1] > from && w[0] < to).map(|w| w[1] - w[0]).max().unwrap_or(0);
+    eprintln!(
+        "swap to the GPU at frame {frame}: longest gap between targets in the second after it, {} frames (in the second before, {})",
+        longest(frame, frame + 85),
+        longest(frame.saturating_sub(85), frame)
+    );
     let ev = events(&run.run_dir);
     assert!(ev.iter().any(|e| e.cause == "stage-swapped"), "{ev:?}");
     let log = std::fs::read_to_string(run.run_dir.join("logs/beamform.log")).unwrap();

@@ -204,7 +204,7 @@ struct LocaliseArgs {
     threads: usize,
     /// Where the contrast volumes are beamformed: "cpu", "gpu" (any
     /// adapter) or "auto" (a hardware GPU where there is one).
-    #[arg(long, default_value = "cpu")]
+    #[arg(long, default_value_t = beamform::Device::Cpu)]
     device: beamform::Device,
 }
 

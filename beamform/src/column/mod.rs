@@ -82,8 +82,7 @@ pub(crate) fn reach_window(seq: &SequenceDescriptor, grid: &Grid, params: &Beamf
     let rate = Rate::of(seq, params);
     let spm = rate.samples_per_mm(seq);
     let [nx, ny, nz] = grid.dims_usize();
-    let [ax, ay] = event.plane_wave_angles_rad;
-    let n = [ax.sin(), ay.sin(), (1.0 - ax.sin().powi(2) - ay.sin().powi(2)).max(0.0).sqrt()];
+    let n = crate::signal::plane_wave_direction(event.plane_wave_angles_rad);
     let t0 = seq.t0_s * rate.hz;
     let (mut ex_lo, mut ex_hi, mut ey_lo, mut ey_hi) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
     for e in &event.rx_channel_elements {
@@ -172,8 +171,7 @@ impl ColumnPlan {
             .collect();
 
         // Plane-wave transmit: the wavefront reaches p at n . p / c.
-        let [ax, ay] = event.plane_wave_angles_rad;
-        let n = [ax.sin(), ay.sin(), (1.0 - ax.sin().powi(2) - ay.sin().powi(2)).max(0.0).sqrt()];
+        let n = crate::signal::plane_wave_direction(event.plane_wave_angles_rad);
         let t0 = seq.t0_s * rate.hz;
 
         let mut columns = Vec::with_capacity(nx * ny);

@@ -85,8 +85,8 @@ pub struct Beamform {
     pub aperture: String,
     /// Where the volumes are beamformed: "cpu" (the column and lattice
     /// kernels), "gpu" (the GPU engine on the first adapter the system
-    /// offers, a software one such as Mesa's lavapipe included; the stage
-    /// fails at start when there is none) or "auto" (a hardware GPU where
+    /// offers, a software one such as Mesa's lavapipe included; `supervisor
+    /// start` refuses the pipeline when there is none) or "auto" (a hardware GPU where
     /// one is found, else the CPU). The report and the stage's log name the
     /// adapter that ran. Default "cpu".
     pub device: Device,
