@@ -7,7 +7,7 @@
 
 use std::io::Write;
 use std::net::{Shutdown, SocketAddr, TcpListener, TcpStream};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -24,6 +24,15 @@ type Bytes = Arc<Vec<u8>>;
 
 struct Client {
     queue: SyncSender<Bytes>,
+    /// Set by the client's reader or writer when its connection ends, so the
+    /// client is gone at once, not at the next message its writer fails on.
+    closed: Arc<AtomicBool>,
+}
+
+impl Client {
+    fn is_closed(&self) -> bool {
+        self.closed.load(Ordering::Relaxed)
+    }
 }
 
 #[derive(Default)]
@@ -74,6 +83,7 @@ impl IgtlServer {
     pub fn send(&self, message: Vec<u8>) {
         let message = Arc::new(message);
         let mut clients = self.shared.clients.lock().unwrap_or_else(|p| p.into_inner());
+        clients.retain(|c| !c.is_closed());
         clients.retain(|c| match c.queue.try_send(message.clone()) {
             Ok(()) => {
                 self.shared.sent.fetch_add(1, Ordering::Relaxed);
@@ -99,7 +109,7 @@ impl IgtlServer {
 
     pub fn counts(&self) -> IgtlCounts {
         IgtlCounts {
-            clients: self.shared.clients.lock().map(|c| c.len()).unwrap_or(0),
+            clients: self.shared.clients.lock().map(|c| c.iter().filter(|c| !c.is_closed()).count()).unwrap_or(0),
             connections: self.shared.connections.load(Ordering::Relaxed),
             messages_sent: self.shared.sent.load(Ordering::Relaxed),
             messages_dropped: self.shared.dropped.load(Ordering::Relaxed),
@@ -109,8 +119,7 @@ impl IgtlServer {
 
 fn accept(shared: &Arc<Shared>, stream: TcpStream) {
     let mut clients = shared.clients.lock().unwrap_or_else(|p| p.into_inner());
-    // An empty message is skipped by the writer: it only finds the clients that are gone.
-    clients.retain(|c| !matches!(c.queue.try_send(Arc::new(Vec::new())), Err(TrySendError::Disconnected(_))));
+    clients.retain(|c| !c.is_closed());
     if clients.len() >= MAX_CLIENTS {
         let _ = stream.shutdown(Shutdown::Both);
         return;
@@ -121,31 +130,35 @@ fn accept(shared: &Arc<Shared>, stream: TcpStream) {
     for m in shared.greeting.lock().unwrap_or_else(|p| p.into_inner()).iter() {
         let _ = queue.try_send(m.clone());
     }
-    let started = std::thread::Builder::new().name("igtl-write".into()).spawn(move || write_to(stream, waiting));
+    let closed = Arc::new(AtomicBool::new(false));
+    let closed_by_writer = closed.clone();
+    let started = std::thread::Builder::new().name("igtl-write".into()).spawn(move || write_to(stream, waiting, &closed_by_writer));
     if started.is_err() {
         return;
     }
-    let _ = std::thread::Builder::new().name("igtl-read".into()).spawn(move || read_from(reading));
-    clients.push(Client { queue });
+    let closed_by_reader = closed.clone();
+    let _ = std::thread::Builder::new().name("igtl-read".into()).spawn(move || read_from(reading, &closed_by_reader));
+    clients.push(Client { queue, closed });
     shared.connections.fetch_add(1, Ordering::Relaxed);
 }
 
-fn write_to(mut stream: TcpStream, waiting: Receiver<Bytes>) {
+/// Writes the client's queue until a write fails or the client is dropped
+/// from the list (its queue's sender gone).
+fn write_to(mut stream: TcpStream, waiting: Receiver<Bytes>, closed: &AtomicBool) {
     for message in waiting {
-        if message.is_empty() {
-            continue;
-        }
         if stream.write_all(&message).is_err() {
             break;
         }
     }
+    closed.store(true, Ordering::Relaxed);
     let _ = stream.shutdown(Shutdown::Both);
 }
 
 /// Reads and drops what the client sends until it closes or sends
 /// something malformed; then closes the connection, which ends the writer.
-fn read_from(mut stream: TcpStream) {
+fn read_from(mut stream: TcpStream, closed: &AtomicBool) {
     while igtl::read_message(&mut stream, MAX_IN_BYTES).is_ok() {}
+    closed.store(true, Ordering::Relaxed);
     let _ = stream.shutdown(Shutdown::Both);
 }
 
@@ -200,10 +213,11 @@ mod tests {
         bad.write_all(&garbage).unwrap();
         let mut rest = Vec::new();
         assert_eq!(bad.read_to_end(&mut rest).unwrap_or(0), 0, "closed by the server");
+        // Gone from the count at once, with nothing sent since.
+        wait_for(|| server.counts().clients == 1);
         server.send(transform(3.0));
         assert_eq!(read_transform(&read_message(&mut good, 1 << 20).unwrap().content).unwrap().translation_mm[0], 3.0);
-        server.send(transform(4.0));
-        wait_for(|| server.counts().clients == 1);
+        assert_eq!(server.counts().messages_sent, 1, "sent to the good client only");
     }
 
     #[test]
