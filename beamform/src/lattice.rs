@@ -125,6 +125,60 @@ impl Phase {
     }
 }
 
+/// What one sub-lattice's taps are made of, the same at every depth: the
+/// lateral offsets of its voxel-element pairs (x per dx, y per dy, and
+/// their squared distance), the aperture and the sample clock.
+struct DepthRows<'a> {
+    xs: &'a [f64],
+    ys: &'a [f64],
+    lateral_sq: &'a [f64],
+    f_number: [f64; 2],
+    taper_fraction: f64,
+    /// Samples per mm of the round trip, the first sample's time (in
+    /// samples) and the window's first sample.
+    spm: f64,
+    t0: f64,
+    window_lo: f64,
+}
+
+impl DepthRows<'_> {
+    /// One depth's taps: `put(index, sample, fraction, weight)` for each
+    /// (dy, dx) inside the aperture, and the dx range of each dy. The delays
+    /// of a row are computed in one plain loop (vectorised): a plan at a new
+    /// sub-voxel offset every frame is ulm's motion correction.
+    fn taps(&self, z: f64, dx_range: &mut [(u16, u16)], mut put: impl FnMut(usize, i64, f32, f32)) {
+        let n_dx = self.xs.len();
+        let (kx, ky) = (2.0 * self.f_number[0] / z, 2.0 * self.f_number[1] / z);
+        let width = self.taper_fraction as f32;
+        let gx: Vec<f32> = self.xs.iter().map(|x| taper((x.abs() * kx) as f32, width)).collect();
+        let mut t = vec![0f64; n_dx];
+        for (j, y) in self.ys.iter().enumerate() {
+            let gy = taper((y.abs() * ky) as f32, width);
+            for (t, r2) in t.iter_mut().zip(&self.lateral_sq[j * n_dx..][..n_dx]) {
+                *t = (z + (r2 + z * z).sqrt()) * self.spm - self.t0 - self.window_lo;
+            }
+            let (mut first, mut last) = (u16::MAX, 0u16);
+            for (i, (gx, &t)) in gx.iter().zip(&t).enumerate() {
+                let g = gy * gx;
+                if g == 0.0 {
+                    continue;
+                }
+                // Past the window's start: positive, so truncation is the floor.
+                let s = t as i64;
+                put(j * n_dx + i, s, (t - s as f64) as f32, g);
+                first = first.min(i as u16);
+                last = last.max(i as u16 + 1);
+            }
+            dx_range[j] = if first < last { (first, last) } else { (0, 0) };
+        }
+    }
+}
+
+/// `x.round()` for x >= 0, without the library call: exact in f64.
+fn round_positive(x: f32) -> i32 {
+    (x as f64 + 0.5) as i32
+}
+
 /// Buffers of a lattice plan.
 pub struct LatticeScratch {
     /// Per element row: the analytic signal of one channel, re then im.
@@ -151,6 +205,7 @@ impl LatticePlan {
     /// pitch or a whole part of it).
     pub fn new(seq: &SequenceDescriptor, grid: Grid, params: &BeamformParams) -> Result<LatticePlan, BeamformError> {
         let (f_number, taper_fraction, threads, event) = (params.f_number, params.taper_fraction, params.threads, params.event);
+        let cov = params.beamformer == crate::params::Beamformer::Cov;
         let rate = Rate::of(seq, params);
         let ev = seq.events.get(event).ok_or(BeamformError::NoSuchEvent(event, seq.events.len()))?;
         if ev.plane_wave_angles_rad != [0.0, 0.0] {
@@ -227,6 +282,10 @@ impl LatticePlan {
         let window_lo = tau_min.floor() as isize - 2;
         let window_len = (tau_max.ceil() as isize + 3 - window_lo) as usize;
 
+        // Built on the plan's own workers: ulm's motion correction plans a
+        // grid at a new sub-voxel offset every frame.
+        let pool = crate::workers::worker_pool(threads, "das-lattice", params.idle_workers, params.workers_nicer_by)?;
+        let row_len = 2 * (n_el[0] + 2 * PAD) as i64;
         let mut phases = Vec::with_capacity(places.len());
         let mut iq_at = 0;
         for Place { vox_lo, vox_n, shift_mm } in places {
@@ -234,42 +293,39 @@ impl LatticePlan {
             let n_dx = vox_n[0] + n_el[0] - 1;
             let dy_lo = vox_lo[1] - (n_el[1] as i64 - 1);
             let n_dy = vox_n[1] + n_el[1] - 1;
-            let mut taps = vec![Tap::default(); nz * n_dy * n_dx];
-            let mut pair_taps = vec![PairTap::default(); nz * n_dy * n_dx];
+            // The lateral offsets and their squared distance, the same at every depth.
+            let xs: Vec<f64> = (0..n_dx).map(|i| (dx_lo + i as i64) as f64 * pitch_mm[0] + shift_mm[0]).collect();
+            let ys: Vec<f64> = (0..n_dy).map(|j| (dy_lo + j as i64) as f64 * pitch_mm[1] + shift_mm[1]).collect();
+            let lateral_sq: Vec<f64> = ys.iter().flat_map(|y| xs.iter().map(move |x| x * x + y * y)).collect();
+            // Only the taps the beamformer reads: f32 for CoV, fixed point for delay-and-sum.
+            let mut taps = vec![Tap::default(); if cov { nz * n_dy * n_dx } else { 0 }];
+            let mut pair_taps = vec![PairTap::default(); if cov { 0 } else { nz * n_dy * n_dx }];
+            let per_depth = (n_dy * n_dx).max(1);
             let mut dx_range = vec![(0u16, 0u16); nz * n_dy];
-            for (k, &z) in depths.iter().enumerate() {
-                let (kx, ky) = (2.0 * f_number[0] / z, 2.0 * f_number[1] / z);
-                for j in 0..n_dy {
-                    let dy = dy_lo + j as i64;
-                    let gy = taper(((dy as f64 * pitch_mm[1] + shift_mm[1]).abs() * ky) as f32, taper_fraction as f32);
-                    let (mut first, mut last) = (u16::MAX, 0u16);
-                    for i in 0..n_dx {
-                        let dx = dx_lo + i as i64;
-                        let g = gy * taper(((dx as f64 * pitch_mm[0] + shift_mm[0]).abs() * kx) as f32, taper_fraction as f32);
-                        if g == 0.0 {
-                            continue;
-                        }
-                        let t = tau(dx, dy, shift_mm, z) - window_lo as f64;
-                        let s = t.floor();
-                        let f = (t - s) as f32;
-                        let row_len = 2 * (n_el[0] + 2 * PAD) as i64;
-                        let offset = s as i64 * row_len + 2 * (PAD as i64 - i as i64);
-                        taps[(k * n_dy + j) * n_dx + i] = Tap { offset: offset as i32, w0: g * (1.0 - f), w1: g * f };
-                        let pair_offset = s as i64 * 2 * row_len + 2 * (PAD as i64 - i as i64);
-                        let (w0, w1) = ((g * (1.0 - f) * WEIGHT_ONE).round() as i32, (g * f * WEIGHT_ONE).round() as i32);
-                        pair_taps[(k * n_dy + j) * n_dx + i] = PairTap { offset: pair_offset as i32, weights: (w0 & 0xffff) | (w1 << 16) };
-                        first = first.min(i as u16);
-                        last = last.max(i as u16 + 1);
-                    }
-                    dx_range[k * n_dy + j] = if first < last { (first, last) } else { (0, 0) };
+            let rows = DepthRows { xs: &xs, ys: &ys, lateral_sq: &lateral_sq, f_number, taper_fraction, spm, t0, window_lo: window_lo as f64 };
+            let column = |i: usize| 2 * (PAD as i64 - (i % n_dx) as i64);
+            pool.install(|| {
+                let depths = dx_range.par_chunks_mut(n_dy).zip(depths.par_iter());
+                if cov {
+                    taps.par_chunks_mut(per_depth).zip(depths).for_each(|(taps, (dx_range, &z))| {
+                        rows.taps(z, dx_range, |at, s, f, g| {
+                            taps[at] = Tap { offset: (s * row_len + column(at)) as i32, w0: g * (1.0 - f), w1: g * f };
+                        })
+                    });
+                } else {
+                    pair_taps.par_chunks_mut(per_depth).zip(depths).for_each(|(pair_taps, (dx_range, &z))| {
+                        rows.taps(z, dx_range, |at, s, f, g| {
+                            let (w0, w1) = (round_positive(g * (1.0 - f) * WEIGHT_ONE), round_positive(g * f * WEIGHT_ONE));
+                            pair_taps[at] = PairTap { offset: (s * 2 * row_len + column(at)) as i32, weights: (w0 & 0xffff) | (w1 << 16) };
+                        })
+                    });
                 }
-            }
+            });
             let phase = Phase { vox_lo, vox_n, taps, pair_taps, dx_lo, n_dx, dy_lo, n_dy, dx_range, iq_at };
             iq_at += nz * phase.depth_len();
             phases.push(phase);
         }
 
-        let pool = crate::workers::worker_pool(threads, "das-lattice", params.idle_workers, params.workers_nicer_by)?;
         Ok(LatticePlan { grid, n_el, pitch_mm, origin_mm, channel_cell, step, phases, nz, window_lo, window_len, n_samples: seq.n_samples as usize, pool })
     }
 
