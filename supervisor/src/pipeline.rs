@@ -207,6 +207,26 @@ mod tests {
         }
     }
 
+    #[test]
+    fn every_pipeline_file_in_the_repository_loads_and_validates() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../pipelines");
+        let mut checked = Vec::new();
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            let text = std::fs::read_to_string(&path).unwrap();
+            // A sweep file (its [[runs]]) is checked by the sweep's own tests.
+            if path.extension().is_none_or(|e| e != "toml") || text.contains("[[runs]]") {
+                continue;
+            }
+            if let Err(e) = load(&path, &[]) {
+                panic!("{}: {e}", path.display());
+            }
+            checked.push(path.file_name().unwrap().to_string_lossy().into_owned());
+        }
+        checked.sort();
+        assert!(checked.iter().any(|n| n == "demo.toml") && checked.iter().any(|n| n == "paper-ulm.toml"), "{checked:?}");
+    }
+
     fn write(name: &str, text: &str) -> File {
         let dir = std::env::temp_dir().join(format!("tandem-pipeline-test-{}-{name}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();

@@ -472,6 +472,25 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     assert_eq!(table.lines().count(), 4, "{table}");
     assert!(dir.join("compare/compare-density.png").is_file() && dir.join("compare/compare-bmode.png").is_file());
 
+    // The diagnosis with the simulator's true motion: the maps placed by
+    // it (no motion error at all), said in the report; refused where there
+    // is no motion correction to stand in for.
+    let by_truth = reconstruct("truth-motion", &["--motion-from-truth"]);
+    let t = &by_truth["report"];
+    assert_eq!(t["motion_from_truth"].as_bool(), Some(true), "{t}");
+    assert!((0..3).all(|a| t["motion_error_rms_um"][a].as_f64() == Some(0.0)), "{t}");
+    assert!(t["localisations"].as_u64() > Some(0) && t["tracks_kept"].as_u64() > Some(0), "{t}");
+    assert_eq!(whole["report"]["motion_from_truth"].as_bool(), Some(false));
+    let o = Command::new(bin_dir().join("ulm"))
+        .arg("reconstruct")
+        .arg(&run.run_dir)
+        .args(["--region", "-4:4,-4:4,26.2:27.8", "--frames", "0..10", "--motion-from-truth", "--no-motion-correction", "--out"])
+        .arg(dir.join("truth-motion-refused"))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--motion-from-truth needs motion correction on"), "{}", String::from_utf8_lossy(&o.stderr));
+
     // No bubble truth (a real recording): the chain runs, the scores and
     // the true tracks are left out with a note.
     std::fs::rename(run.run_dir.join("truth-bubbles.csv"), dir.join("bubbles-aside.csv")).unwrap();

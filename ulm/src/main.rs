@@ -90,6 +90,10 @@ enum Command {
         /// Smoothing of both volumes before the motion is measured, FWHM mm.
         #[arg(long, default_value_t = 0.4)]
         motion_smooth_fwhm_mm: f64,
+        /// A diagnosis: the simulator's true motion instead of the measured
+        /// one (what a perfect motion correction gives the maps).
+        #[arg(long)]
+        motion_from_truth: bool,
         /// The mean B-mode averages every n-th frame.
         #[arg(long, default_value_t = 8)]
         bmode_every: usize,
@@ -343,6 +347,7 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             motion_region,
             motion_clip_quantile,
             motion_smooth_fwhm_mm,
+            motion_from_truth,
             bmode_every,
             maps,
         } => {
@@ -356,6 +361,7 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
                     region_mm: motion_region,
                     clip_quantile: motion_clip_quantile,
                     smooth_fwhm_mm: motion_smooth_fwhm_mm,
+                    from_truth: motion_from_truth,
                     ..Default::default()
                 },
                 chunk_frames,

@@ -48,6 +48,12 @@ pub struct MotionParams {
     /// voxel. Around the landmark of a still phantom: error 2.7, 2.0,
     /// 1.1 um smoothed, 3.8, 5.5, 5.2 um not (`bench/ulm_motion_still.sh`).
     pub smooth_fwhm_mm: f64,
+    /// The simulator's true motion of the landmark instead of a measured
+    /// one: a diagnosis (what a perfect motion correction would give the
+    /// maps, beside `motion_error_rms_um`); a recording with truth only.
+    /// Left out of a run's identity when off, so earlier outputs resume.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub from_truth: bool,
     #[serde(skip)]
     pub lm: LmParams,
 }
@@ -61,6 +67,7 @@ impl Default for MotionParams {
             min_confidence: 0.5,
             clip_quantile: 1.0,
             smooth_fwhm_mm: 0.4,
+            from_truth: false,
             lm: LmParams::default(),
         }
     }

@@ -220,6 +220,12 @@ pub fn process(
         device: l.device,
         ..BeamformParams::default()
     };
+    let truth_at_reference = motion_truth.is_some_and(|t| t.frames.contains_key(&rec.frames[reference_frame].frame));
+    if params.motion.from_truth && !(params.motion.enabled && truth_at_reference) {
+        return Err(UlmError::Input(
+            "--motion-from-truth needs motion correction on and the simulator's truth of the landmark (the run folder's acquire-frames.csv with its target columns) at the first selected frame".into(),
+        ));
+    }
     let motion_site = if params.motion.enabled { Some(crate::motion::site(rec, reference_frame, l.voxel_mm, &params.motion, &das)?) } else { None };
     let store = Store::at(out);
     store.claim(&identity(rec, params, &region, motion_site.map(|s| s.grid).as_ref(), chunks.len(), truth.is_some()))?;
@@ -352,6 +358,10 @@ impl<'a> Worker<'a> {
             }
             let rf = timed(&mut self.timings.read, || rec.frame(i))?;
             let motion = match &mut self.motion {
+                Some(_) if s.params.motion.from_truth => {
+                    let d = s.true_motion(entry.frame).ok_or_else(|| UlmError::Input(format!("--motion-from-truth: frame {} has no truth", entry.frame)))?;
+                    FrameMotion { displacement_mm: d, ..FrameMotion::NONE }
+                }
                 Some(m) => {
                     let m = timed(&mut self.timings.motion, || m.estimate(&rf, previous))?;
                     // A frame not trusted starts the next one cold.
@@ -490,6 +500,9 @@ pub struct Report {
     pub beamformer: String,
     pub wavelength_mm: f64,
     pub motion_correction: bool,
+    /// The maps placed by the simulator's true motion (`--motion-from-truth`,
+    /// a diagnosis), not by the measured one.
+    pub motion_from_truth: bool,
     pub motion_grid: Option<Grid>,
     /// Largest displacement from the first frame, per axis, mm.
     pub motion_max_abs_mm: [f64; 3],
@@ -821,6 +834,7 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
         beamformer: params_json["beamformer"].as_str().unwrap_or("").into(),
         wavelength_mm: id.wavelength_mm,
         motion_correction: id.motion.is_some(),
+        motion_from_truth: params_json["motion"]["from_truth"].as_bool().unwrap_or(false),
         motion_grid: id.motion,
         motion_max_abs_mm: max_abs,
         motion_error_rms_um: (!motion_error.is_empty())
