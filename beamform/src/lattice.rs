@@ -101,6 +101,8 @@ struct Phase {
     vox_lo: [i64; 2],
     vox_n: [usize; 2],
     /// Taps per (depth, dy, dx); offsets run dy in [dy_lo, dy_lo + n_dy).
+    /// Only the beamformer's kind is built: `taps` for CoV (f32), `pair_taps`
+    /// for delay-and-sum (fixed point); the other is empty.
     taps: Vec<Tap>,
     pair_taps: Vec<PairTap>,
     dx_lo: i64,
