@@ -157,7 +157,7 @@ impl DepthRows<'_> {
         for (j, y) in self.ys.iter().enumerate() {
             let gy = taper((y.abs() * ky) as f32, width);
             for (t, r2) in t.iter_mut().zip(&self.lateral_sq[j * n_dx..][..n_dx]) {
-                *t = (z + (r2 + z * z).sqrt()) * self.spm - self.t0 - self.window_lo;
+                *t = round_trip(*r2, z, self.spm, self.t0) - self.window_lo;
             }
             let (mut first, mut last) = (u16::MAX, 0u16);
             for (i, (gx, &t)) in gx.iter().zip(&t).enumerate() {
@@ -174,6 +174,13 @@ impl DepthRows<'_> {
             dx_range[j] = if first < last { (first, last) } else { (0, 0) };
         }
     }
+}
+
+/// The round trip of an unsteered plane wave to depth `z` and back to an
+/// element `lateral_sq` (squared, mm^2) away laterally, in samples from
+/// the first: every delay of the lattice plan, its window's included.
+fn round_trip(lateral_sq: f64, z: f64, spm: f64, t0: f64) -> f64 {
+    (z + (lateral_sq + z * z).sqrt()) * spm - t0
 }
 
 /// `x.round()` for x >= 0, without the library call: exact in f64.
@@ -263,7 +270,7 @@ impl LatticePlan {
         }
         let tau = |dx: i64, dy: i64, shift: [f64; 2], z: f64| {
             let (x, y) = (dx as f64 * pitch_mm[0] + shift[0], dy as f64 * pitch_mm[1] + shift[1]);
-            (z + (x * x + y * y + z * z).sqrt()) * spm - t0
+            round_trip(x * x + y * y, z, spm, t0)
         };
         // One window of samples for every sub-lattice: their planes are one.
         let mut tau_min = f64::MAX;
@@ -302,6 +309,7 @@ impl LatticePlan {
             // Only the taps the beamformer reads: f32 for CoV, fixed point for delay-and-sum.
             let mut taps = vec![Tap::default(); if cov { nz * n_dy * n_dx } else { 0 }];
             let mut pair_taps = vec![PairTap::default(); if cov { 0 } else { nz * n_dy * n_dx }];
+            // A sub-lattice may hold no voxel (then no taps); chunks must not be empty.
             let per_depth = (n_dy * n_dx).max(1);
             let mut dx_range = vec![(0u16, 0u16); nz * n_dy];
             let rows = DepthRows { xs: &xs, ys: &ys, lateral_sq: &lateral_sq, f_number, taper_fraction, spm, t0, window_lo: window_lo as f64 };

@@ -120,7 +120,8 @@ fn cost_ms(plan: &BeamformPlan, rf: &[i16], budget_ms: f64) -> Result<f64, Beamf
     if first_ms > CLEARLY_OVER * budget_ms {
         return Ok(first_ms);
     }
-    wire::stats::median_ms(TIMING_RUNS, || plan.beamform(rf, &mut scratch, &mut out))
+    // The first run was the warm-up.
+    wire::stats::median_ms_warm(TIMING_RUNS, || plan.beamform(rf, &mut scratch, &mut out))
 }
 
 /// Whether the plan runs on a hardware GPU (`Some(true)`), a software one

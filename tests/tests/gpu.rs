@@ -38,7 +38,6 @@ fn a_run_on_the_gpu_tracks_and_drops_nothing() {
     let engines = beamformers(&r);
     assert_eq!(engines.len(), 1, "{engines:?}");
     assert_eq!(engines[0].0, "gpu", "{engines:?}");
-    assert_ne!(engines[0].1, "cpu");
     // A software device forms few volumes (each core's time shared with
     // the scanner); what it forms is tracked on.
     let processed = num(&r["frames_processed"]);

@@ -174,8 +174,8 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     assert!(g["rmse_um"].as_f64().unwrap() < lambda_um / 5.0, "{g}");
     assert_eq!(g["localiser"], "gaussian");
     // The same localisation on GPU volumes (lavapipe in CI: a few frames),
-    // against the CPU's on those frames (measured: every fit within 0.05 um
-    // of the CPU lattice kernel's; a rounding may still tip a fit to its
+    // against the CPU's on those frames (measured: every fit within 0.01 um,
+    // the CSV's precision, of the CPU lattice kernel's; a rounding may still tip a fit to its
     // next optimum, so the bound is lambda/5).
     let few = |device: &str| {
         let out = dir.join(format!("few-{device}"));
@@ -481,26 +481,26 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     assert!((0..3).all(|a| t["motion_error_rms_um"][a].as_f64() == Some(0.0)), "{t}");
     assert!(t["localisations"].as_u64() > Some(0) && t["tracks_kept"].as_u64() > Some(0), "{t}");
     assert_eq!(whole["report"]["motion_from_truth"].as_bool(), Some(false));
-    let o = Command::new(bin_dir().join("ulm"))
-        .arg("reconstruct")
-        .arg(&run.run_dir)
-        .args(["--region", "-4:4,-4:4,26.2:27.8", "--frames", "0..10", "--motion-from-truth", "--no-motion-correction", "--out"])
-        .arg(dir.join("truth-motion-refused"))
-        .output()
-        .unwrap();
+    // The first 10 frames into `out`, whatever the outcome.
+    let reconstruct_10 = |out: &str, extra: &[&str]| {
+        Command::new(bin_dir().join("ulm"))
+            .arg("reconstruct")
+            .arg(&run.run_dir)
+            .args(["--region", "-4:4,-4:4,26.2:27.8", "--frames", "0..10"])
+            .args(extra)
+            .arg("--out")
+            .arg(dir.join(out))
+            .output()
+            .unwrap()
+    };
+    let o = reconstruct_10("truth-motion-refused", &["--motion-from-truth", "--no-motion-correction"]);
     assert_eq!(o.status.code(), Some(2), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(String::from_utf8_lossy(&o.stderr).contains("--motion-from-truth needs motion correction on"), "{}", String::from_utf8_lossy(&o.stderr));
 
     // No bubble truth (a real recording): the chain runs, the scores and
     // the true tracks are left out with a note.
     std::fs::rename(run.run_dir.join("truth-bubbles.csv"), dir.join("bubbles-aside.csv")).unwrap();
-    let o = Command::new(bin_dir().join("ulm"))
-        .arg("reconstruct")
-        .arg(&run.run_dir)
-        .args(["--region", "-4:4,-4:4,26.2:27.8", "--frames", "0..10", "--threads", "2", "--out"])
-        .arg(dir.join("no-truth"))
-        .output()
-        .unwrap();
+    let o = reconstruct_10("no-truth", &["--threads", "2"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let n = &serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()["report"];
     assert!(n["truth_note"].as_str().unwrap().contains("no simulator truth"), "{n}");

@@ -220,8 +220,9 @@ pub fn process(
         device: l.device,
         ..BeamformParams::default()
     };
-    let truth_at_reference = motion_truth.is_some_and(|t| t.frames.contains_key(&rec.frames[reference_frame].frame));
-    if params.motion.from_truth && !(params.motion.enabled && truth_at_reference) {
+    // The landmark's truth, and where it was at the reference frame.
+    let motion_truth = motion_truth.and_then(|t| t.frames.get(&rec.frames[reference_frame].frame).map(|r| (t, r.target_probe_mm)));
+    if params.motion.from_truth && !(params.motion.enabled && motion_truth.is_some()) {
         return Err(UlmError::Input(
             "--motion-from-truth needs motion correction on and the simulator's truth of the landmark (the run folder's acquire-frames.csv with its target columns) at the first selected frame".into(),
         ));
@@ -270,7 +271,6 @@ pub fn process(
             psf
         }
     };
-    let motion_truth = motion_truth.and_then(|t| t.frames.get(&rec.frames[reference_frame].frame).map(|r| (t, r.target_probe_mm)));
     let setup = Setup { rec, truth, motion_truth, params, das, region, motion_site, psf, reference_frame, wavelength_mm: rec.sequence.wavelength_mm() };
 
     let (next, done, stop) = (AtomicUsize::new(0), AtomicUsize::new(0), AtomicBool::new(false));
@@ -333,7 +333,9 @@ struct Worker<'a> {
 
 impl<'a> Worker<'a> {
     fn new(setup: &'a Setup<'a>) -> Result<Worker<'a>, UlmError> {
-        let motion = setup.motion_site.map(|site| Motion::new(setup.rec, &site, setup.reference_frame, &setup.das, setup.params.motion)).transpose()?;
+        // From the truth, nothing is measured: no reference to beamform.
+        let measured = setup.motion_site.filter(|_| !setup.params.motion.from_truth);
+        let motion = measured.map(|site| Motion::new(setup.rec, &site, setup.reference_frame, &setup.das, setup.params.motion)).transpose()?;
         let contrast = ShiftedPlans::new(&setup.rec.sequence, setup.region, setup.das.clone(), 24);
         let bmode_das = BeamformParams { contrast: Contrast::BMode, beamformer: beamform::Beamformer::Das, ..setup.das.clone() };
         let bmode = ShiftedPlans::new(&setup.rec.sequence, setup.region, bmode_das, 8);
@@ -358,7 +360,7 @@ impl<'a> Worker<'a> {
             }
             let rf = timed(&mut self.timings.read, || rec.frame(i))?;
             let motion = match &mut self.motion {
-                Some(_) if s.params.motion.from_truth => {
+                _ if s.params.motion.from_truth => {
                     let d = s.true_motion(entry.frame).ok_or_else(|| UlmError::Input(format!("--motion-from-truth: frame {} has no truth", entry.frame)))?;
                     FrameMotion { displacement_mm: d, ..FrameMotion::NONE }
                 }

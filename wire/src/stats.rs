@@ -45,6 +45,12 @@ impl Percentiles {
 /// warms caches and buffers. The first error ends it.
 pub fn median_ms<E>(runs: usize, mut f: impl FnMut() -> Result<(), E>) -> Result<f64, E> {
     f()?;
+    median_ms_warm(runs, f)
+}
+
+/// [`median_ms`] without its warm-up run: for a caller that made one
+/// already.
+pub fn median_ms_warm<E>(runs: usize, mut f: impl FnMut() -> Result<(), E>) -> Result<f64, E> {
     let mut ms = Vec::with_capacity(runs);
     for _ in 0..runs.max(1) {
         let t = std::time::Instant::now();
