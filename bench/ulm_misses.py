@@ -88,8 +88,7 @@ by_neighbour = defaultdict(lambda: {"n": 0, "found": 0, "nearest": [], "away": [
 found_at = defaultdict(list)
 for r in csv.DictReader(open(f"{out}/localisations.csv")):
     found_at[int(r["frame"])].append([float(r[k]) for k in ("x_mm", "y_mm", "z_mm")])
-min_confidence = ident["params"]["motion"]["min_confidence"] if corrected else 0.0
-trusted = {int(r["frame"]) for r in csv.DictReader(open(f"{out}/motion.csv")) if float(r["confidence"]) >= min_confidence}
+trusted = {int(r["frame"]) for r in csv.DictReader(open(f"{out}/motion.csv")) if r["trusted"] == "true"}
 for f in motion:
     if f not in trusted:
         continue

@@ -31,6 +31,9 @@ def main():
     rows = list(csv.DictReader(open(Path(sys.argv[1]) / "motion.csv")))
     errors = []
     for r in rows:
+        # The frames whose bubbles are in the maps, as the report's error.
+        if r.get("trusted", "true") != "true":
+            continue
         try:
             m = [float(r[k]) for k in ("dx_mm", "dy_mm", "dz_mm")]
             t = [float(r[k]) for k in ("truth_dx_mm", "truth_dy_mm", "truth_dz_mm")]

@@ -11,6 +11,7 @@ pub mod arm;
 pub mod control;
 pub mod cpu;
 pub mod csv;
+pub mod maps;
 pub mod pipeline;
 pub mod report;
 pub mod report_page;

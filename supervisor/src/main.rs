@@ -54,6 +54,10 @@ enum Cmd {
         /// run the rest again.
         #[arg(long, requires = "out")]
         resume: bool,
+        /// Check the sweep file (every run's pipeline, every maps entry's
+        /// options) and stop: nothing is run or written.
+        #[arg(long, conflicts_with = "resume")]
+        check: bool,
     },
     /// A running pipeline's stages, pids, restarts, frame counters and
     /// safety state, as JSON.
@@ -111,11 +115,24 @@ fn main() {
         Cmd::Reset { run_dir } => control(&run_dir, supervisor::control::Request::Reset),
         Cmd::Stop { run_dir } => control(&run_dir, supervisor::control::Request::Stop { source: Some("command line".into()) }),
         Cmd::Swap { run_dir, stage, exec, args } => swap(&run_dir, stage, exec, args),
-        Cmd::Sweep { sweep, out, resume } => match supervisor::sweep::sweep(&sweep, out.as_deref(), resume, true) {
-            Ok((folder, done, all)) => {
-                println!("{}", folder.join("results.md").display());
-                eprintln!("supervisor: {done} of {all} runs completed");
-                std::process::exit(if done == all { 0 } else { 1 });
+        Cmd::Sweep { sweep, out, resume: _, check: true } => match supervisor::sweep::check(&sweep, out.as_deref()) {
+            Ok(summary) => {
+                println!("{summary}");
+                std::process::exit(0);
+            }
+            Err(e) => {
+                eprintln!("supervisor: {e}");
+                std::process::exit(2);
+            }
+        },
+        Cmd::Sweep { sweep, out, resume, check: false } => match supervisor::sweep::sweep(&sweep, out.as_deref(), resume, true) {
+            Ok(o) => {
+                println!("{}", o.folder.join("results.md").display());
+                eprintln!("supervisor: {} of {} runs completed", o.runs_completed, o.runs);
+                if o.maps > 0 {
+                    eprintln!("supervisor: {} of {} maps made", o.maps_made, o.maps);
+                }
+                std::process::exit(if o.runs_completed == o.runs && o.maps_made == o.maps { 0 } else { 1 });
             }
             Err(e) => {
                 eprintln!("supervisor: {e}");

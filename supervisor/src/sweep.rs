@@ -6,8 +6,11 @@
 //! one starts; then they run one after another, each into its own folder
 //! under the sweep's folder, and the sweep writes `results.csv`,
 //! `results.md` (each figure beside the paper's) and `residual-vs-speed.png`.
-//! Each run folder keeps its own `report.json` and `residual.png`.
+//! Each run folder keeps its own `report.json` and `residual.png`. A sweep
+//! that records can also make ULM maps of its recordings (`[[maps]]`, see
+//! [`crate::maps`]); their rows join `results.md`.
 
+use crate::maps::{self, Made, SweepMaps};
 use crate::pipeline::{self, LoadError, Override};
 use crate::run::{self, Outcome, StartOptions};
 use plot::{COLOURS, PALETTE, Series, YScale, line_plot_scaled};
@@ -51,6 +54,9 @@ pub struct SweepRun {
 pub struct SweepFile {
     pub sweep: SweepHeader,
     pub runs: Vec<SweepRun>,
+    /// ULM maps made from the runs' recordings once they are recorded.
+    #[serde(default)]
+    pub maps: Vec<SweepMaps>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -63,6 +69,8 @@ pub enum SweepError {
     Run { file: PathBuf, run: String, why: String },
     #[error("{0}: run {1:?}: {2}")]
     Pipeline(PathBuf, String, LoadError),
+    #[error("{file}: maps {maps:?}: {why}")]
+    Maps { file: PathBuf, maps: String, why: String },
     #[error(transparent)]
     Start(#[from] run::StartError),
     #[error("--resume: {0} holds no earlier sweep; leave out --resume to start one")]
@@ -88,8 +96,19 @@ fn paper_at_5(direction: &str) -> Option<&'static str> {
     }
 }
 
-/// Loads a sweep file and validates every run's pipeline.
-fn plan(path: &Path, out: Option<&Path>) -> Result<(SweepFile, PathBuf, Vec<Planned>), SweepError> {
+/// What a sweep did.
+#[derive(Debug)]
+pub struct SweepOutcome {
+    pub folder: PathBuf,
+    pub runs: usize,
+    pub runs_completed: usize,
+    pub maps: usize,
+    pub maps_made: usize,
+}
+
+/// Loads a sweep file and validates every run's pipeline and every maps
+/// entry's options.
+fn plan(path: &Path, out: Option<&Path>) -> Result<(SweepFile, PathBuf, Vec<Planned>, Vec<maps::Planned>), SweepError> {
     let text = std::fs::read_to_string(path).map_err(|e| SweepError::Read(path.into(), e))?;
     let file: SweepFile = toml::from_str(&text).map_err(|e| SweepError::Parse(path.into(), e.to_string().trim_end().to_string()))?;
     if file.runs.is_empty() {
@@ -101,6 +120,7 @@ fn plan(path: &Path, out: Option<&Path>) -> Result<(SweepFile, PathBuf, Vec<Plan
         None => PathBuf::from(&file.sweep.out_dir).join(format!("{}-{}", file.sweep.name, run::timestamp())),
     };
     let mut planned = Vec::new();
+    let mut records = Vec::new();
     let mut names = std::collections::HashSet::new();
     for r in &file.runs {
         let bad = |why: String| SweepError::Run { file: path.into(), run: r.name.clone(), why };
@@ -114,10 +134,27 @@ fn plan(path: &Path, out: Option<&Path>) -> Result<(SweepFile, PathBuf, Vec<Plan
         let pipeline = base.join(pipeline);
         let overrides =
             r.set.iter().map(|s| Override::parse(s)).collect::<Result<Vec<_>, _>>().map_err(|e| SweepError::Pipeline(path.into(), r.name.clone(), e.into()))?;
-        pipeline::load(&pipeline, &overrides).map_err(|e| SweepError::Pipeline(path.into(), r.name.clone(), e))?;
+        let cfg = pipeline::load(&pipeline, &overrides).map_err(|e| SweepError::Pipeline(path.into(), r.name.clone(), e))?;
+        records.push((r.name.clone(), cfg.record.enabled && cfg.sequence.kind == wire::config::SequenceKind::AmplitudeModulation));
         planned.push(Planned { name: r.name.clone(), options: StartOptions { pipeline, overrides, out: Some(folder.join(&r.name)), verbose: false } });
     }
-    Ok((file, folder, planned))
+    let made = maps::plan(&file.maps, &records).map_err(|(maps, why)| SweepError::Maps { file: path.into(), maps, why })?;
+    Ok((file, folder, planned, made))
+}
+
+/// Checks a sweep file as [`sweep`] does before its first run; says what
+/// it would run and make.
+pub fn check(path: &Path, out: Option<&Path>) -> Result<String, SweepError> {
+    let (file, folder, planned, maps) = plan(path, out)?;
+    Ok(format!(
+        "{}: {} runs ({}) and {} sets of maps ({}), into {}",
+        file.sweep.name,
+        planned.len(),
+        planned.iter().map(|p| p.name.as_str()).collect::<Vec<_>>().join(", "),
+        maps.len(),
+        maps.iter().map(|m| m.name.as_str()).collect::<Vec<_>>().join(", "),
+        folder.display()
+    ))
 }
 
 /// The report of a run that completed in an earlier, interrupted sweep.
@@ -127,12 +164,12 @@ fn completed_report(run_dir: &Path) -> Option<Value> {
     (report["outcome"] == "completed").then_some(report)
 }
 
-/// Runs a sweep; returns its folder and how many runs completed. With
-/// `resume`, an existing sweep folder is continued: runs that completed
-/// there are kept as they are, and a run that was cut short is moved aside
-/// (`<run>.interrupted-<time>`, nothing deleted) and run again.
-pub fn sweep(path: &Path, out: Option<&Path>, resume: bool, verbose: bool) -> Result<(PathBuf, usize, usize), SweepError> {
-    let (file, folder, planned) = plan(path, out)?;
+/// Runs a sweep, then makes its maps. With `resume`, an existing sweep
+/// folder is continued: runs that completed there are kept as they are, a
+/// run that was cut short is moved aside (`<run>.interrupted-<time>`,
+/// nothing deleted) and run again, and only the maps not made are made.
+pub fn sweep(path: &Path, out: Option<&Path>, resume: bool, verbose: bool) -> Result<SweepOutcome, SweepError> {
+    let (file, folder, planned, planned_maps) = plan(path, out)?;
     let in_use = folder.exists() && std::fs::read_dir(&folder).map_or(true, |mut d| d.next().is_some());
     if in_use && !resume {
         return Err(run::StartError::RunFolderInUse(folder).into());
@@ -175,9 +212,18 @@ pub fn sweep(path: &Path, out: Option<&Path>, resume: bool, verbose: bool) -> Re
         let report = result.report.unwrap_or(Value::Null);
         reports.push((p.name.clone(), report));
         // Results so far, so that an interrupted sweep keeps them.
-        write_results(&folder, &file.sweep.name, &reports)?;
+        write_results(&folder, &file.sweep.name, &reports, &[])?;
     }
-    Ok((folder, completed, planned.len()))
+    let runs: Vec<(String, PathBuf, bool)> = reports.iter().map(|(name, r)| (name.clone(), folder.join(name), r["outcome"] == "completed")).collect();
+    let made = maps::make(&folder, &planned_maps, &runs, verbose);
+    write_results(&folder, &file.sweep.name, &reports, &made)?;
+    Ok(SweepOutcome {
+        folder,
+        runs: planned.len(),
+        runs_completed: completed,
+        maps: planned_maps.len(),
+        maps_made: made.iter().filter(|m| m.report.is_some()).count(),
+    })
 }
 
 fn f(v: &Value) -> String {
@@ -212,7 +258,7 @@ fn direction_of(r: &Value) -> String {
     }
 }
 
-fn write_results(folder: &Path, name: &str, reports: &[(String, Value)]) -> Result<(), SweepError> {
+fn write_results(folder: &Path, name: &str, reports: &[(String, Value)], made: &[Made]) -> Result<(), SweepError> {
     let mut csv = String::from(
         "run,profile,direction,tracking,predictor,speed_mm_s,lateral_mean_mm,lateral_sd_mm,elevational_mean_mm,elevational_sd_mm,axial_mean_mm,axial_sd_mm,norm_mean_mm,norm_sd_mm,in_fov_fraction,latency_p50_ms,processed_fraction,frames_dropped,outcome\n",
     );
@@ -284,6 +330,11 @@ fn write_results(folder: &Path, name: &str, reports: &[(String, Value)]) -> Resu
         md.push_str(&fits);
     }
     md.push_str("\nPlots: `residual-vs-speed.png` here; `<run>/residual.png` for each run's residual over time; `index.html`, this page with the plot and each run's `report.html`.\n");
+    let (maps_md, maps_csv, maps_figure) = maps::section(folder, made, reports);
+    if !made.is_empty() {
+        md.push_str(&maps_md);
+        std::fs::write(folder.join("maps.csv"), maps_csv)?;
+    }
     std::fs::write(folder.join("results.md"), &md)?;
     std::fs::write(folder.join("results.csv"), csv)?;
     let plot = folder.join("residual-vs-speed.png");
@@ -311,10 +362,19 @@ fn write_results(folder: &Path, name: &str, reports: &[(String, Value)]) -> Resu
     if !series.is_empty() {
         page.image(&plot, "Mean residual (norm) against the stage's cruise speed, one colour per run; the paper's line in black");
     }
+    if let Some(figure) = &maps_figure {
+        page.image(figure, "Track density of each set of maps, X-Z projection, one scale (square root)");
+    }
     page.heading("Each run");
     for (run, r) in reports {
         if !r.is_null() {
             page.link(&format!("{run}/{}", crate::report_page::PAGE_FILE), run);
+        }
+    }
+    if made.iter().any(|m| m.report.is_some()) {
+        page.heading("Each set of maps");
+        for m in made.iter().filter(|m| m.report.is_some()) {
+            page.link(&format!("maps/{}/index.html", m.planned.name), &m.planned.name);
         }
     }
     page.write(&folder.join("index.html"))?;

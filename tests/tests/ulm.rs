@@ -495,7 +495,24 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     };
     let o = reconstruct_10("truth-motion-refused", &["--motion-from-truth", "--no-motion-correction"]);
     assert_eq!(o.status.code(), Some(2), "{}", String::from_utf8_lossy(&o.stderr));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("--motion-from-truth needs motion correction on"), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("--motion-from-truth places the maps by the true motion: leave out --no-motion-correction"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    // A region below the recorded depths (19 to 31 mm asked; the record
+    // runs to 33.2 mm for the far elements' paths): said so, nothing written.
+    let o = Command::new(bin_dir().join("ulm"))
+        .arg("reconstruct")
+        .arg(&run.run_dir)
+        .args(["--region", "-4:4,-4:4,34:36", "--frames", "0..10", "--out"])
+        .arg(dir.join("too-deep"))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{stderr}");
+    assert!(stderr.contains("region depths 34-36 mm: the recording holds 19.0-33.2 mm"), "{stderr}");
+    assert!(!dir.join("too-deep").exists(), "a refused reconstruction writes nothing");
 
     // No bubble truth (a real recording): the chain runs, the scores and
     // the true tracks are left out with a note.
@@ -510,4 +527,167 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     assert_eq!(n["frames_evaluated"].as_u64(), Some(10), "{n}");
     assert!(run.shm_leftovers().is_empty());
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `supervisor sweep` on a sweep file written into `dir`; its exit code and stderr.
+fn sweep(dir: &std::path::Path, text: &str, extra: &[&str]) -> (i32, String) {
+    let file = dir.join("sweep.toml");
+    std::fs::write(&file, text).unwrap();
+    let o = Command::new(bin_dir().join("supervisor")).arg("sweep").arg(&file).args(extra).output().unwrap();
+    (o.status.code().unwrap_or(-1), String::from_utf8_lossy(&o.stderr).into_owned())
+}
+
+#[test]
+fn the_papers_comparison_is_one_resumable_sweep() {
+    let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = scratch_dir("ulm-comparison");
+    let out = dir.join("out");
+    let out_arg = out.to_str().unwrap();
+    // The paper's comparison in miniature: the AM sequence, the stage
+    // carrying the phantom 8 mm sideways at 5 mm/s, recorded with tracking
+    // on and off (the same seed: the same bubbles and motion).
+    let run = |name: &str, extra: &str| {
+        format!(
+            "[[runs]]\nname = \"{name}\"\nset = [\"run.duration_s=2.5\", \"sequence.kind=am\", \"sequence.receive_start_mm=19\", \"sequence.depth_mm=31\", \"run.time_scale=1.5\", \"run.seed=5\", \"phantom.bubbles_per_ml=1e4\", \"motion.profile=constant\", \"motion.direction=lateral\", \"motion.range_mm=8\", \"motion.speed_mm_s=5\", \"motion.start_delay_s=0.3\"{extra}]\n\n"
+        )
+    };
+    let reconstruct = r#"reconstruct = ["--region=-4:4,-4:4,26.2:27.8", "--every", "4", "--localiser", "gaussian", "--chunk-frames", "16", "--threads", "2"]"#;
+    let head = format!(
+        "[sweep]\nname = \"comparison\"\npipeline = \"{}\"\n\n{}{}",
+        repo().join("pipelines/demo.toml").display(),
+        run("on", ""),
+        run("off", ", \"tracking.enabled=false\"")
+    );
+    let maps = format!(
+        "[[maps]]\nname = \"on\"\nrun = \"on\"\n{reconstruct}\nalso_until_s = [1.0]\npaper = \"56.5 um\"\n\n[[maps]]\nname = \"off-corrected\"\nrun = \"off\"\n{reconstruct}\n\n[[maps]]\nname = \"off-gated\"\nrun = \"off\"\nchunks_of = \"off-corrected\"\ngate = true\n"
+    );
+
+    // Bad maps are refused before anything runs, each with what to change.
+    for (bad, says) in [
+        (maps.replace("run = \"on\"", "run = \"onn\""), "run \"onn\" is not among the sweep's [[runs]]"),
+        (maps.replace("\"--every\", \"4\"", "\"--every\", \"0\""), "--every (0)"),
+        (maps.replace("\"gaussian\"", "\"guassian\""), "guassian"),
+        (maps.replace("chunks_of = \"off-corrected\"", &format!("chunks_of = \"off-corrected\"\n{reconstruct}")), "either reconstruct options or chunks_of"),
+        (maps.replace("chunks_of = \"off-corrected\"", "chunks_of = \"on\""), "the chunks must be the same recording's"),
+        (maps.replace("also_until_s = [1.0]", "also_until_s = [-1.0]"), "also_until_s -1"),
+        (maps.replace("name = \"off-gated\"", "name = \"on-1s\""), "two [[maps]] outputs would be named \"on-1s\""),
+    ] {
+        let (code, stderr) = sweep(&dir, &format!("{head}{bad}"), &["--out", out_arg]);
+        assert_eq!(code, 2, "{stderr}");
+        assert!(stderr.contains(says), "expected {says:?} in: {stderr}");
+        assert!(!out.exists(), "a refused sweep writes nothing");
+    }
+    let (code, stderr) =
+        sweep(&dir, &format!("{head}{maps}").replace(", \"run.seed=5\", \"phantom", ", \"record.enabled=false\", \"phantom"), &["--out", out_arg]);
+    assert_eq!(code, 2, "{stderr}");
+    assert!(stderr.contains("records no AM channel data"), "{stderr}");
+
+    let (code, stderr) = sweep(&dir, &format!("{head}{maps}"), &["--out", out_arg]);
+    assert_eq!(code, 0, "{stderr}");
+    let report = |name: &str| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(out.join("maps").join(name).join("report.json")).unwrap_or_else(|e| panic!("maps {name}: {e}\n{stderr}")))
+            .unwrap()
+    };
+    let (on, corrected, gated, first) = (report("on"), report("off-corrected"), report("off-gated"), report("on-1s"));
+    let n = |r: &serde_json::Value, k: &str| r[k].as_u64().unwrap_or_else(|| panic!("{k}: {r}"));
+    let motion_um = |r: &serde_json::Value| (0..3).map(|a| r["motion_error_rms_um"][a].as_f64().unwrap()).fold(0.0, f64::max);
+    eprintln!(
+        "comparison: frames in maps on {} of {}, off {} of {}, gated {}; worst motion error on {:.1} um, off {:.1} um, gated {:.1} um; FSC {} / {} / {}",
+        n(&on, "frames_in_maps"),
+        n(&on, "frames_evaluated"),
+        n(&corrected, "frames_in_maps"),
+        n(&corrected, "frames_evaluated"),
+        n(&gated, "frames_in_maps"),
+        motion_um(&on),
+        motion_um(&corrected),
+        motion_um(&gated),
+        on["fsc_resolution"],
+        corrected["fsc_resolution"],
+        gated["fsc_resolution"]
+    );
+    // Tracking on keeps every frame, its motion within a few um.
+    assert_eq!(n(&on, "frames_in_maps"), n(&on, "frames_evaluated"), "{on}");
+    assert!(motion_um(&on) < 10.0, "{on}");
+    // Off, the landmark leaves the probe's footprint: those frames' motion
+    // is not trusted and their bubbles stay out of the maps; the rest are
+    // placed within tens of um (those near the footprint's edge err most;
+    // the error is over the frames in the maps).
+    assert!(n(&corrected, "frames_in_maps") < n(&corrected, "frames_evaluated"), "{corrected}");
+    assert!(motion_um(&corrected) < 50.0, "{corrected}");
+    // The gate comes from the same chunks: the same frames evaluated, fewer kept.
+    assert_eq!(n(&gated, "frames_evaluated"), n(&corrected, "frames_evaluated"));
+    assert!(n(&gated, "frames_gated_out") > 0 && n(&gated, "frames_in_maps") <= n(&corrected, "frames_in_maps"), "{gated}");
+    // The first second: frames 0, 4, ... 84 on the scanner's clock (85
+    // volumes a second; 22 unless the recorder dropped one), though the
+    // run went 1.5 times slower than real time.
+    let motion_csv = std::fs::read_to_string(out.join("maps/on/motion.csv")).unwrap();
+    let in_first_second = motion_csv.lines().skip(1).filter(|l| l.split(',').next().unwrap().parse::<u64>().unwrap() <= 85).count() as u64;
+    assert!(in_first_second >= 20, "{motion_csv}");
+    assert_eq!((n(&first, "frames_evaluated"), first["until_s"].as_f64()), (in_first_second, Some(1.0)), "{first}");
+    for r in [&on, &corrected, &gated, &first] {
+        assert!(r["fsc_resolution"].is_string() && r["fsc_true_tracks_resolution"].is_string(), "{r}");
+    }
+
+    // The results: a row per set of maps, the length table, the figure.
+    let md = std::fs::read_to_string(out.join("results.md")).unwrap();
+    let (e, m) = (|r: &serde_json::Value| n(r, "frames_evaluated"), |r: &serde_json::Value| n(r, "frames_in_maps"));
+    for row in [
+        format!("| on | on | on | {} | {} |", e(&on), m(&on)),
+        format!("| off-corrected | off | off | {} | {} |", e(&corrected), m(&corrected)),
+        format!("| off-gated | off | off, gated | {} | {} |", e(&gated), m(&gated)),
+        format!("| on | 1 | {} |", m(&first)),
+        format!("| on | all | {} |", m(&on)),
+    ] {
+        assert!(md.contains(&row), "{row:?} missing from:\n{md}");
+    }
+    assert!(md.contains("56.5 um"), "the paper's figure beside: {md}");
+    let csv = std::fs::read_to_string(out.join("maps.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 1 + 4, "{csv}");
+    let png = std::fs::read(out.join("maps/compare/compare-density.png")).unwrap();
+    assert!(png.starts_with(b"\x89PNG") && png.len() > 1000);
+    let index = std::fs::read_to_string(out.join("index.html")).unwrap();
+    assert!(index.contains("href=\"maps/off-gated/index.html\"") && index.contains("data:image/png;base64,"), "index.html");
+
+    // Killed part way: a resumed sweep keeps the recordings and the maps
+    // made, and makes only what is missing, the same as before.
+    let kept = std::fs::metadata(out.join("maps/off-corrected/report.json")).unwrap().modified().unwrap();
+    for name in ["off-gated", "on-1s"] {
+        std::fs::remove_file(out.join("maps").join(name).join("report.json")).unwrap();
+    }
+    let (code, stderr) = sweep(&dir, &format!("{head}{maps}"), &["--out", out_arg, "--resume"]);
+    assert_eq!(code, 0, "{stderr}");
+    for says in [
+        "on completed before, kept",
+        "off completed before, kept",
+        "on: made before, kept",
+        "off-corrected: made before, kept",
+        "off-gated: ulm merge",
+        "on-1s: ulm merge",
+    ] {
+        assert!(stderr.contains(says), "expected {says:?} in: {stderr}");
+    }
+    assert_eq!(std::fs::metadata(out.join("maps/off-corrected/report.json")).unwrap().modified().unwrap(), kept);
+    let again = report("off-gated");
+    for k in ["frames_in_maps", "frames_gated_out", "localisations", "fsc_resolution_um"] {
+        assert_eq!(again[k], gated[k], "{k}");
+    }
+    for r in ["on", "off"] {
+        assert!(Run { code: 0, stderr: String::new(), run_dir: out.join(r) }.shm_leftovers().is_empty());
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn every_sweep_file_in_the_repository_checks() {
+    let mut checked = 0;
+    for entry in std::fs::read_dir(repo().join("pipelines")).unwrap() {
+        let path = entry.unwrap().path();
+        if !std::fs::read_to_string(&path).unwrap().contains("[[runs]]") {
+            continue;
+        }
+        let o = Command::new(bin_dir().join("supervisor")).arg("sweep").arg("--check").arg(&path).output().unwrap();
+        assert!(o.status.success(), "{}: {}", path.display(), String::from_utf8_lossy(&o.stderr));
+        checked += 1;
+    }
+    assert!(checked >= 2, "the paper's protocol and its ULM comparison");
 }

@@ -101,15 +101,25 @@ pub struct Summary {
 /// the record holds.
 pub fn region_grid(rec: &Recording, params: &LocaliseParams) -> Result<Grid, UlmError> {
     let seq = &rec.sequence;
+    let mm = seq.speed_of_sound_m_s * 1e3 / 2.0;
+    let recorded = [seq.t0_s * mm, (seq.t0_s + seq.n_samples as f64 / seq.sampling_frequency_hz) * mm];
     let b = params.region_mm.unwrap_or_else(|| {
         let el = &seq.probe.element_positions_mm;
         let (lo, hi) = el.iter().fold(([f64::MAX; 2], [f64::MIN; 2]), |(lo, hi), p| {
             ([lo[0].min(p[0] as f64), lo[1].min(p[1] as f64)], [hi[0].max(p[0] as f64), hi[1].max(p[1] as f64)])
         });
-        let mm = seq.speed_of_sound_m_s * 1e3 / 2.0;
-        let (z0, z1) = (seq.t0_s * mm + 1.0, (seq.t0_s + seq.n_samples as f64 / seq.sampling_frequency_hz) * mm - 1.0);
-        [[lo[0], hi[0]], [lo[1], hi[1]], [z0, z1]]
+        [[lo[0], hi[0]], [lo[1], hi[1]], [recorded[0] + 1.0, recorded[1] - 1.0]]
     });
+    // Outside the receive window there is nothing to beamform: zeros, and
+    // a PSF that cannot be found, said far from the cause.
+    if let Some(r) = params.region_mm
+        && !(r[2][0] >= recorded[0] && r[2][1] <= recorded[1])
+    {
+        return Err(UlmError::Input(format!(
+            "region depths {}-{} mm: the recording holds {:.1}-{:.1} mm (its sequence's receive window): give a --region inside them",
+            r[2][0], r[2][1], recorded[0], recorded[1]
+        )));
+    }
     grid_of(b, params.voxel_mm)
 }
 

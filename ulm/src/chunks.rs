@@ -22,8 +22,10 @@ use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
 /// What a chunk holds, in `run.json`'s `params.chunk_format` (2: the true
-/// bubbles' positions; 3: scores split by crowding).
-pub const CHUNK_FORMAT: u64 = 4;
+/// bubbles' positions; 3: scores split by crowding; 5: frame times on the
+/// scanner's volume clock, not the host's, and the motion's trust with the
+/// landmark's echo).
+pub const CHUNK_FORMAT: u64 = 5;
 
 pub const DIR: &str = "chunks";
 pub const RUN_JSON: &str = "run.json";
@@ -241,7 +243,7 @@ mod tests {
     }
 
     fn chunk(c: usize) -> Chunk {
-        let lost = FrameMotion { displacement_mm: [f64::NAN; 3], confidence: 0.1, iterations: 0, converged: false, cold_start: true };
+        let lost = FrameMotion { confidence: 0.1, ..FrameMotion::LOST };
         let found = Localisation { probe_mm: [0.1, -0.2, 27.03], reference_mm: [0.1 + 1.0 / 3.0, -0.2, 27.03], ncc: 0.93, amplitude: 5.5e3, truth_id: Some(7) };
         let frame = |f: u64, motion: FrameMotion| FrameRecord {
             frame: f,

@@ -45,6 +45,14 @@ pub fn select_frames(rec: &acquire::recording::Recording, frames: Option<&std::o
     (0..rec.len()).filter(|&i| frames.is_none_or(|r| r.contains(&rec.frames[i].frame))).step_by(every.max(1)).collect()
 }
 
+/// When a frame was acquired, s from the recording's frame 0, on the
+/// scanner's volume clock: the world's time even in a run slowed down by
+/// `run.time_scale` (whose host timestamps run that much slower), and free
+/// of the host's timing jitter. A track's speed is measured on it.
+pub fn acquisition_time_s(rec: &acquire::recording::Recording, entry: &acquire::recording::IndexEntry) -> f64 {
+    entry.frame as f64 / rec.sequence.volume_rate_hz
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum UlmError {
     #[error(transparent)]

@@ -99,6 +99,10 @@ enum Command {
         bmode_every: usize,
         #[command(flatten)]
         maps: MapArgs,
+        /// Check the options and stop, before the run folder is read:
+        /// what `supervisor sweep` does with its [[maps]] before it records.
+        #[arg(long)]
+        check: bool,
     },
     /// The maps of several shards' outputs (`ulm reconstruct --shard I/N`),
     /// exactly as one run would make them.
@@ -167,14 +171,25 @@ struct MapArgs {
     /// in view: the gating of a recording made without tracking.
     #[arg(long)]
     gate: Option<PathBuf>,
+    /// Only the frames acquired in the first this many seconds: the maps of
+    /// a shorter recording from the same chunks (`ulm merge <out> --until-s
+    /// 20 --out <out-20s>`: the resolution against the recording's length).
+    #[arg(long)]
+    until_s: Option<f64>,
 }
 
 impl MapArgs {
     fn params(&self) -> Result<ulm::reconstruct::FinishParams, Box<dyn std::error::Error>> {
+        if let Some(t) = self.until_s
+            && !(t > 0.0 && t.is_finite())
+        {
+            return Err(format!("--until-s {t}: give the seconds of recording the maps are made from, a positive number").into());
+        }
         Ok(ulm::reconstruct::FinishParams {
             tracks: ulm::tracks::TrackParams { max_speed_mm_s: self.max_speed_mm_s, smooth_points: self.track_smoothing as usize, ..Default::default() },
             map_voxel_mm: self.map_voxel_mm,
             gate: self.gate.as_deref().map(ulm::reconstruct::gate_from_residual).transpose()?,
+            until_s: self.until_s,
         })
     }
 }
@@ -350,9 +365,8 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             motion_from_truth,
             bmode_every,
             maps,
+            check,
         } => {
-            let rec = acquire::recording::Recording::open(&args.run)?;
-            let truth = ulm::truth::BubbleTruth::read(&args.run, args.frames.as_ref())?;
             let finish = maps.params()?;
             let params = ulm::reconstruct::ReconstructParams {
                 localise: args.params(),
@@ -368,6 +382,13 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
                 jobs,
                 bmode_every,
             };
+            if check {
+                params.check()?;
+                println!("{}", serde_json::json!({"check": "ok"}));
+                return Ok(());
+            }
+            let rec = acquire::recording::Recording::open(&args.run)?;
+            let truth = ulm::truth::BubbleTruth::read(&args.run, args.frames.as_ref())?;
             let shard = shard.unwrap_or(ulm::chunks::Shard::WHOLE);
             let out = args.out.clone().unwrap_or_else(|| args.run.join("ulm"));
             let bar = Progress::new("reconstruct");

@@ -11,8 +11,10 @@
 //! first frame of a chunk has no previous one: the landmark is found again
 //! in the full view (on a given motion region, `register`'s phase
 //! correlation captures it instead), and LM refines. The confidence is the Pearson correlation of the two
-//! volumes at the answer (from `register`); below `min_confidence` the
-//! frame is marked untrusted, and its bubbles are left out of the maps.
+//! volumes at the answer (from `register`); below `min_confidence`, or
+//! with the landmark's echo gone from the volume (it left the view), the
+//! frame is marked untrusted, its bubbles are left out of the maps, and the
+//! next frame looks for the landmark again in the full view.
 
 use crate::UlmError;
 use crate::maps::gaussian_smooth;
@@ -34,6 +36,9 @@ pub struct MotionParams {
     /// Half the edge of the cube around the landmark, mm.
     pub landmark_half_mm: f64,
     pub min_confidence: f64,
+    /// The landmark's echo against the reference's below which it has left
+    /// the view (the frame is untrusted): `ulm residual`'s rule for in view.
+    pub min_landmark_relative: f64,
     /// The envelope is clipped at this quantile of the reference's voxels
     /// before the log compression (1: not clipped), for a motion region of
     /// tissue with bubbles flowing through: far brighter than the tissue,
@@ -64,7 +69,8 @@ impl Default for MotionParams {
             enabled: true,
             region_mm: None,
             landmark_half_mm: 1.5,
-            min_confidence: 0.5,
+            min_confidence: MIN_CONFIDENCE,
+            min_landmark_relative: crate::residual::ResidualParams::default().in_view_fraction,
             clip_quantile: 1.0,
             smooth_fwhm_mm: 0.4,
             from_truth: false,
@@ -82,6 +88,17 @@ pub struct FrameMotion {
     pub displacement_mm: [f64; 3],
     /// Pearson correlation with the reference at the answer.
     pub confidence: f64,
+    /// The brightest voxel of the frame's volume at the answer against the
+    /// reference's: the landmark's echo (None: a motion region was given,
+    /// no landmark). Gone from the view, the registration can still
+    /// correlate well with speckle (0.78 where 0.99 is usual); the
+    /// landmark's echo cannot.
+    pub landmark_relative: Option<f64>,
+    /// Its bubbles go into the maps: `confidence` at least
+    /// `min_confidence` and the landmark in view (`landmark_relative` at
+    /// least `min_landmark_relative`). An untrusted frame starts the next
+    /// one cold.
+    pub trusted: bool,
     pub iterations: usize,
     pub converged: bool,
     /// Captured by phase correlation (no previous frame to start from).
@@ -94,7 +111,19 @@ fn nan_for_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<[f64; 3], D::E
 }
 
 impl FrameMotion {
-    pub const NONE: FrameMotion = FrameMotion { displacement_mm: [0.0; 3], confidence: 1.0, iterations: 0, converged: true, cold_start: false };
+    pub const NONE: FrameMotion =
+        FrameMotion { displacement_mm: [0.0; 3], confidence: 1.0, landmark_relative: None, trusted: true, iterations: 0, converged: true, cold_start: false };
+
+    /// A cold start that found no landmark.
+    pub const LOST: FrameMotion = FrameMotion {
+        displacement_mm: [f64::NAN; 3],
+        confidence: 0.0,
+        landmark_relative: None,
+        trusted: false,
+        iterations: 0,
+        converged: false,
+        cold_start: true,
+    };
 }
 
 pub struct Motion<'a> {
@@ -105,6 +134,8 @@ pub struct Motion<'a> {
     /// was given; phase correlation captures).
     view: Option<(FullView, [f64; 3])>,
     params: MotionParams,
+    /// The reference's brightest voxel, when the site is the landmark's.
+    reference_peak: Option<f32>,
     volume: Vec<f32>,
     /// The reference's median: the log compression's scale, every frame.
     scale: [f32; 2],
@@ -114,7 +145,7 @@ pub struct Motion<'a> {
 /// ln(1 + min(v, clip) / scale): speckle keeps its texture while the few
 /// bright voxels (bubbles flowing through, the landmark) no longer outweigh
 /// the tissue: on the envelope itself the SSD follows the flowing bubbles.
-fn compress(v: &[f32], [scale, clip]: [f32; 2], out: &mut Vec<f32>) {
+pub(crate) fn compress(v: &[f32], [scale, clip]: [f32; 2], out: &mut Vec<f32>) {
     out.clear();
     out.extend(v.iter().map(|&x| (x.clamp(0.0, clip) / scale).ln_1p()));
 }
@@ -148,6 +179,14 @@ pub fn site(rec: &Recording, reference_frame: usize, voxel_mm: f64, params: &Mot
     Ok(Site { grid: Grid::centred(snapped, [voxel_mm; 3], [n; 3]), landmark_mm: Some(centre) })
 }
 
+/// The correlation below which a frame's motion is not trusted. A frame
+/// registered on its landmark correlates 0.986 or more with the reference
+/// (70 s at 1e6 bubbles per mL, tracking on and off: 4800 frames); one
+/// whose landmark has left the footprint, registered on the ball's
+/// smeared edge-wave image, 0.78 to 0.98 (median 0.83), and above 0.95
+/// those err 0.22 mm at most, where at 0.9 one erred 8.7 mm.
+pub const MIN_CONFIDENCE: f64 = 0.95;
+
 /// Registrations on a volume formed exactly at the answer so far (see
 /// [`Motion::estimate`]).
 const REFINEMENTS: usize = 1;
@@ -161,6 +200,7 @@ impl<'a> Motion<'a> {
         let mut plans = ShiftedPlans::new(&rec.sequence, grid, bmode, 24);
         let mut envelope = Vec::new();
         plans.beamform(&rec.frame(reference_frame)?, [0; 3], &mut envelope)?;
+        let reference_peak = site.landmark_mm.map(|_| envelope.iter().copied().fold(0f32, f32::max));
         let mut sorted = envelope.clone();
         let mid = sorted.len() / 2;
         let scale = sorted.select_nth_unstable_by(mid, f32::total_cmp).1.max(f32::MIN_POSITIVE);
@@ -175,7 +215,7 @@ impl<'a> Motion<'a> {
         let capture = TranslationTracker::new(&reference, grid.dims_usize(), grid.spacing_mm, register::RegisterParams::default())
             .map_err(|e| UlmError::Input(format!("motion correction's reference volume: {e}")))?;
         let view = site.landmark_mm.map(|c| FullView::new(&rec.sequence, das).map(|v| (v, c))).transpose()?;
-        Ok(Motion { plans, reference, capture, view, params, volume: Vec::new(), scale, compressed: Vec::new() })
+        Ok(Motion { plans, reference, capture, view, params, reference_peak, volume: Vec::new(), scale, compressed: Vec::new() })
     }
 
     /// The frame's displacement, warm-started from `previous` (None: a cold
@@ -189,9 +229,7 @@ impl<'a> Motion<'a> {
             (Some(p), _) => (p, false),
             (None, Some((view, reference))) => match view.landmark(rf)? {
                 Some(c) => ([0, 1, 2].map(|a| c[a] - reference[a]), true),
-                None => {
-                    return Ok(FrameMotion { displacement_mm: [f64::NAN; 3], confidence: 0.0, iterations: 0, converged: false, cold_start: true });
-                }
+                None => return Ok(FrameMotion::LOST),
             },
             (None, None) => {
                 self.plans.beamform(rf, [0; 3], &mut self.volume)?;
@@ -219,7 +257,9 @@ impl<'a> Motion<'a> {
             at = [0, 1, 2].map(|a| at[a] + last.displacement_mm[a]);
         }
         let (confidence, _) = self.capture.confidence_at(&self.compressed, last.displacement_mm).map_err(fail)?;
-        Ok(FrameMotion { displacement_mm: at, confidence, iterations, converged: last.converged, cold_start })
+        let landmark_relative = self.reference_peak.map(|p| self.volume.iter().copied().fold(0f32, f32::max) as f64 / p.max(f32::MIN_POSITIVE) as f64);
+        let trusted = confidence >= self.params.min_confidence && landmark_relative.is_none_or(|r| r >= self.params.min_landmark_relative);
+        Ok(FrameMotion { displacement_mm: at, confidence, landmark_relative, trusted, iterations, converged: last.converged, cold_start })
     }
 
     /// The volume as registered: compressed, smoothed.

@@ -62,6 +62,23 @@ impl Default for ReconstructParams {
     }
 }
 
+impl ReconstructParams {
+    /// What can be judged without the recording.
+    pub fn check(&self) -> Result<(), UlmError> {
+        let l = &self.localise;
+        if l.every == 0 || self.chunk_frames == 0 || self.jobs == 0 || self.bmode_every == 0 {
+            return Err(UlmError::Input(format!(
+                "--every ({}), --chunk-frames ({}), --jobs ({}) and --bmode-every ({}) must be at least 1",
+                l.every, self.chunk_frames, self.jobs, self.bmode_every
+            )));
+        }
+        if self.motion.from_truth && !self.motion.enabled {
+            return Err(UlmError::Input("--motion-from-truth places the maps by the true motion: leave out --no-motion-correction".into()));
+        }
+        Ok(())
+    }
+}
+
 /// What a [`process`] call did.
 #[derive(Debug, Clone, Serialize)]
 pub struct Processed {
@@ -197,12 +214,7 @@ pub fn process(
     let started = std::time::Instant::now();
     let l = &params.localise;
     bubbles::require_amplitude_modulation(rec)?;
-    if l.every == 0 || params.chunk_frames == 0 || params.jobs == 0 || params.bmode_every == 0 {
-        return Err(UlmError::Input(format!(
-            "--every ({}), --chunk-frames ({}), --jobs ({}) and --bmode-every ({}) must be at least 1",
-            l.every, params.chunk_frames, params.jobs, params.bmode_every
-        )));
-    }
+    params.check()?;
     let region = bubbles::region_grid(rec, l)?;
     let selected = crate::select_frames(rec, l.frames.as_ref(), l.every);
     let reference_frame = *selected
@@ -367,14 +379,14 @@ impl<'a> Worker<'a> {
                 Some(m) => {
                     let m = timed(&mut self.timings.motion, || m.estimate(&rf, previous))?;
                     // A frame not trusted starts the next one cold.
-                    previous = (m.confidence >= s.params.motion.min_confidence).then_some(m.displacement_mm);
+                    previous = m.trusted.then_some(m.displacement_mm);
                     m
                 }
                 None => FrameMotion::NONE,
             };
             // Lost (the landmark out of view): no volume can be placed, and
             // the frame's bubbles count as missed.
-            let (found, grid) = if motion.confidence >= s.params.motion.min_confidence {
+            let (found, grid) = if motion.trusted {
                 self.localise(&rf, entry.frame, motion.displacement_mm, (first + k).is_multiple_of(s.params.bmode_every), &mut sums)?
             } else {
                 (Vec::new(), s.region)
@@ -398,7 +410,7 @@ impl<'a> Worker<'a> {
             self.timings.score += scored.elapsed().as_secs_f64();
             records.push(FrameRecord {
                 frame: entry.frame,
-                t_s: entry.t_acq_ns as f64 * 1e-9,
+                t_s: crate::acquisition_time_s(s.rec, entry),
                 motion,
                 true_motion_mm: s.true_motion(entry.frame),
                 found,
@@ -476,11 +488,14 @@ pub struct FinishParams {
     pub map_voxel_mm: f64,
     /// Frames to keep (gating); None: every frame.
     pub gate: Option<HashSet<u64>>,
+    /// Only the frames acquired in the first this many seconds: the maps
+    /// a shorter recording would give, from the same chunks. None: all.
+    pub until_s: Option<f64>,
 }
 
 impl Default for FinishParams {
     fn default() -> Self {
-        FinishParams { tracks: TrackParams::default(), map_voxel_mm: 0.02, gate: None }
+        FinishParams { tracks: TrackParams::default(), map_voxel_mm: 0.02, gate: None, until_s: None }
     }
 }
 
@@ -493,7 +508,14 @@ pub struct Report {
     pub frames_skipped_bad_checksum: Vec<u64>,
     /// Left out by the gate.
     pub frames_gated_out: usize,
-    /// Motion confidence below the threshold: their bubbles are not in the maps.
+    /// Whose bubbles are in the maps: evaluated, not gated out, motion trusted.
+    pub frames_in_maps: usize,
+    /// The maps stop at the frames acquired in the first this many seconds
+    /// (`--until-s`); the mean B-mode and power Doppler are summed by
+    /// chunk, so theirs run to the end of the chunk where it falls.
+    pub until_s: Option<f64>,
+    /// Motion not trusted (confidence below the threshold, or the landmark
+    /// out of view): their bubbles are not in the maps.
     pub frames_untrusted_motion: Vec<u64>,
     pub localisations: usize,
     pub psf_samples: usize,
@@ -509,8 +531,9 @@ pub struct Report {
     /// Largest displacement from the first frame, per axis, mm.
     pub motion_max_abs_mm: [f64; 3],
     pub motion_confidence_median: f64,
-    /// Against the landmark's true displacement, over the trusted frames
-    /// after the reference (None without truth).
+    /// Against the landmark's true displacement, over the frames in the
+    /// maps after the reference (trusted, and kept by a gate; None without
+    /// truth).
     pub motion_error_rms_um: Option<[f64; 3]>,
     /// Each frame's localisations against its true bubbles, probe frame
     /// (left out without truth).
@@ -661,8 +684,10 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
     let (loc_path, mut loc_csv) = csv("localisations.csv", "frame,x_mm,y_mm,z_mm,x_ref_mm,y_ref_mm,z_ref_mm,ncc,amplitude,truth_bubble")?;
     let (score_path, mut score_csv) = csv("scores.csv", crate::score::CSV_COLUMNS)?;
     let (tracks_path, mut tracks_csv) = csv("tracks.csv", "track,frame,t_s,x_ref_mm,y_ref_mm,z_ref_mm,filled")?;
-    let (motion_path, mut motion_csv) =
-        csv("motion.csv", "frame,t_s,dx_mm,dy_mm,dz_mm,confidence,iterations,converged,cold_start,truth_dx_mm,truth_dy_mm,truth_dz_mm")?;
+    let (motion_path, mut motion_csv) = csv(
+        "motion.csv",
+        "frame,t_s,dx_mm,dy_mm,dz_mm,confidence,landmark_relative,trusted,iterations,converged,cold_start,truth_dx_mm,truth_dy_mm,truth_dz_mm",
+    )?;
 
     let region = id.region;
     let mut maps = Maps::new(&region, params.map_voxel_mm)?;
@@ -698,15 +723,18 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
     };
     let (mut bmode_sum, mut power_sum, mut bmode_frames) = (vec![0f64; region.len()], vec![0f64; region.len()], 0usize);
     let mut total = Scores::default();
-    let (mut frames, mut localisations, mut gated_out) = (0usize, 0usize, 0usize);
+    let (mut frames, mut localisations, mut gated_out, mut in_maps_count) = (0usize, 0usize, 0usize, 0usize);
+    let before_until = |t_s: f64| params.until_s.is_none_or(|until| t_s <= until);
     let (mut skipped, mut untrusted, mut confidences) = (Vec::new(), Vec::new(), Vec::new());
     let mut max_abs = [0f64; 3];
     let mut motion_error = Vec::new();
-    let min_confidence = params_json["motion"]["min_confidence"].as_f64().unwrap_or(0.0);
     let w = |path: &Path, r: std::io::Result<()>| r.map_err(|e| fail(path, e.to_string()));
     for c in 0..id.chunks {
         let store = holder(&stores, c).expect("checked above");
         let chunk: Chunk = store.get(c)?.expect("checked above");
+        if chunk.frames.first().is_some_and(|f| !before_until(f.t_s)) {
+            break;
+        }
         for (sum, what) in [(&mut bmode_sum, "bmode"), (&mut power_sum, "power")] {
             let v = store.volume(c, what)?;
             if v.data.len() != sum.len() {
@@ -718,7 +746,7 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
         }
         skipped.extend_from_slice(&chunk.skipped_bad_checksum);
         bmode_frames += chunk.bmode_frames;
-        for f in &chunk.frames {
+        for f in chunk.frames.iter().take_while(|f| before_until(f.t_s)) {
             frames += 1;
             localisations += f.found.len();
             let m = &f.motion;
@@ -727,20 +755,26 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
                 max_abs[a] = max_abs[a].max(m.displacement_mm[a].abs());
             }
             let d = m.displacement_mm;
-            // The first frame is the reference: no error by construction.
-            if let Some(t) = f.true_motion_mm
-                && m.confidence >= min_confidence
-                && frames > 1
-            {
-                motion_error.push([0, 1, 2].map(|a| d[a] - t[a]));
-            }
             let t = f.true_motion_mm.unwrap_or([f64::NAN; 3]);
             w(
                 &motion_path,
                 writeln!(
                     motion_csv,
-                    "{},{:.6},{:.6},{:.6},{:.6},{:.4},{},{},{},{:.6},{:.6},{:.6}",
-                    f.frame, f.t_s, d[0], d[1], d[2], m.confidence, m.iterations, m.converged, m.cold_start, t[0], t[1], t[2]
+                    "{},{:.6},{:.6},{:.6},{:.6},{:.4},{},{},{},{},{},{:.6},{:.6},{:.6}",
+                    f.frame,
+                    f.t_s,
+                    d[0],
+                    d[1],
+                    d[2],
+                    m.confidence,
+                    m.landmark_relative.map_or(String::new(), |r| format!("{r:.4}")),
+                    m.trusted,
+                    m.iterations,
+                    m.converged,
+                    m.cold_start,
+                    t[0],
+                    t[1],
+                    t[2]
                 ),
             )?;
             for l in &f.found {
@@ -771,12 +805,22 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
             let in_maps = if params.gate.as_ref().is_some_and(|g| !g.contains(&f.frame)) {
                 gated_out += 1;
                 false
-            } else if !(m.confidence >= min_confidence) {
+            } else if !m.trusted {
                 untrusted.push(f.frame);
                 false
             } else {
+                in_maps_count += 1;
                 true
             };
+            // Over the frames whose bubbles are in the maps (after a gate,
+            // the gated frames'); the first frame is the reference: no
+            // error by construction.
+            if let Some(t) = f.true_motion_mm
+                && in_maps
+                && frames > 1
+            {
+                motion_error.push([0, 1, 2].map(|a| d[a] - t[a]));
+            }
             let used = if in_maps { &f.found[..] } else { &[][..] };
             if in_maps {
                 // The truth where the maps are: moved back by the true
@@ -828,6 +872,8 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
         frames_evaluated: frames,
         frames_skipped_bad_checksum: skipped,
         frames_gated_out: gated_out,
+        frames_in_maps: in_maps_count,
+        until_s: params.until_s,
         frames_untrusted_motion: untrusted,
         localisations,
         psf_samples: psf.samples,

@@ -21,6 +21,7 @@ use crate::stats::{ErrorSummary, Summary, errors, summary};
 use crate::truth::Truth;
 use acquire::recording::Recording;
 use beamform::{BeamformParams, Kernel};
+use register::{RegisterParams, TranslationTracker};
 use serde::Serialize;
 use std::ops::Range;
 use wire::{Grid, ProbeMm};
@@ -35,8 +36,13 @@ pub struct ResidualParams {
     /// Displacement that marks the motion's onset, mm. The paper: 0.1.
     pub onset_mm: f64,
     /// A frame shows the landmark when its peak is at least this share of
-    /// the first frame's.
+    /// the first frame's,
     pub in_view_fraction: f64,
+    /// and its image correlates with the first frame's at least this well
+    /// (Pearson, on the fine cube): beyond the probe's footprint the plane
+    /// wave's edge still lights the ball, and its image, bright but
+    /// smeared and pulled inwards, would otherwise count as in view.
+    pub in_view_match: f64,
     /// Frame numbers to evaluate (all: None).
     pub frames: Option<Range<u64>>,
     /// Evaluate every n-th frame.
@@ -52,9 +58,30 @@ pub struct ResidualParams {
 
 impl Default for ResidualParams {
     fn default() -> Self {
-        ResidualParams { voxel_mm: 0.1, half_size_mm: 1.5, onset_mm: 0.1, in_view_fraction: 0.25, frames: None, every: 1, threads: 0, envelope_fwhm_mm: 0.2 }
+        ResidualParams {
+            voxel_mm: 0.1,
+            half_size_mm: 1.5,
+            onset_mm: 0.1,
+            in_view_fraction: 0.25,
+            in_view_match: IN_VIEW_MATCH,
+            frames: None,
+            every: 1,
+            threads: 0,
+            envelope_fwhm_mm: 0.2,
+        }
     }
 }
+
+/// See [`ResidualParams::in_view_match`]. Over 70 s at 1e6 bubbles per mL
+/// with tracking off (5661 frames): the ball inside the footprint matches
+/// 0.99 (median; 0.97 at the 5th percentile), beyond it 0.84 (0.94 at the
+/// 99th); at 0.95, 17 of the 4417 frames with the ball more than 4.5 mm
+/// off-centre count as in view, all within 5.1 mm (the footprint's edge:
+/// 4.8 mm). The motion correction's threshold is the
+/// same ([`crate::motion::MIN_CONFIDENCE`]).
+pub const IN_VIEW_MATCH: f64 = 0.95;
+/// The smoothing before the match, FWHM mm (the motion correction's).
+const MATCH_SMOOTH_FWHM_MM: f64 = 0.4;
 
 /// Radius around the peak within which the centroid is taken, mm: the
 /// 1 mm ball and its point-spread.
@@ -78,6 +105,8 @@ pub struct FrameResult {
     pub stage_moving: Option<bool>,
     /// Peak of the fine volume, relative to the first frame's.
     pub peak_relative: f64,
+    /// Pearson correlation of the fine volume with the first frame's.
+    pub match_reference: f64,
 }
 
 /// Mean and SD of the absolute displacement on each axis and of its norm.
@@ -189,6 +218,8 @@ pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &ResidualParams,
     let mut fine = ShiftedPlans::new(seq, Grid::centred(ProbeMm([0.0; 3]), [params.voxel_mm; 3], [n; 3]), das, 16);
     let mut volume = Vec::new();
     let (mut reference_peak, mut reference_centroid, mut reference_truth) = (None::<f32>, None::<[f64; 3]>, None::<[f64; 3]>);
+    let (mut reference_match, mut reference_scale, mut compressed) = (None::<(TranslationTracker, [f64; 3])>, None::<[f32; 2]>, Vec::new());
+    let grid_of_cube = Grid::centred(ProbeMm([0.0; 3]), [params.voxel_mm; 3], [n; 3]);
     let mut per_frame = Vec::with_capacity(good.len());
     // Once a second of recording, in frames evaluated.
     let search_every = ((seq.volume_rate_hz / params.every as f64).round() as usize).max(1);
@@ -197,9 +228,11 @@ pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &ResidualParams,
         let entry = &rec.frames[i];
         let rf = rec.frame(i)?;
         let mut found = None;
+        let mut cube_origin = [0.0; 3];
         for _ in 0..4 {
             let shift = fine.nearest_shift(centre.0);
             let grid = fine.beamform(&rf, shift, &mut volume)?;
+            cube_origin = grid.origin_mm.0;
             let Some((c, peak)) = weighted_centroid(&volume, &grid, CENTROID_RADIUS_MM) else { break };
             let grid_centre = grid.position(n as usize / 2, n as usize / 2, n as usize / 2).0;
             let off_centre = (0..3).map(|a| (c.0[a] - grid_centre[a]).abs()).fold(0.0, f64::max);
@@ -211,7 +244,33 @@ pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &ResidualParams,
             centre = c;
         }
         let reference = *reference_peak.get_or_insert(found.map_or(0.0, |f| f.1));
-        let in_view = found.is_some_and(|(_, p)| reference > 0.0 && p as f64 >= params.in_view_fraction * reference as f64);
+        // As the motion correction compares volumes: log-compressed at the
+        // first frame's median, smoothed (robust to the ball's image
+        // changing shape across the aperture, unlike the envelope), and
+        // aligned to the part of a voxel the centroids differ by.
+        let match_reference = match found {
+            Some((c, _)) => {
+                let scale = *reference_scale.get_or_insert_with(|| {
+                    let mut sorted = volume.clone();
+                    let mid = sorted.len() / 2;
+                    [sorted.select_nth_unstable_by(mid, f32::total_cmp).1.max(f32::MIN_POSITIVE), f32::MAX]
+                });
+                crate::motion::compress(&volume, scale, &mut compressed);
+                let smoothed = crate::maps::gaussian_smooth(&compressed, &grid_of_cube, MATCH_SMOOTH_FWHM_MM);
+                let in_cube = [0, 1, 2].map(|a| c.0[a] - cube_origin[a]);
+                if reference_match.is_none() {
+                    let tracker = TranslationTracker::new(&smoothed, grid_of_cube.dims_usize(), grid_of_cube.spacing_mm, RegisterParams::default())
+                        .map_err(|e| UlmError::Input(format!("the landmark's reference cube: {e}")))?;
+                    reference_match = Some((tracker, in_cube));
+                }
+                let (tracker, reference_in_cube) = reference_match.as_mut().expect("set above");
+                let moved = [0, 1, 2].map(|a| in_cube[a] - reference_in_cube[a]);
+                tracker.confidence_at(&smoothed, moved).map_err(|e| UlmError::Input(format!("the landmark's match: {e}")))?.0
+            }
+            None => 0.0,
+        };
+        let in_view =
+            found.is_some_and(|(_, p)| reference > 0.0 && p as f64 >= params.in_view_fraction * reference as f64) && match_reference >= params.in_view_match;
         let frame_truth = truth.and_then(|t| t.frames.get(&entry.frame));
         let (centroid, displacement) = match (in_view, found) {
             (true, Some((c, _))) => {
@@ -237,13 +296,14 @@ pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &ResidualParams,
         });
         per_frame.push(FrameResult {
             frame: entry.frame,
-            t_s: frame_truth.map_or(entry.t_acq_ns as f64 * 1e-9, |t| t.t_s),
+            t_s: frame_truth.map_or(crate::acquisition_time_s(rec, entry), |t| t.t_s),
             in_view,
             centroid_mm: centroid,
             displacement_mm: displacement,
             truth_displacement_mm: truth_displacement,
             stage_moving: frame_truth.map(|t| t.stage_moving),
             peak_relative: found.map_or(0.0, |f| f.1 as f64 / reference.max(1e-30) as f64),
+            match_reference,
         });
         progress(k + 1, good.len());
     }
@@ -307,13 +367,14 @@ pub fn write(res: &Residual, out: &std::path::Path, title: &str) -> Result<(), U
     let json = out.join("residual.json");
     std::fs::write(&json, serde_json::to_string_pretty(res).expect("serialises")).map_err(|e| fail(&json, e.to_string()))?;
 
-    let mut csv = String::from("frame,t_s,in_view,x_mm,y_mm,z_mm,dx_mm,dy_mm,dz_mm,truth_dx_mm,truth_dy_mm,truth_dz_mm,stage_moving,peak_relative\n");
+    let mut csv =
+        String::from("frame,t_s,in_view,x_mm,y_mm,z_mm,dx_mm,dy_mm,dz_mm,truth_dx_mm,truth_dy_mm,truth_dz_mm,stage_moving,peak_relative,match_reference\n");
     for f in &res.per_frame {
         let t = f.truth_displacement_mm.map_or(",,".to_string(), |t| format!("{:.5},{:.5},{:.5}", t[0], t[1], t[2]));
         let c = &f.centroid_mm;
         let d = &f.displacement_mm;
         csv.push_str(&format!(
-            "{},{:.6},{},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{t},{},{:.4}\n",
+            "{},{:.6},{},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{t},{},{:.4},{:.4}\n",
             f.frame,
             f.t_s,
             f.in_view,
@@ -324,7 +385,8 @@ pub fn write(res: &Residual, out: &std::path::Path, title: &str) -> Result<(), U
             d[1],
             d[2],
             f.stage_moving.map_or(String::new(), |m| m.to_string()),
-            f.peak_relative
+            f.peak_relative,
+            f.match_reference
         ));
     }
     let csv_path = out.join("residual.csv");
