@@ -31,7 +31,8 @@ def main():
     rows = list(csv.DictReader(open(Path(sys.argv[1]) / "motion.csv")))
     errors = []
     for r in rows:
-        # The frames whose bubbles are in the maps, as the report's error.
+        # The frames whose motion is trusted (the report's error is over the
+        # frames in the maps: these, less any a gate left out).
         if r.get("trusted", "true") != "true":
             continue
         try:

@@ -132,7 +132,7 @@ fn main() {
                 if o.maps > 0 {
                     eprintln!("supervisor: {} of {} maps made", o.maps_made, o.maps);
                 }
-                std::process::exit(if o.runs_completed == o.runs && o.maps_made == o.maps { 0 } else { 1 });
+                std::process::exit(if o.runs_completed == o.runs && o.maps_made == o.maps && o.maps_compared { 0 } else { 1 });
             }
             Err(e) => {
                 eprintln!("supervisor: {e}");

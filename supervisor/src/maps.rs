@@ -10,9 +10,12 @@
 //! (`also_until_s`: the resolution against the recording's length). The
 //! options are checked by `ulm reconstruct --check` before the first run
 //! starts. After the runs, each entry is made into `<sweep>/maps/<name>`
-//! unless its `report.json` is there already (a resumed sweep redoes only
-//! what is missing; `ulm reconstruct` itself resumes from its chunks), and
-//! `ulm compare` puts them side by side on one scale.
+//! unless its `report.json` is there already, made with the same options
+//! (`made-with.json`): a resumed sweep redoes only what is missing, `ulm
+//! reconstruct` itself resumes from its chunks, and maps made with other
+//! options, or merged from chunks made again, are moved aside
+//! (`<name>.stale-<time>`) and made again. Then `ulm compare` puts them
+//! side by side on one scale.
 
 use crate::run;
 use serde::Deserialize;
@@ -29,32 +32,39 @@ pub struct SweepMaps {
     pub name: String,
     /// The run whose recording the maps are made from.
     pub run: String,
-    /// `ulm reconstruct`'s options: `["--region=-4:4,-4:4,26.2:27.8", "--every", "2"]`.
+    /// `ulm reconstruct`'s options: `["--region=-4:4,-4:4,26.2:27.8",
+    /// "--every", "2"]`. Default none (ulm's defaults).
     #[serde(default)]
     pub reconstruct: Vec<String>,
     /// Made from this earlier entry's chunks by `ulm merge` instead (same
-    /// run; no `reconstruct` options of its own).
+    /// run; no `reconstruct` options of its own): `"tracking-off"`.
+    /// Default none.
     pub chunks_of: Option<String>,
     /// The maps' options, given to `ulm reconstruct` and to every `ulm
-    /// merge` of this entry: `["--map-voxel-mm", "0.02"]`.
+    /// merge` of this entry: `["--map-voxel-mm", "0.02"]`. Default none.
     #[serde(default)]
     pub map_options: Vec<String>,
     /// Keep only the frames in which `ulm residual` finds the landmark in
-    /// view (the gating of a recording made without tracking).
+    /// view (the gating of a recording made without tracking). Default
+    /// false.
     #[serde(default)]
     pub gate: bool,
     /// Also the maps of the first this many seconds, each into
-    /// `<name>-<s>s` (the resolution against the recording's length).
+    /// `<name>-<s>s` (the resolution against the recording's length):
+    /// `[20.0, 40.0]`. Default none.
     #[serde(default)]
     pub also_until_s: Vec<f64>,
-    /// What the paper reports for this condition, printed beside.
+    /// What the paper reports for this condition, printed beside. Default
+    /// none.
     pub paper: Option<String>,
 }
 
 /// One set of maps to make, in order.
 #[derive(Debug, Clone)]
-pub struct Planned {
+pub struct MapsJob {
+    /// Its folder under `<sweep>/maps`.
     pub name: String,
+    /// The run whose recording it is made from.
     pub run: String,
     pub source: Source,
     pub map_options: Vec<String>,
@@ -66,15 +76,27 @@ pub struct Planned {
     pub entry: String,
 }
 
+/// How a set of maps is made.
 #[derive(Debug, Clone)]
 pub enum Source {
+    /// `ulm reconstruct` of the run's recording, with these options.
     Reconstruct(Vec<String>),
-    /// `ulm merge` of these entries' outputs (by name).
+    /// `ulm merge` of the chunks of this job's output (by name).
     Merge(String),
 }
 
-fn valid_name(s: &str) -> bool {
+/// The options the sweep gives ulm itself, refused in an entry's lists.
+const OPTIONS_OF_THE_SWEEP: [(&str, &str); 4] =
+    [("--out", "maps go to <sweep>/maps/<name>"), ("--gate", "gate = true"), ("--until-s", "also_until_s"), ("--shard", "a sweep makes whole maps")];
+
+/// A run's or a maps entry's name: letters, digits, '-' and '_'.
+pub fn valid_name(s: &str) -> bool {
     !s.is_empty() && s.chars().all(|c| c.is_ascii_alphanumeric() || "-_".contains(c))
+}
+
+/// The `ulm` executable beside the supervisor (or on PATH).
+fn ulm_executable() -> Result<PathBuf, String> {
+    run::find_executable("ulm").map_err(|searched| format!("the ulm executable is not found (searched {searched}): build it with `cargo build --release`"))
 }
 
 /// The folder name of an entry cut to `s` seconds.
@@ -84,16 +106,16 @@ fn until_name(name: &str, s: f64) -> String {
 
 /// Checks the `[[maps]]` entries against the runs (`runs`: name, whether
 /// it records AM channel data) and `ulm reconstruct --check`; returns what
-/// to make, in order. `Err` says what is wrong with which entry.
-pub fn plan(entries: &[SweepMaps], runs: &[(String, bool)]) -> Result<Vec<Planned>, (String, String)> {
-    let mut planned: Vec<Planned> = Vec::new();
+/// to make, in order. `Err` says what is wrong with which entry (None:
+/// with all of them).
+pub fn plan(entries: &[SweepMaps], runs: &[(String, bool)]) -> Result<Vec<MapsJob>, (Option<String>, String)> {
+    let mut planned: Vec<MapsJob> = Vec::new();
     if entries.is_empty() {
         return Ok(planned);
     }
-    let ulm = run::find_executable("ulm")
-        .map_err(|searched| (String::new(), format!("the ulm executable is not found (searched {searched}): build it with `cargo build --release`")))?;
+    let ulm = ulm_executable().map_err(|why| (None, why))?;
     for e in entries {
-        let bad = |why: String| (e.name.clone(), why);
+        let bad = |why: String| (Some(e.name.clone()), why);
         if !valid_name(&e.name) {
             return Err(bad("a maps name is letters, digits, '-' and '_'".into()));
         }
@@ -124,6 +146,11 @@ pub fn plan(entries: &[SweepMaps], runs: &[(String, bool)]) -> Result<Vec<Planne
             }
             (None, _) => Source::Reconstruct(e.reconstruct.clone()),
         };
+        for option in e.reconstruct.iter().chain(&e.map_options) {
+            if let Some((_, instead)) = OPTIONS_OF_THE_SWEEP.iter().find(|(o, _)| option == o || option.starts_with(&format!("{o}="))) {
+                return Err(bad(format!("{option}: the sweep gives that option itself ({instead})")));
+            }
+        }
         // Every option, as ulm itself parses it (a placeholder run folder:
         // the recording does not exist yet).
         let mut check = Command::new(&ulm);
@@ -148,7 +175,7 @@ pub fn plan(entries: &[SweepMaps], runs: &[(String, bool)]) -> Result<Vec<Planne
                 return Err(bad(format!("two [[maps]] outputs would be named {n:?} (and \"compare\" is the comparison's)")));
             }
         }
-        let one = |name: String, source: Source, until_s: Option<f64>| Planned {
+        let one = |name: String, source: Source, until_s: Option<f64>| MapsJob {
             name,
             run: e.run.clone(),
             source,
@@ -158,9 +185,14 @@ pub fn plan(entries: &[SweepMaps], runs: &[(String, bool)]) -> Result<Vec<Planne
             paper: e.paper.clone().filter(|_| until_s.is_none()),
             entry: e.name.clone(),
         };
+        // The cuts merge the chunks, wherever they are.
+        let chunks = match &source {
+            Source::Merge(other) => other.clone(),
+            Source::Reconstruct(_) => e.name.clone(),
+        };
         planned.push(one(e.name.clone(), source, None));
         for &s in &e.also_until_s {
-            planned.push(one(until_name(&e.name, s), Source::Merge(e.name.clone()), Some(s)));
+            planned.push(one(until_name(&e.name, s), Source::Merge(chunks.clone()), Some(s)));
         }
     }
     Ok(planned)
@@ -169,11 +201,29 @@ pub fn plan(entries: &[SweepMaps], runs: &[(String, bool)]) -> Result<Vec<Planne
 /// What became of one set of maps.
 #[derive(Debug, Clone)]
 pub struct Made {
-    pub planned: Planned,
+    pub job: MapsJob,
     /// Its report.json; None when it was not made.
     pub report: Option<Value>,
-    /// Why not, or that it was kept from before; empty when made now.
-    pub note: String,
+    pub status: Status,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum Status {
+    MadeNow,
+    /// Made by an earlier sweep in this folder with the same options.
+    Kept,
+    /// Why not.
+    NotMade(String),
+}
+
+impl Status {
+    fn note(&self) -> &str {
+        match self {
+            Status::MadeNow => "",
+            Status::Kept => "made before, kept",
+            Status::NotMade(why) => why,
+        }
+    }
 }
 
 /// The folder of a set of maps.
@@ -181,13 +231,16 @@ pub fn folder_of(sweep: &Path, name: &str) -> PathBuf {
     sweep.join("maps").join(name)
 }
 
+/// The ulm command a set of maps was made with, beside its outputs.
+const MADE_WITH: &str = "made-with.json";
+
 fn read_report(dir: &Path) -> Option<Value> {
     serde_json::from_str(&std::fs::read_to_string(dir.join("report.json")).ok()?).ok()
 }
 
 /// Runs one ulm command; Err: the last lines it printed on stderr.
 fn ulm(args: &[std::ffi::OsString]) -> Result<(), String> {
-    let exe = run::find_executable("ulm").map_err(|s| format!("the ulm executable is not found (searched {s})"))?;
+    let exe = ulm_executable()?;
     let out = Command::new(&exe)
         .args(args)
         .stdout(std::process::Stdio::null())
@@ -199,7 +252,8 @@ fn ulm(args: &[std::ffi::OsString]) -> Result<(), String> {
     }
     let err = String::from_utf8_lossy(&out.stderr);
     let tail: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
-    Err(format!("ulm {}: {}", args.first().map_or(String::new(), |a| a.to_string_lossy().into_owned()), tail[tail.len().saturating_sub(3)..].join(" / ")))
+    let said = if tail.is_empty() { format!("it ended with {}", out.status) } else { tail[tail.len().saturating_sub(3)..].join(" / ") };
+    Err(format!("ulm {}: {said}", args.first().map_or(String::new(), |a| a.to_string_lossy().into_owned())))
 }
 
 /// The run's `residual.csv` from `ulm residual`, made once per run (into
@@ -218,82 +272,112 @@ fn gate_file(run_dir: &Path) -> Result<PathBuf, String> {
     Ok(csv)
 }
 
+/// The ulm arguments of a job, but for the folders (which move with the
+/// sweep): what says whether maps made before are these.
+fn options_of(job: &MapsJob) -> Value {
+    let source = match &job.source {
+        Source::Reconstruct(o) => serde_json::json!({ "reconstruct": o }),
+        Source::Merge(from) => serde_json::json!({ "merge": from }),
+    };
+    serde_json::json!({ "source": source, "map_options": job.map_options, "gate": job.gate, "until_s": job.until_s })
+}
+
 /// Makes every planned set of maps that is not there yet (`runs`: each
-/// run's name, folder and whether it completed), then the comparison.
-pub fn make(sweep: &Path, planned: &[Planned], runs: &[(String, PathBuf, bool)], verbose: bool) -> Vec<Made> {
+/// run's name, folder and whether it completed), then the comparison
+/// (false: it failed, said on stderr).
+pub fn make(sweep: &Path, jobs: &[MapsJob], runs: &[(String, PathBuf, bool)], verbose: bool) -> (Vec<Made>, bool) {
     let mut made: Vec<Made> = Vec::new();
-    for (i, p) in planned.iter().enumerate() {
-        let out = folder_of(sweep, &p.name);
+    for (i, job) in jobs.iter().enumerate() {
+        let out = folder_of(sweep, &job.name);
         let say = |what: &str| {
             if verbose {
-                eprintln!("supervisor: maps {} of {}: {}: {what}", i + 1, planned.len(), p.name);
+                eprintln!("supervisor: maps {} of {}: {}: {what}", i + 1, jobs.len(), job.name);
             }
         };
-        let done = |report: Option<Value>, note: String| Made { planned: p.clone(), report, note };
-        // Maps merged from chunks made again now are made again too.
-        let source_remade = matches!(&p.source, Source::Merge(from) if made.iter().any(|m| m.planned.name == *from && m.note.is_empty()));
-        if let Some(report) = read_report(&out).filter(|_| !source_remade) {
-            say("made before, kept");
-            made.push(done(Some(report), "made before, kept".into()));
-            continue;
+        let done = |report: Option<Value>, status: Status| Made { job: job.clone(), report, status };
+        // Maps made before with other options (or merged from chunks made
+        // again now) are moved aside, never deleted, and made again.
+        let options = options_of(job);
+        let before: Option<Value> = std::fs::read_to_string(out.join(MADE_WITH)).ok().and_then(|t| serde_json::from_str(&t).ok());
+        let source_remade = matches!(&job.source, Source::Merge(from) if made.iter().any(|m| m.job.name == *from && m.status == Status::MadeNow));
+        if before.as_ref() == Some(&options) && !source_remade {
+            if let Some(report) = read_report(&out) {
+                say("made before, kept");
+                made.push(done(Some(report), Status::Kept));
+                continue;
+            }
+        } else if out.exists() {
+            let aside = sweep.join("maps").join(format!("{}.stale-{}", job.name, run::timestamp()));
+            if let Err(e) = std::fs::rename(&out, &aside) {
+                made.push(done(None, Status::NotMade(format!("not made: moving the earlier {} aside: {e}", out.display()))));
+                continue;
+            }
+            say(&format!("made before with other options or chunks: moved to {}", aside.display()));
         }
-        let Some((_, run_dir, completed)) = runs.iter().find(|(r, _, _)| *r == p.run) else {
-            made.push(done(None, format!("run {} was not run", p.run)));
+        let Some((_, run_dir, completed)) = runs.iter().find(|(r, _, _)| *r == job.run) else {
+            made.push(done(None, Status::NotMade(format!("run {} was not run", job.run))));
             continue;
         };
         if !completed {
             say("not made: its run did not complete");
-            made.push(done(None, format!("not made: run {} did not complete", p.run)));
+            made.push(done(None, Status::NotMade(format!("not made: run {} did not complete", job.run))));
             continue;
         }
-        say(match &p.source {
+        say(match &job.source {
             Source::Reconstruct(_) => "ulm reconstruct (resumes from its chunks)",
             Source::Merge(_) => "ulm merge",
         });
         let result = (|| -> Result<(), String> {
-            let mut args: Vec<std::ffi::OsString> = match &p.source {
+            let mut args: Vec<std::ffi::OsString> = match &job.source {
                 Source::Reconstruct(options) => {
                     let mut a: Vec<std::ffi::OsString> = vec!["reconstruct".into(), run_dir.into()];
                     a.extend(options.iter().map(Into::into));
                     a
                 }
                 Source::Merge(from) => {
-                    if !made.iter().any(|m| m.planned.name == *from && m.report.is_some()) {
+                    if !made.iter().any(|m| m.job.name == *from && m.report.is_some()) {
                         return Err(format!("not made: {from}, whose chunks it merges, was not made"));
                     }
                     vec!["merge".into(), folder_of(sweep, from).into()]
                 }
             };
-            args.extend(p.map_options.iter().map(Into::into));
-            if p.gate {
+            args.extend(job.map_options.iter().map(Into::into));
+            if job.gate {
                 args.extend(["--gate".into(), gate_file(run_dir)?.into()]);
             }
-            if let Some(s) = p.until_s {
+            if let Some(s) = job.until_s {
                 args.extend(["--until-s".into(), s.to_string().into()]);
             }
             args.extend(["--out".into(), out.clone().into()]);
+            std::fs::create_dir_all(&out).map_err(|e| format!("{}: {e}", out.display()))?;
+            // Written first: a reconstruction cut short resumes under the
+            // same options, and only under them.
+            std::fs::write(out.join(MADE_WITH), serde_json::to_string_pretty(&options).expect("serialises")).map_err(|e| format!("{}: {e}", out.display()))?;
             ulm(&args)
         })();
         match result {
-            Ok(()) => made.push(done(read_report(&out), String::new())),
+            Ok(()) => made.push(done(read_report(&out), Status::MadeNow)),
             Err(why) => {
                 say(&why);
-                made.push(done(None, why));
+                made.push(done(None, Status::NotMade(why)));
             }
         }
     }
-    let whole: Vec<PathBuf> = made.iter().filter(|m| m.planned.until_s.is_none() && m.report.is_some()).map(|m| folder_of(sweep, &m.planned.name)).collect();
+    let whole: Vec<PathBuf> = made.iter().filter(|m| m.job.until_s.is_none() && m.report.is_some()).map(|m| folder_of(sweep, &m.job.name)).collect();
+    let compare = folder_of(sweep, "compare");
+    // An earlier comparison is never shown beside other maps.
+    let _ = std::fs::remove_dir_all(&compare);
+    let mut compared = true;
     if whole.len() >= 2 {
         let mut args: Vec<std::ffi::OsString> = vec!["compare".into()];
         args.extend(whole.into_iter().map(Into::into));
-        args.extend(["--out".into(), folder_of(sweep, "compare").into()]);
-        if let Err(why) = ulm(&args)
-            && verbose
-        {
+        args.extend(["--out".into(), compare.into()]);
+        if let Err(why) = ulm(&args) {
             eprintln!("supervisor: the maps' comparison: {why}");
+            compared = false;
         }
     }
-    made
+    (made, compared)
 }
 
 fn num(v: &Value, pointer: &str, decimals: usize) -> String {
@@ -323,17 +407,24 @@ pub fn section(sweep: &Path, made: &[Made], run_reports: &[(String, Value)]) -> 
     md.push_str("| maps | run | tracking | frames | in maps | FSC, measured | FSC, true tracks | measured / true | tracked RMSE (um) | tracked Jaccard | tracked Jaccard, isolated | motion error RMS x, y, z (um) | landmark in the tracking volume (run) | the paper |\n");
     md.push_str("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n");
     let mut csv = String::from(
-        "maps,run,tracking,gate,until_s,frames_evaluated,frames_in_maps,fsc_um,fsc_true_tracks_um,fsc_last_crossing_um,tracked_rmse_um,tracked_jaccard,tracked_isolated_jaccard,motion_error_rms_x_um,motion_error_rms_y_um,motion_error_rms_z_um,in_view_fraction,note\n",
+        "maps,run,tracking,gate,until_s,frames_evaluated,frames_in_maps,fsc_um,fsc_true_tracks_um,fsc_last_crossing_um,tracked_rmse_um,tracked_jaccard,tracked_isolated_jaccard,motion_error_rms_x_um,motion_error_rms_y_um,motion_error_rms_z_um,landmark_in_fov_fraction,note\n",
     );
     let mut lengths = String::new();
     for m in made {
-        let p = &m.planned;
+        let p = &m.job;
         let run = run_reports.iter().find(|(n, _)| *n == p.run).map(|(_, r)| r.clone()).unwrap_or(Value::Null);
         let tracking = run["tracking"].as_bool().map_or("-".into(), |t| if t { "on" } else { "off" }.to_string());
         let in_view = num(&run, "/in_fov_fraction", 3);
         let Some(r) = &m.report else {
             if p.until_s.is_none() {
-                let _ = writeln!(md, "| {} | {} | {tracking} | | | {} | | | | | | | {in_view} | {} |", p.name, p.run, m.note, p.paper.as_deref().unwrap_or(""));
+                let _ = writeln!(
+                    md,
+                    "| {} | {} | {tracking} | | | {} | | | | | | | {in_view} | {} |",
+                    p.name,
+                    p.run,
+                    m.status.note(),
+                    p.paper.as_deref().unwrap_or("")
+                );
             }
             let _ = writeln!(
                 csv,
@@ -342,7 +433,7 @@ pub fn section(sweep: &Path, made: &[Made], run_reports: &[(String, Value)]) -> 
                 p.run,
                 p.gate,
                 p.until_s.map_or(String::new(), |s| s.to_string()),
-                m.note.replace(',', ";")
+                m.status.note().replace(',', ";")
             );
             continue;
         };
@@ -384,15 +475,15 @@ pub fn section(sweep: &Path, made: &[Made], run_reports: &[(String, Value)]) -> 
             motion[0],
             motion[1],
             motion[2],
-            m.note.replace(',', ";")
+            m.status.note().replace(',', ";")
         );
     }
     // The resolution against the recording's length, per entry cut short.
-    for entry in made.iter().filter(|m| m.planned.until_s.is_some()).map(|m| m.planned.entry.clone()).collect::<std::collections::BTreeSet<_>>() {
-        let mut rows: Vec<&Made> = made.iter().filter(|m| m.planned.entry == entry).collect();
-        rows.sort_by(|a, b| a.planned.until_s.unwrap_or(f64::INFINITY).total_cmp(&b.planned.until_s.unwrap_or(f64::INFINITY)));
+    for entry in made.iter().filter(|m| m.job.until_s.is_some()).map(|m| m.job.entry.clone()).collect::<std::collections::BTreeSet<_>>() {
+        let mut rows: Vec<&Made> = made.iter().filter(|m| m.job.entry == entry).collect();
+        rows.sort_by(|a, b| a.job.until_s.unwrap_or(f64::INFINITY).total_cmp(&b.job.until_s.unwrap_or(f64::INFINITY)));
         for m in rows {
-            let length = m.planned.until_s.map_or("all".to_string(), |s| format!("{s}"));
+            let length = m.job.until_s.map_or("all".to_string(), |s| format!("{s}"));
             match &m.report {
                 Some(r) => {
                     let _ = writeln!(
@@ -405,7 +496,7 @@ pub fn section(sweep: &Path, made: &[Made], run_reports: &[(String, Value)]) -> 
                     );
                 }
                 None => {
-                    let _ = writeln!(lengths, "| {entry} | {length} | | {} | | |", m.note);
+                    let _ = writeln!(lengths, "| {entry} | {length} | | {} | | |", m.status.note());
                 }
             }
         }

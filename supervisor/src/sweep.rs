@@ -71,6 +71,8 @@ pub enum SweepError {
     Pipeline(PathBuf, String, LoadError),
     #[error("{file}: maps {maps:?}: {why}")]
     Maps { file: PathBuf, maps: String, why: String },
+    #[error("{0}: [[maps]]: {1}")]
+    MapsTool(PathBuf, String),
     #[error(transparent)]
     Start(#[from] run::StartError),
     #[error("--resume: {0} holds no earlier sweep; leave out --resume to start one")]
@@ -104,11 +106,13 @@ pub struct SweepOutcome {
     pub runs_completed: usize,
     pub maps: usize,
     pub maps_made: usize,
+    /// `ulm compare` of the maps went well (or had nothing to compare).
+    pub maps_compared: bool,
 }
 
 /// Loads a sweep file and validates every run's pipeline and every maps
 /// entry's options.
-fn plan(path: &Path, out: Option<&Path>) -> Result<(SweepFile, PathBuf, Vec<Planned>, Vec<maps::Planned>), SweepError> {
+fn plan(path: &Path, out: Option<&Path>) -> Result<(SweepFile, PathBuf, Vec<Planned>, Vec<maps::MapsJob>), SweepError> {
     let text = std::fs::read_to_string(path).map_err(|e| SweepError::Read(path.into(), e))?;
     let file: SweepFile = toml::from_str(&text).map_err(|e| SweepError::Parse(path.into(), e.to_string().trim_end().to_string()))?;
     if file.runs.is_empty() {
@@ -124,8 +128,11 @@ fn plan(path: &Path, out: Option<&Path>) -> Result<(SweepFile, PathBuf, Vec<Plan
     let mut names = std::collections::HashSet::new();
     for r in &file.runs {
         let bad = |why: String| SweepError::Run { file: path.into(), run: r.name.clone(), why };
-        if r.name.is_empty() || !r.name.chars().all(|c| c.is_ascii_alphanumeric() || "-_".contains(c)) {
+        if !maps::valid_name(&r.name) {
             return Err(bad("a run name is letters, digits, '-' and '_'".into()));
+        }
+        if r.name == "maps" {
+            return Err(bad("\"maps\" is the folder of the sweep's maps: give the run another name".into()));
         }
         if !names.insert(r.name.clone()) {
             return Err(bad("two runs have this name".into()));
@@ -138,7 +145,10 @@ fn plan(path: &Path, out: Option<&Path>) -> Result<(SweepFile, PathBuf, Vec<Plan
         records.push((r.name.clone(), cfg.record.enabled && cfg.sequence.kind == wire::config::SequenceKind::AmplitudeModulation));
         planned.push(Planned { name: r.name.clone(), options: StartOptions { pipeline, overrides, out: Some(folder.join(&r.name)), verbose: false } });
     }
-    let made = maps::plan(&file.maps, &records).map_err(|(maps, why)| SweepError::Maps { file: path.into(), maps, why })?;
+    let made = maps::plan(&file.maps, &records).map_err(|(maps, why)| match maps {
+        Some(maps) => SweepError::Maps { file: path.into(), maps, why },
+        None => SweepError::MapsTool(path.into(), why),
+    })?;
     Ok((file, folder, planned, made))
 }
 
@@ -215,7 +225,7 @@ pub fn sweep(path: &Path, out: Option<&Path>, resume: bool, verbose: bool) -> Re
         write_results(&folder, &file.sweep.name, &reports, &[])?;
     }
     let runs: Vec<(String, PathBuf, bool)> = reports.iter().map(|(name, r)| (name.clone(), folder.join(name), r["outcome"] == "completed")).collect();
-    let made = maps::make(&folder, &planned_maps, &runs, verbose);
+    let (made, compared) = maps::make(&folder, &planned_maps, &runs, verbose);
     write_results(&folder, &file.sweep.name, &reports, &made)?;
     Ok(SweepOutcome {
         folder,
@@ -223,6 +233,7 @@ pub fn sweep(path: &Path, out: Option<&Path>, resume: bool, verbose: bool) -> Re
         runs_completed: completed,
         maps: planned_maps.len(),
         maps_made: made.iter().filter(|m| m.report.is_some()).count(),
+        maps_compared: compared,
     })
 }
 
@@ -374,7 +385,7 @@ fn write_results(folder: &Path, name: &str, reports: &[(String, Value)], made: &
     if made.iter().any(|m| m.report.is_some()) {
         page.heading("Each set of maps");
         for m in made.iter().filter(|m| m.report.is_some()) {
-            page.link(&format!("maps/{}/index.html", m.planned.name), &m.planned.name);
+            page.link(&format!("maps/{}/index.html", m.job.name), &m.job.name);
         }
     }
     page.write(&folder.join("index.html"))?;

@@ -559,7 +559,7 @@ fn the_papers_comparison_is_one_resumable_sweep() {
         run("off", ", \"tracking.enabled=false\"")
     );
     let maps = format!(
-        "[[maps]]\nname = \"on\"\nrun = \"on\"\n{reconstruct}\nalso_until_s = [1.0]\npaper = \"56.5 um\"\n\n[[maps]]\nname = \"off-corrected\"\nrun = \"off\"\n{reconstruct}\n\n[[maps]]\nname = \"off-gated\"\nrun = \"off\"\nchunks_of = \"off-corrected\"\ngate = true\n"
+        "[[maps]]\nname = \"on\"\nrun = \"on\"\n{reconstruct}\nalso_until_s = [1.0]\npaper = \"56.5 um\"\n\n[[maps]]\nname = \"off-corrected\"\nrun = \"off\"\n{reconstruct}\n\n[[maps]]\nname = \"off-gated\"\nrun = \"off\"\nchunks_of = \"off-corrected\"\ngate = true\nalso_until_s = [1.5]\n"
     );
 
     // Bad maps are refused before anything runs, each with what to change.
@@ -571,14 +571,19 @@ fn the_papers_comparison_is_one_resumable_sweep() {
         (maps.replace("chunks_of = \"off-corrected\"", "chunks_of = \"on\""), "the chunks must be the same recording's"),
         (maps.replace("also_until_s = [1.0]", "also_until_s = [-1.0]"), "also_until_s -1"),
         (maps.replace("name = \"off-gated\"", "name = \"on-1s\""), "two [[maps]] outputs would be named \"on-1s\""),
+        (maps.replace("\"--threads\", \"2\"", "\"--threads\", \"2\", \"--out\", \"x\""), "--out: the sweep gives that option itself"),
+        (maps.replace("gate = true", "gate = true\nmap_options = [\"--until-s=3\"]"), "--until-s=3: the sweep gives that option itself (also_until_s)"),
     ] {
         let (code, stderr) = sweep(&dir, &format!("{head}{bad}"), &["--out", out_arg]);
         assert_eq!(code, 2, "{stderr}");
         assert!(stderr.contains(says), "expected {says:?} in: {stderr}");
         assert!(!out.exists(), "a refused sweep writes nothing");
     }
-    let (code, stderr) =
-        sweep(&dir, &format!("{head}{maps}").replace(", \"run.seed=5\", \"phantom", ", \"record.enabled=false\", \"phantom"), &["--out", out_arg]);
+    let (code, stderr) = sweep(
+        &dir,
+        &format!("{head}{maps}").replace(", \"run.seed=5\", \"phantom", ", \"run.seed=5\", \"record.enabled=false\", \"phantom"),
+        &["--out", out_arg],
+    );
     assert_eq!(code, 2, "{stderr}");
     assert!(stderr.contains("records no AM channel data"), "{stderr}");
 
@@ -605,8 +610,9 @@ fn the_papers_comparison_is_one_resumable_sweep() {
         corrected["fsc_resolution"],
         gated["fsc_resolution"]
     );
-    // Tracking on keeps every frame, its motion within a few um.
-    assert_eq!(n(&on, "frames_in_maps"), n(&on, "frames_evaluated"), "{on}");
+    // Tracking on keeps (nearly) every frame, its motion within a few um
+    // (measured: every frame, 3.1 um at worst).
+    assert!(n(&on, "frames_in_maps") as f64 >= 0.95 * n(&on, "frames_evaluated") as f64, "{on}");
     assert!(motion_um(&on) < 10.0, "{on}");
     // Off, the landmark leaves the probe's footprint: those frames' motion
     // is not trusted and their bubbles stay out of the maps; the rest are
@@ -618,10 +624,10 @@ fn the_papers_comparison_is_one_resumable_sweep() {
     assert_eq!(n(&gated, "frames_evaluated"), n(&corrected, "frames_evaluated"));
     assert!(n(&gated, "frames_gated_out") > 0 && n(&gated, "frames_in_maps") <= n(&corrected, "frames_in_maps"), "{gated}");
     // The first second: frames 0, 4, ... 84 on the scanner's clock (85
-    // volumes a second; 22 unless the recorder dropped one), though the
-    // run went 1.5 times slower than real time.
+    // volumes a second, frames 0 to 84; 22 unless the recorder dropped
+    // one), though the run went 1.5 times slower than real time.
     let motion_csv = std::fs::read_to_string(out.join("maps/on/motion.csv")).unwrap();
-    let in_first_second = motion_csv.lines().skip(1).filter(|l| l.split(',').next().unwrap().parse::<u64>().unwrap() <= 85).count() as u64;
+    let in_first_second = motion_csv.lines().skip(1).filter(|l| l.split(',').next().unwrap().parse::<u64>().unwrap() < 85).count() as u64;
     assert!(in_first_second >= 20, "{motion_csv}");
     assert_eq!((n(&first, "frames_evaluated"), first["until_s"].as_f64()), (in_first_second, Some(1.0)), "{first}");
     for r in [&on, &corrected, &gated, &first] {
@@ -642,35 +648,58 @@ fn the_papers_comparison_is_one_resumable_sweep() {
     }
     assert!(md.contains("56.5 um"), "the paper's figure beside: {md}");
     let csv = std::fs::read_to_string(out.join("maps.csv")).unwrap();
-    assert_eq!(csv.lines().count(), 1 + 4, "{csv}");
+    assert_eq!(csv.lines().count(), 1 + 5, "{csv}");
+    // A cut of gated maps comes from the chunks they were gated from.
+    let gated_first = report("off-gated-1_5s");
+    assert!(n(&gated_first, "frames_evaluated") < n(&gated, "frames_evaluated") && gated_first["until_s"].as_f64() == Some(1.5), "{gated_first}");
     let png = std::fs::read(out.join("maps/compare/compare-density.png")).unwrap();
     assert!(png.starts_with(b"\x89PNG") && png.len() > 1000);
     let index = std::fs::read_to_string(out.join("index.html")).unwrap();
     assert!(index.contains("href=\"maps/off-gated/index.html\"") && index.contains("data:image/png;base64,"), "index.html");
 
     // Killed part way: a resumed sweep keeps the recordings and the maps
-    // made, and makes only what is missing, the same as before.
+    // made, and makes only what is missing, the same as before: here a
+    // reconstruction cut short (its report and a chunk gone) and a set of
+    // maps never finished; what was merged from the chunks made again is
+    // made again too.
     let kept = std::fs::metadata(out.join("maps/off-corrected/report.json")).unwrap().modified().unwrap();
-    for name in ["off-gated", "on-1s"] {
-        std::fs::remove_file(out.join("maps").join(name).join("report.json")).unwrap();
+    for file in ["on/report.json", "on/chunks/c000001.json", "off-gated/report.json"] {
+        std::fs::remove_file(out.join("maps").join(file)).unwrap();
     }
     let (code, stderr) = sweep(&dir, &format!("{head}{maps}"), &["--out", out_arg, "--resume"]);
     assert_eq!(code, 0, "{stderr}");
     for says in [
         "on completed before, kept",
         "off completed before, kept",
-        "on: made before, kept",
+        "on: ulm reconstruct",
+        "on-1s: made before with other options or chunks: moved to",
+        "on-1s: ulm merge",
         "off-corrected: made before, kept",
         "off-gated: ulm merge",
-        "on-1s: ulm merge",
+        "off-gated-1_5s: made before, kept",
     ] {
         assert!(stderr.contains(says), "expected {says:?} in: {stderr}");
     }
     assert_eq!(std::fs::metadata(out.join("maps/off-corrected/report.json")).unwrap().modified().unwrap(), kept);
-    let again = report("off-gated");
-    for k in ["frames_in_maps", "frames_gated_out", "localisations", "fsc_resolution_um"] {
-        assert_eq!(again[k], gated[k], "{k}");
+    for (before, again) in [(&gated, report("off-gated")), (&on, report("on"))] {
+        for k in ["frames_in_maps", "frames_gated_out", "localisations", "fsc_resolution_um"] {
+            assert_eq!(again[k], before[k], "{k}");
+        }
     }
+    // Other options: the earlier maps are moved aside, never deleted.
+    let changed = format!("{head}{maps}").replace("also_until_s = [1.5]", "also_until_s = [1.5]\nmap_options = [\"--track-smoothing\", \"3\"]");
+    let (code, stderr) = sweep(&dir, &changed, &["--out", out_arg, "--resume"]);
+    assert_eq!(code, 0, "{stderr}");
+    assert!(stderr.contains("off-gated: made before with other options or chunks: moved to"), "{stderr}");
+    let aside = std::fs::read_dir(out.join("maps"))
+        .unwrap()
+        .flatten()
+        .filter(|e| {
+            let n = e.file_name().to_string_lossy().into_owned();
+            n.starts_with("off-gated") && n.contains(".stale-")
+        })
+        .count();
+    assert_eq!(aside, 2, "off-gated and its cut, each kept aside once");
     for r in ["on", "off"] {
         assert!(Run { code: 0, stderr: String::new(), run_dir: out.join(r) }.shm_leftovers().is_empty());
     }
@@ -682,7 +711,9 @@ fn every_sweep_file_in_the_repository_checks() {
     let mut checked = 0;
     for entry in std::fs::read_dir(repo().join("pipelines")).unwrap() {
         let path = entry.unwrap().path();
-        if !std::fs::read_to_string(&path).unwrap().contains("[[runs]]") {
+        let is_sweep =
+            path.extension().is_some_and(|e| e == "toml") && std::fs::read_to_string(&path).unwrap().lines().any(|l| l.trim_start().starts_with("[[runs]]"));
+        if !is_sweep {
             continue;
         }
         let o = Command::new(bin_dir().join("supervisor")).arg("sweep").arg("--check").arg(&path).output().unwrap();

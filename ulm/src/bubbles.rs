@@ -173,11 +173,11 @@ pub fn crowding_mm(psf: &Psf, grid: &Grid) -> [f64; 3] {
     [0, 1, 2].map(|a| CROWDING_FWHM * psf.fwhm_voxels[a] * grid.spacing_mm[a])
 }
 
-/// The true bubbles of `frame` within `reach` mm of `zone` (those a
-/// localisation in the zone can pair with), probe frame.
-pub fn truth_near(truth: &BubbleTruth, frame: u64, zone: &Zone, reach: f64) -> Vec<TrueBubble> {
+/// The true bubbles of a frame (`truth`) within `reach` mm of `zone`
+/// (those a localisation in the zone can pair with), probe frame.
+pub fn truth_near(truth: &[TrueBubble], zone: &Zone, reach: f64) -> Vec<TrueBubble> {
     let near = zone.grown(reach);
-    truth.frames.get(&frame).map_or(Vec::new(), |b| b.iter().filter(|b| near.contains(&b.probe_mm)).copied().collect())
+    truth.iter().filter(|b| near.contains(&b.probe_mm)).copied().collect()
 }
 
 /// What receives each frame's localisations as they come.
@@ -244,7 +244,10 @@ pub fn run(
         let found = localise(&raw, &clean, &grid, &psf, params.localiser, params.min_ncc);
         localisations += found.len();
         on_frame(frame, &found)?;
-        let truth_here = truth.map(|t| truth_near(t, frame, &zone, truth_reach_mm(wavelength, crowding)).iter().map(|b| b.probe_mm).collect::<Vec<_>>());
+        let truth_here = truth
+            .map(|t| t.frame(frame))
+            .transpose()?
+            .map(|all| truth_near(&all, &zone, truth_reach_mm(wavelength, crowding)).iter().map(|b| b.probe_mm).collect::<Vec<_>>());
         let s = truth_here.as_ref().map(|t| {
             let f: Vec<[f64; 3]> = found.iter().map(|f| f.probe_mm).collect();
             score(&f, t, wavelength, &zone, crowding)

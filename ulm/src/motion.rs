@@ -35,10 +35,15 @@ pub struct MotionParams {
     pub region_mm: Option<[[f64; 2]; 3]>,
     /// Half the edge of the cube around the landmark, mm.
     pub landmark_half_mm: f64,
+    /// The correlation below which a frame registered on the landmark
+    /// (the default site) is not trusted ([`MIN_CONFIDENCE`]),
     pub min_confidence: f64,
+    /// and on a tissue region given (`region_mm`), whose matches are lower
+    /// (0.66 to 0.74 on this phantom's contrast slab: `bench/ulm_motion_still.sh`).
+    pub min_region_confidence: f64,
     /// The landmark's echo against the reference's below which it has left
     /// the view (the frame is untrusted): `ulm residual`'s rule for in view.
-    pub min_landmark_relative: f64,
+    pub min_landmark_peak_fraction: f64,
     /// The envelope is clipped at this quantile of the reference's voxels
     /// before the log compression (1: not clipped), for a motion region of
     /// tissue with bubbles flowing through: far brighter than the tissue,
@@ -70,7 +75,8 @@ impl Default for MotionParams {
             region_mm: None,
             landmark_half_mm: 1.5,
             min_confidence: MIN_CONFIDENCE,
-            min_landmark_relative: crate::residual::ResidualParams::default().in_view_fraction,
+            min_region_confidence: 0.5,
+            min_landmark_peak_fraction: crate::residual::LANDMARK_PEAK_FRACTION,
             clip_quantile: 1.0,
             smooth_fwhm_mm: 0.4,
             from_truth: false,
@@ -93,10 +99,10 @@ pub struct FrameMotion {
     /// no landmark). Gone from the view, the registration can still
     /// correlate well with speckle (0.78 where 0.99 is usual); the
     /// landmark's echo cannot.
-    pub landmark_relative: Option<f64>,
+    pub landmark_peak_fraction: Option<f64>,
     /// Its bubbles go into the maps: `confidence` at least
-    /// `min_confidence` and the landmark in view (`landmark_relative` at
-    /// least `min_landmark_relative`). An untrusted frame starts the next
+    /// `min_confidence` and the landmark in view (`landmark_peak_fraction` at
+    /// least `min_landmark_peak_fraction`). An untrusted frame starts the next
     /// one cold.
     pub trusted: bool,
     pub iterations: usize,
@@ -111,14 +117,21 @@ fn nan_for_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<[f64; 3], D::E
 }
 
 impl FrameMotion {
-    pub const NONE: FrameMotion =
-        FrameMotion { displacement_mm: [0.0; 3], confidence: 1.0, landmark_relative: None, trusted: true, iterations: 0, converged: true, cold_start: false };
+    pub const NONE: FrameMotion = FrameMotion {
+        displacement_mm: [0.0; 3],
+        confidence: 1.0,
+        landmark_peak_fraction: None,
+        trusted: true,
+        iterations: 0,
+        converged: true,
+        cold_start: false,
+    };
 
     /// A cold start that found no landmark.
     pub const LOST: FrameMotion = FrameMotion {
         displacement_mm: [f64::NAN; 3],
         confidence: 0.0,
-        landmark_relative: None,
+        landmark_peak_fraction: None,
         trusted: false,
         iterations: 0,
         converged: false,
@@ -179,9 +192,11 @@ pub fn site(rec: &Recording, reference_frame: usize, voxel_mm: f64, params: &Mot
     Ok(Site { grid: Grid::centred(snapped, [voxel_mm; 3], [n; 3]), landmark_mm: Some(centre) })
 }
 
-/// The correlation below which a frame's motion is not trusted. A frame
-/// registered on its landmark correlates 0.986 or more with the reference
-/// (70 s at 1e6 bubbles per mL, tracking on and off: 4800 frames); one
+/// The correlation below which a frame's motion on the landmark is not
+/// trusted. A frame registered on its landmark correlates 0.986 or more
+/// with the reference (70 s at 1e6 bubbles per mL, tracking on and off:
+/// the 3570 frames of the two recordings whose motion came within 50 um of
+/// the truth); one
 /// whose landmark has left the footprint, registered on the ball's
 /// smeared edge-wave image, 0.78 to 0.98 (median 0.83), and above 0.95
 /// those err 0.22 mm at most, where at 0.9 one erred 8.7 mm.
@@ -257,9 +272,12 @@ impl<'a> Motion<'a> {
             at = [0, 1, 2].map(|a| at[a] + last.displacement_mm[a]);
         }
         let (confidence, _) = self.capture.confidence_at(&self.compressed, last.displacement_mm).map_err(fail)?;
-        let landmark_relative = self.reference_peak.map(|p| self.volume.iter().copied().fold(0f32, f32::max) as f64 / p.max(f32::MIN_POSITIVE) as f64);
-        let trusted = confidence >= self.params.min_confidence && landmark_relative.is_none_or(|r| r >= self.params.min_landmark_relative);
-        Ok(FrameMotion { displacement_mm: at, confidence, landmark_relative, trusted, iterations, converged: last.converged, cold_start })
+        let landmark_peak_fraction = self.reference_peak.map(|p| self.volume.iter().copied().fold(0f32, f32::max) as f64 / p.max(f32::MIN_POSITIVE) as f64);
+        let trusted = match landmark_peak_fraction {
+            Some(f) => confidence >= self.params.min_confidence && f >= self.params.min_landmark_peak_fraction,
+            None => confidence >= self.params.min_region_confidence,
+        };
+        Ok(FrameMotion { displacement_mm: at, confidence, landmark_peak_fraction, trusted, iterations, converged: last.converged, cold_start })
     }
 
     /// The volume as registered: compressed, smoothed.

@@ -386,8 +386,11 @@ impl<'a> Worker<'a> {
             };
             // Lost (the landmark out of view): no volume can be placed, and
             // the frame's bubbles count as missed.
+            // The frame's true bubbles, read once for the labels and the scores.
+            let frame_truth = s.truth.map(|t| t.frame(entry.frame)).transpose()?;
             let (found, grid) = if motion.trusted {
-                self.localise(&rf, entry.frame, motion.displacement_mm, (first + k).is_multiple_of(s.params.bmode_every), &mut sums)?
+                let with_bmode = (first + k).is_multiple_of(s.params.bmode_every);
+                self.localise(&rf, frame_truth.as_deref(), motion.displacement_mm, with_bmode, &mut sums)?
             } else {
                 (Vec::new(), s.region)
             };
@@ -397,7 +400,7 @@ impl<'a> Worker<'a> {
             let zone = bubbles::zone_of(&grid, s.psf.half);
             let crowding = bubbles::crowding_mm(&s.psf, &grid);
             let scored = std::time::Instant::now();
-            let truth = s.truth.map(|t| bubbles::truth_near(t, entry.frame, &zone, truth_reach_mm(s.wavelength_mm, crowding) + grid.spacing_mm[0]));
+            let truth = frame_truth.as_deref().map(|t| bubbles::truth_near(t, &zone, truth_reach_mm(s.wavelength_mm, crowding) + grid.spacing_mm[0]));
             let score = truth.as_ref().map(|t| {
                 score(
                     &found.iter().map(|f| f.probe_mm).collect::<Vec<_>>(),
@@ -434,8 +437,16 @@ impl<'a> Worker<'a> {
     /// One frame on the region moved by `d_mm` (to the nearest voxel): its
     /// B-mode added to the mean's sum when `with_bmode`, its contrast power
     /// to the power Doppler's, its bubbles localised, the rest of the
-    /// motion taken off them; also the grid the frame was formed on.
-    fn localise(&mut self, rf: &[i16], frame: u64, d_mm: [f64; 3], with_bmode: bool, sums: &mut Sums) -> Result<(Vec<Localisation>, Grid), UlmError> {
+    /// motion taken off them and each labelled with its true bubble (from
+    /// `truth`, the frame's); also the grid the frame was formed on.
+    fn localise(
+        &mut self,
+        rf: &[i16],
+        truth: Option<&[TrueBubble]>,
+        d_mm: [f64; 3],
+        with_bmode: bool,
+        sums: &mut Sums,
+    ) -> Result<(Vec<Localisation>, Grid), UlmError> {
         let (s, l) = (self.setup, &self.setup.params.localise);
         let shift = self.contrast.nearest_shift(d_mm);
         // The moved grid is the reference grid to within half a voxel:
@@ -457,7 +468,6 @@ impl<'a> Worker<'a> {
         for (a, &v) in sums.power.iter_mut().zip(&self.raw) {
             *a += (v as f64) * (v as f64);
         }
-        let truth_here = s.truth.and_then(|t| t.frames.get(&frame));
         let half_lambda = 0.5 * s.wavelength_mm;
         let found = localise(&self.raw, &self.clean, &grid, &s.psf, l.localiser, l.min_ncc)
             .iter()
@@ -466,7 +476,7 @@ impl<'a> Worker<'a> {
                 reference_mm: [0, 1, 2].map(|a| f.probe_mm[a] - d_mm[a]),
                 ncc: f.ncc,
                 amplitude: f.amplitude,
-                truth_id: truth_here.and_then(|bs| {
+                truth_id: truth.and_then(|bs| {
                     bs.iter()
                         .map(|b| (b.id, distance(&b.probe_mm, &f.probe_mm)))
                         .filter(|(_, r)| *r <= half_lambda)
@@ -686,7 +696,7 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
     let (tracks_path, mut tracks_csv) = csv("tracks.csv", "track,frame,t_s,x_ref_mm,y_ref_mm,z_ref_mm,filled")?;
     let (motion_path, mut motion_csv) = csv(
         "motion.csv",
-        "frame,t_s,dx_mm,dy_mm,dz_mm,confidence,landmark_relative,trusted,iterations,converged,cold_start,truth_dx_mm,truth_dy_mm,truth_dz_mm",
+        "frame,t_s,dx_mm,dy_mm,dz_mm,confidence,landmark_peak_fraction,trusted,iterations,converged,cold_start,truth_dx_mm,truth_dy_mm,truth_dz_mm",
     )?;
 
     let region = id.region;
@@ -724,7 +734,8 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
     let (mut bmode_sum, mut power_sum, mut bmode_frames) = (vec![0f64; region.len()], vec![0f64; region.len()], 0usize);
     let mut total = Scores::default();
     let (mut frames, mut localisations, mut gated_out, mut in_maps_count) = (0usize, 0usize, 0usize, 0usize);
-    let before_until = |t_s: f64| params.until_s.is_none_or(|until| t_s <= until);
+    // A recording of T s holds the frames before T (T x rate of them).
+    let before_until = |t_s: f64| params.until_s.is_none_or(|until| t_s < until);
     let (mut skipped, mut untrusted, mut confidences) = (Vec::new(), Vec::new(), Vec::new());
     let mut max_abs = [0f64; 3];
     let mut motion_error = Vec::new();
@@ -767,7 +778,7 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
                     d[1],
                     d[2],
                     m.confidence,
-                    m.landmark_relative.map_or(String::new(), |r| format!("{r:.4}")),
+                    m.landmark_peak_fraction.map_or(String::new(), |r| format!("{r:.4}")),
                     m.trusted,
                     m.iterations,
                     m.converged,

@@ -38,7 +38,8 @@ pub struct ResidualParams {
     /// A frame shows the landmark when its peak is at least this share of
     /// the first frame's,
     pub in_view_fraction: f64,
-    /// and its image correlates with the first frame's at least this well
+    /// and its image correlates at least this well with the first frame's
+    /// in which it was found
     /// (Pearson, on the fine cube): beyond the probe's footprint the plane
     /// wave's edge still lights the ball, and its image, bright but
     /// smeared and pulled inwards, would otherwise count as in view.
@@ -62,7 +63,7 @@ impl Default for ResidualParams {
             voxel_mm: 0.1,
             half_size_mm: 1.5,
             onset_mm: 0.1,
-            in_view_fraction: 0.25,
+            in_view_fraction: LANDMARK_PEAK_FRACTION,
             in_view_match: IN_VIEW_MATCH,
             frames: None,
             every: 1,
@@ -72,14 +73,16 @@ impl Default for ResidualParams {
     }
 }
 
+/// See [`ResidualParams::in_view_fraction`].
+pub const LANDMARK_PEAK_FRACTION: f64 = 0.25;
+
 /// See [`ResidualParams::in_view_match`]. Over 70 s at 1e6 bubbles per mL
 /// with tracking off (5661 frames): the ball inside the footprint matches
 /// 0.99 (median; 0.97 at the 5th percentile), beyond it 0.84 (0.94 at the
 /// 99th); at 0.95, 17 of the 4417 frames with the ball more than 4.5 mm
 /// off-centre count as in view, all within 5.1 mm (the footprint's edge:
-/// 4.8 mm). The motion correction's threshold is the
-/// same ([`crate::motion::MIN_CONFIDENCE`]).
-pub const IN_VIEW_MATCH: f64 = 0.95;
+/// 4.8 mm). The motion correction's threshold, the same idea.
+pub const IN_VIEW_MATCH: f64 = crate::motion::MIN_CONFIDENCE;
 /// The smoothing before the match, FWHM mm (the motion correction's).
 const MATCH_SMOOTH_FWHM_MM: f64 = 0.4;
 
@@ -106,7 +109,7 @@ pub struct FrameResult {
     /// Peak of the fine volume, relative to the first frame's.
     pub peak_relative: f64,
     /// Pearson correlation of the fine volume with the first frame's.
-    pub match_reference: f64,
+    pub reference_correlation: f64,
 }
 
 /// Mean and SD of the absolute displacement on each axis and of its norm.
@@ -218,6 +221,7 @@ pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &ResidualParams,
     let mut fine = ShiftedPlans::new(seq, Grid::centred(ProbeMm([0.0; 3]), [params.voxel_mm; 3], [n; 3]), das, 16);
     let mut volume = Vec::new();
     let (mut reference_peak, mut reference_centroid, mut reference_truth) = (None::<f32>, None::<[f64; 3]>, None::<[f64; 3]>);
+    let mut found_volume = Vec::new();
     let (mut reference_match, mut reference_scale, mut compressed) = (None::<(TranslationTracker, [f64; 3])>, None::<[f32; 2]>, Vec::new());
     let grid_of_cube = Grid::centred(ProbeMm([0.0; 3]), [params.voxel_mm; 3], [n; 3]);
     let mut per_frame = Vec::with_capacity(good.len());
@@ -228,15 +232,17 @@ pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &ResidualParams,
         let entry = &rec.frames[i];
         let rf = rec.frame(i)?;
         let mut found = None;
+        // The cube the landmark was found in (a later look may find none).
         let mut cube_origin = [0.0; 3];
         for _ in 0..4 {
             let shift = fine.nearest_shift(centre.0);
             let grid = fine.beamform(&rf, shift, &mut volume)?;
-            cube_origin = grid.origin_mm.0;
             let Some((c, peak)) = weighted_centroid(&volume, &grid, CENTROID_RADIUS_MM) else { break };
             let grid_centre = grid.position(n as usize / 2, n as usize / 2, n as usize / 2).0;
             let off_centre = (0..3).map(|a| (c.0[a] - grid_centre[a]).abs()).fold(0.0, f64::max);
             found = Some((c, peak));
+            cube_origin = grid.origin_mm.0;
+            found_volume.clone_from(&volume);
             if off_centre <= params.half_size_mm - EDGE_MARGIN_MM {
                 break;
             }
@@ -244,18 +250,19 @@ pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &ResidualParams,
             centre = c;
         }
         let reference = *reference_peak.get_or_insert(found.map_or(0.0, |f| f.1));
-        // As the motion correction compares volumes: log-compressed at the
-        // first frame's median, smoothed (robust to the ball's image
-        // changing shape across the aperture, unlike the envelope), and
-        // aligned to the part of a voxel the centroids differ by.
-        let match_reference = match found {
+        // Against the first frame in which the landmark was found, as the
+        // motion correction compares volumes: log-compressed at that
+        // frame's median, smoothed (robust to the ball's image changing
+        // shape across the aperture, unlike the envelope), and aligned to
+        // the part of a voxel the centroids differ by.
+        let reference_correlation = match found {
             Some((c, _)) => {
                 let scale = *reference_scale.get_or_insert_with(|| {
-                    let mut sorted = volume.clone();
+                    let mut sorted = found_volume.clone();
                     let mid = sorted.len() / 2;
                     [sorted.select_nth_unstable_by(mid, f32::total_cmp).1.max(f32::MIN_POSITIVE), f32::MAX]
                 });
-                crate::motion::compress(&volume, scale, &mut compressed);
+                crate::motion::compress(&found_volume, scale, &mut compressed);
                 let smoothed = crate::maps::gaussian_smooth(&compressed, &grid_of_cube, MATCH_SMOOTH_FWHM_MM);
                 let in_cube = [0, 1, 2].map(|a| c.0[a] - cube_origin[a]);
                 if reference_match.is_none() {
@@ -269,8 +276,8 @@ pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &ResidualParams,
             }
             None => 0.0,
         };
-        let in_view =
-            found.is_some_and(|(_, p)| reference > 0.0 && p as f64 >= params.in_view_fraction * reference as f64) && match_reference >= params.in_view_match;
+        let in_view = found.is_some_and(|(_, p)| reference > 0.0 && p as f64 >= params.in_view_fraction * reference as f64)
+            && reference_correlation >= params.in_view_match;
         let frame_truth = truth.and_then(|t| t.frames.get(&entry.frame));
         let (centroid, displacement) = match (in_view, found) {
             (true, Some((c, _))) => {
@@ -303,7 +310,7 @@ pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &ResidualParams,
             truth_displacement_mm: truth_displacement,
             stage_moving: frame_truth.map(|t| t.stage_moving),
             peak_relative: found.map_or(0.0, |f| f.1 as f64 / reference.max(1e-30) as f64),
-            match_reference,
+            reference_correlation,
         });
         progress(k + 1, good.len());
     }
@@ -367,8 +374,9 @@ pub fn write(res: &Residual, out: &std::path::Path, title: &str) -> Result<(), U
     let json = out.join("residual.json");
     std::fs::write(&json, serde_json::to_string_pretty(res).expect("serialises")).map_err(|e| fail(&json, e.to_string()))?;
 
-    let mut csv =
-        String::from("frame,t_s,in_view,x_mm,y_mm,z_mm,dx_mm,dy_mm,dz_mm,truth_dx_mm,truth_dy_mm,truth_dz_mm,stage_moving,peak_relative,match_reference\n");
+    let mut csv = String::from(
+        "frame,t_s,in_view,x_mm,y_mm,z_mm,dx_mm,dy_mm,dz_mm,truth_dx_mm,truth_dy_mm,truth_dz_mm,stage_moving,peak_relative,reference_correlation\n",
+    );
     for f in &res.per_frame {
         let t = f.truth_displacement_mm.map_or(",,".to_string(), |t| format!("{:.5},{:.5},{:.5}", t[0], t[1], t[2]));
         let c = &f.centroid_mm;
@@ -386,7 +394,7 @@ pub fn write(res: &Residual, out: &std::path::Path, title: &str) -> Result<(), U
             d[2],
             f.stage_moving.map_or(String::new(), |m| m.to_string()),
             f.peak_relative,
-            f.match_reference
+            f.reference_correlation
         ));
     }
     let csv_path = out.join("residual.csv");
