@@ -431,7 +431,8 @@ impl Recording {
     }
 
     /// Everything queued on the disk; the recording's part of the summary.
-    fn finish(mut self, events: &mut EventLog, when_full: WhenFull) -> Result<serde_json::Value, StageError> {
+    /// `write_for`: how long the writer may go on writing what is queued.
+    fn finish(mut self, events: &mut EventLog, when_full: WhenFull, write_for: Duration) -> Result<serde_json::Value, StageError> {
         if let Some(run) = self.behind.still_behind() {
             events.record(
                 Level::Stage,
@@ -447,7 +448,7 @@ impl Recording {
         drop(self.bubble_truth.take());
         let Some(writer) = self.writer.take() else { return Ok(serde_json::Value::Null) };
         let late_stop = writer.stopped();
-        let dropped = writer.dropped;
+        let dropped_before = writer.dropped;
         // The writer still has up to half a second of frames to put on the
         // disk, longer when it is busy: that is work going on, not a stalled
         // loop, and the supervisor is told so.
@@ -459,10 +460,23 @@ impl Recording {
                     std::thread::sleep(Duration::from_millis(50));
                 }
             });
-            let done = writer.finish();
+            let done = writer.finish(write_for);
             writing.store(false, Ordering::Relaxed);
             done
         })?;
+        let (done, dropped_at_end) = done;
+        if dropped_at_end > 0 {
+            events.record(
+                Level::Stage,
+                "recording-behind",
+                "none",
+                format!(
+                    "the disk was too slow to take the last {dropped_at_end} queued frames before the stage had to stop: they are listed as dropped from the recording"
+                ),
+                None,
+            );
+        }
+        let dropped = dropped_before + dropped_at_end;
         let stopped = self.stopped.or(late_stop);
         Ok(serde_json::json!({
             "frames": done.frames,
@@ -648,7 +662,10 @@ impl Acquisition {
             scanner, recording, csv, mut events, t0_ns, acquired, skipped, late, stopped, ended_early, mut synth_ms, mut extrapolation_mm, ..
         } = self;
         drop(csv);
-        let recording = recording.finish(&mut events, cfg.record.when_full)?;
+        // Half the time the supervisor gives a stage to stop: the rest is
+        // for the recording's end and the stage's report.
+        let write_for = Duration::from_secs_f64(0.5 * cfg.run.stop_timeout_s);
+        let recording = recording.finish(&mut events, cfg.record.when_full, write_for)?;
         let summary = serde_json::json!({
             "frames_planned": cfg.frames(),
             "frames_acquired": acquired,

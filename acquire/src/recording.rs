@@ -418,6 +418,11 @@ pub struct Background {
     failed: Arc<std::sync::Mutex<Option<Stopped>>>,
     /// Frames dropped from the recording because no buffer was free.
     pub dropped: u64,
+    /// When the writer stops writing what is still queued and lists it as
+    /// dropped instead (ns, the monotonic clock; u64::MAX until `finish`).
+    give_up_at_ns: Arc<std::sync::atomic::AtomicU64>,
+    /// Frames the writer listed as dropped for that.
+    dropped_at_finish: Arc<std::sync::atomic::AtomicU64>,
     /// Frames handed to the writer and not yet written, of `buffers`.
     in_flight: Arc<std::sync::atomic::AtomicUsize>,
     buffers: usize,
@@ -541,6 +546,9 @@ impl Background {
         let failed_in = failed.clone();
         let in_flight = Arc::new(std::sync::atomic::AtomicUsize::new(0));
         let written_in = in_flight.clone();
+        let give_up_at_ns = Arc::new(std::sync::atomic::AtomicU64::new(u64::MAX));
+        let (give_up_in, dropped_at_finish) = (give_up_at_ns.clone(), Arc::new(std::sync::atomic::AtomicU64::new(0)));
+        let dropped_in = dropped_at_finish.clone();
         let writer = std::thread::Builder::new()
             .name("rf-writer".into())
             .spawn(move || {
@@ -561,7 +569,15 @@ impl Background {
                 while let Some(job) = wire::records::next(&jobs) {
                     let (frame, written) = match job {
                         Job::Frame { frame, t_acq_ns, pose, data } => {
-                            let written = if stopped { Ok(()) } else { recorder.write_frame(frame, t_acq_ns, &pose, &data) };
+                            let late = wire::clock::now_ns() > give_up_in.load(std::sync::atomic::Ordering::Relaxed);
+                            let written = if stopped {
+                                Ok(())
+                            } else if late {
+                                dropped_in.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                                recorder.write_dropped(frame, t_acq_ns, &pose)
+                            } else {
+                                recorder.write_frame(frame, t_acq_ns, &pose, &data)
+                            };
                             let _ = give_back.send(data);
                             written_in.fetch_sub(1, std::sync::atomic::Ordering::AcqRel);
                             (frame, written)
@@ -584,6 +600,8 @@ impl Background {
             writer: Some(writer),
             failed,
             dropped: 0,
+            give_up_at_ns,
+            dropped_at_finish,
             in_flight,
             buffers: buffers.max(1),
             draining: false,
@@ -632,10 +650,16 @@ impl Background {
         self.failed.lock().ok().and_then(|f| f.clone())
     }
 
-    /// Writes what is queued, then finishes the recording.
-    pub fn finish(mut self) -> Result<RecordingSummary, RecordError> {
+    /// Writes what is queued for up to `write_for`, lists the rest as
+    /// dropped (a slow disk can hold half a second of frames for several
+    /// seconds, longer than the supervisor waits for a stage to stop), then
+    /// finishes the recording; also says how many it listed so.
+    pub fn finish(mut self, write_for: std::time::Duration) -> Result<(RecordingSummary, u64), RecordError> {
+        self.give_up_at_ns.store(wire::clock::now_ns().saturating_add(write_for.as_nanos() as u64), std::sync::atomic::Ordering::Relaxed);
         drop(self.to_writer.take());
-        self.writer.take().expect("joined once").join().unwrap_or_else(|_| Err(malformed(Path::new("rf.bin"), "the recording thread panicked")))
+        let summary =
+            self.writer.take().expect("joined once").join().unwrap_or_else(|_| Err(malformed(Path::new("rf.bin"), "the recording thread panicked")))?;
+        Ok((summary, self.dropped_at_finish.load(std::sync::atomic::Ordering::Relaxed)))
     }
 }
 
@@ -1134,6 +1158,21 @@ mod tests {
         let (a, b) = (r.frame(2).unwrap(), r.frame(3).unwrap());
         drop(a);
         assert_eq!(&*b, &frame(3)[..]);
+    }
+
+    #[test]
+    fn a_writer_told_to_stop_lists_what_is_still_queued_as_dropped() {
+        let d = Scratch::new("give-up");
+        let mut bg = Background::start(Recorder::create(&d.0, &small()).unwrap(), 64);
+        for k in 0..40 {
+            assert_eq!(bg.submit(k, t_ns(k), &pose(k), &data(k)), Ok(Submitted::Queued));
+        }
+        // No time left: whatever the writer has not reached is listed, not written.
+        let (summary, dropped) = bg.finish(std::time::Duration::ZERO).unwrap();
+        assert_eq!(summary.frames + dropped, 40, "written {} and listed {dropped}", summary.frames);
+        let r = Recording::open(&d.0).unwrap();
+        assert_eq!((r.len() as u64, r.dropped.len() as u64), (summary.frames, dropped));
+        assert_reads_back(&r, 0..summary.frames);
     }
 
     #[test]
