@@ -415,6 +415,8 @@ pub fn section(sweep: &Path, made: &[Made], run_reports: &[(String, Value)]) -> 
         let run = run_reports.iter().find(|(n, _)| *n == p.run).map(|(_, r)| r.clone()).unwrap_or(Value::Null);
         let tracking = run["tracking"].as_bool().map_or("-".into(), |t| if t { "on" } else { "off" }.to_string());
         let in_view = num(&run, "/in_fov_fraction", 3);
+        // maps, run, tracking, gate, until_s: the CSV's first columns, made or not.
+        let csv_head = format!("{},{},{tracking},{},{}", p.name, p.run, p.gate, p.until_s.map_or(String::new(), |s| s.to_string()));
         let Some(r) = &m.report else {
             if p.until_s.is_none() {
                 let _ = writeln!(
@@ -426,15 +428,7 @@ pub fn section(sweep: &Path, made: &[Made], run_reports: &[(String, Value)]) -> 
                     p.paper.as_deref().unwrap_or("")
                 );
             }
-            let _ = writeln!(
-                csv,
-                "{},{},{tracking},{},{},,,,,,,,,,,,{in_view},{}",
-                p.name,
-                p.run,
-                p.gate,
-                p.until_s.map_or(String::new(), |s| s.to_string()),
-                m.status.note().replace(',', ";")
-            );
+            let _ = writeln!(csv, "{csv_head},,,,,,,,,,,,{in_view},{}", m.status.note().replace(',', ";"));
             continue;
         };
         let motion = ["/motion_error_rms_um/0", "/motion_error_rms_um/1", "/motion_error_rms_um/2"].map(|q| num(r, q, 1));
@@ -459,11 +453,7 @@ pub fn section(sweep: &Path, made: &[Made], run_reports: &[(String, Value)]) -> 
         }
         let _ = writeln!(
             csv,
-            "{},{},{tracking},{},{},{},{},{},{},{},{},{},{},{},{},{},{in_view},{}",
-            p.name,
-            p.run,
-            p.gate,
-            p.until_s.map_or(String::new(), |s| s.to_string()),
+            "{csv_head},{},{},{},{},{},{},{},{},{},{},{},{in_view},{}",
             r["frames_evaluated"],
             r["frames_in_maps"],
             num(r, "/fsc_resolution_um", 1),

@@ -193,13 +193,13 @@ pub fn site(rec: &Recording, reference_frame: usize, voxel_mm: f64, params: &Mot
 }
 
 /// The correlation below which a frame's motion on the landmark is not
-/// trusted. A frame registered on its landmark correlates 0.986 or more
+/// trusted. A frame registered on its landmark correlates 0.985 or more
 /// with the reference (70 s at 1e6 bubbles per mL, tracking on and off:
-/// the 3570 frames of the two recordings whose motion came within 50 um of
-/// the truth); one
-/// whose landmark has left the footprint, registered on the ball's
-/// smeared edge-wave image, 0.78 to 0.98 (median 0.83), and above 0.95
-/// those err 0.22 mm at most, where at 0.9 one erred 8.7 mm.
+/// the 3608 frames of the two recordings whose motion came within 50 um of
+/// the truth; `bench/ulm_trust.py`); one whose landmark has left the
+/// footprint, registered on the ball's smeared edge-wave image, a median
+/// 0.83 (of the 1309 frames with tracking off whose motion erred more:
+/// 49 still pass 0.95, near the footprint's edge).
 pub const MIN_CONFIDENCE: f64 = 0.95;
 
 /// Registrations on a volume formed exactly at the answer so far (see

@@ -77,11 +77,11 @@ impl Default for ResidualParams {
 pub const LANDMARK_PEAK_FRACTION: f64 = 0.25;
 
 /// See [`ResidualParams::in_view_match`]. Over 70 s at 1e6 bubbles per mL
-/// with tracking off (5661 frames): the ball inside the footprint matches
-/// 0.99 (median; 0.97 at the 5th percentile), beyond it 0.84 (0.94 at the
-/// 99th); at 0.95, 17 of the 4417 frames with the ball more than 4.5 mm
-/// off-centre count as in view, all within 5.1 mm (the footprint's edge:
-/// 4.8 mm). The motion correction's threshold, the same idea.
+/// with tracking off (5661 frames; `bench/ulm_trust.py`): the ball within
+/// 4.5 mm of the centre matches a median 0.992, beyond it 0.779 (0.938 at
+/// the 99th percentile); at 0.95, 1155 of the 1244 frames within count as
+/// in view and 12 of the 4417 beyond, all within 5.02 mm (the footprint's
+/// edge: 4.8 mm). The motion correction's threshold, the same idea.
 pub const IN_VIEW_MATCH: f64 = crate::motion::MIN_CONFIDENCE;
 /// The smoothing before the match, FWHM mm (the motion correction's).
 const MATCH_SMOOTH_FWHM_MM: f64 = 0.4;
