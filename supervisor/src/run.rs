@@ -635,8 +635,10 @@ struct Liveness {
     /// Whether it has handled any work yet (before that it may be planning:
     /// the beamformer locates the landmark on its first frame).
     worked: bool,
-    /// Its loop has ended; it is writing out what it holds.
-    finishing: bool,
+    /// Working, writing out what it holds, or done and ending.
+    phase: wire::StagePhase,
+    /// When its first heartbeat said it was ending.
+    exiting_since_ns: Option<u64>,
 }
 
 /// A swap in progress: the new process, until it is ready.
@@ -835,8 +837,18 @@ impl Supervision<'_> {
         let (pid, progress) = (beat.pid, beat.progress);
         let Some(id) = self.stages.iter().find(|s| s.pid() == Some(pid)).map(|s| s.id) else { return };
         self.note_records_lost(id, pid, beat.records_lost as u64);
-        let l = self.liveness.entry(pid).or_insert(Liveness { last_beat_ns: now, progress, progress_changed_ns: now, worked: false, finishing: false });
-        l.finishing = beat.finishing != 0;
+        let l = self.liveness.entry(pid).or_insert(Liveness {
+            last_beat_ns: now,
+            progress,
+            progress_changed_ns: now,
+            worked: false,
+            phase: wire::StagePhase::Working,
+            exiting_since_ns: None,
+        });
+        l.phase = wire::StagePhase::from_code(beat.phase);
+        if l.phase == wire::StagePhase::Exiting {
+            l.exiting_since_ns.get_or_insert(now);
+        }
         let gap = self.longest_beat_gap_ns.entry(id).or_default();
         *gap = (*gap).max(now.saturating_sub(l.last_beat_ns));
         l.last_beat_ns = now;
@@ -904,26 +916,40 @@ impl Supervision<'_> {
     }
 
     /// A running, ready stage whose heartbeats stopped is hung (SIGSTOP, a
-    /// frozen machine, a deadlock that took the whole process). The
-    /// controller is watched through its telemetry instead (levels 3 and 4).
+    /// frozen machine, a deadlock that took the whole process). One whose
+    /// heartbeat said its work was done is ending, and has
+    /// `run.stop_timeout_s` from then to exit (a slow disk can hold its
+    /// last writes for longer than the hang timeout).
+    /// The controller is watched through its telemetry instead (levels 3
+    /// and 4).
     fn find_hangs(&mut self, now: u64) {
         let timeout = (self.cfg.run.hang_timeout_ms * 1e6) as u64;
-        let hung: Vec<(&'static str, u32, u64)> = self
+        let exit_timeout = (self.cfg.run.stop_timeout_s * 1e9) as u64;
+        let hung: Vec<(&'static str, u32, u64, bool)> = self
             .stages
             .iter()
             .filter(|s| s.id != "robot-sim" && s.starting_since_ns.is_none())
             .filter_map(|s| {
                 let pid = s.pid()?;
-                let silent = now.saturating_sub(self.liveness.get(&pid)?.last_beat_ns);
-                (silent > timeout).then_some((s.id, pid, silent))
+                let l = self.liveness.get(&pid)?;
+                let (quiet, limit) = match l.exiting_since_ns {
+                    Some(since) => (now.saturating_sub(since), exit_timeout),
+                    None => (now.saturating_sub(l.last_beat_ns), timeout),
+                };
+                (quiet > limit).then_some((s.id, pid, quiet, l.exiting_since_ns.is_some()))
             })
             .collect();
-        for (id, pid, silent) in hung {
-            if self.spare_if_starved(id, pid, silent, now) {
+        for (id, pid, quiet, exiting) in hung {
+            if self.spare_if_starved(id, pid, quiet, now) {
                 continue;
             }
             self.hangs += 1;
-            self.kill_unresponsive(id, pid, "stage-hung", format!("sent no heartbeat for {:.0} ms", silent as f64 * 1e-6));
+            let why = if exiting {
+                format!("said its work was done {:.0} ms ago and has not exited (run.stop_timeout_s)", quiet as f64 * 1e-6)
+            } else {
+                format!("sent no heartbeat for {:.0} ms", quiet as f64 * 1e-6)
+            };
+            self.kill_unresponsive(id, pid, "stage-hung", why);
         }
     }
 
@@ -938,7 +964,7 @@ impl Supervision<'_> {
         // worked (a heartbeat that arrives from a process just killed makes a
         // fresh entry, which is no sign of input for the next stage).
         let last_work = |id: &str| stage(id).pid().and_then(|pid| self.liveness.get(&pid)).filter(|l| l.worked).map(|l| l.progress_changed_ns);
-        let finishing = |id: &str| stage(id).pid().and_then(|pid| self.liveness.get(&pid)).is_some_and(|l| l.finishing);
+        let phase = |id: &str| stage(id).pid().and_then(|pid| self.liveness.get(&pid)).map_or(wire::StagePhase::Working, |l| l.phase);
         // Until its first piece of work a stage may be planning it (the
         // beamformer locating the landmark, slow on a busy machine): it
         // has the startup's time for that.
@@ -956,8 +982,11 @@ impl Supervision<'_> {
             // on input for it (a downstream stage waiting for a restarted
             // one, or for a scanner that only writes out its recording, is
             // not stalled).
-            let fed = upstream.is_none_or(|u| settled(u) && !finishing(u) && last_work(u).is_some_and(|t| now.saturating_sub(t) < timeout / 2));
-            if settled(id) && now.saturating_sub(changed) > allowed(id) && fed {
+            let fed = upstream
+                .is_none_or(|u| settled(u) && phase(u) == wire::StagePhase::Working && last_work(u).is_some_and(|t| now.saturating_sub(t) < timeout / 2));
+            // A stage whose work is done handles nothing more, rightly.
+            let ending = phase(id) == wire::StagePhase::Exiting;
+            if settled(id) && now.saturating_sub(changed) > allowed(id) && fed && !ending {
                 stalled.push((id, pid, now - changed));
             }
         }

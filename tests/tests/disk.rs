@@ -224,7 +224,7 @@ fn a_disk_too_slow_for_the_data_rate_drops_frames_from_the_recording_only_and_de
     let disk = Mounted::slow_ext4(&dir.join("disk"), &dir.join("disk.img"), 30 << 20, 256);
     let run = spawn_start(&repo().join("pipelines/demo.toml"), &disk.dir.join("run"), &RUN).finish();
     let run_dir = run.run_dir.clone();
-    assert_eq!(run.code, 0, "{}", run.stderr);
+    assert_eq!(run.code, 0, "{}\nevents: {:#?}", run.stderr, wire::events::read(&run_dir).unwrap_or_default());
     let r = run.report();
     let rec = &r["acquire"]["recording"];
     let (recorded, dropped) = (num(&rec["frames"]), num(&rec["frames_dropped_slow_disk"]));

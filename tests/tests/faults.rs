@@ -211,6 +211,36 @@ fn a_stage_whose_loop_deadlocks_while_its_heartbeat_goes_on_is_found_and_restart
 }
 
 #[test]
+fn a_stage_slow_to_exit_once_its_work_is_done_has_the_stop_timeout_and_not_the_hang_timeout() {
+    let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    // Its heartbeats stop on the way out and the process lingers, as an exit
+    // held by a slow disk does (seen: the scanner's last log lines, 100 ms
+    // after its last beat): 5 hang timeouts, well within run.stop_timeout_s.
+    let run = started("slow-exit", &["run.duration_s=3", "stages.acquire.args=[\"--slow-exit\", \"0.5\"]"]).finish();
+    assert_eq!(run.code, 0, "{}\nevents: {:#?}", run.stderr, events(&run.run_dir));
+    let r = run.report();
+    assert_eq!(r["outcome"], "completed", "{r}");
+    assert_eq!((r["stage_hangs"].as_u64(), r["stage_exit_codes"]["acquire"].as_i64()), (Some(0), Some(0)), "{r}");
+    assert_eq!((num(&r["frames_acquired"]), num(&r["frames_dropped"])), (255.0, 0.0), "{}", r["acquire"]);
+    assert_safe_and_clean(&run);
+
+    // One that does not end within run.stop_timeout_s of saying so is hung:
+    // killed, and the run says so; what it recorded is kept.
+    let run = started("no-exit", &["run.duration_s=3", "run.stop_timeout_s=1", "stages.acquire.args=[\"--slow-exit\", \"20\"]"]).finish();
+    assert_ne!(run.code, 0, "{}", run.stderr);
+    let r = run.report();
+    assert!(r["outcome"].as_str().is_some_and(|o| o.starts_with("failed: acquire exited with code 137")), "{r}");
+    assert_eq!(r["stage_hangs"], 1, "{r}");
+    let ev = events(&run.run_dir);
+    let hung = ev.iter().find(|e| e.cause == "stage-hung").unwrap_or_else(|| panic!("{ev:?}"));
+    assert!(hung.outcome.starts_with("acquire") && hung.outcome.contains("has not exited (run.stop_timeout_s)"), "{hung:?}");
+    let waited_ms: f64 = hung.outcome.split(" ms ago").next().and_then(|h| h.rsplit(' ').next()).and_then(|v| v.parse().ok()).unwrap_or(0.0);
+    assert!((1000.0..2000.0).contains(&waited_ms), "killed {waited_ms} ms after it said its work was done: {hung:?}");
+    assert_eq!(num(&r["frames_acquired"]), 255.0, "{}", r["acquire"]);
+    assert_safe_and_clean(&run);
+}
+
+#[test]
 fn a_beamformer_swapped_during_tracking_takes_over_without_a_gap() {
     let _one = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let run = started("swap", &[]);

@@ -29,5 +29,6 @@ pub mod stats;
 
 pub use geometry::{Grid, Pose, ProbeMm, SafeWorkspace, WorldMm};
 pub use messages::{
-    CommandOutcome, ControllerState, Heartbeat, MotionEstimate, MotionStatus, RfHeader, RobotCommand, RobotTelemetry, SimTruth, VolumeHeader, VolumeKind,
+    CommandOutcome, ControllerState, Heartbeat, MotionEstimate, MotionStatus, RfHeader, RobotCommand, RobotTelemetry, SimTruth, StagePhase, VolumeHeader,
+    VolumeKind,
 };

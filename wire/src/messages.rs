@@ -223,6 +223,30 @@ impl ControllerState {
     }
 }
 
+/// Where a stage process is in its life, sent with each of its heartbeats.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum StagePhase {
+    /// Handling its input.
+    Working = 0,
+    /// Its loop has ended and it only writes out what it holds (the
+    /// scanner's recording): the stages after it get no more input, and
+    /// are not stalled for having none.
+    Finishing = 1,
+    /// Its work is done and the process is ending: its log's last lines
+    /// and its files go to the disk, which a slow one can hold for longer
+    /// than the hang timeout. Its heartbeats stop on the way out; it has
+    /// `run.stop_timeout_s` from its last one to exit.
+    Exiting = 2,
+}
+
+impl StagePhase {
+    /// A code that is no phase reads as working (the strictest watch).
+    pub fn from_code(c: u32) -> StagePhase {
+        [StagePhase::Finishing, StagePhase::Exiting].into_iter().find(|p| *p as u32 == c).unwrap_or(StagePhase::Working)
+    }
+}
+
 /// The arm's state, published by the controller at its servo rate.
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
@@ -252,10 +276,9 @@ pub struct Heartbeat {
     /// Lines of its records the stage could not write (a full or failing
     /// disk, a queue a slow disk overflowed): the stage goes on without them.
     pub records_lost: u32,
-    /// 1 once the stage's loop has ended and it only writes out what it
-    /// holds (the scanner's recording): the stages after it get no more
-    /// input, and are not stalled for having none.
-    pub finishing: u32,
+    /// A [`StagePhase`] code: working, finishing (its loop has ended), or
+    /// exiting (its work is done).
+    pub phase: u32,
     pub _reserved: u32,
     pub stage: ShortName,
 }
@@ -279,5 +302,9 @@ mod tests {
         assert_eq!(ControllerState::from_code(25), Some(ControllerState::Moving));
         assert_eq!(ControllerState::from_code(0), None);
         assert_eq!(VolumeKind::from_code(1), Some(VolumeKind::BMode));
+        for p in [StagePhase::Working, StagePhase::Finishing, StagePhase::Exiting] {
+            assert_eq!(StagePhase::from_code(p as u32), p);
+        }
+        assert_eq!(StagePhase::from_code(7), StagePhase::Working, "an unknown phase is watched as working");
     }
 }

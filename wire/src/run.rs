@@ -6,6 +6,7 @@
 //! `DIR/pipeline.toml`, which the supervisor wrote with every default filled
 //! in and the run's iceoryx2 prefix set.
 
+use crate::StagePhase;
 use crate::config::{Override, Pipeline};
 use crate::iox::Transport;
 use std::io::Write;
@@ -48,8 +49,8 @@ pub enum RunError {
     Parse { path: PathBuf, source: toml::de::Error },
     #[error("{path} has no iceoryx2 prefix (run.iox_prefix): start the stage through the supervisor, or set it")]
     NoTransport { path: PathBuf },
-    #[error("--stall-after needs a number of seconds, 0 or more")]
-    BadStallHook,
+    #[error("{0} needs a number of seconds, 0 or more")]
+    BadHook(&'static str),
     #[error("{0}")]
     BadSet(String),
 }
@@ -70,7 +71,7 @@ impl RunContext {
             }
         }
         let run_dir = run_dir.ok_or(RunError::Usage(stage))?;
-        take_stall_hook(&mut extra_args)?;
+        take_hooks(&mut extra_args)?;
         let sets = take_sets(&mut extra_args)?;
         let mut ctx = RunContext::load(stage, &run_dir, extra_args)?;
         if !sets.is_empty() {
@@ -131,15 +132,20 @@ impl RunContext {
     }
 }
 
-/// Set by [`finishing`]; sent with every heartbeat.
-static FINISHING: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+/// The process's [`StagePhase`] code; sent with every heartbeat.
+static PHASE: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(StagePhase::Working as u32);
 
 /// The stage's loop has ended; it writes out what it holds (which may take
 /// seconds on a slow disk) and calls [`progressed`] meanwhile so as not to
 /// look stalled. The supervisor then expects nothing of the stages after it.
 pub fn finishing() {
-    FINISHING.store(true, std::sync::atomic::Ordering::Relaxed);
+    PHASE.store(StagePhase::Finishing as u32, std::sync::atomic::Ordering::Relaxed);
 }
+
+/// Test hook (`--slow-exit SECONDS`): the process waits this long once its
+/// work is done and its heartbeats have stopped, as an exit held by a slow
+/// disk does.
+static SLOW_EXIT_NS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
 
 /// Items this process's loop has handled; sent with every heartbeat.
 static PROGRESS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
@@ -195,21 +201,30 @@ fn with_sets(config: &Pipeline, sets: &[Override]) -> Result<Pipeline, RunError>
     Ok(changed)
 }
 
-/// Takes `--stall-after SECONDS` out of the stage's arguments (first start
-/// only, like every injected fault).
-fn take_stall_hook(args: &mut Vec<String>) -> Result<(), RunError> {
-    let Some(i) = args.iter().position(|a| a == "--stall-after") else { return Ok(()) };
-    let v = args.get(i + 1).and_then(|v| v.parse::<f64>().ok()).filter(|v| v.is_finite() && *v >= 0.0).ok_or(RunError::BadStallHook)?;
-    args.drain(i..i + 2);
-    if first_start() {
-        STALL_AT_NS.store(crate::clock::now_ns() + (v * 1e9) as u64, std::sync::atomic::Ordering::Relaxed);
+/// Takes the test hooks `--stall-after SECONDS` and `--slow-exit SECONDS`
+/// out of the stage's arguments (first start only, like every injected
+/// fault).
+fn take_hooks(args: &mut Vec<String>) -> Result<(), RunError> {
+    if let Some(s) = take_seconds(args, "--stall-after")?.filter(|_| first_start()) {
+        STALL_AT_NS.store(crate::clock::now_ns() + (s * 1e9) as u64, std::sync::atomic::Ordering::Relaxed);
+    }
+    if let Some(s) = take_seconds(args, "--slow-exit")?.filter(|_| first_start()) {
+        SLOW_EXIT_NS.store((s * 1e9) as u64, std::sync::atomic::Ordering::Relaxed);
     }
     Ok(())
 }
 
+/// `flag SECONDS` taken out of `args`, if there.
+fn take_seconds(args: &mut Vec<String>, flag: &'static str) -> Result<Option<f64>, RunError> {
+    let Some(i) = args.iter().position(|a| a == flag) else { return Ok(None) };
+    let v = args.get(i + 1).and_then(|v| v.parse::<f64>().ok()).filter(|v| v.is_finite() && *v >= 0.0).ok_or(RunError::BadHook(flag))?;
+    args.drain(i..i + 2);
+    Ok(Some(v))
+}
+
 /// The heartbeat thread of a stage: its own iceoryx2 node, so the beat goes
 /// on while the stage's loop is busy; it stops only with the process (or
-/// when dropped).
+/// when dropped, after one last beat).
 pub struct Heartbeat {
     stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
     thread: Option<std::thread::JoinHandle<()>>,
@@ -230,24 +245,26 @@ impl Heartbeat {
                     let every = std::time::Duration::from_secs_f64(every_ms * 1e-3);
                     let pid = std::process::id();
                     let mut seq = 0;
-                    while !flag.load(std::sync::atomic::Ordering::Relaxed) {
+                    loop {
                         seq += 1;
                         let progress = PROGRESS.load(std::sync::atomic::Ordering::Relaxed);
                         let records_lost = crate::records::lines_lost().min(u32::MAX as u64) as u32;
-                        let finishing = FINISHING.load(std::sync::atomic::Ordering::Relaxed) as u32;
+                        let phase = PHASE.load(std::sync::atomic::Ordering::Relaxed);
                         publisher.send_copy(crate::Heartbeat {
                             t_ns: crate::clock::now_ns(),
                             seq,
                             progress,
                             pid,
                             records_lost,
-                            finishing,
+                            phase,
                             _reserved: 0,
                             stage: crate::messages::ShortName::new(stage),
                         })?;
+                        if flag.load(std::sync::atomic::Ordering::Relaxed) {
+                            return Ok(());
+                        }
                         std::thread::sleep(every);
                     }
-                    Ok(())
                 };
                 if let Err(e) = beat() {
                     log(stage, format!("heartbeat stopped: {e}"));
@@ -393,8 +410,13 @@ pub fn main_with(stage: &'static str, body: impl FnOnce(RunContext) -> StageResu
                     exit::FAILED
                 }
             };
-            drop(heartbeat);
+            // From here the heartbeats say the work is done: the log's last
+            // lines can wait seconds for a slow disk, and the process's end
+            // is timed by run.stop_timeout_s, not the hang timeout.
+            PHASE.store(StagePhase::Exiting as u32, std::sync::atomic::Ordering::Relaxed);
             flush_log();
+            drop(heartbeat);
+            std::thread::sleep(std::time::Duration::from_nanos(SLOW_EXIT_NS.load(std::sync::atomic::Ordering::Relaxed)));
             // The stage's own node is gone now; whatever a killed process of
             // the run left (the supervisor's, if it died) goes with it.
             let _ = transport.remove_dead_nodes();
@@ -492,6 +514,20 @@ mod tests {
             #[arg(long)]
             out: String,
         },
+    }
+
+    #[test]
+    fn test_hooks_are_taken_out_of_the_arguments_and_bad_ones_named() {
+        let mut args: Vec<String> = ["--slow-exit", "0.5", "--keep", "--stall-after", "2"].map(String::from).to_vec();
+        assert_eq!(take_seconds(&mut args, "--slow-exit").unwrap(), Some(0.5));
+        assert_eq!(take_seconds(&mut args, "--stall-after").unwrap(), Some(2.0));
+        assert_eq!(args, ["--keep"]);
+        assert_eq!(take_seconds(&mut args, "--slow-exit").unwrap(), None);
+        for bad in [vec!["--slow-exit"], vec!["--slow-exit", "-1"], vec!["--slow-exit", "soon"]] {
+            let mut args: Vec<String> = bad.iter().map(|a| a.to_string()).collect();
+            let e = take_seconds(&mut args, "--slow-exit").unwrap_err().to_string();
+            assert_eq!(e, "--slow-exit needs a number of seconds, 0 or more");
+        }
     }
 
     #[test]
