@@ -398,6 +398,11 @@ fn ratio(r: &Value) -> String {
     }
 }
 
+/// Cells of a markdown table's row, each ` x |` (a blank one ` |`).
+fn row(cells: &[String]) -> String {
+    cells.iter().map(|c| if c.is_empty() { " |".to_string() } else { format!(" {c} |") }).collect()
+}
+
 /// The results' "ULM maps" section (markdown), the CSV of its rows, and
 /// the comparison's figure when there is one.
 pub fn section(sweep: &Path, made: &[Made], run_reports: &[(String, Value)]) -> (String, String, Option<PathBuf>) {
@@ -415,80 +420,63 @@ pub fn section(sweep: &Path, made: &[Made], run_reports: &[(String, Value)]) -> 
         let run = run_reports.iter().find(|(n, _)| *n == p.run).map(|(_, r)| r.clone()).unwrap_or(Value::Null);
         let tracking = run["tracking"].as_bool().map_or("-".into(), |t| if t { "on" } else { "off" }.to_string());
         let in_view = num(&run, "/in_fov_fraction", 3);
-        // maps, run, tracking, gate, until_s: the CSV's first columns, made or not.
-        let csv_head = format!("{},{},{tracking},{},{}", p.name, p.run, p.gate, p.until_s.map_or(String::new(), |s| s.to_string()));
-        let Some(r) = &m.report else {
-            if p.until_s.is_none() {
-                let _ = writeln!(
-                    md,
-                    "| {} | {} | {tracking} | | | {} | | | | | | | {in_view} | {} |",
-                    p.name,
-                    p.run,
-                    m.status.note(),
-                    p.paper.as_deref().unwrap_or("")
-                );
+        let note = m.status.note();
+        // The table's cells from "frames" to the motion error, and the CSV's
+        // from frames_evaluated to the motion error: blank, but for why, when
+        // the maps were not made.
+        let (cells, values): (Vec<String>, Vec<String>) = match &m.report {
+            Some(r) => {
+                let motion = ["/motion_error_rms_um/0", "/motion_error_rms_um/1", "/motion_error_rms_um/2"].map(|q| num(r, q, 1));
+                let motion_text = if r["motion_correction"] == false { "no motion correction".to_string() } else { motion.join(", ") };
+                let cells = vec![
+                    r["frames_evaluated"].to_string(),
+                    r["frames_in_maps"].to_string(),
+                    fsc_text(r, "fsc_resolution"),
+                    fsc_text(r, "fsc_true_tracks_resolution"),
+                    ratio(r),
+                    num(r, "/tracked/rmse_um", 1),
+                    num(r, "/tracked/jaccard", 3),
+                    num(r, "/tracked_isolated/jaccard", 3),
+                    motion_text,
+                ];
+                let mut values = vec![
+                    r["frames_evaluated"].to_string(),
+                    r["frames_in_maps"].to_string(),
+                    num(r, "/fsc_resolution_um", 1),
+                    num(r, "/fsc_true_tracks_resolution_um", 1),
+                    num(r, "/fsc_last_crossing_um", 1),
+                    num(r, "/tracked/rmse_um", 2),
+                    num(r, "/tracked/jaccard", 4),
+                    num(r, "/tracked_isolated/jaccard", 4),
+                ];
+                values.extend(motion);
+                (cells, values)
             }
-            let _ = writeln!(csv, "{csv_head},,,,,,,,,,,,{in_view},{}", m.status.note().replace(',', ";"));
-            continue;
+            None => {
+                let mut cells = vec![String::new(); 9];
+                cells[2] = note.to_string();
+                (cells, vec![String::new(); 11])
+            }
         };
-        let motion = ["/motion_error_rms_um/0", "/motion_error_rms_um/1", "/motion_error_rms_um/2"].map(|q| num(r, q, 1));
-        let motion_text = if r["motion_correction"] == false { "no motion correction".to_string() } else { motion.join(", ") };
         if p.until_s.is_none() {
-            let _ = writeln!(
-                md,
-                "| {} | {} | {tracking}{} | {} | {} | {} | {} | {} | {} | {} | {} | {motion_text} | {in_view} | {} |",
-                p.name,
-                p.run,
-                if p.gate { ", gated" } else { "" },
-                r["frames_evaluated"],
-                r["frames_in_maps"],
-                fsc_text(r, "fsc_resolution"),
-                fsc_text(r, "fsc_true_tracks_resolution"),
-                ratio(r),
-                num(r, "/tracked/rmse_um", 1),
-                num(r, "/tracked/jaccard", 3),
-                num(r, "/tracked_isolated/jaccard", 3),
-                p.paper.as_deref().unwrap_or("")
-            );
+            let gated = if p.gate && m.report.is_some() { ", gated" } else { "" };
+            let _ = writeln!(md, "| {} | {} | {tracking}{gated} |{} {in_view} | {} |", p.name, p.run, row(&cells), p.paper.as_deref().unwrap_or(""));
         }
-        let _ = writeln!(
-            csv,
-            "{csv_head},{},{},{},{},{},{},{},{},{},{},{},{in_view},{}",
-            r["frames_evaluated"],
-            r["frames_in_maps"],
-            num(r, "/fsc_resolution_um", 1),
-            num(r, "/fsc_true_tracks_resolution_um", 1),
-            num(r, "/fsc_last_crossing_um", 1),
-            num(r, "/tracked/rmse_um", 2),
-            num(r, "/tracked/jaccard", 4),
-            num(r, "/tracked_isolated/jaccard", 4),
-            motion[0],
-            motion[1],
-            motion[2],
-            m.status.note().replace(',', ";")
-        );
+        let until = p.until_s.map_or(String::new(), |s| s.to_string());
+        let _ = writeln!(csv, "{},{},{tracking},{},{until},{},{in_view},{}", p.name, p.run, p.gate, values.join(","), note.replace(',', ";"));
     }
+
     // The resolution against the recording's length, per entry cut short.
     for entry in made.iter().filter(|m| m.job.until_s.is_some()).map(|m| m.job.entry.clone()).collect::<std::collections::BTreeSet<_>>() {
         let mut rows: Vec<&Made> = made.iter().filter(|m| m.job.entry == entry).collect();
         rows.sort_by(|a, b| a.job.until_s.unwrap_or(f64::INFINITY).total_cmp(&b.job.until_s.unwrap_or(f64::INFINITY)));
         for m in rows {
             let length = m.job.until_s.map_or("all".to_string(), |s| format!("{s}"));
-            match &m.report {
-                Some(r) => {
-                    let _ = writeln!(
-                        lengths,
-                        "| {entry} | {length} | {} | {} | {} | {} |",
-                        r["frames_in_maps"],
-                        fsc_text(r, "fsc_resolution"),
-                        fsc_text(r, "fsc_true_tracks_resolution"),
-                        ratio(r)
-                    );
-                }
-                None => {
-                    let _ = writeln!(lengths, "| {entry} | {length} | | {} | | |", m.status.note());
-                }
-            }
+            let cells = match &m.report {
+                Some(r) => vec![r["frames_in_maps"].to_string(), fsc_text(r, "fsc_resolution"), fsc_text(r, "fsc_true_tracks_resolution"), ratio(r)],
+                None => vec![String::new(), m.status.note().to_string(), String::new(), String::new()],
+            };
+            let _ = writeln!(lengths, "| {entry} | {length} |{}", row(&cells));
         }
     }
     if !lengths.is_empty() {

@@ -341,10 +341,14 @@ fn write_results(folder: &Path, name: &str, reports: &[(String, Value)], made: &
         md.push_str(&fits);
     }
     md.push_str("\nPlots: `residual-vs-speed.png` here; `<run>/residual.png` for each run's residual over time; `index.html`, this page with the plot and each run's `report.html`.\n");
-    let (maps_md, maps_csv, maps_figure) = maps::section(folder, made, reports);
+    // While the runs go on there are no maps yet (and an earlier sweep's
+    // comparison is not theirs).
+    let mut maps_figure = None;
     if !made.is_empty() {
+        let (maps_md, maps_csv, figure) = maps::section(folder, made, reports);
         md.push_str(&maps_md);
         std::fs::write(folder.join("maps.csv"), maps_csv)?;
+        maps_figure = figure;
     }
     std::fs::write(folder.join("results.md"), &md)?;
     std::fs::write(folder.join("results.csv"), csv)?;

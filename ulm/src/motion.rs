@@ -155,6 +155,20 @@ pub struct Motion<'a> {
     compressed: Vec<f32>,
 }
 
+/// The log compression's `[scale, clip]` for a reference volume: its
+/// median (the speckle's level), and its voxel at `clip_quantile` (0.5 to
+/// 1; None: nothing clipped).
+pub(crate) fn compression_scale(v: &[f32], clip_quantile: Option<f64>) -> [f32; 2] {
+    let mut sorted = v.to_vec();
+    let mid = sorted.len() / 2;
+    let scale = sorted.select_nth_unstable_by(mid, f32::total_cmp).1.max(f32::MIN_POSITIVE);
+    let clip = clip_quantile.map_or(f32::MAX, |q| {
+        let top = ((sorted.len() - 1) as f64 * q.clamp(0.5, 1.0)) as usize;
+        *sorted.select_nth_unstable_by(top, f32::total_cmp).1
+    });
+    [scale, clip]
+}
+
 /// ln(1 + min(v, clip) / scale): speckle keeps its texture while the few
 /// bright voxels (bubbles flowing through, the landmark) no longer outweigh
 /// the tissue: on the envelope itself the SSD follows the flowing bubbles.
@@ -216,12 +230,7 @@ impl<'a> Motion<'a> {
         let mut envelope = Vec::new();
         plans.beamform(&rec.frame(reference_frame)?, [0; 3], &mut envelope)?;
         let reference_peak = site.landmark_mm.map(|_| envelope.iter().copied().fold(0f32, f32::max));
-        let mut sorted = envelope.clone();
-        let mid = sorted.len() / 2;
-        let scale = sorted.select_nth_unstable_by(mid, f32::total_cmp).1.max(f32::MIN_POSITIVE);
-        let top = ((sorted.len() - 1) as f64 * params.clip_quantile.clamp(0.5, 1.0)) as usize;
-        let clip = *sorted.select_nth_unstable_by(top, f32::total_cmp).1;
-        let scale = [scale, clip];
+        let scale = compression_scale(&envelope, Some(params.clip_quantile));
         let mut reference = Vec::new();
         compress(&envelope, scale, &mut reference);
         if params.smooth_fwhm_mm > 0.0 {

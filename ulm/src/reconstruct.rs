@@ -733,7 +733,7 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
     };
     let (mut bmode_sum, mut power_sum, mut bmode_frames) = (vec![0f64; region.len()], vec![0f64; region.len()], 0usize);
     let mut total = Scores::default();
-    let (mut frames, mut localisations, mut gated_out, mut in_maps_count) = (0usize, 0usize, 0usize, 0usize);
+    let (mut frames, mut localisations, mut gated_out) = (0usize, 0usize, 0usize);
     // A recording of T s holds the frames before T (T x rate of them).
     let before_until = |t_s: f64| params.until_s.is_none_or(|until| t_s < until);
     let (mut skipped, mut untrusted, mut confidences) = (Vec::new(), Vec::new(), Vec::new());
@@ -820,7 +820,6 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
                 untrusted.push(f.frame);
                 false
             } else {
-                in_maps_count += 1;
                 true
             };
             // Over the frames whose bubbles are in the maps (after a gate,
@@ -883,7 +882,7 @@ pub fn finish(folders: &[PathBuf], params: &FinishParams, out: &Path) -> Result<
         frames_evaluated: frames,
         frames_skipped_bad_checksum: skipped,
         frames_gated_out: gated_out,
-        frames_in_maps: in_maps_count,
+        frames_in_maps: frames - gated_out - untrusted.len(),
         until_s: params.until_s,
         frames_untrusted_motion: untrusted,
         localisations,

@@ -218,12 +218,12 @@ pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &ResidualParams,
 
     let n = (2.0 * params.half_size_mm / params.voxel_mm).round() as u32 + 1;
     // The fine cube, centred on the voxel nearest the landmark.
-    let mut fine = ShiftedPlans::new(seq, Grid::centred(ProbeMm([0.0; 3]), [params.voxel_mm; 3], [n; 3]), das, 16);
+    let cube = Grid::centred(ProbeMm([0.0; 3]), [params.voxel_mm; 3], [n; 3]);
+    let mut fine = ShiftedPlans::new(seq, cube, das, 16);
     let mut volume = Vec::new();
     let (mut reference_peak, mut reference_centroid, mut reference_truth) = (None::<f32>, None::<[f64; 3]>, None::<[f64; 3]>);
     let mut found_volume = Vec::new();
     let (mut reference_match, mut reference_scale, mut compressed) = (None::<(TranslationTracker, [f64; 3])>, None::<[f32; 2]>, Vec::new());
-    let grid_of_cube = Grid::centred(ProbeMm([0.0; 3]), [params.voxel_mm; 3], [n; 3]);
     let mut per_frame = Vec::with_capacity(good.len());
     // Once a second of recording, in frames evaluated.
     let search_every = ((seq.volume_rate_hz / params.every as f64).round() as usize).max(1);
@@ -257,16 +257,12 @@ pub fn evaluate(rec: &Recording, truth: Option<&Truth>, params: &ResidualParams,
         // the part of a voxel the centroids differ by.
         let reference_correlation = match found {
             Some((c, _)) => {
-                let scale = *reference_scale.get_or_insert_with(|| {
-                    let mut sorted = found_volume.clone();
-                    let mid = sorted.len() / 2;
-                    [sorted.select_nth_unstable_by(mid, f32::total_cmp).1.max(f32::MIN_POSITIVE), f32::MAX]
-                });
+                let scale = *reference_scale.get_or_insert_with(|| crate::motion::compression_scale(&found_volume, None));
                 crate::motion::compress(&found_volume, scale, &mut compressed);
-                let smoothed = crate::maps::gaussian_smooth(&compressed, &grid_of_cube, MATCH_SMOOTH_FWHM_MM);
+                let smoothed = crate::maps::gaussian_smooth(&compressed, &cube, MATCH_SMOOTH_FWHM_MM);
                 let in_cube = [0, 1, 2].map(|a| c.0[a] - cube_origin[a]);
                 if reference_match.is_none() {
-                    let tracker = TranslationTracker::new(&smoothed, grid_of_cube.dims_usize(), grid_of_cube.spacing_mm, RegisterParams::default())
+                    let tracker = TranslationTracker::new(&smoothed, cube.dims_usize(), cube.spacing_mm, RegisterParams::default())
                         .map_err(|e| UlmError::Input(format!("the landmark's reference cube: {e}")))?;
                     reference_match = Some((tracker, in_cube));
                 }
