@@ -127,7 +127,7 @@ fn localise(dir: &std::path::Path, out: &std::path::Path, extra: &[&str]) -> ser
     let o = Command::new(bin_dir().join("ulm"))
         .arg("localise")
         .arg(dir)
-        .args(["--region", "-4:4,-4:4,26.2:27.8", "--frames", "0..30", "--threads", "2", "--out"])
+        .args(["--region", "-4:4,-4:4,26.2:27.8", "--threads", "2", "--out"])
         .arg(out)
         .args(extra)
         .output()
@@ -158,15 +158,20 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
     assert_eq!(run.code, 0, "{}", run.stderr);
     let l = localise(&run.run_dir, &dir.join("ncc"), &[]);
     eprintln!("localise: RMSE {} um, Jaccard {}, precision {}", l["rmse_um"], l["jaccard"], l["precision"]);
-    assert_eq!(l["frames_evaluated"].as_u64(), Some(30), "{l}");
+    // Every frame of the recording: its first 30 alone score lower and
+    // vary more from run to run (precision 0.28 to 0.38 over 17 runs; the
+    // live loop moves the probe a little differently each time), which a
+    // bound could not hold.
+    assert_eq!(l["frames_evaluated"], run.report()["acquire"]["recording"]["frames"], "{l}");
     assert!(l["psf_samples"].as_u64().unwrap() >= 5, "{l}");
-    // PALA's scores against the truth. Measured: RMSE 30 um, Jaccard 0.25
-    // (docs/BENCHMARKS.md; issue 7 aims at 20 um and 0.8): these bounds
-    // catch a regression, they are not the aim.
+    // PALA's scores against the truth. Measured on nine recordings (two
+    // beside this file's other tests): RMSE 30.6-32.0 um, Jaccard
+    // 0.345-0.368, precision 0.525-0.548 (issue 7 aims at 20 um and 0.8):
+    // these bounds catch a regression, they are not the aim.
     let (rmse, jaccard, precision) = (l["rmse_um"].as_f64().unwrap(), l["jaccard"].as_f64().unwrap(), l["precision"].as_f64().unwrap());
     let lambda_um = 1e3 * l["wavelength_mm"].as_f64().unwrap();
     assert!(rmse < lambda_um / 5.0, "RMSE {rmse} um against lambda/5 = {} um: {l}", lambda_um / 5.0);
-    assert!(jaccard > 0.15 && precision > 0.3, "Jaccard {jaccard}, precision {precision}: {l}");
+    assert!(jaccard > 0.25 && precision > 0.4, "Jaccard {jaccard}, precision {precision}: {l}");
     let rows = std::fs::read_to_string(dir.join("ncc/localisations.csv")).unwrap();
     assert_eq!(rows.lines().count() as u64 - 1, l["localisations"].as_u64().unwrap());
     // The other localiser, on the same volumes.
@@ -283,10 +288,13 @@ fn bubbles_are_localised_in_contrast_volumes_and_scored_against_the_truth() {
         let e = r["motion_error_rms_um"][a].as_f64().unwrap();
         assert!(e < 20.0, "motion error {e} um on axis {a}: {r}");
     }
-    // Measured on these 40 frames: 7 tracks, 43 % of them on one true
-    // bubble throughout (a regression bound, not the aim).
-    assert!(r["tracks_kept"].as_u64().unwrap() >= 3, "{r}");
-    assert!(r["tracks_following_one_bubble"].as_f64().unwrap() >= 0.3, "{r}");
+    // Measured on these 40 frames: 7 to 10 tracks, 3 or 4 of them on one
+    // true bubble throughout (a regression bound, not the aim; as a share,
+    // 0.3 to 0.5 and once below, a few tracks more or less).
+    let kept = r["tracks_kept"].as_u64().unwrap();
+    assert!(kept >= 3, "{r}");
+    let following = (kept as f64 * r["tracks_following_one_bubble"].as_f64().unwrap()).round();
+    assert!(following >= 2.0, "{following} tracks follow one bubble: {r}");
     // Of their points, most pair with their track's main bubble (measured
     // 0.74); at most all.
     let main = r["track_points_on_main_bubble"].as_f64().unwrap();
